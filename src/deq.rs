@@ -1,0 +1,300 @@
+//! Contracting DEQ layers: input-dependent W(u), B(u) from hypernetworks ([`ContractiveDeq`])
+//! and one W for the whole batch ([`StaticContractiveDeq`]).
+
+use candle_core::{Module, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::activation::Activation;
+use crate::error::{check_shape, Error, Result};
+use crate::implicit::{BackwardMode, ImplicitGrad};
+use crate::mlp::Mlp;
+use crate::parameterization::{synaptic_matrix, FreeVariables, ParamConfig, Synaptic};
+use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
+
+/// How gradients reach W and B.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GradientMode {
+    /// Implicit differentiation, adjoint by a dense solve.
+    #[default]
+    ImplicitDirect,
+    /// Implicit differentiation, adjoint by the iterative solver (any device).
+    ImplicitIterative,
+    /// Autograd through `solver.max_iter` damped forward iterations (a reference for checks).
+    Unrolled,
+}
+
+/// Configuration of a contracting DEQ layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeqConfig {
+    /// State dimension n.
+    pub n: usize,
+    /// Hidden sizes of each hypernetwork.
+    pub hidden: Vec<usize>,
+    /// The MONE activation.
+    pub activation: Activation,
+    /// The parameterization (rate c, eps, diagonal map).
+    pub param: ParamConfig,
+    /// Forward solver in training.
+    pub solver: SolverConfig,
+    /// Forward solver in evaluation (defaults to `solver`).
+    pub eval_solver: Option<SolverConfig>,
+    /// Gradient mode.
+    pub gradient: GradientMode,
+    /// Solver of the iterative adjoint (gradient = "implicit_iterative").
+    pub adjoint: SolverConfig,
+    /// Scale of the uniform init of the hypernetworks' last layers.
+    pub init_scale: f64,
+}
+
+impl Default for DeqConfig {
+    fn default() -> Self {
+        DeqConfig {
+            n: 32,
+            hidden: vec![16, 16],
+            activation: Activation::Relu,
+            param: ParamConfig::default(),
+            solver: SolverConfig::default(),
+            eval_solver: None,
+            gradient: GradientMode::ImplicitDirect,
+            adjoint: SolverConfig::default(),
+            init_scale: 0.01,
+        }
+    }
+}
+
+impl DeqConfig {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<()> {
+        if self.n == 0 {
+            return Err(Error::Config {
+                field: "n",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if self.hidden.contains(&0) {
+            return Err(Error::Config {
+                field: "hidden",
+                reason: "hidden sizes must be at least 1".into(),
+            });
+        }
+        if !(self.init_scale >= 0.0 && self.init_scale.is_finite()) {
+            return Err(Error::Config {
+                field: "init_scale",
+                reason: format!("{} must be >= 0", self.init_scale),
+            });
+        }
+        self.activation.validate()?;
+        self.param.validate()?;
+        self.solver.validate()?;
+        self.adjoint.validate()?;
+        if let Some(s) = &self.eval_solver {
+            s.validate()?;
+        }
+        Ok(())
+    }
+}
+
+/// The result of a DEQ layer: the equilibrium and how it was found.
+#[derive(Debug, Clone)]
+pub struct DeqOutput {
+    /// The equilibrium x*, [B, n], on the graph (gradients flow to the parameters).
+    pub x: Tensor,
+    /// Per-sample solver statistics.
+    pub stats: SolveStats,
+}
+
+/// Solves the equilibrium of (W, B) and attaches the configured gradient.
+fn equilibrium(w: &Tensor, b: &Tensor, cfg: &DeqConfig, train: bool, x0: Option<&Tensor>) -> Result<DeqOutput> {
+    let solver = if train { cfg.solver } else { cfg.eval_solver.unwrap_or(cfg.solver) };
+    match cfg.gradient {
+        GradientMode::Unrolled => {
+            // Autograd through the damped iteration: the reference the implicit gradient must match.
+            let prob = Equilibrium::new(w.clone(), b.clone(), cfg.activation)?;
+            let mut x = match x0 {
+                Some(x0) => x0.clone(),
+                None => Tensor::zeros(b.dims(), b.dtype(), b.device())?,
+            };
+            let a = solver.damping;
+            for _ in 0..solver.max_iter {
+                x = ((&x * (1.0 - a))? + (prob.map(&x)? * a)?)?;
+            }
+            let (_, stats) = solve(
+                &Equilibrium::new(w.detach(), b.detach(), cfg.activation)?,
+                &crate::solver::SolverConfig { max_iter: 1, ..solver },
+                Some(&x.detach()),
+            )?;
+            Ok(DeqOutput { x, stats })
+        }
+        GradientMode::ImplicitDirect | GradientMode::ImplicitIterative => {
+            let prob = Equilibrium::new(w.detach(), b.detach(), cfg.activation)?;
+            let (xstar, stats) = solve(&prob, &solver, x0.map(|t| t.detach()).as_ref())?;
+            let mode = if cfg.gradient == GradientMode::ImplicitDirect {
+                BackwardMode::Direct
+            } else {
+                BackwardMode::Iterative
+            };
+            let x = ImplicitGrad::new(cfg.activation, mode, cfg.adjoint).attach(w, b, &xstar)?;
+            Ok(DeqOutput { x, stats })
+        }
+    }
+}
+
+/// A contracting DEQ with input-dependent weights: five hypernetworks map the features u to
+/// the free variables d, Z, Y, V of W(u) and to the bias B(u); the layer returns the
+/// equilibrium x* = Psi(W(u) x* + B(u)), which is unique because every W(u) is S-contracting.
+///
+/// ```
+/// use candle_core::{DType, Device, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use contractive_deq::{ContractiveDeq, DeqConfig};
+/// let vm = VarMap::new();
+/// let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+/// let cfg = DeqConfig { n: 8, ..Default::default() };
+/// let deq = ContractiveDeq::new(24, cfg, vb)?;
+/// let u = Tensor::randn(0f32, 1.0, (4, 24), &Device::Cpu)?;
+/// let out = deq.forward_t(&u, true)?;
+/// assert_eq!(out.x.dims(), &[4, 8]);
+/// assert_eq!(out.stats.converged_fraction(), 1.0);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct ContractiveDeq {
+    d: Mlp,
+    z: Mlp,
+    y: Mlp,
+    v: Mlp,
+    b: Mlp,
+    input: usize,
+    cfg: DeqConfig,
+}
+
+impl ContractiveDeq {
+    /// A layer taking features of size `input`, with its parameters under `vb`
+    /// ("q", "z", "y", "v", "b").
+    pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let (n, h, s) = (cfg.n, &cfg.hidden, cfg.init_scale);
+        Ok(ContractiveDeq {
+            d: Mlp::new(input, h, n, s, vb.pp("q"))?,
+            z: Mlp::new(input, h, n * n, s, vb.pp("z"))?,
+            y: Mlp::new(input, h, n * n, s, vb.pp("y"))?,
+            v: Mlp::new(input, h, n * n, s, vb.pp("v"))?,
+            b: Mlp::new(input, h, n, s, vb.pp("b"))?,
+            input,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &DeqConfig {
+        &self.cfg
+    }
+
+    /// W(u) with its certificate, and B(u).
+    pub fn synaptic(&self, u: &Tensor) -> Result<(Synaptic, Tensor)> {
+        check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || format!("[batch, {}]", self.input))?;
+        let (bs, n) = (u.dims()[0], self.cfg.n);
+        let free = FreeVariables {
+            d: self.d.forward(u)?,
+            z: self.z.forward(u)?.reshape((bs, n, n))?,
+            y: self.y.forward(u)?.reshape((bs, n, n))?,
+            v: self.v.forward(u)?.reshape((bs, n, n))?,
+        };
+        let syn = synaptic_matrix(&free, &self.cfg.param)?;
+        let b = self.b.forward(u)?;
+        Ok((syn, b))
+    }
+
+    /// The equilibrium for features u [B, input]; `train` picks the training or eval solver.
+    pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<DeqOutput> {
+        self.forward_from(u, None, train)
+    }
+
+    /// As [`Self::forward_t`], warm-started from `x0` [B, n].
+    pub fn forward_from(&self, u: &Tensor, x0: Option<&Tensor>, train: bool) -> Result<DeqOutput> {
+        let (syn, b) = self.synaptic(u)?;
+        equilibrium(&syn.w, &b, &self.cfg, train, x0)
+    }
+}
+
+impl Module for ContractiveDeq {
+    fn forward(&self, u: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.forward_t(u, false)?.x)
+    }
+}
+
+/// A contracting DEQ layer with one synaptic matrix for the whole batch (a plain contracting
+/// implicit layer): x* = Psi(W x* + U u + b), W from free parameters d, Z, Y, V.
+///
+/// ```
+/// use candle_core::{DType, Device, Module, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use contractive_deq::{DeqConfig, StaticContractiveDeq};
+/// let vm = VarMap::new();
+/// let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+/// let deq = StaticContractiveDeq::new(10, DeqConfig { n: 6, ..Default::default() }, vb)?;
+/// let x = deq.forward(&Tensor::randn(0f32, 1.0, (3, 10), &Device::Cpu)?)?;
+/// assert_eq!(x.dims(), &[3, 6]);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct StaticContractiveDeq {
+    d: Tensor,
+    z: Tensor,
+    y: Tensor,
+    v: Tensor,
+    input_map: Linear,
+    input: usize,
+    cfg: DeqConfig,
+}
+
+impl StaticContractiveDeq {
+    /// A layer taking inputs of size `input`; parameters "d", "z", "y", "v", "u.weight", "u.bias".
+    pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let n = cfg.n;
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 1.0 / (n as f64).sqrt(),
+        };
+        Ok(StaticContractiveDeq {
+            d: vb.get_with_hints(n, "d", Init::Const(0.0))?,
+            z: vb.get_with_hints((n, n), "z", init)?,
+            y: vb.get_with_hints((n, n), "y", init)?,
+            v: vb.get_with_hints((n, n), "v", init)?,
+            input_map: candle_nn::linear(input, n, vb.pp("u"))?,
+            input,
+            cfg,
+        })
+    }
+
+    /// The shared W with its certificate (batch dimension 1).
+    pub fn synaptic(&self) -> Result<Synaptic> {
+        let free = FreeVariables {
+            d: self.d.unsqueeze(0)?,
+            z: self.z.unsqueeze(0)?,
+            y: self.y.unsqueeze(0)?,
+            v: self.v.unsqueeze(0)?,
+        };
+        synaptic_matrix(&free, &self.cfg.param)
+    }
+
+    /// The equilibrium for inputs u [B, input].
+    pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<DeqOutput> {
+        check_shape("StaticContractiveDeq input", u, &[None, Some(self.input)], || format!("[batch, {}]", self.input))?;
+        let bs = u.dims()[0];
+        let n = self.cfg.n;
+        let w = self.synaptic()?.w.broadcast_as((bs, n, n))?.contiguous()?;
+        let b = self.input_map.forward(u)?;
+        equilibrium(&w, &b, &self.cfg, train, None)
+    }
+}
+
+impl Module for StaticContractiveDeq {
+    fn forward(&self, u: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.forward_t(u, false)?.x)
+    }
+}

@@ -1,0 +1,30 @@
+//! # contractive-deq
+//!
+//! Contracting implicit neural networks (deep equilibrium models) on candle, after
+//! "A Nonlinear Separation Principle via Contraction Theory".
+//!
+//! The pieces are separate and swappable:
+//! - [`parameterization`]: free variables -> a synaptic matrix W that is S-contracting by
+//!   construction (Theorem "Parameterization of weight matrices").
+//! - [`certificates`]: the eight LMIs of Table I, evaluated in f64.
+//! - [`solver`]: forward iteration, Peaceman-Rachford and Anderson, with per-sample stopping.
+//! - [`implicit`]: the implicit-gradient op (adjoint solve, direct or iterative).
+//! - [`deq`], [`model`]: candle-nn style layers and the reference image classifier.
+
+pub mod activation;
+pub mod certificates;
+pub mod deq;
+pub mod error;
+pub mod implicit;
+pub mod linalg;
+pub mod mlp;
+pub mod model;
+pub mod parameterization;
+pub mod solver;
+
+pub use activation::Activation;
+pub use deq::{ContractiveDeq, DeqConfig, DeqOutput, GradientMode, StaticContractiveDeq};
+pub use error::{Error, Result};
+pub use implicit::{BackwardMode, ImplicitGrad};
+pub use parameterization::{DiagonalMap, ParamConfig};
+pub use solver::{SolveStats, SolverConfig, SolverKind};

@@ -1,0 +1,144 @@
+//! Batched dense linear algebra as differentiable candle ops (CPU kernels on faer).
+//!
+//! The parameterization needs (I + M)^-1 (I - M) per sample and the direct adjoint solve
+//! needs (I - W^T J)^-1 g per sample: both are `batched_solve`.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use faer::prelude::*;
+use rayon::prelude::*;
+
+use crate::error::{check_float, Error, Result};
+
+/// Solves A X = R for every sample: `a` is [B, n, n], `r` is [B, n, k]; returns X, [B, n, k].
+///
+/// Differentiable in both arguments: dR = A^-T G and dA = -A^-T G X^T.
+/// Each system is factored with partial-pivoting LU (faer), samples in parallel.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let a = Tensor::new(&[[[2.0f64, 0.0], [0.0, 4.0]]], &Device::Cpu)?;
+/// let r = Tensor::new(&[[[2.0f64], [2.0]]], &Device::Cpu)?;
+/// let x = contractive_deq::linalg::batched_solve(&a, &r)?;
+/// assert_eq!(x.to_vec3::<f64>()?, vec![vec![vec![1.0], vec![0.5]]]);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+pub fn batched_solve(a: &Tensor, r: &Tensor) -> Result<Tensor> {
+    check_float("batched_solve: A", a)?;
+    let (b, n) = match a.dims() {
+        &[b, n, m] if n == m => (b, n),
+        d => {
+            return Err(Error::Shape {
+                what: "batched_solve: A",
+                expected: "[batch, n, n]".into(),
+                actual: d.to_vec(),
+            })
+        }
+    };
+    match r.dims() {
+        &[rb, rn, _] if rb == b && rn == n => {}
+        d => {
+            return Err(Error::Shape {
+                what: "batched_solve: right-hand side",
+                expected: format!("[{b}, {n}, k]"),
+                actual: d.to_vec(),
+            })
+        }
+    }
+    if r.dtype() != a.dtype() {
+        return Err(Error::DType {
+            what: "batched_solve: right-hand side",
+            expected: if a.dtype() == DType::F32 { "f32 (as A)" } else { "f64 (as A)" },
+            actual: r.dtype(),
+        });
+    }
+    let a = a.contiguous()?;
+    let r = r.contiguous()?;
+    Ok(a.apply_op2(&r, BatchedSolve)?)
+}
+
+struct BatchedSolve;
+
+fn contiguous_slice<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&v[start..end]),
+        None => candle_core::bail!("batched_solve: expected contiguous inputs"),
+    }
+}
+
+/// Solves each system in `a` (b blocks of n x n, row-major) for the k right-hand sides in `r`.
+fn solve_all<T>(a: &[T], r: &[T], b: usize, n: usize, k: usize) -> candle_core::Result<Vec<T>>
+where
+    T: faer::traits::RealField + Copy + Send + Sync,
+{
+    let mut out = vec![T::zero_impl(); b * n * k];
+    let failures: usize = out
+        .par_chunks_mut(n * k)
+        .enumerate()
+        .map(|(s, out)| {
+            let am = MatRef::from_row_major_slice(&a[s * n * n..(s + 1) * n * n], n, n);
+            let mut x = Mat::from_fn(n, k, |i, j| r[s * n * k + i * k + j]);
+            let lu = am.partial_piv_lu();
+            lu.solve_in_place(x.as_mut());
+            let mut bad = 0usize;
+            for i in 0..n {
+                for j in 0..k {
+                    let v = x[(i, j)];
+                    if !T::is_finite_impl(&v) {
+                        bad = 1;
+                    }
+                    out[i * k + j] = v;
+                }
+            }
+            bad
+        })
+        .sum();
+    if failures > 0 {
+        candle_core::bail!("batched_solve: {failures} of {b} systems are singular or non-finite")
+    }
+    Ok(out)
+}
+
+impl CustomOp2 for BatchedSolve {
+    fn name(&self) -> &'static str {
+        "batched-solve"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, n, _) = l1.shape().dims3()?;
+        let (_, _, k) = l2.shape().dims3()?;
+        let out = match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(r)) => {
+                CpuStorage::F32(solve_all(contiguous_slice(a, l1)?, contiguous_slice(r, l2)?, b, n, k)?)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(r)) => {
+                CpuStorage::F64(solve_all(contiguous_slice(a, l1)?, contiguous_slice(r, l2)?, b, n, k)?)
+            }
+            _ => candle_core::bail!("batched_solve: f32 or f64 inputs of one dtype expected"),
+        };
+        Ok((out, Shape::from((b, n, k))))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        _r: &Tensor,
+        x: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let at = a.transpose(1, 2)?.contiguous()?;
+        let grad_r = at.apply_op2(&grad.contiguous()?, BatchedSolve)?;
+        let grad_a = grad_r.matmul(&x.transpose(1, 2)?)?.neg()?;
+        Ok((Some(grad_a), Some(grad_r)))
+    }
+}
+
+/// An identity matrix broadcast to [batch, n, n].
+pub fn batched_eye(batch: usize, n: usize, dtype: DType, device: &candle_core::Device) -> Result<Tensor> {
+    Ok(Tensor::eye(n, dtype, device)?.unsqueeze(0)?.broadcast_as((batch, n, n))?)
+}

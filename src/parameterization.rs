@@ -1,0 +1,192 @@
+//! The unconstrained S-contracting parameterization (Theorem "Parameterization of weight
+//! matrices"): every value of the free variables gives a synaptic matrix W that satisfies the
+//! continuous-time MONE firing-rate certificate (Table I, eq. fr_cts_mone) with
+//! P = R^2 and Q = diag(q^-2):
+//!
+//! W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2,
+//! S = (I + M)^-1 (I - M),  M = Z^T Z + eps I + Y - Y^T   (Cayley: ||S||_2 < 1),
+//! R = V^T V + eps I,       q = map(d) > 0.
+
+use candle_core::{DType, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{check_float, check_shape, Error, Result};
+use crate::linalg::{batched_eye, batched_solve};
+
+/// How the free vector `d` becomes the positive diagonal `q` (Q = diag(q^-2)).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum DiagonalMap {
+    /// q = e^{d} with d softly bounded to [-bound, bound] by `bound * tanh(d / bound)`:
+    /// the paper's e^d, with the conditioning of Q capped at e^{4 bound}.
+    Exp {
+        /// Bound on |log q|; the condition number of Q is at most e^{4 bound}.
+        bound: f64,
+    },
+    /// q = max(d, floor): the reference implementation's clamp (floor 1e-5 there).
+    Clamped {
+        /// The smallest value of q.
+        floor: f64,
+    },
+}
+
+impl Default for DiagonalMap {
+    fn default() -> Self {
+        DiagonalMap::Exp { bound: 3.0 }
+    }
+}
+
+/// Settings of the parameterization.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ParamConfig {
+    /// Contraction rate c in [0, 1) of the continuous-time FRNN.
+    pub c: f64,
+    /// The eps added to Z^T Z and V^T V (keeps M and R well conditioned).
+    pub eps: f64,
+    /// How q is made positive.
+    pub diagonal: DiagonalMap,
+}
+
+impl Default for ParamConfig {
+    fn default() -> Self {
+        ParamConfig {
+            c: 0.001,
+            eps: 0.001,
+            diagonal: DiagonalMap::default(),
+        }
+    }
+}
+
+impl ParamConfig {
+    /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound.
+    pub fn validate(&self) -> Result<()> {
+        if !(0.0..1.0).contains(&self.c) {
+            return Err(Error::Config {
+                field: "c",
+                reason: format!("{} is outside [0, 1)", self.c),
+            });
+        }
+        if !(self.eps > 0.0 && self.eps.is_finite()) {
+            return Err(Error::Config {
+                field: "eps",
+                reason: format!("{} must be a positive number", self.eps),
+            });
+        }
+        match self.diagonal {
+            DiagonalMap::Exp { bound } if !(bound > 0.0 && bound.is_finite()) => Err(Error::Config {
+                field: "diagonal.bound",
+                reason: format!("{bound} must be a positive number"),
+            }),
+            DiagonalMap::Clamped { floor } if !(floor > 0.0 && floor.is_finite()) => Err(Error::Config {
+                field: "diagonal.floor",
+                reason: format!("{floor} must be a positive number"),
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// The free variables of W for a batch: d [B, n], Z, Y, V [B, n, n].
+#[derive(Debug, Clone)]
+pub struct FreeVariables {
+    /// Pre-image of the positive diagonal q.
+    pub d: Tensor,
+    /// Symmetric part of M: Z^T Z.
+    pub z: Tensor,
+    /// Skew part of M: Y - Y^T.
+    pub y: Tensor,
+    /// Square root of P: R = V^T V + eps I.
+    pub v: Tensor,
+}
+
+/// A synaptic matrix with its certificate: W [B, n, n], R = P^{1/2} [B, n, n], q [B, n].
+#[derive(Debug, Clone)]
+pub struct Synaptic {
+    /// The synaptic matrix W, [B, n, n].
+    pub w: Tensor,
+    /// R = P^{1/2}, [B, n, n] (symmetric positive definite).
+    pub r: Tensor,
+    /// The positive diagonal q, [B, n]; the certificate's Q is diag(q^-2).
+    pub q: Tensor,
+}
+
+/// Maps free variables to a certified synaptic matrix (differentiable in all of them).
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use contractive_deq::parameterization::{synaptic_matrix, FreeVariables, ParamConfig};
+/// let dev = Device::Cpu;
+/// let free = FreeVariables {
+///     d: Tensor::zeros((2, 4), candle_core::DType::F64, &dev)?,
+///     z: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
+///     y: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
+///     v: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
+/// };
+/// let syn = synaptic_matrix(&free, &ParamConfig::default())?;
+/// assert_eq!(syn.w.dims(), &[2, 4, 4]);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    cfg.validate()?;
+    check_float("free variable d", &free.d)?;
+    let (b, n) = match free.d.dims() {
+        &[b, n] => (b, n),
+        d => {
+            return Err(Error::Shape {
+                what: "free variable d",
+                expected: "[batch, n]".into(),
+                actual: d.to_vec(),
+            })
+        }
+    };
+    for (what, t) in [("free variable Z", &free.z), ("free variable Y", &free.y), ("free variable V", &free.v)] {
+        check_shape(what, t, &[Some(b), Some(n), Some(n)], || format!("[{b}, {n}, {n}]"))?;
+        if t.dtype() != free.d.dtype() {
+            return Err(Error::DType {
+                what,
+                expected: "the dtype of d",
+                actual: t.dtype(),
+            });
+        }
+    }
+    let dtype = free.d.dtype();
+    let dev = free.d.device();
+    let eye = batched_eye(b, n, dtype, dev)?;
+    let eps_eye = (&eye * cfg.eps)?;
+
+    let zt = free.z.transpose(1, 2)?;
+    let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
+    let s = batched_solve(&(&eye + &m)?, &(&eye - &m)?)?;
+
+    let r = (free.v.transpose(1, 2)?.matmul(&free.v)? + &eps_eye)?;
+    let q = diagonal(&free.d, cfg.diagonal)?;
+
+    // diag(q) X scales the rows of X: broadcast q over the columns.
+    let qcol = q.unsqueeze(2)?;
+    let first = (qcol.broadcast_mul(&s.matmul(&r)?)? * (2.0 * (1.0 - cfg.c).sqrt()))?;
+    let second = qcol.sqr()?.broadcast_mul(&r.matmul(&r)?)?;
+    let w = (first - second)?;
+    Ok(Synaptic { w, r, q })
+}
+
+/// q = map(d), elementwise.
+pub fn diagonal(d: &Tensor, map: DiagonalMap) -> Result<Tensor> {
+    Ok(match map {
+        DiagonalMap::Exp { bound } => ((d / bound)?.tanh()? * bound)?.exp()?,
+        DiagonalMap::Clamped { floor } => d.maximum(floor)?,
+    })
+}
+
+/// The certificate's P = R^2 and Q = diag(q^-2) for sample `i`, in f64 row-major.
+pub fn certificate_matrices(syn: &Synaptic, i: usize) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    let w = syn.w.get(i)?.to_dtype(DType::F64)?;
+    let r = syn.r.get(i)?.to_dtype(DType::F64)?;
+    let p = r.matmul(&r)?;
+    let q = syn.q.get(i)?.to_dtype(DType::F64)?.sqr()?.recip()?;
+    Ok((
+        w.flatten_all()?.to_vec1()?,
+        p.flatten_all()?.to_vec1()?,
+        q.to_vec1()?,
+    ))
+}

@@ -1,0 +1,512 @@
+//! Equilibrium solvers for x = Psi(W x + b), batched, with per-sample stopping.
+//!
+//! Three methods behind one interface ([`solve`]): damped forward iteration (the iteration
+//! the contraction design names), Peaceman-Rachford splitting (the reference's method) and
+//! Anderson acceleration. All stop each sample on its own relative residual
+//! ||f(x) - x|| / max(||f(x)||, 1e-6), f(x) = Psi(W x + b): converged samples leave the
+//! batch and stop costing work. Every sample ends with a [`SampleStatus`]; NaN, divergence and
+//! stalls are reported there, never hidden.
+
+use std::collections::VecDeque;
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::activation::Activation;
+use crate::error::{check_float, check_shape, Error, Result};
+use crate::linalg::{batched_eye, batched_solve};
+
+/// A batch of fixed-point problems x = Psi(W x + b): W [B, n, n], b [B, n].
+#[derive(Debug, Clone)]
+pub struct Equilibrium {
+    /// Synaptic matrices, [B, n, n].
+    pub w: Tensor,
+    /// Biases (input terms), [B, n].
+    pub b: Tensor,
+    /// The MONE activation Psi.
+    pub activation: Activation,
+}
+
+fn matvec(w: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
+    w.matmul(&x.unsqueeze(2)?)?.squeeze(2)
+}
+
+impl Equilibrium {
+    /// Checks shapes, dtypes and finiteness: W must be [B, n, n] and b [B, n], both f32 or
+    /// both f64, without NaN or Inf.
+    pub fn new(w: Tensor, b: Tensor, activation: Activation) -> Result<Self> {
+        activation.validate()?;
+        check_float("equilibrium: W", &w)?;
+        let (bs, n) = match w.dims() {
+            &[bs, n, m] if n == m => (bs, n),
+            d => {
+                return Err(Error::Shape {
+                    what: "equilibrium: W",
+                    expected: "[batch, n, n]".into(),
+                    actual: d.to_vec(),
+                })
+            }
+        };
+        check_shape("equilibrium: b", &b, &[Some(bs), Some(n)], || format!("[{bs}, {n}]"))?;
+        if b.dtype() != w.dtype() {
+            return Err(Error::DType {
+                what: "equilibrium: b",
+                expected: "the dtype of W",
+                actual: b.dtype(),
+            });
+        }
+        crate::error::check_finite("equilibrium: W", &w)?;
+        crate::error::check_finite("equilibrium: b", &b)?;
+        Ok(Equilibrium { w, b, activation })
+    }
+
+    /// Batch size.
+    pub fn batch(&self) -> usize {
+        self.w.dims()[0]
+    }
+
+    /// State dimension n.
+    pub fn dim(&self) -> usize {
+        self.w.dims()[1]
+    }
+
+    /// W x + b.
+    pub fn preactivation(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        matvec(&self.w, x)? + &self.b
+    }
+
+    /// f(x) = Psi(W x + b).
+    pub fn map(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.activation.apply(&self.preactivation(x)?)
+    }
+
+    fn select(&self, idx: &Tensor) -> candle_core::Result<Self> {
+        Ok(Equilibrium {
+            w: self.w.index_select(idx, 0)?,
+            b: self.b.index_select(idx, 0)?,
+            activation: self.activation,
+        })
+    }
+}
+
+/// Which solver to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SolverKind {
+    /// x <- (1 - a) x + a f(x).
+    ForwardIteration,
+    /// Peaceman-Rachford splitting with the resolvent ((1 + alpha) I - alpha W)^-1.
+    PeacemanRachford,
+    /// Anderson acceleration of the damped forward map.
+    #[default]
+    Anderson,
+}
+
+/// Solver settings (shared by the forward and the iterative adjoint solve).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SolverConfig {
+    /// The method.
+    pub method: SolverKind,
+    /// Largest number of iterations per sample.
+    pub max_iter: usize,
+    /// Relative residual at which a sample has converged.
+    pub tol: f64,
+    /// Step a in (0, 1] of the damped map (forward iteration and Anderson's base map).
+    pub damping: f64,
+    /// Peaceman-Rachford step alpha > 0.
+    pub alpha: f64,
+    /// Anderson history length (>= 1).
+    pub anderson_m: usize,
+    /// Anderson regularization, relative to the trace of the residual Gram matrix.
+    pub anderson_lam: f64,
+    /// Anderson mixing beta in (0, 1].
+    pub anderson_beta: f64,
+    /// A sample whose best residual has not improved by 0.1% in this many iterations is
+    /// stopped as stalled (0 disables the check).
+    pub stall_patience: usize,
+}
+
+impl Default for SolverConfig {
+    fn default() -> Self {
+        SolverConfig {
+            method: SolverKind::Anderson,
+            max_iter: 50,
+            tol: 1e-4,
+            damping: 1.0,
+            alpha: 0.5,
+            anderson_m: 6,
+            anderson_lam: 1e-6,
+            anderson_beta: 1.0,
+            stall_patience: 30,
+        }
+    }
+}
+
+impl SolverConfig {
+    /// Checks every range and names the field that is wrong.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, reason: String| Err(Error::Config { field, reason });
+        if self.max_iter == 0 {
+            return bad("max_iter", "must be at least 1".into());
+        }
+        if !(self.tol > 0.0 && self.tol.is_finite()) {
+            return bad("tol", format!("{} must be a positive number", self.tol));
+        }
+        if !(self.damping > 0.0 && self.damping <= 1.0) {
+            return bad("damping", format!("{} is outside (0, 1]", self.damping));
+        }
+        if !(self.alpha > 0.0 && self.alpha.is_finite()) {
+            return bad("alpha", format!("{} must be a positive number", self.alpha));
+        }
+        if self.anderson_m == 0 {
+            return bad("anderson_m", "must be at least 1".into());
+        }
+        if !(self.anderson_lam >= 0.0 && self.anderson_lam.is_finite()) {
+            return bad("anderson_lam", format!("{} must be >= 0", self.anderson_lam));
+        }
+        if !(self.anderson_beta > 0.0 && self.anderson_beta <= 1.0) {
+            return bad("anderson_beta", format!("{} is outside (0, 1]", self.anderson_beta));
+        }
+        Ok(())
+    }
+}
+
+/// How a sample's solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleStatus {
+    /// Relative residual reached the tolerance.
+    Converged,
+    /// Iteration budget spent above the tolerance.
+    MaxIter,
+    /// No 0.1% improvement of the residual within the stall patience.
+    Stalled,
+    /// The residual became NaN or infinite.
+    Diverged,
+}
+
+/// Per-sample solver statistics, in the batch's order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct SolveStats {
+    /// Iterations taken by each sample.
+    pub steps: Vec<usize>,
+    /// Final relative residual of each sample.
+    pub residual: Vec<f64>,
+    /// How each sample ended.
+    pub status: Vec<SampleStatus>,
+}
+
+impl SolveStats {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// True for an empty batch.
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// Fraction of samples that converged.
+    pub fn converged_fraction(&self) -> f64 {
+        if self.status.is_empty() {
+            return 1.0;
+        }
+        self.status.iter().filter(|s| **s == SampleStatus::Converged).count() as f64 / self.status.len() as f64
+    }
+
+    /// Mean number of iterations.
+    pub fn mean_steps(&self) -> f64 {
+        if self.steps.is_empty() {
+            return 0.0;
+        }
+        self.steps.iter().sum::<usize>() as f64 / self.steps.len() as f64
+    }
+
+    /// Largest number of iterations.
+    pub fn max_steps(&self) -> usize {
+        self.steps.iter().copied().max().unwrap_or(0)
+    }
+
+    /// Largest final residual (NaN if any sample diverged).
+    pub fn max_residual(&self) -> f64 {
+        self.residual.iter().copied().fold(0.0, |a, b| if b.is_nan() || a.is_nan() { f64::NAN } else { a.max(b) })
+    }
+
+    /// Number of samples that diverged.
+    pub fn diverged(&self) -> usize {
+        self.status.iter().filter(|s| **s == SampleStatus::Diverged).count()
+    }
+
+    /// Appends another batch's statistics.
+    pub fn extend(&mut self, other: &SolveStats) {
+        self.steps.extend_from_slice(&other.steps);
+        self.residual.extend_from_slice(&other.residual);
+        self.status.extend_from_slice(&other.status);
+    }
+}
+
+/// Per-sample relative residual ||fx - x|| / max(||fx||, 1e-6), on the host.
+fn relative_residual(x: &Tensor, fx: &Tensor) -> candle_core::Result<Vec<f64>> {
+    let num = (fx - x)?.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?;
+    let den = fx.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?.maximum(1e-6)?;
+    (num / den)?.to_vec1::<f64>()
+}
+
+/// One solver's iteration state; its tensors have the active samples on dimension 0.
+trait Method {
+    fn step(&mut self, prob: &Equilibrium, x: &Tensor, fx: &Tensor) -> Result<Tensor>;
+    fn select(&mut self, idx: &Tensor) -> Result<()>;
+}
+
+struct ForwardIteration {
+    a: f64,
+}
+
+impl Method for ForwardIteration {
+    fn step(&mut self, _prob: &Equilibrium, x: &Tensor, fx: &Tensor) -> Result<Tensor> {
+        if self.a == 1.0 {
+            return Ok(fx.clone());
+        }
+        Ok(((x * (1.0 - self.a))? + (fx * self.a)?)?)
+    }
+    fn select(&mut self, _idx: &Tensor) -> Result<()> {
+        Ok(())
+    }
+}
+
+struct PeacemanRachford {
+    alpha: f64,
+    /// ((1 + alpha) I - alpha W)^-1, per sample.
+    resolvent: Tensor,
+    u: Tensor,
+}
+
+impl PeacemanRachford {
+    fn new(prob: &Equilibrium, x0: &Tensor, alpha: f64) -> Result<Self> {
+        if prob.activation.scaled_prox(x0, alpha).is_none() {
+            return Err(Error::Config {
+                field: "solver.method",
+                reason: format!(
+                    "Peaceman-Rachford needs the proximal map of the activation, known for relu, leaky_relu and identity, not {}; use forward_iteration or anderson",
+                    prob.activation.name()
+                ),
+            });
+        }
+        let (b, n) = (prob.batch(), prob.dim());
+        let eye = batched_eye(b, n, prob.w.dtype(), prob.w.device())?;
+        let a = ((&eye * (1.0 + alpha))? - (&prob.w * alpha)?)?;
+        let resolvent = batched_solve(&a, &eye.contiguous()?)?;
+        Ok(PeacemanRachford { alpha, resolvent, u: x0.clone() })
+    }
+}
+
+impl Method for PeacemanRachford {
+    fn step(&mut self, prob: &Equilibrium, x: &Tensor, _fx: &Tensor) -> Result<Tensor> {
+        let u_half = ((x * 2.0)? - &self.u)?;
+        let z = matvec(&self.resolvent, &(&u_half + (&prob.b * self.alpha)?)?)?;
+        self.u = ((z * 2.0)? - &u_half)?;
+        match prob.activation.scaled_prox(&self.u, self.alpha) {
+            Some(r) => Ok(r?),
+            None => unreachable!("checked in PeacemanRachford::new"),
+        }
+    }
+    fn select(&mut self, idx: &Tensor) -> Result<()> {
+        self.resolvent = self.resolvent.index_select(idx, 0)?;
+        self.u = self.u.index_select(idx, 0)?;
+        Ok(())
+    }
+}
+
+struct Anderson {
+    m: usize,
+    lam: f64,
+    beta: f64,
+    a: f64,
+    xs: VecDeque<Tensor>,
+    gs: VecDeque<Tensor>,
+}
+
+/// Solves H a = 1 (H symmetric positive semi-definite, k x k, plus regularization) and
+/// returns a / sum(a); None when the system is singular or not finite.
+fn anderson_weights(h: &[Vec<f64>], lam: f64) -> Option<Vec<f64>> {
+    let k = h.len();
+    let trace: f64 = (0..k).map(|i| h[i][i]).sum();
+    let reg = lam * trace / k as f64 + 1e-30;
+    let mut a: Vec<Vec<f64>> = (0..k)
+        .map(|i| {
+            let mut row: Vec<f64> = (0..k).map(|j| h[i][j] + if i == j { reg } else { 0.0 }).collect();
+            row.push(1.0);
+            row
+        })
+        .collect();
+    // Gaussian elimination with partial pivoting on the k x (k+1) augmented matrix.
+    for col in 0..k {
+        let piv = (col..k).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[piv][col].abs() < 1e-300 || !a[piv][col].is_finite() {
+            return None;
+        }
+        a.swap(col, piv);
+        for row in col + 1..k {
+            let f = a[row][col] / a[col][col];
+            for j in col..=k {
+                a[row][j] -= f * a[col][j];
+            }
+        }
+    }
+    let mut x = vec![0.0; k];
+    for i in (0..k).rev() {
+        let s: f64 = (i + 1..k).map(|j| a[i][j] * x[j]).sum();
+        x[i] = (a[i][k] - s) / a[i][i];
+    }
+    let sum: f64 = x.iter().sum();
+    if !sum.is_finite() || sum.abs() < 1e-300 {
+        return None;
+    }
+    let w: Vec<f64> = x.iter().map(|v| v / sum).collect();
+    w.iter().all(|v| v.is_finite()).then_some(w)
+}
+
+impl Method for Anderson {
+    fn step(&mut self, _prob: &Equilibrium, x: &Tensor, fx: &Tensor) -> Result<Tensor> {
+        let g = if self.a == 1.0 { fx.clone() } else { ((x * (1.0 - self.a))? + (fx * self.a)?)? };
+        if self.xs.len() == self.m {
+            self.xs.pop_front();
+            self.gs.pop_front();
+        }
+        self.xs.push_back(x.clone());
+        self.gs.push_back(g.clone());
+        let k = self.xs.len();
+        if k == 1 {
+            return Ok(g);
+        }
+        let xs = Tensor::stack(self.xs.make_contiguous(), 1)?; // [B, k, n]
+        let gs = Tensor::stack(self.gs.make_contiguous(), 1)?;
+        let r = (&gs - &xs)?.to_dtype(DType::F64)?;
+        let h = r.matmul(&r.transpose(1, 2)?)?.to_vec3::<f64>()?;
+        let mut weights = Vec::with_capacity(h.len() * k);
+        for hs in &h {
+            match anderson_weights(hs, self.lam) {
+                Some(w) => weights.extend(w),
+                // A singular or non-finite system: fall back to the plain damped step.
+                None => weights.extend((0..k).map(|i| if i + 1 == k { 1.0 } else { 0.0 })),
+            }
+        }
+        let alpha = Tensor::from_vec(weights, (h.len(), 1, k), &Device::Cpu)?
+            .to_dtype(x.dtype())?
+            .to_device(x.device())?;
+        let mixed_g = alpha.matmul(&gs)?.squeeze(1)?;
+        if self.beta == 1.0 {
+            return Ok(mixed_g);
+        }
+        let mixed_x = alpha.matmul(&xs)?.squeeze(1)?;
+        Ok(((mixed_g * self.beta)? + (mixed_x * (1.0 - self.beta))?)?)
+    }
+    fn select(&mut self, idx: &Tensor) -> Result<()> {
+        for t in self.xs.iter_mut().chain(self.gs.iter_mut()) {
+            *t = t.index_select(idx, 0)?;
+        }
+        Ok(())
+    }
+}
+
+/// Solves x = Psi(W x + b) for every sample, starting from `x0` (zeros when None).
+///
+/// Inputs are used as given (detach them first if they carry a graph and the solve is not
+/// meant to be differentiated). Returns the equilibria [B, n] and per-sample statistics.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use contractive_deq::{solver::{solve, Equilibrium, SolverConfig, SolverKind}, Activation};
+/// let w = Tensor::new(&[[[0.5f64, 0.0], [0.0, 0.5]]], &Device::Cpu)?;
+/// let b = Tensor::new(&[[1.0f64, -1.0]], &Device::Cpu)?;
+/// let prob = Equilibrium::new(w, b, Activation::Relu)?;
+/// let cfg = SolverConfig { method: SolverKind::ForwardIteration, tol: 1e-10, max_iter: 200, ..Default::default() };
+/// let (x, stats) = solve(&prob, &cfg, None)?;
+/// assert!((x.to_vec2::<f64>()?[0][0] - 2.0).abs() < 1e-8); // x = 0.5 x + 1
+/// assert_eq!(stats.converged_fraction(), 1.0);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> Result<(Tensor, SolveStats)> {
+    cfg.validate()?;
+    let (bs, n) = (problem.batch(), problem.dim());
+    let mut x = match x0 {
+        Some(x0) => {
+            check_shape("solver: initial point", x0, &[Some(bs), Some(n)], || format!("[{bs}, {n}]"))?;
+            x0.to_dtype(problem.w.dtype())?
+        }
+        None => Tensor::zeros((bs, n), problem.w.dtype(), problem.w.device())?,
+    };
+    let mut prob = problem.clone();
+    let mut method: Box<dyn Method> = match cfg.method {
+        SolverKind::ForwardIteration => Box::new(ForwardIteration { a: cfg.damping }),
+        SolverKind::PeacemanRachford => {
+            let pr = PeacemanRachford::new(&prob, &x, cfg.alpha)?;
+            x = prob.activation.scaled_prox(&x, cfg.alpha).expect("checked")?;
+            Box::new(pr)
+        }
+        SolverKind::Anderson => Box::new(Anderson {
+            m: cfg.anderson_m,
+            lam: cfg.anderson_lam,
+            beta: cfg.anderson_beta,
+            a: cfg.damping,
+            xs: VecDeque::new(),
+            gs: VecDeque::new(),
+        }),
+    };
+    let mut stats = SolveStats {
+        steps: vec![0; bs],
+        residual: vec![f64::INFINITY; bs],
+        status: vec![SampleStatus::MaxIter; bs],
+    };
+    let mut best = vec![f64::INFINITY; bs];
+    let mut last_gain = vec![0usize; bs];
+    let mut active: Vec<usize> = (0..bs).collect();
+    let mut rows: Vec<Option<Tensor>> = vec![None; bs];
+    for it in 0..=cfg.max_iter {
+        let fx = prob.map(&x)?;
+        let res = relative_residual(&x, &fx)?;
+        let mut keep = Vec::with_capacity(active.len());
+        for (j, &s) in active.iter().enumerate() {
+            let r = res[j];
+            stats.steps[s] = it;
+            stats.residual[s] = r;
+            let status = if !r.is_finite() {
+                Some(SampleStatus::Diverged)
+            } else if r <= cfg.tol {
+                Some(SampleStatus::Converged)
+            } else if it == cfg.max_iter {
+                Some(SampleStatus::MaxIter)
+            } else {
+                if r < best[s] * (1.0 - 1e-3) {
+                    best[s] = r;
+                    last_gain[s] = it;
+                }
+                (cfg.stall_patience > 0 && it - last_gain[s] >= cfg.stall_patience).then_some(SampleStatus::Stalled)
+            };
+            match status {
+                Some(st) => {
+                    stats.status[s] = st;
+                    rows[s] = Some(x.get(j)?);
+                }
+                None => keep.push(j),
+            }
+        }
+        if keep.is_empty() {
+            break;
+        }
+        let (mut x_a, mut fx_a) = (x, fx);
+        if keep.len() < active.len() {
+            let idx = Tensor::from_vec(keep.iter().map(|&j| j as u32).collect::<Vec<_>>(), keep.len(), prob.w.device())?;
+            prob = prob.select(&idx)?;
+            x_a = x_a.index_select(&idx, 0)?;
+            fx_a = fx_a.index_select(&idx, 0)?;
+            method.select(&idx)?;
+            active = keep.iter().map(|&j| active[j]).collect();
+        }
+        x = method.step(&prob, &x_a, &fx_a)?;
+    }
+    let rows: Vec<Tensor> = rows.into_iter().map(|r| r.expect("every sample ends with a status")).collect();
+    Ok((Tensor::stack(&rows, 0)?, stats))
+}
