@@ -182,7 +182,7 @@ pub enum SampleStatus {
     MaxIter,
     /// No 0.1% improvement of the residual within the stall patience.
     Stalled,
-    /// The residual became NaN or infinite.
+    /// The residual became NaN or infinite, or grew a million times past its first value.
     Diverged,
 }
 
@@ -247,12 +247,16 @@ impl SolveStats {
     }
 }
 
-/// Per-sample relative residual ||fx - x|| / max(||fx||, 1e-6), on the host.
-fn relative_residual(x: &Tensor, fx: &Tensor) -> candle_core::Result<Vec<f64>> {
+/// Per-sample absolute residual ||fx - x|| and relative residual ||fx - x|| / max(||fx||, 1e-6),
+/// on the host.
+fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
     let num = (fx - x)?.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?;
     let den = fx.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?.maximum(1e-6)?;
-    (num / den)?.to_vec1::<f64>()
+    Ok(((&num).to_vec1::<f64>()?, (num / den)?.to_vec1::<f64>()?))
 }
+
+/// A sample whose absolute residual grows this many times past its first one is diverging.
+const DIVERGENCE_GROWTH: f64 = 1e6;
 
 /// One solver's iteration state; its tensors have the active samples on dimension 0.
 trait Method {
@@ -431,6 +435,9 @@ impl Method for Anderson {
 pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> Result<(Tensor, SolveStats)> {
     cfg.validate()?;
     let (bs, n) = (problem.batch(), problem.dim());
+    if bs == 0 {
+        return Ok((Tensor::zeros((0, n), problem.w.dtype(), problem.w.device())?, SolveStats::default()));
+    }
     let mut x = match x0 {
         Some(x0) => {
             check_shape("solver: initial point", x0, &[Some(bs), Some(n)], || format!("[{bs}, {n}]"))?;
@@ -462,17 +469,21 @@ pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> 
     };
     let mut best = vec![f64::INFINITY; bs];
     let mut last_gain = vec![0usize; bs];
+    let mut first_abs = vec![0.0f64; bs];
     let mut active: Vec<usize> = (0..bs).collect();
     let mut rows: Vec<Option<Tensor>> = vec![None; bs];
     for it in 0..=cfg.max_iter {
         let fx = prob.map(&x)?;
-        let res = relative_residual(&x, &fx)?;
+        let (abs, res) = residuals(&x, &fx)?;
         let mut keep = Vec::with_capacity(active.len());
         for (j, &s) in active.iter().enumerate() {
             let r = res[j];
             stats.steps[s] = it;
             stats.residual[s] = r;
-            let status = if !r.is_finite() {
+            if it == 0 {
+                first_abs[s] = abs[j];
+            }
+            let status = if !r.is_finite() || abs[j] > DIVERGENCE_GROWTH * first_abs[s].max(1e-12) {
                 Some(SampleStatus::Diverged)
             } else if r <= cfg.tol {
                 Some(SampleStatus::Converged)

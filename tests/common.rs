@@ -1,0 +1,38 @@
+#![allow(dead_code)]
+//! Helpers shared by the integration tests.
+
+use candle_core::{DType, Device, Tensor};
+use contractive_deq::parameterization::FreeVariables;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A seeded tensor of normal values times `scale`, in f64.
+pub fn randn(rng: &mut ChaCha8Rng, shape: &[usize], scale: f64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f64> = (0..n)
+        .map(|_| {
+            // Box-Muller from two uniforms.
+            let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+            scale * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+        })
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+pub fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+/// Random free variables for a batch of `b` matrices of size n.
+pub fn free_vars(rng: &mut ChaCha8Rng, b: usize, n: usize, scale: f64) -> FreeVariables {
+    FreeVariables {
+        d: randn(rng, &[b, n], scale.min(1.0)),
+        z: randn(rng, &[b, n, n], scale),
+        y: randn(rng, &[b, n, n], scale),
+        v: randn(rng, &[b, n, n], scale),
+    }
+}
+
+pub fn to_f64(t: &Tensor) -> Tensor {
+    t.to_dtype(DType::F64).unwrap()
+}
