@@ -1,0 +1,238 @@
+//! Seeded, shuffled batches as candle tensors, prepared on a background thread.
+//!
+//! The order of epoch `e` and the augmentation of every image are functions of
+//! (seed, e, position) only, so a run resumed mid-epoch sees exactly the batches an
+//! uninterrupted run would have seen.
+
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::error::{DataError, Result};
+use crate::transforms;
+use crate::ImageSet;
+
+/// How batches are made.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatcherConfig {
+    /// Images per batch.
+    pub batch_size: usize,
+    /// Shuffle the order every epoch.
+    pub shuffle: bool,
+    /// Drop the last batch when it is not full.
+    pub drop_last: bool,
+    /// The seed of the order and of the augmentation.
+    pub seed: u64,
+    /// Resize to (height, width) with bilinear interpolation, before augmentation.
+    pub resize: Option<(usize, usize)>,
+    /// Per-channel mean, on pixels scaled to [0, 1].
+    pub mean: Vec<f32>,
+    /// Per-channel standard deviation.
+    pub std: Vec<f32>,
+    /// Random horizontal flip and reflection-padded crop.
+    pub augment: bool,
+    /// Padding of the random crop.
+    pub crop_pad: usize,
+    /// Batches prepared ahead on the background thread.
+    pub prefetch: usize,
+}
+
+impl Default for BatcherConfig {
+    fn default() -> Self {
+        BatcherConfig {
+            batch_size: 128,
+            shuffle: true,
+            drop_last: false,
+            seed: 0,
+            resize: None,
+            mean: vec![0.0],
+            std: vec![1.0],
+            augment: false,
+            crop_pad: 4,
+            prefetch: 2,
+        }
+    }
+}
+
+/// One batch: images [B, C, H, W] f32, labels [B] u32, and the images' indices in the set.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Normalized images.
+    pub images: Tensor,
+    /// Labels.
+    pub labels: Tensor,
+    /// Index of each image in the set.
+    pub indices: Vec<usize>,
+}
+
+/// Makes batches of an [`ImageSet`].
+#[derive(Debug, Clone)]
+pub struct Batcher {
+    set: Arc<ImageSet>,
+    cfg: BatcherConfig,
+}
+
+struct RawBatch {
+    pixels: Vec<f32>,
+    labels: Vec<u32>,
+    indices: Vec<usize>,
+}
+
+impl Batcher {
+    /// Checks the settings against the set.
+    pub fn new(set: Arc<ImageSet>, cfg: BatcherConfig) -> Result<Self> {
+        if cfg.batch_size == 0 {
+            return Err(DataError::Config {
+                field: "batch_size",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if cfg.mean.len() != set.channels || cfg.std.len() != set.channels {
+            return Err(DataError::Config {
+                field: "mean/std",
+                reason: format!(
+                    "{} and {} values given for images with {} channels",
+                    cfg.mean.len(),
+                    cfg.std.len(),
+                    set.channels
+                ),
+            });
+        }
+        if cfg.std.iter().any(|s| !(*s > 0.0)) {
+            return Err(DataError::Config {
+                field: "std",
+                reason: format!("{:?} must be positive", cfg.std),
+            });
+        }
+        if let Some((h, w)) = cfg.resize {
+            if h == 0 || w == 0 {
+                return Err(DataError::Config {
+                    field: "resize",
+                    reason: format!("{h}x{w} is empty"),
+                });
+            }
+        }
+        Ok(Batcher { set, cfg })
+    }
+
+    /// The image set.
+    pub fn set(&self) -> &ImageSet {
+        &self.set
+    }
+
+    /// Output image size (height, width).
+    pub fn output_size(&self) -> (usize, usize) {
+        self.cfg.resize.unwrap_or((self.set.height, self.set.width))
+    }
+
+    /// Batches per epoch.
+    pub fn num_batches(&self) -> usize {
+        let (n, b) = (self.set.len(), self.cfg.batch_size);
+        if self.cfg.drop_last {
+            n / b
+        } else {
+            n.div_ceil(b)
+        }
+    }
+
+    /// The order of the images in epoch `epoch`.
+    pub fn order(&self, epoch: usize) -> Vec<usize> {
+        let mut idx: Vec<usize> = (0..self.set.len()).collect();
+        if self.cfg.shuffle {
+            let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            idx.shuffle(&mut rng);
+        }
+        idx
+    }
+
+    fn prepare(&self, epoch: usize, order: &[usize], batch: usize) -> RawBatch {
+        let b = self.cfg.batch_size;
+        let start = batch * b;
+        let end = (start + b).min(order.len());
+        let indices = order[start..end].to_vec();
+        let (c, h, w) = (self.set.channels, self.set.height, self.set.width);
+        let (oh, ow) = self.output_size();
+        let per = c * oh * ow;
+        let mut pixels = vec![0.0f32; indices.len() * per];
+        pixels.par_chunks_mut(per).zip(indices.par_iter().enumerate()).for_each(|(out, (pos, &i))| {
+            let mut img: Vec<f32> = self.set.image(i).iter().map(|&p| p as f32 / 255.0).collect();
+            if (oh, ow) != (h, w) {
+                img = transforms::resize_bilinear(&img, c, h, w, oh, ow);
+            }
+            if self.cfg.augment {
+                let key = (self.cfg.seed.wrapping_add(1))
+                    .wrapping_mul(0xA076_1D64_78BD_642F)
+                    ^ ((epoch as u64) << 40)
+                    ^ (start + pos) as u64;
+                let mut rng = ChaCha8Rng::seed_from_u64(key);
+                transforms::augment(&mut img, c, oh, ow, self.cfg.crop_pad, &mut rng);
+            }
+            transforms::normalize(&mut img, &self.cfg.mean, &self.cfg.std);
+            out.copy_from_slice(&img);
+        });
+        let labels = indices.iter().map(|&i| self.set.labels[i]).collect();
+        RawBatch { pixels, labels, indices }
+    }
+
+    fn to_batch(&self, raw: RawBatch, device: &Device) -> Result<Batch> {
+        let (oh, ow) = self.output_size();
+        let n = raw.indices.len();
+        Ok(Batch {
+            images: Tensor::from_vec(raw.pixels, (n, self.set.channels, oh, ow), device)?,
+            labels: Tensor::from_vec(raw.labels, n, device)?,
+            indices: raw.indices,
+        })
+    }
+
+    /// Batch `index` of epoch `epoch`, prepared on this thread.
+    pub fn batch(&self, epoch: usize, index: usize, device: &Device) -> Result<Batch> {
+        let order = self.order(epoch);
+        if index >= self.num_batches() {
+            return Err(DataError::Config {
+                field: "batch index",
+                reason: format!("{index} >= {} batches per epoch", self.num_batches()),
+            });
+        }
+        self.to_batch(self.prepare(epoch, &order, index), device)
+    }
+
+    /// The batches of epoch `epoch` from batch `start` on, prepared ahead on a background thread.
+    pub fn epoch(&self, epoch: usize, start: usize, device: &Device) -> EpochIter {
+        let (tx, rx) = sync_channel(self.cfg.prefetch.max(1));
+        let me = self.clone();
+        let total = self.num_batches();
+        std::thread::spawn(move || {
+            let order = me.order(epoch);
+            for i in start..total {
+                if tx.send(me.prepare(epoch, &order, i)).is_err() {
+                    break; // the consumer is gone
+                }
+            }
+        });
+        EpochIter {
+            rx,
+            batcher: self.clone(),
+            device: device.clone(),
+        }
+    }
+}
+
+/// Iterator over prefetched batches.
+pub struct EpochIter {
+    rx: Receiver<RawBatch>,
+    batcher: Batcher,
+    device: Device,
+}
+
+impl Iterator for EpochIter {
+    type Item = Result<Batch>;
+    fn next(&mut self) -> Option<Self::Item> {
+        let raw = self.rx.recv().ok()?;
+        Some(self.batcher.to_batch(raw, &self.device))
+    }
+}

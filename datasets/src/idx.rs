@@ -1,0 +1,111 @@
+//! MNIST and Fashion-MNIST IDX files, gzipped or raw.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use crate::error::{DataError, Result};
+use crate::{ImageSet, Split};
+
+/// Reads a whole file, gunzipping it when it starts with the gzip magic.
+pub fn read_maybe_gz(path: &Path) -> Result<Vec<u8>> {
+    let raw = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    if raw.starts_with(&[0x1f, 0x8b]) {
+        let mut out = Vec::with_capacity(raw.len() * 4);
+        flate2::read::MultiGzDecoder::new(&raw[..])
+            .read_to_end(&mut out)
+            .map_err(|e| DataError::format(path, format!("corrupt gzip stream: {e}")))?;
+        Ok(out)
+    } else {
+        Ok(raw)
+    }
+}
+
+fn be_u32(b: &[u8], at: usize) -> u32 {
+    u32::from_be_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]])
+}
+
+/// Parses an IDX file of unsigned bytes: returns its dimensions and its data.
+/// `name` is used in messages.
+pub fn parse_idx(bytes: &[u8], name: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
+    if bytes.len() < 4 {
+        return Err(DataError::format(name, format!("too short for an IDX header ({} bytes)", bytes.len())));
+    }
+    if bytes[0] != 0 || bytes[1] != 0 {
+        return Err(DataError::format(name, format!("wrong IDX magic {:02x}{:02x}{:02x}{:02x}", bytes[0], bytes[1], bytes[2], bytes[3])));
+    }
+    if bytes[2] != 0x08 {
+        return Err(DataError::format(name, format!("IDX data type 0x{:02x} is not unsigned bytes (0x08)", bytes[2])));
+    }
+    let ndim = bytes[3] as usize;
+    if ndim == 0 || ndim > 4 {
+        return Err(DataError::format(name, format!("IDX with {ndim} dimensions (expected 1 to 4)")));
+    }
+    let header = 4 + 4 * ndim;
+    if bytes.len() < header {
+        return Err(DataError::format(name, "truncated IDX header"));
+    }
+    let dims: Vec<usize> = (0..ndim).map(|i| be_u32(bytes, 4 + 4 * i) as usize).collect();
+    let count = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    let count = count.ok_or_else(|| DataError::format(name, format!("IDX dimensions {dims:?} overflow")))?;
+    let have = bytes.len() - header;
+    if have < count {
+        return Err(DataError::format(name, format!("truncated: dimensions {dims:?} need {count} bytes of data, the file has {have}")));
+    }
+    if have > count {
+        return Err(DataError::format(name, format!("{} trailing bytes after the data of dimensions {dims:?}", have - count)));
+    }
+    Ok((dims, bytes[header..].to_vec()))
+}
+
+/// Reads an images file (3 dimensions: count, rows, cols) and a labels file (1 dimension)
+/// into an [`ImageSet`] with classes "0".."9".
+pub fn read_pair(images: &Path, labels: &Path) -> Result<ImageSet> {
+    let (idims, pixels) = parse_idx(&read_maybe_gz(images)?, images)?;
+    if idims.len() != 3 {
+        return Err(DataError::format(images, format!("an images file has 3 dimensions, this one has {idims:?}")));
+    }
+    let (ldims, lab) = parse_idx(&read_maybe_gz(labels)?, labels)?;
+    if ldims.len() != 1 {
+        return Err(DataError::format(labels, format!("a labels file has 1 dimension, this one has {ldims:?}")));
+    }
+    if ldims[0] != idims[0] {
+        return Err(DataError::format(labels, format!("{} labels for {} images in {}", ldims[0], idims[0], images.display())));
+    }
+    if let Some((i, l)) = lab.iter().enumerate().find(|(_, &l)| l > 9) {
+        return Err(DataError::format(labels, format!("label {l} of sample {i} is outside the classes 0-9")));
+    }
+    Ok(ImageSet {
+        pixels,
+        labels: lab.into_iter().map(u32::from).collect(),
+        channels: 1,
+        height: idims[1],
+        width: idims[2],
+        classes: (0..10).map(|c| c.to_string()).collect(),
+    })
+}
+
+/// Finds `stem` or `stem.gz` in `dir`.
+pub fn find_file(dir: &Path, stem: &str) -> Result<PathBuf> {
+    for name in [format!("{stem}.gz"), stem.to_string()] {
+        let p = dir.join(&name);
+        if p.is_file() {
+            return Ok(p);
+        }
+    }
+    Err(DataError::io(
+        dir.join(stem),
+        std::io::Error::new(std::io::ErrorKind::NotFound, format!("neither {stem} nor {stem}.gz exists")),
+    ))
+}
+
+/// The standard MNIST names in `dir`: train-images-idx3-ubyte[.gz], ..., t10k-labels-idx1-ubyte[.gz].
+pub fn load_mnist(dir: &Path) -> Result<Split> {
+    if !dir.is_dir() {
+        return Err(DataError::io(dir, std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder")));
+    }
+    let f = |s: &str| find_file(dir, s);
+    Ok(Split {
+        train: read_pair(&f("train-images-idx3-ubyte")?, &f("train-labels-idx1-ubyte")?)?,
+        test: read_pair(&f("t10k-images-idx3-ubyte")?, &f("t10k-labels-idx1-ubyte")?)?,
+    })
+}

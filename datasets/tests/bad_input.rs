@@ -1,0 +1,131 @@
+//! Every malformed input gives an error that names the file and the problem, never a panic.
+
+use std::io::Write;
+use std::path::Path;
+
+use contractive_deq_datasets::{cifar, folder, idx, DataError, ImageSet};
+
+fn idx_bytes(dims: &[u32], data: &[u8]) -> Vec<u8> {
+    let mut v = vec![0, 0, 8, dims.len() as u8];
+    for d in dims {
+        v.extend_from_slice(&d.to_be_bytes());
+    }
+    v.extend_from_slice(data);
+    v
+}
+
+fn write(path: &Path, bytes: &[u8]) {
+    std::fs::File::create(path).unwrap().write_all(bytes).unwrap();
+}
+
+fn message(e: DataError) -> String {
+    e.to_string()
+}
+
+#[test]
+fn idx_errors() {
+    let p = Path::new("x.idx");
+    assert!(message(idx::parse_idx(&[1, 2, 8, 3], p).unwrap_err()).contains("magic"));
+    assert!(message(idx::parse_idx(&[0, 0], p).unwrap_err()).contains("too short"));
+    assert!(message(idx::parse_idx(&[0, 0, 0x0d, 1, 0, 0, 0, 1, 0], p).unwrap_err()).contains("data type"));
+    let e = message(idx::parse_idx(&idx_bytes(&[2, 2, 2], &[0; 7]), p).unwrap_err());
+    assert!(e.contains("x.idx") && e.contains("truncated"), "{e}");
+    assert!(message(idx::parse_idx(&idx_bytes(&[2], &[0; 3]), p).unwrap_err()).contains("trailing"));
+    assert!(message(idx::parse_idx(&idx_bytes(&[u32::MAX, u32::MAX, u32::MAX, u32::MAX], &[]), p).unwrap_err()).contains("overflow"));
+
+    let dir = tempfile::tempdir().unwrap();
+    let (im, lb) = (dir.path().join("i"), dir.path().join("l"));
+    write(&im, &idx_bytes(&[3, 2, 2], &[0; 12]));
+    write(&lb, &idx_bytes(&[2], &[1, 2]));
+    let e = message(idx::read_pair(&im, &lb).unwrap_err());
+    assert!(e.contains("2 labels for 3 images"), "{e}");
+    write(&lb, &idx_bytes(&[3], &[1, 12, 2]));
+    let e = message(idx::read_pair(&im, &lb).unwrap_err());
+    assert!(e.contains("label 12"), "{e}");
+    write(&lb, &idx_bytes(&[3, 1], &[1, 1, 2]));
+    assert!(message(idx::read_pair(&im, &lb).unwrap_err()).contains("1 dimension"));
+    // A corrupt gzip stream.
+    let mut gz = vec![0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 3];
+    gz.extend_from_slice(&[0xff; 20]);
+    write(&im, &gz);
+    let e = message(idx::read_pair(&im, &lb).unwrap_err());
+    assert!(e.contains("gzip") && e.contains(&*im.to_string_lossy()), "{e}");
+    // Missing files and folders.
+    let e = message(idx::load_mnist(&dir.path().join("nope")).unwrap_err());
+    assert!(e.contains("nope"), "{e}");
+    let e = message(idx::load_mnist(dir.path()).unwrap_err());
+    assert!(e.contains("train-images-idx3-ubyte"), "{e}");
+}
+
+#[test]
+fn cifar_binary_roundtrip_and_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    // Small files of the official format, written here.
+    let mut rec = Vec::new();
+    for i in 0..3u8 {
+        rec.push(i);
+        rec.extend((0..3072).map(|k| (k % 251) as u8 ^ i));
+    }
+    for f in ["data_batch_1.bin", "data_batch_2.bin", "data_batch_3.bin", "data_batch_4.bin", "data_batch_5.bin", "test_batch.bin"] {
+        write(&dir.path().join(f), &rec);
+    }
+    let split = cifar::load_cifar10(dir.path()).unwrap();
+    assert_eq!((split.train.len(), split.test.len()), (15, 3));
+    assert_eq!(split.test.labels, vec![0, 1, 2]);
+    assert_eq!(split.test.image(1)[5], 5 ^ 1);
+    let split2 = contractive_deq_datasets::load(contractive_deq_datasets::Kind::Cifar10, dir.path()).unwrap();
+    assert_eq!(split2.train.len(), 15);
+
+    let mut set = ImageSet { pixels: vec![], labels: vec![], channels: 3, height: 32, width: 32, classes: vec![] };
+    let e = message(cifar::parse_records(&rec[..3073 * 2 - 1], Path::new("b.bin"), &mut set).unwrap_err());
+    assert!(e.contains("b.bin") && e.contains("multiple of"), "{e}");
+    let mut bad = rec.clone();
+    bad[3073] = 10;
+    let e = message(cifar::parse_records(&bad, Path::new("b.bin"), &mut set).unwrap_err());
+    assert!(e.contains("label 10"), "{e}");
+    std::fs::remove_file(dir.path().join("test_batch.bin")).unwrap();
+    assert!(message(cifar::load_cifar10(dir.path()).unwrap_err()).contains("test_batch.bin"));
+}
+
+fn png(path: &Path, w: u32, h: u32) {
+    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7])).save(path).unwrap();
+}
+
+#[test]
+fn image_folder_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    for split in ["train", "test"] {
+        for class in ["b", "a"] {
+            std::fs::create_dir_all(root.join(split).join(class)).unwrap();
+            png(&root.join(split).join(class).join("0.png"), 4, 4);
+        }
+    }
+    let s = folder::load_split(root).unwrap();
+    assert_eq!(s.train.classes, vec!["a", "b"]);
+    assert_eq!(s.train.labels, vec![0, 1]);
+    assert_eq!(s.train.image(0)[1], 1); // CHW: red channel, x = 1
+    // Wrong size.
+    png(&root.join("train/a/1.png"), 5, 4);
+    let e = message(folder::load_split(root).unwrap_err());
+    assert!(e.contains("1.png") && e.contains("5x4"), "{e}");
+    std::fs::remove_file(root.join("train/a/1.png")).unwrap();
+    // Does not decode.
+    write(&root.join("train/a/2.jpg"), b"not a jpeg");
+    let e = message(folder::load_split(root).unwrap_err());
+    assert!(e.contains("2.jpg") && e.contains("decode"), "{e}");
+    std::fs::remove_file(root.join("train/a/2.jpg")).unwrap();
+    // Empty class folder.
+    std::fs::create_dir_all(root.join("train/c")).unwrap();
+    let e = message(folder::load_split(root).unwrap_err());
+    assert!(e.contains("empty class folder"), "{e}");
+    std::fs::remove_dir(root.join("train/c")).unwrap();
+    // A test class outside the training classes.
+    std::fs::create_dir_all(root.join("test/z")).unwrap();
+    png(&root.join("test/z/0.png"), 4, 4);
+    let e = message(folder::load_split(root).unwrap_err());
+    assert!(e.contains("\"z\""), "{e}");
+    // Missing folder.
+    let e = message(folder::load_split(&root.join("missing")).unwrap_err());
+    assert!(e.contains("missing"), "{e}");
+}
