@@ -9,6 +9,7 @@ use crate::activation::Activation;
 use crate::error::{check_shape, Error, Result};
 use crate::implicit::{BackwardMode, ImplicitGrad};
 use crate::mlp::Mlp;
+use crate::profile::{self, Span};
 use crate::parameterization::{synaptic_matrix, FreeVariables, ParamConfig, Synaptic};
 use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
 
@@ -130,7 +131,7 @@ fn equilibrium(w: &Tensor, b: &Tensor, cfg: &DeqConfig, train: bool, x0: Option<
         }
         GradientMode::ImplicitDirect | GradientMode::ImplicitIterative => {
             let prob = Equilibrium::new(w.detach(), b.detach(), cfg.activation)?;
-            let (xstar, stats) = solve(&prob, &solver, x0.map(|t| t.detach()).as_ref())?;
+            let (xstar, stats) = profile::time(Span::Solve, || solve(&prob, &solver, x0.map(|t| t.detach()).as_ref()))?;
             let mode = if cfg.gradient == GradientMode::ImplicitDirect {
                 BackwardMode::Direct
             } else {
@@ -197,14 +198,16 @@ impl ContractiveDeq {
     pub fn synaptic(&self, u: &Tensor) -> Result<(Synaptic, Tensor)> {
         check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || format!("[batch, {}]", self.input))?;
         let (bs, n) = (u.dims()[0], self.cfg.n);
-        let free = FreeVariables {
-            d: self.d.forward(u)?,
-            z: self.z.forward(u)?.reshape((bs, n, n))?,
-            y: self.y.forward(u)?.reshape((bs, n, n))?,
-            v: self.v.forward(u)?.reshape((bs, n, n))?,
-        };
-        let syn = synaptic_matrix(&free, &self.cfg.param)?;
-        let b = self.b.forward(u)?;
+        let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+            let free = FreeVariables {
+                d: self.d.forward(u)?,
+                z: self.z.forward(u)?.reshape((bs, n, n))?,
+                y: self.y.forward(u)?.reshape((bs, n, n))?,
+                v: self.v.forward(u)?.reshape((bs, n, n))?,
+            };
+            Ok((free, self.b.forward(u)?))
+        })?;
+        let syn = profile::time(Span::Parameterization, || synaptic_matrix(&free, &self.cfg.param))?;
         Ok((syn, b))
     }
 

@@ -133,7 +133,7 @@ impl CustomOp3 for ImplicitGrad {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (w, b, x) = (w.detach(), b.detach(), xstar.detach());
-        let (u, j) = self.adjoint(&w, &b, &x, &grad.detach())?;
+        let (u, j) = crate::profile::time(crate::profile::Span::Adjoint, || self.adjoint(&w, &b, &x, &grad.detach()))?;
         let v = (j * u)?;
         let dw = v.unsqueeze(2)?.matmul(&x.unsqueeze(1)?)?;
         Ok((Some(dw), Some(v), None))

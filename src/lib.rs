@@ -19,6 +19,9 @@ pub mod implicit;
 pub mod linalg;
 pub mod mlp;
 pub mod model;
+pub mod optim;
+pub mod profile;
+pub mod schedule;
 pub mod parameterization;
 pub mod solver;
 

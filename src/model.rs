@@ -107,16 +107,63 @@ impl Trunk {
     }
 }
 
-impl ModuleT for Trunk {
-    fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+/// Train or eval mode. Training carries the seed of its dropout mask, so that a run is a
+/// function of its seed alone (candle's CPU RNG cannot be seeded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Evaluation: batch-norm running statistics, no dropout.
+    Eval,
+    /// Training: batch statistics, dropout drawn from this seed.
+    Train {
+        /// Seed of the dropout mask.
+        dropout_seed: u64,
+    },
+}
+
+impl Mode {
+    /// True in training mode.
+    pub fn is_train(&self) -> bool {
+        matches!(self, Mode::Train { .. })
+    }
+}
+
+/// Inverted dropout with a mask drawn from `seed` (ChaCha8), on the host.
+fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
+    use rand::{Rng, SeedableRng};
+    if p == 0.0 {
+        return Ok(xs.clone());
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let keep = 1.0 / (1.0 - p);
+    let mask: Vec<f32> = (0..xs.elem_count()).map(|_| if rng.random::<f32>() < p { 0.0 } else { keep }).collect();
+    let mask = Tensor::from_vec(mask, xs.shape(), &candle_core::Device::Cpu)?
+        .to_dtype(xs.dtype())?
+        .to_device(xs.device())?;
+    xs * mask
+}
+
+impl Trunk {
+    /// The features u for `xs` in `mode`.
+    pub fn forward_mode(&self, xs: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
+        let train = mode.is_train();
         let h = self.bn1.forward_t(&self.conv1.forward(xs)?, train)?.relu()?.max_pool2d(2)?;
         let h = self.pw2.forward(&self.dw2.forward(&h)?)?;
         let h = self.bn2.forward_t(&h, train)?.relu()?.max_pool2d(2)?;
         let h = self.pw3.forward(&self.dw3.forward(&h)?)?;
         let h = self.bn3.forward_t(&h, train)?.relu()?.max_pool2d(2)?;
         let h = h.flatten_from(1)?;
-        let h = candle_nn::ops::dropout(&h, if train { self.dropout } else { 0.0 })?;
+        let h = match mode {
+            Mode::Train { dropout_seed } => seeded_dropout(&h, self.dropout, dropout_seed)?,
+            Mode::Eval => h,
+        };
         self.fc.forward(&h)?.relu()
+    }
+}
+
+impl ModuleT for Trunk {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        let mode = if train { Mode::Train { dropout_seed: rand::random() } } else { Mode::Eval };
+        self.forward_mode(xs, mode)
     }
 }
 
@@ -165,16 +212,16 @@ impl ImplicitClassifier {
     }
 
     /// The trunk's features.
-    pub fn features(&self, images: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn features(&self, images: &Tensor, mode: Mode) -> Result<Tensor> {
         let (c, s) = (self.cfg.in_channels, self.cfg.image_size);
         check_shape("classifier input", images, &[None, Some(c), Some(s), Some(s)], || format!("[batch, {c}, {s}, {s}]"))?;
-        Ok(self.trunk.forward_t(images, train)?)
+        Ok(crate::profile::time(crate::profile::Span::TrunkForward, || self.trunk.forward_mode(images, mode))?)
     }
 
     /// Full forward pass with the equilibrium's statistics.
-    pub fn forward_with_stats(&self, images: &Tensor, train: bool) -> Result<ClassifierOutput> {
-        let features = self.features(images, train)?;
-        let out = self.deq.forward_t(&features, train)?;
+    pub fn forward_with_stats(&self, images: &Tensor, mode: Mode) -> Result<ClassifierOutput> {
+        let features = self.features(images, mode)?;
+        let out = self.deq.forward_t(&features, mode.is_train())?;
         let logits = self.head.forward(&out.x)?;
         Ok(ClassifierOutput {
             logits,
@@ -187,8 +234,53 @@ impl ImplicitClassifier {
 
 impl ModuleT for ImplicitClassifier {
     fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        Ok(self.forward_with_stats(xs, train)?.logits)
+        let mode = if train { Mode::Train { dropout_seed: rand::random() } } else { Mode::Eval };
+        Ok(self.forward_with_stats(xs, mode)?.logits)
     }
+}
+
+/// Re-initializes every variable of `varmap` from `seed` with PyTorch's default rules, so
+/// that a run is reproducible (candle's CPU RNG cannot be seeded):
+/// weights and biases of linear and conv layers uniform in +-1/sqrt(fan_in), batch norm
+/// (1, 0) with running statistics (0, 1), and the hypernetworks' last layers uniform in
+/// +-`init_scale` with zero bias. Variables are visited in name order.
+pub fn seeded_init(varmap: &candle_nn::VarMap, seed: u64, cfg: &ClassifierConfig) -> Result<()> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let data = varmap.data().lock().map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let last = cfg.deq.hidden.len().to_string();
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let n: usize = dims.iter().product();
+        let parts: Vec<&str> = name.split('.').collect();
+        let leaf = *parts.last().unwrap_or(&"");
+        let layer = parts.get(parts.len().wrapping_sub(2)).copied().unwrap_or("");
+        let is_bn = parts.iter().any(|p| p.starts_with("bn"));
+        let is_hyper_last = parts.first() == Some(&"deq") && layer == last;
+        let values: Vec<f64> = if leaf == "running_mean" || (is_bn && leaf == "bias") || (is_hyper_last && leaf == "bias") {
+            vec![0.0; n]
+        } else if leaf == "running_var" || (is_bn && leaf == "weight") {
+            vec![1.0; n]
+        } else if is_hyper_last {
+            (0..n).map(|_| rng.random_range(-cfg.deq.init_scale..=cfg.deq.init_scale)).collect()
+        } else {
+            let prefix = &name[..name.len() - leaf.len()];
+            let fan_in: usize = match data.get(&format!("{prefix}weight")) {
+                Some(w) => w.dims()[1..].iter().product(),
+                None => 1,
+            };
+            let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
+            (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
+        };
+        let t = Tensor::from_vec(values, dims, &candle_core::Device::Cpu)?
+            .to_dtype(var.dtype())?
+            .to_device(var.device())?;
+        var.set(&t)?;
+    }
+    Ok(())
 }
 
 /// Number of trainable parameters in a VarMap (batch-norm running statistics excluded).

@@ -1,0 +1,49 @@
+//! Process-wide timing spans: cheap accumulators that `cdeq bench` reads to split a
+//! training step into its parts.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+/// The parts of a training step that the library times itself.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Span {
+    /// The CNN trunk's forward pass.
+    TrunkForward,
+    /// The hypernetworks' forward pass.
+    Hypernetworks,
+    /// Free variables -> W (Cayley solve and products).
+    Parameterization,
+    /// The forward equilibrium solve.
+    Solve,
+    /// The adjoint solve in the backward pass.
+    Adjoint,
+}
+
+const SPANS: [Span; 5] = [Span::TrunkForward, Span::Hypernetworks, Span::Parameterization, Span::Solve, Span::Adjoint];
+static NANOS: [AtomicU64; 5] = [const { AtomicU64::new(0) }; 5];
+
+impl Span {
+    /// A stable name for reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Span::TrunkForward => "trunk_forward",
+            Span::Hypernetworks => "hypernetworks",
+            Span::Parameterization => "parameterization",
+            Span::Solve => "equilibrium_solve",
+            Span::Adjoint => "adjoint_solve",
+        }
+    }
+}
+
+/// Runs `f`, adding its wall time to `span`.
+pub fn time<T>(span: Span, f: impl FnOnce() -> T) -> T {
+    let t = Instant::now();
+    let out = f();
+    NANOS[span as usize].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    out
+}
+
+/// The accumulated seconds of every span, then resets them.
+pub fn take() -> Vec<(Span, f64)> {
+    SPANS.iter().map(|&s| (s, NANOS[s as usize].swap(0, Ordering::Relaxed) as f64 * 1e-9)).collect()
+}
