@@ -1,1 +1,276 @@
-fn main(){}
+//! `cdeq`: train, evaluate, certify and benchmark contracting implicit models.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{bail, Result};
+use candle_core::Device;
+use clap::{Args, Parser, Subcommand};
+use contractive_deq_train::config::TrainConfig;
+use contractive_deq_train::{bench, certify, checkpoint, data, evaluate, predict, train};
+
+/// Train and certify contracting deep equilibrium models on the CPU.
+#[derive(Parser)]
+#[command(name = "cdeq", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a model from a TOML config (or resume a run).
+    Train(TrainArgs),
+    /// Test accuracy, loss, confusion matrix and solver statistics of a checkpoint.
+    Eval(EvalArgs),
+    /// Check the contraction certificate (LMI) of W(u) for every test sample.
+    Certify(CertifyArgs),
+    /// Classify PNG or JPEG files.
+    Predict(PredictArgs),
+    /// The architecture and parameter count of a config or checkpoint.
+    Info(InfoArgs),
+    /// Training and evaluation throughput, and the time split of a training step.
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// The run's config, e.g. train/configs/mnist.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Data folder; without it the data set is looked for (and downloaded) in the cache
+    /// ($XDG_CACHE_HOME or ~/.cache, then contractive-deq/<dataset>).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// The run folder: checkpoints last/ and best/, metrics.jsonl, plots.
+    #[arg(long, default_value = "runs/default")]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint (same epoch, step, optimizer,
+    /// schedule and data order). The config is taken from the checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Override the number of epochs (also to extend a resumed run).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Override the seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stop after this many optimizer steps (a checkpoint is written first).
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Do not draw PNG plots.
+    #[arg(long)]
+    no_plots: bool,
+}
+
+#[derive(Args)]
+struct CheckpointArgs {
+    /// A checkpoint folder (e.g. runs/NAME/best) or a run folder (its best/ is used).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Data folder (default: the cache, as for train).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    ck: CheckpointArgs,
+}
+
+#[derive(Args)]
+struct CertifyArgs {
+    #[command(flatten)]
+    ck: CheckpointArgs,
+    /// Check at most this many test samples.
+    #[arg(long, default_value_t = usize::MAX)]
+    limit: usize,
+    /// Tolerance on the LMI's largest eigenvalue relative to its norm.
+    #[arg(long, default_value_t = 1e-9)]
+    tol: f64,
+}
+
+#[derive(Args)]
+struct PredictArgs {
+    /// A checkpoint folder or a run folder.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Print JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// PNG or JPEG files.
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    /// A config file.
+    #[arg(long, conflicts_with = "checkpoint")]
+    config: Option<PathBuf>,
+    /// A checkpoint folder or a run folder.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// The config to measure.
+    #[arg(long)]
+    config: PathBuf,
+    /// Data folder (default: the cache).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Warm-up steps.
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    /// Steps per measured run.
+    #[arg(long, default_value_t = 10)]
+    steps: usize,
+    /// Measured runs (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn load_checkpoint(ck: &CheckpointArgs) -> Result<(checkpoint::Loaded, contractive_deq_datasets::Batcher)> {
+    let device = Device::Cpu;
+    let l = checkpoint::load(&ck.checkpoint, &device)?;
+    let split = data::load_split(&l.config, ck.data_dir.as_deref())?;
+    let b = data::batcher(&l.config, Arc::new(split.test), false)?;
+    Ok((l, b))
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Train(a) => {
+            let mut cfg = match (&a.config, a.resume) {
+                (Some(p), _) => TrainConfig::load(p)?,
+                (None, true) => checkpoint::load(&a.out.join("last"), &Device::Cpu)?.config,
+                (None, false) => bail!("--config is required (or --resume with --out of an existing run)"),
+            };
+            if let Some(e) = a.epochs {
+                cfg.train.epochs = e;
+            }
+            if let Some(s) = a.seed {
+                cfg.seed = s;
+            }
+            cfg.validate()?;
+            let opts = train::TrainOptions {
+                out: a.out,
+                data_dir: a.data_dir,
+                resume: a.resume,
+                max_steps: a.max_steps,
+                plots: !a.no_plots,
+            };
+            let state = train::train(cfg, &opts)?;
+            eprintln!("done: {} epochs, best test accuracy {:.2}%", state.epoch, 100.0 * state.best_accuracy.max(0.0));
+        }
+        Command::Eval(a) => {
+            let (l, b) = load_checkpoint(&a.ck)?;
+            let r = evaluate::evaluate(&l.model, &b, &Device::Cpu)?;
+            if a.ck.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                r.print();
+            }
+        }
+        Command::Certify(a) => {
+            let (l, b) = load_checkpoint(&a.ck)?;
+            let r = certify::certify(&l.model, &b, &Device::Cpu, a.limit, a.tol)?;
+            if a.ck.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("samples            {}", r.samples);
+                println!("failures           {} (relative largest eigenvalue above {:e})", r.failures, r.tolerance);
+                println!(
+                    "largest eigenvalue min {:.2e} median {:.2e} max {:.2e} (relative to the LMI's norm)",
+                    r.eigenvalue.min, r.eigenvalue.median, r.eigenvalue.max
+                );
+                println!(
+                    "contraction rate   configured {}, certified with its P and Q: min {:.4} median {:.4} max {:.4}",
+                    r.configured_rate, r.certified_rate.min, r.certified_rate.median, r.certified_rate.max
+                );
+                println!("solver steps       min {} median {} max {}", r.solver_steps.min, r.solver_steps.median, r.solver_steps.max);
+            }
+            if r.failures > 0 {
+                bail!("{} of {} samples fail the certificate", r.failures, r.samples);
+            }
+        }
+        Command::Predict(a) => {
+            let l = checkpoint::load(&a.checkpoint, &Device::Cpu)?;
+            let classes = if l.state.classes.is_empty() {
+                (0..l.config.model.classes).map(|i| i.to_string()).collect()
+            } else {
+                l.state.classes.clone()
+            };
+            let preds = predict::predict(&l.model, &l.config, &classes, &a.images, &Device::Cpu)?;
+            if a.json {
+                println!("{}", serde_json::to_string(&preds)?);
+            } else {
+                for p in preds {
+                    let probs: Vec<String> = p.probabilities.iter().map(|v| format!("{v:.3}")).collect();
+                    println!("{}: {} ({:.1}%)  [{}]", p.file, p.class, 100.0 * p.probabilities[p.index], probs.join(" "));
+                }
+            }
+        }
+        Command::Info(a) => {
+            let cfg = match (a.config, a.checkpoint) {
+                (Some(p), _) => TrainConfig::load(&p)?,
+                (None, Some(c)) => checkpoint::load(&c, &Device::Cpu)?.config,
+                (None, None) => bail!("give --config FILE or --checkpoint DIR"),
+            };
+            let (vm, _) = checkpoint::build(&cfg, &Device::Cpu)?;
+            let total = contractive_deq::model::parameter_count(&vm);
+            let mut groups: std::collections::BTreeMap<String, usize> = Default::default();
+            for (name, v) in checkpoint::trainable(&vm) {
+                let key = name.split('.').take(2).collect::<Vec<_>>().join(".");
+                *groups.entry(key).or_default() += v.elem_count();
+            }
+            let m = &cfg.model;
+            println!("model: trunk (conv3x3 {}->32, dw3x3+pw 32->64, dw3x3+pw 64->64, fc {}->{}) -> contracting DEQ (n = {}, hypernetworks {:?}, {}) -> linear {}->{}",
+                m.in_channels, 64 * (m.image_size / 8) * (m.image_size / 8), m.features, m.deq.n, m.deq.hidden, m.deq.activation.name(), m.deq.n, m.classes);
+            println!("parameterization: c = {}, eps = {}, diagonal {:?}", m.deq.param.c, m.deq.param.eps, m.deq.param.diagonal);
+            println!("solver: {:?}, max_iter {}, tol {:e}; gradient {:?}", m.deq.solver.method, m.deq.solver.max_iter, m.deq.solver.tol, m.deq.gradient);
+            for (k, v) in groups {
+                println!("  {k:<14} {v:>8}");
+            }
+            println!("parameters: {total}");
+        }
+        Command::Bench(a) => {
+            let cfg = TrainConfig::load(&a.config)?;
+            let r = bench::bench(&cfg, a.data_dir.as_deref(), a.warmup, a.steps.max(1), a.runs.max(1))?;
+            if a.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("batch {}: training {:.0} images/s, evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.eval_images_per_s, a.runs, a.steps);
+                println!("mean solver iterations: {:.1}", r.mean_solver_steps);
+                println!("time split of a training step (ms):");
+                for (n, v) in &r.split {
+                    println!("  {n:<58} {:8.2}", 1e3 * v);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the error and its causes.
+            let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+            eprintln!("error: {}", chain.join(": "));
+            ExitCode::FAILURE
+        }
+    }
+}

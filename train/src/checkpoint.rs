@@ -1,0 +1,184 @@
+//! Checkpoints: a folder with the weights and the optimizer state (safetensors), the resolved
+//! config (TOML) and the run's state (JSON: epoch, step, history). Written atomically: into a
+//! temporary folder that is then renamed over the old one.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use contractive_deq::model::ImplicitClassifier;
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+
+/// One epoch's record in `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// 1-based epoch.
+    pub epoch: usize,
+    /// Mean training loss.
+    pub train_loss: f64,
+    /// Training accuracy (fraction).
+    pub train_accuracy: f64,
+    /// Test loss.
+    pub test_loss: f64,
+    /// Test accuracy (fraction).
+    pub test_accuracy: f64,
+    /// Learning rate at the epoch's last step.
+    pub lr: f64,
+    /// Seconds of this epoch's training.
+    pub epoch_seconds: f64,
+    /// Seconds since the run began (training and evaluation, summed over resumes).
+    pub elapsed_seconds: f64,
+    /// Mean forward solver iterations in training.
+    pub train_mean_steps: f64,
+    /// Fraction of training samples whose equilibrium converged.
+    pub train_converged: f64,
+    /// Mean forward solver iterations on the test set.
+    pub test_mean_steps: f64,
+    /// Fraction of test samples whose equilibrium converged.
+    pub test_converged: f64,
+    /// Training images per second.
+    pub train_images_per_s: f64,
+}
+
+/// The run state saved beside the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Completed epochs.
+    pub epoch: usize,
+    /// Next batch of epoch `epoch` (0 when it has not started).
+    pub batch: usize,
+    /// Optimizer steps taken.
+    pub step: u64,
+    /// Best test accuracy so far.
+    pub best_accuracy: f64,
+    /// Seconds spent so far.
+    pub elapsed_seconds: f64,
+    /// Records of the completed epochs.
+    pub history: Vec<EpochRecord>,
+    /// Running sums of the epoch in progress (for mid-epoch checkpoints).
+    pub partial: Option<PartialEpoch>,
+    /// Trainable parameters.
+    pub parameters: usize,
+    /// Class names, index = label.
+    #[serde(default)]
+    pub classes: Vec<String>,
+}
+
+/// Sums of an epoch in progress.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PartialEpoch {
+    /// Sum of batch losses times batch sizes.
+    pub loss_sum: f64,
+    /// Correct predictions.
+    pub correct: usize,
+    /// Images seen.
+    pub seen: usize,
+    /// Sum of solver steps.
+    pub steps_sum: f64,
+    /// Converged samples.
+    pub converged: usize,
+    /// Seconds of training in this epoch.
+    pub seconds: f64,
+}
+
+/// A model with its variables.
+pub struct Loaded {
+    /// The variables (weights and batch-norm statistics).
+    pub varmap: VarMap,
+    /// The model.
+    pub model: ImplicitClassifier,
+    /// The config it was trained with.
+    pub config: TrainConfig,
+    /// The run state.
+    pub state: RunState,
+    /// The optimizer state tensors.
+    pub optimizer: HashMap<String, Tensor>,
+}
+
+/// Builds the model of `cfg` on `device` (f32).
+pub fn build(cfg: &TrainConfig, device: &Device) -> Result<(VarMap, ImplicitClassifier)> {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    let model = ImplicitClassifier::new(cfg.model.clone(), vb)?;
+    Ok((varmap, model))
+}
+
+/// Writes a checkpoint folder at `dir` atomically.
+pub fn save(dir: &Path, varmap: &VarMap, optimizer: &HashMap<String, Tensor>, cfg: &TrainConfig, state: &RunState) -> Result<()> {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt");
+    let tmp = parent.join(format!(".{name}.tmp"));
+    let old = parent.join(format!(".{name}.old"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    varmap.save(tmp.join("weights.safetensors")).context("cannot write weights")?;
+    candle_core::safetensors::save(optimizer, tmp.join("optimizer.safetensors")).context("cannot write optimizer state")?;
+    std::fs::write(tmp.join("config.toml"), cfg.to_toml()?)?;
+    std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
+    let _ = std::fs::remove_dir_all(&old);
+    if dir.exists() {
+        std::fs::rename(dir, &old)?;
+    }
+    std::fs::rename(&tmp, dir).with_context(|| format!("cannot move the checkpoint into {}", dir.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// The checkpoint folder for `path`: the folder itself, or a run folder's `best`.
+pub fn resolve(path: &Path) -> PathBuf {
+    if !path.join("weights.safetensors").exists() && path.join("best/weights.safetensors").exists() {
+        path.join("best")
+    } else {
+        path.to_path_buf()
+    }
+}
+
+/// Loads a checkpoint folder: config, weights, optimizer and run state.
+pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
+    let dir = resolve(path);
+    if !dir.is_dir() {
+        bail!("checkpoint {} does not exist", dir.display());
+    }
+    for f in ["config.toml", "weights.safetensors", "state.json"] {
+        if !dir.join(f).is_file() {
+            bail!("checkpoint {} is incomplete: {f} is missing", dir.display());
+        }
+    }
+    let config = TrainConfig::load(&dir.join("config.toml"))?;
+    let (mut varmap, model) = build(&config, device)?;
+    varmap
+        .load(dir.join("weights.safetensors"))
+        .with_context(|| format!("checkpoint {}: weights do not fit the model of its config", dir.display()))?;
+    let state: RunState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
+        .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
+    let opt_path = dir.join("optimizer.safetensors");
+    let optimizer = if opt_path.is_file() {
+        candle_core::safetensors::load(&opt_path, device).with_context(|| format!("checkpoint {}: corrupt optimizer state", dir.display()))?
+    } else {
+        HashMap::new()
+    };
+    Ok(Loaded {
+        varmap,
+        model,
+        config,
+        state,
+        optimizer,
+    })
+}
+
+/// The trainable variables (batch-norm running statistics excluded), by name.
+pub fn trainable(varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
+    let data = varmap.data().lock().expect("VarMap lock");
+    let mut v: Vec<(String, candle_core::Var)> = data
+        .iter()
+        .filter(|(n, _)| !n.contains("running_"))
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}

@@ -1,0 +1,145 @@
+//! Typed training configs (TOML): unknown keys and bad values are refused with the key's name.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use contractive_deq::model::ClassifierConfig;
+use contractive_deq::optim::OptimizerConfig;
+use contractive_deq::schedule::Schedule;
+use serde::{Deserialize, Serialize};
+
+/// Which data set to train on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Dataset {
+    /// MNIST (or Fashion-MNIST) IDX files.
+    Mnist,
+    /// CIFAR-10 (binary batches or an image folder).
+    Cifar10,
+}
+
+impl Dataset {
+    /// The name of its cache folder.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Dataset::Mnist => "mnist",
+            Dataset::Cifar10 => "cifar10",
+        }
+    }
+}
+
+/// The data section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The data set.
+    pub dataset: Dataset,
+    /// Resize images to this side length (bilinear) before anything else; none keeps them.
+    #[serde(default)]
+    pub resize: Option<usize>,
+    /// Per-channel mean on [0, 1] pixels.
+    pub mean: Vec<f32>,
+    /// Per-channel standard deviation.
+    pub std: Vec<f32>,
+    /// Random horizontal flips and reflection-padded crops while training.
+    #[serde(default)]
+    pub augment: bool,
+    /// Use only the first N training images (quick runs); none uses all.
+    #[serde(default)]
+    pub train_limit: Option<usize>,
+    /// Use only the first N test images; none uses all.
+    #[serde(default)]
+    pub test_limit: Option<usize>,
+}
+
+/// The training-loop section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopConfig {
+    /// Number of epochs.
+    pub epochs: usize,
+    /// Images per batch.
+    pub batch_size: usize,
+    /// Clip gradients to this global L2 norm; none disables clipping.
+    #[serde(default)]
+    pub grad_clip: Option<f64>,
+    /// Also write the `last` checkpoint every this many steps inside an epoch (0: only at
+    /// the end of each epoch).
+    #[serde(default)]
+    pub checkpoint_every: usize,
+}
+
+/// A whole training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The one seed of the run: initialization, data order, augmentation, dropout.
+    pub seed: u64,
+    /// Data.
+    pub data: DataConfig,
+    /// The model.
+    pub model: ClassifierConfig,
+    /// The loop.
+    #[serde(rename = "train")]
+    pub train: LoopConfig,
+    /// The optimizer.
+    pub optimizer: OptimizerConfig,
+    /// The learning-rate schedule.
+    #[serde(default)]
+    pub schedule: Schedule,
+}
+
+impl TrainConfig {
+    /// Parses and validates TOML text; `origin` names the file in messages.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let cfg: TrainConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end()))?;
+        cfg.validate().with_context(|| format!("{origin}: invalid config"))?;
+        Ok(cfg)
+    }
+
+    /// Reads a config file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Checks every value that types alone cannot.
+    pub fn validate(&self) -> Result<()> {
+        self.model.validate()?;
+        self.optimizer.validate()?;
+        self.schedule.validate()?;
+        if self.train.epochs == 0 {
+            bail!("invalid value for `train.epochs`: must be at least 1");
+        }
+        if self.train.batch_size == 0 {
+            bail!("invalid value for `train.batch_size`: must be at least 1");
+        }
+        if let Some(c) = self.train.grad_clip {
+            if !(c > 0.0) {
+                bail!("invalid value for `train.grad_clip`: {c} must be positive");
+            }
+        }
+        let ch = self.model.in_channels;
+        if self.data.mean.len() != ch || self.data.std.len() != ch {
+            bail!(
+                "invalid value for `data.mean`/`data.std`: {} and {} values for model.in_channels = {ch}",
+                self.data.mean.len(),
+                self.data.std.len()
+            );
+        }
+        if self.data.std.iter().any(|s| !(*s > 0.0)) {
+            bail!("invalid value for `data.std`: {:?} must be positive", self.data.std);
+        }
+        if let Some(r) = self.data.resize {
+            if r != self.model.image_size {
+                bail!("invalid value for `data.resize`: {r} differs from model.image_size = {}", self.model.image_size);
+            }
+        }
+        Ok(())
+    }
+
+    /// The config as TOML text.
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+}

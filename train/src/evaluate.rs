@@ -1,0 +1,118 @@
+//! Evaluation of a model on a data set: accuracy, loss, confusion matrix, solver statistics.
+
+use anyhow::Result;
+use candle_core::{DType, Device, D};
+use contractive_deq::model::{ImplicitClassifier, Mode};
+use contractive_deq::SolveStats;
+use contractive_deq_datasets::Batcher;
+use serde::Serialize;
+
+/// What `cdeq eval` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    /// Test accuracy, a fraction.
+    pub accuracy: f64,
+    /// Mean cross-entropy.
+    pub loss: f64,
+    /// Number of samples.
+    pub samples: usize,
+    /// Fraction of samples whose equilibrium met the solver tolerance within its budget.
+    pub converged: f64,
+    /// Mean solver iterations.
+    pub mean_steps: f64,
+    /// Largest solver iterations.
+    pub max_steps: usize,
+    /// Mean final relative residual.
+    pub mean_residual: f64,
+    /// Largest final relative residual.
+    pub max_residual: f64,
+    /// Samples that diverged.
+    pub diverged: usize,
+    /// confusion[true][predicted].
+    pub confusion: Vec<Vec<usize>>,
+    /// Accuracy of each class.
+    pub per_class_accuracy: Vec<f64>,
+    /// Class names.
+    pub classes: Vec<String>,
+    /// Images per second.
+    pub images_per_s: f64,
+    /// Per-sample statistics (not printed).
+    #[serde(skip)]
+    pub stats: SolveStats,
+}
+
+/// Runs the model in eval mode over every batch of `batcher`.
+pub fn evaluate(model: &ImplicitClassifier, batcher: &Batcher, device: &Device) -> Result<EvalReport> {
+    let k = batcher.set().classes.len();
+    let mut confusion = vec![vec![0usize; k]; k];
+    let (mut loss_sum, mut n) = (0.0f64, 0usize);
+    let mut stats = SolveStats::default();
+    let t = std::time::Instant::now();
+    for batch in batcher.epoch(0, 0, device) {
+        let batch = batch?;
+        let out = model.forward_with_stats(&batch.images, Mode::Eval)?;
+        let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let pred = out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
+        let labels = batch.labels.to_vec1::<u32>()?;
+        for (p, l) in pred.iter().zip(&labels) {
+            if (*l as usize) < k && (*p as usize) < k {
+                confusion[*l as usize][*p as usize] += 1;
+            }
+        }
+        loss_sum += loss * labels.len() as f64;
+        n += labels.len();
+        stats.extend(&out.stats);
+    }
+    let secs = t.elapsed().as_secs_f64();
+    let correct: usize = (0..k).map(|i| confusion[i][i]).sum();
+    let per_class = (0..k)
+        .map(|i| {
+            let tot: usize = confusion[i].iter().sum();
+            if tot == 0 { 0.0 } else { confusion[i][i] as f64 / tot as f64 }
+        })
+        .collect();
+    let mean_residual = if stats.is_empty() { 0.0 } else { stats.residual.iter().sum::<f64>() / stats.len() as f64 };
+    Ok(EvalReport {
+        accuracy: correct as f64 / n.max(1) as f64,
+        loss: loss_sum / n.max(1) as f64,
+        samples: n,
+        converged: stats.converged_fraction(),
+        mean_steps: stats.mean_steps(),
+        max_steps: stats.max_steps(),
+        mean_residual,
+        max_residual: stats.max_residual(),
+        diverged: stats.diverged(),
+        confusion,
+        per_class_accuracy: per_class,
+        classes: batcher.set().classes.clone(),
+        images_per_s: n as f64 / secs.max(1e-9),
+        stats,
+    })
+}
+
+impl EvalReport {
+    /// A human-readable report.
+    pub fn print(&self) {
+        println!("samples        {}", self.samples);
+        println!("accuracy       {:.2}%", 100.0 * self.accuracy);
+        println!("loss           {:.4}", self.loss);
+        println!(
+            "solver         converged {:.2}%, steps mean {:.1} max {}, residual mean {:.1e} max {:.1e}, diverged {}",
+            100.0 * self.converged,
+            self.mean_steps,
+            self.max_steps,
+            self.mean_residual,
+            self.max_residual,
+            self.diverged
+        );
+        println!("speed          {:.0} images/s", self.images_per_s);
+        println!("per class:");
+        for (c, a) in self.classes.iter().zip(&self.per_class_accuracy) {
+            println!("  {c:>12} {:.2}%", 100.0 * a);
+        }
+        println!("confusion (rows: true, columns: predicted):");
+        for row in &self.confusion {
+            println!("  {}", row.iter().map(|v| format!("{v:5}")).collect::<Vec<_>>().join(""));
+        }
+    }
+}
