@@ -16,6 +16,7 @@ pub mod certificates;
 pub mod deq;
 pub mod error;
 pub mod implicit;
+pub mod kernels;
 pub mod linalg;
 pub mod mlp;
 pub mod model;

@@ -2,7 +2,7 @@
 //! input-dependent weights, and a linear head (see `shared/spec/reference.md`).
 
 use candle_core::{Module, ModuleT, Tensor};
-use candle_nn::{BatchNorm, Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::deq::{ContractiveDeq, DeqConfig};
@@ -25,6 +25,8 @@ pub struct ClassifierConfig {
     pub classes: usize,
     /// The implicit layer.
     pub deq: DeqConfig,
+    /// Run the trunk on the fast CPU kernels when on the CPU (false: candle's ops everywhere).
+    pub fast_kernels: bool,
 }
 
 impl Default for ClassifierConfig {
@@ -36,6 +38,7 @@ impl Default for ClassifierConfig {
             dropout: 0.3,
             classes: 10,
             deq: DeqConfig::default(),
+            fast_kernels: true,
         }
     }
 }
@@ -63,46 +66,195 @@ impl ClassifierConfig {
     }
 }
 
+/// A convolution's parameters (candle-nn's names: `weight` [Co, Ci / groups, k, k], `bias`).
+#[derive(Debug, Clone)]
+struct Conv {
+    w: Tensor,
+    b: Tensor,
+    k: usize,
+    groups: usize,
+}
+
+impl Conv {
+    fn new(ci: usize, co: usize, k: usize, groups: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let bound = 1.0 / ((ci / groups * k * k) as f64).sqrt();
+        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
+        Ok(Conv {
+            w: vb.get_with_hints((co, ci / groups, k, k), "weight", init)?,
+            b: vb.get_with_hints(co, "bias", init)?,
+            k,
+            groups,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, fast: bool) -> candle_core::Result<Tensor> {
+        if fast {
+            return if self.groups == 1 {
+                crate::kernels::conv2d(x, &self.w, &self.b)
+            } else {
+                crate::kernels::depthwise_conv3x3(x, &self.w, &self.b)
+            };
+        }
+        let co = self.w.dims()[0];
+        x.conv2d(&self.w, self.k / 2, 1, 1, self.groups)?.broadcast_add(&self.b.reshape((1, co, 1, 1))?)
+    }
+}
+
+/// Batch norm (followed by ReLU) with running statistics (candle-nn's names), momentum 0.1 and
+/// the unbiased variance in the running average, as PyTorch.
+#[derive(Debug, Clone)]
+struct BatchNorm {
+    gamma: Tensor,
+    beta: Tensor,
+    running_mean: candle_core::Var,
+    running_var: candle_core::Var,
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+impl BatchNorm {
+    fn new(c: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        use candle_nn::Init;
+        Ok(BatchNorm {
+            gamma: vb.get_with_hints(c, "weight", Init::Const(1.0))?,
+            beta: vb.get_with_hints(c, "bias", Init::Const(0.0))?,
+            running_mean: candle_core::Var::from_tensor(&vb.get_with_hints(c, "running_mean", Init::Const(0.0))?)?,
+            running_var: candle_core::Var::from_tensor(&vb.get_with_hints(c, "running_var", Init::Const(1.0))?)?,
+        })
+    }
+
+    fn update_running(&self, mean: &[f64], var: &[f64], count: usize) -> candle_core::Result<()> {
+        let unbias = count as f64 / (count.max(2) - 1) as f64;
+        let rm = self.running_mean.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+        let rv = self.running_var.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+        let nm: Vec<f64> = rm.iter().zip(mean).map(|(r, m)| (1.0 - BN_MOMENTUM) * r + BN_MOMENTUM * m).collect();
+        let nv: Vec<f64> = rv.iter().zip(var).map(|(r, v)| (1.0 - BN_MOMENTUM) * r + BN_MOMENTUM * v * unbias).collect();
+        let dev = self.running_mean.device().clone();
+        let dt = self.running_mean.dtype();
+        self.running_mean.set(&Tensor::new(nm.as_slice(), &dev)?.to_dtype(dt)?)?;
+        self.running_var.set(&Tensor::new(nv.as_slice(), &dev)?.to_dtype(dt)?)?;
+        Ok(())
+    }
+
+    /// relu(batch_norm(x)), updating the running statistics in training.
+    fn forward_relu(&self, x: &Tensor, train: bool, fast: bool) -> candle_core::Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        let host = |v: &candle_core::Var| v.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
+        if fast {
+            let stats: crate::kernels::BatchStats = Default::default();
+            let running = if train { None } else { Some((host(&self.running_mean)?, host(&self.running_var)?)) };
+            let op = crate::kernels::BatchNormRelu { eps: BN_EPS, running, batch_stats: stats.clone() };
+            let y = crate::kernels::batch_norm_relu(x, &self.gamma, &self.beta, op)?;
+            if train {
+                let st = stats.lock().ok().and_then(|g| g.clone());
+                if let Some((m, v)) = st {
+                    self.update_running(&m, &v, b * h * w)?;
+                }
+            }
+            return Ok(y);
+        }
+        let shape = (1, c, 1, 1);
+        let (mean, var) = if train {
+            let m = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let v = x.broadcast_sub(&m)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let (mh, vh) = (m.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1()?, v.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1()?);
+            self.update_running(&mh, &vh, b * h * w)?;
+            (m, v)
+        } else {
+            (self.running_mean.as_tensor().reshape(shape)?, self.running_var.as_tensor().reshape(shape)?)
+        };
+        let xhat = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
+        xhat.broadcast_mul(&self.gamma.reshape(shape)?)?.broadcast_add(&self.beta.reshape(shape)?)?.relu()
+    }
+}
+
+/// 2x2 max-pooling. The generic path takes the max over reshaped windows (candle 0.11's
+/// `max_pool2d` backward scales gradients by 1/4).
+fn max_pool2(x: &Tensor, fast: bool) -> candle_core::Result<Tensor> {
+    if fast {
+        return crate::kernels::max_pool2(x);
+    }
+    let (b, c, h, w) = x.dims4()?;
+    let (oh, ow) = (h / 2, w / 2);
+    let x = x.narrow(2, 0, 2 * oh)?.narrow(3, 0, 2 * ow)?.contiguous()?;
+    x.reshape((b, c, oh, 2, ow, 2))?.max(5)?.max(3)
+}
+
+/// One block: [depthwise ->] conv -> batch norm -> ReLU -> max-pool. The fast path is one
+/// fused op ([`crate::kernels::FusedBlock`]); the generic path composes candle's ops.
+fn block(x: &Tensor, dw: Option<&Conv>, conv: &Conv, bn: &BatchNorm, train: bool, fast: bool) -> candle_core::Result<Tensor> {
+    if !fast {
+        let h = match dw {
+            Some(dw) => dw.forward(x, false)?,
+            None => x.clone(),
+        };
+        return max_pool2(&bn.forward_relu(&conv.forward(&h, false)?, train, false)?, false);
+    }
+    let mut parts = Vec::with_capacity(6);
+    if let Some(dw) = dw {
+        parts.push(dw.w.flatten_all()?);
+        parts.push(dw.b.clone());
+    }
+    parts.extend([conv.w.flatten_all()?, conv.b.clone(), bn.gamma.clone(), bn.beta.clone()]);
+    let params = Tensor::cat(&parts, 0)?;
+    let host = |v: &candle_core::Var| v.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
+    let stats: crate::kernels::BatchStats = Default::default();
+    let running = if train { None } else { Some((host(&bn.running_mean)?, host(&bn.running_var)?)) };
+    let (b, ci, h, w) = x.dims4()?;
+    let op = crate::kernels::FusedBlock {
+        ci,
+        co: conv.w.dims()[0],
+        k: conv.k,
+        depthwise: dw.is_some(),
+        bn: crate::kernels::BatchNormRelu { eps: BN_EPS, running, batch_stats: stats.clone() },
+    };
+    let y = crate::kernels::fused_block(x, &params, op)?;
+    if train {
+        let st = stats.lock().ok().and_then(|g| g.clone());
+        if let Some((m, v)) = st {
+            bn.update_running(&m, &v, b * h * w)?;
+        }
+    }
+    Ok(y)
+}
+
 /// Conv 3x3 -> BN -> ReLU -> pool, then twice depthwise 3x3 -> pointwise 1x1 -> BN -> ReLU ->
 /// pool, flatten, dropout, linear -> ReLU: the features u of the DEQ.
+///
+/// On the CPU (f32 or f64) it runs on the fast kernels of [`crate::kernels`]; elsewhere, or
+/// with `fast_kernels = false`, on candle's tensor ops.
 #[derive(Debug, Clone)]
 pub struct Trunk {
-    conv1: Conv2d,
+    conv1: Conv,
     bn1: BatchNorm,
-    dw2: Conv2d,
-    pw2: Conv2d,
+    dw2: Conv,
+    pw2: Conv,
     bn2: BatchNorm,
-    dw3: Conv2d,
-    pw3: Conv2d,
+    dw3: Conv,
+    pw3: Conv,
     bn3: BatchNorm,
     fc: Linear,
     dropout: f32,
+    fast_kernels: bool,
 }
 
 impl Trunk {
     /// The trunk of `cfg`, parameters under `vb`.
     pub fn new(cfg: &ClassifierConfig, vb: VarBuilder) -> Result<Self> {
-        let pad = Conv2dConfig {
-            padding: 1,
-            ..Default::default()
-        };
-        let dw = |c: usize| Conv2dConfig {
-            padding: 1,
-            groups: c,
-            ..Default::default()
-        };
         let flat = 64 * (cfg.image_size / 8) * (cfg.image_size / 8);
         Ok(Trunk {
-            conv1: candle_nn::conv2d(cfg.in_channels, 32, 3, pad, vb.pp("conv1"))?,
-            bn1: candle_nn::batch_norm(32, 1e-5, vb.pp("bn1"))?,
-            dw2: candle_nn::conv2d(32, 32, 3, dw(32), vb.pp("dw2"))?,
-            pw2: candle_nn::conv2d(32, 64, 1, Default::default(), vb.pp("pw2"))?,
-            bn2: candle_nn::batch_norm(64, 1e-5, vb.pp("bn2"))?,
-            dw3: candle_nn::conv2d(64, 64, 3, dw(64), vb.pp("dw3"))?,
-            pw3: candle_nn::conv2d(64, 64, 1, Default::default(), vb.pp("pw3"))?,
-            bn3: candle_nn::batch_norm(64, 1e-5, vb.pp("bn3"))?,
+            conv1: Conv::new(cfg.in_channels, 32, 3, 1, vb.pp("conv1"))?,
+            bn1: BatchNorm::new(32, vb.pp("bn1"))?,
+            dw2: Conv::new(32, 32, 3, 32, vb.pp("dw2"))?,
+            pw2: Conv::new(32, 64, 1, 1, vb.pp("pw2"))?,
+            bn2: BatchNorm::new(64, vb.pp("bn2"))?,
+            dw3: Conv::new(64, 64, 3, 64, vb.pp("dw3"))?,
+            pw3: Conv::new(64, 64, 1, 1, vb.pp("pw3"))?,
+            bn3: BatchNorm::new(64, vb.pp("bn3"))?,
             fc: candle_nn::linear(flat, cfg.features, vb.pp("fc"))?,
             dropout: cfg.dropout,
+            fast_kernels: cfg.fast_kernels,
         })
     }
 }
@@ -146,11 +298,10 @@ impl Trunk {
     /// The features u for `xs` in `mode`.
     pub fn forward_mode(&self, xs: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
         let train = mode.is_train();
-        let h = self.bn1.forward_t(&self.conv1.forward(xs)?, train)?.relu()?.max_pool2d(2)?;
-        let h = self.pw2.forward(&self.dw2.forward(&h)?)?;
-        let h = self.bn2.forward_t(&h, train)?.relu()?.max_pool2d(2)?;
-        let h = self.pw3.forward(&self.dw3.forward(&h)?)?;
-        let h = self.bn3.forward_t(&h, train)?.relu()?.max_pool2d(2)?;
+        let fast = self.fast_kernels && xs.device().is_cpu() && matches!(xs.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
+        let h = block(xs, None, &self.conv1, &self.bn1, train, fast)?;
+        let h = block(&h, Some(&self.dw2), &self.pw2, &self.bn2, train, fast)?;
+        let h = block(&h, Some(&self.dw3), &self.pw3, &self.bn3, train, fast)?;
         let h = h.flatten_from(1)?;
         let h = match mode {
             Mode::Train { dropout_seed } => seeded_dropout(&h, self.dropout, dropout_seed)?,

@@ -10,6 +10,11 @@ use clap::{Args, Parser, Subcommand};
 use contractive_deq_train::config::TrainConfig;
 use contractive_deq_train::{bench, certify, checkpoint, data, evaluate, predict, train};
 
+// mimalloc keeps freed pages for reuse: the trunk's large activations are reallocated every
+// step, and the system allocator would return them to the OS and fault them in again.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Train and certify contracting deep equilibrium models on the CPU.
 #[derive(Parser)]
 #[command(name = "cdeq", version, about, long_about = None)]

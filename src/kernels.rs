@@ -1,0 +1,781 @@
+//! Fast CPU kernels for the CNN trunk, as candle custom ops with their own backward:
+//! dense 3x3 and 1x1 convolutions (im2col + faer matrix products), depthwise 3x3
+//! convolution, batch norm fused with ReLU, and 2x2 max-pooling. NCHW, f32 or f64,
+//! parallel over the batch.
+//!
+//! candle's generic CPU kernels make one MNIST epoch of the reference model take minutes;
+//! these are the CPU fast path. Other devices keep candle's ops (see `model::Trunk`).
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// The element types the kernels run on.
+pub trait Elem:
+    WithDType
+    + faer::traits::RealField
+    + Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::AddAssign
+{
+    /// Zero.
+    const ZERO: Self;
+}
+impl Elem for f32 {
+    const ZERO: Self = 0.0;
+}
+impl Elem for f64 {
+    const ZERO: Self = 0.0;
+}
+
+fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => candle_core::bail!("kernel input must be contiguous"),
+    }
+}
+
+/// Runs `f` on the host slices of CPU tensors, without copying the contiguous ones.
+fn with_slices<T: Elem, R>(ts: &[&Tensor], f: impl FnOnce(&[&[T]]) -> R) -> candle_core::Result<R> {
+    let owned: Vec<Tensor> = ts.iter().map(|t| t.contiguous()).collect::<candle_core::Result<_>>()?;
+    let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices: Vec<&[T]> = Vec::with_capacity(guards.len());
+    for (g, l) in &guards {
+        match &**g {
+            candle_core::Storage::Cpu(c) => slice_into(c, l, &mut slices)?,
+            _ => candle_core::bail!("the fast kernels run on the CPU only"),
+        }
+    }
+    Ok(f(&slices))
+}
+
+fn slice_into<'a, T: Elem>(c: &'a CpuStorage, l: &Layout, out: &mut Vec<&'a [T]>) -> candle_core::Result<()> {
+    out.push(slice::<T>(c, l)?);
+    Ok(())
+}
+
+/// True when gradients must flow into `t` (a variable or the result of tracked ops).
+fn needs_grad(t: &Tensor) -> bool {
+    t.is_variable() || t.track_op()
+}
+
+fn tensor<T: Elem>(v: Vec<T>, shape: &[usize]) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(v, shape, &Device::Cpu)
+}
+
+/// dst (m x n, row-major) (+)= a (m x k, row-major or its transpose) * b (k x n, row-major or
+/// its transpose), sequential (callers parallelize over the batch).
+#[allow(clippy::too_many_arguments)]
+fn gemm<T: Elem>(dst: &mut [T], m: usize, n: usize, k: usize, a: &[T], a_t: bool, b: &[T], b_t: bool, accumulate: bool) {
+    let am = if a_t { MatRef::from_row_major_slice(a, k, m).transpose() } else { MatRef::from_row_major_slice(a, m, k) };
+    let bm = if b_t { MatRef::from_row_major_slice(b, n, k).transpose() } else { MatRef::from_row_major_slice(b, k, n) };
+    let dm = MatMut::from_row_major_slice_mut(dst, m, n);
+    let acc = if accumulate { Accum::Add } else { Accum::Replace };
+    faer::linalg::matmul::matmul(dm, acc, am, bm, T::from_f64(1.0), Par::Seq);
+}
+
+/// im2col of one C x H x W image for a 3x3 kernel with padding 1: (C*9) x (H*W).
+fn im2col3<T: Elem>(x: &[T], c: usize, h: usize, w: usize, col: &mut [T]) {
+    for ci in 0..c {
+        let plane = &x[ci * h * w..(ci + 1) * h * w];
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let row = &mut col[((ci * 9) + ky * 3 + kx) * h * w..][..h * w];
+                for y in 0..h {
+                    let sy = y as isize + ky as isize - 1;
+                    let out = &mut row[y * w..(y + 1) * w];
+                    if sy < 0 || sy >= h as isize {
+                        out.fill(T::ZERO);
+                        continue;
+                    }
+                    let src = &plane[sy as usize * w..(sy as usize + 1) * w];
+                    match kx {
+                        0 => {
+                            out[0] = T::ZERO;
+                            out[1..].copy_from_slice(&src[..w - 1]);
+                        }
+                        1 => out.copy_from_slice(src),
+                        _ => {
+                            out[..w - 1].copy_from_slice(&src[1..]);
+                            out[w - 1] = T::ZERO;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col3`]: accumulates (C*9) x (H*W) columns into a C x H x W image.
+fn col2im3<T: Elem>(col: &[T], c: usize, h: usize, w: usize, x: &mut [T]) {
+    x.fill(T::ZERO);
+    for ci in 0..c {
+        let plane = &mut x[ci * h * w..(ci + 1) * h * w];
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let row = &col[((ci * 9) + ky * 3 + kx) * h * w..][..h * w];
+                for y in 0..h {
+                    let sy = y as isize + ky as isize - 1;
+                    if sy < 0 || sy >= h as isize {
+                        continue;
+                    }
+                    let dst = &mut plane[sy as usize * w..(sy as usize + 1) * w];
+                    let src = &row[y * w..(y + 1) * w];
+                    match kx {
+                        0 => dst[..w - 1].iter_mut().zip(&src[1..]).for_each(|(d, s)| *d += *s),
+                        1 => dst.iter_mut().zip(src).for_each(|(d, s)| *d += *s),
+                        _ => dst[1..].iter_mut().zip(&src[..w - 1]).for_each(|(d, s)| *d += *s),
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Dense convolution, stride 1, kernel 1 (no padding) or 3 (padding 1), with bias:
+/// x [B, Ci, H, W], w [Co, Ci, k, k], b [Co] -> [B, Co, H, W].
+#[derive(Debug, Clone, Copy)]
+pub struct Conv2dDense {
+    /// Kernel size: 1 or 3.
+    pub k: usize,
+}
+
+impl Conv2dDense {
+    fn fwd<T: Elem>(&self, x: &[T], w: &[T], bias: &[T], dims: (usize, usize, usize, usize), co: usize) -> Vec<T> {
+        let (b, ci, h, wd) = dims;
+        let (hw, kk) = (h * wd, ci * self.k * self.k);
+        let mut out = vec![T::ZERO; b * co * hw];
+        out.par_chunks_mut(co * hw).enumerate().for_each_init(
+            || vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }],
+            |col, (s, o)| {
+                let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                let cols: &[T] = if self.k == 3 {
+                    im2col3(xs, ci, h, wd, col);
+                    col
+                } else {
+                    xs
+                };
+                for (c, row) in o.chunks_mut(hw).enumerate() {
+                    row.fill(bias[c]);
+                }
+                gemm(o, co, hw, kk, w, false, cols, false, true);
+            },
+        );
+        out
+    }
+
+    /// (dx, dw, db) for upstream gradient g (dx empty unless `want_dx`).
+    fn bwd<T: Elem>(&self, x: &[T], w: &[T], g: &[T], dims: (usize, usize, usize, usize), co: usize, want_dx: bool) -> (Vec<T>, Vec<T>, Vec<T>) {
+        let (b, ci, h, wd) = dims;
+        let (hw, kk) = (h * wd, ci * self.k * self.k);
+        let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
+        let dx_chunk = if want_dx { ci * hw } else { 1 };
+        // Per-sample weight and bias gradients, reduced afterwards (deterministic order).
+        let mut dws = vec![T::ZERO; b * (co * kk + co)];
+        dx.par_chunks_mut(dx_chunk).zip(dws.par_chunks_mut(co * kk + co)).enumerate().for_each_init(
+            || (vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }], vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }]),
+            |(col, dcol), (s, (dxs, dwb))| {
+                let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                let gs = &g[s * co * hw..(s + 1) * co * hw];
+                let (dw, db) = dwb.split_at_mut(co * kk);
+                let cols: &[T] = if self.k == 3 {
+                    im2col3(xs, ci, h, wd, col);
+                    col
+                } else {
+                    xs
+                };
+                // dw = g [co, hw] * cols^T [hw, kk]
+                gemm(dw, co, kk, hw, gs, false, cols, true, false);
+                for c in 0..co {
+                    let mut acc = T::ZERO;
+                    for v in &gs[c * hw..(c + 1) * hw] {
+                        acc += *v;
+                    }
+                    db[c] = acc;
+                }
+                // dcols = w^T [kk, co] * g [co, hw]
+                if !want_dx {
+                } else if self.k == 3 {
+                    gemm(dcol, kk, hw, co, w, true, gs, false, false);
+                    col2im3(dcol, ci, h, wd, dxs);
+                } else {
+                    gemm(dxs, kk, hw, co, w, true, gs, false, false);
+                }
+            },
+        );
+        let mut dw = vec![T::ZERO; co * kk + co];
+        for chunk in dws.chunks(co * kk + co) {
+            dw.iter_mut().zip(chunk).for_each(|(a, b)| *a += *b);
+        }
+        let db = dw.split_off(co * kk);
+        (dx, dw, db)
+    }
+}
+
+fn dims4(l: &Layout) -> candle_core::Result<(usize, usize, usize, usize)> {
+    l.shape().dims4()
+}
+
+impl CustomOp3 for Conv2dDense {
+    fn name(&self) -> &'static str {
+        "conv2d-dense"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = dims4(l1)?;
+        let (co, ci, kh, kw) = dims4(l2)?;
+        if ci != d.1 || kh != self.k || kw != self.k {
+            candle_core::bail!("conv2d-dense: weight {:?} does not fit input {:?}", l2.dims(), l1.dims())
+        }
+        let out = match s1.dtype() {
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, co)),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, co)),
+            dt => candle_core::bail!("conv2d-dense: unsupported dtype {dt:?}"),
+        };
+        Ok((out, Shape::from((d.0, co, d.2, d.3))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = x.dims4()?;
+        let co = w.dims()[0];
+        let want_dx = needs_grad(x);
+        let _ = b;
+        macro_rules! go {
+            ($t:ty) => {{
+                let (a, b, c) = with_slices::<$t, _>(&[x, w, g], |s| self.bwd::<$t>(s[0], s[1], s[2], d, co, want_dx))?;
+                (if want_dx { Some(tensor(a, x.dims())?) } else { None }, Some(tensor(b, w.dims())?), Some(tensor(c, &[co])?))
+            }};
+        }
+        Ok(match x.dtype() {
+            DType::F32 => go!(f32),
+            _ => go!(f64),
+        })
+    }
+}
+
+/// Depthwise 3x3 convolution, padding 1, with bias: x [B, C, H, W], w [C, 1, 3, 3], b [C].
+#[derive(Debug, Clone, Copy)]
+pub struct DepthwiseConv3x3;
+
+/// out[y][x] += k * src[y + dy][x + dx] over the valid range (padding 1).
+fn shifted_axpy<T: Elem>(out: &mut [T], src: &[T], h: usize, w: usize, dy: isize, dx: isize, k: T) {
+    let (y0, y1) = ((-dy).max(0) as usize, (h as isize - dy).min(h as isize) as usize);
+    let (x0, x1) = ((-dx).max(0) as usize, (w as isize - dx).min(w as isize) as usize);
+    for y in y0..y1 {
+        let sy = (y as isize + dy) as usize;
+        let o = &mut out[y * w + x0..y * w + x1];
+        let s = &src[sy * w + (x0 as isize + dx) as usize..sy * w + (x1 as isize + dx) as usize];
+        o.iter_mut().zip(s).for_each(|(o, s)| *o += k * *s);
+    }
+}
+
+/// sum over y, x of a[y][x] * src[y + dy][x + dx] over the valid range.
+fn shifted_dot<T: Elem>(a: &[T], src: &[T], h: usize, w: usize, dy: isize, dx: isize) -> T {
+    let (y0, y1) = ((-dy).max(0) as usize, (h as isize - dy).min(h as isize) as usize);
+    let (x0, x1) = ((-dx).max(0) as usize, (w as isize - dx).min(w as isize) as usize);
+    let mut acc = T::ZERO;
+    for y in y0..y1 {
+        let sy = (y as isize + dy) as usize;
+        let o = &a[y * w + x0..y * w + x1];
+        let s = &src[sy * w + (x0 as isize + dx) as usize..sy * w + (x1 as isize + dx) as usize];
+        for (o, s) in o.iter().zip(s) {
+            acc += *o * *s;
+        }
+    }
+    acc
+}
+
+impl DepthwiseConv3x3 {
+    fn fwd<T: Elem>(x: &[T], w: &[T], bias: &[T], (_, c, h, wd): (usize, usize, usize, usize)) -> Vec<T> {
+        let hw = h * wd;
+        let mut out = vec![T::ZERO; x.len()];
+        out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
+            let ch = p % c;
+            o.fill(bias[ch]);
+            let src = &x[p * hw..(p + 1) * hw];
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    shifted_axpy(o, src, h, wd, ky as isize - 1, kx as isize - 1, w[ch * 9 + ky * 3 + kx]);
+                }
+            }
+        });
+        out
+    }
+
+    fn bwd<T: Elem>(x: &[T], w: &[T], g: &[T], (b, c, h, wd): (usize, usize, usize, usize)) -> (Vec<T>, Vec<T>, Vec<T>) {
+        let hw = h * wd;
+        let mut dx = vec![T::ZERO; x.len()];
+        let mut per_plane = vec![T::ZERO; b * c * 10];
+        dx.par_chunks_mut(hw).zip(per_plane.par_chunks_mut(10)).enumerate().for_each(|(p, (d, acc))| {
+            let ch = p % c;
+            let (src, gp) = (&x[p * hw..(p + 1) * hw], &g[p * hw..(p + 1) * hw]);
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
+                    // dx[y + dy][x + dx] += k g[y][x]  <=>  dx[y'][x'] += k g[y' - dy][x' - dx]
+                    shifted_axpy(d, gp, h, wd, -dy, -dxo, w[ch * 9 + ky * 3 + kx]);
+                    acc[ky * 3 + kx] = shifted_dot(gp, src, h, wd, dy, dxo);
+                }
+            }
+            let mut s = T::ZERO;
+            for v in gp {
+                s += *v;
+            }
+            acc[9] = s;
+        });
+        let mut dw = vec![T::ZERO; c * 9];
+        let mut db = vec![T::ZERO; c];
+        for (p, acc) in per_plane.chunks(10).enumerate() {
+            let ch = p % c;
+            for k in 0..9 {
+                dw[ch * 9 + k] += acc[k];
+            }
+            db[ch] += acc[9];
+        }
+        (dx, dw, db)
+    }
+}
+
+impl CustomOp3 for DepthwiseConv3x3 {
+    fn name(&self) -> &'static str {
+        "depthwise-conv3x3"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = dims4(l1)?;
+        if l2.dims() != [d.1, 1, 3, 3] {
+            candle_core::bail!("depthwise-conv3x3: weight {:?} does not fit input {:?}", l2.dims(), l1.dims())
+        }
+        let out = match s1.dtype() {
+            DType::F32 => f32::to_cpu_storage_owned(Self::fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
+            DType::F64 => f64::to_cpu_storage_owned(Self::fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
+            dt => candle_core::bail!("depthwise-conv3x3: unsupported dtype {dt:?}"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = x.dims4()?;
+        let c = d.1;
+        macro_rules! go {
+            ($t:ty) => {{
+                let (a, b, cc) = with_slices::<$t, _>(&[x, w, g], |s| Self::bwd::<$t>(s[0], s[1], s[2], d))?;
+                (tensor(a, x.dims())?, tensor(b, w.dims())?, tensor(cc, &[c])?)
+            }};
+        }
+        let (dx, dw, db) = match x.dtype() {
+            DType::F32 => go!(f32),
+            _ => go!(f64),
+        };
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// Batch statistics of the last training forward of a [`BatchNormRelu`] op: per-channel
+/// mean and biased variance.
+pub type BatchStats = Arc<Mutex<Option<(Vec<f64>, Vec<f64>)>>>;
+
+/// Batch norm followed by ReLU: relu(gamma (x - mean) / sqrt(var + eps) + beta), per channel of
+/// x [B, C, H, W]. With `running` given, those statistics are used (evaluation); otherwise the
+/// batch's (training), which are also written to `batch_stats` for the running averages.
+#[derive(Debug, Clone)]
+pub struct BatchNormRelu {
+    /// Variance epsilon.
+    pub eps: f64,
+    /// (mean, var) to use instead of the batch's.
+    pub running: Option<(Vec<f64>, Vec<f64>)>,
+    /// Where the batch statistics of a training forward go.
+    pub batch_stats: BatchStats,
+}
+
+/// Per-channel mean and biased variance of x [B, C, HW] (f64 accumulation).
+fn channel_stats<T: Elem>(x: &[T], b: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
+    let per: Vec<(f64, f64)> = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (mut s, mut s2) = (0.0f64, 0.0f64);
+            for n in 0..b {
+                let p = &x[(n * c + ch) * hw..(n * c + ch + 1) * hw];
+                let (mut a, mut a2) = (0.0f64, 0.0f64);
+                for v in p {
+                    let v = v.to_f64();
+                    a += v;
+                    a2 += v * v;
+                }
+                s += a;
+                s2 += a2;
+            }
+            let m = s / (b * hw) as f64;
+            (m, (s2 / (b * hw) as f64 - m * m).max(0.0))
+        })
+        .collect();
+    per.into_iter().unzip()
+}
+
+impl BatchNormRelu {
+    fn fwd<T: Elem>(&self, x: &[T], gamma: &[T], beta: &[T], (b, c, h, w): (usize, usize, usize, usize)) -> Vec<T> {
+        let hw = h * w;
+        let (mean, var) = match &self.running {
+            Some(r) => r.clone(),
+            None => {
+                let st = channel_stats(x, b, c, hw);
+                if let Ok(mut g) = self.batch_stats.lock() {
+                    *g = Some(st.clone());
+                }
+                st
+            }
+        };
+        let scale: Vec<T> = (0..c).map(|ch| T::from_f64(gamma[ch].to_f64() / (var[ch] + self.eps).sqrt())).collect();
+        let shift: Vec<T> = (0..c).map(|ch| T::from_f64(beta[ch].to_f64() - mean[ch] * scale[ch].to_f64())).collect();
+        let mut out = vec![T::ZERO; x.len()];
+        out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
+            let ch = p % c;
+            let (k, s) = (scale[ch], shift[ch]);
+            for (o, v) in o.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
+                let y = k * *v + s;
+                *o = if y > T::ZERO { y } else { T::ZERO };
+            }
+        });
+        out
+    }
+
+    /// Training-mode backward (batch statistics): (dx, dgamma, dbeta).
+    fn bwd<T: Elem>(&self, x: &[T], gamma: &[T], y: &[T], g: &[T], (b, c, h, w): (usize, usize, usize, usize)) -> (Vec<T>, Vec<T>, Vec<T>) {
+        let hw = h * w;
+        let n = (b * hw) as f64;
+        let (mean, var) = match &self.running {
+            Some(r) => r.clone(),
+            None => channel_stats(x, b, c, hw),
+        };
+        let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
+        // Per channel: sums of g' and g' * x, with g' = g [y > 0] (per plane in T, then f64).
+        let sums: Vec<(f64, f64)> = (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                let (mut s, mut sx) = (0.0f64, 0.0f64);
+                for nn in 0..b {
+                    let off = (nn * c + ch) * hw;
+                    let (mut a, mut ax) = (T::ZERO, T::ZERO);
+                    for ((yv, gv), xv) in y[off..off + hw].iter().zip(&g[off..off + hw]).zip(&x[off..off + hw]) {
+                        let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
+                        a += gm;
+                        ax += gm * *xv;
+                    }
+                    s += a.to_f64();
+                    sx += ax.to_f64();
+                }
+                // sum g' xhat = invstd (sum g' x - mean sum g')
+                (s, (sx - mean[ch] * s) * invstd[ch])
+            })
+            .collect();
+        let mut dx = vec![T::ZERO; x.len()];
+        let train = self.running.is_none();
+        // dx = k g' + alpha x + beta per channel, k = gamma invstd.
+        let coef: Vec<(T, T, T)> = (0..c)
+            .map(|ch| {
+                let (dbeta, dgamma) = sums[ch];
+                let k = gamma[ch].to_f64() * invstd[ch];
+                if train {
+                    let alpha = -k * invstd[ch] * dgamma / n;
+                    let beta = k * (-dbeta / n + mean[ch] * invstd[ch] * dgamma / n);
+                    (T::from_f64(k), T::from_f64(alpha), T::from_f64(beta))
+                } else {
+                    (T::from_f64(k), T::ZERO, T::ZERO)
+                }
+            })
+            .collect();
+        dx.par_chunks_mut(hw).enumerate().for_each(|(p, d)| {
+            let (k, alpha, beta) = coef[p % c];
+            let off = p * hw;
+            for (((dv, yv), gv), xv) in d.iter_mut().zip(&y[off..off + hw]).zip(&g[off..off + hw]).zip(&x[off..off + hw]) {
+                let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
+                *dv = if train { k * gm + alpha * *xv + beta } else { k * gm };
+            }
+        });
+        let dgamma = sums.iter().map(|s| T::from_f64(s.1)).collect();
+        let dbeta = sums.iter().map(|s| T::from_f64(s.0)).collect();
+        (dx, dgamma, dbeta)
+    }
+}
+
+impl CustomOp3 for BatchNormRelu {
+    fn name(&self) -> &'static str {
+        "batch-norm-relu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = dims4(l1)?;
+        if l2.dims() != [d.1] || l3.dims() != [d.1] {
+            candle_core::bail!("batch-norm-relu: gamma {:?} / beta {:?} do not fit input {:?}", l2.dims(), l3.dims(), l1.dims())
+        }
+        let out = match s1.dtype() {
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
+            dt => candle_core::bail!("batch-norm-relu: unsupported dtype {dt:?}"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, gamma: &Tensor, _beta: &Tensor, res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = x.dims4()?;
+        let c = d.1;
+        macro_rules! go {
+            ($t:ty) => {{
+                let (a, b, cc) = with_slices::<$t, _>(&[x, gamma, res, g], |s| self.bwd::<$t>(s[0], s[1], s[2], s[3], d))?;
+                (tensor(a, x.dims())?, tensor(b, &[c])?, tensor(cc, &[c])?)
+            }};
+        }
+        let (dx, dg, db) = match x.dtype() {
+            DType::F32 => go!(f32),
+            _ => go!(f64),
+        };
+        Ok((Some(dx), Some(dg), Some(db)))
+    }
+}
+
+/// 2x2 max-pooling with stride 2 (an odd last row or column is dropped, as candle and PyTorch
+/// do); the gradient goes to the first maximum.
+#[derive(Debug, Clone, Copy)]
+pub struct MaxPool2;
+
+impl MaxPool2 {
+    fn fwd<T: Elem>(x: &[T], h: usize, w: usize) -> Vec<T> {
+        let (oh, ow) = (h / 2, w / 2);
+        let planes = x.len() / (h * w);
+        let mut out = vec![T::ZERO; planes * oh * ow];
+        out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
+            let src = &x[p * h * w..(p + 1) * h * w];
+            for y in 0..oh {
+                let (r0, r1) = (&src[2 * y * w..(2 * y + 1) * w], &src[(2 * y + 1) * w..(2 * y + 2) * w]);
+                for xx in 0..ow {
+                    let mut m = r0[2 * xx];
+                    for v in [r0[2 * xx + 1], r1[2 * xx], r1[2 * xx + 1]] {
+                        if v > m {
+                            m = v;
+                        }
+                    }
+                    o[y * ow + xx] = m;
+                }
+            }
+        });
+        out
+    }
+
+    fn bwd<T: Elem>(x: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
+        let (oh, ow) = (h / 2, w / 2);
+        let mut dx = vec![T::ZERO; x.len()];
+        dx.par_chunks_mut(h * w).enumerate().for_each(|(p, d)| {
+            let src = &x[p * h * w..(p + 1) * h * w];
+            let gp = &g[p * oh * ow..(p + 1) * oh * ow];
+            for y in 0..oh {
+                for xx in 0..ow {
+                    let cand = [(2 * y) * w + 2 * xx, (2 * y) * w + 2 * xx + 1, (2 * y + 1) * w + 2 * xx, (2 * y + 1) * w + 2 * xx + 1];
+                    let mut best = cand[0];
+                    for &i in &cand[1..] {
+                        if src[i] > src[best] {
+                            best = i;
+                        }
+                    }
+                    d[best] = gp[y * ow + xx];
+                }
+            }
+        });
+        dx
+    }
+}
+
+impl CustomOp1 for MaxPool2 {
+    fn name(&self) -> &'static str {
+        "max-pool2"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l)?;
+        if h < 2 || w < 2 {
+            candle_core::bail!("max-pool2: the input {h}x{w} is smaller than the window")
+        }
+        let out = match s.dtype() {
+            DType::F32 => f32::to_cpu_storage_owned(Self::fwd::<f32>(slice(s, l)?, h, w)),
+            DType::F64 => f64::to_cpu_storage_owned(Self::fwd::<f64>(slice(s, l)?, h, w)),
+            dt => candle_core::bail!("max-pool2: unsupported dtype {dt:?}"),
+        };
+        Ok((out, Shape::from((b, c, h / 2, w / 2))))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (_, _, h, w) = x.dims4()?;
+        let dx = match x.dtype() {
+            DType::F32 => tensor(with_slices::<f32, _>(&[x, g], |s| Self::bwd::<f32>(s[0], s[1], h, w))?, x.dims())?,
+            _ => tensor(with_slices::<f64, _>(&[x, g], |s| Self::bwd::<f64>(s[0], s[1], h, w))?, x.dims())?,
+        };
+        Ok(Some(dx))
+    }
+}
+
+/// Dense convolution (kernel 1 or 3, padding k / 2) with bias, on the fast path.
+pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let k = w.dims4()?.2;
+    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dDense { k })
+}
+
+/// Depthwise 3x3 convolution with bias, on the fast path.
+pub fn depthwise_conv3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, DepthwiseConv3x3)
+}
+
+/// 2x2 max-pooling, on the fast path.
+pub fn max_pool2(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op1(MaxPool2)
+}
+
+/// Batch norm + ReLU, on the fast path.
+pub fn batch_norm_relu(x: &Tensor, gamma: &Tensor, beta: &Tensor, op: BatchNormRelu) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)
+}
+
+/// One trunk block fused into a single op: [depthwise 3x3 ->] dense conv (k x k) -> batch
+/// norm -> ReLU -> 2x2 max-pool. Its parameters come packed in one vector
+/// ([dw weight, dw bias,] conv weight, conv bias, gamma, beta), so that candle's graph holds
+/// only the block's pooled output: the intermediates are recomputed in the backward pass
+/// instead of being kept (and zero-filled and summed by candle's gradient bookkeeping).
+#[derive(Debug, Clone)]
+pub struct FusedBlock {
+    /// Input channels.
+    pub ci: usize,
+    /// Output channels.
+    pub co: usize,
+    /// Kernel size of the dense convolution (1 or 3).
+    pub k: usize,
+    /// A depthwise 3x3 convolution comes first.
+    pub depthwise: bool,
+    /// Batch norm (eps, running statistics in eval mode, batch statistics out in training).
+    pub bn: BatchNormRelu,
+}
+
+struct Packed<'a, T> {
+    dw_w: &'a [T],
+    dw_b: &'a [T],
+    w: &'a [T],
+    b: &'a [T],
+    gamma: &'a [T],
+    beta: &'a [T],
+}
+
+impl FusedBlock {
+    /// Length of the packed parameter vector.
+    pub fn packed_len(&self) -> usize {
+        let dw = if self.depthwise { self.ci * 9 + self.ci } else { 0 };
+        dw + self.co * self.ci * self.k * self.k + 3 * self.co
+    }
+
+    fn unpack<'a, T>(&self, p: &'a [T]) -> Packed<'a, T> {
+        let dwl = if self.depthwise { self.ci * 9 } else { 0 };
+        let dwb = if self.depthwise { self.ci } else { 0 };
+        let (dw_w, r) = p.split_at(dwl);
+        let (dw_b, r) = r.split_at(dwb);
+        let (w, r) = r.split_at(self.co * self.ci * self.k * self.k);
+        let (b, r) = r.split_at(self.co);
+        let (gamma, beta) = r.split_at(self.co);
+        Packed { dw_w, dw_b, w, b, gamma, beta }
+    }
+
+    /// Intermediates: (depthwise output or empty, conv output, bn-relu output).
+    fn forward_parts<T: Elem>(&self, x: &[T], p: &Packed<T>, d: (usize, usize, usize, usize)) -> (Vec<T>, Vec<T>, Vec<T>) {
+        let h1 = if self.depthwise { DepthwiseConv3x3::fwd(x, p.dw_w, p.dw_b, d) } else { Vec::new() };
+        let src = if self.depthwise { &h1[..] } else { x };
+        let h2 = Conv2dDense { k: self.k }.fwd(src, p.w, p.b, d, self.co);
+        let dc = (d.0, self.co, d.2, d.3);
+        let y = self.bn.fwd(&h2, p.gamma, p.beta, dc);
+        (h1, h2, y)
+    }
+
+    fn fwd<T: Elem>(&self, x: &[T], params: &[T], d: (usize, usize, usize, usize)) -> Vec<T> {
+        let p = self.unpack(params);
+        let (_, _, y) = self.forward_parts(x, &p, d);
+        MaxPool2::fwd(&y, d.2, d.3)
+    }
+
+    /// (dx or empty, dparams).
+    fn bwd<T: Elem>(&self, x: &[T], params: &[T], g: &[T], d: (usize, usize, usize, usize), want_dx: bool) -> (Vec<T>, Vec<T>) {
+        let p = self.unpack(params);
+        // Recompute the intermediates (the batch statistics come out identical). The batch
+        // statistics sink is not touched again: the running averages were updated once.
+        let quiet = FusedBlock { bn: BatchNormRelu { batch_stats: Arc::default(), ..self.bn.clone() }, ..self.clone() };
+        let (h1, h2, y) = quiet.forward_parts(x, &p, d);
+        let dc = (d.0, self.co, d.2, d.3);
+        let gy = MaxPool2::bwd(&y, g, d.2, d.3);
+        let (gh2, dgamma, dbeta) = self.bn.bwd(&h2, p.gamma, &y, &gy, dc);
+        drop((h2, y, gy));
+        let src = if self.depthwise { &h1[..] } else { x };
+        let need_src_grad = self.depthwise || want_dx;
+        let (gh1, dw, db) = Conv2dDense { k: self.k }.bwd(src, p.w, &gh2, d, self.co, need_src_grad);
+        let mut dp = Vec::with_capacity(params.len());
+        let mut dx = Vec::new();
+        if self.depthwise {
+            let (gx, ddw, ddb) = DepthwiseConv3x3::bwd(x, p.dw_w, &gh1, d);
+            dp.extend(ddw);
+            dp.extend(ddb);
+            if want_dx {
+                dx = gx;
+            }
+        } else if want_dx {
+            dx = gh1;
+        }
+        dp.extend(dw);
+        dp.extend(db);
+        dp.extend(dgamma);
+        dp.extend(dbeta);
+        (dx, dp)
+    }
+}
+
+impl candle_core::CustomOp2 for FusedBlock {
+    fn name(&self) -> &'static str {
+        "fused-conv-bn-relu-pool"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = dims4(l1)?;
+        if d.1 != self.ci || l2.dims() != [self.packed_len()] {
+            candle_core::bail!("fused block: input {:?} / parameters {:?} do not fit ci = {}, {} parameters", l1.dims(), l2.dims(), self.ci, self.packed_len())
+        }
+        if d.2 < 2 || d.3 < 2 {
+            candle_core::bail!("fused block: the input {}x{} is smaller than the pooling window", d.2, d.3)
+        }
+        let out = match s1.dtype() {
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, d)),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, d)),
+            dt => candle_core::bail!("fused block: unsupported dtype {dt:?}"),
+        };
+        Ok((out, Shape::from((d.0, self.co, d.2 / 2, d.3 / 2))))
+    }
+
+    fn bwd(&self, x: &Tensor, params: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = x.dims4()?;
+        let want_dx = needs_grad(x);
+        macro_rules! go {
+            ($t:ty) => {{
+                let (dx, dp) = with_slices::<$t, _>(&[x, params, g], |s| self.bwd::<$t>(s[0], s[1], s[2], d, want_dx))?;
+                (if want_dx { Some(tensor(dx, x.dims())?) } else { None }, Some(tensor(dp, params.dims())?))
+            }};
+        }
+        Ok(match x.dtype() {
+            DType::F32 => go!(f32),
+            _ => go!(f64),
+        })
+    }
+}
+
+/// Applies a [`FusedBlock`] to x with its parameters packed in `params`.
+pub fn fused_block(x: &Tensor, params: &Tensor, block: FusedBlock) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op2(&params.contiguous()?, block)
+}
