@@ -1,0 +1,191 @@
+//! The `cdeq` binary end to end on real MNIST: configs refused with the key's name, bad
+//! checkpoints refused without overwriting anything, eval / certify / predict / info output,
+//! and exact resume after SIGKILL in the middle of an epoch.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn mnist() -> PathBuf {
+    std::env::var_os("CDEQ_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("mnist")
+}
+
+fn cdeq(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cdeq")).args(args).env("XDG_CACHE_HOME", root().join("target/test-cache")).output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+/// A tiny MNIST config: 1,024 training and 512 test images, 2 epochs of 8 batches.
+fn tiny_config(dir: &Path, extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(root().join("train/configs/mnist-quick.toml")).unwrap();
+    let text = base
+        .replace("train_limit = 2048", "train_limit = 1024")
+        .replace("test_limit = 1024", "test_limit = 512")
+        .replace("epochs = 1", "epochs = 2")
+        .replace("[train]\n", &format!("[train]\n{extra}"));
+    let p = dir.join("tiny.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn config_errors_name_the_key_and_exit_nonzero() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = std::fs::read_to_string(root().join("train/configs/mnist-quick.toml")).unwrap();
+    for (edit, needle) in [
+        (base.replace("[train]\n", "[train]\nepoch = 3\n"), "epoch"),
+        (base.replace("c = 0.001", "c = 2.0"), "`c`"),
+        (base.replace("method = \"anderson\"", "method = \"newton\""), "newton"),
+        (base.replace("lr = 1e-3", "lr = -1.0"), "optimizer.lr"),
+        (base.replace("mean = [0.1307]", "mean = [0.1, 0.2]"), "data.mean"),
+    ] {
+        let p = dir.path().join("bad.toml");
+        std::fs::write(&p, edit).unwrap();
+        let o = cdeq(&["info", "--config", s(&p)]);
+        assert!(!o.status.success());
+        let e = stderr(&o);
+        assert!(e.contains(needle), "expected {needle:?} in: {e}");
+        assert!(e.starts_with("error: "), "{e}");
+    }
+    let o = cdeq(&["info", "--config", "no/such/file.toml"]);
+    assert!(!o.status.success() && stderr(&o).contains("no/such/file.toml"));
+}
+
+#[test]
+fn info_prints_the_reference_parameter_counts() {
+    for (cfg, n) in [("mnist.toml", "89474"), ("cifar10.toml", "134250"), ("cifar10-aug.toml", "134250")] {
+        let o = cdeq(&["info", "--config", s(&root().join("train/configs").join(cfg))]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("parameters: {n}")), "{cfg}");
+    }
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            // Wall-clock fields differ between runs; everything else must match exactly.
+            for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
+                v.as_object_mut().unwrap().remove(k);
+            }
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn killed_run_resumes_to_the_same_metrics_and_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), "checkpoint_every = 2\n");
+    let (full, killed) = (dir.path().join("full"), dir.path().join("killed"));
+    let o = cdeq(&["train", "--config", s(&cfg), "--data-dir", s(&mnist()), "--out", s(&full), "--no-plots"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // Start the same run and SIGKILL it once a mid-epoch checkpoint of epoch 2 exists.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cdeq"))
+        .args(["train", "--config", s(&cfg), "--data-dir", s(&mnist()), "--out", s(&killed), "--no-plots"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    loop {
+        if let Ok(text) = std::fs::read_to_string(killed.join("last/state.json")) {
+            let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+            if st["epoch"] == 1 && st["batch"].as_u64().unwrap_or(0) >= 2 {
+                break;
+            }
+        }
+        assert!(t.elapsed() < Duration::from_secs(120), "no mid-epoch checkpoint appeared");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let st: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(killed.join("last/state.json")).unwrap()).unwrap();
+    assert_eq!(st["epoch"], 1, "killed in the middle of epoch 2");
+    let o = cdeq(&["train", "--resume", "--out", s(&killed), "--data-dir", s(&mnist()), "--no-plots"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(metrics(&full), metrics(&killed));
+    assert_eq!(metrics(&full).len(), 2);
+    let wa = std::fs::read(full.join("last/weights.safetensors")).unwrap();
+    let wb = std::fs::read(killed.join("last/weights.safetensors")).unwrap();
+    assert!(wa == wb, "weights differ after resume");
+
+    // A second train into the same folder without --resume is refused, nothing overwritten.
+    let o = cdeq(&["train", "--config", s(&cfg), "--data-dir", s(&mnist()), "--out", s(&full), "--no-plots"]);
+    assert!(!o.status.success() && stderr(&o).contains("--resume"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(full.join("last/weights.safetensors")).unwrap(), wa);
+
+    // eval / certify / predict on the checkpoint.
+    let o = cdeq(&["eval", "--checkpoint", s(&full), "--data-dir", s(&mnist()), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["samples"], 512);
+    // The best checkpoint's accuracy is the best test accuracy that training recorded.
+    let best = metrics(&full).iter().map(|r| r["test_accuracy"].as_f64().unwrap()).fold(0.0, f64::max);
+    assert_eq!(v["accuracy"].as_f64().unwrap(), best, "{v}");
+    let trace: u64 = (0..10).map(|i| v["confusion"][i][i].as_u64().unwrap()).sum();
+    assert_eq!(trace as f64 / 512.0, best);
+    assert!(v["converged"].as_f64().unwrap() > 0.99, "{v}");
+    assert!(v["loss"].as_f64().unwrap().is_finite());
+    let o = cdeq(&["certify", "--checkpoint", s(&full), "--data-dir", s(&mnist()), "--json", "--limit", "64"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["samples"], 64);
+    assert_eq!(v["failures"], 0);
+    assert!(v["max_eigenvalue"].as_f64().unwrap() <= 1e-9, "{v}");
+
+    // predict: a real test image written as PNG.
+    let split = contractive_deq_datasets::idx::load_mnist(&mnist()).unwrap();
+    let img = image::GrayImage::from_raw(28, 28, split.test.image(0).to_vec()).unwrap();
+    let png = dir.path().join("seven.png");
+    img.save(&png).unwrap();
+    let o = cdeq(&["predict", "--checkpoint", s(&full), "--json", s(&png)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let probs: Vec<f64> = v[0]["probabilities"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+    assert_eq!(probs.len(), 10);
+    assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4);
+}
+
+#[test]
+fn bad_checkpoints_and_data_folders_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = cdeq(&["eval", "--checkpoint", s(&dir.path().join("missing"))]);
+    assert!(!o.status.success() && stderr(&o).contains("does not exist"), "{}", stderr(&o));
+    // An incomplete checkpoint.
+    let ck = dir.path().join("ck");
+    std::fs::create_dir_all(&ck).unwrap();
+    std::fs::copy(root().join("train/configs/mnist-quick.toml"), ck.join("config.toml")).unwrap();
+    let o = cdeq(&["eval", "--checkpoint", s(&ck)]);
+    assert!(!o.status.success() && stderr(&o).contains("weights.safetensors is missing"), "{}", stderr(&o));
+    // Corrupt weights.
+    std::fs::write(ck.join("weights.safetensors"), b"garbage").unwrap();
+    std::fs::write(ck.join("state.json"), b"{}").unwrap();
+    let o = cdeq(&["eval", "--checkpoint", s(&ck)]);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("weights") && e.lines().count() == 1, "{e}");
+    // A data folder without the files.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let o = cdeq(&["train", "--config", s(&cfg), "--data-dir", s(&empty), "--out", s(&dir.path().join("run"))]);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("train-images-idx3-ubyte"), "{e}");
+    assert!(!dir.path().join("run/last").exists());
+}
