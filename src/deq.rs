@@ -194,6 +194,14 @@ impl ContractiveDeq {
         &self.cfg
     }
 
+    /// Replaces the solvers and the gradient mode (the parameterization and sizes stay).
+    pub fn set_solvers(&mut self, solver: SolverConfig, eval_solver: Option<SolverConfig>, gradient: GradientMode, adjoint: SolverConfig) -> Result<()> {
+        let cfg = DeqConfig { solver, eval_solver, gradient, adjoint, ..self.cfg.clone() };
+        cfg.validate()?;
+        self.cfg = cfg;
+        Ok(())
+    }
+
     /// W(u) with its certificate, and B(u).
     pub fn synaptic(&self, u: &Tensor) -> Result<(Synaptic, Tensor)> {
         check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || format!("[batch, {}]", self.input))?;

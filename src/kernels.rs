@@ -688,53 +688,286 @@ impl FusedBlock {
         Packed { dw_w, dw_b, w, b, gamma, beta }
     }
 
-    /// Intermediates: (depthwise output or empty, conv output, bn-relu output).
-    fn forward_parts<T: Elem>(&self, x: &[T], p: &Packed<T>, d: (usize, usize, usize, usize)) -> (Vec<T>, Vec<T>, Vec<T>) {
-        let h1 = if self.depthwise { DepthwiseConv3x3::fwd(x, p.dw_w, p.dw_b, d) } else { Vec::new() };
-        let src = if self.depthwise { &h1[..] } else { x };
-        let h2 = Conv2dDense { k: self.k }.fwd(src, p.w, p.b, d, self.co);
-        let dc = (d.0, self.co, d.2, d.3);
-        let y = self.bn.fwd(&h2, p.gamma, p.beta, dc);
-        (h1, h2, y)
+    /// One sample's [depthwise ->] convolution into `sc.h2` (and `sc.h1`, `sc.col`).
+    fn sample_conv<T: Elem>(&self, xs: &[T], p: &Packed<T>, h: usize, w: usize, sc: &mut Scratch<T>) {
+        let hw = h * w;
+        if self.depthwise {
+            for ch in 0..self.ci {
+                let o = &mut sc.h1[ch * hw..(ch + 1) * hw];
+                o.fill(p.dw_b[ch]);
+                let src = &xs[ch * hw..(ch + 1) * hw];
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        shifted_axpy(o, src, h, w, ky as isize - 1, kx as isize - 1, p.dw_w[ch * 9 + ky * 3 + kx]);
+                    }
+                }
+            }
+        }
+        let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
+        let kk = self.ci * self.k * self.k;
+        if self.k == 3 {
+            im2col3(src, self.ci, h, w, &mut sc.col);
+        }
+        let cols: &[T] = if self.k == 3 { &sc.col } else { src };
+        for (c, row) in sc.h2.chunks_mut(hw).enumerate() {
+            row.fill(p.b[c]);
+        }
+        gemm(&mut sc.h2, self.co, hw, kk, p.w, false, cols, false, true);
+    }
+
+    /// y = relu(scale h2 + shift) per channel, into `sc.y`.
+    fn sample_bn_relu<T: Elem>(&self, hw: usize, scale: &[T], shift: &[T], sc: &mut Scratch<T>) {
+        for ch in 0..self.co {
+            let (k, s) = (scale[ch], shift[ch]);
+            for (o, v) in sc.y[ch * hw..(ch + 1) * hw].iter_mut().zip(&sc.h2[ch * hw..(ch + 1) * hw]) {
+                let t = k * *v + s;
+                *o = if t > T::ZERO { t } else { T::ZERO };
+            }
+        }
+    }
+
+    /// The batch's per-channel mean and biased variance of the convolution output.
+    fn batch_stats<T: Elem>(&self, x: &[T], p: &Packed<T>, (b, ci, h, w): (usize, usize, usize, usize)) -> (Vec<f64>, Vec<f64>) {
+        let (hw, co) = (h * w, self.co);
+        let mut partial = vec![0.0f64; b * 2 * co];
+        partial.par_chunks_mut(2 * co).enumerate().for_each_init(
+            || Scratch::new(self, h, w),
+            |sc, (s, part)| {
+                self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], p, h, w, sc);
+                for ch in 0..co {
+                    let (mut a, mut a2) = (T::ZERO, T::ZERO);
+                    for v in &sc.h2[ch * hw..(ch + 1) * hw] {
+                        a += *v;
+                        a2 += *v * *v;
+                    }
+                    part[ch] = a.to_f64();
+                    part[co + ch] = a2.to_f64();
+                }
+            },
+        );
+        let n = (b * hw) as f64;
+        let mut mean = vec![0.0; co];
+        let mut var = vec![0.0; co];
+        for part in partial.chunks(2 * co) {
+            for ch in 0..co {
+                mean[ch] += part[ch];
+                var[ch] += part[co + ch];
+            }
+        }
+        for ch in 0..co {
+            mean[ch] /= n;
+            var[ch] = (var[ch] / n - mean[ch] * mean[ch]).max(0.0);
+        }
+        (mean, var)
+    }
+
+    /// The statistics to normalize with: running (eval), or the batch's (training; saved in
+    /// the op for the backward pass and handed out for the running averages).
+    fn stats<T: Elem>(&self, x: &[T], p: &Packed<T>, d: (usize, usize, usize, usize), publish: bool) -> (Vec<f64>, Vec<f64>) {
+        if let Some(r) = &self.bn.running {
+            return r.clone();
+        }
+        if !publish {
+            if let Some(st) = self.bn.batch_stats.lock().ok().and_then(|g| g.clone()) {
+                return st;
+            }
+        }
+        let st = self.batch_stats(x, p, d);
+        if publish {
+            if let Ok(mut g) = self.bn.batch_stats.lock() {
+                *g = Some(st.clone());
+            }
+        }
+        st
+    }
+
+    fn scale_shift<T: Elem>(&self, p: &Packed<T>, mean: &[f64], var: &[f64]) -> (Vec<T>, Vec<T>, Vec<f64>) {
+        let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.bn.eps).sqrt()).collect();
+        let scale: Vec<T> = (0..self.co).map(|c| T::from_f64(p.gamma[c].to_f64() * invstd[c])).collect();
+        let shift: Vec<T> = (0..self.co).map(|c| T::from_f64(p.beta[c].to_f64() - mean[c] * p.gamma[c].to_f64() * invstd[c])).collect();
+        (scale, shift, invstd)
     }
 
     fn fwd<T: Elem>(&self, x: &[T], params: &[T], d: (usize, usize, usize, usize)) -> Vec<T> {
         let p = self.unpack(params);
-        let (_, _, y) = self.forward_parts(x, &p, d);
-        MaxPool2::fwd(&y, d.2, d.3)
+        let (b, ci, h, w) = d;
+        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+        let (mean, var) = self.stats(x, &p, d, true);
+        let (scale, shift, _) = self.scale_shift(&p, &mean, &var);
+        let mut out = vec![T::ZERO; b * self.co * ohw];
+        out.par_chunks_mut(self.co * ohw).enumerate().for_each_init(
+            || Scratch::new(self, h, w),
+            |sc, (s, o)| {
+                self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
+                self.sample_bn_relu(hw, &scale, &shift, sc);
+                o.copy_from_slice(&MaxPool2::fwd(&sc.y, h, w));
+            },
+        );
+        out
     }
 
     /// (dx or empty, dparams).
     fn bwd<T: Elem>(&self, x: &[T], params: &[T], g: &[T], d: (usize, usize, usize, usize), want_dx: bool) -> (Vec<T>, Vec<T>) {
         let p = self.unpack(params);
-        // Recompute the intermediates (the batch statistics come out identical). The batch
-        // statistics sink is not touched again: the running averages were updated once.
-        let quiet = FusedBlock { bn: BatchNormRelu { batch_stats: Arc::default(), ..self.bn.clone() }, ..self.clone() };
-        let (h1, h2, y) = quiet.forward_parts(x, &p, d);
-        let dc = (d.0, self.co, d.2, d.3);
-        let gy = MaxPool2::bwd(&y, g, d.2, d.3);
-        let (gh2, dgamma, dbeta) = self.bn.bwd(&h2, p.gamma, &y, &gy, dc);
-        drop((h2, y, gy));
-        let src = if self.depthwise { &h1[..] } else { x };
-        let need_src_grad = self.depthwise || want_dx;
-        let (gh1, dw, db) = Conv2dDense { k: self.k }.bwd(src, p.w, &gh2, d, self.co, need_src_grad);
-        let mut dp = Vec::with_capacity(params.len());
-        let mut dx = Vec::new();
-        if self.depthwise {
-            let (gx, ddw, ddb) = DepthwiseConv3x3::bwd(x, p.dw_w, &gh1, d);
-            dp.extend(ddw);
-            dp.extend(ddb);
-            if want_dx {
-                dx = gx;
+        let (b, ci, h, w) = d;
+        let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
+        let n = (b * hw) as f64;
+        let train = self.bn.running.is_none();
+        let (mean, var) = self.stats(x, &p, d, false);
+        let (scale, shift, invstd) = self.scale_shift(&p, &mean, &var);
+        // Pass 1: per channel, sums of g' (the gradient at the batch-norm output, through the
+        // pool and the ReLU) and of g' h2; intermediates are recomputed per sample in cache.
+        let mut partial = vec![0.0f64; b * 2 * co];
+        partial.par_chunks_mut(2 * co).enumerate().for_each_init(
+            || Scratch::new(self, h, w),
+            |sc, (s, part)| {
+                self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
+                self.sample_bn_relu(hw, &scale, &shift, sc);
+                sc.gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
+                for ch in 0..co {
+                    let (mut a, mut ah) = (T::ZERO, T::ZERO);
+                    let r = ch * hw..(ch + 1) * hw;
+                    for ((gv, yv), hv) in sc.gy[r.clone()].iter().zip(&sc.y[r.clone()]).zip(&sc.h2[r]) {
+                        if *yv > T::ZERO {
+                            a += *gv;
+                            ah += *gv * *hv;
+                        }
+                    }
+                    part[ch] = a.to_f64();
+                    part[co + ch] = ah.to_f64();
+                }
+            },
+        );
+        let mut sg = vec![0.0f64; co];
+        let mut sgh = vec![0.0f64; co];
+        for part in partial.chunks(2 * co) {
+            for ch in 0..co {
+                sg[ch] += part[ch];
+                sgh[ch] += part[co + ch];
             }
-        } else if want_dx {
-            dx = gh1;
         }
-        dp.extend(dw);
-        dp.extend(db);
-        dp.extend(dgamma);
-        dp.extend(dbeta);
+        let dbeta: Vec<f64> = sg.clone();
+        let dgamma: Vec<f64> = (0..co).map(|c| (sgh[c] - mean[c] * sg[c]) * invstd[c]).collect();
+        // gh2 = k g' + alpha h2 + beta per channel (k = gamma invstd).
+        let coef: Vec<(T, T, T)> = (0..co)
+            .map(|c| {
+                let k = p.gamma[c].to_f64() * invstd[c];
+                if train {
+                    let alpha = -k * invstd[c] * dgamma[c] / n;
+                    let beta = k * (-dbeta[c] / n + mean[c] * invstd[c] * dgamma[c] / n);
+                    (T::from_f64(k), T::from_f64(alpha), T::from_f64(beta))
+                } else {
+                    (T::from_f64(k), T::ZERO, T::ZERO)
+                }
+            })
+            .collect();
+        // Pass 2: per sample, the convolution's parameter gradients and the input gradient.
+        let kk = ci * self.k * self.k;
+        let dw_len = if self.depthwise { ci * 10 } else { 0 };
+        let plen = dw_len + co * kk + co;
+        let mut pgrads = vec![T::ZERO; b * plen];
+        let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
+        let dx_chunk = if want_dx { ci * hw } else { 1 };
+        dx.par_chunks_mut(dx_chunk).zip(pgrads.par_chunks_mut(plen)).enumerate().for_each_init(
+            || Scratch::new(self, h, w),
+            |sc, (s, (dxs, pg))| {
+                let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                self.sample_conv(xs, &p, h, w, sc);
+                self.sample_bn_relu(hw, &scale, &shift, sc);
+                sc.gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
+                for ch in 0..co {
+                    let (k, alpha, beta) = coef[ch];
+                    let r = ch * hw..(ch + 1) * hw;
+                    for (((o, gv), yv), hv) in sc.gh2[r.clone()].iter_mut().zip(&sc.gy[r.clone()]).zip(&sc.y[r.clone()]).zip(&sc.h2[r]) {
+                        let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
+                        *o = k * gm + alpha * *hv + beta;
+                    }
+                }
+                let (dwp, rest) = pg.split_at_mut(dw_len);
+                let (dconv, dbias) = rest.split_at_mut(co * kk);
+                let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
+                let cols: &[T] = if self.k == 3 { &sc.col } else { src };
+                gemm(dconv, co, kk, hw, &sc.gh2, false, cols, true, false);
+                for ch in 0..co {
+                    let mut acc = T::ZERO;
+                    for v in &sc.gh2[ch * hw..(ch + 1) * hw] {
+                        acc += *v;
+                    }
+                    dbias[ch] = acc;
+                }
+                if self.depthwise {
+                    // gh1 = W^T gh2 (1x1 convolution), then the depthwise backward.
+                    gemm(&mut sc.gh1, ci, hw, co, p.w, true, &sc.gh2, false, false);
+                    let (ddw, ddb) = dwp.split_at_mut(ci * 9);
+                    for ch in 0..ci {
+                        let gp = &sc.gh1[ch * hw..(ch + 1) * hw];
+                        let src = &xs[ch * hw..(ch + 1) * hw];
+                        let mut sum = T::ZERO;
+                        for v in gp {
+                            sum += *v;
+                        }
+                        ddb[ch] = sum;
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
+                                ddw[ch * 9 + ky * 3 + kx] = shifted_dot(gp, src, h, w, dy, dxo);
+                                if want_dx {
+                                    shifted_axpy(&mut dxs[ch * hw..(ch + 1) * hw], gp, h, w, -dy, -dxo, p.dw_w[ch * 9 + ky * 3 + kx]);
+                                }
+                            }
+                        }
+                    }
+                } else if want_dx {
+                    if self.k == 3 {
+                        gemm(&mut sc.dcol, kk, hw, co, p.w, true, &sc.gh2, false, false);
+                        col2im3(&sc.dcol, ci, h, w, dxs);
+                    } else {
+                        gemm(dxs, kk, hw, co, p.w, true, &sc.gh2, false, false);
+                    }
+                }
+            },
+        );
+        let mut dp = vec![T::ZERO; plen];
+        for pg in pgrads.chunks(plen) {
+            dp.iter_mut().zip(pg).for_each(|(a, v)| *a += *v);
+        }
+        // Packed order: [dw weight, dw bias,] conv weight, conv bias, gamma, beta.
+        dp.extend(dgamma.iter().map(|v| T::from_f64(*v)));
+        dp.extend(dbeta.iter().map(|v| T::from_f64(*v)));
+        if !want_dx {
+            dx.clear();
+        }
         (dx, dp)
+    }
+}
+
+/// Per-thread buffers of one sample's intermediates.
+struct Scratch<T> {
+    col: Vec<T>,
+    h1: Vec<T>,
+    h2: Vec<T>,
+    y: Vec<T>,
+    gy: Vec<T>,
+    gh2: Vec<T>,
+    gh1: Vec<T>,
+    dcol: Vec<T>,
+}
+
+impl<T: Elem> Scratch<T> {
+    fn new(blk: &FusedBlock, h: usize, w: usize) -> Self {
+        let hw = h * w;
+        let kk = blk.ci * blk.k * blk.k;
+        let z = |n: usize| vec![T::ZERO; n];
+        Scratch {
+            col: z(if blk.k == 3 { kk * hw } else { 0 }),
+            h1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
+            h2: z(blk.co * hw),
+            y: z(blk.co * hw),
+            gy: Vec::new(),
+            gh2: z(blk.co * hw),
+            gh1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
+            dcol: z(if blk.k == 3 && !blk.depthwise { kk * hw } else { 0 }),
+        }
     }
 }
 

@@ -362,6 +362,16 @@ impl ImplicitClassifier {
         &self.deq
     }
 
+    /// The linear head on equilibria x* [B, n].
+    pub fn head_forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.head.forward(x)?)
+    }
+
+    /// The implicit layer, to change its solvers.
+    pub fn deq_mut(&mut self) -> &mut ContractiveDeq {
+        &mut self.deq
+    }
+
     /// The trunk's features.
     pub fn features(&self, images: &Tensor, mode: Mode) -> Result<Tensor> {
         let (c, s) = (self.cfg.in_channels, self.cfg.image_size);

@@ -5,7 +5,7 @@
 //!
 //! W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2,
 //! S = (I + M)^-1 (I - M),  M = Z^T Z + eps I + Y - Y^T   (Cayley: ||S||_2 < 1),
-//! R = V^T V + eps I,       q = map(d) > 0.
+//! R = V^T V + eps I (optionally bounded, see [`ParamConfig::r_max`]), q = map(d) > 0.
 
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
@@ -32,7 +32,7 @@ pub enum DiagonalMap {
 
 impl Default for DiagonalMap {
     fn default() -> Self {
-        DiagonalMap::Exp { bound: 3.0 }
+        DiagonalMap::Exp { bound: 2.0 }
     }
 }
 
@@ -46,14 +46,19 @@ pub struct ParamConfig {
     pub eps: f64,
     /// How q is made positive.
     pub diagonal: DiagonalMap,
+    /// Bound on ||R - eps I||_2: V^T V is scaled by r_max / (r_max + ||V||_F^2), which leaves
+    /// small V as they are and keeps R, hence W, bounded for any V. `None`: R = V^T V + eps I
+    /// unbounded, as the reference (whose W(u) grows to norms of 1e3 and more in training).
+    pub r_max: Option<f64>,
 }
 
 impl Default for ParamConfig {
     fn default() -> Self {
         ParamConfig {
-            c: 0.001,
+            c: 0.01,
             eps: 0.001,
             diagonal: DiagonalMap::default(),
+            r_max: Some(8.0),
         }
     }
 }
@@ -72,6 +77,14 @@ impl ParamConfig {
                 field: "eps",
                 reason: format!("{} must be a positive number", self.eps),
             });
+        }
+        if let Some(r) = self.r_max {
+            if !(r > 0.0 && r.is_finite()) {
+                return Err(Error::Config {
+                    field: "r_max",
+                    reason: format!("{r} must be a positive number"),
+                });
+            }
         }
         match self.diagonal {
             DiagonalMap::Exp { bound } if !(bound > 0.0 && bound.is_finite()) => Err(Error::Config {
@@ -159,7 +172,16 @@ pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synapt
     let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
     let s = batched_solve(&(&eye + &m)?, &(&eye - &m)?)?;
 
-    let r = (free.v.transpose(1, 2)?.matmul(&free.v)? + &eps_eye)?;
+    let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
+    let vtv = match cfg.r_max {
+        // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.
+        Some(rmax) => {
+            let f = free.v.sqr()?.sum_keepdim(2)?.sum_keepdim(1)?;
+            vtv.broadcast_mul(&(f + rmax)?.recip()?.affine(rmax, 0.0)?)?
+        }
+        None => vtv,
+    };
+    let r = (vtv + &eps_eye)?;
     let q = diagonal(&free.d, cfg.diagonal)?;
 
     // diag(q) X scales the rows of X: broadcast q over the columns.

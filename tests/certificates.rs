@@ -36,6 +36,7 @@ proptest! {
         scale_exp in -2i32..=1,
         c in 0.0f64..0.99,
         clamped in any::<bool>(),
+        bounded in any::<bool>(),
     ) {
         let n = [2usize, 8, 32][n_idx];
         let scale = 10f64.powi(scale_exp);
@@ -45,6 +46,7 @@ proptest! {
             c,
             eps: 1e-3,
             diagonal: if clamped { DiagonalMap::Clamped { floor: 1e-3 } } else { DiagonalMap::Exp { bound: 3.0 } },
+            r_max: bounded.then_some(8.0),
         };
         let syn = synaptic_matrix(&free, &cfg).unwrap();
         let rep = certify_sample(&syn, 0, c).unwrap();
@@ -149,4 +151,33 @@ fn mismatched_sizes_are_errors() {
     assert!(err.to_string().contains("P"), "{err}");
     let err = Certificate::s_contraction(0.1).evaluate(w.as_ref(), Mat::<f64>::identity(3, 3).as_ref(), &[1.0; 2]).unwrap_err();
     assert!(err.to_string().contains("Q"), "{err}");
+}
+
+#[test]
+fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
+    // The reference's R = V^T V + eps I lets ||W|| grow like ||V||^4: in its MNIST training
+    // W(u) reached norms of 1e3 and more and the solver stopped converging. With r_max the
+    // bound ||W||_2 <= 2 q_max (r_max + eps) + q_max^2 (r_max + eps)^2 holds for any V.
+    let (rmax, bound) = (8.0, 2.0f64);
+    let qmax = bound.exp();
+    let limit = 2.0 * qmax * (rmax + 1e-3) + qmax * qmax * (rmax + 1e-3f64).powi(2);
+    let mut r = rng(5);
+    for scale in [1e-2, 1.0, 1e2, 1e4] {
+        let free = free_vars(&mut r, 4, 8, scale);
+        let cfg = ParamConfig { c: 0.01, eps: 1e-3, diagonal: DiagonalMap::Exp { bound }, r_max: Some(rmax) };
+        let syn = synaptic_matrix(&free, &cfg).unwrap();
+        for i in 0..4 {
+            let w = syn.w.get(i).unwrap().to_vec2::<f64>().unwrap();
+            let wm = mat(&w);
+            let norm = wm.singular_values().unwrap()[0];
+            assert!(norm <= limit * (1.0 + 1e-9), "scale {scale}: ||W|| = {norm} > {limit}");
+            assert!(certify_sample(&syn, i, 0.01).unwrap().certified(1e-9));
+        }
+        // Without the bound the same V give an unbounded W.
+        let unb = synaptic_matrix(&free, &ParamConfig { r_max: None, ..cfg }).unwrap();
+        let w = mat(&unb.w.get(0).unwrap().to_vec2::<f64>().unwrap());
+        if scale >= 1e2 {
+            assert!(w.singular_values().unwrap()[0] > limit, "the unbounded map should exceed the bound at scale {scale}");
+        }
+    }
 }

@@ -154,3 +154,64 @@ fn max_pool_matches_candle() {
         }
     }
 }
+
+#[test]
+fn fused_blocks_match_the_composition_of_candle_ops() {
+    use contractive_deq::kernels::FusedBlock;
+    for dtype in [DType::F64, DType::F32] {
+        for (seed, (b, ci, co, h, w, k, depthwise)) in
+            [(3usize, 2usize, 4usize, 6usize, 7usize, 3usize, false), (2, 3, 5, 5, 4, 1, true), (4, 1, 3, 8, 8, 3, false), (2, 4, 4, 6, 6, 1, true)].into_iter().enumerate()
+        {
+            for train in [true, false] {
+                let mut r = rng(40 + seed as u64);
+                let (rm, rv): (Vec<f64>, Vec<f64>) = ((0..co).map(|i| 0.1 * i as f64).collect(), (0..co).map(|i| 0.5 + 0.3 * i as f64).collect());
+                let blk = FusedBlock {
+                    ci,
+                    co,
+                    k,
+                    depthwise,
+                    bn: BatchNormRelu { eps: 1e-5, running: (!train).then(|| (rm.clone(), rv.clone())), batch_stats: Arc::default() },
+                };
+                let np = blk.packed_len();
+                let mut params = randn(&mut r, &[np], 0.5);
+                // gamma near 1 so that the ReLU keeps a fair share of the outputs.
+                let goff = np - 2 * co;
+                let mut pv = params.to_vec1::<f64>().unwrap();
+                for g in &mut pv[goff..goff + co] {
+                    *g += 1.0;
+                }
+                params = Tensor::new(pv.as_slice(), &candle_core::Device::Cpu).unwrap();
+                let x = (randn(&mut r, &[b, ci, h, w], 1.0) + 0.2).unwrap();
+                let (rmt, rvt) = (Tensor::new(rm.as_slice(), &candle_core::Device::Cpu).unwrap(), Tensor::new(rv.as_slice(), &candle_core::Device::Cpu).unwrap());
+                check(
+                    &format!("fused block {b}x{ci}x{h}x{w} -> {co}, k={k}, depthwise={depthwise}, train={train}"),
+                    dtype,
+                    vec![x, params],
+                    |t| kernels::fused_block(&t[0], &t[1], blk.clone()).unwrap(),
+                    |t| {
+                        let p = &t[1];
+                        let mut off = 0;
+                        let mut take = |n: usize| {
+                            let v = p.narrow(0, off, n).unwrap();
+                            off += n;
+                            v
+                        };
+                        let mut hcur = t[0].clone();
+                        if depthwise {
+                            let dw = take(ci * 9).reshape((ci, 1, 3, 3)).unwrap();
+                            let db = take(ci).reshape((1, ci, 1, 1)).unwrap();
+                            hcur = hcur.conv2d(&dw, 1, 1, 1, ci).unwrap().broadcast_add(&db).unwrap();
+                        }
+                        let cw = take(co * ci * k * k).reshape((co, ci, k, k)).unwrap();
+                        let cb = take(co).reshape((1, co, 1, 1)).unwrap();
+                        let (gamma, beta) = (take(co), take(co));
+                        let h2 = hcur.conv2d(&cw, k / 2, 1, 1, 1).unwrap().broadcast_add(&cb).unwrap();
+                        let stats = (rmt.to_dtype(dtype).unwrap(), rvt.to_dtype(dtype).unwrap());
+                        let y = reference_bn_relu(&h2, &gamma, &beta, if train { None } else { Some((&stats.0, &stats.1)) });
+                        reference_pool(&y)
+                    },
+                );
+            }
+        }
+    }
+}

@@ -9,4 +9,5 @@ pub mod data;
 pub mod evaluate;
 pub mod plot;
 pub mod predict;
+pub mod study;
 pub mod train;

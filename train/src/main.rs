@@ -8,7 +8,7 @@ use anyhow::{bail, Result};
 use candle_core::Device;
 use clap::{Args, Parser, Subcommand};
 use contractive_deq_train::config::TrainConfig;
-use contractive_deq_train::{bench, certify, checkpoint, data, evaluate, predict, train};
+use contractive_deq_train::{bench, certify, checkpoint, data, evaluate, predict, study, train};
 
 // mimalloc keeps freed pages for reuse: the trunk's large activations are reallocated every
 // step, and the system allocator would return them to the OS and fault them in again.
@@ -37,6 +37,23 @@ enum Command {
     Info(InfoArgs),
     /// Training and evaluation throughput, and the time split of a training step.
     Bench(BenchArgs),
+    /// Compare the forward solvers and the backward modes on a trained checkpoint.
+    Solvers(SolversArgs),
+}
+
+#[derive(Args)]
+struct SolversArgs {
+    #[command(flatten)]
+    ck: CheckpointArgs,
+    /// Iteration budget of every forward solver.
+    #[arg(long, default_value_t = 200)]
+    max_iter: usize,
+    /// Test images used.
+    #[arg(long, default_value_t = 10000)]
+    limit: usize,
+    /// Batches on which the backward modes are compared.
+    #[arg(long, default_value_t = 4)]
+    grad_batches: usize,
 }
 
 #[derive(Args)]
@@ -248,6 +265,24 @@ fn run(cli: Cli) -> Result<()> {
                 println!("  {k:<14} {v:>8}");
             }
             println!("parameters: {total}");
+        }
+        Command::Solvers(a) => {
+            let (mut l, b) = load_checkpoint(&a.ck)?;
+            let vars: Vec<candle_core::Var> = checkpoint::trainable(&l.varmap).into_iter().map(|(_, v)| v).collect();
+            let r = study::study(&mut l.model, &vars, &b, &Device::Cpu, a.max_iter, a.limit, a.grad_batches)?;
+            if a.ck.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("forward solvers (tolerance {:e}, budget {} iterations):", r.tol, a.max_iter);
+                println!("  {:<34} {:>10} {:>6} {:>10} {:>9} {:>9}", "solver", "mean steps", "max", "converged", "solve s", "accuracy");
+                for f in &r.forward {
+                    println!("  {:<34} {:>10.1} {:>6} {:>9.2}% {:>9.3} {:>8.2}%", f.solver, f.mean_steps, f.max_steps, 100.0 * f.converged, f.solve_seconds, 100.0 * f.accuracy);
+                }
+                println!("backward modes (training loss, tight forward solve):");
+                for bw in &r.backward {
+                    println!("  {:<20} {:>8.1} ms per batch, relative difference from direct {:.2e}", bw.mode, 1e3 * bw.backward_seconds, bw.relative_difference);
+                }
+            }
         }
         Command::Bench(a) => {
             let cfg = TrainConfig::load(&a.config)?;
