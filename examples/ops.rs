@@ -1,3 +1,5 @@
+//! Micro-benchmark of the fast CPU kernels at the reference trunk's shapes (batch 128):
+//! `cargo run --release --example ops`.
 use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::kernels;
 use std::time::Instant;
@@ -18,7 +20,7 @@ fn bench(name: &str, inputs: Vec<Tensor>, f: impl Fn(&[Tensor]) -> Tensor) {
 fn r(s: &[usize]) -> Tensor { Tensor::randn(0f32, 1.0, s, &Device::Cpu).unwrap() }
 fn main() {
     let st: kernels::BatchStats = Default::default();
-    let bn = |c| kernels::BatchNormRelu { eps: 1e-5, running: None, batch_stats: st.clone() }; let _ = bn(0);
+    let bn = |_c: usize| kernels::BatchNormRelu { eps: 1e-5, running: None, batch_stats: st.clone() }; let _ = bn(0);
     bench("conv1 1->32 @32", vec![r(&[128,1,32,32]), r(&[32,1,3,3]), r(&[32])], |t| kernels::conv2d(&t[0],&t[1],&t[2]).unwrap());
     bench("bnrelu 32@32", vec![r(&[128,32,32,32]), r(&[32]), r(&[32])], |t| kernels::batch_norm_relu(&t[0],&t[1],&t[2], bn(0)).unwrap());
     bench("pool 32@32", vec![r(&[128,32,32,32])], |t| kernels::max_pool2(&t[0]).unwrap());
@@ -32,7 +34,6 @@ fn main() {
     let _ = DType::F32;
     fused();
 }
-#[allow(dead_code)]
 fn fused() {
     use kernels::{FusedBlock, BatchNormRelu};
     let mk = |ci, co, k, dw| FusedBlock { ci, co, k, depthwise: dw, bn: BatchNormRelu { eps: 1e-5, running: None, batch_stats: Default::default() } };

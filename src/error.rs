@@ -92,8 +92,8 @@ pub(crate) fn check_float(what: &'static str, t: &candle_core::Tensor) -> Result
 /// Errors with [`Error::NonFinite`] when `t` holds NaN or Inf.
 pub(crate) fn check_finite(what: &'static str, t: &candle_core::Tensor) -> Result<()> {
     let s = t.flatten_all()?.to_dtype(candle_core::DType::F64)?;
-    // NaN and +-Inf both survive `x - x` as NaN, which the max then exposes.
-    let probe = (&s - &s)?.abs()?.max(0)?.to_scalar::<f64>()?;
+    // The f64 sum of finite f32/f64 values is finite; NaN or Inf anywhere makes it NaN or Inf.
+    let probe = s.sum_all()?.to_scalar::<f64>()?;
     if probe.is_finite() {
         Ok(())
     } else {

@@ -6,6 +6,9 @@
 //! candle's generic CPU kernels make one MNIST epoch of the reference model take minutes;
 //! these are the CPU fast path. Other devices keep candle's ops (see `model::Trunk`).
 
+// Channel loops index several per-channel arrays at once.
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;

@@ -11,6 +11,9 @@
 //! - [`implicit`]: the implicit-gradient op (adjoint solve, direct or iterative).
 //! - [`deq`], [`model`]: candle-nn style layers and the reference image classifier.
 
+// `!(x > 0.0)` is deliberate: it also refuses NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod activation;
 pub mod certificates;
 pub mod deq;

@@ -50,7 +50,7 @@ impl ClassifierConfig {
         if self.in_channels == 0 {
             return bad("in_channels", "must be at least 1".into());
         }
-        if self.image_size == 0 || self.image_size % 8 != 0 {
+        if self.image_size == 0 || !self.image_size.is_multiple_of(8) {
             return bad("image_size", format!("{} must be a positive multiple of 8", self.image_size));
         }
         if self.features == 0 {

@@ -47,9 +47,10 @@ pub struct ParamConfig {
     /// How q is made positive.
     pub diagonal: DiagonalMap,
     /// Bound on ||R - eps I||_2: V^T V is scaled by r_max / (r_max + ||V||_F^2), which leaves
-    /// small V as they are and keeps R, hence W, bounded for any V. `None`: R = V^T V + eps I
-    /// unbounded, as the reference (whose W(u) grows to norms of 1e3 and more in training).
-    pub r_max: Option<f64>,
+    /// small V as they are and keeps R, hence W, bounded for any V. Infinity (`inf` in TOML):
+    /// R = V^T V + eps I unbounded, as the reference (whose W(u) grows to norms of 1e3 and
+    /// more in training).
+    pub r_max: f64,
 }
 
 impl Default for ParamConfig {
@@ -58,7 +59,7 @@ impl Default for ParamConfig {
             c: 0.01,
             eps: 0.001,
             diagonal: DiagonalMap::default(),
-            r_max: Some(8.0),
+            r_max: 8.0,
         }
     }
 }
@@ -78,13 +79,11 @@ impl ParamConfig {
                 reason: format!("{} must be a positive number", self.eps),
             });
         }
-        if let Some(r) = self.r_max {
-            if !(r > 0.0 && r.is_finite()) {
-                return Err(Error::Config {
-                    field: "r_max",
-                    reason: format!("{r} must be a positive number"),
-                });
-            }
+        if !(self.r_max > 0.0) {
+            return Err(Error::Config {
+                field: "r_max",
+                reason: format!("{} must be positive (inf for no bound)", self.r_max),
+            });
         }
         match self.diagonal {
             DiagonalMap::Exp { bound } if !(bound > 0.0 && bound.is_finite()) => Err(Error::Config {
@@ -173,13 +172,13 @@ pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synapt
     let s = batched_solve(&(&eye + &m)?, &(&eye - &m)?)?;
 
     let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
-    let vtv = match cfg.r_max {
+    let vtv = if cfg.r_max.is_finite() {
         // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.
-        Some(rmax) => {
-            let f = free.v.sqr()?.sum_keepdim(2)?.sum_keepdim(1)?;
-            vtv.broadcast_mul(&(f + rmax)?.recip()?.affine(rmax, 0.0)?)?
-        }
-        None => vtv,
+        let rmax = cfg.r_max;
+        let f = free.v.sqr()?.sum_keepdim(2)?.sum_keepdim(1)?;
+        vtv.broadcast_mul(&(f + rmax)?.recip()?.affine(rmax, 0.0)?)?
+    } else {
+        vtv
     };
     let r = (vtv + &eps_eye)?;
     let q = diagonal(&free.d, cfg.diagonal)?;

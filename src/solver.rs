@@ -252,7 +252,7 @@ impl SolveStats {
 fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
     let num = (fx - x)?.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?;
     let den = fx.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?.maximum(1e-6)?;
-    Ok(((&num).to_vec1::<f64>()?, (num / den)?.to_vec1::<f64>()?))
+    Ok((num.to_vec1::<f64>()?, (num / den)?.to_vec1::<f64>()?))
 }
 
 /// A sample whose absolute residual grows this many times past its first one is diverging.
@@ -332,6 +332,7 @@ struct Anderson {
     gs: VecDeque<Tensor>,
 }
 
+#[allow(clippy::needless_range_loop)]
 /// Solves H a = 1 (H symmetric positive semi-definite, k x k, plus regularization) and
 /// returns a / sum(a); None when the system is singular or not finite.
 fn anderson_weights(h: &[Vec<f64>], lam: f64) -> Option<Vec<f64>> {

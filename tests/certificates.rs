@@ -46,7 +46,7 @@ proptest! {
             c,
             eps: 1e-3,
             diagonal: if clamped { DiagonalMap::Clamped { floor: 1e-3 } } else { DiagonalMap::Exp { bound: 3.0 } },
-            r_max: bounded.then_some(8.0),
+            r_max: if bounded { 8.0 } else { f64::INFINITY },
         };
         let syn = synaptic_matrix(&free, &cfg).unwrap();
         let rep = certify_sample(&syn, 0, c).unwrap();
@@ -164,7 +164,7 @@ fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
     let mut r = rng(5);
     for scale in [1e-2, 1.0, 1e2, 1e4] {
         let free = free_vars(&mut r, 4, 8, scale);
-        let cfg = ParamConfig { c: 0.01, eps: 1e-3, diagonal: DiagonalMap::Exp { bound }, r_max: Some(rmax) };
+        let cfg = ParamConfig { c: 0.01, eps: 1e-3, diagonal: DiagonalMap::Exp { bound }, r_max: rmax };
         let syn = synaptic_matrix(&free, &cfg).unwrap();
         for i in 0..4 {
             let w = syn.w.get(i).unwrap().to_vec2::<f64>().unwrap();
@@ -174,7 +174,7 @@ fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
             assert!(certify_sample(&syn, i, 0.01).unwrap().certified(1e-9));
         }
         // Without the bound the same V give an unbounded W.
-        let unb = synaptic_matrix(&free, &ParamConfig { r_max: None, ..cfg }).unwrap();
+        let unb = synaptic_matrix(&free, &ParamConfig { r_max: f64::INFINITY, ..cfg }).unwrap();
         let w = mat(&unb.w.get(0).unwrap().to_vec2::<f64>().unwrap());
         if scale >= 1e2 {
             assert!(w.singular_values().unwrap()[0] > limit, "the unbounded map should exceed the bound at scale {scale}");

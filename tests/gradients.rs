@@ -16,7 +16,7 @@ const PARAM: ParamConfig = ParamConfig {
     c: 0.3,
     eps: 1e-3,
     diagonal: contractive_deq::DiagonalMap::Exp { bound: 3.0 },
-    r_max: Some(4.0),
+    r_max: 4.0,
 };
 
 fn tight(method: SolverKind) -> SolverConfig {

@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{DType, Tensor, Var};
 use common::{randn, rng};
@@ -97,7 +97,7 @@ fn batch_norm_relu_matches_the_formula_in_train_and_eval_modes() {
         for (seed, &(b, c, h, w)) in SHAPES.iter().enumerate() {
             let mut r = rng(20 + seed as u64);
             let inputs = vec![(randn(&mut r, &[b, c, h, w], 2.0) + 0.5).unwrap(), (randn(&mut r, &[c], 0.3) + 1.0).unwrap(), randn(&mut r, &[c], 0.3)];
-            let stats: Arc<Mutex<Option<(Vec<f64>, Vec<f64>)>>> = Arc::default();
+            let stats: kernels::BatchStats = Arc::default();
             let op = BatchNormRelu { eps: 1e-5, running: None, batch_stats: stats.clone() };
             check(
                 &format!("bn-relu train {b}x{c}x{h}x{w}"),

@@ -14,7 +14,7 @@ pub const CLASSES: [&str; 10] = ["airplane", "automobile", "bird", "cat", "deer"
 
 /// Parses the records of one batch file; `name` is used in messages.
 pub fn parse_records(bytes: &[u8], name: &Path, set: &mut ImageSet) -> Result<()> {
-    if bytes.len() % RECORD != 0 {
+    if !bytes.len().is_multiple_of(RECORD) {
         return Err(DataError::format(name, format!("size {} is not a multiple of the record size {RECORD}", bytes.len())));
     }
     for (i, rec) in bytes.chunks_exact(RECORD).enumerate() {

@@ -7,6 +7,9 @@
 //! Readers know nothing of tensors: they return an [`ImageSet`] of bytes. Only the
 //! [`batcher`] builds tensors.
 
+// `!(x > 0.0)` is deliberate: it also refuses NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod batcher;
 pub mod cifar;
 pub mod download;

@@ -1,6 +1,9 @@
 //! The library behind the `cdeq` command line: configs, data resolution, the training loop,
 //! evaluation, certification, benchmarks, checkpoints and plots.
 
+// `!(x > 0.0)` is deliberate: it also refuses NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bench;
 pub mod certify;
 pub mod checkpoint;

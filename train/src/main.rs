@@ -43,8 +43,18 @@ enum Command {
 
 #[derive(Args)]
 struct SolversArgs {
-    #[command(flatten)]
-    ck: CheckpointArgs,
+    /// A checkpoint folder or a run folder (the trained model).
+    #[arg(long, required_unless_present = "config", conflicts_with = "config")]
+    checkpoint: Option<PathBuf>,
+    /// A config: the model at its seeded initialization instead of a checkpoint.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Data folder (default: the cache).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
     /// Iteration budget of every forward solver.
     #[arg(long, default_value_t = 200)]
     max_iter: usize,
@@ -267,10 +277,24 @@ fn run(cli: Cli) -> Result<()> {
             println!("parameters: {total}");
         }
         Command::Solvers(a) => {
-            let (mut l, b) = load_checkpoint(&a.ck)?;
-            let vars: Vec<candle_core::Var> = checkpoint::trainable(&l.varmap).into_iter().map(|(_, v)| v).collect();
-            let r = study::study(&mut l.model, &vars, &b, &Device::Cpu, a.max_iter, a.limit, a.grad_batches)?;
-            if a.ck.json {
+            let (varmap, mut model, cfg) = match (&a.checkpoint, &a.config) {
+                (Some(ck), _) => {
+                    let l = checkpoint::load(ck, &Device::Cpu)?;
+                    (l.varmap, l.model, l.config)
+                }
+                (None, Some(c)) => {
+                    let cfg = TrainConfig::load(c)?;
+                    let (vm, m) = checkpoint::build(&cfg, &Device::Cpu)?;
+                    contractive_deq::model::seeded_init(&vm, cfg.seed, &cfg.model)?;
+                    (vm, m, cfg)
+                }
+                (None, None) => bail!("give --checkpoint DIR or --config FILE"),
+            };
+            let split = data::load_split(&cfg, a.data_dir.as_deref())?;
+            let b = data::batcher(&cfg, Arc::new(split.test), false)?;
+            let vars: Vec<candle_core::Var> = checkpoint::trainable(&varmap).into_iter().map(|(_, v)| v).collect();
+            let r = study::study(&mut model, &vars, &b, &Device::Cpu, a.max_iter, a.limit, a.grad_batches)?;
+            if a.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!("forward solvers (tolerance {:e}, budget {} iterations):", r.tol, a.max_iter);

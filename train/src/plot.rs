@@ -81,6 +81,7 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
     Ok(())
 }
 
+#[allow(clippy::needless_range_loop)]
 /// The first 32 test images with their predicted class (green: right, red: wrong).
 pub fn prediction_grid(path: &Path, model: &ImplicitClassifier, batcher: &Batcher, device: &Device) -> Result<()> {
     font()?;

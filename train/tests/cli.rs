@@ -150,6 +150,21 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert_eq!(v["failures"], 0);
     assert!(v["max_eigenvalue"].as_f64().unwrap() <= 1e-9, "{v}");
 
+    // The solver study: every forward solver on the same equilibria, both backward modes.
+    let o = cdeq(&["solvers", "--checkpoint", s(&full), "--data-dir", s(&mnist()), "--json", "--limit", "256", "--grad-batches", "1", "--max-iter", "300"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = v["forward"].as_array().unwrap();
+    assert_eq!(rows.len(), 8);
+    let anderson = rows.iter().find(|r| r["solver"].as_str().unwrap().starts_with("anderson")).unwrap();
+    assert!(anderson["converged"].as_f64().unwrap() >= 0.99, "{anderson}");
+    // Converged solvers agree on the predictions.
+    let accs: Vec<f64> = rows.iter().filter(|r| r["converged"].as_f64().unwrap() == 1.0).map(|r| r["accuracy"].as_f64().unwrap()).collect();
+    assert!(accs.len() >= 2 && accs.iter().all(|a| (a - accs[0]).abs() < 0.01), "{rows:?}");
+    let bw = v["backward"].as_array().unwrap();
+    assert_eq!(bw[0]["relative_difference"].as_f64().unwrap(), 0.0);
+    assert!(bw[1]["relative_difference"].as_f64().unwrap() < 1e-3, "{bw:?}");
+
     // predict: a real test image written as PNG.
     let split = contractive_deq_datasets::idx::load_mnist(&mnist()).unwrap();
     let img = image::GrayImage::from_raw(28, 28, split.test.image(0).to_vec()).unwrap();
