@@ -4,7 +4,10 @@ use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::kernels;
 use std::time::Instant;
 fn bench(name: &str, inputs: Vec<Tensor>, f: impl Fn(&[Tensor]) -> Tensor) {
-    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let mut best = (f64::MAX, f64::MAX);
     for _ in 0..5 {
@@ -15,34 +18,98 @@ fn bench(name: &str, inputs: Vec<Tensor>, f: impl Fn(&[Tensor]) -> Tensor) {
         let t2 = t.elapsed().as_secs_f64() - t1;
         best = (best.0.min(t1), best.1.min(t2));
     }
-    println!("{name:<30} fwd {:7.2} ms  bwd {:7.2} ms", best.0 * 1e3, best.1 * 1e3);
+    println!(
+        "{name:<30} fwd {:7.2} ms  bwd {:7.2} ms",
+        best.0 * 1e3,
+        best.1 * 1e3
+    );
 }
-fn r(s: &[usize]) -> Tensor { Tensor::randn(0f32, 1.0, s, &Device::Cpu).unwrap() }
+fn r(s: &[usize]) -> Tensor {
+    Tensor::randn(0f32, 1.0, s, &Device::Cpu).unwrap()
+}
 fn main() {
     let st: kernels::BatchStats = Default::default();
-    let bn = |_c: usize| kernels::BatchNormRelu { eps: 1e-5, running: None, batch_stats: st.clone() }; let _ = bn(0);
-    bench("conv1 1->32 @32", vec![r(&[128,1,32,32]), r(&[32,1,3,3]), r(&[32])], |t| kernels::conv2d(&t[0],&t[1],&t[2]).unwrap());
-    bench("bnrelu 32@32", vec![r(&[128,32,32,32]), r(&[32]), r(&[32])], |t| kernels::batch_norm_relu(&t[0],&t[1],&t[2], bn(0)).unwrap());
-    bench("pool 32@32", vec![r(&[128,32,32,32])], |t| kernels::max_pool2(&t[0]).unwrap());
-    bench("dw 32@16", vec![r(&[128,32,16,16]), r(&[32,1,3,3]), r(&[32])], |t| kernels::depthwise_conv3x3(&t[0],&t[1],&t[2]).unwrap());
-    bench("pw 32->64 @16", vec![r(&[128,32,16,16]), r(&[64,32,1,1]), r(&[64])], |t| kernels::conv2d(&t[0],&t[1],&t[2]).unwrap());
-    bench("bnrelu 64@16", vec![r(&[128,64,16,16]), r(&[64]), r(&[64])], |t| kernels::batch_norm_relu(&t[0],&t[1],&t[2], bn(0)).unwrap());
-    bench("dw 64@8", vec![r(&[128,64,8,8]), r(&[64,1,3,3]), r(&[64])], |t| kernels::depthwise_conv3x3(&t[0],&t[1],&t[2]).unwrap());
-    bench("pw 64->64 @8", vec![r(&[128,64,8,8]), r(&[64,64,1,1]), r(&[64])], |t| kernels::conv2d(&t[0],&t[1],&t[2]).unwrap());
-    bench("fc 1024->24", vec![r(&[128,1024]), r(&[24,1024])], |t| t[0].matmul(&t[1].t().unwrap()).unwrap());
-    bench("bmm 128x32x32", vec![r(&[128,32,32]), r(&[128,32,32])], |t| t[0].matmul(&t[1]).unwrap());
+    let bn = |_c: usize| kernels::BatchNormRelu {
+        eps: 1e-5,
+        running: None,
+        batch_stats: st.clone(),
+    };
+    let _ = bn(0);
+    bench(
+        "conv1 1->32 @32",
+        vec![r(&[128, 1, 32, 32]), r(&[32, 1, 3, 3]), r(&[32])],
+        |t| kernels::conv2d(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    bench(
+        "bnrelu 32@32",
+        vec![r(&[128, 32, 32, 32]), r(&[32]), r(&[32])],
+        |t| kernels::batch_norm_relu(&t[0], &t[1], &t[2], bn(0)).unwrap(),
+    );
+    bench("pool 32@32", vec![r(&[128, 32, 32, 32])], |t| {
+        kernels::max_pool2(&t[0]).unwrap()
+    });
+    bench(
+        "dw 32@16",
+        vec![r(&[128, 32, 16, 16]), r(&[32, 1, 3, 3]), r(&[32])],
+        |t| kernels::depthwise_conv3x3(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    bench(
+        "pw 32->64 @16",
+        vec![r(&[128, 32, 16, 16]), r(&[64, 32, 1, 1]), r(&[64])],
+        |t| kernels::conv2d(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    bench(
+        "bnrelu 64@16",
+        vec![r(&[128, 64, 16, 16]), r(&[64]), r(&[64])],
+        |t| kernels::batch_norm_relu(&t[0], &t[1], &t[2], bn(0)).unwrap(),
+    );
+    bench(
+        "dw 64@8",
+        vec![r(&[128, 64, 8, 8]), r(&[64, 1, 3, 3]), r(&[64])],
+        |t| kernels::depthwise_conv3x3(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    bench(
+        "pw 64->64 @8",
+        vec![r(&[128, 64, 8, 8]), r(&[64, 64, 1, 1]), r(&[64])],
+        |t| kernels::conv2d(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    bench("fc 1024->24", vec![r(&[128, 1024]), r(&[24, 1024])], |t| {
+        t[0].matmul(&t[1].t().unwrap()).unwrap()
+    });
+    bench(
+        "bmm 128x32x32",
+        vec![r(&[128, 32, 32]), r(&[128, 32, 32])],
+        |t| t[0].matmul(&t[1]).unwrap(),
+    );
     let _ = DType::F32;
     fused();
 }
 fn fused() {
-    use kernels::{FusedBlock, BatchNormRelu};
-    let mk = |ci, co, k, dw| FusedBlock { ci, co, k, depthwise: dw, bn: BatchNormRelu { eps: 1e-5, running: None, batch_stats: Default::default() } };
-    for (name, b, hw) in [("block1 1->32 @32", mk(1, 32, 3, false), 32), ("block2 32->64 @16", mk(32, 64, 1, true), 16), ("block3 64->64 @8", mk(64, 64, 1, true), 8)] {
+    use kernels::{BatchNormRelu, FusedBlock};
+    let mk = |ci, co, k, dw| FusedBlock {
+        ci,
+        co,
+        k,
+        depthwise: dw,
+        bn: BatchNormRelu {
+            eps: 1e-5,
+            running: None,
+            batch_stats: Default::default(),
+        },
+    };
+    for (name, b, hw) in [
+        ("block1 1->32 @32", mk(1, 32, 3, false), 32),
+        ("block2 32->64 @16", mk(32, 64, 1, true), 16),
+        ("block3 64->64 @8", mk(64, 64, 1, true), 8),
+    ] {
         let n = b.packed_len();
         let ci = b.ci;
         let x = r(&[128, ci, hw, hw]);
         let p = r(&[n]);
         let xv = Var::from_tensor(&x).unwrap();
-        bench(name, vec![p], |t| kernels::fused_block(if ci == 1 { &x } else { xv.as_tensor() }, &t[0], b.clone()).unwrap());
+        bench(name, vec![p], |t| {
+            kernels::fused_block(if ci == 1 { &x } else { xv.as_tensor() }, &t[0], b.clone())
+                .unwrap()
+        });
     }
 }

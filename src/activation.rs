@@ -31,7 +31,9 @@ impl Activation {
             if !(0.0..=1.0).contains(slope) {
                 return Err(crate::Error::Config {
                     field: "activation.slope",
-                    reason: format!("{slope} is outside [0, 1]; a MONE activation needs slopes in [0, 1]"),
+                    reason: format!(
+                        "{slope} is outside [0, 1]; a MONE activation needs slopes in [0, 1]"
+                    ),
                 });
             }
         }

@@ -99,7 +99,11 @@ impl Certificate {
         for model in [Model::FiringRate, Model::Hopfield] {
             for nonlinearity in [Nonlinearity::Cone, Nonlinearity::Mone] {
                 for time in [Time::Continuous { c }, Time::Discrete { rho }] {
-                    v.push(Certificate { model, nonlinearity, time });
+                    v.push(Certificate {
+                        model,
+                        nonlinearity,
+                        time,
+                    });
                 }
             }
         }
@@ -112,7 +116,11 @@ impl Certificate {
         for (what, m) in [("W", w), ("P", p)] {
             if m.nrows() != n || m.ncols() != n {
                 return Err(Error::Shape {
-                    what: if what == "W" { "certificate: W" } else { "certificate: P" },
+                    what: if what == "W" {
+                        "certificate: W"
+                    } else {
+                        "certificate: P"
+                    },
                     expected: format!("[{n}, {n}]"),
                     actual: vec![m.nrows(), m.ncols()],
                 });
@@ -126,36 +134,41 @@ impl Certificate {
             });
         }
         let qm = Mat::<f64>::from_fn(n, n, |i, j| if i == j { q[i] } else { 0.0 });
-        let (a11, a12, a22): (Mat<f64>, Mat<f64>, Mat<f64>) = match (self.model, self.nonlinearity, self.time) {
-            (Model::FiringRate, Nonlinearity::Cone, Time::Discrete { rho }) => (
-                -(rho * rho) * p + w.transpose() * &qm * w,
-                Mat::zeros(n, n),
-                p - &qm,
-            ),
-            (Model::FiringRate, Nonlinearity::Cone, Time::Continuous { c }) => {
-                (-2.0 * (1.0 - c) * p + w.transpose() * &qm * w, p.to_owned(), -&qm)
-            }
-            (Model::FiringRate, Nonlinearity::Mone, Time::Discrete { rho }) => {
-                (-(rho * rho) * p, w.transpose() * &qm, p - 2.0 * &qm)
-            }
-            (Model::FiringRate, Nonlinearity::Mone, Time::Continuous { c }) => {
-                (-2.0 * (1.0 - c) * p, p + w.transpose() * &qm, -2.0 * &qm)
-            }
-            (Model::Hopfield, Nonlinearity::Cone, Time::Discrete { rho }) => (
-                -(rho * rho) * p + &qm,
-                Mat::zeros(n, n),
-                w.transpose() * p * w - &qm,
-            ),
-            (Model::Hopfield, Nonlinearity::Cone, Time::Continuous { c }) => {
-                (-2.0 * (1.0 - c) * p + &qm, p * w, -&qm)
-            }
-            (Model::Hopfield, Nonlinearity::Mone, Time::Discrete { rho }) => {
-                (-(rho * rho) * p, qm.clone(), w.transpose() * p * w - 2.0 * &qm)
-            }
-            (Model::Hopfield, Nonlinearity::Mone, Time::Continuous { c }) => {
-                (-2.0 * (1.0 - c) * p, p * w + &qm, -2.0 * &qm)
-            }
-        };
+        let (a11, a12, a22): (Mat<f64>, Mat<f64>, Mat<f64>) =
+            match (self.model, self.nonlinearity, self.time) {
+                (Model::FiringRate, Nonlinearity::Cone, Time::Discrete { rho }) => (
+                    -(rho * rho) * p + w.transpose() * &qm * w,
+                    Mat::zeros(n, n),
+                    p - &qm,
+                ),
+                (Model::FiringRate, Nonlinearity::Cone, Time::Continuous { c }) => (
+                    -2.0 * (1.0 - c) * p + w.transpose() * &qm * w,
+                    p.to_owned(),
+                    -&qm,
+                ),
+                (Model::FiringRate, Nonlinearity::Mone, Time::Discrete { rho }) => {
+                    (-(rho * rho) * p, w.transpose() * &qm, p - 2.0 * &qm)
+                }
+                (Model::FiringRate, Nonlinearity::Mone, Time::Continuous { c }) => {
+                    (-2.0 * (1.0 - c) * p, p + w.transpose() * &qm, -2.0 * &qm)
+                }
+                (Model::Hopfield, Nonlinearity::Cone, Time::Discrete { rho }) => (
+                    -(rho * rho) * p + &qm,
+                    Mat::zeros(n, n),
+                    w.transpose() * p * w - &qm,
+                ),
+                (Model::Hopfield, Nonlinearity::Cone, Time::Continuous { c }) => {
+                    (-2.0 * (1.0 - c) * p + &qm, p * w, -&qm)
+                }
+                (Model::Hopfield, Nonlinearity::Mone, Time::Discrete { rho }) => (
+                    -(rho * rho) * p,
+                    qm.clone(),
+                    w.transpose() * p * w - 2.0 * &qm,
+                ),
+                (Model::Hopfield, Nonlinearity::Mone, Time::Continuous { c }) => {
+                    (-2.0 * (1.0 - c) * p, p * w + &qm, -2.0 * &qm)
+                }
+            };
         // Assemble [[a11, a12], [a12^T, a22]], symmetrized so rounding cannot make it asymmetric.
         let full = Mat::<f64>::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
             (true, true) => 0.5 * (a11[(i, j)] + a11[(j, i)]),
@@ -170,14 +183,19 @@ impl Certificate {
     pub fn evaluate(&self, w: MatRef<'_, f64>, p: MatRef<'_, f64>, q: &[f64]) -> Result<LmiReport> {
         let m = self.lmi(w, p, q)?;
         if !m.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
-            return Err(Error::NonFinite { what: "certificate matrix" });
+            return Err(Error::NonFinite {
+                what: "certificate matrix",
+            });
         }
         let eig = m
             .self_adjoint_eigenvalues(Side::Lower)
             .map_err(|e| Error::LinAlg(format!("eigenvalues of the certificate: {e:?}")))?;
         let max = eig.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let norm = eig.iter().map(|v| v.abs()).fold(0.0, f64::max);
-        Ok(LmiReport { max_eigenvalue: max, norm })
+        Ok(LmiReport {
+            max_eigenvalue: max,
+            norm,
+        })
     }
 }
 
@@ -193,8 +211,17 @@ pub fn certify_sample(syn: &Synaptic, i: usize, c: f64) -> Result<LmiReport> {
 
 /// The largest rate c in [0, 1) for which the S-contraction certificate holds with the given
 /// P and Q (bisection; the certificate gets harder as c grows). None if it fails even at c = 0.
-pub fn best_rate(w: MatRef<'_, f64>, p: MatRef<'_, f64>, q: &[f64], tol: f64) -> Result<Option<f64>> {
-    let holds = |c: f64| -> Result<bool> { Ok(Certificate::s_contraction(c).evaluate(w, p, q)?.certified(tol)) };
+pub fn best_rate(
+    w: MatRef<'_, f64>,
+    p: MatRef<'_, f64>,
+    q: &[f64],
+    tol: f64,
+) -> Result<Option<f64>> {
+    let holds = |c: f64| -> Result<bool> {
+        Ok(Certificate::s_contraction(c)
+            .evaluate(w, p, q)?
+            .certified(tol))
+    };
     if !holds(0.0)? {
         return Ok(None);
     }

@@ -9,8 +9,8 @@ use crate::activation::Activation;
 use crate::error::{check_shape, Error, Result};
 use crate::implicit::{BackwardMode, ImplicitGrad};
 use crate::mlp::Mlp;
-use crate::profile::{self, Span};
 use crate::parameterization::{synaptic_matrix, FreeVariables, ParamConfig, Synaptic};
+use crate::profile::{self, Span};
 use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
 
 /// How gradients reach W and B.
@@ -108,8 +108,18 @@ pub struct DeqOutput {
 }
 
 /// Solves the equilibrium of (W, B) and attaches the configured gradient.
-fn equilibrium(w: &Tensor, b: &Tensor, cfg: &DeqConfig, train: bool, x0: Option<&Tensor>) -> Result<DeqOutput> {
-    let solver = if train { cfg.solver } else { cfg.eval_solver.unwrap_or(cfg.solver) };
+fn equilibrium(
+    w: &Tensor,
+    b: &Tensor,
+    cfg: &DeqConfig,
+    train: bool,
+    x0: Option<&Tensor>,
+) -> Result<DeqOutput> {
+    let solver = if train {
+        cfg.solver
+    } else {
+        cfg.eval_solver.unwrap_or(cfg.solver)
+    };
     match cfg.gradient {
         GradientMode::Unrolled => {
             // Autograd through the damped iteration: the reference the implicit gradient must match.
@@ -124,14 +134,19 @@ fn equilibrium(w: &Tensor, b: &Tensor, cfg: &DeqConfig, train: bool, x0: Option<
             }
             let (_, stats) = solve(
                 &Equilibrium::new(w.detach(), b.detach(), cfg.activation)?,
-                &crate::solver::SolverConfig { max_iter: 1, ..solver },
+                &crate::solver::SolverConfig {
+                    max_iter: 1,
+                    ..solver
+                },
                 Some(&x.detach()),
             )?;
             Ok(DeqOutput { x, stats })
         }
         GradientMode::ImplicitDirect | GradientMode::ImplicitIterative => {
             let prob = Equilibrium::new(w.detach(), b.detach(), cfg.activation)?;
-            let (xstar, stats) = profile::time(Span::Solve, || solve(&prob, &solver, x0.map(|t| t.detach()).as_ref()))?;
+            let (xstar, stats) = profile::time(Span::Solve, || {
+                solve(&prob, &solver, x0.map(|t| t.detach()).as_ref())
+            })?;
             let mode = if cfg.gradient == GradientMode::ImplicitDirect {
                 BackwardMode::Direct
             } else {
@@ -195,8 +210,20 @@ impl ContractiveDeq {
     }
 
     /// Replaces the solvers and the gradient mode (the parameterization and sizes stay).
-    pub fn set_solvers(&mut self, solver: SolverConfig, eval_solver: Option<SolverConfig>, gradient: GradientMode, adjoint: SolverConfig) -> Result<()> {
-        let cfg = DeqConfig { solver, eval_solver, gradient, adjoint, ..self.cfg.clone() };
+    pub fn set_solvers(
+        &mut self,
+        solver: SolverConfig,
+        eval_solver: Option<SolverConfig>,
+        gradient: GradientMode,
+        adjoint: SolverConfig,
+    ) -> Result<()> {
+        let cfg = DeqConfig {
+            solver,
+            eval_solver,
+            gradient,
+            adjoint,
+            ..self.cfg.clone()
+        };
         cfg.validate()?;
         self.cfg = cfg;
         Ok(())
@@ -204,7 +231,9 @@ impl ContractiveDeq {
 
     /// W(u) with its certificate, and B(u).
     pub fn synaptic(&self, u: &Tensor) -> Result<(Synaptic, Tensor)> {
-        check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || format!("[batch, {}]", self.input))?;
+        check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || {
+            format!("[batch, {}]", self.input)
+        })?;
         let (bs, n) = (u.dims()[0], self.cfg.n);
         let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
             let free = FreeVariables {
@@ -215,7 +244,9 @@ impl ContractiveDeq {
             };
             Ok((free, self.b.forward(u)?))
         })?;
-        let syn = profile::time(Span::Parameterization, || synaptic_matrix(&free, &self.cfg.param))?;
+        let syn = profile::time(Span::Parameterization, || {
+            synaptic_matrix(&free, &self.cfg.param)
+        })?;
         Ok((syn, b))
     }
 
@@ -295,7 +326,12 @@ impl StaticContractiveDeq {
 
     /// The equilibrium for inputs u [B, input].
     pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<DeqOutput> {
-        check_shape("StaticContractiveDeq input", u, &[None, Some(self.input)], || format!("[batch, {}]", self.input))?;
+        check_shape(
+            "StaticContractiveDeq input",
+            u,
+            &[None, Some(self.input)],
+            || format!("[batch, {}]", self.input),
+        )?;
         let bs = u.dims()[0];
         let n = self.cfg.n;
         let w = self.synaptic()?.w.broadcast_as((bs, n, n))?.contiguous()?;

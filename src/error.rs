@@ -65,7 +65,11 @@ pub(crate) fn check_shape(
     expected: impl Fn() -> String,
 ) -> Result<()> {
     let actual = t.dims();
-    let ok = actual.len() == dims.len() && actual.iter().zip(dims).all(|(a, d)| d.is_none_or(|d| d == *a));
+    let ok = actual.len() == dims.len()
+        && actual
+            .iter()
+            .zip(dims)
+            .all(|(a, d)| d.is_none_or(|d| d == *a));
     if ok {
         Ok(())
     } else {

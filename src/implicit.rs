@@ -62,7 +62,13 @@ impl ImplicitGrad {
     }
 
     /// The adjoint solution u of (I - W^T J) u = g and J, for detached W, b, x*.
-    pub fn adjoint(&self, w: &Tensor, b: &Tensor, xstar: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn adjoint(
+        &self,
+        w: &Tensor,
+        b: &Tensor,
+        xstar: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let z = (w.matmul(&xstar.unsqueeze(2)?)?.squeeze(2)? + b)?;
         let j = self.activation.derivative(&z)?;
         // (W^T J)_{ik} = W_{ki} J_k: scale the columns of W^T.
@@ -102,7 +108,9 @@ impl CustomOp3 for ImplicitGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         use candle_core::backend::BackendStorage;
         if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!("implicit-grad: x* must be a fresh contiguous tensor (use ImplicitGrad::attach)")
+            candle_core::bail!(
+                "implicit-grad: x* must be a fresh contiguous tensor (use ImplicitGrad::attach)"
+            )
         }
         Ok((s3.try_clone(l3)?, l3.shape().clone()))
     }
@@ -119,7 +127,9 @@ impl CustomOp3 for ImplicitGrad {
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
         use candle_core::backend::BackendStorage;
         if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!("implicit-grad: x* must be a fresh contiguous tensor (use ImplicitGrad::attach)")
+            candle_core::bail!(
+                "implicit-grad: x* must be a fresh contiguous tensor (use ImplicitGrad::attach)"
+            )
         }
         Ok((s3.try_clone(l3)?, l3.shape().clone()))
     }
@@ -133,7 +143,9 @@ impl CustomOp3 for ImplicitGrad {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (w, b, x) = (w.detach(), b.detach(), xstar.detach());
-        let (u, j) = crate::profile::time(crate::profile::Span::Adjoint, || self.adjoint(&w, &b, &x, &grad.detach()))?;
+        let (u, j) = crate::profile::time(crate::profile::Span::Adjoint, || {
+            self.adjoint(&w, &b, &x, &grad.detach())
+        })?;
         let v = (j * u)?;
         let dw = v.unsqueeze(2)?.matmul(&x.unsqueeze(1)?)?;
         Ok((Some(dw), Some(v), None))

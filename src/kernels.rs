@@ -12,7 +12,9 @@
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType,
+};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -49,7 +51,10 @@ fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a 
 
 /// Runs `f` on the host slices of CPU tensors, without copying the contiguous ones.
 fn with_slices<T: Elem, R>(ts: &[&Tensor], f: impl FnOnce(&[&[T]]) -> R) -> candle_core::Result<R> {
-    let owned: Vec<Tensor> = ts.iter().map(|t| t.contiguous()).collect::<candle_core::Result<_>>()?;
+    let owned: Vec<Tensor> = ts
+        .iter()
+        .map(|t| t.contiguous())
+        .collect::<candle_core::Result<_>>()?;
     let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
     let mut slices: Vec<&[T]> = Vec::with_capacity(guards.len());
     for (g, l) in &guards {
@@ -61,7 +66,11 @@ fn with_slices<T: Elem, R>(ts: &[&Tensor], f: impl FnOnce(&[&[T]]) -> R) -> cand
     Ok(f(&slices))
 }
 
-fn slice_into<'a, T: Elem>(c: &'a CpuStorage, l: &Layout, out: &mut Vec<&'a [T]>) -> candle_core::Result<()> {
+fn slice_into<'a, T: Elem>(
+    c: &'a CpuStorage,
+    l: &Layout,
+    out: &mut Vec<&'a [T]>,
+) -> candle_core::Result<()> {
     out.push(slice::<T>(c, l)?);
     Ok(())
 }
@@ -78,11 +87,33 @@ fn tensor<T: Elem>(v: Vec<T>, shape: &[usize]) -> candle_core::Result<Tensor> {
 /// dst (m x n, row-major) (+)= a (m x k, row-major or its transpose) * b (k x n, row-major or
 /// its transpose), sequential (callers parallelize over the batch).
 #[allow(clippy::too_many_arguments)]
-fn gemm<T: Elem>(dst: &mut [T], m: usize, n: usize, k: usize, a: &[T], a_t: bool, b: &[T], b_t: bool, accumulate: bool) {
-    let am = if a_t { MatRef::from_row_major_slice(a, k, m).transpose() } else { MatRef::from_row_major_slice(a, m, k) };
-    let bm = if b_t { MatRef::from_row_major_slice(b, n, k).transpose() } else { MatRef::from_row_major_slice(b, k, n) };
+fn gemm<T: Elem>(
+    dst: &mut [T],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    a_t: bool,
+    b: &[T],
+    b_t: bool,
+    accumulate: bool,
+) {
+    let am = if a_t {
+        MatRef::from_row_major_slice(a, k, m).transpose()
+    } else {
+        MatRef::from_row_major_slice(a, m, k)
+    };
+    let bm = if b_t {
+        MatRef::from_row_major_slice(b, n, k).transpose()
+    } else {
+        MatRef::from_row_major_slice(b, k, n)
+    };
     let dm = MatMut::from_row_major_slice_mut(dst, m, n);
-    let acc = if accumulate { Accum::Add } else { Accum::Replace };
+    let acc = if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    };
     faer::linalg::matmul::matmul(dm, acc, am, bm, T::from_f64(1.0), Par::Seq);
 }
 
@@ -134,9 +165,15 @@ fn col2im3<T: Elem>(col: &[T], c: usize, h: usize, w: usize, x: &mut [T]) {
                     let dst = &mut plane[sy as usize * w..(sy as usize + 1) * w];
                     let src = &row[y * w..(y + 1) * w];
                     match kx {
-                        0 => dst[..w - 1].iter_mut().zip(&src[1..]).for_each(|(d, s)| *d += *s),
+                        0 => dst[..w - 1]
+                            .iter_mut()
+                            .zip(&src[1..])
+                            .for_each(|(d, s)| *d += *s),
                         1 => dst.iter_mut().zip(src).for_each(|(d, s)| *d += *s),
-                        _ => dst[1..].iter_mut().zip(&src[..w - 1]).for_each(|(d, s)| *d += *s),
+                        _ => dst[1..]
+                            .iter_mut()
+                            .zip(&src[..w - 1])
+                            .for_each(|(d, s)| *d += *s),
                     }
                 }
             }
@@ -153,7 +190,14 @@ pub struct Conv2dDense {
 }
 
 impl Conv2dDense {
-    fn fwd<T: Elem>(&self, x: &[T], w: &[T], bias: &[T], dims: (usize, usize, usize, usize), co: usize) -> Vec<T> {
+    fn fwd<T: Elem>(
+        &self,
+        x: &[T],
+        w: &[T],
+        bias: &[T],
+        dims: (usize, usize, usize, usize),
+        co: usize,
+    ) -> Vec<T> {
         let (b, ci, h, wd) = dims;
         let (hw, kk) = (h * wd, ci * self.k * self.k);
         let mut out = vec![T::ZERO; b * co * hw];
@@ -177,44 +221,60 @@ impl Conv2dDense {
     }
 
     /// (dx, dw, db) for upstream gradient g (dx empty unless `want_dx`).
-    fn bwd<T: Elem>(&self, x: &[T], w: &[T], g: &[T], dims: (usize, usize, usize, usize), co: usize, want_dx: bool) -> (Vec<T>, Vec<T>, Vec<T>) {
+    fn bwd<T: Elem>(
+        &self,
+        x: &[T],
+        w: &[T],
+        g: &[T],
+        dims: (usize, usize, usize, usize),
+        co: usize,
+        want_dx: bool,
+    ) -> (Vec<T>, Vec<T>, Vec<T>) {
         let (b, ci, h, wd) = dims;
         let (hw, kk) = (h * wd, ci * self.k * self.k);
         let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
         let dx_chunk = if want_dx { ci * hw } else { 1 };
         // Per-sample weight and bias gradients, reduced afterwards (deterministic order).
         let mut dws = vec![T::ZERO; b * (co * kk + co)];
-        dx.par_chunks_mut(dx_chunk).zip(dws.par_chunks_mut(co * kk + co)).enumerate().for_each_init(
-            || (vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }], vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }]),
-            |(col, dcol), (s, (dxs, dwb))| {
-                let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                let gs = &g[s * co * hw..(s + 1) * co * hw];
-                let (dw, db) = dwb.split_at_mut(co * kk);
-                let cols: &[T] = if self.k == 3 {
-                    im2col3(xs, ci, h, wd, col);
-                    col
-                } else {
-                    xs
-                };
-                // dw = g [co, hw] * cols^T [hw, kk]
-                gemm(dw, co, kk, hw, gs, false, cols, true, false);
-                for c in 0..co {
-                    let mut acc = T::ZERO;
-                    for v in &gs[c * hw..(c + 1) * hw] {
-                        acc += *v;
+        dx.par_chunks_mut(dx_chunk)
+            .zip(dws.par_chunks_mut(co * kk + co))
+            .enumerate()
+            .for_each_init(
+                || {
+                    (
+                        vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }],
+                        vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }],
+                    )
+                },
+                |(col, dcol), (s, (dxs, dwb))| {
+                    let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                    let gs = &g[s * co * hw..(s + 1) * co * hw];
+                    let (dw, db) = dwb.split_at_mut(co * kk);
+                    let cols: &[T] = if self.k == 3 {
+                        im2col3(xs, ci, h, wd, col);
+                        col
+                    } else {
+                        xs
+                    };
+                    // dw = g [co, hw] * cols^T [hw, kk]
+                    gemm(dw, co, kk, hw, gs, false, cols, true, false);
+                    for c in 0..co {
+                        let mut acc = T::ZERO;
+                        for v in &gs[c * hw..(c + 1) * hw] {
+                            acc += *v;
+                        }
+                        db[c] = acc;
                     }
-                    db[c] = acc;
-                }
-                // dcols = w^T [kk, co] * g [co, hw]
-                if !want_dx {
-                } else if self.k == 3 {
-                    gemm(dcol, kk, hw, co, w, true, gs, false, false);
-                    col2im3(dcol, ci, h, wd, dxs);
-                } else {
-                    gemm(dxs, kk, hw, co, w, true, gs, false, false);
-                }
-            },
-        );
+                    // dcols = w^T [kk, co] * g [co, hw]
+                    if !want_dx {
+                    } else if self.k == 3 {
+                        gemm(dcol, kk, hw, co, w, true, gs, false, false);
+                        col2im3(dcol, ci, h, wd, dxs);
+                    } else {
+                        gemm(dxs, kk, hw, co, w, true, gs, false, false);
+                    }
+                },
+            );
         let mut dw = vec![T::ZERO; co * kk + co];
         for chunk in dws.chunks(co * kk + co) {
             dw.iter_mut().zip(chunk).for_each(|(a, b)| *a += *b);
@@ -233,29 +293,70 @@ impl CustomOp3 for Conv2dDense {
         "conv2d-dense"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = dims4(l1)?;
         let (co, ci, kh, kw) = dims4(l2)?;
         if ci != d.1 || kh != self.k || kw != self.k {
-            candle_core::bail!("conv2d-dense: weight {:?} does not fit input {:?}", l2.dims(), l1.dims())
+            candle_core::bail!(
+                "conv2d-dense: weight {:?} does not fit input {:?}",
+                l2.dims(),
+                l1.dims()
+            )
         }
         let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, co)),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, co)),
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+                co,
+            )),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+                co,
+            )),
             dt => candle_core::bail!("conv2d-dense: unsupported dtype {dt:?}"),
         };
         Ok((out, Shape::from((d.0, co, d.2, d.3))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let co = w.dims()[0];
         let want_dx = needs_grad(x);
         let _ = b;
         macro_rules! go {
             ($t:ty) => {{
-                let (a, b, c) = with_slices::<$t, _>(&[x, w, g], |s| self.bwd::<$t>(s[0], s[1], s[2], d, co, want_dx))?;
-                (if want_dx { Some(tensor(a, x.dims())?) } else { None }, Some(tensor(b, w.dims())?), Some(tensor(c, &[co])?))
+                let (a, b, c) = with_slices::<$t, _>(&[x, w, g], |s| {
+                    self.bwd::<$t>(s[0], s[1], s[2], d, co, want_dx)
+                })?;
+                (
+                    if want_dx {
+                        Some(tensor(a, x.dims())?)
+                    } else {
+                        None
+                    },
+                    Some(tensor(b, w.dims())?),
+                    Some(tensor(c, &[co])?),
+                )
             }};
         }
         Ok(match x.dtype() {
@@ -271,8 +372,14 @@ pub struct DepthwiseConv3x3;
 
 /// out[y][x] += k * src[y + dy][x + dx] over the valid range (padding 1).
 fn shifted_axpy<T: Elem>(out: &mut [T], src: &[T], h: usize, w: usize, dy: isize, dx: isize, k: T) {
-    let (y0, y1) = ((-dy).max(0) as usize, (h as isize - dy).min(h as isize) as usize);
-    let (x0, x1) = ((-dx).max(0) as usize, (w as isize - dx).min(w as isize) as usize);
+    let (y0, y1) = (
+        (-dy).max(0) as usize,
+        (h as isize - dy).min(h as isize) as usize,
+    );
+    let (x0, x1) = (
+        (-dx).max(0) as usize,
+        (w as isize - dx).min(w as isize) as usize,
+    );
     for y in y0..y1 {
         let sy = (y as isize + dy) as usize;
         let o = &mut out[y * w + x0..y * w + x1];
@@ -283,8 +390,14 @@ fn shifted_axpy<T: Elem>(out: &mut [T], src: &[T], h: usize, w: usize, dy: isize
 
 /// sum over y, x of a[y][x] * src[y + dy][x + dx] over the valid range.
 fn shifted_dot<T: Elem>(a: &[T], src: &[T], h: usize, w: usize, dy: isize, dx: isize) -> T {
-    let (y0, y1) = ((-dy).max(0) as usize, (h as isize - dy).min(h as isize) as usize);
-    let (x0, x1) = ((-dx).max(0) as usize, (w as isize - dx).min(w as isize) as usize);
+    let (y0, y1) = (
+        (-dy).max(0) as usize,
+        (h as isize - dy).min(h as isize) as usize,
+    );
+    let (x0, x1) = (
+        (-dx).max(0) as usize,
+        (w as isize - dx).min(w as isize) as usize,
+    );
     let mut acc = T::ZERO;
     for y in y0..y1 {
         let sy = (y as isize + dy) as usize;
@@ -298,7 +411,12 @@ fn shifted_dot<T: Elem>(a: &[T], src: &[T], h: usize, w: usize, dy: isize, dx: i
 }
 
 impl DepthwiseConv3x3 {
-    fn fwd<T: Elem>(x: &[T], w: &[T], bias: &[T], (_, c, h, wd): (usize, usize, usize, usize)) -> Vec<T> {
+    fn fwd<T: Elem>(
+        x: &[T],
+        w: &[T],
+        bias: &[T],
+        (_, c, h, wd): (usize, usize, usize, usize),
+    ) -> Vec<T> {
         let hw = h * wd;
         let mut out = vec![T::ZERO; x.len()];
         out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
@@ -307,34 +425,50 @@ impl DepthwiseConv3x3 {
             let src = &x[p * hw..(p + 1) * hw];
             for ky in 0..3 {
                 for kx in 0..3 {
-                    shifted_axpy(o, src, h, wd, ky as isize - 1, kx as isize - 1, w[ch * 9 + ky * 3 + kx]);
+                    shifted_axpy(
+                        o,
+                        src,
+                        h,
+                        wd,
+                        ky as isize - 1,
+                        kx as isize - 1,
+                        w[ch * 9 + ky * 3 + kx],
+                    );
                 }
             }
         });
         out
     }
 
-    fn bwd<T: Elem>(x: &[T], w: &[T], g: &[T], (b, c, h, wd): (usize, usize, usize, usize)) -> (Vec<T>, Vec<T>, Vec<T>) {
+    fn bwd<T: Elem>(
+        x: &[T],
+        w: &[T],
+        g: &[T],
+        (b, c, h, wd): (usize, usize, usize, usize),
+    ) -> (Vec<T>, Vec<T>, Vec<T>) {
         let hw = h * wd;
         let mut dx = vec![T::ZERO; x.len()];
         let mut per_plane = vec![T::ZERO; b * c * 10];
-        dx.par_chunks_mut(hw).zip(per_plane.par_chunks_mut(10)).enumerate().for_each(|(p, (d, acc))| {
-            let ch = p % c;
-            let (src, gp) = (&x[p * hw..(p + 1) * hw], &g[p * hw..(p + 1) * hw]);
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
-                    // dx[y + dy][x + dx] += k g[y][x]  <=>  dx[y'][x'] += k g[y' - dy][x' - dx]
-                    shifted_axpy(d, gp, h, wd, -dy, -dxo, w[ch * 9 + ky * 3 + kx]);
-                    acc[ky * 3 + kx] = shifted_dot(gp, src, h, wd, dy, dxo);
+        dx.par_chunks_mut(hw)
+            .zip(per_plane.par_chunks_mut(10))
+            .enumerate()
+            .for_each(|(p, (d, acc))| {
+                let ch = p % c;
+                let (src, gp) = (&x[p * hw..(p + 1) * hw], &g[p * hw..(p + 1) * hw]);
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
+                        // dx[y + dy][x + dx] += k g[y][x]  <=>  dx[y'][x'] += k g[y' - dy][x' - dx]
+                        shifted_axpy(d, gp, h, wd, -dy, -dxo, w[ch * 9 + ky * 3 + kx]);
+                        acc[ky * 3 + kx] = shifted_dot(gp, src, h, wd, dy, dxo);
+                    }
                 }
-            }
-            let mut s = T::ZERO;
-            for v in gp {
-                s += *v;
-            }
-            acc[9] = s;
-        });
+                let mut s = T::ZERO;
+                for v in gp {
+                    s += *v;
+                }
+                acc[9] = s;
+            });
         let mut dw = vec![T::ZERO; c * 9];
         let mut db = vec![T::ZERO; c];
         for (p, acc) in per_plane.chunks(10).enumerate() {
@@ -353,26 +487,60 @@ impl CustomOp3 for DepthwiseConv3x3 {
         "depthwise-conv3x3"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = dims4(l1)?;
         if l2.dims() != [d.1, 1, 3, 3] {
-            candle_core::bail!("depthwise-conv3x3: weight {:?} does not fit input {:?}", l2.dims(), l1.dims())
+            candle_core::bail!(
+                "depthwise-conv3x3: weight {:?} does not fit input {:?}",
+                l2.dims(),
+                l1.dims()
+            )
         }
         let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(Self::fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
-            DType::F64 => f64::to_cpu_storage_owned(Self::fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
+            DType::F32 => f32::to_cpu_storage_owned(Self::fwd::<f32>(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+            )),
+            DType::F64 => f64::to_cpu_storage_owned(Self::fwd::<f64>(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+            )),
             dt => candle_core::bail!("depthwise-conv3x3: unsupported dtype {dt:?}"),
         };
         Ok((out, l1.shape().clone()))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let c = d.1;
         macro_rules! go {
             ($t:ty) => {{
-                let (a, b, cc) = with_slices::<$t, _>(&[x, w, g], |s| Self::bwd::<$t>(s[0], s[1], s[2], d))?;
-                (tensor(a, x.dims())?, tensor(b, w.dims())?, tensor(cc, &[c])?)
+                let (a, b, cc) =
+                    with_slices::<$t, _>(&[x, w, g], |s| Self::bwd::<$t>(s[0], s[1], s[2], d))?;
+                (
+                    tensor(a, x.dims())?,
+                    tensor(b, w.dims())?,
+                    tensor(cc, &[c])?,
+                )
             }};
         }
         let (dx, dw, db) = match x.dtype() {
@@ -425,7 +593,13 @@ fn channel_stats<T: Elem>(x: &[T], b: usize, c: usize, hw: usize) -> (Vec<f64>, 
 }
 
 impl BatchNormRelu {
-    fn fwd<T: Elem>(&self, x: &[T], gamma: &[T], beta: &[T], (b, c, h, w): (usize, usize, usize, usize)) -> Vec<T> {
+    fn fwd<T: Elem>(
+        &self,
+        x: &[T],
+        gamma: &[T],
+        beta: &[T],
+        (b, c, h, w): (usize, usize, usize, usize),
+    ) -> Vec<T> {
         let hw = h * w;
         let (mean, var) = match &self.running {
             Some(r) => r.clone(),
@@ -437,8 +611,12 @@ impl BatchNormRelu {
                 st
             }
         };
-        let scale: Vec<T> = (0..c).map(|ch| T::from_f64(gamma[ch].to_f64() / (var[ch] + self.eps).sqrt())).collect();
-        let shift: Vec<T> = (0..c).map(|ch| T::from_f64(beta[ch].to_f64() - mean[ch] * scale[ch].to_f64())).collect();
+        let scale: Vec<T> = (0..c)
+            .map(|ch| T::from_f64(gamma[ch].to_f64() / (var[ch] + self.eps).sqrt()))
+            .collect();
+        let shift: Vec<T> = (0..c)
+            .map(|ch| T::from_f64(beta[ch].to_f64() - mean[ch] * scale[ch].to_f64()))
+            .collect();
         let mut out = vec![T::ZERO; x.len()];
         out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
             let ch = p % c;
@@ -452,7 +630,14 @@ impl BatchNormRelu {
     }
 
     /// Training-mode backward (batch statistics): (dx, dgamma, dbeta).
-    fn bwd<T: Elem>(&self, x: &[T], gamma: &[T], y: &[T], g: &[T], (b, c, h, w): (usize, usize, usize, usize)) -> (Vec<T>, Vec<T>, Vec<T>) {
+    fn bwd<T: Elem>(
+        &self,
+        x: &[T],
+        gamma: &[T],
+        y: &[T],
+        g: &[T],
+        (b, c, h, w): (usize, usize, usize, usize),
+    ) -> (Vec<T>, Vec<T>, Vec<T>) {
         let hw = h * w;
         let n = (b * hw) as f64;
         let (mean, var) = match &self.running {
@@ -468,7 +653,11 @@ impl BatchNormRelu {
                 for nn in 0..b {
                     let off = (nn * c + ch) * hw;
                     let (mut a, mut ax) = (T::ZERO, T::ZERO);
-                    for ((yv, gv), xv) in y[off..off + hw].iter().zip(&g[off..off + hw]).zip(&x[off..off + hw]) {
+                    for ((yv, gv), xv) in y[off..off + hw]
+                        .iter()
+                        .zip(&g[off..off + hw])
+                        .zip(&x[off..off + hw])
+                    {
                         let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
                         a += gm;
                         ax += gm * *xv;
@@ -499,9 +688,18 @@ impl BatchNormRelu {
         dx.par_chunks_mut(hw).enumerate().for_each(|(p, d)| {
             let (k, alpha, beta) = coef[p % c];
             let off = p * hw;
-            for (((dv, yv), gv), xv) in d.iter_mut().zip(&y[off..off + hw]).zip(&g[off..off + hw]).zip(&x[off..off + hw]) {
+            for (((dv, yv), gv), xv) in d
+                .iter_mut()
+                .zip(&y[off..off + hw])
+                .zip(&g[off..off + hw])
+                .zip(&x[off..off + hw])
+            {
                 let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
-                *dv = if train { k * gm + alpha * *xv + beta } else { k * gm };
+                *dv = if train {
+                    k * gm + alpha * *xv + beta
+                } else {
+                    k * gm
+                };
             }
         });
         let dgamma = sums.iter().map(|s| T::from_f64(s.1)).collect();
@@ -515,25 +713,57 @@ impl CustomOp3 for BatchNormRelu {
         "batch-norm-relu"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = dims4(l1)?;
         if l2.dims() != [d.1] || l3.dims() != [d.1] {
-            candle_core::bail!("batch-norm-relu: gamma {:?} / beta {:?} do not fit input {:?}", l2.dims(), l3.dims(), l1.dims())
+            candle_core::bail!(
+                "batch-norm-relu: gamma {:?} / beta {:?} do not fit input {:?}",
+                l2.dims(),
+                l3.dims(),
+                l1.dims()
+            )
         }
         let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)),
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+            )),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+            )),
             dt => candle_core::bail!("batch-norm-relu: unsupported dtype {dt:?}"),
         };
         Ok((out, l1.shape().clone()))
     }
 
-    fn bwd(&self, x: &Tensor, gamma: &Tensor, _beta: &Tensor, res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        _beta: &Tensor,
+        res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let c = d.1;
         macro_rules! go {
             ($t:ty) => {{
-                let (a, b, cc) = with_slices::<$t, _>(&[x, gamma, res, g], |s| self.bwd::<$t>(s[0], s[1], s[2], s[3], d))?;
+                let (a, b, cc) = with_slices::<$t, _>(&[x, gamma, res, g], |s| {
+                    self.bwd::<$t>(s[0], s[1], s[2], s[3], d)
+                })?;
                 (tensor(a, x.dims())?, tensor(b, &[c])?, tensor(cc, &[c])?)
             }};
         }
@@ -558,7 +788,10 @@ impl MaxPool2 {
         out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
             let src = &x[p * h * w..(p + 1) * h * w];
             for y in 0..oh {
-                let (r0, r1) = (&src[2 * y * w..(2 * y + 1) * w], &src[(2 * y + 1) * w..(2 * y + 2) * w]);
+                let (r0, r1) = (
+                    &src[2 * y * w..(2 * y + 1) * w],
+                    &src[(2 * y + 1) * w..(2 * y + 2) * w],
+                );
                 for xx in 0..ow {
                     let mut m = r0[2 * xx];
                     for v in [r0[2 * xx + 1], r1[2 * xx], r1[2 * xx + 1]] {
@@ -581,7 +814,12 @@ impl MaxPool2 {
             let gp = &g[p * oh * ow..(p + 1) * oh * ow];
             for y in 0..oh {
                 for xx in 0..ow {
-                    let cand = [(2 * y) * w + 2 * xx, (2 * y) * w + 2 * xx + 1, (2 * y + 1) * w + 2 * xx, (2 * y + 1) * w + 2 * xx + 1];
+                    let cand = [
+                        (2 * y) * w + 2 * xx,
+                        (2 * y) * w + 2 * xx + 1,
+                        (2 * y + 1) * w + 2 * xx,
+                        (2 * y + 1) * w + 2 * xx + 1,
+                    ];
                     let mut best = cand[0];
                     for &i in &cand[1..] {
                         if src[i] > src[best] {
@@ -617,8 +855,14 @@ impl CustomOp1 for MaxPool2 {
     fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let (_, _, h, w) = x.dims4()?;
         let dx = match x.dtype() {
-            DType::F32 => tensor(with_slices::<f32, _>(&[x, g], |s| Self::bwd::<f32>(s[0], s[1], h, w))?, x.dims())?,
-            _ => tensor(with_slices::<f64, _>(&[x, g], |s| Self::bwd::<f64>(s[0], s[1], h, w))?, x.dims())?,
+            DType::F32 => tensor(
+                with_slices::<f32, _>(&[x, g], |s| Self::bwd::<f32>(s[0], s[1], h, w))?,
+                x.dims(),
+            )?,
+            _ => tensor(
+                with_slices::<f64, _>(&[x, g], |s| Self::bwd::<f64>(s[0], s[1], h, w))?,
+                x.dims(),
+            )?,
         };
         Ok(Some(dx))
     }
@@ -627,12 +871,14 @@ impl CustomOp1 for MaxPool2 {
 /// Dense convolution (kernel 1 or 3, padding k / 2) with bias, on the fast path.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     let k = w.dims4()?.2;
-    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dDense { k })
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dDense { k })
 }
 
 /// Depthwise 3x3 convolution with bias, on the fast path.
 pub fn depthwise_conv3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, DepthwiseConv3x3)
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, DepthwiseConv3x3)
 }
 
 /// 2x2 max-pooling, on the fast path.
@@ -641,8 +887,14 @@ pub fn max_pool2(x: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// Batch norm + ReLU, on the fast path.
-pub fn batch_norm_relu(x: &Tensor, gamma: &Tensor, beta: &Tensor, op: BatchNormRelu) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)
+pub fn batch_norm_relu(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    op: BatchNormRelu,
+) -> candle_core::Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)
 }
 
 /// One trunk block fused into a single op: [depthwise 3x3 ->] dense conv (k x k) -> batch
@@ -676,7 +928,11 @@ struct Packed<'a, T> {
 impl FusedBlock {
     /// Length of the packed parameter vector.
     pub fn packed_len(&self) -> usize {
-        let dw = if self.depthwise { self.ci * 9 + self.ci } else { 0 };
+        let dw = if self.depthwise {
+            self.ci * 9 + self.ci
+        } else {
+            0
+        };
         dw + self.co * self.ci * self.k * self.k + 3 * self.co
     }
 
@@ -688,11 +944,25 @@ impl FusedBlock {
         let (w, r) = r.split_at(self.co * self.ci * self.k * self.k);
         let (b, r) = r.split_at(self.co);
         let (gamma, beta) = r.split_at(self.co);
-        Packed { dw_w, dw_b, w, b, gamma, beta }
+        Packed {
+            dw_w,
+            dw_b,
+            w,
+            b,
+            gamma,
+            beta,
+        }
     }
 
     /// One sample's [depthwise ->] convolution into `sc.h2` (and `sc.h1`, `sc.col`).
-    fn sample_conv<T: Elem>(&self, xs: &[T], p: &Packed<T>, h: usize, w: usize, sc: &mut Scratch<T>) {
+    fn sample_conv<T: Elem>(
+        &self,
+        xs: &[T],
+        p: &Packed<T>,
+        h: usize,
+        w: usize,
+        sc: &mut Scratch<T>,
+    ) {
         let hw = h * w;
         if self.depthwise {
             for ch in 0..self.ci {
@@ -701,7 +971,15 @@ impl FusedBlock {
                 let src = &xs[ch * hw..(ch + 1) * hw];
                 for ky in 0..3 {
                     for kx in 0..3 {
-                        shifted_axpy(o, src, h, w, ky as isize - 1, kx as isize - 1, p.dw_w[ch * 9 + ky * 3 + kx]);
+                        shifted_axpy(
+                            o,
+                            src,
+                            h,
+                            w,
+                            ky as isize - 1,
+                            kx as isize - 1,
+                            p.dw_w[ch * 9 + ky * 3 + kx],
+                        );
                     }
                 }
             }
@@ -722,7 +1000,10 @@ impl FusedBlock {
     fn sample_bn_relu<T: Elem>(&self, hw: usize, scale: &[T], shift: &[T], sc: &mut Scratch<T>) {
         for ch in 0..self.co {
             let (k, s) = (scale[ch], shift[ch]);
-            for (o, v) in sc.y[ch * hw..(ch + 1) * hw].iter_mut().zip(&sc.h2[ch * hw..(ch + 1) * hw]) {
+            for (o, v) in sc.y[ch * hw..(ch + 1) * hw]
+                .iter_mut()
+                .zip(&sc.h2[ch * hw..(ch + 1) * hw])
+            {
                 let t = k * *v + s;
                 *o = if t > T::ZERO { t } else { T::ZERO };
             }
@@ -730,7 +1011,12 @@ impl FusedBlock {
     }
 
     /// The batch's per-channel mean and biased variance of the convolution output.
-    fn batch_stats<T: Elem>(&self, x: &[T], p: &Packed<T>, (b, ci, h, w): (usize, usize, usize, usize)) -> (Vec<f64>, Vec<f64>) {
+    fn batch_stats<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        (b, ci, h, w): (usize, usize, usize, usize),
+    ) -> (Vec<f64>, Vec<f64>) {
         let (hw, co) = (h * w, self.co);
         let mut partial = vec![0.0f64; b * 2 * co];
         partial.par_chunks_mut(2 * co).enumerate().for_each_init(
@@ -766,7 +1052,13 @@ impl FusedBlock {
 
     /// The statistics to normalize with: running (eval), or the batch's (training; saved in
     /// the op for the backward pass and handed out for the running averages).
-    fn stats<T: Elem>(&self, x: &[T], p: &Packed<T>, d: (usize, usize, usize, usize), publish: bool) -> (Vec<f64>, Vec<f64>) {
+    fn stats<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        d: (usize, usize, usize, usize),
+        publish: bool,
+    ) -> (Vec<f64>, Vec<f64>) {
         if let Some(r) = &self.bn.running {
             return r.clone();
         }
@@ -784,10 +1076,19 @@ impl FusedBlock {
         st
     }
 
-    fn scale_shift<T: Elem>(&self, p: &Packed<T>, mean: &[f64], var: &[f64]) -> (Vec<T>, Vec<T>, Vec<f64>) {
+    fn scale_shift<T: Elem>(
+        &self,
+        p: &Packed<T>,
+        mean: &[f64],
+        var: &[f64],
+    ) -> (Vec<T>, Vec<T>, Vec<f64>) {
         let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.bn.eps).sqrt()).collect();
-        let scale: Vec<T> = (0..self.co).map(|c| T::from_f64(p.gamma[c].to_f64() * invstd[c])).collect();
-        let shift: Vec<T> = (0..self.co).map(|c| T::from_f64(p.beta[c].to_f64() - mean[c] * p.gamma[c].to_f64() * invstd[c])).collect();
+        let scale: Vec<T> = (0..self.co)
+            .map(|c| T::from_f64(p.gamma[c].to_f64() * invstd[c]))
+            .collect();
+        let shift: Vec<T> = (0..self.co)
+            .map(|c| T::from_f64(p.beta[c].to_f64() - mean[c] * p.gamma[c].to_f64() * invstd[c]))
+            .collect();
         (scale, shift, invstd)
     }
 
@@ -810,7 +1111,14 @@ impl FusedBlock {
     }
 
     /// (dx or empty, dparams).
-    fn bwd<T: Elem>(&self, x: &[T], params: &[T], g: &[T], d: (usize, usize, usize, usize), want_dx: bool) -> (Vec<T>, Vec<T>) {
+    fn bwd<T: Elem>(
+        &self,
+        x: &[T],
+        params: &[T],
+        g: &[T],
+        d: (usize, usize, usize, usize),
+        want_dx: bool,
+    ) -> (Vec<T>, Vec<T>) {
         let p = self.unpack(params);
         let (b, ci, h, w) = d;
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
@@ -830,7 +1138,9 @@ impl FusedBlock {
                 for ch in 0..co {
                     let (mut a, mut ah) = (T::ZERO, T::ZERO);
                     let r = ch * hw..(ch + 1) * hw;
-                    for ((gv, yv), hv) in sc.gy[r.clone()].iter().zip(&sc.y[r.clone()]).zip(&sc.h2[r]) {
+                    for ((gv, yv), hv) in
+                        sc.gy[r.clone()].iter().zip(&sc.y[r.clone()]).zip(&sc.h2[r])
+                    {
                         if *yv > T::ZERO {
                             a += *gv;
                             ah += *gv * *hv;
@@ -850,7 +1160,9 @@ impl FusedBlock {
             }
         }
         let dbeta: Vec<f64> = sg.clone();
-        let dgamma: Vec<f64> = (0..co).map(|c| (sgh[c] - mean[c] * sg[c]) * invstd[c]).collect();
+        let dgamma: Vec<f64> = (0..co)
+            .map(|c| (sgh[c] - mean[c] * sg[c]) * invstd[c])
+            .collect();
         // gh2 = k g' + alpha h2 + beta per channel (k = gamma invstd).
         let coef: Vec<(T, T, T)> = (0..co)
             .map(|c| {
@@ -871,65 +1183,81 @@ impl FusedBlock {
         let mut pgrads = vec![T::ZERO; b * plen];
         let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
         let dx_chunk = if want_dx { ci * hw } else { 1 };
-        dx.par_chunks_mut(dx_chunk).zip(pgrads.par_chunks_mut(plen)).enumerate().for_each_init(
-            || Scratch::new(self, h, w),
-            |sc, (s, (dxs, pg))| {
-                let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                self.sample_conv(xs, &p, h, w, sc);
-                self.sample_bn_relu(hw, &scale, &shift, sc);
-                sc.gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
-                for ch in 0..co {
-                    let (k, alpha, beta) = coef[ch];
-                    let r = ch * hw..(ch + 1) * hw;
-                    for (((o, gv), yv), hv) in sc.gh2[r.clone()].iter_mut().zip(&sc.gy[r.clone()]).zip(&sc.y[r.clone()]).zip(&sc.h2[r]) {
-                        let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
-                        *o = k * gm + alpha * *hv + beta;
-                    }
-                }
-                let (dwp, rest) = pg.split_at_mut(dw_len);
-                let (dconv, dbias) = rest.split_at_mut(co * kk);
-                let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
-                let cols: &[T] = if self.k == 3 { &sc.col } else { src };
-                gemm(dconv, co, kk, hw, &sc.gh2, false, cols, true, false);
-                for ch in 0..co {
-                    let mut acc = T::ZERO;
-                    for v in &sc.gh2[ch * hw..(ch + 1) * hw] {
-                        acc += *v;
-                    }
-                    dbias[ch] = acc;
-                }
-                if self.depthwise {
-                    // gh1 = W^T gh2 (1x1 convolution), then the depthwise backward.
-                    gemm(&mut sc.gh1, ci, hw, co, p.w, true, &sc.gh2, false, false);
-                    let (ddw, ddb) = dwp.split_at_mut(ci * 9);
-                    for ch in 0..ci {
-                        let gp = &sc.gh1[ch * hw..(ch + 1) * hw];
-                        let src = &xs[ch * hw..(ch + 1) * hw];
-                        let mut sum = T::ZERO;
-                        for v in gp {
-                            sum += *v;
+        dx.par_chunks_mut(dx_chunk)
+            .zip(pgrads.par_chunks_mut(plen))
+            .enumerate()
+            .for_each_init(
+                || Scratch::new(self, h, w),
+                |sc, (s, (dxs, pg))| {
+                    let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                    self.sample_conv(xs, &p, h, w, sc);
+                    self.sample_bn_relu(hw, &scale, &shift, sc);
+                    sc.gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
+                    for ch in 0..co {
+                        let (k, alpha, beta) = coef[ch];
+                        let r = ch * hw..(ch + 1) * hw;
+                        for (((o, gv), yv), hv) in sc.gh2[r.clone()]
+                            .iter_mut()
+                            .zip(&sc.gy[r.clone()])
+                            .zip(&sc.y[r.clone()])
+                            .zip(&sc.h2[r])
+                        {
+                            let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
+                            *o = k * gm + alpha * *hv + beta;
                         }
-                        ddb[ch] = sum;
-                        for ky in 0..3 {
-                            for kx in 0..3 {
-                                let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
-                                ddw[ch * 9 + ky * 3 + kx] = shifted_dot(gp, src, h, w, dy, dxo);
-                                if want_dx {
-                                    shifted_axpy(&mut dxs[ch * hw..(ch + 1) * hw], gp, h, w, -dy, -dxo, p.dw_w[ch * 9 + ky * 3 + kx]);
+                    }
+                    let (dwp, rest) = pg.split_at_mut(dw_len);
+                    let (dconv, dbias) = rest.split_at_mut(co * kk);
+                    let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
+                    let cols: &[T] = if self.k == 3 { &sc.col } else { src };
+                    gemm(dconv, co, kk, hw, &sc.gh2, false, cols, true, false);
+                    for ch in 0..co {
+                        let mut acc = T::ZERO;
+                        for v in &sc.gh2[ch * hw..(ch + 1) * hw] {
+                            acc += *v;
+                        }
+                        dbias[ch] = acc;
+                    }
+                    if self.depthwise {
+                        // gh1 = W^T gh2 (1x1 convolution), then the depthwise backward.
+                        gemm(&mut sc.gh1, ci, hw, co, p.w, true, &sc.gh2, false, false);
+                        let (ddw, ddb) = dwp.split_at_mut(ci * 9);
+                        for ch in 0..ci {
+                            let gp = &sc.gh1[ch * hw..(ch + 1) * hw];
+                            let src = &xs[ch * hw..(ch + 1) * hw];
+                            let mut sum = T::ZERO;
+                            for v in gp {
+                                sum += *v;
+                            }
+                            ddb[ch] = sum;
+                            for ky in 0..3 {
+                                for kx in 0..3 {
+                                    let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
+                                    ddw[ch * 9 + ky * 3 + kx] = shifted_dot(gp, src, h, w, dy, dxo);
+                                    if want_dx {
+                                        shifted_axpy(
+                                            &mut dxs[ch * hw..(ch + 1) * hw],
+                                            gp,
+                                            h,
+                                            w,
+                                            -dy,
+                                            -dxo,
+                                            p.dw_w[ch * 9 + ky * 3 + kx],
+                                        );
+                                    }
                                 }
                             }
                         }
+                    } else if want_dx {
+                        if self.k == 3 {
+                            gemm(&mut sc.dcol, kk, hw, co, p.w, true, &sc.gh2, false, false);
+                            col2im3(&sc.dcol, ci, h, w, dxs);
+                        } else {
+                            gemm(dxs, kk, hw, co, p.w, true, &sc.gh2, false, false);
+                        }
                     }
-                } else if want_dx {
-                    if self.k == 3 {
-                        gemm(&mut sc.dcol, kk, hw, co, p.w, true, &sc.gh2, false, false);
-                        col2im3(&sc.dcol, ci, h, w, dxs);
-                    } else {
-                        gemm(dxs, kk, hw, co, p.w, true, &sc.gh2, false, false);
-                    }
-                }
-            },
-        );
+                },
+            );
         let mut dp = vec![T::ZERO; plen];
         for pg in pgrads.chunks(plen) {
             dp.iter_mut().zip(pg).for_each(|(a, v)| *a += *v);
@@ -969,7 +1297,11 @@ impl<T: Elem> Scratch<T> {
             gy: Vec::new(),
             gh2: z(blk.co * hw),
             gh1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
-            dcol: z(if blk.k == 3 && !blk.depthwise { kk * hw } else { 0 }),
+            dcol: z(if blk.k == 3 && !blk.depthwise {
+                kk * hw
+            } else {
+                0
+            }),
         }
     }
 }
@@ -979,29 +1311,64 @@ impl candle_core::CustomOp2 for FusedBlock {
         "fused-conv-bn-relu-pool"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = dims4(l1)?;
         if d.1 != self.ci || l2.dims() != [self.packed_len()] {
-            candle_core::bail!("fused block: input {:?} / parameters {:?} do not fit ci = {}, {} parameters", l1.dims(), l2.dims(), self.ci, self.packed_len())
+            candle_core::bail!(
+                "fused block: input {:?} / parameters {:?} do not fit ci = {}, {} parameters",
+                l1.dims(),
+                l2.dims(),
+                self.ci,
+                self.packed_len()
+            )
         }
         if d.2 < 2 || d.3 < 2 {
-            candle_core::bail!("fused block: the input {}x{} is smaller than the pooling window", d.2, d.3)
+            candle_core::bail!(
+                "fused block: the input {}x{} is smaller than the pooling window",
+                d.2,
+                d.3
+            )
         }
         let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, d)),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, d)),
+            DType::F32 => {
+                f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, d))
+            }
+            DType::F64 => {
+                f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, d))
+            }
             dt => candle_core::bail!("fused block: unsupported dtype {dt:?}"),
         };
         Ok((out, Shape::from((d.0, self.co, d.2 / 2, d.3 / 2))))
     }
 
-    fn bwd(&self, x: &Tensor, params: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let want_dx = needs_grad(x);
         macro_rules! go {
             ($t:ty) => {{
-                let (dx, dp) = with_slices::<$t, _>(&[x, params, g], |s| self.bwd::<$t>(s[0], s[1], s[2], d, want_dx))?;
-                (if want_dx { Some(tensor(dx, x.dims())?) } else { None }, Some(tensor(dp, params.dims())?))
+                let (dx, dp) = with_slices::<$t, _>(&[x, params, g], |s| {
+                    self.bwd::<$t>(s[0], s[1], s[2], d, want_dx)
+                })?;
+                (
+                    if want_dx {
+                        Some(tensor(dx, x.dims())?)
+                    } else {
+                        None
+                    },
+                    Some(tensor(dp, params.dims())?),
+                )
             }};
         }
         Ok(match x.dtype() {

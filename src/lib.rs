@@ -24,9 +24,9 @@ pub mod linalg;
 pub mod mlp;
 pub mod model;
 pub mod optim;
+pub mod parameterization;
 pub mod profile;
 pub mod schedule;
-pub mod parameterization;
 pub mod solver;
 
 pub use activation::Activation;

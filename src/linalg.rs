@@ -47,7 +47,11 @@ pub fn batched_solve(a: &Tensor, r: &Tensor) -> Result<Tensor> {
     if r.dtype() != a.dtype() {
         return Err(Error::DType {
             what: "batched_solve: right-hand side",
-            expected: if a.dtype() == DType::F32 { "f32 (as A)" } else { "f64 (as A)" },
+            expected: if a.dtype() == DType::F32 {
+                "f32 (as A)"
+            } else {
+                "f64 (as A)"
+            },
             actual: r.dtype(),
         });
     }
@@ -113,12 +117,20 @@ impl CustomOp2 for BatchedSolve {
         let (b, n, _) = l1.shape().dims3()?;
         let (_, _, k) = l2.shape().dims3()?;
         let out = match (s1, s2) {
-            (CpuStorage::F32(a), CpuStorage::F32(r)) => {
-                CpuStorage::F32(solve_all(contiguous_slice(a, l1)?, contiguous_slice(r, l2)?, b, n, k)?)
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(r)) => {
-                CpuStorage::F64(solve_all(contiguous_slice(a, l1)?, contiguous_slice(r, l2)?, b, n, k)?)
-            }
+            (CpuStorage::F32(a), CpuStorage::F32(r)) => CpuStorage::F32(solve_all(
+                contiguous_slice(a, l1)?,
+                contiguous_slice(r, l2)?,
+                b,
+                n,
+                k,
+            )?),
+            (CpuStorage::F64(a), CpuStorage::F64(r)) => CpuStorage::F64(solve_all(
+                contiguous_slice(a, l1)?,
+                contiguous_slice(r, l2)?,
+                b,
+                n,
+                k,
+            )?),
             _ => candle_core::bail!("batched_solve: f32 or f64 inputs of one dtype expected"),
         };
         Ok((out, Shape::from((b, n, k))))
@@ -139,6 +151,13 @@ impl CustomOp2 for BatchedSolve {
 }
 
 /// An identity matrix broadcast to [batch, n, n].
-pub fn batched_eye(batch: usize, n: usize, dtype: DType, device: &candle_core::Device) -> Result<Tensor> {
-    Ok(Tensor::eye(n, dtype, device)?.unsqueeze(0)?.broadcast_as((batch, n, n))?)
+pub fn batched_eye(
+    batch: usize,
+    n: usize,
+    dtype: DType,
+    device: &candle_core::Device,
+) -> Result<Tensor> {
+    Ok(Tensor::eye(n, dtype, device)?
+        .unsqueeze(0)?
+        .broadcast_as((batch, n, n))?)
 }

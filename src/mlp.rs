@@ -23,7 +23,13 @@ pub struct Mlp {
 
 impl Mlp {
     /// An MLP `input -> hidden[0] -> ... -> output` with parameters under `vb` ("0", "1", ...).
-    pub fn new(input: usize, hidden: &[usize], output: usize, init_scale: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(
+        input: usize,
+        hidden: &[usize],
+        output: usize,
+        init_scale: f64,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let mut layers = Vec::with_capacity(hidden.len() + 1);
         let mut fan_in = input;
         for (i, &h) in hidden.iter().enumerate() {

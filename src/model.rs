@@ -51,7 +51,10 @@ impl ClassifierConfig {
             return bad("in_channels", "must be at least 1".into());
         }
         if self.image_size == 0 || !self.image_size.is_multiple_of(8) {
-            return bad("image_size", format!("{} must be a positive multiple of 8", self.image_size));
+            return bad(
+                "image_size",
+                format!("{} must be a positive multiple of 8", self.image_size),
+            );
         }
         if self.features == 0 {
             return bad("features", "must be at least 1".into());
@@ -76,9 +79,18 @@ struct Conv {
 }
 
 impl Conv {
-    fn new(ci: usize, co: usize, k: usize, groups: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn new(
+        ci: usize,
+        co: usize,
+        k: usize,
+        groups: usize,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let bound = 1.0 / ((ci / groups * k * k) as f64).sqrt();
-        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
+        let init = candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
         Ok(Conv {
             w: vb.get_with_hints((co, ci / groups, k, k), "weight", init)?,
             b: vb.get_with_hints(co, "bias", init)?,
@@ -96,7 +108,8 @@ impl Conv {
             };
         }
         let co = self.w.dims()[0];
-        x.conv2d(&self.w, self.k / 2, 1, 1, self.groups)?.broadcast_add(&self.b.reshape((1, co, 1, 1))?)
+        x.conv2d(&self.w, self.k / 2, 1, 1, self.groups)?
+            .broadcast_add(&self.b.reshape((1, co, 1, 1))?)
     }
 }
 
@@ -119,32 +132,70 @@ impl BatchNorm {
         Ok(BatchNorm {
             gamma: vb.get_with_hints(c, "weight", Init::Const(1.0))?,
             beta: vb.get_with_hints(c, "bias", Init::Const(0.0))?,
-            running_mean: candle_core::Var::from_tensor(&vb.get_with_hints(c, "running_mean", Init::Const(0.0))?)?,
-            running_var: candle_core::Var::from_tensor(&vb.get_with_hints(c, "running_var", Init::Const(1.0))?)?,
+            running_mean: candle_core::Var::from_tensor(&vb.get_with_hints(
+                c,
+                "running_mean",
+                Init::Const(0.0),
+            )?)?,
+            running_var: candle_core::Var::from_tensor(&vb.get_with_hints(
+                c,
+                "running_var",
+                Init::Const(1.0),
+            )?)?,
         })
     }
 
     fn update_running(&self, mean: &[f64], var: &[f64], count: usize) -> candle_core::Result<()> {
         let unbias = count as f64 / (count.max(2) - 1) as f64;
-        let rm = self.running_mean.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
-        let rv = self.running_var.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
-        let nm: Vec<f64> = rm.iter().zip(mean).map(|(r, m)| (1.0 - BN_MOMENTUM) * r + BN_MOMENTUM * m).collect();
-        let nv: Vec<f64> = rv.iter().zip(var).map(|(r, v)| (1.0 - BN_MOMENTUM) * r + BN_MOMENTUM * v * unbias).collect();
+        let rm = self
+            .running_mean
+            .as_tensor()
+            .to_dtype(candle_core::DType::F64)?
+            .to_vec1::<f64>()?;
+        let rv = self
+            .running_var
+            .as_tensor()
+            .to_dtype(candle_core::DType::F64)?
+            .to_vec1::<f64>()?;
+        let nm: Vec<f64> = rm
+            .iter()
+            .zip(mean)
+            .map(|(r, m)| (1.0 - BN_MOMENTUM) * r + BN_MOMENTUM * m)
+            .collect();
+        let nv: Vec<f64> = rv
+            .iter()
+            .zip(var)
+            .map(|(r, v)| (1.0 - BN_MOMENTUM) * r + BN_MOMENTUM * v * unbias)
+            .collect();
         let dev = self.running_mean.device().clone();
         let dt = self.running_mean.dtype();
-        self.running_mean.set(&Tensor::new(nm.as_slice(), &dev)?.to_dtype(dt)?)?;
-        self.running_var.set(&Tensor::new(nv.as_slice(), &dev)?.to_dtype(dt)?)?;
+        self.running_mean
+            .set(&Tensor::new(nm.as_slice(), &dev)?.to_dtype(dt)?)?;
+        self.running_var
+            .set(&Tensor::new(nv.as_slice(), &dev)?.to_dtype(dt)?)?;
         Ok(())
     }
 
     /// relu(batch_norm(x)), updating the running statistics in training.
     fn forward_relu(&self, x: &Tensor, train: bool, fast: bool) -> candle_core::Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
-        let host = |v: &candle_core::Var| v.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
+        let host = |v: &candle_core::Var| {
+            v.as_tensor()
+                .to_dtype(candle_core::DType::F64)?
+                .to_vec1::<f64>()
+        };
         if fast {
             let stats: crate::kernels::BatchStats = Default::default();
-            let running = if train { None } else { Some((host(&self.running_mean)?, host(&self.running_var)?)) };
-            let op = crate::kernels::BatchNormRelu { eps: BN_EPS, running, batch_stats: stats.clone() };
+            let running = if train {
+                None
+            } else {
+                Some((host(&self.running_mean)?, host(&self.running_var)?))
+            };
+            let op = crate::kernels::BatchNormRelu {
+                eps: BN_EPS,
+                running,
+                batch_stats: stats.clone(),
+            };
             let y = crate::kernels::batch_norm_relu(x, &self.gamma, &self.beta, op)?;
             if train {
                 let st = stats.lock().ok().and_then(|g| g.clone());
@@ -157,15 +208,34 @@ impl BatchNorm {
         let shape = (1, c, 1, 1);
         let (mean, var) = if train {
             let m = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-            let v = x.broadcast_sub(&m)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-            let (mh, vh) = (m.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1()?, v.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1()?);
+            let v = x
+                .broadcast_sub(&m)?
+                .sqr()?
+                .mean_keepdim(0)?
+                .mean_keepdim(2)?
+                .mean_keepdim(3)?;
+            let (mh, vh) = (
+                m.flatten_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_vec1()?,
+                v.flatten_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_vec1()?,
+            );
             self.update_running(&mh, &vh, b * h * w)?;
             (m, v)
         } else {
-            (self.running_mean.as_tensor().reshape(shape)?, self.running_var.as_tensor().reshape(shape)?)
+            (
+                self.running_mean.as_tensor().reshape(shape)?,
+                self.running_var.as_tensor().reshape(shape)?,
+            )
         };
-        let xhat = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
-        xhat.broadcast_mul(&self.gamma.reshape(shape)?)?.broadcast_add(&self.beta.reshape(shape)?)?.relu()
+        let xhat = x
+            .broadcast_sub(&mean)?
+            .broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
+        xhat.broadcast_mul(&self.gamma.reshape(shape)?)?
+            .broadcast_add(&self.beta.reshape(shape)?)?
+            .relu()
     }
 }
 
@@ -183,31 +253,58 @@ fn max_pool2(x: &Tensor, fast: bool) -> candle_core::Result<Tensor> {
 
 /// One block: [depthwise ->] conv -> batch norm -> ReLU -> max-pool. The fast path is one
 /// fused op ([`crate::kernels::FusedBlock`]); the generic path composes candle's ops.
-fn block(x: &Tensor, dw: Option<&Conv>, conv: &Conv, bn: &BatchNorm, train: bool, fast: bool) -> candle_core::Result<Tensor> {
+fn block(
+    x: &Tensor,
+    dw: Option<&Conv>,
+    conv: &Conv,
+    bn: &BatchNorm,
+    train: bool,
+    fast: bool,
+) -> candle_core::Result<Tensor> {
     if !fast {
         let h = match dw {
             Some(dw) => dw.forward(x, false)?,
             None => x.clone(),
         };
-        return max_pool2(&bn.forward_relu(&conv.forward(&h, false)?, train, false)?, false);
+        return max_pool2(
+            &bn.forward_relu(&conv.forward(&h, false)?, train, false)?,
+            false,
+        );
     }
     let mut parts = Vec::with_capacity(6);
     if let Some(dw) = dw {
         parts.push(dw.w.flatten_all()?);
         parts.push(dw.b.clone());
     }
-    parts.extend([conv.w.flatten_all()?, conv.b.clone(), bn.gamma.clone(), bn.beta.clone()]);
+    parts.extend([
+        conv.w.flatten_all()?,
+        conv.b.clone(),
+        bn.gamma.clone(),
+        bn.beta.clone(),
+    ]);
     let params = Tensor::cat(&parts, 0)?;
-    let host = |v: &candle_core::Var| v.as_tensor().to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
+    let host = |v: &candle_core::Var| {
+        v.as_tensor()
+            .to_dtype(candle_core::DType::F64)?
+            .to_vec1::<f64>()
+    };
     let stats: crate::kernels::BatchStats = Default::default();
-    let running = if train { None } else { Some((host(&bn.running_mean)?, host(&bn.running_var)?)) };
+    let running = if train {
+        None
+    } else {
+        Some((host(&bn.running_mean)?, host(&bn.running_var)?))
+    };
     let (b, ci, h, w) = x.dims4()?;
     let op = crate::kernels::FusedBlock {
         ci,
         co: conv.w.dims()[0],
         k: conv.k,
         depthwise: dw.is_some(),
-        bn: crate::kernels::BatchNormRelu { eps: BN_EPS, running, batch_stats: stats.clone() },
+        bn: crate::kernels::BatchNormRelu {
+            eps: BN_EPS,
+            running,
+            batch_stats: stats.clone(),
+        },
     };
     let y = crate::kernels::fused_block(x, &params, op)?;
     if train {
@@ -287,7 +384,9 @@ fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor>
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let keep = 1.0 / (1.0 - p);
-    let mask: Vec<f32> = (0..xs.elem_count()).map(|_| if rng.random::<f32>() < p { 0.0 } else { keep }).collect();
+    let mask: Vec<f32> = (0..xs.elem_count())
+        .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+        .collect();
     let mask = Tensor::from_vec(mask, xs.shape(), &candle_core::Device::Cpu)?
         .to_dtype(xs.dtype())?
         .to_device(xs.device())?;
@@ -298,7 +397,12 @@ impl Trunk {
     /// The features u for `xs` in `mode`.
     pub fn forward_mode(&self, xs: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
         let train = mode.is_train();
-        let fast = self.fast_kernels && xs.device().is_cpu() && matches!(xs.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
+        let fast = self.fast_kernels
+            && xs.device().is_cpu()
+            && matches!(
+                xs.dtype(),
+                candle_core::DType::F32 | candle_core::DType::F64
+            );
         let h = block(xs, None, &self.conv1, &self.bn1, train, fast)?;
         let h = block(&h, Some(&self.dw2), &self.pw2, &self.bn2, train, fast)?;
         let h = block(&h, Some(&self.dw3), &self.pw3, &self.bn3, train, fast)?;
@@ -313,7 +417,13 @@ impl Trunk {
 
 impl ModuleT for Trunk {
     fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        let mode = if train { Mode::Train { dropout_seed: rand::random() } } else { Mode::Eval };
+        let mode = if train {
+            Mode::Train {
+                dropout_seed: rand::random(),
+            }
+        } else {
+            Mode::Eval
+        };
         self.forward_mode(xs, mode)
     }
 }
@@ -375,8 +485,16 @@ impl ImplicitClassifier {
     /// The trunk's features.
     pub fn features(&self, images: &Tensor, mode: Mode) -> Result<Tensor> {
         let (c, s) = (self.cfg.in_channels, self.cfg.image_size);
-        check_shape("classifier input", images, &[None, Some(c), Some(s), Some(s)], || format!("[batch, {c}, {s}, {s}]"))?;
-        Ok(crate::profile::time(crate::profile::Span::TrunkForward, || self.trunk.forward_mode(images, mode))?)
+        check_shape(
+            "classifier input",
+            images,
+            &[None, Some(c), Some(s), Some(s)],
+            || format!("[batch, {c}, {s}, {s}]"),
+        )?;
+        Ok(crate::profile::time(
+            crate::profile::Span::TrunkForward,
+            || self.trunk.forward_mode(images, mode),
+        )?)
     }
 
     /// Full forward pass with the equilibrium's statistics.
@@ -395,7 +513,13 @@ impl ImplicitClassifier {
 
 impl ModuleT for ImplicitClassifier {
     fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        let mode = if train { Mode::Train { dropout_seed: rand::random() } } else { Mode::Eval };
+        let mode = if train {
+            Mode::Train {
+                dropout_seed: rand::random(),
+            }
+        } else {
+            Mode::Eval
+        };
         Ok(self.forward_with_stats(xs, mode)?.logits)
     }
 }
@@ -408,7 +532,10 @@ impl ModuleT for ImplicitClassifier {
 pub fn seeded_init(varmap: &candle_nn::VarMap, seed: u64, cfg: &ClassifierConfig) -> Result<()> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let data = varmap.data().lock().map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     let last = cfg.deq.hidden.len().to_string();
@@ -418,15 +545,23 @@ pub fn seeded_init(varmap: &candle_nn::VarMap, seed: u64, cfg: &ClassifierConfig
         let n: usize = dims.iter().product();
         let parts: Vec<&str> = name.split('.').collect();
         let leaf = *parts.last().unwrap_or(&"");
-        let layer = parts.get(parts.len().wrapping_sub(2)).copied().unwrap_or("");
+        let layer = parts
+            .get(parts.len().wrapping_sub(2))
+            .copied()
+            .unwrap_or("");
         let is_bn = parts.iter().any(|p| p.starts_with("bn"));
         let is_hyper_last = parts.first() == Some(&"deq") && layer == last;
-        let values: Vec<f64> = if leaf == "running_mean" || (is_bn && leaf == "bias") || (is_hyper_last && leaf == "bias") {
+        let values: Vec<f64> = if leaf == "running_mean"
+            || (is_bn && leaf == "bias")
+            || (is_hyper_last && leaf == "bias")
+        {
             vec![0.0; n]
         } else if leaf == "running_var" || (is_bn && leaf == "weight") {
             vec![1.0; n]
         } else if is_hyper_last {
-            (0..n).map(|_| rng.random_range(-cfg.deq.init_scale..=cfg.deq.init_scale)).collect()
+            (0..n)
+                .map(|_| rng.random_range(-cfg.deq.init_scale..=cfg.deq.init_scale))
+                .collect()
         } else {
             let prefix = &name[..name.len() - leaf.len()];
             let fan_in: usize = match data.get(&format!("{prefix}weight")) {

@@ -80,7 +80,9 @@ impl OptimizerConfig {
     /// The base learning rate.
     pub fn lr(&self) -> f64 {
         match *self {
-            OptimizerConfig::Adam { lr, .. } | OptimizerConfig::AdamW { lr, .. } | OptimizerConfig::Sgd { lr, .. } => lr,
+            OptimizerConfig::Adam { lr, .. }
+            | OptimizerConfig::AdamW { lr, .. }
+            | OptimizerConfig::Sgd { lr, .. } => lr,
         }
     }
 
@@ -92,8 +94,20 @@ impl OptimizerConfig {
             return bad("optimizer.lr", format!("{lr} must be a positive number"));
         }
         match *self {
-            OptimizerConfig::Adam { beta1, beta2, eps, weight_decay, .. }
-            | OptimizerConfig::AdamW { beta1, beta2, eps, weight_decay, .. } => {
+            OptimizerConfig::Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            }
+            | OptimizerConfig::AdamW {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            } => {
                 if !(0.0..1.0).contains(&beta1) {
                     return bad("optimizer.beta1", format!("{beta1} is outside [0, 1)"));
                 }
@@ -104,15 +118,28 @@ impl OptimizerConfig {
                     return bad("optimizer.eps", format!("{eps} must be positive"));
                 }
                 if !(weight_decay >= 0.0) {
-                    return bad("optimizer.weight_decay", format!("{weight_decay} must be >= 0"));
+                    return bad(
+                        "optimizer.weight_decay",
+                        format!("{weight_decay} must be >= 0"),
+                    );
                 }
             }
-            OptimizerConfig::Sgd { momentum, weight_decay, .. } => {
+            OptimizerConfig::Sgd {
+                momentum,
+                weight_decay,
+                ..
+            } => {
                 if !(0.0..1.0).contains(&momentum) {
-                    return bad("optimizer.momentum", format!("{momentum} is outside [0, 1)"));
+                    return bad(
+                        "optimizer.momentum",
+                        format!("{momentum} is outside [0, 1)"),
+                    );
                 }
                 if !(weight_decay >= 0.0) {
-                    return bad("optimizer.weight_decay", format!("{weight_decay} must be >= 0"));
+                    return bad(
+                        "optimizer.weight_decay",
+                        format!("{weight_decay} must be >= 0"),
+                    );
                 }
             }
         }
@@ -157,7 +184,11 @@ impl Optimizer {
         let mut total = 0.0f64;
         for (_, v) in &self.vars {
             if let Some(g) = grads.get(v.as_tensor()) {
-                total += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+                total += g
+                    .sqr()?
+                    .sum_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_scalar::<f64>()?;
             }
         }
         Ok(total.sqrt())
@@ -170,14 +201,36 @@ impl Optimizer {
         self.step += 1;
         let t = self.step as i32;
         for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = if grad_scale != 1.0 {
+                (g * grad_scale)?
+            } else {
+                g.clone()
+            };
             let p = var.as_tensor();
             match self.cfg {
-                OptimizerConfig::Adam { beta1, beta2, eps, weight_decay, .. }
-                | OptimizerConfig::AdamW { beta1, beta2, eps, weight_decay, .. } => {
+                OptimizerConfig::Adam {
+                    beta1,
+                    beta2,
+                    eps,
+                    weight_decay,
+                    ..
+                }
+                | OptimizerConfig::AdamW {
+                    beta1,
+                    beta2,
+                    eps,
+                    weight_decay,
+                    ..
+                } => {
                     let decoupled = matches!(self.cfg, OptimizerConfig::AdamW { .. });
-                    let g = if !decoupled && weight_decay > 0.0 { (g + (p * weight_decay)?)? } else { g };
+                    let g = if !decoupled && weight_decay > 0.0 {
+                        (g + (p * weight_decay)?)?
+                    } else {
+                        g
+                    };
                     let m = match &self.m[i] {
                         Some(m) => ((m * beta1)? + (&g * (1.0 - beta1))?)?,
                         None => (&g * (1.0 - beta1))?,
@@ -197,14 +250,27 @@ impl Optimizer {
                     self.m[i] = Some(m);
                     self.v[i] = Some(v);
                 }
-                OptimizerConfig::Sgd { momentum, weight_decay, nesterov, .. } => {
-                    let g = if weight_decay > 0.0 { (g + (p * weight_decay)?)? } else { g };
+                OptimizerConfig::Sgd {
+                    momentum,
+                    weight_decay,
+                    nesterov,
+                    ..
+                } => {
+                    let g = if weight_decay > 0.0 {
+                        (g + (p * weight_decay)?)?
+                    } else {
+                        g
+                    };
                     let dir = if momentum > 0.0 {
                         let buf = match &self.m[i] {
                             Some(b) => ((b * momentum)? + &g)?,
                             None => g.clone(),
                         };
-                        let d = if nesterov { (&g + (&buf * momentum)?)? } else { buf.clone() };
+                        let d = if nesterov {
+                            (&g + (&buf * momentum)?)?
+                        } else {
+                            buf.clone()
+                        };
                         self.m[i] = Some(buf);
                         d
                     } else {
@@ -237,7 +303,9 @@ impl Optimizer {
         for (i, (name, var)) in self.vars.iter().enumerate() {
             for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 *slot = match state.get(&format!("{prefix}.{name}")) {
-                    Some(t) if t.dims() == var.dims() => Some(t.to_dtype(var.dtype())?.to_device(var.device())?),
+                    Some(t) if t.dims() == var.dims() => {
+                        Some(t.to_dtype(var.dtype())?.to_device(var.device())?)
+                    }
                     Some(t) => {
                         return Err(Error::Shape {
                             what: "optimizer state",

@@ -86,14 +86,18 @@ impl ParamConfig {
             });
         }
         match self.diagonal {
-            DiagonalMap::Exp { bound } if !(bound > 0.0 && bound.is_finite()) => Err(Error::Config {
-                field: "diagonal.bound",
-                reason: format!("{bound} must be a positive number"),
-            }),
-            DiagonalMap::Clamped { floor } if !(floor > 0.0 && floor.is_finite()) => Err(Error::Config {
-                field: "diagonal.floor",
-                reason: format!("{floor} must be a positive number"),
-            }),
+            DiagonalMap::Exp { bound } if !(bound > 0.0 && bound.is_finite()) => {
+                Err(Error::Config {
+                    field: "diagonal.bound",
+                    reason: format!("{bound} must be a positive number"),
+                })
+            }
+            DiagonalMap::Clamped { floor } if !(floor > 0.0 && floor.is_finite()) => {
+                Err(Error::Config {
+                    field: "diagonal.floor",
+                    reason: format!("{floor} must be a positive number"),
+                })
+            }
             _ => Ok(()),
         }
     }
@@ -152,8 +156,14 @@ pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synapt
             })
         }
     };
-    for (what, t) in [("free variable Z", &free.z), ("free variable Y", &free.y), ("free variable V", &free.v)] {
-        check_shape(what, t, &[Some(b), Some(n), Some(n)], || format!("[{b}, {n}, {n}]"))?;
+    for (what, t) in [
+        ("free variable Z", &free.z),
+        ("free variable Y", &free.y),
+        ("free variable V", &free.v),
+    ] {
+        check_shape(what, t, &[Some(b), Some(n), Some(n)], || {
+            format!("[{b}, {n}, {n}]")
+        })?;
         if t.dtype() != free.d.dtype() {
             return Err(Error::DType {
                 what,

@@ -19,7 +19,13 @@ pub enum Span {
     Adjoint,
 }
 
-const SPANS: [Span; 5] = [Span::TrunkForward, Span::Hypernetworks, Span::Parameterization, Span::Solve, Span::Adjoint];
+const SPANS: [Span; 5] = [
+    Span::TrunkForward,
+    Span::Hypernetworks,
+    Span::Parameterization,
+    Span::Solve,
+    Span::Adjoint,
+];
 static NANOS: [AtomicU64; 5] = [const { AtomicU64::new(0) }; 5];
 
 impl Span {
@@ -45,5 +51,13 @@ pub fn time<T>(span: Span, f: impl FnOnce() -> T) -> T {
 
 /// The accumulated seconds of every span, then resets them.
 pub fn take() -> Vec<(Span, f64)> {
-    SPANS.iter().map(|&s| (s, NANOS[s as usize].swap(0, Ordering::Relaxed) as f64 * 1e-9)).collect()
+    SPANS
+        .iter()
+        .map(|&s| {
+            (
+                s,
+                NANOS[s as usize].swap(0, Ordering::Relaxed) as f64 * 1e-9,
+            )
+        })
+        .collect()
 }

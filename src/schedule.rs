@@ -48,12 +48,19 @@ impl Schedule {
                     return bad("schedule.gamma", format!("{gamma} must be positive"));
                 }
             }
-            Schedule::OneCycle { max_lr, peak_fraction, final_lr } => {
+            Schedule::OneCycle {
+                max_lr,
+                peak_fraction,
+                final_lr,
+            } => {
                 if !(max_lr > 0.0) {
                     return bad("schedule.max_lr", format!("{max_lr} must be positive"));
                 }
                 if !(peak_fraction > 0.0 && peak_fraction < 1.0) {
-                    return bad("schedule.peak_fraction", format!("{peak_fraction} is outside (0, 1)"));
+                    return bad(
+                        "schedule.peak_fraction",
+                        format!("{peak_fraction} is outside (0, 1)"),
+                    );
                 }
                 if !(final_lr > 0.0) {
                     return bad("schedule.final_lr", format!("{final_lr} must be positive"));
@@ -71,18 +78,28 @@ impl Schedule {
 
     /// The rate at global step `step` (0-based) of epoch `epoch`, of `total` steps in all.
     pub fn lr(&self, base: f64, step: usize, epoch: usize, total: usize) -> f64 {
-        let frac = if total > 1 { step as f64 / (total - 1) as f64 } else { 0.0 };
+        let frac = if total > 1 {
+            step as f64 / (total - 1) as f64
+        } else {
+            0.0
+        };
         match *self {
             Schedule::Constant => base,
             Schedule::Step { step_size, gamma } => base * gamma.powi((epoch / step_size) as i32),
-            Schedule::OneCycle { max_lr, peak_fraction, final_lr } => {
+            Schedule::OneCycle {
+                max_lr,
+                peak_fraction,
+                final_lr,
+            } => {
                 if frac <= peak_fraction {
                     base + (max_lr - base) * frac / peak_fraction
                 } else {
                     max_lr + (final_lr - max_lr) * (frac - peak_fraction) / (1.0 - peak_fraction)
                 }
             }
-            Schedule::Cosine { min_lr } => min_lr + 0.5 * (base - min_lr) * (1.0 + (std::f64::consts::PI * frac).cos()),
+            Schedule::Cosine { min_lr } => {
+                min_lr + 0.5 * (base - min_lr) * (1.0 + (std::f64::consts::PI * frac).cos())
+            }
         }
     }
 }

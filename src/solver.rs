@@ -47,7 +47,9 @@ impl Equilibrium {
                 })
             }
         };
-        check_shape("equilibrium: b", &b, &[Some(bs), Some(n)], || format!("[{bs}, {n}]"))?;
+        check_shape("equilibrium: b", &b, &[Some(bs), Some(n)], || {
+            format!("[{bs}, {n}]")
+        })?;
         if b.dtype() != w.dtype() {
             return Err(Error::DType {
                 what: "equilibrium: b",
@@ -163,10 +165,16 @@ impl SolverConfig {
             return bad("anderson_m", "must be at least 1".into());
         }
         if !(self.anderson_lam >= 0.0 && self.anderson_lam.is_finite()) {
-            return bad("anderson_lam", format!("{} must be >= 0", self.anderson_lam));
+            return bad(
+                "anderson_lam",
+                format!("{} must be >= 0", self.anderson_lam),
+            );
         }
         if !(self.anderson_beta > 0.0 && self.anderson_beta <= 1.0) {
-            return bad("anderson_beta", format!("{} is outside (0, 1]", self.anderson_beta));
+            return bad(
+                "anderson_beta",
+                format!("{} is outside (0, 1]", self.anderson_beta),
+            );
         }
         Ok(())
     }
@@ -213,7 +221,11 @@ impl SolveStats {
         if self.status.is_empty() {
             return 1.0;
         }
-        self.status.iter().filter(|s| **s == SampleStatus::Converged).count() as f64 / self.status.len() as f64
+        self.status
+            .iter()
+            .filter(|s| **s == SampleStatus::Converged)
+            .count() as f64
+            / self.status.len() as f64
     }
 
     /// Mean number of iterations.
@@ -231,12 +243,21 @@ impl SolveStats {
 
     /// Largest final residual (NaN if any sample diverged).
     pub fn max_residual(&self) -> f64 {
-        self.residual.iter().copied().fold(0.0, |a, b| if b.is_nan() || a.is_nan() { f64::NAN } else { a.max(b) })
+        self.residual.iter().copied().fold(0.0, |a, b| {
+            if b.is_nan() || a.is_nan() {
+                f64::NAN
+            } else {
+                a.max(b)
+            }
+        })
     }
 
     /// Number of samples that diverged.
     pub fn diverged(&self) -> usize {
-        self.status.iter().filter(|s| **s == SampleStatus::Diverged).count()
+        self.status
+            .iter()
+            .filter(|s| **s == SampleStatus::Diverged)
+            .count()
     }
 
     /// Appends another batch's statistics.
@@ -251,7 +272,12 @@ impl SolveStats {
 /// on the host.
 fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
     let num = (fx - x)?.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?;
-    let den = fx.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?.maximum(1e-6)?;
+    let den = fx
+        .to_dtype(DType::F64)?
+        .sqr()?
+        .sum(1)?
+        .sqrt()?
+        .maximum(1e-6)?;
     Ok((num.to_vec1::<f64>()?, (num / den)?.to_vec1::<f64>()?))
 }
 
@@ -302,7 +328,11 @@ impl PeacemanRachford {
         let eye = batched_eye(b, n, prob.w.dtype(), prob.w.device())?;
         let a = ((&eye * (1.0 + alpha))? - (&prob.w * alpha)?)?;
         let resolvent = batched_solve(&a, &eye.contiguous()?)?;
-        Ok(PeacemanRachford { alpha, resolvent, u: x0.clone() })
+        Ok(PeacemanRachford {
+            alpha,
+            resolvent,
+            u: x0.clone(),
+        })
     }
 }
 
@@ -341,7 +371,9 @@ fn anderson_weights(h: &[Vec<f64>], lam: f64) -> Option<Vec<f64>> {
     let reg = lam * trace / k as f64 + 1e-30;
     let mut a: Vec<Vec<f64>> = (0..k)
         .map(|i| {
-            let mut row: Vec<f64> = (0..k).map(|j| h[i][j] + if i == j { reg } else { 0.0 }).collect();
+            let mut row: Vec<f64> = (0..k)
+                .map(|j| h[i][j] + if i == j { reg } else { 0.0 })
+                .collect();
             row.push(1.0);
             row
         })
@@ -375,7 +407,11 @@ fn anderson_weights(h: &[Vec<f64>], lam: f64) -> Option<Vec<f64>> {
 
 impl Method for Anderson {
     fn step(&mut self, _prob: &Equilibrium, x: &Tensor, fx: &Tensor) -> Result<Tensor> {
-        let g = if self.a == 1.0 { fx.clone() } else { ((x * (1.0 - self.a))? + (fx * self.a)?)? };
+        let g = if self.a == 1.0 {
+            fx.clone()
+        } else {
+            ((x * (1.0 - self.a))? + (fx * self.a)?)?
+        };
         if self.xs.len() == self.m {
             self.xs.pop_front();
             self.gs.pop_front();
@@ -433,15 +469,24 @@ impl Method for Anderson {
 /// assert_eq!(stats.converged_fraction(), 1.0);
 /// # Ok::<(), contractive_deq::Error>(())
 /// ```
-pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> Result<(Tensor, SolveStats)> {
+pub fn solve(
+    problem: &Equilibrium,
+    cfg: &SolverConfig,
+    x0: Option<&Tensor>,
+) -> Result<(Tensor, SolveStats)> {
     cfg.validate()?;
     let (bs, n) = (problem.batch(), problem.dim());
     if bs == 0 {
-        return Ok((Tensor::zeros((0, n), problem.w.dtype(), problem.w.device())?, SolveStats::default()));
+        return Ok((
+            Tensor::zeros((0, n), problem.w.dtype(), problem.w.device())?,
+            SolveStats::default(),
+        ));
     }
     let mut x = match x0 {
         Some(x0) => {
-            check_shape("solver: initial point", x0, &[Some(bs), Some(n)], || format!("[{bs}, {n}]"))?;
+            check_shape("solver: initial point", x0, &[Some(bs), Some(n)], || {
+                format!("[{bs}, {n}]")
+            })?;
             x0.to_dtype(problem.w.dtype())?
         }
         None => Tensor::zeros((bs, n), problem.w.dtype(), problem.w.device())?,
@@ -451,7 +496,10 @@ pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> 
         SolverKind::ForwardIteration => Box::new(ForwardIteration { a: cfg.damping }),
         SolverKind::PeacemanRachford => {
             let pr = PeacemanRachford::new(&prob, &x, cfg.alpha)?;
-            x = prob.activation.scaled_prox(&x, cfg.alpha).expect("checked")?;
+            x = prob
+                .activation
+                .scaled_prox(&x, cfg.alpha)
+                .expect("checked")?;
             Box::new(pr)
         }
         SolverKind::Anderson => Box::new(Anderson {
@@ -495,7 +543,8 @@ pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> 
                     best[s] = r;
                     last_gain[s] = it;
                 }
-                (cfg.stall_patience > 0 && it - last_gain[s] >= cfg.stall_patience).then_some(SampleStatus::Stalled)
+                (cfg.stall_patience > 0 && it - last_gain[s] >= cfg.stall_patience)
+                    .then_some(SampleStatus::Stalled)
             };
             match status {
                 Some(st) => {
@@ -510,7 +559,11 @@ pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> 
         }
         let (mut x_a, mut fx_a) = (x, fx);
         if keep.len() < active.len() {
-            let idx = Tensor::from_vec(keep.iter().map(|&j| j as u32).collect::<Vec<_>>(), keep.len(), prob.w.device())?;
+            let idx = Tensor::from_vec(
+                keep.iter().map(|&j| j as u32).collect::<Vec<_>>(),
+                keep.len(),
+                prob.w.device(),
+            )?;
             prob = prob.select(&idx)?;
             x_a = x_a.index_select(&idx, 0)?;
             fx_a = fx_a.index_select(&idx, 0)?;
@@ -519,6 +572,9 @@ pub fn solve(problem: &Equilibrium, cfg: &SolverConfig, x0: Option<&Tensor>) -> 
         }
         x = method.step(&prob, &x_a, &fx_a)?;
     }
-    let rows: Vec<Tensor> = rows.into_iter().map(|r| r.expect("every sample ends with a status")).collect();
+    let rows: Vec<Tensor> = rows
+        .into_iter()
+        .map(|r| r.expect("every sample ends with a status"))
+        .collect();
     Ok((Tensor::stack(&rows, 0)?, stats))
 }

@@ -60,10 +60,21 @@ fn certificate_is_tight_and_fails_for_a_larger_rate() {
     // c the same (W, P, Q) must fail, otherwise the check could not fail at all.
     let mut r = rng(7);
     let free = free_vars(&mut r, 1, 8, 1.0);
-    let syn = synaptic_matrix(&free, &ParamConfig { c: 0.01, ..Default::default() }).unwrap();
+    let syn = synaptic_matrix(
+        &free,
+        &ParamConfig {
+            c: 0.01,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     assert!(certify_sample(&syn, 0, 0.01).unwrap().certified(1e-9));
     let rep = certify_sample(&syn, 0, 0.9).unwrap();
-    assert!(rep.relative() > 1e-6, "c = 0.9 should not certify a W built for c = 0.01: {}", rep.relative());
+    assert!(
+        rep.relative() > 1e-6,
+        "c = 0.9 should not certify a W built for c = 0.01: {}",
+        rep.relative()
+    );
 }
 
 #[test]
@@ -78,30 +89,57 @@ fn skew_symmetric_counterexample_does_not_certify() {
     let cert = Certificate::s_contraction(1e-6);
     for _ in 0..2000 {
         let p = random_spd(&mut r, 2, 1e-3);
-        let q: Vec<f64> = (0..2).map(|_| 10f64.powf(r.random_range(-3.0..3.0))).collect();
+        let q: Vec<f64> = (0..2)
+            .map(|_| 10f64.powf(r.random_range(-3.0..3.0)))
+            .collect();
         let rep = cert.evaluate(wm, p.as_ref(), &q).unwrap();
-        assert!(rep.max_eigenvalue > 0.0, "certified the counterexample with P={p:?} q={q:?}");
+        assert!(
+            rep.max_eigenvalue > 0.0,
+            "certified the counterexample with P={p:?} q={q:?}"
+        );
     }
 }
 
 /// Random (W, P, Q) that satisfy the firing-rate discrete-time CONE certificate (the smallest
 /// set): Q = P diagonal-dominant and W small enough in the Q-norm.
-fn disc_cone_sample(r: &mut rand_chacha::ChaCha8Rng, n: usize, rho: f64) -> (Mat<f64>, Mat<f64>, Vec<f64>) {
-    let q: Vec<f64> = (0..n).map(|_| 10f64.powf(r.random_range(-1.0..1.0))).collect();
+fn disc_cone_sample(
+    r: &mut rand_chacha::ChaCha8Rng,
+    n: usize,
+    rho: f64,
+) -> (Mat<f64>, Mat<f64>, Vec<f64>) {
+    let q: Vec<f64> = (0..n)
+        .map(|_| 10f64.powf(r.random_range(-1.0..1.0)))
+        .collect();
     // P <= Q: P = Q^{1/2} (s K) Q^{1/2} with ||s K|| <= 1, K SPD.
     let k = random_spd(r, n, 0.1);
     let knorm = k.singular_values().unwrap()[0];
-    let p = Mat::from_fn(n, n, |i, j| q[i].sqrt() * 0.9 * k[(i, j)] / knorm * q[j].sqrt());
+    let p = Mat::from_fn(n, n, |i, j| {
+        q[i].sqrt() * 0.9 * k[(i, j)] / knorm * q[j].sqrt()
+    });
     // W^T Q W <= rho^2 P: W = Q^{-1/2} X P^{1/2}-ish; simplest: scale a random W until it holds.
     let mut w = mat(&randn(r, &[n, n], 1.0).to_vec2::<f64>().unwrap());
-    let cert = Certificate { model: Model::FiringRate, nonlinearity: Nonlinearity::Cone, time: Time::Discrete { rho } };
+    let cert = Certificate {
+        model: Model::FiringRate,
+        nonlinearity: Nonlinearity::Cone,
+        time: Time::Discrete { rho },
+    };
     for _ in 0..200 {
-        if cert.evaluate(w.as_ref(), p.as_ref(), &q).unwrap().max_eigenvalue <= 0.0 {
+        if cert
+            .evaluate(w.as_ref(), p.as_ref(), &q)
+            .unwrap()
+            .max_eigenvalue
+            <= 0.0
+        {
             break;
         }
         w = 0.7 * &w;
     }
-    assert!(cert.evaluate(w.as_ref(), p.as_ref(), &q).unwrap().max_eigenvalue <= 0.0);
+    assert!(
+        cert.evaluate(w.as_ref(), p.as_ref(), &q)
+            .unwrap()
+            .max_eigenvalue
+            <= 0.0
+    );
     (w, p, q)
 }
 
@@ -118,26 +156,55 @@ fn inclusions_and_duality_hold_on_random_samples() {
         let c = (1.0 - rho * rho) / 2.0;
         let (w, p, q) = disc_cone_sample(&mut r, n, rho);
         let (w, p) = (w.as_ref(), p.as_ref());
-        let cert = |model, nonlinearity, time| Certificate { model, nonlinearity, time };
+        let cert = |model, nonlinearity, time| Certificate {
+            model,
+            nonlinearity,
+            time,
+        };
         let (fr, hop) = (Model::FiringRate, Model::Hopfield);
         let (cone, mone) = (Nonlinearity::Cone, Nonlinearity::Mone);
         let (disc, cts) = (Time::Discrete { rho }, Time::Continuous { c });
         // Discrete CONE -> discrete MONE and continuous CONE -> continuous MONE (same P, Q).
-        assert!(holds(cert(fr, mone, disc), w, p, &q), "case {case}: CONE => MONE (discrete)");
-        assert!(holds(cert(fr, cone, cts), w, p, &q), "case {case}: discrete => continuous (CONE)");
-        assert!(holds(cert(fr, mone, cts), w, p, &q), "case {case}: discrete => continuous (MONE)");
+        assert!(
+            holds(cert(fr, mone, disc), w, p, &q),
+            "case {case}: CONE => MONE (discrete)"
+        );
+        assert!(
+            holds(cert(fr, cone, cts), w, p, &q),
+            "case {case}: discrete => continuous (CONE)"
+        );
+        assert!(
+            holds(cert(fr, mone, cts), w, p, &q),
+            "case {case}: discrete => continuous (MONE)"
+        );
         // Duality: W firing-rate with (P, Q) <=> W^T Hopfield with (P^-1, Q^-1) in continuous time.
         let pinv = p.partial_piv_lu().inverse();
         let qinv: Vec<f64> = q.iter().map(|v| 1.0 / v).collect();
         let wt = w.transpose();
-        assert!(holds(cert(hop, mone, cts), wt, pinv.as_ref(), &qinv), "case {case}: duality (cts MONE)");
-        assert!(holds(cert(hop, cone, cts), wt, pinv.as_ref(), &qinv), "case {case}: duality (cts CONE)");
+        assert!(
+            holds(cert(hop, mone, cts), wt, pinv.as_ref(), &qinv),
+            "case {case}: duality (cts MONE)"
+        );
+        assert!(
+            holds(cert(hop, cone, cts), wt, pinv.as_ref(), &qinv),
+            "case {case}: duality (cts CONE)"
+        );
         // Discrete MONE: P' = rho^-2 P^-1, Q' = Q^-1.
         let pd = &pinv * faer::Scale(1.0 / (rho * rho));
-        assert!(holds(cert(hop, mone, disc), wt, pd.as_ref(), &qinv), "case {case}: duality (disc MONE)");
+        assert!(
+            holds(cert(hop, mone, disc), wt, pd.as_ref(), &qinv),
+            "case {case}: duality (disc MONE)"
+        );
         // Discrete CONE reduces to Schur diagonal stability: Q' = Q^-1, P' = rho^-2 Q^-1.
-        let qd = Mat::from_fn(n, n, |i, j| if i == j { qinv[i] / (rho * rho) } else { 0.0 });
-        assert!(holds(cert(hop, cone, disc), wt, qd.as_ref(), &qinv), "case {case}: duality (disc CONE)");
+        let qd = Mat::from_fn(
+            n,
+            n,
+            |i, j| if i == j { qinv[i] / (rho * rho) } else { 0.0 },
+        );
+        assert!(
+            holds(cert(hop, cone, disc), wt, qd.as_ref(), &qinv),
+            "case {case}: duality (disc CONE)"
+        );
         // And the Hopfield MONE continuous certificate of W^T then gives back the firing-rate one.
         assert!(holds(cert(fr, mone, cts), w, p, &q));
     }
@@ -147,9 +214,13 @@ fn inclusions_and_duality_hold_on_random_samples() {
 fn mismatched_sizes_are_errors() {
     let w = Mat::<f64>::zeros(3, 3);
     let p = Mat::<f64>::identity(2, 2);
-    let err = Certificate::s_contraction(0.1).evaluate(w.as_ref(), p.as_ref(), &[1.0; 3]).unwrap_err();
+    let err = Certificate::s_contraction(0.1)
+        .evaluate(w.as_ref(), p.as_ref(), &[1.0; 3])
+        .unwrap_err();
     assert!(err.to_string().contains("P"), "{err}");
-    let err = Certificate::s_contraction(0.1).evaluate(w.as_ref(), Mat::<f64>::identity(3, 3).as_ref(), &[1.0; 2]).unwrap_err();
+    let err = Certificate::s_contraction(0.1)
+        .evaluate(w.as_ref(), Mat::<f64>::identity(3, 3).as_ref(), &[1.0; 2])
+        .unwrap_err();
     assert!(err.to_string().contains("Q"), "{err}");
 }
 
@@ -164,20 +235,38 @@ fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
     let mut r = rng(5);
     for scale in [1e-2, 1.0, 1e2, 1e4] {
         let free = free_vars(&mut r, 4, 8, scale);
-        let cfg = ParamConfig { c: 0.01, eps: 1e-3, diagonal: DiagonalMap::Exp { bound }, r_max: rmax };
+        let cfg = ParamConfig {
+            c: 0.01,
+            eps: 1e-3,
+            diagonal: DiagonalMap::Exp { bound },
+            r_max: rmax,
+        };
         let syn = synaptic_matrix(&free, &cfg).unwrap();
         for i in 0..4 {
             let w = syn.w.get(i).unwrap().to_vec2::<f64>().unwrap();
             let wm = mat(&w);
             let norm = wm.singular_values().unwrap()[0];
-            assert!(norm <= limit * (1.0 + 1e-9), "scale {scale}: ||W|| = {norm} > {limit}");
+            assert!(
+                norm <= limit * (1.0 + 1e-9),
+                "scale {scale}: ||W|| = {norm} > {limit}"
+            );
             assert!(certify_sample(&syn, i, 0.01).unwrap().certified(1e-9));
         }
         // Without the bound the same V give an unbounded W.
-        let unb = synaptic_matrix(&free, &ParamConfig { r_max: f64::INFINITY, ..cfg }).unwrap();
+        let unb = synaptic_matrix(
+            &free,
+            &ParamConfig {
+                r_max: f64::INFINITY,
+                ..cfg
+            },
+        )
+        .unwrap();
         let w = mat(&unb.w.get(0).unwrap().to_vec2::<f64>().unwrap());
         if scale >= 1e2 {
-            assert!(w.singular_values().unwrap()[0] > limit, "the unbounded map should exceed the bound at scale {scale}");
+            assert!(
+                w.singular_values().unwrap()[0] > limit,
+                "the unbounded map should exceed the bound at scale {scale}"
+            );
         }
     }
 }

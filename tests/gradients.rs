@@ -24,7 +24,11 @@ fn tight(method: SolverKind) -> SolverConfig {
         method,
         max_iter: 20000,
         tol: 1e-13,
-        damping: if method == SolverKind::ForwardIteration { 0.05 } else { 1.0 },
+        damping: if method == SolverKind::ForwardIteration {
+            0.05
+        } else {
+            1.0
+        },
         stall_patience: 0,
         ..Default::default()
     }
@@ -42,14 +46,26 @@ impl Problem {
         let f = free_vars(&mut r, b, n, 0.4);
         let bias = randn(&mut r, &[b, n], 1.0);
         let weights = randn(&mut r, &[b, n], 1.0);
-        let vars = [f.d, f.z, f.y, f.v, bias].iter().map(|t| Var::from_tensor(t).unwrap()).collect();
-        Problem { vars, weights, activation }
+        let vars = [f.d, f.z, f.y, f.v, bias]
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        Problem {
+            vars,
+            weights,
+            activation,
+        }
     }
 
     fn free(&self) -> (FreeVariables, Tensor) {
         let t: Vec<Tensor> = self.vars.iter().map(|v| v.as_tensor().clone()).collect();
         (
-            FreeVariables { d: t[0].clone(), z: t[1].clone(), y: t[2].clone(), v: t[3].clone() },
+            FreeVariables {
+                d: t[0].clone(),
+                z: t[1].clone(),
+                y: t[2].clone(),
+                v: t[3].clone(),
+            },
             t[4].clone(),
         )
     }
@@ -61,7 +77,12 @@ impl Problem {
         let prob = Equilibrium::new(syn.w.detach(), b.detach(), self.activation).unwrap();
         let (x, stats) = solve(&prob, solver, None).unwrap();
         assert_eq!(stats.converged_fraction(), 1.0, "{stats:?}");
-        (x * &self.weights).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        (x * &self.weights)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
     }
 
     /// Analytic gradient of L with respect to all variables, flattened.
@@ -71,7 +92,14 @@ impl Problem {
         let prob = Equilibrium::new(syn.w.detach(), b.detach(), self.activation).unwrap();
         let (xstar, st) = solve(&prob, solver, None).unwrap();
         assert_eq!(st.converged_fraction(), 1.0, "{solver:?}: {st:?}");
-        let op = ImplicitGrad::new(self.activation, mode, SolverConfig { tol: 1e-14, ..tight(SolverKind::Anderson) });
+        let op = ImplicitGrad::new(
+            self.activation,
+            mode,
+            SolverConfig {
+                tol: 1e-14,
+                ..tight(SolverKind::Anderson)
+            },
+        );
         let x = op.attach(&syn.w, &b, &xstar).unwrap();
         let loss = (x * &self.weights).unwrap().sum_all().unwrap();
         self.collect(&loss.backward().unwrap())
@@ -81,7 +109,11 @@ impl Problem {
     fn unrolled_grad(&self, iters: usize, a: f64) -> Vec<f64> {
         let (free, b) = self.free();
         let syn = synaptic_matrix(&free, &PARAM).unwrap();
-        let prob = Equilibrium { w: syn.w, b: b.clone(), activation: self.activation };
+        let prob = Equilibrium {
+            w: syn.w,
+            b: b.clone(),
+            activation: self.activation,
+        };
         let mut x = b.zeros_like().unwrap();
         for _ in 0..iters {
             x = ((&x * (1.0 - a)).unwrap() + (prob.map(&x).unwrap() * a).unwrap()).unwrap();
@@ -93,7 +125,15 @@ impl Problem {
     fn collect(&self, grads: &candle_core::backprop::GradStore) -> Vec<f64> {
         self.vars
             .iter()
-            .flat_map(|v| grads.get(v.as_tensor()).expect("gradient reaches every variable").flatten_all().unwrap().to_vec1::<f64>().unwrap())
+            .flat_map(|v| {
+                grads
+                    .get(v.as_tensor())
+                    .expect("gradient reaches every variable")
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap()
+            })
             .collect()
     }
 
@@ -101,44 +141,71 @@ impl Problem {
         let h = 1e-6;
         let mut g = Vec::new();
         for v in &self.vars {
-            let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let base = v
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
             let shape = v.as_tensor().shape().clone();
             for i in 0..base.len() {
                 let mut p = base.clone();
                 p[i] += h;
-                v.set(&Tensor::from_vec(p.clone(), &shape, &Device::Cpu).unwrap()).unwrap();
+                v.set(&Tensor::from_vec(p.clone(), &shape, &Device::Cpu).unwrap())
+                    .unwrap();
                 let lp = self.loss_value(solver);
                 p[i] -= 2.0 * h;
-                v.set(&Tensor::from_vec(p, &shape, &Device::Cpu).unwrap()).unwrap();
+                v.set(&Tensor::from_vec(p, &shape, &Device::Cpu).unwrap())
+                    .unwrap();
                 let lm = self.loss_value(solver);
                 g.push((lp - lm) / (2.0 * h));
             }
-            v.set(&Tensor::from_vec(base, &shape, &Device::Cpu).unwrap()).unwrap();
+            v.set(&Tensor::from_vec(base, &shape, &Device::Cpu).unwrap())
+                .unwrap();
         }
         g
     }
 }
 
 fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
     num / den.max(1e-300)
 }
 
 #[test]
 fn implicit_gradient_matches_finite_differences_for_every_solver_and_mode() {
-    for (seed, act) in [(1u64, Activation::Relu), (2, Activation::Tanh), (3, Activation::LeakyRelu { slope: 0.1 })] {
+    for (seed, act) in [
+        (1u64, Activation::Relu),
+        (2, Activation::Tanh),
+        (3, Activation::LeakyRelu { slope: 0.1 }),
+    ] {
         let p = Problem::new(seed, 2, 5, act);
         let fd = p.finite_difference(&tight(SolverKind::Anderson));
-        assert!(fd.iter().map(|v| v.abs()).fold(0.0, f64::max) > 1e-3, "the loss must depend on the variables");
-        for method in [SolverKind::ForwardIteration, SolverKind::PeacemanRachford, SolverKind::Anderson] {
+        assert!(
+            fd.iter().map(|v| v.abs()).fold(0.0, f64::max) > 1e-3,
+            "the loss must depend on the variables"
+        );
+        for method in [
+            SolverKind::ForwardIteration,
+            SolverKind::PeacemanRachford,
+            SolverKind::Anderson,
+        ] {
             if method == SolverKind::PeacemanRachford && act == Activation::Tanh {
                 continue; // no closed-form prox for tanh: refused with an error (tested in solvers.rs)
             }
             for mode in [BackwardMode::Direct, BackwardMode::Iterative] {
                 let g = p.implicit_grad(&tight(method), mode);
                 let e = rel_err(&g, &fd);
-                assert!(e < 1e-5, "{act:?} {method:?} {mode:?}: relative error {e:e} against finite differences");
+                assert!(
+                    e < 1e-5,
+                    "{act:?} {method:?} {mode:?}: relative error {e:e} against finite differences"
+                );
             }
         }
     }
@@ -152,7 +219,10 @@ fn implicit_gradient_matches_unrolled_autograd() {
         for mode in [BackwardMode::Direct, BackwardMode::Iterative] {
             let g = p.implicit_grad(&tight(SolverKind::Anderson), mode);
             let e = rel_err(&g, &unrolled);
-            assert!(e < 1e-6, "{act:?} {mode:?}: relative error {e:e} against unrolled autograd");
+            assert!(
+                e < 1e-6,
+                "{act:?} {mode:?}: relative error {e:e} against unrolled autograd"
+            );
         }
     }
 }
@@ -160,15 +230,42 @@ fn implicit_gradient_matches_unrolled_autograd() {
 #[test]
 fn batched_solve_gradient_matches_finite_differences() {
     let mut r = rng(9);
-    let a0 = (randn(&mut r, &[2, 4, 4], 1.0) + Tensor::eye(4, DType::F64, &Device::Cpu).unwrap().unsqueeze(0).unwrap().broadcast_as((2, 4, 4)).unwrap() * 3.0).unwrap();
+    let a0 = (randn(&mut r, &[2, 4, 4], 1.0)
+        + Tensor::eye(4, DType::F64, &Device::Cpu)
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap()
+            .broadcast_as((2, 4, 4))
+            .unwrap()
+            * 3.0)
+        .unwrap();
     let r0 = randn(&mut r, &[2, 4, 3], 1.0);
     let wts = randn(&mut r, &[2, 4, 3], 1.0);
-    let (a, rhs) = (Var::from_tensor(&a0).unwrap(), Var::from_tensor(&r0).unwrap());
-    let loss = |a: &Tensor, r: &Tensor| (batched_solve(a, r).unwrap() * &wts).unwrap().sum_all().unwrap();
+    let (a, rhs) = (
+        Var::from_tensor(&a0).unwrap(),
+        Var::from_tensor(&r0).unwrap(),
+    );
+    let loss = |a: &Tensor, r: &Tensor| {
+        (batched_solve(a, r).unwrap() * &wts)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
     let grads = loss(a.as_tensor(), rhs.as_tensor()).backward().unwrap();
     for v in [&a, &rhs] {
-        let g = grads.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
-        let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let base = v
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         let shape = v.as_tensor().shape().clone();
         let mut fd = Vec::new();
         for i in 0..base.len() {
@@ -176,12 +273,20 @@ fn batched_solve_gradient_matches_finite_differences() {
                 let mut p = base.clone();
                 p[i] += delta;
                 let t = Tensor::from_vec(p, &shape, &Device::Cpu).unwrap();
-                let (aa, rr) = if std::ptr::eq(v, &a) { (t, r0.clone()) } else { (a0.clone(), t) };
+                let (aa, rr) = if std::ptr::eq(v, &a) {
+                    (t, r0.clone())
+                } else {
+                    (a0.clone(), t)
+                };
                 loss(&aa, &rr).to_scalar::<f64>().unwrap()
             };
             fd.push((eval(1e-6) - eval(-1e-6)) / 2e-6);
         }
-        assert!(rel_err(&g, &fd) < 1e-7, "batched_solve gradient: {}", rel_err(&g, &fd));
+        assert!(
+            rel_err(&g, &fd) < 1e-7,
+            "batched_solve gradient: {}",
+            rel_err(&g, &fd)
+        );
     }
 }
 
@@ -192,47 +297,96 @@ fn layer_gradients_reach_the_hypernetworks_and_agree_across_modes() {
     let u = randn(&mut rng(21), &[4, 6], 1.0);
     let wts = randn(&mut rng(22), &[4, 5], 1.0);
     let mut grads: Vec<Vec<f64>> = Vec::new();
-    for gradient in [GradientMode::ImplicitDirect, GradientMode::ImplicitIterative, GradientMode::Unrolled] {
+    for gradient in [
+        GradientMode::ImplicitDirect,
+        GradientMode::ImplicitIterative,
+        GradientMode::Unrolled,
+    ] {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
         let solver = SolverConfig {
-            method: if gradient == GradientMode::Unrolled { SolverKind::ForwardIteration } else { SolverKind::Anderson },
-            max_iter: if gradient == GradientMode::Unrolled { 4000 } else { 500 },
+            method: if gradient == GradientMode::Unrolled {
+                SolverKind::ForwardIteration
+            } else {
+                SolverKind::Anderson
+            },
+            max_iter: if gradient == GradientMode::Unrolled {
+                4000
+            } else {
+                500
+            },
             tol: 1e-13,
-            damping: if gradient == GradientMode::Unrolled { 0.05 } else { 1.0 },
+            damping: if gradient == GradientMode::Unrolled {
+                0.05
+            } else {
+                1.0
+            },
             stall_patience: 0,
             ..Default::default()
         };
         let cfg = DeqConfig {
             n: 5,
             init_scale: 0.5,
-            param: ParamConfig { c: 0.3, ..Default::default() },
+            param: ParamConfig {
+                c: 0.3,
+                ..Default::default()
+            },
             solver,
-            adjoint: SolverConfig { tol: 1e-13, max_iter: 500, stall_patience: 0, ..Default::default() },
+            adjoint: SolverConfig {
+                tol: 1e-13,
+                max_iter: 500,
+                stall_patience: 0,
+                ..Default::default()
+            },
             gradient,
             ..Default::default()
         };
         // Seeded init: VarMap init uses candle's RNG; overwrite every variable deterministically.
         let deq = ContractiveDeq::new(6, cfg, vb).unwrap();
-        let mut names: Vec<(String, Var)> = vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let mut names: Vec<(String, Var)> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
         names.sort_by(|a, b| a.0.cmp(&b.0));
         for (i, (_, v)) in names.iter().enumerate() {
-            v.set(&randn(&mut rng(100 + i as u64), v.dims(), 0.25)).unwrap();
+            v.set(&randn(&mut rng(100 + i as u64), v.dims(), 0.25))
+                .unwrap();
         }
         let out = deq.forward_t(&u, true).unwrap();
-        assert_eq!(out.stats.converged_fraction(), 1.0, "{gradient:?}: {:?}", out.stats);
+        assert_eq!(
+            out.stats.converged_fraction(),
+            1.0,
+            "{gradient:?}: {:?}",
+            out.stats
+        );
         let loss = (out.x * &wts).unwrap().sum_all().unwrap();
         let g = loss.backward().unwrap();
         grads.push(
             names
                 .iter()
                 .flat_map(|(name, v)| {
-                    g.get(v.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}")).flatten_all().unwrap().to_vec1::<f64>().unwrap()
+                    g.get(v.as_tensor())
+                        .unwrap_or_else(|| panic!("no gradient for {name}"))
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f64>()
+                        .unwrap()
                 })
                 .collect(),
         );
     }
     assert!(grads[0].iter().any(|v| v.abs() > 1e-6));
-    assert!(rel_err(&grads[1], &grads[0]) < 1e-7, "iterative vs direct: {}", rel_err(&grads[1], &grads[0]));
-    assert!(rel_err(&grads[2], &grads[0]) < 1e-6, "unrolled vs direct: {}", rel_err(&grads[2], &grads[0]));
+    assert!(
+        rel_err(&grads[1], &grads[0]) < 1e-7,
+        "iterative vs direct: {}",
+        rel_err(&grads[1], &grads[0])
+    );
+    assert!(
+        rel_err(&grads[2], &grads[0]) < 1e-6,
+        "unrolled vs direct: {}",
+        rel_err(&grads[2], &grads[0])
+    );
 }

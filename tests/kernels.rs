@@ -12,16 +12,43 @@ use contractive_deq::kernels::{self, BatchNormRelu};
 fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
     let a = a.to_dtype(DType::F64).unwrap();
     let b = b.to_dtype(DType::F64).unwrap();
-    let d = (&a - &b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap();
-    let s = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap().max(1e-12);
+    let d = (&a - &b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
+    let s = b
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
+        .max(1e-12);
     d / s
 }
 
 /// Compares f(vars) of the fast path and of the reference: values and the gradients of
 /// sum(out * r) with respect to every input.
-fn check(name: &str, dtype: DType, inputs: Vec<Tensor>, fast: impl Fn(&[Tensor]) -> Tensor, reference: impl Fn(&[Tensor]) -> Tensor) {
+fn check(
+    name: &str,
+    dtype: DType,
+    inputs: Vec<Tensor>,
+    fast: impl Fn(&[Tensor]) -> Tensor,
+    reference: impl Fn(&[Tensor]) -> Tensor,
+) {
     let tol = if dtype == DType::F64 { 1e-10 } else { 1e-4 };
-    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()).collect();
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap())
+        .collect();
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let (yf, yr) = (fast(&ts), reference(&ts));
     assert_eq!(yf.dims(), yr.dims(), "{name}: shapes");
@@ -31,13 +58,20 @@ fn check(name: &str, dtype: DType, inputs: Vec<Tensor>, fast: impl Fn(&[Tensor])
     let gf = (yf * &r).unwrap().sum_all().unwrap().backward().unwrap();
     let gr = (yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
     for (i, v) in vars.iter().enumerate() {
-        let (a, b) = (gf.get(v.as_tensor()).unwrap(), gr.get(v.as_tensor()).unwrap());
+        let (a, b) = (
+            gf.get(v.as_tensor()).unwrap(),
+            gr.get(v.as_tensor()).unwrap(),
+        );
         let e = max_rel(a, b);
-        assert!(e < tol * 10.0, "{name} {dtype:?}: gradient of input {i}: relative error {e:e}");
+        assert!(
+            e < tol * 10.0,
+            "{name} {dtype:?}: gradient of input {i}: relative error {e:e}"
+        );
     }
 }
 
-const SHAPES: [(usize, usize, usize, usize); 4] = [(2, 1, 8, 8), (3, 3, 7, 5), (1, 4, 6, 9), (4, 2, 5, 5)];
+const SHAPES: [(usize, usize, usize, usize); 4] =
+    [(2, 1, 8, 8), (3, 3, 7, 5), (1, 4, 6, 9), (4, 2, 5, 5)];
 
 #[test]
 fn dense_convolutions_match_candle() {
@@ -46,13 +80,22 @@ fn dense_convolutions_match_candle() {
             let mut r = rng(seed as u64);
             for k in [1usize, 3] {
                 let co = 5;
-                let inputs = vec![randn(&mut r, &[b, ci, h, w], 1.0), randn(&mut r, &[co, ci, k, k], 0.5), randn(&mut r, &[co], 0.5)];
+                let inputs = vec![
+                    randn(&mut r, &[b, ci, h, w], 1.0),
+                    randn(&mut r, &[co, ci, k, k], 0.5),
+                    randn(&mut r, &[co], 0.5),
+                ];
                 check(
                     &format!("conv{k}x{k} {b}x{ci}x{h}x{w}"),
                     dtype,
                     inputs,
                     |t| kernels::conv2d(&t[0], &t[1], &t[2]).unwrap(),
-                    |t| t[0].conv2d(&t[1], k / 2, 1, 1, 1).unwrap().broadcast_add(&t[2].reshape((1, co, 1, 1)).unwrap()).unwrap(),
+                    |t| {
+                        t[0].conv2d(&t[1], k / 2, 1, 1, 1)
+                            .unwrap()
+                            .broadcast_add(&t[2].reshape((1, co, 1, 1)).unwrap())
+                            .unwrap()
+                    },
                 );
             }
         }
@@ -64,31 +107,71 @@ fn depthwise_convolution_matches_candle() {
     for dtype in [DType::F64, DType::F32] {
         for (seed, &(b, c, h, w)) in SHAPES.iter().enumerate() {
             let mut r = rng(10 + seed as u64);
-            let inputs = vec![randn(&mut r, &[b, c, h, w], 1.0), randn(&mut r, &[c, 1, 3, 3], 0.5), randn(&mut r, &[c], 0.5)];
+            let inputs = vec![
+                randn(&mut r, &[b, c, h, w], 1.0),
+                randn(&mut r, &[c, 1, 3, 3], 0.5),
+                randn(&mut r, &[c], 0.5),
+            ];
             check(
                 &format!("depthwise {b}x{c}x{h}x{w}"),
                 dtype,
                 inputs,
                 |t| kernels::depthwise_conv3x3(&t[0], &t[1], &t[2]).unwrap(),
-                |t| t[0].conv2d(&t[1], 1, 1, 1, c).unwrap().broadcast_add(&t[2].reshape((1, c, 1, 1)).unwrap()).unwrap(),
+                |t| {
+                    t[0].conv2d(&t[1], 1, 1, 1, c)
+                        .unwrap()
+                        .broadcast_add(&t[2].reshape((1, c, 1, 1)).unwrap())
+                        .unwrap()
+                },
             );
         }
     }
 }
 
-fn reference_bn_relu(x: &Tensor, g: &Tensor, b: &Tensor, stats: Option<(&Tensor, &Tensor)>) -> Tensor {
+fn reference_bn_relu(
+    x: &Tensor,
+    g: &Tensor,
+    b: &Tensor,
+    stats: Option<(&Tensor, &Tensor)>,
+) -> Tensor {
     let c = x.dims()[1];
     let (mean, var) = match stats {
-        Some((m, v)) => (m.reshape((1, c, 1, 1)).unwrap(), v.reshape((1, c, 1, 1)).unwrap()),
+        Some((m, v)) => (
+            m.reshape((1, c, 1, 1)).unwrap(),
+            v.reshape((1, c, 1, 1)).unwrap(),
+        ),
         None => {
-            let m = x.mean_keepdim(0).unwrap().mean_keepdim(2).unwrap().mean_keepdim(3).unwrap();
+            let m = x
+                .mean_keepdim(0)
+                .unwrap()
+                .mean_keepdim(2)
+                .unwrap()
+                .mean_keepdim(3)
+                .unwrap();
             let d = x.broadcast_sub(&m).unwrap();
-            let v = d.sqr().unwrap().mean_keepdim(0).unwrap().mean_keepdim(2).unwrap().mean_keepdim(3).unwrap();
+            let v = d
+                .sqr()
+                .unwrap()
+                .mean_keepdim(0)
+                .unwrap()
+                .mean_keepdim(2)
+                .unwrap()
+                .mean_keepdim(3)
+                .unwrap();
             (m, v)
         }
     };
-    let xhat = x.broadcast_sub(&mean).unwrap().broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap()).unwrap();
-    xhat.broadcast_mul(&g.reshape((1, c, 1, 1)).unwrap()).unwrap().broadcast_add(&b.reshape((1, c, 1, 1)).unwrap()).unwrap().relu().unwrap()
+    let xhat = x
+        .broadcast_sub(&mean)
+        .unwrap()
+        .broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+        .unwrap();
+    xhat.broadcast_mul(&g.reshape((1, c, 1, 1)).unwrap())
+        .unwrap()
+        .broadcast_add(&b.reshape((1, c, 1, 1)).unwrap())
+        .unwrap()
+        .relu()
+        .unwrap()
 }
 
 #[test]
@@ -96,9 +179,17 @@ fn batch_norm_relu_matches_the_formula_in_train_and_eval_modes() {
     for dtype in [DType::F64, DType::F32] {
         for (seed, &(b, c, h, w)) in SHAPES.iter().enumerate() {
             let mut r = rng(20 + seed as u64);
-            let inputs = vec![(randn(&mut r, &[b, c, h, w], 2.0) + 0.5).unwrap(), (randn(&mut r, &[c], 0.3) + 1.0).unwrap(), randn(&mut r, &[c], 0.3)];
+            let inputs = vec![
+                (randn(&mut r, &[b, c, h, w], 2.0) + 0.5).unwrap(),
+                (randn(&mut r, &[c], 0.3) + 1.0).unwrap(),
+                randn(&mut r, &[c], 0.3),
+            ];
             let stats: kernels::BatchStats = Arc::default();
-            let op = BatchNormRelu { eps: 1e-5, running: None, batch_stats: stats.clone() };
+            let op = BatchNormRelu {
+                eps: 1e-5,
+                running: None,
+                batch_stats: stats.clone(),
+            };
             check(
                 &format!("bn-relu train {b}x{c}x{h}x{w}"),
                 dtype,
@@ -108,19 +199,46 @@ fn batch_norm_relu_matches_the_formula_in_train_and_eval_modes() {
             );
             // The batch statistics handed out for the running averages.
             let (m, _) = stats.lock().unwrap().clone().unwrap();
-            let want = inputs[0].mean_keepdim(0).unwrap().mean_keepdim(2).unwrap().mean_keepdim(3).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let want = inputs[0]
+                .mean_keepdim(0)
+                .unwrap()
+                .mean_keepdim(2)
+                .unwrap()
+                .mean_keepdim(3)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
             let stol = if dtype == DType::F64 { 1e-9 } else { 1e-4 };
-            assert!(m.iter().zip(&want).all(|(a, b)| (a - b).abs() < stol), "{m:?} vs {want:?}");
+            assert!(
+                m.iter().zip(&want).all(|(a, b)| (a - b).abs() < stol),
+                "{m:?} vs {want:?}"
+            );
             let rm: Vec<f64> = (0..c).map(|i| 0.1 * i as f64).collect();
             let rv: Vec<f64> = (0..c).map(|i| 1.0 + 0.2 * i as f64).collect();
-            let (rmt, rvt) = (Tensor::new(rm.as_slice(), &candle_core::Device::Cpu).unwrap(), Tensor::new(rv.as_slice(), &candle_core::Device::Cpu).unwrap());
-            let op = BatchNormRelu { eps: 1e-5, running: Some((rm.clone(), rv.clone())), batch_stats: Arc::default() };
+            let (rmt, rvt) = (
+                Tensor::new(rm.as_slice(), &candle_core::Device::Cpu).unwrap(),
+                Tensor::new(rv.as_slice(), &candle_core::Device::Cpu).unwrap(),
+            );
+            let op = BatchNormRelu {
+                eps: 1e-5,
+                running: Some((rm.clone(), rv.clone())),
+                batch_stats: Arc::default(),
+            };
             check(
                 &format!("bn-relu eval {b}x{c}x{h}x{w}"),
                 dtype,
                 inputs,
                 |t| kernels::batch_norm_relu(&t[0], &t[1], &t[2], op.clone()).unwrap(),
-                |t| reference_bn_relu(&t[0], &t[1], &t[2], Some((&rmt.to_dtype(dtype).unwrap(), &rvt.to_dtype(dtype).unwrap()))),
+                |t| {
+                    reference_bn_relu(
+                        &t[0],
+                        &t[1],
+                        &t[2],
+                        Some((&rmt.to_dtype(dtype).unwrap(), &rvt.to_dtype(dtype).unwrap())),
+                    )
+                },
             );
         }
     }
@@ -132,8 +250,19 @@ fn batch_norm_relu_matches_the_formula_in_train_and_eval_modes() {
 fn reference_pool(x: &Tensor) -> Tensor {
     let (b, c, h, w) = x.dims4().unwrap();
     let (oh, ow) = (h / 2, w / 2);
-    let x = x.narrow(2, 0, 2 * oh).unwrap().narrow(3, 0, 2 * ow).unwrap().contiguous().unwrap();
-    x.reshape((b, c, oh, 2, ow, 2)).unwrap().max(5).unwrap().max(3).unwrap()
+    let x = x
+        .narrow(2, 0, 2 * oh)
+        .unwrap()
+        .narrow(3, 0, 2 * ow)
+        .unwrap()
+        .contiguous()
+        .unwrap();
+    x.reshape((b, c, oh, 2, ow, 2))
+        .unwrap()
+        .max(5)
+        .unwrap()
+        .max(3)
+        .unwrap()
 }
 
 #[test]
@@ -150,7 +279,10 @@ fn max_pool_matches_candle() {
             );
             // Forward values also match candle's own max_pool2d.
             let x = randn(&mut r, &[b, c, h, w], 1.0).to_dtype(dtype).unwrap();
-            assert_eq!(max_rel(&kernels::max_pool2(&x).unwrap(), &x.max_pool2d(2).unwrap()), 0.0);
+            assert_eq!(
+                max_rel(&kernels::max_pool2(&x).unwrap(), &x.max_pool2d(2).unwrap()),
+                0.0
+            );
         }
     }
 }
@@ -159,18 +291,31 @@ fn max_pool_matches_candle() {
 fn fused_blocks_match_the_composition_of_candle_ops() {
     use contractive_deq::kernels::FusedBlock;
     for dtype in [DType::F64, DType::F32] {
-        for (seed, (b, ci, co, h, w, k, depthwise)) in
-            [(3usize, 2usize, 4usize, 6usize, 7usize, 3usize, false), (2, 3, 5, 5, 4, 1, true), (4, 1, 3, 8, 8, 3, false), (2, 4, 4, 6, 6, 1, true)].into_iter().enumerate()
+        for (seed, (b, ci, co, h, w, k, depthwise)) in [
+            (3usize, 2usize, 4usize, 6usize, 7usize, 3usize, false),
+            (2, 3, 5, 5, 4, 1, true),
+            (4, 1, 3, 8, 8, 3, false),
+            (2, 4, 4, 6, 6, 1, true),
+        ]
+        .into_iter()
+        .enumerate()
         {
             for train in [true, false] {
                 let mut r = rng(40 + seed as u64);
-                let (rm, rv): (Vec<f64>, Vec<f64>) = ((0..co).map(|i| 0.1 * i as f64).collect(), (0..co).map(|i| 0.5 + 0.3 * i as f64).collect());
+                let (rm, rv): (Vec<f64>, Vec<f64>) = (
+                    (0..co).map(|i| 0.1 * i as f64).collect(),
+                    (0..co).map(|i| 0.5 + 0.3 * i as f64).collect(),
+                );
                 let blk = FusedBlock {
                     ci,
                     co,
                     k,
                     depthwise,
-                    bn: BatchNormRelu { eps: 1e-5, running: (!train).then(|| (rm.clone(), rv.clone())), batch_stats: Arc::default() },
+                    bn: BatchNormRelu {
+                        eps: 1e-5,
+                        running: (!train).then(|| (rm.clone(), rv.clone())),
+                        batch_stats: Arc::default(),
+                    },
                 };
                 let np = blk.packed_len();
                 let mut params = randn(&mut r, &[np], 0.5);
@@ -182,7 +327,10 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
                 }
                 params = Tensor::new(pv.as_slice(), &candle_core::Device::Cpu).unwrap();
                 let x = (randn(&mut r, &[b, ci, h, w], 1.0) + 0.2).unwrap();
-                let (rmt, rvt) = (Tensor::new(rm.as_slice(), &candle_core::Device::Cpu).unwrap(), Tensor::new(rv.as_slice(), &candle_core::Device::Cpu).unwrap());
+                let (rmt, rvt) = (
+                    Tensor::new(rm.as_slice(), &candle_core::Device::Cpu).unwrap(),
+                    Tensor::new(rv.as_slice(), &candle_core::Device::Cpu).unwrap(),
+                );
                 check(
                     &format!("fused block {b}x{ci}x{h}x{w} -> {co}, k={k}, depthwise={depthwise}, train={train}"),
                     dtype,

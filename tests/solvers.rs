@@ -11,7 +11,14 @@ use contractive_deq::{Activation, Error};
 
 fn problem(seed: u64, b: usize, n: usize, scale: f64, c: f64, act: Activation) -> Equilibrium {
     let mut r = rng(seed);
-    let syn = synaptic_matrix(&free_vars(&mut r, b, n, scale), &ParamConfig { c, ..Default::default() }).unwrap();
+    let syn = synaptic_matrix(
+        &free_vars(&mut r, b, n, scale),
+        &ParamConfig {
+            c,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     Equilibrium::new(syn.w, randn(&mut r, &[b, n], 1.0), act).unwrap()
 }
 
@@ -20,19 +27,36 @@ fn cfg(method: SolverKind, tol: f64) -> SolverConfig {
         method,
         tol,
         max_iter: 20000,
-        damping: if method == SolverKind::ForwardIteration { 0.02 } else { 1.0 },
+        damping: if method == SolverKind::ForwardIteration {
+            0.02
+        } else {
+            1.0
+        },
         stall_patience: 0,
         ..Default::default()
     }
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
 }
 
 #[test]
 fn solvers_agree_with_each_other_and_satisfy_the_fixed_point() {
-    for (seed, act) in [(1u64, Activation::Relu), (2, Activation::LeakyRelu { slope: 0.2 }), (3, Activation::Identity)] {
+    for (seed, act) in [
+        (1u64, Activation::Relu),
+        (2, Activation::LeakyRelu { slope: 0.2 }),
+        (3, Activation::Identity),
+    ] {
         let prob = problem(seed, 16, 8, 0.3, 0.2, act);
         let (x_ref, s) = solve(&prob, &cfg(SolverKind::Anderson, 1e-12), None).unwrap();
         assert_eq!(s.converged_fraction(), 1.0, "{s:?}");
@@ -41,7 +65,11 @@ fn solvers_agree_with_each_other_and_satisfy_the_fixed_point() {
         for method in [SolverKind::ForwardIteration, SolverKind::PeacemanRachford] {
             let (x, s) = solve(&prob, &cfg(method, 1e-12), None).unwrap();
             assert_eq!(s.converged_fraction(), 1.0, "{method:?}: {s:?}");
-            assert!(max_abs_diff(&x, &x_ref) < 1e-8, "{method:?} disagrees with Anderson by {}", max_abs_diff(&x, &x_ref));
+            assert!(
+                max_abs_diff(&x, &x_ref) < 1e-8,
+                "{method:?} disagrees with Anderson by {}",
+                max_abs_diff(&x, &x_ref)
+            );
         }
     }
 }
@@ -85,14 +113,28 @@ fn warm_start_from_the_solution_converges_at_once() {
 #[test]
 fn budget_exhaustion_and_divergence_are_reported() {
     let prob = problem(7, 4, 8, 1.0, 0.001, Activation::Relu);
-    let c = SolverConfig { max_iter: 2, ..cfg(SolverKind::PeacemanRachford, 1e-12) };
+    let c = SolverConfig {
+        max_iter: 2,
+        ..cfg(SolverKind::PeacemanRachford, 1e-12)
+    };
     let (_, s) = solve(&prob, &c, None).unwrap();
-    assert!(s.status.iter().all(|st| *st == SampleStatus::MaxIter), "{:?}", s.status);
+    assert!(
+        s.status.iter().all(|st| *st == SampleStatus::MaxIter),
+        "{:?}",
+        s.status
+    );
     // An undamped iteration of an expansive W blows up: reported as diverged, not hidden.
-    let w = (Tensor::eye(3, DType::F64, &Device::Cpu).unwrap() * 1e3).unwrap().unsqueeze(0).unwrap();
+    let w = (Tensor::eye(3, DType::F64, &Device::Cpu).unwrap() * 1e3)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
     let b = Tensor::ones((1, 3), DType::F64, &Device::Cpu).unwrap();
     let prob = Equilibrium::new(w, b, Activation::Identity).unwrap();
-    let c = SolverConfig { method: SolverKind::ForwardIteration, max_iter: 500, ..Default::default() };
+    let c = SolverConfig {
+        method: SolverKind::ForwardIteration,
+        max_iter: 500,
+        ..Default::default()
+    };
     let (_, s) = solve(&prob, &c, None).unwrap();
     assert_eq!(s.status[0], SampleStatus::Diverged, "{s:?}");
 }
@@ -103,7 +145,12 @@ fn a_stall_is_reported() {
     let w = Tensor::new(&[[[-1.0f64]]], &Device::Cpu).unwrap();
     let b = Tensor::new(&[[1.0f64]], &Device::Cpu).unwrap();
     let prob = Equilibrium::new(w, b, Activation::Relu).unwrap();
-    let c = SolverConfig { method: SolverKind::ForwardIteration, max_iter: 1000, stall_patience: 20, ..Default::default() };
+    let c = SolverConfig {
+        method: SolverKind::ForwardIteration,
+        max_iter: 1000,
+        stall_patience: 20,
+        ..Default::default()
+    };
     let (_, s) = solve(&prob, &c, None).unwrap();
     assert_eq!(s.status[0], SampleStatus::Stalled);
     assert!(s.steps[0] < 100);
@@ -115,37 +162,84 @@ fn bad_input_is_an_error_not_a_panic() {
     let w = Tensor::zeros((2, 3, 4), DType::F32, &dev).unwrap();
     let b = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
     let e = Equilibrium::new(w, b.clone(), Activation::Relu).unwrap_err();
-    assert!(matches!(e, Error::Shape { .. }) && e.to_string().contains("[2, 3, 4]"), "{e}");
+    assert!(
+        matches!(e, Error::Shape { .. }) && e.to_string().contains("[2, 3, 4]"),
+        "{e}"
+    );
     let w = Tensor::zeros((2, 3, 3), DType::F32, &dev).unwrap();
-    let e = Equilibrium::new(w.clone(), Tensor::zeros((2, 4), DType::F32, &dev).unwrap(), Activation::Relu).unwrap_err();
+    let e = Equilibrium::new(
+        w.clone(),
+        Tensor::zeros((2, 4), DType::F32, &dev).unwrap(),
+        Activation::Relu,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("expected shape [2, 3]"), "{e}");
-    let e = Equilibrium::new(w.to_dtype(DType::U8).unwrap(), b.clone(), Activation::Relu).unwrap_err();
+    let e =
+        Equilibrium::new(w.to_dtype(DType::U8).unwrap(), b.clone(), Activation::Relu).unwrap_err();
     assert!(matches!(e, Error::DType { .. }), "{e}");
-    let e = Equilibrium::new(w.clone(), b.to_dtype(DType::F64).unwrap(), Activation::Relu).unwrap_err();
+    let e =
+        Equilibrium::new(w.clone(), b.to_dtype(DType::F64).unwrap(), Activation::Relu).unwrap_err();
     assert!(matches!(e, Error::DType { .. }), "{e}");
     let nan = Tensor::new(&[[[f32::NAN]]], &dev).unwrap();
-    let e = Equilibrium::new(nan, Tensor::zeros((1, 1), DType::F32, &dev).unwrap(), Activation::Relu).unwrap_err();
+    let e = Equilibrium::new(
+        nan,
+        Tensor::zeros((1, 1), DType::F32, &dev).unwrap(),
+        Activation::Relu,
+    )
+    .unwrap_err();
     assert!(matches!(e, Error::NonFinite { .. }), "{e}");
     let inf = Tensor::new(&[[f32::INFINITY]], &dev).unwrap();
-    let e = Equilibrium::new(Tensor::zeros((1, 1, 1), DType::F32, &dev).unwrap(), inf, Activation::Relu).unwrap_err();
+    let e = Equilibrium::new(
+        Tensor::zeros((1, 1, 1), DType::F32, &dev).unwrap(),
+        inf,
+        Activation::Relu,
+    )
+    .unwrap_err();
     assert!(matches!(e, Error::NonFinite { .. }), "{e}");
-    let e = Equilibrium::new(w.clone(), b.clone(), Activation::LeakyRelu { slope: 2.0 }).unwrap_err();
+    let e =
+        Equilibrium::new(w.clone(), b.clone(), Activation::LeakyRelu { slope: 2.0 }).unwrap_err();
     assert!(e.to_string().contains("slope"), "{e}");
     // Peaceman-Rachford refuses activations without a closed-form prox.
     let prob = Equilibrium::new(w, b, Activation::Tanh).unwrap();
-    let e = solve(&prob, &SolverConfig { method: SolverKind::PeacemanRachford, ..Default::default() }, None).unwrap_err();
+    let e = solve(
+        &prob,
+        &SolverConfig {
+            method: SolverKind::PeacemanRachford,
+            ..Default::default()
+        },
+        None,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("Peaceman-Rachford"), "{e}");
     // Invalid solver settings name the field.
-    let e = solve(&prob, &SolverConfig { damping: 0.0, ..Default::default() }, None).unwrap_err();
+    let e = solve(
+        &prob,
+        &SolverConfig {
+            damping: 0.0,
+            ..Default::default()
+        },
+        None,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("damping"), "{e}");
-    let e = solve(&prob, &SolverConfig::default(), Some(&Tensor::zeros((3, 3), DType::F32, &dev).unwrap())).unwrap_err();
+    let e = solve(
+        &prob,
+        &SolverConfig::default(),
+        Some(&Tensor::zeros((3, 3), DType::F32, &dev).unwrap()),
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("initial point"), "{e}");
 }
 
 #[test]
 fn f32_and_f64_agree() {
     let prob = problem(8, 8, 8, 0.3, 0.1, Activation::Relu);
-    let p32 = Equilibrium::new(prob.w.to_dtype(DType::F32).unwrap(), prob.b.to_dtype(DType::F32).unwrap(), Activation::Relu).unwrap();
+    let p32 = Equilibrium::new(
+        prob.w.to_dtype(DType::F32).unwrap(),
+        prob.b.to_dtype(DType::F32).unwrap(),
+        Activation::Relu,
+    )
+    .unwrap();
     let c = cfg(SolverKind::Anderson, 1e-5);
     let (x64, _) = solve(&prob, &cfg(SolverKind::Anderson, 1e-12), None).unwrap();
     let (x32, s) = solve(&p32, &c, None).unwrap();

@@ -144,7 +144,9 @@ impl Batcher {
     pub fn order(&self, epoch: usize) -> Vec<usize> {
         let mut idx: Vec<usize> = (0..self.set.len()).collect();
         if self.cfg.shuffle {
-            let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                self.cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
             idx.shuffle(&mut rng);
         }
         idx
@@ -159,24 +161,35 @@ impl Batcher {
         let (oh, ow) = self.output_size();
         let per = c * oh * ow;
         let mut pixels = vec![0.0f32; indices.len() * per];
-        pixels.par_chunks_mut(per).zip(indices.par_iter().enumerate()).for_each(|(out, (pos, &i))| {
-            let mut img: Vec<f32> = self.set.image(i).iter().map(|&p| p as f32 / 255.0).collect();
-            if (oh, ow) != (h, w) {
-                img = transforms::resize_bilinear(&img, c, h, w, oh, ow);
-            }
-            if self.cfg.augment {
-                let key = (self.cfg.seed.wrapping_add(1))
-                    .wrapping_mul(0xA076_1D64_78BD_642F)
-                    ^ ((epoch as u64) << 40)
-                    ^ (start + pos) as u64;
-                let mut rng = ChaCha8Rng::seed_from_u64(key);
-                transforms::augment(&mut img, c, oh, ow, self.cfg.crop_pad, &mut rng);
-            }
-            transforms::normalize(&mut img, &self.cfg.mean, &self.cfg.std);
-            out.copy_from_slice(&img);
-        });
+        pixels
+            .par_chunks_mut(per)
+            .zip(indices.par_iter().enumerate())
+            .for_each(|(out, (pos, &i))| {
+                let mut img: Vec<f32> = self
+                    .set
+                    .image(i)
+                    .iter()
+                    .map(|&p| p as f32 / 255.0)
+                    .collect();
+                if (oh, ow) != (h, w) {
+                    img = transforms::resize_bilinear(&img, c, h, w, oh, ow);
+                }
+                if self.cfg.augment {
+                    let key = (self.cfg.seed.wrapping_add(1)).wrapping_mul(0xA076_1D64_78BD_642F)
+                        ^ ((epoch as u64) << 40)
+                        ^ (start + pos) as u64;
+                    let mut rng = ChaCha8Rng::seed_from_u64(key);
+                    transforms::augment(&mut img, c, oh, ow, self.cfg.crop_pad, &mut rng);
+                }
+                transforms::normalize(&mut img, &self.cfg.mean, &self.cfg.std);
+                out.copy_from_slice(&img);
+            });
         let labels = indices.iter().map(|&i| self.set.labels[i]).collect();
-        RawBatch { pixels, labels, indices }
+        RawBatch {
+            pixels,
+            labels,
+            indices,
+        }
     }
 
     fn to_batch(&self, raw: RawBatch, device: &Device) -> Result<Batch> {

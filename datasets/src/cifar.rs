@@ -10,16 +10,36 @@ use crate::{ImageSet, Split};
 pub const RECORD: usize = 1 + 3 * 32 * 32;
 
 /// The CIFAR-10 class names, in label order.
-pub const CLASSES: [&str; 10] = ["airplane", "automobile", "bird", "cat", "deer", "dog", "frog", "horse", "ship", "truck"];
+pub const CLASSES: [&str; 10] = [
+    "airplane",
+    "automobile",
+    "bird",
+    "cat",
+    "deer",
+    "dog",
+    "frog",
+    "horse",
+    "ship",
+    "truck",
+];
 
 /// Parses the records of one batch file; `name` is used in messages.
 pub fn parse_records(bytes: &[u8], name: &Path, set: &mut ImageSet) -> Result<()> {
     if !bytes.len().is_multiple_of(RECORD) {
-        return Err(DataError::format(name, format!("size {} is not a multiple of the record size {RECORD}", bytes.len())));
+        return Err(DataError::format(
+            name,
+            format!(
+                "size {} is not a multiple of the record size {RECORD}",
+                bytes.len()
+            ),
+        ));
     }
     for (i, rec) in bytes.chunks_exact(RECORD).enumerate() {
         if rec[0] > 9 {
-            return Err(DataError::format(name, format!("record {i} has label {} outside 0-9", rec[0])));
+            return Err(DataError::format(
+                name,
+                format!("record {i} has label {} outside 0-9", rec[0]),
+            ));
         }
         set.labels.push(rec[0] as u32);
         set.pixels.extend_from_slice(&rec[1..]);
@@ -50,7 +70,9 @@ pub fn read_batches(files: &[std::path::PathBuf]) -> Result<ImageSet> {
 
 /// `dir/data_batch_{1..5}.bin` and `dir/test_batch.bin`.
 pub fn load_cifar10(dir: &Path) -> Result<Split> {
-    let train: Vec<_> = (1..=5).map(|i| dir.join(format!("data_batch_{i}.bin"))).collect();
+    let train: Vec<_> = (1..=5)
+        .map(|i| dir.join(format!("data_batch_{i}.bin")))
+        .collect();
     Ok(Split {
         train: read_batches(&train)?,
         test: read_batches(&[dir.join("test_batch.bin")])?,

@@ -23,10 +23,22 @@ pub struct Remote {
 /// The canonical MNIST files (PyTorch's mirror of Yann LeCun's set), relative to `base`.
 pub fn mnist_files(base: &str) -> Vec<Remote> {
     [
-        ("train-images-idx3-ubyte.gz", "c7dfcf1bfd3481a40f7b3aedbdbd083c"),
-        ("train-labels-idx1-ubyte.gz", "d289298a347a2cc65765a3c81043ba88"),
-        ("t10k-images-idx3-ubyte.gz", "ecff87aa27c74fbc2c1f97e89c19221d"),
-        ("t10k-labels-idx1-ubyte.gz", "a38049bc042dc6e683842a84160daae1"),
+        (
+            "train-images-idx3-ubyte.gz",
+            "c7dfcf1bfd3481a40f7b3aedbdbd083c",
+        ),
+        (
+            "train-labels-idx1-ubyte.gz",
+            "d289298a347a2cc65765a3c81043ba88",
+        ),
+        (
+            "t10k-images-idx3-ubyte.gz",
+            "ecff87aa27c74fbc2c1f97e89c19221d",
+        ),
+        (
+            "t10k-labels-idx1-ubyte.gz",
+            "a38049bc042dc6e683842a84160daae1",
+        ),
     ]
     .iter()
     .map(|(f, m)| Remote {
@@ -78,7 +90,9 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
         url: remote.url.clone(),
         problem,
     };
-    let resp = ureq::get(&remote.url).call().map_err(|e| dl(e.to_string()))?;
+    let resp = ureq::get(&remote.url)
+        .call()
+        .map_err(|e| dl(e.to_string()))?;
     let len: Option<u64> = resp
         .headers()
         .get("content-length")
@@ -87,8 +101,10 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
     let bar = if progress {
         let b = indicatif::ProgressBar::new(len.unwrap_or(0));
         b.set_style(
-            indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {bytes}/{total_bytes} {bytes_per_sec}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "{msg} [{bar:30}] {bytes}/{total_bytes} {bytes_per_sec}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         b.set_message(remote.file.clone());
         b
@@ -106,7 +122,8 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
             break;
         }
         hasher.update(&buf[..n]);
-        out.write_all(&buf[..n]).map_err(|e| DataError::io(&part, e))?;
+        out.write_all(&buf[..n])
+            .map_err(|e| DataError::io(&part, e))?;
         total += n as u64;
         bar.set_position(total);
     }
@@ -119,10 +136,17 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
             return Err(dl(format!("got {total} of {len} bytes")));
         }
     }
-    let got: String = hasher.finalize().iter().map(|b| format!("{b:02x}")).collect();
+    let got: String = hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
     if got != remote.md5 {
         let _ = std::fs::remove_file(&part);
-        return Err(dl(format!("md5 {got} does not match the expected {}", remote.md5)));
+        return Err(dl(format!(
+            "md5 {got} does not match the expected {}",
+            remote.md5
+        )));
     }
     std::fs::rename(&part, &dest).map_err(|e| DataError::io(&dest, e))?;
     Ok(dest)

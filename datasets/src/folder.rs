@@ -9,7 +9,10 @@ use crate::{ImageSet, Split};
 
 fn is_image(p: &Path) -> bool {
     matches!(
-        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref(),
         Some("png" | "jpg" | "jpeg")
     )
 }
@@ -39,9 +42,14 @@ pub fn class_names(dir: &Path) -> Result<Vec<String>> {
 
 /// Decodes one image file into CHW bytes with `channels` (1 or 3) channels.
 pub fn decode(path: &Path, channels: usize) -> Result<(usize, usize, Vec<u8>)> {
-    let img = image::open(path).map_err(|e| DataError::format(path, format!("does not decode: {e}")))?;
+    let img =
+        image::open(path).map_err(|e| DataError::format(path, format!("does not decode: {e}")))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let hwc: Vec<u8> = if channels == 1 { img.into_luma8().into_raw() } else { img.into_rgb8().into_raw() };
+    let hwc: Vec<u8> = if channels == 1 {
+        img.into_luma8().into_raw()
+    } else {
+        img.into_rgb8().into_raw()
+    };
     let mut chw = vec![0u8; hwc.len()];
     for c in 0..channels {
         for i in 0..h * w {
@@ -56,20 +64,32 @@ pub fn read_split(dir: &Path, classes: &[String], channels: usize) -> Result<Ima
     let mut files = Vec::new();
     let present = class_names(dir)?;
     if let Some(extra) = present.iter().find(|c| !classes.contains(c)) {
-        return Err(DataError::format(dir.join(extra), format!("class {extra:?} is not among the training classes {classes:?}")));
+        return Err(DataError::format(
+            dir.join(extra),
+            format!("class {extra:?} is not among the training classes {classes:?}"),
+        ));
     }
     for (label, class) in classes.iter().enumerate() {
         let cdir = dir.join(class);
         if !cdir.is_dir() {
             continue;
         }
-        let imgs: Vec<PathBuf> = sorted_entries(&cdir)?.into_iter().filter(|p| p.is_file() && is_image(p)).collect();
+        let imgs: Vec<PathBuf> = sorted_entries(&cdir)?
+            .into_iter()
+            .filter(|p| p.is_file() && is_image(p))
+            .collect();
         if imgs.is_empty() {
-            return Err(DataError::format(&cdir, "empty class folder (no .png or .jpg files)"));
+            return Err(DataError::format(
+                &cdir,
+                "empty class folder (no .png or .jpg files)",
+            ));
         }
         files.extend(imgs.into_iter().map(|p| (p, label as u32)));
     }
-    let decoded: Vec<(usize, usize, Vec<u8>)> = files.par_iter().map(|(p, _)| decode(p, channels)).collect::<Result<_>>()?;
+    let decoded: Vec<(usize, usize, Vec<u8>)> = files
+        .par_iter()
+        .map(|(p, _)| decode(p, channels))
+        .collect::<Result<_>>()?;
     let (h, w) = match decoded.first() {
         Some((h, w, _)) => (*h, *w),
         None => return Err(DataError::format(dir, "no images")),
@@ -77,7 +97,10 @@ pub fn read_split(dir: &Path, classes: &[String], channels: usize) -> Result<Ima
     let mut pixels = Vec::with_capacity(decoded.len() * channels * h * w);
     for ((ih, iw, px), (p, _)) in decoded.into_iter().zip(&files) {
         if (ih, iw) != (h, w) {
-            return Err(DataError::format(p, format!("image is {iw}x{ih}, the others are {w}x{h}")));
+            return Err(DataError::format(
+                p,
+                format!("image is {iw}x{ih}, the others are {w}x{h}"),
+            ));
         }
         pixels.extend_from_slice(&px);
     }
@@ -96,7 +119,8 @@ fn detect_channels(dir: &Path, classes: &[String]) -> Result<usize> {
     for c in classes {
         for p in sorted_entries(&dir.join(c))? {
             if p.is_file() && is_image(&p) {
-                let img = image::open(&p).map_err(|e| DataError::format(&p, format!("does not decode: {e}")))?;
+                let img = image::open(&p)
+                    .map_err(|e| DataError::format(&p, format!("does not decode: {e}")))?;
                 return Ok(if img.color().has_color() { 3 } else { 1 });
             }
         }
@@ -109,7 +133,10 @@ pub fn load_split(root: &Path) -> Result<Split> {
     let (tr, te) = (root.join("train"), root.join("test"));
     for d in [&tr, &te] {
         if !d.is_dir() {
-            return Err(DataError::io(d, std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder")));
+            return Err(DataError::io(
+                d,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder"),
+            ));
         }
     }
     let classes = class_names(&tr)?;
@@ -131,7 +158,13 @@ pub fn find_split_root(dir: &Path) -> Result<PathBuf> {
         .collect();
     match subs.as_slice() {
         [one] => Ok(one.clone()),
-        [] => Err(DataError::format(dir, "no image folder here (expected train/ and test/ with one folder per class)")),
-        _ => Err(DataError::format(dir, format!("several image folders here: {subs:?}"))),
+        [] => Err(DataError::format(
+            dir,
+            "no image folder here (expected train/ and test/ with one folder per class)",
+        )),
+        _ => Err(DataError::format(
+            dir,
+            format!("several image folders here: {subs:?}"),
+        )),
     }
 }

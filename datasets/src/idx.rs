@@ -28,31 +28,63 @@ fn be_u32(b: &[u8], at: usize) -> u32 {
 /// `name` is used in messages.
 pub fn parse_idx(bytes: &[u8], name: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
     if bytes.len() < 4 {
-        return Err(DataError::format(name, format!("too short for an IDX header ({} bytes)", bytes.len())));
+        return Err(DataError::format(
+            name,
+            format!("too short for an IDX header ({} bytes)", bytes.len()),
+        ));
     }
     if bytes[0] != 0 || bytes[1] != 0 {
-        return Err(DataError::format(name, format!("wrong IDX magic {:02x}{:02x}{:02x}{:02x}", bytes[0], bytes[1], bytes[2], bytes[3])));
+        return Err(DataError::format(
+            name,
+            format!(
+                "wrong IDX magic {:02x}{:02x}{:02x}{:02x}",
+                bytes[0], bytes[1], bytes[2], bytes[3]
+            ),
+        ));
     }
     if bytes[2] != 0x08 {
-        return Err(DataError::format(name, format!("IDX data type 0x{:02x} is not unsigned bytes (0x08)", bytes[2])));
+        return Err(DataError::format(
+            name,
+            format!(
+                "IDX data type 0x{:02x} is not unsigned bytes (0x08)",
+                bytes[2]
+            ),
+        ));
     }
     let ndim = bytes[3] as usize;
     if ndim == 0 || ndim > 4 {
-        return Err(DataError::format(name, format!("IDX with {ndim} dimensions (expected 1 to 4)")));
+        return Err(DataError::format(
+            name,
+            format!("IDX with {ndim} dimensions (expected 1 to 4)"),
+        ));
     }
     let header = 4 + 4 * ndim;
     if bytes.len() < header {
         return Err(DataError::format(name, "truncated IDX header"));
     }
-    let dims: Vec<usize> = (0..ndim).map(|i| be_u32(bytes, 4 + 4 * i) as usize).collect();
+    let dims: Vec<usize> = (0..ndim)
+        .map(|i| be_u32(bytes, 4 + 4 * i) as usize)
+        .collect();
     let count = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-    let count = count.ok_or_else(|| DataError::format(name, format!("IDX dimensions {dims:?} overflow")))?;
+    let count = count
+        .ok_or_else(|| DataError::format(name, format!("IDX dimensions {dims:?} overflow")))?;
     let have = bytes.len() - header;
     if have < count {
-        return Err(DataError::format(name, format!("truncated: dimensions {dims:?} need {count} bytes of data, the file has {have}")));
+        return Err(DataError::format(
+            name,
+            format!(
+                "truncated: dimensions {dims:?} need {count} bytes of data, the file has {have}"
+            ),
+        ));
     }
     if have > count {
-        return Err(DataError::format(name, format!("{} trailing bytes after the data of dimensions {dims:?}", have - count)));
+        return Err(DataError::format(
+            name,
+            format!(
+                "{} trailing bytes after the data of dimensions {dims:?}",
+                have - count
+            ),
+        ));
     }
     Ok((dims, bytes[header..].to_vec()))
 }
@@ -62,17 +94,34 @@ pub fn parse_idx(bytes: &[u8], name: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
 pub fn read_pair(images: &Path, labels: &Path) -> Result<ImageSet> {
     let (idims, pixels) = parse_idx(&read_maybe_gz(images)?, images)?;
     if idims.len() != 3 {
-        return Err(DataError::format(images, format!("an images file has 3 dimensions, this one has {idims:?}")));
+        return Err(DataError::format(
+            images,
+            format!("an images file has 3 dimensions, this one has {idims:?}"),
+        ));
     }
     let (ldims, lab) = parse_idx(&read_maybe_gz(labels)?, labels)?;
     if ldims.len() != 1 {
-        return Err(DataError::format(labels, format!("a labels file has 1 dimension, this one has {ldims:?}")));
+        return Err(DataError::format(
+            labels,
+            format!("a labels file has 1 dimension, this one has {ldims:?}"),
+        ));
     }
     if ldims[0] != idims[0] {
-        return Err(DataError::format(labels, format!("{} labels for {} images in {}", ldims[0], idims[0], images.display())));
+        return Err(DataError::format(
+            labels,
+            format!(
+                "{} labels for {} images in {}",
+                ldims[0],
+                idims[0],
+                images.display()
+            ),
+        ));
     }
     if let Some((i, l)) = lab.iter().enumerate().find(|(_, &l)| l > 9) {
-        return Err(DataError::format(labels, format!("label {l} of sample {i} is outside the classes 0-9")));
+        return Err(DataError::format(
+            labels,
+            format!("label {l} of sample {i} is outside the classes 0-9"),
+        ));
     }
     Ok(ImageSet {
         pixels,
@@ -94,18 +143,27 @@ pub fn find_file(dir: &Path, stem: &str) -> Result<PathBuf> {
     }
     Err(DataError::io(
         dir.join(stem),
-        std::io::Error::new(std::io::ErrorKind::NotFound, format!("neither {stem} nor {stem}.gz exists")),
+        std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            format!("neither {stem} nor {stem}.gz exists"),
+        ),
     ))
 }
 
 /// The standard MNIST names in `dir`: train-images-idx3-ubyte[.gz], ..., t10k-labels-idx1-ubyte[.gz].
 pub fn load_mnist(dir: &Path) -> Result<Split> {
     if !dir.is_dir() {
-        return Err(DataError::io(dir, std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder")));
+        return Err(DataError::io(
+            dir,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder"),
+        ));
     }
     let f = |s: &str| find_file(dir, s);
     Ok(Split {
-        train: read_pair(&f("train-images-idx3-ubyte")?, &f("train-labels-idx1-ubyte")?)?,
+        train: read_pair(
+            &f("train-images-idx3-ubyte")?,
+            &f("train-labels-idx1-ubyte")?,
+        )?,
         test: read_pair(&f("t10k-images-idx3-ubyte")?, &f("t10k-labels-idx1-ubyte")?)?,
     })
 }

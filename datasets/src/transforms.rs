@@ -5,7 +5,14 @@ use rand::Rng;
 
 /// Bilinear resize of a C x H x W image to C x OH x OW, with the pixel-center convention of
 /// `align_corners = false` (PyTorch's default, as the reference uses).
-pub fn resize_bilinear(src: &[f32], c: usize, h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+pub fn resize_bilinear(
+    src: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+) -> Vec<f32> {
     let mut out = vec![0.0f32; c * oh * ow];
     let (sy, sx) = (h as f32 / oh as f32, w as f32 / ow as f32);
     for y in 0..oh {
@@ -63,7 +70,15 @@ fn reflect(i: isize, n: isize) -> usize {
 }
 
 /// Crop of the image padded by `pad` with reflection, at offset (dy, dx) in [0, 2 pad].
-pub fn crop_reflect(img: &[f32], c: usize, h: usize, w: usize, pad: usize, dy: usize, dx: usize) -> Vec<f32> {
+pub fn crop_reflect(
+    img: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    pad: usize,
+    dy: usize,
+    dx: usize,
+) -> Vec<f32> {
     let mut out = vec![0.0f32; c * h * w];
     for ch in 0..c {
         for y in 0..h {

@@ -15,7 +15,10 @@ fn idx_bytes(dims: &[u32], data: &[u8]) -> Vec<u8> {
 }
 
 fn write(path: &Path, bytes: &[u8]) {
-    std::fs::File::create(path).unwrap().write_all(bytes).unwrap();
+    std::fs::File::create(path)
+        .unwrap()
+        .write_all(bytes)
+        .unwrap();
 }
 
 fn message(e: DataError) -> String {
@@ -27,11 +30,23 @@ fn idx_errors() {
     let p = Path::new("x.idx");
     assert!(message(idx::parse_idx(&[1, 2, 8, 3], p).unwrap_err()).contains("magic"));
     assert!(message(idx::parse_idx(&[0, 0], p).unwrap_err()).contains("too short"));
-    assert!(message(idx::parse_idx(&[0, 0, 0x0d, 1, 0, 0, 0, 1, 0], p).unwrap_err()).contains("data type"));
+    assert!(
+        message(idx::parse_idx(&[0, 0, 0x0d, 1, 0, 0, 0, 1, 0], p).unwrap_err())
+            .contains("data type")
+    );
     let e = message(idx::parse_idx(&idx_bytes(&[2, 2, 2], &[0; 7]), p).unwrap_err());
     assert!(e.contains("x.idx") && e.contains("truncated"), "{e}");
-    assert!(message(idx::parse_idx(&idx_bytes(&[2], &[0; 3]), p).unwrap_err()).contains("trailing"));
-    assert!(message(idx::parse_idx(&idx_bytes(&[u32::MAX, u32::MAX, u32::MAX, u32::MAX], &[]), p).unwrap_err()).contains("overflow"));
+    assert!(
+        message(idx::parse_idx(&idx_bytes(&[2], &[0; 3]), p).unwrap_err()).contains("trailing")
+    );
+    assert!(message(
+        idx::parse_idx(
+            &idx_bytes(&[u32::MAX, u32::MAX, u32::MAX, u32::MAX], &[]),
+            p
+        )
+        .unwrap_err()
+    )
+    .contains("overflow"));
 
     let dir = tempfile::tempdir().unwrap();
     let (im, lb) = (dir.path().join("i"), dir.path().join("l"));
@@ -49,7 +64,10 @@ fn idx_errors() {
     gz.extend_from_slice(&[0xff; 20]);
     write(&im, &gz);
     let e = message(idx::read_pair(&im, &lb).unwrap_err());
-    assert!(e.contains("gzip") && e.contains(&*im.to_string_lossy()), "{e}");
+    assert!(
+        e.contains("gzip") && e.contains(&*im.to_string_lossy()),
+        "{e}"
+    );
     // Missing files and folders.
     let e = message(idx::load_mnist(&dir.path().join("nope")).unwrap_err());
     assert!(e.contains("nope"), "{e}");
@@ -66,18 +84,36 @@ fn cifar_binary_roundtrip_and_errors() {
         rec.push(i);
         rec.extend((0..3072).map(|k| (k % 251) as u8 ^ i));
     }
-    for f in ["data_batch_1.bin", "data_batch_2.bin", "data_batch_3.bin", "data_batch_4.bin", "data_batch_5.bin", "test_batch.bin"] {
+    for f in [
+        "data_batch_1.bin",
+        "data_batch_2.bin",
+        "data_batch_3.bin",
+        "data_batch_4.bin",
+        "data_batch_5.bin",
+        "test_batch.bin",
+    ] {
         write(&dir.path().join(f), &rec);
     }
     let split = cifar::load_cifar10(dir.path()).unwrap();
     assert_eq!((split.train.len(), split.test.len()), (15, 3));
     assert_eq!(split.test.labels, vec![0, 1, 2]);
     assert_eq!(split.test.image(1)[5], 5 ^ 1);
-    let split2 = contractive_deq_datasets::load(contractive_deq_datasets::Kind::Cifar10, dir.path()).unwrap();
+    let split2 =
+        contractive_deq_datasets::load(contractive_deq_datasets::Kind::Cifar10, dir.path())
+            .unwrap();
     assert_eq!(split2.train.len(), 15);
 
-    let mut set = ImageSet { pixels: vec![], labels: vec![], channels: 3, height: 32, width: 32, classes: vec![] };
-    let e = message(cifar::parse_records(&rec[..3073 * 2 - 1], Path::new("b.bin"), &mut set).unwrap_err());
+    let mut set = ImageSet {
+        pixels: vec![],
+        labels: vec![],
+        channels: 3,
+        height: 32,
+        width: 32,
+        classes: vec![],
+    };
+    let e = message(
+        cifar::parse_records(&rec[..3073 * 2 - 1], Path::new("b.bin"), &mut set).unwrap_err(),
+    );
     assert!(e.contains("b.bin") && e.contains("multiple of"), "{e}");
     let mut bad = rec.clone();
     bad[3073] = 10;
@@ -88,7 +124,9 @@ fn cifar_binary_roundtrip_and_errors() {
 }
 
 fn png(path: &Path, w: u32, h: u32) {
-    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7])).save(path).unwrap();
+    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7]))
+        .save(path)
+        .unwrap();
 }
 
 #[test]
@@ -105,7 +143,7 @@ fn image_folder_errors() {
     assert_eq!(s.train.classes, vec!["a", "b"]);
     assert_eq!(s.train.labels, vec![0, 1]);
     assert_eq!(s.train.image(0)[1], 1); // CHW: red channel, x = 1
-    // Wrong size.
+                                        // Wrong size.
     png(&root.join("train/a/1.png"), 5, 4);
     let e = message(folder::load_split(root).unwrap_err());
     assert!(e.contains("1.png") && e.contains("5x4"), "{e}");

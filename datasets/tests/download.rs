@@ -38,8 +38,16 @@ fn serve(root: PathBuf) -> String {
                 };
                 match std::fs::read(root.join(&name)) {
                     Ok(body) => {
-                        let _ = write!(s, "HTTP/1.1 200 OK\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", body.len());
-                        let send = if cut { &body[..body.len() / 2] } else { &body[..] };
+                        let _ = write!(
+                            s,
+                            "HTTP/1.1 200 OK\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+                            body.len()
+                        );
+                        let send = if cut {
+                            &body[..body.len() / 2]
+                        } else {
+                            &body[..]
+                        };
                         let _ = s.write_all(send);
                     }
                     Err(_) => {
@@ -57,13 +65,25 @@ fn downloads_verify_checksums_and_never_leave_partial_files() {
     let base = serve(shared().join("mnist"));
     let cache = tempfile::tempdir().unwrap();
     // An interrupted transfer: an error, and nothing under the final name.
-    let lbl = mnist_files(&base).into_iter().find(|r| r.file.starts_with("t10k-labels")).unwrap();
-    let cut = Remote { url: format!("{base}/cut/{}", lbl.file), ..lbl.clone() };
+    let lbl = mnist_files(&base)
+        .into_iter()
+        .find(|r| r.file.starts_with("t10k-labels"))
+        .unwrap();
+    let cut = Remote {
+        url: format!("{base}/cut/{}", lbl.file),
+        ..lbl.clone()
+    };
     let e = fetch(&cut, cache.path(), false).unwrap_err().to_string();
-    assert!(e.contains("bytes") || e.contains("md5") || e.contains("download"), "{e}");
+    assert!(
+        e.contains("bytes") || e.contains("md5") || e.contains("download"),
+        "{e}"
+    );
     assert!(!cache.path().join(&lbl.file).exists());
     // A wrong checksum is refused.
-    let wrong = Remote { md5: "0".repeat(32), ..lbl.clone() };
+    let wrong = Remote {
+        md5: "0".repeat(32),
+        ..lbl.clone()
+    };
     let e = fetch(&wrong, cache.path(), false).unwrap_err().to_string();
     assert!(e.contains("md5"), "{e}");
     assert!(!cache.path().join(&lbl.file).exists());
@@ -77,7 +97,13 @@ fn downloads_verify_checksums_and_never_leave_partial_files() {
     let split = contractive_deq_datasets::idx::load_mnist(cache.path()).unwrap();
     assert_eq!(split.test.len(), 10000);
     // A 404 is an error naming the address.
-    let missing = Remote { url: format!("{base}/nothing.gz"), file: "nothing.gz".into(), md5: "0".repeat(32) };
-    let e = fetch(&missing, cache.path(), false).unwrap_err().to_string();
+    let missing = Remote {
+        url: format!("{base}/nothing.gz"),
+        file: "nothing.gz".into(),
+        md5: "0".repeat(32),
+    };
+    let e = fetch(&missing, cache.path(), false)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("nothing.gz"), "{e}");
 }

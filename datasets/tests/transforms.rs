@@ -15,7 +15,9 @@ fn bilinear_resize_matches_align_corners_false() {
     // Identity size is the identity; a constant image stays constant at 28 -> 32.
     assert_eq!(resize_bilinear(&src, 1, 2, 2, 2, 2), src.to_vec());
     let c = vec![0.5f32; 28 * 28];
-    assert!(resize_bilinear(&c, 1, 28, 28, 32, 32).iter().all(|v| (v - 0.5).abs() < 1e-6));
+    assert!(resize_bilinear(&c, 1, 28, 28, 32, 32)
+        .iter()
+        .all(|v| (v - 0.5).abs() < 1e-6));
 }
 
 #[test]

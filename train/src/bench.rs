@@ -37,7 +37,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs `runs` rounds of `steps` training steps and of `steps` evaluation batches after
 /// `warmup` steps, on real batches of the configured data set.
-pub fn bench(cfg: &TrainConfig, data_dir: Option<&std::path::Path>, warmup: usize, steps: usize, runs: usize) -> Result<BenchReport> {
+pub fn bench(
+    cfg: &TrainConfig,
+    data_dir: Option<&std::path::Path>,
+    warmup: usize,
+    steps: usize,
+    runs: usize,
+) -> Result<BenchReport> {
     let device = Device::Cpu;
     let (varmap, model) = checkpoint::build(cfg, &device)?;
     seeded_init(&varmap, cfg.seed, &cfg.model)?;
@@ -45,51 +51,76 @@ pub fn bench(cfg: &TrainConfig, data_dir: Option<&std::path::Path>, warmup: usiz
     let split = data::load_split(cfg, data_dir)?;
     let batcher = data::batcher(cfg, Arc::new(split.train), true)?;
     let need = warmup + steps * runs;
-    let batches: Vec<_> = batcher.epoch(0, 0, &device).take(need.min(batcher.num_batches())).collect::<Result<_, _>>()?;
+    let batches: Vec<_> = batcher
+        .epoch(0, 0, &device)
+        .take(need.min(batcher.num_batches()))
+        .collect::<Result<_, _>>()?;
     let bs = cfg.train.batch_size;
     let mut split_tot: Vec<(String, f64)> = Vec::new();
     let mut measured = 0usize;
     let mut solver_steps = 0.0;
     let mut train_rates = Vec::new();
     let mut step_idx = 0usize;
-    let mut one_step = |k: usize, record: bool, split_tot: &mut Vec<(String, f64)>| -> Result<f64> {
-        let b = &batches[k % batches.len()];
-        profile::take();
-        let t0 = Instant::now();
-        let out = model.forward_with_stats(&b.images, Mode::Train { dropout_seed: k as u64 })?;
-        let loss = candle_nn::loss::cross_entropy(&out.logits, &b.labels)?;
-        let _ = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        let t_fwd = t0.elapsed().as_secs_f64();
-        let grads = loss.backward()?;
-        let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
-        let t1 = Instant::now();
-        let norm = opt.grad_norm(&grads)?;
-        opt.step(&grads, cfg.optimizer.lr(), clip_scale(norm, cfg.train.grad_clip))?;
-        let t_opt = t1.elapsed().as_secs_f64();
-        if record {
-            let spans = profile::take();
-            let get = |name: &str| spans.iter().find(|(s, _)| s.name() == name).map(|x| x.1).unwrap_or(0.0);
-            let fwd_known = get("trunk_forward") + get("hypernetworks") + get("parameterization") + get("equilibrium_solve");
-            let parts = [
-                ("trunk_forward", get("trunk_forward")),
-                ("hypernetworks_forward", get("hypernetworks")),
-                ("parameterization_forward", get("parameterization")),
-                ("equilibrium_solve", get("equilibrium_solve")),
-                ("head_and_loss_forward", (t_fwd - fwd_known).max(0.0)),
-                ("adjoint_solve", get("adjoint_solve")),
-                ("backward_rest (trunk, hypernetworks, parameterization)", (t_bwd - get("adjoint_solve")).max(0.0)),
-                ("optimizer (clip + update)", t_opt),
-            ];
-            for (name, v) in parts {
-                match split_tot.iter_mut().find(|(n, _)| n == name) {
-                    Some(e) => e.1 += v,
-                    None => split_tot.push((name.to_string(), v)),
+    let mut one_step =
+        |k: usize, record: bool, split_tot: &mut Vec<(String, f64)>| -> Result<f64> {
+            let b = &batches[k % batches.len()];
+            profile::take();
+            let t0 = Instant::now();
+            let out = model.forward_with_stats(
+                &b.images,
+                Mode::Train {
+                    dropout_seed: k as u64,
+                },
+            )?;
+            let loss = candle_nn::loss::cross_entropy(&out.logits, &b.labels)?;
+            let _ = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+            let t_fwd = t0.elapsed().as_secs_f64();
+            let grads = loss.backward()?;
+            let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
+            let t1 = Instant::now();
+            let norm = opt.grad_norm(&grads)?;
+            opt.step(
+                &grads,
+                cfg.optimizer.lr(),
+                clip_scale(norm, cfg.train.grad_clip),
+            )?;
+            let t_opt = t1.elapsed().as_secs_f64();
+            if record {
+                let spans = profile::take();
+                let get = |name: &str| {
+                    spans
+                        .iter()
+                        .find(|(s, _)| s.name() == name)
+                        .map(|x| x.1)
+                        .unwrap_or(0.0)
+                };
+                let fwd_known = get("trunk_forward")
+                    + get("hypernetworks")
+                    + get("parameterization")
+                    + get("equilibrium_solve");
+                let parts = [
+                    ("trunk_forward", get("trunk_forward")),
+                    ("hypernetworks_forward", get("hypernetworks")),
+                    ("parameterization_forward", get("parameterization")),
+                    ("equilibrium_solve", get("equilibrium_solve")),
+                    ("head_and_loss_forward", (t_fwd - fwd_known).max(0.0)),
+                    ("adjoint_solve", get("adjoint_solve")),
+                    (
+                        "backward_rest (trunk, hypernetworks, parameterization)",
+                        (t_bwd - get("adjoint_solve")).max(0.0),
+                    ),
+                    ("optimizer (clip + update)", t_opt),
+                ];
+                for (name, v) in parts {
+                    match split_tot.iter_mut().find(|(n, _)| n == name) {
+                        Some(e) => e.1 += v,
+                        None => split_tot.push((name.to_string(), v)),
+                    }
                 }
+                solver_steps += out.stats.mean_steps();
             }
-            solver_steps += out.stats.mean_steps();
-        }
-        Ok(t0.elapsed().as_secs_f64())
-    };
+            Ok(t0.elapsed().as_secs_f64())
+        };
     for _ in 0..warmup {
         one_step(step_idx, false, &mut split_tot)?;
         step_idx += 1;
@@ -108,7 +139,10 @@ pub fn bench(cfg: &TrainConfig, data_dir: Option<&std::path::Path>, warmup: usiz
     for k in 0..steps {
         let _ = batcher.batch(0, k % batcher.num_batches(), &device)?;
     }
-    split_tot.push(("data (prepared ahead on a background thread)".into(), t.elapsed().as_secs_f64()));
+    split_tot.push((
+        "data (prepared ahead on a background thread)".into(),
+        t.elapsed().as_secs_f64(),
+    ));
     let mut eval_rates = Vec::new();
     for _ in 0..runs {
         let t = Instant::now();
@@ -122,7 +156,16 @@ pub fn bench(cfg: &TrainConfig, data_dir: Option<&std::path::Path>, warmup: usiz
     let m = measured.max(1) as f64;
     let split = split_tot
         .into_iter()
-        .map(|(n, v)| (n.clone(), if n.starts_with("data") { v / steps.max(1) as f64 } else { v / m }))
+        .map(|(n, v)| {
+            (
+                n.clone(),
+                if n.starts_with("data") {
+                    v / steps.max(1) as f64
+                } else {
+                    v / m
+                },
+            )
+        })
         .collect();
     Ok(BenchReport {
         train_images_per_s: median(train_rates),

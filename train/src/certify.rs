@@ -21,10 +21,18 @@ pub struct Summary {
 
 fn summary(mut v: Vec<f64>) -> Summary {
     if v.is_empty() {
-        return Summary { min: f64::NAN, median: f64::NAN, max: f64::NAN };
+        return Summary {
+            min: f64::NAN,
+            median: f64::NAN,
+            max: f64::NAN,
+        };
     }
     v.sort_by(|a, b| a.total_cmp(b));
-    Summary { min: v[0], median: v[v.len() / 2], max: v[v.len() - 1] }
+    Summary {
+        min: v[0],
+        median: v[v.len() / 2],
+        max: v[v.len() - 1],
+    }
 }
 
 /// What `cdeq certify` reports.
@@ -49,7 +57,13 @@ pub struct CertifyReport {
 }
 
 /// Checks up to `limit` test samples.
-pub fn certify(model: &ImplicitClassifier, batcher: &Batcher, device: &Device, limit: usize, tol: f64) -> Result<CertifyReport> {
+pub fn certify(
+    model: &ImplicitClassifier,
+    batcher: &Batcher,
+    device: &Device,
+    limit: usize,
+    tol: f64,
+) -> Result<CertifyReport> {
     let c = model.deq().config().param.c;
     let (mut eig, mut rates, mut steps) = (Vec::new(), Vec::new(), Vec::new());
     let mut failures = 0;
@@ -68,7 +82,12 @@ pub fn certify(model: &ImplicitClassifier, batcher: &Batcher, device: &Device, l
             eig.push(rep.relative());
             let (w, p, q) = contractive_deq::parameterization::certificate_matrices(&syn, i)?;
             let n = q.len();
-            let r = best_rate(MatRef::from_row_major_slice(&w, n, n), MatRef::from_row_major_slice(&p, n, n), &q, tol)?;
+            let r = best_rate(
+                MatRef::from_row_major_slice(&w, n, n),
+                MatRef::from_row_major_slice(&p, n, n),
+                &q,
+                tol,
+            )?;
             rates.push(r.unwrap_or(f64::NAN));
             steps.push(out.stats.steps[i] as f64);
         }

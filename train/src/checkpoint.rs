@@ -108,30 +108,42 @@ pub fn build(cfg: &TrainConfig, device: &Device) -> Result<(VarMap, ImplicitClas
 }
 
 /// Writes a checkpoint folder at `dir` atomically.
-pub fn save(dir: &Path, varmap: &VarMap, optimizer: &HashMap<String, Tensor>, cfg: &TrainConfig, state: &RunState) -> Result<()> {
+pub fn save(
+    dir: &Path,
+    varmap: &VarMap,
+    optimizer: &HashMap<String, Tensor>,
+    cfg: &TrainConfig,
+    state: &RunState,
+) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+    std::fs::create_dir_all(parent)
+        .with_context(|| format!("cannot create {}", parent.display()))?;
     let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt");
     let tmp = parent.join(format!(".{name}.tmp"));
     let old = parent.join(format!(".{name}.old"));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp)?;
-    varmap.save(tmp.join("weights.safetensors")).context("cannot write weights")?;
-    candle_core::safetensors::save(optimizer, tmp.join("optimizer.safetensors")).context("cannot write optimizer state")?;
+    varmap
+        .save(tmp.join("weights.safetensors"))
+        .context("cannot write weights")?;
+    candle_core::safetensors::save(optimizer, tmp.join("optimizer.safetensors"))
+        .context("cannot write optimizer state")?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml()?)?;
     std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
     let _ = std::fs::remove_dir_all(&old);
     if dir.exists() {
         std::fs::rename(dir, &old)?;
     }
-    std::fs::rename(&tmp, dir).with_context(|| format!("cannot move the checkpoint into {}", dir.display()))?;
+    std::fs::rename(&tmp, dir)
+        .with_context(|| format!("cannot move the checkpoint into {}", dir.display()))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
 }
 
 /// The checkpoint folder for `path`: the folder itself, or a run folder's `best`.
 pub fn resolve(path: &Path) -> PathBuf {
-    if !path.join("weights.safetensors").exists() && path.join("best/weights.safetensors").exists() {
+    if !path.join("weights.safetensors").exists() && path.join("best/weights.safetensors").exists()
+    {
         path.join("best")
     } else {
         path.to_path_buf()
@@ -153,12 +165,19 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
     let (mut varmap, model) = build(&config, device)?;
     varmap
         .load(dir.join("weights.safetensors"))
-        .with_context(|| format!("checkpoint {}: weights do not fit the model of its config", dir.display()))?;
-    let state: RunState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
-        .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
+        .with_context(|| {
+            format!(
+                "checkpoint {}: weights do not fit the model of its config",
+                dir.display()
+            )
+        })?;
+    let state: RunState =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
+            .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
     let opt_path = dir.join("optimizer.safetensors");
     let optimizer = if opt_path.is_file() {
-        candle_core::safetensors::load(&opt_path, device).with_context(|| format!("checkpoint {}: corrupt optimizer state", dir.display()))?
+        candle_core::safetensors::load(&opt_path, device)
+            .with_context(|| format!("checkpoint {}: corrupt optimizer state", dir.display()))?
     } else {
         HashMap::new()
     };

@@ -92,14 +92,17 @@ pub struct TrainConfig {
 impl TrainConfig {
     /// Parses and validates TOML text; `origin` names the file in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: TrainConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end()))?;
-        cfg.validate().with_context(|| format!("{origin}: invalid config"))?;
+        let cfg: TrainConfig = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end()))?;
+        cfg.validate()
+            .with_context(|| format!("{origin}: invalid config"))?;
         Ok(cfg)
     }
 
     /// Reads a config file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read config {}", path.display()))?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -128,11 +131,17 @@ impl TrainConfig {
             );
         }
         if self.data.std.iter().any(|s| !(*s > 0.0)) {
-            bail!("invalid value for `data.std`: {:?} must be positive", self.data.std);
+            bail!(
+                "invalid value for `data.std`: {:?} must be positive",
+                self.data.std
+            );
         }
         if let Some(r) = self.data.resize {
             if r != self.model.image_size {
-                bail!("invalid value for `data.resize`: {r} differs from model.image_size = {}", self.model.image_size);
+                bail!(
+                    "invalid value for `data.resize`: {r} differs from model.image_size = {}",
+                    self.model.image_size
+                );
             }
         }
         Ok(())

@@ -32,8 +32,15 @@ fn unpacked(dir: &Path, dataset: Dataset) -> Result<PathBuf> {
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.to_string_lossy().ends_with(".tar.gz"))
         .collect();
-    let [archive] = archives.as_slice() else { return Ok(dir.to_path_buf()) };
-    let stem = archive.file_name().and_then(|n| n.to_str()).unwrap_or("data").trim_end_matches(".tar.gz").to_string();
+    let [archive] = archives.as_slice() else {
+        return Ok(dir.to_path_buf());
+    };
+    let stem = archive
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("data")
+        .trim_end_matches(".tar.gz")
+        .to_string();
     let dest = cache_dir(dataset).join(stem);
     if !dest.is_dir() {
         eprintln!("unpacking {} into {}", archive.display(), dest.display());
@@ -57,7 +64,8 @@ pub fn load_split(cfg: &TrainConfig, data_dir: Option<&Path>) -> Result<Split> {
         }
         None => ensure_cached(ds)?,
     };
-    let mut split = contractive_deq_datasets::load(kind(ds), &dir).with_context(|| format!("cannot load {} from {}", ds.name(), dir.display()))?;
+    let mut split = contractive_deq_datasets::load(kind(ds), &dir)
+        .with_context(|| format!("cannot load {} from {}", ds.name(), dir.display()))?;
     truncate(&mut split.train, cfg.data.train_limit);
     truncate(&mut split.test, cfg.data.test_limit);
     if split.train.channels != cfg.model.in_channels {
@@ -104,7 +112,8 @@ pub fn ensure_cached(ds: Dataset) -> Result<PathBuf> {
             eprintln!("CIFAR-10 not found in {}: downloading", dir.display());
             let archive = download::fetch(&download::cifar10_binary(), &dir, true)?;
             download::unpack_tar_gz(&archive, &dir.join("unpacked"))?;
-            std::fs::rename(dir.join("unpacked/cifar-10-batches-bin"), &bin).with_context(|| format!("unexpected layout of {}", archive.display()))?;
+            std::fs::rename(dir.join("unpacked/cifar-10-batches-bin"), &bin)
+                .with_context(|| format!("unexpected layout of {}", archive.display()))?;
             let _ = std::fs::remove_dir_all(dir.join("unpacked"));
             Ok(dir)
         }
@@ -112,9 +121,14 @@ pub fn ensure_cached(ds: Dataset) -> Result<PathBuf> {
 }
 
 fn idx_present(dir: &Path) -> bool {
-    ["train-images-idx3-ubyte", "train-labels-idx1-ubyte", "t10k-images-idx3-ubyte", "t10k-labels-idx1-ubyte"]
-        .iter()
-        .all(|s| contractive_deq_datasets::idx::find_file(dir, s).is_ok())
+    [
+        "train-images-idx3-ubyte",
+        "train-labels-idx1-ubyte",
+        "t10k-images-idx3-ubyte",
+        "t10k-labels-idx1-ubyte",
+    ]
+    .iter()
+    .all(|s| contractive_deq_datasets::idx::find_file(dir, s).is_ok())
 }
 
 /// The batcher of the training set (shuffled, augmented as configured) or of the test set.

@@ -42,7 +42,11 @@ pub struct EvalReport {
 }
 
 /// Runs the model in eval mode over every batch of `batcher`.
-pub fn evaluate(model: &ImplicitClassifier, batcher: &Batcher, device: &Device) -> Result<EvalReport> {
+pub fn evaluate(
+    model: &ImplicitClassifier,
+    batcher: &Batcher,
+    device: &Device,
+) -> Result<EvalReport> {
     let k = batcher.set().classes.len();
     let mut confusion = vec![vec![0usize; k]; k];
     let (mut loss_sum, mut n) = (0.0f64, 0usize);
@@ -51,7 +55,9 @@ pub fn evaluate(model: &ImplicitClassifier, batcher: &Batcher, device: &Device) 
     for batch in batcher.epoch(0, 0, device) {
         let batch = batch?;
         let out = model.forward_with_stats(&batch.images, Mode::Eval)?;
-        let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?;
         let pred = out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
         let labels = batch.labels.to_vec1::<u32>()?;
         for (p, l) in pred.iter().zip(&labels) {
@@ -68,10 +74,18 @@ pub fn evaluate(model: &ImplicitClassifier, batcher: &Batcher, device: &Device) 
     let per_class = (0..k)
         .map(|i| {
             let tot: usize = confusion[i].iter().sum();
-            if tot == 0 { 0.0 } else { confusion[i][i] as f64 / tot as f64 }
+            if tot == 0 {
+                0.0
+            } else {
+                confusion[i][i] as f64 / tot as f64
+            }
         })
         .collect();
-    let mean_residual = if stats.is_empty() { 0.0 } else { stats.residual.iter().sum::<f64>() / stats.len() as f64 };
+    let mean_residual = if stats.is_empty() {
+        0.0
+    } else {
+        stats.residual.iter().sum::<f64>() / stats.len() as f64
+    };
     Ok(EvalReport {
         accuracy: correct as f64 / n.max(1) as f64,
         loss: loss_sum / n.max(1) as f64,
@@ -112,7 +126,13 @@ impl EvalReport {
         }
         println!("confusion (rows: true, columns: predicted):");
         for row in &self.confusion {
-            println!("  {}", row.iter().map(|v| format!("{v:5}")).collect::<Vec<_>>().join(""));
+            println!(
+                "  {}",
+                row.iter()
+                    .map(|v| format!("{v:5}"))
+                    .collect::<Vec<_>>()
+                    .join("")
+            );
         }
     }
 }

@@ -172,7 +172,9 @@ struct BenchArgs {
     json: bool,
 }
 
-fn load_checkpoint(ck: &CheckpointArgs) -> Result<(checkpoint::Loaded, contractive_deq_datasets::Batcher)> {
+fn load_checkpoint(
+    ck: &CheckpointArgs,
+) -> Result<(checkpoint::Loaded, contractive_deq_datasets::Batcher)> {
     let device = Device::Cpu;
     let l = checkpoint::load(&ck.checkpoint, &device)?;
     let split = data::load_split(&l.config, ck.data_dir.as_deref())?;
@@ -186,7 +188,9 @@ fn run(cli: Cli) -> Result<()> {
             let mut cfg = match (&a.config, a.resume) {
                 (Some(p), _) => TrainConfig::load(p)?,
                 (None, true) => checkpoint::load(&a.out.join("last"), &Device::Cpu)?.config,
-                (None, false) => bail!("--config is required (or --resume with --out of an existing run)"),
+                (None, false) => {
+                    bail!("--config is required (or --resume with --out of an existing run)")
+                }
             };
             if let Some(e) = a.epochs {
                 cfg.train.epochs = e;
@@ -203,7 +207,11 @@ fn run(cli: Cli) -> Result<()> {
                 plots: !a.no_plots,
             };
             let state = train::train(cfg, &opts)?;
-            eprintln!("done: {} epochs, best test accuracy {:.2}%", state.epoch, 100.0 * state.best_accuracy.max(0.0));
+            eprintln!(
+                "done: {} epochs, best test accuracy {:.2}%",
+                state.epoch,
+                100.0 * state.best_accuracy.max(0.0)
+            );
         }
         Command::Eval(a) => {
             let (l, b) = load_checkpoint(&a.ck)?;
@@ -221,7 +229,10 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!("samples            {}", r.samples);
-                println!("failures           {} (relative largest eigenvalue above {:e})", r.failures, r.tolerance);
+                println!(
+                    "failures           {} (relative largest eigenvalue above {:e})",
+                    r.failures, r.tolerance
+                );
                 println!(
                     "largest eigenvalue min {:.2e} median {:.2e} max {:.2e} (relative to the LMI's norm)",
                     r.eigenvalue.min, r.eigenvalue.median, r.eigenvalue.max
@@ -230,10 +241,17 @@ fn run(cli: Cli) -> Result<()> {
                     "contraction rate   configured {}, certified with its P and Q: min {:.4} median {:.4} max {:.4}",
                     r.configured_rate, r.certified_rate.min, r.certified_rate.median, r.certified_rate.max
                 );
-                println!("solver steps       min {} median {} max {}", r.solver_steps.min, r.solver_steps.median, r.solver_steps.max);
+                println!(
+                    "solver steps       min {} median {} max {}",
+                    r.solver_steps.min, r.solver_steps.median, r.solver_steps.max
+                );
             }
             if r.failures > 0 {
-                bail!("{} of {} samples fail the certificate", r.failures, r.samples);
+                bail!(
+                    "{} of {} samples fail the certificate",
+                    r.failures,
+                    r.samples
+                );
             }
         }
         Command::Predict(a) => {
@@ -248,8 +266,15 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string(&preds)?);
             } else {
                 for p in preds {
-                    let probs: Vec<String> = p.probabilities.iter().map(|v| format!("{v:.3}")).collect();
-                    println!("{}: {} ({:.1}%)  [{}]", p.file, p.class, 100.0 * p.probabilities[p.index], probs.join(" "));
+                    let probs: Vec<String> =
+                        p.probabilities.iter().map(|v| format!("{v:.3}")).collect();
+                    println!(
+                        "{}: {} ({:.1}%)  [{}]",
+                        p.file,
+                        p.class,
+                        100.0 * p.probabilities[p.index],
+                        probs.join(" ")
+                    );
                 }
             }
         }
@@ -269,8 +294,14 @@ fn run(cli: Cli) -> Result<()> {
             let m = &cfg.model;
             println!("model: trunk (conv3x3 {}->32, dw3x3+pw 32->64, dw3x3+pw 64->64, fc {}->{}) -> contracting DEQ (n = {}, hypernetworks {:?}, {}) -> linear {}->{}",
                 m.in_channels, 64 * (m.image_size / 8) * (m.image_size / 8), m.features, m.deq.n, m.deq.hidden, m.deq.activation.name(), m.deq.n, m.classes);
-            println!("parameterization: c = {}, eps = {}, diagonal {:?}", m.deq.param.c, m.deq.param.eps, m.deq.param.diagonal);
-            println!("solver: {:?}, max_iter {}, tol {:e}; gradient {:?}", m.deq.solver.method, m.deq.solver.max_iter, m.deq.solver.tol, m.deq.gradient);
+            println!(
+                "parameterization: c = {}, eps = {}, diagonal {:?}",
+                m.deq.param.c, m.deq.param.eps, m.deq.param.diagonal
+            );
+            println!(
+                "solver: {:?}, max_iter {}, tol {:e}; gradient {:?}",
+                m.deq.solver.method, m.deq.solver.max_iter, m.deq.solver.tol, m.deq.gradient
+            );
             for (k, v) in groups {
                 println!("  {k:<14} {v:>8}");
             }
@@ -292,25 +323,61 @@ fn run(cli: Cli) -> Result<()> {
             };
             let split = data::load_split(&cfg, a.data_dir.as_deref())?;
             let b = data::batcher(&cfg, Arc::new(split.test), false)?;
-            let vars: Vec<candle_core::Var> = checkpoint::trainable(&varmap).into_iter().map(|(_, v)| v).collect();
-            let r = study::study(&mut model, &vars, &b, &Device::Cpu, a.max_iter, a.limit, a.grad_batches)?;
+            let vars: Vec<candle_core::Var> = checkpoint::trainable(&varmap)
+                .into_iter()
+                .map(|(_, v)| v)
+                .collect();
+            let r = study::study(
+                &mut model,
+                &vars,
+                &b,
+                &Device::Cpu,
+                a.max_iter,
+                a.limit,
+                a.grad_batches,
+            )?;
             if a.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("forward solvers (tolerance {:e}, budget {} iterations):", r.tol, a.max_iter);
-                println!("  {:<34} {:>10} {:>6} {:>10} {:>9} {:>9}", "solver", "mean steps", "max", "converged", "solve s", "accuracy");
+                println!(
+                    "forward solvers (tolerance {:e}, budget {} iterations):",
+                    r.tol, a.max_iter
+                );
+                println!(
+                    "  {:<34} {:>10} {:>6} {:>10} {:>9} {:>9}",
+                    "solver", "mean steps", "max", "converged", "solve s", "accuracy"
+                );
                 for f in &r.forward {
-                    println!("  {:<34} {:>10.1} {:>6} {:>9.2}% {:>9.3} {:>8.2}%", f.solver, f.mean_steps, f.max_steps, 100.0 * f.converged, f.solve_seconds, 100.0 * f.accuracy);
+                    println!(
+                        "  {:<34} {:>10.1} {:>6} {:>9.2}% {:>9.3} {:>8.2}%",
+                        f.solver,
+                        f.mean_steps,
+                        f.max_steps,
+                        100.0 * f.converged,
+                        f.solve_seconds,
+                        100.0 * f.accuracy
+                    );
                 }
                 println!("backward modes (training loss, tight forward solve):");
                 for bw in &r.backward {
-                    println!("  {:<20} {:>8.1} ms per batch, relative difference from direct {:.2e}", bw.mode, 1e3 * bw.backward_seconds, bw.relative_difference);
+                    println!(
+                        "  {:<20} {:>8.1} ms per batch, relative difference from direct {:.2e}",
+                        bw.mode,
+                        1e3 * bw.backward_seconds,
+                        bw.relative_difference
+                    );
                 }
             }
         }
         Command::Bench(a) => {
             let cfg = TrainConfig::load(&a.config)?;
-            let r = bench::bench(&cfg, a.data_dir.as_deref(), a.warmup, a.steps.max(1), a.runs.max(1))?;
+            let r = bench::bench(
+                &cfg,
+                a.data_dir.as_deref(),
+                a.warmup,
+                a.steps.max(1),
+                a.runs.max(1),
+            )?;
             if a.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -327,6 +394,13 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    // candle's CPU thread pool spin-waits 25,000 rounds between tasks by default; next to the
+    // kernels' rayon pool on few cores that burns the cycles the other pool needs (measured:
+    // training 1.4x and evaluation 1.9x faster without the spin on 2 busy cores). A value
+    // set by the user wins.
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -32,7 +32,9 @@ fn font() -> Result<()> {
     if ok {
         Ok(())
     } else {
-        Err(anyhow!("no TrueType font found for plot labels (install fonts-dejavu-core)"))
+        Err(anyhow!(
+            "no TrueType font found for plot labels (install fonts-dejavu-core)"
+        ))
     }
 }
 
@@ -45,7 +47,11 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
     let n = history.len().max(2) as f64;
     let err = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
     {
-        let lo = history.iter().flat_map(|r| [r.train_accuracy, r.test_accuracy]).fold(1.0, f64::min) * 100.0;
+        let lo = history
+            .iter()
+            .flat_map(|r| [r.train_accuracy, r.test_accuracy])
+            .fold(1.0, f64::min)
+            * 100.0;
         let mut c = ChartBuilder::on(&left)
             .caption("accuracy (%)", ("sans-serif", 20))
             .margin(10)
@@ -54,18 +60,35 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
             .build_cartesian_2d(1f64..n, (lo - 1.0).max(0.0)..100.0)
             .map_err(err)?;
         c.configure_mesh().x_desc("epoch").draw().map_err(err)?;
-        c.draw_series(LineSeries::new(history.iter().map(|r| (r.epoch as f64, 100.0 * r.train_accuracy)), &BLUE))
-            .map_err(err)?
-            .label("train")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
-        c.draw_series(LineSeries::new(history.iter().map(|r| (r.epoch as f64, 100.0 * r.test_accuracy)), &RED))
-            .map_err(err)?
-            .label("test")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
-        c.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(err)?;
+        c.draw_series(LineSeries::new(
+            history
+                .iter()
+                .map(|r| (r.epoch as f64, 100.0 * r.train_accuracy)),
+            &BLUE,
+        ))
+        .map_err(err)?
+        .label("train")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
+        c.draw_series(LineSeries::new(
+            history
+                .iter()
+                .map(|r| (r.epoch as f64, 100.0 * r.test_accuracy)),
+            &RED,
+        ))
+        .map_err(err)?
+        .label("test")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
+        c.configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE)
+            .draw()
+            .map_err(err)?;
     }
     {
-        let hi = history.iter().flat_map(|r| [r.train_loss, r.test_loss]).fold(0.0, f64::max);
+        let hi = history
+            .iter()
+            .flat_map(|r| [r.train_loss, r.test_loss])
+            .fold(0.0, f64::max);
         let mut c = ChartBuilder::on(&right)
             .caption("loss", ("sans-serif", 20))
             .margin(10)
@@ -74,8 +97,16 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
             .build_cartesian_2d(1f64..n, 0.0..hi * 1.05 + 1e-9)
             .map_err(err)?;
         c.configure_mesh().x_desc("epoch").draw().map_err(err)?;
-        c.draw_series(LineSeries::new(history.iter().map(|r| (r.epoch as f64, r.train_loss)), &BLUE)).map_err(err)?;
-        c.draw_series(LineSeries::new(history.iter().map(|r| (r.epoch as f64, r.test_loss)), &RED)).map_err(err)?;
+        c.draw_series(LineSeries::new(
+            history.iter().map(|r| (r.epoch as f64, r.train_loss)),
+            &BLUE,
+        ))
+        .map_err(err)?;
+        c.draw_series(LineSeries::new(
+            history.iter().map(|r| (r.epoch as f64, r.test_loss)),
+            &RED,
+        ))
+        .map_err(err)?;
     }
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
@@ -83,14 +114,20 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
 
 #[allow(clippy::needless_range_loop)]
 /// The first 32 test images with their predicted class (green: right, red: wrong).
-pub fn prediction_grid(path: &Path, model: &ImplicitClassifier, batcher: &Batcher, device: &Device) -> Result<()> {
+pub fn prediction_grid(
+    path: &Path,
+    model: &ImplicitClassifier,
+    batcher: &Batcher,
+    device: &Device,
+) -> Result<()> {
     font()?;
     let batch = batcher.batch(0, 0, device)?;
     let logits = model.forward_with_stats(&batch.images, Mode::Eval)?.logits;
     let pred = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
     let set = batcher.set();
     let (cols, rows, cell) = (8usize, 4usize, 96usize);
-    let root = BitMapBackend::new(path, ((cols * cell) as u32, (rows * (cell + 20)) as u32)).into_drawing_area();
+    let root = BitMapBackend::new(path, ((cols * cell) as u32, (rows * (cell + 20)) as u32))
+        .into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     for k in 0..(cols * rows).min(pred.len()) {
         let idx = batch.indices[k];
@@ -101,16 +138,33 @@ pub fn prediction_grid(path: &Path, model: &ImplicitClassifier, batcher: &Batche
         for y in 0..h {
             for x in 0..w {
                 let px = |ch: usize| img[ch * h * w + y * w + x];
-                let color = if c == 3 { RGBColor(px(0), px(1), px(2)) } else { RGBColor(px(0), px(0), px(0)) };
+                let color = if c == 3 {
+                    RGBColor(px(0), px(1), px(2))
+                } else {
+                    RGBColor(px(0), px(0), px(0))
+                };
                 let (ax, ay) = ((x0 + 4 + x * scale) as i32, (y0 + 4 + y * scale) as i32);
-                root.draw(&Rectangle::new([(ax, ay), (ax + scale as i32, ay + scale as i32)], color.filled()))
-                    .map_err(|e| anyhow!("{e}"))?;
+                root.draw(&Rectangle::new(
+                    [(ax, ay), (ax + scale as i32, ay + scale as i32)],
+                    color.filled(),
+                ))
+                .map_err(|e| anyhow!("{e}"))?;
             }
         }
         let ok = pred[k] == set.labels[idx];
-        let name = set.classes.get(pred[k] as usize).cloned().unwrap_or_default();
-        root.draw(&Text::new(name, ((x0 + 4) as i32, (y0 + cell) as i32), ("sans-serif", 15).into_font().color(if ok { &GREEN } else { &RED })))
-            .map_err(|e| anyhow!("{e}"))?;
+        let name = set
+            .classes
+            .get(pred[k] as usize)
+            .cloned()
+            .unwrap_or_default();
+        root.draw(&Text::new(
+            name,
+            ((x0 + 4) as i32, (y0 + cell) as i32),
+            ("sans-serif", 15)
+                .into_font()
+                .color(if ok { &GREEN } else { &RED }),
+        ))
+        .map_err(|e| anyhow!("{e}"))?;
     }
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())

@@ -24,12 +24,19 @@ pub struct Prediction {
 }
 
 /// Decodes, resizes and normalizes `files` as the model's training data was, then predicts.
-pub fn predict(model: &ImplicitClassifier, cfg: &TrainConfig, classes: &[String], files: &[impl AsRef<Path>], device: &Device) -> Result<Vec<Prediction>> {
+pub fn predict(
+    model: &ImplicitClassifier,
+    cfg: &TrainConfig,
+    classes: &[String],
+    files: &[impl AsRef<Path>],
+    device: &Device,
+) -> Result<Vec<Prediction>> {
     let (c, s) = (cfg.model.in_channels, cfg.model.image_size);
     let mut pixels = Vec::with_capacity(files.len() * c * s * s);
     for f in files {
         let f = f.as_ref();
-        let (h, w, img) = folder::decode(f, c).with_context(|| format!("cannot read image {}", f.display()))?;
+        let (h, w, img) =
+            folder::decode(f, c).with_context(|| format!("cannot read image {}", f.display()))?;
         let mut v: Vec<f32> = img.iter().map(|&p| p as f32 / 255.0).collect();
         if (h, w) != (s, s) {
             v = transforms::resize_bilinear(&v, c, h, w, s, s);
@@ -44,10 +51,18 @@ pub fn predict(model: &ImplicitClassifier, cfg: &TrainConfig, classes: &[String]
         .iter()
         .zip(probs)
         .map(|(f, p)| {
-            let index = p.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|x| x.0).unwrap_or(0);
+            let index = p
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(b.1))
+                .map(|x| x.0)
+                .unwrap_or(0);
             Prediction {
                 file: f.as_ref().display().to_string(),
-                class: classes.get(index).cloned().unwrap_or_else(|| index.to_string()),
+                class: classes
+                    .get(index)
+                    .cloned()
+                    .unwrap_or_else(|| index.to_string()),
                 index,
                 probabilities: p,
             }

@@ -51,20 +51,53 @@ pub struct Study {
 fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)> {
     let mut v = Vec::new();
     for a in [1.0, 0.5, 0.2] {
-        v.push((format!("forward_iteration (damping {a})"), SolverConfig { method: SolverKind::ForwardIteration, damping: a, max_iter, ..*base }));
+        v.push((
+            format!("forward_iteration (damping {a})"),
+            SolverConfig {
+                method: SolverKind::ForwardIteration,
+                damping: a,
+                max_iter,
+                ..*base
+            },
+        ));
     }
     for alpha in [0.1, 0.5, 1.0] {
-        v.push((format!("peaceman_rachford (alpha {alpha})"), SolverConfig { method: SolverKind::PeacemanRachford, alpha, max_iter, ..*base }));
+        v.push((
+            format!("peaceman_rachford (alpha {alpha})"),
+            SolverConfig {
+                method: SolverKind::PeacemanRachford,
+                alpha,
+                max_iter,
+                ..*base
+            },
+        ));
     }
     for m in [3usize, 6] {
-        v.push((format!("anderson (m {m})"), SolverConfig { method: SolverKind::Anderson, anderson_m: m, damping: 1.0, max_iter, ..*base }));
+        v.push((
+            format!("anderson (m {m})"),
+            SolverConfig {
+                method: SolverKind::Anderson,
+                anderson_m: m,
+                damping: 1.0,
+                max_iter,
+                ..*base
+            },
+        ));
     }
     v
 }
 
 /// Runs the study on up to `limit` test images and, for the backward modes, on `grad_batches`
 /// of those batches with the training loss (gradients of `vars`).
-pub fn study(model: &mut ImplicitClassifier, vars: &[candle_core::Var], test: &Batcher, device: &Device, max_iter: usize, limit: usize, grad_batches: usize) -> Result<Study> {
+pub fn study(
+    model: &mut ImplicitClassifier,
+    vars: &[candle_core::Var],
+    test: &Batcher,
+    device: &Device,
+    max_iter: usize,
+    limit: usize,
+    grad_batches: usize,
+) -> Result<Study> {
     let base = model.deq().config().clone();
     // Features once (the trunk does not depend on the solver).
     let mut feats = Vec::new();
@@ -74,13 +107,20 @@ pub fn study(model: &mut ImplicitClassifier, vars: &[candle_core::Var], test: &B
         if seen >= limit {
             break;
         }
-        feats.push((model.features(&batch.images, Mode::Eval)?, batch.labels.clone(), batch.images.clone()));
+        feats.push((
+            model.features(&batch.images, Mode::Eval)?,
+            batch.labels.clone(),
+            batch.images.clone(),
+        ));
         seen += batch.indices.len();
     }
     let mut forward = Vec::new();
     for (label, cfg) in variants(&base.solver, max_iter) {
-        model.deq_mut().set_solvers(cfg, Some(cfg), base.gradient, base.adjoint)?;
-        let (mut steps, mut conv, mut n, mut correct, mut max_steps) = (0.0, 0.0, 0usize, 0usize, 0usize);
+        model
+            .deq_mut()
+            .set_solvers(cfg, Some(cfg), base.gradient, base.adjoint)?;
+        let (mut steps, mut conv, mut n, mut correct, mut max_steps) =
+            (0.0, 0.0, 0usize, 0usize, 0usize);
         let mut secs = 0.0;
         for (u, labels, _) in &feats {
             let t = Instant::now();
@@ -88,7 +128,12 @@ pub fn study(model: &mut ImplicitClassifier, vars: &[candle_core::Var], test: &B
             secs += t.elapsed().as_secs_f64();
             let logits = model.head_forward(&out.x)?;
             let bs = labels.dims()[0];
-            correct += logits.argmax(D::Minus1)?.eq(labels)?.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>()? as usize;
+            correct += logits
+                .argmax(D::Minus1)?
+                .eq(labels)?
+                .to_dtype(DType::F64)?
+                .sum_all()?
+                .to_scalar::<f64>()? as usize;
             steps += out.stats.mean_steps() * bs as f64;
             conv += out.stats.converged_fraction() * bs as f64;
             max_steps = max_steps.max(out.stats.max_steps());
@@ -104,11 +149,27 @@ pub fn study(model: &mut ImplicitClassifier, vars: &[candle_core::Var], test: &B
         });
     }
     // Backward modes: the gradient of the training loss with each mode, from a tight forward solve.
-    let tight = SolverConfig { method: SolverKind::Anderson, tol: 1e-6, max_iter: 500, stall_patience: 0, ..base.solver };
-    let adjoint = SolverConfig { tol: 1e-8, max_iter: 500, stall_patience: 0, ..base.adjoint };
+    let tight = SolverConfig {
+        method: SolverKind::Anderson,
+        tol: 1e-6,
+        max_iter: 500,
+        stall_patience: 0,
+        ..base.solver
+    };
+    let adjoint = SolverConfig {
+        tol: 1e-8,
+        max_iter: 500,
+        stall_patience: 0,
+        ..base.adjoint
+    };
     let mut grads: Vec<(String, f64, Vec<f64>)> = Vec::new();
-    for (name, mode) in [("implicit_direct", GradientMode::ImplicitDirect), ("implicit_iterative", GradientMode::ImplicitIterative)] {
-        model.deq_mut().set_solvers(tight, Some(tight), mode, adjoint)?;
+    for (name, mode) in [
+        ("implicit_direct", GradientMode::ImplicitDirect),
+        ("implicit_iterative", GradientMode::ImplicitIterative),
+    ] {
+        model
+            .deq_mut()
+            .set_solvers(tight, Some(tight), mode, adjoint)?;
         let mut secs = 0.0;
         let mut flat = Vec::new();
         for (_, labels, images) in feats.iter().take(grad_batches) {
@@ -126,15 +187,32 @@ pub fn study(model: &mut ImplicitClassifier, vars: &[candle_core::Var], test: &B
         grads.push((name.to_string(), secs / grad_batches.max(1) as f64, flat));
     }
     let reference = grads[0].2.clone();
-    let norm = reference.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-300);
+    let norm = reference
+        .iter()
+        .map(|v| v * v)
+        .sum::<f64>()
+        .sqrt()
+        .max(1e-300);
     let backward = grads
         .into_iter()
         .map(|(mode, backward_seconds, g)| BackwardRow {
             mode,
             backward_seconds,
-            relative_difference: g.iter().zip(&reference).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt() / norm,
+            relative_difference: g
+                .iter()
+                .zip(&reference)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                .sqrt()
+                / norm,
         })
         .collect();
-    model.deq_mut().set_solvers(base.solver, base.eval_solver, base.gradient, base.adjoint)?;
-    Ok(Study { forward, backward, tol: base.solver.tol })
+    model
+        .deq_mut()
+        .set_solvers(base.solver, base.eval_solver, base.gradient, base.adjoint)?;
+    Ok(Study {
+        forward,
+        backward,
+        tol: base.solver.tol,
+    })
 }

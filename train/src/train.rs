@@ -86,7 +86,8 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         };
         (cfg, varmap, model, state, Default::default())
     };
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
     opt.load_state(&opt_state, state.step)?;
 
@@ -113,8 +114,10 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         let bar = if interactive {
             let b = indicatif::ProgressBar::new(per_epoch as u64);
             b.set_style(
-                indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:25}] {pos}/{len} {msg} ({eta})")
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                indicatif::ProgressStyle::with_template(
+                    "epoch {prefix} [{bar:25}] {pos}/{len} {msg} ({eta})",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
             b.set_prefix(format!("{}/{}", epoch + 1, cfg.train.epochs));
             b.set_position(state.batch as u64);
@@ -129,7 +132,12 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             let batch = batch?;
             let gstep = (epoch * per_epoch + bi) as usize;
             lr = cfg.schedule.lr(base_lr, gstep, epoch, total);
-            let out = model.forward_with_stats(&batch.images, Mode::Train { dropout_seed: dropout_seed(cfg.seed, opt.step) })?;
+            let out = model.forward_with_stats(
+                &batch.images,
+                Mode::Train {
+                    dropout_seed: dropout_seed(cfg.seed, opt.step),
+                },
+            )?;
             let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
             let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
             if !loss_v.is_finite() {
@@ -142,7 +150,13 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             }
             opt.step(&grads, lr, clip_scale(norm, cfg.train.grad_clip))?;
             let bs = batch.indices.len();
-            let correct = out.logits.argmax(D::Minus1)?.eq(&batch.labels)?.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>()? as usize;
+            let correct = out
+                .logits
+                .argmax(D::Minus1)?
+                .eq(&batch.labels)?
+                .to_dtype(DType::F64)?
+                .sum_all()?
+                .to_scalar::<f64>()? as usize;
             part.loss_sum += loss_v * bs as f64;
             part.correct += correct;
             part.seen += bs;
@@ -162,11 +176,21 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             bar.set_position(bi as u64 + 1);
             bar.set_message(msg.clone());
             if !interactive && ((bi + 1) % (per_epoch / 10).max(1) == 0) {
-                eprintln!("epoch {}/{} batch {}/{}: {msg}", epoch + 1, cfg.train.epochs, bi + 1, per_epoch);
+                eprintln!(
+                    "epoch {}/{} batch {}/{}: {msg}",
+                    epoch + 1,
+                    cfg.train.epochs,
+                    bi + 1,
+                    per_epoch
+                );
             }
             steps_this_call += 1;
             let stop = opts.max_steps.is_some_and(|m| steps_this_call >= m);
-            if (cfg.train.checkpoint_every > 0 && (bi + 1) % cfg.train.checkpoint_every == 0 && bi + 1 < per_epoch) || stop {
+            if (cfg.train.checkpoint_every > 0
+                && (bi + 1) % cfg.train.checkpoint_every == 0
+                && bi + 1 < per_epoch)
+                || stop
+            {
                 let mut s = state.clone();
                 s.batch = bi + 1;
                 s.step = opt.step;
@@ -234,7 +258,12 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     }
     if opts.plots {
         let best = checkpoint::load(&opts.out.join("best"), &device)?;
-        if let Err(e) = crate::plot::prediction_grid(&opts.out.join("predictions.png"), &best.model, &test_b, &device) {
+        if let Err(e) = crate::plot::prediction_grid(
+            &opts.out.join("predictions.png"),
+            &best.model,
+            &test_b,
+            &device,
+        ) {
             eprintln!("warning: could not draw predictions.png: {e:#}");
         }
     }

@@ -18,7 +18,11 @@ fn mnist() -> PathBuf {
 }
 
 fn cdeq(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cdeq")).args(args).env("XDG_CACHE_HOME", root().join("target/test-cache")).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_cdeq"))
+        .args(args)
+        .env("XDG_CACHE_HOME", root().join("target/test-cache"))
+        .output()
+        .unwrap()
 }
 
 fn stderr(o: &Output) -> String {
@@ -48,11 +52,19 @@ fn config_errors_name_the_key_and_exit_nonzero() {
     let base = std::fs::read_to_string(root().join("train/configs/mnist-quick.toml")).unwrap();
     for (edit, needle) in [
         (base.replace("[train]\n", "[train]\nepoch = 3\n"), "epoch"),
-        (base.replace("c = 0.001", "c = 2.0"), "`c`"),
-        (base.replace("method = \"anderson\"", "method = \"newton\""), "newton"),
+        (base.replace("c = 0.01", "c = 2.0"), "`c`"),
+        (base.replace("r_max = 8.0", "r_max = -1.0"), "r_max"),
+        (
+            base.replace("method = \"anderson\"", "method = \"newton\""),
+            "newton",
+        ),
         (base.replace("lr = 1e-3", "lr = -1.0"), "optimizer.lr"),
-        (base.replace("mean = [0.1307]", "mean = [0.1, 0.2]"), "data.mean"),
+        (
+            base.replace("mean = [0.1307]", "mean = [0.1, 0.2]"),
+            "data.mean",
+        ),
     ] {
+        assert_ne!(edit, base, "the edit for {needle} must change the config");
         let p = dir.path().join("bad.toml");
         std::fs::write(&p, edit).unwrap();
         let o = cdeq(&["info", "--config", s(&p)]);
@@ -67,10 +79,21 @@ fn config_errors_name_the_key_and_exit_nonzero() {
 
 #[test]
 fn info_prints_the_reference_parameter_counts() {
-    for (cfg, n) in [("mnist.toml", "89474"), ("cifar10.toml", "134250"), ("cifar10-aug.toml", "134250")] {
-        let o = cdeq(&["info", "--config", s(&root().join("train/configs").join(cfg))]);
+    for (cfg, n) in [
+        ("mnist.toml", "89474"),
+        ("cifar10.toml", "134250"),
+        ("cifar10-aug.toml", "134250"),
+    ] {
+        let o = cdeq(&[
+            "info",
+            "--config",
+            s(&root().join("train/configs").join(cfg)),
+        ]);
         assert!(o.status.success(), "{}", stderr(&o));
-        assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("parameters: {n}")), "{cfg}");
+        assert!(
+            String::from_utf8_lossy(&o.stdout).contains(&format!("parameters: {n}")),
+            "{cfg}"
+        );
     }
 }
 
@@ -94,12 +117,30 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(dir.path(), "checkpoint_every = 2\n");
     let (full, killed) = (dir.path().join("full"), dir.path().join("killed"));
-    let o = cdeq(&["train", "--config", s(&cfg), "--data-dir", s(&mnist()), "--out", s(&full), "--no-plots"]);
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&mnist()),
+        "--out",
+        s(&full),
+        "--no-plots",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
 
     // Start the same run and SIGKILL it once a mid-epoch checkpoint of epoch 2 exists.
     let mut child = Command::new(env!("CARGO_BIN_EXE_cdeq"))
-        .args(["train", "--config", s(&cfg), "--data-dir", s(&mnist()), "--out", s(&killed), "--no-plots"])
+        .args([
+            "train",
+            "--config",
+            s(&cfg),
+            "--data-dir",
+            s(&mnist()),
+            "--out",
+            s(&killed),
+            "--no-plots",
+        ])
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
@@ -111,14 +152,27 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
                 break;
             }
         }
-        assert!(t.elapsed() < Duration::from_secs(120), "no mid-epoch checkpoint appeared");
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "no mid-epoch checkpoint appeared"
+        );
         std::thread::sleep(Duration::from_millis(5));
     }
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    let st: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(killed.join("last/state.json")).unwrap()).unwrap();
+    let st: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(killed.join("last/state.json")).unwrap())
+            .unwrap();
     assert_eq!(st["epoch"], 1, "killed in the middle of epoch 2");
-    let o = cdeq(&["train", "--resume", "--out", s(&killed), "--data-dir", s(&mnist()), "--no-plots"]);
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--out",
+        s(&killed),
+        "--data-dir",
+        s(&mnist()),
+        "--no-plots",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(metrics(&full), metrics(&killed));
     assert_eq!(metrics(&full).len(), 2);
@@ -127,23 +181,60 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert!(wa == wb, "weights differ after resume");
 
     // A second train into the same folder without --resume is refused, nothing overwritten.
-    let o = cdeq(&["train", "--config", s(&cfg), "--data-dir", s(&mnist()), "--out", s(&full), "--no-plots"]);
-    assert!(!o.status.success() && stderr(&o).contains("--resume"), "{}", stderr(&o));
-    assert_eq!(std::fs::read(full.join("last/weights.safetensors")).unwrap(), wa);
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&mnist()),
+        "--out",
+        s(&full),
+        "--no-plots",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--resume"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(
+        std::fs::read(full.join("last/weights.safetensors")).unwrap(),
+        wa
+    );
 
     // eval / certify / predict on the checkpoint.
-    let o = cdeq(&["eval", "--checkpoint", s(&full), "--data-dir", s(&mnist()), "--json"]);
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&full),
+        "--data-dir",
+        s(&mnist()),
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["samples"], 512);
     // The best checkpoint's accuracy is the best test accuracy that training recorded.
-    let best = metrics(&full).iter().map(|r| r["test_accuracy"].as_f64().unwrap()).fold(0.0, f64::max);
+    let best = metrics(&full)
+        .iter()
+        .map(|r| r["test_accuracy"].as_f64().unwrap())
+        .fold(0.0, f64::max);
     assert_eq!(v["accuracy"].as_f64().unwrap(), best, "{v}");
-    let trace: u64 = (0..10).map(|i| v["confusion"][i][i].as_u64().unwrap()).sum();
+    let trace: u64 = (0..10)
+        .map(|i| v["confusion"][i][i].as_u64().unwrap())
+        .sum();
     assert_eq!(trace as f64 / 512.0, best);
     assert!(v["converged"].as_f64().unwrap() > 0.99, "{v}");
     assert!(v["loss"].as_f64().unwrap().is_finite());
-    let o = cdeq(&["certify", "--checkpoint", s(&full), "--data-dir", s(&mnist()), "--json", "--limit", "64"]);
+    let o = cdeq(&[
+        "certify",
+        "--checkpoint",
+        s(&full),
+        "--data-dir",
+        s(&mnist()),
+        "--json",
+        "--limit",
+        "64",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["samples"], 64);
@@ -151,19 +242,48 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert!(v["max_eigenvalue"].as_f64().unwrap() <= 1e-9, "{v}");
 
     // The solver study: every forward solver on the same equilibria, both backward modes.
-    let o = cdeq(&["solvers", "--checkpoint", s(&full), "--data-dir", s(&mnist()), "--json", "--limit", "256", "--grad-batches", "1", "--max-iter", "300"]);
+    let o = cdeq(&[
+        "solvers",
+        "--checkpoint",
+        s(&full),
+        "--data-dir",
+        s(&mnist()),
+        "--json",
+        "--limit",
+        "256",
+        "--grad-batches",
+        "1",
+        "--max-iter",
+        "300",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let rows = v["forward"].as_array().unwrap();
     assert_eq!(rows.len(), 8);
-    let anderson = rows.iter().find(|r| r["solver"].as_str().unwrap().starts_with("anderson")).unwrap();
-    assert!(anderson["converged"].as_f64().unwrap() >= 0.99, "{anderson}");
+    let anderson = rows
+        .iter()
+        .find(|r| r["solver"].as_str().unwrap().starts_with("anderson"))
+        .unwrap();
+    assert!(
+        anderson["converged"].as_f64().unwrap() >= 0.99,
+        "{anderson}"
+    );
     // Converged solvers agree on the predictions.
-    let accs: Vec<f64> = rows.iter().filter(|r| r["converged"].as_f64().unwrap() == 1.0).map(|r| r["accuracy"].as_f64().unwrap()).collect();
-    assert!(accs.len() >= 2 && accs.iter().all(|a| (a - accs[0]).abs() < 0.01), "{rows:?}");
+    let accs: Vec<f64> = rows
+        .iter()
+        .filter(|r| r["converged"].as_f64().unwrap() == 1.0)
+        .map(|r| r["accuracy"].as_f64().unwrap())
+        .collect();
+    assert!(
+        accs.len() >= 2 && accs.iter().all(|a| (a - accs[0]).abs() < 0.01),
+        "{rows:?}"
+    );
     let bw = v["backward"].as_array().unwrap();
     assert_eq!(bw[0]["relative_difference"].as_f64().unwrap(), 0.0);
-    assert!(bw[1]["relative_difference"].as_f64().unwrap() < 1e-3, "{bw:?}");
+    assert!(
+        bw[1]["relative_difference"].as_f64().unwrap() < 1e-3,
+        "{bw:?}"
+    );
 
     // predict: a real test image written as PNG.
     let split = contractive_deq_datasets::idx::load_mnist(&mnist()).unwrap();
@@ -173,7 +293,12 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     let o = cdeq(&["predict", "--checkpoint", s(&full), "--json", s(&png)]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let probs: Vec<f64> = v[0]["probabilities"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+    let probs: Vec<f64> = v[0]["probabilities"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_f64().unwrap())
+        .collect();
     assert_eq!(probs.len(), 10);
     assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4);
 }
@@ -182,25 +307,51 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
 fn bad_checkpoints_and_data_folders_are_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();
     let o = cdeq(&["eval", "--checkpoint", s(&dir.path().join("missing"))]);
-    assert!(!o.status.success() && stderr(&o).contains("does not exist"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("does not exist"),
+        "{}",
+        stderr(&o)
+    );
     // An incomplete checkpoint.
     let ck = dir.path().join("ck");
     std::fs::create_dir_all(&ck).unwrap();
-    std::fs::copy(root().join("train/configs/mnist-quick.toml"), ck.join("config.toml")).unwrap();
+    std::fs::copy(
+        root().join("train/configs/mnist-quick.toml"),
+        ck.join("config.toml"),
+    )
+    .unwrap();
     let o = cdeq(&["eval", "--checkpoint", s(&ck)]);
-    assert!(!o.status.success() && stderr(&o).contains("weights.safetensors is missing"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("weights.safetensors is missing"),
+        "{}",
+        stderr(&o)
+    );
     // Corrupt weights.
     std::fs::write(ck.join("weights.safetensors"), b"garbage").unwrap();
     std::fs::write(ck.join("state.json"), b"{}").unwrap();
     let o = cdeq(&["eval", "--checkpoint", s(&ck)]);
     let e = stderr(&o);
-    assert!(!o.status.success() && e.contains("weights") && e.lines().count() == 1, "{e}");
+    assert!(
+        !o.status.success() && e.contains("weights") && e.lines().count() == 1,
+        "{e}"
+    );
     // A data folder without the files.
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let cfg = tiny_config(dir.path(), "");
-    let o = cdeq(&["train", "--config", s(&cfg), "--data-dir", s(&empty), "--out", s(&dir.path().join("run"))]);
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&empty),
+        "--out",
+        s(&dir.path().join("run")),
+    ]);
     let e = stderr(&o);
-    assert!(!o.status.success() && e.contains("train-images-idx3-ubyte"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("train-images-idx3-ubyte"),
+        "{e}"
+    );
     assert!(!dir.path().join("run/last").exists());
 }

@@ -7,7 +7,11 @@ use contractive_deq_train::config::TrainConfig;
 
 fn configs() -> Vec<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "toml")).collect();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
     v.sort();
     v
 }
@@ -29,8 +33,15 @@ fn shipped_configs_round_trip() {
 
 #[test]
 fn quick_configs_are_small() {
-    for p in configs().into_iter().filter(|p| p.to_string_lossy().contains("quick")) {
+    for p in configs()
+        .into_iter()
+        .filter(|p| p.to_string_lossy().contains("quick"))
+    {
         let cfg = TrainConfig::load(&p).unwrap();
-        assert!(cfg.data.train_limit.unwrap() <= 4096 && cfg.train.epochs <= 1, "{}", p.display());
+        assert!(
+            cfg.data.train_limit.unwrap() <= 4096 && cfg.train.epochs <= 1,
+            "{}",
+            p.display()
+        );
     }
 }
