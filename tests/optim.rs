@@ -11,7 +11,12 @@ fn run(cfg: OptimizerConfig, steps: usize, lr: f64) -> Vec<f64> {
     let mut opt = Optimizer::new(cfg, vec![("x".into(), x.clone())]).unwrap();
     let mut out = Vec::new();
     for _ in 0..steps {
-        let loss = (x.as_tensor().sqr().unwrap() * &wts).unwrap().sum_all().unwrap().affine(0.5, 0.0).unwrap();
+        let loss = (x.as_tensor().sqr().unwrap() * &wts)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .affine(0.5, 0.0)
+            .unwrap();
         let g = loss.backward().unwrap();
         opt.step(&g, lr, 1.0).unwrap();
         out.push(x.as_tensor().to_vec1::<f64>().unwrap()[0]);
@@ -22,14 +27,27 @@ fn run(cfg: OptimizerConfig, steps: usize, lr: f64) -> Vec<f64> {
 #[test]
 fn adam_matches_the_textbook_update() {
     let (b1, b2, eps, lr) = (0.9, 0.999, 1e-8, 0.1);
-    let got = run(OptimizerConfig::Adam { lr, beta1: b1, beta2: b2, eps, weight_decay: 0.0 }, 5, lr);
+    let got = run(
+        OptimizerConfig::Adam {
+            lr,
+            beta1: b1,
+            beta2: b2,
+            eps,
+            weight_decay: 0.0,
+        },
+        5,
+        lr,
+    );
     // Scalar reference for x[0] with gradient x (weight 1).
     let (mut x, mut m, mut v) = (1.0f64, 0.0, 0.0);
     for (t, g_x) in got.iter().enumerate() {
         let g = x;
         m = b1 * m + (1.0 - b1) * g;
         v = b2 * v + (1.0 - b2) * g * g;
-        let (mh, vh) = (m / (1.0 - b1.powi(t as i32 + 1)), v / (1.0 - b2.powi(t as i32 + 1)));
+        let (mh, vh) = (
+            m / (1.0 - b1.powi(t as i32 + 1)),
+            v / (1.0 - b2.powi(t as i32 + 1)),
+        );
         x -= lr * mh / (vh.sqrt() + eps);
         assert!((x - g_x).abs() < 1e-12, "step {t}: {x} vs {g_x}");
     }
@@ -38,7 +56,16 @@ fn adam_matches_the_textbook_update() {
 #[test]
 fn sgd_momentum_and_weight_decay_match_pytorch_convention() {
     let (lr, mu, wd) = (0.05, 0.9, 0.01);
-    let got = run(OptimizerConfig::Sgd { lr, momentum: mu, weight_decay: wd, nesterov: false }, 6, lr);
+    let got = run(
+        OptimizerConfig::Sgd {
+            lr,
+            momentum: mu,
+            weight_decay: wd,
+            nesterov: false,
+        },
+        6,
+        lr,
+    );
     let (mut x, mut buf) = (1.0f64, None::<f64>);
     for (t, g_x) in got.iter().enumerate() {
         let g = x + wd * x;
@@ -54,34 +81,63 @@ fn sgd_momentum_and_weight_decay_match_pytorch_convention() {
 
 #[test]
 fn optimizer_state_round_trips() {
-    let cfg = OptimizerConfig::AdamW { lr: 0.01, beta1: 0.9, beta2: 0.99, eps: 1e-8, weight_decay: 0.1 };
+    let cfg = OptimizerConfig::AdamW {
+        lr: 0.01,
+        beta1: 0.9,
+        beta2: 0.99,
+        eps: 1e-8,
+        weight_decay: 0.1,
+    };
     let x = Var::from_tensor(&Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap()).unwrap();
     let mut a = Optimizer::new(cfg, vec![("x".into(), x.clone())]).unwrap();
-    let g = (x.as_tensor().sqr().unwrap().sum_all().unwrap()).backward().unwrap();
+    let g = (x.as_tensor().sqr().unwrap().sum_all().unwrap())
+        .backward()
+        .unwrap();
     a.step(&g, 0.01, 1.0).unwrap();
     let mut b = Optimizer::new(cfg, vec![("x".into(), x.clone())]).unwrap();
     b.load_state(&a.state(), a.step).unwrap();
     assert_eq!(b.step, 1);
-    assert_eq!(b.state()["m.x"].to_vec1::<f32>().unwrap(), a.state()["m.x"].to_vec1::<f32>().unwrap());
-    let bad = [("m.x".to_string(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap())].into_iter().collect();
+    assert_eq!(
+        b.state()["m.x"].to_vec1::<f32>().unwrap(),
+        a.state()["m.x"].to_vec1::<f32>().unwrap()
+    );
+    let bad = [(
+        "m.x".to_string(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    )]
+    .into_iter()
+    .collect();
     assert!(b.load_state(&bad, 1).is_err());
 }
 
 #[test]
 fn schedules_hit_their_endpoints() {
-    let oc = Schedule::OneCycle { max_lr: 1e-2, peak_fraction: 30.0 / 65.0, final_lr: 1e-3 };
+    let oc = Schedule::OneCycle {
+        max_lr: 1e-2,
+        peak_fraction: 30.0 / 65.0,
+        final_lr: 1e-3,
+    };
     let total = 6500;
     assert!((oc.lr(1e-3, 0, 0, total) - 1e-3).abs() < 1e-15);
     let peak = ((total - 1) as f64 * 30.0 / 65.0).round() as usize;
     assert!((oc.lr(1e-3, peak, 0, total) - 1e-2).abs() < 1e-5);
     assert!((oc.lr(1e-3, total - 1, 0, total) - 1e-3).abs() < 1e-12);
-    let st = Schedule::Step { step_size: 10, gamma: 0.5 };
+    let st = Schedule::Step {
+        step_size: 10,
+        gamma: 0.5,
+    };
     assert_eq!(st.lr(1e-3, 0, 9, 1), 1e-3);
     assert_eq!(st.lr(1e-3, 0, 10, 1), 5e-4);
     assert_eq!(st.lr(1e-3, 0, 20, 1), 2.5e-4);
     let cos = Schedule::Cosine { min_lr: 0.0 };
     assert!((cos.lr(1.0, 50, 0, 101) - 0.5).abs() < 1e-12);
-    assert!(Schedule::OneCycle { max_lr: 1.0, peak_fraction: 1.5, final_lr: 1.0 }.validate().is_err());
+    assert!(Schedule::OneCycle {
+        max_lr: 1.0,
+        peak_fraction: 1.5,
+        final_lr: 1.0
+    }
+    .validate()
+    .is_err());
     assert_eq!(clip_scale(0.5, Some(1.0)), 1.0);
     assert!((clip_scale(4.0, Some(1.0)) - 0.25).abs() < 1e-6);
 }

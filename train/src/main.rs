@@ -167,6 +167,9 @@ struct BenchArgs {
     /// Measured runs (the median is reported).
     #[arg(long, default_value_t = 3)]
     runs: usize,
+    /// Also measure candle's own ops (fast kernels off) in the same run, for the ratio.
+    #[arg(long)]
+    baseline: bool,
     /// Print one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -378,9 +381,36 @@ fn run(cli: Cli) -> Result<()> {
                 a.steps.max(1),
                 a.runs.max(1),
             )?;
-            if a.json {
-                println!("{}", serde_json::to_string(&r)?);
+            let base = if a.baseline {
+                let mut c = cfg.clone();
+                c.model.fast_kernels = false;
+                Some(bench::bench(
+                    &c,
+                    a.data_dir.as_deref(),
+                    1,
+                    a.steps.clamp(1, 3),
+                    1,
+                )?)
             } else {
+                None
+            };
+            if a.json {
+                let mut v = serde_json::to_value(&r)?;
+                if let Some(b) = &base {
+                    v["baseline_train_images_per_s"] = b.train_images_per_s.into();
+                    v["baseline_eval_images_per_s"] = b.eval_images_per_s.into();
+                }
+                println!("{v}");
+            } else {
+                if let Some(b) = &base {
+                    println!(
+                        "candle's own ops (fast kernels off): training {:.0} images/s, evaluation {:.0} images/s; the fast kernels: {:.1}x and {:.1}x",
+                        b.train_images_per_s,
+                        b.eval_images_per_s,
+                        r.train_images_per_s / b.train_images_per_s,
+                        r.eval_images_per_s / b.eval_images_per_s
+                    );
+                }
                 println!("batch {}: training {:.0} images/s, evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.eval_images_per_s, a.runs, a.steps);
                 println!("mean solver iterations: {:.1}", r.mean_solver_steps);
                 println!("time split of a training step (ms):");
