@@ -781,6 +781,26 @@ impl CustomOp3 for BatchNormRelu {
 pub struct MaxPool2;
 
 impl MaxPool2 {
+    /// Pools the planes of `x` (C x H x W) into `out` (C x H/2 x W/2).
+    fn pool_plane_set<T: Elem>(x: &[T], h: usize, w: usize, out: &mut [T]) {
+        let (oh, ow) = (h / 2, w / 2);
+        for (p, o) in out.chunks_mut(oh * ow).enumerate() {
+            let src = &x[p * h * w..(p + 1) * h * w];
+            for y in 0..oh {
+                let (r0, r1) = (
+                    &src[2 * y * w..(2 * y + 1) * w],
+                    &src[(2 * y + 1) * w..(2 * y + 2) * w],
+                );
+                for (xx, ov) in o[y * ow..(y + 1) * ow].iter_mut().enumerate() {
+                    let (a, b, c, d) = (r0[2 * xx], r0[2 * xx + 1], r1[2 * xx], r1[2 * xx + 1]);
+                    let m1 = if b > a { b } else { a };
+                    let m2 = if d > c { d } else { c };
+                    *ov = if m2 > m1 { m2 } else { m1 };
+                }
+            }
+        }
+    }
+
     fn fwd<T: Elem>(x: &[T], h: usize, w: usize) -> Vec<T> {
         let (oh, ow) = (h / 2, w / 2);
         let planes = x.len() / (h * w);
@@ -1095,19 +1115,87 @@ impl FusedBlock {
     fn fwd<T: Elem>(&self, x: &[T], params: &[T], d: (usize, usize, usize, usize)) -> Vec<T> {
         let p = self.unpack(params);
         let (b, ci, h, w) = d;
-        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
-        let (mean, var) = self.stats(x, &p, d, true);
+        let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
+        let mut out = vec![T::ZERO; b * co * ohw];
+        if let Some((mean, var)) = &self.bn.running {
+            // Evaluation: one pass per sample, all in cache.
+            let (scale, shift, _) = self.scale_shift(&p, mean, var);
+            out.par_chunks_mut(co * ohw).enumerate().for_each_init(
+                || Scratch::new(self, h, w),
+                |sc, (s, o)| {
+                    self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
+                    self.sample_bn_relu(hw, &scale, &shift, sc);
+                    MaxPool2::pool_plane_set(&sc.y, h, w, o);
+                },
+            );
+            return out;
+        }
+        // Training: the convolution outputs of the statistics pass are kept for the second.
+        let mut h2_all = vec![T::ZERO; b * co * hw];
+        let (mean, var) = self.conv_and_stats(x, &p, d, &mut h2_all);
+        if let Ok(mut g) = self.bn.batch_stats.lock() {
+            *g = Some((mean.clone(), var.clone()));
+        }
         let (scale, shift, _) = self.scale_shift(&p, &mean, &var);
-        let mut out = vec![T::ZERO; b * self.co * ohw];
-        out.par_chunks_mut(self.co * ohw).enumerate().for_each_init(
-            || Scratch::new(self, h, w),
-            |sc, (s, o)| {
-                self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
-                self.sample_bn_relu(hw, &scale, &shift, sc);
-                o.copy_from_slice(&MaxPool2::fwd(&sc.y, h, w));
-            },
-        );
+        out.par_chunks_mut(co * ohw)
+            .zip(h2_all.par_chunks_mut(co * hw))
+            .for_each(|(o, h2)| {
+                for ch in 0..co {
+                    let (k, sh) = (scale[ch], shift[ch]);
+                    for v in &mut h2[ch * hw..(ch + 1) * hw] {
+                        let t = k * *v + sh;
+                        *v = if t > T::ZERO { t } else { T::ZERO };
+                    }
+                }
+                MaxPool2::pool_plane_set(h2, h, w, o);
+            });
         out
+    }
+
+    /// Convolution outputs of all samples into `h2_all`, and their per-channel mean and biased
+    /// variance.
+    fn conv_and_stats<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        (b, ci, h, w): (usize, usize, usize, usize),
+        h2_all: &mut [T],
+    ) -> (Vec<f64>, Vec<f64>) {
+        let (hw, co) = (h * w, self.co);
+        let mut partial = vec![0.0f64; b * 2 * co];
+        partial
+            .par_chunks_mut(2 * co)
+            .zip(h2_all.par_chunks_mut(co * hw))
+            .enumerate()
+            .for_each_init(
+                || Scratch::new(self, h, w),
+                |sc, (s, (part, h2))| {
+                    self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], p, h, w, sc);
+                    h2.copy_from_slice(&sc.h2);
+                    for ch in 0..co {
+                        let (mut a, mut a2) = (T::ZERO, T::ZERO);
+                        for v in &h2[ch * hw..(ch + 1) * hw] {
+                            a += *v;
+                            a2 += *v * *v;
+                        }
+                        part[ch] = a.to_f64();
+                        part[co + ch] = a2.to_f64();
+                    }
+                },
+            );
+        let n = (b * hw) as f64;
+        let (mut mean, mut var) = (vec![0.0; co], vec![0.0; co]);
+        for part in partial.chunks(2 * co) {
+            for ch in 0..co {
+                mean[ch] += part[ch];
+                var[ch] += part[co + ch];
+            }
+        }
+        for ch in 0..co {
+            mean[ch] /= n;
+            var[ch] = (var[ch] / n - mean[ch] * mean[ch]).max(0.0);
+        }
+        (mean, var)
     }
 
     /// (dx or empty, dparams).
@@ -1126,31 +1214,49 @@ impl FusedBlock {
         let train = self.bn.running.is_none();
         let (mean, var) = self.stats(x, &p, d, false);
         let (scale, shift, invstd) = self.scale_shift(&p, &mean, &var);
-        // Pass 1: per channel, sums of g' (the gradient at the batch-norm output, through the
-        // pool and the ReLU) and of g' h2; intermediates are recomputed per sample in cache.
+        // Pass 1: per sample, recompute the intermediates in cache; keep the convolution
+        // outputs h2, the depthwise outputs h1 and g' (the gradient at the batch-norm output,
+        // through the pool and the ReLU) for pass 2; per channel, sum g' and g' h2.
+        let h1_len = if self.depthwise { ci * hw } else { 0 };
         let mut partial = vec![0.0f64; b * 2 * co];
-        partial.par_chunks_mut(2 * co).enumerate().for_each_init(
-            || Scratch::new(self, h, w),
-            |sc, (s, part)| {
-                self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
-                self.sample_bn_relu(hw, &scale, &shift, sc);
-                sc.gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
-                for ch in 0..co {
-                    let (mut a, mut ah) = (T::ZERO, T::ZERO);
-                    let r = ch * hw..(ch + 1) * hw;
-                    for ((gv, yv), hv) in
-                        sc.gy[r.clone()].iter().zip(&sc.y[r.clone()]).zip(&sc.h2[r])
-                    {
-                        if *yv > T::ZERO {
-                            a += *gv;
-                            ah += *gv * *hv;
+        let mut h2_all = vec![T::ZERO; b * co * hw];
+        let mut gm_all = vec![T::ZERO; b * co * hw];
+        let mut h1_all = vec![T::ZERO; b * h1_len.max(1)];
+        partial
+            .par_chunks_mut(2 * co)
+            .zip(h2_all.par_chunks_mut(co * hw))
+            .zip(gm_all.par_chunks_mut(co * hw))
+            .zip(h1_all.par_chunks_mut(h1_len.max(1)))
+            .enumerate()
+            .for_each_init(
+                || Scratch::new(self, h, w),
+                |sc, (s, (((part, h2), gm), h1))| {
+                    self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
+                    self.sample_bn_relu(hw, &scale, &shift, sc);
+                    let gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
+                    for ch in 0..co {
+                        let (mut a, mut ah) = (T::ZERO, T::ZERO);
+                        let r = ch * hw..(ch + 1) * hw;
+                        for (((o, gv), yv), hv) in gm[r.clone()]
+                            .iter_mut()
+                            .zip(&gy[r.clone()])
+                            .zip(&sc.y[r.clone()])
+                            .zip(&sc.h2[r])
+                        {
+                            let gmv = if *yv > T::ZERO { *gv } else { T::ZERO };
+                            *o = gmv;
+                            a += gmv;
+                            ah += gmv * *hv;
                         }
+                        part[ch] = a.to_f64();
+                        part[co + ch] = ah.to_f64();
                     }
-                    part[ch] = a.to_f64();
-                    part[co + ch] = ah.to_f64();
-                }
-            },
-        );
+                    h2.copy_from_slice(&sc.h2);
+                    if self.depthwise {
+                        h1.copy_from_slice(&sc.h1);
+                    }
+                },
+            );
         let mut sg = vec![0.0f64; co];
         let mut sgh = vec![0.0f64; co];
         for part in partial.chunks(2 * co) {
@@ -1190,21 +1296,25 @@ impl FusedBlock {
                 || Scratch::new(self, h, w),
                 |sc, (s, (dxs, pg))| {
                     let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                    self.sample_conv(xs, &p, h, w, sc);
-                    self.sample_bn_relu(hw, &scale, &shift, sc);
-                    sc.gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
+                    let (h2, gm) = (
+                        &h2_all[s * co * hw..(s + 1) * co * hw],
+                        &gm_all[s * co * hw..(s + 1) * co * hw],
+                    );
                     for ch in 0..co {
                         let (k, alpha, beta) = coef[ch];
                         let r = ch * hw..(ch + 1) * hw;
-                        for (((o, gv), yv), hv) in sc.gh2[r.clone()]
-                            .iter_mut()
-                            .zip(&sc.gy[r.clone()])
-                            .zip(&sc.y[r.clone()])
-                            .zip(&sc.h2[r])
+                        for ((o, gv), hv) in
+                            sc.gh2[r.clone()].iter_mut().zip(&gm[r.clone()]).zip(&h2[r])
                         {
-                            let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
-                            *o = k * gm + alpha * *hv + beta;
+                            *o = k * *gv + alpha * *hv + beta;
                         }
+                    }
+                    if self.depthwise {
+                        sc.h1.copy_from_slice(&h1_all[s * h1_len..(s + 1) * h1_len]);
+                    }
+                    if self.k == 3 {
+                        let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
+                        im2col3(src, ci, h, w, &mut sc.col);
                     }
                     let (dwp, rest) = pg.split_at_mut(dw_len);
                     let (dconv, dbias) = rest.split_at_mut(co * kk);
@@ -1278,7 +1388,6 @@ struct Scratch<T> {
     h1: Vec<T>,
     h2: Vec<T>,
     y: Vec<T>,
-    gy: Vec<T>,
     gh2: Vec<T>,
     gh1: Vec<T>,
     dcol: Vec<T>,
@@ -1294,7 +1403,6 @@ impl<T: Elem> Scratch<T> {
             h1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
             h2: z(blk.co * hw),
             y: z(blk.co * hw),
-            gy: Vec::new(),
             gh2: z(blk.co * hw),
             gh1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
             dcol: z(if blk.k == 3 && !blk.depthwise {
