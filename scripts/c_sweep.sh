@@ -28,7 +28,7 @@ last = rows[-1]
 print(f"{sys.argv[2]:<28} test acc {100*last['test_accuracy']:.2f}%  train steps {last['train_mean_steps']:.1f}  test steps {last['test_mean_steps']:.1f}  converged train {100*last['train_converged']:.2f}% test {100*last['test_converged']:.2f}%  {last['epoch_seconds']:.0f} s/epoch")
 PY
 }
-run anderson-c0.01 0.01 anderson 1.0 50
+# c = 0.01 with Anderson is train/configs/mnist.toml itself (see results/mnist/metrics.jsonl).
 run anderson-c0.1 0.1 anderson 1.0 50
 run anderson-c0.5 0.5 anderson 1.0 50
 run forward-c0.5-damping0.3 0.5 forward_iteration 0.3 150

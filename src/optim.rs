@@ -204,12 +204,12 @@ impl Optimizer {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = if grad_scale != 1.0 {
-                (g * grad_scale)?
-            } else {
-                g.clone()
-            };
-            let p = var.as_tensor();
+            // Gradients (and the variable itself) can carry the graph of the step that made
+            // them: work on detached tensors, or the optimizer state would chain every step's
+            // graph and memory would grow without bound.
+            let g = g.detach();
+            let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g };
+            let p = &var.as_tensor().detach();
             match self.cfg {
                 OptimizerConfig::Adam {
                     beta1,
@@ -249,6 +249,7 @@ impl Optimizer {
                     var.set(&next)?;
                     self.m[i] = Some(m);
                     self.v[i] = Some(v);
+                    debug_assert!(self.m[i].as_ref().is_some_and(|m| !m.track_op()));
                 }
                 OptimizerConfig::Sgd {
                     momentum,
