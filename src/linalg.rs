@@ -55,9 +55,46 @@ pub fn batched_solve(a: &Tensor, r: &Tensor) -> Result<Tensor> {
             actual: r.dtype(),
         });
     }
+    if !a.device().is_cpu() {
+        return gauss_jordan(a, r);
+    }
     let a = a.contiguous()?;
     let r = r.contiguous()?;
     Ok(a.apply_op2(&r, BatchedSolve)?)
+}
+
+/// Solves A X = R by Gauss-Jordan elimination without pivoting, in candle tensor ops (any
+/// device, differentiable by autograd). It is the path off the CPU.
+///
+/// Without pivoting it needs non-zero leading principal minors. That holds for the systems of
+/// this crate: I + M of the Cayley transform has a positive definite symmetric part, and the
+/// Peaceman-Rachford matrix (1 + a) I - a W is diagonally similar (by Q^{1/2}) to one that
+/// has, and a diagonal similarity keeps the leading principal minors.
+pub fn gauss_jordan(a: &Tensor, r: &Tensor) -> Result<Tensor> {
+    let n = a.dims()[1];
+    let mut a = a.clone();
+    let mut x = r.clone();
+    for k in 0..n {
+        let pivot = a.narrow(1, k, 1)?.narrow(2, k, 1)?; // [B, 1, 1]
+        let row_a = a.narrow(1, k, 1)?.broadcast_div(&pivot)?; // [B, 1, n]
+        let row_x = x.narrow(1, k, 1)?.broadcast_div(&pivot)?; // [B, 1, k]
+        let col = a.narrow(2, k, 1)?; // [B, n, 1]
+                                      // Subtract col * row from every row, then put the normalized row back at k.
+        let keep = Tensor::from_vec(
+            (0..n)
+                .map(|i| if i == k { 0.0f64 } else { 1.0 })
+                .collect::<Vec<_>>(),
+            (1, n, 1),
+            a.device(),
+        )?
+        .to_dtype(a.dtype())?;
+        let onehot = (1.0 - &keep)?;
+        a = (a - col.broadcast_mul(&row_a)?.broadcast_mul(&keep)?)?;
+        x = (x - col.broadcast_mul(&row_x)?.broadcast_mul(&keep)?)?;
+        a = (a.broadcast_mul(&keep)? + row_a.broadcast_mul(&onehot)?)?;
+        x = (x.broadcast_mul(&keep)? + row_x.broadcast_mul(&onehot)?)?;
+    }
+    Ok(x)
 }
 
 struct BatchedSolve;

@@ -208,7 +208,11 @@ impl Optimizer {
             // them: work on detached tensors, or the optimizer state would chain every step's
             // graph and memory would grow without bound.
             let g = g.detach();
-            let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g };
+            let g = if grad_scale != 1.0 {
+                (g * grad_scale)?
+            } else {
+                g
+            };
             let p = &var.as_tensor().detach();
             match self.cfg {
                 OptimizerConfig::Adam {

@@ -390,3 +390,43 @@ fn layer_gradients_reach_the_hypernetworks_and_agree_across_modes() {
         rel_err(&grads[2], &grads[0])
     );
 }
+
+#[test]
+fn tensor_op_solve_matches_faer_in_values_and_gradients() {
+    // The off-CPU path of batched_solve, on the Cayley system I + M of the parameterization.
+    let mut r = rng(31);
+    let f = free_vars(&mut r, 3, 6, 0.7);
+    let eye = Tensor::eye(6, DType::F64, &Device::Cpu)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap()
+        .broadcast_as((3, 6, 6))
+        .unwrap();
+    let z = Var::from_tensor(&f.z).unwrap();
+    let y = Var::from_tensor(&f.y).unwrap();
+    let m = (z
+        .as_tensor()
+        .transpose(1, 2)
+        .unwrap()
+        .matmul(z.as_tensor())
+        .unwrap()
+        + (y.as_tensor() - y.as_tensor().transpose(1, 2).unwrap()).unwrap())
+    .unwrap();
+    let a = (&eye + &m).unwrap();
+    let rhs = (&eye - &m).unwrap();
+    let wts = randn(&mut r, &[3, 6, 6], 1.0);
+    let s1 = batched_solve(&a, &rhs).unwrap();
+    let s2 = contractive_deq::linalg::gauss_jordan(&a, &rhs).unwrap();
+    let g1 = (&s1 * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+    let g2 = (&s2 * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    assert!(rel_err(&flat(&s2), &flat(&s1)) < 1e-12);
+    for v in [&z, &y] {
+        assert!(
+            rel_err(
+                &flat(g2.get(v.as_tensor()).unwrap()),
+                &flat(g1.get(v.as_tensor()).unwrap())
+            ) < 1e-10
+        );
+    }
+}

@@ -147,17 +147,37 @@ fn optimizer_state_holds_no_graph() {
     // A gradient computed through a variable carries that step's graph; the optimizer state
     // must not keep it (it did once, and a CIFAR-10 run grew to 24 GB and was OOM-killed).
     for cfg in [
-        OptimizerConfig::Adam { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 },
-        OptimizerConfig::Sgd { lr: 0.01, momentum: 0.9, weight_decay: 5e-4, nesterov: false },
+        OptimizerConfig::Adam {
+            lr: 0.01,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+        },
+        OptimizerConfig::Sgd {
+            lr: 0.01,
+            momentum: 0.9,
+            weight_decay: 5e-4,
+            nesterov: false,
+        },
     ] {
         let x = Var::from_tensor(&Tensor::new(&[1.0f64, -2.0], &Device::Cpu).unwrap()).unwrap();
         let y = Var::from_tensor(&Tensor::new(&[0.5f64, 0.5], &Device::Cpu).unwrap()).unwrap();
-        let mut opt = Optimizer::new(cfg, vec![("x".into(), x.clone()), ("y".into(), y.clone())]).unwrap();
+        let mut opt =
+            Optimizer::new(cfg, vec![("x".into(), x.clone()), ("y".into(), y.clone())]).unwrap();
         for _ in 0..3 {
             // d/dx (x * y)^2 = 2 x y^2 is computed from y, which tracks gradients.
-            let loss = (x.as_tensor() * y.as_tensor()).unwrap().sqr().unwrap().sum_all().unwrap();
+            let loss = (x.as_tensor() * y.as_tensor())
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap();
             let g = loss.backward().unwrap();
-            assert!(g.get(x.as_tensor()).unwrap().track_op(), "the test needs a gradient that carries a graph");
+            assert!(
+                g.get(x.as_tensor()).unwrap().track_op(),
+                "the test needs a gradient that carries a graph"
+            );
             opt.step(&g, 0.01, 0.5).unwrap();
         }
         for (name, t) in opt.state() {
