@@ -214,6 +214,18 @@ impl Batcher {
         self.to_batch(self.prepare(epoch, &order, index), device)
     }
 
+    /// A batch of the given images (at most `batch_size` of them), without augmentation
+    /// randomness beyond that of epoch 0.
+    pub fn batch_of(&self, indices: &[usize], device: &Device) -> Result<Batch> {
+        if let Some(&bad) = indices.iter().find(|&&i| i >= self.set.len()) {
+            return Err(DataError::Config {
+                field: "image index",
+                reason: format!("{bad} >= {} images", self.set.len()),
+            });
+        }
+        self.to_batch(self.prepare(0, indices, 0), device)
+    }
+
     /// The batches of epoch `epoch` from batch `start` on, prepared ahead on a background thread.
     pub fn epoch(&self, epoch: usize, start: usize, device: &Device) -> EpochIter {
         let (tx, rx) = sync_channel(self.cfg.prefetch.max(1));

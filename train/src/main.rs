@@ -113,6 +113,9 @@ struct CheckpointArgs {
 struct EvalArgs {
     #[command(flatten)]
     ck: CheckpointArgs,
+    /// Also draw a PNG grid of test predictions here.
+    #[arg(long)]
+    predictions: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -219,6 +222,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => {
             let (l, b) = load_checkpoint(&a.ck)?;
             let r = evaluate::evaluate(&l.model, &b, &Device::Cpu)?;
+            if let Some(png) = &a.predictions {
+                contractive_deq_train::plot::prediction_grid(png, &l.model, &b, &Device::Cpu)?;
+            }
             if a.ck.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {

@@ -113,7 +113,7 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
 }
 
 #[allow(clippy::needless_range_loop)]
-/// The first 32 test images with their predicted class (green: right, red: wrong).
+/// 32 test images, spread over the set, with their predicted class (green: right, red: wrong).
 pub fn prediction_grid(
     path: &Path,
     model: &ImplicitClassifier,
@@ -121,7 +121,10 @@ pub fn prediction_grid(
     device: &Device,
 ) -> Result<()> {
     font()?;
-    let batch = batcher.batch(0, 0, device)?;
+    // 32 images spread over the set (test sets are often sorted by class).
+    let n = batcher.set().len();
+    let picks: Vec<usize> = (0..32.min(n)).map(|k| k * n / 32.min(n).max(1)).collect();
+    let batch = batcher.batch_of(&picks, device)?;
     let logits = model.forward_with_stats(&batch.images, Mode::Eval)?.logits;
     let pred = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
     let set = batcher.set();
