@@ -1030,70 +1030,22 @@ impl FusedBlock {
         }
     }
 
-    /// The batch's per-channel mean and biased variance of the convolution output.
-    fn batch_stats<T: Elem>(
-        &self,
-        x: &[T],
-        p: &Packed<T>,
-        (b, ci, h, w): (usize, usize, usize, usize),
-    ) -> (Vec<f64>, Vec<f64>) {
-        let (hw, co) = (h * w, self.co);
-        let mut partial = vec![0.0f64; b * 2 * co];
-        partial.par_chunks_mut(2 * co).enumerate().for_each_init(
-            || Scratch::new(self, h, w),
-            |sc, (s, part)| {
-                self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], p, h, w, sc);
-                for ch in 0..co {
-                    let (mut a, mut a2) = (T::ZERO, T::ZERO);
-                    for v in &sc.h2[ch * hw..(ch + 1) * hw] {
-                        a += *v;
-                        a2 += *v * *v;
-                    }
-                    part[ch] = a.to_f64();
-                    part[co + ch] = a2.to_f64();
-                }
-            },
-        );
-        let n = (b * hw) as f64;
-        let mut mean = vec![0.0; co];
-        let mut var = vec![0.0; co];
-        for part in partial.chunks(2 * co) {
-            for ch in 0..co {
-                mean[ch] += part[ch];
-                var[ch] += part[co + ch];
-            }
-        }
-        for ch in 0..co {
-            mean[ch] /= n;
-            var[ch] = (var[ch] / n - mean[ch] * mean[ch]).max(0.0);
-        }
-        (mean, var)
-    }
-
-    /// The statistics to normalize with: running (eval), or the batch's (training; saved in
-    /// the op for the backward pass and handed out for the running averages).
-    fn stats<T: Elem>(
+    /// The statistics the forward pass normalized with: the running ones (eval), else the
+    /// batch's, as the training forward saved them (recomputed if it did not).
+    fn saved_stats<T: Elem>(
         &self,
         x: &[T],
         p: &Packed<T>,
         d: (usize, usize, usize, usize),
-        publish: bool,
     ) -> (Vec<f64>, Vec<f64>) {
         if let Some(r) = &self.bn.running {
             return r.clone();
         }
-        if !publish {
-            if let Some(st) = self.bn.batch_stats.lock().ok().and_then(|g| g.clone()) {
-                return st;
-            }
+        if let Some(st) = self.bn.batch_stats.lock().ok().and_then(|g| g.clone()) {
+            return st;
         }
-        let st = self.batch_stats(x, p, d);
-        if publish {
-            if let Ok(mut g) = self.bn.batch_stats.lock() {
-                *g = Some(st.clone());
-            }
-        }
-        st
+        let mut h2 = vec![T::ZERO; d.0 * self.co * d.2 * d.3];
+        self.conv_and_stats(x, p, d, &mut h2)
     }
 
     fn scale_shift<T: Elem>(
@@ -1212,7 +1164,7 @@ impl FusedBlock {
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
         let n = (b * hw) as f64;
         let train = self.bn.running.is_none();
-        let (mean, var) = self.stats(x, &p, d, false);
+        let (mean, var) = self.saved_stats(x, &p, d);
         let (scale, shift, invstd) = self.scale_shift(&p, &mean, &var);
         // Pass 1: per sample, recompute the intermediates in cache; keep the convolution
         // outputs h2, the depthwise outputs h1 and g' (the gradient at the batch-norm output,

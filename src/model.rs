@@ -99,14 +99,8 @@ impl Conv {
         })
     }
 
-    fn forward(&self, x: &Tensor, fast: bool) -> candle_core::Result<Tensor> {
-        if fast {
-            return if self.groups == 1 {
-                crate::kernels::conv2d(x, &self.w, &self.b)
-            } else {
-                crate::kernels::depthwise_conv3x3(x, &self.w, &self.b)
-            };
-        }
+    /// The generic path (candle ops); the fast path is the fused block.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let co = self.w.dims()[0];
         x.conv2d(&self.w, self.k / 2, 1, 1, self.groups)?
             .broadcast_add(&self.b.reshape((1, co, 1, 1))?)
@@ -177,34 +171,8 @@ impl BatchNorm {
     }
 
     /// relu(batch_norm(x)), updating the running statistics in training.
-    fn forward_relu(&self, x: &Tensor, train: bool, fast: bool) -> candle_core::Result<Tensor> {
+    fn forward_relu(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
-        let host = |v: &candle_core::Var| {
-            v.as_tensor()
-                .to_dtype(candle_core::DType::F64)?
-                .to_vec1::<f64>()
-        };
-        if fast {
-            let stats: crate::kernels::BatchStats = Default::default();
-            let running = if train {
-                None
-            } else {
-                Some((host(&self.running_mean)?, host(&self.running_var)?))
-            };
-            let op = crate::kernels::BatchNormRelu {
-                eps: BN_EPS,
-                running,
-                batch_stats: stats.clone(),
-            };
-            let y = crate::kernels::batch_norm_relu(x, &self.gamma, &self.beta, op)?;
-            if train {
-                let st = stats.lock().ok().and_then(|g| g.clone());
-                if let Some((m, v)) = st {
-                    self.update_running(&m, &v, b * h * w)?;
-                }
-            }
-            return Ok(y);
-        }
         let shape = (1, c, 1, 1);
         let (mean, var) = if train {
             let m = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
@@ -239,12 +207,9 @@ impl BatchNorm {
     }
 }
 
-/// 2x2 max-pooling. The generic path takes the max over reshaped windows (candle 0.11's
+/// 2x2 max-pooling on the generic path: the max over reshaped windows (candle 0.11's
 /// `max_pool2d` backward scales gradients by 1/4).
-fn max_pool2(x: &Tensor, fast: bool) -> candle_core::Result<Tensor> {
-    if fast {
-        return crate::kernels::max_pool2(x);
-    }
+fn max_pool2(x: &Tensor) -> candle_core::Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     let (oh, ow) = (h / 2, w / 2);
     let x = x.narrow(2, 0, 2 * oh)?.narrow(3, 0, 2 * ow)?.contiguous()?;
@@ -263,13 +228,10 @@ fn block(
 ) -> candle_core::Result<Tensor> {
     if !fast {
         let h = match dw {
-            Some(dw) => dw.forward(x, false)?,
+            Some(dw) => dw.forward(x)?,
             None => x.clone(),
         };
-        return max_pool2(
-            &bn.forward_relu(&conv.forward(&h, false)?, train, false)?,
-            false,
-        );
+        return max_pool2(&bn.forward_relu(&conv.forward(&h)?, train)?);
     }
     let mut parts = Vec::with_capacity(6);
     if let Some(dw) = dw {
