@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The contraction rate c against accuracy and solver iterations, and an end-to-end training
 # with plain (damped) forward iteration: 3-epoch MNIST runs of train/configs/mnist.toml.
-# Usage: scripts/c_sweep.sh DATA_DIR [OUT_DIR]   (about 2 minutes per run on 2 cores)
+# Usage: scripts/c_sweep.sh DATA_DIR [OUT_DIR]   (about 2 minutes per run on 2 cores;
+# ONLY=NAME runs one of them)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 data=${1:?data folder with the MNIST files}
@@ -9,6 +10,7 @@ out=${2:-runs/c-sweep}
 mkdir -p "$out"
 cdeq=target/release/cdeq
 run() { # name c method damping max_iter
+  if [ -n "${ONLY:-}" ] && [ "$ONLY" != "$1" ]; then return; fi
   local cfg="$out/$1.toml"
   python3 - "$2" "$3" "$4" "$5" > "$cfg" <<'PY'
 import sys

@@ -136,6 +136,7 @@ fn equilibrium(
                 &Equilibrium::new(w.detach(), b.detach(), cfg.activation)?,
                 &crate::solver::SolverConfig {
                     max_iter: 1,
+                    fallback: crate::solver::Fallback::None,
                     ..solver
                 },
                 Some(&x.detach()),

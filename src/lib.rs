@@ -34,4 +34,4 @@ pub use deq::{ContractiveDeq, DeqConfig, DeqOutput, GradientMode, StaticContract
 pub use error::{Error, Result};
 pub use implicit::{BackwardMode, ImplicitGrad};
 pub use parameterization::{DiagonalMap, ParamConfig};
-pub use solver::{SolveStats, SolverConfig, SolverKind};
+pub use solver::{Fallback, SolveStats, SolverConfig, SolverKind};

@@ -127,6 +127,36 @@ pub struct SolverConfig {
     /// A sample whose best residual has not improved by 0.1% in this many iterations is
     /// stopped as stalled (0 disables the check).
     pub stall_patience: usize,
+    /// Samples that end without converging are solved again from zero by this method
+    /// (flagged in [`SolveStats::fell_back`]); `none` disables the second try.
+    pub fallback: Fallback,
+}
+
+/// The method of the second try for samples that did not converge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Fallback {
+    /// No second try.
+    None,
+    /// Peaceman-Rachford (robust to large W: it inverts the resolvent); skipped for
+    /// activations without a closed-form prox.
+    #[default]
+    PeacemanRachford,
+    /// Anderson acceleration.
+    Anderson,
+    /// Damped forward iteration.
+    ForwardIteration,
+}
+
+impl Fallback {
+    fn kind(self) -> Option<SolverKind> {
+        match self {
+            Fallback::None => None,
+            Fallback::PeacemanRachford => Some(SolverKind::PeacemanRachford),
+            Fallback::Anderson => Some(SolverKind::Anderson),
+            Fallback::ForwardIteration => Some(SolverKind::ForwardIteration),
+        }
+    }
 }
 
 impl Default for SolverConfig {
@@ -141,6 +171,7 @@ impl Default for SolverConfig {
             anderson_lam: 1e-6,
             anderson_beta: 1.0,
             stall_patience: 30,
+            fallback: Fallback::PeacemanRachford,
         }
     }
 }
@@ -203,6 +234,9 @@ pub struct SolveStats {
     pub residual: Vec<f64>,
     /// How each sample ended.
     pub status: Vec<SampleStatus>,
+    /// Whether the sample was solved again by the fallback method.
+    #[serde(default)]
+    pub fell_back: Vec<bool>,
 }
 
 impl SolveStats {
@@ -260,11 +294,17 @@ impl SolveStats {
             .count()
     }
 
+    /// Number of samples solved again by the fallback method.
+    pub fn fallbacks(&self) -> usize {
+        self.fell_back.iter().filter(|f| **f).count()
+    }
+
     /// Appends another batch's statistics.
     pub fn extend(&mut self, other: &SolveStats) {
         self.steps.extend_from_slice(&other.steps);
         self.residual.extend_from_slice(&other.residual);
         self.status.extend_from_slice(&other.status);
+        self.fell_back.extend_from_slice(&other.fell_back);
     }
 }
 
@@ -474,6 +514,54 @@ pub fn solve(
     cfg: &SolverConfig,
     x0: Option<&Tensor>,
 ) -> Result<(Tensor, SolveStats)> {
+    let (x, mut stats) = solve_once(problem, cfg, x0)?;
+    let Some(method) = cfg.fallback.kind().filter(|m| *m != cfg.method) else {
+        return Ok((x, stats));
+    };
+    let failed: Vec<usize> = (0..stats.len())
+        .filter(|&i| stats.status[i] != SampleStatus::Converged)
+        .collect();
+    if failed.is_empty()
+        || (method == SolverKind::PeacemanRachford
+            && problem.activation.scaled_prox(&x, cfg.alpha).is_none())
+    {
+        return Ok((x, stats));
+    }
+    let idx = Tensor::from_vec(
+        failed.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+        failed.len(),
+        problem.w.device(),
+    )?;
+    let sub = problem.select(&idx)?;
+    let second = SolverConfig {
+        method,
+        fallback: Fallback::None,
+        ..*cfg
+    };
+    let (xf, sf) = solve_once(&sub, &second, None)?;
+    let mut rows: Vec<Tensor> = (0..stats.len())
+        .map(|i| x.get(i))
+        .collect::<candle_core::Result<_>>()?;
+    for (k, &i) in failed.iter().enumerate() {
+        stats.fell_back[i] = true;
+        stats.steps[i] += sf.steps[k];
+        let better =
+            sf.status[k] == SampleStatus::Converged || !(sf.residual[k] >= stats.residual[i]);
+        if better && sf.residual[k].is_finite() {
+            rows[i] = xf.get(k)?;
+            stats.residual[i] = sf.residual[k];
+            stats.status[i] = sf.status[k];
+        }
+    }
+    Ok((Tensor::stack(&rows, 0)?, stats))
+}
+
+/// One solve with `cfg.method`, no fallback.
+fn solve_once(
+    problem: &Equilibrium,
+    cfg: &SolverConfig,
+    x0: Option<&Tensor>,
+) -> Result<(Tensor, SolveStats)> {
     cfg.validate()?;
     let (bs, n) = (problem.batch(), problem.dim());
     if bs == 0 {
@@ -515,6 +603,7 @@ pub fn solve(
         steps: vec![0; bs],
         residual: vec![f64::INFINITY; bs],
         status: vec![SampleStatus::MaxIter; bs],
+        fell_back: vec![false; bs],
     };
     let mut best = vec![f64::INFINITY; bs];
     let mut last_gain = vec![0usize; bs];

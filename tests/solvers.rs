@@ -6,7 +6,9 @@ mod common;
 use candle_core::{DType, Device, Tensor};
 use common::{free_vars, randn, rng};
 use contractive_deq::parameterization::{synaptic_matrix, ParamConfig};
-use contractive_deq::solver::{solve, Equilibrium, SampleStatus, SolverConfig, SolverKind};
+use contractive_deq::solver::{
+    solve, Equilibrium, Fallback, SampleStatus, SolverConfig, SolverKind,
+};
 use contractive_deq::{Activation, Error};
 
 fn problem(seed: u64, b: usize, n: usize, scale: f64, c: f64, act: Activation) -> Equilibrium {
@@ -133,6 +135,7 @@ fn budget_exhaustion_and_divergence_are_reported() {
     let c = SolverConfig {
         method: SolverKind::ForwardIteration,
         max_iter: 500,
+        fallback: Fallback::None,
         ..Default::default()
     };
     let (_, s) = solve(&prob, &c, None).unwrap();
@@ -149,11 +152,41 @@ fn a_stall_is_reported() {
         method: SolverKind::ForwardIteration,
         max_iter: 1000,
         stall_patience: 20,
+        fallback: Fallback::None,
         ..Default::default()
     };
     let (_, s) = solve(&prob, &c, None).unwrap();
     assert_eq!(s.status[0], SampleStatus::Stalled);
     assert!(s.steps[0] < 100);
+    assert_eq!(s.fallbacks(), 0);
+}
+
+#[test]
+fn the_fallback_solves_what_the_first_method_could_not() {
+    // Undamped forward iteration cycles on x = relu(-x + 1) (and stalls); Peaceman-Rachford,
+    // the default fallback, finds x = 1/2, and the sample is flagged.
+    let w = Tensor::new(&[[[-1.0f64]], [[0.0]]], &Device::Cpu).unwrap();
+    let b = Tensor::new(&[[1.0f64], [1.0]], &Device::Cpu).unwrap();
+    let prob = Equilibrium::new(w, b, Activation::Relu).unwrap();
+    let c = SolverConfig {
+        method: SolverKind::ForwardIteration,
+        max_iter: 1000,
+        stall_patience: 20,
+        tol: 1e-10,
+        ..Default::default()
+    };
+    let (x, s) = solve(&prob, &c, None).unwrap();
+    assert_eq!(
+        s.status,
+        vec![SampleStatus::Converged, SampleStatus::Converged],
+        "{s:?}"
+    );
+    assert_eq!(s.fell_back, vec![true, false]);
+    let x = x.to_vec2::<f64>().unwrap();
+    assert!(
+        (x[0][0] - 0.5).abs() < 1e-9 && (x[1][0] - 1.0).abs() < 1e-12,
+        "{x:?}"
+    );
 }
 
 #[test]

@@ -42,6 +42,9 @@ pub struct EpochRecord {
     pub test_converged: f64,
     /// Training images per second.
     pub train_images_per_s: f64,
+    /// Fraction of training samples solved again by the fallback method.
+    #[serde(default)]
+    pub train_fallbacks: f64,
 }
 
 /// The run state saved beside the weights.
@@ -83,6 +86,9 @@ pub struct PartialEpoch {
     pub converged: usize,
     /// Seconds of training in this epoch.
     pub seconds: f64,
+    /// Samples solved again by the fallback method.
+    #[serde(default)]
+    pub fallbacks: usize,
 }
 
 /// A model with its variables.

@@ -28,6 +28,8 @@ pub struct EvalReport {
     pub max_residual: f64,
     /// Samples that diverged.
     pub diverged: usize,
+    /// Samples solved again by the fallback method.
+    pub fallbacks: usize,
     /// confusion[true][predicted].
     pub confusion: Vec<Vec<usize>>,
     /// Accuracy of each class.
@@ -96,6 +98,7 @@ pub fn evaluate(
         mean_residual,
         max_residual: stats.max_residual(),
         diverged: stats.diverged(),
+        fallbacks: stats.fallbacks(),
         confusion,
         per_class_accuracy: per_class,
         classes: batcher.set().classes.clone(),
@@ -111,13 +114,14 @@ impl EvalReport {
         println!("accuracy       {:.2}%", 100.0 * self.accuracy);
         println!("loss           {:.4}", self.loss);
         println!(
-            "solver         converged {:.2}%, steps mean {:.1} max {}, residual mean {:.1e} max {:.1e}, diverged {}",
+            "solver         converged {:.2}%, steps mean {:.1} max {}, residual mean {:.1e} max {:.1e}, diverged {}, fallbacks {}",
             100.0 * self.converged,
             self.mean_steps,
             self.max_steps,
             self.mean_residual,
             self.max_residual,
-            self.diverged
+            self.diverged,
+            self.fallbacks
         );
         println!("speed          {:.0} images/s", self.images_per_s);
         println!("per class:");

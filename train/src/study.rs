@@ -5,7 +5,7 @@ use std::time::Instant;
 use anyhow::Result;
 use candle_core::{DType, Device, D};
 use contractive_deq::model::{ImplicitClassifier, Mode};
-use contractive_deq::{GradientMode, SolverConfig, SolverKind};
+use contractive_deq::{Fallback, GradientMode, SolverConfig, SolverKind};
 use contractive_deq_datasets::Batcher;
 use serde::Serialize;
 
@@ -57,6 +57,8 @@ fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)>
                 method: SolverKind::ForwardIteration,
                 damping: a,
                 max_iter,
+                // Each solver on its own: no second try by another method.
+                fallback: Fallback::None,
                 ..*base
             },
         ));
@@ -68,6 +70,8 @@ fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)>
                 method: SolverKind::PeacemanRachford,
                 alpha,
                 max_iter,
+                // Each solver on its own: no second try by another method.
+                fallback: Fallback::None,
                 ..*base
             },
         ));
@@ -80,6 +84,8 @@ fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)>
                 anderson_m: m,
                 damping: 1.0,
                 max_iter,
+                // Each solver on its own: no second try by another method.
+                fallback: Fallback::None,
                 ..*base
             },
         ));

@@ -162,16 +162,18 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             part.seen += bs;
             part.steps_sum += out.stats.steps.iter().sum::<usize>() as f64;
             part.converged += (out.stats.converged_fraction() * bs as f64).round() as usize;
+            part.fallbacks += out.stats.fallbacks();
             let now = Instant::now();
             part.seconds += (now - t_mark).as_secs_f64();
             t_mark = now;
             let msg = format!(
-                "loss {:.4} acc {:.2}% {:.0} img/s steps {:.1} conv {:.1}%",
+                "loss {:.4} acc {:.2}% {:.0} img/s steps {:.1} conv {:.1}% fallbacks {}",
                 part.loss_sum / part.seen as f64,
                 100.0 * part.correct as f64 / part.seen as f64,
                 part.seen as f64 / part.seconds.max(1e-9),
                 part.steps_sum / part.seen as f64,
-                100.0 * part.converged as f64 / part.seen as f64
+                100.0 * part.converged as f64 / part.seen as f64,
+                part.fallbacks
             );
             bar.set_position(bi as u64 + 1);
             bar.set_message(msg.clone());
@@ -221,9 +223,10 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             test_mean_steps: report.mean_steps,
             test_converged: report.converged,
             train_images_per_s: seen / train_secs.max(1e-9),
+            train_fallbacks: part.fallbacks as f64 / seen,
         };
         eprintln!(
-            "epoch {:>3}/{}: train loss {:.4} acc {:.2}% | test loss {:.4} acc {:.2}% | {:.0} img/s, {:.1} s | solver steps {:.1} (test {:.1}), converged {:.2}% (test {:.2}%)",
+            "epoch {:>3}/{}: train loss {:.4} acc {:.2}% | test loss {:.4} acc {:.2}% | {:.0} img/s, {:.1} s | solver steps {:.1} (test {:.1}), converged {:.2}% (test {:.2}%), fallbacks {:.2}%",
             rec.epoch,
             cfg.train.epochs,
             rec.train_loss,
@@ -235,7 +238,8 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             rec.train_mean_steps,
             rec.test_mean_steps,
             100.0 * rec.train_converged,
-            100.0 * rec.test_converged
+            100.0 * rec.test_converged,
+            100.0 * rec.train_fallbacks
         );
         state.history.push(rec);
         state.epoch += 1;
