@@ -437,6 +437,13 @@ fn main() -> ExitCode {
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
     }
+    // mimalloc returns freed pages to the OS after 10 ms and faults them in again on the next
+    // step (the kernel's page clearing was 11% of a training step): keep them. The option is
+    // `mi_option_purge_delay` (index 15 in mimalloc v2 and v3), -1 = never purge.
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets a plain integer option of the allocator; no memory is touched.
+        unsafe { libmimalloc_sys::mi_option_set(15, -1) };
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
