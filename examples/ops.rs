@@ -96,6 +96,7 @@ fn fused() {
             running: None,
             batch_stats: Default::default(),
         },
+        saved: Default::default(),
     };
     for (name, b, hw) in [
         ("block1 1->32 @32", mk(1, 32, 3, false), 32),

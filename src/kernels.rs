@@ -934,7 +934,13 @@ pub struct FusedBlock {
     pub depthwise: bool,
     /// Batch norm (eps, running statistics in eval mode, batch statistics out in training).
     pub bn: BatchNormRelu,
+    /// The intermediates a training forward keeps for its backward.
+    pub saved: SavedActivations,
 }
+
+/// The convolution (and depthwise) outputs of a training forward, kept for the backward pass
+/// (type-erased `(Vec<T>, Vec<T>)`), so that the backward does not recompute them.
+pub type SavedActivations = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
 
 struct Packed<'a, T> {
     dw_w: &'a [T],
@@ -1017,12 +1023,12 @@ impl FusedBlock {
     }
 
     /// y = relu(scale h2 + shift) per channel, into `sc.y`.
-    fn sample_bn_relu<T: Elem>(&self, hw: usize, scale: &[T], shift: &[T], sc: &mut Scratch<T>) {
+    fn sample_bn_relu<T: Elem>(&self, hw: usize, scale: &[T], shift: &[T], h2: &[T], y: &mut [T]) {
         for ch in 0..self.co {
             let (k, s) = (scale[ch], shift[ch]);
-            for (o, v) in sc.y[ch * hw..(ch + 1) * hw]
+            for (o, v) in y[ch * hw..(ch + 1) * hw]
                 .iter_mut()
-                .zip(&sc.h2[ch * hw..(ch + 1) * hw])
+                .zip(&h2[ch * hw..(ch + 1) * hw])
             {
                 let t = k * *v + s;
                 *o = if t > T::ZERO { t } else { T::ZERO };
@@ -1045,7 +1051,15 @@ impl FusedBlock {
             return st;
         }
         let mut h2 = vec![T::ZERO; d.0 * self.co * d.2 * d.3];
-        self.conv_and_stats(x, p, d, &mut h2)
+        let mut h1 = vec![
+            T::ZERO;
+            if self.depthwise {
+                d.0 * d.1 * d.2 * d.3
+            } else {
+                0
+            }
+        ];
+        self.conv_and_stats(x, p, d, &mut h2, &mut h1)
     }
 
     fn scale_shift<T: Elem>(
@@ -1076,31 +1090,33 @@ impl FusedBlock {
                 || Scratch::new(self, h, w),
                 |sc, (s, o)| {
                     self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
-                    self.sample_bn_relu(hw, &scale, &shift, sc);
+                    self.sample_bn_relu(hw, &scale, &shift, &sc.h2, &mut sc.y);
                     MaxPool2::pool_plane_set(&sc.y, h, w, o);
                 },
             );
             return out;
         }
-        // Training: the convolution outputs of the statistics pass are kept for the second.
+        // Training: the convolution outputs of the statistics pass serve the second pass and
+        // are kept, with the depthwise outputs, for the backward.
         let mut h2_all = vec![T::ZERO; b * co * hw];
-        let (mean, var) = self.conv_and_stats(x, &p, d, &mut h2_all);
+        let mut h1_all = vec![T::ZERO; if self.depthwise { b * ci * hw } else { 0 }];
+        let (mean, var) = self.conv_and_stats(x, &p, d, &mut h2_all, &mut h1_all);
         if let Ok(mut g) = self.bn.batch_stats.lock() {
             *g = Some((mean.clone(), var.clone()));
         }
         let (scale, shift, _) = self.scale_shift(&p, &mean, &var);
         out.par_chunks_mut(co * ohw)
-            .zip(h2_all.par_chunks_mut(co * hw))
-            .for_each(|(o, h2)| {
-                for ch in 0..co {
-                    let (k, sh) = (scale[ch], shift[ch]);
-                    for v in &mut h2[ch * hw..(ch + 1) * hw] {
-                        let t = k * *v + sh;
-                        *v = if t > T::ZERO { t } else { T::ZERO };
-                    }
-                }
-                MaxPool2::pool_plane_set(h2, h, w, o);
-            });
+            .zip(h2_all.par_chunks(co * hw))
+            .for_each_init(
+                || vec![T::ZERO; co * hw],
+                |y, (o, h2)| {
+                    self.sample_bn_relu(hw, &scale, &shift, h2, y);
+                    MaxPool2::pool_plane_set(y, h, w, o);
+                },
+            );
+        if let Ok(mut g) = self.saved.lock() {
+            *g = Some(Box::new((h2_all, h1_all)));
+        }
         out
     }
 
@@ -1112,18 +1128,30 @@ impl FusedBlock {
         p: &Packed<T>,
         (b, ci, h, w): (usize, usize, usize, usize),
         h2_all: &mut [T],
+        h1_all: &mut [T],
     ) -> (Vec<f64>, Vec<f64>) {
         let (hw, co) = (h * w, self.co);
+        let h1_len = if self.depthwise { ci * hw } else { 0 };
+        let mut h1_dummy = vec![T::ZERO; if self.depthwise { 0 } else { b }];
+        let h1_chunks = if self.depthwise {
+            h1_all.par_chunks_mut(h1_len.max(1))
+        } else {
+            h1_dummy.par_chunks_mut(1)
+        };
         let mut partial = vec![0.0f64; b * 2 * co];
         partial
             .par_chunks_mut(2 * co)
             .zip(h2_all.par_chunks_mut(co * hw))
+            .zip(h1_chunks)
             .enumerate()
             .for_each_init(
                 || Scratch::new(self, h, w),
-                |sc, (s, (part, h2))| {
+                |sc, (s, ((part, h2), h1))| {
                     self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], p, h, w, sc);
                     h2.copy_from_slice(&sc.h2);
+                    if self.depthwise {
+                        h1.copy_from_slice(&sc.h1);
+                    }
                     for ch in 0..co {
                         let (mut a, mut a2) = (T::ZERO, T::ZERO);
                         for v in &h2[ch * hw..(ch + 1) * hw] {
@@ -1166,34 +1194,47 @@ impl FusedBlock {
         let train = self.bn.running.is_none();
         let (mean, var) = self.saved_stats(x, &p, d);
         let (scale, shift, invstd) = self.scale_shift(&p, &mean, &var);
-        // Pass 1: per sample, recompute the intermediates in cache; keep the convolution
-        // outputs h2, the depthwise outputs h1 and g' (the gradient at the batch-norm output,
-        // through the pool and the ReLU) for pass 2; per channel, sum g' and g' h2.
+        // The convolution and depthwise outputs: kept by the training forward, else recomputed.
         let h1_len = if self.depthwise { ci * hw } else { 0 };
+        let kept: Option<(Vec<T>, Vec<T>)> = self
+            .saved
+            .lock()
+            .ok()
+            .and_then(|mut g| g.take())
+            .and_then(|b| b.downcast::<(Vec<T>, Vec<T>)>().ok())
+            .map(|b| *b)
+            .filter(|(h2, h1)| h2.len() == b * co * hw && h1.len() == b * h1_len);
+        let (h2_all, h1_all) = match kept {
+            Some(v) => v,
+            None => {
+                let mut h2 = vec![T::ZERO; b * co * hw];
+                let mut h1 = vec![T::ZERO; b * h1_len];
+                self.conv_and_stats(x, &p, d, &mut h2, &mut h1);
+                (h2, h1)
+            }
+        };
+        // Pass 1: per sample, g' (the gradient at the batch-norm output, through the pool and
+        // the ReLU) for pass 2; per channel, the sums of g' and g' h2.
         let mut partial = vec![0.0f64; b * 2 * co];
-        let mut h2_all = vec![T::ZERO; b * co * hw];
         let mut gm_all = vec![T::ZERO; b * co * hw];
-        let mut h1_all = vec![T::ZERO; b * h1_len.max(1)];
         partial
             .par_chunks_mut(2 * co)
-            .zip(h2_all.par_chunks_mut(co * hw))
             .zip(gm_all.par_chunks_mut(co * hw))
-            .zip(h1_all.par_chunks_mut(h1_len.max(1)))
             .enumerate()
             .for_each_init(
-                || Scratch::new(self, h, w),
-                |sc, (s, (((part, h2), gm), h1))| {
-                    self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
-                    self.sample_bn_relu(hw, &scale, &shift, sc);
-                    let gy = MaxPool2::bwd(&sc.y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
+                || vec![T::ZERO; co * hw],
+                |y, (s, (part, gm))| {
+                    let h2 = &h2_all[s * co * hw..(s + 1) * co * hw];
+                    self.sample_bn_relu(hw, &scale, &shift, h2, y);
+                    let gy = MaxPool2::bwd(y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
                     for ch in 0..co {
                         let (mut a, mut ah) = (T::ZERO, T::ZERO);
                         let r = ch * hw..(ch + 1) * hw;
                         for (((o, gv), yv), hv) in gm[r.clone()]
                             .iter_mut()
                             .zip(&gy[r.clone()])
-                            .zip(&sc.y[r.clone()])
-                            .zip(&sc.h2[r])
+                            .zip(&y[r.clone()])
+                            .zip(&h2[r])
                         {
                             let gmv = if *yv > T::ZERO { *gv } else { T::ZERO };
                             *o = gmv;
@@ -1202,10 +1243,6 @@ impl FusedBlock {
                         }
                         part[ch] = a.to_f64();
                         part[co + ch] = ah.to_f64();
-                    }
-                    h2.copy_from_slice(&sc.h2);
-                    if self.depthwise {
-                        h1.copy_from_slice(&sc.h1);
                     }
                 },
             );

@@ -267,6 +267,7 @@ fn block(
             running,
             batch_stats: stats.clone(),
         },
+        saved: Default::default(),
     };
     let y = crate::kernels::fused_block(x, &params, op)?;
     if train {

@@ -316,6 +316,7 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
                         running: (!train).then(|| (rm.clone(), rv.clone())),
                         batch_stats: Arc::default(),
                     },
+                    saved: Arc::default(),
                 };
                 let np = blk.packed_len();
                 let mut params = randn(&mut r, &[np], 0.5);
