@@ -75,6 +75,24 @@ fn slice_into<'a, T: Elem>(
     Ok(())
 }
 
+/// Runs `$body` with `$t` the element type of `$dtype` (f32 or f64); other dtypes are an
+/// error naming the op.
+macro_rules! by_dtype {
+    ($dtype:expr, $op:expr, $t:ident => $body:expr) => {
+        match $dtype {
+            DType::F32 => {
+                type $t = f32;
+                $body
+            }
+            DType::F64 => {
+                type $t = f64;
+                $body
+            }
+            dt => candle_core::bail!("{}: unsupported dtype {dt:?}", $op),
+        }
+    };
+}
+
 /// True when gradients must flow into `t` (a variable or the result of tracked ops).
 fn needs_grad(t: &Tensor) -> bool {
     t.is_variable() || t.track_op()
@@ -311,23 +329,13 @@ impl CustomOp3 for Conv2dDense {
                 l1.dims()
             )
         }
-        let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(
-                slice(s1, l1)?,
-                slice(s2, l2)?,
-                slice(s3, l3)?,
-                d,
-                co,
-            )),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(
-                slice(s1, l1)?,
-                slice(s2, l2)?,
-                slice(s3, l3)?,
-                d,
-                co,
-            )),
-            dt => candle_core::bail!("conv2d-dense: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "conv2d-dense", T => T::to_cpu_storage_owned(self.fwd::<T>(
+            slice(s1, l1)?,
+            slice(s2, l2)?,
+            slice(s3, l3)?,
+            d,
+            co,
+        )));
         Ok((out, Shape::from((d.0, co, d.2, d.3))))
     }
 
@@ -504,21 +512,12 @@ impl CustomOp3 for DepthwiseConv3x3 {
                 l1.dims()
             )
         }
-        let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(Self::fwd::<f32>(
-                slice(s1, l1)?,
-                slice(s2, l2)?,
-                slice(s3, l3)?,
-                d,
-            )),
-            DType::F64 => f64::to_cpu_storage_owned(Self::fwd::<f64>(
-                slice(s1, l1)?,
-                slice(s2, l2)?,
-                slice(s3, l3)?,
-                d,
-            )),
-            dt => candle_core::bail!("depthwise-conv3x3: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "depthwise-conv3x3", T => T::to_cpu_storage_owned(Self::fwd::<T>(
+            slice(s1, l1)?,
+            slice(s2, l2)?,
+            slice(s3, l3)?,
+            d,
+        )));
         Ok((out, l1.shape().clone()))
     }
 
@@ -731,21 +730,12 @@ impl CustomOp3 for BatchNormRelu {
                 l1.dims()
             )
         }
-        let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(
-                slice(s1, l1)?,
-                slice(s2, l2)?,
-                slice(s3, l3)?,
-                d,
-            )),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(
-                slice(s1, l1)?,
-                slice(s2, l2)?,
-                slice(s3, l3)?,
-                d,
-            )),
-            dt => candle_core::bail!("batch-norm-relu: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "batch-norm-relu", T => T::to_cpu_storage_owned(self.fwd::<T>(
+            slice(s1, l1)?,
+            slice(s2, l2)?,
+            slice(s3, l3)?,
+            d,
+        )));
         Ok((out, l1.shape().clone()))
     }
 
@@ -864,11 +854,7 @@ impl CustomOp1 for MaxPool2 {
         if h < 2 || w < 2 {
             candle_core::bail!("max-pool2: the input {h}x{w} is smaller than the window")
         }
-        let out = match s.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(Self::fwd::<f32>(slice(s, l)?, h, w)),
-            DType::F64 => f64::to_cpu_storage_owned(Self::fwd::<f64>(slice(s, l)?, h, w)),
-            dt => candle_core::bail!("max-pool2: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s.dtype(), "max-pool2", T => T::to_cpu_storage_owned(Self::fwd::<T>(slice(s, l)?, h, w)));
         Ok((out, Shape::from((b, c, h / 2, w / 2))))
     }
 
