@@ -95,8 +95,14 @@ pub fn ensure_cached(ds: Dataset) -> Result<PathBuf> {
             if idx_present(&dir) {
                 return Ok(dir);
             }
-            eprintln!("MNIST not found in {}: downloading", dir.display());
-            for r in download::mnist_files(download::MNIST_BASE) {
+            // CDEQ_MNIST_URL points at a mirror (and lets the tests use a loopback server).
+            let base = std::env::var("CDEQ_MNIST_URL")
+                .unwrap_or_else(|_| download::MNIST_BASE.to_string());
+            eprintln!(
+                "MNIST not found in {}: downloading from {base}",
+                dir.display()
+            );
+            for r in download::mnist_files(&base) {
                 download::fetch(&r, &dir, true)?;
             }
             Ok(dir)

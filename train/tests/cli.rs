@@ -355,3 +355,80 @@ fn bad_checkpoints_and_data_folders_are_one_line_errors() {
     );
     assert!(!dir.path().join("run/last").exists());
 }
+
+/// Serves the files of `root` on a loopback port (a minimal HTTP/1.1 server for the test).
+fn serve(root: PathBuf) -> String {
+    use std::io::{BufRead, BufReader, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    std::thread::spawn(move || {
+        for stream in listener.incoming() {
+            let Ok(mut s) = stream else { continue };
+            let mut r = BufReader::new(s.try_clone().unwrap());
+            let mut line = String::new();
+            r.read_line(&mut line).unwrap();
+            loop {
+                let mut h = String::new();
+                if r.read_line(&mut h).unwrap() == 0 || h == "\r\n" {
+                    break;
+                }
+            }
+            let name = line
+                .split_whitespace()
+                .nth(1)
+                .unwrap_or("/")
+                .trim_start_matches('/')
+                .to_string();
+            match std::fs::read(root.join(&name)) {
+                Ok(body) => {
+                    let _ = write!(
+                        s,
+                        "HTTP/1.1 200 OK\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+                        body.len()
+                    );
+                    let _ = s.write_all(&body);
+                }
+                Err(_) => {
+                    let _ = write!(
+                        s,
+                        "HTTP/1.1 404 Not Found\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+                    );
+                }
+            }
+        }
+    });
+    format!("http://{addr}")
+}
+
+#[test]
+fn train_without_data_dir_downloads_into_the_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let base = serve(mnist());
+    let mut cfg_text = std::fs::read_to_string(tiny_config(dir.path(), "")).unwrap();
+    cfg_text = cfg_text.replace("epochs = 2", "epochs = 1");
+    let cfg = dir.path().join("one.toml");
+    std::fs::write(&cfg, cfg_text).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_cdeq"))
+        .args([
+            "train",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(&dir.path().join("run")),
+            "--no-plots",
+        ])
+        .env("XDG_CACHE_HOME", &cache)
+        .env("CDEQ_MNIST_URL", &base)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("downloading"), "{}", stderr(&o));
+    for f in ["train-images-idx3-ubyte.gz", "t10k-labels-idx1-ubyte.gz"] {
+        assert!(
+            cache.join("contractive-deq/mnist").join(f).is_file(),
+            "{f} not cached"
+        );
+    }
+    assert!(dir.path().join("run/best/weights.safetensors").is_file());
+}
