@@ -199,6 +199,231 @@ fn col2im3<T: Elem>(col: &[T], c: usize, h: usize, w: usize, x: &mut [T]) {
     }
 }
 
+/// Shared per-sample building blocks: the standalone ops and the fused block are made of
+/// these, so each computation is written once.
+///
+/// One sample's dense convolution: out (Co x HW) = bias + W cols(src), where cols is the 3x3
+/// im2col of src (into `col`) or src itself for a 1x1 kernel.
+#[allow(clippy::too_many_arguments)]
+fn conv_sample_fwd<T: Elem>(
+    src: &[T],
+    w: &[T],
+    bias: &[T],
+    (ci, co, k): (usize, usize, usize),
+    h: usize,
+    wd: usize,
+    col: &mut [T],
+    out: &mut [T],
+) {
+    let hw = h * wd;
+    if k == 3 {
+        im2col3(src, ci, h, wd, col);
+    }
+    let cols: &[T] = if k == 3 { col } else { src };
+    for (c, row) in out.chunks_mut(hw).enumerate() {
+        row.fill(bias[c]);
+    }
+    gemm(out, co, hw, ci * k * k, w, false, cols, false, true);
+}
+
+/// One sample's dense-convolution backward for upstream g (Co x HW): dw (Co x Ci k k) and db
+/// (Co) are overwritten; dx (Ci x HW), when given, receives the input gradient. `col` must
+/// hold the im2col of src when k = 3 (as `conv_sample_fwd` leaves it) unless `fill_col`.
+#[allow(clippy::too_many_arguments)]
+fn conv_sample_bwd<T: Elem>(
+    src: &[T],
+    w: &[T],
+    g: &[T],
+    (ci, co, k): (usize, usize, usize),
+    h: usize,
+    wd: usize,
+    col: &mut [T],
+    fill_col: bool,
+    dcol: &mut [T],
+    dx: Option<&mut [T]>,
+    dw: &mut [T],
+    db: &mut [T],
+) {
+    let (hw, kk) = (h * wd, ci * k * k);
+    if k == 3 && fill_col {
+        im2col3(src, ci, h, wd, col);
+    }
+    let cols: &[T] = if k == 3 { col } else { src };
+    gemm(dw, co, kk, hw, g, false, cols, true, false);
+    for (c, d) in db.iter_mut().enumerate() {
+        let mut acc = T::ZERO;
+        for v in &g[c * hw..(c + 1) * hw] {
+            acc += *v;
+        }
+        *d = acc;
+    }
+    match dx {
+        Some(dx) if k == 3 => {
+            gemm(dcol, kk, hw, co, w, true, g, false, false);
+            col2im3(dcol, ci, h, wd, dx);
+        }
+        Some(dx) => gemm(dx, kk, hw, co, w, true, g, false, false),
+        None => {}
+    }
+}
+
+/// One sample's depthwise 3x3 convolution (C planes): out = bias + sum_k w_k shift_k(x).
+fn depthwise_sample_fwd<T: Elem>(
+    x: &[T],
+    w: &[T],
+    bias: &[T],
+    c: usize,
+    h: usize,
+    wd: usize,
+    out: &mut [T],
+) {
+    let hw = h * wd;
+    for ch in 0..c {
+        let o = &mut out[ch * hw..(ch + 1) * hw];
+        o.fill(bias[ch]);
+        let src = &x[ch * hw..(ch + 1) * hw];
+        for ky in 0..3 {
+            for kx in 0..3 {
+                shifted_axpy(
+                    o,
+                    src,
+                    h,
+                    wd,
+                    ky as isize - 1,
+                    kx as isize - 1,
+                    w[ch * 9 + ky * 3 + kx],
+                );
+            }
+        }
+    }
+}
+
+/// One sample's depthwise backward for upstream g: `dwb` = [dw (C x 9), db (C)] is
+/// overwritten; dx, when given, receives the input gradient.
+#[allow(clippy::too_many_arguments)]
+fn depthwise_sample_bwd<T: Elem>(
+    x: &[T],
+    w: &[T],
+    g: &[T],
+    c: usize,
+    h: usize,
+    wd: usize,
+    mut dx: Option<&mut [T]>,
+    dwb: &mut [T],
+) {
+    let hw = h * wd;
+    let (dw, db) = dwb.split_at_mut(c * 9);
+    for ch in 0..c {
+        let (src, gp) = (&x[ch * hw..(ch + 1) * hw], &g[ch * hw..(ch + 1) * hw]);
+        let mut sum = T::ZERO;
+        for v in gp {
+            sum += *v;
+        }
+        db[ch] = sum;
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
+                dw[ch * 9 + ky * 3 + kx] = shifted_dot(gp, src, h, wd, dy, dxo);
+                // dx[y + dy][x + dx] += k g[y][x]  <=>  dx[y'][x'] += k g[y' - dy][x' - dx]
+                if let Some(d) = dx.as_deref_mut() {
+                    shifted_axpy(
+                        &mut d[ch * hw..(ch + 1) * hw],
+                        gp,
+                        h,
+                        wd,
+                        -dy,
+                        -dxo,
+                        w[ch * 9 + ky * 3 + kx],
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// Sums per-sample partial results (chunks of `len`) in sample order (deterministic).
+fn reduce_chunks<T: Elem>(parts: &[T], len: usize) -> Vec<T> {
+    let mut acc = vec![T::ZERO; len];
+    for chunk in parts.chunks(len) {
+        acc.iter_mut().zip(chunk).for_each(|(a, v)| *a += *v);
+    }
+    acc
+}
+
+/// Mean and biased variance per channel from per-sample [sums (C), sums of squares (C)].
+fn finish_stats(partial: &[f64], c: usize, n: f64) -> (Vec<f64>, Vec<f64>) {
+    let tot = reduce_chunks(partial, 2 * c);
+    let mean: Vec<f64> = tot[..c].iter().map(|s| s / n).collect();
+    let var = (0..c)
+        .map(|ch| (tot[c + ch] / n - mean[ch] * mean[ch]).max(0.0))
+        .collect();
+    (mean, var)
+}
+
+/// Batch norm as y = scale x + shift per channel; also 1 / sqrt(var + eps).
+fn bn_scale_shift<T: Elem>(
+    gamma: &[T],
+    beta: &[T],
+    mean: &[f64],
+    var: &[f64],
+    eps: f64,
+) -> (Vec<T>, Vec<T>, Vec<f64>) {
+    let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
+    let scale = (0..gamma.len())
+        .map(|c| T::from_f64(gamma[c].to_f64() * invstd[c]))
+        .collect();
+    let shift = (0..gamma.len())
+        .map(|c| T::from_f64(beta[c].to_f64() - mean[c] * gamma[c].to_f64() * invstd[c]))
+        .collect();
+    (scale, shift, invstd)
+}
+
+/// y = relu(scale x + shift) for the C planes of one sample.
+fn bn_relu_sample<T: Elem>(x: &[T], scale: &[T], shift: &[T], hw: usize, y: &mut [T]) {
+    for ch in 0..scale.len() {
+        let (k, s) = (scale[ch], shift[ch]);
+        for (o, v) in y[ch * hw..(ch + 1) * hw]
+            .iter_mut()
+            .zip(&x[ch * hw..(ch + 1) * hw])
+        {
+            let t = k * *v + s;
+            *o = if t > T::ZERO { t } else { T::ZERO };
+        }
+    }
+}
+
+/// The batch-norm + ReLU backward per channel, from the sums of g' = g [y > 0] and of g' x
+/// over the batch: the input gradient is k g' + alpha x + beta, with (k, alpha, beta) returned
+/// with dgamma and dbeta. In eval mode (running statistics) alpha = beta = 0.
+#[allow(clippy::type_complexity)]
+fn bn_backward<T: Elem>(
+    gamma: &[T],
+    mean: &[f64],
+    invstd: &[f64],
+    sum_g: &[f64],
+    sum_gx: &[f64],
+    n: f64,
+    train: bool,
+) -> (Vec<(T, T, T)>, Vec<f64>, Vec<f64>) {
+    let dbeta = sum_g.to_vec();
+    let dgamma: Vec<f64> = (0..gamma.len())
+        .map(|c| (sum_gx[c] - mean[c] * sum_g[c]) * invstd[c])
+        .collect();
+    let coef = (0..gamma.len())
+        .map(|c| {
+            let k = gamma[c].to_f64() * invstd[c];
+            if train {
+                let alpha = -k * invstd[c] * dgamma[c] / n;
+                let beta = k * (-dbeta[c] / n + mean[c] * invstd[c] * dgamma[c] / n);
+                (T::from_f64(k), T::from_f64(alpha), T::from_f64(beta))
+            } else {
+                (T::from_f64(k), T::ZERO, T::ZERO)
+            }
+        })
+        .collect();
+    (coef, dgamma, dbeta)
+}
+
 /// Dense convolution, stride 1, kernel 1 (no padding) or 3 (padding 1), with bias:
 /// x [B, Ci, H, W], w [Co, Ci, k, k], b [Co] -> [B, Co, H, W].
 #[derive(Debug, Clone, Copy)]
@@ -213,26 +438,25 @@ impl Conv2dDense {
         x: &[T],
         w: &[T],
         bias: &[T],
-        dims: (usize, usize, usize, usize),
+        (b, ci, h, wd): (usize, usize, usize, usize),
         co: usize,
     ) -> Vec<T> {
-        let (b, ci, h, wd) = dims;
-        let (hw, kk) = (h * wd, ci * self.k * self.k);
+        let hw = h * wd;
+        let kk = ci * self.k * self.k;
         let mut out = vec![T::ZERO; b * co * hw];
         out.par_chunks_mut(co * hw).enumerate().for_each_init(
             || vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }],
             |col, (s, o)| {
-                let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                let cols: &[T] = if self.k == 3 {
-                    im2col3(xs, ci, h, wd, col);
-                    col
-                } else {
-                    xs
-                };
-                for (c, row) in o.chunks_mut(hw).enumerate() {
-                    row.fill(bias[c]);
-                }
-                gemm(o, co, hw, kk, w, false, cols, false, true);
+                conv_sample_fwd(
+                    &x[s * ci * hw..(s + 1) * ci * hw],
+                    w,
+                    bias,
+                    (ci, co, self.k),
+                    h,
+                    wd,
+                    col,
+                    o,
+                )
             },
         );
         out
@@ -244,59 +468,42 @@ impl Conv2dDense {
         x: &[T],
         w: &[T],
         g: &[T],
-        dims: (usize, usize, usize, usize),
+        (b, ci, h, wd): (usize, usize, usize, usize),
         co: usize,
         want_dx: bool,
     ) -> (Vec<T>, Vec<T>, Vec<T>) {
-        let (b, ci, h, wd) = dims;
         let (hw, kk) = (h * wd, ci * self.k * self.k);
         let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
         let dx_chunk = if want_dx { ci * hw } else { 1 };
         // Per-sample weight and bias gradients, reduced afterwards (deterministic order).
         let mut dws = vec![T::ZERO; b * (co * kk + co)];
+        let scratch = if self.k == 3 { kk * hw } else { 0 };
         dx.par_chunks_mut(dx_chunk)
             .zip(dws.par_chunks_mut(co * kk + co))
             .enumerate()
             .for_each_init(
-                || {
-                    (
-                        vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }],
-                        vec![T::ZERO; if self.k == 3 { kk * hw } else { 0 }],
-                    )
-                },
+                || (vec![T::ZERO; scratch], vec![T::ZERO; scratch]),
                 |(col, dcol), (s, (dxs, dwb))| {
+                    let (dw, db) = dwb.split_at_mut(co * kk);
                     let xs = &x[s * ci * hw..(s + 1) * ci * hw];
                     let gs = &g[s * co * hw..(s + 1) * co * hw];
-                    let (dw, db) = dwb.split_at_mut(co * kk);
-                    let cols: &[T] = if self.k == 3 {
-                        im2col3(xs, ci, h, wd, col);
-                        col
-                    } else {
-                        xs
-                    };
-                    // dw = g [co, hw] * cols^T [hw, kk]
-                    gemm(dw, co, kk, hw, gs, false, cols, true, false);
-                    for c in 0..co {
-                        let mut acc = T::ZERO;
-                        for v in &gs[c * hw..(c + 1) * hw] {
-                            acc += *v;
-                        }
-                        db[c] = acc;
-                    }
-                    // dcols = w^T [kk, co] * g [co, hw]
-                    if !want_dx {
-                    } else if self.k == 3 {
-                        gemm(dcol, kk, hw, co, w, true, gs, false, false);
-                        col2im3(dcol, ci, h, wd, dxs);
-                    } else {
-                        gemm(dxs, kk, hw, co, w, true, gs, false, false);
-                    }
+                    conv_sample_bwd(
+                        xs,
+                        w,
+                        gs,
+                        (ci, co, self.k),
+                        h,
+                        wd,
+                        col,
+                        true,
+                        dcol,
+                        want_dx.then_some(dxs),
+                        dw,
+                        db,
+                    );
                 },
             );
-        let mut dw = vec![T::ZERO; co * kk + co];
-        for chunk in dws.chunks(co * kk + co) {
-            dw.iter_mut().zip(chunk).for_each(|(a, b)| *a += *b);
-        }
+        let mut dw = reduce_chunks(&dws, co * kk + co);
         let db = dw.split_off(co * kk);
         (dx, dw, db)
     }
@@ -425,25 +632,10 @@ impl DepthwiseConv3x3 {
         bias: &[T],
         (_, c, h, wd): (usize, usize, usize, usize),
     ) -> Vec<T> {
-        let hw = h * wd;
+        let chw = c * h * wd;
         let mut out = vec![T::ZERO; x.len()];
-        out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
-            let ch = p % c;
-            o.fill(bias[ch]);
-            let src = &x[p * hw..(p + 1) * hw];
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    shifted_axpy(
-                        o,
-                        src,
-                        h,
-                        wd,
-                        ky as isize - 1,
-                        kx as isize - 1,
-                        w[ch * 9 + ky * 3 + kx],
-                    );
-                }
-            }
+        out.par_chunks_mut(chw).enumerate().for_each(|(s, o)| {
+            depthwise_sample_fwd(&x[s * chw..(s + 1) * chw], w, bias, c, h, wd, o)
         });
         out
     }
@@ -454,38 +646,26 @@ impl DepthwiseConv3x3 {
         g: &[T],
         (b, c, h, wd): (usize, usize, usize, usize),
     ) -> (Vec<T>, Vec<T>, Vec<T>) {
-        let hw = h * wd;
+        let chw = c * h * wd;
         let mut dx = vec![T::ZERO; x.len()];
-        let mut per_plane = vec![T::ZERO; b * c * 10];
-        dx.par_chunks_mut(hw)
-            .zip(per_plane.par_chunks_mut(10))
+        let mut per_sample = vec![T::ZERO; b * c * 10];
+        dx.par_chunks_mut(chw)
+            .zip(per_sample.par_chunks_mut(c * 10))
             .enumerate()
-            .for_each(|(p, (d, acc))| {
-                let ch = p % c;
-                let (src, gp) = (&x[p * hw..(p + 1) * hw], &g[p * hw..(p + 1) * hw]);
-                for ky in 0..3 {
-                    for kx in 0..3 {
-                        let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
-                        // dx[y + dy][x + dx] += k g[y][x]  <=>  dx[y'][x'] += k g[y' - dy][x' - dx]
-                        shifted_axpy(d, gp, h, wd, -dy, -dxo, w[ch * 9 + ky * 3 + kx]);
-                        acc[ky * 3 + kx] = shifted_dot(gp, src, h, wd, dy, dxo);
-                    }
-                }
-                let mut s = T::ZERO;
-                for v in gp {
-                    s += *v;
-                }
-                acc[9] = s;
+            .for_each(|(s, (d, acc))| {
+                depthwise_sample_bwd(
+                    &x[s * chw..(s + 1) * chw],
+                    w,
+                    &g[s * chw..(s + 1) * chw],
+                    c,
+                    h,
+                    wd,
+                    Some(d),
+                    acc,
+                );
             });
-        let mut dw = vec![T::ZERO; c * 9];
-        let mut db = vec![T::ZERO; c];
-        for (p, acc) in per_plane.chunks(10).enumerate() {
-            let ch = p % c;
-            for k in 0..9 {
-                dw[ch * 9 + k] += acc[k];
-            }
-            db[ch] += acc[9];
-        }
+        let mut dw = reduce_chunks(&per_sample, c * 10);
+        let db = dw.split_off(c * 9);
         (dx, dw, db)
     }
 }
@@ -567,28 +747,25 @@ pub struct BatchNormRelu {
     pub batch_stats: BatchStats,
 }
 
-/// Per-channel mean and biased variance of x [B, C, HW] (f64 accumulation).
+/// Per-channel mean and biased variance of x [B, C, HW] (f64 accumulation per sample).
 fn channel_stats<T: Elem>(x: &[T], b: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
-    let per: Vec<(f64, f64)> = (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            let (mut s, mut s2) = (0.0f64, 0.0f64);
-            for n in 0..b {
-                let p = &x[(n * c + ch) * hw..(n * c + ch + 1) * hw];
+    let mut partial = vec![0.0f64; b * 2 * c];
+    partial
+        .par_chunks_mut(2 * c)
+        .enumerate()
+        .for_each(|(s, part)| {
+            for ch in 0..c {
                 let (mut a, mut a2) = (0.0f64, 0.0f64);
-                for v in p {
+                for v in &x[(s * c + ch) * hw..(s * c + ch + 1) * hw] {
                     let v = v.to_f64();
                     a += v;
                     a2 += v * v;
                 }
-                s += a;
-                s2 += a2;
+                part[ch] = a;
+                part[c + ch] = a2;
             }
-            let m = s / (b * hw) as f64;
-            (m, (s2 / (b * hw) as f64 - m * m).max(0.0))
-        })
-        .collect();
-    per.into_iter().unzip()
+        });
+    finish_stats(&partial, c, (b * hw) as f64)
 }
 
 impl BatchNormRelu {
@@ -610,25 +787,15 @@ impl BatchNormRelu {
                 st
             }
         };
-        let scale: Vec<T> = (0..c)
-            .map(|ch| T::from_f64(gamma[ch].to_f64() / (var[ch] + self.eps).sqrt()))
-            .collect();
-        let shift: Vec<T> = (0..c)
-            .map(|ch| T::from_f64(beta[ch].to_f64() - mean[ch] * scale[ch].to_f64()))
-            .collect();
+        let (scale, shift, _) = bn_scale_shift(gamma, beta, &mean, &var, self.eps);
         let mut out = vec![T::ZERO; x.len()];
-        out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
-            let ch = p % c;
-            let (k, s) = (scale[ch], shift[ch]);
-            for (o, v) in o.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
-                let y = k * *v + s;
-                *o = if y > T::ZERO { y } else { T::ZERO };
-            }
+        out.par_chunks_mut(c * hw).enumerate().for_each(|(s, o)| {
+            bn_relu_sample(&x[s * c * hw..(s + 1) * c * hw], &scale, &shift, hw, o)
         });
         out
     }
 
-    /// Training-mode backward (batch statistics): (dx, dgamma, dbeta).
+    /// Backward (batch statistics in training, running ones in eval): (dx, dgamma, dbeta).
     fn bwd<T: Elem>(
         &self,
         x: &[T],
@@ -637,73 +804,59 @@ impl BatchNormRelu {
         g: &[T],
         (b, c, h, w): (usize, usize, usize, usize),
     ) -> (Vec<T>, Vec<T>, Vec<T>) {
-        let hw = h * w;
-        let n = (b * hw) as f64;
+        let (hw, chw) = (h * w, c * h * w);
         let (mean, var) = match &self.running {
             Some(r) => r.clone(),
             None => channel_stats(x, b, c, hw),
         };
-        let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
-        // Per channel: sums of g' and g' * x, with g' = g [y > 0] (per plane in T, then f64).
-        let sums: Vec<(f64, f64)> = (0..c)
-            .into_par_iter()
-            .map(|ch| {
-                let (mut s, mut sx) = (0.0f64, 0.0f64);
-                for nn in 0..b {
-                    let off = (nn * c + ch) * hw;
+        let (_, _, invstd) = bn_scale_shift(gamma, gamma, &mean, &var, self.eps);
+        // Per sample and channel: sums of g' = g [y > 0] and of g' x (in T, then f64).
+        let mut partial = vec![0.0f64; b * 2 * c];
+        partial
+            .par_chunks_mut(2 * c)
+            .enumerate()
+            .for_each(|(s, part)| {
+                for ch in 0..c {
+                    let r = s * chw + ch * hw..s * chw + (ch + 1) * hw;
                     let (mut a, mut ax) = (T::ZERO, T::ZERO);
-                    for ((yv, gv), xv) in y[off..off + hw]
-                        .iter()
-                        .zip(&g[off..off + hw])
-                        .zip(&x[off..off + hw])
-                    {
+                    for ((yv, gv), xv) in y[r.clone()].iter().zip(&g[r.clone()]).zip(&x[r]) {
                         let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
                         a += gm;
                         ax += gm * *xv;
                     }
-                    s += a.to_f64();
-                    sx += ax.to_f64();
+                    part[ch] = a.to_f64();
+                    part[c + ch] = ax.to_f64();
                 }
-                // sum g' xhat = invstd (sum g' x - mean sum g')
-                (s, (sx - mean[ch] * s) * invstd[ch])
-            })
-            .collect();
+            });
+        let sums = reduce_chunks(&partial, 2 * c);
+        let (coef, dgamma, dbeta) = bn_backward(
+            gamma,
+            &mean,
+            &invstd,
+            &sums[..c],
+            &sums[c..],
+            (b * hw) as f64,
+            self.running.is_none(),
+        );
         let mut dx = vec![T::ZERO; x.len()];
-        let train = self.running.is_none();
-        // dx = k g' + alpha x + beta per channel, k = gamma invstd.
-        let coef: Vec<(T, T, T)> = (0..c)
-            .map(|ch| {
-                let (dbeta, dgamma) = sums[ch];
-                let k = gamma[ch].to_f64() * invstd[ch];
-                if train {
-                    let alpha = -k * invstd[ch] * dgamma / n;
-                    let beta = k * (-dbeta / n + mean[ch] * invstd[ch] * dgamma / n);
-                    (T::from_f64(k), T::from_f64(alpha), T::from_f64(beta))
-                } else {
-                    (T::from_f64(k), T::ZERO, T::ZERO)
-                }
-            })
-            .collect();
         dx.par_chunks_mut(hw).enumerate().for_each(|(p, d)| {
             let (k, alpha, beta) = coef[p % c];
-            let off = p * hw;
+            let r = p * hw..(p + 1) * hw;
             for (((dv, yv), gv), xv) in d
                 .iter_mut()
-                .zip(&y[off..off + hw])
-                .zip(&g[off..off + hw])
-                .zip(&x[off..off + hw])
+                .zip(&y[r.clone()])
+                .zip(&g[r.clone()])
+                .zip(&x[r])
             {
                 let gm = if *yv > T::ZERO { *gv } else { T::ZERO };
-                *dv = if train {
-                    k * gm + alpha * *xv + beta
-                } else {
-                    k * gm
-                };
+                *dv = k * gm + alpha * *xv + beta;
             }
         });
-        let dgamma = sums.iter().map(|s| T::from_f64(s.1)).collect();
-        let dbeta = sums.iter().map(|s| T::from_f64(s.0)).collect();
-        (dx, dgamma, dbeta)
+        (
+            dx,
+            dgamma.into_iter().map(T::from_f64).collect(),
+            dbeta.into_iter().map(T::from_f64).collect(),
+        )
     }
 }
 
@@ -975,51 +1128,20 @@ impl FusedBlock {
         w: usize,
         sc: &mut Scratch<T>,
     ) {
-        let hw = h * w;
         if self.depthwise {
-            for ch in 0..self.ci {
-                let o = &mut sc.h1[ch * hw..(ch + 1) * hw];
-                o.fill(p.dw_b[ch]);
-                let src = &xs[ch * hw..(ch + 1) * hw];
-                for ky in 0..3 {
-                    for kx in 0..3 {
-                        shifted_axpy(
-                            o,
-                            src,
-                            h,
-                            w,
-                            ky as isize - 1,
-                            kx as isize - 1,
-                            p.dw_w[ch * 9 + ky * 3 + kx],
-                        );
-                    }
-                }
-            }
+            depthwise_sample_fwd(xs, p.dw_w, p.dw_b, self.ci, h, w, &mut sc.h1);
         }
         let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
-        let kk = self.ci * self.k * self.k;
-        if self.k == 3 {
-            im2col3(src, self.ci, h, w, &mut sc.col);
-        }
-        let cols: &[T] = if self.k == 3 { &sc.col } else { src };
-        for (c, row) in sc.h2.chunks_mut(hw).enumerate() {
-            row.fill(p.b[c]);
-        }
-        gemm(&mut sc.h2, self.co, hw, kk, p.w, false, cols, false, true);
-    }
-
-    /// y = relu(scale h2 + shift) per channel, into `sc.y`.
-    fn sample_bn_relu<T: Elem>(&self, hw: usize, scale: &[T], shift: &[T], h2: &[T], y: &mut [T]) {
-        for ch in 0..self.co {
-            let (k, s) = (scale[ch], shift[ch]);
-            for (o, v) in y[ch * hw..(ch + 1) * hw]
-                .iter_mut()
-                .zip(&h2[ch * hw..(ch + 1) * hw])
-            {
-                let t = k * *v + s;
-                *o = if t > T::ZERO { t } else { T::ZERO };
-            }
-        }
+        conv_sample_fwd(
+            src,
+            p.w,
+            p.b,
+            (self.ci, self.co, self.k),
+            h,
+            w,
+            &mut sc.col,
+            &mut sc.h2,
+        );
     }
 
     /// The statistics the forward pass normalized with: the running ones (eval), else the
@@ -1054,14 +1176,7 @@ impl FusedBlock {
         mean: &[f64],
         var: &[f64],
     ) -> (Vec<T>, Vec<T>, Vec<f64>) {
-        let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.bn.eps).sqrt()).collect();
-        let scale: Vec<T> = (0..self.co)
-            .map(|c| T::from_f64(p.gamma[c].to_f64() * invstd[c]))
-            .collect();
-        let shift: Vec<T> = (0..self.co)
-            .map(|c| T::from_f64(p.beta[c].to_f64() - mean[c] * p.gamma[c].to_f64() * invstd[c]))
-            .collect();
-        (scale, shift, invstd)
+        bn_scale_shift(p.gamma, p.beta, mean, var, self.bn.eps)
     }
 
     fn fwd<T: Elem>(&self, x: &[T], params: &[T], d: (usize, usize, usize, usize)) -> Vec<T> {
@@ -1076,7 +1191,7 @@ impl FusedBlock {
                 || Scratch::new(self, h, w),
                 |sc, (s, o)| {
                     self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
-                    self.sample_bn_relu(hw, &scale, &shift, &sc.h2, &mut sc.y);
+                    bn_relu_sample(&sc.h2, &scale, &shift, hw, &mut sc.y);
                     MaxPool2::pool_plane_set(&sc.y, h, w, o);
                 },
             );
@@ -1096,7 +1211,7 @@ impl FusedBlock {
             .for_each_init(
                 || vec![T::ZERO; co * hw],
                 |y, (o, h2)| {
-                    self.sample_bn_relu(hw, &scale, &shift, h2, y);
+                    bn_relu_sample(h2, &scale, &shift, hw, y);
                     MaxPool2::pool_plane_set(y, h, w, o);
                 },
             );
@@ -1149,19 +1264,7 @@ impl FusedBlock {
                     }
                 },
             );
-        let n = (b * hw) as f64;
-        let (mut mean, mut var) = (vec![0.0; co], vec![0.0; co]);
-        for part in partial.chunks(2 * co) {
-            for ch in 0..co {
-                mean[ch] += part[ch];
-                var[ch] += part[co + ch];
-            }
-        }
-        for ch in 0..co {
-            mean[ch] /= n;
-            var[ch] = (var[ch] / n - mean[ch] * mean[ch]).max(0.0);
-        }
-        (mean, var)
+        finish_stats(&partial, co, (b * hw) as f64)
     }
 
     /// (dx or empty, dparams).
@@ -1211,7 +1314,7 @@ impl FusedBlock {
                 || vec![T::ZERO; co * hw],
                 |y, (s, (part, gm))| {
                     let h2 = &h2_all[s * co * hw..(s + 1) * co * hw];
-                    self.sample_bn_relu(hw, &scale, &shift, h2, y);
+                    bn_relu_sample(h2, &scale, &shift, hw, y);
                     let gy = MaxPool2::bwd(y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
                     for ch in 0..co {
                         let (mut a, mut ah) = (T::ZERO, T::ZERO);
@@ -1232,31 +1335,10 @@ impl FusedBlock {
                     }
                 },
             );
-        let mut sg = vec![0.0f64; co];
-        let mut sgh = vec![0.0f64; co];
-        for part in partial.chunks(2 * co) {
-            for ch in 0..co {
-                sg[ch] += part[ch];
-                sgh[ch] += part[co + ch];
-            }
-        }
-        let dbeta: Vec<f64> = sg.clone();
-        let dgamma: Vec<f64> = (0..co)
-            .map(|c| (sgh[c] - mean[c] * sg[c]) * invstd[c])
-            .collect();
-        // gh2 = k g' + alpha h2 + beta per channel (k = gamma invstd).
-        let coef: Vec<(T, T, T)> = (0..co)
-            .map(|c| {
-                let k = p.gamma[c].to_f64() * invstd[c];
-                if train {
-                    let alpha = -k * invstd[c] * dgamma[c] / n;
-                    let beta = k * (-dbeta[c] / n + mean[c] * invstd[c] * dgamma[c] / n);
-                    (T::from_f64(k), T::from_f64(alpha), T::from_f64(beta))
-                } else {
-                    (T::from_f64(k), T::ZERO, T::ZERO)
-                }
-            })
-            .collect();
+        let sums = reduce_chunks(&partial, 2 * co);
+        // gh2 = k g' + alpha h2 + beta per channel.
+        let (coef, dgamma, dbeta) =
+            bn_backward(p.gamma, &mean, &invstd, &sums[..co], &sums[co..], n, train);
         // Pass 2: per sample, the convolution's parameter gradients and the input gradient.
         let kk = ci * self.k * self.k;
         let dw_len = if self.depthwise { ci * 10 } else { 0 };
@@ -1287,66 +1369,53 @@ impl FusedBlock {
                     if self.depthwise {
                         sc.h1.copy_from_slice(&h1_all[s * h1_len..(s + 1) * h1_len]);
                     }
-                    if self.k == 3 {
-                        let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
-                        im2col3(src, ci, h, w, &mut sc.col);
-                    }
                     let (dwp, rest) = pg.split_at_mut(dw_len);
                     let (dconv, dbias) = rest.split_at_mut(co * kk);
-                    let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
-                    let cols: &[T] = if self.k == 3 { &sc.col } else { src };
-                    gemm(dconv, co, kk, hw, &sc.gh2, false, cols, true, false);
-                    for ch in 0..co {
-                        let mut acc = T::ZERO;
-                        for v in &sc.gh2[ch * hw..(ch + 1) * hw] {
-                            acc += *v;
-                        }
-                        dbias[ch] = acc;
-                    }
                     if self.depthwise {
-                        // gh1 = W^T gh2 (1x1 convolution), then the depthwise backward.
-                        gemm(&mut sc.gh1, ci, hw, co, p.w, true, &sc.gh2, false, false);
-                        let (ddw, ddb) = dwp.split_at_mut(ci * 9);
-                        for ch in 0..ci {
-                            let gp = &sc.gh1[ch * hw..(ch + 1) * hw];
-                            let src = &xs[ch * hw..(ch + 1) * hw];
-                            let mut sum = T::ZERO;
-                            for v in gp {
-                                sum += *v;
-                            }
-                            ddb[ch] = sum;
-                            for ky in 0..3 {
-                                for kx in 0..3 {
-                                    let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
-                                    ddw[ch * 9 + ky * 3 + kx] = shifted_dot(gp, src, h, w, dy, dxo);
-                                    if want_dx {
-                                        shifted_axpy(
-                                            &mut dxs[ch * hw..(ch + 1) * hw],
-                                            gp,
-                                            h,
-                                            w,
-                                            -dy,
-                                            -dxo,
-                                            p.dw_w[ch * 9 + ky * 3 + kx],
-                                        );
-                                    }
-                                }
-                            }
-                        }
-                    } else if want_dx {
-                        if self.k == 3 {
-                            gemm(&mut sc.dcol, kk, hw, co, p.w, true, &sc.gh2, false, false);
-                            col2im3(&sc.dcol, ci, h, w, dxs);
-                        } else {
-                            gemm(dxs, kk, hw, co, p.w, true, &sc.gh2, false, false);
-                        }
+                        // The 1x1 convolution's backward gives gh1, then the depthwise backward.
+                        conv_sample_bwd(
+                            &sc.h1,
+                            p.w,
+                            &sc.gh2,
+                            (ci, co, 1),
+                            h,
+                            w,
+                            &mut sc.col,
+                            false,
+                            &mut sc.dcol,
+                            Some(&mut sc.gh1),
+                            dconv,
+                            dbias,
+                        );
+                        depthwise_sample_bwd(
+                            xs,
+                            p.dw_w,
+                            &sc.gh1,
+                            ci,
+                            h,
+                            w,
+                            want_dx.then_some(dxs),
+                            dwp,
+                        );
+                    } else {
+                        conv_sample_bwd(
+                            xs,
+                            p.w,
+                            &sc.gh2,
+                            (ci, co, self.k),
+                            h,
+                            w,
+                            &mut sc.col,
+                            true,
+                            &mut sc.dcol,
+                            want_dx.then_some(dxs),
+                            dconv,
+                            dbias,
+                        );
                     }
                 },
             );
-        let mut dp = vec![T::ZERO; plen];
-        for pg in pgrads.chunks(plen) {
-            dp.iter_mut().zip(pg).for_each(|(a, v)| *a += *v);
-        }
+        let mut dp = reduce_chunks(&pgrads, plen);
         // Packed order: [dw weight, dw bias,] conv weight, conv bias, gamma, beta.
         dp.extend(dgamma.iter().map(|v| T::from_f64(*v)));
         dp.extend(dbeta.iter().map(|v| T::from_f64(*v)));
