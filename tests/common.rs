@@ -36,3 +36,35 @@ pub fn free_vars(rng: &mut ChaCha8Rng, b: usize, n: usize, scale: f64) -> FreeVa
 pub fn to_f64(t: &Tensor) -> Tensor {
     t.to_dtype(DType::F64).unwrap()
 }
+
+/// The largest absolute entry, in f64.
+pub fn max_abs(t: &Tensor) -> f64 {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
+}
+
+/// The largest absolute difference, in f64.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    max_abs(&(a.to_dtype(DType::F64).unwrap() - b.to_dtype(DType::F64).unwrap()).unwrap())
+}
+
+/// The variables of a VarMap, sorted by name.
+pub fn sorted_vars(vm: &candle_nn::VarMap) -> Vec<(String, candle_core::Var)> {
+    let mut v: Vec<_> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}

@@ -343,14 +343,7 @@ fn layer_gradients_reach_the_hypernetworks_and_agree_across_modes() {
         };
         // Seeded init: VarMap init uses candle's RNG; overwrite every variable deterministically.
         let deq = ContractiveDeq::new(6, cfg, vb).unwrap();
-        let mut names: Vec<(String, Var)> = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
-        names.sort_by(|a, b| a.0.cmp(&b.0));
+        let names = common::sorted_vars(&vm);
         for (i, (_, v)) in names.iter().enumerate() {
             v.set(&randn(&mut rng(100 + i as u64), v.dims(), 0.25))
                 .unwrap();

@@ -6,33 +6,11 @@ mod common;
 use std::sync::Arc;
 
 use candle_core::{DType, Tensor, Var};
-use common::{randn, rng};
+use common::{max_abs, max_abs_diff, randn, rng};
 use contractive_deq::kernels::{self, BatchNormRelu};
 
 fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
-    let a = a.to_dtype(DType::F64).unwrap();
-    let b = b.to_dtype(DType::F64).unwrap();
-    let d = (&a - &b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap();
-    let s = b
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-        .max(1e-12);
-    d / s
+    max_abs_diff(a, b) / max_abs(b).max(1e-12)
 }
 
 /// Compares f(vars) of the fast path and of the reference: values and the gradients of

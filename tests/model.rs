@@ -6,7 +6,7 @@ mod common;
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
-use common::{randn, rng};
+use common::{max_abs, max_abs_diff, randn, rng, sorted_vars};
 use contractive_deq::model::{
     parameter_count, seeded_init, ClassifierConfig, ImplicitClassifier, Mode,
 };
@@ -43,31 +43,6 @@ fn build(
     (vm, model, cfg)
 }
 
-fn sorted(vm: &VarMap) -> Vec<(String, candle_core::Var)> {
-    let mut v: Vec<_> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
-
-fn max_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f64 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-}
-
 #[test]
 fn reference_parameter_counts() {
     let (vm, _, _) = build(true, 1, 24);
@@ -85,7 +60,7 @@ fn fast_and_generic_paths_agree() {
     for mode in [Mode::Train { dropout_seed: 11 }, Mode::Eval] {
         let of = mf.forward_with_stats(&x, mode).unwrap();
         let og = mg.forward_with_stats(&x, mode).unwrap();
-        let d = max_diff(&of.logits, &og.logits);
+        let d = max_abs_diff(&of.logits, &og.logits);
         assert!(d < 1e-9, "{mode:?}: logits differ by {d}");
         if mode.is_train() {
             let gf = candle_nn::loss::cross_entropy(&of.logits, &labels)
@@ -96,22 +71,13 @@ fn fast_and_generic_paths_agree() {
                 .unwrap()
                 .backward()
                 .unwrap();
-            for ((name, a), (_, b)) in sorted(&vf).iter().zip(sorted(&vg).iter()) {
+            for ((name, a), (_, b)) in sorted_vars(&vf).iter().zip(sorted_vars(&vg).iter()) {
                 match (gf.get(a.as_tensor()), gg.get(b.as_tensor())) {
                     (Some(ga), Some(gb)) => {
-                        let scale = gb
-                            .abs()
-                            .unwrap()
-                            .flatten_all()
-                            .unwrap()
-                            .max(0)
-                            .unwrap()
-                            .to_scalar::<f64>()
-                            .unwrap()
-                            .max(1e-12);
+                        let scale = max_abs(gb).max(1e-12);
                         // Conv biases before batch norm have a zero gradient in exact arithmetic:
                         // compare those absolutely.
-                        let d = max_diff(ga, gb);
+                        let d = max_abs_diff(ga, gb);
                         assert!(
                             d / scale < 1e-7 || d < 1e-12,
                             "gradient of {name} differs by {d} (scale {scale})"
@@ -123,13 +89,13 @@ fn fast_and_generic_paths_agree() {
             }
         }
         // Running statistics move identically (train) and stay put (eval).
-        for ((name, a), (_, b)) in sorted(&vf).iter().zip(sorted(&vg).iter()) {
+        for ((name, a), (_, b)) in sorted_vars(&vf).iter().zip(sorted_vars(&vg).iter()) {
             if name.contains("running_") {
-                assert!(max_diff(a.as_tensor(), b.as_tensor()) < 1e-12, "{name}");
+                assert!(max_abs_diff(a.as_tensor(), b.as_tensor()) < 1e-12, "{name}");
             }
         }
     }
-    let rv = sorted(&vf)
+    let rv = sorted_vars(&vf)
         .into_iter()
         .find(|(n, _)| n.ends_with("bn1.running_var"))
         .unwrap()

@@ -4,7 +4,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor};
-use common::{free_vars, randn, rng};
+use common::{free_vars, max_abs_diff, randn, rng};
 use contractive_deq::parameterization::{synaptic_matrix, ParamConfig};
 use contractive_deq::solver::{
     solve, Equilibrium, Fallback, SampleStatus, SolverConfig, SolverKind,
@@ -37,19 +37,6 @@ fn cfg(method: SolverKind, tol: f64) -> SolverConfig {
         stall_patience: 0,
         ..Default::default()
     }
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
 }
 
 #[test]

@@ -42,6 +42,20 @@ fn tiny_config(dir: &Path, extra: &str) -> PathBuf {
     p
 }
 
+/// `cdeq train` of `cfg` on the real MNIST files into `out`, without plots.
+fn train_tiny(cfg: &Path, out: &Path) -> Output {
+    cdeq(&[
+        "train",
+        "--config",
+        s(cfg),
+        "--data-dir",
+        s(&mnist()),
+        "--out",
+        s(out),
+        "--no-plots",
+    ])
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -117,16 +131,7 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(dir.path(), "checkpoint_every = 2\n");
     let (full, killed) = (dir.path().join("full"), dir.path().join("killed"));
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&cfg),
-        "--data-dir",
-        s(&mnist()),
-        "--out",
-        s(&full),
-        "--no-plots",
-    ]);
+    let o = train_tiny(&cfg, &full);
     assert!(o.status.success(), "{}", stderr(&o));
 
     // Start the same run and SIGKILL it once a mid-epoch checkpoint of epoch 2 exists.
@@ -181,16 +186,7 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert!(wa == wb, "weights differ after resume");
 
     // A second train into the same folder without --resume is refused, nothing overwritten.
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&cfg),
-        "--data-dir",
-        s(&mnist()),
-        "--out",
-        s(&full),
-        "--no-plots",
-    ]);
+    let o = train_tiny(&cfg, &full);
     assert!(
         !o.status.success() && stderr(&o).contains("--resume"),
         "{}",
