@@ -31,6 +31,7 @@ pub trait Elem:
     + std::ops::Mul<Output = Self>
     + std::ops::Div<Output = Self>
     + std::ops::AddAssign
+    + Default
 {
     /// Zero.
     const ZERO: Self;
@@ -267,7 +268,133 @@ fn conv_sample_bwd<T: Elem>(
     }
 }
 
-/// One sample's depthwise 3x3 convolution (C planes): out = bias + sum_k w_k shift_k(x).
+/// Runs `f` compiled for AVX2 + FMA when the CPU has them (8 f32 lanes instead of SSE2's 4),
+/// else as compiled. The per-sample helpers are written so that their loops vectorize
+/// (elementwise, or reductions over independent lanes) and are `#[inline(always)]`, so that
+/// they are compiled inside this wrapper; callers wrap each thread's sequential work in it.
+#[inline(always)]
+fn simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the running CPU has the features `avx2` is compiled with.
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
+/// Independent accumulators of the lane reductions (two AVX2 f32 vectors).
+const LANES: usize = 16;
+
+/// sum x, over independent lanes (vectorizes; a single accumulator would not).
+#[inline(always)]
+fn lane_sum<T: Elem>(x: &[T]) -> T {
+    let mut acc = [T::ZERO; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for i in 0..LANES {
+            acc[i] += c[i];
+        }
+    }
+    let mut s = T::ZERO;
+    for v in it.remainder() {
+        s += *v;
+    }
+    acc.iter().fold(s, |a, v| a + *v)
+}
+
+/// (sum x, sum x^2), over independent lanes.
+#[inline(always)]
+fn lane_sum_sq<T: Elem>(x: &[T]) -> (T, T) {
+    let (mut acc, mut acc2) = ([T::ZERO; LANES], [T::ZERO; LANES]);
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for i in 0..LANES {
+            acc[i] += c[i];
+            acc2[i] += c[i] * c[i];
+        }
+    }
+    let (mut s, mut s2) = (T::ZERO, T::ZERO);
+    for v in it.remainder() {
+        s += *v;
+        s2 += *v * *v;
+    }
+    for i in 0..LANES {
+        s += acc[i];
+        s2 += acc2[i];
+    }
+    (s, s2)
+}
+
+/// Copies an h x w plane into `pad` ((h + 2) x (w + 2)) inside a zero border.
+#[inline(always)]
+fn pad_plane<T: Elem>(src: &[T], h: usize, w: usize, pad: &mut [T]) {
+    let pw = w + 2;
+    pad[..pw].fill(T::ZERO);
+    pad[(h + 1) * pw..(h + 2) * pw].fill(T::ZERO);
+    for y in 0..h {
+        let row = &mut pad[(y + 1) * pw..(y + 2) * pw];
+        row[0] = T::ZERO;
+        row[w + 1] = T::ZERO;
+        row[1..=w].copy_from_slice(&src[y * w..(y + 1) * w]);
+    }
+}
+
+/// out[y][x] = bias + sum_{ky, kx} k[ky][kx] pad[y + ky][x + kx]: the 3x3 correlation of a
+/// padded plane (a depthwise convolution with padding 1).
+#[inline(always)]
+fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]) {
+    let pw = w + 2;
+    let k = [k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]];
+    for y in 0..h {
+        let o = &mut out[y * w..(y + 1) * w];
+        let (r0, r1, r2) = (
+            &pad[y * pw..(y + 1) * pw],
+            &pad[(y + 1) * pw..(y + 2) * pw],
+            &pad[(y + 2) * pw..(y + 3) * pw],
+        );
+        let (a0, a1, a2) = (&r0[..w], &r0[1..w + 1], &r0[2..w + 2]);
+        let (b0, b1, b2) = (&r1[..w], &r1[1..w + 1], &r1[2..w + 2]);
+        let (c0, c1, c2) = (&r2[..w], &r2[1..w + 1], &r2[2..w + 2]);
+        for x in 0..w {
+            o[x] = bias
+                + k[0] * a0[x]
+                + k[1] * a1[x]
+                + k[2] * a2[x]
+                + k[3] * b0[x]
+                + k[4] * b1[x]
+                + k[5] * b2[x]
+                + k[6] * c0[x]
+                + k[7] * c1[x]
+                + k[8] * c2[x];
+        }
+    }
+}
+
+/// Buffers of the depthwise helpers: a padded plane and nine row accumulators.
+struct DepthwiseScratch<T> {
+    pad: Vec<T>,
+    acc: Vec<T>,
+}
+
+impl<T: Elem> DepthwiseScratch<T> {
+    fn new(h: usize, w: usize) -> Self {
+        DepthwiseScratch {
+            pad: vec![T::ZERO; (h + 2) * (w + 2)],
+            acc: vec![T::ZERO; 9 * w],
+        }
+    }
+}
+
+/// One sample's depthwise 3x3 convolution (C planes, padding 1): out = bias + w * x.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn depthwise_sample_fwd<T: Elem>(
     x: &[T],
     w: &[T],
@@ -275,32 +402,28 @@ fn depthwise_sample_fwd<T: Elem>(
     c: usize,
     h: usize,
     wd: usize,
+    sc: &mut DepthwiseScratch<T>,
     out: &mut [T],
 ) {
     let hw = h * wd;
     for ch in 0..c {
-        let o = &mut out[ch * hw..(ch + 1) * hw];
-        o.fill(bias[ch]);
-        let src = &x[ch * hw..(ch + 1) * hw];
-        for ky in 0..3 {
-            for kx in 0..3 {
-                shifted_axpy(
-                    o,
-                    src,
-                    h,
-                    wd,
-                    ky as isize - 1,
-                    kx as isize - 1,
-                    w[ch * 9 + ky * 3 + kx],
-                );
-            }
-        }
+        pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
+        corr3(
+            &sc.pad,
+            h,
+            wd,
+            &w[ch * 9..ch * 9 + 9],
+            bias[ch],
+            &mut out[ch * hw..(ch + 1) * hw],
+        );
     }
 }
 
 /// One sample's depthwise backward for upstream g: `dwb` = [dw (C x 9), db (C)] is
-/// overwritten; dx, when given, receives the input gradient.
+/// overwritten; dx, when given, receives the input gradient (the correlation of g with the
+/// flipped kernel).
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn depthwise_sample_bwd<T: Elem>(
     x: &[T],
     w: &[T],
@@ -308,39 +431,55 @@ fn depthwise_sample_bwd<T: Elem>(
     c: usize,
     h: usize,
     wd: usize,
+    sc: &mut DepthwiseScratch<T>,
     mut dx: Option<&mut [T]>,
     dwb: &mut [T],
 ) {
-    let hw = h * wd;
+    let (hw, pw) = (h * wd, wd + 2);
     let (dw, db) = dwb.split_at_mut(c * 9);
     for ch in 0..c {
-        let (src, gp) = (&x[ch * hw..(ch + 1) * hw], &g[ch * hw..(ch + 1) * hw]);
-        let mut sum = T::ZERO;
-        for v in gp {
-            sum += *v;
-        }
-        db[ch] = sum;
-        for ky in 0..3 {
-            for kx in 0..3 {
-                let (dy, dxo) = (ky as isize - 1, kx as isize - 1);
-                dw[ch * 9 + ky * 3 + kx] = shifted_dot(gp, src, h, wd, dy, dxo);
-                // dx[y + dy][x + dx] += k g[y][x]  <=>  dx[y'][x'] += k g[y' - dy][x' - dx]
-                if let Some(d) = dx.as_deref_mut() {
-                    shifted_axpy(
-                        &mut d[ch * hw..(ch + 1) * hw],
-                        gp,
-                        h,
-                        wd,
-                        -dy,
-                        -dxo,
-                        w[ch * 9 + ky * 3 + kx],
-                    );
+        let gp = &g[ch * hw..(ch + 1) * hw];
+        db[ch] = lane_sum(gp);
+        // dw[ky][kx] = sum_{y, x} g[y][x] pad(x)[y + ky][x + kx], in nine row accumulators.
+        pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
+        sc.acc.fill(T::ZERO);
+        for y in 0..h {
+            let gr = &gp[y * wd..(y + 1) * wd];
+            for ky in 0..3 {
+                let r = &sc.pad[(y + ky) * pw..(y + ky + 1) * pw];
+                for kx in 0..3 {
+                    let a = &mut sc.acc[(ky * 3 + kx) * wd..(ky * 3 + kx + 1) * wd];
+                    let s = &r[kx..kx + wd];
+                    for i in 0..wd {
+                        a[i] += gr[i] * s[i];
+                    }
                 }
             }
+        }
+        for k in 0..9 {
+            dw[ch * 9 + k] = lane_sum(&sc.acc[k * wd..(k + 1) * wd]);
+        }
+        if let Some(d) = dx.as_deref_mut() {
+            let k = &w[ch * 9..ch * 9 + 9];
+            let flipped = [k[8], k[7], k[6], k[5], k[4], k[3], k[2], k[1], k[0]];
+            pad_plane(gp, h, wd, &mut sc.pad);
+            corr3(
+                &sc.pad,
+                h,
+                wd,
+                &flipped,
+                T::ZERO,
+                &mut d[ch * hw..(ch + 1) * hw],
+            );
         }
     }
 }
 
+/// The samples each rayon thread takes, as one contiguous run (so that per-thread buffers
+/// are allocated once per call, not once per work item).
+fn run_len(b: usize) -> usize {
+    b.div_ceil(rayon::current_num_threads().max(1)).max(1)
+}
 /// Sums per-sample partial results (chunks of `len`) in sample order (deterministic).
 fn reduce_chunks<T: Elem>(parts: &[T], len: usize) -> Vec<T> {
     let mut acc = vec![T::ZERO; len];
@@ -585,46 +724,6 @@ impl CustomOp3 for Conv2dDense {
 #[derive(Debug, Clone, Copy)]
 pub struct DepthwiseConv3x3;
 
-/// out[y][x] += k * src[y + dy][x + dx] over the valid range (padding 1).
-fn shifted_axpy<T: Elem>(out: &mut [T], src: &[T], h: usize, w: usize, dy: isize, dx: isize, k: T) {
-    let (y0, y1) = (
-        (-dy).max(0) as usize,
-        (h as isize - dy).min(h as isize) as usize,
-    );
-    let (x0, x1) = (
-        (-dx).max(0) as usize,
-        (w as isize - dx).min(w as isize) as usize,
-    );
-    for y in y0..y1 {
-        let sy = (y as isize + dy) as usize;
-        let o = &mut out[y * w + x0..y * w + x1];
-        let s = &src[sy * w + (x0 as isize + dx) as usize..sy * w + (x1 as isize + dx) as usize];
-        o.iter_mut().zip(s).for_each(|(o, s)| *o += k * *s);
-    }
-}
-
-/// sum over y, x of a[y][x] * src[y + dy][x + dx] over the valid range.
-fn shifted_dot<T: Elem>(a: &[T], src: &[T], h: usize, w: usize, dy: isize, dx: isize) -> T {
-    let (y0, y1) = (
-        (-dy).max(0) as usize,
-        (h as isize - dy).min(h as isize) as usize,
-    );
-    let (x0, x1) = (
-        (-dx).max(0) as usize,
-        (w as isize - dx).min(w as isize) as usize,
-    );
-    let mut acc = T::ZERO;
-    for y in y0..y1 {
-        let sy = (y as isize + dy) as usize;
-        let o = &a[y * w + x0..y * w + x1];
-        let s = &src[sy * w + (x0 as isize + dx) as usize..sy * w + (x1 as isize + dx) as usize];
-        for (o, s) in o.iter().zip(s) {
-            acc += *o * *s;
-        }
-    }
-    acc
-}
-
 impl DepthwiseConv3x3 {
     fn fwd<T: Elem>(
         x: &[T],
@@ -634,9 +733,12 @@ impl DepthwiseConv3x3 {
     ) -> Vec<T> {
         let chw = c * h * wd;
         let mut out = vec![T::ZERO; x.len()];
-        out.par_chunks_mut(chw).enumerate().for_each(|(s, o)| {
-            depthwise_sample_fwd(&x[s * chw..(s + 1) * chw], w, bias, c, h, wd, o)
-        });
+        out.par_chunks_mut(chw).enumerate().for_each_init(
+            || DepthwiseScratch::new(h, wd),
+            |sc, (s, o)| {
+                simd(|| depthwise_sample_fwd(&x[s * chw..(s + 1) * chw], w, bias, c, h, wd, sc, o))
+            },
+        );
         out
     }
 
@@ -652,18 +754,24 @@ impl DepthwiseConv3x3 {
         dx.par_chunks_mut(chw)
             .zip(per_sample.par_chunks_mut(c * 10))
             .enumerate()
-            .for_each(|(s, (d, acc))| {
-                depthwise_sample_bwd(
-                    &x[s * chw..(s + 1) * chw],
-                    w,
-                    &g[s * chw..(s + 1) * chw],
-                    c,
-                    h,
-                    wd,
-                    Some(d),
-                    acc,
-                );
-            });
+            .for_each_init(
+                || DepthwiseScratch::new(h, wd),
+                |sc, (s, (d, acc))| {
+                    simd(|| {
+                        depthwise_sample_bwd(
+                            &x[s * chw..(s + 1) * chw],
+                            w,
+                            &g[s * chw..(s + 1) * chw],
+                            c,
+                            h,
+                            wd,
+                            sc,
+                            Some(d),
+                            acc,
+                        )
+                    })
+                },
+            );
         let mut dw = reduce_chunks(&per_sample, c * 10);
         let db = dw.split_off(c * 9);
         (dx, dw, db)
@@ -924,26 +1032,6 @@ impl CustomOp3 for BatchNormRelu {
 pub struct MaxPool2;
 
 impl MaxPool2 {
-    /// Pools the planes of `x` (C x H x W) into `out` (C x H/2 x W/2).
-    fn pool_plane_set<T: Elem>(x: &[T], h: usize, w: usize, out: &mut [T]) {
-        let (oh, ow) = (h / 2, w / 2);
-        for (p, o) in out.chunks_mut(oh * ow).enumerate() {
-            let src = &x[p * h * w..(p + 1) * h * w];
-            for y in 0..oh {
-                let (r0, r1) = (
-                    &src[2 * y * w..(2 * y + 1) * w],
-                    &src[(2 * y + 1) * w..(2 * y + 2) * w],
-                );
-                for (xx, ov) in o[y * ow..(y + 1) * ow].iter_mut().enumerate() {
-                    let (a, b, c, d) = (r0[2 * xx], r0[2 * xx + 1], r1[2 * xx], r1[2 * xx + 1]);
-                    let m1 = if b > a { b } else { a };
-                    let m2 = if d > c { d } else { c };
-                    *ov = if m2 > m1 { m2 } else { m1 };
-                }
-            }
-        }
-    }
-
     fn fwd<T: Elem>(x: &[T], h: usize, w: usize) -> Vec<T> {
         let (oh, ow) = (h / 2, w / 2);
         let planes = x.len() / (h * w);
@@ -1059,8 +1147,9 @@ pub fn batch_norm_relu(
 /// One trunk block fused into a single op: [depthwise 3x3 ->] dense conv (k x k) -> batch
 /// norm -> ReLU -> 2x2 max-pool. Its parameters come packed in one vector
 /// ([dw weight, dw bias,] conv weight, conv bias, gamma, beta), so that candle's graph holds
-/// only the block's pooled output: the intermediates are recomputed in the backward pass
-/// instead of being kept (and zero-filled and summed by candle's gradient bookkeeping).
+/// only the block's pooled output. A training forward keeps the convolution outputs and the
+/// position of each pooled maximum for its backward (see [`SavedActivations`]); the
+/// batch-norm sums of the backward then run at the pooled resolution.
 #[derive(Debug, Clone)]
 pub struct FusedBlock {
     /// Input channels.
@@ -1077,9 +1166,75 @@ pub struct FusedBlock {
     pub saved: SavedActivations,
 }
 
-/// The convolution (and depthwise) outputs of a training forward, kept for the backward pass
-/// (type-erased `(Vec<T>, Vec<T>)`), so that the backward does not recompute them.
+/// What a training forward of a [`FusedBlock`] keeps for its backward (type-erased
+/// [`Activations`]), so that the backward does not recompute it.
 pub type SavedActivations = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
+
+/// A block's intermediates for one batch.
+struct Activations<T> {
+    /// Convolution outputs (before batch norm), B x Co x H x W.
+    h2: Vec<T>,
+    /// Depthwise outputs, B x Ci x H x W (empty without the depthwise stage).
+    h1: Vec<T>,
+    /// Position (0..4, row-major in the 2x2 window) of each pooled maximum, B x Co x H/2 x W/2.
+    argmax: Vec<u8>,
+}
+
+impl<T: Elem> Activations<T> {
+    fn recycle(self) {
+        pool::give(self.h2);
+        pool::give(self.h1);
+        pool::give(self.argmax);
+    }
+}
+
+/// Reuse of the large per-batch buffers between steps: freshly allocated ones of this size
+/// come from the OS and are page-faulted (and zeroed) on every step.
+mod pool {
+    use std::any::Any;
+    use std::sync::Mutex;
+
+    static FREE: Mutex<Vec<Box<dyn Any + Send>>> = Mutex::new(Vec::new());
+    /// Largest total kept, in elements of any type.
+    const CAP: usize = 64 << 20;
+
+    /// A buffer of length `n`. Its contents are unspecified (old values): callers overwrite
+    /// all of it.
+    pub(super) fn take<T: Copy + Default + Send + 'static>(n: usize) -> Vec<T> {
+        let found = FREE.lock().ok().and_then(|mut free| {
+            let i = free
+                .iter()
+                .position(|b| b.downcast_ref::<Vec<T>>().is_some_and(|v| v.len() == n))?;
+            free.swap_remove(i).downcast::<Vec<T>>().ok()
+        });
+        match found {
+            Some(v) => *v,
+            None => vec![T::default(); n],
+        }
+    }
+
+    /// Hands a buffer back for a later [`take`].
+    pub(super) fn give<T: Copy + Default + Send + 'static>(v: Vec<T>) {
+        if v.is_empty() {
+            return;
+        }
+        if let Ok(mut free) = FREE.lock() {
+            let held: usize = free
+                .iter()
+                .map(|b| {
+                    b.downcast_ref::<Vec<f32>>()
+                        .map(|v| v.len())
+                        .or_else(|| b.downcast_ref::<Vec<f64>>().map(|v| v.len()))
+                        .or_else(|| b.downcast_ref::<Vec<u8>>().map(|v| v.len()))
+                        .unwrap_or(0)
+                })
+                .sum();
+            if held + v.len() <= CAP {
+                free.push(Box::new(v));
+            }
+        }
+    }
+}
 
 struct Packed<'a, T> {
     dw_w: &'a [T],
@@ -1088,6 +1243,49 @@ struct Packed<'a, T> {
     b: &'a [T],
     gamma: &'a [T],
     beta: &'a [T],
+}
+
+/// relu(k h + s) of one plane, max-pooled 2x2 into `out`, with the position (0..4 in the
+/// window, the first maximum) of each maximum in `argmax`. `rows` holds two rows.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn bn_relu_pool_plane<T: Elem>(
+    h2: &[T],
+    k: T,
+    s: T,
+    h: usize,
+    w: usize,
+    rows: &mut [T],
+    out: &mut [T],
+    argmax: &mut [u8],
+) {
+    let (oh, ow) = (h / 2, w / 2);
+    let (ra, rb) = rows.split_at_mut(w);
+    for y in 0..oh {
+        for (r, src) in [(&mut *ra, 2 * y), (&mut *rb, 2 * y + 1)] {
+            for (o, v) in r.iter_mut().zip(&h2[src * w..(src + 1) * w]) {
+                let t = k * *v + s;
+                *o = if t > T::ZERO { t } else { T::ZERO };
+            }
+        }
+        let (o, am) = (&mut out[y * ow..(y + 1) * ow], &mut argmax[y * ow..(y + 1) * ow]);
+        for xx in 0..ow {
+            let (a, b, c, d) = (ra[2 * xx], ra[2 * xx + 1], rb[2 * xx], rb[2 * xx + 1]);
+            let (m1, i1) = if b > a { (b, 1) } else { (a, 0) };
+            let (m2, i2) = if d > c { (d, 3) } else { (c, 2) };
+            let (m, i) = if m2 > m1 { (m2, i2) } else { (m1, i1) };
+            o[xx] = m;
+            am[xx] = i;
+        }
+    }
+}
+
+/// The index in an h x w plane (row length w) of the window position `a` of pooled output p.
+#[inline(always)]
+fn window_pos(p: usize, a: u8, w: usize) -> usize {
+    let ow = w / 2;
+    let (y, x) = (p / ow, p % ow);
+    (2 * y + (a as usize >> 1)) * w + 2 * x + (a as usize & 1)
 }
 
 impl FusedBlock {
@@ -1119,7 +1317,10 @@ impl FusedBlock {
         }
     }
 
-    /// One sample's [depthwise ->] convolution into `sc.h2` (and `sc.h1`, `sc.col`).
+    /// One sample's [depthwise ->] convolution: h1 (depthwise output, when there is one) and
+    /// h2.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn sample_conv<T: Elem>(
         &self,
         xs: &[T],
@@ -1127,11 +1328,13 @@ impl FusedBlock {
         h: usize,
         w: usize,
         sc: &mut Scratch<T>,
+        h1: &mut [T],
+        h2: &mut [T],
     ) {
         if self.depthwise {
-            depthwise_sample_fwd(xs, p.dw_w, p.dw_b, self.ci, h, w, &mut sc.h1);
+            depthwise_sample_fwd(xs, p.dw_w, p.dw_b, self.ci, h, w, &mut sc.dw, h1);
         }
-        let src: &[T] = if self.depthwise { &sc.h1 } else { xs };
+        let src: &[T] = if self.depthwise { h1 } else { xs };
         conv_sample_fwd(
             src,
             p.w,
@@ -1140,34 +1343,8 @@ impl FusedBlock {
             h,
             w,
             &mut sc.col,
-            &mut sc.h2,
+            h2,
         );
-    }
-
-    /// The statistics the forward pass normalized with: the running ones (eval), else the
-    /// batch's, as the training forward saved them (recomputed if it did not).
-    fn saved_stats<T: Elem>(
-        &self,
-        x: &[T],
-        p: &Packed<T>,
-        d: (usize, usize, usize, usize),
-    ) -> (Vec<f64>, Vec<f64>) {
-        if let Some(r) = &self.bn.running {
-            return r.clone();
-        }
-        if let Some(st) = self.bn.batch_stats.lock().ok().and_then(|g| g.clone()) {
-            return st;
-        }
-        let mut h2 = vec![T::ZERO; d.0 * self.co * d.2 * d.3];
-        let mut h1 = vec![
-            T::ZERO;
-            if self.depthwise {
-                d.0 * d.1 * d.2 * d.3
-            } else {
-                0
-            }
-        ];
-        self.conv_and_stats(x, p, d, &mut h2, &mut h1)
     }
 
     fn scale_shift<T: Elem>(
@@ -1184,94 +1361,175 @@ impl FusedBlock {
         let (b, ci, h, w) = d;
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
         let mut out = vec![T::ZERO; b * co * ohw];
+        let run = run_len(b);
         if let Some((mean, var)) = &self.bn.running {
             // Evaluation: one pass per sample, all in cache.
             let (scale, shift, _) = self.scale_shift(&p, mean, var);
-            out.par_chunks_mut(co * ohw).enumerate().for_each_init(
-                || Scratch::new(self, h, w),
-                |sc, (s, o)| {
-                    self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], &p, h, w, sc);
-                    bn_relu_sample(&sc.h2, &scale, &shift, hw, &mut sc.y);
-                    MaxPool2::pool_plane_set(&sc.y, h, w, o);
-                },
-            );
+            out.par_chunks_mut(run * co * ohw)
+                .enumerate()
+                .for_each(|(t, chunk)| {
+                    let mut sc = Scratch::new(self, h, w, false);
+                    let (mut h1, mut h2) = (
+                        vec![T::ZERO; if self.depthwise { ci * hw } else { 0 }],
+                        vec![T::ZERO; co * hw],
+                    );
+                    let mut am = vec![0u8; co * ohw];
+                    simd(|| {
+                        for (i, o) in chunk.chunks_mut(co * ohw).enumerate() {
+                            let s = t * run + i;
+                            let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                            self.sample_conv(xs, &p, h, w, &mut sc, &mut h1, &mut h2);
+                            self.pool_sample(&h2, &scale, &shift, h, w, &mut sc.rows, o, &mut am);
+                        }
+                    })
+                });
             return out;
         }
-        // Training: the convolution outputs of the statistics pass serve the second pass and
-        // are kept, with the depthwise outputs, for the backward.
-        let mut h2_all = vec![T::ZERO; b * co * hw];
-        let mut h1_all = vec![T::ZERO; if self.depthwise { b * ci * hw } else { 0 }];
-        let (mean, var) = self.conv_and_stats(x, &p, d, &mut h2_all, &mut h1_all);
-        if let Ok(mut g) = self.bn.batch_stats.lock() {
-            *g = Some((mean.clone(), var.clone()));
-        }
-        let (scale, shift, _) = self.scale_shift(&p, &mean, &var);
-        out.par_chunks_mut(co * ohw)
-            .zip(h2_all.par_chunks(co * hw))
-            .for_each_init(
-                || vec![T::ZERO; co * hw],
-                |y, (o, h2)| {
-                    bn_relu_sample(h2, &scale, &shift, hw, y);
-                    MaxPool2::pool_plane_set(y, h, w, o);
-                },
-            );
+        let acts = self.train_forward(x, &p, d, &mut out);
         if let Ok(mut g) = self.saved.lock() {
-            *g = Some(Box::new((h2_all, h1_all)));
+            *g = Some(Box::new(acts));
         }
         out
     }
 
-    /// Convolution outputs of all samples into `h2_all`, and their per-channel mean and biased
-    /// variance.
-    fn conv_and_stats<T: Elem>(
+    /// Batch norm -> ReLU -> pool of one sample's convolution output.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn pool_sample<T: Elem>(
+        &self,
+        h2: &[T],
+        scale: &[T],
+        shift: &[T],
+        h: usize,
+        w: usize,
+        rows: &mut [T],
+        out: &mut [T],
+        argmax: &mut [u8],
+    ) {
+        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+        for ch in 0..self.co {
+            bn_relu_pool_plane(
+                &h2[ch * hw..(ch + 1) * hw],
+                scale[ch],
+                shift[ch],
+                h,
+                w,
+                rows,
+                &mut out[ch * ohw..(ch + 1) * ohw],
+                &mut argmax[ch * ohw..(ch + 1) * ohw],
+            );
+        }
+    }
+
+    /// The training forward: batch statistics (written to `bn.batch_stats`), the pooled output
+    /// into `out`, and the intermediates the backward needs.
+    fn train_forward<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        d: (usize, usize, usize, usize),
+        out: &mut [T],
+    ) -> Activations<T> {
+        let (mut acts, (mean, var)) = self.conv_pass(x, p, d);
+        self.pool_pass(&mut acts, p, (&mean, &var), d, out);
+        if let Ok(mut g) = self.bn.batch_stats.lock() {
+            *g = Some((mean, var));
+        }
+        acts
+    }
+
+    /// The convolutions of all samples (the argmax is left to [`Self::pool_pass`]), and the
+    /// batch's per-channel mean and biased variance.
+    fn conv_pass<T: Elem>(
         &self,
         x: &[T],
         p: &Packed<T>,
         (b, ci, h, w): (usize, usize, usize, usize),
-        h2_all: &mut [T],
-        h1_all: &mut [T],
-    ) -> (Vec<f64>, Vec<f64>) {
-        let (hw, co) = (h * w, self.co);
+    ) -> (Activations<T>, (Vec<f64>, Vec<f64>)) {
+        let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
         let h1_len = if self.depthwise { ci * hw } else { 0 };
-        let mut h1_dummy = vec![T::ZERO; if self.depthwise { 0 } else { b }];
-        let h1_chunks = if self.depthwise {
-            h1_all.par_chunks_mut(h1_len.max(1))
-        } else {
-            h1_dummy.par_chunks_mut(1)
+        let mut acts = Activations {
+            h2: pool::take::<T>(b * co * hw),
+            h1: pool::take::<T>(b * h1_len),
+            argmax: pool::take::<u8>(b * co * ohw),
         };
+        let run = run_len(b);
         let mut partial = vec![0.0f64; b * 2 * co];
+        let mut h1_dummy = vec![T::ZERO; b];
+        let h1_chunks = if self.depthwise {
+            acts.h1.par_chunks_mut(run * h1_len)
+        } else {
+            h1_dummy.par_chunks_mut(run)
+        };
         partial
-            .par_chunks_mut(2 * co)
-            .zip(h2_all.par_chunks_mut(co * hw))
+            .par_chunks_mut(run * 2 * co)
+            .zip(acts.h2.par_chunks_mut(run * co * hw))
             .zip(h1_chunks)
             .enumerate()
-            .for_each_init(
-                || Scratch::new(self, h, w),
-                |sc, (s, ((part, h2), h1))| {
-                    self.sample_conv(&x[s * ci * hw..(s + 1) * ci * hw], p, h, w, sc);
-                    h2.copy_from_slice(&sc.h2);
-                    if self.depthwise {
-                        h1.copy_from_slice(&sc.h1);
-                    }
-                    for ch in 0..co {
-                        let (mut a, mut a2) = (T::ZERO, T::ZERO);
-                        for v in &h2[ch * hw..(ch + 1) * hw] {
-                            a += *v;
-                            a2 += *v * *v;
+            .for_each(|(t, ((parts, h2s), h1s))| {
+                let mut sc = Scratch::new(self, h, w, false);
+                simd(|| {
+                    for (i, (part, h2)) in parts
+                        .chunks_mut(2 * co)
+                        .zip(h2s.chunks_mut(co * hw))
+                        .enumerate()
+                    {
+                        let s = t * run + i;
+                        let h1 = if self.depthwise {
+                            &mut h1s[i * h1_len..(i + 1) * h1_len]
+                        } else {
+                            &mut h1s[..0]
+                        };
+                        let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                        self.sample_conv(xs, p, h, w, &mut sc, h1, h2);
+                        for ch in 0..co {
+                            let (a, a2) = lane_sum_sq(&h2[ch * hw..(ch + 1) * hw]);
+                            part[ch] = a.to_f64();
+                            part[co + ch] = a2.to_f64();
                         }
-                        part[ch] = a.to_f64();
-                        part[co + ch] = a2.to_f64();
                     }
-                },
-            );
-        finish_stats(&partial, co, (b * hw) as f64)
+                })
+            });
+        let stats = finish_stats(&partial, co, (b * hw) as f64);
+        (acts, stats)
     }
 
-    /// (dx or empty, dparams).
+    /// Batch norm with `stats` -> ReLU -> pool of every sample into `out`, and where each
+    /// maximum was into `acts.argmax`.
+    fn pool_pass<T: Elem>(
+        &self,
+        acts: &mut Activations<T>,
+        p: &Packed<T>,
+        (mean, var): (&[f64], &[f64]),
+        (b, _, h, w): (usize, usize, usize, usize),
+        out: &mut [T],
+    ) {
+        let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
+        let (scale, shift, _) = self.scale_shift(p, mean, var);
+        let run = run_len(b);
+        out.par_chunks_mut(run * co * ohw)
+            .zip(acts.argmax.par_chunks_mut(run * co * ohw))
+            .zip(acts.h2.par_chunks(run * co * hw))
+            .for_each(|((o, am), h2)| {
+                let mut rows = vec![T::ZERO; 2 * w];
+                simd(|| {
+                    for ((o, am), h2) in o
+                        .chunks_mut(co * ohw)
+                        .zip(am.chunks_mut(co * ohw))
+                        .zip(h2.chunks(co * hw))
+                    {
+                        self.pool_sample(h2, &scale, &shift, h, w, &mut rows, o, am);
+                    }
+                })
+            });
+    }
+
+    /// (dx or empty, dparams) for upstream g, with `y` the forward's pooled output.
     fn bwd<T: Elem>(
         &self,
         x: &[T],
         params: &[T],
+        y: &[T],
         g: &[T],
         d: (usize, usize, usize, usize),
         want_dx: bool,
@@ -1281,60 +1539,51 @@ impl FusedBlock {
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
         let n = (b * hw) as f64;
         let train = self.bn.running.is_none();
-        let (mean, var) = self.saved_stats(x, &p, d);
-        let (scale, shift, invstd) = self.scale_shift(&p, &mean, &var);
-        // The convolution and depthwise outputs: kept by the training forward, else recomputed.
         let h1_len = if self.depthwise { ci * hw } else { 0 };
-        let kept: Option<(Vec<T>, Vec<T>)> = self
+        // The intermediates: kept by the training forward, else recomputed (the forward with
+        // the statistics it normalized with).
+        let kept: Option<Activations<T>> = self
             .saved
             .lock()
             .ok()
             .and_then(|mut g| g.take())
-            .and_then(|b| b.downcast::<(Vec<T>, Vec<T>)>().ok())
+            .and_then(|b| b.downcast::<Activations<T>>().ok())
             .map(|b| *b)
-            .filter(|(h2, h1)| h2.len() == b * co * hw && h1.len() == b * h1_len);
-        let (h2_all, h1_all) = match kept {
-            Some(v) => v,
-            None => {
-                let mut h2 = vec![T::ZERO; b * co * hw];
-                let mut h1 = vec![T::ZERO; b * h1_len];
-                self.conv_and_stats(x, &p, d, &mut h2, &mut h1);
-                (h2, h1)
+            .filter(|a| a.h2.len() == b * co * hw && a.h1.len() == b * h1_len);
+        let stats = self.bn.batch_stats.lock().ok().and_then(|g| g.clone());
+        let (acts, (mean, var)) = match (kept, stats) {
+            (Some(a), Some(st)) if train => (a, st),
+            (kept, _) => {
+                if let Some(a) = kept {
+                    a.recycle();
+                }
+                self.recompute(x, &p, d)
             }
         };
-        // Pass 1: per sample, g' (the gradient at the batch-norm output, through the pool and
-        // the ReLU) for pass 2; per channel, the sums of g' and g' h2.
+        let (_, _, invstd) = self.scale_shift(&p, &mean, &var);
+        let run = run_len(b);
+        // Pass 1, at the pooled resolution: g' (g where the pooled output is positive, at its
+        // maximum) and, per channel, the sums of g' and of g' h2.
         let mut partial = vec![0.0f64; b * 2 * co];
-        let mut gm_all = vec![T::ZERO; b * co * hw];
         partial
             .par_chunks_mut(2 * co)
-            .zip(gm_all.par_chunks_mut(co * hw))
             .enumerate()
-            .for_each_init(
-                || vec![T::ZERO; co * hw],
-                |y, (s, (part, gm))| {
-                    let h2 = &h2_all[s * co * hw..(s + 1) * co * hw];
-                    bn_relu_sample(h2, &scale, &shift, hw, y);
-                    let gy = MaxPool2::bwd(y, &g[s * co * ohw..(s + 1) * co * ohw], h, w);
-                    for ch in 0..co {
-                        let (mut a, mut ah) = (T::ZERO, T::ZERO);
-                        let r = ch * hw..(ch + 1) * hw;
-                        for (((o, gv), yv), hv) in gm[r.clone()]
-                            .iter_mut()
-                            .zip(&gy[r.clone()])
-                            .zip(&y[r.clone()])
-                            .zip(&h2[r])
-                        {
-                            let gmv = if *yv > T::ZERO { *gv } else { T::ZERO };
-                            *o = gmv;
-                            a += gmv;
-                            ah += gmv * *hv;
+            .for_each(|(s, part)| {
+                for ch in 0..co {
+                    let (mut a, mut ah) = (T::ZERO, T::ZERO);
+                    let pl = (s * co + ch) * ohw;
+                    let h2 = &acts.h2[(s * co + ch) * hw..(s * co + ch + 1) * hw];
+                    for q in 0..ohw {
+                        if y[pl + q] > T::ZERO {
+                            let gv = g[pl + q];
+                            a += gv;
+                            ah += gv * h2[window_pos(q, acts.argmax[pl + q], w)];
                         }
-                        part[ch] = a.to_f64();
-                        part[co + ch] = ah.to_f64();
                     }
-                },
-            );
+                    part[ch] = a.to_f64();
+                    part[co + ch] = ah.to_f64();
+                }
+            });
         let sums = reduce_chunks(&partial, 2 * co);
         // gh2 = k g' + alpha h2 + beta per channel.
         let (coef, dgamma, dbeta) =
@@ -1346,75 +1595,36 @@ impl FusedBlock {
         let mut pgrads = vec![T::ZERO; b * plen];
         let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
         let dx_chunk = if want_dx { ci * hw } else { 1 };
-        dx.par_chunks_mut(dx_chunk)
-            .zip(pgrads.par_chunks_mut(plen))
+        dx.par_chunks_mut(run * dx_chunk)
+            .zip(pgrads.par_chunks_mut(run * plen))
             .enumerate()
-            .for_each_init(
-                || Scratch::new(self, h, w),
-                |sc, (s, (dxs, pg))| {
-                    let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                    let (h2, gm) = (
-                        &h2_all[s * co * hw..(s + 1) * co * hw],
-                        &gm_all[s * co * hw..(s + 1) * co * hw],
-                    );
-                    for ch in 0..co {
-                        let (k, alpha, beta) = coef[ch];
-                        let r = ch * hw..(ch + 1) * hw;
-                        for ((o, gv), hv) in
-                            sc.gh2[r.clone()].iter_mut().zip(&gm[r.clone()]).zip(&h2[r])
-                        {
-                            *o = k * *gv + alpha * *hv + beta;
-                        }
-                    }
-                    if self.depthwise {
-                        sc.h1.copy_from_slice(&h1_all[s * h1_len..(s + 1) * h1_len]);
-                    }
-                    let (dwp, rest) = pg.split_at_mut(dw_len);
-                    let (dconv, dbias) = rest.split_at_mut(co * kk);
-                    if self.depthwise {
-                        // The 1x1 convolution's backward gives gh1, then the depthwise backward.
-                        conv_sample_bwd(
-                            &sc.h1,
-                            p.w,
-                            &sc.gh2,
-                            (ci, co, 1),
-                            h,
-                            w,
-                            &mut sc.col,
-                            false,
-                            &mut sc.dcol,
-                            Some(&mut sc.gh1),
-                            dconv,
-                            dbias,
-                        );
-                        depthwise_sample_bwd(
-                            xs,
-                            p.dw_w,
-                            &sc.gh1,
-                            ci,
-                            h,
-                            w,
+            .for_each(|(t, (dxs, pgs))| {
+                let mut sc = Scratch::new(self, h, w, want_dx);
+                simd(|| {
+                    for (i, (dxs, pg)) in dxs
+                        .chunks_mut(dx_chunk)
+                        .zip(pgs.chunks_mut(plen))
+                        .enumerate()
+                    {
+                        let s = t * run + i;
+                        self.sample_bwd(
+                            &x[s * ci * hw..(s + 1) * ci * hw],
+                            &acts.h2[s * co * hw..(s + 1) * co * hw],
+                            &acts.h1[s * h1_len..(s + 1) * h1_len],
+                            &acts.argmax[s * co * ohw..(s + 1) * co * ohw],
+                            &y[s * co * ohw..(s + 1) * co * ohw],
+                            &g[s * co * ohw..(s + 1) * co * ohw],
+                            &p,
+                            &coef,
+                            (h, w),
+                            &mut sc,
                             want_dx.then_some(dxs),
-                            dwp,
-                        );
-                    } else {
-                        conv_sample_bwd(
-                            xs,
-                            p.w,
-                            &sc.gh2,
-                            (ci, co, self.k),
-                            h,
-                            w,
-                            &mut sc.col,
-                            true,
-                            &mut sc.dcol,
-                            want_dx.then_some(dxs),
-                            dconv,
-                            dbias,
+                            pg,
                         );
                     }
-                },
-            );
+                })
+            });
+        acts.recycle();
         let mut dp = reduce_chunks(&pgrads, plen);
         // Packed order: [dw weight, dw bias,] conv weight, conv bias, gamma, beta.
         dp.extend(dgamma.iter().map(|v| T::from_f64(*v)));
@@ -1424,36 +1634,118 @@ impl FusedBlock {
         }
         (dx, dp)
     }
+
+    /// The intermediates and statistics of the forward that produced the output, recomputed
+    /// (a backward without a kept training forward, or of an evaluation forward).
+    fn recompute<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        d: (usize, usize, usize, usize),
+    ) -> (Activations<T>, (Vec<f64>, Vec<f64>)) {
+        let (mut acts, batch) = self.conv_pass(x, p, d);
+        let stats = self.bn.running.clone().unwrap_or(batch);
+        let mut out = vec![T::ZERO; d.0 * self.co * (d.2 / 2) * (d.3 / 2)];
+        self.pool_pass(&mut acts, p, (&stats.0, &stats.1), d, &mut out);
+        (acts, stats)
+    }
+
+    /// One sample's backward from the batch-norm coefficients: parameter gradients into `pg`,
+    /// the input gradient into `dx` when given.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn sample_bwd<T: Elem>(
+        &self,
+        xs: &[T],
+        h2: &[T],
+        h1: &[T],
+        argmax: &[u8],
+        y: &[T],
+        g: &[T],
+        p: &Packed<T>,
+        coef: &[(T, T, T)],
+        (h, w): (usize, usize),
+        sc: &mut Scratch<T>,
+        dx: Option<&mut [T]>,
+        pg: &mut [T],
+    ) {
+        let (ci, co) = (self.ci, self.co);
+        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+        for ch in 0..co {
+            let (k, alpha, beta) = coef[ch];
+            let (o, hv) = (&mut sc.gh2[ch * hw..(ch + 1) * hw], &h2[ch * hw..(ch + 1) * hw]);
+            for (o, hv) in o.iter_mut().zip(hv) {
+                *o = alpha * *hv + beta;
+            }
+            let pl = ch * ohw;
+            for q in 0..ohw {
+                if y[pl + q] > T::ZERO {
+                    o[window_pos(q, argmax[pl + q], w)] += k * g[pl + q];
+                }
+            }
+        }
+        let kk = ci * self.k * self.k;
+        let dw_len = if self.depthwise { ci * 10 } else { 0 };
+        let (dwp, rest) = pg.split_at_mut(dw_len);
+        let (dconv, dbias) = rest.split_at_mut(co * kk);
+        if self.depthwise {
+            // The 1x1 convolution's backward gives gh1, then the depthwise backward.
+            conv_sample_bwd(
+                h1,
+                p.w,
+                &sc.gh2,
+                (ci, co, 1),
+                h,
+                w,
+                &mut sc.col,
+                false,
+                &mut sc.dcol,
+                Some(&mut sc.gh1),
+                dconv,
+                dbias,
+            );
+            depthwise_sample_bwd(xs, p.dw_w, &sc.gh1, ci, h, w, &mut sc.dw, dx, dwp);
+        } else {
+            conv_sample_bwd(
+                xs,
+                p.w,
+                &sc.gh2,
+                (ci, co, self.k),
+                h,
+                w,
+                &mut sc.col,
+                true,
+                &mut sc.dcol,
+                dx,
+                dconv,
+                dbias,
+            );
+        }
+    }
 }
 
 /// Per-thread buffers of one sample's intermediates.
 struct Scratch<T> {
     col: Vec<T>,
-    h1: Vec<T>,
-    h2: Vec<T>,
-    y: Vec<T>,
+    dw: DepthwiseScratch<T>,
+    rows: Vec<T>,
     gh2: Vec<T>,
     gh1: Vec<T>,
     dcol: Vec<T>,
 }
 
 impl<T: Elem> Scratch<T> {
-    fn new(blk: &FusedBlock, h: usize, w: usize) -> Self {
+    fn new(blk: &FusedBlock, h: usize, w: usize, want_dx: bool) -> Self {
         let hw = h * w;
         let kk = blk.ci * blk.k * blk.k;
         let z = |n: usize| vec![T::ZERO; n];
         Scratch {
             col: z(if blk.k == 3 { kk * hw } else { 0 }),
-            h1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
-            h2: z(blk.co * hw),
-            y: z(blk.co * hw),
+            dw: DepthwiseScratch::new(h, w),
+            rows: z(2 * w),
             gh2: z(blk.co * hw),
             gh1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
-            dcol: z(if blk.k == 3 && !blk.depthwise {
-                kk * hw
-            } else {
-                0
-            }),
+            dcol: z(if blk.k == 3 && want_dx { kk * hw } else { 0 }),
         }
     }
 }
@@ -1487,15 +1779,9 @@ impl candle_core::CustomOp2 for FusedBlock {
                 d.3
             )
         }
-        let out = match s1.dtype() {
-            DType::F32 => {
-                f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, d))
-            }
-            DType::F64 => {
-                f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, d))
-            }
-            dt => candle_core::bail!("fused block: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "fused block", T => T::to_cpu_storage_owned(
+            self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, d)
+        ));
         Ok((out, Shape::from((d.0, self.co, d.2 / 2, d.3 / 2))))
     }
 
@@ -1503,15 +1789,15 @@ impl candle_core::CustomOp2 for FusedBlock {
         &self,
         x: &Tensor,
         params: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let want_dx = needs_grad(x);
         macro_rules! go {
             ($t:ty) => {{
-                let (dx, dp) = with_slices::<$t, _>(&[x, params, g], |s| {
-                    self.bwd::<$t>(s[0], s[1], s[2], d, want_dx)
+                let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
+                    self.bwd::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
                 })?;
                 (
                     if want_dx {
