@@ -9,7 +9,9 @@ use crate::activation::Activation;
 use crate::error::{check_shape, Error, Result};
 use crate::implicit::{BackwardMode, ImplicitGrad};
 use crate::mlp::Mlp;
-use crate::parameterization::{synaptic_matrix, FreeVariables, ParamConfig, Synaptic};
+use crate::parameterization::{
+    synaptic_matrix, synaptic_matrix_ops, FreeVariables, ParamConfig, Synaptic,
+};
 use crate::profile::{self, Span};
 use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
 
@@ -48,6 +50,9 @@ pub struct DeqConfig {
     pub adjoint: SolverConfig,
     /// Scale of the uniform init of the hypernetworks' last layers.
     pub init_scale: f64,
+    /// The fused CPU kernel of the parameterization when on the CPU (false: candle's tensor
+    /// ops everywhere).
+    pub fast_kernels: bool,
 }
 
 impl Default for DeqConfig {
@@ -62,6 +67,7 @@ impl Default for DeqConfig {
             gradient: GradientMode::ImplicitDirect,
             adjoint: SolverConfig::default(),
             init_scale: 0.01,
+            fast_kernels: true,
         }
     }
 }
@@ -246,7 +252,11 @@ impl ContractiveDeq {
             Ok((free, self.b.forward(u)?))
         })?;
         let syn = profile::time(Span::Parameterization, || {
-            synaptic_matrix(&free, &self.cfg.param)
+            if self.cfg.fast_kernels {
+                synaptic_matrix(&free, &self.cfg.param)
+            } else {
+                synaptic_matrix_ops(&free, &self.cfg.param)
+            }
         })?;
         Ok((syn, b))
     }

@@ -51,7 +51,7 @@ fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a 
 }
 
 /// Runs `f` on the host slices of CPU tensors, without copying the contiguous ones.
-fn with_slices<T: Elem, R>(ts: &[&Tensor], f: impl FnOnce(&[&[T]]) -> R) -> candle_core::Result<R> {
+pub(crate) fn with_slices<T: Elem, R>(ts: &[&Tensor], f: impl FnOnce(&[&[T]]) -> R) -> candle_core::Result<R> {
     let owned: Vec<Tensor> = ts
         .iter()
         .map(|t| t.contiguous())
@@ -106,7 +106,7 @@ fn tensor<T: Elem>(v: Vec<T>, shape: &[usize]) -> candle_core::Result<Tensor> {
 /// dst (m x n, row-major) (+)= a (m x k, row-major or its transpose) * b (k x n, row-major or
 /// its transpose), sequential (callers parallelize over the batch).
 #[allow(clippy::too_many_arguments)]
-fn gemm<T: Elem>(
+pub(crate) fn gemm<T: Elem>(
     dst: &mut [T],
     m: usize,
     n: usize,
@@ -273,7 +273,7 @@ fn conv_sample_bwd<T: Elem>(
 /// (elementwise, or reductions over independent lanes) and are `#[inline(always)]`, so that
 /// they are compiled inside this wrapper; callers wrap each thread's sequential work in it.
 #[inline(always)]
-fn simd<R>(f: impl FnOnce() -> R) -> R {
+pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2,fma")]

@@ -144,6 +144,15 @@ pub struct Synaptic {
 /// # Ok::<(), contractive_deq::Error>(())
 /// ```
 pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    let (b, n) = check_free(free, cfg)?;
+    if free.d.device().is_cpu() && matches!(free.d.dtype(), DType::F32 | DType::F64) {
+        return fused(free, cfg, b, n);
+    }
+    synaptic_matrix_ops(free, cfg)
+}
+
+/// Validates the config and the shapes and dtypes of the free variables: (batch, n).
+fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)> {
     cfg.validate()?;
     check_float("free variable d", &free.d)?;
     let (b, n) = match free.d.dims() {
@@ -172,6 +181,51 @@ pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synapt
             });
         }
     }
+    Ok((b, n))
+}
+
+/// The CPU fast path: one fused op ([`crate::param_kernel`]); R and q come from its forward,
+/// without gradients (they serve the certificates).
+fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<Synaptic> {
+    let op = crate::param_kernel::FusedSynaptic {
+        cfg: *cfg,
+        rq: Default::default(),
+    };
+    let zyv = Tensor::stack(&[&free.z, &free.y, &free.v], 1)?;
+    let w = free.d.contiguous()?.apply_op2(&zyv, op.clone())?;
+    let saved = op.rq.lock().ok().and_then(|mut g| g.take());
+    let dev = free.d.device();
+    fn take<T: candle_core::WithDType>(
+        saved: Option<Box<dyn std::any::Any + Send>>,
+        (b, n): (usize, usize),
+        dev: &candle_core::Device,
+    ) -> Result<Option<(Tensor, Tensor)>> {
+        match saved.and_then(|s| s.downcast::<(Vec<T>, Vec<T>)>().ok()) {
+            Some(rq) => {
+                let (r, q) = *rq;
+                Ok(Some((
+                    Tensor::from_vec(r, (b, n, n), dev)?,
+                    Tensor::from_vec(q, (b, n), dev)?,
+                )))
+            }
+            None => Ok(None),
+        }
+    }
+    let rq = match free.d.dtype() {
+        DType::F32 => take::<f32>(saved, (b, n), dev)?,
+        _ => take::<f64>(saved, (b, n), dev)?,
+    };
+    match rq {
+        Some((r, q)) => Ok(Synaptic { w, r, q }),
+        // The op always keeps them; were it not so, the tensor-op path gives them.
+        None => synaptic_matrix_ops(free, cfg),
+    }
+}
+
+/// [`synaptic_matrix`] composed of candle tensor ops: any device and dtype, differentiable in
+/// all outputs (W, R and q). The CPU fast path is tested against it.
+pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    let (b, n) = check_free(free, cfg)?;
     let dtype = free.d.dtype();
     let dev = free.d.device();
     let eye = batched_eye(b, n, dtype, dev)?;

@@ -390,6 +390,7 @@ fn run(cli: Cli) -> Result<()> {
             let base = if a.baseline {
                 let mut c = cfg.clone();
                 c.model.fast_kernels = false;
+                c.model.deq.fast_kernels = false;
                 Some(bench::bench(
                     &c,
                     a.data_dir.as_deref(),
@@ -436,6 +437,13 @@ fn main() -> ExitCode {
     // set by the user wins.
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
+    }
+    // The heavy work runs in the kernels (rayon); what is left to candle's own pool is small
+    // elementwise ops over a batch, which the pool's wake-up and barrier cost more than they
+    // gain (measured: training 1.15x, evaluation 1.25x faster with candle's ops on one
+    // thread). candle's matrix products keep rayon's threads either way.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     // mimalloc returns freed pages to the OS after 10 ms and faults them in again on the next
     // step (the kernel's page clearing was 11% of a training step): keep them. The option is

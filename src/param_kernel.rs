@@ -1,0 +1,324 @@
+//! The parameterization W(d, Z, Y, V) of [`crate::parameterization`] as one fused CPU op with
+//! a hand-written backward: per sample, all n x n products, the Cayley solve and their
+//! adjoints run in cache, instead of some forty small candle ops (each a pass over the batch
+//! and a graph node). The tensor-op path stays the general case (any device) and the
+//! reference this op is tested against.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
+use faer::linalg::solvers::SolveCore;
+use faer::{Conj, MatMut, MatRef};
+use rayon::prelude::*;
+
+use crate::kernels::{gemm, simd, with_slices, Elem};
+use crate::parameterization::{DiagonalMap, ParamConfig};
+
+/// R and q of the last forward, for [`crate::parameterization::Synaptic`] (type-erased
+/// `(Vec<T>, Vec<T>)`).
+pub(crate) type SavedRq = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
+
+/// The op: inputs d [B, n] and Z, Y, V stacked as [B, 3, n, n]; output W [B, n, n].
+#[derive(Debug, Clone)]
+pub(crate) struct FusedSynaptic {
+    pub cfg: ParamConfig,
+    pub rq: SavedRq,
+}
+
+/// One sample's intermediates (row-major n x n unless noted).
+struct Sample<T> {
+    s: Vec<T>,
+    r: Vec<T>,
+    sr: Vec<T>,
+    r2: Vec<T>,
+    vtv: Vec<T>,
+    /// q (n).
+    q: Vec<T>,
+    /// I + M, for the backward's transposed solve.
+    a: Vec<T>,
+    /// The scale of V^T V in R, and ||V||_F^2.
+    scale: f64,
+    fro2: f64,
+}
+
+impl<T: Elem> Sample<T> {
+    fn new(n: usize) -> Self {
+        let z = || vec![T::ZERO; n * n];
+        Sample {
+            s: z(),
+            r: z(),
+            sr: z(),
+            r2: z(),
+            vtv: z(),
+            q: vec![T::ZERO; n],
+            a: z(),
+            scale: 1.0,
+            fro2: 0.0,
+        }
+    }
+}
+
+/// q = map(d) and dq/dd, elementwise.
+#[inline(always)]
+fn diag_map(d: f64, map: DiagonalMap) -> (f64, f64) {
+    match map {
+        DiagonalMap::Exp { bound } => {
+            let t = (d / bound).tanh();
+            let q = (bound * t).exp();
+            (q, q * (1.0 - t * t))
+        }
+        DiagonalMap::Clamped { floor } => {
+            if d >= floor {
+                (d, 1.0)
+            } else {
+                (floor, 0.0)
+            }
+        }
+    }
+}
+
+impl FusedSynaptic {
+    /// The forward of one sample into `sm`; W into `w`.
+    #[inline(always)]
+    fn sample_fwd<T: Elem>(&self, d: &[T], zyv: &[T], n: usize, sm: &mut Sample<T>, w: &mut [T]) {
+        let nn = n * n;
+        let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
+        let cfg = &self.cfg;
+        // M = Z^T Z + eps I + Y - Y^T; A = I + M; S = A^-1 (I - M).
+        let m = &mut sm.sr; // scratch until SR is computed
+        gemm(m, n, n, n, z, true, z, false, false);
+        for i in 0..n {
+            for j in 0..n {
+                let mut v = m[i * n + j] + y[i * n + j] - y[j * n + i];
+                if i == j {
+                    v += T::from_f64(cfg.eps);
+                }
+                m[i * n + j] = v;
+            }
+        }
+        for i in 0..nn {
+            let (row, col) = (i / n, i % n);
+            let eye = if row == col { T::from_f64(1.0) } else { T::ZERO };
+            sm.a[i] = eye + m[i];
+            sm.s[i] = eye - m[i];
+        }
+        let lu = MatRef::from_row_major_slice(&sm.a, n, n).partial_piv_lu();
+        lu.solve_in_place_with_conj(Conj::No, MatMut::from_row_major_slice_mut(&mut sm.s, n, n));
+        // R = scale V^T V + eps I.
+        gemm(&mut sm.vtv, n, n, n, v, true, v, false, false);
+        let fro2: f64 = v.iter().map(|x| x.to_f64() * x.to_f64()).sum();
+        let scale = if cfg.r_max.is_finite() {
+            cfg.r_max / (cfg.r_max + fro2)
+        } else {
+            1.0
+        };
+        let (sc, eps) = (T::from_f64(scale), T::from_f64(cfg.eps));
+        for i in 0..nn {
+            sm.r[i] = sc * sm.vtv[i] + if i / n == i % n { eps } else { T::ZERO };
+        }
+        sm.scale = scale;
+        sm.fro2 = fro2;
+        gemm(&mut sm.sr, n, n, n, &sm.s, false, &sm.r, false, false);
+        gemm(&mut sm.r2, n, n, n, &sm.r, false, &sm.r, false, false);
+        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+        for i in 0..n {
+            let q = T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).0);
+            sm.q[i] = q;
+            let (kq, q2) = (k * q, q * q);
+            for j in 0..n {
+                w[i * n + j] = kq * sm.sr[i * n + j] - q2 * sm.r2[i * n + j];
+            }
+        }
+    }
+
+    /// One sample's backward from dL/dW = g: dd (n) and dZ, dY, dV (3 n x n) into `dzyv`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn sample_bwd<T: Elem>(
+        &self,
+        d: &[T],
+        zyv: &[T],
+        g: &[T],
+        n: usize,
+        sm: &Sample<T>,
+        t: &mut [Vec<T>; 4],
+        dd: &mut [T],
+        dzyv: &mut [T],
+    ) {
+        let nn = n * n;
+        let cfg = &self.cfg;
+        let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);
+        let (dz, rest) = dzyv.split_at_mut(nn);
+        let (dy, dv) = rest.split_at_mut(nn);
+        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+        let [dsr, dr2, ds, dr] = t;
+        // W = k diag(q) SR - diag(q^2) R2.
+        for i in 0..n {
+            let q = sm.q[i];
+            let mut dq = T::ZERO;
+            for j in 0..n {
+                let gv = g[i * n + j];
+                dsr[i * n + j] = k * q * gv;
+                dr2[i * n + j] = -(q * q) * gv;
+                dq += gv * (k * sm.sr[i * n + j] - T::from_f64(2.0) * q * sm.r2[i * n + j]);
+            }
+            dd[i] = dq * T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).1);
+        }
+        // SR = S R, R2 = R R (R symmetric): dS = dSR R, dR = S^T dSR + dR2 R + R dR2.
+        gemm(ds, n, n, n, dsr, false, &sm.r, false, false);
+        gemm(dr, n, n, n, &sm.s, true, dsr, false, false);
+        gemm(dr, n, n, n, dr2, false, &sm.r, false, true);
+        gemm(dr, n, n, n, &sm.r, false, dr2, false, true);
+        // S = A^-1 (I - M), A = I + M: dB = A^-T dS, dM = -dB S^T - dB.
+        let lu = MatRef::from_row_major_slice(&sm.a, n, n).partial_piv_lu();
+        lu.solve_transpose_in_place_with_conj(Conj::No, MatMut::from_row_major_slice_mut(ds, n, n));
+        let db = &*ds;
+        let dm = &mut *dsr;
+        gemm(dm, n, n, n, db, false, &sm.s, true, false);
+        for i in 0..nn {
+            dm[i] = -(dm[i] + db[i]);
+        }
+        // M = Z^T Z + eps I + Y - Y^T: dZ = Z (dM + dM^T), dY = dM - dM^T.
+        let sym = &mut *dr2;
+        for i in 0..n {
+            for j in 0..n {
+                sym[i * n + j] = dm[i * n + j] + dm[j * n + i];
+                dy[i * n + j] = dm[i * n + j] - dm[j * n + i];
+            }
+        }
+        gemm(dz, n, n, n, z, false, sym, false, false);
+        // R = scale V^T V + eps I, scale = r_max / (r_max + ||V||_F^2).
+        let dscale: f64 = (0..nn)
+            .map(|i| dr[i].to_f64() * sm.vtv[i].to_f64())
+            .sum();
+        let sc = T::from_f64(sm.scale);
+        for i in 0..n {
+            for j in 0..n {
+                sym[i * n + j] = sc * (dr[i * n + j] + dr[j * n + i]);
+            }
+        }
+        gemm(dv, n, n, n, v, false, sym, false, false);
+        if cfg.r_max.is_finite() {
+            let dfro = -dscale * cfg.r_max / (cfg.r_max + sm.fro2).powi(2);
+            let c2 = T::from_f64(2.0 * dfro);
+            for i in 0..nn {
+                dv[i] += c2 * v[i];
+            }
+        }
+    }
+
+    fn fwd<T: Elem>(&self, d: &[T], zyv: &[T], b: usize, n: usize) -> candle_core::Result<Vec<T>> {
+        let nn = n * n;
+        let mut w = vec![T::ZERO; b * nn];
+        let mut rq = (vec![T::ZERO; b * nn], vec![T::ZERO; b * n]);
+        w.par_chunks_mut(nn)
+            .zip(rq.0.par_chunks_mut(nn))
+            .zip(rq.1.par_chunks_mut(n))
+            .enumerate()
+            .for_each_init(
+                || Sample::new(n),
+                |sm, (s, ((w, r), q))| {
+                    simd(|| {
+                        self.sample_fwd(&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn], n, sm, w);
+                    });
+                    r.copy_from_slice(&sm.r);
+                    q.copy_from_slice(&sm.q);
+                },
+            );
+        if let Some(bad) = w.iter().position(|v| !v.to_f64().is_finite()) {
+            candle_core::bail!(
+                "parameterization: sample {} gives a non-finite W (non-finite free variables?)",
+                bad / nn
+            )
+        }
+        if let Ok(mut g) = self.rq.lock() {
+            *g = Some(Box::new(rq));
+        }
+        Ok(w)
+    }
+
+    fn bwd<T: Elem>(&self, d: &[T], zyv: &[T], g: &[T], b: usize, n: usize) -> (Vec<T>, Vec<T>) {
+        let nn = n * n;
+        let mut dd = vec![T::ZERO; b * n];
+        let mut dzyv = vec![T::ZERO; b * 3 * nn];
+        dd.par_chunks_mut(n)
+            .zip(dzyv.par_chunks_mut(3 * nn))
+            .enumerate()
+            .for_each_init(
+                || {
+                    let z = || vec![T::ZERO; nn];
+                    (Sample::new(n), [z(), z(), z(), z()], z())
+                },
+                |(sm, t, w), (s, (dd, dzyv))| {
+                    simd(|| {
+                        let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
+                        self.sample_fwd(ds, zs, n, sm, w);
+                        self.sample_bwd(ds, zs, &g[s * nn..(s + 1) * nn], n, sm, t, dd, dzyv);
+                    })
+                },
+            );
+        (dd, dzyv)
+    }
+}
+
+fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => candle_core::bail!("parameterization kernel: inputs must be contiguous"),
+    }
+}
+
+impl CustomOp2 for FusedSynaptic {
+    fn name(&self) -> &'static str {
+        "fused-synaptic-matrix"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, n) = l1.shape().dims2()?;
+        if l2.dims() != [b, 3, n, n] {
+            candle_core::bail!(
+                "parameterization kernel: Z, Y, V {:?} do not fit d {:?}",
+                l2.dims(),
+                l1.dims()
+            )
+        }
+        let out = match s1.dtype() {
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, b, n)?),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, b, n)?),
+            dt => candle_core::bail!("parameterization kernel: unsupported dtype {dt:?}"),
+        };
+        Ok((out, Shape::from((b, n, n))))
+    }
+
+    fn bwd(
+        &self,
+        d: &Tensor,
+        zyv: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, n) = d.dims2()?;
+        macro_rules! go {
+            ($t:ty) => {{
+                let (a, bb) =
+                    with_slices::<$t, _>(&[d, zyv, g], |s| self.bwd::<$t>(s[0], s[1], s[2], b, n))?;
+                (
+                    Tensor::from_vec(a, (b, n), d.device())?,
+                    Tensor::from_vec(bb, (b, 3, n, n), d.device())?,
+                )
+            }};
+        }
+        let (dd, dzyv) = match d.dtype() {
+            DType::F32 => go!(f32),
+            _ => go!(f64),
+        };
+        Ok((Some(dd), Some(dzyv)))
+    }
+}

@@ -1,0 +1,87 @@
+//! The fused CPU parameterization kernel against the tensor-op path: W, R, q and the
+//! gradients of a loss on W with respect to d, Z, Y, V, in f64 and f32, for both diagonal
+//! maps, bounded and unbounded R, odd n.
+
+mod common;
+
+use candle_core::{DType, Tensor, Var};
+use common::{free_vars, max_abs, max_abs_diff, randn, rng};
+use contractive_deq::parameterization::{
+    synaptic_matrix, synaptic_matrix_ops, DiagonalMap, FreeVariables, ParamConfig,
+};
+
+fn relative(a: &Tensor, b: &Tensor) -> f64 {
+    max_abs_diff(a, b) / max_abs(b).max(1e-12)
+}
+
+#[test]
+fn fused_parameterization_matches_the_tensor_ops() {
+    let configs = [
+        ParamConfig::default(),
+        ParamConfig {
+            c: 0.3,
+            r_max: f64::INFINITY,
+            ..Default::default()
+        },
+        ParamConfig {
+            c: 0.001,
+            diagonal: DiagonalMap::Clamped { floor: 1e-3 },
+            r_max: 2.0,
+            ..Default::default()
+        },
+    ];
+    for (ci, cfg) in configs.iter().enumerate() {
+        for (b, n) in [(3usize, 5usize), (4, 32), (1, 1)] {
+            for dtype in [DType::F64, DType::F32] {
+                let mut r = rng(100 + ci as u64 * 10 + n as u64);
+                let f = free_vars(&mut r, b, n, 0.7);
+                let weights = randn(&mut r, &[b, n, n], 1.0).to_dtype(dtype).unwrap();
+                let vars: Vec<Var> = [&f.d, &f.z, &f.y, &f.v]
+                    .iter()
+                    .map(|t| Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap())
+                    .collect();
+                let free = FreeVariables {
+                    d: vars[0].as_tensor().clone(),
+                    z: vars[1].as_tensor().clone(),
+                    y: vars[2].as_tensor().clone(),
+                    v: vars[3].as_tensor().clone(),
+                };
+                let fast = synaptic_matrix(&free, cfg).unwrap();
+                let slow = synaptic_matrix_ops(&free, cfg).unwrap();
+                let tol = if dtype == DType::F64 { 1e-11 } else { 2e-5 };
+                let what = format!("config {ci}, b={b}, n={n}, {dtype:?}");
+                assert!(relative(&fast.w, &slow.w) < tol, "W: {what}");
+                assert!(relative(&fast.r, &slow.r) < tol, "R: {what}");
+                assert!(relative(&fast.q, &slow.q) < tol, "q: {what}");
+                let grads = |w: &Tensor| {
+                    let g = (w * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+                    vars.iter()
+                        .map(|v| g.get(v.as_tensor()).unwrap().clone())
+                        .collect::<Vec<_>>()
+                };
+                for (name, (a, e)) in ["d", "Z", "Y", "V"]
+                    .iter()
+                    .zip(grads(&fast.w).iter().zip(&grads(&slow.w)))
+                {
+                    let gtol = if dtype == DType::F64 { 1e-9 } else { 1e-3 };
+                    assert!(
+                        relative(a, e) < gtol,
+                        "dL/d{name}: {what}: {}",
+                        relative(a, e)
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_parameterization_reports_non_finite_inputs() {
+    let mut r = rng(7);
+    let mut f = free_vars(&mut r, 2, 4, 1.0);
+    let mut z = f.z.to_vec3::<f64>().unwrap();
+    z[1][2][3] = f64::NAN;
+    f.z = Tensor::new(z, &candle_core::Device::Cpu).unwrap();
+    let err = synaptic_matrix(&f, &ParamConfig::default()).unwrap_err().to_string();
+    assert!(err.contains("sample 1"), "{err}");
+}
