@@ -137,6 +137,7 @@ pub(crate) fn gemm<T: Elem>(
 }
 
 /// im2col of one C x H x W image for a 3x3 kernel with padding 1: (C*9) x (H*W).
+#[inline(always)]
 fn im2col3<T: Elem>(x: &[T], c: usize, h: usize, w: usize, col: &mut [T]) {
     for ci in 0..c {
         let plane = &x[ci * h * w..(ci + 1) * h * w];
@@ -169,6 +170,7 @@ fn im2col3<T: Elem>(x: &[T], c: usize, h: usize, w: usize, col: &mut [T]) {
 }
 
 /// The adjoint of [`im2col3`]: accumulates (C*9) x (H*W) columns into a C x H x W image.
+#[inline(always)]
 fn col2im3<T: Elem>(col: &[T], c: usize, h: usize, w: usize, x: &mut [T]) {
     x.fill(T::ZERO);
     for ci in 0..c {
@@ -206,6 +208,7 @@ fn col2im3<T: Elem>(col: &[T], c: usize, h: usize, w: usize, x: &mut [T]) {
 /// One sample's dense convolution: out (Co x HW) = bias + W cols(src), where cols is the 3x3
 /// im2col of src (into `col`) or src itself for a 1x1 kernel.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn conv_sample_fwd<T: Elem>(
     src: &[T],
     w: &[T],
@@ -217,6 +220,21 @@ fn conv_sample_fwd<T: Elem>(
     out: &mut [T],
 ) {
     let hw = h * wd;
+    if k == 3 && ci <= DIRECT_MAX_CI {
+        // `col` (9 ci h w) holds the ci padded planes ((h + 2) (w + 2) each).
+        let pl = (h + 2) * (wd + 2);
+        for c in 0..ci {
+            pad_plane(&src[c * hw..(c + 1) * hw], h, wd, &mut col[c * pl..(c + 1) * pl]);
+        }
+        for (o, row) in out.chunks_mut(hw).enumerate() {
+            for c in 0..ci {
+                let kern = &w[(o * ci + c) * 9..(o * ci + c + 1) * 9];
+                let init = (c == 0).then_some(bias[o]);
+                corr3_into(&col[c * pl..(c + 1) * pl], h, wd, kern, init, row);
+            }
+        }
+        return;
+    }
     if k == 3 {
         im2col3(src, ci, h, wd, col);
     }
@@ -231,6 +249,7 @@ fn conv_sample_fwd<T: Elem>(
 /// (Co) are overwritten; dx (Ci x HW), when given, receives the input gradient. `col` must
 /// hold the im2col of src when k = 3 (as `conv_sample_fwd` leaves it) unless `fill_col`.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn conv_sample_bwd<T: Elem>(
     src: &[T],
     w: &[T],
@@ -246,18 +265,15 @@ fn conv_sample_bwd<T: Elem>(
     db: &mut [T],
 ) {
     let (hw, kk) = (h * wd, ci * k * k);
-    if k == 3 && fill_col {
+    for (c, d) in db.iter_mut().enumerate() {
+        *d = lane_sum(&g[c * hw..(c + 1) * hw]);
+    }
+    // (A direct forward leaves padded planes in `col`, not the im2col.)
+    if k == 3 && (fill_col || ci <= DIRECT_MAX_CI) {
         im2col3(src, ci, h, wd, col);
     }
     let cols: &[T] = if k == 3 { col } else { src };
     gemm(dw, co, kk, hw, g, false, cols, true, false);
-    for (c, d) in db.iter_mut().enumerate() {
-        let mut acc = T::ZERO;
-        for v in &g[c * hw..(c + 1) * hw] {
-            acc += *v;
-        }
-        *d = acc;
-    }
     match dx {
         Some(dx) if k == 3 => {
             gemm(dcol, kk, hw, co, w, true, g, false, false);
@@ -268,25 +284,42 @@ fn conv_sample_bwd<T: Elem>(
     }
 }
 
-/// Runs `f` compiled for AVX2 + FMA when the CPU has them (8 f32 lanes instead of SSE2's 4),
-/// else as compiled. The per-sample helpers are written so that their loops vectorize
-/// (elementwise, or reductions over independent lanes) and are `#[inline(always)]`, so that
-/// they are compiled inside this wrapper; callers wrap each thread's sequential work in it.
+/// Defines `$name`, which runs the `#[inline(always)]` function `$imp` compiled for AVX2 + FMA
+/// when the CPU has them (8 f32 lanes instead of SSE2's 4), else as compiled. `$imp` and the
+/// `#[inline(always)]` helpers it calls are inlined into the `#[target_feature]` twin, so that
+/// their loops (written to vectorize: elementwise, or reductions over independent lanes) are
+/// compiled for AVX2. (A closure passed to a `#[target_feature]` function is not reliably
+/// inlined into it: large ones stay baseline code.)
+macro_rules! multiversion {
+    ($(#[$attr:meta])* fn $name:ident => $imp:ident<$T:ident>($($a:ident: $t:ty),* $(,)?)) => {
+        $(#[$attr])*
+        #[allow(clippy::too_many_arguments)]
+        #[inline]
+        fn $name<$T: Elem>($($a: $t),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn avx2<$T: Elem>($($a: $t),*) {
+                    $imp($($a),*)
+                }
+                if $crate::kernels::has_avx2() {
+                    // SAFETY: the running CPU has the features `avx2` is compiled with.
+                    return unsafe { avx2($($a),*) };
+                }
+            }
+            $imp($($a),*)
+        }
+    };
+}
+pub(crate) use multiversion;
+
+
+/// True when the CPU has AVX2 and FMA (detected once, then cached by std).
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
-pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        fn avx2<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the running CPU has the features `avx2` is compiled with.
-            return unsafe { avx2(f) };
-        }
-    }
-    f()
+pub(crate) fn has_avx2() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// Independent accumulators of the lane reductions (two AVX2 f32 vectors).
@@ -350,6 +383,12 @@ fn pad_plane<T: Elem>(src: &[T], h: usize, w: usize, pad: &mut [T]) {
 /// padded plane (a depthwise convolution with padding 1).
 #[inline(always)]
 fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]) {
+    corr3_into(pad, h, w, k, Some(bias), out)
+}
+
+/// As [`corr3`], adding to `out` when `bias` is None.
+#[inline(always)]
+fn corr3_into<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: Option<T>, out: &mut [T]) {
     let pw = w + 2;
     let k = [k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]];
     for y in 0..h {
@@ -363,7 +402,11 @@ fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]
         let (b0, b1, b2) = (&r1[..w], &r1[1..w + 1], &r1[2..w + 2]);
         let (c0, c1, c2) = (&r2[..w], &r2[1..w + 1], &r2[2..w + 2]);
         for x in 0..w {
-            o[x] = bias
+            let init = match bias {
+                Some(b) => b,
+                None => o[x],
+            };
+            o[x] = init
                 + k[0] * a0[x]
                 + k[1] * a1[x]
                 + k[2] * a2[x]
@@ -376,6 +419,36 @@ fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]
         }
     }
 }
+
+/// dw[ky][kx] = sum_{y, x} g[y][x] pad[y + ky][x + kx]: the gradient of a 3x3 correlation
+/// with respect to its kernel, in nine row accumulators (`acc`, 9 w) so that it vectorizes.
+#[inline(always)]
+fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, acc: &mut [T], dw: &mut [T]) {
+    let pw = w + 2;
+    acc.fill(T::ZERO);
+    for y in 0..h {
+        let gr = &g[y * w..(y + 1) * w];
+        for ky in 0..3 {
+            let r = &pad[(y + ky) * pw..(y + ky + 1) * pw];
+            for kx in 0..3 {
+                let a = &mut acc[(ky * 3 + kx) * w..(ky * 3 + kx + 1) * w];
+                let s = &r[kx..kx + w];
+                for i in 0..w {
+                    a[i] += gr[i] * s[i];
+                }
+            }
+        }
+    }
+    for k in 0..9 {
+        dw[k] = lane_sum(&acc[k * w..(k + 1) * w]);
+    }
+}
+
+/// Dense 3x3 convolutions with at most this many input channels run forward directly (padded
+/// planes, vectorized over rows) instead of by im2col and a matrix product, whose inner
+/// dimension (9 ci) is then too short to pay (measured: the first block, ci = 1 or 3). Their
+/// backward stays a matrix product, which measured faster.
+const DIRECT_MAX_CI: usize = 4;
 
 /// Buffers of the depthwise helpers: a padded plane and nine row accumulators.
 struct DepthwiseScratch<T> {
@@ -435,30 +508,13 @@ fn depthwise_sample_bwd<T: Elem>(
     mut dx: Option<&mut [T]>,
     dwb: &mut [T],
 ) {
-    let (hw, pw) = (h * wd, wd + 2);
+    let hw = h * wd;
     let (dw, db) = dwb.split_at_mut(c * 9);
     for ch in 0..c {
         let gp = &g[ch * hw..(ch + 1) * hw];
         db[ch] = lane_sum(gp);
-        // dw[ky][kx] = sum_{y, x} g[y][x] pad(x)[y + ky][x + kx], in nine row accumulators.
         pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
-        sc.acc.fill(T::ZERO);
-        for y in 0..h {
-            let gr = &gp[y * wd..(y + 1) * wd];
-            for ky in 0..3 {
-                let r = &sc.pad[(y + ky) * pw..(y + ky + 1) * pw];
-                for kx in 0..3 {
-                    let a = &mut sc.acc[(ky * 3 + kx) * wd..(ky * 3 + kx + 1) * wd];
-                    let s = &r[kx..kx + wd];
-                    for i in 0..wd {
-                        a[i] += gr[i] * s[i];
-                    }
-                }
-            }
-        }
-        for k in 0..9 {
-            dw[ch * 9 + k] = lane_sum(&sc.acc[k * wd..(k + 1) * wd]);
-        }
+        corr3_weight_grad(gp, &sc.pad, h, wd, &mut sc.acc, &mut dw[ch * 9..ch * 9 + 9]);
         if let Some(d) = dx.as_deref_mut() {
             let k = &w[ch * 9..ch * 9 + 9];
             let flipped = [k[8], k[7], k[6], k[5], k[4], k[3], k[2], k[1], k[0]];
@@ -518,6 +574,7 @@ fn bn_scale_shift<T: Elem>(
 }
 
 /// y = relu(scale x + shift) for the C planes of one sample.
+#[inline(always)]
 fn bn_relu_sample<T: Elem>(x: &[T], scale: &[T], shift: &[T], hw: usize, y: &mut [T]) {
     for ch in 0..scale.len() {
         let (k, s) = (scale[ch], shift[ch]);
@@ -724,6 +781,56 @@ impl CustomOp3 for Conv2dDense {
 #[derive(Debug, Clone, Copy)]
 pub struct DepthwiseConv3x3;
 
+multiversion! {
+    /// [`depthwise_sample_fwd`], vectorized for the CPU.
+    fn depthwise_fwd => depthwise_fwd_impl<T>(
+        x: &[T],
+        w: &[T],
+        bias: &[T],
+        dims: (usize, usize, usize),
+        sc: &mut DepthwiseScratch<T>,
+        out: &mut [T],
+    )
+}
+
+#[inline(always)]
+fn depthwise_fwd_impl<T: Elem>(
+    x: &[T],
+    w: &[T],
+    bias: &[T],
+    (c, h, wd): (usize, usize, usize),
+    sc: &mut DepthwiseScratch<T>,
+    out: &mut [T],
+) {
+    depthwise_sample_fwd(x, w, bias, c, h, wd, sc, out)
+}
+
+multiversion! {
+    /// [`depthwise_sample_bwd`] with the input gradient, vectorized for the CPU.
+    fn depthwise_bwd => depthwise_bwd_impl<T>(
+        x: &[T],
+        w: &[T],
+        g: &[T],
+        dims: (usize, usize, usize),
+        sc: &mut DepthwiseScratch<T>,
+        dx: &mut [T],
+        dwb: &mut [T],
+    )
+}
+
+#[inline(always)]
+fn depthwise_bwd_impl<T: Elem>(
+    x: &[T],
+    w: &[T],
+    g: &[T],
+    (c, h, wd): (usize, usize, usize),
+    sc: &mut DepthwiseScratch<T>,
+    dx: &mut [T],
+    dwb: &mut [T],
+) {
+    depthwise_sample_bwd(x, w, g, c, h, wd, sc, Some(dx), dwb)
+}
+
 impl DepthwiseConv3x3 {
     fn fwd<T: Elem>(
         x: &[T],
@@ -736,7 +843,7 @@ impl DepthwiseConv3x3 {
         out.par_chunks_mut(chw).enumerate().for_each_init(
             || DepthwiseScratch::new(h, wd),
             |sc, (s, o)| {
-                simd(|| depthwise_sample_fwd(&x[s * chw..(s + 1) * chw], w, bias, c, h, wd, sc, o))
+                depthwise_fwd(&x[s * chw..(s + 1) * chw], w, bias, (c, h, wd), sc, o)
             },
         );
         out
@@ -757,19 +864,8 @@ impl DepthwiseConv3x3 {
             .for_each_init(
                 || DepthwiseScratch::new(h, wd),
                 |sc, (s, (d, acc))| {
-                    simd(|| {
-                        depthwise_sample_bwd(
-                            &x[s * chw..(s + 1) * chw],
-                            w,
-                            &g[s * chw..(s + 1) * chw],
-                            c,
-                            h,
-                            wd,
-                            sc,
-                            Some(d),
-                            acc,
-                        )
-                    })
+                    let (xs, gs) = (&x[s * chw..(s + 1) * chw], &g[s * chw..(s + 1) * chw]);
+                    depthwise_bwd(xs, w, gs, (c, h, wd), sc, d, acc)
                 },
             );
         let mut dw = reduce_chunks(&per_sample, c * 10);
@@ -1178,6 +1274,8 @@ struct Activations<T> {
     h1: Vec<T>,
     /// Position (0..4, row-major in the 2x2 window) of each pooled maximum, B x Co x H/2 x W/2.
     argmax: Vec<u8>,
+    /// The convolution output at each pooled maximum, B x Co x H/2 x W/2.
+    hmax: Vec<T>,
 }
 
 impl<T: Elem> Activations<T> {
@@ -1185,6 +1283,7 @@ impl<T: Elem> Activations<T> {
         pool::give(self.h2);
         pool::give(self.h1);
         pool::give(self.argmax);
+        pool::give(self.hmax);
     }
 }
 
@@ -1246,7 +1345,8 @@ struct Packed<'a, T> {
 }
 
 /// relu(k h + s) of one plane, max-pooled 2x2 into `out`, with the position (0..4 in the
-/// window, the first maximum) of each maximum in `argmax`. `rows` holds two rows.
+/// window, the first maximum) of each maximum in `argmax` and the value of h there in `hmax`.
+/// `rows` holds two rows.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn bn_relu_pool_plane<T: Elem>(
@@ -1258,6 +1358,7 @@ fn bn_relu_pool_plane<T: Elem>(
     rows: &mut [T],
     out: &mut [T],
     argmax: &mut [u8],
+    hmax: &mut [T],
 ) {
     let (oh, ow) = (h / 2, w / 2);
     let (ra, rb) = rows.split_at_mut(w);
@@ -1269,6 +1370,8 @@ fn bn_relu_pool_plane<T: Elem>(
             }
         }
         let (o, am) = (&mut out[y * ow..(y + 1) * ow], &mut argmax[y * ow..(y + 1) * ow]);
+        let hm = &mut hmax[y * ow..(y + 1) * ow];
+        let (h0, h1) = (&h2[2 * y * w..(2 * y + 1) * w], &h2[(2 * y + 1) * w..(2 * y + 2) * w]);
         for xx in 0..ow {
             let (a, b, c, d) = (ra[2 * xx], ra[2 * xx + 1], rb[2 * xx], rb[2 * xx + 1]);
             let (m1, i1) = if b > a { (b, 1) } else { (a, 0) };
@@ -1276,16 +1379,10 @@ fn bn_relu_pool_plane<T: Elem>(
             let (m, i) = if m2 > m1 { (m2, i2) } else { (m1, i1) };
             o[xx] = m;
             am[xx] = i;
+            let r = if i < 2 { h0 } else { h1 };
+            hm[xx] = r[2 * xx + (i as usize & 1)];
         }
     }
-}
-
-/// The index in an h x w plane (row length w) of the window position `a` of pooled output p.
-#[inline(always)]
-fn window_pos(p: usize, a: u8, w: usize) -> usize {
-    let ow = w / 2;
-    let (y, x) = (p / ow, p % ow);
-    (2 * y + (a as usize >> 1)) * w + 2 * x + (a as usize & 1)
 }
 
 impl FusedBlock {
@@ -1317,36 +1414,6 @@ impl FusedBlock {
         }
     }
 
-    /// One sample's [depthwise ->] convolution: h1 (depthwise output, when there is one) and
-    /// h2.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn sample_conv<T: Elem>(
-        &self,
-        xs: &[T],
-        p: &Packed<T>,
-        h: usize,
-        w: usize,
-        sc: &mut Scratch<T>,
-        h1: &mut [T],
-        h2: &mut [T],
-    ) {
-        if self.depthwise {
-            depthwise_sample_fwd(xs, p.dw_w, p.dw_b, self.ci, h, w, &mut sc.dw, h1);
-        }
-        let src: &[T] = if self.depthwise { h1 } else { xs };
-        conv_sample_fwd(
-            src,
-            p.w,
-            p.b,
-            (self.ci, self.co, self.k),
-            h,
-            w,
-            &mut sc.col,
-            h2,
-        );
-    }
-
     fn scale_shift<T: Elem>(
         &self,
         p: &Packed<T>,
@@ -1365,23 +1432,21 @@ impl FusedBlock {
         if let Some((mean, var)) = &self.bn.running {
             // Evaluation: one pass per sample, all in cache.
             let (scale, shift, _) = self.scale_shift(&p, mean, var);
+            let ss = (&scale[..], &shift[..]);
             out.par_chunks_mut(run * co * ohw)
                 .enumerate()
                 .for_each(|(t, chunk)| {
-                    let mut sc = Scratch::new(self, h, w, false);
-                    let (mut h1, mut h2) = (
-                        vec![T::ZERO; if self.depthwise { ci * hw } else { 0 }],
-                        vec![T::ZERO; co * hw],
-                    );
-                    let mut am = vec![0u8; co * ohw];
-                    simd(|| {
-                        for (i, o) in chunk.chunks_mut(co * ohw).enumerate() {
-                            let s = t * run + i;
-                            let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                            self.sample_conv(xs, &p, h, w, &mut sc, &mut h1, &mut h2);
-                            self.pool_sample(&h2, &scale, &shift, h, w, &mut sc.rows, o, &mut am);
-                        }
-                    })
+                    let mut sc = Scratch::new(self, h, w);
+                    let mut h1 = vec![T::ZERO; if self.depthwise { ci * hw } else { 0 }];
+                    let mut h2 = vec![T::ZERO; co * hw];
+                    let (mut am, mut hm) = (vec![0u8; co * ohw], vec![T::ZERO; co * ohw]);
+                    for (i, o) in chunk.chunks_mut(co * ohw).enumerate() {
+                        let s = t * run + i;
+                        let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                        let mut part = [0.0f64; 0];
+                        conv_sample(self, xs, &p, (h, w), &mut sc, &mut h1, &mut h2, &mut part);
+                        pool_sample(self, &h2, ss, (h, w), &mut sc.rows, o, &mut am, &mut hm);
+                    }
                 });
             return out;
         }
@@ -1390,35 +1455,6 @@ impl FusedBlock {
             *g = Some(Box::new(acts));
         }
         out
-    }
-
-    /// Batch norm -> ReLU -> pool of one sample's convolution output.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn pool_sample<T: Elem>(
-        &self,
-        h2: &[T],
-        scale: &[T],
-        shift: &[T],
-        h: usize,
-        w: usize,
-        rows: &mut [T],
-        out: &mut [T],
-        argmax: &mut [u8],
-    ) {
-        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
-        for ch in 0..self.co {
-            bn_relu_pool_plane(
-                &h2[ch * hw..(ch + 1) * hw],
-                scale[ch],
-                shift[ch],
-                h,
-                w,
-                rows,
-                &mut out[ch * ohw..(ch + 1) * ohw],
-                &mut argmax[ch * ohw..(ch + 1) * ohw],
-            );
-        }
     }
 
     /// The training forward: batch statistics (written to `bn.batch_stats`), the pooled output
@@ -1438,8 +1474,8 @@ impl FusedBlock {
         acts
     }
 
-    /// The convolutions of all samples (the argmax is left to [`Self::pool_pass`]), and the
-    /// batch's per-channel mean and biased variance.
+    /// The convolutions of all samples, and the batch's per-channel mean and biased variance.
+    /// The pooling results are left to [`Self::pool_pass`].
     fn conv_pass<T: Elem>(
         &self,
         x: &[T],
@@ -1452,6 +1488,7 @@ impl FusedBlock {
             h2: pool::take::<T>(b * co * hw),
             h1: pool::take::<T>(b * h1_len),
             argmax: pool::take::<u8>(b * co * ohw),
+            hmax: pool::take::<T>(b * co * ohw),
         };
         let run = run_len(b);
         let mut partial = vec![0.0f64; b * 2 * co];
@@ -1467,35 +1504,28 @@ impl FusedBlock {
             .zip(h1_chunks)
             .enumerate()
             .for_each(|(t, ((parts, h2s), h1s))| {
-                let mut sc = Scratch::new(self, h, w, false);
-                simd(|| {
-                    for (i, (part, h2)) in parts
-                        .chunks_mut(2 * co)
-                        .zip(h2s.chunks_mut(co * hw))
-                        .enumerate()
-                    {
-                        let s = t * run + i;
-                        let h1 = if self.depthwise {
-                            &mut h1s[i * h1_len..(i + 1) * h1_len]
-                        } else {
-                            &mut h1s[..0]
-                        };
-                        let xs = &x[s * ci * hw..(s + 1) * ci * hw];
-                        self.sample_conv(xs, p, h, w, &mut sc, h1, h2);
-                        for ch in 0..co {
-                            let (a, a2) = lane_sum_sq(&h2[ch * hw..(ch + 1) * hw]);
-                            part[ch] = a.to_f64();
-                            part[co + ch] = a2.to_f64();
-                        }
-                    }
-                })
+                let mut sc = Scratch::new(self, h, w);
+                for (i, (part, h2)) in parts
+                    .chunks_mut(2 * co)
+                    .zip(h2s.chunks_mut(co * hw))
+                    .enumerate()
+                {
+                    let s = t * run + i;
+                    let h1 = if self.depthwise {
+                        &mut h1s[i * h1_len..(i + 1) * h1_len]
+                    } else {
+                        &mut h1s[..0]
+                    };
+                    let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                    conv_sample(self, xs, p, (h, w), &mut sc, h1, h2, part);
+                }
             });
         let stats = finish_stats(&partial, co, (b * hw) as f64);
         (acts, stats)
     }
 
     /// Batch norm with `stats` -> ReLU -> pool of every sample into `out`, and where each
-    /// maximum was into `acts.argmax`.
+    /// maximum was (and the convolution's value there) into `acts`.
     fn pool_pass<T: Elem>(
         &self,
         acts: &mut Activations<T>,
@@ -1506,21 +1536,22 @@ impl FusedBlock {
     ) {
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
         let (scale, shift, _) = self.scale_shift(p, mean, var);
+        let ss = (&scale[..], &shift[..]);
         let run = run_len(b);
         out.par_chunks_mut(run * co * ohw)
             .zip(acts.argmax.par_chunks_mut(run * co * ohw))
+            .zip(acts.hmax.par_chunks_mut(run * co * ohw))
             .zip(acts.h2.par_chunks(run * co * hw))
-            .for_each(|((o, am), h2)| {
+            .for_each(|(((o, am), hm), h2)| {
                 let mut rows = vec![T::ZERO; 2 * w];
-                simd(|| {
-                    for ((o, am), h2) in o
-                        .chunks_mut(co * ohw)
-                        .zip(am.chunks_mut(co * ohw))
-                        .zip(h2.chunks(co * hw))
-                    {
-                        self.pool_sample(h2, &scale, &shift, h, w, &mut rows, o, am);
-                    }
-                })
+                for (((o, am), hm), h2) in o
+                    .chunks_mut(co * ohw)
+                    .zip(am.chunks_mut(co * ohw))
+                    .zip(hm.chunks_mut(co * ohw))
+                    .zip(h2.chunks(co * hw))
+                {
+                    pool_sample(self, h2, ss, (h, w), &mut rows, o, am, hm);
+                }
             });
     }
 
@@ -1569,20 +1600,8 @@ impl FusedBlock {
             .par_chunks_mut(2 * co)
             .enumerate()
             .for_each(|(s, part)| {
-                for ch in 0..co {
-                    let (mut a, mut ah) = (T::ZERO, T::ZERO);
-                    let pl = (s * co + ch) * ohw;
-                    let h2 = &acts.h2[(s * co + ch) * hw..(s * co + ch + 1) * hw];
-                    for q in 0..ohw {
-                        if y[pl + q] > T::ZERO {
-                            let gv = g[pl + q];
-                            a += gv;
-                            ah += gv * h2[window_pos(q, acts.argmax[pl + q], w)];
-                        }
-                    }
-                    part[ch] = a.to_f64();
-                    part[co + ch] = ah.to_f64();
-                }
+                let r = s * co * ohw..(s + 1) * co * ohw;
+                bn_sums_sample(&y[r.clone()], &g[r.clone()], &acts.hmax[r], (co, ohw), part);
             });
         let sums = reduce_chunks(&partial, 2 * co);
         // gh2 = k g' + alpha h2 + beta per channel.
@@ -1599,30 +1618,28 @@ impl FusedBlock {
             .zip(pgrads.par_chunks_mut(run * plen))
             .enumerate()
             .for_each(|(t, (dxs, pgs))| {
-                let mut sc = Scratch::new(self, h, w, want_dx);
-                simd(|| {
-                    for (i, (dxs, pg)) in dxs
-                        .chunks_mut(dx_chunk)
-                        .zip(pgs.chunks_mut(plen))
-                        .enumerate()
-                    {
-                        let s = t * run + i;
-                        self.sample_bwd(
-                            &x[s * ci * hw..(s + 1) * ci * hw],
-                            &acts.h2[s * co * hw..(s + 1) * co * hw],
-                            &acts.h1[s * h1_len..(s + 1) * h1_len],
-                            &acts.argmax[s * co * ohw..(s + 1) * co * ohw],
-                            &y[s * co * ohw..(s + 1) * co * ohw],
-                            &g[s * co * ohw..(s + 1) * co * ohw],
-                            &p,
-                            &coef,
-                            (h, w),
-                            &mut sc,
-                            want_dx.then_some(dxs),
-                            pg,
-                        );
-                    }
-                })
+                let mut sb = BwdScratch::new(self, h, w, want_dx);
+                for (i, (dxs, pg)) in dxs
+                    .chunks_mut(dx_chunk)
+                    .zip(pgs.chunks_mut(plen))
+                    .enumerate()
+                {
+                    let s = t * run + i;
+                    let pooled = s * co * ohw..(s + 1) * co * ohw;
+                    sample_bwd(
+                        self,
+                        &x[s * ci * hw..(s + 1) * ci * hw],
+                        &acts.h2[s * co * hw..(s + 1) * co * hw],
+                        &acts.h1[s * h1_len..(s + 1) * h1_len],
+                        (&acts.argmax[pooled.clone()], &y[pooled.clone()], &g[pooled]),
+                        &p,
+                        &coef,
+                        (h, w),
+                        &mut sb,
+                        want_dx.then_some(dxs),
+                        pg,
+                    );
+                }
             });
         acts.recycle();
         let mut dp = reduce_chunks(&pgrads, plen);
@@ -1649,100 +1666,263 @@ impl FusedBlock {
         self.pool_pass(&mut acts, p, (&stats.0, &stats.1), d, &mut out);
         (acts, stats)
     }
+}
 
-    /// One sample's backward from the batch-norm coefficients: parameter gradients into `pg`,
-    /// the input gradient into `dx` when given.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn sample_bwd<T: Elem>(
-        &self,
+multiversion! {
+    /// One sample's [depthwise ->] convolution into h1 (the depthwise output, when there is
+    /// one) and h2, and, when `part` has room (2 co), its per-channel sums and sums of squares.
+    fn conv_sample => conv_sample_impl<T>(
+        blk: &FusedBlock,
         xs: &[T],
-        h2: &[T],
-        h1: &[T],
-        argmax: &[u8],
-        y: &[T],
-        g: &[T],
-        p: &Packed<T>,
-        coef: &[(T, T, T)],
-        (h, w): (usize, usize),
+        p: &Packed<'_, T>,
+        hw: (usize, usize),
         sc: &mut Scratch<T>,
-        dx: Option<&mut [T]>,
-        pg: &mut [T],
-    ) {
-        let (ci, co) = (self.ci, self.co);
-        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+        h1: &mut [T],
+        h2: &mut [T],
+        part: &mut [f64],
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn conv_sample_impl<T: Elem>(
+    blk: &FusedBlock,
+    xs: &[T],
+    p: &Packed<'_, T>,
+    (h, w): (usize, usize),
+    sc: &mut Scratch<T>,
+    h1: &mut [T],
+    h2: &mut [T],
+    part: &mut [f64],
+) {
+    let (ci, co, hw) = (blk.ci, blk.co, h * w);
+    if blk.depthwise {
+        depthwise_sample_fwd(xs, p.dw_w, p.dw_b, ci, h, w, &mut sc.dw, h1);
+    }
+    let src: &[T] = if blk.depthwise { h1 } else { xs };
+    conv_sample_fwd(src, p.w, p.b, (ci, co, blk.k), h, w, &mut sc.col, h2);
+    if part.len() == 2 * co {
         for ch in 0..co {
-            let (k, alpha, beta) = coef[ch];
-            let (o, hv) = (&mut sc.gh2[ch * hw..(ch + 1) * hw], &h2[ch * hw..(ch + 1) * hw]);
-            for (o, hv) in o.iter_mut().zip(hv) {
-                *o = alpha * *hv + beta;
-            }
-            let pl = ch * ohw;
-            for q in 0..ohw {
-                if y[pl + q] > T::ZERO {
-                    o[window_pos(q, argmax[pl + q], w)] += k * g[pl + q];
-                }
-            }
-        }
-        let kk = ci * self.k * self.k;
-        let dw_len = if self.depthwise { ci * 10 } else { 0 };
-        let (dwp, rest) = pg.split_at_mut(dw_len);
-        let (dconv, dbias) = rest.split_at_mut(co * kk);
-        if self.depthwise {
-            // The 1x1 convolution's backward gives gh1, then the depthwise backward.
-            conv_sample_bwd(
-                h1,
-                p.w,
-                &sc.gh2,
-                (ci, co, 1),
-                h,
-                w,
-                &mut sc.col,
-                false,
-                &mut sc.dcol,
-                Some(&mut sc.gh1),
-                dconv,
-                dbias,
-            );
-            depthwise_sample_bwd(xs, p.dw_w, &sc.gh1, ci, h, w, &mut sc.dw, dx, dwp);
-        } else {
-            conv_sample_bwd(
-                xs,
-                p.w,
-                &sc.gh2,
-                (ci, co, self.k),
-                h,
-                w,
-                &mut sc.col,
-                true,
-                &mut sc.dcol,
-                dx,
-                dconv,
-                dbias,
-            );
+            let (a, a2) = lane_sum_sq(&h2[ch * hw..(ch + 1) * hw]);
+            part[ch] = a.to_f64();
+            part[co + ch] = a2.to_f64();
         }
     }
 }
 
-/// Per-thread buffers of one sample's intermediates.
+multiversion! {
+    /// Batch norm (scale, shift) -> ReLU -> pool of one sample's convolution output, with the
+    /// position of each maximum and the convolution's value there.
+    fn pool_sample => pool_sample_impl<T>(
+        blk: &FusedBlock,
+        h2: &[T],
+        ss: (&[T], &[T]),
+        hw: (usize, usize),
+        rows: &mut [T],
+        out: &mut [T],
+        argmax: &mut [u8],
+        hmax: &mut [T],
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn pool_sample_impl<T: Elem>(
+    blk: &FusedBlock,
+    h2: &[T],
+    (scale, shift): (&[T], &[T]),
+    (h, w): (usize, usize),
+    rows: &mut [T],
+    out: &mut [T],
+    argmax: &mut [u8],
+    hmax: &mut [T],
+) {
+    let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+    for ch in 0..blk.co {
+        bn_relu_pool_plane(
+            &h2[ch * hw..(ch + 1) * hw],
+            scale[ch],
+            shift[ch],
+            h,
+            w,
+            rows,
+            &mut out[ch * ohw..(ch + 1) * ohw],
+            &mut argmax[ch * ohw..(ch + 1) * ohw],
+            &mut hmax[ch * ohw..(ch + 1) * ohw],
+        );
+    }
+}
+
+multiversion! {
+    /// One sample's batch-norm backward sums per channel: [sum g', sum g' h2] with g' = g where
+    /// the pooled output y is positive, from the pooled-resolution y, g and h2 at the maxima.
+    fn bn_sums_sample => bn_sums_sample_impl<T>(
+        y: &[T],
+        g: &[T],
+        hmax: &[T],
+        dims: (usize, usize),
+        part: &mut [f64],
+    )
+}
+
+#[inline(always)]
+fn bn_sums_sample_impl<T: Elem>(
+    y: &[T],
+    g: &[T],
+    hmax: &[T],
+    (co, ohw): (usize, usize),
+    part: &mut [f64],
+) {
+    for ch in 0..co {
+        let r = ch * ohw..(ch + 1) * ohw;
+        let (mut a, mut ah) = ([T::ZERO; LANES], [T::ZERO; LANES]);
+        let (yr, gr, hr) = (&y[r.clone()], &g[r.clone()], &hmax[r]);
+        let mut it = yr.chunks_exact(LANES).zip(gr.chunks_exact(LANES)).zip(hr.chunks_exact(LANES));
+        for ((yc, gc), hc) in &mut it {
+            for i in 0..LANES {
+                let gv = if yc[i] > T::ZERO { gc[i] } else { T::ZERO };
+                a[i] += gv;
+                ah[i] += gv * hc[i];
+            }
+        }
+        let tail = yr.len() - yr.len() % LANES;
+        for i in tail..yr.len() {
+            let gv = if yr[i] > T::ZERO { gr[i] } else { T::ZERO };
+            a[0] += gv;
+            ah[0] += gv * hr[i];
+        }
+        part[ch] = a.iter().map(|v| v.to_f64()).sum();
+        part[co + ch] = ah.iter().map(|v| v.to_f64()).sum();
+    }
+}
+
+multiversion! {
+    /// One sample's backward from the batch-norm coefficients: parameter gradients into `pg`,
+    /// the input gradient into `dx` when given.
+    fn sample_bwd => sample_bwd_impl<T>(
+        blk: &FusedBlock,
+        xs: &[T],
+        h2: &[T],
+        h1: &[T],
+        pooled: (&[u8], &[T], &[T]),
+        p: &Packed<'_, T>,
+        coef: &[(T, T, T)],
+        hw: (usize, usize),
+        sb: &mut BwdScratch<T>,
+        dx: Option<&mut [T]>,
+        pg: &mut [T],
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn sample_bwd_impl<T: Elem>(
+    blk: &FusedBlock,
+    xs: &[T],
+    h2: &[T],
+    h1: &[T],
+    (argmax, y, g): (&[u8], &[T], &[T]),
+    p: &Packed<'_, T>,
+    coef: &[(T, T, T)],
+    (h, w): (usize, usize),
+    sb: &mut BwdScratch<T>,
+    dx: Option<&mut [T]>,
+    pg: &mut [T],
+) {
+    let (ci, co) = (blk.ci, blk.co);
+    let (hw, ow, ohw) = (h * w, w / 2, (h / 2) * (w / 2));
+    // gh2 = alpha h2 + beta, plus k g at each maximum the ReLU passed.
+    for ch in 0..co {
+        let (k, alpha, beta) = coef[ch];
+        let (o, hv) = (&mut sb.gh2[ch * hw..(ch + 1) * hw], &h2[ch * hw..(ch + 1) * hw]);
+        for (o, hv) in o.iter_mut().zip(hv) {
+            *o = alpha * *hv + beta;
+        }
+        let pl = ch * ohw..(ch + 1) * ohw;
+        let (yp, ap, gp) = (&y[pl.clone()], &argmax[pl.clone()], &g[pl]);
+        for yy in 0..ohw / ow.max(1) {
+            for xx in 0..ow {
+                let q = yy * ow + xx;
+                let a = ap[q] as usize;
+                let pos = (2 * yy + (a >> 1)) * w + 2 * xx + (a & 1);
+                o[pos] += if yp[q] > T::ZERO { k * gp[q] } else { T::ZERO };
+            }
+        }
+    }
+    let kk = ci * blk.k * blk.k;
+    let dw_len = if blk.depthwise { ci * 10 } else { 0 };
+    let (dwp, rest) = pg.split_at_mut(dw_len);
+    let (dconv, dbias) = rest.split_at_mut(co * kk);
+    if blk.depthwise {
+        // The 1x1 convolution's backward gives gh1, then the depthwise backward.
+        conv_sample_bwd(
+            h1,
+            p.w,
+            &sb.gh2,
+            (ci, co, 1),
+            h,
+            w,
+            &mut sb.col,
+            false,
+            &mut sb.dcol,
+            Some(&mut sb.gh1),
+            dconv,
+            dbias,
+        );
+        depthwise_sample_bwd(xs, p.dw_w, &sb.gh1, ci, h, w, &mut sb.dw, dx, dwp);
+    } else {
+        conv_sample_bwd(
+            xs,
+            p.w,
+            &sb.gh2,
+            (ci, co, blk.k),
+            h,
+            w,
+            &mut sb.col,
+            true,
+            &mut sb.dcol,
+            dx,
+            dconv,
+            dbias,
+        );
+    }
+}
+
+/// Per-thread buffers of one sample's forward.
 struct Scratch<T> {
     col: Vec<T>,
     dw: DepthwiseScratch<T>,
     rows: Vec<T>,
+}
+
+impl<T: Elem> Scratch<T> {
+    fn new(blk: &FusedBlock, h: usize, w: usize) -> Self {
+        let kk = blk.ci * blk.k * blk.k;
+        Scratch {
+            col: vec![T::ZERO; if blk.k == 3 { kk * h * w } else { 0 }],
+            dw: DepthwiseScratch::new(h, w),
+            rows: vec![T::ZERO; 2 * w],
+        }
+    }
+}
+
+/// Per-thread buffers of one sample's backward.
+struct BwdScratch<T> {
+    col: Vec<T>,
+    dw: DepthwiseScratch<T>,
     gh2: Vec<T>,
     gh1: Vec<T>,
     dcol: Vec<T>,
 }
 
-impl<T: Elem> Scratch<T> {
+impl<T: Elem> BwdScratch<T> {
     fn new(blk: &FusedBlock, h: usize, w: usize, want_dx: bool) -> Self {
         let hw = h * w;
         let kk = blk.ci * blk.k * blk.k;
         let z = |n: usize| vec![T::ZERO; n];
-        Scratch {
+        BwdScratch {
             col: z(if blk.k == 3 { kk * hw } else { 0 }),
             dw: DepthwiseScratch::new(h, w),
-            rows: z(2 * w),
             gh2: z(blk.co * hw),
             gh1: z(if blk.depthwise { blk.ci * hw } else { 0 }),
             dcol: z(if blk.k == 3 && want_dx { kk * hw } else { 0 }),
@@ -1797,7 +1977,9 @@ impl candle_core::CustomOp2 for FusedBlock {
         macro_rules! go {
             ($t:ty) => {{
                 let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
-                    self.bwd::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
+                    crate::profile::time(crate::profile::Span::TrunkBackward, || {
+                        self.bwd::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
+                    })
                 })?;
                 (
                     if want_dx {

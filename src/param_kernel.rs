@@ -12,11 +12,11 @@ use faer::linalg::solvers::SolveCore;
 use faer::{Conj, MatMut, MatRef};
 use rayon::prelude::*;
 
-use crate::kernels::{gemm, simd, with_slices, Elem};
+use crate::kernels::{gemm, multiversion, with_slices, Elem};
 use crate::parameterization::{DiagonalMap, ParamConfig};
 
-/// R and q of the last forward, for [`crate::parameterization::Synaptic`] (type-erased
-/// `(Vec<T>, Vec<T>)`).
+/// A type-erased stash filled by the forward: R and q for [`crate::parameterization::Synaptic`]
+/// (`(Vec<T>, Vec<T>)`), or the intermediates for the backward.
 pub(crate) type SavedRq = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
 
 /// The op: inputs d [B, n] and Z, Y, V stacked as [B, 3, n, n]; output W [B, n, n].
@@ -24,6 +24,8 @@ pub(crate) type SavedRq = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
 pub(crate) struct FusedSynaptic {
     pub cfg: ParamConfig,
     pub rq: SavedRq,
+    /// The forward's per-sample intermediates, for the backward (`Vec<Sample<T>>`).
+    pub saved: SavedRq,
 }
 
 /// One sample's intermediates (row-major n x n unless noted).
@@ -211,35 +213,55 @@ impl FusedSynaptic {
     fn fwd<T: Elem>(&self, d: &[T], zyv: &[T], b: usize, n: usize) -> candle_core::Result<Vec<T>> {
         let nn = n * n;
         let mut w = vec![T::ZERO; b * nn];
-        let mut rq = (vec![T::ZERO; b * nn], vec![T::ZERO; b * n]);
-        w.par_chunks_mut(nn)
-            .zip(rq.0.par_chunks_mut(nn))
-            .zip(rq.1.par_chunks_mut(n))
+        let samples: Vec<Sample<T>> = w
+            .par_chunks_mut(nn)
             .enumerate()
-            .for_each_init(
-                || Sample::new(n),
-                |sm, (s, ((w, r), q))| {
-                    simd(|| {
-                        self.sample_fwd(&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn], n, sm, w);
-                    });
-                    r.copy_from_slice(&sm.r);
-                    q.copy_from_slice(&sm.q);
-                },
-            );
+            .map(|(s, w)| {
+                let mut sm = Sample::new(n);
+                let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
+                synaptic_fwd(self, ds, zs, n, &mut sm, w);
+                sm
+            })
+            .collect();
         if let Some(bad) = w.iter().position(|v| !v.to_f64().is_finite()) {
             candle_core::bail!(
                 "parameterization: sample {} gives a non-finite W (non-finite free variables?)",
                 bad / nn
             )
         }
+        let r: Vec<T> = samples.iter().flat_map(|sm| sm.r.iter().copied()).collect();
+        let q: Vec<T> = samples.iter().flat_map(|sm| sm.q.iter().copied()).collect();
         if let Ok(mut g) = self.rq.lock() {
-            *g = Some(Box::new(rq));
+            *g = Some(Box::new((r, q)));
+        }
+        if let Ok(mut g) = self.saved.lock() {
+            *g = Some(Box::new(samples));
         }
         Ok(w)
     }
 
     fn bwd<T: Elem>(&self, d: &[T], zyv: &[T], g: &[T], b: usize, n: usize) -> (Vec<T>, Vec<T>) {
         let nn = n * n;
+        // The forward's intermediates, else recomputed.
+        let kept = self
+            .saved
+            .lock()
+            .ok()
+            .and_then(|mut s| s.take())
+            .and_then(|s| s.downcast::<Vec<Sample<T>>>().ok())
+            .map(|s| *s)
+            .filter(|s| s.len() == b);
+        let samples = kept.unwrap_or_else(|| {
+            (0..b)
+                .into_par_iter()
+                .map(|s| {
+                    let (mut sm, mut w) = (Sample::new(n), vec![T::ZERO; nn]);
+                    let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
+                    synaptic_fwd(self, ds, zs, n, &mut sm, &mut w);
+                    sm
+                })
+                .collect()
+        });
         let mut dd = vec![T::ZERO; b * n];
         let mut dzyv = vec![T::ZERO; b * 3 * nn];
         dd.par_chunks_mut(n)
@@ -248,18 +270,71 @@ impl FusedSynaptic {
             .for_each_init(
                 || {
                     let z = || vec![T::ZERO; nn];
-                    (Sample::new(n), [z(), z(), z(), z()], z())
+                    [z(), z(), z(), z()]
                 },
-                |(sm, t, w), (s, (dd, dzyv))| {
-                    simd(|| {
-                        let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
-                        self.sample_fwd(ds, zs, n, sm, w);
-                        self.sample_bwd(ds, zs, &g[s * nn..(s + 1) * nn], n, sm, t, dd, dzyv);
-                    })
+                |t, (s, (dd, dzyv))| {
+                    let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
+                    let gs = &g[s * nn..(s + 1) * nn];
+                    synaptic_bwd(self, ds, zs, gs, n, &samples[s], t, dd, dzyv);
                 },
             );
         (dd, dzyv)
     }
+}
+
+multiversion! {
+    /// [`FusedSynaptic::sample_fwd`], vectorized for the CPU.
+    fn synaptic_fwd => synaptic_fwd_impl<T>(
+        op: &FusedSynaptic,
+        d: &[T],
+        zyv: &[T],
+        n: usize,
+        sm: &mut Sample<T>,
+        w: &mut [T],
+    )
+}
+
+#[inline(always)]
+fn synaptic_fwd_impl<T: Elem>(
+    op: &FusedSynaptic,
+    d: &[T],
+    zyv: &[T],
+    n: usize,
+    sm: &mut Sample<T>,
+    w: &mut [T],
+) {
+    op.sample_fwd(d, zyv, n, sm, w)
+}
+
+multiversion! {
+    /// [`FusedSynaptic::sample_bwd`], vectorized for the CPU.
+    fn synaptic_bwd => synaptic_bwd_impl<T>(
+        op: &FusedSynaptic,
+        d: &[T],
+        zyv: &[T],
+        g: &[T],
+        n: usize,
+        sm: &Sample<T>,
+        t: &mut [Vec<T>; 4],
+        dd: &mut [T],
+        dzyv: &mut [T],
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn synaptic_bwd_impl<T: Elem>(
+    op: &FusedSynaptic,
+    d: &[T],
+    zyv: &[T],
+    g: &[T],
+    n: usize,
+    sm: &Sample<T>,
+    t: &mut [Vec<T>; 4],
+    dd: &mut [T],
+    dzyv: &mut [T],
+) {
+    op.sample_bwd(d, zyv, g, n, sm, t, dd, dzyv)
 }
 
 fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
@@ -307,8 +382,11 @@ impl CustomOp2 for FusedSynaptic {
         let (b, n) = d.dims2()?;
         macro_rules! go {
             ($t:ty) => {{
-                let (a, bb) =
-                    with_slices::<$t, _>(&[d, zyv, g], |s| self.bwd::<$t>(s[0], s[1], s[2], b, n))?;
+                let (a, bb) = with_slices::<$t, _>(&[d, zyv, g], |s| {
+                    crate::profile::time(crate::profile::Span::ParameterizationBackward, || {
+                        self.bwd::<$t>(s[0], s[1], s[2], b, n)
+                    })
+                })?;
                 (
                     Tensor::from_vec(a, (b, n), d.device())?,
                     Tensor::from_vec(bb, (b, 3, n, n), d.device())?,

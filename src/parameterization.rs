@@ -190,6 +190,7 @@ fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<
     let op = crate::param_kernel::FusedSynaptic {
         cfg: *cfg,
         rq: Default::default(),
+        saved: Default::default(),
     };
     let zyv = Tensor::stack(&[&free.z, &free.y, &free.v], 1)?;
     let w = free.d.contiguous()?.apply_op2(&zyv, op.clone())?;

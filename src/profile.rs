@@ -17,16 +17,22 @@ pub enum Span {
     Solve,
     /// The adjoint solve in the backward pass.
     Adjoint,
+    /// The trunk's fused blocks, backward (on the fast CPU path).
+    TrunkBackward,
+    /// The parameterization kernel, backward (on the fast CPU path).
+    ParameterizationBackward,
 }
 
-const SPANS: [Span; 5] = [
+const SPANS: [Span; 7] = [
     Span::TrunkForward,
     Span::Hypernetworks,
     Span::Parameterization,
     Span::Solve,
     Span::Adjoint,
+    Span::TrunkBackward,
+    Span::ParameterizationBackward,
 ];
-static NANOS: [AtomicU64; 5] = [const { AtomicU64::new(0) }; 5];
+static NANOS: [AtomicU64; 7] = [const { AtomicU64::new(0) }; 7];
 
 impl Span {
     /// A stable name for reports.
@@ -37,6 +43,8 @@ impl Span {
             Span::Parameterization => "parameterization",
             Span::Solve => "equilibrium_solve",
             Span::Adjoint => "adjoint_solve",
+            Span::TrunkBackward => "trunk_backward",
+            Span::ParameterizationBackward => "parameterization_backward",
         }
     }
 }

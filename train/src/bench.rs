@@ -105,9 +105,18 @@ pub fn bench(
                     ("equilibrium_solve", get("equilibrium_solve")),
                     ("head_and_loss_forward", (t_fwd - fwd_known).max(0.0)),
                     ("adjoint_solve", get("adjoint_solve")),
+                    ("trunk_backward (fused kernels)", get("trunk_backward")),
                     (
-                        "backward_rest (trunk, hypernetworks, parameterization)",
-                        (t_bwd - get("adjoint_solve")).max(0.0),
+                        "parameterization_backward",
+                        get("parameterization_backward"),
+                    ),
+                    (
+                        "backward_rest (hypernetworks, trunk head, graph)",
+                        (t_bwd
+                            - get("adjoint_solve")
+                            - get("trunk_backward")
+                            - get("parameterization_backward"))
+                        .max(0.0),
                     ),
                     ("optimizer (clip + update)", t_opt),
                 ];

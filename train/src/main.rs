@@ -445,6 +445,12 @@ fn main() -> ExitCode {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
+    // Without RAYON_NUM_THREADS candle counts the physical cores by parsing /proc/cpuinfo on
+    // every matrix product (3% of a training step); rayon reads the same variable.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
     // mimalloc returns freed pages to the OS after 10 ms and faults them in again on the next
     // step (the kernel's page clearing was 11% of a training step): keep them. The option is
     // `mi_option_purge_delay` (index 15 in mimalloc v2 and v3), -1 = never purge.
