@@ -50,8 +50,8 @@ pub struct DeqConfig {
     pub adjoint: SolverConfig,
     /// Scale of the uniform init of the hypernetworks' last layers.
     pub init_scale: f64,
-    /// The fused CPU kernel of the parameterization when on the CPU (false: candle's tensor
-    /// ops everywhere).
+    /// The fused CPU kernels of the hypernetworks and the parameterization when on the CPU
+    /// (false: candle's tensor ops everywhere).
     pub fast_kernels: bool,
 }
 
@@ -242,6 +242,30 @@ impl ContractiveDeq {
             format!("[batch, {}]", self.input)
         })?;
         let (bs, n) = (u.dims()[0], self.cfg.n);
+        let fast = self.cfg.fast_kernels
+            && u.device().is_cpu()
+            && matches!(u.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
+        if fast {
+            // The five networks in one op; its output rows are [d | Z | Y | V | B(u)], which the
+            // parameterization kernel reads in place.
+            let out = profile::time(Span::Hypernetworks, || -> Result<_> {
+                let mut params = Vec::new();
+                for net in [&self.d, &self.z, &self.y, &self.v, &self.b] {
+                    params.extend(net.flat_params()?);
+                }
+                let op = crate::hyper_kernel::HyperBank {
+                    input: self.input,
+                    hidden: self.cfg.hidden.clone(),
+                    outputs: vec![n, n * n, n * n, n * n, n],
+                };
+                Ok(u.contiguous()?.apply_op2(&Tensor::cat(&params, 0)?, op)?)
+            })?;
+            let syn = profile::time(Span::Parameterization, || {
+                crate::parameterization::synaptic_packed(&out, n, &self.cfg.param)
+            })?;
+            let b = out.narrow(1, n + 3 * n * n, n)?.contiguous()?;
+            return Ok((syn, b));
+        }
         let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
             let free = FreeVariables {
                 d: self.d.forward(u)?,
@@ -252,11 +276,7 @@ impl ContractiveDeq {
             Ok((free, self.b.forward(u)?))
         })?;
         let syn = profile::time(Span::Parameterization, || {
-            if self.cfg.fast_kernels {
-                synaptic_matrix(&free, &self.cfg.param)
-            } else {
-                synaptic_matrix_ops(&free, &self.cfg.param)
-            }
+            synaptic_matrix_ops(&free, &self.cfg.param)
         })?;
         Ok((syn, b))
     }

@@ -533,11 +533,11 @@ fn depthwise_sample_bwd<T: Elem>(
 
 /// The samples each rayon thread takes, as one contiguous run (so that per-thread buffers
 /// are allocated once per call, not once per work item).
-fn run_len(b: usize) -> usize {
+pub(crate) fn run_len(b: usize) -> usize {
     b.div_ceil(rayon::current_num_threads().max(1)).max(1)
 }
 /// Sums per-sample partial results (chunks of `len`) in sample order (deterministic).
-fn reduce_chunks<T: Elem>(parts: &[T], len: usize) -> Vec<T> {
+pub(crate) fn reduce_chunks<T: Elem>(parts: &[T], len: usize) -> Vec<T> {
     let mut acc = vec![T::ZERO; len];
     for chunk in parts.chunks(len) {
         acc.iter_mut().zip(chunk).for_each(|(a, v)| *a += *v);
@@ -1361,26 +1361,29 @@ fn bn_relu_pool_plane<T: Elem>(
     hmax: &mut [T],
 ) {
     let (oh, ow) = (h / 2, w / 2);
-    let (ra, rb) = rows.split_at_mut(w);
-    for y in 0..oh {
-        for (r, src) in [(&mut *ra, 2 * y), (&mut *rb, 2 * y + 1)] {
-            for (o, v) in r.iter_mut().zip(&h2[src * w..(src + 1) * w]) {
-                let t = k * *v + s;
-                *o = if t > T::ZERO { t } else { T::ZERO };
-            }
+    let _ = rows;
+    let relu = |v: T| {
+        let t = k * v + s;
+        if t > T::ZERO {
+            t
+        } else {
+            T::ZERO
         }
+    };
+    for y in 0..oh {
         let (o, am) = (&mut out[y * ow..(y + 1) * ow], &mut argmax[y * ow..(y + 1) * ow]);
         let hm = &mut hmax[y * ow..(y + 1) * ow];
-        let (h0, h1) = (&h2[2 * y * w..(2 * y + 1) * w], &h2[(2 * y + 1) * w..(2 * y + 2) * w]);
+        let (h0, h1) = (&h2[2 * y * w..2 * y * w + 2 * ow], &h2[(2 * y + 1) * w..(2 * y + 1) * w + 2 * ow]);
+        // Selects only (no branches, no indexing by the result), so that it vectorizes.
         for xx in 0..ow {
-            let (a, b, c, d) = (ra[2 * xx], ra[2 * xx + 1], rb[2 * xx], rb[2 * xx + 1]);
-            let (m1, i1) = if b > a { (b, 1) } else { (a, 0) };
-            let (m2, i2) = if d > c { (d, 3) } else { (c, 2) };
-            let (m, i) = if m2 > m1 { (m2, i2) } else { (m1, i1) };
+            let (va, vb, vc, vd) = (h0[2 * xx], h0[2 * xx + 1], h1[2 * xx], h1[2 * xx + 1]);
+            let (a, b, c, d) = (relu(va), relu(vb), relu(vc), relu(vd));
+            let (m1, i1, h1v) = if b > a { (b, 1u8, vb) } else { (a, 0u8, va) };
+            let (m2, i2, h2v) = if d > c { (d, 3u8, vd) } else { (c, 2u8, vc) };
+            let (m, i, hv) = if m2 > m1 { (m2, i2, h2v) } else { (m1, i1, h1v) };
             o[xx] = m;
             am[xx] = i;
-            let r = if i < 2 { h0 } else { h1 };
-            hm[xx] = r[2 * xx + (i as usize & 1)];
+            hm[xx] = hv;
         }
     }
 }

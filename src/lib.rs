@@ -24,6 +24,7 @@ pub mod linalg;
 pub mod mlp;
 pub mod model;
 pub mod optim;
+mod hyper_kernel;
 mod param_kernel;
 pub mod parameterization;
 pub mod profile;

@@ -51,6 +51,21 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// The parameters in layer order, each weight flattened: [w0, b0, w1, b1, ...].
+    pub(crate) fn flat_params(&self) -> candle_core::Result<Vec<Tensor>> {
+        let mut out = Vec::with_capacity(2 * self.layers.len());
+        for l in &self.layers {
+            out.push(l.weight().flatten_all()?);
+            match l.bias() {
+                Some(b) => out.push(b.clone()),
+                None => out.push(Tensor::zeros(l.weight().dim(0)?, l.weight().dtype(), l.weight().device())?),
+            }
+        }
+        Ok(out)
+    }
+}
+
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let mut h = xs.clone();

@@ -7,7 +7,7 @@
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 use faer::linalg::solvers::SolveCore;
 use faer::{Conj, MatMut, MatRef};
 use rayon::prelude::*;
@@ -19,10 +19,14 @@ use crate::parameterization::{DiagonalMap, ParamConfig};
 /// (`(Vec<T>, Vec<T>)`), or the intermediates for the backward.
 pub(crate) type SavedRq = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
 
-/// The op: inputs d [B, n] and Z, Y, V stacked as [B, 3, n, n]; output W [B, n, n].
+/// The op: input the free variables packed per row, [B, stride] (d, then Z, Y, V row-major;
+/// a row may hold more after them, as the hypernetworks' output holds B(u)); output W
+/// [B, n, n].
 #[derive(Debug, Clone)]
 pub(crate) struct FusedSynaptic {
     pub cfg: ParamConfig,
+    pub n: usize,
+    pub stride: usize,
     pub rq: SavedRq,
     /// The forward's per-sample intermediates, for the backward (`Vec<Sample<T>>`).
     pub saved: SavedRq,
@@ -210,7 +214,10 @@ impl FusedSynaptic {
         }
     }
 
-    fn fwd<T: Elem>(&self, d: &[T], zyv: &[T], b: usize, n: usize) -> candle_core::Result<Vec<T>> {
+    /// W for the free variables packed per row of `free` ([B, stride]: d, then Z, Y, V
+    /// row-major; the rest of a row is not read).
+    fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
+        let (n, stride) = (self.n, self.stride);
         let nn = n * n;
         let mut w = vec![T::ZERO; b * nn];
         let samples: Vec<Sample<T>> = w
@@ -218,7 +225,7 @@ impl FusedSynaptic {
             .enumerate()
             .map(|(s, w)| {
                 let mut sm = Sample::new(n);
-                let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
+                let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
                 synaptic_fwd(self, ds, zs, n, &mut sm, w);
                 sm
             })
@@ -240,7 +247,9 @@ impl FusedSynaptic {
         Ok(w)
     }
 
-    fn bwd<T: Elem>(&self, d: &[T], zyv: &[T], g: &[T], b: usize, n: usize) -> (Vec<T>, Vec<T>) {
+    /// The gradient with respect to `free` ([B, stride], zero past the free variables).
+    fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
+        let (n, stride) = (self.n, self.stride);
         let nn = n * n;
         // The forward's intermediates, else recomputed.
         let kept = self
@@ -256,29 +265,26 @@ impl FusedSynaptic {
                 .into_par_iter()
                 .map(|s| {
                     let (mut sm, mut w) = (Sample::new(n), vec![T::ZERO; nn]);
-                    let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
+                    let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
                     synaptic_fwd(self, ds, zs, n, &mut sm, &mut w);
                     sm
                 })
                 .collect()
         });
-        let mut dd = vec![T::ZERO; b * n];
-        let mut dzyv = vec![T::ZERO; b * 3 * nn];
-        dd.par_chunks_mut(n)
-            .zip(dzyv.par_chunks_mut(3 * nn))
-            .enumerate()
-            .for_each_init(
-                || {
-                    let z = || vec![T::ZERO; nn];
-                    [z(), z(), z(), z()]
-                },
-                |t, (s, (dd, dzyv))| {
-                    let (ds, zs) = (&d[s * n..(s + 1) * n], &zyv[s * 3 * nn..(s + 1) * 3 * nn]);
-                    let gs = &g[s * nn..(s + 1) * nn];
-                    synaptic_bwd(self, ds, zs, gs, n, &samples[s], t, dd, dzyv);
-                },
-            );
-        (dd, dzyv)
+        let mut dfree = vec![T::ZERO; b * stride];
+        dfree.par_chunks_mut(stride).enumerate().for_each_init(
+            || {
+                let z = || vec![T::ZERO; nn];
+                [z(), z(), z(), z()]
+            },
+            |t, (s, df)| {
+                let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
+                let (dd, dzyv) = df[..n + 3 * nn].split_at_mut(n);
+                let gs = &g[s * nn..(s + 1) * nn];
+                synaptic_bwd(self, ds, zs, gs, n, &samples[s], t, dd, dzyv);
+            },
+        );
+        dfree
     }
 }
 
@@ -344,59 +350,43 @@ fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a 
     }
 }
 
-impl CustomOp2 for FusedSynaptic {
+impl CustomOp1 for FusedSynaptic {
     fn name(&self) -> &'static str {
         "fused-synaptic-matrix"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (b, n) = l1.shape().dims2()?;
-        if l2.dims() != [b, 3, n, n] {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, stride) = l1.shape().dims2()?;
+        let n = self.n;
+        if stride != self.stride || stride < n + 3 * n * n {
             candle_core::bail!(
-                "parameterization kernel: Z, Y, V {:?} do not fit d {:?}",
-                l2.dims(),
+                "parameterization kernel: free variables {:?} do not fit n = {n}",
                 l1.dims()
             )
         }
         let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, b, n)?),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, b, n)?),
+            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, b)?),
+            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, b)?),
             dt => candle_core::bail!("parameterization kernel: unsupported dtype {dt:?}"),
         };
         Ok((out, Shape::from((b, n, n))))
     }
 
-    fn bwd(
-        &self,
-        d: &Tensor,
-        zyv: &Tensor,
-        _res: &Tensor,
-        g: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, n) = d.dims2()?;
+    fn bwd(&self, free: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let b = free.dims2()?.0;
         macro_rules! go {
             ($t:ty) => {{
-                let (a, bb) = with_slices::<$t, _>(&[d, zyv, g], |s| {
+                let df = with_slices::<$t, _>(&[free, g], |s| {
                     crate::profile::time(crate::profile::Span::ParameterizationBackward, || {
-                        self.bwd::<$t>(s[0], s[1], s[2], b, n)
+                        self.bwd::<$t>(s[0], s[1], b)
                     })
                 })?;
-                (
-                    Tensor::from_vec(a, (b, n), d.device())?,
-                    Tensor::from_vec(bb, (b, 3, n, n), d.device())?,
-                )
+                Tensor::from_vec(df, free.dims(), free.device())?
             }};
         }
-        let (dd, dzyv) = match d.dtype() {
+        Ok(Some(match free.dtype() {
             DType::F32 => go!(f32),
             _ => go!(f64),
-        };
-        Ok((Some(dd), Some(dzyv)))
+        }))
     }
 }

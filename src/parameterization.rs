@@ -187,15 +187,27 @@ fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)>
 /// The CPU fast path: one fused op ([`crate::param_kernel`]); R and q come from its forward,
 /// without gradients (they serve the certificates).
 fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<Synaptic> {
+    let flat = |t: &Tensor| t.reshape((b, n * n));
+    let packed = Tensor::cat(&[&free.d, &flat(&free.z)?, &flat(&free.y)?, &flat(&free.v)?], 1)?;
+    synaptic_packed(&packed, n, cfg)
+}
+
+/// [`synaptic_matrix`] on the CPU fast path for free variables packed per row of `packed`
+/// ([B, stride]: d, then Z, Y, V row-major; the rest of a row is ignored), as the fused
+/// hypernetworks produce them.
+pub(crate) fn synaptic_packed(packed: &Tensor, n: usize, cfg: &ParamConfig) -> Result<Synaptic> {
+    cfg.validate()?;
+    let (b, stride) = packed.dims2()?;
     let op = crate::param_kernel::FusedSynaptic {
         cfg: *cfg,
+        n,
+        stride,
         rq: Default::default(),
         saved: Default::default(),
     };
-    let zyv = Tensor::stack(&[&free.z, &free.y, &free.v], 1)?;
-    let w = free.d.contiguous()?.apply_op2(&zyv, op.clone())?;
+    let w = packed.contiguous()?.apply_op1(op.clone())?;
     let saved = op.rq.lock().ok().and_then(|mut g| g.take());
-    let dev = free.d.device();
+    let dev = packed.device();
     fn take<T: candle_core::WithDType>(
         saved: Option<Box<dyn std::any::Any + Send>>,
         (b, n): (usize, usize),
@@ -212,14 +224,23 @@ fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<
             None => Ok(None),
         }
     }
-    let rq = match free.d.dtype() {
+    let rq = match packed.dtype() {
         DType::F32 => take::<f32>(saved, (b, n), dev)?,
         _ => take::<f64>(saved, (b, n), dev)?,
     };
     match rq {
         Some((r, q)) => Ok(Synaptic { w, r, q }),
         // The op always keeps them; were it not so, the tensor-op path gives them.
-        None => synaptic_matrix_ops(free, cfg),
+        None => {
+            let part = |i: usize| packed.narrow(1, n + i * n * n, n * n)?.reshape((b, n, n));
+            let free = FreeVariables {
+                d: packed.narrow(1, 0, n)?,
+                z: part(0)?,
+                y: part(1)?,
+                v: part(2)?,
+            };
+            synaptic_matrix_ops(&free, cfg)
+        }
     }
 }
 

@@ -21,9 +21,11 @@ pub enum Span {
     TrunkBackward,
     /// The parameterization kernel, backward (on the fast CPU path).
     ParameterizationBackward,
+    /// The hypernetworks kernel, backward (on the fast CPU path).
+    HypernetworksBackward,
 }
 
-const SPANS: [Span; 7] = [
+const SPANS: [Span; 8] = [
     Span::TrunkForward,
     Span::Hypernetworks,
     Span::Parameterization,
@@ -31,8 +33,9 @@ const SPANS: [Span; 7] = [
     Span::Adjoint,
     Span::TrunkBackward,
     Span::ParameterizationBackward,
+    Span::HypernetworksBackward,
 ];
-static NANOS: [AtomicU64; 7] = [const { AtomicU64::new(0) }; 7];
+static NANOS: [AtomicU64; 8] = [const { AtomicU64::new(0) }; 8];
 
 impl Span {
     /// A stable name for reports.
@@ -45,6 +48,7 @@ impl Span {
             Span::Adjoint => "adjoint_solve",
             Span::TrunkBackward => "trunk_backward",
             Span::ParameterizationBackward => "parameterization_backward",
+            Span::HypernetworksBackward => "hypernetworks_backward",
         }
     }
 }

@@ -1,6 +1,6 @@
-//! The reference classifier: the fast CPU path and candle's tensor-op path (the one other
-//! devices run) agree in values, gradients and running statistics; parameter counts match
-//! the reference.
+//! The reference classifier: the fast CPU path (trunk, hypernetwork and parameterization
+//! kernels) and candle's tensor-op path (the one other devices run) agree in values,
+//! gradients and running statistics; parameter counts match the reference.
 
 mod common;
 
@@ -29,6 +29,7 @@ fn build(
                 ..Default::default()
             },
             init_scale: 0.3,
+            fast_kernels: fast,
             ..Default::default()
         },
         ..Default::default()

@@ -85,3 +85,45 @@ fn fused_parameterization_reports_non_finite_inputs() {
     let err = synaptic_matrix(&f, &ParamConfig::default()).unwrap_err().to_string();
     assert!(err.contains("sample 1"), "{err}");
 }
+
+#[test]
+fn fused_hypernetworks_match_the_candle_mlps() {
+    use candle_nn::{VarBuilder, VarMap};
+    use contractive_deq::{ContractiveDeq, DeqConfig};
+    for (hidden, n, input) in [(vec![16, 16], 6usize, 24usize), (vec![3, 5, 2], 4, 7), (vec![], 3, 5)] {
+        let mut runs = Vec::new();
+        for fast in [true, false] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F64, &candle_core::Device::Cpu);
+            let cfg = DeqConfig {
+                n,
+                hidden: hidden.clone(),
+                fast_kernels: fast,
+                ..Default::default()
+            };
+            let deq = ContractiveDeq::new(input, cfg, vb).unwrap();
+            let vars = common::sorted_vars(&vm);
+            for (i, (_, v)) in vars.iter().enumerate() {
+                v.set(&randn(&mut rng(300 + i as u64), v.dims(), 0.4)).unwrap();
+            }
+            let u = randn(&mut rng(9), &[5, input], 1.0);
+            let (syn, b) = deq.synaptic(&u).unwrap();
+            let wts = randn(&mut rng(10), &[5, n, n], 1.0);
+            let loss = ((&syn.w * &wts).unwrap().sum_all().unwrap()
+                + (b.sqr().unwrap().sum_all().unwrap()))
+            .unwrap();
+            let g = loss.backward().unwrap();
+            let grads: Vec<(String, Tensor)> = vars
+                .iter()
+                .map(|(name, v)| (name.clone(), g.get(v.as_tensor()).unwrap().clone()))
+                .collect();
+            runs.push((syn.w, b, grads));
+        }
+        let what = format!("hidden {hidden:?}, n {n}, input {input}");
+        assert!(relative(&runs[0].0, &runs[1].0) < 1e-12, "W: {what}");
+        assert!(relative(&runs[0].1, &runs[1].1) < 1e-12, "B: {what}");
+        for ((name, a), (_, e)) in runs[0].2.iter().zip(&runs[1].2) {
+            assert!(relative(a, e) < 1e-9, "dL/d{name}: {what}: {}", relative(a, e));
+        }
+    }
+}

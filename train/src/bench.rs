@@ -110,12 +110,14 @@ pub fn bench(
                         "parameterization_backward",
                         get("parameterization_backward"),
                     ),
+                    ("hypernetworks_backward", get("hypernetworks_backward")),
                     (
-                        "backward_rest (hypernetworks, trunk head, graph)",
+                        "backward_rest (feature layer, head, loss, graph)",
                         (t_bwd
                             - get("adjoint_solve")
                             - get("trunk_backward")
-                            - get("parameterization_backward"))
+                            - get("parameterization_backward")
+                            - get("hypernetworks_backward"))
                         .max(0.0),
                     ),
                     ("optimizer (clip + update)", t_opt),
