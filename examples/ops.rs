@@ -3,6 +3,9 @@
 use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::kernels;
 use std::time::Instant;
+// As the `cdeq` binary: mimalloc keeps the large buffers' pages between steps.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 fn bench(name: &str, inputs: Vec<Tensor>, f: impl Fn(&[Tensor]) -> Tensor) {
     let vars: Vec<Var> = inputs
         .iter()
@@ -28,6 +31,9 @@ fn r(s: &[usize]) -> Tensor {
     Tensor::randn(0f32, 1.0, s, &Device::Cpu).unwrap()
 }
 fn main() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     let st: kernels::BatchStats = Default::default();
     let bn = |_c: usize| kernels::BatchNormRelu {
         eps: 1e-5,
@@ -85,6 +91,7 @@ fn main() {
     fused();
 }
 fn fused() {
+    use candle_core::CustomOp2;
     use kernels::{BatchNormRelu, FusedBlock};
     let mk = |ci, co, k, dw| FusedBlock {
         ci,
@@ -98,19 +105,31 @@ fn fused() {
         },
         saved: Default::default(),
     };
+    // The op's own forward and backward, without graph bookkeeping (best of 10).
     for (name, b, hw) in [
-        ("block1 1->32 @32", mk(1, 32, 3, false), 32),
+        ("block1 1->32 @32 (MNIST)", mk(1, 32, 3, false), 32),
+        ("block1 3->32 @32 (CIFAR)", mk(3, 32, 3, false), 32),
         ("block2 32->64 @16", mk(32, 64, 1, true), 16),
         ("block3 64->64 @8", mk(64, 64, 1, true), 8),
     ] {
-        let n = b.packed_len();
-        let ci = b.ci;
-        let x = r(&[128, ci, hw, hw]);
-        let p = r(&[n]);
+        let x = r(&[128, b.ci, hw, hw]);
         let xv = Var::from_tensor(&x).unwrap();
-        bench(name, vec![p], |t| {
-            kernels::fused_block(if ci == 1 { &x } else { xv.as_tensor() }, &t[0], b.clone())
-                .unwrap()
-        });
+        let x = if b.ci <= 3 { x } else { xv.as_tensor().clone() };
+        let p = Var::from_tensor(&r(&[b.packed_len()])).unwrap();
+        let mut best = (f64::MAX, f64::MAX);
+        for _ in 0..10 {
+            let t = Instant::now();
+            let y = x.apply_op2(p.as_tensor(), b.clone()).unwrap();
+            let t1 = t.elapsed().as_secs_f64();
+            let g = y.ones_like().unwrap();
+            let t = Instant::now();
+            let _ = b.bwd(&x, p.as_tensor(), &y, &g).unwrap();
+            best = (best.0.min(t1), best.1.min(t.elapsed().as_secs_f64()));
+        }
+        println!(
+            "{name:<30} fwd {:7.2} ms  bwd {:7.2} ms",
+            best.0 * 1e3,
+            best.1 * 1e3
+        );
     }
 }

@@ -220,21 +220,6 @@ fn conv_sample_fwd<T: Elem>(
     out: &mut [T],
 ) {
     let hw = h * wd;
-    if k == 3 && ci <= DIRECT_MAX_CI {
-        // `col` (9 ci h w) holds the ci padded planes ((h + 2) (w + 2) each).
-        let pl = (h + 2) * (wd + 2);
-        for c in 0..ci {
-            pad_plane(&src[c * hw..(c + 1) * hw], h, wd, &mut col[c * pl..(c + 1) * pl]);
-        }
-        for (o, row) in out.chunks_mut(hw).enumerate() {
-            for c in 0..ci {
-                let kern = &w[(o * ci + c) * 9..(o * ci + c + 1) * 9];
-                let init = (c == 0).then_some(bias[o]);
-                corr3_into(&col[c * pl..(c + 1) * pl], h, wd, kern, init, row);
-            }
-        }
-        return;
-    }
     if k == 3 {
         im2col3(src, ci, h, wd, col);
     }
@@ -268,8 +253,7 @@ fn conv_sample_bwd<T: Elem>(
     for (c, d) in db.iter_mut().enumerate() {
         *d = lane_sum(&g[c * hw..(c + 1) * hw]);
     }
-    // (A direct forward leaves padded planes in `col`, not the im2col.)
-    if k == 3 && (fill_col || ci <= DIRECT_MAX_CI) {
+    if k == 3 && fill_col {
         im2col3(src, ci, h, wd, col);
     }
     let cols: &[T] = if k == 3 { col } else { src };
@@ -383,12 +367,6 @@ fn pad_plane<T: Elem>(src: &[T], h: usize, w: usize, pad: &mut [T]) {
 /// padded plane (a depthwise convolution with padding 1).
 #[inline(always)]
 fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]) {
-    corr3_into(pad, h, w, k, Some(bias), out)
-}
-
-/// As [`corr3`], adding to `out` when `bias` is None.
-#[inline(always)]
-fn corr3_into<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: Option<T>, out: &mut [T]) {
     let pw = w + 2;
     let k = [k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]];
     for y in 0..h {
@@ -402,11 +380,7 @@ fn corr3_into<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: Option<T>, 
         let (b0, b1, b2) = (&r1[..w], &r1[1..w + 1], &r1[2..w + 2]);
         let (c0, c1, c2) = (&r2[..w], &r2[1..w + 1], &r2[2..w + 2]);
         for x in 0..w {
-            let init = match bias {
-                Some(b) => b,
-                None => o[x],
-            };
-            o[x] = init
+            o[x] = bias
                 + k[0] * a0[x]
                 + k[1] * a1[x]
                 + k[2] * a2[x]
@@ -443,12 +417,6 @@ fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, acc: &mut 
         dw[k] = lane_sum(&acc[k * w..(k + 1) * w]);
     }
 }
-
-/// Dense 3x3 convolutions with at most this many input channels run forward directly (padded
-/// planes, vectorized over rows) instead of by im2col and a matrix product, whose inner
-/// dimension (9 ci) is then too short to pay (measured: the first block, ci = 1 or 3). Their
-/// backward stays a matrix product, which measured faster.
-const DIRECT_MAX_CI: usize = 4;
 
 /// Buffers of the depthwise helpers: a padded plane and nine row accumulators.
 struct DepthwiseScratch<T> {
@@ -1848,7 +1816,9 @@ fn sample_bwd_impl<T: Elem>(
                 let q = yy * ow + xx;
                 let a = ap[q] as usize;
                 let pos = (2 * yy + (a >> 1)) * w + 2 * xx + (a & 1);
-                o[pos] += if yp[q] > T::ZERO { k * gp[q] } else { T::ZERO };
+                // A 0/1 factor instead of a branch: half the windows pass, unpredictably.
+                let on = T::from_f64((yp[q] > T::ZERO) as u8 as f64);
+                o[pos] += on * k * gp[q];
             }
         }
     }

@@ -339,21 +339,39 @@ impl Mode {
     }
 }
 
-/// Inverted dropout with a mask drawn from `seed` (ChaCha8), on the host.
+/// Inverted dropout with a mask drawn from `seed`, on the host: element i is dropped when
+/// the SplitMix64 hash of (seed, i) falls below p (a counter-based generator: each element
+/// is one cheap hash, so the mask costs a tenth of a sequential ChaCha stream).
 fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
-    use rand::{Rng, SeedableRng};
     if p == 0.0 {
         return Ok(xs.clone());
     }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let keep = 1.0 / (1.0 - p);
-    let mask: Vec<f32> = (0..xs.elem_count())
-        .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+    // Compare the top 32 bits of the hash with p 2^32.
+    let threshold = (p as f64 * 4294967296.0) as u64;
+    let base = splitmix64(seed);
+    let mask: Vec<f32> = (0..xs.elem_count() as u64)
+        .map(|i| {
+            let h = splitmix64(base ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            if (h >> 32) < threshold {
+                0.0
+            } else {
+                keep
+            }
+        })
         .collect();
     let mask = Tensor::from_vec(mask, xs.shape(), &candle_core::Device::Cpu)?
         .to_dtype(xs.dtype())?
         .to_device(xs.device())?;
     xs * mask
+}
+
+/// The SplitMix64 finalizer: a bijective 64-bit mix.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 impl Trunk {
@@ -551,4 +569,29 @@ pub fn parameter_count(varmap: &candle_nn::VarMap) -> usize {
             .sum()
     });
     data.unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::seeded_dropout;
+    use candle_core::{Device, Tensor};
+
+    #[test]
+    fn dropout_drops_p_of_the_elements_and_is_a_function_of_its_seed() {
+        let x = Tensor::ones((128, 1024), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let a = seeded_dropout(&x, 0.3, 5).unwrap().flatten_all().unwrap();
+        let a: Vec<f32> = a.to_vec1().unwrap();
+        let dropped = a.iter().filter(|v| **v == 0.0).count() as f64 / a.len() as f64;
+        // 131,072 Bernoulli(0.3) draws: the standard deviation of the share is 0.0013.
+        assert!((dropped - 0.3).abs() < 0.006, "dropped {dropped}");
+        assert!(a
+            .iter()
+            .all(|v| *v == 0.0 || (*v - 1.0 / 0.7).abs() < 1e-6));
+        let again: Vec<f32> = seeded_dropout(&x, 0.3, 5).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, again);
+        let other: Vec<f32> = seeded_dropout(&x, 0.3, 6).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let same = a.iter().zip(&other).filter(|(p, q)| p == q).count() as f64 / a.len() as f64;
+        // Independent masks agree on 0.3^2 + 0.7^2 = 58% of the elements.
+        assert!((same - 0.58).abs() < 0.01, "masks of seeds 5 and 6 agree on {same}");
+    }
 }
