@@ -112,12 +112,18 @@ fn fused() {
         ("block2 32->64 @16", mk(32, 64, 1, true), 16),
         ("block3 64->64 @8", mk(64, 64, 1, true), 8),
     ] {
+        if let Ok(only) = std::env::var("ONLY") {
+            if !name.contains(&only) {
+                continue;
+            }
+        }
         let x = r(&[128, b.ci, hw, hw]);
         let xv = Var::from_tensor(&x).unwrap();
         let x = if b.ci <= 3 { x } else { xv.as_tensor().clone() };
         let p = Var::from_tensor(&r(&[b.packed_len()])).unwrap();
         let mut best = (f64::MAX, f64::MAX);
-        for _ in 0..10 {
+        let reps: usize = std::env::var("REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+        for _ in 0..reps {
             let t = Instant::now();
             let y = x.apply_op2(p.as_tensor(), b.clone()).unwrap();
             let t1 = t.elapsed().as_secs_f64();

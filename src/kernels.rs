@@ -326,6 +326,23 @@ fn lane_sum<T: Elem>(x: &[T]) -> T {
     acc.iter().fold(s, |a, v| a + *v)
 }
 
+/// sum a b, over independent lanes.
+#[inline(always)]
+fn lane_dot<T: Elem>(a: &[T], b: &[T]) -> T {
+    let mut acc = [T::ZERO; LANES];
+    let (mut ia, mut ib) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    for (ca, cb) in (&mut ia).zip(&mut ib) {
+        for i in 0..LANES {
+            acc[i] += ca[i] * cb[i];
+        }
+    }
+    let mut s = T::ZERO;
+    for (x, y) in ia.remainder().iter().zip(ib.remainder()) {
+        s += *x * *y;
+    }
+    acc.iter().fold(s, |a, v| a + *v)
+}
+
 /// (sum x, sum x^2), over independent lanes.
 #[inline(always)]
 fn lane_sum_sq<T: Elem>(x: &[T]) -> (T, T) {
@@ -1744,26 +1761,25 @@ fn bn_sums_sample_impl<T: Elem>(
     (co, ohw): (usize, usize),
     part: &mut [f64],
 ) {
+    // g' first (an elementwise select, which vectorizes), then two lane reductions.
+    let mut gm = [T::ZERO; 256];
     for ch in 0..co {
-        let r = ch * ohw..(ch + 1) * ohw;
-        let (mut a, mut ah) = ([T::ZERO; LANES], [T::ZERO; LANES]);
-        let (yr, gr, hr) = (&y[r.clone()], &g[r.clone()], &hmax[r]);
-        let mut it = yr.chunks_exact(LANES).zip(gr.chunks_exact(LANES)).zip(hr.chunks_exact(LANES));
-        for ((yc, gc), hc) in &mut it {
-            for i in 0..LANES {
-                let gv = if yc[i] > T::ZERO { gc[i] } else { T::ZERO };
-                a[i] += gv;
-                ah[i] += gv * hc[i];
+        let (mut a, mut ah) = (T::ZERO, T::ZERO);
+        let mut start = ch * ohw;
+        while start < (ch + 1) * ohw {
+            let len = gm.len().min((ch + 1) * ohw - start);
+            let r = start..start + len;
+            let (yr, gr, hr) = (&y[r.clone()], &g[r.clone()], &hmax[r]);
+            let gm = &mut gm[..len];
+            for ((o, yv), gv) in gm.iter_mut().zip(yr).zip(gr) {
+                *o = if *yv > T::ZERO { *gv } else { T::ZERO };
             }
+            a += lane_sum(gm);
+            ah += lane_dot(gm, hr);
+            start += len;
         }
-        let tail = yr.len() - yr.len() % LANES;
-        for i in tail..yr.len() {
-            let gv = if yr[i] > T::ZERO { gr[i] } else { T::ZERO };
-            a[0] += gv;
-            ah[0] += gv * hr[i];
-        }
-        part[ch] = a.iter().map(|v| v.to_f64()).sum();
-        part[co + ch] = ah.iter().map(|v| v.to_f64()).sum();
+        part[ch] = a.to_f64();
+        part[co + ch] = ah.to_f64();
     }
 }
 
