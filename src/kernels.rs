@@ -1331,7 +1331,6 @@ struct Packed<'a, T> {
 
 /// relu(k h + s) of one plane, max-pooled 2x2 into `out`, with the position (0..4 in the
 /// window, the first maximum) of each maximum in `argmax` and the value of h there in `hmax`.
-/// `rows` holds two rows.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn bn_relu_pool_plane<T: Elem>(
@@ -1340,13 +1339,11 @@ fn bn_relu_pool_plane<T: Elem>(
     s: T,
     h: usize,
     w: usize,
-    rows: &mut [T],
     out: &mut [T],
     argmax: &mut [u8],
     hmax: &mut [T],
 ) {
     let (oh, ow) = (h / 2, w / 2);
-    let _ = rows;
     let relu = |v: T| {
         let t = k * v + s;
         if t > T::ZERO {
@@ -1433,7 +1430,7 @@ impl FusedBlock {
                         let xs = &x[s * ci * hw..(s + 1) * ci * hw];
                         let mut part = [0.0f64; 0];
                         conv_sample(self, xs, &p, (h, w), &mut sc, &mut h1, &mut h2, &mut part);
-                        pool_sample(self, &h2, ss, (h, w), &mut sc.rows, o, &mut am, &mut hm);
+                        pool_sample(self, &h2, ss, (h, w), o, &mut am, &mut hm);
                     }
                 });
             return out;
@@ -1531,14 +1528,13 @@ impl FusedBlock {
             .zip(acts.hmax.par_chunks_mut(run * co * ohw))
             .zip(acts.h2.par_chunks(run * co * hw))
             .for_each(|(((o, am), hm), h2)| {
-                let mut rows = vec![T::ZERO; 2 * w];
                 for (((o, am), hm), h2) in o
                     .chunks_mut(co * ohw)
                     .zip(am.chunks_mut(co * ohw))
                     .zip(hm.chunks_mut(co * ohw))
                     .zip(h2.chunks(co * hw))
                 {
-                    pool_sample(self, h2, ss, (h, w), &mut rows, o, am, hm);
+                    pool_sample(self, h2, ss, (h, w), o, am, hm);
                 }
             });
     }
@@ -1706,7 +1702,6 @@ multiversion! {
         h2: &[T],
         ss: (&[T], &[T]),
         hw: (usize, usize),
-        rows: &mut [T],
         out: &mut [T],
         argmax: &mut [u8],
         hmax: &mut [T],
@@ -1720,7 +1715,6 @@ fn pool_sample_impl<T: Elem>(
     h2: &[T],
     (scale, shift): (&[T], &[T]),
     (h, w): (usize, usize),
-    rows: &mut [T],
     out: &mut [T],
     argmax: &mut [u8],
     hmax: &mut [T],
@@ -1733,7 +1727,6 @@ fn pool_sample_impl<T: Elem>(
             shift[ch],
             h,
             w,
-            rows,
             &mut out[ch * ohw..(ch + 1) * ohw],
             &mut argmax[ch * ohw..(ch + 1) * ohw],
             &mut hmax[ch * ohw..(ch + 1) * ohw],
@@ -1881,7 +1874,6 @@ fn sample_bwd_impl<T: Elem>(
 struct Scratch<T> {
     col: Vec<T>,
     dw: DepthwiseScratch<T>,
-    rows: Vec<T>,
 }
 
 impl<T: Elem> Scratch<T> {
@@ -1890,7 +1882,6 @@ impl<T: Elem> Scratch<T> {
         Scratch {
             col: vec![T::ZERO; if blk.k == 3 { kk * h * w } else { 0 }],
             dw: DepthwiseScratch::new(h, w),
-            rows: vec![T::ZERO; 2 * w],
         }
     }
 }
