@@ -122,7 +122,10 @@ fn fused() {
         let x = if b.ci <= 3 { x } else { xv.as_tensor().clone() };
         let p = Var::from_tensor(&r(&[b.packed_len()])).unwrap();
         let mut best = (f64::MAX, f64::MAX);
-        let reps: usize = std::env::var("REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+        let reps: usize = std::env::var("REPS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(10);
         for _ in 0..reps {
             let t = Instant::now();
             let y = x.apply_op2(p.as_tensor(), b.clone()).unwrap();

@@ -53,7 +53,10 @@ impl HyperBank {
         let mut acts = vec![x.to_vec()];
         let mut off = 0;
         for (l, &(fi, fo)) in dims.iter().enumerate() {
-            let (w, b) = (&p[off..off + fo * fi], &p[off + fo * fi..off + fo * fi + fo]);
+            let (w, b) = (
+                &p[off..off + fo * fi],
+                &p[off + fo * fi..off + fo * fi + fo],
+            );
             off += fo * fi + fo;
             let mut z = vec![T::ZERO; m * fo];
             for row in z.chunks_mut(fo) {

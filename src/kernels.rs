@@ -51,7 +51,10 @@ fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a 
 }
 
 /// Runs `f` on the host slices of CPU tensors, without copying the contiguous ones.
-pub(crate) fn with_slices<T: Elem, R>(ts: &[&Tensor], f: impl FnOnce(&[&[T]]) -> R) -> candle_core::Result<R> {
+pub(crate) fn with_slices<T: Elem, R>(
+    ts: &[&Tensor],
+    f: impl FnOnce(&[&[T]]) -> R,
+) -> candle_core::Result<R> {
     let owned: Vec<Tensor> = ts
         .iter()
         .map(|t| t.contiguous())
@@ -297,7 +300,6 @@ macro_rules! multiversion {
     };
 }
 pub(crate) use multiversion;
-
 
 /// True when the CPU has AVX2 and FMA (detected once, then cached by std).
 #[cfg(target_arch = "x86_64")]
@@ -827,9 +829,7 @@ impl DepthwiseConv3x3 {
         let mut out = vec![T::ZERO; x.len()];
         out.par_chunks_mut(chw).enumerate().for_each_init(
             || DepthwiseScratch::new(h, wd),
-            |sc, (s, o)| {
-                depthwise_fwd(&x[s * chw..(s + 1) * chw], w, bias, (c, h, wd), sc, o)
-            },
+            |sc, (s, o)| depthwise_fwd(&x[s * chw..(s + 1) * chw], w, bias, (c, h, wd), sc, o),
         );
         out
     }
@@ -1353,16 +1353,26 @@ fn bn_relu_pool_plane<T: Elem>(
         }
     };
     for y in 0..oh {
-        let (o, am) = (&mut out[y * ow..(y + 1) * ow], &mut argmax[y * ow..(y + 1) * ow]);
+        let (o, am) = (
+            &mut out[y * ow..(y + 1) * ow],
+            &mut argmax[y * ow..(y + 1) * ow],
+        );
         let hm = &mut hmax[y * ow..(y + 1) * ow];
-        let (h0, h1) = (&h2[2 * y * w..2 * y * w + 2 * ow], &h2[(2 * y + 1) * w..(2 * y + 1) * w + 2 * ow]);
+        let (h0, h1) = (
+            &h2[2 * y * w..2 * y * w + 2 * ow],
+            &h2[(2 * y + 1) * w..(2 * y + 1) * w + 2 * ow],
+        );
         // Selects only (no branches, no indexing by the result), so that it vectorizes.
         for xx in 0..ow {
             let (va, vb, vc, vd) = (h0[2 * xx], h0[2 * xx + 1], h1[2 * xx], h1[2 * xx + 1]);
             let (a, b, c, d) = (relu(va), relu(vb), relu(vc), relu(vd));
             let (m1, i1, h1v) = if b > a { (b, 1u8, vb) } else { (a, 0u8, va) };
             let (m2, i2, h2v) = if d > c { (d, 3u8, vd) } else { (c, 2u8, vc) };
-            let (m, i, hv) = if m2 > m1 { (m2, i2, h2v) } else { (m1, i1, h1v) };
+            let (m, i, hv) = if m2 > m1 {
+                (m2, i2, h2v)
+            } else {
+                (m1, i1, h1v)
+            };
             o[xx] = m;
             am[xx] = i;
             hm[xx] = hv;
@@ -1814,7 +1824,10 @@ fn sample_bwd_impl<T: Elem>(
     // gh2 = alpha h2 + beta, plus k g at each maximum the ReLU passed.
     for ch in 0..co {
         let (k, alpha, beta) = coef[ch];
-        let (o, hv) = (&mut sb.gh2[ch * hw..(ch + 1) * hw], &h2[ch * hw..(ch + 1) * hw]);
+        let (o, hv) = (
+            &mut sb.gh2[ch * hw..(ch + 1) * hw],
+            &h2[ch * hw..(ch + 1) * hw],
+        );
         for (o, hv) in o.iter_mut().zip(hv) {
             *o = alpha * *hv + beta;
         }

@@ -59,7 +59,11 @@ impl Mlp {
             out.push(l.weight().flatten_all()?);
             match l.bias() {
                 Some(b) => out.push(b.clone()),
-                None => out.push(Tensor::zeros(l.weight().dim(0)?, l.weight().dtype(), l.weight().device())?),
+                None => out.push(Tensor::zeros(
+                    l.weight().dim(0)?,
+                    l.weight().dtype(),
+                    l.weight().device(),
+                )?),
             }
         }
         Ok(out)

@@ -584,14 +584,25 @@ mod tests {
         let dropped = a.iter().filter(|v| **v == 0.0).count() as f64 / a.len() as f64;
         // 131,072 Bernoulli(0.3) draws: the standard deviation of the share is 0.0013.
         assert!((dropped - 0.3).abs() < 0.006, "dropped {dropped}");
-        assert!(a
-            .iter()
-            .all(|v| *v == 0.0 || (*v - 1.0 / 0.7).abs() < 1e-6));
-        let again: Vec<f32> = seeded_dropout(&x, 0.3, 5).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(a.iter().all(|v| *v == 0.0 || (*v - 1.0 / 0.7).abs() < 1e-6));
+        let again: Vec<f32> = seeded_dropout(&x, 0.3, 5)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_eq!(a, again);
-        let other: Vec<f32> = seeded_dropout(&x, 0.3, 6).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let other: Vec<f32> = seeded_dropout(&x, 0.3, 6)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let same = a.iter().zip(&other).filter(|(p, q)| p == q).count() as f64 / a.len() as f64;
         // Independent masks agree on 0.3^2 + 0.7^2 = 58% of the elements.
-        assert!((same - 0.58).abs() < 0.01, "masks of seeds 5 and 6 agree on {same}");
+        assert!(
+            (same - 0.58).abs() < 0.01,
+            "masks of seeds 5 and 6 agree on {same}"
+        );
     }
 }

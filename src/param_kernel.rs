@@ -4,6 +4,9 @@
 //! and a graph node). The tensor-op path stays the general case (any device) and the
 //! reference this op is tested against.
 
+// Per-sample matrix loops index several n x n arrays at once.
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;
@@ -105,7 +108,11 @@ impl FusedSynaptic {
         }
         for i in 0..nn {
             let (row, col) = (i / n, i % n);
-            let eye = if row == col { T::from_f64(1.0) } else { T::ZERO };
+            let eye = if row == col {
+                T::from_f64(1.0)
+            } else {
+                T::ZERO
+            };
             sm.a[i] = eye + m[i];
             sm.s[i] = eye - m[i];
         }
@@ -195,9 +202,7 @@ impl FusedSynaptic {
         }
         gemm(dz, n, n, n, z, false, sym, false, false);
         // R = scale V^T V + eps I, scale = r_max / (r_max + ||V||_F^2).
-        let dscale: f64 = (0..nn)
-            .map(|i| dr[i].to_f64() * sm.vtv[i].to_f64())
-            .sum();
+        let dscale: f64 = (0..nn).map(|i| dr[i].to_f64() * sm.vtv[i].to_f64()).sum();
         let sc = T::from_f64(sm.scale);
         for i in 0..n {
             for j in 0..n {

@@ -188,7 +188,10 @@ fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)>
 /// without gradients (they serve the certificates).
 fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<Synaptic> {
     let flat = |t: &Tensor| t.reshape((b, n * n));
-    let packed = Tensor::cat(&[&free.d, &flat(&free.z)?, &flat(&free.y)?, &flat(&free.v)?], 1)?;
+    let packed = Tensor::cat(
+        &[&free.d, &flat(&free.z)?, &flat(&free.y)?, &flat(&free.v)?],
+        1,
+    )?;
     synaptic_packed(&packed, n, cfg)
 }
 

@@ -54,7 +54,12 @@ fn fused_parameterization_matches_the_tensor_ops() {
                 assert!(relative(&fast.r, &slow.r) < tol, "R: {what}");
                 assert!(relative(&fast.q, &slow.q) < tol, "q: {what}");
                 let grads = |w: &Tensor| {
-                    let g = (w * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+                    let g = (w * &weights)
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .backward()
+                        .unwrap();
                     vars.iter()
                         .map(|v| g.get(v.as_tensor()).unwrap().clone())
                         .collect::<Vec<_>>()
@@ -82,7 +87,9 @@ fn fused_parameterization_reports_non_finite_inputs() {
     let mut z = f.z.to_vec3::<f64>().unwrap();
     z[1][2][3] = f64::NAN;
     f.z = Tensor::new(z, &candle_core::Device::Cpu).unwrap();
-    let err = synaptic_matrix(&f, &ParamConfig::default()).unwrap_err().to_string();
+    let err = synaptic_matrix(&f, &ParamConfig::default())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("sample 1"), "{err}");
 }
 
@@ -90,7 +97,11 @@ fn fused_parameterization_reports_non_finite_inputs() {
 fn fused_hypernetworks_match_the_candle_mlps() {
     use candle_nn::{VarBuilder, VarMap};
     use contractive_deq::{ContractiveDeq, DeqConfig};
-    for (hidden, n, input) in [(vec![16, 16], 6usize, 24usize), (vec![3, 5, 2], 4, 7), (vec![], 3, 5)] {
+    for (hidden, n, input) in [
+        (vec![16, 16], 6usize, 24usize),
+        (vec![3, 5, 2], 4, 7),
+        (vec![], 3, 5),
+    ] {
         let mut runs = Vec::new();
         for fast in [true, false] {
             let vm = VarMap::new();
@@ -104,7 +115,8 @@ fn fused_hypernetworks_match_the_candle_mlps() {
             let deq = ContractiveDeq::new(input, cfg, vb).unwrap();
             let vars = common::sorted_vars(&vm);
             for (i, (_, v)) in vars.iter().enumerate() {
-                v.set(&randn(&mut rng(300 + i as u64), v.dims(), 0.4)).unwrap();
+                v.set(&randn(&mut rng(300 + i as u64), v.dims(), 0.4))
+                    .unwrap();
             }
             let u = randn(&mut rng(9), &[5, input], 1.0);
             let (syn, b) = deq.synaptic(&u).unwrap();
@@ -123,7 +135,11 @@ fn fused_hypernetworks_match_the_candle_mlps() {
         assert!(relative(&runs[0].0, &runs[1].0) < 1e-12, "W: {what}");
         assert!(relative(&runs[0].1, &runs[1].1) < 1e-12, "B: {what}");
         for ((name, a), (_, e)) in runs[0].2.iter().zip(&runs[1].2) {
-            assert!(relative(a, e) < 1e-9, "dL/d{name}: {what}: {}", relative(a, e));
+            assert!(
+                relative(a, e) < 1e-9,
+                "dL/d{name}: {what}: {}",
+                relative(a, e)
+            );
         }
     }
 }
