@@ -44,8 +44,8 @@ struct Sample<T> {
     vtv: Vec<T>,
     /// q (n).
     q: Vec<T>,
-    /// I + M, for the backward's transposed solve.
-    a: Vec<T>,
+    /// (I + M)^-1, for the backward.
+    ainv: Vec<T>,
     /// The scale of V^T V in R, and ||V||_F^2.
     scale: f64,
     fro2: f64,
@@ -61,7 +61,7 @@ impl<T: Elem> Sample<T> {
             r2: z(),
             vtv: z(),
             q: vec![T::ZERO; n],
-            a: z(),
+            ainv: z(),
             scale: 1.0,
             fro2: 0.0,
         }
@@ -94,7 +94,8 @@ impl FusedSynaptic {
         let nn = n * n;
         let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
         let cfg = &self.cfg;
-        // M = Z^T Z + eps I + Y - Y^T; A = I + M; S = A^-1 (I - M).
+        // M = Z^T Z + eps I + Y - Y^T; A = I + M; S = A^-1 (I - M) = 2 A^-1 - I (A and I - M
+        // commute). The explicit inverse makes the backward's transposed solve a product.
         let m = &mut sm.sr; // scratch until SR is computed
         gemm(m, n, n, n, z, true, z, false, false);
         for i in 0..n {
@@ -113,11 +114,21 @@ impl FusedSynaptic {
             } else {
                 T::ZERO
             };
-            sm.a[i] = eye + m[i];
-            sm.s[i] = eye - m[i];
+            sm.s[i] = eye + m[i];
+            sm.ainv[i] = eye;
         }
-        let lu = MatRef::from_row_major_slice(&sm.a, n, n).partial_piv_lu();
-        lu.solve_in_place_with_conj(Conj::No, MatMut::from_row_major_slice_mut(&mut sm.s, n, n));
+        let lu = MatRef::from_row_major_slice(&sm.s, n, n).partial_piv_lu();
+        let ainv = MatMut::from_row_major_slice_mut(&mut sm.ainv, n, n);
+        lu.solve_in_place_with_conj(Conj::No, ainv);
+        let two = T::from_f64(2.0);
+        for i in 0..nn {
+            let eye = if i / n == i % n {
+                T::from_f64(1.0)
+            } else {
+                T::ZERO
+            };
+            sm.s[i] = two * sm.ainv[i] - eye;
+        }
         // R = scale V^T V + eps I.
         gemm(&mut sm.vtv, n, n, n, v, true, v, false, false);
         let fro2: f64 = v.iter().map(|x| x.to_f64() * x.to_f64()).sum();
@@ -184,16 +195,15 @@ impl FusedSynaptic {
         gemm(dr, n, n, n, dr2, false, &sm.r, false, true);
         gemm(dr, n, n, n, &sm.r, false, dr2, false, true);
         // S = A^-1 (I - M), A = I + M: dB = A^-T dS, dM = -dB S^T - dB.
-        let lu = MatRef::from_row_major_slice(&sm.a, n, n).partial_piv_lu();
-        lu.solve_transpose_in_place_with_conj(Conj::No, MatMut::from_row_major_slice_mut(ds, n, n));
-        let db = &*ds;
+        gemm(dr2, n, n, n, &sm.ainv, true, ds, false, false);
+        let db = &*dr2;
         let dm = &mut *dsr;
         gemm(dm, n, n, n, db, false, &sm.s, true, false);
         for i in 0..nn {
             dm[i] = -(dm[i] + db[i]);
         }
         // M = Z^T Z + eps I + Y - Y^T: dZ = Z (dM + dM^T), dY = dM - dM^T.
-        let sym = &mut *dr2;
+        let sym = &mut *ds;
         for i in 0..n {
             for j in 0..n {
                 sym[i * n + j] = dm[i * n + j] + dm[j * n + i];
