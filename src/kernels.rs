@@ -1247,6 +1247,14 @@ pub struct FusedBlock {
     pub saved: SavedActivations,
 }
 
+/// Blocks without the depthwise stage whose convolution has at most this many inputs per
+/// output (ci k k) train from their input's Gram statistics instead of keeping the
+/// convolution output ([`FusedBlock::gram_forward`]). Measured (`cdeq bench`, `examples/ops`):
+/// MNIST's first block (ci k k = 9) trains faster that way (training step 5,556 against
+/// 4,869 images/s in one session); CIFAR-10's (27) does not, as the 27 x 27 Gram product costs
+/// what the saved memory traffic gains.
+const GRAM_MAX_K: usize = 9;
+
 /// What a training forward of a [`FusedBlock`] keeps for its backward (type-erased
 /// [`Activations`]), so that the backward does not recompute it.
 pub type SavedActivations = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
@@ -1261,6 +1269,9 @@ struct Activations<T> {
     argmax: Vec<u8>,
     /// The convolution output at each pooled maximum, B x Co x H/2 x W/2.
     hmax: Vec<T>,
+    /// Without the depthwise stage: the input's Gram statistics (G = sum cols cols^T, K x K,
+    /// and m = sum cols, K) instead of h2 (see [`FusedBlock::gram_forward`]).
+    gram: Option<(Vec<f64>, Vec<f64>)>,
 }
 
 impl<T: Elem> Activations<T> {
@@ -1445,11 +1456,186 @@ impl FusedBlock {
                 });
             return out;
         }
-        let acts = self.train_forward(x, &p, d, &mut out);
+        let acts = if !self.depthwise && ci * self.k * self.k <= GRAM_MAX_K {
+            self.gram_forward(x, &p, d, &mut out)
+        } else {
+            self.train_forward(x, &p, d, &mut out)
+        };
         if let Ok(mut g) = self.saved.lock() {
             *g = Some(Box::new(acts));
         }
         out
+    }
+
+    /// The training forward of a block without the depthwise stage (the first block) from the
+    /// Gram statistics of its input: h2 = W cols + b, so the batch-norm statistics follow from
+    /// G = sum cols cols^T and m = sum cols (K = ci k k values each), and the convolution is
+    /// then recomputed in cache for the pooling pass instead of being stored: at 32 x 32 with
+    /// one to three input channels, the 16 MB of h2 cost more to write and reread than the
+    /// convolution costs to redo.
+    fn gram_forward<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        (b, ci, h, w): (usize, usize, usize, usize),
+        out: &mut [T],
+    ) -> Activations<T> {
+        let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
+        let kk = ci * self.k * self.k;
+        let run = run_len(b);
+        let chunks = b.div_ceil(run);
+        // Per thread: G (K x K) and m (K), in f64.
+        let mut partial = vec![0.0f64; chunks * (kk * kk + kk)];
+        partial
+            .par_chunks_mut(kk * kk + kk)
+            .enumerate()
+            .for_each(|(t, part)| {
+                let mut col = vec![T::ZERO; kk * hw];
+                let mut gs = vec![T::ZERO; kk * kk];
+                for s in t * run..((t + 1) * run).min(b) {
+                    let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                    gram_sample(xs, (ci, self.k, h, w), &mut col, &mut gs, part);
+                }
+            });
+        let sums = reduce_chunks(&partial, kk * kk + kk);
+        let (g, m) = sums.split_at(kk * kk);
+        let n = (b * hw) as f64;
+        let (mut mean, mut var) = (vec![0.0; co], vec![0.0; co]);
+        for c in 0..co {
+            let wc: Vec<f64> = p.w[c * kk..(c + 1) * kk]
+                .iter()
+                .map(|v| v.to_f64())
+                .collect();
+            let bc = p.b[c].to_f64();
+            let wm: f64 = wc.iter().zip(m).map(|(a, b)| a * b).sum();
+            let mut wgw = 0.0;
+            for i in 0..kk {
+                let gi = &g[i * kk..(i + 1) * kk];
+                wgw += wc[i] * wc.iter().zip(gi).map(|(a, b)| a * b).sum::<f64>();
+            }
+            mean[c] = (wm + n * bc) / n;
+            let e2 = (wgw + 2.0 * bc * wm + n * bc * bc) / n;
+            var[c] = (e2 - mean[c] * mean[c]).max(0.0);
+        }
+        let mut acts = Activations {
+            h2: Vec::new(),
+            h1: Vec::new(),
+            argmax: pool::take::<u8>(b * co * ohw),
+            hmax: pool::take::<T>(b * co * ohw),
+            gram: Some((g.to_vec(), m.to_vec())),
+        };
+        let (scale, shift, _) = self.scale_shift(p, &mean, &var);
+        let ss = (&scale[..], &shift[..]);
+        out.par_chunks_mut(run * co * ohw)
+            .zip(acts.argmax.par_chunks_mut(run * co * ohw))
+            .zip(acts.hmax.par_chunks_mut(run * co * ohw))
+            .enumerate()
+            .for_each(|(t, ((o, am), hm))| {
+                let mut sc = Scratch::new(self, h, w);
+                let mut h2 = vec![T::ZERO; co * hw];
+                for (i, ((o, am), hm)) in o
+                    .chunks_mut(co * ohw)
+                    .zip(am.chunks_mut(co * ohw))
+                    .zip(hm.chunks_mut(co * ohw))
+                    .enumerate()
+                {
+                    let s = t * run + i;
+                    let xs = &x[s * ci * hw..(s + 1) * ci * hw];
+                    let mut nopart = [0.0f64; 0];
+                    conv_sample(self, xs, p, (h, w), &mut sc, &mut [], &mut h2, &mut nopart);
+                    pool_sample(self, &h2, ss, (h, w), o, am, hm);
+                }
+            });
+        if let Ok(mut st) = self.bn.batch_stats.lock() {
+            *st = Some((mean, var));
+        }
+        acts
+    }
+
+    /// The backward of [`Self::gram_forward`] (training, no input gradient): with gh2 =
+    /// k g' + alpha h2 + beta, dW = k-part + alpha (W G + b m^T) + beta m^T, where only the
+    /// sparse k g' (at the pooled maxima) meets the input's columns; h2 is never needed.
+    #[allow(clippy::too_many_arguments)]
+    fn gram_backward<T: Elem>(
+        &self,
+        x: &[T],
+        p: &Packed<T>,
+        y: &[T],
+        g: &[T],
+        acts: Activations<T>,
+        (mean, var): (&[f64], &[f64]),
+        (b, ci, h, w): (usize, usize, usize, usize),
+    ) -> Vec<T> {
+        let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
+        let kk = ci * self.k * self.k;
+        let n = (b * hw) as f64;
+        let (_, _, invstd) = self.scale_shift(p, mean, var);
+        let mut partial = vec![0.0f64; b * 2 * co];
+        partial
+            .par_chunks_mut(2 * co)
+            .enumerate()
+            .for_each(|(s, part)| {
+                let r = s * co * ohw..(s + 1) * co * ohw;
+                bn_sums_sample(&y[r.clone()], &g[r.clone()], &acts.hmax[r], (co, ohw), part);
+            });
+        let sums = reduce_chunks(&partial, 2 * co);
+        let (coef, dgamma, dbeta) =
+            bn_backward(p.gamma, mean, &invstd, &sums[..co], &sums[co..], n, true);
+        // A = sum_s (k g')_s cols_s^T, per thread.
+        let run = run_len(b);
+        let chunks = b.div_ceil(run);
+        let mut a_part = vec![T::ZERO; chunks * co * kk];
+        a_part
+            .par_chunks_mut(co * kk)
+            .enumerate()
+            .for_each(|(t, a)| {
+                let mut col = vec![T::ZERO; kk * hw];
+                let mut gsp = vec![T::ZERO; co * hw];
+                for s in t * run..((t + 1) * run).min(b) {
+                    let pooled = s * co * ohw..(s + 1) * co * ohw;
+                    sparse_grad_sample(
+                        &x[s * ci * hw..(s + 1) * ci * hw],
+                        (&acts.argmax[pooled.clone()], &y[pooled.clone()], &g[pooled]),
+                        &coef,
+                        (ci, co, self.k, h, w),
+                        (&mut col, &mut gsp),
+                        a,
+                    );
+                }
+            });
+        let a = reduce_chunks(&a_part, co * kk);
+        let (gm, m) = acts
+            .gram
+            .as_ref()
+            .map(|(g, m)| (&g[..], &m[..]))
+            .unwrap_or((&[], &[]));
+        let mut dwc = vec![T::ZERO; co * kk];
+        let mut db = vec![T::ZERO; co];
+        for c in 0..co {
+            let (_, alpha, beta) = coef[c];
+            let (alpha, beta) = (alpha.to_f64(), beta.to_f64());
+            let wc: Vec<f64> = p.w[c * kk..(c + 1) * kk]
+                .iter()
+                .map(|v| v.to_f64())
+                .collect();
+            let bc = p.b[c].to_f64();
+            for j in 0..kk {
+                // (W G)[c][j], G symmetric.
+                let wg: f64 = (0..kk).map(|i| wc[i] * gm[i * kk + j]).sum();
+                let v = a[c * kk + j].to_f64() + alpha * (wg + bc * m[j]) + beta * m[j];
+                dwc[c * kk + j] = T::from_f64(v);
+            }
+            let wm: f64 = wc.iter().zip(m).map(|(a, b)| a * b).sum();
+            let k = coef[c].0.to_f64();
+            db[c] = T::from_f64(k * sums[c] + alpha * (wm + bc * n) + beta * n);
+        }
+        acts.recycle();
+        // Packed order: conv weight, conv bias, gamma, beta.
+        let mut dp = dwc;
+        dp.extend(db);
+        dp.extend(dgamma.iter().map(|v| T::from_f64(*v)));
+        dp.extend(dbeta.iter().map(|v| T::from_f64(*v)));
+        dp
     }
 
     /// The training forward: batch statistics (written to `bn.batch_stats`), the pooled output
@@ -1484,6 +1670,7 @@ impl FusedBlock {
             h1: pool::take::<T>(b * h1_len),
             argmax: pool::take::<u8>(b * co * ohw),
             hmax: pool::take::<T>(b * co * ohw),
+            gram: None,
         };
         let run = run_len(b);
         let mut partial = vec![0.0f64; b * 2 * co];
@@ -1573,9 +1760,15 @@ impl FusedBlock {
             .ok()
             .and_then(|mut g| g.take())
             .and_then(|b| b.downcast::<Activations<T>>().ok())
-            .map(|b| *b)
-            .filter(|a| a.h2.len() == b * co * hw && a.h1.len() == b * h1_len);
+            .map(|b| *b);
         let stats = self.bn.batch_stats.lock().ok().and_then(|g| g.clone());
+        let kept = match (kept, &stats) {
+            (Some(a), Some(st)) if a.gram.is_some() && train && !want_dx => {
+                let dp = self.gram_backward(x, &p, y, g, a, (&st.0, &st.1), d);
+                return (Vec::new(), dp);
+            }
+            (kept, _) => kept.filter(|a| a.h2.len() == b * co * hw && a.h1.len() == b * h1_len),
+        };
         let (acts, (mean, var)) = match (kept, stats) {
             (Some(a), Some(st)) if train => (a, st),
             (kept, _) => {
@@ -1660,6 +1853,91 @@ impl FusedBlock {
         self.pool_pass(&mut acts, p, (&stats.0, &stats.1), d, &mut out);
         (acts, stats)
     }
+}
+
+multiversion! {
+    /// Adds one sample's Gram statistics of its convolution columns to `part` = [G (K x K),
+    /// m (K)] (f64); `col` (K x HW) and `gs` (K x K) are scratch.
+    fn gram_sample => gram_sample_impl<T>(
+        xs: &[T],
+        dims: (usize, usize, usize, usize),
+        col: &mut [T],
+        gs: &mut [T],
+        part: &mut [f64],
+    )
+}
+
+#[inline(always)]
+fn gram_sample_impl<T: Elem>(
+    xs: &[T],
+    (ci, k, h, w): (usize, usize, usize, usize),
+    col: &mut [T],
+    gs: &mut [T],
+    part: &mut [f64],
+) {
+    let (hw, kk) = (h * w, ci * k * k);
+    let cols: &[T] = if k == 3 {
+        im2col3(xs, ci, h, w, col);
+        col
+    } else {
+        xs
+    };
+    gemm(gs, kk, kk, hw, cols, false, cols, true, false);
+    let (pg, pm) = part.split_at_mut(kk * kk);
+    for (a, v) in pg.iter_mut().zip(gs.iter()) {
+        *a += v.to_f64();
+    }
+    for (j, a) in pm.iter_mut().enumerate() {
+        *a += lane_sum(&cols[j * hw..(j + 1) * hw]).to_f64();
+    }
+}
+
+multiversion! {
+    /// Adds one sample's (k g') cols^T to `a` (Co x K), with k g' scattered to the pooled
+    /// maxima the ReLU passed; `col` and `gsp` (Co x HW) are scratch.
+    fn sparse_grad_sample => sparse_grad_sample_impl<T>(
+        xs: &[T],
+        pooled: (&[u8], &[T], &[T]),
+        coef: &[(T, T, T)],
+        dims: (usize, usize, usize, usize, usize),
+        scratch: (&mut [T], &mut [T]),
+        a: &mut [T],
+    )
+}
+
+#[inline(always)]
+fn sparse_grad_sample_impl<T: Elem>(
+    xs: &[T],
+    (argmax, y, g): (&[u8], &[T], &[T]),
+    coef: &[(T, T, T)],
+    (ci, co, k, h, w): (usize, usize, usize, usize, usize),
+    (col, gsp): (&mut [T], &mut [T]),
+    a: &mut [T],
+) {
+    let (hw, ow, ohw, kk) = (h * w, w / 2, (h / 2) * (w / 2), ci * k * k);
+    gsp.fill(T::ZERO);
+    for ch in 0..co {
+        let kc = coef[ch].0;
+        let o = &mut gsp[ch * hw..(ch + 1) * hw];
+        let pl = ch * ohw..(ch + 1) * ohw;
+        let (yp, ap, gp) = (&y[pl.clone()], &argmax[pl.clone()], &g[pl]);
+        for yy in 0..ohw / ow.max(1) {
+            for xx in 0..ow {
+                let q = yy * ow + xx;
+                let am = ap[q] as usize;
+                let pos = (2 * yy + (am >> 1)) * w + 2 * xx + (am & 1);
+                let on = T::from_f64((yp[q] > T::ZERO) as u8 as f64);
+                o[pos] += on * kc * gp[q];
+            }
+        }
+    }
+    let cols: &[T] = if k == 3 {
+        im2col3(xs, ci, h, w, col);
+        col
+    } else {
+        xs
+    };
+    gemm(a, co, kk, hw, gsp, false, cols, true, true);
 }
 
 multiversion! {

@@ -22,12 +22,30 @@ fn check(
     fast: impl Fn(&[Tensor]) -> Tensor,
     reference: impl Fn(&[Tensor]) -> Tensor,
 ) {
+    check_with(name, dtype, inputs, 0, fast, reference)
+}
+
+/// As [`check`], with the first `constants` inputs plain tensors (no gradient: the kernels
+/// may then take another path, as the first trunk block does for the images).
+fn check_with(
+    name: &str,
+    dtype: DType,
+    inputs: Vec<Tensor>,
+    constants: usize,
+    fast: impl Fn(&[Tensor]) -> Tensor,
+    reference: impl Fn(&[Tensor]) -> Tensor,
+) {
     let tol = if dtype == DType::F64 { 1e-10 } else { 1e-4 };
-    let vars: Vec<Var> = inputs
+    let ts: Vec<Tensor> = inputs.iter().map(|t| t.to_dtype(dtype).unwrap()).collect();
+    let vars: Vec<Var> = ts[constants..]
         .iter()
-        .map(|t| Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap())
+        .map(|t| Var::from_tensor(t).unwrap())
         .collect();
-    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let ts: Vec<Tensor> = ts[..constants]
+        .iter()
+        .cloned()
+        .chain(vars.iter().map(|v| v.as_tensor().clone()))
+        .collect();
     let (yf, yr) = (fast(&ts), reference(&ts));
     assert_eq!(yf.dims(), yr.dims(), "{name}: shapes");
     let e = max_rel(&yf, &yr);
@@ -43,7 +61,8 @@ fn check(
         let e = max_rel(a, b);
         assert!(
             e < tol * 10.0,
-            "{name} {dtype:?}: gradient of input {i}: relative error {e:e}"
+            "{name} {dtype:?}: gradient of input {}: relative error {e:e}",
+            i + constants
         );
     }
 }
@@ -278,7 +297,8 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
         .into_iter()
         .enumerate()
         {
-            for train in [true, false] {
+            for (train, image_input) in [(true, false), (true, true), (false, false), (false, true)]
+            {
                 let mut r = rng(40 + seed as u64);
                 let (rm, rv): (Vec<f64>, Vec<f64>) = (
                     (0..co).map(|i| 0.1 * i as f64).collect(),
@@ -310,10 +330,11 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
                     Tensor::new(rm.as_slice(), &candle_core::Device::Cpu).unwrap(),
                     Tensor::new(rv.as_slice(), &candle_core::Device::Cpu).unwrap(),
                 );
-                check(
-                    &format!("fused block {b}x{ci}x{h}x{w} -> {co}, k={k}, depthwise={depthwise}, train={train}"),
+                check_with(
+                    &format!("fused block {b}x{ci}x{h}x{w} -> {co}, k={k}, depthwise={depthwise}, train={train}, input without gradient={image_input}"),
                     dtype,
                     vec![x, params],
+                    image_input as usize,
                     |t| kernels::fused_block(&t[0], &t[1], blk.clone()).unwrap(),
                     |t| {
                         let p = &t[1];
