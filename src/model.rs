@@ -339,31 +339,94 @@ impl Mode {
     }
 }
 
-/// Inverted dropout with a mask drawn from `seed`, on the host: element i is dropped when
-/// the SplitMix64 hash of (seed, i) falls below p (a counter-based generator: each element
-/// is one cheap hash, so the mask costs a tenth of a sequential ChaCha stream).
+/// Inverted dropout with a mask drawn from `seed`: element i is dropped when the SplitMix64
+/// hash of (seed, i) falls below p (a counter-based generator: each element is one cheap
+/// hash, and the mask need not be stored). On the CPU one custom op applies it (and
+/// recomputes it in the backward); elsewhere the mask is built on the host and multiplied.
 fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
     if p == 0.0 {
         return Ok(xs.clone());
     }
-    let keep = 1.0 / (1.0 - p);
-    // Compare the top 32 bits of the hash with p 2^32.
-    let threshold = (p as f64 * 4294967296.0) as u64;
-    let base = splitmix64(seed);
-    let mask: Vec<f32> = (0..xs.elem_count() as u64)
-        .map(|i| {
-            let h = splitmix64(base ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            if (h >> 32) < threshold {
-                0.0
-            } else {
-                keep
-            }
-        })
-        .collect();
+    let op = SeededDropout { p, seed };
+    let cpu_float = matches!(
+        xs.dtype(),
+        candle_core::DType::F32 | candle_core::DType::F64
+    );
+    if xs.device().is_cpu() && cpu_float {
+        return xs.contiguous()?.apply_op1(op);
+    }
+    let mask: Vec<f32> = (0..xs.elem_count()).map(|i| op.factor(i)).collect();
     let mask = Tensor::from_vec(mask, xs.shape(), &candle_core::Device::Cpu)?
         .to_dtype(xs.dtype())?
         .to_device(xs.device())?;
     xs * mask
+}
+
+/// The dropout mask as a CPU op: y = x m, dL/dx = m dL/dy, m recomputed from (seed, index).
+#[derive(Debug, Clone, Copy)]
+struct SeededDropout {
+    p: f32,
+    seed: u64,
+}
+
+impl SeededDropout {
+    /// The mask's value at element i: 0 or 1 / (1 - p).
+    fn factor(&self, i: usize) -> f32 {
+        self.factor_from(splitmix64(self.seed), i)
+    }
+
+    /// [`Self::factor`] with the seed's hash computed once.
+    #[inline(always)]
+    fn factor_from(&self, base: u64, i: usize) -> f32 {
+        // Compare the top 32 bits of the hash with p 2^32.
+        let threshold = (self.p as f64 * 4294967296.0) as u64;
+        let h = splitmix64(base ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let keep = ((h >> 32) >= threshold) as u8 as f32;
+        keep / (1.0 - self.p)
+    }
+
+    fn apply<T: candle_core::WithDType>(&self, x: &[T]) -> Vec<T> {
+        use rayon::prelude::*;
+        let base = splitmix64(self.seed);
+        let mut out = vec![T::zero(); x.len()];
+        const CHUNK: usize = 16384;
+        out.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .enumerate()
+            .for_each(|(c, (o, x))| {
+                for (j, (o, v)) in o.iter_mut().zip(x).enumerate() {
+                    *o = *v * T::from_f64(self.factor_from(base, c * CHUNK + j) as f64);
+                }
+            });
+        out
+    }
+}
+
+impl candle_core::CustomOp1 for SeededDropout {
+    fn name(&self) -> &'static str {
+        "seeded-dropout"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        let (a, b) = l
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("dropout: input must be contiguous".into()))?;
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(self.apply(&v[a..b])),
+            CpuStorage::F64(v) => CpuStorage::F64(self.apply(&v[a..b])),
+            _ => candle_core::bail!("dropout: f32 or f64 expected"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(g.contiguous()?.apply_op1(*self)?))
+    }
 }
 
 /// The SplitMix64 finalizer: a bijective 64-bit mix.
@@ -592,6 +655,26 @@ mod tests {
             .to_vec1()
             .unwrap();
         assert_eq!(a, again);
+        // The host mask (the path of other devices) is the same mask.
+        let op = super::SeededDropout { p: 0.3, seed: 5 };
+        let host: Vec<f32> = (0..a.len()).map(|i| op.factor(i)).collect();
+        assert_eq!(a, host);
+        // The backward multiplies by the same mask.
+        let v = candle_core::Var::from_tensor(&x).unwrap();
+        let g = seeded_dropout(v.as_tensor(), 0.3, 5)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gx: Vec<f32> = g
+            .get(v.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(gx, a);
         let other: Vec<f32> = seeded_dropout(&x, 0.3, 6)
             .unwrap()
             .flatten_all()
