@@ -271,31 +271,35 @@ fn conv_sample_bwd<T: Elem>(
     }
 }
 
-/// Defines `$name`, which runs the `#[inline(always)]` function `$imp` compiled for AVX2 + FMA
-/// when the CPU has them (8 f32 lanes instead of SSE2's 4), else as compiled. `$imp` and the
-/// `#[inline(always)]` helpers it calls are inlined into the `#[target_feature]` twin, so that
-/// their loops (written to vectorize: elementwise, or reductions over independent lanes) are
-/// compiled for AVX2. (A closure passed to a `#[target_feature]` function is not reliably
-/// inlined into it: large ones stay baseline code.)
+/// Defines the function `$name` with the given body, compiled twice: as is, and for AVX2 + FMA
+/// (8 f32 lanes instead of SSE2's 4), the latter chosen at run time when the CPU has them.
+/// The body and the `#[inline(always)]` helpers it calls are inlined into the
+/// `#[target_feature]` twin, so that their loops (written to vectorize: elementwise, or
+/// reductions over independent lanes, selects instead of branches) are compiled for AVX2. (A
+/// closure handed to a `#[target_feature]` function is not reliably inlined into it: large
+/// ones stay baseline code.)
 macro_rules! multiversion {
-    ($(#[$attr:meta])* fn $name:ident => $imp:ident<$T:ident>($($a:ident: $t:ty),* $(,)?)) => {
+    ($(#[$attr:meta])* fn $name:ident<$T:ident>($($a:ident: $t:ty),* $(,)?) $body:block) => {
         $(#[$attr])*
         #[allow(clippy::too_many_arguments)]
         #[inline]
         fn $name<$T: Elem>($($a: $t),*) {
+            #[allow(clippy::too_many_arguments)]
+            #[inline(always)]
+            fn imp<$T: Elem>($($a: $t),*) $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 fn avx2<$T: Elem>($($a: $t),*) {
-                    $imp($($a),*)
+                    imp($($a),*)
                 }
                 if $crate::kernels::has_avx2() {
                     // SAFETY: the running CPU has the features `avx2` is compiled with.
                     return unsafe { avx2($($a),*) };
                 }
             }
-            $imp($($a),*)
+            imp($($a),*)
         }
     };
 }
@@ -770,31 +774,22 @@ pub struct DepthwiseConv3x3;
 
 multiversion! {
     /// [`depthwise_sample_fwd`], vectorized for the CPU.
-    fn depthwise_fwd => depthwise_fwd_impl<T>(
+    fn depthwise_fwd<T>(
         x: &[T],
         w: &[T],
         bias: &[T],
         dims: (usize, usize, usize),
         sc: &mut DepthwiseScratch<T>,
         out: &mut [T],
-    )
-}
-
-#[inline(always)]
-fn depthwise_fwd_impl<T: Elem>(
-    x: &[T],
-    w: &[T],
-    bias: &[T],
-    (c, h, wd): (usize, usize, usize),
-    sc: &mut DepthwiseScratch<T>,
-    out: &mut [T],
-) {
-    depthwise_sample_fwd(x, w, bias, c, h, wd, sc, out)
+    ) {
+        let (c, h, wd) = dims;
+        depthwise_sample_fwd(x, w, bias, c, h, wd, sc, out)
+    }
 }
 
 multiversion! {
     /// [`depthwise_sample_bwd`] with the input gradient, vectorized for the CPU.
-    fn depthwise_bwd => depthwise_bwd_impl<T>(
+    fn depthwise_bwd<T>(
         x: &[T],
         w: &[T],
         g: &[T],
@@ -802,20 +797,10 @@ multiversion! {
         sc: &mut DepthwiseScratch<T>,
         dx: &mut [T],
         dwb: &mut [T],
-    )
-}
-
-#[inline(always)]
-fn depthwise_bwd_impl<T: Elem>(
-    x: &[T],
-    w: &[T],
-    g: &[T],
-    (c, h, wd): (usize, usize, usize),
-    sc: &mut DepthwiseScratch<T>,
-    dx: &mut [T],
-    dwb: &mut [T],
-) {
-    depthwise_sample_bwd(x, w, g, c, h, wd, sc, Some(dx), dwb)
+    ) {
+        let (c, h, wd) = dims;
+        depthwise_sample_bwd(x, w, g, c, h, wd, sc, Some(dx), dwb)
+    }
 }
 
 impl DepthwiseConv3x3 {
@@ -1391,6 +1376,24 @@ fn bn_relu_pool_plane<T: Elem>(
     }
 }
 
+/// o[max of window q] += k g[q] for each pooled output q of one plane whose value y[q] the
+/// ReLU passed (y > 0); `argmax` gives each maximum's position in its window, w the input
+/// plane's row length.
+#[inline(always)]
+fn scatter_at_maxima<T: Elem>(o: &mut [T], (argmax, y, g): (&[u8], &[T], &[T]), k: T, w: usize) {
+    let ow = w / 2;
+    for yy in 0..y.len() / ow.max(1) {
+        for xx in 0..ow {
+            let q = yy * ow + xx;
+            let a = argmax[q] as usize;
+            let pos = (2 * yy + (a >> 1)) * w + 2 * xx + (a & 1);
+            // A 0/1 factor instead of a branch: half the windows pass, unpredictably.
+            let on = T::from_f64((y[q] > T::ZERO) as u8 as f64);
+            o[pos] += on * k * g[q];
+        }
+    }
+}
+
 impl FusedBlock {
     /// Length of the packed parameter vector.
     pub fn packed_len(&self) -> usize {
@@ -1858,92 +1861,68 @@ impl FusedBlock {
 multiversion! {
     /// Adds one sample's Gram statistics of its convolution columns to `part` = [G (K x K),
     /// m (K)] (f64); `col` (K x HW) and `gs` (K x K) are scratch.
-    fn gram_sample => gram_sample_impl<T>(
+    fn gram_sample<T>(
         xs: &[T],
         dims: (usize, usize, usize, usize),
         col: &mut [T],
         gs: &mut [T],
         part: &mut [f64],
-    )
-}
-
-#[inline(always)]
-fn gram_sample_impl<T: Elem>(
-    xs: &[T],
-    (ci, k, h, w): (usize, usize, usize, usize),
-    col: &mut [T],
-    gs: &mut [T],
-    part: &mut [f64],
-) {
-    let (hw, kk) = (h * w, ci * k * k);
-    let cols: &[T] = if k == 3 {
-        im2col3(xs, ci, h, w, col);
-        col
-    } else {
-        xs
-    };
-    gemm(gs, kk, kk, hw, cols, false, cols, true, false);
-    let (pg, pm) = part.split_at_mut(kk * kk);
-    for (a, v) in pg.iter_mut().zip(gs.iter()) {
-        *a += v.to_f64();
-    }
-    for (j, a) in pm.iter_mut().enumerate() {
-        *a += lane_sum(&cols[j * hw..(j + 1) * hw]).to_f64();
+    ) {
+        let (ci, k, h, w) = dims;
+        let (hw, kk) = (h * w, ci * k * k);
+        let cols: &[T] = if k == 3 {
+            im2col3(xs, ci, h, w, col);
+            col
+        } else {
+            xs
+        };
+        gemm(gs, kk, kk, hw, cols, false, cols, true, false);
+        let (pg, pm) = part.split_at_mut(kk * kk);
+        for (a, v) in pg.iter_mut().zip(gs.iter()) {
+            *a += v.to_f64();
+        }
+        for (j, a) in pm.iter_mut().enumerate() {
+            *a += lane_sum(&cols[j * hw..(j + 1) * hw]).to_f64();
+        }
     }
 }
 
 multiversion! {
     /// Adds one sample's (k g') cols^T to `a` (Co x K), with k g' scattered to the pooled
     /// maxima the ReLU passed; `col` and `gsp` (Co x HW) are scratch.
-    fn sparse_grad_sample => sparse_grad_sample_impl<T>(
+    fn sparse_grad_sample<T>(
         xs: &[T],
         pooled: (&[u8], &[T], &[T]),
         coef: &[(T, T, T)],
         dims: (usize, usize, usize, usize, usize),
         scratch: (&mut [T], &mut [T]),
         a: &mut [T],
-    )
-}
-
-#[inline(always)]
-fn sparse_grad_sample_impl<T: Elem>(
-    xs: &[T],
-    (argmax, y, g): (&[u8], &[T], &[T]),
-    coef: &[(T, T, T)],
-    (ci, co, k, h, w): (usize, usize, usize, usize, usize),
-    (col, gsp): (&mut [T], &mut [T]),
-    a: &mut [T],
-) {
-    let (hw, ow, ohw, kk) = (h * w, w / 2, (h / 2) * (w / 2), ci * k * k);
-    gsp.fill(T::ZERO);
-    for ch in 0..co {
-        let kc = coef[ch].0;
-        let o = &mut gsp[ch * hw..(ch + 1) * hw];
-        let pl = ch * ohw..(ch + 1) * ohw;
-        let (yp, ap, gp) = (&y[pl.clone()], &argmax[pl.clone()], &g[pl]);
-        for yy in 0..ohw / ow.max(1) {
-            for xx in 0..ow {
-                let q = yy * ow + xx;
-                let am = ap[q] as usize;
-                let pos = (2 * yy + (am >> 1)) * w + 2 * xx + (am & 1);
-                let on = T::from_f64((yp[q] > T::ZERO) as u8 as f64);
-                o[pos] += on * kc * gp[q];
-            }
+    ) {
+        let (argmax, y, g) = pooled;
+        let (ci, co, k, h, w) = dims;
+        let (col, gsp) = scratch;
+        let (hw, ohw, kk) = (h * w, (h / 2) * (w / 2), ci * k * k);
+        gsp.fill(T::ZERO);
+        for ch in 0..co {
+            let kc = coef[ch].0;
+            let o = &mut gsp[ch * hw..(ch + 1) * hw];
+            let pl = ch * ohw..(ch + 1) * ohw;
+            scatter_at_maxima(o, (&argmax[pl.clone()], &y[pl.clone()], &g[pl]), kc, w);
         }
+        let cols: &[T] = if k == 3 {
+            im2col3(xs, ci, h, w, col);
+            col
+        } else {
+            xs
+        };
+        gemm(a, co, kk, hw, gsp, false, cols, true, true);
     }
-    let cols: &[T] = if k == 3 {
-        im2col3(xs, ci, h, w, col);
-        col
-    } else {
-        xs
-    };
-    gemm(a, co, kk, hw, gsp, false, cols, true, true);
 }
 
 multiversion! {
     /// One sample's [depthwise ->] convolution into h1 (the depthwise output, when there is
     /// one) and h2, and, when `part` has room (2 co), its per-channel sums and sums of squares.
-    fn conv_sample => conv_sample_impl<T>(
+    fn conv_sample<T>(
         blk: &FusedBlock,
         xs: &[T],
         p: &Packed<'_, T>,
@@ -1952,32 +1931,20 @@ multiversion! {
         h1: &mut [T],
         h2: &mut [T],
         part: &mut [f64],
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn conv_sample_impl<T: Elem>(
-    blk: &FusedBlock,
-    xs: &[T],
-    p: &Packed<'_, T>,
-    (h, w): (usize, usize),
-    sc: &mut Scratch<T>,
-    h1: &mut [T],
-    h2: &mut [T],
-    part: &mut [f64],
-) {
-    let (ci, co, hw) = (blk.ci, blk.co, h * w);
-    if blk.depthwise {
-        depthwise_sample_fwd(xs, p.dw_w, p.dw_b, ci, h, w, &mut sc.dw, h1);
-    }
-    let src: &[T] = if blk.depthwise { h1 } else { xs };
-    conv_sample_fwd(src, p.w, p.b, (ci, co, blk.k), h, w, &mut sc.col, h2);
-    if part.len() == 2 * co {
-        for ch in 0..co {
-            let (a, a2) = lane_sum_sq(&h2[ch * hw..(ch + 1) * hw]);
-            part[ch] = a.to_f64();
-            part[co + ch] = a2.to_f64();
+    ) {
+        let (h, w) = hw;
+        let (ci, co, hw) = (blk.ci, blk.co, h * w);
+        if blk.depthwise {
+            depthwise_sample_fwd(xs, p.dw_w, p.dw_b, ci, h, w, &mut sc.dw, h1);
+        }
+        let src: &[T] = if blk.depthwise { h1 } else { xs };
+        conv_sample_fwd(src, p.w, p.b, (ci, co, blk.k), h, w, &mut sc.col, h2);
+        if part.len() == 2 * co {
+            for ch in 0..co {
+                let (a, a2) = lane_sum_sq(&h2[ch * hw..(ch + 1) * hw]);
+                part[ch] = a.to_f64();
+                part[co + ch] = a2.to_f64();
+            }
         }
     }
 }
@@ -1985,7 +1952,7 @@ fn conv_sample_impl<T: Elem>(
 multiversion! {
     /// Batch norm (scale, shift) -> ReLU -> pool of one sample's convolution output, with the
     /// position of each maximum and the convolution's value there.
-    fn pool_sample => pool_sample_impl<T>(
+    fn pool_sample<T>(
         blk: &FusedBlock,
         h2: &[T],
         ss: (&[T], &[T]),
@@ -1993,81 +1960,63 @@ multiversion! {
         out: &mut [T],
         argmax: &mut [u8],
         hmax: &mut [T],
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn pool_sample_impl<T: Elem>(
-    blk: &FusedBlock,
-    h2: &[T],
-    (scale, shift): (&[T], &[T]),
-    (h, w): (usize, usize),
-    out: &mut [T],
-    argmax: &mut [u8],
-    hmax: &mut [T],
-) {
-    let (hw, ohw) = (h * w, (h / 2) * (w / 2));
-    for ch in 0..blk.co {
-        bn_relu_pool_plane(
-            &h2[ch * hw..(ch + 1) * hw],
-            scale[ch],
-            shift[ch],
-            h,
-            w,
-            &mut out[ch * ohw..(ch + 1) * ohw],
-            &mut argmax[ch * ohw..(ch + 1) * ohw],
-            &mut hmax[ch * ohw..(ch + 1) * ohw],
-        );
+    ) {
+        let (scale, shift) = ss;
+        let (h, w) = hw;
+        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+        for ch in 0..blk.co {
+            bn_relu_pool_plane(
+                &h2[ch * hw..(ch + 1) * hw],
+                scale[ch],
+                shift[ch],
+                h,
+                w,
+                &mut out[ch * ohw..(ch + 1) * ohw],
+                &mut argmax[ch * ohw..(ch + 1) * ohw],
+                &mut hmax[ch * ohw..(ch + 1) * ohw],
+            );
+        }
     }
 }
 
 multiversion! {
     /// One sample's batch-norm backward sums per channel: [sum g', sum g' h2] with g' = g where
     /// the pooled output y is positive, from the pooled-resolution y, g and h2 at the maxima.
-    fn bn_sums_sample => bn_sums_sample_impl<T>(
+    fn bn_sums_sample<T>(
         y: &[T],
         g: &[T],
         hmax: &[T],
         dims: (usize, usize),
         part: &mut [f64],
-    )
-}
-
-#[inline(always)]
-fn bn_sums_sample_impl<T: Elem>(
-    y: &[T],
-    g: &[T],
-    hmax: &[T],
-    (co, ohw): (usize, usize),
-    part: &mut [f64],
-) {
-    // g' first (an elementwise select, which vectorizes), then two lane reductions.
-    let mut gm = [T::ZERO; 256];
-    for ch in 0..co {
-        let (mut a, mut ah) = (T::ZERO, T::ZERO);
-        let mut start = ch * ohw;
-        while start < (ch + 1) * ohw {
-            let len = gm.len().min((ch + 1) * ohw - start);
-            let r = start..start + len;
-            let (yr, gr, hr) = (&y[r.clone()], &g[r.clone()], &hmax[r]);
-            let gm = &mut gm[..len];
-            for ((o, yv), gv) in gm.iter_mut().zip(yr).zip(gr) {
-                *o = if *yv > T::ZERO { *gv } else { T::ZERO };
+    ) {
+        let (co, ohw) = dims;
+        // g' first (an elementwise select, which vectorizes), then two lane reductions.
+        let mut gm = [T::ZERO; 256];
+        for ch in 0..co {
+            let (mut a, mut ah) = (T::ZERO, T::ZERO);
+            let mut start = ch * ohw;
+            while start < (ch + 1) * ohw {
+                let len = gm.len().min((ch + 1) * ohw - start);
+                let r = start..start + len;
+                let (yr, gr, hr) = (&y[r.clone()], &g[r.clone()], &hmax[r]);
+                let gm = &mut gm[..len];
+                for ((o, yv), gv) in gm.iter_mut().zip(yr).zip(gr) {
+                    *o = if *yv > T::ZERO { *gv } else { T::ZERO };
+                }
+                a += lane_sum(gm);
+                ah += lane_dot(gm, hr);
+                start += len;
             }
-            a += lane_sum(gm);
-            ah += lane_dot(gm, hr);
-            start += len;
+            part[ch] = a.to_f64();
+            part[co + ch] = ah.to_f64();
         }
-        part[ch] = a.to_f64();
-        part[co + ch] = ah.to_f64();
     }
 }
 
 multiversion! {
     /// One sample's backward from the batch-norm coefficients: parameter gradients into `pg`,
     /// the input gradient into `dx` when given.
-    fn sample_bwd => sample_bwd_impl<T>(
+    fn sample_bwd<T>(
         blk: &FusedBlock,
         xs: &[T],
         h2: &[T],
@@ -2079,85 +2028,61 @@ multiversion! {
         sb: &mut BwdScratch<T>,
         dx: Option<&mut [T]>,
         pg: &mut [T],
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn sample_bwd_impl<T: Elem>(
-    blk: &FusedBlock,
-    xs: &[T],
-    h2: &[T],
-    h1: &[T],
-    (argmax, y, g): (&[u8], &[T], &[T]),
-    p: &Packed<'_, T>,
-    coef: &[(T, T, T)],
-    (h, w): (usize, usize),
-    sb: &mut BwdScratch<T>,
-    dx: Option<&mut [T]>,
-    pg: &mut [T],
-) {
-    let (ci, co) = (blk.ci, blk.co);
-    let (hw, ow, ohw) = (h * w, w / 2, (h / 2) * (w / 2));
-    // gh2 = alpha h2 + beta, plus k g at each maximum the ReLU passed.
-    for ch in 0..co {
-        let (k, alpha, beta) = coef[ch];
-        let (o, hv) = (
-            &mut sb.gh2[ch * hw..(ch + 1) * hw],
-            &h2[ch * hw..(ch + 1) * hw],
-        );
-        for (o, hv) in o.iter_mut().zip(hv) {
-            *o = alpha * *hv + beta;
-        }
-        let pl = ch * ohw..(ch + 1) * ohw;
-        let (yp, ap, gp) = (&y[pl.clone()], &argmax[pl.clone()], &g[pl]);
-        for yy in 0..ohw / ow.max(1) {
-            for xx in 0..ow {
-                let q = yy * ow + xx;
-                let a = ap[q] as usize;
-                let pos = (2 * yy + (a >> 1)) * w + 2 * xx + (a & 1);
-                // A 0/1 factor instead of a branch: half the windows pass, unpredictably.
-                let on = T::from_f64((yp[q] > T::ZERO) as u8 as f64);
-                o[pos] += on * k * gp[q];
+    ) {
+        let (argmax, y, g) = pooled;
+        let (h, w) = hw;
+        let (ci, co) = (blk.ci, blk.co);
+        let (hw, ohw) = (h * w, (h / 2) * (w / 2));
+        // gh2 = alpha h2 + beta, plus k g at each maximum the ReLU passed.
+        for ch in 0..co {
+            let (k, alpha, beta) = coef[ch];
+            let (o, hv) = (
+                &mut sb.gh2[ch * hw..(ch + 1) * hw],
+                &h2[ch * hw..(ch + 1) * hw],
+            );
+            for (o, hv) in o.iter_mut().zip(hv) {
+                *o = alpha * *hv + beta;
             }
+            let pl = ch * ohw..(ch + 1) * ohw;
+            scatter_at_maxima(o, (&argmax[pl.clone()], &y[pl.clone()], &g[pl]), k, w);
         }
-    }
-    let kk = ci * blk.k * blk.k;
-    let dw_len = if blk.depthwise { ci * 10 } else { 0 };
-    let (dwp, rest) = pg.split_at_mut(dw_len);
-    let (dconv, dbias) = rest.split_at_mut(co * kk);
-    if blk.depthwise {
-        // The 1x1 convolution's backward gives gh1, then the depthwise backward.
-        conv_sample_bwd(
-            h1,
-            p.w,
-            &sb.gh2,
-            (ci, co, 1),
-            h,
-            w,
-            &mut sb.col,
-            false,
-            &mut sb.dcol,
-            Some(&mut sb.gh1),
-            dconv,
-            dbias,
-        );
-        depthwise_sample_bwd(xs, p.dw_w, &sb.gh1, ci, h, w, &mut sb.dw, dx, dwp);
-    } else {
-        conv_sample_bwd(
-            xs,
-            p.w,
-            &sb.gh2,
-            (ci, co, blk.k),
-            h,
-            w,
-            &mut sb.col,
-            true,
-            &mut sb.dcol,
-            dx,
-            dconv,
-            dbias,
-        );
+        let kk = ci * blk.k * blk.k;
+        let dw_len = if blk.depthwise { ci * 10 } else { 0 };
+        let (dwp, rest) = pg.split_at_mut(dw_len);
+        let (dconv, dbias) = rest.split_at_mut(co * kk);
+        if blk.depthwise {
+            // The 1x1 convolution's backward gives gh1, then the depthwise backward.
+            conv_sample_bwd(
+                h1,
+                p.w,
+                &sb.gh2,
+                (ci, co, 1),
+                h,
+                w,
+                &mut sb.col,
+                false,
+                &mut sb.dcol,
+                Some(&mut sb.gh1),
+                dconv,
+                dbias,
+            );
+            depthwise_sample_bwd(xs, p.dw_w, &sb.gh1, ci, h, w, &mut sb.dw, dx, dwp);
+        } else {
+            conv_sample_bwd(
+                xs,
+                p.w,
+                &sb.gh2,
+                (ci, co, blk.k),
+                h,
+                w,
+                &mut sb.col,
+                true,
+                &mut sb.dcol,
+                dx,
+                dconv,
+                dbias,
+            );
+        }
     }
 }
 

@@ -88,147 +88,6 @@ fn diag_map(d: f64, map: DiagonalMap) -> (f64, f64) {
 }
 
 impl FusedSynaptic {
-    /// The forward of one sample into `sm`; W into `w`.
-    #[inline(always)]
-    fn sample_fwd<T: Elem>(&self, d: &[T], zyv: &[T], n: usize, sm: &mut Sample<T>, w: &mut [T]) {
-        let nn = n * n;
-        let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
-        let cfg = &self.cfg;
-        // M = Z^T Z + eps I + Y - Y^T; A = I + M; S = A^-1 (I - M) = 2 A^-1 - I (A and I - M
-        // commute). The explicit inverse makes the backward's transposed solve a product.
-        let m = &mut sm.sr; // scratch until SR is computed
-        gemm(m, n, n, n, z, true, z, false, false);
-        for i in 0..n {
-            for j in 0..n {
-                let mut v = m[i * n + j] + y[i * n + j] - y[j * n + i];
-                if i == j {
-                    v += T::from_f64(cfg.eps);
-                }
-                m[i * n + j] = v;
-            }
-        }
-        for i in 0..nn {
-            let (row, col) = (i / n, i % n);
-            let eye = if row == col {
-                T::from_f64(1.0)
-            } else {
-                T::ZERO
-            };
-            sm.s[i] = eye + m[i];
-            sm.ainv[i] = eye;
-        }
-        let lu = MatRef::from_row_major_slice(&sm.s, n, n).partial_piv_lu();
-        let ainv = MatMut::from_row_major_slice_mut(&mut sm.ainv, n, n);
-        lu.solve_in_place_with_conj(Conj::No, ainv);
-        let two = T::from_f64(2.0);
-        for i in 0..nn {
-            let eye = if i / n == i % n {
-                T::from_f64(1.0)
-            } else {
-                T::ZERO
-            };
-            sm.s[i] = two * sm.ainv[i] - eye;
-        }
-        // R = scale V^T V + eps I.
-        gemm(&mut sm.vtv, n, n, n, v, true, v, false, false);
-        let fro2: f64 = v.iter().map(|x| x.to_f64() * x.to_f64()).sum();
-        let scale = if cfg.r_max.is_finite() {
-            cfg.r_max / (cfg.r_max + fro2)
-        } else {
-            1.0
-        };
-        let (sc, eps) = (T::from_f64(scale), T::from_f64(cfg.eps));
-        for i in 0..nn {
-            sm.r[i] = sc * sm.vtv[i] + if i / n == i % n { eps } else { T::ZERO };
-        }
-        sm.scale = scale;
-        sm.fro2 = fro2;
-        gemm(&mut sm.sr, n, n, n, &sm.s, false, &sm.r, false, false);
-        gemm(&mut sm.r2, n, n, n, &sm.r, false, &sm.r, false, false);
-        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
-        for i in 0..n {
-            let q = T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).0);
-            sm.q[i] = q;
-            let (kq, q2) = (k * q, q * q);
-            for j in 0..n {
-                w[i * n + j] = kq * sm.sr[i * n + j] - q2 * sm.r2[i * n + j];
-            }
-        }
-    }
-
-    /// One sample's backward from dL/dW = g: dd (n) and dZ, dY, dV (3 n x n) into `dzyv`.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn sample_bwd<T: Elem>(
-        &self,
-        d: &[T],
-        zyv: &[T],
-        g: &[T],
-        n: usize,
-        sm: &Sample<T>,
-        t: &mut [Vec<T>; 4],
-        dd: &mut [T],
-        dzyv: &mut [T],
-    ) {
-        let nn = n * n;
-        let cfg = &self.cfg;
-        let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);
-        let (dz, rest) = dzyv.split_at_mut(nn);
-        let (dy, dv) = rest.split_at_mut(nn);
-        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
-        let [dsr, dr2, ds, dr] = t;
-        // W = k diag(q) SR - diag(q^2) R2.
-        for i in 0..n {
-            let q = sm.q[i];
-            let mut dq = T::ZERO;
-            for j in 0..n {
-                let gv = g[i * n + j];
-                dsr[i * n + j] = k * q * gv;
-                dr2[i * n + j] = -(q * q) * gv;
-                dq += gv * (k * sm.sr[i * n + j] - T::from_f64(2.0) * q * sm.r2[i * n + j]);
-            }
-            dd[i] = dq * T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).1);
-        }
-        // SR = S R, R2 = R R (R symmetric): dS = dSR R, dR = S^T dSR + dR2 R + R dR2.
-        gemm(ds, n, n, n, dsr, false, &sm.r, false, false);
-        gemm(dr, n, n, n, &sm.s, true, dsr, false, false);
-        gemm(dr, n, n, n, dr2, false, &sm.r, false, true);
-        gemm(dr, n, n, n, &sm.r, false, dr2, false, true);
-        // S = A^-1 (I - M), A = I + M: dB = A^-T dS, dM = -dB S^T - dB.
-        gemm(dr2, n, n, n, &sm.ainv, true, ds, false, false);
-        let db = &*dr2;
-        let dm = &mut *dsr;
-        gemm(dm, n, n, n, db, false, &sm.s, true, false);
-        for i in 0..nn {
-            dm[i] = -(dm[i] + db[i]);
-        }
-        // M = Z^T Z + eps I + Y - Y^T: dZ = Z (dM + dM^T), dY = dM - dM^T.
-        let sym = &mut *ds;
-        for i in 0..n {
-            for j in 0..n {
-                sym[i * n + j] = dm[i * n + j] + dm[j * n + i];
-                dy[i * n + j] = dm[i * n + j] - dm[j * n + i];
-            }
-        }
-        gemm(dz, n, n, n, z, false, sym, false, false);
-        // R = scale V^T V + eps I, scale = r_max / (r_max + ||V||_F^2).
-        let dscale: f64 = (0..nn).map(|i| dr[i].to_f64() * sm.vtv[i].to_f64()).sum();
-        let sc = T::from_f64(sm.scale);
-        for i in 0..n {
-            for j in 0..n {
-                sym[i * n + j] = sc * (dr[i * n + j] + dr[j * n + i]);
-            }
-        }
-        gemm(dv, n, n, n, v, false, sym, false, false);
-        if cfg.r_max.is_finite() {
-            let dfro = -dscale * cfg.r_max / (cfg.r_max + sm.fro2).powi(2);
-            let c2 = T::from_f64(2.0 * dfro);
-            for i in 0..nn {
-                dv[i] += c2 * v[i];
-            }
-        }
-    }
-
     /// W for the free variables packed per row of `free` ([B, stride]: d, then Z, Y, V
     /// row-major; the rest of a row is not read).
     fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
@@ -304,32 +163,84 @@ impl FusedSynaptic {
 }
 
 multiversion! {
-    /// [`FusedSynaptic::sample_fwd`], vectorized for the CPU.
-    fn synaptic_fwd => synaptic_fwd_impl<T>(
+    /// The forward of one sample into `sm`; W into `w`.
+    fn synaptic_fwd<T>(
         op: &FusedSynaptic,
         d: &[T],
         zyv: &[T],
         n: usize,
         sm: &mut Sample<T>,
         w: &mut [T],
-    )
-}
-
-#[inline(always)]
-fn synaptic_fwd_impl<T: Elem>(
-    op: &FusedSynaptic,
-    d: &[T],
-    zyv: &[T],
-    n: usize,
-    sm: &mut Sample<T>,
-    w: &mut [T],
-) {
-    op.sample_fwd(d, zyv, n, sm, w)
+    ) {
+        let nn = n * n;
+        let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
+        let cfg = &op.cfg;
+        // M = Z^T Z + eps I + Y - Y^T; A = I + M; S = A^-1 (I - M) = 2 A^-1 - I (A and I - M
+        // commute). The explicit inverse makes the backward's transposed solve a product.
+        let m = &mut sm.sr; // scratch until SR is computed
+        gemm(m, n, n, n, z, true, z, false, false);
+        for i in 0..n {
+            for j in 0..n {
+                let mut v = m[i * n + j] + y[i * n + j] - y[j * n + i];
+                if i == j {
+                    v += T::from_f64(cfg.eps);
+                }
+                m[i * n + j] = v;
+            }
+        }
+        for i in 0..nn {
+            let (row, col) = (i / n, i % n);
+            let eye = if row == col {
+                T::from_f64(1.0)
+            } else {
+                T::ZERO
+            };
+            sm.s[i] = eye + m[i];
+            sm.ainv[i] = eye;
+        }
+        let lu = MatRef::from_row_major_slice(&sm.s, n, n).partial_piv_lu();
+        let ainv = MatMut::from_row_major_slice_mut(&mut sm.ainv, n, n);
+        lu.solve_in_place_with_conj(Conj::No, ainv);
+        let two = T::from_f64(2.0);
+        for i in 0..nn {
+            let eye = if i / n == i % n {
+                T::from_f64(1.0)
+            } else {
+                T::ZERO
+            };
+            sm.s[i] = two * sm.ainv[i] - eye;
+        }
+        // R = scale V^T V + eps I.
+        gemm(&mut sm.vtv, n, n, n, v, true, v, false, false);
+        let fro2: f64 = v.iter().map(|x| x.to_f64() * x.to_f64()).sum();
+        let scale = if cfg.r_max.is_finite() {
+            cfg.r_max / (cfg.r_max + fro2)
+        } else {
+            1.0
+        };
+        let (sc, eps) = (T::from_f64(scale), T::from_f64(cfg.eps));
+        for i in 0..nn {
+            sm.r[i] = sc * sm.vtv[i] + if i / n == i % n { eps } else { T::ZERO };
+        }
+        sm.scale = scale;
+        sm.fro2 = fro2;
+        gemm(&mut sm.sr, n, n, n, &sm.s, false, &sm.r, false, false);
+        gemm(&mut sm.r2, n, n, n, &sm.r, false, &sm.r, false, false);
+        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+        for i in 0..n {
+            let q = T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).0);
+            sm.q[i] = q;
+            let (kq, q2) = (k * q, q * q);
+            for j in 0..n {
+                w[i * n + j] = kq * sm.sr[i * n + j] - q2 * sm.r2[i * n + j];
+            }
+        }
+    }
 }
 
 multiversion! {
-    /// [`FusedSynaptic::sample_bwd`], vectorized for the CPU.
-    fn synaptic_bwd => synaptic_bwd_impl<T>(
+    /// One sample's backward from dL/dW = g: dd (n) and dZ, dY, dV (3 n x n) into `dzyv`.
+    fn synaptic_bwd<T>(
         op: &FusedSynaptic,
         d: &[T],
         zyv: &[T],
@@ -339,23 +250,65 @@ multiversion! {
         t: &mut [Vec<T>; 4],
         dd: &mut [T],
         dzyv: &mut [T],
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn synaptic_bwd_impl<T: Elem>(
-    op: &FusedSynaptic,
-    d: &[T],
-    zyv: &[T],
-    g: &[T],
-    n: usize,
-    sm: &Sample<T>,
-    t: &mut [Vec<T>; 4],
-    dd: &mut [T],
-    dzyv: &mut [T],
-) {
-    op.sample_bwd(d, zyv, g, n, sm, t, dd, dzyv)
+    ) {
+        let nn = n * n;
+        let cfg = &op.cfg;
+        let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);
+        let (dz, rest) = dzyv.split_at_mut(nn);
+        let (dy, dv) = rest.split_at_mut(nn);
+        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+        let [dsr, dr2, ds, dr] = t;
+        // W = k diag(q) SR - diag(q^2) R2.
+        for i in 0..n {
+            let q = sm.q[i];
+            let mut dq = T::ZERO;
+            for j in 0..n {
+                let gv = g[i * n + j];
+                dsr[i * n + j] = k * q * gv;
+                dr2[i * n + j] = -(q * q) * gv;
+                dq += gv * (k * sm.sr[i * n + j] - T::from_f64(2.0) * q * sm.r2[i * n + j]);
+            }
+            dd[i] = dq * T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).1);
+        }
+        // SR = S R, R2 = R R (R symmetric): dS = dSR R, dR = S^T dSR + dR2 R + R dR2.
+        gemm(ds, n, n, n, dsr, false, &sm.r, false, false);
+        gemm(dr, n, n, n, &sm.s, true, dsr, false, false);
+        gemm(dr, n, n, n, dr2, false, &sm.r, false, true);
+        gemm(dr, n, n, n, &sm.r, false, dr2, false, true);
+        // S = A^-1 (I - M), A = I + M: dB = A^-T dS, dM = -dB S^T - dB.
+        gemm(dr2, n, n, n, &sm.ainv, true, ds, false, false);
+        let db = &*dr2;
+        let dm = &mut *dsr;
+        gemm(dm, n, n, n, db, false, &sm.s, true, false);
+        for i in 0..nn {
+            dm[i] = -(dm[i] + db[i]);
+        }
+        // M = Z^T Z + eps I + Y - Y^T: dZ = Z (dM + dM^T), dY = dM - dM^T.
+        let sym = &mut *ds;
+        for i in 0..n {
+            for j in 0..n {
+                sym[i * n + j] = dm[i * n + j] + dm[j * n + i];
+                dy[i * n + j] = dm[i * n + j] - dm[j * n + i];
+            }
+        }
+        gemm(dz, n, n, n, z, false, sym, false, false);
+        // R = scale V^T V + eps I, scale = r_max / (r_max + ||V||_F^2).
+        let dscale: f64 = (0..nn).map(|i| dr[i].to_f64() * sm.vtv[i].to_f64()).sum();
+        let sc = T::from_f64(sm.scale);
+        for i in 0..n {
+            for j in 0..n {
+                sym[i * n + j] = sc * (dr[i * n + j] + dr[j * n + i]);
+            }
+        }
+        gemm(dv, n, n, n, v, false, sym, false, false);
+        if cfg.r_max.is_finite() {
+            let dfro = -dscale * cfg.r_max / (cfg.r_max + sm.fro2).powi(2);
+            let c2 = T::from_f64(2.0 * dfro);
+            for i in 0..nn {
+                dv[i] += c2 * v[i];
+            }
+        }
+    }
 }
 
 fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
