@@ -41,6 +41,10 @@ fn main() {
         batch_stats: st.clone(),
     };
     let _ = bn(0);
+    if std::env::var_os("ONLY").is_some() {
+        fused();
+        return;
+    }
     bench(
         "conv1 1->32 @32",
         vec![r(&[128, 1, 32, 32]), r(&[32, 1, 3, 3]), r(&[32])],

@@ -441,6 +441,30 @@ fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, acc: &mut 
     }
 }
 
+/// Runs `$body` with `$w` (a plane's row length) known at compile time for the trunk's
+/// widths (8, 16, 32), else as is: the row loops of the plane helpers, inlined into the body,
+/// are then fully unrolled and vectorized for short rows (8 or 16 elements, where a loop of
+/// unknown length runs its scalar or 4-lane remainder code).
+macro_rules! with_fixed_width {
+    ($w:ident, $body:block) => {
+        match $w {
+            8 => {
+                let $w: usize = 8;
+                $body
+            }
+            16 => {
+                let $w: usize = 16;
+                $body
+            }
+            32 => {
+                let $w: usize = 32;
+                $body
+            }
+            _ => $body,
+        }
+    };
+}
+
 /// Buffers of the depthwise helpers: a padded plane and nine row accumulators.
 struct DepthwiseScratch<T> {
     pad: Vec<T>,
@@ -470,17 +494,19 @@ fn depthwise_sample_fwd<T: Elem>(
     out: &mut [T],
 ) {
     let hw = h * wd;
-    for ch in 0..c {
-        pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
-        corr3(
-            &sc.pad,
-            h,
-            wd,
-            &w[ch * 9..ch * 9 + 9],
-            bias[ch],
-            &mut out[ch * hw..(ch + 1) * hw],
-        );
-    }
+    with_fixed_width!(wd, {
+        for ch in 0..c {
+            pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
+            corr3(
+                &sc.pad,
+                h,
+                wd,
+                &w[ch * 9..ch * 9 + 9],
+                bias[ch],
+                &mut out[ch * hw..(ch + 1) * hw],
+            );
+        }
+    })
 }
 
 /// One sample's depthwise backward for upstream g: `dwb` = [dw (C x 9), db (C)] is
@@ -501,25 +527,27 @@ fn depthwise_sample_bwd<T: Elem>(
 ) {
     let hw = h * wd;
     let (dw, db) = dwb.split_at_mut(c * 9);
-    for ch in 0..c {
-        let gp = &g[ch * hw..(ch + 1) * hw];
-        db[ch] = lane_sum(gp);
-        pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
-        corr3_weight_grad(gp, &sc.pad, h, wd, &mut sc.acc, &mut dw[ch * 9..ch * 9 + 9]);
-        if let Some(d) = dx.as_deref_mut() {
-            let k = &w[ch * 9..ch * 9 + 9];
-            let flipped = [k[8], k[7], k[6], k[5], k[4], k[3], k[2], k[1], k[0]];
-            pad_plane(gp, h, wd, &mut sc.pad);
-            corr3(
-                &sc.pad,
-                h,
-                wd,
-                &flipped,
-                T::ZERO,
-                &mut d[ch * hw..(ch + 1) * hw],
-            );
+    with_fixed_width!(wd, {
+        for ch in 0..c {
+            let gp = &g[ch * hw..(ch + 1) * hw];
+            db[ch] = lane_sum(gp);
+            pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
+            corr3_weight_grad(gp, &sc.pad, h, wd, &mut sc.acc, &mut dw[ch * 9..ch * 9 + 9]);
+            if let Some(d) = dx.as_deref_mut() {
+                let k = &w[ch * 9..ch * 9 + 9];
+                let flipped = [k[8], k[7], k[6], k[5], k[4], k[3], k[2], k[1], k[0]];
+                pad_plane(gp, h, wd, &mut sc.pad);
+                corr3(
+                    &sc.pad,
+                    h,
+                    wd,
+                    &flipped,
+                    T::ZERO,
+                    &mut d[ch * hw..(ch + 1) * hw],
+                );
+            }
         }
-    }
+    })
 }
 
 /// The samples each rayon thread takes, as one contiguous run (so that per-thread buffers
@@ -1964,18 +1992,20 @@ multiversion! {
         let (scale, shift) = ss;
         let (h, w) = hw;
         let (hw, ohw) = (h * w, (h / 2) * (w / 2));
-        for ch in 0..blk.co {
-            bn_relu_pool_plane(
-                &h2[ch * hw..(ch + 1) * hw],
-                scale[ch],
-                shift[ch],
-                h,
-                w,
-                &mut out[ch * ohw..(ch + 1) * ohw],
-                &mut argmax[ch * ohw..(ch + 1) * ohw],
-                &mut hmax[ch * ohw..(ch + 1) * ohw],
-            );
-        }
+        with_fixed_width!(w, {
+            for ch in 0..blk.co {
+                bn_relu_pool_plane(
+                    &h2[ch * hw..(ch + 1) * hw],
+                    scale[ch],
+                    shift[ch],
+                    h,
+                    w,
+                    &mut out[ch * ohw..(ch + 1) * ohw],
+                    &mut argmax[ch * ohw..(ch + 1) * ohw],
+                    &mut hmax[ch * ohw..(ch + 1) * ohw],
+                );
+            }
+        })
     }
 }
 
@@ -2034,18 +2064,20 @@ multiversion! {
         let (ci, co) = (blk.ci, blk.co);
         let (hw, ohw) = (h * w, (h / 2) * (w / 2));
         // gh2 = alpha h2 + beta, plus k g at each maximum the ReLU passed.
-        for ch in 0..co {
-            let (k, alpha, beta) = coef[ch];
-            let (o, hv) = (
-                &mut sb.gh2[ch * hw..(ch + 1) * hw],
-                &h2[ch * hw..(ch + 1) * hw],
-            );
-            for (o, hv) in o.iter_mut().zip(hv) {
-                *o = alpha * *hv + beta;
+        with_fixed_width!(w, {
+            for ch in 0..co {
+                let (k, alpha, beta) = coef[ch];
+                let (o, hv) = (
+                    &mut sb.gh2[ch * hw..(ch + 1) * hw],
+                    &h2[ch * hw..(ch + 1) * hw],
+                );
+                for (o, hv) in o.iter_mut().zip(hv) {
+                    *o = alpha * *hv + beta;
+                }
+                let pl = ch * ohw..(ch + 1) * ohw;
+                scatter_at_maxima(o, (&argmax[pl.clone()], &y[pl.clone()], &g[pl]), k, w);
             }
-            let pl = ch * ohw..(ch + 1) * ohw;
-            scatter_at_maxima(o, (&argmax[pl.clone()], &y[pl.clone()], &g[pl]), k, w);
-        }
+        });
         let kk = ci * blk.k * blk.k;
         let dw_len = if blk.depthwise { ci * 10 } else { 0 };
         let (dwp, rest) = pg.split_at_mut(dw_len);

@@ -293,6 +293,10 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
             (2, 3, 5, 5, 4, 1, true),
             (4, 1, 3, 8, 8, 3, false),
             (2, 4, 4, 6, 6, 1, true),
+            // Row lengths the kernels specialize (8, 16, 32), with and without depthwise.
+            (2, 3, 4, 8, 8, 1, true),
+            (2, 2, 3, 6, 16, 1, true),
+            (2, 2, 3, 4, 32, 3, false),
         ]
         .into_iter()
         .enumerate()
