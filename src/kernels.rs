@@ -1313,7 +1313,7 @@ mod pool {
             let i = free
                 .iter()
                 .position(|b| b.downcast_ref::<Vec<T>>().is_some_and(|v| v.len() == n))?;
-            free.swap_remove(i).downcast::<Vec<T>>().ok()
+            free.remove(i).downcast::<Vec<T>>().ok()
         });
         match found {
             Some(v) => *v,
@@ -1321,25 +1321,25 @@ mod pool {
         }
     }
 
-    /// Hands a buffer back for a later [`take`].
+    /// Hands a buffer back for a later [`take`]. Over the cap, the oldest buffers go first
+    /// (so that buffers nobody takes again cannot crowd out those a step reuses).
     pub(super) fn give<T: Copy + Default + Send + 'static>(v: Vec<T>) {
-        if v.is_empty() {
+        if v.is_empty() || v.len() > CAP {
             return;
         }
+        let len = |b: &Box<dyn Any + Send>| {
+            b.downcast_ref::<Vec<f32>>()
+                .map(|v| v.len())
+                .or_else(|| b.downcast_ref::<Vec<f64>>().map(|v| v.len()))
+                .or_else(|| b.downcast_ref::<Vec<u8>>().map(|v| v.len()))
+                .unwrap_or(0)
+        };
         if let Ok(mut free) = FREE.lock() {
-            let held: usize = free
-                .iter()
-                .map(|b| {
-                    b.downcast_ref::<Vec<f32>>()
-                        .map(|v| v.len())
-                        .or_else(|| b.downcast_ref::<Vec<f64>>().map(|v| v.len()))
-                        .or_else(|| b.downcast_ref::<Vec<u8>>().map(|v| v.len()))
-                        .unwrap_or(0)
-                })
-                .sum();
-            if held + v.len() <= CAP {
-                free.push(Box::new(v));
+            let mut held: usize = free.iter().map(len).sum();
+            while held + v.len() > CAP && !free.is_empty() {
+                held -= len(&free.remove(0));
             }
+            free.push(Box::new(v));
         }
     }
 }
@@ -1464,9 +1464,9 @@ impl FusedBlock {
         let p = self.unpack(params);
         let (b, ci, h, w) = d;
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
-        let mut out = vec![T::ZERO; b * co * ohw];
         let run = run_len(b);
         if let Some((mean, var)) = &self.bn.running {
+            let mut out = vec![T::ZERO; b * co * ohw];
             // Evaluation: one pass per sample, all in cache.
             let (scale, shift, _) = self.scale_shift(&p, mean, var);
             let ss = (&scale[..], &shift[..]);
@@ -1487,6 +1487,9 @@ impl FusedBlock {
                 });
             return out;
         }
+        // Training: every element is written by the pooling pass; a [`FusedTrunk`] hands
+        // its intermediate outputs back to the pool after the backward.
+        let mut out = pool::take::<T>(b * co * ohw);
         let acts = if !self.depthwise && ci * self.k * self.k <= GRAM_MAX_K {
             self.gram_forward(x, &p, d, &mut out)
         } else {
@@ -2229,4 +2232,227 @@ impl candle_core::CustomOp2 for FusedBlock {
 /// Applies a [`FusedBlock`] to x with its parameters packed in `params`.
 pub fn fused_block(x: &Tensor, params: &Tensor, block: FusedBlock) -> candle_core::Result<Tensor> {
     x.contiguous()?.apply_op2(&params.contiguous()?, block)
+}
+
+/// Blocks applied in sequence as one op, their parameters packed end to end (each block's
+/// [`FusedBlock::packed_len`] values in turn): x -> block 1 -> ... -> the last block's pooled
+/// output. The intermediate outputs and their gradients stay inside the op: as separate graph
+/// nodes, each intermediate gradient would be allocated, zeroed and added to by candle's
+/// backward (some 12 MB of memory traffic per CIFAR-10 training step).
+#[derive(Clone)]
+pub struct FusedTrunk {
+    /// The blocks, first to last; each block's input channels are the previous one's outputs.
+    pub blocks: Vec<FusedBlock>,
+    /// The intermediate outputs of a training forward (type-erased `Vec<Vec<T>>`), kept for
+    /// the backward.
+    pub saved: SavedActivations,
+}
+
+impl FusedTrunk {
+    /// The op for `blocks`.
+    pub fn new(blocks: Vec<FusedBlock>) -> Self {
+        FusedTrunk {
+            blocks,
+            saved: Default::default(),
+        }
+    }
+
+    /// Length of the packed parameter vector.
+    pub fn packed_len(&self) -> usize {
+        self.blocks.iter().map(FusedBlock::packed_len).sum()
+    }
+
+    /// Each block's input dims, for an input of dims `d`.
+    fn dims(&self, d: (usize, usize, usize, usize)) -> Vec<(usize, usize, usize, usize)> {
+        let mut out = Vec::with_capacity(self.blocks.len());
+        let mut d = d;
+        for blk in &self.blocks {
+            out.push(d);
+            d = (d.0, blk.co, d.2 / 2, d.3 / 2);
+        }
+        out
+    }
+
+    /// Each block's slice of the packed parameters.
+    fn split<'a, T>(&self, p: &'a [T]) -> Vec<&'a [T]> {
+        let mut rest = p;
+        self.blocks
+            .iter()
+            .map(|blk| {
+                let (mine, r) = rest.split_at(blk.packed_len());
+                rest = r;
+                mine
+            })
+            .collect()
+    }
+
+    /// Every block's output (the last is the op's).
+    fn forward_all<T: Elem>(
+        &self,
+        x: &[T],
+        params: &[T],
+        d: (usize, usize, usize, usize),
+    ) -> Vec<Vec<T>> {
+        let mut outs: Vec<Vec<T>> = Vec::with_capacity(self.blocks.len());
+        for ((blk, p), d) in self.blocks.iter().zip(self.split(params)).zip(self.dims(d)) {
+            let input: &[T] = outs.last().map(|v| &v[..]).unwrap_or(x);
+            let y = blk.fwd(input, p, d);
+            outs.push(y);
+        }
+        outs
+    }
+
+    fn fwd<T: Elem>(&self, x: &[T], params: &[T], d: (usize, usize, usize, usize)) -> Vec<T> {
+        let mut outs = self.forward_all(x, params, d);
+        let last = outs.pop().unwrap_or_default();
+        let training = self.blocks.iter().any(|b| b.bn.running.is_none());
+        if training {
+            if let Ok(mut g) = self.saved.lock() {
+                *g = Some(Box::new(outs));
+            }
+        }
+        last
+    }
+
+    /// (dx or empty, dparams) for upstream g, with `y` the forward's output.
+    fn bwd<T: Elem>(
+        &self,
+        x: &[T],
+        params: &[T],
+        y: &[T],
+        g: &[T],
+        d: (usize, usize, usize, usize),
+        want_dx: bool,
+    ) -> (Vec<T>, Vec<T>) {
+        let n = self.blocks.len();
+        let kept: Option<Vec<Vec<T>>> = self
+            .saved
+            .lock()
+            .ok()
+            .and_then(|mut s| s.take())
+            .and_then(|b| b.downcast::<Vec<Vec<T>>>().ok())
+            .map(|b| *b)
+            .filter(|v| v.len() + 1 == n);
+        let mids = match kept {
+            Some(v) => v,
+            None => {
+                // No kept training forward: redo it (each block then keeps its own
+                // intermediates and statistics again).
+                let mut all = self.forward_all(x, params, d);
+                all.pop();
+                all
+            }
+        };
+        let (dims, ps) = (self.dims(d), self.split(params));
+        let mut dparams: Vec<Vec<T>> = vec![Vec::new(); n];
+        // The gradient with respect to block i's output: g for the last block, else the
+        // input gradient of block i + 1.
+        let mut grad: Vec<T> = Vec::new();
+        for i in (0..n).rev() {
+            let input: &[T] = if i == 0 { x } else { &mids[i - 1] };
+            let (out, gi): (&[T], &[T]) = if i + 1 == n {
+                (y, g)
+            } else {
+                (&mids[i], &grad)
+            };
+            let need_dx = i > 0 || want_dx;
+            let (dx, dp) = self.blocks[i].bwd(input, ps[i], out, gi, dims[i], need_dx);
+            dparams[i] = dp;
+            grad = dx;
+        }
+        for m in mids {
+            pool::give(m);
+        }
+        (if want_dx { grad } else { Vec::new() }, dparams.concat())
+    }
+}
+
+impl candle_core::CustomOp2 for FusedTrunk {
+    fn name(&self) -> &'static str {
+        "fused-trunk"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = dims4(l1)?;
+        let first = self
+            .blocks
+            .first()
+            .ok_or_else(|| candle_core::Error::Msg("fused trunk: no blocks".into()))?;
+        if d.1 != first.ci || l2.dims() != [self.packed_len()] {
+            candle_core::bail!(
+                "fused trunk: input {:?} / parameters {:?} do not fit ci = {}, {} parameters",
+                l1.dims(),
+                l2.dims(),
+                first.ci,
+                self.packed_len()
+            )
+        }
+        let mut out_d = d;
+        for (i, (blk, bd)) in self.blocks.iter().zip(self.dims(d)).enumerate() {
+            if bd.1 != blk.ci {
+                candle_core::bail!(
+                    "fused trunk: block {} takes {} channels, the one before gives {}",
+                    i + 1,
+                    blk.ci,
+                    bd.1
+                )
+            }
+            if bd.2 < 2 || bd.3 < 2 {
+                candle_core::bail!(
+                    "fused trunk: block {}'s input {}x{} is smaller than the pooling window",
+                    i + 1,
+                    bd.2,
+                    bd.3
+                )
+            }
+            out_d = (bd.0, blk.co, bd.2 / 2, bd.3 / 2);
+        }
+        let out = by_dtype!(s1.dtype(), "fused trunk", T => T::to_cpu_storage_owned(
+            self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, d)
+        ));
+        Ok((out, Shape::from(out_d)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = x.dims4()?;
+        let want_dx = needs_grad(x);
+        macro_rules! go {
+            ($t:ty) => {{
+                let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
+                    crate::profile::time(crate::profile::Span::TrunkBackward, || {
+                        self.bwd::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
+                    })
+                })?;
+                (
+                    if want_dx {
+                        Some(tensor(dx, x.dims())?)
+                    } else {
+                        None
+                    },
+                    Some(tensor(dp, params.dims())?),
+                )
+            }};
+        }
+        Ok(match x.dtype() {
+            DType::F32 => go!(f32),
+            _ => go!(f64),
+        })
+    }
+}
+
+/// Applies a [`FusedTrunk`] to x with all its blocks' parameters packed in `params`.
+pub fn fused_trunk(x: &Tensor, params: &Tensor, trunk: FusedTrunk) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op2(&params.contiguous()?, trunk)
 }

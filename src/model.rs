@@ -216,64 +216,81 @@ fn max_pool2(x: &Tensor) -> candle_core::Result<Tensor> {
     x.reshape((b, c, oh, 2, ow, 2))?.max(5)?.max(3)
 }
 
-/// One block: [depthwise ->] conv -> batch norm -> ReLU -> max-pool. The fast path is one
-/// fused op ([`crate::kernels::FusedBlock`]); the generic path composes candle's ops.
+/// One block on the generic path: [depthwise ->] conv -> batch norm -> ReLU -> max-pool,
+/// composed of candle's ops.
 fn block(
     x: &Tensor,
     dw: Option<&Conv>,
     conv: &Conv,
     bn: &BatchNorm,
     train: bool,
-    fast: bool,
 ) -> candle_core::Result<Tensor> {
-    if !fast {
-        let h = match dw {
-            Some(dw) => dw.forward(x)?,
-            None => x.clone(),
-        };
-        return max_pool2(&bn.forward_relu(&conv.forward(&h)?, train)?);
-    }
-    let mut parts = Vec::with_capacity(6);
-    if let Some(dw) = dw {
-        parts.push(dw.w.flatten_all()?);
-        parts.push(dw.b.clone());
-    }
-    parts.extend([
-        conv.w.flatten_all()?,
-        conv.b.clone(),
-        bn.gamma.clone(),
-        bn.beta.clone(),
-    ]);
-    let params = Tensor::cat(&parts, 0)?;
+    let h = match dw {
+        Some(dw) => dw.forward(x)?,
+        None => x.clone(),
+    };
+    max_pool2(&bn.forward_relu(&conv.forward(&h)?, train)?)
+}
+
+/// The blocks on the CPU fast path: one fused op for all of them
+/// ([`crate::kernels::FusedTrunk`]), their parameters packed in block order, and the running
+/// statistics updated from the batch statistics the op reports.
+fn fused_blocks(
+    x: &Tensor,
+    blocks: &[(Option<&Conv>, &Conv, &BatchNorm)],
+    train: bool,
+) -> candle_core::Result<Tensor> {
     let host = |v: &candle_core::Var| {
         v.as_tensor()
             .to_dtype(candle_core::DType::F64)?
             .to_vec1::<f64>()
     };
-    let stats: crate::kernels::BatchStats = Default::default();
-    let running = if train {
-        None
-    } else {
-        Some((host(&bn.running_mean)?, host(&bn.running_var)?))
-    };
-    let (b, ci, h, w) = x.dims4()?;
-    let op = crate::kernels::FusedBlock {
-        ci,
-        co: conv.w.dims()[0],
-        k: conv.k,
-        depthwise: dw.is_some(),
-        bn: crate::kernels::BatchNormRelu {
-            eps: BN_EPS,
-            running,
-            batch_stats: stats.clone(),
-        },
-        saved: Default::default(),
-    };
-    let y = crate::kernels::fused_block(x, &params, op)?;
+    let (b, mut ci, mut h, mut w) = x.dims4()?;
+    let mut parts = Vec::with_capacity(6 * blocks.len());
+    let mut ops = Vec::with_capacity(blocks.len());
+    // (the statistics a block reports, its batch norm, the values each statistic is over)
+    let mut reports = Vec::with_capacity(blocks.len());
+    for &(dw, conv, bn) in blocks {
+        if let Some(dw) = dw {
+            parts.push(dw.w.flatten_all()?);
+            parts.push(dw.b.clone());
+        }
+        parts.extend([
+            conv.w.flatten_all()?,
+            conv.b.clone(),
+            bn.gamma.clone(),
+            bn.beta.clone(),
+        ]);
+        let stats: crate::kernels::BatchStats = Default::default();
+        let running = if train {
+            None
+        } else {
+            Some((host(&bn.running_mean)?, host(&bn.running_var)?))
+        };
+        let co = conv.w.dims()[0];
+        ops.push(crate::kernels::FusedBlock {
+            ci,
+            co,
+            k: conv.k,
+            depthwise: dw.is_some(),
+            bn: crate::kernels::BatchNormRelu {
+                eps: BN_EPS,
+                running,
+                batch_stats: stats.clone(),
+            },
+            saved: Default::default(),
+        });
+        reports.push((stats, bn, b * h * w));
+        (ci, h, w) = (co, h / 2, w / 2);
+    }
+    let params = Tensor::cat(&parts, 0)?;
+    let y = crate::kernels::fused_trunk(x, &params, crate::kernels::FusedTrunk::new(ops))?;
     if train {
-        let st = stats.lock().ok().and_then(|g| g.clone());
-        if let Some((m, v)) = st {
-            bn.update_running(&m, &v, b * h * w)?;
+        for (stats, bn, count) in reports {
+            let st = stats.lock().ok().and_then(|g| g.clone());
+            if let Some((m, v)) = st {
+                bn.update_running(&m, &v, count)?;
+            }
         }
     }
     Ok(y)
@@ -447,9 +464,21 @@ impl Trunk {
                 xs.dtype(),
                 candle_core::DType::F32 | candle_core::DType::F64
             );
-        let h = block(xs, None, &self.conv1, &self.bn1, train, fast)?;
-        let h = block(&h, Some(&self.dw2), &self.pw2, &self.bn2, train, fast)?;
-        let h = block(&h, Some(&self.dw3), &self.pw3, &self.bn3, train, fast)?;
+        let h = if fast {
+            fused_blocks(
+                xs,
+                &[
+                    (None, &self.conv1, &self.bn1),
+                    (Some(&self.dw2), &self.pw2, &self.bn2),
+                    (Some(&self.dw3), &self.pw3, &self.bn3),
+                ],
+                train,
+            )?
+        } else {
+            let h = block(xs, None, &self.conv1, &self.bn1, train)?;
+            let h = block(&h, Some(&self.dw2), &self.pw2, &self.bn2, train)?;
+            block(&h, Some(&self.dw3), &self.pw3, &self.bn3, train)?
+        };
         let h = h.flatten_from(1)?;
         let h = match mode {
             Mode::Train { dropout_seed } => seeded_dropout(&h, self.dropout, dropout_seed)?,

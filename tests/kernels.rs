@@ -367,3 +367,106 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
         }
     }
 }
+
+/// The blocks as one op against the same blocks as separate ops (each checked against
+/// candle's ops above): values, the input's gradient, every parameter's gradient, and the
+/// batch statistics each block reports.
+#[test]
+fn fused_trunk_matches_its_blocks_in_sequence() {
+    use contractive_deq::kernels::{FusedBlock, FusedTrunk};
+    let mk = |ci, co, k, depthwise, train: bool| FusedBlock {
+        ci,
+        co,
+        k,
+        depthwise,
+        bn: BatchNormRelu {
+            eps: 1e-5,
+            running: (!train).then(|| {
+                (
+                    (0..co).map(|i| 0.05 * i as f64).collect(),
+                    (0..co).map(|i| 0.7 + 0.2 * i as f64).collect(),
+                )
+            }),
+            batch_stats: Arc::default(),
+        },
+        saved: Arc::default(),
+    };
+    for dtype in [DType::F64, DType::F32] {
+        for train in [true, false] {
+            for image_input in [false, true] {
+                // 3 -> 4 (3x3) at 13x10, 4 -> 5 (depthwise + 1x1) at 6x5, 5 -> 3 at 3x2.
+                let spec = [(3, 4, 3, false), (4, 5, 1, true), (5, 3, 1, true)];
+                let fresh = || -> Vec<FusedBlock> {
+                    spec.iter()
+                        .map(|&(ci, co, k, dw)| mk(ci, co, k, dw, train))
+                        .collect()
+                };
+                let (trunk, single) = (FusedTrunk::new(fresh()), fresh());
+                let mut r = rng(7);
+                let params = (randn(&mut r, &[trunk.packed_len()], 0.5) + 0.3).unwrap();
+                let x = randn(&mut r, &[3, 3, 13, 10], 1.0);
+                let lens: Vec<usize> = single.iter().map(FusedBlock::packed_len).collect();
+                check_with(
+                    &format!("fused trunk, train={train}, input without gradient={image_input}"),
+                    dtype,
+                    vec![x, params],
+                    image_input as usize,
+                    |t| kernels::fused_trunk(&t[0], &t[1], trunk.clone()).unwrap(),
+                    |t| {
+                        let (mut h, mut off) = (t[0].clone(), 0);
+                        for (blk, &n) in single.iter().zip(&lens) {
+                            let p = t[1].narrow(0, off, n).unwrap();
+                            h = kernels::fused_block(&h, &p, blk.clone()).unwrap();
+                            off += n;
+                        }
+                        h
+                    },
+                );
+                if train {
+                    for (a, b) in trunk.blocks.iter().zip(&single) {
+                        let (sa, sb) = (
+                            a.bn.batch_stats.lock().unwrap().clone().unwrap(),
+                            b.bn.batch_stats.lock().unwrap().clone().unwrap(),
+                        );
+                        let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
+                        for (u, v) in sa.0.iter().chain(&sa.1).zip(sb.0.iter().chain(&sb.1)) {
+                            assert!(
+                                (u - v).abs() <= tol * (1.0 + v.abs()),
+                                "batch statistics {u} vs {v}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Blocks that do not chain (channels) or inputs too small for the pooling are errors.
+#[test]
+fn fused_trunk_rejects_mismatched_blocks() {
+    use contractive_deq::kernels::{FusedBlock, FusedTrunk};
+    let mk = |ci, co| FusedBlock {
+        ci,
+        co,
+        k: 1,
+        depthwise: false,
+        bn: BatchNormRelu {
+            eps: 1e-5,
+            running: None,
+            batch_stats: Arc::default(),
+        },
+        saved: Arc::default(),
+    };
+    let trunk = FusedTrunk::new(vec![mk(2, 3), mk(4, 2)]);
+    let x = Tensor::zeros((1, 2, 8, 8), DType::F32, &candle_core::Device::Cpu).unwrap();
+    let p = Tensor::zeros(trunk.packed_len(), DType::F32, &candle_core::Device::Cpu).unwrap();
+    let e = kernels::fused_trunk(&x, &p, trunk).unwrap_err().to_string();
+    assert!(e.contains("block 2 takes 4 channels"), "{e}");
+    let trunk = FusedTrunk::new(vec![mk(2, 3), mk(3, 2)]);
+    let x = Tensor::zeros((1, 2, 3, 3), DType::F32, &candle_core::Device::Cpu).unwrap();
+    let e = kernels::fused_trunk(&x, &p.narrow(0, 0, trunk.packed_len()).unwrap(), trunk)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("smaller than the pooling window"), "{e}");
+}
