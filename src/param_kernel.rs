@@ -188,27 +188,24 @@ multiversion! {
                 m[i * n + j] = v;
             }
         }
-        for i in 0..nn {
-            let (row, col) = (i / n, i % n);
-            let eye = if row == col {
-                T::from_f64(1.0)
-            } else {
-                T::ZERO
-            };
-            sm.s[i] = eye + m[i];
-            sm.ainv[i] = eye;
+        // (Diagonals added after each elementwise pass: an i / n in the loop would cost more
+        // than the pass.)
+        let one = T::from_f64(1.0);
+        sm.s.copy_from_slice(m);
+        sm.ainv.fill(T::ZERO);
+        for i in 0..n {
+            sm.s[i * n + i] += one;
+            sm.ainv[i * n + i] = one;
         }
         let lu = MatRef::from_row_major_slice(&sm.s, n, n).partial_piv_lu();
         let ainv = MatMut::from_row_major_slice_mut(&mut sm.ainv, n, n);
         lu.solve_in_place_with_conj(Conj::No, ainv);
         let two = T::from_f64(2.0);
-        for i in 0..nn {
-            let eye = if i / n == i % n {
-                T::from_f64(1.0)
-            } else {
-                T::ZERO
-            };
-            sm.s[i] = two * sm.ainv[i] - eye;
+        for (s, a) in sm.s.iter_mut().zip(&sm.ainv) {
+            *s = two * *a;
+        }
+        for i in 0..n {
+            sm.s[i * n + i] -= one;
         }
         // R = scale V^T V + eps I.
         gemm(&mut sm.vtv, n, n, n, v, true, v, false, false);
@@ -219,8 +216,11 @@ multiversion! {
             1.0
         };
         let (sc, eps) = (T::from_f64(scale), T::from_f64(cfg.eps));
-        for i in 0..nn {
-            sm.r[i] = sc * sm.vtv[i] + if i / n == i % n { eps } else { T::ZERO };
+        for (r, v) in sm.r.iter_mut().zip(&sm.vtv) {
+            *r = sc * *v;
+        }
+        for i in 0..n {
+            sm.r[i * n + i] += eps;
         }
         sm.scale = scale;
         sm.fro2 = fro2;
