@@ -35,6 +35,7 @@ fn main() {
     time("block3 dx = W^T gh2", 64, 64, 64, true, false);
     time("block1 fwd W col (CIFAR)", 32, 1024, 27, false, false);
     time("block1 dW = gh2 col^T (CIFAR)", 32, 27, 1024, false, true);
+    time("block1 dW^T = col gh2^T (CIFAR)", 27, 32, 1024, false, true);
     time("block1 dW = gh2 col^T (MNIST)", 32, 9, 1024, false, true);
     time("param 32^3", 32, 32, 32, false, false);
     time("param 32^3 a_t", 32, 32, 32, true, false);

@@ -1268,6 +1268,9 @@ pub struct FusedBlock {
 /// what the saved memory traffic gains.
 const GRAM_MAX_K: usize = 9;
 
+/// Samples whose parameter gradients a block's backward sums in one buffer.
+const GRAD_GROUP: usize = 8;
+
 /// What a training forward of a [`FusedBlock`] keeps for its backward (type-erased
 /// [`Activations`]), so that the backward does not recompute it.
 pub type SavedActivations = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
@@ -1813,7 +1816,6 @@ impl FusedBlock {
             }
         };
         let (_, _, invstd) = self.scale_shift(&p, &mean, &var);
-        let run = run_len(b);
         // Pass 1, at the pooled resolution: g' (g where the pooled output is positive, at its
         // maximum) and, per channel, the sums of g' and of g' h2.
         let mut partial = vec![0.0f64; b * 2 * co];
@@ -1832,36 +1834,38 @@ impl FusedBlock {
         let kk = ci * self.k * self.k;
         let dw_len = if self.depthwise { ci * 10 } else { 0 };
         let plen = dw_len + co * kk + co;
-        let mut pgrads = vec![T::ZERO; b * plen];
+        // Parameter gradients summed over fixed groups of samples, then the groups in order:
+        // the same sums whatever the number of threads.
+        let groups = b.div_ceil(GRAD_GROUP);
+        let mut pgrads = vec![T::ZERO; groups * plen];
         let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
         let dx_chunk = if want_dx { ci * hw } else { 1 };
-        dx.par_chunks_mut(run * dx_chunk)
-            .zip(pgrads.par_chunks_mut(run * plen))
+        dx.par_chunks_mut(GRAD_GROUP * dx_chunk)
+            .zip(pgrads.par_chunks_mut(plen))
             .enumerate()
-            .for_each(|(t, (dxs, pgs))| {
-                let mut sb = BwdScratch::new(self, h, w, want_dx);
-                for (i, (dxs, pg)) in dxs
-                    .chunks_mut(dx_chunk)
-                    .zip(pgs.chunks_mut(plen))
-                    .enumerate()
-                {
-                    let s = t * run + i;
-                    let pooled = s * co * ohw..(s + 1) * co * ohw;
-                    sample_bwd(
-                        self,
-                        &x[s * ci * hw..(s + 1) * ci * hw],
-                        &acts.h2[s * co * hw..(s + 1) * co * hw],
-                        &acts.h1[s * h1_len..(s + 1) * h1_len],
-                        (&acts.argmax[pooled.clone()], &y[pooled.clone()], &g[pooled]),
-                        &p,
-                        &coef,
-                        (h, w),
-                        &mut sb,
-                        want_dx.then_some(dxs),
-                        pg,
-                    );
-                }
-            });
+            .for_each_init(
+                || (BwdScratch::new(self, h, w, want_dx), vec![T::ZERO; plen]),
+                |(sb, pg), (t, (dxs, acc))| {
+                    for (i, dxs) in dxs.chunks_mut(dx_chunk).enumerate() {
+                        let s = t * GRAD_GROUP + i;
+                        let pooled = s * co * ohw..(s + 1) * co * ohw;
+                        sample_bwd(
+                            self,
+                            &x[s * ci * hw..(s + 1) * ci * hw],
+                            &acts.h2[s * co * hw..(s + 1) * co * hw],
+                            &acts.h1[s * h1_len..(s + 1) * h1_len],
+                            (&acts.argmax[pooled.clone()], &y[pooled.clone()], &g[pooled]),
+                            &p,
+                            &coef,
+                            (h, w),
+                            sb,
+                            want_dx.then_some(dxs),
+                            pg,
+                        );
+                        acc.iter_mut().zip(pg.iter()).for_each(|(a, v)| *a += *v);
+                    }
+                },
+            );
         acts.recycle();
         let mut dp = reduce_chunks(&pgrads, plen);
         // Packed order: [dw weight, dw bias,] conv weight, conv bias, gamma, beta.
