@@ -17,7 +17,11 @@ fn main() -> anyhow::Result<()> {
     )?;
     let u = Tensor::randn(0f32, 1.0, (128, 24), &dev)?;
     let mut best = (f64::MAX, f64::MAX);
-    for _ in 0..20 {
+    let reps: usize = std::env::var("REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
+    for _ in 0..reps {
         let t = Instant::now();
         let out = deq.forward_t(&u, true)?;
         let f = t.elapsed().as_secs_f64();
