@@ -3,7 +3,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use contractive_deq::model::{seeded_init, Mode};
 use contractive_deq::optim::{clip_scale, Optimizer};
@@ -36,17 +36,30 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Runs `runs` rounds of `steps` training steps and of `steps` evaluation batches after
-/// `warmup` steps, on real batches of the configured data set.
+/// `warmup` steps, on real batches of the configured data set, from the seeded
+/// initialization or from the weights of a checkpoint.
 pub fn bench(
     cfg: &TrainConfig,
     data_dir: Option<&std::path::Path>,
     warmup: usize,
     steps: usize,
     runs: usize,
+    weights: Option<&std::path::Path>,
 ) -> Result<BenchReport> {
     let device = Device::Cpu;
-    let (varmap, model) = checkpoint::build(cfg, &device)?;
+    let (mut varmap, model) = checkpoint::build(cfg, &device)?;
     seeded_init(&varmap, cfg.seed, &cfg.model)?;
+    if let Some(path) = weights {
+        // A trained state: the solvers then take as many iterations as in training (at the
+        // initialization, W(u) is near 0 and they stop after one or two).
+        let file = checkpoint::resolve(path).join("weights.safetensors");
+        varmap.load(&file).with_context(|| {
+            format!(
+                "{}: no weights that fit the model of this config",
+                file.display()
+            )
+        })?;
+    }
     let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
     let split = data::load_split(cfg, data_dir)?;
     let batcher = data::batcher(cfg, Arc::new(split.train), true)?;

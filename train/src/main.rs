@@ -155,9 +155,13 @@ struct InfoArgs {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// The config to measure.
+    /// The config to measure (default: the checkpoint's, with --checkpoint).
+    #[arg(long, required_unless_present = "checkpoint")]
+    config: Option<PathBuf>,
+    /// Measure from the weights of this checkpoint (or run folder) instead of the seeded
+    /// initialization: the solvers then take as many iterations as in training.
     #[arg(long)]
-    config: PathBuf,
+    checkpoint: Option<PathBuf>,
     /// Data folder (default: the cache).
     #[arg(long)]
     data_dir: Option<PathBuf>,
@@ -379,13 +383,21 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Bench(a) => {
-            let cfg = TrainConfig::load(&a.config)?;
+            let cfg = match (&a.config, &a.checkpoint) {
+                (Some(p), _) => TrainConfig::load(p)?,
+                (None, Some(ck)) => {
+                    TrainConfig::load(&checkpoint::resolve(ck).join("config.toml"))?
+                }
+                (None, None) => bail!("--config or --checkpoint is required"),
+            };
+            let weights = a.checkpoint.as_deref();
             let r = bench::bench(
                 &cfg,
                 a.data_dir.as_deref(),
                 a.warmup,
                 a.steps.max(1),
                 a.runs.max(1),
+                weights,
             )?;
             let base = if a.baseline {
                 let mut c = cfg.clone();
@@ -397,6 +409,7 @@ fn run(cli: Cli) -> Result<()> {
                     1,
                     a.steps.clamp(1, 3),
                     1,
+                    weights,
                 )?)
             } else {
                 None
@@ -462,8 +475,20 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            // One line: the error and its causes.
-            let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+            // One line: the error and its causes (the first line of each: candle appends a
+            // backtrace to its errors when RUST_BACKTRACE is set).
+            let chain: Vec<String> = e
+                .chain()
+                .map(|c| {
+                    c.to_string()
+                        .lines()
+                        .next()
+                        .unwrap_or("")
+                        .trim()
+                        .to_string()
+                })
+                .filter(|l| !l.is_empty())
+                .collect();
             eprintln!("error: {}", chain.join(": "));
             ExitCode::FAILURE
         }

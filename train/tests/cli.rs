@@ -428,3 +428,58 @@ fn train_without_data_dir_downloads_into_the_cache() {
     }
     assert!(dir.path().join("run/best/weights.safetensors").is_file());
 }
+
+/// `cdeq bench --checkpoint` measures from the checkpoint's weights (its solver statistics
+/// differ from the seeded initialization's, which are deterministic), with the checkpoint's
+/// config by default; weights that do not fit the given config are a one-line error.
+#[test]
+fn bench_from_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let run = dir.path().join("run");
+    let o = train_tiny(&cfg, &run);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let data = mnist();
+    let bench = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "bench",
+            "--data-dir",
+            s(&data),
+            "--warmup",
+            "1",
+            "--steps",
+            "2",
+            "--runs",
+            "1",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let o = cdeq(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let init = bench(&["--config", s(&cfg)]);
+    let trained = bench(&["--checkpoint", s(&run)]);
+    for r in [&init, &trained] {
+        assert!(r["train_images_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["eval_images_per_s"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    assert_ne!(
+        init["mean_solver_steps"], trained["mean_solver_steps"],
+        "the same solver statistics: were the weights loaded?"
+    );
+    let o = cdeq(&[
+        "bench",
+        "--config",
+        s(&root().join("train/configs/cifar10.toml")),
+        "--checkpoint",
+        s(&run),
+        "--data-dir",
+        s(&mnist()),
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("no weights that fit") && e.lines().count() == 1,
+        "{e}"
+    );
+}
