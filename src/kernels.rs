@@ -2165,6 +2165,81 @@ impl<T: Elem> BwdScratch<T> {
     }
 }
 
+/// The backward of an op (x, packed parameters) -> y on slices: (dx, or empty when
+/// `want_dx` is false, and the packed parameters' gradient).
+trait PackedBackward {
+    #[allow(clippy::too_many_arguments)]
+    fn backward_slices<T: Elem>(
+        &self,
+        x: &[T],
+        params: &[T],
+        y: &[T],
+        g: &[T],
+        d: (usize, usize, usize, usize),
+        want_dx: bool,
+    ) -> (Vec<T>, Vec<T>);
+}
+
+impl PackedBackward for FusedBlock {
+    fn backward_slices<T: Elem>(
+        &self,
+        x: &[T],
+        params: &[T],
+        y: &[T],
+        g: &[T],
+        d: (usize, usize, usize, usize),
+        want_dx: bool,
+    ) -> (Vec<T>, Vec<T>) {
+        self.bwd(x, params, y, g, d, want_dx)
+    }
+}
+
+impl PackedBackward for FusedTrunk {
+    fn backward_slices<T: Elem>(
+        &self,
+        x: &[T],
+        params: &[T],
+        y: &[T],
+        g: &[T],
+        d: (usize, usize, usize, usize),
+        want_dx: bool,
+    ) -> (Vec<T>, Vec<T>) {
+        self.bwd(x, params, y, g, d, want_dx)
+    }
+}
+
+/// `CustomOp2::bwd` of the trunk ops: the slices' backward in the trunk-backward profile
+/// span, dx only when x needs a gradient (the images do not).
+fn packed_backward<O: PackedBackward>(
+    op: &O,
+    x: &Tensor,
+    params: &Tensor,
+    res: &Tensor,
+    g: &Tensor,
+) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    let d = x.dims4()?;
+    let want_dx = needs_grad(x);
+    macro_rules! go {
+        ($t:ty) => {{
+            let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
+                crate::profile::time(crate::profile::Span::TrunkBackward, || {
+                    op.backward_slices::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
+                })
+            })?;
+            let dx = if want_dx {
+                Some(tensor(dx, x.dims())?)
+            } else {
+                None
+            };
+            (dx, Some(tensor(dp, params.dims())?))
+        }};
+    }
+    Ok(match x.dtype() {
+        DType::F32 => go!(f32),
+        _ => go!(f64),
+    })
+}
+
 impl candle_core::CustomOp2 for FusedBlock {
     fn name(&self) -> &'static str {
         "fused-conv-bn-relu-pool"
@@ -2207,29 +2282,7 @@ impl candle_core::CustomOp2 for FusedBlock {
         res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let d = x.dims4()?;
-        let want_dx = needs_grad(x);
-        macro_rules! go {
-            ($t:ty) => {{
-                let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
-                    crate::profile::time(crate::profile::Span::TrunkBackward, || {
-                        self.bwd::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
-                    })
-                })?;
-                (
-                    if want_dx {
-                        Some(tensor(dx, x.dims())?)
-                    } else {
-                        None
-                    },
-                    Some(tensor(dp, params.dims())?),
-                )
-            }};
-        }
-        Ok(match x.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        })
+        packed_backward(self, x, params, res, g)
     }
 }
 
@@ -2430,29 +2483,7 @@ impl candle_core::CustomOp2 for FusedTrunk {
         res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let d = x.dims4()?;
-        let want_dx = needs_grad(x);
-        macro_rules! go {
-            ($t:ty) => {{
-                let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
-                    crate::profile::time(crate::profile::Span::TrunkBackward, || {
-                        self.bwd::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
-                    })
-                })?;
-                (
-                    if want_dx {
-                        Some(tensor(dx, x.dims())?)
-                    } else {
-                        None
-                    },
-                    Some(tensor(dp, params.dims())?),
-                )
-            }};
-        }
-        Ok(match x.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        })
+        packed_backward(self, x, params, res, g)
     }
 }
 
