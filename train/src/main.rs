@@ -443,6 +443,22 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// `msg` up to the first line of a backtrace ("stack backtrace:" or a frame "  12: name").
+fn without_backtrace(msg: &str) -> String {
+    let mut kept = Vec::new();
+    for line in msg.lines() {
+        let t = line.trim_start();
+        let frame = t
+            .split_once(": ")
+            .is_some_and(|(n, _)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+        if frame || t == "stack backtrace:" {
+            break;
+        }
+        kept.push(line);
+    }
+    kept.join("\n").trim().to_string()
+}
+
 fn main() -> ExitCode {
     // candle's CPU thread pool spin-waits 25,000 rounds between tasks by default; next to the
     // kernels' rayon pool on few cores that burns the cycles the other pool needs (measured:
@@ -475,18 +491,11 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            // One line: the error and its causes (the first line of each: candle appends a
-            // backtrace to its errors when RUST_BACKTRACE is set).
+            // One line: the error and its causes (without the backtrace candle appends to
+            // its errors when RUST_BACKTRACE is set).
             let chain: Vec<String> = e
                 .chain()
-                .map(|c| {
-                    c.to_string()
-                        .lines()
-                        .next()
-                        .unwrap_or("")
-                        .trim()
-                        .to_string()
-                })
+                .map(|c| without_backtrace(&c.to_string()))
                 .filter(|l| !l.is_empty())
                 .collect();
             eprintln!("error: {}", chain.join(": "));
