@@ -1272,9 +1272,24 @@ const GRAM_MAX_K: usize = 9;
 /// Samples whose parameter gradients a block's backward sums in one buffer.
 const GRAD_GROUP: usize = 8;
 
-/// What a training forward of a [`FusedBlock`] keeps for its backward (type-erased
-/// [`Activations`]), so that the backward does not recompute it.
+/// What an op's forward keeps for its backward (a [`FusedBlock`]'s activations, a
+/// [`FusedTrunk`]'s intermediate outputs, the parameterization's per-sample factors), so
+/// that the backward does not recompute it; type-erased, as the element type is known only
+/// when the op runs.
 pub type SavedActivations = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
+
+/// Stores `v` in `slot`, replacing what it held.
+pub(crate) fn keep<V: std::any::Any + Send>(slot: &SavedActivations, v: V) {
+    if let Ok(mut g) = slot.lock() {
+        *g = Some(Box::new(v));
+    }
+}
+
+/// Takes the value in `slot` if it is a `V` (the slot is empty afterwards either way).
+pub(crate) fn take_kept<V: std::any::Any>(slot: &SavedActivations) -> Option<V> {
+    let held = slot.lock().ok()?.take()?;
+    held.downcast::<V>().ok().map(|b| *b)
+}
 
 /// A block's intermediates for one batch.
 struct Activations<T> {
@@ -1427,6 +1442,25 @@ fn scatter_at_maxima<T: Elem>(o: &mut [T], (argmax, y, g): (&[u8], &[T], &[T]), 
 }
 
 impl FusedBlock {
+    /// Why an input of dims `d` (B, C, H, W) does not fit the block; None when it does.
+    fn input_mismatch(&self, d: (usize, usize, usize, usize)) -> Option<String> {
+        if d.1 != self.ci {
+            Some(format!("takes {} channels, its input has {}", self.ci, d.1))
+        } else if d.2 < 2 || d.3 < 2 {
+            Some(format!(
+                "input {}x{} is smaller than the pooling window",
+                d.2, d.3
+            ))
+        } else {
+            None
+        }
+    }
+
+    /// The output dims for input dims `d`.
+    fn output_dims(&self, d: (usize, usize, usize, usize)) -> (usize, usize, usize, usize) {
+        (d.0, self.co, d.2 / 2, d.3 / 2)
+    }
+
     /// Length of the packed parameter vector.
     pub fn packed_len(&self) -> usize {
         let dw = if self.depthwise {
@@ -1499,9 +1533,7 @@ impl FusedBlock {
         } else {
             self.train_forward(x, &p, d, &mut out)
         };
-        if let Ok(mut g) = self.saved.lock() {
-            *g = Some(Box::new(acts));
-        }
+        keep(&self.saved, acts);
         out
     }
 
@@ -1792,13 +1824,7 @@ impl FusedBlock {
         let h1_len = if self.depthwise { ci * hw } else { 0 };
         // The intermediates: kept by the training forward, else recomputed (the forward with
         // the statistics it normalized with).
-        let kept: Option<Activations<T>> = self
-            .saved
-            .lock()
-            .ok()
-            .and_then(|mut g| g.take())
-            .and_then(|b| b.downcast::<Activations<T>>().ok())
-            .map(|b| *b);
+        let kept: Option<Activations<T>> = take_kept(&self.saved);
         let stats = self.bn.batch_stats.lock().ok().and_then(|g| g.clone());
         let kept = match (kept, &stats) {
             (Some(a), Some(st)) if a.gram.is_some() && train && !want_dx => {
@@ -2254,26 +2280,20 @@ impl candle_core::CustomOp2 for FusedBlock {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = dims4(l1)?;
-        if d.1 != self.ci || l2.dims() != [self.packed_len()] {
+        if l2.dims() != [self.packed_len()] {
             candle_core::bail!(
-                "fused block: input {:?} / parameters {:?} do not fit ci = {}, {} parameters",
-                l1.dims(),
+                "fused block: parameters {:?}, expected [{}]",
                 l2.dims(),
-                self.ci,
                 self.packed_len()
             )
         }
-        if d.2 < 2 || d.3 < 2 {
-            candle_core::bail!(
-                "fused block: the input {}x{} is smaller than the pooling window",
-                d.2,
-                d.3
-            )
+        if let Some(why) = self.input_mismatch(d) {
+            candle_core::bail!("fused block: {why}")
         }
         let out = by_dtype!(s1.dtype(), "fused block", T => T::to_cpu_storage_owned(
             self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, d)
         ));
-        Ok((out, Shape::from((d.0, self.co, d.2 / 2, d.3 / 2))))
+        Ok((out, Shape::from(self.output_dims(d))))
     }
 
     fn bwd(
@@ -2326,7 +2346,7 @@ impl FusedTrunk {
         let mut d = d;
         for blk in &self.blocks {
             out.push(d);
-            d = (d.0, blk.co, d.2 / 2, d.3 / 2);
+            d = blk.output_dims(d);
         }
         out
     }
@@ -2365,9 +2385,7 @@ impl FusedTrunk {
         let last = outs.pop().unwrap_or_default();
         let training = self.blocks.iter().any(|b| b.bn.running.is_none());
         if training {
-            if let Ok(mut g) = self.saved.lock() {
-                *g = Some(Box::new(outs));
-            }
+            keep(&self.saved, outs);
         }
         last
     }
@@ -2383,14 +2401,7 @@ impl FusedTrunk {
         want_dx: bool,
     ) -> (Vec<T>, Vec<T>) {
         let n = self.blocks.len();
-        let kept: Option<Vec<Vec<T>>> = self
-            .saved
-            .lock()
-            .ok()
-            .and_then(|mut s| s.take())
-            .and_then(|b| b.downcast::<Vec<Vec<T>>>().ok())
-            .map(|b| *b)
-            .filter(|v| v.len() + 1 == n);
+        let kept = take_kept::<Vec<Vec<T>>>(&self.saved).filter(|v| v.len() + 1 == n);
         let mids = match kept {
             Some(v) => v,
             None => {
@@ -2438,39 +2449,24 @@ impl candle_core::CustomOp2 for FusedTrunk {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = dims4(l1)?;
-        let first = self
+        let last = self
             .blocks
-            .first()
+            .last()
             .ok_or_else(|| candle_core::Error::Msg("fused trunk: no blocks".into()))?;
-        if d.1 != first.ci || l2.dims() != [self.packed_len()] {
+        if l2.dims() != [self.packed_len()] {
             candle_core::bail!(
-                "fused trunk: input {:?} / parameters {:?} do not fit ci = {}, {} parameters",
-                l1.dims(),
+                "fused trunk: parameters {:?}, expected [{}]",
                 l2.dims(),
-                first.ci,
                 self.packed_len()
             )
         }
-        let mut out_d = d;
-        for (i, (blk, bd)) in self.blocks.iter().zip(self.dims(d)).enumerate() {
-            if bd.1 != blk.ci {
-                candle_core::bail!(
-                    "fused trunk: block {} takes {} channels, the one before gives {}",
-                    i + 1,
-                    blk.ci,
-                    bd.1
-                )
+        let dims = self.dims(d);
+        for (i, (blk, bd)) in self.blocks.iter().zip(&dims).enumerate() {
+            if let Some(why) = blk.input_mismatch(*bd) {
+                candle_core::bail!("fused trunk: block {} {why}", i + 1)
             }
-            if bd.2 < 2 || bd.3 < 2 {
-                candle_core::bail!(
-                    "fused trunk: block {}'s input {}x{} is smaller than the pooling window",
-                    i + 1,
-                    bd.2,
-                    bd.3
-                )
-            }
-            out_d = (bd.0, blk.co, bd.2 / 2, bd.3 / 2);
         }
+        let out_d = last.output_dims(dims[dims.len() - 1]);
         let out = by_dtype!(s1.dtype(), "fused trunk", T => T::to_cpu_storage_owned(
             self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, d)
         ));

@@ -7,20 +7,14 @@
 // Per-sample matrix loops index several n x n arrays at once.
 #![allow(clippy::needless_range_loop)]
 
-use std::sync::{Arc, Mutex};
-
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 use faer::linalg::solvers::SolveCore;
 use faer::{Conj, MatMut, MatRef};
 use rayon::prelude::*;
 
-use crate::kernels::{gemm, multiversion, with_slices, Elem};
+use crate::kernels::{gemm, keep, multiversion, take_kept, with_slices, Elem, SavedActivations};
 use crate::parameterization::{DiagonalMap, ParamConfig};
-
-/// A type-erased stash filled by the forward: R and q for [`crate::parameterization::Synaptic`]
-/// (`(Vec<T>, Vec<T>)`), or the intermediates for the backward.
-pub(crate) type SavedRq = Arc<Mutex<Option<Box<dyn std::any::Any + Send>>>>;
 
 /// The op: input the free variables packed per row, [B, stride] (d, then Z, Y, V row-major;
 /// a row may hold more after them, as the hypernetworks' output holds B(u)); output W
@@ -30,9 +24,11 @@ pub(crate) struct FusedSynaptic {
     pub cfg: ParamConfig,
     pub n: usize,
     pub stride: usize,
-    pub rq: SavedRq,
+    /// R and q, filled by the forward for [`crate::parameterization::Synaptic`]
+    /// (`(Vec<T>, Vec<T>)`).
+    pub rq: SavedActivations,
     /// The forward's per-sample intermediates, for the backward (`Vec<Sample<T>>`).
-    pub saved: SavedRq,
+    pub saved: SavedActivations,
 }
 
 /// One sample's intermediates (row-major n x n unless noted).
@@ -112,12 +108,8 @@ impl FusedSynaptic {
         }
         let r: Vec<T> = samples.iter().flat_map(|sm| sm.r.iter().copied()).collect();
         let q: Vec<T> = samples.iter().flat_map(|sm| sm.q.iter().copied()).collect();
-        if let Ok(mut g) = self.rq.lock() {
-            *g = Some(Box::new((r, q)));
-        }
-        if let Ok(mut g) = self.saved.lock() {
-            *g = Some(Box::new(samples));
-        }
+        keep(&self.rq, (r, q));
+        keep(&self.saved, samples);
         Ok(w)
     }
 
@@ -126,14 +118,7 @@ impl FusedSynaptic {
         let (n, stride) = (self.n, self.stride);
         let nn = n * n;
         // The forward's intermediates, else recomputed.
-        let kept = self
-            .saved
-            .lock()
-            .ok()
-            .and_then(|mut s| s.take())
-            .and_then(|s| s.downcast::<Vec<Sample<T>>>().ok())
-            .map(|s| *s)
-            .filter(|s| s.len() == b);
+        let kept = take_kept::<Vec<Sample<T>>>(&self.saved).filter(|s| s.len() == b);
         let samples = kept.unwrap_or_else(|| {
             (0..b)
                 .into_par_iter()

@@ -209,27 +209,23 @@ pub(crate) fn synaptic_packed(packed: &Tensor, n: usize, cfg: &ParamConfig) -> R
         saved: Default::default(),
     };
     let w = packed.contiguous()?.apply_op1(op.clone())?;
-    let saved = op.rq.lock().ok().and_then(|mut g| g.take());
     let dev = packed.device();
     fn take<T: candle_core::WithDType>(
-        saved: Option<Box<dyn std::any::Any + Send>>,
+        saved: &crate::kernels::SavedActivations,
         (b, n): (usize, usize),
         dev: &candle_core::Device,
     ) -> Result<Option<(Tensor, Tensor)>> {
-        match saved.and_then(|s| s.downcast::<(Vec<T>, Vec<T>)>().ok()) {
-            Some(rq) => {
-                let (r, q) = *rq;
-                Ok(Some((
-                    Tensor::from_vec(r, (b, n, n), dev)?,
-                    Tensor::from_vec(q, (b, n), dev)?,
-                )))
-            }
+        match crate::kernels::take_kept::<(Vec<T>, Vec<T>)>(saved) {
+            Some((r, q)) => Ok(Some((
+                Tensor::from_vec(r, (b, n, n), dev)?,
+                Tensor::from_vec(q, (b, n), dev)?,
+            ))),
             None => Ok(None),
         }
     }
     let rq = match packed.dtype() {
-        DType::F32 => take::<f32>(saved, (b, n), dev)?,
-        _ => take::<f64>(saved, (b, n), dev)?,
+        DType::F32 => take::<f32>(&op.rq, (b, n), dev)?,
+        _ => take::<f64>(&op.rq, (b, n), dev)?,
     };
     match rq {
         Some((r, q)) => Ok(Synaptic { w, r, q }),
