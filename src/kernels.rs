@@ -689,7 +689,8 @@ impl Conv2dDense {
         want_dx: bool,
     ) -> (Vec<T>, Vec<T>, Vec<T>) {
         let (hw, kk) = (h * wd, ci * self.k * self.k);
-        let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
+        // Every element of dx is written (the convolutions' input gradients overwrite).
+        let mut dx = pool::take::<T>(if want_dx { b * ci * hw } else { b });
         let dx_chunk = if want_dx { ci * hw } else { 1 };
         // Per-sample weight and bias gradients, reduced afterwards (deterministic order).
         let mut dws = vec![T::ZERO; b * (co * kk + co)];
@@ -1865,7 +1866,8 @@ impl FusedBlock {
         // the same sums whatever the number of threads.
         let groups = b.div_ceil(GRAD_GROUP);
         let mut pgrads = vec![T::ZERO; groups * plen];
-        let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
+        // Every element of dx is written (the convolutions' input gradients overwrite).
+        let mut dx = pool::take::<T>(if want_dx { b * ci * hw } else { b });
         let dx_chunk = if want_dx { ci * hw } else { 1 };
         dx.par_chunks_mut(GRAD_GROUP * dx_chunk)
             .zip(pgrads.par_chunks_mut(plen))
@@ -2427,7 +2429,7 @@ impl FusedTrunk {
             let need_dx = i > 0 || want_dx;
             let (dx, dp) = self.blocks[i].bwd(input, ps[i], out, gi, dims[i], need_dx);
             dparams[i] = dp;
-            grad = dx;
+            pool::give(std::mem::replace(&mut grad, dx));
         }
         for m in mids {
             pool::give(m);

@@ -5,6 +5,13 @@ use rand::Rng;
 
 /// Bilinear resize of a C x H x W image to C x OH x OW, with the pixel-center convention of
 /// `align_corners = false` (PyTorch's default, as the reference uses).
+///
+/// Separable: each source row is interpolated along x once (into a C x H x OW buffer), then
+/// pairs of those rows along y, with the taps and weights of each output row and column
+/// computed once. The arithmetic per output pixel is that of the direct formula
+/// (top = p00 (1 - lx) + p01 lx, the same for the bottom row, then top (1 - ly) + bot ly),
+/// so the results are the same to the bit, at a fraction of the cost: MNIST resizes every
+/// image of every batch.
 pub fn resize_bilinear(
     src: &[f32],
     c: usize,
@@ -13,23 +20,33 @@ pub fn resize_bilinear(
     oh: usize,
     ow: usize,
 ) -> Vec<f32> {
+    // (first tap, second tap, weight of the second) per output coordinate.
+    let taps = |n: usize, on: usize| -> Vec<(usize, usize, f32)> {
+        let s = n as f32 / on as f32;
+        (0..on)
+            .map(|o| {
+                let f = ((o as f32 + 0.5) * s - 0.5).max(0.0);
+                let i0 = (f as usize).min(n - 1);
+                (i0, (i0 + 1).min(n - 1), f - i0 as f32)
+            })
+            .collect()
+    };
+    let (ty, tx) = (taps(h, oh), taps(w, ow));
+    let mut rows = vec![0.0f32; c * h * ow];
+    for (srow, orow) in src.chunks_exact(w).zip(rows.chunks_exact_mut(ow)) {
+        for (o, &(x0, x1, lx)) in orow.iter_mut().zip(&tx) {
+            *o = srow[x0] * (1.0 - lx) + srow[x1] * lx;
+        }
+    }
     let mut out = vec![0.0f32; c * oh * ow];
-    let (sy, sx) = (h as f32 / oh as f32, w as f32 / ow as f32);
-    for y in 0..oh {
-        let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-        let y0 = (fy as usize).min(h - 1);
-        let y1 = (y0 + 1).min(h - 1);
-        let ly = fy - y0 as f32;
-        for x in 0..ow {
-            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (fx as usize).min(w - 1);
-            let x1 = (x0 + 1).min(w - 1);
-            let lx = fx - x0 as f32;
-            for ch in 0..c {
-                let p = &src[ch * h * w..];
-                let top = p[y0 * w + x0] * (1.0 - lx) + p[y0 * w + x1] * lx;
-                let bot = p[y1 * w + x0] * (1.0 - lx) + p[y1 * w + x1] * lx;
-                out[ch * oh * ow + y * ow + x] = top * (1.0 - ly) + bot * ly;
+    for (plane, oplane) in rows.chunks_exact(h * ow).zip(out.chunks_exact_mut(oh * ow)) {
+        for (orow, &(y0, y1, ly)) in oplane.chunks_exact_mut(ow).zip(&ty) {
+            let (top, bot) = (
+                &plane[y0 * ow..(y0 + 1) * ow],
+                &plane[y1 * ow..(y1 + 1) * ow],
+            );
+            for ((o, t), b) in orow.iter_mut().zip(top).zip(bot) {
+                *o = t * (1.0 - ly) + b * ly;
             }
         }
     }

@@ -20,6 +20,54 @@ fn bilinear_resize_matches_align_corners_false() {
         .all(|v| (v - 0.5).abs() < 1e-6));
 }
 
+/// The direct formula, one output pixel at a time (PyTorch's `align_corners = false`).
+fn resize_direct(src: &[f32], c: usize, h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; c * oh * ow];
+    let (sy, sx) = (h as f32 / oh as f32, w as f32 / ow as f32);
+    for ch in 0..c {
+        let p = &src[ch * h * w..(ch + 1) * h * w];
+        for y in 0..oh {
+            let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
+            let y0 = (fy as usize).min(h - 1);
+            let (y1, ly) = ((y0 + 1).min(h - 1), fy - y0 as f32);
+            for x in 0..ow {
+                let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
+                let x0 = (fx as usize).min(w - 1);
+                let (x1, lx) = ((x0 + 1).min(w - 1), fx - x0 as f32);
+                let top = p[y0 * w + x0] * (1.0 - lx) + p[y0 * w + x1] * lx;
+                let bot = p[y1 * w + x0] * (1.0 - lx) + p[y1 * w + x1] * lx;
+                out[ch * oh * ow + y * ow + x] = top * (1.0 - ly) + bot * ly;
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn separable_resize_is_the_direct_formula_to_the_bit() {
+    // Up, down, mixed and single-row sizes, one to three channels.
+    for (c, h, w, oh, ow) in [
+        (1, 28, 28, 32, 32),
+        (3, 32, 32, 24, 40),
+        (2, 5, 7, 11, 3),
+        (1, 1, 9, 4, 4),
+        (3, 17, 1, 2, 5),
+    ] {
+        let src: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i * 7919 + 13) % 1000) as f32 / 999.0)
+            .collect();
+        let (got, want) = (
+            resize_bilinear(&src, c, h, w, oh, ow),
+            resize_direct(&src, c, h, w, oh, ow),
+        );
+        let same = got
+            .iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same && got.len() == want.len(), "{c}x{h}x{w} -> {oh}x{ow}");
+    }
+}
+
 #[test]
 fn flip_crop_normalize() {
     let mut img: Vec<f32> = (0..6).map(|v| v as f32).collect(); // 1 x 2 x 3

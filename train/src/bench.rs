@@ -158,10 +158,11 @@ pub fn bench(
         }
         train_rates.push((steps * bs) as f64 / t.elapsed().as_secs_f64());
     }
-    // Data preparation is timed on its own: the batcher prepares a batch on this thread.
+    // Data preparation is timed on its own, as training consumes it (an epoch's batches in
+    // order, prepared by the batcher's thread) with nothing else running: the producer's pace.
     let t = Instant::now();
-    for k in 0..steps {
-        let _ = batcher.batch(0, k % batcher.num_batches(), &device)?;
+    for b in batcher.epoch(1, 0, &device).take(steps) {
+        b?;
     }
     split_tot.push((
         "data (prepared ahead on a background thread)".into(),
