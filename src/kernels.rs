@@ -419,26 +419,55 @@ fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]
 }
 
 /// dw[ky][kx] = sum_{y, x} g[y][x] pad[y + ky][x + kx]: the gradient of a 3x3 correlation
-/// with respect to its kernel, in nine row accumulators (`acc`, 9 w) so that it vectorizes.
+/// with respect to its kernel. Nine accumulators of 8 lanes (one AVX2 register each for f32)
+/// over runs of 8 columns, so that each run of g is loaded once for the nine taps and nothing
+/// is stored until the end (accumulators in memory cost a load and a store per product).
 #[inline(always)]
-fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, acc: &mut [T], dw: &mut [T]) {
+fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, dw: &mut [T]) {
+    const L: usize = 8;
+    /// a += g s over one run of L columns.
+    #[inline(always)]
+    fn run<T: Elem>(a: &mut [T; L], g: &[T; L], s: &[T]) {
+        let s: &[T; L] = s[..L].try_into().expect("a run of L columns");
+        for l in 0..L {
+            a[l] += g[l] * s[l];
+        }
+    }
     let pw = w + 2;
-    acc.fill(T::ZERO);
+    let full = w - w % L;
+    let mut acc = [[T::ZERO; L]; 9];
+    let mut tail = [T::ZERO; 9];
     for y in 0..h {
         let gr = &g[y * w..(y + 1) * w];
-        for ky in 0..3 {
-            let r = &pad[(y + ky) * pw..(y + ky + 1) * pw];
-            for kx in 0..3 {
-                let a = &mut acc[(ky * 3 + kx) * w..(ky * 3 + kx + 1) * w];
-                let s = &r[kx..kx + w];
-                for i in 0..w {
-                    a[i] += gr[i] * s[i];
+        let (r0, r1, r2) = (
+            &pad[y * pw..(y + 1) * pw],
+            &pad[(y + 1) * pw..(y + 2) * pw],
+            &pad[(y + 2) * pw..(y + 3) * pw],
+        );
+        let [a0, a1, a2, a3, a4, a5, a6, a7, a8] = &mut acc;
+        for (c, gv) in gr[..full].chunks_exact(L).enumerate() {
+            let gv: &[T; L] = gv.try_into().expect("chunks of L");
+            let x = c * L;
+            run(a0, gv, &r0[x..]);
+            run(a1, gv, &r0[x + 1..]);
+            run(a2, gv, &r0[x + 2..]);
+            run(a3, gv, &r1[x..]);
+            run(a4, gv, &r1[x + 1..]);
+            run(a5, gv, &r1[x + 2..]);
+            run(a6, gv, &r2[x..]);
+            run(a7, gv, &r2[x + 1..]);
+            run(a8, gv, &r2[x + 2..]);
+        }
+        for x in full..w {
+            for (ky, r) in [r0, r1, r2].iter().enumerate() {
+                for kx in 0..3 {
+                    tail[ky * 3 + kx] += gr[x] * r[x + kx];
                 }
             }
         }
     }
     for k in 0..9 {
-        dw[k] = lane_sum(&acc[k * w..(k + 1) * w]);
+        dw[k] = acc[k].iter().fold(tail[k], |s, v| s + *v);
     }
 }
 
@@ -466,17 +495,15 @@ macro_rules! with_fixed_width {
     };
 }
 
-/// Buffers of the depthwise helpers: a padded plane and nine row accumulators.
+/// Buffers of the depthwise helpers: a padded plane.
 struct DepthwiseScratch<T> {
     pad: Vec<T>,
-    acc: Vec<T>,
 }
 
 impl<T: Elem> DepthwiseScratch<T> {
     fn new(h: usize, w: usize) -> Self {
         DepthwiseScratch {
             pad: vec![T::ZERO; (h + 2) * (w + 2)],
-            acc: vec![T::ZERO; 9 * w],
         }
     }
 }
@@ -533,7 +560,7 @@ fn depthwise_sample_bwd<T: Elem>(
             let gp = &g[ch * hw..(ch + 1) * hw];
             db[ch] = lane_sum(gp);
             pad_plane(&x[ch * hw..(ch + 1) * hw], h, wd, &mut sc.pad);
-            corr3_weight_grad(gp, &sc.pad, h, wd, &mut sc.acc, &mut dw[ch * 9..ch * 9 + 9]);
+            corr3_weight_grad(gp, &sc.pad, h, wd, &mut dw[ch * 9..ch * 9 + 9]);
             if let Some(d) = dx.as_deref_mut() {
                 let k = &w[ch * 9..ch * 9 + 9];
                 let flipped = [k[8], k[7], k[6], k[5], k[4], k[3], k[2], k[1], k[0]];
