@@ -21,10 +21,13 @@ fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
     let mut v = Vec::new();
     for e in rd {
-        v.push(e.map_err(|e| DataError::io(dir, e))?.path());
+        let e = e.map_err(|e| DataError::io(dir, e))?;
+        v.push((e.file_name(), e.path()));
     }
-    v.sort();
-    Ok(v)
+    // By name: the order of the paths (all in `dir`), without comparing their components
+    // (which took 0.3 s for CIFAR-10's 60,000 files).
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(v.into_iter().map(|(_, p)| p).collect())
 }
 
 /// The sorted class folder names under `dir`.

@@ -167,3 +167,27 @@ fn image_folder_errors() {
     let e = message(folder::load_split(&root.join("missing")).unwrap_err());
     assert!(e.contains("missing"), "{e}");
 }
+
+#[test]
+fn image_folder_order_is_the_byte_order_of_the_file_names() {
+    // Created in scrambled order; names where numeric, case and punctuation order differ.
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let names = ["b.png", "10.png", "B.png", "a-b.png", "9.png", "a.png", "a0.png", "_.png"];
+    for split in ["train", "test"] {
+        std::fs::create_dir_all(root.join(split).join("k")).unwrap();
+        for (i, n) in names.iter().enumerate() {
+            // Each image's blue value says which name it was written under.
+            image::RgbImage::from_fn(2, 2, |_, _| image::Rgb([0, 0, i as u8]))
+                .save(root.join(split).join("k").join(n))
+                .unwrap();
+        }
+    }
+    let s = folder::load_split(root).unwrap();
+    let mut sorted: Vec<&str> = names.to_vec();
+    sorted.sort_by(|a, b| a.as_bytes().cmp(b.as_bytes()));
+    let got: Vec<&str> = (0..names.len())
+        .map(|i| names[s.train.image(i)[2 * 4] as usize]) // CHW: the blue plane's first pixel
+        .collect();
+    assert_eq!(got, sorted);
+}
