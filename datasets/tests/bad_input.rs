@@ -173,7 +173,9 @@ fn image_folder_order_is_the_byte_order_of_the_file_names() {
     // Created in scrambled order; names where numeric, case and punctuation order differ.
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let names = ["b.png", "10.png", "B.png", "a-b.png", "9.png", "a.png", "a0.png", "_.png"];
+    let names = [
+        "b.png", "10.png", "B.png", "a-b.png", "9.png", "a.png", "a0.png", "_.png",
+    ];
     for split in ["train", "test"] {
         std::fs::create_dir_all(root.join(split).join("k")).unwrap();
         for (i, n) in names.iter().enumerate() {
