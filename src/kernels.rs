@@ -716,8 +716,7 @@ impl Conv2dDense {
         want_dx: bool,
     ) -> (Vec<T>, Vec<T>, Vec<T>) {
         let (hw, kk) = (h * wd, ci * self.k * self.k);
-        // Every element of dx is written (the convolutions' input gradients overwrite).
-        let mut dx = pool::take::<T>(if want_dx { b * ci * hw } else { b });
+        let mut dx = vec![T::ZERO; if want_dx { b * ci * hw } else { b }];
         let dx_chunk = if want_dx { ci * hw } else { 1 };
         // Per-sample weight and bias gradients, reduced afterwards (deterministic order).
         let mut dws = vec![T::ZERO; b * (co * kk + co)];
