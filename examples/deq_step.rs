@@ -5,6 +5,8 @@ use candle_nn::{VarBuilder, VarMap};
 use contractive_deq::{ContractiveDeq, DeqConfig};
 use std::time::Instant;
 fn main() -> anyhow::Result<()> {
+    // As the `cdeq` binary: the thread settings the kernels are measured with.
+    contractive_deq::threads::configure_threads();
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let deq = ContractiveDeq::new(

@@ -27,6 +27,8 @@ fn time(name: &str, m: usize, n: usize, k: usize, a_t: bool, b_t: bool) {
     println!("{name:<34} {m}x{n}x{k} a_t={a_t} b_t={b_t}: {us:6.2} us ({gf:5.1} GFLOP/s)");
 }
 fn main() {
+    // As the `cdeq` binary: the thread settings the kernels are measured with.
+    contractive_deq::threads::configure_threads();
     time("block2 fwd W h1", 64, 256, 32, false, false);
     time("block2 dW = gh2 h1^T", 64, 32, 256, false, true);
     time("block2 dx = W^T gh2", 32, 256, 64, true, false);

@@ -31,9 +31,7 @@ fn r(s: &[usize]) -> Tensor {
     Tensor::randn(0f32, 1.0, s, &Device::Cpu).unwrap()
 }
 fn main() {
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
+    contractive_deq::threads::configure_threads();
     let st: kernels::BatchStats = Default::default();
     let bn = |_c: usize| kernels::BatchNormRelu {
         eps: 1e-5,

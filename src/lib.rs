@@ -30,6 +30,7 @@ pub mod parameterization;
 pub mod profile;
 pub mod schedule;
 pub mod solver;
+pub mod threads;
 
 pub use activation::Activation;
 pub use deq::{ContractiveDeq, DeqConfig, DeqOutput, GradientMode, StaticContractiveDeq};

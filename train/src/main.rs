@@ -460,26 +460,8 @@ fn without_backtrace(msg: &str) -> String {
 }
 
 fn main() -> ExitCode {
-    // candle's CPU thread pool spin-waits 25,000 rounds between tasks by default; next to the
-    // kernels' rayon pool on few cores that burns the cycles the other pool needs (measured:
-    // training 1.4x and evaluation 1.9x faster without the spin on 2 busy cores). A value
-    // set by the user wins.
-    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
-        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
-    }
-    // The heavy work runs in the kernels (rayon); what is left to candle's own pool is small
-    // elementwise ops over a batch, which the pool's wake-up and barrier cost more than they
-    // gain (measured: training 1.15x, evaluation 1.25x faster with candle's ops on one
-    // thread). candle's matrix products keep rayon's threads either way.
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
-    // Without RAYON_NUM_THREADS candle counts the physical cores by parsing /proc/cpuinfo on
-    // every matrix product (3% of a training step); rayon reads the same variable.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    }
+    // Thread settings the kernels are measured with (a value set by the user wins).
+    contractive_deq::threads::configure_threads();
     // mimalloc returns freed pages to the OS after 10 ms and faults them in again on the next
     // step (the kernel's page clearing was 11% of a training step): keep them. The option is
     // `mi_option_purge_delay` (index 15 in mimalloc v2 and v3), -1 = never purge.
