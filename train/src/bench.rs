@@ -161,13 +161,14 @@ pub fn bench(
     // Data preparation is timed on its own, as training consumes it (an epoch's batches in
     // order, prepared by the batcher's thread) with nothing else running: the producer's pace.
     let t = Instant::now();
+    let mut prepared = 0usize;
     for b in batcher.epoch(1, 0, &device).take(steps) {
         b?;
+        prepared += 1;
     }
-    split_tot.push((
-        "data (prepared ahead on a background thread)".into(),
-        t.elapsed().as_secs_f64(),
-    ));
+    // Per batch already (an epoch may hold fewer than `steps` batches); the other parts are
+    // averaged over the measured steps below.
+    let data_per_batch = t.elapsed().as_secs_f64() / prepared.max(1) as f64;
     let mut eval_rates = Vec::new();
     for _ in 0..runs {
         let t = Instant::now();
@@ -179,19 +180,11 @@ pub fn bench(
         eval_rates.push((steps * bs) as f64 / t.elapsed().as_secs_f64());
     }
     let m = measured.max(1) as f64;
-    let split = split_tot
-        .into_iter()
-        .map(|(n, v)| {
-            (
-                n.clone(),
-                if n.starts_with("data") {
-                    v / steps.max(1) as f64
-                } else {
-                    v / m
-                },
-            )
-        })
-        .collect();
+    let mut split: Vec<(String, f64)> = split_tot.into_iter().map(|(n, v)| (n, v / m)).collect();
+    split.push((
+        "data (prepared ahead on a background thread)".into(),
+        data_per_batch,
+    ));
     Ok(BenchReport {
         train_images_per_s: median(train_rates),
         eval_images_per_s: median(eval_rates),
