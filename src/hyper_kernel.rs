@@ -47,12 +47,22 @@ impl HyperBank {
     }
 
     /// The activations of network `net` (`p` its parameters) on the m rows `x`: per layer its
-    /// input, then the output. Hidden layers are followed by ReLU.
-    fn forward_net<T: Elem>(&self, o: usize, p: &[T], x: &[T], m: usize) -> Vec<Vec<T>> {
+    /// input, then (with `output`) the output. Hidden layers are followed by ReLU. The
+    /// backward needs only the layers' inputs: the output layer, the widest (n x n values
+    /// a row), is not recomputed there.
+    fn forward_net<T: Elem>(
+        &self,
+        o: usize,
+        p: &[T],
+        x: &[T],
+        m: usize,
+        output: bool,
+    ) -> Vec<Vec<T>> {
         let dims = self.layers(o);
         let mut acts = vec![x.to_vec()];
         let mut off = 0;
-        for (l, &(fi, fo)) in dims.iter().enumerate() {
+        let upto = if output { dims.len() } else { dims.len() - 1 };
+        for (l, &(fi, fo)) in dims.iter().enumerate().take(upto) {
             let (w, b) = (
                 &p[off..off + fo * fi],
                 &p[off + fo * fi..off + fo * fi + fo],
@@ -86,7 +96,7 @@ impl HyperBank {
                 let (mut poff, mut col) = (0, 0);
                 for &o in &self.outputs {
                     let plen: usize = self.layers(o).iter().map(|(i, o)| o * i + o).sum();
-                    let acts = self.forward_net(o, &p[poff..poff + plen], x, m);
+                    let acts = self.forward_net(o, &p[poff..poff + plen], x, m, true);
                     let y = &acts[acts.len() - 1];
                     for (r, row) in chunk.chunks_mut(total).enumerate() {
                         row[col..col + o].copy_from_slice(&y[r * o..(r + 1) * o]);
@@ -116,7 +126,7 @@ impl HyperBank {
                     let dims = self.layers(o);
                     let plen: usize = dims.iter().map(|(i, o)| o * i + o).sum();
                     let pn = &p[poff..poff + plen];
-                    let acts = self.forward_net(o, pn, x, m);
+                    let acts = self.forward_net(o, pn, x, m, false);
                     // The upstream gradient of this network's output columns.
                     let mut gl: Vec<T> = gr
                         .chunks(total)

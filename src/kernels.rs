@@ -32,16 +32,29 @@ pub trait Elem:
     + std::ops::Mul<Output = Self>
     + std::ops::Div<Output = Self>
     + std::ops::AddAssign
+    + std::ops::SubAssign
+    + std::ops::MulAssign
     + Default
 {
     /// Zero.
     const ZERO: Self;
+    /// self * a + b with one rounding: one instruction where the CPU has FMA, a slow
+    /// library call where it does not (callers check [`has_fma`]).
+    fn fused_mul_add(self, a: Self, b: Self) -> Self;
 }
 impl Elem for f32 {
     const ZERO: Self = 0.0;
+    #[inline(always)]
+    fn fused_mul_add(self, a: Self, b: Self) -> Self {
+        self.mul_add(a, b)
+    }
 }
 impl Elem for f64 {
     const ZERO: Self = 0.0;
+    #[inline(always)]
+    fn fused_mul_add(self, a: Self, b: Self) -> Self {
+        self.mul_add(a, b)
+    }
 }
 
 fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
@@ -313,12 +326,24 @@ pub(crate) fn has_avx2() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
+/// True when [`Elem::fused_mul_add`] is one instruction: x86-64 with FMA (the CPUs the AVX2
+/// twins of [`multiversion`] run on), and AArch64.
+#[inline(always)]
+pub(crate) fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return has_avx2();
+    #[cfg(target_arch = "aarch64")]
+    return true;
+    #[allow(unreachable_code)]
+    false
+}
+
 /// Independent accumulators of the lane reductions (two AVX2 f32 vectors).
 const LANES: usize = 16;
 
 /// sum x, over independent lanes (vectorizes; a single accumulator would not).
 #[inline(always)]
-fn lane_sum<T: Elem>(x: &[T]) -> T {
+pub(crate) fn lane_sum<T: Elem>(x: &[T]) -> T {
     let mut acc = [T::ZERO; LANES];
     let mut it = x.chunks_exact(LANES);
     for c in &mut it {
@@ -335,7 +360,7 @@ fn lane_sum<T: Elem>(x: &[T]) -> T {
 
 /// sum a b, over independent lanes.
 #[inline(always)]
-fn lane_dot<T: Elem>(a: &[T], b: &[T]) -> T {
+pub(crate) fn lane_dot<T: Elem>(a: &[T], b: &[T]) -> T {
     let mut acc = [T::ZERO; LANES];
     let (mut ia, mut ib) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     for (ca, cb) in (&mut ia).zip(&mut ib) {
@@ -1344,7 +1369,7 @@ impl<T: Elem> Activations<T> {
 
 /// Reuse of the large per-batch buffers between steps: freshly allocated ones of this size
 /// come from the OS and are page-faulted (and zeroed) on every step.
-mod pool {
+pub(crate) mod pool {
     use std::any::Any;
     use std::sync::Mutex;
 
@@ -1354,7 +1379,7 @@ mod pool {
 
     /// A buffer of length `n`. Its contents are unspecified (old values): callers overwrite
     /// all of it.
-    pub(super) fn take<T: Copy + Default + Send + 'static>(n: usize) -> Vec<T> {
+    pub(crate) fn take<T: Copy + Default + Send + 'static>(n: usize) -> Vec<T> {
         let found = FREE.lock().ok().and_then(|mut free| {
             let i = free
                 .iter()
@@ -1369,7 +1394,7 @@ mod pool {
 
     /// Hands a buffer back for a later [`take`]. Over the cap, the oldest buffers go first
     /// (so that buffers nobody takes again cannot crowd out those a step reuses).
-    pub(super) fn give<T: Copy + Default + Send + 'static>(v: Vec<T>) {
+    pub(crate) fn give<T: Copy + Default + Send + 'static>(v: Vec<T>) {
         if v.is_empty() || v.len() > CAP {
             return;
         }

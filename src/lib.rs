@@ -29,6 +29,7 @@ mod param_kernel;
 pub mod parameterization;
 pub mod profile;
 pub mod schedule;
+mod small;
 pub mod solver;
 pub mod threads;
 

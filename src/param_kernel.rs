@@ -9,12 +9,13 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
-use faer::linalg::solvers::SolveCore;
-use faer::{Conj, MatMut, MatRef};
 use rayon::prelude::*;
 
-use crate::kernels::{gemm, keep, multiversion, take_kept, with_slices, Elem, SavedActivations};
+use crate::kernels::{
+    keep, lane_dot, lane_sum, multiversion, pool, take_kept, with_slices, Elem, SavedActivations,
+};
 use crate::parameterization::{DiagonalMap, ParamConfig};
+use crate::small::{invert, mm, transpose};
 
 /// The op: input the free variables packed per row, [B, stride] (d, then Z, Y, V row-major;
 /// a row may hold more after them, as the hypernetworks' output holds B(u)); output W
@@ -27,40 +28,46 @@ pub(crate) struct FusedSynaptic {
     /// R and q, filled by the forward for [`crate::parameterization::Synaptic`]
     /// (`(Vec<T>, Vec<T>)`).
     pub rq: SavedActivations,
-    /// The forward's per-sample intermediates, for the backward (`Vec<Sample<T>>`).
+    /// The forward's per-sample intermediates, for the backward ([`Saved`]).
     pub saved: SavedActivations,
 }
 
-/// One sample's intermediates (row-major n x n unless noted).
-struct Sample<T> {
-    s: Vec<T>,
-    r: Vec<T>,
-    sr: Vec<T>,
-    r2: Vec<T>,
-    vtv: Vec<T>,
-    /// q (n).
-    q: Vec<T>,
-    /// (I + M)^-1, for the backward.
-    ainv: Vec<T>,
-    /// The scale of V^T V in R, and ||V||_F^2.
-    scale: f64,
-    fro2: f64,
+/// The forward's intermediates for a batch: per sample, [`SAVED_MATRICES`] n x n matrices
+/// (S, (I + M)^-1, R, S R, R R, V^T V, row-major) and then q (n), in one buffer.
+struct Saved<T> {
+    b: usize,
+    buf: Vec<T>,
 }
 
-impl<T: Elem> Sample<T> {
-    fn new(n: usize) -> Self {
-        let z = || vec![T::ZERO; n * n];
-        Sample {
-            s: z(),
-            r: z(),
-            sr: z(),
-            r2: z(),
-            vtv: z(),
-            q: vec![T::ZERO; n],
-            ainv: z(),
-            scale: 1.0,
-            fro2: 0.0,
-        }
+/// The n x n matrices a sample keeps.
+const SAVED_MATRICES: usize = 6;
+
+/// One sample's part of [`Saved`], split into its matrices.
+struct SampleRef<'a, T> {
+    s: &'a [T],
+    ainv: &'a [T],
+    r: &'a [T],
+    sr: &'a [T],
+    r2: &'a [T],
+    vtv: &'a [T],
+    q: &'a [T],
+}
+
+fn sample_len(n: usize) -> usize {
+    SAVED_MATRICES * n * n + n
+}
+
+fn split_sample<T>(part: &[T], n: usize) -> SampleRef<'_, T> {
+    let nn = n * n;
+    let m = |i: usize| &part[i * nn..(i + 1) * nn];
+    SampleRef {
+        s: m(0),
+        ainv: m(1),
+        r: m(2),
+        sr: m(3),
+        r2: m(4),
+        vtv: m(5),
+        q: &part[SAVED_MATRICES * nn..SAVED_MATRICES * nn + n],
     }
 }
 
@@ -83,216 +90,262 @@ fn diag_map(d: f64, map: DiagonalMap) -> (f64, f64) {
     }
 }
 
+/// The scale of V^T V in R, r_max / (r_max + ||V||_F^2) (1 without a bound), and ||V||_F^2.
+#[inline(always)]
+fn r_scale<T: Elem>(v: &[T], cfg: &ParamConfig) -> (f64, f64) {
+    let fro2 = lane_dot(v, v).to_f64();
+    let scale = if cfg.r_max.is_finite() {
+        cfg.r_max / (cfg.r_max + fro2)
+    } else {
+        1.0
+    };
+    (scale, fro2)
+}
+
 impl FusedSynaptic {
     /// W for the free variables packed per row of `free` ([B, stride]: d, then Z, Y, V
     /// row-major; the rest of a row is not read).
     fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
         let (n, stride) = (self.n, self.stride);
-        let nn = n * n;
+        let (nn, per) = (n * n, sample_len(n));
         let mut w = vec![T::ZERO; b * nn];
-        let samples: Vec<Sample<T>> = w
-            .par_chunks_mut(nn)
+        // Every element of each sample's part is written by its forward.
+        let mut buf = pool::take::<T>(b * per);
+        w.par_chunks_mut(nn)
+            .zip(buf.par_chunks_mut(per))
             .enumerate()
-            .map(|(s, w)| {
-                let mut sm = Sample::new(n);
-                let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
-                synaptic_fwd(self, ds, zs, n, &mut sm, w);
-                sm
-            })
-            .collect();
+            .for_each_init(
+                || (vec![T::ZERO; nn], vec![0usize; n]),
+                |(t, perm), (s, (w, part))| {
+                    let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
+                    synaptic_fwd(self, ds, zs, n, part, t, perm, w);
+                },
+            );
         if let Some(bad) = w.iter().position(|v| !v.to_f64().is_finite()) {
+            pool::give(buf);
             candle_core::bail!(
                 "parameterization: sample {} gives a non-finite W (non-finite free variables?)",
                 bad / nn
             )
         }
-        let r: Vec<T> = samples.iter().flat_map(|sm| sm.r.iter().copied()).collect();
-        let q: Vec<T> = samples.iter().flat_map(|sm| sm.q.iter().copied()).collect();
+        let (mut r, mut q) = (Vec::with_capacity(b * nn), Vec::with_capacity(b * n));
+        for part in buf.chunks_exact(per) {
+            let sm = split_sample(part, n);
+            r.extend_from_slice(sm.r);
+            q.extend_from_slice(sm.q);
+        }
         keep(&self.rq, (r, q));
-        keep(&self.saved, samples);
+        keep(&self.saved, Saved { b, buf });
         Ok(w)
     }
 
     /// The gradient with respect to `free` ([B, stride], zero past the free variables).
     fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
         let (n, stride) = (self.n, self.stride);
-        let nn = n * n;
+        let (nn, per) = (n * n, sample_len(n));
         // The forward's intermediates, else recomputed.
-        let kept = take_kept::<Vec<Sample<T>>>(&self.saved).filter(|s| s.len() == b);
-        let samples = kept.unwrap_or_else(|| {
-            (0..b)
-                .into_par_iter()
-                .map(|s| {
-                    let (mut sm, mut w) = (Sample::new(n), vec![T::ZERO; nn]);
-                    let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
-                    synaptic_fwd(self, ds, zs, n, &mut sm, &mut w);
-                    sm
-                })
-                .collect()
-        });
+        let saved = take_kept::<Saved<T>>(&self.saved)
+            .filter(|s| s.b == b && s.buf.len() == b * per)
+            .map(|s| s.buf)
+            .unwrap_or_else(|| {
+                let mut buf = pool::take::<T>(b * per);
+                buf.par_chunks_mut(per).enumerate().for_each_init(
+                    || (vec![T::ZERO; nn], vec![0usize; n], vec![T::ZERO; nn]),
+                    |(t, perm, w), (s, part)| {
+                        let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
+                        synaptic_fwd(self, ds, zs, n, part, t, perm, w);
+                    },
+                );
+                buf
+            });
         let mut dfree = vec![T::ZERO; b * stride];
         dfree.par_chunks_mut(stride).enumerate().for_each_init(
             || {
                 let z = || vec![T::ZERO; nn];
-                [z(), z(), z(), z()]
+                [z(), z(), z(), z(), z()]
             },
             |t, (s, df)| {
                 let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
                 let (dd, dzyv) = df[..n + 3 * nn].split_at_mut(n);
                 let gs = &g[s * nn..(s + 1) * nn];
-                synaptic_bwd(self, ds, zs, gs, n, &samples[s], t, dd, dzyv);
+                let sm = split_sample(&saved[s * per..(s + 1) * per], n);
+                synaptic_bwd(self, ds, zs, gs, n, &sm, t, dd, dzyv);
             },
         );
+        pool::give(saved);
         dfree
     }
 }
 
+/// Runs `$body` with `$n` known at compile time for the common sizes (8, 16, 32), else as
+/// is, so that the row loops of the body unroll and vectorize without remainder code.
+macro_rules! with_fixed_n {
+    ($n:ident, $body:block) => {
+        match $n {
+            8 => {
+                let $n: usize = 8;
+                $body
+            }
+            16 => {
+                let $n: usize = 16;
+                $body
+            }
+            32 => {
+                let $n: usize = 32;
+                $body
+            }
+            _ => $body,
+        }
+    };
+}
+
 multiversion! {
-    /// The forward of one sample into `sm`; W into `w`.
+    /// The forward of one sample: its [`Saved`] part into `part`, W into `w`; `t` (n x n)
+    /// and `perm` (n) are scratch.
     fn synaptic_fwd<T>(
         op: &FusedSynaptic,
         d: &[T],
         zyv: &[T],
         n: usize,
-        sm: &mut Sample<T>,
+        part: &mut [T],
+        t: &mut [T],
+        perm: &mut [usize],
         w: &mut [T],
     ) {
-        let nn = n * n;
-        let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
-        let cfg = &op.cfg;
-        // M = Z^T Z + eps I + Y - Y^T; A = I + M; S = A^-1 (I - M) = 2 A^-1 - I (A and I - M
-        // commute). The explicit inverse makes the backward's transposed solve a product.
-        let m = &mut sm.sr; // scratch until SR is computed
-        gemm(m, n, n, n, z, true, z, false, false);
-        for i in 0..n {
-            for j in 0..n {
-                let mut v = m[i * n + j] + y[i * n + j] - y[j * n + i];
-                if i == j {
-                    v += T::from_f64(cfg.eps);
+        with_fixed_n!(n, {
+            let nn = n * n;
+            let cfg = &op.cfg;
+            let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
+            let (s, rest) = part.split_at_mut(nn);
+            let (ainv, rest) = rest.split_at_mut(nn);
+            let (r, rest) = rest.split_at_mut(nn);
+            let (sr, rest) = rest.split_at_mut(nn);
+            let (r2, rest) = rest.split_at_mut(nn);
+            let (vtv, q) = rest.split_at_mut(nn);
+            let one = T::from_f64(1.0);
+            // A = I + M, M = Z^T Z + eps I + Y - Y^T; S = A^-1 (I - M) = 2 A^-1 - I (A and
+            // I - M commute). The explicit inverse makes the backward's transposed solve a
+            // product.
+            mm(ainv, z, true, z, n, false);
+            transpose(t, y, n);
+            for ((a, yv), ytv) in ainv.iter_mut().zip(y).zip(t.iter()) {
+                *a += *yv - *ytv;
+            }
+            let diag = one + T::from_f64(cfg.eps);
+            for i in 0..n {
+                ainv[i * n + i] += diag;
+            }
+            invert(ainv, t, perm, n);
+            let two = T::from_f64(2.0);
+            for (sv, a) in s.iter_mut().zip(ainv.iter()) {
+                *sv = two * *a;
+            }
+            for i in 0..n {
+                s[i * n + i] -= one;
+            }
+            // R = scale V^T V + eps I.
+            mm(vtv, v, true, v, n, false);
+            let (scale, _) = r_scale(v, cfg);
+            let (sc, eps) = (T::from_f64(scale), T::from_f64(cfg.eps));
+            for (rv, vv) in r.iter_mut().zip(vtv.iter()) {
+                *rv = sc * *vv;
+            }
+            for i in 0..n {
+                r[i * n + i] += eps;
+            }
+            mm(sr, s, false, r, n, false);
+            mm(r2, r, false, r, n, false);
+            // W = k diag(q) S R - diag(q^2) R R.
+            let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+            for i in 0..n {
+                let qi = T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).0);
+                q[i] = qi;
+                let (kq, q2) = (k * qi, qi * qi);
+                let row = i * n..(i + 1) * n;
+                for ((wv, a), b) in w[row.clone()].iter_mut().zip(&sr[row.clone()]).zip(&r2[row]) {
+                    *wv = kq * *a - q2 * *b;
                 }
-                m[i * n + j] = v;
             }
-        }
-        // (Diagonals added after each elementwise pass: an i / n in the loop would cost more
-        // than the pass.)
-        let one = T::from_f64(1.0);
-        sm.s.copy_from_slice(m);
-        sm.ainv.fill(T::ZERO);
-        for i in 0..n {
-            sm.s[i * n + i] += one;
-            sm.ainv[i * n + i] = one;
-        }
-        let lu = MatRef::from_row_major_slice(&sm.s, n, n).partial_piv_lu();
-        let ainv = MatMut::from_row_major_slice_mut(&mut sm.ainv, n, n);
-        lu.solve_in_place_with_conj(Conj::No, ainv);
-        let two = T::from_f64(2.0);
-        for (s, a) in sm.s.iter_mut().zip(&sm.ainv) {
-            *s = two * *a;
-        }
-        for i in 0..n {
-            sm.s[i * n + i] -= one;
-        }
-        // R = scale V^T V + eps I.
-        gemm(&mut sm.vtv, n, n, n, v, true, v, false, false);
-        let fro2: f64 = v.iter().map(|x| x.to_f64() * x.to_f64()).sum();
-        let scale = if cfg.r_max.is_finite() {
-            cfg.r_max / (cfg.r_max + fro2)
-        } else {
-            1.0
-        };
-        let (sc, eps) = (T::from_f64(scale), T::from_f64(cfg.eps));
-        for (r, v) in sm.r.iter_mut().zip(&sm.vtv) {
-            *r = sc * *v;
-        }
-        for i in 0..n {
-            sm.r[i * n + i] += eps;
-        }
-        sm.scale = scale;
-        sm.fro2 = fro2;
-        gemm(&mut sm.sr, n, n, n, &sm.s, false, &sm.r, false, false);
-        gemm(&mut sm.r2, n, n, n, &sm.r, false, &sm.r, false, false);
-        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
-        for i in 0..n {
-            let q = T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).0);
-            sm.q[i] = q;
-            let (kq, q2) = (k * q, q * q);
-            for j in 0..n {
-                w[i * n + j] = kq * sm.sr[i * n + j] - q2 * sm.r2[i * n + j];
-            }
-        }
+        })
     }
 }
 
 multiversion! {
-    /// One sample's backward from dL/dW = g: dd (n) and dZ, dY, dV (3 n x n) into `dzyv`.
+    /// One sample's backward from dL/dW = g: dd (n) and dZ, dY, dV (3 n x n) into `dzyv`;
+    /// `t` holds five n x n scratch matrices.
     fn synaptic_bwd<T>(
         op: &FusedSynaptic,
         d: &[T],
         zyv: &[T],
         g: &[T],
         n: usize,
-        sm: &Sample<T>,
-        t: &mut [Vec<T>; 4],
+        sm: &SampleRef<'_, T>,
+        t: &mut [Vec<T>; 5],
         dd: &mut [T],
         dzyv: &mut [T],
     ) {
-        let nn = n * n;
-        let cfg = &op.cfg;
-        let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);
-        let (dz, rest) = dzyv.split_at_mut(nn);
-        let (dy, dv) = rest.split_at_mut(nn);
-        let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
-        let [dsr, dr2, ds, dr] = t;
-        // W = k diag(q) SR - diag(q^2) R2.
-        for i in 0..n {
-            let q = sm.q[i];
-            let mut dq = T::ZERO;
-            for j in 0..n {
-                let gv = g[i * n + j];
-                dsr[i * n + j] = k * q * gv;
-                dr2[i * n + j] = -(q * q) * gv;
-                dq += gv * (k * sm.sr[i * n + j] - T::from_f64(2.0) * q * sm.r2[i * n + j]);
+        with_fixed_n!(n, {
+            let nn = n * n;
+            let cfg = &op.cfg;
+            let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);
+            let (dz, rest) = dzyv.split_at_mut(nn);
+            let (dy, dv) = rest.split_at_mut(nn);
+            let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+            let [dsr, dr2, ds, dr, tr] = t;
+            let (dsr, dr2, ds, dr, tr) = (&mut dsr[..nn], &mut dr2[..nn], &mut ds[..nn], &mut dr[..nn], &mut tr[..nn]);
+            // W = k diag(q) SR - diag(q^2) R2: dq_i = sum_j g_ij (k SR_ij - 2 q_i R2_ij).
+            for i in 0..n {
+                let qi = sm.q[i];
+                let row = i * n..(i + 1) * n;
+                let (gr, srr, r2r) = (&g[row.clone()], &sm.sr[row.clone()], &sm.r2[row.clone()]);
+                let (kq, q2, tq) = (k * qi, qi * qi, T::from_f64(2.0) * qi);
+                for j in 0..n {
+                    dsr[i * n + j] = kq * gr[j];
+                    dr2[i * n + j] = T::ZERO - q2 * gr[j];
+                    tr[i * n + j] = gr[j] * (k * srr[j] - tq * r2r[j]);
+                }
+                let dq = lane_sum(&tr[row]);
+                dd[i] = dq * T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).1);
             }
-            dd[i] = dq * T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).1);
-        }
-        // SR = S R, R2 = R R (R symmetric): dS = dSR R, dR = S^T dSR + dR2 R + R dR2.
-        gemm(ds, n, n, n, dsr, false, &sm.r, false, false);
-        gemm(dr, n, n, n, &sm.s, true, dsr, false, false);
-        gemm(dr, n, n, n, dr2, false, &sm.r, false, true);
-        gemm(dr, n, n, n, &sm.r, false, dr2, false, true);
-        // S = A^-1 (I - M), A = I + M: dB = A^-T dS, dM = -dB S^T - dB.
-        gemm(dr2, n, n, n, &sm.ainv, true, ds, false, false);
-        let db = &*dr2;
-        let dm = &mut *dsr;
-        gemm(dm, n, n, n, db, false, &sm.s, true, false);
-        for i in 0..nn {
-            dm[i] = -(dm[i] + db[i]);
-        }
-        // M = Z^T Z + eps I + Y - Y^T: dZ = Z (dM + dM^T), dY = dM - dM^T.
-        let sym = &mut *ds;
-        for i in 0..n {
-            for j in 0..n {
-                sym[i * n + j] = dm[i * n + j] + dm[j * n + i];
-                dy[i * n + j] = dm[i * n + j] - dm[j * n + i];
+            // SR = S R, R2 = R R (R symmetric): dS = dSR R, dR = S^T dSR + dR2 R + R dR2.
+            mm(ds, dsr, false, sm.r, n, false);
+            mm(dr, sm.s, true, dsr, n, false);
+            mm(dr, dr2, false, sm.r, n, true);
+            mm(dr, sm.r, false, dr2, n, true);
+            // S = A^-1 (I - M), A = I + M: dB = A^-T dS, dM = -dB S^T - dB.
+            let db = &mut *dr2;
+            mm(db, sm.ainv, true, ds, n, false);
+            transpose(tr, sm.s, n);
+            let dm = &mut *dsr;
+            mm(dm, db, false, tr, n, false);
+            for (m, b) in dm.iter_mut().zip(db.iter()) {
+                *m = T::ZERO - (*m + *b);
             }
-        }
-        gemm(dz, n, n, n, z, false, sym, false, false);
-        // R = scale V^T V + eps I, scale = r_max / (r_max + ||V||_F^2).
-        let dscale: f64 = (0..nn).map(|i| dr[i].to_f64() * sm.vtv[i].to_f64()).sum();
-        let sc = T::from_f64(sm.scale);
-        for i in 0..n {
-            for j in 0..n {
-                sym[i * n + j] = sc * (dr[i * n + j] + dr[j * n + i]);
+            // M = Z^T Z + eps I + Y - Y^T: dZ = Z (dM + dM^T), dY = dM - dM^T.
+            transpose(tr, dm, n);
+            let sym = &mut *ds;
+            for (((sv, yv), m), mt) in sym.iter_mut().zip(dy.iter_mut()).zip(dm.iter()).zip(tr.iter()) {
+                *sv = *m + *mt;
+                *yv = *m - *mt;
             }
-        }
-        gemm(dv, n, n, n, v, false, sym, false, false);
-        if cfg.r_max.is_finite() {
-            let dfro = -dscale * cfg.r_max / (cfg.r_max + sm.fro2).powi(2);
-            let c2 = T::from_f64(2.0 * dfro);
-            for i in 0..nn {
-                dv[i] += c2 * v[i];
+            mm(dz, z, false, sym, n, false);
+            // R = scale V^T V + eps I, scale = r_max / (r_max + ||V||_F^2).
+            let (scale, fro2) = r_scale(v, cfg);
+            let dscale = lane_dot(dr, sm.vtv).to_f64();
+            transpose(tr, dr, n);
+            let sc = T::from_f64(scale);
+            for ((sv, a), b) in sym.iter_mut().zip(dr.iter()).zip(tr.iter()) {
+                *sv = sc * (*a + *b);
             }
-        }
+            mm(dv, v, false, sym, n, false);
+            if cfg.r_max.is_finite() {
+                let dfro = -dscale * cfg.r_max / (cfg.r_max + fro2).powi(2);
+                let c2 = T::from_f64(2.0 * dfro);
+                for (dvv, vv) in dv.iter_mut().zip(v) {
+                    *dvv += c2 * *vv;
+                }
+            }
+        })
     }
 }
 

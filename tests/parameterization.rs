@@ -1,6 +1,7 @@
 //! The fused CPU parameterization kernel against the tensor-op path: W, R, q and the
 //! gradients of a loss on W with respect to d, Z, Y, V, in f64 and f32, for both diagonal
-//! maps, bounded and unbounded R, odd n.
+//! maps, bounded and unbounded R, the sizes with compiled-in loops (8, 16, 32) and others,
+//! and a skew-dominant M whose inversion must exchange rows.
 
 mod common;
 
@@ -30,11 +31,24 @@ fn fused_parameterization_matches_the_tensor_ops() {
             ..Default::default()
         },
     ];
+    // (batch, n, scale of Y): a large Y makes the skew part of M dominate its diagonal, so
+    // that the kernel's Gauss-Jordan inversion pivots.
+    let cases = [
+        (3usize, 5usize, 1.0),
+        (4, 32, 1.0),
+        (1, 1, 1.0),
+        (2, 8, 1.0),
+        (2, 16, 1.0),
+        (2, 33, 1.0),
+        (3, 5, 40.0),
+        (2, 32, 40.0),
+    ];
     for (ci, cfg) in configs.iter().enumerate() {
-        for (b, n) in [(3usize, 5usize), (4, 32), (1, 1)] {
+        for (b, n, y_scale) in cases {
             for dtype in [DType::F64, DType::F32] {
                 let mut r = rng(100 + ci as u64 * 10 + n as u64);
-                let f = free_vars(&mut r, b, n, 0.7);
+                let mut f = free_vars(&mut r, b, n, 0.7);
+                f.y = (f.y * y_scale).unwrap();
                 let weights = randn(&mut r, &[b, n, n], 1.0).to_dtype(dtype).unwrap();
                 let vars: Vec<Var> = [&f.d, &f.z, &f.y, &f.v]
                     .iter()
@@ -49,7 +63,7 @@ fn fused_parameterization_matches_the_tensor_ops() {
                 let fast = synaptic_matrix(&free, cfg).unwrap();
                 let slow = synaptic_matrix_ops(&free, cfg).unwrap();
                 let tol = if dtype == DType::F64 { 1e-11 } else { 2e-5 };
-                let what = format!("config {ci}, b={b}, n={n}, {dtype:?}");
+                let what = format!("config {ci}, b={b}, n={n}, Y x{y_scale}, {dtype:?}");
                 assert!(relative(&fast.w, &slow.w) < tol, "W: {what}");
                 assert!(relative(&fast.r, &slow.r) < tol, "R: {what}");
                 assert!(relative(&fast.q, &slow.q) < tol, "q: {what}");
