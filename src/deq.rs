@@ -246,24 +246,31 @@ impl ContractiveDeq {
             && u.device().is_cpu()
             && matches!(u.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
         if fast {
-            // The five networks in one op; its output rows are [d | Z | Y | V | B(u)], which the
-            // parameterization kernel reads in place.
-            let out = profile::time(Span::Hypernetworks, || -> Result<_> {
+            // The networks of d, Z, Y, V in one op, whose output rows [d | Z | Y | V] the
+            // parameterization kernel reads in place, and B(u)'s in another: each output then
+            // has one consumer, so the backward adds no zero-padded gradient of a slice.
+            let bank = |nets: &[&Mlp], outputs: Vec<usize>| -> Result<Tensor> {
                 let mut params = Vec::new();
-                for net in [&self.d, &self.z, &self.y, &self.v, &self.b] {
+                for net in nets {
                     params.extend(net.flat_params()?);
                 }
                 let op = crate::hyper_kernel::HyperBank {
                     input: self.input,
                     hidden: self.cfg.hidden.clone(),
-                    outputs: vec![n, n * n, n * n, n * n, n],
+                    outputs,
                 };
                 Ok(u.contiguous()?.apply_op2(&Tensor::cat(&params, 0)?, op)?)
+            };
+            let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+                let free = bank(
+                    &[&self.d, &self.z, &self.y, &self.v],
+                    vec![n, n * n, n * n, n * n],
+                )?;
+                Ok((free, bank(&[&self.b], vec![n])?))
             })?;
             let syn = profile::time(Span::Parameterization, || {
-                crate::parameterization::synaptic_packed(&out, n, &self.cfg.param)
+                crate::parameterization::synaptic_packed(&free, n, &self.cfg.param)
             })?;
-            let b = out.narrow(1, n + 3 * n * n, n)?.contiguous()?;
             return Ok((syn, b));
         }
         let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
