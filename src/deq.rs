@@ -238,6 +238,12 @@ impl ContractiveDeq {
 
     /// W(u) with its certificate, and B(u).
     pub fn synaptic(&self, u: &Tensor) -> Result<(Synaptic, Tensor)> {
+        self.synaptic_t(u, true)
+    }
+
+    /// [`Self::synaptic`]; without `train`, the CPU kernels keep nothing for a backward (one
+    /// that comes anyway recomputes what it needs).
+    fn synaptic_t(&self, u: &Tensor, train: bool) -> Result<(Synaptic, Tensor)> {
         check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || {
             format!("[batch, {}]", self.input)
         })?;
@@ -269,7 +275,7 @@ impl ContractiveDeq {
                 Ok((free, bank(&[&self.b], vec![n])?))
             })?;
             let syn = profile::time(Span::Parameterization, || {
-                crate::parameterization::synaptic_packed(&free, n, &self.cfg.param)
+                crate::parameterization::synaptic_packed(&free, n, &self.cfg.param, train)
             })?;
             return Ok((syn, b));
         }
@@ -295,7 +301,7 @@ impl ContractiveDeq {
 
     /// As [`Self::forward_t`], warm-started from `x0` [B, n].
     pub fn forward_from(&self, u: &Tensor, x0: Option<&Tensor>, train: bool) -> Result<DeqOutput> {
-        let (syn, b) = self.synaptic(u)?;
+        let (syn, b) = self.synaptic_t(u, train)?;
         equilibrium(&syn.w, &b, &self.cfg, train, x0)
     }
 }

@@ -112,7 +112,7 @@ macro_rules! by_dtype {
 }
 
 /// True when gradients must flow into `t` (a variable or the result of tracked ops).
-fn needs_grad(t: &Tensor) -> bool {
+pub(crate) fn needs_grad(t: &Tensor) -> bool {
     t.is_variable() || t.track_op()
 }
 

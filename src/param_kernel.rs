@@ -28,6 +28,9 @@ pub(crate) struct FusedSynaptic {
     /// R and q, filled by the forward for [`crate::parameterization::Synaptic`]
     /// (`(Vec<T>, Vec<T>)`).
     pub rq: SavedActivations,
+    /// Keep the forward's intermediates for a backward (false when no gradient flows into
+    /// the free variables: evaluation).
+    pub keep: bool,
     /// The forward's per-sample intermediates, for the backward ([`Saved`]).
     pub saved: SavedActivations,
 }
@@ -108,19 +111,48 @@ impl FusedSynaptic {
     fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
         let (n, stride) = (self.n, self.stride);
         let (nn, per) = (n * n, sample_len(n));
-        let mut w = vec![T::ZERO; b * nn];
-        // Every element of each sample's part is written by its forward.
-        let mut buf = pool::take::<T>(b * per);
-        w.par_chunks_mut(nn)
-            .zip(buf.par_chunks_mut(per))
-            .enumerate()
-            .for_each_init(
-                || (vec![T::ZERO; nn], vec![0usize; n]),
-                |(t, perm), (s, (w, part))| {
-                    let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
-                    synaptic_fwd(self, ds, zs, n, part, t, perm, w);
-                },
+        let (mut w, mut r, mut q) = (
+            vec![T::ZERO; b * nn],
+            vec![T::ZERO; b * nn],
+            vec![T::ZERO; b * n],
+        );
+        // With a backward to come, each sample's part of one pooled buffer (every element
+        // written by its forward); without, one part per thread, reused.
+        let mut buf = if self.keep {
+            pool::take::<T>(b * per)
+        } else {
+            Vec::new()
+        };
+        let one = |s: usize,
+                   w: &mut [T],
+                   r: &mut [T],
+                   q: &mut [T],
+                   part: &mut [T],
+                   t: &mut [T],
+                   perm: &mut [usize]| {
+            let (ds, zs) = free[s * stride..s * stride + n + 3 * nn].split_at(n);
+            synaptic_fwd(self, ds, zs, n, part, t, perm, w);
+            let sm = split_sample(part, n);
+            r.copy_from_slice(sm.r);
+            q.copy_from_slice(sm.q);
+        };
+        let outs = w
+            .par_chunks_mut(nn)
+            .zip(r.par_chunks_mut(nn))
+            .zip(q.par_chunks_mut(n))
+            .enumerate();
+        let scratch = || (vec![T::ZERO; nn], vec![0usize; n]);
+        if self.keep {
+            outs.zip(buf.par_chunks_mut(per))
+                .for_each_init(scratch, |(t, perm), ((s, ((w, r), q)), part)| {
+                    one(s, w, r, q, part, t, perm)
+                });
+        } else {
+            outs.for_each_init(
+                || (scratch(), vec![T::ZERO; per]),
+                |((t, perm), part), (s, ((w, r), q))| one(s, w, r, q, part, t, perm),
             );
+        }
         if let Some(bad) = w.iter().position(|v| !v.to_f64().is_finite()) {
             pool::give(buf);
             candle_core::bail!(
@@ -128,14 +160,10 @@ impl FusedSynaptic {
                 bad / nn
             )
         }
-        let (mut r, mut q) = (Vec::with_capacity(b * nn), Vec::with_capacity(b * n));
-        for part in buf.chunks_exact(per) {
-            let sm = split_sample(part, n);
-            r.extend_from_slice(sm.r);
-            q.extend_from_slice(sm.q);
-        }
         keep(&self.rq, (r, q));
-        keep(&self.saved, Saved { b, buf });
+        if self.keep {
+            keep(&self.saved, Saved { b, buf });
+        }
         Ok(w)
     }
 

@@ -192,13 +192,19 @@ fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<
         &[&free.d, &flat(&free.z)?, &flat(&free.y)?, &flat(&free.v)?],
         1,
     )?;
-    synaptic_packed(&packed, n, cfg)
+    synaptic_packed(&packed, n, cfg, true)
 }
 
 /// [`synaptic_matrix`] on the CPU fast path for free variables packed per row of `packed`
 /// ([B, stride]: d, then Z, Y, V row-major; the rest of a row is ignored), as the fused
-/// hypernetworks produce them.
-pub(crate) fn synaptic_packed(packed: &Tensor, n: usize, cfg: &ParamConfig) -> Result<Synaptic> {
+/// hypernetworks produce them. With `keep`, the op keeps its intermediates for a backward
+/// (when one can come: `packed` is tracked).
+pub(crate) fn synaptic_packed(
+    packed: &Tensor,
+    n: usize,
+    cfg: &ParamConfig,
+    keep: bool,
+) -> Result<Synaptic> {
     cfg.validate()?;
     let (b, stride) = packed.dims2()?;
     let op = crate::param_kernel::FusedSynaptic {
@@ -206,6 +212,7 @@ pub(crate) fn synaptic_packed(packed: &Tensor, n: usize, cfg: &ParamConfig) -> R
         n,
         stride,
         rq: Default::default(),
+        keep: keep && crate::kernels::needs_grad(packed),
         saved: Default::default(),
     };
     let w = packed.contiguous()?.apply_op1(op.clone())?;

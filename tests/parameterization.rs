@@ -157,3 +157,37 @@ fn fused_hypernetworks_match_the_candle_mlps() {
         }
     }
 }
+
+#[test]
+fn a_backward_after_an_eval_forward_recomputes_the_same_gradients() {
+    // In eval mode the parameterization kernel keeps nothing for a backward; one that comes
+    // anyway (e.g. an attack on a trained model) must recompute the intermediates exactly.
+    use candle_nn::{VarBuilder, VarMap};
+    use contractive_deq::{ContractiveDeq, DeqConfig};
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F64, &candle_core::Device::Cpu);
+    let deq = ContractiveDeq::new(
+        7,
+        DeqConfig {
+            n: 6,
+            init_scale: 0.3,
+            ..Default::default()
+        },
+        vb,
+    )
+    .unwrap();
+    let vars = common::sorted_vars(&vm);
+    let u = randn(&mut rng(21), &[4, 7], 1.0);
+    let grads = |train: bool| {
+        let x = deq.forward_t(&u, train).unwrap().x;
+        let g = x.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        vars.iter()
+            .map(|(_, v)| g.get(v.as_tensor()).unwrap().clone())
+            .collect::<Vec<_>>()
+    };
+    let (train, eval) = (grads(true), grads(false));
+    for ((name, _), (a, e)) in vars.iter().zip(train.iter().zip(&eval)) {
+        assert!(max_abs(a) > 0.0, "dL/d{name} is zero");
+        assert!(relative(e, a) < 1e-12, "dL/d{name}: {}", relative(e, a));
+    }
+}
