@@ -252,30 +252,31 @@ impl ContractiveDeq {
             && u.device().is_cpu()
             && matches!(u.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
         if fast {
-            // The networks of d, Z, Y, V in one op, whose output rows [d | Z | Y | V] the
-            // parameterization kernel reads in place, and B(u)'s in another: each output then
-            // has one consumer, so the backward adds no zero-padded gradient of a slice.
-            let bank = |nets: &[&Mlp], outputs: Vec<usize>| -> Result<Tensor> {
+            // The networks of d, Z, Y, V and the parameterization in one op (the free
+            // variables never become a graph node), and B(u)'s network in another.
+            let params = |nets: &[&Mlp]| -> Result<Tensor> {
                 let mut params = Vec::new();
                 for net in nets {
                     params.extend(net.flat_params()?);
                 }
-                let op = crate::hyper_kernel::HyperBank {
-                    input: self.input,
-                    hidden: self.cfg.hidden.clone(),
-                    outputs,
-                };
-                Ok(u.contiguous()?.apply_op2(&Tensor::cat(&params, 0)?, op)?)
+                Ok(Tensor::cat(&params, 0)?)
             };
-            let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
-                let free = bank(
-                    &[&self.d, &self.z, &self.y, &self.v],
-                    vec![n, n * n, n * n, n * n],
-                )?;
-                Ok((free, bank(&[&self.b], vec![n])?))
-            })?;
-            let syn = profile::time(Span::Parameterization, || {
-                crate::parameterization::synaptic_packed(&free, n, &self.cfg.param, train)
+            let bank = |outputs: Vec<usize>| crate::hyper_kernel::HyperBank {
+                input: self.input,
+                hidden: self.cfg.hidden.clone(),
+                outputs,
+            };
+            let u = u.contiguous()?;
+            let p = params(&[&self.d, &self.z, &self.y, &self.v])?;
+            let syn = crate::parameterization::synaptic_from_hypernetworks(
+                &u,
+                &p,
+                bank(vec![n, n * n, n * n, n * n]),
+                &self.cfg.param,
+                train,
+            )?;
+            let b = profile::time(Span::Hypernetworks, || -> Result<_> {
+                Ok(u.apply_op2(&params(&[&self.b])?, bank(vec![n]))?)
             })?;
             return Ok((syn, b));
         }

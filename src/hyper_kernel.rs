@@ -42,7 +42,22 @@ impl HyperBank {
             .sum()
     }
 
-    fn total(&self) -> usize {
+    /// The batch size, when u (`l1`) and the parameters (`l2`) fit the networks.
+    pub(crate) fn check_inputs(&self, l1: &Layout, l2: &Layout) -> candle_core::Result<usize> {
+        let (b, input) = l1.shape().dims2()?;
+        if input != self.input || l2.dims() != [self.packed_len()] {
+            candle_core::bail!(
+                "hypernetwork kernel: input {:?} / parameters {:?} do not fit input size {} and {} parameters",
+                l1.dims(),
+                l2.dims(),
+                self.input,
+                self.packed_len()
+            )
+        }
+        Ok(b)
+    }
+
+    pub(crate) fn total(&self) -> usize {
         self.outputs.iter().sum()
     }
 
@@ -85,9 +100,10 @@ impl HyperBank {
         acts
     }
 
-    fn fwd<T: Elem>(&self, u: &[T], p: &[T], b: usize) -> Vec<T> {
+    pub(crate) fn fwd<T: Elem>(&self, u: &[T], p: &[T], b: usize) -> Vec<T> {
         let (total, run) = (self.total(), crate::kernels::run_len(b));
-        let mut out = vec![T::ZERO; b * total];
+        // Every element is written (the networks' outputs side by side fill each row).
+        let mut out = crate::kernels::pool::take::<T>(b * total);
         out.par_chunks_mut(run * total)
             .enumerate()
             .for_each(|(t, chunk)| {
@@ -109,7 +125,7 @@ impl HyperBank {
     }
 
     /// (du, dparams) for upstream g [B, total].
-    fn bwd<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
+    pub(crate) fn bwd<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
         let (total, run, plen_all) = (self.total(), crate::kernels::run_len(b), self.packed_len());
         let mut du = vec![T::ZERO; b * self.input];
         let chunks = b.div_ceil(run);
@@ -173,7 +189,7 @@ impl HyperBank {
     }
 }
 
-fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
+pub(crate) fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
         None => candle_core::bail!("hypernetwork kernel: inputs must be contiguous"),
@@ -192,16 +208,7 @@ impl CustomOp2 for HyperBank {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (b, input) = l1.shape().dims2()?;
-        if input != self.input || l2.dims() != [self.packed_len()] {
-            candle_core::bail!(
-                "hypernetwork kernel: input {:?} / parameters {:?} do not fit input size {} and {} parameters",
-                l1.dims(),
-                l2.dims(),
-                self.input,
-                self.packed_len()
-            )
-        }
+        let b = self.check_inputs(l1, l2)?;
         let out = match s1.dtype() {
             DType::F32 => {
                 f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, b))

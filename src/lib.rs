@@ -19,6 +19,7 @@ pub mod certificates;
 pub mod deq;
 pub mod error;
 mod hyper_kernel;
+mod hyper_synaptic;
 pub mod implicit;
 pub mod kernels;
 pub mod linalg;

@@ -108,7 +108,7 @@ fn r_scale<T: Elem>(v: &[T], cfg: &ParamConfig) -> (f64, f64) {
 impl FusedSynaptic {
     /// W for the free variables packed per row of `free` ([B, stride]: d, then Z, Y, V
     /// row-major; the rest of a row is not read).
-    fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
+    pub(crate) fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
         let (n, stride) = (self.n, self.stride);
         let (nn, per) = (n * n, sample_len(n));
         let (mut w, mut r, mut q) = (
@@ -168,7 +168,7 @@ impl FusedSynaptic {
     }
 
     /// The gradient with respect to `free` ([B, stride], zero past the free variables).
-    fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
+    pub(crate) fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
         let (n, stride) = (self.n, self.stride);
         let (nn, per) = (n * n, sample_len(n));
         // The forward's intermediates, else recomputed.
@@ -186,7 +186,12 @@ impl FusedSynaptic {
                 );
                 buf
             });
-        let mut dfree = vec![T::ZERO; b * stride];
+        // Zero past the free variables; where nothing follows them, every element is written.
+        let mut dfree = if stride == n + 3 * nn {
+            pool::take::<T>(b * stride)
+        } else {
+            vec![T::ZERO; b * stride]
+        };
         dfree.par_chunks_mut(stride).enumerate().for_each_init(
             || {
                 let z = || vec![T::ZERO; nn];

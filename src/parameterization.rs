@@ -196,9 +196,8 @@ fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<
 }
 
 /// [`synaptic_matrix`] on the CPU fast path for free variables packed per row of `packed`
-/// ([B, stride]: d, then Z, Y, V row-major; the rest of a row is ignored), as the fused
-/// hypernetworks produce them. With `keep`, the op keeps its intermediates for a backward
-/// (when one can come: `packed` is tracked).
+/// ([B, stride]: d, then Z, Y, V row-major; the rest of a row is ignored). With `keep`, the
+/// op keeps its intermediates for a backward (when one can come: `packed` is tracked).
 pub(crate) fn synaptic_packed(
     packed: &Tensor,
     n: usize,
@@ -207,16 +206,87 @@ pub(crate) fn synaptic_packed(
 ) -> Result<Synaptic> {
     cfg.validate()?;
     let (b, stride) = packed.dims2()?;
-    let op = crate::param_kernel::FusedSynaptic {
+    let op = fused_op(cfg, n, stride, keep && crate::kernels::needs_grad(packed));
+    let w = packed.contiguous()?.apply_op1(op.clone())?;
+    match take_rq(&op, w.dtype(), b, n, packed.device())? {
+        Some((r, q)) => Ok(Synaptic { w, r, q }),
+        // The op always keeps them; were it not so, the tensor-op path gives them.
+        None => {
+            let part = |i: usize| packed.narrow(1, n + i * n * n, n * n)?.reshape((b, n, n));
+            let free = FreeVariables {
+                d: packed.narrow(1, 0, n)?,
+                z: part(0)?,
+                y: part(1)?,
+                v: part(2)?,
+            };
+            synaptic_matrix_ops(&free, cfg)
+        }
+    }
+}
+
+/// W(u) on the CPU fast path straight from the features u [B, input]: the hypernetworks
+/// `bank` (parameters `p`, outputs d, Z, Y, V) and the parameterization as one op (see
+/// [`crate::hyper_synaptic`]). `train`: keep the intermediates for a backward.
+pub(crate) fn synaptic_from_hypernetworks(
+    u: &Tensor,
+    p: &Tensor,
+    bank: crate::hyper_kernel::HyperBank,
+    cfg: &ParamConfig,
+    train: bool,
+) -> Result<Synaptic> {
+    cfg.validate()?;
+    let (b, n) = (u.dims2()?.0, cfg_n(&bank)?);
+    let keep = train && (crate::kernels::needs_grad(u) || crate::kernels::needs_grad(p));
+    let op = crate::hyper_synaptic::HyperSynaptic {
+        param: fused_op(cfg, n, n + 3 * n * n, keep),
+        bank,
+        free: Default::default(),
+    };
+    let w = u.apply_op2(p, op.clone())?;
+    match take_rq(&op.param, w.dtype(), b, n, u.device())? {
+        Some((r, q)) => Ok(Synaptic { w, r, q }),
+        None => Err(
+            candle_core::Error::Msg("the parameterization kernel left no R and q".into()).into(),
+        ),
+    }
+}
+
+/// n for hypernetworks whose outputs are d, Z, Y, V (n, n^2, n^2, n^2).
+fn cfg_n(bank: &crate::hyper_kernel::HyperBank) -> Result<usize> {
+    match bank.outputs[..] {
+        [n, a, b, c] if a == n * n && b == a && c == a => Ok(n),
+        _ => Err(candle_core::Error::Msg(format!(
+            "hypernetwork outputs {:?} are not those of d, Z, Y, V",
+            bank.outputs
+        ))
+        .into()),
+    }
+}
+
+fn fused_op(
+    cfg: &ParamConfig,
+    n: usize,
+    stride: usize,
+    keep: bool,
+) -> crate::param_kernel::FusedSynaptic {
+    crate::param_kernel::FusedSynaptic {
         cfg: *cfg,
         n,
         stride,
         rq: Default::default(),
-        keep: keep && crate::kernels::needs_grad(packed),
+        keep,
         saved: Default::default(),
-    };
-    let w = packed.contiguous()?.apply_op1(op.clone())?;
-    let dev = packed.device();
+    }
+}
+
+/// R and q as the op's forward left them, as tensors.
+fn take_rq(
+    op: &crate::param_kernel::FusedSynaptic,
+    dtype: DType,
+    b: usize,
+    n: usize,
+    dev: &candle_core::Device,
+) -> Result<Option<(Tensor, Tensor)>> {
     fn take<T: candle_core::WithDType>(
         saved: &crate::kernels::SavedActivations,
         (b, n): (usize, usize),
@@ -230,23 +300,9 @@ pub(crate) fn synaptic_packed(
             None => Ok(None),
         }
     }
-    let rq = match packed.dtype() {
-        DType::F32 => take::<f32>(&op.rq, (b, n), dev)?,
-        _ => take::<f64>(&op.rq, (b, n), dev)?,
-    };
-    match rq {
-        Some((r, q)) => Ok(Synaptic { w, r, q }),
-        // The op always keeps them; were it not so, the tensor-op path gives them.
-        None => {
-            let part = |i: usize| packed.narrow(1, n + i * n * n, n * n)?.reshape((b, n, n));
-            let free = FreeVariables {
-                d: packed.narrow(1, 0, n)?,
-                z: part(0)?,
-                y: part(1)?,
-                v: part(2)?,
-            };
-            synaptic_matrix_ops(&free, cfg)
-        }
+    match dtype {
+        DType::F32 => take::<f32>(&op.rq, (b, n), dev),
+        _ => take::<f64>(&op.rq, (b, n), dev),
     }
 }
 
