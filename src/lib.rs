@@ -32,6 +32,7 @@ pub mod profile;
 pub mod schedule;
 mod small;
 pub mod solver;
+mod solver_kernel;
 pub mod threads;
 
 pub use activation::Activation;

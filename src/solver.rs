@@ -322,7 +322,7 @@ fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>
 }
 
 /// A sample whose absolute residual grows this many times past its first one is diverging.
-const DIVERGENCE_GROWTH: f64 = 1e6;
+pub(crate) const DIVERGENCE_GROWTH: f64 = 1e6;
 
 /// One solver's iteration state; its tensors have the active samples on dimension 0.
 trait Method {
@@ -403,46 +403,61 @@ struct Anderson {
 }
 
 #[allow(clippy::needless_range_loop)]
-/// Solves H a = 1 (H symmetric positive semi-definite, k x k, plus regularization) and
-/// returns a / sum(a); None when the system is singular or not finite.
-fn anderson_weights(h: &[Vec<f64>], lam: f64) -> Option<Vec<f64>> {
-    let k = h.len();
-    let trace: f64 = (0..k).map(|i| h[i][i]).sum();
+/// Solves H a = 1 (H symmetric positive semi-definite, k x k row-major, plus regularization)
+/// and writes a / sum(a) into `w` (k); false when the system is singular or not finite.
+/// `a` is scratch of at least k (k + 1).
+pub(crate) fn anderson_weights(
+    h: &[f64],
+    k: usize,
+    lam: f64,
+    a: &mut [f64],
+    w: &mut [f64],
+) -> bool {
+    let trace: f64 = (0..k).map(|i| h[i * k + i]).sum();
     let reg = lam * trace / k as f64 + 1e-30;
-    let mut a: Vec<Vec<f64>> = (0..k)
-        .map(|i| {
-            let mut row: Vec<f64> = (0..k)
-                .map(|j| h[i][j] + if i == j { reg } else { 0.0 })
-                .collect();
-            row.push(1.0);
-            row
-        })
-        .collect();
-    // Gaussian elimination with partial pivoting on the k x (k+1) augmented matrix.
-    for col in 0..k {
-        let piv = (col..k).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if a[piv][col].abs() < 1e-300 || !a[piv][col].is_finite() {
-            return None;
+    // The augmented k x (k + 1) matrix [H + reg I | 1].
+    let c = k + 1;
+    for i in 0..k {
+        for j in 0..k {
+            a[i * c + j] = h[i * k + j] + if i == j { reg } else { 0.0 };
         }
-        a.swap(col, piv);
+        a[i * c + k] = 1.0;
+    }
+    // Gaussian elimination with partial pivoting.
+    for col in 0..k {
+        let mut piv = col;
+        for i in col + 1..k {
+            if a[i * c + col].abs() > a[piv * c + col].abs() {
+                piv = i;
+            }
+        }
+        if a[piv * c + col].abs() < 1e-300 || !a[piv * c + col].is_finite() {
+            return false;
+        }
+        if piv != col {
+            for j in 0..c {
+                a.swap(col * c + j, piv * c + j);
+            }
+        }
         for row in col + 1..k {
-            let f = a[row][col] / a[col][col];
-            for j in col..=k {
-                a[row][j] -= f * a[col][j];
+            let f = a[row * c + col] / a[col * c + col];
+            for j in col..c {
+                a[row * c + j] -= f * a[col * c + j];
             }
         }
     }
-    let mut x = vec![0.0; k];
     for i in (0..k).rev() {
-        let s: f64 = (i + 1..k).map(|j| a[i][j] * x[j]).sum();
-        x[i] = (a[i][k] - s) / a[i][i];
+        let s: f64 = (i + 1..k).map(|j| a[i * c + j] * w[j]).sum();
+        w[i] = (a[i * c + k] - s) / a[i * c + i];
     }
-    let sum: f64 = x.iter().sum();
+    let sum: f64 = w[..k].iter().sum();
     if !sum.is_finite() || sum.abs() < 1e-300 {
-        return None;
+        return false;
     }
-    let w: Vec<f64> = x.iter().map(|v| v / sum).collect();
-    w.iter().all(|v| v.is_finite()).then_some(w)
+    for v in &mut w[..k] {
+        *v /= sum;
+    }
+    w[..k].iter().all(|v| v.is_finite())
 }
 
 impl Method for Anderson {
@@ -465,16 +480,22 @@ impl Method for Anderson {
         let xs = Tensor::stack(self.xs.make_contiguous(), 1)?; // [B, k, n]
         let gs = Tensor::stack(self.gs.make_contiguous(), 1)?;
         let r = (&gs - &xs)?.to_dtype(DType::F64)?;
-        let h = r.matmul(&r.transpose(1, 2)?)?.to_vec3::<f64>()?;
-        let mut weights = Vec::with_capacity(h.len() * k);
-        for hs in &h {
-            match anderson_weights(hs, self.lam) {
-                Some(w) => weights.extend(w),
+        let h = r
+            .matmul(&r.transpose(1, 2)?)?
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let bs = h.len() / (k * k);
+        let mut weights = vec![0.0; bs * k];
+        let mut scratch = vec![0.0; k * (k + 1)];
+        for (hs, w) in h.chunks_exact(k * k).zip(weights.chunks_exact_mut(k)) {
+            if !anderson_weights(hs, k, self.lam, &mut scratch, w) {
                 // A singular or non-finite system: fall back to the plain damped step.
-                None => weights.extend((0..k).map(|i| if i + 1 == k { 1.0 } else { 0.0 })),
+                for (i, v) in w.iter_mut().enumerate() {
+                    *v = if i + 1 == k { 1.0 } else { 0.0 };
+                }
             }
         }
-        let alpha = Tensor::from_vec(weights, (h.len(), 1, k), &Device::Cpu)?
+        let alpha = Tensor::from_vec(weights, (bs, 1, k), &Device::Cpu)?
             .to_dtype(x.dtype())?
             .to_device(x.device())?;
         let mixed_g = alpha.matmul(&gs)?.squeeze(1)?;
@@ -514,7 +535,27 @@ pub fn solve(
     cfg: &SolverConfig,
     x0: Option<&Tensor>,
 ) -> Result<(Tensor, SolveStats)> {
-    let (x, mut stats) = solve_once(problem, cfg, x0)?;
+    solve_impl(problem, cfg, x0, true)
+}
+
+/// [`solve`] composed of candle tensor ops only (any device): the general case, and the
+/// reference the CPU fast path ([`crate::solver_kernel`], forward iteration and Anderson on
+/// f32 / f64) is tested against.
+pub fn solve_with_ops(
+    problem: &Equilibrium,
+    cfg: &SolverConfig,
+    x0: Option<&Tensor>,
+) -> Result<(Tensor, SolveStats)> {
+    solve_impl(problem, cfg, x0, false)
+}
+
+fn solve_impl(
+    problem: &Equilibrium,
+    cfg: &SolverConfig,
+    x0: Option<&Tensor>,
+    fast: bool,
+) -> Result<(Tensor, SolveStats)> {
+    let (x, mut stats) = solve_once(problem, cfg, x0, fast)?;
     let Some(method) = cfg.fallback.kind().filter(|m| *m != cfg.method) else {
         return Ok((x, stats));
     };
@@ -538,7 +579,7 @@ pub fn solve(
         fallback: Fallback::None,
         ..*cfg
     };
-    let (xf, sf) = solve_once(&sub, &second, None)?;
+    let (xf, sf) = solve_once(&sub, &second, None, fast)?;
     let mut rows: Vec<Tensor> = (0..stats.len())
         .map(|i| x.get(i))
         .collect::<candle_core::Result<_>>()?;
@@ -556,11 +597,12 @@ pub fn solve(
     Ok((Tensor::stack(&rows, 0)?, stats))
 }
 
-/// One solve with `cfg.method`, no fallback.
+/// One solve with `cfg.method`, no fallback; on the CPU fast path where it applies and `fast`.
 fn solve_once(
     problem: &Equilibrium,
     cfg: &SolverConfig,
     x0: Option<&Tensor>,
+    fast: bool,
 ) -> Result<(Tensor, SolveStats)> {
     cfg.validate()?;
     let (bs, n) = (problem.batch(), problem.dim());
@@ -579,6 +621,16 @@ fn solve_once(
         }
         None => Tensor::zeros((bs, n), problem.w.dtype(), problem.w.device())?,
     };
+    if fast
+        && problem.w.device().is_cpu()
+        && matches!(problem.w.dtype(), DType::F32 | DType::F64)
+        && crate::solver_kernel::supports(cfg)
+    {
+        return match problem.w.dtype() {
+            DType::F32 => solve_on_host::<f32>(problem, cfg, &x),
+            _ => solve_on_host::<f64>(problem, cfg, &x),
+        };
+    }
     let mut prob = problem.clone();
     let mut method: Box<dyn Method> = match cfg.method {
         SolverKind::ForwardIteration => Box::new(ForwardIteration { a: cfg.damping }),
@@ -666,4 +718,31 @@ fn solve_once(
         .map(|r| r.expect("every sample ends with a status"))
         .collect();
     Ok((Tensor::stack(&rows, 0)?, stats))
+}
+
+/// [`solve_once`] on the CPU fast path, from `x0` [B, n].
+fn solve_on_host<T: crate::kernels::Elem>(
+    problem: &Equilibrium,
+    cfg: &SolverConfig,
+    x0: &Tensor,
+) -> Result<(Tensor, SolveStats)> {
+    let (bs, n) = (problem.batch(), problem.dim());
+    let act = problem.activation;
+    let samples = crate::kernels::with_slices::<T, _>(&[&problem.w, &problem.b, x0], |s| {
+        crate::solver_kernel::solve_samples(s[0], s[1], Some(s[2]), (bs, n), act, cfg)
+    })?;
+    let mut stats = SolveStats {
+        steps: Vec::with_capacity(bs),
+        residual: Vec::with_capacity(bs),
+        status: Vec::with_capacity(bs),
+        fell_back: vec![false; bs],
+    };
+    let mut x = Vec::with_capacity(bs * n);
+    for sm in samples {
+        x.extend_from_slice(&sm.x);
+        stats.steps.push(sm.steps);
+        stats.residual.push(sm.residual);
+        stats.status.push(sm.status);
+    }
+    Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
 }

@@ -7,7 +7,7 @@ use candle_core::{DType, Device, Tensor};
 use common::{free_vars, max_abs_diff, randn, rng};
 use contractive_deq::parameterization::{synaptic_matrix, ParamConfig};
 use contractive_deq::solver::{
-    solve, Equilibrium, Fallback, SampleStatus, SolverConfig, SolverKind,
+    solve, solve_with_ops, Equilibrium, Fallback, SampleStatus, SolverConfig, SolverKind,
 };
 use contractive_deq::{Activation, Error};
 
@@ -265,4 +265,104 @@ fn f32_and_f64_agree() {
     let (x32, s) = solve(&p32, &c, None).unwrap();
     assert_eq!(s.converged_fraction(), 1.0);
     assert!(max_abs_diff(&x32.to_dtype(DType::F64).unwrap(), &x64) < 1e-3);
+}
+
+#[test]
+fn the_cpu_fast_path_matches_the_tensor_op_solver() {
+    // Per-sample host loops against the batched candle-op solver: the same iterates, steps,
+    // statuses and residuals, for both methods it runs, damping and Anderson mixing, short
+    // budgets (some samples stop at the cap while others converge), stalls, warm starts,
+    // every activation, f64 and f32.
+    let acts = [
+        Activation::Relu,
+        Activation::LeakyRelu { slope: 0.2 },
+        Activation::Tanh,
+        Activation::Sigmoid,
+        Activation::Identity,
+    ];
+    let configs = [
+        SolverConfig {
+            method: SolverKind::Anderson,
+            fallback: Fallback::None,
+            ..Default::default()
+        },
+        SolverConfig {
+            method: SolverKind::Anderson,
+            anderson_m: 2,
+            anderson_beta: 0.7,
+            damping: 0.8,
+            tol: 1e-9,
+            max_iter: 12,
+            fallback: Fallback::None,
+            ..Default::default()
+        },
+        SolverConfig {
+            method: SolverKind::ForwardIteration,
+            damping: 0.5,
+            tol: 1e-6,
+            max_iter: 40,
+            stall_patience: 5,
+            fallback: Fallback::None,
+            ..Default::default()
+        },
+        // The default fallback (Peaceman-Rachford, on the tensor path) for what is left.
+        SolverConfig {
+            method: SolverKind::ForwardIteration,
+            max_iter: 3,
+            ..Default::default()
+        },
+    ];
+    for (ai, act) in acts.iter().enumerate() {
+        for (ci, c) in configs.iter().enumerate() {
+            if ci == 3 && matches!(act, Activation::Tanh | Activation::Sigmoid) {
+                continue; // no closed-form prox for the fallback
+            }
+            for dtype in [DType::F64, DType::F32] {
+                let p = problem(40 + ai as u64, 9, 7, 0.8, 0.05, *act);
+                let p = Equilibrium::new(
+                    p.w.to_dtype(dtype).unwrap(),
+                    p.b.to_dtype(dtype).unwrap(),
+                    *act,
+                )
+                .unwrap();
+                let x0 = randn(&mut rng(77), &[9, 7], 0.5).to_dtype(dtype).unwrap();
+                for start in [None, Some(&x0)] {
+                    let (xf, sf) = solve(&p, c, start).unwrap();
+                    let (xo, so) = solve_with_ops(&p, c, start).unwrap();
+                    let what = format!("{act:?}, config {ci}, {dtype:?}, warm {}", start.is_some());
+                    // In f64: far below what the solves promise (residual tolerances 1e-4 to
+                    // 1e-9), above what rounding, amplified by Anderson's least squares,
+                    // leaves: from a warm start, a change of 1e-14 in x0 moves the tensor-op
+                    // solver's own result by about 1e-7. In f32 that amplification of f32
+                    // rounding makes unconverged iterates incomparable, and converged ones may
+                    // stop at different points within the tolerance: the same equilibrium is
+                    // what is checked there, on the samples both converged.
+                    if dtype == DType::F64 {
+                        let d = max_abs_diff(&xf, &xo);
+                        assert!(d < 1e-6, "x: {what}: {d}");
+                    } else {
+                        let (a, e) = (xf.to_vec2::<f32>().unwrap(), xo.to_vec2::<f32>().unwrap());
+                        for i in 0..a.len() {
+                            let both = sf.status[i] == SampleStatus::Converged
+                                && so.status[i] == SampleStatus::Converged;
+                            let d = a[i]
+                                .iter()
+                                .zip(&e[i])
+                                .map(|(p, q)| (p - q).abs())
+                                .fold(0f32, f32::max);
+                            assert!(!both || d < 1e-2, "x of sample {i}: {what}: {d}");
+                        }
+                    }
+                    if dtype == DType::F64 {
+                        assert_eq!(sf.steps, so.steps, "steps: {what}");
+                        assert_eq!(sf.status, so.status, "status: {what}");
+                        assert_eq!(sf.fell_back, so.fell_back, "fallback: {what}");
+                        for (a, e) in sf.residual.iter().zip(&so.residual) {
+                            assert!((a - e).abs() <= 1e-6, "residual: {what}: {a} vs {e}");
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
