@@ -78,6 +78,24 @@ impl Activation {
 
     /// The proximal map prox_{alpha f} of the convex f whose prox is Psi, for the activations
     /// where it has a closed form. Peaceman-Rachford splitting needs it.
+    /// Psi'(z) at one value, as [`Self::derivative`] elementwise (ReLU's derivative at 0 is
+    /// taken as 0).
+    pub(crate) fn derivative_at(&self, z: f64) -> f64 {
+        match self {
+            Activation::Relu => f64::from(u8::from(z > 0.0)),
+            Activation::LeakyRelu { slope } => slope + (1.0 - slope) * f64::from(u8::from(z > 0.0)),
+            Activation::Tanh => {
+                let t = z.tanh();
+                1.0 - t * t
+            }
+            Activation::Sigmoid => {
+                let s = 1.0 / (1.0 + (-z).exp());
+                s * (1.0 - s)
+            }
+            Activation::Identity => 1.0,
+        }
+    }
+
     pub(crate) fn scaled_prox(&self, v: &Tensor, alpha: f64) -> Option<Result<Tensor>> {
         match self {
             // Indicator of the orthant: its prox is the projection for every alpha.

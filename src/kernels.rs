@@ -297,15 +297,15 @@ macro_rules! multiversion {
         $(#[$attr])*
         #[allow(clippy::too_many_arguments)]
         #[inline]
-        fn $name<$T: Elem>($($a: $t),*) {
+        fn $name<$T: $crate::kernels::Elem>($($a: $t),*) {
             #[allow(clippy::too_many_arguments)]
             #[inline(always)]
-            fn imp<$T: Elem>($($a: $t),*) $body
+            fn imp<$T: $crate::kernels::Elem>($($a: $t),*) $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
-                fn avx2<$T: Elem>($($a: $t),*) {
+                fn avx2<$T: $crate::kernels::Elem>($($a: $t),*) {
                     imp($($a),*)
                 }
                 if $crate::kernels::has_avx2() {

@@ -157,3 +157,41 @@ fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [us
         }
     }
 }
+
+/// Solves a x = r in place for one right-hand side (a n x n row-major, destroyed; r becomes
+/// x) by Gaussian elimination with partial pivoting. A zero pivot leaves non-finite values.
+#[inline(always)]
+pub(crate) fn solve_in_place<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
+    let abs = |v: T| if v < T::ZERO { T::ZERO - v } else { v };
+    for k in 0..n {
+        let mut p = k;
+        for i in k + 1..n {
+            if abs(a[i * n + k]) > abs(a[p * n + k]) {
+                p = i;
+            }
+        }
+        if p != k {
+            for j in 0..n {
+                a.swap(k * n + j, p * n + j);
+            }
+            r.swap(k, p);
+        }
+        let inv = T::from_f64(1.0) / a[k * n + k];
+        let (top, rest) = a.split_at_mut((k + 1) * n);
+        let pivot = &top[k * n..];
+        for (i, row) in rest.chunks_exact_mut(n).enumerate() {
+            let f = row[k] * inv;
+            for j in k..n {
+                row[j] -= f * pivot[j];
+            }
+            r[k + 1 + i] -= f * r[k];
+        }
+    }
+    for i in (0..n).rev() {
+        let mut s = r[i];
+        for j in i + 1..n {
+            s -= a[i * n + j] * r[j];
+        }
+        r[i] = s / a[i * n + i];
+    }
+}

@@ -423,3 +423,53 @@ fn tensor_op_solve_matches_faer_in_values_and_gradients() {
         );
     }
 }
+
+#[test]
+fn direct_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
+    // The direct-mode backward runs per sample on host slices on the CPU; its dL/dW and
+    // dL/db must be those of ImplicitGrad::adjoint (batched candle ops and an LU solve), for
+    // every activation and both float types.
+    for (ai, act) in [
+        Activation::Relu,
+        Activation::LeakyRelu { slope: 0.1 },
+        Activation::Tanh,
+        Activation::Sigmoid,
+        Activation::Identity,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        for dtype in [DType::F64, DType::F32] {
+            let (bs, n) = (5, 9);
+            let mut r = rng(500 + ai as u64);
+            let w = synaptic_matrix(&free_vars(&mut r, bs, n, 0.9), &PARAM)
+                .unwrap()
+                .w
+                .to_dtype(dtype)
+                .unwrap();
+            let b = randn(&mut r, &[bs, n], 1.0).to_dtype(dtype).unwrap();
+            let prob = Equilibrium::new(w.clone(), b.clone(), act).unwrap();
+            let (x, _) = solve(&prob, &tight(SolverKind::Anderson), None).unwrap();
+            let g = randn(&mut r, &[bs, n], 1.0).to_dtype(dtype).unwrap();
+            let op = ImplicitGrad::new(act, BackwardMode::Direct, SolverConfig::default());
+            let (wv, bv) = (Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap());
+            let out = op.attach(wv.as_tensor(), bv.as_tensor(), &x).unwrap();
+            let grads = (out * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let (u, j) = op.adjoint(&w, &b, &x, &g).unwrap();
+            let v = (j * u).unwrap();
+            let dw = v
+                .unsqueeze(2)
+                .unwrap()
+                .matmul(&x.unsqueeze(1).unwrap())
+                .unwrap();
+            let tol = if dtype == DType::F64 { 1e-10 } else { 1e-4 };
+            let rel =
+                |a: &Tensor, e: &Tensor| common::max_abs_diff(a, e) / common::max_abs(e).max(1e-12);
+            let what = format!("{act:?}, {dtype:?}");
+            let gw = grads.get(wv.as_tensor()).unwrap();
+            let gb = grads.get(bv.as_tensor()).unwrap();
+            assert!(rel(gw, &dw) < tol, "dL/dW: {what}: {}", rel(gw, &dw));
+            assert!(rel(gb, &v) < tol, "dL/db: {what}: {}", rel(gb, &v));
+        }
+    }
+}
