@@ -19,7 +19,8 @@ use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum BackwardMode {
-    /// A batched dense solve of (I - W^T J) u = g (faer, CPU).
+    /// A dense solve of (I - W^T J) u = g per sample (pivoted elimination on host slices on
+    /// the CPU; batched candle ops elsewhere).
     #[default]
     Direct,
     /// The fixed point u = g + W^T J u by the configured solver, from tensor ops (any device).

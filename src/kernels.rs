@@ -39,7 +39,7 @@ pub trait Elem:
     /// Zero.
     const ZERO: Self;
     /// self * a + b with one rounding: one instruction where the CPU has FMA, a slow
-    /// library call where it does not (callers check [`has_fma`]).
+    /// library call where it does not (the kernels check for FMA first).
     fn fused_mul_add(self, a: Self, b: Self) -> Self;
 }
 impl Elem for f32 {

@@ -94,6 +94,19 @@ pub(crate) fn transpose<T: Elem>(dst: &mut [T], src: &[T], n: usize) {
     }
 }
 
+/// The row at or below k with the largest |a[i][k]| (the first of equals): the partial pivot.
+#[inline(always)]
+fn pivot_row<T: Elem>(a: &[T], k: usize, n: usize) -> usize {
+    let abs = |v: T| if v < T::ZERO { T::ZERO - v } else { v };
+    let mut p = k;
+    for i in k + 1..n {
+        if abs(a[i * n + k]) > abs(a[p * n + k]) {
+            p = i;
+        }
+    }
+    p
+}
+
 /// Inverts the n x n matrix `a` in place by Gauss-Jordan elimination with partial pivoting
 /// (row exchanges, undone on the columns at the end); `t` (n) and `piv` (n) are scratch.
 /// Each elimination step updates whole rows, so it vectorizes, and all of it stays in L1. A
@@ -110,14 +123,8 @@ pub(crate) fn invert<T: Elem>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: us
 
 #[inline(always)]
 fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: usize) {
-    let abs = |v: T| if v < T::ZERO { T::ZERO - v } else { v };
     for k in 0..n {
-        let mut p = k;
-        for i in k + 1..n {
-            if abs(a[i * n + k]) > abs(a[p * n + k]) {
-                p = i;
-            }
-        }
+        let p = pivot_row(a, k, n);
         piv[k] = p;
         if p != k {
             for j in 0..n {
@@ -162,14 +169,8 @@ fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [us
 /// x) by Gaussian elimination with partial pivoting. A zero pivot leaves non-finite values.
 #[inline(always)]
 pub(crate) fn solve_in_place<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
-    let abs = |v: T| if v < T::ZERO { T::ZERO - v } else { v };
     for k in 0..n {
-        let mut p = k;
-        for i in k + 1..n {
-            if abs(a[i * n + k]) > abs(a[p * n + k]) {
-                p = i;
-            }
-        }
+        let p = pivot_row(a, k, n);
         if p != k {
             for j in 0..n {
                 a.swap(k * n + j, p * n + j);

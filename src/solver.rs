@@ -6,6 +6,10 @@
 //! ||f(x) - x|| / max(||f(x)||, 1e-6), f(x) = Psi(W x + b): converged samples leave the
 //! batch and stop costing work. Every sample ends with a [`SampleStatus`]; NaN, divergence and
 //! stalls are reported there, never hidden.
+//!
+//! On the CPU (f32 / f64), forward iteration and Anderson run per sample on host slices,
+//! parallel over the batch, with the same rules (`solver_kernel`); [`solve_with_ops`] is the
+//! tensor-op path, which every device and Peaceman-Rachford use.
 
 use std::collections::VecDeque;
 
@@ -516,7 +520,9 @@ impl Method for Anderson {
 /// Solves x = Psi(W x + b) for every sample, starting from `x0` (zeros when None).
 ///
 /// Inputs are used as given (detach them first if they carry a graph and the solve is not
-/// meant to be differentiated). Returns the equilibria [B, n] and per-sample statistics.
+/// meant to be differentiated: only detached f32 / f64 CPU problems take the fast host loops
+/// of forward iteration and Anderson). Returns the equilibria [B, n] and per-sample
+/// statistics.
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
@@ -539,8 +545,8 @@ pub fn solve(
 }
 
 /// [`solve`] composed of candle tensor ops only (any device): the general case, and the
-/// reference the CPU fast path ([`crate::solver_kernel`], forward iteration and Anderson on
-/// f32 / f64) is tested against.
+/// reference the CPU fast path (forward iteration and Anderson on f32 / f64 CPU tensors, per
+/// sample on host slices) is tested against.
 pub fn solve_with_ops(
     problem: &Equilibrium,
     cfg: &SolverConfig,
@@ -621,7 +627,11 @@ fn solve_once(
         }
         None => Tensor::zeros((bs, n), problem.w.dtype(), problem.w.device())?,
     };
+    // The host loops carry no graph: a solve meant to be differentiated (inputs on a graph)
+    // stays on the tensor ops.
     if fast
+        && !crate::kernels::needs_grad(&problem.w)
+        && !crate::kernels::needs_grad(&problem.b)
         && problem.w.device().is_cpu()
         && matches!(problem.w.dtype(), DType::F32 | DType::F64)
         && crate::solver_kernel::supports(cfg)
