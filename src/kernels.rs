@@ -496,10 +496,10 @@ fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, dw: &mut [
     }
 }
 
-/// Runs `$body` with `$w` (a plane's row length) known at compile time for the trunk's
-/// widths (8, 16, 32), else as is: the row loops of the plane helpers, inlined into the body,
-/// are then fully unrolled and vectorized for short rows (8 or 16 elements, where a loop of
-/// unknown length runs its scalar or 4-lane remainder code).
+/// Runs `$body` with `$w` (a row length: a trunk plane's, or n of the parameterization's
+/// n x n matrices) known at compile time for 8, 16 and 32, else as is: the row loops inlined
+/// into the body are then fully unrolled and vectorized for short rows (8 or 16 elements,
+/// where a loop of unknown length runs its scalar or 4-lane remainder code).
 macro_rules! with_fixed_width {
     ($w:ident, $body:block) => {
         match $w {
@@ -519,6 +519,7 @@ macro_rules! with_fixed_width {
         }
     };
 }
+pub(crate) use with_fixed_width;
 
 /// Buffers of the depthwise helpers: a padded plane.
 struct DepthwiseScratch<T> {

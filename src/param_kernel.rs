@@ -12,7 +12,8 @@ use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType
 use rayon::prelude::*;
 
 use crate::kernels::{
-    keep, lane_dot, lane_sum, multiversion, pool, take_kept, with_slices, Elem, SavedActivations,
+    keep, lane_dot, lane_sum, multiversion, pool, take_kept, with_fixed_width, with_slices, Elem,
+    SavedActivations,
 };
 use crate::parameterization::{DiagonalMap, ParamConfig};
 use crate::small::{invert, mm, transpose};
@@ -210,28 +211,6 @@ impl FusedSynaptic {
     }
 }
 
-/// Runs `$body` with `$n` known at compile time for the common sizes (8, 16, 32), else as
-/// is, so that the row loops of the body unroll and vectorize without remainder code.
-macro_rules! with_fixed_n {
-    ($n:ident, $body:block) => {
-        match $n {
-            8 => {
-                let $n: usize = 8;
-                $body
-            }
-            16 => {
-                let $n: usize = 16;
-                $body
-            }
-            32 => {
-                let $n: usize = 32;
-                $body
-            }
-            _ => $body,
-        }
-    };
-}
-
 multiversion! {
     /// The forward of one sample: its [`Saved`] part into `part`, W into `w`; `t` (n x n)
     /// and `perm` (n) are scratch.
@@ -245,7 +224,7 @@ multiversion! {
         perm: &mut [usize],
         w: &mut [T],
     ) {
-        with_fixed_n!(n, {
+        with_fixed_width!(n, {
             let nn = n * n;
             let cfg = &op.cfg;
             let (z, y, v) = (&zyv[..nn], &zyv[nn..2 * nn], &zyv[2 * nn..3 * nn]);
@@ -317,7 +296,7 @@ multiversion! {
         dd: &mut [T],
         dzyv: &mut [T],
     ) {
-        with_fixed_n!(n, {
+        with_fixed_width!(n, {
             let nn = n * n;
             let cfg = &op.cfg;
             let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);

@@ -326,7 +326,53 @@ fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>
 }
 
 /// A sample whose absolute residual grows this many times past its first one is diverging.
-pub(crate) const DIVERGENCE_GROWTH: f64 = 1e6;
+const DIVERGENCE_GROWTH: f64 = 1e6;
+
+/// One sample's stopping rules, applied after each evaluation of f by every solver path.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StopTest {
+    best: f64,
+    last_gain: usize,
+    first_abs: f64,
+}
+
+impl StopTest {
+    pub(crate) fn new() -> Self {
+        StopTest {
+            best: f64::INFINITY,
+            last_gain: 0,
+            first_abs: 0.0,
+        }
+    }
+
+    /// How the sample ends at iteration `it` with absolute residual `abs` and relative
+    /// residual `r`; None: it goes on.
+    pub(crate) fn check(
+        &mut self,
+        it: usize,
+        abs: f64,
+        r: f64,
+        cfg: &SolverConfig,
+    ) -> Option<SampleStatus> {
+        if it == 0 {
+            self.first_abs = abs;
+        }
+        if !r.is_finite() || abs > DIVERGENCE_GROWTH * self.first_abs.max(1e-12) {
+            Some(SampleStatus::Diverged)
+        } else if r <= cfg.tol {
+            Some(SampleStatus::Converged)
+        } else if it == cfg.max_iter {
+            Some(SampleStatus::MaxIter)
+        } else {
+            if r < self.best * (1.0 - 1e-3) {
+                self.best = r;
+                self.last_gain = it;
+            }
+            (cfg.stall_patience > 0 && it - self.last_gain >= cfg.stall_patience)
+                .then_some(SampleStatus::Stalled)
+        }
+    }
+}
 
 /// One solver's iteration state; its tensors have the active samples on dimension 0.
 trait Method {
@@ -667,9 +713,7 @@ fn solve_once(
         status: vec![SampleStatus::MaxIter; bs],
         fell_back: vec![false; bs],
     };
-    let mut best = vec![f64::INFINITY; bs];
-    let mut last_gain = vec![0usize; bs];
-    let mut first_abs = vec![0.0f64; bs];
+    let mut stop = vec![StopTest::new(); bs];
     let mut active: Vec<usize> = (0..bs).collect();
     let mut rows: Vec<Option<Tensor>> = vec![None; bs];
     for it in 0..=cfg.max_iter {
@@ -680,24 +724,7 @@ fn solve_once(
             let r = res[j];
             stats.steps[s] = it;
             stats.residual[s] = r;
-            if it == 0 {
-                first_abs[s] = abs[j];
-            }
-            let status = if !r.is_finite() || abs[j] > DIVERGENCE_GROWTH * first_abs[s].max(1e-12) {
-                Some(SampleStatus::Diverged)
-            } else if r <= cfg.tol {
-                Some(SampleStatus::Converged)
-            } else if it == cfg.max_iter {
-                Some(SampleStatus::MaxIter)
-            } else {
-                if r < best[s] * (1.0 - 1e-3) {
-                    best[s] = r;
-                    last_gain[s] = it;
-                }
-                (cfg.stall_patience > 0 && it - last_gain[s] >= cfg.stall_patience)
-                    .then_some(SampleStatus::Stalled)
-            };
-            match status {
+            match stop[s].check(it, abs[j], r, cfg) {
                 Some(st) => {
                     stats.status[s] = st;
                     rows[s] = Some(x.get(j)?);

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::activation::Activation;
 use crate::kernels::{lane_dot, multiversion, Elem};
-use crate::solver::{anderson_weights, SampleStatus, SolverConfig, SolverKind, DIVERGENCE_GROWTH};
+use crate::solver::{anderson_weights, SampleStatus, SolverConfig, SolverKind, StopTest};
 
 /// One sample's outcome: its last iterate and statistics.
 pub(crate) struct SampleSolve<T> {
@@ -126,7 +126,7 @@ multiversion! {
         out: &mut SampleSolve<T>,
     ) {
         let x = &mut out.x;
-        let (mut best, mut last_gain, mut first_abs) = (f64::INFINITY, 0usize, 0.0f64);
+        let mut stop = StopTest::new();
         // Anderson's ring: `len` rows, the oldest at `head`.
         let (mut head, mut len) = (0usize, 0usize);
         let m = cfg.anderson_m;
@@ -146,23 +146,7 @@ multiversion! {
             }
             let abs = num.sqrt();
             let r = abs / den.sqrt().max(1e-6);
-            if it == 0 {
-                first_abs = abs;
-            }
-            let status = if !r.is_finite() || abs > DIVERGENCE_GROWTH * first_abs.max(1e-12) {
-                Some(SampleStatus::Diverged)
-            } else if r <= cfg.tol {
-                Some(SampleStatus::Converged)
-            } else if it == cfg.max_iter {
-                Some(SampleStatus::MaxIter)
-            } else {
-                if r < best * (1.0 - 1e-3) {
-                    best = r;
-                    last_gain = it;
-                }
-                (cfg.stall_patience > 0 && it - last_gain >= cfg.stall_patience)
-                    .then_some(SampleStatus::Stalled)
-            };
+            let status = stop.check(it, abs, r, cfg);
             if let Some(status) = status {
                 out.steps = it;
                 out.residual = r;
