@@ -228,24 +228,46 @@ impl CustomOp2 for HyperBank {
         _res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, input) = u.dims2()?;
-        macro_rules! go {
-            ($t:ty) => {{
-                let (du, dp) = with_slices::<$t, _>(&[u, p, g], |s| {
-                    crate::profile::time(crate::profile::Span::HypernetworksBackward, || {
-                        self.bwd::<$t>(s[0], s[1], s[2], b)
-                    })
-                })?;
-                (
-                    Tensor::from_vec(du, (b, input), u.device())?,
-                    Tensor::from_vec(dp, p.dims(), p.device())?,
-                )
-            }};
-        }
-        let (du, dp) = match u.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        };
-        Ok((Some(du), Some(dp)))
+        features_backward(self, u, p, g)
     }
+}
+
+/// An op on (u [B, input], packed parameters) whose backward gives (du, dparams) from host
+/// slices: [`HyperBank`] and [`crate::hyper_synaptic::HyperSynaptic`].
+pub(crate) trait FeaturesBackward {
+    fn backward_slices<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>);
+}
+
+impl FeaturesBackward for HyperBank {
+    fn backward_slices<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
+        crate::profile::time(crate::profile::Span::HypernetworksBackward, || {
+            self.bwd(u, p, g, b)
+        })
+    }
+}
+
+/// `CustomOp2::bwd` of the [`FeaturesBackward`] ops: the slices' backward, as tensors.
+pub(crate) fn features_backward<O: FeaturesBackward>(
+    op: &O,
+    u: &Tensor,
+    p: &Tensor,
+    g: &Tensor,
+) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    let (b, input) = u.dims2()?;
+    macro_rules! go {
+        ($t:ty) => {{
+            let (du, dp) = with_slices::<$t, _>(&[u, p, g], |s| {
+                op.backward_slices::<$t>(s[0], s[1], s[2], b)
+            })?;
+            (
+                Tensor::from_vec(du, (b, input), u.device())?,
+                Tensor::from_vec(dp, p.dims(), p.device())?,
+            )
+        }};
+    }
+    let (du, dp) = match u.dtype() {
+        DType::F32 => go!(f32),
+        _ => go!(f64),
+    };
+    Ok((Some(du), Some(dp)))
 }

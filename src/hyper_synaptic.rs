@@ -7,8 +7,8 @@
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 
-use crate::hyper_kernel::{slice, HyperBank};
-use crate::kernels::{keep, pool, take_kept, with_slices, Elem, SavedActivations};
+use crate::hyper_kernel::{features_backward, slice, FeaturesBackward, HyperBank};
+use crate::kernels::{keep, pool, take_kept, Elem, SavedActivations};
 use crate::param_kernel::FusedSynaptic;
 use crate::profile::{time, Span};
 
@@ -91,21 +91,12 @@ impl CustomOp2 for HyperSynaptic {
         _res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, input) = u.dims2()?;
-        macro_rules! go {
-            ($t:ty) => {{
-                let (du, dp) =
-                    with_slices::<$t, _>(&[u, p, g], |s| self.bwd::<$t>(s[0], s[1], s[2], b))?;
-                (
-                    Tensor::from_vec(du, (b, input), u.device())?,
-                    Tensor::from_vec(dp, p.dims(), p.device())?,
-                )
-            }};
-        }
-        let (du, dp) = match u.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        };
-        Ok((Some(du), Some(dp)))
+        features_backward(self, u, p, g)
+    }
+}
+
+impl FeaturesBackward for HyperSynaptic {
+    fn backward_slices<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
+        self.bwd(u, p, g, b)
     }
 }
