@@ -449,6 +449,18 @@ fn corr3<T: Elem>(pad: &[T], h: usize, w: usize, k: &[T], bias: T, out: &mut [T]
 /// is stored until the end (accumulators in memory cost a load and a store per product).
 #[inline(always)]
 fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, dw: &mut [T]) {
+    // LLVM's SLP vectorizer turns the portable loop below, once inlined into a caller whose
+    // plane width is a constant, into shuffles across the nine taps with the accumulators
+    // spilled to the stack (a third of a depthwise block's backward); the intrinsics keep
+    // one register per tap.
+    #[cfg(target_arch = "x86_64")]
+    if let (Some(g), Some(pad), Some(dw)) = (as_f32(g), as_f32(pad), as_f32_mut(dw)) {
+        if has_avx2() && g.len() >= h * w && pad.len() >= (h + 2) * (w + 2) && dw.len() >= 9 {
+            // SAFETY: the CPU has AVX2 and FMA, and the lengths were checked above.
+            unsafe { corr3_weight_grad_f32_avx2(g, pad, h, w, dw) };
+            return;
+        }
+    }
     const L: usize = 8;
     /// a += g s over one run of L columns.
     #[inline(always)]
@@ -493,6 +505,72 @@ fn corr3_weight_grad<T: Elem>(g: &[T], pad: &[T], h: usize, w: usize, dw: &mut [
     }
     for k in 0..9 {
         dw[k] = acc[k].iter().fold(tail[k], |s, v| s + *v);
+    }
+}
+
+/// `s` as f32 when T is f32.
+#[inline(always)]
+fn as_f32<T: Elem>(s: &[T]) -> Option<&[f32]> {
+    (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>())
+        // SAFETY: T is f32.
+        .then(|| unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f32>(), s.len()) })
+}
+
+/// `s` as f32 when T is f32.
+#[inline(always)]
+fn as_f32_mut<T: Elem>(s: &mut [T]) -> Option<&mut [f32]> {
+    (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>())
+        // SAFETY: T is f32.
+        .then(|| unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<f32>(), s.len()) })
+}
+
+/// [`corr3_weight_grad`] for f32 with AVX2: nine accumulator registers over runs of 8
+/// columns, one load of g per run, unaligned loads of the three shifted padded rows.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `g` must hold h w values, `pad` (h + 2) (w + 2), `dw` 9.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn corr3_weight_grad_f32_avx2(g: &[f32], pad: &[f32], h: usize, w: usize, dw: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let pw = w + 2;
+    let full = w - w % 8;
+    let mut acc = [_mm256_setzero_ps(); 9];
+    let mut tail = [0.0f32; 9];
+    for y in 0..h {
+        let gr = &g[y * w..(y + 1) * w];
+        let rows = [
+            &pad[y * pw..(y + 1) * pw],
+            &pad[(y + 1) * pw..(y + 2) * pw],
+            &pad[(y + 2) * pw..(y + 3) * pw],
+        ];
+        let mut x = 0;
+        while x < full {
+            // SAFETY: x + 8 <= w, and x + 2 + 8 <= w + 2 = pw for the shifted rows.
+            unsafe {
+                let gv = _mm256_loadu_ps(gr.as_ptr().add(x));
+                for (ky, r) in rows.iter().enumerate() {
+                    for kx in 0..3 {
+                        let s = _mm256_loadu_ps(r.as_ptr().add(x + kx));
+                        acc[ky * 3 + kx] = _mm256_fmadd_ps(gv, s, acc[ky * 3 + kx]);
+                    }
+                }
+            }
+            x += 8;
+        }
+        for x in full..w {
+            for (ky, r) in rows.iter().enumerate() {
+                for kx in 0..3 {
+                    tail[ky * 3 + kx] += gr[x] * r[x + kx];
+                }
+            }
+        }
+    }
+    for k in 0..9 {
+        let mut lanes = [0.0f32; 8];
+        // SAFETY: `lanes` holds 8 f32.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc[k]) };
+        dw[k] = lanes.iter().fold(tail[k], |s, v| s + *v);
     }
 }
 

@@ -101,8 +101,11 @@ fn dense_convolutions_match_candle() {
 
 #[test]
 fn depthwise_convolution_matches_candle() {
+    // Also rows of whole 8-column runs and of runs plus a remainder (the f32 AVX2 weight
+    // gradient works in runs of 8).
+    let more = [(2, 3, 4, 19), (1, 2, 3, 16)];
     for dtype in [DType::F64, DType::F32] {
-        for (seed, &(b, c, h, w)) in SHAPES.iter().enumerate() {
+        for (seed, &(b, c, h, w)) in SHAPES.iter().chain(&more).enumerate() {
             let mut r = rng(10 + seed as u64);
             let inputs = vec![
                 randn(&mut r, &[b, c, h, w], 1.0),
