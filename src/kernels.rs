@@ -1554,13 +1554,57 @@ fn bn_relu_pool_plane<T: Elem>(
     }
 }
 
-/// o[max of window q] += k g[q] for each pooled output q of one plane whose value y[q] the
-/// ReLU passed (y > 0); `argmax` gives each maximum's position in its window, w the input
-/// plane's row length.
+/// One plane's gradient before its batch norm -> ReLU -> 2x2 max-pool, from the pooled
+/// gradient g: o = alpha h + beta (`affine` = Some((h, alpha, beta)); else 0), plus k g[q] at
+/// the maximum of each window q whose output y[q] the ReLU passed; h x w the plane.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn scatter_at_maxima<T: Elem>(o: &mut [T], (argmax, y, g): (&[u8], &[T], &[T]), k: T, w: usize) {
+fn unpool_grad_plane<T: Elem>(
+    o: &mut [T],
+    affine: Option<(&[T], T, T)>,
+    pooled: (&[u8], &[T], &[T]),
+    k: T,
+    h: usize,
+    w: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let f32_affine = match affine {
+            Some((hv, a, b)) => {
+                as_f32(hv).map(|hv| Some((hv, a.to_f64() as f32, b.to_f64() as f32)))
+            }
+            None => Some(None),
+        };
+        let (am, y, g) = pooled;
+        let (oh, ow) = (h / 2, w / 2);
+        if let (Some(o), Some(affine), Some(y), Some(g)) =
+            (as_f32_mut(o), f32_affine, as_f32(y), as_f32(g))
+        {
+            let fits = o.len() >= h * w
+                && affine.is_none_or(|(hv, _, _)| hv.len() >= h * w)
+                && am.len() >= oh * ow
+                && y.len() >= oh * ow
+                && g.len() >= oh * ow;
+            // Rows of fewer than 8 windows (CIFAR-10's block 3) scatter as fast.
+            if has_avx2() && fits && ow >= 8 {
+                let k = k.to_f64() as f32;
+                // SAFETY: the CPU has AVX2 and FMA, and the lengths were checked above.
+                unsafe { unpool_grad_plane_f32_avx2(o, affine, (am, y, g), k, h, w) };
+                return;
+            }
+        }
+    }
     let ow = w / 2;
-    for yy in 0..y.len() / ow.max(1) {
+    match affine {
+        Some((hv, alpha, beta)) => {
+            for (o, hv) in o[..h * w].iter_mut().zip(hv) {
+                *o = alpha * *hv + beta;
+            }
+        }
+        None => o[..h * w].fill(T::ZERO),
+    }
+    let (argmax, y, g) = pooled;
+    for yy in 0..h / 2 {
         for xx in 0..ow {
             let q = yy * ow + xx;
             let a = argmax[q] as usize;
@@ -1569,6 +1613,90 @@ fn scatter_at_maxima<T: Elem>(o: &mut [T], (argmax, y, g): (&[u8], &[T], &[T]), 
             let on = T::from_f64((y[q] > T::ZERO) as u8 as f64);
             o[pos] += on * k * g[q];
         }
+    }
+}
+
+/// [`unpool_grad_plane`] for f32 with AVX2, densely: for each pooled row, both input rows are
+/// written in full, runs of 8 windows at a time, the pooled gradient selected into
+/// the window position that held the maximum by comparing the argmax codes, and the two
+/// columns of each window interleaved (LLVM leaves this select-and-interleave scalar, with
+/// branches; the portable path scatters instead).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `o` (and h, when given) must hold h w values, the pooled
+/// slices (h / 2) (w / 2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn unpool_grad_plane_f32_avx2(
+    o: &mut [f32],
+    affine: Option<(&[f32], f32, f32)>,
+    (argmax, y, g): (&[u8], &[f32], &[f32]),
+    k: f32,
+    h: usize,
+    w: usize,
+) {
+    use std::arch::x86_64::*;
+    let (oh, ow) = (h / 2, w / 2);
+    let base = |i: usize| affine.map_or(0.0, |(hv, a, b)| a.mul_add(hv[i], b));
+    for yy in 0..oh {
+        let pr = yy * ow;
+        for r in 0..2 {
+            let row = (2 * yy + r) * w;
+            let (left, right) = (2 * r as i32, 2 * r as i32 + 1);
+            let mut xx = 0;
+            // SAFETY (all loads and stores below): pooled indices pr + xx .. + 8 are within
+            // the row's ow windows, plane indices row + 2 xx .. + 16 within its 2 ow columns;
+            // argmax is read 8 bytes at a time from the same windows.
+            unsafe {
+                while xx + 8 <= ow {
+                    let a = _mm256_cvtepu8_epi32(_mm_loadl_epi64(
+                        argmax.as_ptr().add(pr + xx).cast::<__m128i>(),
+                    ));
+                    let yv = _mm256_loadu_ps(y.as_ptr().add(pr + xx));
+                    let kg =
+                        _mm256_mul_ps(_mm256_set1_ps(k), _mm256_loadu_ps(g.as_ptr().add(pr + xx)));
+                    let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(yv, _mm256_setzero_ps()), kg);
+                    let el = _mm256_and_ps(
+                        _mm256_castsi256_ps(_mm256_cmpeq_epi32(a, _mm256_set1_epi32(left))),
+                        v,
+                    );
+                    let er = _mm256_and_ps(
+                        _mm256_castsi256_ps(_mm256_cmpeq_epi32(a, _mm256_set1_epi32(right))),
+                        v,
+                    );
+                    let (lo, hi) = (_mm256_unpacklo_ps(el, er), _mm256_unpackhi_ps(el, er));
+                    let mut e0 = _mm256_permute2f128_ps::<0x20>(lo, hi);
+                    let mut e1 = _mm256_permute2f128_ps::<0x31>(lo, hi);
+                    let at = row + 2 * xx;
+                    if let Some((hv, alpha, beta)) = affine {
+                        let (av, bv) = (_mm256_set1_ps(alpha), _mm256_set1_ps(beta));
+                        let h0 = _mm256_loadu_ps(hv.as_ptr().add(at));
+                        let h1 = _mm256_loadu_ps(hv.as_ptr().add(at + 8));
+                        e0 = _mm256_add_ps(_mm256_fmadd_ps(av, h0, bv), e0);
+                        e1 = _mm256_add_ps(_mm256_fmadd_ps(av, h1, bv), e1);
+                    }
+                    _mm256_storeu_ps(o.as_mut_ptr().add(at), e0);
+                    _mm256_storeu_ps(o.as_mut_ptr().add(at + 8), e1);
+                    xx += 8;
+                }
+            }
+            for xx in xx..ow {
+                let q = pr + xx;
+                let v = if y[q] > 0.0 { k * g[q] } else { 0.0 };
+                let a = argmax[q] as i32;
+                let at = row + 2 * xx;
+                o[at] = base(at) + if a == left { v } else { 0.0 };
+                o[at + 1] = base(at + 1) + if a == right { v } else { 0.0 };
+            }
+            // An odd width's last column is in no window.
+            for x in 2 * ow..w {
+                o[row + x] = base(row + x);
+            }
+        }
+    }
+    // So is an odd height's last row.
+    for i in 2 * oh * w..h * w {
+        o[i] = base(i);
     }
 }
 
@@ -2096,12 +2224,12 @@ multiversion! {
         let (ci, co, k, h, w) = dims;
         let (col, gsp) = scratch;
         let (hw, ohw, kk) = (h * w, (h / 2) * (w / 2), ci * k * k);
-        gsp.fill(T::ZERO);
         for ch in 0..co {
             let kc = coef[ch].0;
             let o = &mut gsp[ch * hw..(ch + 1) * hw];
             let pl = ch * ohw..(ch + 1) * ohw;
-            scatter_at_maxima(o, (&argmax[pl.clone()], &y[pl.clone()], &g[pl]), kc, w);
+            let pooled = (&argmax[pl.clone()], &y[pl.clone()], &g[pl]);
+            unpool_grad_plane(o, None, pooled, kc, h, w);
         }
         let cols: &[T] = if k == 3 {
             im2col3(xs, ci, h, w, col);
@@ -2237,11 +2365,9 @@ multiversion! {
                     &mut sb.gh2[ch * hw..(ch + 1) * hw],
                     &h2[ch * hw..(ch + 1) * hw],
                 );
-                for (o, hv) in o.iter_mut().zip(hv) {
-                    *o = alpha * *hv + beta;
-                }
                 let pl = ch * ohw..(ch + 1) * ohw;
-                scatter_at_maxima(o, (&argmax[pl.clone()], &y[pl.clone()], &g[pl]), k, w);
+                let pooled = (&argmax[pl.clone()], &y[pl.clone()], &g[pl]);
+                unpool_grad_plane(o, Some((hv, alpha, beta)), pooled, k, h, w);
             }
         });
         let kk = ci * blk.k * blk.k;

@@ -300,6 +300,9 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
             (2, 3, 4, 8, 8, 1, true),
             (2, 2, 3, 6, 16, 1, true),
             (2, 2, 3, 4, 32, 3, false),
+            // Odd sizes past the vector runs (9 windows a row, an unpooled last row and column).
+            (2, 3, 4, 7, 19, 1, true),
+            (3, 1, 3, 5, 21, 3, false),
         ]
         .into_iter()
         .enumerate()
