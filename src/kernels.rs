@@ -378,6 +378,15 @@ pub(crate) fn lane_dot<T: Elem>(a: &[T], b: &[T]) -> T {
 /// (sum x, sum x^2), over independent lanes.
 #[inline(always)]
 fn lane_sum_sq<T: Elem>(x: &[T]) -> (T, T) {
+    // LLVM vectorizes the portable loop below with a lane reversal (two shuffles) per vector.
+    #[cfg(target_arch = "x86_64")]
+    if let Some(x) = as_f32(x) {
+        if has_avx2() {
+            // SAFETY: the CPU has AVX2.
+            let (s, s2) = unsafe { lane_sum_sq_f32_avx2(x) };
+            return (T::from_f64(s as f64), T::from_f64(s2 as f64));
+        }
+    }
     let (mut acc, mut acc2) = ([T::ZERO; LANES], [T::ZERO; LANES]);
     let mut it = x.chunks_exact(LANES);
     for c in &mut it {
@@ -390,6 +399,46 @@ fn lane_sum_sq<T: Elem>(x: &[T]) -> (T, T) {
     for v in it.remainder() {
         s += *v;
         s2 += *v * *v;
+    }
+    for i in 0..LANES {
+        s += acc[i];
+        s2 += acc2[i];
+    }
+    (s, s2)
+}
+
+/// [`lane_sum_sq`] for f32 with AVX2: the same lanes, the same order of additions (products
+/// and sums rounded separately, as the portable loop), so the same result.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn lane_sum_sq_f32_avx2(x: &[f32]) -> (f32, f32) {
+    use std::arch::x86_64::*;
+    let mut it = x.chunks_exact(LANES);
+    let (mut a0, mut a1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+    let (mut q0, mut q1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+    for c in &mut it {
+        // SAFETY: a chunk holds LANES = 16 values.
+        let (v0, v1) = unsafe { (_mm256_loadu_ps(c.as_ptr()), _mm256_loadu_ps(c.as_ptr().add(8))) };
+        a0 = _mm256_add_ps(a0, v0);
+        a1 = _mm256_add_ps(a1, v1);
+        q0 = _mm256_add_ps(q0, _mm256_mul_ps(v0, v0));
+        q1 = _mm256_add_ps(q1, _mm256_mul_ps(v1, v1));
+    }
+    let (mut s, mut s2) = (0.0f32, 0.0f32);
+    for v in it.remainder() {
+        s += *v;
+        s2 += *v * *v;
+    }
+    let (mut acc, mut acc2) = ([0.0f32; LANES], [0.0f32; LANES]);
+    // SAFETY: both arrays hold 16 values.
+    unsafe {
+        _mm256_storeu_ps(acc.as_mut_ptr(), a0);
+        _mm256_storeu_ps(acc.as_mut_ptr().add(8), a1);
+        _mm256_storeu_ps(acc2.as_mut_ptr(), q0);
+        _mm256_storeu_ps(acc2.as_mut_ptr().add(8), q1);
     }
     for i in 0..LANES {
         s += acc[i];
