@@ -421,7 +421,12 @@ unsafe fn lane_sum_sq_f32_avx2(x: &[f32]) -> (f32, f32) {
     let (mut q0, mut q1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
     for c in &mut it {
         // SAFETY: a chunk holds LANES = 16 values.
-        let (v0, v1) = unsafe { (_mm256_loadu_ps(c.as_ptr()), _mm256_loadu_ps(c.as_ptr().add(8))) };
+        let (v0, v1) = unsafe {
+            (
+                _mm256_loadu_ps(c.as_ptr()),
+                _mm256_loadu_ps(c.as_ptr().add(8)),
+            )
+        };
         a0 = _mm256_add_ps(a0, v0);
         a1 = _mm256_add_ps(a1, v1);
         q0 = _mm256_add_ps(q0, _mm256_mul_ps(v0, v0));
