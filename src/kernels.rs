@@ -1611,7 +1611,6 @@ fn bn_relu_pool_plane<T: Elem>(
 /// One plane's gradient before its batch norm -> ReLU -> 2x2 max-pool, from the pooled
 /// gradient g: o = alpha h + beta (`affine` = Some((h, alpha, beta)); else 0), plus k g[q] at
 /// the maximum of each window q whose output y[q] the ReLU passed; h x w the plane.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn unpool_grad_plane<T: Elem>(
     o: &mut [T],
@@ -1817,7 +1816,8 @@ impl FusedBlock {
         let (hw, ohw, co) = (h * w, (h / 2) * (w / 2), self.co);
         let run = run_len(b);
         if let Some((mean, var)) = &self.bn.running {
-            let mut out = vec![T::ZERO; b * co * ohw];
+            // Every element is written by the pooling.
+            let mut out = pool::take::<T>(b * co * ohw);
             // Evaluation: one pass per sample, all in cache.
             let (scale, shift, _) = self.scale_shift(&p, mean, var);
             let ss = (&scale[..], &shift[..]);
@@ -2698,6 +2698,11 @@ impl FusedTrunk {
         let training = self.blocks.iter().any(|b| b.bn.running.is_none());
         if training {
             keep(&self.saved, outs);
+        } else {
+            // Evaluation needs no intermediate output again: the next batch reuses them.
+            for m in outs {
+                pool::give(m);
+            }
         }
         last
     }
