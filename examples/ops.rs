@@ -1,5 +1,7 @@
 //! Micro-benchmark of the fast CPU kernels at the reference trunk's shapes (batch 128):
-//! `cargo run --release --example ops`.
+//! `cargo run --release --example ops`. `ONLY=<part of a block's name>` times the fused blocks
+//! alone (`ONLY=@` all of them), `REPS=` sets the repetitions, `EVAL=1` times their evaluation
+//! forward instead of the training one.
 use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::kernels;
 use std::time::Instant;
@@ -102,7 +104,8 @@ fn fused() {
         depthwise: dw,
         bn: BatchNormRelu {
             eps: 1e-5,
-            running: None,
+            // EVAL=1: the evaluation forward (running statistics), one pass per sample.
+            running: std::env::var_os("EVAL").map(|_| (vec![0.0; co], vec![1.0; co])),
             batch_stats: Default::default(),
         },
         saved: Default::default(),
