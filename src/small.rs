@@ -143,7 +143,6 @@ fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [us
         for i in (0..n).filter(|&i| i != k) {
             let row = &mut a[i * n..(i + 1) * n];
             let f = T::ZERO - row[k];
-            row[k] = T::ZERO;
             for (v, p) in row.iter_mut().zip(pivot.iter()) {
                 *v = if FMA {
                     f.fused_mul_add(*p, *v)
@@ -151,6 +150,10 @@ fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [us
                     *v + f * *p
                 };
             }
+            // Column k's new value is 0 + f pivot[k]. Written after the row's vector loop,
+            // not as a zero before it: a scalar store followed by vector loads over it
+            // cannot be forwarded and stalls every row update.
+            row[k] = f * pivot[k];
         }
     }
     // a now holds (P A)^-1 for the row exchanges P, and A^-1 = (P A)^-1 P: the same
