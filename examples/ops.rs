@@ -1,7 +1,7 @@
 //! Micro-benchmark of the fast CPU kernels at the reference trunk's shapes (batch 128):
 //! `cargo run --release --example ops`. `ONLY=<part of a block's name>` times the fused blocks
 //! alone (`ONLY=@` all of them), `REPS=` sets the repetitions, `EVAL=1` times their evaluation
-//! forward instead of the training one.
+//! forward instead of the training one; `ONLY=feature` the feature layer alone.
 use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::kernels;
 use std::time::Instant;
@@ -41,8 +41,12 @@ fn main() {
         batch_stats: st.clone(),
     };
     let _ = bn(0);
-    if std::env::var_os("ONLY").is_some() {
-        fused();
+    if let Ok(only) = std::env::var("ONLY") {
+        if only == "feature" {
+            feature();
+        } else {
+            fused();
+        }
         return;
     }
     bench(
@@ -93,6 +97,38 @@ fn main() {
     );
     let _ = DType::F32;
     fused();
+    feature();
+}
+/// The feature layer at CIFAR-10's sizes, on candle's ops and as the fused op, alternated
+/// (`ONLY=feature` alone): forward, and the backward of the whole graph.
+fn feature() {
+    use contractive_deq::dropout::{seeded_dropout, SeededDropout};
+    let d = SeededDropout { p: 0.3, seed: 1 };
+    let reps: usize = std::env::var("REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5);
+    for _ in 0..reps.div_ceil(5) {
+        bench(
+            "feature 1024->64 candle ops",
+            vec![r(&[128, 1024]), r(&[64, 1024]), r(&[64])],
+            |t| {
+                seeded_dropout(&t[0], d.p, d.seed)
+                    .unwrap()
+                    .matmul(&t[1].t().unwrap())
+                    .unwrap()
+                    .broadcast_add(&t[2])
+                    .unwrap()
+                    .relu()
+                    .unwrap()
+            },
+        );
+        bench(
+            "feature 1024->64 fused",
+            vec![r(&[128, 1024]), r(&[64, 1024]), r(&[64])],
+            |t| kernels::feature_layer(&t[0], &t[1], &t[2], Some(d)).unwrap(),
+        );
+    }
 }
 fn fused() {
     use candle_core::CustomOp2;
@@ -110,7 +146,7 @@ fn fused() {
         },
         saved: Default::default(),
     };
-    // The op's own forward and backward, without graph bookkeeping (best of 10).
+    // The op's own forward and backward, without graph bookkeeping (REPS runs, 10 unless set).
     for (name, b, hw) in [
         ("block1 1->32 @32 (MNIST)", mk(1, 32, 3, false), 32),
         ("block1 3->32 @32 (CIFAR)", mk(3, 32, 3, false), 32),
@@ -126,24 +162,30 @@ fn fused() {
         let xv = Var::from_tensor(&x).unwrap();
         let x = if b.ci <= 3 { x } else { xv.as_tensor().clone() };
         let p = Var::from_tensor(&r(&[b.packed_len()])).unwrap();
-        let mut best = (f64::MAX, f64::MAX);
         let reps: usize = std::env::var("REPS")
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(10);
+        let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
         for _ in 0..reps {
             let t = Instant::now();
             let y = x.apply_op2(p.as_tensor(), b.clone()).unwrap();
-            let t1 = t.elapsed().as_secs_f64();
+            fwd.push(t.elapsed().as_secs_f64() * 1e3);
             let g = y.ones_like().unwrap();
             let t = Instant::now();
             let _ = b.bwd(&x, p.as_tensor(), &y, &g).unwrap();
-            best = (best.0.min(t1), best.1.min(t.elapsed().as_secs_f64()));
+            bwd.push(t.elapsed().as_secs_f64() * 1e3);
         }
+        // Best and median: the best is the kernel's own speed, the median what a busy
+        // machine gives.
+        let stat = |v: &mut Vec<f64>| {
+            v.sort_by(|a, b| a.total_cmp(b));
+            (v[0], v[v.len() / 2])
+        };
+        let (f, b) = (stat(&mut fwd), stat(&mut bwd));
         println!(
-            "{name:<30} fwd {:7.2} ms  bwd {:7.2} ms",
-            best.0 * 1e3,
-            best.1 * 1e3
+            "{name:<30} fwd {:7.2} ms (median {:7.2})  bwd {:7.2} ms (median {:7.2})",
+            f.0, f.1, b.0, b.1
         );
     }
 }

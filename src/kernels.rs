@@ -2,7 +2,8 @@
 //! dense 3x3 and 1x1 convolutions (im2col + faer matrix products), depthwise 3x3
 //! convolution, batch norm fused with ReLU, and 2x2 max-pooling; a whole block of them as one
 //! op ([`FusedBlock`]) and the trunk's blocks in sequence as one op ([`FusedTrunk`], what the
-//! model runs). NCHW, f32 or f64, parallel over the batch.
+//! model runs); then the feature layer, dropout -> linear -> ReLU ([`feature_layer`]). NCHW,
+//! f32 or f64, parallel over the batch.
 //!
 //! candle's generic CPU kernels make one MNIST epoch of the reference model take minutes;
 //! these are the CPU fast path. Other devices keep candle's ops (see `model::Trunk`).
@@ -18,6 +19,8 @@ use candle_core::{
 };
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+
+pub use crate::feature_kernel::feature_layer;
 
 /// The element types the kernels run on.
 pub trait Elem:

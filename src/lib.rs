@@ -17,7 +17,9 @@
 pub mod activation;
 pub mod certificates;
 pub mod deq;
+pub mod dropout;
 pub mod error;
+mod feature_kernel;
 mod hyper_kernel;
 mod hyper_synaptic;
 pub mod implicit;

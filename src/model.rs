@@ -6,7 +6,9 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::deq::{ContractiveDeq, DeqConfig};
+use crate::dropout::{seeded_dropout, SeededDropout};
 use crate::error::{check_shape, Error, Result};
+use crate::feature_kernel::feature_layer;
 use crate::solver::SolveStats;
 
 /// Architecture of [`ImplicitClassifier`].
@@ -356,104 +358,6 @@ impl Mode {
     }
 }
 
-/// Inverted dropout with a mask drawn from `seed`: element i is dropped when the SplitMix64
-/// hash of (seed, i) falls below p (a counter-based generator: each element is one cheap
-/// hash, and the mask need not be stored). On the CPU one custom op applies it (and
-/// recomputes it in the backward); elsewhere the mask is built on the host and multiplied.
-fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
-    if p == 0.0 {
-        return Ok(xs.clone());
-    }
-    let op = SeededDropout { p, seed };
-    let cpu_float = matches!(
-        xs.dtype(),
-        candle_core::DType::F32 | candle_core::DType::F64
-    );
-    if xs.device().is_cpu() && cpu_float {
-        return xs.contiguous()?.apply_op1(op);
-    }
-    let mask: Vec<f32> = (0..xs.elem_count()).map(|i| op.factor(i)).collect();
-    let mask = Tensor::from_vec(mask, xs.shape(), &candle_core::Device::Cpu)?
-        .to_dtype(xs.dtype())?
-        .to_device(xs.device())?;
-    xs * mask
-}
-
-/// The dropout mask as a CPU op: y = x m, dL/dx = m dL/dy, m recomputed from (seed, index).
-#[derive(Debug, Clone, Copy)]
-struct SeededDropout {
-    p: f32,
-    seed: u64,
-}
-
-impl SeededDropout {
-    /// The mask's value at element i: 0 or 1 / (1 - p).
-    fn factor(&self, i: usize) -> f32 {
-        self.factor_from(splitmix64(self.seed), i)
-    }
-
-    /// [`Self::factor`] with the seed's hash computed once.
-    #[inline(always)]
-    fn factor_from(&self, base: u64, i: usize) -> f32 {
-        // Compare the top 32 bits of the hash with p 2^32.
-        let threshold = (self.p as f64 * 4294967296.0) as u64;
-        let h = splitmix64(base ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let keep = ((h >> 32) >= threshold) as u8 as f32;
-        keep / (1.0 - self.p)
-    }
-
-    fn apply<T: candle_core::WithDType>(&self, x: &[T]) -> Vec<T> {
-        use rayon::prelude::*;
-        let base = splitmix64(self.seed);
-        let mut out = vec![T::zero(); x.len()];
-        const CHUNK: usize = 16384;
-        out.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks(CHUNK))
-            .enumerate()
-            .for_each(|(c, (o, x))| {
-                for (j, (o, v)) in o.iter_mut().zip(x).enumerate() {
-                    *o = *v * T::from_f64(self.factor_from(base, c * CHUNK + j) as f64);
-                }
-            });
-        out
-    }
-}
-
-impl candle_core::CustomOp1 for SeededDropout {
-    fn name(&self) -> &'static str {
-        "seeded-dropout"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s: &candle_core::CpuStorage,
-        l: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use candle_core::CpuStorage;
-        let (a, b) = l
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("dropout: input must be contiguous".into()))?;
-        let out = match s {
-            CpuStorage::F32(v) => CpuStorage::F32(self.apply(&v[a..b])),
-            CpuStorage::F64(v) => CpuStorage::F64(self.apply(&v[a..b])),
-            _ => candle_core::bail!("dropout: f32 or f64 expected"),
-        };
-        Ok((out, l.shape().clone()))
-    }
-
-    fn bwd(&self, _x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(g.contiguous()?.apply_op1(*self)?))
-    }
-}
-
-/// The SplitMix64 finalizer: a bijective 64-bit mix.
-fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 impl Trunk {
     /// The features u for `xs` in `mode`.
     pub fn forward_mode(&self, xs: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
@@ -480,11 +384,23 @@ impl Trunk {
             block(&h, Some(&self.dw3), &self.pw3, &self.bn3, train)?
         };
         let h = h.flatten_from(1)?;
-        let h = match mode {
-            Mode::Train { dropout_seed } => seeded_dropout(&h, self.dropout, dropout_seed)?,
-            Mode::Eval => h,
+        let dropout = match mode {
+            Mode::Train { dropout_seed } if self.dropout > 0.0 => Some(SeededDropout {
+                p: self.dropout,
+                seed: dropout_seed,
+            }),
+            _ => None,
         };
-        self.fc.forward(&h)?.relu()
+        match (fast, self.fc.bias()) {
+            (true, Some(bias)) => feature_layer(&h, self.fc.weight(), bias, dropout),
+            _ => {
+                let h = match dropout {
+                    Some(d) => seeded_dropout(&h, d.p, d.seed)?,
+                    None => h,
+                };
+                self.fc.forward(&h)?.relu()
+            }
+        }
     }
 }
 
@@ -661,60 +577,4 @@ pub fn parameter_count(varmap: &candle_nn::VarMap) -> usize {
             .sum()
     });
     data.unwrap_or(0)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::seeded_dropout;
-    use candle_core::{Device, Tensor};
-
-    #[test]
-    fn dropout_drops_p_of_the_elements_and_is_a_function_of_its_seed() {
-        let x = Tensor::ones((128, 1024), candle_core::DType::F32, &Device::Cpu).unwrap();
-        let a = seeded_dropout(&x, 0.3, 5).unwrap().flatten_all().unwrap();
-        let a: Vec<f32> = a.to_vec1().unwrap();
-        let dropped = a.iter().filter(|v| **v == 0.0).count() as f64 / a.len() as f64;
-        // 131,072 Bernoulli(0.3) draws: the standard deviation of the share is 0.0013.
-        assert!((dropped - 0.3).abs() < 0.006, "dropped {dropped}");
-        assert!(a.iter().all(|v| *v == 0.0 || (*v - 1.0 / 0.7).abs() < 1e-6));
-        let again: Vec<f32> = seeded_dropout(&x, 0.3, 5)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        assert_eq!(a, again);
-        // The host mask (the path of other devices) is the same mask.
-        let op = super::SeededDropout { p: 0.3, seed: 5 };
-        let host: Vec<f32> = (0..a.len()).map(|i| op.factor(i)).collect();
-        assert_eq!(a, host);
-        // The backward multiplies by the same mask.
-        let v = candle_core::Var::from_tensor(&x).unwrap();
-        let g = seeded_dropout(v.as_tensor(), 0.3, 5)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let gx: Vec<f32> = g
-            .get(v.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        assert_eq!(gx, a);
-        let other: Vec<f32> = seeded_dropout(&x, 0.3, 6)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let same = a.iter().zip(&other).filter(|(p, q)| p == q).count() as f64 / a.len() as f64;
-        // Independent masks agree on 0.3^2 + 0.7^2 = 58% of the elements.
-        assert!(
-            (same - 0.58).abs() < 0.01,
-            "masks of seeds 5 and 6 agree on {same}"
-        );
-    }
 }

@@ -476,3 +476,45 @@ fn fused_trunk_rejects_mismatched_blocks() {
         .to_string();
     assert!(e.contains("smaller than the pooling window"), "{e}");
 }
+
+/// The feature layer (dropout -> linear -> ReLU as one op) against candle's ops on the same
+/// dropout mask, with and without dropout; batches of one row, of fewer rows than threads and
+/// of an odd number of rows split between threads.
+#[test]
+fn feature_layer_matches_candle() {
+    use contractive_deq::dropout::{seeded_dropout, SeededDropout};
+    for dtype in [DType::F64, DType::F32] {
+        for &(b, f, h) in &[(1, 8, 3), (3, 17, 5), (131, 33, 7)] {
+            for dropout in [None, Some(SeededDropout { p: 0.3, seed: 5 })] {
+                let mut r = rng(11);
+                let x = randn(&mut r, &[b, f], 1.0);
+                let w = randn(&mut r, &[h, f], 0.5);
+                let bias = randn(&mut r, &[h], 0.5);
+                check(
+                    &format!("feature layer {b}x{f} -> {h}, dropout {dropout:?}"),
+                    dtype,
+                    vec![x, w, bias],
+                    |t| kernels::feature_layer(&t[0], &t[1], &t[2], dropout).unwrap(),
+                    |t| {
+                        let x = match dropout {
+                            Some(d) => seeded_dropout(&t[0], d.p, d.seed).unwrap(),
+                            None => t[0].clone(),
+                        };
+                        x.matmul(&t[1].t().unwrap())
+                            .unwrap()
+                            .broadcast_add(&t[2])
+                            .unwrap()
+                            .relu()
+                            .unwrap()
+                    },
+                );
+            }
+        }
+    }
+    // Shapes that do not fit are errors that say what they got.
+    let z = |s: &[usize]| Tensor::zeros(s, DType::F32, &candle_core::Device::Cpu).unwrap();
+    let e = kernels::feature_layer(&z(&[2, 5]), &z(&[3, 4]), &z(&[3]), None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("[2, 5]") && e.contains("[3, 4]"), "{e}");
+}

@@ -125,7 +125,7 @@ pub fn bench(
                     ),
                     ("hypernetworks_backward", get("hypernetworks_backward")),
                     (
-                        "backward_rest (feature layer, head, loss, graph)",
+                        "backward_rest (head, loss, graph)",
                         (t_bwd
                             - get("adjoint_solve")
                             - get("trunk_backward")
