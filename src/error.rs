@@ -93,14 +93,62 @@ pub(crate) fn check_float(what: &'static str, t: &candle_core::Tensor) -> Result
     }
 }
 
-/// Errors with [`Error::NonFinite`] when `t` holds NaN or Inf.
+/// Errors with [`Error::NonFinite`] when `t` holds NaN or Inf. On the CPU the values are
+/// read in place (the tensor path converts the whole tensor to f64 first: a 1 MB allocation
+/// for each W(u) of a batch of 128 at n = 32).
 pub(crate) fn check_finite(what: &'static str, t: &candle_core::Tensor) -> Result<()> {
-    let s = t.flatten_all()?.to_dtype(candle_core::DType::F64)?;
-    // The f64 sum of finite f32/f64 values is finite; NaN or Inf anywhere makes it NaN or Inf.
-    let probe = s.sum_all()?.to_scalar::<f64>()?;
-    if probe.is_finite() {
+    use candle_core::DType;
+    let finite = match t.dtype() {
+        DType::F32 if t.device().is_cpu() => {
+            crate::kernels::with_slices::<f32, _>(&[t], |s| all_finite(s[0], f32::is_finite))?
+        }
+        DType::F64 if t.device().is_cpu() => {
+            crate::kernels::with_slices::<f64, _>(&[t], |s| all_finite(s[0], f64::is_finite))?
+        }
+        _ => {
+            let s = t.flatten_all()?.to_dtype(DType::F64)?;
+            // The f64 sum of finite f32/f64 values is finite; NaN or Inf anywhere makes it
+            // NaN or Inf.
+            s.sum_all()?.to_scalar::<f64>()?.is_finite()
+        }
+    };
+    if finite {
         Ok(())
     } else {
         Err(Error::NonFinite { what })
+    }
+}
+
+/// True when `finite` holds for every value: a branch-free OR over blocks of 256 (it
+/// vectorizes), a branch per block.
+fn all_finite<T: Copy>(v: &[T], finite: fn(T) -> bool) -> bool {
+    v.chunks(256)
+        .all(|c| !c.iter().fold(false, |bad, x| bad | !finite(*x)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::check_finite;
+    use candle_core::{Device, Tensor};
+
+    #[test]
+    fn check_finite_finds_one_bad_value_anywhere() {
+        let n = 1000;
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for at in [0, 255, 256, 999] {
+                let mut v = vec![1e30; n];
+                v[at] = bad;
+                let t = Tensor::from_vec(v, (10, 100), &Device::Cpu).unwrap();
+                assert!(check_finite("t", &t).is_err(), "f64 {bad} at {at}");
+                let t32 = t.to_dtype(candle_core::DType::F32).unwrap();
+                assert!(check_finite("t", &t32).is_err(), "f32 {bad} at {at}");
+                // Strided (transposed) views are read in their own order.
+                assert!(check_finite("t", &t32.t().unwrap()).is_err());
+            }
+        }
+        let ok = Tensor::from_vec(vec![f32::MAX; n], n, &Device::Cpu).unwrap();
+        assert!(check_finite("t", &ok).is_ok());
+        let ok = Tensor::from_vec(vec![f64::MAX; n], n, &Device::Cpu).unwrap();
+        assert!(check_finite("t", &ok).is_ok());
     }
 }

@@ -143,11 +143,12 @@ impl HyperBank {
                     let plen: usize = dims.iter().map(|(i, o)| o * i + o).sum();
                     let pn = &p[poff..poff + plen];
                     let acts = self.forward_net(o, pn, x, m, false);
-                    // The upstream gradient of this network's output columns.
-                    let mut gl: Vec<T> = gr
-                        .chunks(total)
-                        .flat_map(|row| row[col..col + o].iter().copied())
-                        .collect();
+                    // The upstream gradient of this network's output columns (row by row:
+                    // an iterator chain of the elements compiled to a push per element).
+                    let mut gl = vec![T::ZERO; m * o];
+                    for (dst, row) in gl.chunks_mut(o).zip(gr.chunks(total)) {
+                        dst.copy_from_slice(&row[col..col + o]);
+                    }
                     // Layer offsets within this network's parameters.
                     let mut offs = Vec::with_capacity(dims.len());
                     let mut off = 0;

@@ -4,10 +4,11 @@
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp3, Layout, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::kernels::{with_slices, Elem};
 
 /// Optimizer settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -157,6 +158,9 @@ pub struct Optimizer {
     v: Vec<Option<Tensor>>,
     /// Number of steps taken.
     pub step: u64,
+    /// Update f32/f64 variables on the CPU in place with one pass per state tensor (see
+    /// [`HostUpdate`]); false: candle's tensor ops for every variable (the general path).
+    host_kernels: bool,
 }
 
 impl Optimizer {
@@ -171,7 +175,15 @@ impl Optimizer {
             m: vec![None; k],
             v: vec![None; k],
             step: 0,
+            host_kernels: true,
         })
+    }
+
+    /// The same optimizer with the CPU fast path on (the default) or off (candle's tensor
+    /// ops, as on other devices; the two agree to rounding).
+    pub fn with_host_kernels(mut self, on: bool) -> Self {
+        self.host_kernels = on;
+        self
     }
 
     /// The variables, in update order.
@@ -179,31 +191,43 @@ impl Optimizer {
         &self.vars
     }
 
-    /// The global L2 norm of the gradients.
+    /// The global L2 norm of the gradients (NaN or Inf when any gradient is not finite).
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut total = 0.0f64;
         for (_, v) in &self.vars {
             if let Some(g) = grads.get(v.as_tensor()) {
-                total += g
-                    .sqr()?
-                    .sum_all()?
-                    .to_dtype(candle_core::DType::F64)?
-                    .to_scalar::<f64>()?;
+                total += match host_dtype(g).filter(|_| self.host_kernels) {
+                    // Summed in f64 on the host: no squared copy, no reduction op.
+                    Some(DType::F32) => with_slices::<f32, _>(&[g], |s| {
+                        s[0].iter().map(|x| (*x as f64) * (*x as f64)).sum::<f64>()
+                    })?,
+                    Some(_) => with_slices::<f64, _>(&[g], |s| s[0].iter().map(|x| x * x).sum())?,
+                    None => g
+                        .sqr()?
+                        .sum_all()?
+                        .to_dtype(DType::F64)?
+                        .to_scalar::<f64>()?,
+                };
             }
         }
         Ok(total.sqrt())
     }
 
     /// One update at learning rate `lr`, gradients first scaled by `grad_scale` (clipping).
-    /// Variables without a gradient are left alone. A non-finite gradient is an error and
-    /// nothing is updated.
+    /// Variables without a gradient are left alone. Gradients are not checked for NaN or Inf
+    /// here: [`Self::grad_norm`] is not finite for them (the trainer stops on that).
     pub fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
-        for (i, (_, var)) in self.vars.iter().enumerate() {
+        for i in 0..self.vars.len() {
+            let var = &self.vars[i].1.clone();
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
+            if self.host_kernels && host_dtype(g).is_some() && host_dtype(g) == host_dtype(var) {
+                self.host_step(i, g, lr, grad_scale)?;
+                continue;
+            }
             // Gradients (and the variable itself) can carry the graph of the step that made
             // them: work on detached tensors, or the optimizer state would chain every step's
             // graph and memory would grow without bound.
@@ -288,18 +312,19 @@ impl Optimizer {
         Ok(())
     }
 
-    /// The state as named tensors ("m.NAME", "v.NAME"), for a checkpoint.
-    pub fn state(&self) -> HashMap<String, Tensor> {
+    /// The state as named tensors ("m.NAME", "v.NAME"), for a checkpoint: copies, since the
+    /// fast path updates the state in place.
+    pub fn state(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for (i, (name, _)) in self.vars.iter().enumerate() {
             if let Some(m) = &self.m[i] {
-                out.insert(format!("m.{name}"), m.clone());
+                out.insert(format!("m.{name}"), m.copy()?);
             }
             if let Some(v) = &self.v[i] {
-                out.insert(format!("v.{name}"), v.clone());
+                out.insert(format!("v.{name}"), v.copy()?);
             }
         }
-        out
+        Ok(out)
     }
 
     /// Restores a state saved by [`Self::state`] with its step count; every tensor must match
@@ -308,8 +333,9 @@ impl Optimizer {
         for (i, (name, var)) in self.vars.iter().enumerate() {
             for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 *slot = match state.get(&format!("{prefix}.{name}")) {
+                    // A copy: the fast path updates it in place.
                     Some(t) if t.dims() == var.dims() => {
-                        Some(t.to_dtype(var.dtype())?.to_device(var.device())?)
+                        Some(t.to_dtype(var.dtype())?.to_device(var.device())?.copy()?)
                     }
                     Some(t) => {
                         return Err(Error::Shape {
@@ -323,6 +349,253 @@ impl Optimizer {
             }
         }
         self.step = step;
+        Ok(())
+    }
+}
+
+impl Optimizer {
+    /// [`Self::step`] for variable `i` on the CPU fast path: the state updated in place, then
+    /// the variable, one elementwise pass each.
+    fn host_step(&mut self, i: usize, g: &Tensor, lr: f64, scale: f64) -> Result<()> {
+        let p = self.vars[i].1.as_tensor();
+        let g = g.detach().contiguous()?;
+        // A missing state is zeros: the first update then gives what it gives from none.
+        for slot in [&mut self.m[i], &mut self.v[i]] {
+            if slot.is_none() {
+                *slot = Some(p.zeros_like()?.detach());
+            }
+        }
+        let (m, v) = (self.m[i].clone().unwrap(), self.v[i].clone().unwrap());
+        let t = self.step as i32;
+        match self.cfg {
+            OptimizerConfig::Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            }
+            | OptimizerConfig::AdamW {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            } => {
+                let decoupled = matches!(self.cfg, OptimizerConfig::AdamW { .. });
+                let wd = if decoupled { 0.0 } else { weight_decay };
+                let grad = Grad { scale, wd };
+                m.inplace_op3(
+                    &g,
+                    p,
+                    &HostUpdate::Moment {
+                        decay: beta1,
+                        gain: 1.0 - beta1,
+                        grad,
+                    },
+                )?;
+                v.inplace_op3(
+                    &g,
+                    p,
+                    &HostUpdate::SecondMoment {
+                        decay: beta2,
+                        gain: 1.0 - beta2,
+                        grad,
+                    },
+                )?;
+                p.inplace_op3(
+                    &m,
+                    &v,
+                    &HostUpdate::AdamParam {
+                        lr,
+                        c1: 1.0 - beta1.powi(t),
+                        c2: 1.0 - beta2.powi(t),
+                        eps,
+                        decay: if decoupled { lr * weight_decay } else { 0.0 },
+                    },
+                )?;
+            }
+            OptimizerConfig::Sgd {
+                momentum,
+                weight_decay,
+                nesterov,
+                ..
+            } => {
+                let grad = Grad {
+                    scale,
+                    wd: weight_decay,
+                };
+                if momentum > 0.0 {
+                    m.inplace_op3(
+                        &g,
+                        p,
+                        &HostUpdate::Moment {
+                            decay: momentum,
+                            gain: 1.0,
+                            grad,
+                        },
+                    )?;
+                }
+                p.inplace_op3(
+                    &m,
+                    &g,
+                    &HostUpdate::SgdParam {
+                        lr,
+                        momentum,
+                        nesterov: nesterov || momentum == 0.0,
+                        grad,
+                    },
+                )?;
+                // SGD keeps no second moment, and no buffer without momentum.
+                self.v[i] = None;
+                if momentum == 0.0 {
+                    self.m[i] = None;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// F32 or F64 on the CPU: the dtypes of the fast path.
+fn host_dtype(t: &Tensor) -> Option<DType> {
+    match t.dtype() {
+        d @ (DType::F32 | DType::F64) if t.device().is_cpu() => Some(d),
+        _ => None,
+    }
+}
+
+/// The gradient as an update uses it: s g + wd p (clipping scale s, L2 penalty wd).
+#[derive(Debug, Clone, Copy)]
+struct Grad {
+    scale: f64,
+    wd: f64,
+}
+
+/// One elementwise update of the fast path, in place on its first tensor, dst = f(dst, a, b)
+/// (T arithmetic, as candle's ops do it); the comments name a and b.
+#[derive(Debug, Clone, Copy)]
+enum HostUpdate {
+    /// A momentum buffer or first moment, a = g, b = p: dst = decay dst + gain (s g + wd p).
+    Moment { decay: f64, gain: f64, grad: Grad },
+    /// A second moment, a = g, b = p: dst = decay dst + gain (s g + wd p)^2.
+    SecondMoment { decay: f64, gain: f64, grad: Grad },
+    /// An Adam step, a = m, b = v: dst -= lr (m / c1) / (sqrt(v / c2) + eps) + decay dst.
+    AdamParam {
+        lr: f64,
+        c1: f64,
+        c2: f64,
+        eps: f64,
+        decay: f64,
+    },
+    /// An SGD step, a = the buffer, b = g: dst -= lr d with d the buffer, or with `nesterov`
+    /// (s g + wd dst) + momentum buffer.
+    SgdParam {
+        lr: f64,
+        momentum: f64,
+        nesterov: bool,
+        grad: Grad,
+    },
+}
+
+impl HostUpdate {
+    fn apply<T: Elem>(&self, dst: &mut [T], a: &[T], b: &[T]) {
+        let c = |x: f64| T::from_f64(x);
+        let grad = |g: Grad, gv: T, pv: T| {
+            let sg = if g.scale != 1.0 { gv * c(g.scale) } else { gv };
+            if g.wd > 0.0 {
+                sg + pv * c(g.wd)
+            } else {
+                sg
+            }
+        };
+        match *self {
+            HostUpdate::Moment {
+                decay,
+                gain,
+                grad: g,
+            } => {
+                for ((d, gv), pv) in dst.iter_mut().zip(a).zip(b) {
+                    *d = *d * c(decay) + grad(g, *gv, *pv) * c(gain);
+                }
+            }
+            HostUpdate::SecondMoment {
+                decay,
+                gain,
+                grad: g,
+            } => {
+                for ((d, gv), pv) in dst.iter_mut().zip(a).zip(b) {
+                    let x = grad(g, *gv, *pv);
+                    *d = *d * c(decay) + x * x * c(gain);
+                }
+            }
+            HostUpdate::AdamParam {
+                lr,
+                c1,
+                c2,
+                eps,
+                decay,
+            } => {
+                for ((d, m), v) in dst.iter_mut().zip(a).zip(b) {
+                    let update = (*m / c(c1)) / (c((*v / c(c2)).to_f64().sqrt()) + c(eps));
+                    let p = *d;
+                    *d = p - update * c(lr);
+                    if decay > 0.0 {
+                        *d -= p * c(decay);
+                    }
+                }
+            }
+            HostUpdate::SgdParam {
+                lr,
+                momentum,
+                nesterov,
+                grad: g,
+            } => {
+                for ((d, buf), gv) in dst.iter_mut().zip(a).zip(b) {
+                    let dir = if nesterov {
+                        grad(g, *gv, *d) + *buf * c(momentum)
+                    } else {
+                        *buf
+                    };
+                    *d -= dir * c(lr);
+                }
+            }
+        }
+    }
+}
+
+impl InplaceOp3 for HostUpdate {
+    fn name(&self) -> &'static str {
+        "optimizer-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        let range = |l: &Layout| {
+            l.contiguous_offsets().ok_or_else(|| {
+                candle_core::Error::Msg("optimizer: tensors must be contiguous".into())
+            })
+        };
+        let (r1, r2, r3) = (range(l1)?, range(l2)?, range(l3)?);
+        if r1.1 - r1.0 != r2.1 - r2.0 || r1.1 - r1.0 != r3.1 - r3.0 {
+            candle_core::bail!("optimizer: state and gradient sizes differ")
+        }
+        match (s1, s2, s3) {
+            (CpuStorage::F32(d), CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                self.apply(&mut d[r1.0..r1.1], &a[r2.0..r2.1], &b[r3.0..r3.1])
+            }
+            (CpuStorage::F64(d), CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                self.apply(&mut d[r1.0..r1.1], &a[r2.0..r2.1], &b[r3.0..r3.1])
+            }
+            _ => candle_core::bail!("optimizer: f32 or f64 tensors of one dtype expected"),
+        }
         Ok(())
     }
 }

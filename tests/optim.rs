@@ -95,11 +95,11 @@ fn optimizer_state_round_trips() {
         .unwrap();
     a.step(&g, 0.01, 1.0).unwrap();
     let mut b = Optimizer::new(cfg, vec![("x".into(), x.clone())]).unwrap();
-    b.load_state(&a.state(), a.step).unwrap();
+    b.load_state(&a.state().unwrap(), a.step).unwrap();
     assert_eq!(b.step, 1);
     assert_eq!(
-        b.state()["m.x"].to_vec1::<f32>().unwrap(),
-        a.state()["m.x"].to_vec1::<f32>().unwrap()
+        b.state().unwrap()["m.x"].to_vec1::<f32>().unwrap(),
+        a.state().unwrap()["m.x"].to_vec1::<f32>().unwrap()
     );
     let bad = [(
         "m.x".to_string(),
@@ -180,9 +180,117 @@ fn optimizer_state_holds_no_graph() {
             );
             opt.step(&g, 0.01, 0.5).unwrap();
         }
-        for (name, t) in opt.state() {
+        for (name, t) in opt.state().unwrap() {
             assert!(!t.track_op(), "{name} keeps a graph");
         }
         assert!(!x.as_tensor().track_op() || x.as_tensor().is_variable());
+    }
+}
+
+/// The CPU fast path (in-place updates) and candle's tensor ops (the general path) give the
+/// same trajectory, for every optimizer, with clipping and weight decay, in f32 and f64,
+/// and the same state; a state handed out is a copy that later steps do not change.
+#[test]
+fn host_kernels_match_the_tensor_path() {
+    let cfgs = [
+        OptimizerConfig::Adam {
+            lr: 0.01,
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: 1e-8,
+            weight_decay: 0.01,
+        },
+        OptimizerConfig::AdamW {
+            lr: 0.01,
+            beta1: 0.8,
+            beta2: 0.999,
+            eps: 1e-6,
+            weight_decay: 0.1,
+        },
+        OptimizerConfig::Sgd {
+            lr: 0.05,
+            momentum: 0.9,
+            weight_decay: 5e-4,
+            nesterov: false,
+        },
+        OptimizerConfig::Sgd {
+            lr: 0.05,
+            momentum: 0.5,
+            weight_decay: 0.0,
+            nesterov: true,
+        },
+        OptimizerConfig::Sgd {
+            lr: 0.05,
+            momentum: 0.0,
+            weight_decay: 1e-3,
+            nesterov: false,
+        },
+    ];
+    for cfg in cfgs {
+        for dtype in [DType::F64, DType::F32] {
+            let tol = if dtype == DType::F64 { 1e-14 } else { 1e-6 };
+            let init = Tensor::new(&[[0.3f64, -1.2, 2.0], [0.7, -0.1, 0.05]], &Device::Cpu)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap();
+            let mut runs = Vec::new();
+            for host in [true, false] {
+                let x = Var::from_tensor(&init).unwrap();
+                let mut opt = Optimizer::new(cfg, vec![("x".into(), x.clone())])
+                    .unwrap()
+                    .with_host_kernels(host);
+                let mut snapshot = None;
+                for step in 0..6 {
+                    // L = sum(x^3 + x^2 / 2): gradients of both signs and sizes.
+                    let xt = x.as_tensor();
+                    let loss = ((xt.powf(3.0).unwrap() + (xt.sqr().unwrap() * 0.5).unwrap())
+                        .unwrap())
+                    .sum_all()
+                    .unwrap();
+                    let g = loss.backward().unwrap();
+                    let norm = opt.grad_norm(&g).unwrap();
+                    opt.step(&g, 0.02, clip_scale(norm, Some(1.0))).unwrap();
+                    if step == 2 {
+                        snapshot = Some(opt.state().unwrap());
+                    }
+                }
+                let flat = |t: &Tensor| -> Vec<f64> {
+                    t.to_dtype(DType::F64)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap()
+                };
+                let snap = snapshot.unwrap();
+                let now = opt.state().unwrap();
+                let mut keys: Vec<_> = now.keys().cloned().collect();
+                keys.sort();
+                for k in &keys {
+                    assert_ne!(
+                        flat(&snap[k]),
+                        flat(&now[k]),
+                        "{cfg:?}: {k} handed out, then changed"
+                    );
+                }
+                runs.push((
+                    flat(x.as_tensor()),
+                    keys.clone(),
+                    keys.iter().map(|k| flat(&now[k])).collect::<Vec<_>>(),
+                ));
+            }
+            let (a, b) = (&runs[0], &runs[1]);
+            assert_eq!(a.1, b.1, "{cfg:?}: state names");
+            for (u, v) in
+                a.0.iter()
+                    .zip(&b.0)
+                    .chain(a.2.iter().flatten().zip(b.2.iter().flatten()))
+            {
+                assert!(
+                    (u - v).abs() <= tol * (1.0 + v.abs()),
+                    "{cfg:?} {dtype:?}: {u} vs {v}"
+                );
+            }
+        }
     }
 }

@@ -197,7 +197,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
                 s.batch = bi + 1;
                 s.step = opt.step;
                 s.partial = Some(part.clone());
-                checkpoint::save(&last, &varmap, &opt.state(), &cfg, &s)?;
+                checkpoint::save(&last, &varmap, &opt.state()?, &cfg, &s)?;
             }
             if stop {
                 bar.abandon();
@@ -249,9 +249,9 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         if improved {
             state.best_accuracy = report.accuracy;
         }
-        checkpoint::save(&last, &varmap, &opt.state(), &cfg, &state)?;
+        checkpoint::save(&last, &varmap, &opt.state()?, &cfg, &state)?;
         if improved {
-            checkpoint::save(&opts.out.join("best"), &varmap, &opt.state(), &cfg, &state)?;
+            checkpoint::save(&opts.out.join("best"), &varmap, &opt.state()?, &cfg, &state)?;
         }
         write_metrics(&opts.out, &state.history)?;
         if opts.plots {
