@@ -7,11 +7,11 @@
 //! summed from per-thread parts in a fixed order.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use crate::dropout::SeededDropout;
-use crate::kernels::{gemm, reduce_chunks, run_len, with_slices, Elem};
+use crate::kernels::{by_dtype, gemm, reduce_chunks, run_len, slice, with_slices, Elem};
 
 /// The op on (h [B, F], W [H, F], b [H]); `dropout` None applies no mask (evaluation).
 #[derive(Debug, Clone, Copy)]
@@ -156,13 +156,6 @@ struct Dims {
     h: usize,
 }
 
-fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("feature layer: inputs must be contiguous"),
-    }
-}
-
 impl CustomOp3 for FeatureLayer {
     fn name(&self) -> &'static str {
         "fused-dropout-linear-relu"
@@ -178,15 +171,9 @@ impl CustomOp3 for FeatureLayer {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = self.dims(l1.dims(), l2.dims(), l3.dims())?;
-        let out = match s1 {
-            CpuStorage::F32(_) => {
-                CpuStorage::F32(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d))
-            }
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d))
-            }
-            _ => candle_core::bail!("feature layer: f32 or f64 expected, got {:?}", s1.dtype()),
-        };
+        let out = by_dtype!(s1.dtype(), "feature layer", T => T::to_cpu_storage_owned(
+            self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d)
+        ));
         Ok((out, Shape::from((d.b, d.h))))
     }
 
@@ -199,25 +186,18 @@ impl CustomOp3 for FeatureLayer {
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = self.dims(x.dims(), w.dims(), bias.dims())?;
-        macro_rules! go {
-            ($t:ty) => {{
-                let [dx, dw, db] = with_slices::<$t, _>(&[x, w, res, g], |s| {
-                    crate::profile::time(crate::profile::Span::TrunkBackward, || {
-                        self.bwd::<$t>(s[0], s[1], s[2], s[3], d)
-                    })
-                })?;
-                (
-                    Tensor::from_vec(dx, x.dims(), x.device())?,
-                    Tensor::from_vec(dw, w.dims(), w.device())?,
-                    Tensor::from_vec(db, bias.dims(), bias.device())?,
-                )
-            }};
-        }
-        let (dx, dw, db) = match x.dtype() {
-            candle_core::DType::F32 => go!(f32),
-            candle_core::DType::F64 => go!(f64),
-            dt => candle_core::bail!("feature layer: f32 or f64 expected, got {dt:?}"),
-        };
+        let (dx, dw, db) = by_dtype!(x.dtype(), "feature layer", T => {
+            let [dx, dw, db] = with_slices::<T, _>(&[x, w, res, g], |s| {
+                crate::profile::time(crate::profile::Span::TrunkBackward, || {
+                    self.bwd::<T>(s[0], s[1], s[2], s[3], d)
+                })
+            })?;
+            (
+                Tensor::from_vec(dx, x.dims(), x.device())?,
+                Tensor::from_vec(dw, w.dims(), w.device())?,
+                Tensor::from_vec(db, bias.dims(), bias.device())?,
+            )
+        });
         Ok((Some(dx), Some(dw), Some(db)))
     }
 }

@@ -8,7 +8,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::kernels::{gemm, with_slices, Elem};
+use crate::kernels::{gemm, slice, with_slices, Elem};
 
 /// The op: inputs u [B, input] and the networks' parameters packed in one vector (per network,
 /// per layer: weight [out, in] row-major, then bias [out]); output [B, sum of outputs], the
@@ -187,13 +187,6 @@ impl HyperBank {
             });
         let dp = crate::kernels::reduce_chunks(&partial, plen_all);
         (du, dp)
-    }
-}
-
-pub(crate) fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("hypernetwork kernel: inputs must be contiguous"),
     }
 }
 

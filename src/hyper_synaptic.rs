@@ -7,8 +7,8 @@
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 
-use crate::hyper_kernel::{features_backward, slice, FeaturesBackward, HyperBank};
-use crate::kernels::{keep, pool, take_kept, Elem, SavedActivations};
+use crate::hyper_kernel::{features_backward, FeaturesBackward, HyperBank};
+use crate::kernels::{keep, pool, slice, take_kept, Elem, SavedActivations};
 use crate::param_kernel::FusedSynaptic;
 use crate::profile::{time, Span};
 

@@ -60,10 +60,10 @@ impl Elem for f64 {
     }
 }
 
-fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
+pub(crate) fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("kernel input must be contiguous"),
+        None => candle_core::bail!("a fast-path kernel's inputs must be contiguous"),
     }
 }
 
@@ -113,6 +113,7 @@ macro_rules! by_dtype {
         }
     };
 }
+pub(crate) use by_dtype;
 
 /// True when gradients must flow into `t` (a variable or the result of tracked ops).
 pub(crate) fn needs_grad(t: &Tensor) -> bool {

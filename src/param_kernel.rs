@@ -12,8 +12,8 @@ use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType
 use rayon::prelude::*;
 
 use crate::kernels::{
-    keep, lane_dot, lane_sum, multiversion, pool, take_kept, with_fixed_width, with_slices, Elem,
-    SavedActivations,
+    keep, lane_dot, lane_sum, multiversion, pool, slice, take_kept, with_fixed_width, with_slices,
+    Elem, SavedActivations,
 };
 use crate::parameterization::{DiagonalMap, ParamConfig};
 use crate::small::{invert, mm, transpose};
@@ -358,13 +358,6 @@ multiversion! {
                 }
             }
         })
-    }
-}
-
-fn slice<'a, T: Elem>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("parameterization kernel: inputs must be contiguous"),
     }
 }
 
