@@ -360,12 +360,15 @@ impl Optimizer {
         let p = self.vars[i].1.as_tensor();
         let g = g.detach().contiguous()?;
         // A missing state is zeros: the first update then gives what it gives from none.
-        for slot in [&mut self.m[i], &mut self.v[i]] {
-            if slot.is_none() {
-                *slot = Some(p.zeros_like()?.detach());
+        let state = |slot: &mut Option<Tensor>| -> Result<Tensor> {
+            if let Some(t) = slot {
+                return Ok(t.clone());
             }
-        }
-        let (m, v) = (self.m[i].clone().unwrap(), self.v[i].clone().unwrap());
+            let zeros = p.zeros_like()?.detach();
+            *slot = Some(zeros.clone());
+            Ok(zeros)
+        };
+        let (m, v) = (state(&mut self.m[i])?, state(&mut self.v[i])?);
         let t = self.step as i32;
         match self.cfg {
             OptimizerConfig::Adam {
