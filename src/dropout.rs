@@ -29,10 +29,11 @@ use crate::kernels::Elem;
 /// # Ok::<(), candle_core::Error>(())
 /// ```
 pub fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
+    let op = SeededDropout { p, seed };
+    op.check()?;
     if p == 0.0 {
         return Ok(xs.clone());
     }
-    let op = SeededDropout { p, seed };
     let cpu_float = matches!(
         xs.dtype(),
         candle_core::DType::F32 | candle_core::DType::F64
@@ -57,6 +58,14 @@ pub struct SeededDropout {
 }
 
 impl SeededDropout {
+    /// An error unless p is in [0, 1).
+    pub(crate) fn check(&self) -> candle_core::Result<()> {
+        if !(0.0..1.0).contains(&self.p) {
+            candle_core::bail!("dropout: the rate p = {} is outside [0, 1)", self.p)
+        }
+        Ok(())
+    }
+
     /// The mask's value at element i: 0 or 1 / (1 - p).
     pub fn factor(&self, i: usize) -> f32 {
         let h = lowbias32(i as u32 ^ self.key((i as u64 >> 32) as u32));
@@ -212,6 +221,15 @@ mod tests {
             (same - 0.58).abs() < 0.01,
             "masks of seeds 5 and 6 agree on {same}"
         );
+    }
+
+    #[test]
+    fn rates_outside_0_1_are_errors() {
+        let x = Tensor::ones(4, candle_core::DType::F32, &Device::Cpu).unwrap();
+        for p in [1.0, 1.5, -0.1, f32::NAN] {
+            let e = seeded_dropout(&x, p, 1).unwrap_err().to_string();
+            assert!(e.contains("outside [0, 1)"), "{p}: {e}");
+        }
     }
 
     #[test]

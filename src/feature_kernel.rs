@@ -48,6 +48,9 @@ pub fn feature_layer(
     b: &Tensor,
     dropout: Option<SeededDropout>,
 ) -> candle_core::Result<Tensor> {
+    if let Some(d) = dropout {
+        d.check()?;
+    }
     h.contiguous()?
         .apply_op3(&w.contiguous()?, &b.contiguous()?, FeatureLayer { dropout })
 }
@@ -56,10 +59,12 @@ impl FeatureLayer {
     /// (B, F, H) when the inputs' shapes fit each other.
     fn dims(&self, l1: &[usize], l2: &[usize], l3: &[usize]) -> candle_core::Result<Dims> {
         match (l1, l2, l3) {
-            (&[b, f], &[h, f2], &[h2]) if f == f2 && h == h2 => Ok(Dims { b, f, h }),
+            (&[b, f], &[h, f2], &[h2]) if f == f2 && h == h2 && f > 0 && h > 0 => {
+                Ok(Dims { b, f, h })
+            }
             _ => candle_core::bail!(
                 "feature layer: input {l1:?}, weight {l2:?} and bias {l3:?} do not fit \
-                 ([B, F], [H, F], [H])"
+                 ([B, F], [H, F], [H], F and H at least 1)"
             ),
         }
     }

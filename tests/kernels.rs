@@ -517,4 +517,12 @@ fn feature_layer_matches_candle() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("[2, 5]") && e.contains("[3, 4]"), "{e}");
+    // So are empty feature sizes (no panic) and a rate outside [0, 1).
+    assert!(kernels::feature_layer(&z(&[2, 0]), &z(&[3, 0]), &z(&[3]), None).is_err());
+    assert!(kernels::feature_layer(&z(&[2, 4]), &z(&[0, 4]), &z(&[0]), None).is_err());
+    let d = SeededDropout { p: 1.0, seed: 0 };
+    let e = kernels::feature_layer(&z(&[2, 4]), &z(&[3, 4]), &z(&[3]), Some(d))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("outside [0, 1)"), "{e}");
 }
