@@ -87,13 +87,9 @@ impl OptimizerConfig {
         }
     }
 
-    /// Checks ranges.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |field: &'static str, reason: String| Err(Error::Config { field, reason });
-        let lr = self.lr();
-        if !(lr > 0.0 && lr.is_finite()) {
-            return bad("optimizer.lr", format!("{lr} must be a positive number"));
-        }
+    /// The update rule without the learning rate: Adam and AdamW differ only in where the
+    /// weight decay goes, so both update paths and the checks read them from one place.
+    fn rule(&self) -> Rule {
         match *self {
             OptimizerConfig::Adam {
                 beta1,
@@ -101,14 +97,54 @@ impl OptimizerConfig {
                 eps,
                 weight_decay,
                 ..
-            }
-            | OptimizerConfig::AdamW {
+            } => Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                decoupled: false,
+            }),
+            OptimizerConfig::AdamW {
                 beta1,
                 beta2,
                 eps,
                 weight_decay,
                 ..
-            } => {
+            } => Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                decoupled: true,
+            }),
+            OptimizerConfig::Sgd {
+                momentum,
+                weight_decay,
+                nesterov,
+                ..
+            } => Rule::Sgd {
+                momentum,
+                weight_decay,
+                nesterov,
+            },
+        }
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, reason: String| Err(Error::Config { field, reason });
+        let lr = self.lr();
+        if !(lr > 0.0 && lr.is_finite()) {
+            return bad("optimizer.lr", format!("{lr} must be a positive number"));
+        }
+        match self.rule() {
+            Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            }) => {
                 if !(0.0..1.0).contains(&beta1) {
                     return bad("optimizer.beta1", format!("{beta1} is outside [0, 1)"));
                 }
@@ -125,7 +161,7 @@ impl OptimizerConfig {
                     );
                 }
             }
-            OptimizerConfig::Sgd {
+            Rule::Sgd {
                 momentum,
                 weight_decay,
                 ..
@@ -146,6 +182,25 @@ impl OptimizerConfig {
         }
         Ok(())
     }
+}
+
+/// [`OptimizerConfig`]'s update rule, as the update paths read it.
+enum Rule {
+    Adam(Adam),
+    Sgd {
+        momentum: f64,
+        weight_decay: f64,
+        nesterov: bool,
+    },
+}
+
+/// Adam's parameters; `decoupled` is AdamW (decay applied to the weights, not the gradient).
+struct Adam {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    weight_decay: f64,
+    decoupled: bool,
 }
 
 /// An optimizer over named variables, with its state as named tensors.
@@ -238,22 +293,14 @@ impl Optimizer {
                 g
             };
             let p = &var.as_tensor().detach();
-            match self.cfg {
-                OptimizerConfig::Adam {
+            match self.cfg.rule() {
+                Rule::Adam(Adam {
                     beta1,
                     beta2,
                     eps,
                     weight_decay,
-                    ..
-                }
-                | OptimizerConfig::AdamW {
-                    beta1,
-                    beta2,
-                    eps,
-                    weight_decay,
-                    ..
-                } => {
-                    let decoupled = matches!(self.cfg, OptimizerConfig::AdamW { .. });
+                    decoupled,
+                }) => {
                     let g = if !decoupled && weight_decay > 0.0 {
                         (g + (p * weight_decay)?)?
                     } else {
@@ -279,11 +326,10 @@ impl Optimizer {
                     self.v[i] = Some(v);
                     debug_assert!(self.m[i].as_ref().is_some_and(|m| !m.track_op()));
                 }
-                OptimizerConfig::Sgd {
+                Rule::Sgd {
                     momentum,
                     weight_decay,
                     nesterov,
-                    ..
                 } => {
                     let g = if weight_decay > 0.0 {
                         (g + (p * weight_decay)?)?
@@ -370,22 +416,14 @@ impl Optimizer {
         };
         let (m, v) = (state(&mut self.m[i])?, state(&mut self.v[i])?);
         let t = self.step as i32;
-        match self.cfg {
-            OptimizerConfig::Adam {
+        match self.cfg.rule() {
+            Rule::Adam(Adam {
                 beta1,
                 beta2,
                 eps,
                 weight_decay,
-                ..
-            }
-            | OptimizerConfig::AdamW {
-                beta1,
-                beta2,
-                eps,
-                weight_decay,
-                ..
-            } => {
-                let decoupled = matches!(self.cfg, OptimizerConfig::AdamW { .. });
+                decoupled,
+            }) => {
                 let wd = if decoupled { 0.0 } else { weight_decay };
                 let grad = Grad { scale, wd };
                 m.inplace_op3(
@@ -418,11 +456,10 @@ impl Optimizer {
                     },
                 )?;
             }
-            OptimizerConfig::Sgd {
+            Rule::Sgd {
                 momentum,
                 weight_decay,
                 nesterov,
-                ..
             } => {
                 let grad = Grad {
                     scale,
