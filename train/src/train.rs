@@ -47,10 +47,36 @@ pub fn write_metrics(out: &Path, history: &[EpochRecord]) -> Result<()> {
     Ok(())
 }
 
+/// Takes the run folder `out` (created if missing) for this process: two trainers in one
+/// folder would overwrite each other's checkpoints and metrics. The lock is the OS's advisory
+/// lock on `out/.lock`, held while the returned file is open, so a killed trainer releases it.
+pub fn lock_run_folder(out: &Path) -> Result<std::fs::File> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let path = out.join(".lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => bail!(
+            "{} is in use by another `cdeq train` (it holds {}); wait for it to finish or stop it, or choose another --out",
+            out.display(),
+            path.display()
+        ),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("cannot lock {}", path.display()))
+        }
+    }
+}
+
 /// Trains `cfg` (or resumes the run in `opts.out`); returns the final run state.
 pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     let device = Device::Cpu;
     let last = opts.out.join("last");
+    let _lock = lock_run_folder(&opts.out)?;
     let (cfg, varmap, model, mut state, opt_state) = if opts.resume {
         if !last.join("state.json").is_file() {
             bail!("--resume: no checkpoint at {}", last.display());
@@ -86,8 +112,6 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         };
         (cfg, varmap, model, state, Default::default())
     };
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
     opt.load_state(&opt_state, state.step)?;
 

@@ -352,6 +352,50 @@ fn bad_checkpoints_and_data_folders_are_one_line_errors() {
     assert!(!dir.path().join("run/last").exists());
 }
 
+#[test]
+fn a_second_trainer_in_the_same_folder_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let out = dir.path().join("run");
+    std::fs::create_dir_all(&out).unwrap();
+    // Holds the folder's lock as a running trainer does.
+    let held = std::fs::File::create(out.join(".lock")).unwrap();
+    held.try_lock().unwrap();
+    let o = train_tiny(&cfg, &out);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("in use by another `cdeq train`") && e.contains(".lock"),
+        "{e}"
+    );
+    assert!(!out.join("last").exists() && !out.join("metrics.jsonl").exists());
+    // Released, the folder is free again.
+    drop(held);
+    let o = train_tiny(&cfg, &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("last/state.json").is_file());
+    // Resuming a run that is still being trained is refused too, and changes nothing.
+    let before = std::fs::read(out.join("last/state.json")).unwrap();
+    let held = std::fs::File::create(out.join(".lock")).unwrap();
+    held.try_lock().unwrap();
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--epochs",
+        "3",
+        "--out",
+        s(&out),
+        "--data-dir",
+        s(&mnist()),
+        "--no-plots",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("in use"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read(out.join("last/state.json")).unwrap(), before);
+}
+
 /// Serves the files of `root` on a loopback port (a minimal HTTP/1.1 server for the test).
 fn serve(root: PathBuf) -> String {
     use std::io::{BufRead, BufReader, Write};
