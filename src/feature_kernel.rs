@@ -1,7 +1,7 @@
 //! The trunk's feature layer, dropout -> linear -> ReLU, as one CPU op with a hand-written
 //! backward: u = relu((m h) W^T + b) for the flattened trunk output h [B, F], the dropout
 //! mask m of [`SeededDropout`] (recomputed in the backward, never stored), W [H, F] and
-//! b [H]. On candle's ops the same layer is a dropout op, a product with a transposed
+//! b `[H]`. On candle's ops the same layer is a dropout op, a product with a transposed
 //! weight, a broadcast bias and a ReLU, each a graph node with its own backward and
 //! gradient buffers. The batch's rows are split between threads; the weight's gradient is
 //! summed from per-thread parts in a fixed order.
@@ -13,14 +13,14 @@ use rayon::prelude::*;
 use crate::dropout::SeededDropout;
 use crate::kernels::{by_dtype, gemm, reduce_chunks, run_len, slice, with_slices, Elem};
 
-/// The op on (h [B, F], W [H, F], b [H]); `dropout` None applies no mask (evaluation).
+/// The op on (h [B, F], W [H, F], b `[H]`); `dropout` None applies no mask (evaluation).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct FeatureLayer {
     pub dropout: Option<SeededDropout>,
 }
 
 /// u = relu((m h) W^T + b) as one CPU op, f32 or f64: h [B, F], W [H, F] (candle-nn's
-/// `Linear` layout), b [H], m the mask of `dropout` (none in evaluation), the same mask as
+/// `Linear` layout), b `[H]`, m the mask of `dropout` (none in evaluation), the same mask as
 /// [`crate::dropout::seeded_dropout`] gives for h. Gradients for all three inputs.
 ///
 /// ```
