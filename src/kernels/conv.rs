@@ -72,13 +72,14 @@ pub(super) fn col2im3<T: Elem>(col: &[T], c: usize, h: usize, w: usize, x: &mut 
 /// these, so each computation is written once.
 ///
 /// One sample's dense convolution: out (Co x HW) = bias + W cols(src), where cols is the 3x3
-/// im2col of src (into `col`) or src itself for a 1x1 kernel.
+/// im2col of src (into `col`) or src itself for a 1x1 kernel; without `bias`, W cols(src) alone
+/// (a caller that adds the bias in a later pass of its own).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 pub(super) fn conv_sample_fwd<T: Elem>(
     src: &[T],
     w: &[T],
-    bias: &[T],
+    bias: Option<&[T]>,
     (ci, co, k): (usize, usize, usize),
     h: usize,
     wd: usize,
@@ -90,10 +91,22 @@ pub(super) fn conv_sample_fwd<T: Elem>(
         im2col3(src, ci, h, wd, col);
     }
     let cols: &[T] = if k == 3 { col } else { src };
-    for (c, row) in out.chunks_mut(hw).enumerate() {
-        row.fill(bias[c]);
+    if let Some(bias) = bias {
+        for (c, row) in out.chunks_mut(hw).enumerate() {
+            row.fill(bias[c]);
+        }
     }
-    gemm(out, co, hw, ci * k * k, w, false, cols, false, true);
+    gemm(
+        out,
+        co,
+        hw,
+        ci * k * k,
+        w,
+        false,
+        cols,
+        false,
+        bias.is_some(),
+    );
 }
 
 /// One sample's dense-convolution backward for upstream g (Co x HW): dw (Co x Ci k k) and db
@@ -160,7 +173,7 @@ impl Conv2dDense {
                 conv_sample_fwd(
                     &x[s * ci * hw..(s + 1) * ci * hw],
                     w,
-                    bias,
+                    Some(bias),
                     (ci, co, self.k),
                     h,
                     wd,

@@ -833,13 +833,18 @@ multiversion! {
             depthwise_sample_fwd(xs, p.dw_w, p.dw_b, ci, h, w, &mut sc.dw, h1);
         }
         let src: &[T] = if blk.depthwise { h1 } else { xs };
-        conv_sample_fwd(src, p.w, p.b, (ci, co, blk.k), h, w, &mut sc.col, h2);
         if part.len() == 2 * co {
+            // The product first, then the bias added in the pass that sums for batch norm:
+            // filling the output with the bias before the product is a pass of its own over
+            // the large output buffer, not yet in cache (7% of block 1's training forward).
+            conv_sample_fwd(src, p.w, None, (ci, co, blk.k), h, w, &mut sc.col, h2);
             for ch in 0..co {
-                let (a, a2) = lane_sum_sq(&h2[ch * hw..(ch + 1) * hw]);
+                let (a, a2) = add_lane_sum_sq(&mut h2[ch * hw..(ch + 1) * hw], p.b[ch]);
                 part[ch] = a.to_f64();
                 part[co + ch] = a2.to_f64();
             }
+        } else {
+            conv_sample_fwd(src, p.w, Some(p.b), (ci, co, blk.k), h, w, &mut sc.col, h2);
         }
     }
 }

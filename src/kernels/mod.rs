@@ -264,28 +264,37 @@ pub(crate) fn lane_dot<T: Elem>(a: &[T], b: &[T]) -> T {
     acc.iter().fold(s, |a, v| a + *v)
 }
 
-/// (sum x, sum x^2), over independent lanes.
+/// Adds `b` to every x, then returns (sum x, sum x^2) of the result, over independent lanes:
+/// a convolution's bias and its batch-norm sums in one pass over the output.
 #[inline(always)]
-fn lane_sum_sq<T: Elem>(x: &[T]) -> (T, T) {
+fn add_lane_sum_sq<T: Elem>(x: &mut [T], b: T) -> (T, T) {
     // LLVM vectorizes the portable loop below with a lane reversal (two shuffles) per vector.
     #[cfg(target_arch = "x86_64")]
-    if let Some(x) = as_f32(x) {
+    if let (Some(x), Some(&[b])) = (as_f32_mut(x), as_f32(&[b])) {
         if has_avx2() {
             // SAFETY: the CPU has AVX2.
-            let (s, s2) = unsafe { lane_sum_sq_f32_avx2(x) };
+            let (s, s2) = unsafe { add_lane_sum_sq_f32_avx2(x, b) };
             return (T::from_f64(s as f64), T::from_f64(s2 as f64));
         }
     }
+    add_lane_sum_sq_portable(x, b)
+}
+
+/// [`add_lane_sum_sq`] without intrinsics.
+#[inline(always)]
+fn add_lane_sum_sq_portable<T: Elem>(x: &mut [T], b: T) -> (T, T) {
     let (mut acc, mut acc2) = ([T::ZERO; LANES], [T::ZERO; LANES]);
-    let mut it = x.chunks_exact(LANES);
+    let mut it = x.chunks_exact_mut(LANES);
     for c in &mut it {
         for i in 0..LANES {
+            c[i] += b;
             acc[i] += c[i];
             acc2[i] += c[i] * c[i];
         }
     }
     let (mut s, mut s2) = (T::ZERO, T::ZERO);
-    for v in it.remainder() {
+    for v in it.into_remainder() {
+        *v += b;
         s += *v;
         s2 += *v * *v;
     }
@@ -296,25 +305,27 @@ fn lane_sum_sq<T: Elem>(x: &[T]) -> (T, T) {
     (s, s2)
 }
 
-/// [`lane_sum_sq`] for f32 with AVX2: the same lanes, the same order of additions (products
-/// and sums rounded separately, as the portable loop), so the same result.
+/// [`add_lane_sum_sq`] for f32 with AVX2: the same lanes, the same order of additions
+/// (products and sums rounded separately, as the portable loop), so the same result.
 ///
 /// # Safety
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn lane_sum_sq_f32_avx2(x: &[f32]) -> (f32, f32) {
+unsafe fn add_lane_sum_sq_f32_avx2(x: &mut [f32], b: f32) -> (f32, f32) {
     use std::arch::x86_64::*;
-    let mut it = x.chunks_exact(LANES);
+    let bv = _mm256_set1_ps(b);
+    let mut it = x.chunks_exact_mut(LANES);
     let (mut a0, mut a1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
     let (mut q0, mut q1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
     for c in &mut it {
         // SAFETY: a chunk holds LANES = 16 values.
         let (v0, v1) = unsafe {
-            (
-                _mm256_loadu_ps(c.as_ptr()),
-                _mm256_loadu_ps(c.as_ptr().add(8)),
-            )
+            let v0 = _mm256_add_ps(_mm256_loadu_ps(c.as_ptr()), bv);
+            let v1 = _mm256_add_ps(_mm256_loadu_ps(c.as_ptr().add(8)), bv);
+            _mm256_storeu_ps(c.as_mut_ptr(), v0);
+            _mm256_storeu_ps(c.as_mut_ptr().add(8), v1);
+            (v0, v1)
         };
         a0 = _mm256_add_ps(a0, v0);
         a1 = _mm256_add_ps(a1, v1);
@@ -322,7 +333,8 @@ unsafe fn lane_sum_sq_f32_avx2(x: &[f32]) -> (f32, f32) {
         q1 = _mm256_add_ps(q1, _mm256_mul_ps(v1, v1));
     }
     let (mut s, mut s2) = (0.0f32, 0.0f32);
-    for v in it.remainder() {
+    for v in it.into_remainder() {
+        *v += b;
         s += *v;
         s2 += *v * *v;
     }
@@ -463,6 +475,50 @@ pub(crate) mod pool {
                 held -= len(&free.remove(0));
             }
             free.push(Box::new(v));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The AVX2 twin gives the portable loop's result to the bit (same lanes, same order),
+    /// and both the sums of x + b.
+    #[test]
+    fn add_lane_sum_sq_matches_its_portable_form() {
+        let mut seed = 7u32;
+        let mut next = || {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 * 4.0 - 2.0
+        };
+        for n in (0..=40).chain([64, 255, 1024, 1029]) {
+            let x: Vec<f32> = (0..n).map(|_| next()).collect();
+            let b = next();
+            let (mut fast, mut slow) = (x.clone(), x.clone());
+            let (s, s2) = add_lane_sum_sq(&mut fast, b);
+            let (t, t2) = add_lane_sum_sq_portable(&mut slow, b);
+            assert_eq!(
+                (s.to_bits(), s2.to_bits()),
+                (t.to_bits(), t2.to_bits()),
+                "n = {n}"
+            );
+            assert_eq!(fast, slow, "n = {n}");
+            let want: Vec<f64> = x.iter().map(|v| (*v + b) as f64).collect();
+            let (ws, ws2) = (
+                want.iter().sum::<f64>(),
+                want.iter().map(|v| v * v).sum::<f64>(),
+            );
+            assert!(
+                (s as f64 - ws).abs() <= 1e-4 * (1.0 + ws.abs()),
+                "n = {n}: {s} vs {ws}"
+            );
+            assert!(
+                (s2 as f64 - ws2).abs() <= 1e-4 * (1.0 + ws2),
+                "n = {n}: {s2} vs {ws2}"
+            );
+            let exact: Vec<f32> = x.iter().map(|v| *v + b).collect();
+            assert_eq!(fast, exact, "n = {n}");
         }
     }
 }
