@@ -72,8 +72,10 @@ const SHAPES: [(usize, usize, usize, usize); 4] =
 
 #[test]
 fn dense_convolutions_match_candle() {
+    // Planes of one row or column too: the im2col's padding at both edges at once.
+    let thin = [(2, 2, 1, 4), (1, 3, 3, 1), (2, 1, 1, 1), (1, 2, 2, 2)];
     for dtype in [DType::F64, DType::F32] {
-        for (seed, &(b, ci, h, w)) in SHAPES.iter().enumerate() {
+        for (seed, &(b, ci, h, w)) in SHAPES.iter().chain(&thin).enumerate() {
             let mut r = rng(seed as u64);
             for k in [1usize, 3] {
                 let co = 5;

@@ -5,29 +5,36 @@ use super::*;
 /// im2col of one C x H x W image for a 3x3 kernel with padding 1: (C*9) x (H*W).
 #[inline(always)]
 pub(super) fn im2col3<T: Elem>(x: &[T], c: usize, h: usize, w: usize, col: &mut [T]) {
+    let hw = h * w;
     for ci in 0..c {
-        let plane = &x[ci * h * w..(ci + 1) * h * w];
+        let plane = &x[ci * hw..(ci + 1) * hw];
         for ky in 0..3 {
+            // Output rows y0..y1 read input rows y0 + ky - 1 ..: one contiguous block each way
+            // (a row of copies of w values each was a libc call per row).
+            let (y0, y1) = (1usize.saturating_sub(ky), (h + 1 - ky).min(h));
             for kx in 0..3 {
-                let row = &mut col[((ci * 9) + ky * 3 + kx) * h * w..][..h * w];
-                for y in 0..h {
-                    let sy = y as isize + ky as isize - 1;
-                    let out = &mut row[y * w..(y + 1) * w];
-                    if sy < 0 || sy >= h as isize {
-                        out.fill(T::ZERO);
-                        continue;
+                let row = &mut col[((ci * 9) + ky * 3 + kx) * hw..][..hw];
+                row[..y0 * w].fill(T::ZERO);
+                row[y1 * w..].fill(T::ZERO);
+                if y1 <= y0 {
+                    continue;
+                }
+                let out = &mut row[y0 * w..y1 * w];
+                let src = &plane[(y0 + ky - 1) * w..(y1 + ky - 1) * w];
+                let n = out.len();
+                // Shifted by one column, then the column that wrapped around is the padding.
+                match kx {
+                    0 => {
+                        out[1..].copy_from_slice(&src[..n - 1]);
+                        out.iter_mut().step_by(w).for_each(|v| *v = T::ZERO);
                     }
-                    let src = &plane[sy as usize * w..(sy as usize + 1) * w];
-                    match kx {
-                        0 => {
-                            out[0] = T::ZERO;
-                            out[1..].copy_from_slice(&src[..w - 1]);
-                        }
-                        1 => out.copy_from_slice(src),
-                        _ => {
-                            out[..w - 1].copy_from_slice(&src[1..]);
-                            out[w - 1] = T::ZERO;
-                        }
+                    1 => out.copy_from_slice(src),
+                    _ => {
+                        out[..n - 1].copy_from_slice(&src[1..]);
+                        out.iter_mut()
+                            .skip(w - 1)
+                            .step_by(w)
+                            .for_each(|v| *v = T::ZERO);
                     }
                 }
             }
