@@ -75,7 +75,8 @@ struct TrainArgs {
     /// ($XDG_CACHE_HOME or ~/.cache, then contractive-deq/<dataset>).
     #[arg(long)]
     data_dir: Option<PathBuf>,
-    /// The run folder: checkpoints last/ and best/, metrics.jsonl, plots.
+    /// The run folder: checkpoints last/ and best/, metrics.jsonl, plots. One trainer at a
+    /// time: a second one on the same folder is refused (the lock is .lock in it).
     #[arg(long, default_value = "runs/default")]
     out: PathBuf,
     /// Continue the run in --out from its last checkpoint (same epoch, step, optimizer,
