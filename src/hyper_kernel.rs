@@ -8,7 +8,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::kernels::{gemm, slice, with_slices, Elem};
+use crate::kernels::{by_dtype, gemm, slice, with_slices, Elem};
 
 /// The op: inputs u [B, input] and the networks' parameters packed in one vector (per network,
 /// per layer: weight [out, in] row-major, then bias [out]); output [B, sum of outputs], the
@@ -203,15 +203,9 @@ impl CustomOp2 for HyperBank {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let b = self.check_inputs(l1, l2)?;
-        let out = match s1.dtype() {
-            DType::F32 => {
-                f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, b))
-            }
-            DType::F64 => {
-                f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, b))
-            }
-            dt => candle_core::bail!("hypernetwork kernel: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "hypernetwork kernel", T => {
+            T::to_cpu_storage_owned(self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, b))
+        });
         Ok((out, Shape::from((b, self.total()))))
     }
 
@@ -248,20 +242,14 @@ pub(crate) fn features_backward<O: FeaturesBackward>(
     g: &Tensor,
 ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
     let (b, input) = u.dims2()?;
-    macro_rules! go {
-        ($t:ty) => {{
-            let (du, dp) = with_slices::<$t, _>(&[u, p, g], |s| {
-                op.backward_slices::<$t>(s[0], s[1], s[2], b)
-            })?;
-            (
-                Tensor::from_vec(du, (b, input), u.device())?,
-                Tensor::from_vec(dp, p.dims(), p.device())?,
-            )
-        }};
-    }
-    let (du, dp) = match u.dtype() {
-        DType::F32 => go!(f32),
-        _ => go!(f64),
-    };
+    let (du, dp) = by_dtype!(u.dtype(), "hypernetwork backward", T => {
+        let (du, dp) = with_slices::<T, _>(&[u, p, g], |s| {
+            op.backward_slices::<T>(s[0], s[1], s[2], b)
+        })?;
+        (
+            Tensor::from_vec(du, (b, input), u.device())?,
+            Tensor::from_vec(dp, p.dims(), p.device())?,
+        )
+    });
     Ok((Some(du), Some(dp)))
 }

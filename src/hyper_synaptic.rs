@@ -8,7 +8,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 
 use crate::hyper_kernel::{features_backward, FeaturesBackward, HyperBank};
-use crate::kernels::{keep, pool, slice, take_kept, Elem, SavedActivations};
+use crate::kernels::{by_dtype, keep, pool, slice, take_kept, Elem, SavedActivations};
 use crate::param_kernel::FusedSynaptic;
 use crate::profile::{time, Span};
 
@@ -72,15 +72,9 @@ impl CustomOp2 for HyperSynaptic {
                 self.bank.total()
             )
         }
-        let out = match s1.dtype() {
-            DType::F32 => {
-                f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, slice(s2, l2)?, b)?)
-            }
-            DType::F64 => {
-                f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, slice(s2, l2)?, b)?)
-            }
-            dt => candle_core::bail!("hypernetworks + parameterization: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "hypernetworks + parameterization", T => {
+            T::to_cpu_storage_owned(self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, b)?)
+        });
         Ok((out, Shape::from((b, n, n))))
     }
 

@@ -7,11 +7,12 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
 use crate::error::Result;
+use crate::kernels::by_dtype;
 use crate::linalg::{batched_eye, batched_solve};
 use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
 
@@ -174,21 +175,15 @@ fn direct_adjoint_on_host(
     g: &Tensor,
 ) -> candle_core::Result<(Tensor, Tensor)> {
     let (bs, n) = x.dims2()?;
-    macro_rules! go {
-        ($t:ty) => {{
-            let (dw, v) = crate::kernels::with_slices::<$t, _>(&[w, b, x, g], |s| {
-                direct_adjoint::<$t>(act, s[0], s[1], s[2], s[3], (bs, n))
-            })?;
-            (
-                Tensor::from_vec(dw, (bs, n, n), w.device())?,
-                Tensor::from_vec(v, (bs, n), w.device())?,
-            )
-        }};
-    }
-    Ok(match w.dtype() {
-        candle_core::DType::F32 => go!(f32),
-        _ => go!(f64),
-    })
+    Ok(by_dtype!(w.dtype(), "direct adjoint", T => {
+        let (dw, v) = crate::kernels::with_slices::<T, _>(&[w, b, x, g], |s| {
+            direct_adjoint::<T>(act, s[0], s[1], s[2], s[3], (bs, n))
+        })?;
+        (
+            Tensor::from_vec(dw, (bs, n, n), w.device())?,
+            Tensor::from_vec(v, (bs, n), w.device())?,
+        )
+    }))
 }
 
 fn direct_adjoint<T: crate::kernels::Elem>(

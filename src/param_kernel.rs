@@ -12,8 +12,8 @@ use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType
 use rayon::prelude::*;
 
 use crate::kernels::{
-    keep, lane_dot, lane_sum, multiversion, pool, slice, take_kept, with_fixed_width, with_slices,
-    Elem, SavedActivations,
+    by_dtype, keep, lane_dot, lane_sum, multiversion, pool, slice, take_kept, with_fixed_width,
+    with_slices, Elem, SavedActivations,
 };
 use crate::parameterization::{DiagonalMap, ParamConfig};
 use crate::small::{invert, mm, transpose};
@@ -375,29 +375,23 @@ impl CustomOp1 for FusedSynaptic {
                 l1.dims()
             )
         }
-        let out = match s1.dtype() {
-            DType::F32 => f32::to_cpu_storage_owned(self.fwd::<f32>(slice(s1, l1)?, b)?),
-            DType::F64 => f64::to_cpu_storage_owned(self.fwd::<f64>(slice(s1, l1)?, b)?),
-            dt => candle_core::bail!("parameterization kernel: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1.dtype(), "parameterization kernel", T => {
+            T::to_cpu_storage_owned(self.fwd::<T>(slice(s1, l1)?, b)?)
+        });
         Ok((out, Shape::from((b, n, n))))
     }
 
     fn bwd(&self, free: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let b = free.dims2()?.0;
-        macro_rules! go {
-            ($t:ty) => {{
-                let df = with_slices::<$t, _>(&[free, g], |s| {
+        Ok(Some(
+            by_dtype!(free.dtype(), "parameterization backward", T => {
+                let df = with_slices::<T, _>(&[free, g], |s| {
                     crate::profile::time(crate::profile::Span::ParameterizationBackward, || {
-                        self.bwd::<$t>(s[0], s[1], b)
+                        self.bwd::<T>(s[0], s[1], b)
                     })
                 })?;
                 Tensor::from_vec(df, free.dims(), free.device())?
-            }};
-        }
-        Ok(Some(match free.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        }))
+            }),
+        ))
     }
 }

@@ -254,18 +254,12 @@ impl CustomOp3 for BatchNormRelu {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let c = d.1;
-        macro_rules! go {
-            ($t:ty) => {{
-                let (a, b, cc) = with_slices::<$t, _>(&[x, gamma, res, g], |s| {
-                    self.bwd::<$t>(s[0], s[1], s[2], s[3], d)
-                })?;
-                (tensor(a, x.dims())?, tensor(b, &[c])?, tensor(cc, &[c])?)
-            }};
-        }
-        let (dx, dg, db) = match x.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        };
+        let (dx, dg, db) = by_dtype!(x.dtype(), "batch-norm-relu backward", T => {
+            let (a, b, cc) = with_slices::<T, _>(&[x, gamma, res, g], |s| {
+                self.bwd::<T>(s[0], s[1], s[2], s[3], d)
+            })?;
+            (tensor(a, x.dims())?, tensor(b, &[c])?, tensor(cc, &[c])?)
+        });
         Ok((Some(dx), Some(dg), Some(db)))
     }
 }

@@ -284,26 +284,20 @@ impl CustomOp3 for Conv2dDense {
         let co = w.dims()[0];
         let want_dx = needs_grad(x);
         let _ = b;
-        macro_rules! go {
-            ($t:ty) => {{
-                let (a, b, c) = with_slices::<$t, _>(&[x, w, g], |s| {
-                    self.bwd::<$t>(s[0], s[1], s[2], d, co, want_dx)
-                })?;
-                (
-                    if want_dx {
-                        Some(tensor(a, x.dims())?)
-                    } else {
-                        None
-                    },
-                    Some(tensor(b, w.dims())?),
-                    Some(tensor(c, &[co])?),
-                )
-            }};
-        }
-        Ok(match x.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        })
+        Ok(by_dtype!(x.dtype(), "conv2d backward", T => {
+            let (a, b, c) = with_slices::<T, _>(&[x, w, g], |s| {
+                self.bwd::<T>(s[0], s[1], s[2], d, co, want_dx)
+            })?;
+            (
+                if want_dx {
+                    Some(tensor(a, x.dims())?)
+                } else {
+                    None
+                },
+                Some(tensor(b, w.dims())?),
+                Some(tensor(c, &[co])?),
+            )
+        }))
     }
 }
 

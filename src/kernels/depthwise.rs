@@ -368,21 +368,15 @@ impl CustomOp3 for DepthwiseConv3x3 {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = x.dims4()?;
         let c = d.1;
-        macro_rules! go {
-            ($t:ty) => {{
-                let (a, b, cc) =
-                    with_slices::<$t, _>(&[x, w, g], |s| Self::bwd::<$t>(s[0], s[1], s[2], d))?;
-                (
-                    tensor(a, x.dims())?,
-                    tensor(b, w.dims())?,
-                    tensor(cc, &[c])?,
-                )
-            }};
-        }
-        let (dx, dw, db) = match x.dtype() {
-            DType::F32 => go!(f32),
-            _ => go!(f64),
-        };
+        let (dx, dw, db) = by_dtype!(x.dtype(), "depthwise-conv3x3 backward", T => {
+            let (a, b, cc) =
+                with_slices::<T, _>(&[x, w, g], |s| Self::bwd::<T>(s[0], s[1], s[2], d))?;
+            (
+                tensor(a, x.dims())?,
+                tensor(b, w.dims())?,
+                tensor(cc, &[c])?,
+            )
+        });
         Ok((Some(dx), Some(dw), Some(db)))
     }
 }

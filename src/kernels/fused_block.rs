@@ -1068,25 +1068,19 @@ pub(super) fn packed_backward<O: PackedBackward>(
 ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
     let d = x.dims4()?;
     let want_dx = needs_grad(x);
-    macro_rules! go {
-        ($t:ty) => {{
-            let (dx, dp) = with_slices::<$t, _>(&[x, params, res, g], |s| {
-                crate::profile::time(crate::profile::Span::TrunkBackward, || {
-                    op.backward_slices::<$t>(s[0], s[1], s[2], s[3], d, want_dx)
-                })
-            })?;
-            let dx = if want_dx {
-                Some(tensor(dx, x.dims())?)
-            } else {
-                None
-            };
-            (dx, Some(tensor(dp, params.dims())?))
-        }};
-    }
-    Ok(match x.dtype() {
-        DType::F32 => go!(f32),
-        _ => go!(f64),
-    })
+    Ok(by_dtype!(x.dtype(), "trunk backward", T => {
+        let (dx, dp) = with_slices::<T, _>(&[x, params, res, g], |s| {
+            crate::profile::time(crate::profile::Span::TrunkBackward, || {
+                op.backward_slices::<T>(s[0], s[1], s[2], s[3], d, want_dx)
+            })
+        })?;
+        let dx = if want_dx {
+            Some(tensor(dx, x.dims())?)
+        } else {
+            None
+        };
+        (dx, Some(tensor(dp, params.dims())?))
+    }))
 }
 
 impl candle_core::CustomOp2 for FusedBlock {
