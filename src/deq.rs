@@ -10,10 +10,11 @@ use crate::error::{check_shape, Error, Result};
 use crate::implicit::{BackwardMode, ImplicitGrad};
 use crate::mlp::Mlp;
 use crate::parameterization::{
-    synaptic_matrix, synaptic_matrix_ops, FreeVariables, ParamConfig, Synaptic,
+    discrete_synaptic, synaptic_matrix, synaptic_matrix_ops, DiscreteFreeVariables, FreeVariables,
+    ParamConfig, Synaptic, TimeDomain,
 };
 use crate::profile::{self, Span};
-use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
+use crate::solver::{solve, Contraction, Equilibrium, SolveStats, SolverConfig, SolverKind};
 
 /// How gradients reach W and B.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -24,6 +25,10 @@ pub enum GradientMode {
     ImplicitDirect,
     /// Implicit differentiation, adjoint by the iterative solver (any device).
     ImplicitIterative,
+    /// Implicit differentiation, adjoint by certified iteration with the forward problem's
+    /// contraction certificate (any device; the default choice for discrete-time models,
+    /// whose adjoint contracts with the same factor rho).
+    ImplicitCertified,
     /// Autograd through `solver.max_iter` damped forward iterations (a reference for checks).
     Unrolled,
 }
@@ -113,22 +118,48 @@ pub struct DeqOutput {
     pub stats: SolveStats,
 }
 
+/// The contraction certificate of the layer's iteration, when a solver or the gradient
+/// needs one: plain iteration with factor rho for a discrete-time W, the certified step of
+/// the continuous-time certificate otherwise.
+pub fn contraction(syn: &Synaptic, param: &ParamConfig) -> Result<Contraction> {
+    let syn = Synaptic {
+        w: syn.w.detach(),
+        r: syn.r.detach(),
+        q: syn.q.detach(),
+    };
+    match param.time {
+        TimeDomain::Discrete => Contraction::discrete(&syn, param.rho),
+        TimeDomain::Continuous => Contraction::damped(&syn, param.c),
+    }
+}
+
 /// Solves the equilibrium of (W, B) and attaches the configured gradient.
 fn equilibrium(
-    w: &Tensor,
+    syn: &Synaptic,
     b: &Tensor,
     cfg: &DeqConfig,
     train: bool,
     x0: Option<&Tensor>,
 ) -> Result<DeqOutput> {
+    let w = &syn.w;
     let solver = if train {
         cfg.solver
     } else {
         cfg.eval_solver.unwrap_or(cfg.solver)
     };
+    let uses_certificate = |s: &SolverConfig| {
+        s.method == SolverKind::Certified
+            || s.fallback == crate::solver::Fallback::Certified
+    };
+    let cert = if uses_certificate(&solver) || cfg.gradient == GradientMode::ImplicitCertified {
+        Some(contraction(syn, &cfg.param)?)
+    } else {
+        None
+    };
     match cfg.gradient {
         GradientMode::Unrolled => {
             // Autograd through the damped iteration: the reference the implicit gradient must match.
+            let _ = cert;
             let prob = Equilibrium::new(w.clone(), b.clone(), cfg.activation)?;
             let mut x = match x0 {
                 Some(x0) => x0.clone(),
@@ -143,31 +174,46 @@ fn equilibrium(
                 &crate::solver::SolverConfig {
                     max_iter: 1,
                     fallback: crate::solver::Fallback::None,
+                    method: if solver.method == SolverKind::Certified {
+                        SolverKind::ForwardIteration
+                    } else {
+                        solver.method
+                    },
                     ..solver
                 },
                 Some(&x.detach()),
             )?;
             Ok(DeqOutput { x, stats })
         }
-        GradientMode::ImplicitDirect | GradientMode::ImplicitIterative => {
-            let prob = Equilibrium::new(w.detach(), b.detach(), cfg.activation)?;
+        GradientMode::ImplicitDirect
+        | GradientMode::ImplicitIterative
+        | GradientMode::ImplicitCertified => {
+            let mut prob = Equilibrium::new(w.detach(), b.detach(), cfg.activation)?;
+            if let Some(c) = &cert {
+                prob = prob.with_contraction(c.clone())?;
+            }
             let (xstar, stats) = profile::time(Span::Solve, || {
                 solve(&prob, &solver, x0.map(|t| t.detach()).as_ref())
             })?;
-            let mode = if cfg.gradient == GradientMode::ImplicitDirect {
-                BackwardMode::Direct
-            } else {
-                BackwardMode::Iterative
+            let mode = match cfg.gradient {
+                GradientMode::ImplicitDirect => BackwardMode::Direct,
+                GradientMode::ImplicitIterative => BackwardMode::Iterative,
+                _ => BackwardMode::Certified,
             };
-            let x = ImplicitGrad::new(cfg.activation, mode, cfg.adjoint).attach(w, b, &xstar)?;
+            let mut op = ImplicitGrad::new(cfg.activation, mode, cfg.adjoint);
+            if let (BackwardMode::Certified, Some(c)) = (mode, cert) {
+                op = op.with_contraction(c);
+            }
+            let x = op.attach(w, b, &xstar)?;
             Ok(DeqOutput { x, stats })
         }
     }
 }
 
-/// A contracting DEQ with input-dependent weights: five hypernetworks map the features u to
-/// the free variables d, Z, Y, V of W(u) and to the bias B(u); the layer returns the
-/// equilibrium x* = Psi(W(u) x* + B(u)), which is unique because every W(u) is S-contracting.
+/// A contracting DEQ with input-dependent weights: hypernetworks map the features u to the
+/// free variables of W(u) (d, Z, Y, V for the continuous-time parameterization; d, K, L for
+/// the discrete-time one) and to the bias B(u); the layer returns the equilibrium
+/// x* = Psi(W(u) x* + B(u)), which is unique because every W(u) is contracting.
 ///
 /// ```
 /// use candle_core::{DType, Device, Tensor};
@@ -186,9 +232,9 @@ fn equilibrium(
 #[derive(Debug, Clone)]
 pub struct ContractiveDeq {
     d: Mlp,
-    z: Mlp,
-    y: Mlp,
-    v: Mlp,
+    /// The networks of the matrix free variables: Z, Y, V (continuous time) or K, L
+    /// (discrete time).
+    mats: Vec<Mlp>,
     b: Mlp,
     input: usize,
     cfg: DeqConfig,
@@ -196,15 +242,21 @@ pub struct ContractiveDeq {
 
 impl ContractiveDeq {
     /// A layer taking features of size `input`, with its parameters under `vb`
-    /// ("q", "z", "y", "v", "b").
+    /// ("q", "z", "y", "v", "b"; "q", "k", "l", "b" for the discrete-time parameterization).
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let (n, h, s) = (cfg.n, &cfg.hidden, cfg.init_scale);
+        let names: &[&str] = match cfg.param.time {
+            TimeDomain::Continuous => &["z", "y", "v"],
+            TimeDomain::Discrete => &["k", "l"],
+        };
+        let mats = names
+            .iter()
+            .map(|name| Mlp::new(input, h, n * n, s, vb.pp(name)))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(ContractiveDeq {
             d: Mlp::new(input, h, n, s, vb.pp("q"))?,
-            z: Mlp::new(input, h, n * n, s, vb.pp("z"))?,
-            y: Mlp::new(input, h, n * n, s, vb.pp("y"))?,
-            v: Mlp::new(input, h, n * n, s, vb.pp("v"))?,
+            mats,
             b: Mlp::new(input, h, n, s, vb.pp("b"))?,
             input,
             cfg,
@@ -248,6 +300,20 @@ impl ContractiveDeq {
             format!("[batch, {}]", self.input)
         })?;
         let (bs, n) = (u.dims()[0], self.cfg.n);
+        if self.cfg.param.time == TimeDomain::Discrete {
+            let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+                let free = DiscreteFreeVariables {
+                    d: self.d.forward(u)?,
+                    k: self.mats[0].forward(u)?.reshape((bs, n, n))?,
+                    l: self.mats[1].forward(u)?.reshape((bs, n, n))?,
+                };
+                Ok((free, self.b.forward(u)?))
+            })?;
+            let syn = profile::time(Span::Parameterization, || {
+                discrete_synaptic(&free, &self.cfg.param)
+            })?;
+            return Ok((syn, b));
+        }
         let fast = self.cfg.fast_kernels
             && u.device().is_cpu()
             && matches!(u.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
@@ -267,7 +333,7 @@ impl ContractiveDeq {
                 outputs,
             };
             let u = u.contiguous()?;
-            let p = params(&[&self.d, &self.z, &self.y, &self.v])?;
+            let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.mats[2]])?;
             let syn = crate::parameterization::synaptic_from_hypernetworks(
                 &u,
                 &p,
@@ -283,9 +349,9 @@ impl ContractiveDeq {
         let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
             let free = FreeVariables {
                 d: self.d.forward(u)?,
-                z: self.z.forward(u)?.reshape((bs, n, n))?,
-                y: self.y.forward(u)?.reshape((bs, n, n))?,
-                v: self.v.forward(u)?.reshape((bs, n, n))?,
+                z: self.mats[0].forward(u)?.reshape((bs, n, n))?,
+                y: self.mats[1].forward(u)?.reshape((bs, n, n))?,
+                v: self.mats[2].forward(u)?.reshape((bs, n, n))?,
             };
             Ok((free, self.b.forward(u)?))
         })?;
@@ -303,7 +369,7 @@ impl ContractiveDeq {
     /// As [`Self::forward_t`], warm-started from `x0` [B, n].
     pub fn forward_from(&self, u: &Tensor, x0: Option<&Tensor>, train: bool) -> Result<DeqOutput> {
         let (syn, b) = self.synaptic_t(u, train)?;
-        equilibrium(&syn.w, &b, &self.cfg, train, x0)
+        equilibrium(&syn, &b, &self.cfg, train, x0)
     }
 }
 
@@ -330,16 +396,16 @@ impl Module for ContractiveDeq {
 #[derive(Debug, Clone)]
 pub struct StaticContractiveDeq {
     d: Tensor,
-    z: Tensor,
-    y: Tensor,
-    v: Tensor,
+    /// Z, Y, V (continuous time) or K, L (discrete time).
+    mats: Vec<Tensor>,
     input_map: Linear,
     input: usize,
     cfg: DeqConfig,
 }
 
 impl StaticContractiveDeq {
-    /// A layer taking inputs of size `input`; parameters "d", "z", "y", "v", "u.weight", "u.bias".
+    /// A layer taking inputs of size `input`; parameters "d", "z", "y", "v" ("d", "k", "l"
+    /// for the discrete-time parameterization), "u.weight", "u.bias".
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let n = cfg.n;
@@ -347,11 +413,17 @@ impl StaticContractiveDeq {
             mean: 0.0,
             stdev: 1.0 / (n as f64).sqrt(),
         };
+        let names: &[&str] = match cfg.param.time {
+            TimeDomain::Continuous => &["z", "y", "v"],
+            TimeDomain::Discrete => &["k", "l"],
+        };
+        let mats = names
+            .iter()
+            .map(|name| vb.get_with_hints((n, n), name, init))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(StaticContractiveDeq {
             d: vb.get_with_hints(n, "d", Init::Const(0.0))?,
-            z: vb.get_with_hints((n, n), "z", init)?,
-            y: vb.get_with_hints((n, n), "y", init)?,
-            v: vb.get_with_hints((n, n), "v", init)?,
+            mats,
             input_map: candle_nn::linear(input, n, vb.pp("u"))?,
             input,
             cfg,
@@ -360,13 +432,26 @@ impl StaticContractiveDeq {
 
     /// The shared W with its certificate (batch dimension 1).
     pub fn synaptic(&self) -> Result<Synaptic> {
-        let free = FreeVariables {
-            d: self.d.unsqueeze(0)?,
-            z: self.z.unsqueeze(0)?,
-            y: self.y.unsqueeze(0)?,
-            v: self.v.unsqueeze(0)?,
-        };
-        synaptic_matrix(&free, &self.cfg.param)
+        let m = |i: usize| self.mats[i].unsqueeze(0);
+        match self.cfg.param.time {
+            TimeDomain::Discrete => discrete_synaptic(
+                &DiscreteFreeVariables {
+                    d: self.d.unsqueeze(0)?,
+                    k: m(0)?,
+                    l: m(1)?,
+                },
+                &self.cfg.param,
+            ),
+            TimeDomain::Continuous => synaptic_matrix(
+                &FreeVariables {
+                    d: self.d.unsqueeze(0)?,
+                    z: m(0)?,
+                    y: m(1)?,
+                    v: m(2)?,
+                },
+                &self.cfg.param,
+            ),
+        }
     }
 
     /// The equilibrium for inputs u [B, input].
@@ -379,9 +464,20 @@ impl StaticContractiveDeq {
         )?;
         let bs = u.dims()[0];
         let n = self.cfg.n;
-        let w = self.synaptic()?.w.broadcast_as((bs, n, n))?.contiguous()?;
+        let one = self.synaptic()?;
+        let expand = |t: &Tensor| -> Result<Tensor> {
+            let mut dims = t.dims().to_vec();
+            dims[0] = bs;
+            Ok(t.broadcast_as(dims)?.contiguous()?)
+        };
+        let syn = Synaptic {
+            w: expand(&one.w)?,
+            r: expand(&one.r)?,
+            q: expand(&one.q)?,
+        };
+        debug_assert_eq!(syn.w.dims(), &[bs, n, n]);
         let b = self.input_map.forward(u)?;
-        equilibrium(&w, &b, &self.cfg, train, None)
+        equilibrium(&syn, &b, &self.cfg, train, None)
     }
 }
 

@@ -14,7 +14,7 @@ use crate::activation::Activation;
 use crate::error::Result;
 use crate::kernels::by_dtype;
 use crate::linalg::{batched_eye, batched_solve};
-use crate::solver::{solve, Equilibrium, SolveStats, SolverConfig};
+use crate::solver::{solve, Contraction, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
 /// How the adjoint system is solved in the backward pass.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -26,6 +26,11 @@ pub enum BackwardMode {
     Direct,
     /// The fixed point u = g + W^T J u by the configured solver, from tensor ops (any device).
     Iterative,
+    /// The fixed point u = g + W^T J u by certified iteration ([`crate::solver::certified`]):
+    /// the step and factor of the forward solve's contraction certificate, which also
+    /// contracts the adjoint, in the norm ||r^-T u||; stops on a proven error bound. Needs
+    /// the certificate ([`ImplicitGrad::with_contraction`]).
+    Certified,
 }
 
 /// The implicit-gradient op. Build with [`ImplicitGrad::new`], attach with [`ImplicitGrad::attach`].
@@ -34,6 +39,7 @@ pub struct ImplicitGrad {
     activation: Activation,
     mode: BackwardMode,
     adjoint: SolverConfig,
+    contraction: Option<Contraction>,
     telemetry: Arc<Mutex<Option<SolveStats>>>,
 }
 
@@ -45,12 +51,19 @@ impl ImplicitGrad {
             activation,
             mode,
             adjoint,
+            contraction: None,
             telemetry: Arc::new(Mutex::new(None)),
         }
     }
 
-    /// Statistics of the last iterative adjoint solve (None before a backward pass, or in
-    /// direct mode).
+    /// The contraction certificate of the forward problem, for [`BackwardMode::Certified`].
+    pub fn with_contraction(mut self, c: Contraction) -> Self {
+        self.contraction = Some(c);
+        self
+    }
+
+    /// Statistics of the last iterative or certified adjoint solve (None before a backward
+    /// pass, or in direct mode).
     pub fn backward_stats(&self) -> Option<SolveStats> {
         self.telemetry.lock().ok().and_then(|g| g.clone())
     }
@@ -80,6 +93,17 @@ impl ImplicitGrad {
                 let (bs, n) = (j.dims()[0], j.dims()[1]);
                 let a = (batched_eye(bs, n, w.dtype(), w.device())? - wtj)?;
                 batched_solve(&a, &g.unsqueeze(2)?.contiguous()?)?.squeeze(2)?
+            }
+            BackwardMode::Certified => {
+                let cert = self.contraction.as_ref().ok_or_else(|| crate::Error::Config {
+                    field: "gradient",
+                    reason: "the certified adjoint needs the forward problem's contraction certificate".into(),
+                })?;
+                let (u, stats) = certified_adjoint(w, &j, g, cert, &self.adjoint)?;
+                if let Ok(mut t) = self.telemetry.lock() {
+                    *t = Some(stats);
+                }
+                u
             }
             BackwardMode::Iterative => {
                 let prob = Equilibrium::new(wtj, g.clone(), Activation::Identity)?;
@@ -161,6 +185,64 @@ impl CustomOp3 for ImplicitGrad {
         let dw = v.unsqueeze(2)?.matmul(&x.unsqueeze(1)?)?;
         Ok((Some(dw), Some(v), None))
     }
+}
+
+/// u = g + W^T J u by certified iteration on host slices (any device's tensors are copied
+/// to the host), with its statistics.
+fn certified_adjoint(
+    w: &Tensor,
+    j: &Tensor,
+    g: &Tensor,
+    cert: &Contraction,
+    cfg: &SolverConfig,
+) -> Result<(Tensor, SolveStats)> {
+    let (bs, n) = j.dims2()?;
+    let cpu = |t: &Tensor| -> Result<Tensor> {
+        Ok(t.to_device(&candle_core::Device::Cpu)?.to_dtype(w.dtype())?)
+    };
+    let (wc, jc, gc, rc) = (cpu(w)?, cpu(j)?, cpu(g)?, cpu(&cert.metric)?);
+    fn run<T: crate::kernels::Elem>(
+        ts: [&Tensor; 4],
+        (bs, n): (usize, usize),
+        cert: &Contraction,
+        cfg: &SolverConfig,
+    ) -> Result<(Tensor, SolveStats)> {
+        let samples = crate::kernels::with_slices::<T, _>(&ts, |s| {
+            crate::solver::certified::adjoint_samples(
+                s[0], s[1], s[2], s[3], (bs, n), cert, cfg.tol, cfg.max_iter,
+            )
+        })??;
+        let mut stats = SolveStats::default();
+        let mut u = Vec::with_capacity(bs * n);
+        for sm in samples {
+            u.extend_from_slice(&sm.x);
+            stats.steps.push(sm.steps);
+            stats.residual.push(sm.residual);
+            stats.status.push(sm.status);
+            stats.fell_back.push(false);
+            stats.error_bound.push(sm.error_bound);
+            stats.apriori_steps.push(sm.apriori);
+        }
+        Ok((Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?, stats))
+    }
+    let ts = [&wc, &jc, &gc, &rc];
+    let (u, stats) = match w.dtype() {
+        DType::F32 => run::<f32>(ts, (bs, n), cert, cfg)?,
+        DType::F64 => run::<f64>(ts, (bs, n), cert, cfg)?,
+        dtype => {
+            return Err(crate::Error::DType {
+                what: "certified adjoint",
+                expected: "f32 or f64",
+                actual: dtype,
+            })
+        }
+    };
+    if stats.status.contains(&SampleStatus::Diverged) {
+        return Err(crate::Error::NonFinite {
+            what: "certified adjoint",
+        });
+    }
+    Ok((u.to_device(w.device())?, stats))
 }
 
 /// The direct-mode backward on the CPU fast path: per sample on host slices, J = Psi'(W x* +

@@ -79,6 +79,10 @@ fn split_sample<T>(part: &[T], n: usize) -> SampleRef<'_, T> {
 #[inline(always)]
 fn diag_map(d: f64, map: DiagonalMap) -> (f64, f64) {
     match map {
+        DiagonalMap::Exp { bound } if bound.is_infinite() => {
+            let q = d.exp();
+            (q, q)
+        }
         DiagonalMap::Exp { bound } => {
             let t = (d / bound).tanh();
             let q = (bound * t).exp();

@@ -26,7 +26,7 @@ pub(crate) struct SampleSolve<T> {
 
 /// Psi(z) elementwise, as [`Activation::apply`].
 #[inline(always)]
-fn psi<T: Elem>(act: Activation, z: T) -> T {
+pub(crate) fn psi<T: Elem>(act: Activation, z: T) -> T {
     match act {
         Activation::Relu => {
             if z > T::ZERO {

@@ -43,6 +43,8 @@ proptest! {
         let mut r = rng(seed);
         let free = free_vars(&mut r, 1, n, scale);
         let cfg = ParamConfig {
+            time: contractive_deq::parameterization::TimeDomain::Continuous,
+            rho: 0.9,
             c,
             eps: 1e-3,
             diagonal: if clamped { DiagonalMap::Clamped { floor: 1e-3 } } else { DiagonalMap::Exp { bound: 3.0 } },
@@ -236,6 +238,8 @@ fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
     for scale in [1e-2, 1.0, 1e2, 1e4] {
         let free = free_vars(&mut r, 4, 8, scale);
         let cfg = ParamConfig {
+            time: contractive_deq::parameterization::TimeDomain::Continuous,
+            rho: 0.9,
             c: 0.01,
             eps: 1e-3,
             diagonal: DiagonalMap::Exp { bound },

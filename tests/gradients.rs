@@ -13,6 +13,8 @@ use contractive_deq::solver::{solve, Equilibrium, SolverConfig, SolverKind};
 use contractive_deq::{Activation, ContractiveDeq, DeqConfig, GradientMode};
 
 const PARAM: ParamConfig = ParamConfig {
+    time: contractive_deq::parameterization::TimeDomain::Continuous,
+    rho: 0.9,
     c: 0.3,
     eps: 1e-3,
     diagonal: contractive_deq::DiagonalMap::Exp { bound: 3.0 },
@@ -113,6 +115,7 @@ impl Problem {
             w: syn.w,
             b: b.clone(),
             activation: self.activation,
+            contraction: None,
         };
         let mut x = b.zeros_like().unwrap();
         for _ in 0..iters {

@@ -6,6 +6,15 @@
 //! W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2,
 //! S = (I + M)^-1 (I - M),  M = Z^T Z + eps I + Y - Y^T   (Cayley: ||S||_2 < 1),
 //! R = V^T V + eps I (optionally bounded, see [`ParamConfig::r_max`]), q = map(d) > 0.
+//!
+//! With `time = "discrete"` ([`TimeDomain::Discrete`]) the parameterization of [`discrete`]
+//! is used instead: every W then satisfies the discrete-time MONE certificate (eq.
+//! fr_disc_mone) with factor `rho`, so that plain forward iteration x <- Psi(W x + b)
+//! contracts.
+
+pub mod discrete;
+
+pub use discrete::{discrete_synaptic, DiscreteFreeVariables};
 
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
@@ -18,9 +27,10 @@ use crate::linalg::{batched_eye, batched_solve};
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum DiagonalMap {
     /// q = e^{d} with d softly bounded to [-bound, bound] by `bound * tanh(d / bound)`:
-    /// the paper's e^d, with the conditioning of Q capped at e^{4 bound}.
+    /// the paper's e^d, with the conditioning of Q capped at e^{4 bound}. `bound = inf` is
+    /// the paper's exact q = e^d, unbounded.
     Exp {
-        /// Bound on |log q|; the condition number of Q is at most e^{4 bound}.
+        /// Bound on |log q|; the condition number of Q is at most e^{4 bound} (inf: none).
         bound: f64,
     },
     /// q = max(d, floor): the reference implementation's clamp (floor 1e-5 there).
@@ -36,10 +46,27 @@ impl Default for DiagonalMap {
     }
 }
 
+/// Which certificate of Table I every W satisfies by construction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeDomain {
+    /// The continuous-time MONE certificate (eq. fr_cts_mone, S-contraction) with rate `c`:
+    /// the ODE x' = -x + Psi(W x + b) contracts; the map x -> Psi(W x + b) need not.
+    #[default]
+    Continuous,
+    /// The discrete-time MONE certificate (eq. fr_disc_mone) with factor `rho`: the map
+    /// x -> Psi(W x + b) itself contracts with factor rho ([`discrete`]).
+    Discrete,
+}
+
 /// Settings of the parameterization.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ParamConfig {
+    /// Continuous-time (rate `c`) or discrete-time (factor `rho`) certificate.
+    pub time: TimeDomain,
+    /// Contraction factor rho in (0, 1) of the discrete-time parameterization.
+    pub rho: f64,
     /// Contraction rate c in [0, 1) of the continuous-time FRNN.
     pub c: f64,
     /// The eps added to Z^T Z and V^T V (keeps M and R well conditioned).
@@ -56,6 +83,8 @@ pub struct ParamConfig {
 impl Default for ParamConfig {
     fn default() -> Self {
         ParamConfig {
+            time: TimeDomain::Continuous,
+            rho: 0.9,
             c: 0.01,
             eps: 0.001,
             diagonal: DiagonalMap::default(),
@@ -67,6 +96,12 @@ impl Default for ParamConfig {
 impl ParamConfig {
     /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound.
     pub fn validate(&self) -> Result<()> {
+        if !(self.rho > 0.0 && self.rho < 1.0) {
+            return Err(Error::Config {
+                field: "rho",
+                reason: format!("{} is outside (0, 1)", self.rho),
+            });
+        }
         if !(0.0..1.0).contains(&self.c) {
             return Err(Error::Config {
                 field: "c",
@@ -86,12 +121,10 @@ impl ParamConfig {
             });
         }
         match self.diagonal {
-            DiagonalMap::Exp { bound } if !(bound > 0.0 && bound.is_finite()) => {
-                Err(Error::Config {
-                    field: "diagonal.bound",
-                    reason: format!("{bound} must be a positive number"),
-                })
-            }
+            DiagonalMap::Exp { bound } if !(bound > 0.0) => Err(Error::Config {
+                field: "diagonal.bound",
+                reason: format!("{bound} must be positive (inf: q = e^d unbounded, the paper's form)"),
+            }),
             DiagonalMap::Clamped { floor } if !(floor > 0.0 && floor.is_finite()) => {
                 Err(Error::Config {
                     field: "diagonal.floor",
@@ -116,12 +149,15 @@ pub struct FreeVariables {
     pub v: Tensor,
 }
 
-/// A synaptic matrix with its certificate: W [B, n, n], R = P^{1/2} [B, n, n], q [B, n].
+/// A synaptic matrix with its certificate: W [B, n, n], a factor r of P = r^T r [B, n, n],
+/// q [B, n] with Q = diag(q^-2).
 #[derive(Debug, Clone)]
 pub struct Synaptic {
     /// The synaptic matrix W, [B, n, n].
     pub w: Tensor,
-    /// R = P^{1/2}, [B, n, n] (symmetric positive definite).
+    /// A factor of the certificate's P = r^T r, [B, n, n]: the symmetric R = P^{1/2} of
+    /// the continuous-time parameterization, K of the discrete-time one. ||r x||_2 is the
+    /// norm in which the network contracts.
     pub r: Tensor,
     /// The positive diagonal q, [B, n]; the certificate's Q is diag(q^-2).
     pub q: Tensor,
@@ -342,16 +378,18 @@ pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Sy
 /// q = map(d), elementwise.
 pub fn diagonal(d: &Tensor, map: DiagonalMap) -> Result<Tensor> {
     Ok(match map {
+        DiagonalMap::Exp { bound } if bound.is_infinite() => d.exp()?,
         DiagonalMap::Exp { bound } => ((d / bound)?.tanh()? * bound)?.exp()?,
         DiagonalMap::Clamped { floor } => d.maximum(floor)?,
     })
 }
 
-/// The certificate's P = R^2 and Q = diag(q^-2) for sample `i`, in f64 row-major.
+/// The certificate's P = r^T r (R^2 for the symmetric R) and Q = diag(q^-2) for sample `i`,
+/// in f64 row-major.
 pub fn certificate_matrices(syn: &Synaptic, i: usize) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
     let w = syn.w.get(i)?.to_dtype(DType::F64)?;
     let r = syn.r.get(i)?.to_dtype(DType::F64)?;
-    let p = r.matmul(&r)?;
+    let p = r.t()?.matmul(&r)?;
     let q = syn.q.get(i)?.to_dtype(DType::F64)?.sqr()?.recip()?;
     Ok((
         w.flatten_all()?.to_vec1()?,

@@ -20,6 +20,9 @@ use crate::activation::Activation;
 use crate::error::{check_float, check_shape, Error, Result};
 use crate::linalg::{batched_eye, batched_solve};
 
+pub mod certified;
+pub use certified::Contraction;
+
 /// A batch of fixed-point problems x = Psi(W x + b): W [B, n, n], b [B, n].
 #[derive(Debug, Clone)]
 pub struct Equilibrium {
@@ -29,6 +32,8 @@ pub struct Equilibrium {
     pub b: Tensor,
     /// The MONE activation Psi.
     pub activation: Activation,
+    /// A proof that the (damped) map contracts, for [`SolverKind::Certified`].
+    pub contraction: Option<Contraction>,
 }
 
 fn matvec(w: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -63,7 +68,19 @@ impl Equilibrium {
         }
         crate::error::check_finite("equilibrium: W", &w)?;
         crate::error::check_finite("equilibrium: b", &b)?;
-        Ok(Equilibrium { w, b, activation })
+        Ok(Equilibrium {
+            w,
+            b,
+            activation,
+            contraction: None,
+        })
+    }
+
+    /// Attaches a contraction certificate (needed by [`SolverKind::Certified`]).
+    pub fn with_contraction(mut self, c: Contraction) -> Result<Self> {
+        c.check(self.batch(), self.dim())?;
+        self.contraction = Some(c);
+        Ok(self)
     }
 
     /// Batch size.
@@ -91,6 +108,13 @@ impl Equilibrium {
             w: self.w.index_select(idx, 0)?,
             b: self.b.index_select(idx, 0)?,
             activation: self.activation,
+            contraction: match &self.contraction {
+                Some(c) => Some(
+                    c.select(idx)
+                        .map_err(|e| candle_core::Error::Msg(e.to_string()))?,
+                ),
+                None => None,
+            },
         })
     }
 }
@@ -106,6 +130,9 @@ pub enum SolverKind {
     /// Anderson acceleration of the damped forward map.
     #[default]
     Anderson,
+    /// Forward iteration with the step, the factor and the stopping rule of the problem's
+    /// contraction certificate ([`certified`]): the reported error is a proven bound.
+    Certified,
 }
 
 /// Solver settings (shared by the forward and the iterative adjoint solve).
@@ -150,6 +177,8 @@ pub enum Fallback {
     Anderson,
     /// Damped forward iteration.
     ForwardIteration,
+    /// Certified forward iteration (needs the problem's contraction certificate).
+    Certified,
 }
 
 impl Fallback {
@@ -159,6 +188,7 @@ impl Fallback {
             Fallback::PeacemanRachford => Some(SolverKind::PeacemanRachford),
             Fallback::Anderson => Some(SolverKind::Anderson),
             Fallback::ForwardIteration => Some(SolverKind::ForwardIteration),
+            Fallback::Certified => Some(SolverKind::Certified),
         }
     }
 }
@@ -241,6 +271,13 @@ pub struct SolveStats {
     /// Whether the sample was solved again by the fallback method.
     #[serde(default)]
     pub fell_back: Vec<bool>,
+    /// The certified bound on ||x - x*||_P / ||x||_P ([`SolverKind::Certified`]; NaN for the
+    /// other methods, which have none).
+    #[serde(default)]
+    pub error_bound: Vec<f64>,
+    /// The a-priori iteration bound of a certified solve (NaN for the other methods).
+    #[serde(default)]
+    pub apriori_steps: Vec<f64>,
 }
 
 impl SolveStats {
@@ -309,6 +346,26 @@ impl SolveStats {
         self.residual.extend_from_slice(&other.residual);
         self.status.extend_from_slice(&other.status);
         self.fell_back.extend_from_slice(&other.fell_back);
+        self.error_bound.extend_from_slice(&other.error_bound);
+        self.apriori_steps.extend_from_slice(&other.apriori_steps);
+    }
+
+    /// Largest certified error bound (NaN when a sample has none).
+    pub fn max_error_bound(&self) -> f64 {
+        self.error_bound
+            .iter()
+            .copied()
+            .fold(0.0, |a, b| if a.is_nan() || b.is_nan() { f64::NAN } else { a.max(b) })
+    }
+
+    /// Samples that took more iterations than their a-priori bound (0 for a correct
+    /// certificate; samples without a bound are not counted).
+    pub fn over_apriori(&self) -> usize {
+        self.steps
+            .iter()
+            .zip(&self.apriori_steps)
+            .filter(|(s, a)| a.is_finite() && **s as f64 > **a)
+            .count()
     }
 }
 
@@ -644,6 +701,8 @@ fn solve_impl(
             rows[i] = xf.get(k)?;
             stats.residual[i] = sf.residual[k];
             stats.status[i] = sf.status[k];
+            stats.error_bound[i] = sf.error_bound[k];
+            stats.apriori_steps[i] = sf.apriori_steps[k];
         }
     }
     Ok((Tensor::stack(&rows, 0)?, stats))
@@ -673,6 +732,22 @@ fn solve_once(
         }
         None => Tensor::zeros((bs, n), problem.w.dtype(), problem.w.device())?,
     };
+    if cfg.method == SolverKind::Certified {
+        let Some(cert) = &problem.contraction else {
+            return Err(Error::Config {
+                field: "solver.method",
+                reason: "certified forward iteration needs a contraction certificate of the problem (a layer provides one: a discrete-time parameterization, or the certified step of a continuous-time one with c > 0)".into(),
+            });
+        };
+        return if fast && problem.w.device().is_cpu() {
+            match problem.w.dtype() {
+                DType::F32 => certified_on_host::<f32>(problem, cert, cfg, &x),
+                _ => certified_on_host::<f64>(problem, cert, cfg, &x),
+            }
+        } else {
+            certified_with_ops(problem, cert, cfg, x)
+        };
+    }
     // The host loops carry no graph: a solve meant to be differentiated (inputs on a graph)
     // stays on the tensor ops.
     if fast
@@ -690,6 +765,7 @@ fn solve_once(
     let mut prob = problem.clone();
     let mut method: Box<dyn Method> = match cfg.method {
         SolverKind::ForwardIteration => Box::new(ForwardIteration { a: cfg.damping }),
+        SolverKind::Certified => unreachable!("handled above"),
         SolverKind::PeacemanRachford => {
             let pr = PeacemanRachford::new(&prob, &x, cfg.alpha)?;
             x = prob
@@ -712,6 +788,8 @@ fn solve_once(
         residual: vec![f64::INFINITY; bs],
         status: vec![SampleStatus::MaxIter; bs],
         fell_back: vec![false; bs],
+        error_bound: vec![f64::NAN; bs],
+        apriori_steps: vec![f64::NAN; bs],
     };
     let mut stop = vec![StopTest::new(); bs];
     let mut active: Vec<usize> = (0..bs).collect();
@@ -773,6 +851,8 @@ fn solve_on_host<T: crate::kernels::Elem>(
         residual: Vec::with_capacity(bs),
         status: Vec::with_capacity(bs),
         fell_back: vec![false; bs],
+        error_bound: vec![f64::NAN; bs],
+        apriori_steps: vec![f64::NAN; bs],
     };
     let mut x = Vec::with_capacity(bs * n);
     for sm in samples {
@@ -782,4 +862,117 @@ fn solve_on_host<T: crate::kernels::Elem>(
         stats.status.push(sm.status);
     }
     Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
+}
+
+/// [`SolverKind::Certified`] on the CPU: per sample on host slices.
+fn certified_on_host<T: crate::kernels::Elem>(
+    problem: &Equilibrium,
+    cert: &Contraction,
+    cfg: &SolverConfig,
+    x0: &Tensor,
+) -> Result<(Tensor, SolveStats)> {
+    let (bs, n) = (problem.batch(), problem.dim());
+    let act = problem.activation;
+    let metric = cert.metric.to_dtype(problem.w.dtype())?;
+    let samples = crate::kernels::with_slices::<T, _>(
+        &[&problem.w.detach(), &problem.b.detach(), &metric, x0],
+        |s| {
+            certified::solve_samples(
+                s[0],
+                s[1],
+                s[2],
+                Some(s[3]),
+                (bs, n),
+                act,
+                cert,
+                cfg.tol,
+                cfg.max_iter,
+            )
+        },
+    )?;
+    let mut stats = SolveStats::default();
+    let mut x = Vec::with_capacity(bs * n);
+    for sm in samples {
+        x.extend_from_slice(&sm.x);
+        stats.steps.push(sm.steps);
+        stats.residual.push(sm.residual);
+        stats.status.push(sm.status);
+        stats.fell_back.push(false);
+        stats.error_bound.push(sm.error_bound);
+        stats.apriori_steps.push(sm.apriori);
+    }
+    Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
+}
+
+/// [`SolverKind::Certified`] in candle tensor ops (any device): every sample iterates until
+/// its own rule fires, then stays where it stopped. The reference of the host loop.
+fn certified_with_ops(
+    problem: &Equilibrium,
+    cert: &Contraction,
+    cfg: &SolverConfig,
+    mut x: Tensor,
+) -> Result<(Tensor, SolveStats)> {
+    let bs = problem.batch();
+    let (dtype, dev) = (problem.w.dtype(), problem.w.device().clone());
+    let metric = cert.metric.to_dtype(dtype)?;
+    let col = |v: &[f64]| -> Result<Tensor> {
+        Ok(Tensor::from_vec(v.to_vec(), (bs, 1), &dev)?.to_dtype(dtype)?)
+    };
+    let step = col(&cert.step)?;
+    let norms = |v: &Tensor| -> Result<Vec<f64>> {
+        Ok(matvec(&metric, v)?
+            .to_dtype(DType::F64)?
+            .sqr()?
+            .sum(1)?
+            .sqrt()?
+            .to_vec1::<f64>()?)
+    };
+    let mut stats = SolveStats {
+        steps: vec![0; bs],
+        residual: vec![f64::INFINITY; bs],
+        status: vec![SampleStatus::MaxIter; bs],
+        fell_back: vec![false; bs],
+        error_bound: vec![f64::INFINITY; bs],
+        apriori_steps: vec![f64::INFINITY; bs],
+    };
+    let mut active = vec![true; bs];
+    let mut delta1 = vec![f64::NAN; bs];
+    for k in 1..=cfg.max_iter {
+        let fx = problem.map(&x)?;
+        let next = (&x + step.broadcast_mul(&(&fx - &x)?)?)?;
+        let mask = col(&active.iter().map(|&a| if a { 1.0 } else { 0.0 }).collect::<Vec<_>>())?;
+        let d = (&next - &x)?.broadcast_mul(&mask)?;
+        x = (&x + &d)?;
+        let (delta, size) = (norms(&d)?, norms(&x)?);
+        for s in 0..bs {
+            if !active[s] {
+                continue;
+            }
+            if k == 1 {
+                delta1[s] = delta[s];
+            }
+            stats.steps[s] = k;
+            if !(delta[s].is_finite() && size[s].is_finite()) {
+                stats.status[s] = SampleStatus::Diverged;
+                stats.error_bound[s] = f64::NAN;
+                active[s] = false;
+                continue;
+            }
+            let g = cert.factor[s];
+            let e = g / (1.0 - g) * delta[s];
+            stats.error_bound[s] = if delta[s] == 0.0 { 0.0 } else { e / size[s] };
+            if e <= cfg.tol * size[s] {
+                stats.status[s] = SampleStatus::Converged;
+                stats.apriori_steps[s] =
+                    certified::apriori_steps(g, delta1[s], (1.0 - cfg.tol) * size[s], cfg.tol);
+                active[s] = false;
+            }
+        }
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+    }
+    let (_, res) = residuals(&x, &problem.map(&x)?)?;
+    stats.residual = res;
+    Ok((x, stats))
 }

@@ -1,0 +1,155 @@
+//! The discrete-time parameterization: every value of the free variables gives a W that
+//! satisfies the discrete-time MONE firing-rate certificate (Table I, eq. fr_disc_mone)
+//!
+//! ```text
+//! [ -rho^2 P   W^T Q  ]
+//! [  Q W      P - 2Q  ]  <= 0
+//! ```
+//!
+//! with a chosen factor rho in (0, 1), so that the map x -> Psi(W x + b) itself contracts
+//! with factor rho in the norm ||x||_P = (x^T P x)^{1/2} (Theorem "Contractivity of FRNN and
+//! HNN", discrete time) and plain forward iteration converges geometrically from any start.
+//!
+//! # The map
+//!
+//! Free variables: d in R^n, K, L in R^{n x n}. With X1 = I + K, X2 = L and
+//!
+//! ```text
+//! G  = I + X1^T X1 + X2^T X2                (>= I: every solve below is well conditioned)
+//! Kt = 2 X1 G^-1,   Lt = 2 G^-1 X2^T         (the two blocks of Omega = 2 X (I + X^T X)^-1)
+//! q  = map(d) > 0,  D = diag(q^-1)
+//! W  = 2 rho D^-1 Lt Kt D
+//! P  = 2 D Kt^T Kt D = r^T r with r = sqrt(2) Kt D,    Q = D^2 = diag(q^-2)
+//! ```
+//!
+//! Every step is smooth and bounded: G >= I, so ||G^-1|| <= 1; the singular values of
+//! Omega = [Kt; Lt^T] are 2 s / (1 + s^2) <= 1 for the singular values s of X = [X1; X2];
+//! hence ||Lt Kt|| <= 1 and ||W||_2 <= 2 rho cond(D) whatever the hypernetworks output. There
+//! is no square root, no eigendecomposition and no bound to clip. At X = [I; 0] (the
+//! hypernetworks' near-zero initialization) W = 0 and P = 2 D^2.
+//!
+//! # Theorem (soundness and completeness)
+//!
+//! Let rho in (0, 1) and q = e^d unbounded.
+//! 1. For all d, K, L, the W above satisfies fr_disc_mone with factor rho and the P, Q above.
+//!    P is positive definite whenever I + K is invertible.
+//! 2. Conversely, every W that satisfies fr_disc_mone with factor rho for some P > 0 and
+//!    diagonal Q > 0 with 2Q - P > 0 is reached by some d, K, L. Every W that satisfies it
+//!    for some P > 0, diagonal Q > 0 at all (2Q - P only semidefinite) satisfies it with
+//!    2Q - P > 0 at every factor rho' > rho, so the set reached at rho contains every W
+//!    certified at any smaller factor: the image is the whole certified set up to its
+//!    boundary.
+//!
+//! *Proof.* Write C = Kt^T Kt + Lt Lt^T = Omega^T Omega <= I (the singular values of Omega
+//! are at most 1) and set K' = sqrt(2) Kt D, L' = sqrt(2) D Lt, so that P = K'^T K' and
+//! Q W = D^2 2 rho D^-1 Lt Kt D = rho L' K'. Then 2Q - P = 2 D (I - Kt^T Kt) D >=
+//! 2 D Lt Lt^T D = L' L'^T, and
+//!
+//! ```text
+//! [ -rho^2 K'^T K'   rho K'^T L'^T ]     [ -rho^2 K'^T K'   rho K'^T L'^T ]
+//! [  rho L' K'       P - 2Q        ]  <= [  rho L' K'       -L' L'^T      ] = -F F^T <= 0,
+//! ```
+//!
+//! F = [rho K'^T; -L'], which is 1. P > 0 iff Kt is invertible iff X1 is (G is).
+//!
+//! For 2., let (W, P, Q) satisfy the LMI with G0 = 2Q - P > 0. Its Schur complement on the
+//! (2, 2) block is W^T Q G0^-1 Q W <= rho^2 P. Put D = Q^{1/2}, Pi = D^-1 P D^-1 / 2, so
+//! 0 < Pi < I, and Kt0 = Pi^{1/2}, Lt0 = (I - Pi)^{1/2} (symmetric, Kt0^2 + Lt0^2 = I). Then
+//! P = K0^T K0 and G0 = L0 L0^T with K0 = sqrt(2) Kt0 D, L0 = sqrt(2) D Lt0, and the Schur
+//! complement reads ||L0^-1 Q W K0^-1||_2 <= rho, i.e. Q W = rho L0 S K0 with ||S||_2 <= 1
+//! (Douglas' lemma, as in the paper's Theorem "Parameterization of weight matrices"). So
+//! W = 2 rho D^-1 (Lt0 S) Kt0 D: this is the form above with Kt = Kt0, Lt = Lt0 S, and
+//! [Kt; Lt^T] has norm at most 1 since Kt^T Kt + Lt Lt^T = Kt0^2 + Lt0 S S^T Lt0 <= I. Every
+//! matrix Omega with ||Omega||_2 <= 1 is 2 X (I + X^T X)^-1 for some X (same singular
+//! vectors, singular values s = (1 - sqrt(1 - w^2)) / w for w in (0, 1], s = 0 for w = 0), so
+//! X1 = I + K, X2 = L and d = -log diag(D) = log q reach W. For the second sentence: if the
+//! LMI holds at rho with (P, Q), then at rho' > rho with (P', Q) = ((1 - t) P, Q) and
+//! 0 < t < 1 - rho^2 / rho'^2 the LMI matrix is the old one plus
+//! diag(-(rho'^2 (1 - t) - rho^2) P, -t P) < 0, so it holds, and its (2, 2) block
+//! (1 - t) P - 2Q is negative definite. QED.
+//!
+//! With the default soft bound on log q (`diagonal = { exp = { bound = 2 } }`) the image is
+//! the subset whose Q has condition number at most e^{4 bound}; part 1 holds as stated.
+//!
+//! Through the paper's Theorem "Reductions and duality of the certificates" (item
+//! "discretization"), the same W also satisfies the continuous-time MONE certificate
+//! (fr_cts_mone) with c = (1 - rho^2) / 2 and the same P, Q: a discrete-time model is also
+//! S-contracting.
+
+use candle_core::Tensor;
+
+use crate::error::{check_float, check_shape, Error, Result};
+use crate::linalg::{batched_eye, batched_solve};
+use crate::parameterization::{diagonal, ParamConfig, Synaptic};
+
+/// The free variables of a discrete-time W for a batch: d [B, n], K and L [B, n, n].
+#[derive(Debug, Clone)]
+pub struct DiscreteFreeVariables {
+    /// Pre-image of the positive diagonal q (Q = diag(q^-2)).
+    pub d: Tensor,
+    /// X1 = I + K: the block of Omega that makes P's factor.
+    pub k: Tensor,
+    /// X2 = L: the block of Omega that makes the coupling to 2Q - P.
+    pub l: Tensor,
+}
+
+/// Maps free variables to a W certified by fr_disc_mone with factor `cfg.rho`, with its
+/// certificate (`r` with P = r^T r, and q with Q = diag(q^-2)). Candle tensor ops and the
+/// differentiable [`batched_solve`]: any device, differentiable in all outputs.
+///
+/// ```
+/// use candle_core::{DType, Device, Tensor};
+/// use contractive_deq::parameterization::{discrete_synaptic, DiscreteFreeVariables, ParamConfig, TimeDomain};
+/// let dev = Device::Cpu;
+/// let free = DiscreteFreeVariables {
+///     d: Tensor::zeros((2, 4), DType::F64, &dev)?,
+///     k: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
+///     l: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
+/// };
+/// let cfg = ParamConfig { time: TimeDomain::Discrete, rho: 0.9, ..Default::default() };
+/// let syn = discrete_synaptic(&free, &cfg)?;
+/// assert_eq!(syn.w.dims(), &[2, 4, 4]);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    cfg.validate()?;
+    check_float("free variable d", &free.d)?;
+    let (b, n) = match free.d.dims() {
+        &[b, n] => (b, n),
+        d => {
+            return Err(Error::Shape {
+                what: "free variable d",
+                expected: "[batch, n]".into(),
+                actual: d.to_vec(),
+            })
+        }
+    };
+    for (what, t) in [("free variable K", &free.k), ("free variable L", &free.l)] {
+        check_shape(what, t, &[Some(b), Some(n), Some(n)], || {
+            format!("[{b}, {n}, {n}]")
+        })?;
+        if t.dtype() != free.d.dtype() {
+            return Err(Error::DType {
+                what,
+                expected: "the dtype of d",
+                actual: t.dtype(),
+            });
+        }
+    }
+    let eye = batched_eye(b, n, free.d.dtype(), free.d.device())?;
+    let x1 = (&eye + &free.k)?;
+    let x2 = &free.l;
+    let x1t = x1.transpose(1, 2)?;
+    let x2t = x2.transpose(1, 2)?;
+    let g = ((&eye + x1t.matmul(&x1)?)? + x2t.matmul(x2)?)?;
+    // One solve for both blocks: G^-1 [X1^T, X2^T].
+    let sol = batched_solve(&g, &Tensor::cat(&[&x1t, &x2t], 2)?.contiguous()?)?;
+    let kt = (sol.narrow(2, 0, n)?.transpose(1, 2)? * 2.0)?; // 2 X1 G^-1 (G symmetric)
+    let lt = (sol.narrow(2, n, n)? * 2.0)?; // 2 G^-1 X2^T
+    let q = diagonal(&free.d, cfg.diagonal)?;
+    let qcol = q.unsqueeze(2)?; // diag(q) X scales rows
+    let qinv_row = q.recip()?.unsqueeze(1)?; // X diag(q^-1) scales columns
+    let w = (qcol.broadcast_mul(&lt.matmul(&kt)?)?.broadcast_mul(&qinv_row)? * (2.0 * cfg.rho))?;
+    let r = (kt.broadcast_mul(&qinv_row)? * std::f64::consts::SQRT_2)?;
+    Ok(Synaptic { w, r, q })
+}

@@ -1,0 +1,441 @@
+//! Certified forward iteration: x <- (1 - a) x + a Psi(W x + b) with a step a and a
+//! contraction factor gamma < 1 that a certificate proves, per sample, in the norm
+//! ||x||_P = ||r x||_2 (P = r^T r), and a stopping rule whose reported error is a proven
+//! bound on the distance to the true equilibrium, not a residual.
+//!
+//! # The stopping rule and the bounds
+//!
+//! Let T be a contraction with factor gamma in a norm ||.||, x* its fixed point, x_k = T(x_{k-1})
+//! and Delta_k = ||x_k - x_{k-1}||. Then ||x_k - x*|| <= ||x_{k+1} - x_k|| + ||T x_k - T x*||
+//! <= gamma Delta_k + gamma ||x_k - x*||, hence the a-posteriori bound
+//!
+//! ```text
+//! ||x_k - x*|| <= E_k := gamma / (1 - gamma) Delta_k.
+//! ```
+//!
+//! A sample stops at the first k >= 1 with E_k <= tol ||x_k|| and reports E_k / ||x_k|| as its
+//! certified relative error (0 when Delta_k = 0: x_k is then the fixed point).
+//!
+//! A-priori bound: Delta_k <= gamma^{k-1} Delta_1 and ||x_k|| >= ||x*|| - gamma^k Delta_1 /
+//! (1 - gamma), so the rule has fired at the latest at the first k with
+//! gamma^k Delta_1 (1 + tol) / (1 - gamma) <= tol ||x*||, that is at
+//!
+//! ```text
+//! N = ceil( ln( tol (1 - gamma) ||x*|| / ((1 + tol) Delta_1) ) / ln gamma )   (at least 1).
+//! ```
+//!
+//! It needs only gamma, the first step and the size of the equilibrium; the solver reports N
+//! with ||x*|| replaced by its certified lower bound (1 - tol) ||x_K|| at the last iterate
+//! (which can only make N larger), so `steps <= N` is a theorem, checked by the tests.
+//!
+//! # Discrete-time certificate: plain iteration, a = 1
+//!
+//! If W satisfies fr_disc_mone with factor rho and (P, Q), x -> Psi(W x + b) contracts with
+//! factor rho in ||.||_P: for dx = x - x', z = W dx and dy = Psi(W x + b) - Psi(W x' + b) =
+//! J z with J diagonal in [0, I] (MONE), the LMI's quadratic form at (dx, dy) gives
+//! ||dy||_P^2 <= rho^2 ||dx||_P^2 - 2 dy^T Q (z - dy) and dy^T Q (z - dy) = sum_i Q_ii j_i
+//! (1 - j_i) z_i^2 >= 0. So a = 1, gamma = rho ([`Contraction::discrete`]).
+//!
+//! # Continuous-time certificate: a certified step
+//!
+//! If W satisfies fr_cts_mone with rate c and (P, Q), the same quadratic form gives
+//! <dx, dy>_P <= (1 - c) ||dx||_P^2, and with Q = diag(q^-2), P = r^T r,
+//!
+//! ```text
+//! ||dy||_P <= ||r diag(q)||_2 ||diag(q^-1) dy||_2 <= ||r diag(q)||_2 ||diag(q^-1) W r^-1||_2 ||dx||_P =: L ||dx||_P
+//! ```
+//!
+//! (|dy_i| <= |z_i|). For a in (0, 1], the damped map's increment (1 - a) dx + a dy has
+//!
+//! ```text
+//! ||(1 - a) dx + a dy||_P^2 <= (1 - a)^2 + 2 a (1 - a)(1 - c) + a^2 L^2 = 1 - 2 a c + a^2 k,   k = L^2 - 1 + 2c
+//! ```
+//!
+//! times ||dx||_P^2. If k <= c, a = 1 and gamma = L (then L^2 <= 1 - c). Otherwise
+//! a = c / k minimizes it, gamma^2 = 1 - c^2 / k ([`Contraction::damped`]). The bound holds
+//! for every W the certificate admits; it is tight for W whose increments rotate (a skew
+//! part large against c), and pessimistic otherwise.
+//!
+//! # The adjoint
+//!
+//! The adjoint of the implicit gradient, u = g + W^T J u, iterated as u <- (1 - a) u +
+//! a (g + W^T J u), has the iteration matrix ((1 - a) I + a J W)^T, whose norm induced by
+//! ||u||_{P^-1} = ||r^-T u||_2 equals that of (1 - a) I + a J W in ||.||_P: the same a and
+//! gamma certify it ([`adjoint_samples`]).
+
+use rayon::prelude::*;
+
+use candle_core::{DType, Tensor};
+use faer::{Mat, Side};
+
+use crate::activation::Activation;
+use crate::error::{Error, Result};
+use crate::kernels::{lane_dot, Elem};
+use crate::parameterization::Synaptic;
+use crate::solver::SampleStatus;
+
+/// A per-sample proof that x <- (1 - a) x + a Psi(W x + b) contracts: the step a, the factor
+/// gamma < 1 and the norm ||x|| = ||r x||_2 in which it holds.
+#[derive(Debug, Clone)]
+pub struct Contraction {
+    /// The factors r of the metric P = r^T r, [B, n, n].
+    pub metric: Tensor,
+    /// The step a in (0, 1] of each sample.
+    pub step: Vec<f64>,
+    /// The proven contraction factor gamma in [0, 1) of each sample.
+    pub factor: Vec<f64>,
+}
+
+impl Contraction {
+    /// For W satisfying the discrete-time MONE certificate with factor `rho` and P = r^T r
+    /// (the discrete-time parameterization): plain iteration, a = 1, gamma = rho.
+    pub fn discrete(syn: &Synaptic, rho: f64) -> Result<Self> {
+        if !(rho > 0.0 && rho < 1.0) {
+            return Err(Error::Config {
+                field: "rho",
+                reason: format!("{rho} is outside (0, 1)"),
+            });
+        }
+        let b = syn.w.dims()[0];
+        Ok(Contraction {
+            metric: syn.r.detach(),
+            step: vec![1.0; b],
+            factor: vec![rho; b],
+        })
+    }
+
+    /// For W satisfying the continuous-time MONE certificate with rate `c`, P = r^T r and
+    /// Q = diag(q^-2): the certified step a and factor gamma of the module docs, per sample
+    /// (two spectral norms in f64).
+    pub fn damped(syn: &Synaptic, c: f64) -> Result<Self> {
+        if !(c > 0.0 && c < 1.0) {
+            return Err(Error::Config {
+                field: "c",
+                reason: format!(
+                    "{c}: a certified step needs a rate c in (0, 1) (c = 0 certifies no contraction)"
+                ),
+            });
+        }
+        let (b, n) = (syn.w.dims()[0], syn.w.dims()[1]);
+        let host = |t: &Tensor| -> Result<Vec<f64>> {
+            Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+        };
+        let (w, r, q) = (host(&syn.w)?, host(&syn.r)?, host(&syn.q)?);
+        let per: Vec<Result<(f64, f64)>> = (0..b)
+            .into_par_iter()
+            .map(|s| {
+                let ws = &w[s * n * n..(s + 1) * n * n];
+                let rs = &r[s * n * n..(s + 1) * n * n];
+                let qs = &q[s * n..(s + 1) * n];
+                let l = lipschitz_bound(ws, rs, qs, n)?;
+                Ok(damped_step(l, c))
+            })
+            .collect();
+        let (mut step, mut factor) = (Vec::with_capacity(b), Vec::with_capacity(b));
+        for p in per {
+            let (a, g) = p?;
+            step.push(a);
+            factor.push(g);
+        }
+        Ok(Contraction {
+            metric: syn.r.detach(),
+            step,
+            factor,
+        })
+    }
+
+    /// The rows `idx` of every field.
+    pub(crate) fn select(&self, idx: &Tensor) -> Result<Self> {
+        let rows: Vec<u32> = idx.to_vec1()?;
+        Ok(Contraction {
+            metric: self.metric.index_select(idx, 0)?,
+            step: rows.iter().map(|&i| self.step[i as usize]).collect(),
+            factor: rows.iter().map(|&i| self.factor[i as usize]).collect(),
+        })
+    }
+
+    /// Checks that it matches a batch of `bs` problems of size n.
+    pub(crate) fn check(&self, bs: usize, n: usize) -> Result<()> {
+        if self.metric.dims() != [bs, n, n] || self.step.len() != bs || self.factor.len() != bs {
+            return Err(Error::Shape {
+                what: "contraction certificate",
+                expected: format!("metric [{bs}, {n}, {n}], {bs} steps and factors"),
+                actual: self.metric.dims().to_vec(),
+            });
+        }
+        for (&a, &g) in self.step.iter().zip(&self.factor) {
+            if !(a > 0.0 && a <= 1.0 && (0.0..1.0).contains(&g)) {
+                return Err(Error::Config {
+                    field: "contraction",
+                    reason: format!("step {a} must be in (0, 1] and factor {g} in [0, 1)"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The step a and factor gamma certified for Lipschitz bound `l` and rate `c` (module docs).
+pub fn damped_step(l: f64, c: f64) -> (f64, f64) {
+    let k = l * l - 1.0 + 2.0 * c;
+    if k <= c {
+        (1.0, l.min(1.0 - 1e-16))
+    } else {
+        let a = c / k;
+        (a, (1.0 - c * c / k).max(0.0).sqrt())
+    }
+}
+
+/// L = ||r diag(q)||_2 ||diag(q^-1) W r^-1||_2 for one sample (row-major f64), slightly
+/// rounded up so that rounding in the eigenvalues cannot make it smaller than the truth.
+fn lipschitz_bound(w: &[f64], r: &[f64], q: &[f64], n: usize) -> Result<f64> {
+    let rq = Mat::<f64>::from_fn(n, n, |i, j| r[i * n + j] * q[j]);
+    // A2 = diag(q^-1) W r^-1, from A2 r = diag(q^-1) W, i.e. r^T A2^T = W^T diag(q^-1).
+    let rt = Mat::<f64>::from_fn(n, n, |i, j| r[j * n + i]);
+    let rhs = Mat::<f64>::from_fn(n, n, |i, j| w[j * n + i] / q[j]);
+    let lu = rt.partial_piv_lu();
+    let a2t = faer::linalg::solvers::Solve::solve(&lu, &rhs);
+    if !a2t.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+        return Err(Error::NonFinite {
+            what: "certified step: r^-1 (is P singular?)",
+        });
+    }
+    let norm = |m: &Mat<f64>| -> Result<f64> {
+        let g = m.transpose() * m;
+        let eig = g
+            .self_adjoint_eigenvalues(Side::Lower)
+            .map_err(|e| Error::LinAlg(format!("certified step: {e:?}")))?;
+        Ok(eig.iter().cloned().fold(0.0, f64::max).max(0.0).sqrt())
+    };
+    Ok(norm(&rq)? * norm(&a2t)? * (1.0 + 1e-12))
+}
+
+/// One sample's outcome of a certified iteration.
+pub(crate) struct CertifiedSample<T> {
+    pub x: Vec<T>,
+    pub steps: usize,
+    /// ||f(x) - x|| / max(||f(x)||, 1e-6) at the returned x (Euclidean), as the other solvers.
+    pub residual: f64,
+    /// The certified bound on ||x - x*||_P / ||x||_P.
+    pub error_bound: f64,
+    /// The a-priori iteration bound N (infinite when it cannot be given).
+    pub apriori: f64,
+    pub status: SampleStatus,
+}
+
+/// The a-priori bound N of the module docs, from gamma, Delta_1 and a lower bound of ||x*||.
+pub fn apriori_steps(gamma: f64, delta1: f64, xstar_lower: f64, tol: f64) -> f64 {
+    if delta1 == 0.0 || gamma == 0.0 {
+        return 1.0;
+    }
+    if !(xstar_lower > 0.0) {
+        return f64::INFINITY;
+    }
+    let arg = tol * (1.0 - gamma) * xstar_lower / ((1.0 + tol) * delta1);
+    if arg >= 1.0 {
+        return 1.0;
+    }
+    (arg.ln() / gamma.ln()).ceil().max(1.0)
+}
+
+/// Certified iteration of u <- (1 - a) u + a (h + M u) for one sample, where `apply` computes
+/// h + M u into its output (M u = Psi(W u + b) - h for the forward map); `norm` is the
+/// certificate's norm of a vector (in f64). Used for the forward map and the adjoint.
+#[allow(clippy::too_many_arguments)]
+fn iterate<T: Elem>(
+    x: &mut [T],
+    a: f64,
+    gamma: f64,
+    tol: f64,
+    max_iter: usize,
+    mut apply: impl FnMut(&[T], &mut [T]),
+    mut norm: impl FnMut(&[T]) -> f64,
+    fx: &mut [T],
+    d: &mut [T],
+) -> CertifiedSample<T> {
+    let n = x.len();
+    let (ca, cb) = (T::from_f64(1.0 - a), T::from_f64(a));
+    let mut delta1 = f64::NAN;
+    let mut out = CertifiedSample {
+        x: Vec::new(),
+        steps: 0,
+        residual: f64::INFINITY,
+        error_bound: f64::INFINITY,
+        apriori: f64::INFINITY,
+        status: SampleStatus::MaxIter,
+    };
+    for k in 1..=max_iter {
+        apply(x, fx);
+        for i in 0..n {
+            let next = if a == 1.0 {
+                fx[i]
+            } else {
+                x[i] * ca + fx[i] * cb
+            };
+            d[i] = next - x[i];
+            x[i] = next;
+        }
+        let delta = norm(d);
+        let size = norm(x);
+        if k == 1 {
+            delta1 = delta;
+        }
+        out.steps = k;
+        if !(delta.is_finite() && size.is_finite()) {
+            out.status = SampleStatus::Diverged;
+            out.error_bound = f64::NAN;
+            break;
+        }
+        let e = gamma / (1.0 - gamma) * delta;
+        out.error_bound = if delta == 0.0 { 0.0 } else { e / size };
+        if e <= tol * size {
+            out.status = SampleStatus::Converged;
+            break;
+        }
+    }
+    // The residual of the returned iterate, as the other solvers report it.
+    apply(x, fx);
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for i in 0..n {
+        let r = (fx[i] - x[i]).to_f64();
+        num += r * r;
+        den += fx[i].to_f64() * fx[i].to_f64();
+    }
+    out.residual = num.sqrt() / den.sqrt().max(1e-6);
+    if out.status == SampleStatus::Converged {
+        out.apriori = apriori_steps(gamma, delta1, (1.0 - tol) * norm(x), tol);
+    }
+    out.x = x.to_vec();
+    out
+}
+
+/// ||r v||_2 in f64, r row-major n x n.
+fn metric_norm<T: Elem>(r: &[T], v: &[T]) -> f64 {
+    let n = v.len();
+    let mut s = 0.0f64;
+    for i in 0..n {
+        let y = lane_dot(&r[i * n..(i + 1) * n], v).to_f64();
+        s += y * y;
+    }
+    s.sqrt()
+}
+
+/// Solves x = Psi(W x + b) per sample (host slices, row-major) by certified iteration from
+/// x0 (zeros when None).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn solve_samples<T: Elem>(
+    w: &[T],
+    b: &[T],
+    r: &[T],
+    x0: Option<&[T]>,
+    (bs, n): (usize, usize),
+    act: Activation,
+    cert: &Contraction,
+    tol: f64,
+    max_iter: usize,
+) -> Vec<CertifiedSample<T>> {
+    (0..bs)
+        .into_par_iter()
+        .map_init(
+            || (vec![T::ZERO; n], vec![T::ZERO; n]),
+            |(fx, d), s| {
+                let mut x = x0.map_or_else(|| vec![T::ZERO; n], |x| x[s * n..(s + 1) * n].to_vec());
+                let (ws, bv, rs) = (
+                    &w[s * n * n..(s + 1) * n * n],
+                    &b[s * n..(s + 1) * n],
+                    &r[s * n * n..(s + 1) * n * n],
+                );
+                iterate(
+                    &mut x,
+                    cert.step[s],
+                    cert.factor[s],
+                    tol,
+                    max_iter,
+                    |x, fx| {
+                        for i in 0..n {
+                            fx[i] = crate::solver_kernel::psi(
+                                act,
+                                bv[i] + lane_dot(&ws[i * n..(i + 1) * n], x),
+                            );
+                        }
+                    },
+                    |v| metric_norm(rs, v),
+                    fx,
+                    d,
+                )
+            },
+        )
+        .collect()
+}
+
+/// The adjoint u = g + W^T J u per sample by certified iteration in ||u||_{P^-1} = ||r^-T u||,
+/// J = diag(`j`) (host slices, row-major). Returns the samples and whether r^T was
+/// invertible for all of them (else the norm, hence the certificate, is not defined).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn adjoint_samples<T: Elem>(
+    w: &[T],
+    j: &[T],
+    g: &[T],
+    r: &[T],
+    (bs, n): (usize, usize),
+    cert: &Contraction,
+    tol: f64,
+    max_iter: usize,
+) -> Result<Vec<CertifiedSample<T>>> {
+    (0..bs)
+        .into_par_iter()
+        .map_init(
+            || (vec![T::ZERO; n], vec![T::ZERO; n]),
+            |(fu, d), s| {
+                let (ws, js, gs, rs) = (
+                    &w[s * n * n..(s + 1) * n * n],
+                    &j[s * n..(s + 1) * n],
+                    &g[s * n..(s + 1) * n],
+                    &r[s * n * n..(s + 1) * n * n],
+                );
+                // r^-T in f64 once: ||u||_{P^-1} = ||r^-T u||_2.
+                let rt = Mat::<f64>::from_fn(n, n, |i, k| rs[k * n + i].to_f64());
+                let lu = rt.partial_piv_lu();
+                let inv =
+                    faer::linalg::solvers::Solve::solve(&lu, &Mat::<f64>::identity(n, n));
+                if !inv.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+                    return Err(Error::NonFinite {
+                        what: "certified adjoint: r^-T (P is singular)",
+                    });
+                }
+                let inv: Vec<f64> = (0..n * n).map(|e| inv[(e / n, e % n)]).collect();
+                let mut u = gs.to_vec();
+                Ok(iterate(
+                    &mut u,
+                    cert.step[s],
+                    cert.factor[s],
+                    tol,
+                    max_iter,
+                    |u, out| {
+                        // out = g + W^T (J u): (W^T v)_i = sum_k W_ki v_k.
+                        for i in 0..n {
+                            out[i] = gs[i];
+                        }
+                        for k in 0..n {
+                            let v = js[k] * u[k];
+                            let row = &ws[k * n..(k + 1) * n];
+                            for i in 0..n {
+                                out[i] += row[i] * v;
+                            }
+                        }
+                    },
+                    |v| {
+                        let mut s = 0.0f64;
+                        for i in 0..n {
+                            let y: f64 = (0..n).map(|k| inv[i * n + k] * v[k].to_f64()).sum();
+                            s += y * y;
+                        }
+                        s.sqrt()
+                    },
+                    fu,
+                    d,
+                ))
+            },
+        )
+        .collect()
+}

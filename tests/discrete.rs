@@ -1,0 +1,402 @@
+//! The discrete-time parameterization and certified forward iteration: every W certified by
+//! fr_disc_mone (and, through the paper's discretization item, by fr_cts_mone with
+//! c = (1 - rho^2) / 2), forward iteration within its a-priori bound and its certified error
+//! against a tight reference, the certified continuous-time step, and gradients (f64)
+//! against finite differences. Also one case just outside each of the eight sets of Table I.
+
+mod common;
+
+use candle_core::{DType, Device, Tensor, Var};
+use common::{free_vars, randn, rng};
+use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
+use contractive_deq::implicit::{BackwardMode, ImplicitGrad};
+use contractive_deq::parameterization::{
+    certificate_matrices, discrete_synaptic, synaptic_matrix, DiscreteFreeVariables, ParamConfig,
+    Synaptic, TimeDomain,
+};
+use contractive_deq::solver::{solve, Contraction, Equilibrium, SampleStatus, SolverConfig, SolverKind};
+use contractive_deq::{Activation, DiagonalMap};
+use faer::{MatRef, Side};
+
+fn discrete(rho: f64, bound: f64) -> ParamConfig {
+    ParamConfig {
+        time: TimeDomain::Discrete,
+        rho,
+        diagonal: DiagonalMap::Exp { bound },
+        ..Default::default()
+    }
+}
+
+fn free(seed: u64, b: usize, n: usize, scale: f64) -> DiscreteFreeVariables {
+    let mut r = rng(seed);
+    DiscreteFreeVariables {
+        d: randn(&mut r, &[b, n], scale.min(1.5)),
+        k: randn(&mut r, &[b, n, n], scale),
+        l: randn(&mut r, &[b, n, n], scale),
+    }
+}
+
+fn holds(cert: Certificate, syn: &Synaptic, i: usize, tol: f64) -> bool {
+    let (w, p, q) = certificate_matrices(syn, i).unwrap();
+    let n = q.len();
+    cert.evaluate(
+        MatRef::from_row_major_slice(&w, n, n),
+        MatRef::from_row_major_slice(&p, n, n),
+        &q,
+    )
+    .unwrap()
+    .certified(tol)
+}
+
+fn fr(nonlinearity: Nonlinearity, time: Time) -> Certificate {
+    Certificate {
+        model: Model::FiringRate,
+        nonlinearity,
+        time,
+    }
+}
+
+#[test]
+fn discrete_parameterization_certifies_300_random_cases_in_both_time_domains() {
+    let mut count = 0;
+    for (seed, &scale) in [0.1, 1.0, 3.0, 10.0].iter().enumerate() {
+        for &n in &[2usize, 8, 32] {
+            for &rho in &[0.5, 0.9] {
+                let b = 13;
+                let cfg = discrete(rho, 2.0);
+                let syn = discrete_synaptic(&free(seed as u64 * 100 + n as u64, b, n, scale), &cfg)
+                    .unwrap();
+                for i in 0..b {
+                    assert!(
+                        holds(fr(Nonlinearity::Mone, Time::Discrete { rho }), &syn, i, 1e-9),
+                        "fr_disc_mone fails: scale {scale}, n {n}, rho {rho}, sample {i}"
+                    );
+                    let c = (1.0 - rho * rho) / 2.0;
+                    assert!(
+                        holds(fr(Nonlinearity::Mone, Time::Continuous { c }), &syn, i, 1e-9),
+                        "fr_cts_mone with c = (1 - rho^2)/2 fails: scale {scale}, n {n}, sample {i}"
+                    );
+                    // P is positive definite (the norm is a norm).
+                    let (_, p, _) = certificate_matrices(&syn, i).unwrap();
+                    let pm = MatRef::from_row_major_slice(&p, n, n);
+                    let eig = pm.self_adjoint_eigenvalues(Side::Lower).unwrap();
+                    assert!(eig.iter().all(|&v| v > 0.0), "P not positive definite");
+                    count += 1;
+                }
+            }
+        }
+    }
+    assert!(count >= 300, "{count} cases");
+}
+
+#[test]
+fn discrete_parameterization_fails_a_smaller_factor_and_bounds_w() {
+    // The certificate is tight somewhere: at a factor well below rho, some sample fails.
+    let rho = 0.9;
+    let syn = discrete_synaptic(&free(7, 20, 8, 3.0), &discrete(rho, 2.0)).unwrap();
+    let failing = (0..20)
+        .filter(|&i| !holds(fr(Nonlinearity::Mone, Time::Discrete { rho: 0.5 }), &syn, i, 1e-9))
+        .count();
+    assert!(failing > 0, "no sample is tighter than 0.5: the check cannot fail");
+    // ||W||_2 <= 2 rho cond(D) <= 2 rho e^{2 bound}, for huge free variables too.
+    let syn = discrete_synaptic(&free(8, 10, 8, 1e4), &discrete(rho, 1.0)).unwrap();
+    let w = syn.w.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let fro = w.chunks(64).map(|c| c.iter().map(|v| v * v).sum::<f64>().sqrt());
+    for f in fro {
+        assert!(f.is_finite() && f <= 8f64.sqrt() * 2.0 * rho * (2.0f64).exp() + 1e-9, "{f}");
+    }
+}
+
+fn certified_cfg(tol: f64, max_iter: usize) -> SolverConfig {
+    SolverConfig {
+        method: SolverKind::Certified,
+        tol,
+        max_iter,
+        fallback: contractive_deq::Fallback::None,
+        ..Default::default()
+    }
+}
+
+fn p_norm(r: &Tensor, v: &Tensor) -> Vec<f64> {
+    r.matmul(&v.unsqueeze(2).unwrap())
+        .unwrap()
+        .squeeze(2)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum(1)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+#[test]
+fn forward_iteration_converges_within_the_apriori_bound_and_its_error_is_below_the_bound() {
+    for (seed, &(n, rho, scale)) in [(4, 0.5, 1.0), (16, 0.9, 2.0), (32, 0.95, 3.0), (32, 0.9, 0.3)]
+        .iter()
+        .enumerate()
+    {
+        let b = 24;
+        let syn = discrete_synaptic(&free(seed as u64 + 40, b, n, scale), &discrete(rho, 2.0)).unwrap();
+        let bias = randn(&mut rng(seed as u64 + 90), &[b, n], 2.0);
+        let cert = Contraction::discrete(&syn, rho).unwrap();
+        let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu)
+            .unwrap()
+            .with_contraction(cert)
+            .unwrap();
+        let tol = 1e-4;
+        let (x, st) = solve(&prob, &certified_cfg(tol, 10_000), None).unwrap();
+        // A tight independent reference: Anderson to 1e-13.
+        let reference = SolverConfig {
+            method: SolverKind::Anderson,
+            tol: 1e-13,
+            max_iter: 5000,
+            stall_patience: 0,
+            ..Default::default()
+        };
+        let (xref, sref) = solve(&prob, &reference, None).unwrap();
+        assert_eq!(sref.converged_fraction(), 1.0);
+        let err = p_norm(&syn.r, &(&x - &xref).unwrap());
+        let size = p_norm(&syn.r, &x);
+        for i in 0..b {
+            assert_eq!(st.status[i], SampleStatus::Converged, "n {n} rho {rho} sample {i}");
+            assert!(st.error_bound[i] <= tol, "{}", st.error_bound[i]);
+            // The certified bound holds against the true equilibrium.
+            assert!(
+                err[i] <= st.error_bound[i] * size[i] * (1.0 + 1e-6) + 1e-12,
+                "sample {i}: error {} > bound {}",
+                err[i],
+                st.error_bound[i] * size[i]
+            );
+            assert!(
+                st.steps[i] as f64 <= st.apriori_steps[i],
+                "sample {i}: {} steps > a-priori {}",
+                st.steps[i],
+                st.apriori_steps[i]
+            );
+        }
+        assert_eq!(st.over_apriori(), 0);
+        // The tensor-op path follows the same rules.
+        let (xo, so) = contractive_deq::solver::solve_with_ops(&prob, &certified_cfg(tol, 10_000), None)
+            .unwrap();
+        assert_eq!(so.steps, st.steps);
+        let diff = (&xo - &x).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(diff < 1e-10, "{diff}");
+    }
+}
+
+#[test]
+fn a_wrong_certificate_is_caught_by_the_reference() {
+    // Claiming a factor far smaller than the truth makes the "certified" error wrong: the
+    // check of the test above can fail.
+    let (b, n) = (16, 16);
+    let syn = discrete_synaptic(&free(3, b, n, 2.0), &discrete(0.95, 2.0)).unwrap();
+    let bias = randn(&mut rng(4), &[b, n], 2.0);
+    let mut cert = Contraction::discrete(&syn, 0.95).unwrap();
+    cert.factor = vec![0.01; b];
+    let prob = Equilibrium::new(syn.w.clone(), bias, Activation::Relu)
+        .unwrap()
+        .with_contraction(cert)
+        .unwrap();
+    let (x, st) = solve(&prob, &certified_cfg(1e-4, 10_000), None).unwrap();
+    let reference = SolverConfig {
+        method: SolverKind::Anderson,
+        tol: 1e-13,
+        max_iter: 5000,
+        stall_patience: 0,
+        ..Default::default()
+    };
+    let (xref, _) = solve(&prob, &reference, None).unwrap();
+    let err = p_norm(&syn.r, &(&x - &xref).unwrap());
+    let size = p_norm(&syn.r, &x);
+    let violated = (0..b).filter(|&i| err[i] > st.error_bound[i] * size[i] * 1.01).count();
+    assert!(violated > 0, "a false factor went unnoticed");
+}
+
+#[test]
+fn certified_step_contracts_continuous_time_models() {
+    for (seed, &(n, c, scale)) in [(4, 0.3, 0.5), (8, 0.1, 1.0), (16, 0.05, 0.3)].iter().enumerate() {
+        let b = 12;
+        let cfg = ParamConfig {
+            c,
+            ..Default::default()
+        };
+        let syn = synaptic_matrix(&free_vars(&mut rng(seed as u64 + 7), b, n, scale), &cfg).unwrap();
+        let cert = Contraction::damped(&syn, c).unwrap();
+        let bias = randn(&mut rng(seed as u64 + 70), &[b, n], 1.0);
+        let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu).unwrap();
+        // Random pairs of points: ||T x - T x'||_P <= gamma ||x - x'||_P.
+        let mut r = rng(seed as u64 + 700);
+        let step = Tensor::from_vec(cert.step.clone(), (b, 1), &Device::Cpu).unwrap();
+        let t = |x: &Tensor| (x + step.broadcast_mul(&(prob.map(x).unwrap() - x).unwrap()).unwrap()).unwrap();
+        for _ in 0..20 {
+            let x = randn(&mut r, &[b, n], 3.0);
+            let y = randn(&mut r, &[b, n], 3.0);
+            let before = p_norm(&syn.r, &(&x - &y).unwrap());
+            let after = p_norm(&syn.r, &(t(&x) - t(&y)).unwrap());
+            for i in 0..b {
+                assert!(after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9), "sample {i}");
+                assert!(cert.factor[i] < 1.0 && cert.step[i] > 0.0);
+            }
+        }
+        // And the certified solver reaches its bound within the a-priori count.
+        let prob = prob.with_contraction(cert).unwrap();
+        let (_, st) = solve(&prob, &certified_cfg(1e-4, 2_000_000), None).unwrap();
+        assert_eq!(st.converged_fraction(), 1.0);
+        assert_eq!(st.over_apriori(), 0);
+    }
+}
+
+#[test]
+fn a_certified_solve_without_a_certificate_is_an_error() {
+    let w = Tensor::zeros((1, 2, 2), DType::F64, &Device::Cpu).unwrap();
+    let b = Tensor::ones((1, 2), DType::F64, &Device::Cpu).unwrap();
+    let prob = Equilibrium::new(w, b, Activation::Relu).unwrap();
+    let err = solve(&prob, &certified_cfg(1e-4, 10), None).unwrap_err().to_string();
+    assert!(err.contains("certificate"), "{err}");
+}
+
+fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt().max(1e-12);
+    num / den
+}
+
+/// d loss / d (free variables) by autograd and by central differences, for the loss
+/// `loss(d, k, l)`.
+fn check_gradient(vars: &[Var], loss: impl Fn(&[Tensor]) -> Tensor, coords: usize) -> f64 {
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let grads = loss(&ts).backward().unwrap();
+    let mut auto = Vec::new();
+    let mut fd = Vec::new();
+    let h = 1e-6;
+    let mut r = rng(99);
+    for (vi, v) in vars.iter().enumerate() {
+        let g = grads.get(v).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for _ in 0..coords {
+            let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
+            let eval = |delta: f64| {
+                let mut p = base.clone();
+                p[e] += delta;
+                let mut t = ts.clone();
+                t[vi] = Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap();
+                loss(&t).to_scalar::<f64>().unwrap()
+            };
+            fd.push((eval(h) - eval(-h)) / (2.0 * h));
+            auto.push(g[e]);
+        }
+    }
+    rel_err(&auto, &fd)
+}
+
+#[test]
+fn discrete_parameterization_gradient_matches_finite_differences() {
+    let (b, n) = (3, 5);
+    let f = free(11, b, n, 0.8);
+    let vars: Vec<Var> = [f.d, f.k, f.l].iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+    let wts = randn(&mut rng(12), &[b, n, n], 1.0);
+    let wtr = randn(&mut rng(13), &[b, n, n], 1.0);
+    let cfg = discrete(0.9, 2.0);
+    let loss = |t: &[Tensor]| {
+        let syn = discrete_synaptic(
+            &DiscreteFreeVariables {
+                d: t[0].clone(),
+                k: t[1].clone(),
+                l: t[2].clone(),
+            },
+            &cfg,
+        )
+        .unwrap();
+        ((&syn.w * &wts).unwrap().sum_all().unwrap() + (&syn.r * &wtr).unwrap().sum_all().unwrap())
+            .unwrap()
+    };
+    let e = check_gradient(&vars, loss, 12);
+    assert!(e < 1e-5, "relative error {e}");
+}
+
+#[test]
+fn certified_adjoint_gradient_matches_finite_differences() {
+    let (b, n) = (3, 6);
+    let f = free(21, b, n, 1.0);
+    let bias = randn(&mut rng(22), &[b, n], 1.0);
+    let vars: Vec<Var> = [f.d, f.k, f.l, bias]
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
+    let wts = randn(&mut rng(23), &[b, n], 1.0);
+    let rho = 0.9;
+    let cfg = discrete(rho, 2.0);
+    let tight = certified_cfg(1e-13, 100_000);
+    let loss = |t: &[Tensor]| {
+        let syn = discrete_synaptic(
+            &DiscreteFreeVariables {
+                d: t[0].clone(),
+                k: t[1].clone(),
+                l: t[2].clone(),
+            },
+            &cfg,
+        )
+        .unwrap();
+        let cert = Contraction::discrete(&syn, rho).unwrap();
+        let prob = Equilibrium::new(syn.w.detach(), t[3].detach(), Activation::Relu)
+            .unwrap()
+            .with_contraction(cert.clone())
+            .unwrap();
+        let (xs, st) = solve(&prob, &tight, None).unwrap();
+        assert_eq!(st.converged_fraction(), 1.0);
+        let op = ImplicitGrad::new(Activation::Relu, BackwardMode::Certified, tight).with_contraction(cert);
+        let x = op.attach(&syn.w, &t[3], &xs).unwrap();
+        (&x * &wts).unwrap().sum_all().unwrap()
+    };
+    let e = check_gradient(&vars, loss, 8);
+    assert!(e < 1e-5, "relative error {e}");
+}
+
+/// For n = 1 the eight sets of Table I are known exactly (minimize over the one free ratio
+/// t = p / q): CONE, continuous: |w| <= 1 - c; MONE, continuous: w <= 1 - c; discrete, both:
+/// |w| <= rho. A w just outside fails for every (p, q) of a dense grid, one just inside holds.
+#[test]
+fn each_of_the_eight_certificates_fails_just_outside_its_set() {
+    let (c, rho, delta) = (0.2, 0.7, 1e-3);
+    let grid: Vec<f64> = (0..4001).map(|k| 10f64.powf(-4.0 + 8.0 * k as f64 / 4000.0)).collect();
+    let holds_somewhere = |cert: Certificate, w: f64| {
+        grid.iter().any(|&t| {
+            cert.evaluate(
+                MatRef::from_row_major_slice(&[w], 1, 1),
+                MatRef::from_row_major_slice(&[t], 1, 1),
+                &[1.0],
+            )
+            .unwrap()
+            .certified(1e-12)
+        })
+    };
+    for model in [Model::FiringRate, Model::Hopfield] {
+        for nl in [Nonlinearity::Cone, Nonlinearity::Mone] {
+            for time in [Time::Continuous { c }, Time::Discrete { rho }] {
+                let cert = Certificate {
+                    model,
+                    nonlinearity: nl,
+                    time,
+                };
+                let (upper, lower) = match (nl, time) {
+                    (_, Time::Discrete { rho }) => (rho, Some(-rho)),
+                    (Nonlinearity::Cone, Time::Continuous { c }) => (1.0 - c, Some(c - 1.0)),
+                    (Nonlinearity::Mone, Time::Continuous { c }) => (1.0 - c, None),
+                };
+                assert!(holds_somewhere(cert, upper - delta), "{cert:?} inside (upper)");
+                assert!(!holds_somewhere(cert, upper + delta), "{cert:?} outside (upper)");
+                match lower {
+                    Some(lo) => {
+                        assert!(holds_somewhere(cert, lo + delta), "{cert:?} inside (lower)");
+                        assert!(!holds_somewhere(cert, lo - delta), "{cert:?} outside (lower)");
+                    }
+                    // MONE, continuous: every negative w is in the set.
+                    None => assert!(holds_somewhere(cert, -50.0), "{cert:?} w = -50"),
+                }
+            }
+        }
+    }
+}
