@@ -236,3 +236,36 @@ pub fn best_rate(
     }
     Ok(Some(lo))
 }
+
+/// The smallest factor rho in (0, 1) for which the discrete-time MONE firing-rate certificate
+/// (fr_disc_mone) holds with the given P and Q (bisection; it gets harder as rho shrinks).
+/// None if it fails even at rho = 1.
+pub fn best_factor(
+    w: MatRef<'_, f64>,
+    p: MatRef<'_, f64>,
+    q: &[f64],
+    tol: f64,
+) -> Result<Option<f64>> {
+    let holds = |rho: f64| -> Result<bool> {
+        Ok(Certificate {
+            model: Model::FiringRate,
+            nonlinearity: Nonlinearity::Mone,
+            time: Time::Discrete { rho },
+        }
+        .evaluate(w, p, q)?
+        .certified(tol))
+    };
+    if !holds(1.0)? {
+        return Ok(None);
+    }
+    let (mut lo, mut hi) = (0.0, 1.0);
+    for _ in 0..24 {
+        let mid = 0.5 * (lo + hi);
+        if holds(mid)? {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    Ok(Some(hi))
+}

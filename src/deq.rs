@@ -300,8 +300,35 @@ impl ContractiveDeq {
             format!("[batch, {}]", self.input)
         })?;
         let (bs, n) = (u.dims()[0], self.cfg.n);
+        let fast = self.cfg.fast_kernels
+            && u.device().is_cpu()
+            && matches!(u.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
+        let params = |nets: &[&Mlp]| -> Result<Tensor> {
+            let mut params = Vec::new();
+            for net in nets {
+                params.extend(net.flat_params()?);
+            }
+            Ok(Tensor::cat(&params, 0)?)
+        };
+        let bank = |outputs: Vec<usize>| crate::hyper_kernel::HyperBank {
+            input: self.input,
+            hidden: self.cfg.hidden.clone(),
+            outputs,
+        };
         if self.cfg.param.time == TimeDomain::Discrete {
             let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+                if fast {
+                    // The networks of d, K, L, B as one fused op; its output side by side.
+                    let u = u.contiguous()?;
+                    let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.b])?;
+                    let out = u.apply_op2(&p, bank(vec![n, n * n, n * n, n]))?;
+                    let free = DiscreteFreeVariables {
+                        d: out.narrow(1, 0, n)?,
+                        k: out.narrow(1, n, n * n)?.reshape((bs, n, n))?,
+                        l: out.narrow(1, n + n * n, n * n)?.reshape((bs, n, n))?,
+                    };
+                    return Ok((free, out.narrow(1, n + 2 * n * n, n)?));
+                }
                 let free = DiscreteFreeVariables {
                     d: self.d.forward(u)?,
                     k: self.mats[0].forward(u)?.reshape((bs, n, n))?,
@@ -314,24 +341,9 @@ impl ContractiveDeq {
             })?;
             return Ok((syn, b));
         }
-        let fast = self.cfg.fast_kernels
-            && u.device().is_cpu()
-            && matches!(u.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
         if fast {
             // The networks of d, Z, Y, V and the parameterization in one op (the free
             // variables never become a graph node), and B(u)'s network in another.
-            let params = |nets: &[&Mlp]| -> Result<Tensor> {
-                let mut params = Vec::new();
-                for net in nets {
-                    params.extend(net.flat_params()?);
-                }
-                Ok(Tensor::cat(&params, 0)?)
-            };
-            let bank = |outputs: Vec<usize>| crate::hyper_kernel::HyperBank {
-                input: self.input,
-                hidden: self.cfg.hidden.clone(),
-                outputs,
-            };
             let u = u.contiguous()?;
             let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.mats[2]])?;
             let syn = crate::parameterization::synaptic_from_hypernetworks(

@@ -400,3 +400,50 @@ fn each_of_the_eight_certificates_fails_just_outside_its_set() {
         }
     }
 }
+
+#[test]
+fn discrete_layer_fast_hypernetworks_match_the_tensor_ops_and_train() {
+    use candle_nn::{VarBuilder, VarMap};
+    use contractive_deq::{ContractiveDeq, DeqConfig, GradientMode};
+    let cfg = DeqConfig {
+        n: 6,
+        init_scale: 0.5,
+        param: discrete(0.9, 2.0),
+        solver: certified_cfg(1e-10, 1000),
+        adjoint: certified_cfg(1e-10, 1000),
+        gradient: GradientMode::ImplicitCertified,
+        ..Default::default()
+    };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+    let fast = ContractiveDeq::new(10, cfg.clone(), vb.clone()).unwrap();
+    let slow = ContractiveDeq::new(
+        10,
+        DeqConfig {
+            fast_kernels: false,
+            ..cfg
+        },
+        vb,
+    )
+    .unwrap();
+    let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+    assert!(names.iter().any(|k| k.starts_with("k.")) && !names.iter().any(|k| k.starts_with("y.")));
+    let u = randn(&mut rng(5), &[7, 10], 1.0);
+    let mut grads = Vec::new();
+    for layer in [&fast, &slow] {
+        let out = layer.forward_t(&u, true).unwrap();
+        assert_eq!(out.stats.converged_fraction(), 1.0);
+        assert!(out.stats.max_error_bound() <= 1e-10);
+        let g = out.x.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let mut flat = Vec::new();
+        for (_, v) in common::sorted_vars(&vm) {
+            flat.extend(g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap());
+        }
+        grads.push((out.x, flat));
+    }
+    let dx = (&grads[0].0 - &grads[1].0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    assert!(dx < 1e-12, "{dx}");
+    let e = rel_err(&grads[0].1, &grads[1].1);
+    assert!(e < 1e-10, "{e}");
+    assert!(grads[0].1.iter().any(|v| *v != 0.0));
+}

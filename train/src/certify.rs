@@ -1,8 +1,12 @@
-//! `cdeq certify`: the S-contraction LMI of every test sample's W(u), checked in f64.
+//! `cdeq certify`: the certificate of every test sample's W(u), checked in f64: the
+//! continuous-time MONE LMI (S-contraction, rate c) or, for a discrete-time model, the
+//! discrete-time MONE LMI (factor rho), with the parameterization's own P and Q, and P's
+//! positive definiteness (without it the LMI proves nothing).
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use candle_core::Device;
-use contractive_deq::certificates::{best_rate, certify_sample};
+use contractive_deq::certificates::{best_factor, best_rate, Certificate, Model, Nonlinearity, Time};
+use contractive_deq::parameterization::TimeDomain;
 use contractive_deq::model::{ImplicitClassifier, Mode};
 use contractive_deq_datasets::Batcher;
 use faer::MatRef;
@@ -38,6 +42,8 @@ fn summary(mut v: Vec<f64>) -> Summary {
 /// What `cdeq certify` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct CertifyReport {
+    /// The certificate checked: "fr_cts_mone" (rate c) or "fr_disc_mone" (factor rho).
+    pub certificate: String,
     /// Samples checked.
     pub samples: usize,
     /// Samples whose LMI's relative largest eigenvalue exceeds the tolerance.
@@ -46,10 +52,14 @@ pub struct CertifyReport {
     pub max_eigenvalue: f64,
     /// Relative largest eigenvalue per sample: summary.
     pub eigenvalue: Summary,
-    /// The rate c of the parameterization.
+    /// The rate c (continuous time) or the factor rho (discrete time) of the
+    /// parameterization.
     pub configured_rate: f64,
-    /// Largest certified rate with the certificate's own P and Q, per sample (bisection).
+    /// Sharpest rate (largest c, continuous time) or factor (smallest rho, discrete time)
+    /// certified with the certificate's own P and Q, per sample (bisection).
     pub certified_rate: Summary,
+    /// Smallest eigenvalue of P over its largest, per sample (must be > 0).
+    pub p_conditioning: Summary,
     /// Forward solver iterations per sample.
     pub solver_steps: Summary,
     /// The tolerance on the relative eigenvalue.
@@ -64,42 +74,70 @@ pub fn certify(
     limit: usize,
     tol: f64,
 ) -> Result<CertifyReport> {
-    let c = model.deq().config().param.c;
-    let (mut eig, mut rates, mut steps) = (Vec::new(), Vec::new(), Vec::new());
+    let param = model.deq().config().param;
+    let (cert, configured, name) = match param.time {
+        TimeDomain::Continuous => (Certificate::s_contraction(param.c), param.c, "fr_cts_mone"),
+        TimeDomain::Discrete => (
+            Certificate {
+                model: Model::FiringRate,
+                nonlinearity: Nonlinearity::Mone,
+                time: Time::Discrete { rho: param.rho },
+            },
+            param.rho,
+            "fr_disc_mone",
+        ),
+    };
+    let (mut eig, mut rates, mut steps, mut pcond) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut failures = 0;
     'outer: for batch in batcher.epoch(0, 0, device) {
         let batch = batch?;
+        if eig.len() >= limit {
+            break;
+        }
         let out = model.forward_with_stats(&batch.images, Mode::Eval)?;
         let (syn, _) = model.deq().synaptic(&out.features)?;
         for i in 0..batch.indices.len() {
             if eig.len() >= limit {
                 break 'outer;
             }
-            let rep = certify_sample(&syn, i, c)?;
-            if !rep.certified(tol) {
+            let (w, p, q) = contractive_deq::parameterization::certificate_matrices(&syn, i)?;
+            let n = q.len();
+            let (wm, pm) = (
+                MatRef::from_row_major_slice(&w, n, n),
+                MatRef::from_row_major_slice(&p, n, n),
+            );
+            let rep = cert.evaluate(wm, pm, &q)?;
+            let pe = pm
+                .self_adjoint_eigenvalues(faer::Side::Lower)
+                .map_err(|e| anyhow::anyhow!("eigenvalues of P: {e:?}"))?;
+            let (lo, hi) = pe.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
+            let cond = if hi > 0.0 { lo / hi } else { f64::NAN };
+            if !rep.certified(tol) || !(cond > 0.0) {
                 failures += 1;
             }
             eig.push(rep.relative());
-            let (w, p, q) = contractive_deq::parameterization::certificate_matrices(&syn, i)?;
-            let n = q.len();
-            let r = best_rate(
-                MatRef::from_row_major_slice(&w, n, n),
-                MatRef::from_row_major_slice(&p, n, n),
-                &q,
-                tol,
-            )?;
+            pcond.push(cond);
+            let r = match param.time {
+                TimeDomain::Continuous => best_rate(wm, pm, &q, tol)?,
+                TimeDomain::Discrete => best_factor(wm, pm, &q, tol)?,
+            };
             rates.push(r.unwrap_or(f64::NAN));
             steps.push(out.stats.steps[i] as f64);
         }
     }
+    if eig.is_empty() {
+        bail!("no test sample was checked (limit {limit}, or an empty test set): certifying nothing is not a pass");
+    }
     let max = eig.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     Ok(CertifyReport {
+        certificate: name.to_string(),
         samples: eig.len(),
         failures,
         max_eigenvalue: max,
         eigenvalue: summary(eig),
-        configured_rate: c,
+        configured_rate: configured,
         certified_rate: summary(rates),
+        p_conditioning: summary(pcond),
         solver_steps: summary(steps),
         tolerance: tol,
     })

@@ -242,9 +242,10 @@ fn run(cli: Cli) -> Result<()> {
             if a.ck.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
+                println!("certificate        {}", r.certificate);
                 println!("samples            {}", r.samples);
                 println!(
-                    "failures           {} (relative largest eigenvalue above {:e})",
+                    "failures           {} (relative largest eigenvalue above {:e}, or P not positive definite)",
                     r.failures, r.tolerance
                 );
                 println!(
@@ -252,8 +253,13 @@ fn run(cli: Cli) -> Result<()> {
                     r.eigenvalue.min, r.eigenvalue.median, r.eigenvalue.max
                 );
                 println!(
-                    "contraction rate   configured {}, certified with its P and Q: min {:.4} median {:.4} max {:.4}",
+                    "{}   configured {}, certified with its P and Q: min {:.4} median {:.4} max {:.4}",
+                    if r.certificate == "fr_disc_mone" { "contraction factor" } else { "contraction rate  " },
                     r.configured_rate, r.certified_rate.min, r.certified_rate.median, r.certified_rate.max
+                );
+                println!(
+                    "P conditioning     min {:.2e} median {:.2e} max {:.2e} (smallest over largest eigenvalue)",
+                    r.p_conditioning.min, r.p_conditioning.median, r.p_conditioning.max
                 );
                 println!(
                     "solver steps       min {} median {} max {}",
@@ -371,6 +377,15 @@ fn run(cli: Cli) -> Result<()> {
                         f.solve_seconds,
                         100.0 * f.accuracy
                     );
+                    if let (Some(e), Some(w), Some(n)) =
+                        (f.max_error_bound, f.within_apriori, f.max_apriori_steps)
+                    {
+                        println!(
+                            "  {:<34} certified error <= {e:.2e}; {:.2}% converged within the a-priori bound (largest bound {n} iterations)",
+                            "",
+                            100.0 * w
+                        );
+                    }
                 }
                 println!("backward modes (training loss, tight forward solve):");
                 for bw in &r.backward {

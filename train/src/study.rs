@@ -24,6 +24,14 @@ pub struct ForwardRow {
     pub solve_seconds: f64,
     /// Test accuracy with this solver.
     pub accuracy: f64,
+    /// Certified solver only: the largest certified relative error bound ||x - x*||_P /
+    /// ||x||_P over the samples (null for the other solvers, which prove nothing).
+    pub max_error_bound: Option<f64>,
+    /// Certified solver only: fraction of the samples that converged within their a-priori
+    /// iteration bound.
+    pub within_apriori: Option<f64>,
+    /// Certified solver only: the largest a-priori iteration bound.
+    pub max_apriori_steps: Option<f64>,
 }
 
 /// One backward mode on training batches.
@@ -76,6 +84,15 @@ fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)>
             },
         ));
     }
+    v.push((
+        "certified forward iteration".to_string(),
+        SolverConfig {
+            method: SolverKind::Certified,
+            max_iter,
+            fallback: Fallback::None,
+            ..*base
+        },
+    ));
     for m in [3usize, 6] {
         v.push((
             format!("anderson (m {m})"),
@@ -128,6 +145,8 @@ pub fn study(
         let (mut steps, mut conv, mut n, mut correct, mut max_steps) =
             (0.0, 0.0, 0usize, 0usize, 0usize);
         let mut secs = 0.0;
+        let certified = cfg.method == SolverKind::Certified;
+        let (mut bound, mut within, mut apriori) = (0.0f64, 0usize, 0.0f64);
         for (u, labels, _) in &feats {
             let t = Instant::now();
             let out = model.deq().forward_t(u, false)?;
@@ -143,6 +162,17 @@ pub fn study(
             steps += out.stats.mean_steps() * bs as f64;
             conv += out.stats.converged_fraction() * bs as f64;
             max_steps = max_steps.max(out.stats.max_steps());
+            if certified {
+                let st = &out.stats;
+                bound = bound.max(st.max_error_bound());
+                within += (0..st.len())
+                    .filter(|&i| {
+                        st.status[i] == contractive_deq::solver::SampleStatus::Converged
+                            && st.steps[i] as f64 <= st.apriori_steps[i]
+                    })
+                    .count();
+                apriori = st.apriori_steps.iter().copied().fold(apriori, f64::max);
+            }
             n += bs;
         }
         forward.push(ForwardRow {
@@ -152,6 +182,9 @@ pub fn study(
             converged: conv / n as f64,
             solve_seconds: secs,
             accuracy: correct as f64 / n as f64,
+            max_error_bound: certified.then_some(bound),
+            within_apriori: certified.then_some(within as f64 / n as f64),
+            max_apriori_steps: certified.then_some(apriori),
         });
     }
     // Backward modes: the gradient of the training loss with each mode, from a tight forward solve.
@@ -172,6 +205,7 @@ pub fn study(
     for (name, mode) in [
         ("implicit_direct", GradientMode::ImplicitDirect),
         ("implicit_iterative", GradientMode::ImplicitIterative),
+        ("implicit_certified", GradientMode::ImplicitCertified),
     ] {
         model
             .deq_mut()
