@@ -95,6 +95,11 @@ struct TrainArgs {
     /// Do not draw PNG plots.
     #[arg(long)]
     no_plots: bool,
+    /// Override one config value, KEY=VALUE with KEY a dotted path as in the TOML file
+    /// (e.g. --set model.deq.param.rho=0.5 --set 'model.deq.solver.method="anderson"');
+    /// repeatable, checked like the file, recorded in the run's config.toml.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 #[derive(Args)]
@@ -203,6 +208,7 @@ fn run(cli: Cli) -> Result<()> {
                     bail!("--config is required (or --resume with --out of an existing run)")
                 }
             };
+            cfg = cfg.with_overrides(&a.set)?;
             if let Some(e) = a.epochs {
                 cfg.train.epochs = e;
             }
