@@ -133,6 +133,28 @@ pub fn contraction(syn: &Synaptic, param: &ParamConfig) -> Result<Contraction> {
     }
 }
 
+/// The names of the matrix free variables: Z, Y, V for the Cayley form (Z alone makes S in
+/// the normalized form), K, L for the discrete-time parameterization.
+fn free_variable_names(param: &ParamConfig) -> &'static [&'static str] {
+    match (param.time, param.s_form) {
+        (TimeDomain::Discrete, _) => &["k", "l"],
+        (TimeDomain::Continuous, crate::parameterization::SForm::Cayley) => &["z", "y", "v"],
+        (TimeDomain::Continuous, crate::parameterization::SForm::Normalized) => &["z", "v"],
+    }
+}
+
+/// The continuous-time free variables from the matrix networks' outputs (in the order of
+/// [`free_variable_names`]); the normalized form has no Y and passes Z in its place (unused).
+fn continuous_free(d: Tensor, mats: Vec<Tensor>) -> FreeVariables {
+    let y = if mats.len() == 3 { mats[1].clone() } else { mats[0].clone() };
+    FreeVariables {
+        d,
+        z: mats[0].clone(),
+        y,
+        v: mats[mats.len() - 1].clone(),
+    }
+}
+
 /// Solves the equilibrium of (W, B) and attaches the configured gradient.
 fn equilibrium(
     syn: &Synaptic,
@@ -246,10 +268,7 @@ impl ContractiveDeq {
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let (n, h, s) = (cfg.n, &cfg.hidden, cfg.init_scale);
-        let names: &[&str] = match cfg.param.time {
-            TimeDomain::Continuous => &["z", "y", "v"],
-            TimeDomain::Discrete => &["k", "l"],
-        };
+        let names = free_variable_names(&cfg.param);
         let mats = names
             .iter()
             .map(|name| Mlp::new(input, h, n * n, s, vb.pp(name)))
@@ -341,7 +360,7 @@ impl ContractiveDeq {
             })?;
             return Ok((syn, b));
         }
-        if fast {
+        if fast && self.cfg.param.is_fused_form() {
             // The networks of d, Z, Y, V and the parameterization in one op (the free
             // variables never become a graph node), and B(u)'s network in another.
             let u = u.contiguous()?;
@@ -359,13 +378,12 @@ impl ContractiveDeq {
             return Ok((syn, b));
         }
         let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
-            let free = FreeVariables {
-                d: self.d.forward(u)?,
-                z: self.mats[0].forward(u)?.reshape((bs, n, n))?,
-                y: self.mats[1].forward(u)?.reshape((bs, n, n))?,
-                v: self.mats[2].forward(u)?.reshape((bs, n, n))?,
-            };
-            Ok((free, self.b.forward(u)?))
+            let mats = self
+                .mats
+                .iter()
+                .map(|m| Ok(m.forward(u)?.reshape((bs, n, n))?))
+                .collect::<Result<Vec<_>>>()?;
+            Ok((continuous_free(self.d.forward(u)?, mats), self.b.forward(u)?))
         })?;
         let syn = profile::time(Span::Parameterization, || {
             synaptic_matrix_ops(&free, &self.cfg.param)
@@ -425,10 +443,7 @@ impl StaticContractiveDeq {
             mean: 0.0,
             stdev: 1.0 / (n as f64).sqrt(),
         };
-        let names: &[&str] = match cfg.param.time {
-            TimeDomain::Continuous => &["z", "y", "v"],
-            TimeDomain::Discrete => &["k", "l"],
-        };
+        let names = free_variable_names(&cfg.param);
         let mats = names
             .iter()
             .map(|name| vb.get_with_hints((n, n), name, init))
@@ -455,12 +470,10 @@ impl StaticContractiveDeq {
                 &self.cfg.param,
             ),
             TimeDomain::Continuous => synaptic_matrix(
-                &FreeVariables {
-                    d: self.d.unsqueeze(0)?,
-                    z: m(0)?,
-                    y: m(1)?,
-                    v: m(2)?,
-                },
+                &continuous_free(
+                    self.d.unsqueeze(0)?,
+                    (0..self.mats.len()).map(m).collect::<candle_core::Result<Vec<_>>>()?,
+                ),
                 &self.cfg.param,
             ),
         }

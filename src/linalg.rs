@@ -198,3 +198,160 @@ pub fn batched_eye(
         .unsqueeze(0)?
         .broadcast_as((batch, n, n))?)
 }
+
+/// A scalar function applied to a symmetric matrix through its eigendecomposition,
+/// f(A) = U f(Lambda) U^T ([`sym_fn`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatrixFunction {
+    /// A^{1/2} (A positive definite).
+    Sqrt,
+    /// A^{-1/2} (A positive definite).
+    InvSqrt,
+}
+
+impl MatrixFunction {
+    fn f(self, x: f64) -> f64 {
+        match self {
+            MatrixFunction::Sqrt => x.sqrt(),
+            MatrixFunction::InvSqrt => 1.0 / x.sqrt(),
+        }
+    }
+    fn df(self, x: f64) -> f64 {
+        match self {
+            MatrixFunction::Sqrt => 0.5 / x.sqrt(),
+            MatrixFunction::InvSqrt => -0.5 / (x * x.sqrt()),
+        }
+    }
+}
+
+/// f(A) for every sample of a symmetric positive definite `a` [B, n, n] (the symmetric part
+/// is used), differentiable: the backward is the Daleckii-Krein formula
+/// dA = U (F o (U^T G U)) U^T with F_ij = (f(l_i) - f(l_j)) / (l_i - l_j) (f'(l_i) when the
+/// eigenvalues coincide). CPU only (faer's symmetric eigendecomposition, in f64); a matrix
+/// with an eigenvalue <= 0 is an error.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use contractive_deq::linalg::{sym_fn, MatrixFunction};
+/// let a = Tensor::new(&[[[4.0f64, 0.0], [0.0, 9.0]]], &Device::Cpu)?;
+/// let s = sym_fn(&a, MatrixFunction::Sqrt)?;
+/// assert_eq!(s.to_vec3::<f64>()?, vec![vec![vec![2.0, 0.0], vec![0.0, 3.0]]]);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+pub fn sym_fn(a: &Tensor, f: MatrixFunction) -> Result<Tensor> {
+    check_float("sym_fn: A", a)?;
+    match a.dims() {
+        &[_, n, m] if n == m => {}
+        d => {
+            return Err(Error::Shape {
+                what: "sym_fn: A",
+                expected: "[batch, n, n]".into(),
+                actual: d.to_vec(),
+            })
+        }
+    }
+    if !a.device().is_cpu() {
+        return Err(Error::LinAlg(
+            "sym_fn (an eigendecomposition) runs on the CPU only: use the default Cayley / square forms of the parameterization on other devices".into(),
+        ));
+    }
+    Ok(a.contiguous()?.apply_op1(SymFn(f))?)
+}
+
+struct SymFn(MatrixFunction);
+
+/// Per sample: eigenvalues and eigenvectors (row-major U) of sym(A), in f64.
+fn eigen_all(a: &[f64], b: usize, n: usize) -> candle_core::Result<Vec<(Vec<f64>, Vec<f64>)>> {
+    (0..b)
+        .into_par_iter()
+        .map(|s| {
+            let blk = &a[s * n * n..(s + 1) * n * n];
+            let m = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (blk[i * n + j] + blk[j * n + i]));
+            let e = m
+                .self_adjoint_eigen(faer::Side::Lower)
+                .map_err(|e| candle_core::Error::Msg(format!("sym_fn: eigendecomposition: {e:?}")))?;
+            let lam: Vec<f64> = (0..n).map(|i| e.S()[i]).collect();
+            if !lam.iter().all(|&l| l > 0.0 && l.is_finite()) {
+                candle_core::bail!("sym_fn: the matrix of sample {s} is not positive definite (eigenvalues {:?})", &lam[..lam.len().min(3)]);
+            }
+            let u: Vec<f64> = (0..n * n).map(|k| e.U()[(k / n, k % n)]).collect();
+            Ok((lam, u))
+        })
+        .collect()
+}
+
+fn to_f64_vec(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<f64>> {
+    Ok(match s {
+        CpuStorage::F32(v) => contiguous_slice(v, l)?.iter().map(|&x| x as f64).collect(),
+        CpuStorage::F64(v) => contiguous_slice(v, l)?.to_vec(),
+        _ => candle_core::bail!("sym_fn: f32 or f64 expected"),
+    })
+}
+
+/// U diag(d) U^T, row-major.
+fn u_diag_ut(u: &[f64], d: &[f64], n: usize) -> Vec<f64> {
+    let mut out = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            out[i * n + j] = (0..n).map(|k| u[i * n + k] * d[k] * u[j * n + k]).sum();
+        }
+    }
+    out
+}
+
+impl candle_core::CustomOp1 for SymFn {
+    fn name(&self) -> &'static str {
+        "sym-fn"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, n, _) = l.shape().dims3()?;
+        let a = to_f64_vec(s, l)?;
+        let eig = eigen_all(&a, b, n)?;
+        let mut out = Vec::with_capacity(b * n * n);
+        for (lam, u) in &eig {
+            let fl: Vec<f64> = lam.iter().map(|&x| self.0.f(x)).collect();
+            out.extend(u_diag_ut(u, &fl, n));
+        }
+        let st = match s {
+            CpuStorage::F32(_) => CpuStorage::F32(out.iter().map(|&x| x as f32).collect()),
+            _ => CpuStorage::F64(out),
+        };
+        Ok((st, Shape::from((b, n, n))))
+    }
+
+    fn bwd(&self, a: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (b, n, _) = a.dims3()?;
+        let av = a.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+        let gv = grad.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+        let eig = eigen_all(&av, b, n)?;
+        let mut out = Vec::with_capacity(b * n * n);
+        for (s, (lam, u)) in eig.iter().enumerate() {
+            let g = &gv[s * n * n..(s + 1) * n * n];
+            // H = U^T sym(G) U, then F o H, then U (F o H) U^T.
+            let um = Mat::<f64>::from_fn(n, n, |i, j| u[i * n + j]);
+            let gs = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (g[i * n + j] + g[j * n + i]));
+            let mut h = um.transpose() * &gs * &um;
+            for i in 0..n {
+                for j in 0..n {
+                    let (li, lj) = (lam[i], lam[j]);
+                    let fij = if (li - lj).abs() <= 1e-12 * li.abs().max(lj.abs()) {
+                        self.0.df(0.5 * (li + lj))
+                    } else {
+                        (self.0.f(li) - self.0.f(lj)) / (li - lj)
+                    };
+                    h[(i, j)] *= fij;
+                }
+            }
+            let d = &um * &h * um.transpose();
+            for i in 0..n {
+                for j in 0..n {
+                    out.push(d[(i, j)]);
+                }
+            }
+        }
+        Ok(Some(
+            Tensor::from_vec(out, (b, n, n), a.device())?.to_dtype(a.dtype())?,
+        ))
+    }
+}

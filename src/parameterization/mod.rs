@@ -59,6 +59,30 @@ pub enum TimeDomain {
     Discrete,
 }
 
+/// How the contraction S (||S||_2 <= 1) of the continuous-time form is made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SForm {
+    /// S = (I + M)^-1 (I - M), M = Z^T Z + eps I + Y - Y^T (Cayley; one solve).
+    #[default]
+    Cayley,
+    /// S = X (I + X^T X)^{-1/2}, X = Z: the paper's remark "Unconstrained Optimization
+    /// Formulation" (an eigendecomposition per sample; CPU only).
+    Normalized,
+}
+
+/// How P of the continuous-time form is made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PForm {
+    /// P = R^2 with R = V^T V + eps I (bounded by `r_max`).
+    #[default]
+    Square,
+    /// P = V^T V + eps I, R = P^{1/2}: the paper's remark (an eigendecomposition per sample;
+    /// CPU only; `r_max` does not apply).
+    Gram,
+}
+
 /// Settings of the parameterization.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -69,6 +93,10 @@ pub struct ParamConfig {
     pub rho: f64,
     /// Contraction rate c in [0, 1) of the continuous-time FRNN.
     pub c: f64,
+    /// The continuous-time form's S.
+    pub s_form: SForm,
+    /// The continuous-time form's P.
+    pub p_form: PForm,
     /// The eps added to Z^T Z and V^T V (keeps M and R well conditioned).
     pub eps: f64,
     /// How q is made positive.
@@ -86,6 +114,8 @@ impl Default for ParamConfig {
             time: TimeDomain::Continuous,
             rho: 0.9,
             c: 0.01,
+            s_form: SForm::Cayley,
+            p_form: PForm::Square,
             eps: 0.001,
             diagonal: DiagonalMap::default(),
             r_max: 8.0,
@@ -94,12 +124,23 @@ impl Default for ParamConfig {
 }
 
 impl ParamConfig {
+    /// True for the forms the fused CPU kernel computes (Cayley S, P = R^2).
+    pub fn is_fused_form(&self) -> bool {
+        self.s_form == SForm::Cayley && self.p_form == PForm::Square
+    }
+
     /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound.
     pub fn validate(&self) -> Result<()> {
         if !(self.rho > 0.0 && self.rho < 1.0) {
             return Err(Error::Config {
                 field: "rho",
                 reason: format!("{} is outside (0, 1)", self.rho),
+            });
+        }
+        if self.time == TimeDomain::Discrete && !self.is_fused_form() {
+            return Err(Error::Config {
+                field: "s_form",
+                reason: "s_form and p_form choose the continuous-time form; the discrete-time parameterization has its own".into(),
             });
         }
         if !(0.0..1.0).contains(&self.c) {
@@ -143,7 +184,7 @@ pub struct FreeVariables {
     pub d: Tensor,
     /// Symmetric part of M: Z^T Z.
     pub z: Tensor,
-    /// Skew part of M: Y - Y^T.
+    /// Skew part of M: Y - Y^T (the Cayley form only; ignored by `s_form = "normalized"`).
     pub y: Tensor,
     /// Square root of P: R = V^T V + eps I.
     pub v: Tensor,
@@ -181,7 +222,10 @@ pub struct Synaptic {
 /// ```
 pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
     let (b, n) = check_free(free, cfg)?;
-    if free.d.device().is_cpu() && matches!(free.d.dtype(), DType::F32 | DType::F64) {
+    if cfg.is_fused_form()
+        && free.d.device().is_cpu()
+        && matches!(free.d.dtype(), DType::F32 | DType::F64)
+    {
         return fused(free, cfg, b, n);
     }
     synaptic_matrix_ops(free, cfg)
@@ -351,20 +395,35 @@ pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Sy
     let eye = batched_eye(b, n, dtype, dev)?;
     let eps_eye = (&eye * cfg.eps)?;
 
-    let zt = free.z.transpose(1, 2)?;
-    let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
-    let s = batched_solve(&(&eye + &m)?, &(&eye - &m)?)?;
+    let s = match cfg.s_form {
+        SForm::Cayley => {
+            let zt = free.z.transpose(1, 2)?;
+            let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
+            batched_solve(&(&eye + &m)?, &(&eye - &m)?)?
+        }
+        SForm::Normalized => {
+            // ||X (I + X^T X)^{-1/2}||_2 = max s / sqrt(1 + s^2) < 1 over X's singular values.
+            let xtx = free.z.transpose(1, 2)?.matmul(&free.z)?;
+            free.z
+                .matmul(&crate::linalg::sym_fn(&(&eye + xtx)?, crate::linalg::MatrixFunction::InvSqrt)?)?
+        }
+    };
 
     let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
-    let vtv = if cfg.r_max.is_finite() {
-        // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.
-        let rmax = cfg.r_max;
-        let f = free.v.sqr()?.sum_keepdim(2)?.sum_keepdim(1)?;
-        vtv.broadcast_mul(&(f + rmax)?.recip()?.affine(rmax, 0.0)?)?
-    } else {
-        vtv
+    let r = match cfg.p_form {
+        PForm::Gram => crate::linalg::sym_fn(&(vtv + &eps_eye)?, crate::linalg::MatrixFunction::Sqrt)?,
+        PForm::Square => {
+            let vtv = if cfg.r_max.is_finite() {
+                // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.
+                let rmax = cfg.r_max;
+                let f = free.v.sqr()?.sum_keepdim(2)?.sum_keepdim(1)?;
+                vtv.broadcast_mul(&(f + rmax)?.recip()?.affine(rmax, 0.0)?)?
+            } else {
+                vtv
+            };
+            (vtv + &eps_eye)?
+        }
     };
-    let r = (vtv + &eps_eye)?;
     let q = diagonal(&free.d, cfg.diagonal)?;
 
     // diag(q) X scales the rows of X: broadcast q over the columns.

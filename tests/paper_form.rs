@@ -1,0 +1,130 @@
+//! The paper's exact form of the continuous-time parameterization (remark "Unconstrained
+//! Optimization Formulation"): S = X (I + X^T X)^{-1/2}, P = Y^T Y + eps I, q = e^d without
+//! bounds, alone and mixed with the Cayley / square forms: every W certified, gradients
+//! (f64) against finite differences, and the matrix function's own gradient.
+
+mod common;
+
+use candle_core::{Device, Tensor, Var};
+use common::{free_vars, randn, rng};
+use contractive_deq::certificates::certify_sample;
+use contractive_deq::linalg::{sym_fn, MatrixFunction};
+use contractive_deq::parameterization::{
+    synaptic_matrix, synaptic_matrix_ops, FreeVariables, PForm, ParamConfig, SForm,
+};
+use contractive_deq::DiagonalMap;
+
+fn forms() -> Vec<ParamConfig> {
+    let mut v = Vec::new();
+    for s_form in [SForm::Cayley, SForm::Normalized] {
+        for p_form in [PForm::Square, PForm::Gram] {
+            if s_form == SForm::Cayley && p_form == PForm::Square {
+                continue;
+            }
+            v.push(ParamConfig {
+                c: 0.05,
+                s_form,
+                p_form,
+                diagonal: DiagonalMap::Exp {
+                    bound: f64::INFINITY,
+                },
+                ..Default::default()
+            });
+        }
+    }
+    v
+}
+
+#[test]
+fn every_form_certifies_random_cases() {
+    let mut count = 0;
+    for cfg in forms() {
+        for (seed, &scale) in [0.1, 1.0, 3.0].iter().enumerate() {
+            for &n in &[2usize, 8, 32] {
+                let free = free_vars(&mut rng(seed as u64 * 31 + n as u64), 12, n, scale);
+                // The dispatcher takes the tensor-op path for these forms.
+                let syn = synaptic_matrix(&free, &cfg).unwrap();
+                for i in 0..12 {
+                    let rep = certify_sample(&syn, i, cfg.c).unwrap();
+                    assert!(rep.certified(1e-9), "{:?} {:?} n {n} scale {scale}: {}", cfg.s_form, cfg.p_form, rep.relative());
+                    count += 1;
+                }
+                // Sharp: a much larger rate fails somewhere.
+                assert!((0..12).any(|i| !certify_sample(&syn, i, 0.99).unwrap().certified(1e-9)));
+            }
+        }
+    }
+    assert!(count >= 300, "{count}");
+}
+
+#[test]
+fn the_normalized_s_is_a_strict_contraction_and_the_gram_r_squares_to_p() {
+    let free = free_vars(&mut rng(3), 4, 6, 2.0);
+    let eye = Tensor::eye(6, candle_core::DType::F64, &Device::Cpu).unwrap().unsqueeze(0).unwrap().broadcast_as((4, 6, 6)).unwrap();
+    let xtx = free.z.transpose(1, 2).unwrap().matmul(&free.z).unwrap();
+    let s = free.z.matmul(&sym_fn(&(&eye + &xtx).unwrap(), MatrixFunction::InvSqrt).unwrap()).unwrap();
+    // S^T S = X^T X (I + X^T X)^-1 < I.
+    let sts = s.transpose(1, 2).unwrap().matmul(&s).unwrap();
+    let want = contractive_deq::linalg::batched_solve(&(&eye + &xtx).unwrap(), &xtx.contiguous().unwrap()).unwrap();
+    let d = (&sts - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    assert!(d < 1e-10, "{d}");
+    let p = (&xtx + (&eye * 1e-3).unwrap()).unwrap();
+    let r = sym_fn(&p, MatrixFunction::Sqrt).unwrap();
+    let d = (r.matmul(&r).unwrap() - &p).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    assert!(d < 1e-9, "{d}");
+    // Not positive definite: an error, not a NaN.
+    let neg = (&eye * -1.0).unwrap();
+    assert!(sym_fn(&neg, MatrixFunction::Sqrt).is_err());
+}
+
+fn fd_check(vars: &[Var], loss: &dyn Fn(&[Tensor]) -> f64, grads: &[Vec<f64>]) -> f64 {
+    let h = 1e-6;
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    let mut r = rng(17);
+    for (vi, v) in vars.iter().enumerate() {
+        let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for _ in 0..10 {
+            let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
+            let eval = |delta: f64| {
+                let mut p = base.clone();
+                p[e] += delta;
+                let mut ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+                ts[vi] = Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap();
+                loss(&ts)
+            };
+            let fd = (eval(h) - eval(-h)) / (2.0 * h);
+            num += (fd - grads[vi][e]).powi(2);
+            den += fd * fd;
+        }
+    }
+    (num / den.max(1e-300)).sqrt()
+}
+
+#[test]
+fn every_form_and_the_matrix_function_match_finite_differences() {
+    let (b, n) = (2, 5);
+    for cfg in forms() {
+        let f = free_vars(&mut rng(5), b, n, 0.7);
+        let vars: Vec<Var> = [f.d, f.z, f.y, f.v].iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let wts = randn(&mut rng(6), &[b, n, n], 1.0);
+        let loss_t = |t: &[Tensor]| {
+            let syn = synaptic_matrix_ops(
+                &FreeVariables { d: t[0].clone(), z: t[1].clone(), y: t[2].clone(), v: t[3].clone() },
+                &cfg,
+            )
+            .unwrap();
+            ((&syn.w * &wts).unwrap().sum_all().unwrap() + (&syn.r * &wts).unwrap().sum_all().unwrap()).unwrap()
+        };
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let g = loss_t(&ts).backward().unwrap();
+        let grads: Vec<Vec<f64>> = vars
+            .iter()
+            .map(|v| match g.get(v.as_tensor()) {
+                Some(t) => t.flatten_all().unwrap().to_vec1::<f64>().unwrap(),
+                None => vec![0.0; v.elem_count()],
+            })
+            .collect();
+        let e = fd_check(&vars, &|t| loss_t(t).to_scalar::<f64>().unwrap(), &grads);
+        assert!(e < 1e-5, "{:?} {:?}: relative error {e}", cfg.s_form, cfg.p_form);
+    }
+}
