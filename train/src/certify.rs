@@ -66,15 +66,18 @@ pub struct CertifyReport {
     pub tolerance: f64,
 }
 
-/// Checks up to `limit` test samples.
+/// Checks up to `limit` test samples; `model_dtype` is the dtype of the model's weights (the
+/// images are converted to it; `cdeq certify` runs the f64 copy of the model).
 pub fn certify(
     model: &ImplicitClassifier,
     batcher: &Batcher,
     device: &Device,
+    model_dtype: candle_core::DType,
     limit: usize,
     tol: f64,
 ) -> Result<CertifyReport> {
     let param = model.deq().config().param;
+
     let (cert, configured, name) = match param.time {
         TimeDomain::Continuous => (Certificate::s_contraction(param.c), param.c, "fr_cts_mone"),
         TimeDomain::Discrete => (
@@ -94,7 +97,8 @@ pub fn certify(
         if eig.len() >= limit {
             break;
         }
-        let out = model.forward_with_stats(&batch.images, Mode::Eval)?;
+        let images = batch.images.to_dtype(model_dtype)?;
+        let out = model.forward_with_stats(&images, Mode::Eval)?;
         let (syn, _) = model.deq().synaptic(&out.features)?;
         for i in 0..batch.indices.len() {
             if eig.len() >= limit {

@@ -196,6 +196,31 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
     })
 }
 
+/// The same model in f64 (its weights converted): what `cdeq certify` checks, so that the
+/// f32 rounding of W(u) does not show up as a violated certificate on its boundary.
+pub fn to_f64(l: &Loaded, device: &Device) -> Result<(VarMap, ImplicitClassifier)> {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F64, device);
+    let model = ImplicitClassifier::new(l.config.model.clone(), vb)?;
+    let src = l
+        .varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
+    let dst = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
+    for (name, var) in dst.iter() {
+        let from = src
+            .get(name)
+            .ok_or_else(|| anyhow::anyhow!("variable {name} is missing from the checkpoint"))?;
+        var.set(&from.as_tensor().to_dtype(DType::F64)?)?;
+    }
+    drop(dst);
+    Ok((varmap, model))
+}
+
 /// The trainable variables (batch-norm running statistics excluded), by name.
 pub fn trainable(varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
     let data = varmap.data().lock().expect("VarMap lock");

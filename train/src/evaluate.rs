@@ -30,6 +30,14 @@ pub struct EvalReport {
     pub diverged: usize,
     /// Samples solved again by the fallback method.
     pub fallbacks: usize,
+    /// Certified solver: the largest certified bound on ||x - x*||_P / ||x||_P (null for the
+    /// other solvers, which prove no error).
+    pub max_error_bound: Option<f64>,
+    /// Certified solver: samples whose iterations exceeded their a-priori bound (a broken
+    /// certificate if ever above 0).
+    pub over_apriori: Option<usize>,
+    /// Certified solver: the largest a-priori iteration bound.
+    pub max_apriori_steps: Option<f64>,
     /// confusion[true][predicted].
     pub confusion: Vec<Vec<usize>>,
     /// Accuracy of each class.
@@ -83,6 +91,7 @@ pub fn evaluate(
             }
         })
         .collect();
+    let certified = !stats.is_empty() && stats.error_bound.iter().all(|e| !e.is_nan());
     let mean_residual = if stats.is_empty() {
         0.0
     } else {
@@ -99,6 +108,10 @@ pub fn evaluate(
         max_residual: stats.max_residual(),
         diverged: stats.diverged(),
         fallbacks: stats.fallbacks(),
+        max_error_bound: certified.then(|| stats.max_error_bound()),
+        over_apriori: certified.then(|| stats.over_apriori()),
+        max_apriori_steps: certified
+            .then(|| stats.apriori_steps.iter().copied().fold(0.0, f64::max)),
         confusion,
         per_class_accuracy: per_class,
         classes: batcher.set().classes.clone(),
@@ -123,6 +136,13 @@ impl EvalReport {
             self.diverged,
             self.fallbacks
         );
+        if let (Some(e), Some(o), Some(a)) =
+            (self.max_error_bound, self.over_apriori, self.max_apriori_steps)
+        {
+            println!(
+                "certified      error <= {e:.1e} (relative, P-norm) on every sample; {o} above the a-priori iteration bound (largest bound {a})"
+            );
+        }
         println!("speed          {:.0} images/s", self.images_per_s);
         println!("per class:");
         for (c, a) in self.classes.iter().zip(&self.per_class_accuracy) {

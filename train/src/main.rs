@@ -244,7 +244,16 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Certify(a) => {
             let (l, b) = load_checkpoint(&a.ck)?;
-            let r = certify::certify(&l.model, &b, &Device::Cpu, a.limit, a.tol)?;
+            // In f64: the certificate is about the parameterization's W(u), not its f32 rounding.
+            let (_vm64, model64) = checkpoint::to_f64(&l, &Device::Cpu)?;
+            let r = certify::certify(
+                &model64,
+                &b,
+                &Device::Cpu,
+                candle_core::DType::F64,
+                a.limit,
+                a.tol,
+            )?;
             if a.ck.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
