@@ -98,6 +98,15 @@ impl DeqConfig {
                 reason: format!("{} must be >= 0", self.init_scale),
             });
         }
+        if self.gradient == GradientMode::ImplicitIterative
+            && (self.adjoint.method == SolverKind::Certified
+                || self.adjoint.fallback == crate::solver::Fallback::Certified)
+        {
+            return Err(Error::Config {
+                field: "adjoint.method",
+                reason: "a certified adjoint is gradient = \"implicit_certified\" (implicit_iterative runs a generic solver on the adjoint problem)".into(),
+            });
+        }
         self.activation.validate()?;
         self.param.validate()?;
         self.solver.validate()?;
@@ -346,7 +355,7 @@ impl ContractiveDeq {
                         k: out.narrow(1, n, n * n)?.reshape((bs, n, n))?,
                         l: out.narrow(1, n + n * n, n * n)?.reshape((bs, n, n))?,
                     };
-                    return Ok((free, out.narrow(1, n + 2 * n * n, n)?));
+                    return Ok((free, out.narrow(1, n + 2 * n * n, n)?.contiguous()?));
                 }
                 let free = DiscreteFreeVariables {
                     d: self.d.forward(u)?,

@@ -98,7 +98,7 @@ impl Contraction {
         }
         let b = syn.w.dims()[0];
         Ok(Contraction {
-            metric: syn.r.detach(),
+            metric: syn.r.detach().contiguous()?,
             step: vec![1.0; b],
             factor: vec![rho; b],
         })
@@ -138,7 +138,7 @@ impl Contraction {
             factor.push(g);
         }
         Ok(Contraction {
-            metric: syn.r.detach(),
+            metric: syn.r.detach().contiguous()?,
             step,
             factor,
         })
@@ -148,7 +148,7 @@ impl Contraction {
     pub(crate) fn select(&self, idx: &Tensor) -> Result<Self> {
         let rows: Vec<u32> = idx.to_vec1()?;
         Ok(Contraction {
-            metric: self.metric.index_select(idx, 0)?,
+            metric: self.metric.contiguous()?.index_select(idx, 0)?,
             step: rows.iter().map(|&i| self.step[i as usize]).collect(),
             factor: rows.iter().map(|&i| self.factor[i as usize]).collect(),
         })

@@ -201,15 +201,24 @@ pub fn study(
         stall_patience: 0,
         ..base.adjoint
     };
+    // The iterative mode runs a generic solver on the adjoint problem (no certificate there).
+    let generic_adjoint = SolverConfig {
+        method: SolverKind::Anderson,
+        fallback: Fallback::None,
+        ..adjoint
+    };
     let mut grads: Vec<(String, f64, Vec<f64>)> = Vec::new();
     for (name, mode) in [
         ("implicit_direct", GradientMode::ImplicitDirect),
         ("implicit_iterative", GradientMode::ImplicitIterative),
         ("implicit_certified", GradientMode::ImplicitCertified),
     ] {
-        model
-            .deq_mut()
-            .set_solvers(tight, Some(tight), mode, adjoint)?;
+        let adj = if mode == GradientMode::ImplicitIterative && adjoint.method == SolverKind::Certified {
+            generic_adjoint
+        } else {
+            adjoint
+        };
+        model.deq_mut().set_solvers(tight, Some(tight), mode, adj)?;
         let mut secs = 0.0;
         let mut flat = Vec::new();
         for (_, labels, images) in feats.iter().take(grad_batches) {
