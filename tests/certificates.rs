@@ -45,6 +45,8 @@ proptest! {
         let cfg = ParamConfig {
             time: contractive_deq::parameterization::TimeDomain::Continuous,
             rho: 0.9,
+            s_form: contractive_deq::parameterization::SForm::Cayley,
+            p_form: contractive_deq::parameterization::PForm::Square,
             c,
             eps: 1e-3,
             diagonal: if clamped { DiagonalMap::Clamped { floor: 1e-3 } } else { DiagonalMap::Exp { bound: 3.0 } },
@@ -240,6 +242,8 @@ fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
         let cfg = ParamConfig {
             time: contractive_deq::parameterization::TimeDomain::Continuous,
             rho: 0.9,
+            s_form: contractive_deq::parameterization::SForm::Cayley,
+            p_form: contractive_deq::parameterization::PForm::Square,
             c: 0.01,
             eps: 1e-3,
             diagonal: DiagonalMap::Exp { bound },

@@ -15,6 +15,8 @@ use contractive_deq::{Activation, ContractiveDeq, DeqConfig, GradientMode};
 const PARAM: ParamConfig = ParamConfig {
     time: contractive_deq::parameterization::TimeDomain::Continuous,
     rho: 0.9,
+    s_form: contractive_deq::parameterization::SForm::Cayley,
+    p_form: contractive_deq::parameterization::PForm::Square,
     c: 0.3,
     eps: 1e-3,
     diagonal: contractive_deq::DiagonalMap::Exp { bound: 3.0 },
