@@ -155,7 +155,11 @@ fn free_variable_names(param: &ParamConfig) -> &'static [&'static str] {
 /// The continuous-time free variables from the matrix networks' outputs (in the order of
 /// [`free_variable_names`]); the normalized form has no Y and passes Z in its place (unused).
 fn continuous_free(d: Tensor, mats: Vec<Tensor>) -> FreeVariables {
-    let y = if mats.len() == 3 { mats[1].clone() } else { mats[0].clone() };
+    let y = if mats.len() == 3 {
+        mats[1].clone()
+    } else {
+        mats[0].clone()
+    };
     FreeVariables {
         d,
         z: mats[0].clone(),
@@ -179,8 +183,7 @@ fn equilibrium(
         cfg.eval_solver.unwrap_or(cfg.solver)
     };
     let uses_certificate = |s: &SolverConfig| {
-        s.method == SolverKind::Certified
-            || s.fallback == crate::solver::Fallback::Certified
+        s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
     };
     let cert = if uses_certificate(&solver) || cfg.gradient == GradientMode::ImplicitCertified {
         Some(contraction(syn, &cfg.param)?)
@@ -392,7 +395,10 @@ impl ContractiveDeq {
                 .iter()
                 .map(|m| Ok(m.forward(u)?.reshape((bs, n, n))?))
                 .collect::<Result<Vec<_>>>()?;
-            Ok((continuous_free(self.d.forward(u)?, mats), self.b.forward(u)?))
+            Ok((
+                continuous_free(self.d.forward(u)?, mats),
+                self.b.forward(u)?,
+            ))
         })?;
         let syn = profile::time(Span::Parameterization, || {
             synaptic_matrix_ops(&free, &self.cfg.param)
@@ -481,7 +487,9 @@ impl StaticContractiveDeq {
             TimeDomain::Continuous => synaptic_matrix(
                 &continuous_free(
                     self.d.unsqueeze(0)?,
-                    (0..self.mats.len()).map(m).collect::<candle_core::Result<Vec<_>>>()?,
+                    (0..self.mats.len())
+                        .map(m)
+                        .collect::<candle_core::Result<Vec<_>>>()?,
                 ),
                 &self.cfg.param,
             ),

@@ -198,7 +198,8 @@ fn certified_adjoint(
 ) -> Result<(Tensor, SolveStats)> {
     let (bs, n) = j.dims2()?;
     let cpu = |t: &Tensor| -> Result<Tensor> {
-        Ok(t.to_device(&candle_core::Device::Cpu)?.to_dtype(w.dtype())?)
+        Ok(t.to_device(&candle_core::Device::Cpu)?
+            .to_dtype(w.dtype())?)
     };
     let (wc, jc, gc, rc) = (cpu(w)?, cpu(j)?, cpu(g)?, cpu(&cert.metric)?);
     fn run<T: crate::kernels::Elem>(
@@ -209,7 +210,14 @@ fn certified_adjoint(
     ) -> Result<(Tensor, SolveStats)> {
         let samples = crate::kernels::with_slices::<T, _>(&ts, |s| {
             crate::solver::certified::adjoint_samples(
-                s[0], s[1], s[2], s[3], (bs, n), cert, cfg.tol, cfg.max_iter,
+                s[0],
+                s[1],
+                s[2],
+                s[3],
+                (bs, n),
+                cert,
+                cfg.tol,
+                cfg.max_iter,
             )
         })??;
         let mut stats = SolveStats::default();
@@ -223,7 +231,10 @@ fn certified_adjoint(
             stats.error_bound.push(sm.error_bound);
             stats.apriori_steps.push(sm.apriori);
         }
-        Ok((Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?, stats))
+        Ok((
+            Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?,
+            stats,
+        ))
     }
     let ts = [&wc, &jc, &gc, &rc];
     let (u, stats) = match w.dtype() {

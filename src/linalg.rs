@@ -267,12 +267,15 @@ fn eigen_all(a: &[f64], b: usize, n: usize) -> candle_core::Result<Vec<(Vec<f64>
         .map(|s| {
             let blk = &a[s * n * n..(s + 1) * n * n];
             let m = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (blk[i * n + j] + blk[j * n + i]));
-            let e = m
-                .self_adjoint_eigen(faer::Side::Lower)
-                .map_err(|e| candle_core::Error::Msg(format!("sym_fn: eigendecomposition: {e:?}")))?;
+            let e = m.self_adjoint_eigen(faer::Side::Lower).map_err(|e| {
+                candle_core::Error::Msg(format!("sym_fn: eigendecomposition: {e:?}"))
+            })?;
             let lam: Vec<f64> = (0..n).map(|i| e.S()[i]).collect();
             if !lam.iter().all(|&l| l > 0.0 && l.is_finite()) {
-                candle_core::bail!("sym_fn: the matrix of sample {s} is not positive definite (eigenvalues {:?})", &lam[..lam.len().min(3)]);
+                candle_core::bail!(
+                    "sym_fn: the matrix of sample {s} is not positive definite (eigenvalues {:?})",
+                    &lam[..lam.len().min(3)]
+                );
             }
             let u: Vec<f64> = (0..n * n).map(|k| e.U()[(k / n, k % n)]).collect();
             Ok((lam, u))

@@ -14,7 +14,9 @@ use contractive_deq::parameterization::{
     certificate_matrices, discrete_synaptic, synaptic_matrix, DiscreteFreeVariables, ParamConfig,
     Synaptic, TimeDomain,
 };
-use contractive_deq::solver::{solve, Contraction, Equilibrium, SampleStatus, SolverConfig, SolverKind};
+use contractive_deq::solver::{
+    solve, Contraction, Equilibrium, SampleStatus, SolverConfig, SolverKind,
+};
 use contractive_deq::{Activation, DiagonalMap};
 use faer::{MatRef, Side};
 
@@ -68,7 +70,12 @@ fn discrete_parameterization_certifies_300_random_cases_in_both_time_domains() {
                     .unwrap();
                 for i in 0..b {
                     assert!(
-                        holds(fr(Nonlinearity::Mone, Time::Discrete { rho }), &syn, i, 1e-9),
+                        holds(
+                            fr(Nonlinearity::Mone, Time::Discrete { rho }),
+                            &syn,
+                            i,
+                            1e-9
+                        ),
                         "fr_disc_mone fails: scale {scale}, n {n}, rho {rho}, sample {i}"
                     );
                     let c = (1.0 - rho * rho) / 2.0;
@@ -95,15 +102,30 @@ fn discrete_parameterization_fails_a_smaller_factor_and_bounds_w() {
     let rho = 0.9;
     let syn = discrete_synaptic(&free(7, 20, 8, 3.0), &discrete(rho, 2.0)).unwrap();
     let failing = (0..20)
-        .filter(|&i| !holds(fr(Nonlinearity::Mone, Time::Discrete { rho: 0.5 }), &syn, i, 1e-9))
+        .filter(|&i| {
+            !holds(
+                fr(Nonlinearity::Mone, Time::Discrete { rho: 0.5 }),
+                &syn,
+                i,
+                1e-9,
+            )
+        })
         .count();
-    assert!(failing > 0, "no sample is tighter than 0.5: the check cannot fail");
+    assert!(
+        failing > 0,
+        "no sample is tighter than 0.5: the check cannot fail"
+    );
     // ||W||_2 <= 2 rho cond(D) <= 2 rho e^{2 bound}, for huge free variables too.
     let syn = discrete_synaptic(&free(8, 10, 8, 1e4), &discrete(rho, 1.0)).unwrap();
     let w = syn.w.flatten_all().unwrap().to_vec1::<f64>().unwrap();
-    let fro = w.chunks(64).map(|c| c.iter().map(|v| v * v).sum::<f64>().sqrt());
+    let fro = w
+        .chunks(64)
+        .map(|c| c.iter().map(|v| v * v).sum::<f64>().sqrt());
     for f in fro {
-        assert!(f.is_finite() && f <= 8f64.sqrt() * 2.0 * rho * (2.0f64).exp() + 1e-9, "{f}");
+        assert!(
+            f.is_finite() && f <= 8f64.sqrt() * 2.0 * rho * (2.0f64).exp() + 1e-9,
+            "{f}"
+        );
     }
 }
 
@@ -134,12 +156,18 @@ fn p_norm(r: &Tensor, v: &Tensor) -> Vec<f64> {
 
 #[test]
 fn forward_iteration_converges_within_the_apriori_bound_and_its_error_is_below_the_bound() {
-    for (seed, &(n, rho, scale)) in [(4, 0.5, 1.0), (16, 0.9, 2.0), (32, 0.95, 3.0), (32, 0.9, 0.3)]
-        .iter()
-        .enumerate()
+    for (seed, &(n, rho, scale)) in [
+        (4, 0.5, 1.0),
+        (16, 0.9, 2.0),
+        (32, 0.95, 3.0),
+        (32, 0.9, 0.3),
+    ]
+    .iter()
+    .enumerate()
     {
         let b = 24;
-        let syn = discrete_synaptic(&free(seed as u64 + 40, b, n, scale), &discrete(rho, 2.0)).unwrap();
+        let syn =
+            discrete_synaptic(&free(seed as u64 + 40, b, n, scale), &discrete(rho, 2.0)).unwrap();
         let bias = randn(&mut rng(seed as u64 + 90), &[b, n], 2.0);
         let cert = Contraction::discrete(&syn, rho).unwrap();
         let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu)
@@ -161,7 +189,11 @@ fn forward_iteration_converges_within_the_apriori_bound_and_its_error_is_below_t
         let err = p_norm(&syn.r, &(&x - &xref).unwrap());
         let size = p_norm(&syn.r, &x);
         for i in 0..b {
-            assert_eq!(st.status[i], SampleStatus::Converged, "n {n} rho {rho} sample {i}");
+            assert_eq!(
+                st.status[i],
+                SampleStatus::Converged,
+                "n {n} rho {rho} sample {i}"
+            );
             assert!(st.error_bound[i] <= tol, "{}", st.error_bound[i]);
             // The certified bound holds against the true equilibrium.
             assert!(
@@ -179,10 +211,18 @@ fn forward_iteration_converges_within_the_apriori_bound_and_its_error_is_below_t
         }
         assert_eq!(st.over_apriori(), 0);
         // The tensor-op path follows the same rules.
-        let (xo, so) = contractive_deq::solver::solve_with_ops(&prob, &certified_cfg(tol, 10_000), None)
-            .unwrap();
+        let (xo, so) =
+            contractive_deq::solver::solve_with_ops(&prob, &certified_cfg(tol, 10_000), None)
+                .unwrap();
         assert_eq!(so.steps, st.steps);
-        let diff = (&xo - &x).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        let diff = (&xo - &x)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
         assert!(diff < 1e-10, "{diff}");
     }
 }
@@ -211,33 +251,47 @@ fn a_wrong_certificate_is_caught_by_the_reference() {
     let (xref, _) = solve(&prob, &reference, None).unwrap();
     let err = p_norm(&syn.r, &(&x - &xref).unwrap());
     let size = p_norm(&syn.r, &x);
-    let violated = (0..b).filter(|&i| err[i] > st.error_bound[i] * size[i] * 1.01).count();
+    let violated = (0..b)
+        .filter(|&i| err[i] > st.error_bound[i] * size[i] * 1.01)
+        .count();
     assert!(violated > 0, "a false factor went unnoticed");
 }
 
 #[test]
 fn certified_step_contracts_continuous_time_models() {
-    for (seed, &(n, c, scale)) in [(4, 0.3, 0.5), (8, 0.1, 1.0), (16, 0.05, 0.3)].iter().enumerate() {
+    for (seed, &(n, c, scale)) in [(4, 0.3, 0.5), (8, 0.1, 1.0), (16, 0.05, 0.3)]
+        .iter()
+        .enumerate()
+    {
         let b = 12;
         let cfg = ParamConfig {
             c,
             ..Default::default()
         };
-        let syn = synaptic_matrix(&free_vars(&mut rng(seed as u64 + 7), b, n, scale), &cfg).unwrap();
+        let syn =
+            synaptic_matrix(&free_vars(&mut rng(seed as u64 + 7), b, n, scale), &cfg).unwrap();
         let cert = Contraction::damped(&syn, c).unwrap();
         let bias = randn(&mut rng(seed as u64 + 70), &[b, n], 1.0);
         let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu).unwrap();
         // Random pairs of points: ||T x - T x'||_P <= gamma ||x - x'||_P.
         let mut r = rng(seed as u64 + 700);
         let step = Tensor::from_vec(cert.step.clone(), (b, 1), &Device::Cpu).unwrap();
-        let t = |x: &Tensor| (x + step.broadcast_mul(&(prob.map(x).unwrap() - x).unwrap()).unwrap()).unwrap();
+        let t = |x: &Tensor| {
+            (x + step
+                .broadcast_mul(&(prob.map(x).unwrap() - x).unwrap())
+                .unwrap())
+            .unwrap()
+        };
         for _ in 0..20 {
             let x = randn(&mut r, &[b, n], 3.0);
             let y = randn(&mut r, &[b, n], 3.0);
             let before = p_norm(&syn.r, &(&x - &y).unwrap());
             let after = p_norm(&syn.r, &(t(&x) - t(&y)).unwrap());
             for i in 0..b {
-                assert!(after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9), "sample {i}");
+                assert!(
+                    after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9),
+                    "sample {i}"
+                );
                 assert!(cert.factor[i] < 1.0 && cert.step[i] > 0.0);
             }
         }
@@ -254,12 +308,19 @@ fn a_certified_solve_without_a_certificate_is_an_error() {
     let w = Tensor::zeros((1, 2, 2), DType::F64, &Device::Cpu).unwrap();
     let b = Tensor::ones((1, 2), DType::F64, &Device::Cpu).unwrap();
     let prob = Equilibrium::new(w, b, Activation::Relu).unwrap();
-    let err = solve(&prob, &certified_cfg(1e-4, 10), None).unwrap_err().to_string();
+    let err = solve(&prob, &certified_cfg(1e-4, 10), None)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("certificate"), "{err}");
 }
 
 fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt().max(1e-12);
     num / den
 }
@@ -274,8 +335,19 @@ fn check_gradient(vars: &[Var], loss: impl Fn(&[Tensor]) -> Tensor, coords: usiz
     let h = 1e-6;
     let mut r = rng(99);
     for (vi, v) in vars.iter().enumerate() {
-        let g = grads.get(v).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
-        let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let g = grads
+            .get(v)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let base = v
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         for _ in 0..coords {
             let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
             let eval = |delta: f64| {
@@ -296,7 +368,10 @@ fn check_gradient(vars: &[Var], loss: impl Fn(&[Tensor]) -> Tensor, coords: usiz
 fn discrete_parameterization_gradient_matches_finite_differences() {
     let (b, n) = (3, 5);
     let f = free(11, b, n, 0.8);
-    let vars: Vec<Var> = [f.d, f.k, f.l].iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+    let vars: Vec<Var> = [f.d, f.k, f.l]
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
     let wts = randn(&mut rng(12), &[b, n, n], 1.0);
     let wtr = randn(&mut rng(13), &[b, n, n], 1.0);
     let cfg = discrete(0.9, 2.0);
@@ -347,7 +422,8 @@ fn certified_adjoint_gradient_matches_finite_differences() {
             .unwrap();
         let (xs, st) = solve(&prob, &tight, None).unwrap();
         assert_eq!(st.converged_fraction(), 1.0);
-        let op = ImplicitGrad::new(Activation::Relu, BackwardMode::Certified, tight).with_contraction(cert);
+        let op = ImplicitGrad::new(Activation::Relu, BackwardMode::Certified, tight)
+            .with_contraction(cert);
         let x = op.attach(&syn.w, &t[3], &xs).unwrap();
         (&x * &wts).unwrap().sum_all().unwrap()
     };
@@ -361,7 +437,9 @@ fn certified_adjoint_gradient_matches_finite_differences() {
 #[test]
 fn each_of_the_eight_certificates_fails_just_outside_its_set() {
     let (c, rho, delta) = (0.2, 0.7, 1e-3);
-    let grid: Vec<f64> = (0..4001).map(|k| 10f64.powf(-4.0 + 8.0 * k as f64 / 4000.0)).collect();
+    let grid: Vec<f64> = (0..4001)
+        .map(|k| 10f64.powf(-4.0 + 8.0 * k as f64 / 4000.0))
+        .collect();
     let holds_somewhere = |cert: Certificate, w: f64| {
         grid.iter().any(|&t| {
             cert.evaluate(
@@ -386,12 +464,21 @@ fn each_of_the_eight_certificates_fails_just_outside_its_set() {
                     (Nonlinearity::Cone, Time::Continuous { c }) => (1.0 - c, Some(c - 1.0)),
                     (Nonlinearity::Mone, Time::Continuous { c }) => (1.0 - c, None),
                 };
-                assert!(holds_somewhere(cert, upper - delta), "{cert:?} inside (upper)");
-                assert!(!holds_somewhere(cert, upper + delta), "{cert:?} outside (upper)");
+                assert!(
+                    holds_somewhere(cert, upper - delta),
+                    "{cert:?} inside (upper)"
+                );
+                assert!(
+                    !holds_somewhere(cert, upper + delta),
+                    "{cert:?} outside (upper)"
+                );
                 match lower {
                     Some(lo) => {
                         assert!(holds_somewhere(cert, lo + delta), "{cert:?} inside (lower)");
-                        assert!(!holds_somewhere(cert, lo - delta), "{cert:?} outside (lower)");
+                        assert!(
+                            !holds_somewhere(cert, lo - delta),
+                            "{cert:?} outside (lower)"
+                        );
                     }
                     // MONE, continuous: every negative w is in the set.
                     None => assert!(holds_somewhere(cert, -50.0), "{cert:?} w = -50"),
@@ -427,7 +514,9 @@ fn discrete_layer_fast_hypernetworks_match_the_tensor_ops_and_train() {
     )
     .unwrap();
     let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
-    assert!(names.iter().any(|k| k.starts_with("k.")) && !names.iter().any(|k| k.starts_with("y.")));
+    assert!(
+        names.iter().any(|k| k.starts_with("k.")) && !names.iter().any(|k| k.starts_with("y."))
+    );
     let u = randn(&mut rng(5), &[7, 10], 1.0);
     let mut grads = Vec::new();
     for layer in [&fast, &slow] {
@@ -437,11 +526,25 @@ fn discrete_layer_fast_hypernetworks_match_the_tensor_ops_and_train() {
         let g = out.x.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         let mut flat = Vec::new();
         for (_, v) in common::sorted_vars(&vm) {
-            flat.extend(g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap());
+            flat.extend(
+                g.get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap(),
+            );
         }
         grads.push((out.x, flat));
     }
-    let dx = (&grads[0].0 - &grads[1].0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    let dx = (&grads[0].0 - &grads[1].0)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
     assert!(dx < 1e-12, "{dx}");
     let e = rel_err(&grads[0].1, &grads[1].1);
     assert!(e < 1e-10, "{e}");

@@ -46,7 +46,13 @@ fn every_form_certifies_random_cases() {
                 let syn = synaptic_matrix(&free, &cfg).unwrap();
                 for i in 0..12 {
                     let rep = certify_sample(&syn, i, cfg.c).unwrap();
-                    assert!(rep.certified(1e-9), "{:?} {:?} n {n} scale {scale}: {}", cfg.s_form, cfg.p_form, rep.relative());
+                    assert!(
+                        rep.certified(1e-9),
+                        "{:?} {:?} n {n} scale {scale}: {}",
+                        cfg.s_form,
+                        cfg.p_form,
+                        rep.relative()
+                    );
                     count += 1;
                 }
                 // Sharp: a much larger rate fails somewhere.
@@ -60,17 +66,41 @@ fn every_form_certifies_random_cases() {
 #[test]
 fn the_normalized_s_is_a_strict_contraction_and_the_gram_r_squares_to_p() {
     let free = free_vars(&mut rng(3), 4, 6, 2.0);
-    let eye = Tensor::eye(6, candle_core::DType::F64, &Device::Cpu).unwrap().unsqueeze(0).unwrap().broadcast_as((4, 6, 6)).unwrap();
+    let eye = Tensor::eye(6, candle_core::DType::F64, &Device::Cpu)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap()
+        .broadcast_as((4, 6, 6))
+        .unwrap();
     let xtx = free.z.transpose(1, 2).unwrap().matmul(&free.z).unwrap();
-    let s = free.z.matmul(&sym_fn(&(&eye + &xtx).unwrap(), MatrixFunction::InvSqrt).unwrap()).unwrap();
+    let s = free
+        .z
+        .matmul(&sym_fn(&(&eye + &xtx).unwrap(), MatrixFunction::InvSqrt).unwrap())
+        .unwrap();
     // S^T S = X^T X (I + X^T X)^-1 < I.
     let sts = s.transpose(1, 2).unwrap().matmul(&s).unwrap();
-    let want = contractive_deq::linalg::batched_solve(&(&eye + &xtx).unwrap(), &xtx.contiguous().unwrap()).unwrap();
-    let d = (&sts - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    let want =
+        contractive_deq::linalg::batched_solve(&(&eye + &xtx).unwrap(), &xtx.contiguous().unwrap())
+            .unwrap();
+    let d = (&sts - &want)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
     assert!(d < 1e-10, "{d}");
     let p = (&xtx + (&eye * 1e-3).unwrap()).unwrap();
     let r = sym_fn(&p, MatrixFunction::Sqrt).unwrap();
-    let d = (r.matmul(&r).unwrap() - &p).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    let d = (r.matmul(&r).unwrap() - &p)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
     assert!(d < 1e-9, "{d}");
     // Not positive definite: an error, not a NaN.
     let neg = (&eye * -1.0).unwrap();
@@ -82,7 +112,12 @@ fn fd_check(vars: &[Var], loss: &dyn Fn(&[Tensor]) -> f64, grads: &[Vec<f64>]) -
     let (mut num, mut den) = (0.0f64, 0.0f64);
     let mut r = rng(17);
     for (vi, v) in vars.iter().enumerate() {
-        let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let base = v
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         for _ in 0..10 {
             let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
             let eval = |delta: f64| {
@@ -105,15 +140,25 @@ fn every_form_and_the_matrix_function_match_finite_differences() {
     let (b, n) = (2, 5);
     for cfg in forms() {
         let f = free_vars(&mut rng(5), b, n, 0.7);
-        let vars: Vec<Var> = [f.d, f.z, f.y, f.v].iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let vars: Vec<Var> = [f.d, f.z, f.y, f.v]
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
         let wts = randn(&mut rng(6), &[b, n, n], 1.0);
         let loss_t = |t: &[Tensor]| {
             let syn = synaptic_matrix_ops(
-                &FreeVariables { d: t[0].clone(), z: t[1].clone(), y: t[2].clone(), v: t[3].clone() },
+                &FreeVariables {
+                    d: t[0].clone(),
+                    z: t[1].clone(),
+                    y: t[2].clone(),
+                    v: t[3].clone(),
+                },
                 &cfg,
             )
             .unwrap();
-            ((&syn.w * &wts).unwrap().sum_all().unwrap() + (&syn.r * &wts).unwrap().sum_all().unwrap()).unwrap()
+            ((&syn.w * &wts).unwrap().sum_all().unwrap()
+                + (&syn.r * &wts).unwrap().sum_all().unwrap())
+            .unwrap()
         };
         let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let g = loss_t(&ts).backward().unwrap();
@@ -125,6 +170,11 @@ fn every_form_and_the_matrix_function_match_finite_differences() {
             })
             .collect();
         let e = fd_check(&vars, &|t| loss_t(t).to_scalar::<f64>().unwrap(), &grads);
-        assert!(e < 1e-5, "{:?} {:?}: relative error {e}", cfg.s_form, cfg.p_form);
+        assert!(
+            e < 1e-5,
+            "{:?} {:?}: relative error {e}",
+            cfg.s_form,
+            cfg.p_form
+        );
     }
 }

@@ -149,7 +149,10 @@ pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Res
     let q = diagonal(&free.d, cfg.diagonal)?;
     let qcol = q.unsqueeze(2)?; // diag(q) X scales rows
     let qinv_row = q.recip()?.unsqueeze(1)?; // X diag(q^-1) scales columns
-    let w = (qcol.broadcast_mul(&lt.matmul(&kt)?)?.broadcast_mul(&qinv_row)? * (2.0 * cfg.rho))?;
+    let w = (qcol
+        .broadcast_mul(&lt.matmul(&kt)?)?
+        .broadcast_mul(&qinv_row)?
+        * (2.0 * cfg.rho))?;
     let r = (kt.broadcast_mul(&qinv_row)? * std::f64::consts::SQRT_2)?;
     Ok(Synaptic { w, r, q })
 }

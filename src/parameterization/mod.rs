@@ -164,7 +164,9 @@ impl ParamConfig {
         match self.diagonal {
             DiagonalMap::Exp { bound } if !(bound > 0.0) => Err(Error::Config {
                 field: "diagonal.bound",
-                reason: format!("{bound} must be positive (inf: q = e^d unbounded, the paper's form)"),
+                reason: format!(
+                    "{bound} must be positive (inf: q = e^d unbounded, the paper's form)"
+                ),
             }),
             DiagonalMap::Clamped { floor } if !(floor > 0.0 && floor.is_finite()) => {
                 Err(Error::Config {
@@ -404,14 +406,18 @@ pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Sy
         SForm::Normalized => {
             // ||X (I + X^T X)^{-1/2}||_2 = max s / sqrt(1 + s^2) < 1 over X's singular values.
             let xtx = free.z.transpose(1, 2)?.matmul(&free.z)?;
-            free.z
-                .matmul(&crate::linalg::sym_fn(&(&eye + xtx)?, crate::linalg::MatrixFunction::InvSqrt)?)?
+            free.z.matmul(&crate::linalg::sym_fn(
+                &(&eye + xtx)?,
+                crate::linalg::MatrixFunction::InvSqrt,
+            )?)?
         }
     };
 
     let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
     let r = match cfg.p_form {
-        PForm::Gram => crate::linalg::sym_fn(&(vtv + &eps_eye)?, crate::linalg::MatrixFunction::Sqrt)?,
+        PForm::Gram => {
+            crate::linalg::sym_fn(&(vtv + &eps_eye)?, crate::linalg::MatrixFunction::Sqrt)?
+        }
         PForm::Square => {
             let vtv = if cfg.r_max.is_finite() {
                 // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.

@@ -396,8 +396,7 @@ pub(crate) fn adjoint_samples<T: Elem>(
                 // r^-T in f64 once: ||u||_{P^-1} = ||r^-T u||_2.
                 let rt = Mat::<f64>::from_fn(n, n, |i, k| rs[k * n + i].to_f64());
                 let lu = rt.partial_piv_lu();
-                let inv =
-                    faer::linalg::solvers::Solve::solve(&lu, &Mat::<f64>::identity(n, n));
+                let inv = faer::linalg::solvers::Solve::solve(&lu, &Mat::<f64>::identity(n, n));
                 if !inv.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
                     return Err(Error::NonFinite {
                         what: "certified adjoint: r^-T (P is singular)",
@@ -413,9 +412,7 @@ pub(crate) fn adjoint_samples<T: Elem>(
                     max_iter,
                     |u, out| {
                         // out = g + W^T (J u): (W^T v)_i = sum_k W_ki v_k.
-                        for i in 0..n {
-                            out[i] = gs[i];
-                        }
+                        out.copy_from_slice(gs);
                         for k in 0..n {
                             let v = js[k] * u[k];
                             let row = &ws[k * n..(k + 1) * n];

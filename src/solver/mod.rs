@@ -352,10 +352,13 @@ impl SolveStats {
 
     /// Largest certified error bound (NaN when a sample has none).
     pub fn max_error_bound(&self) -> f64 {
-        self.error_bound
-            .iter()
-            .copied()
-            .fold(0.0, |a, b| if a.is_nan() || b.is_nan() { f64::NAN } else { a.max(b) })
+        self.error_bound.iter().copied().fold(0.0, |a, b| {
+            if a.is_nan() || b.is_nan() {
+                f64::NAN
+            } else {
+                a.max(b)
+            }
+        })
     }
 
     /// Samples that took more iterations than their a-priori bound (0 for a correct
@@ -940,7 +943,10 @@ fn certified_with_ops(
     for k in 1..=cfg.max_iter {
         let fx = problem.map(&x)?;
         let next = (&x + step.broadcast_mul(&(&fx - &x)?)?)?;
-        let mask = col(&active.iter().map(|&a| if a { 1.0 } else { 0.0 }).collect::<Vec<_>>())?;
+        let mask = col(&active
+            .iter()
+            .map(|&a| if a { 1.0 } else { 0.0 })
+            .collect::<Vec<_>>())?;
         let d = (&next - &x)?.broadcast_mul(&mask)?;
         x = (&x + &d)?;
         let (delta, size) = (norms(&d)?, norms(&x)?);

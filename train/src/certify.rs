@@ -5,9 +5,11 @@
 
 use anyhow::{bail, Result};
 use candle_core::Device;
-use contractive_deq::certificates::{best_factor, best_rate, Certificate, Model, Nonlinearity, Time};
-use contractive_deq::parameterization::TimeDomain;
+use contractive_deq::certificates::{
+    best_factor, best_rate, Certificate, Model, Nonlinearity, Time,
+};
 use contractive_deq::model::{ImplicitClassifier, Mode};
+use contractive_deq::parameterization::TimeDomain;
 use contractive_deq_datasets::Batcher;
 use faer::MatRef;
 use serde::Serialize;
@@ -90,7 +92,8 @@ pub fn certify(
             "fr_disc_mone",
         ),
     };
-    let (mut eig, mut rates, mut steps, mut pcond) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut eig, mut rates, mut steps, mut pcond) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut failures = 0;
     'outer: for batch in batcher.epoch(0, 0, device) {
         let batch = batch?;
@@ -114,7 +117,9 @@ pub fn certify(
             let pe = pm
                 .self_adjoint_eigenvalues(faer::Side::Lower)
                 .map_err(|e| anyhow::anyhow!("eigenvalues of P: {e:?}"))?;
-            let (lo, hi) = pe.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
+            let (lo, hi) = pe
+                .iter()
+                .fold((f64::INFINITY, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
             let cond = if hi > 0.0 { lo / hi } else { f64::NAN };
             if !rep.certified(tol) || !(cond > 0.0) {
                 failures += 1;

@@ -130,13 +130,19 @@ impl TrainConfig {
                     .or_insert_with(|| toml::Value::Table(Default::default()));
             }
             node.as_table_mut()
-                .ok_or_else(|| anyhow::anyhow!("--set {set}: the parent of the key is not a table"))?
+                .ok_or_else(|| {
+                    anyhow::anyhow!("--set {set}: the parent of the key is not a table")
+                })?
                 .insert(path[path.len() - 1].to_string(), value);
             let text = toml::to_string(&root)?;
             // One line: the parser's excerpt of the generated text would point nowhere useful.
             toml::from_str::<TrainConfig>(&text).map_err(|e| {
                 let msg = e.to_string();
-                let last = msg.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+                let last = msg
+                    .lines()
+                    .rev()
+                    .find(|l| !l.trim().is_empty())
+                    .unwrap_or("");
                 anyhow::anyhow!("--set {set}: {}", last.trim())
             })?;
             Self::from_toml(&text, &format!("--set {set}"))?;

@@ -136,9 +136,11 @@ impl EvalReport {
             self.diverged,
             self.fallbacks
         );
-        if let (Some(e), Some(o), Some(a)) =
-            (self.max_error_bound, self.over_apriori, self.max_apriori_steps)
-        {
+        if let (Some(e), Some(o), Some(a)) = (
+            self.max_error_bound,
+            self.over_apriori,
+            self.max_apriori_steps,
+        ) {
             println!(
                 "certified      error <= {e:.1e} (relative, P-norm) on every sample; {o} above the a-priori iteration bound (largest bound {a})"
             );

@@ -213,11 +213,12 @@ pub fn study(
         ("implicit_iterative", GradientMode::ImplicitIterative),
         ("implicit_certified", GradientMode::ImplicitCertified),
     ] {
-        let adj = if mode == GradientMode::ImplicitIterative && adjoint.method == SolverKind::Certified {
-            generic_adjoint
-        } else {
-            adjoint
-        };
+        let adj =
+            if mode == GradientMode::ImplicitIterative && adjoint.method == SolverKind::Certified {
+                generic_adjoint
+            } else {
+                adjoint
+            };
         model.deq_mut().set_solvers(tight, Some(tight), mode, adj)?;
         let mut secs = 0.0;
         let mut flat = Vec::new();
