@@ -67,6 +67,23 @@ impl ClassifierConfig {
         if self.classes < 2 {
             return bad("classes", format!("{} must be at least 2", self.classes));
         }
+        // The largest tensors, in u128 so that no product wraps: an image, the feature layer
+        // (64 (s / 8)^2 x features), a hypernetwork's last layer (hidden x n^2).
+        let (s, n) = (self.image_size as u128, self.deq.n as u128);
+        let hidden = *self.deq.hidden.last().unwrap_or(&self.features) as u128;
+        const LIMIT: u128 = 1 << 30;
+        for (field, elems) in [
+            ("image_size", self.in_channels as u128 * s * s),
+            ("features", 64 * (s / 8) * (s / 8) * self.features as u128),
+            ("deq.n", (hidden + 1) * n * n),
+        ] {
+            if elems > LIMIT {
+                return bad(
+                    field,
+                    format!("a tensor of {elems} elements ({} GB in f32): at most {LIMIT}", elems * 4 / 1_000_000_000),
+                );
+            }
+        }
         self.deq.validate()
     }
 }

@@ -273,7 +273,8 @@ impl Optimizer {
     /// here: [`Self::grad_norm`] is not finite for them (the trainer stops on that).
     pub fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
         self.step += 1;
-        let t = self.step as i32;
+        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
+        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
         for i in 0..self.vars.len() {
             let var = &self.vars[i].1.clone();
             let Some(g) = grads.get(var.as_tensor()) else {
@@ -415,7 +416,8 @@ impl Optimizer {
             Ok(zeros)
         };
         let (m, v) = (state(&mut self.m[i])?, state(&mut self.v[i])?);
-        let t = self.step as i32;
+        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
+        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
         match self.cfg.rule() {
             Rule::Adam(Adam {
                 beta1,

@@ -44,8 +44,8 @@ impl Schedule {
                 if step_size == 0 {
                     return bad("schedule.step_size", "must be at least 1".into());
                 }
-                if !(gamma > 0.0) {
-                    return bad("schedule.gamma", format!("{gamma} must be positive"));
+                if !(gamma > 0.0 && gamma.is_finite()) {
+                    return bad("schedule.gamma", format!("{gamma} must be a positive number"));
                 }
             }
             Schedule::OneCycle {
@@ -53,8 +53,8 @@ impl Schedule {
                 peak_fraction,
                 final_lr,
             } => {
-                if !(max_lr > 0.0) {
-                    return bad("schedule.max_lr", format!("{max_lr} must be positive"));
+                if !(max_lr > 0.0 && max_lr.is_finite()) {
+                    return bad("schedule.max_lr", format!("{max_lr} must be a positive number"));
                 }
                 if !(peak_fraction > 0.0 && peak_fraction < 1.0) {
                     return bad(
@@ -62,12 +62,12 @@ impl Schedule {
                         format!("{peak_fraction} is outside (0, 1)"),
                     );
                 }
-                if !(final_lr > 0.0) {
-                    return bad("schedule.final_lr", format!("{final_lr} must be positive"));
+                if !(final_lr > 0.0 && final_lr.is_finite()) {
+                    return bad("schedule.final_lr", format!("{final_lr} must be a positive number"));
                 }
             }
             Schedule::Cosine { min_lr } => {
-                if !(min_lr >= 0.0) {
+                if !(min_lr >= 0.0 && min_lr.is_finite()) {
                     return bad("schedule.min_lr", format!("{min_lr} must be >= 0"));
                 }
             }

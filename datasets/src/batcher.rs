@@ -86,6 +86,26 @@ struct RawBatch {
 impl Batcher {
     /// Checks the settings against the set.
     pub fn new(set: Arc<ImageSet>, cfg: BatcherConfig) -> Result<Self> {
+        let per_image = set
+            .channels
+            .checked_mul(set.height)
+            .and_then(|v| v.checked_mul(set.width));
+        match per_image {
+            Some(p) if p > 0 && Some(set.pixels.len()) == p.checked_mul(set.len()) => {}
+            _ => {
+                return Err(DataError::Config {
+                    field: "image set",
+                    reason: format!(
+                        "{} images of {}x{}x{} do not fit {} pixel bytes (empty sizes are not images)",
+                        set.len(),
+                        set.channels,
+                        set.height,
+                        set.width,
+                        set.pixels.len()
+                    ),
+                })
+            }
+        }
         if cfg.batch_size == 0 {
             return Err(DataError::Config {
                 field: "batch_size",
@@ -231,7 +251,7 @@ impl Batcher {
         let (tx, rx) = sync_channel(self.cfg.prefetch.max(1));
         let me = self.clone();
         let total = self.num_batches();
-        std::thread::spawn(move || {
+        let handle = std::thread::spawn(move || {
             let order = me.order(epoch);
             for i in start..total {
                 if tx.send(me.prepare(epoch, &order, i)).is_err() {
@@ -243,6 +263,9 @@ impl Batcher {
             rx,
             batcher: self.clone(),
             device: device.clone(),
+            handle: Some(handle),
+            expected: total.saturating_sub(start),
+            received: 0,
         }
     }
 }
@@ -252,12 +275,90 @@ pub struct EpochIter {
     rx: Receiver<RawBatch>,
     batcher: Batcher,
     device: Device,
+    /// The producer, joined when the channel closes, so that its panic becomes an error.
+    handle: Option<std::thread::JoinHandle<()>>,
+    expected: usize,
+    received: usize,
 }
 
 impl Iterator for EpochIter {
     type Item = Result<Batch>;
     fn next(&mut self) -> Option<Self::Item> {
-        let raw = self.rx.recv().ok()?;
-        Some(self.batcher.to_batch(raw, &self.device))
+        match self.rx.recv() {
+            Ok(raw) => {
+                self.received += 1;
+                Some(self.batcher.to_batch(raw, &self.device))
+            }
+            Err(_) => {
+                // The channel closed: the end of the epoch only if every batch came.
+                let joined = self.handle.take().map(|h| h.join());
+                if self.received == self.expected {
+                    return None;
+                }
+                if joined.is_none() {
+                    return None; // the error was reported already
+                }
+                let reason = match joined {
+                    Some(Err(panic)) => panic
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_else(|| "the thread panicked".into()),
+                    _ => "the thread stopped early".into(),
+                };
+                Some(Err(DataError::Producer {
+                    received: self.received,
+                    expected: self.expected,
+                    reason,
+                }))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set(pixels: usize) -> Arc<ImageSet> {
+        Arc::new(ImageSet {
+            pixels: vec![0; pixels],
+            labels: vec![0; 8],
+            channels: 1,
+            height: 2,
+            width: 2,
+            classes: vec!["a".into()],
+        })
+    }
+
+    fn cfg() -> BatcherConfig {
+        BatcherConfig {
+            batch_size: 2,
+            mean: vec![0.0],
+            std: vec![1.0],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_panic_in_the_producer_is_an_error_not_the_end_of_the_epoch() {
+        // Built around `new`'s check: 8 images of 4 pixels with only 20 bytes.
+        let b = Batcher { set: set(20), cfg: cfg() };
+        let items: Vec<_> = b.epoch(0, 0, &Device::Cpu).collect();
+        let errors: Vec<String> = items
+            .iter()
+            .filter_map(|r| r.as_ref().err().map(|e| e.to_string()))
+            .collect();
+        assert_eq!(errors.len(), 1, "{errors:?}");
+        assert!(errors[0].contains("of 4 batches"), "{}", errors[0]);
+        // A consistent set gives every batch and then ends.
+        let b = Batcher::new(set(32), cfg()).unwrap();
+        let items: Vec<_> = b.epoch(0, 1, &Device::Cpu).collect();
+        assert_eq!(items.len(), 3);
+        assert!(items.iter().all(|r| r.is_ok()));
+        // And `new` refuses the inconsistent or empty set.
+        assert!(Batcher::new(set(20), cfg()).is_err());
+        let empty = Arc::new(ImageSet { height: 0, pixels: vec![], ..(*set(0)).clone() });
+        assert!(Batcher::new(empty, cfg()).is_err());
     }
 }

@@ -37,6 +37,16 @@ pub enum DataError {
         /// Why.
         reason: String,
     },
+    /// The background thread that prepares batches stopped before the epoch's end.
+    #[error("batch preparation failed after {received} of {expected} batches: {reason}")]
+    Producer {
+        /// Batches received.
+        received: usize,
+        /// Batches the epoch has.
+        expected: usize,
+        /// The thread's panic message, or why it stopped.
+        reason: String,
+    },
     /// An error from candle while building tensors.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

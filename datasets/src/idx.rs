@@ -65,6 +65,12 @@ pub fn parse_idx(bytes: &[u8], name: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
     let dims: Vec<usize> = (0..ndim)
         .map(|i| be_u32(bytes, 4 + 4 * i) as usize)
         .collect();
+    if let Some(i) = dims.iter().position(|&d| d == 0) {
+        return Err(DataError::format(
+            name,
+            format!("IDX dimension {i} of {dims:?} is zero: no data"),
+        ));
+    }
     let count = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
     let count = count
         .ok_or_else(|| DataError::format(name, format!("IDX dimensions {dims:?} overflow")))?;

@@ -48,6 +48,10 @@ fn idx_errors() {
     )
     .contains("overflow"));
 
+    // A zero dimension is no data set (it used to parse and panic later, in the batcher).
+    let e = message(idx::parse_idx(&idx_bytes(&[256, 0, 28], &[]), p).unwrap_err());
+    assert!(e.contains("x.idx") && e.contains("zero"), "{e}");
+
     let dir = tempfile::tempdir().unwrap();
     let (im, lb) = (dir.path().join("i"), dir.path().join("l"));
     write(&im, &idx_bytes(&[3, 2, 2], &[0; 12]));

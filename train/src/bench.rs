@@ -68,6 +68,9 @@ pub fn bench(
         .epoch(0, 0, &device)
         .take(need.min(batcher.num_batches()))
         .collect::<Result<_, _>>()?;
+    if batches.is_empty() {
+        anyhow::bail!("bench: the training set gives no batch (0 images, or fewer than one batch with drop_last): nothing to measure");
+    }
     let bs = cfg.train.batch_size;
     let mut split_tot: Vec<(String, f64)> = Vec::new();
     let mut measured = 0usize;

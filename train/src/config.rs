@@ -168,6 +168,14 @@ impl TrainConfig {
         if self.train.batch_size == 0 {
             bail!("invalid value for `train.batch_size`: must be at least 1");
         }
+        for (field, v) in [
+            ("data.train_limit", self.data.train_limit),
+            ("data.test_limit", self.data.test_limit),
+        ] {
+            if v == Some(0) {
+                bail!("invalid value for `{field}`: 0 images (leave it out to use all)");
+            }
+        }
         if let Some(c) = self.train.grad_clip {
             if !(c > 0.0) {
                 bail!("invalid value for `train.grad_clip`: {c} must be positive");

@@ -77,6 +77,14 @@ fn config_errors_name_the_key_and_exit_nonzero() {
             base.replace("mean = [0.1307]", "mean = [0.1, 0.2]"),
             "data.mean",
         ),
+        (base.replace("gamma = 0.5", "gamma = inf"), "schedule.gamma"),
+        (base.replace("train_limit = 2048", "train_limit = 0"), "data.train_limit"),
+        (base.replace("image_size = 32", "image_size = 4294967296"), "image_size"),
+        (base.replace("n = 32\n", "n = 200000\n"), "deq.n"),
+        (
+            base.replace("kind = \"step\"\nstep_size = 10\ngamma = 0.5", "kind = \"one_cycle\"\nmax_lr = inf\npeak_fraction = 0.5\nfinal_lr = 1e-4"),
+            "schedule.max_lr",
+        ),
     ] {
         assert_ne!(edit, base, "the edit for {needle} must change the config");
         let p = dir.path().join("bad.toml");
