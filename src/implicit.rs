@@ -87,11 +87,11 @@ impl ImplicitGrad {
         let z = (w.matmul(&xstar.unsqueeze(2)?)?.squeeze(2)? + b)?;
         let j = self.activation.derivative(&z)?;
         // (W^T J)_{ik} = W_{ki} J_k: scale the columns of W^T.
-        let wtj = w.transpose(1, 2)?.broadcast_mul(&j.unsqueeze(1)?)?;
+        let wtj = || w.transpose(1, 2)?.broadcast_mul(&j.unsqueeze(1)?);
         let u = match self.mode {
             BackwardMode::Direct => {
                 let (bs, n) = (j.dims()[0], j.dims()[1]);
-                let a = (batched_eye(bs, n, w.dtype(), w.device())? - wtj)?;
+                let a = (batched_eye(bs, n, w.dtype(), w.device())? - wtj()?)?;
                 batched_solve(&a, &g.unsqueeze(2)?.contiguous()?)?.squeeze(2)?
             }
             BackwardMode::Certified => {
@@ -106,7 +106,7 @@ impl ImplicitGrad {
                 u
             }
             BackwardMode::Iterative => {
-                let prob = Equilibrium::new(wtj, g.clone(), Activation::Identity)?;
+                let prob = Equilibrium::new(wtj()?, g.clone(), Activation::Identity)?;
                 let (u, stats) = solve(&prob, &self.adjoint, None)?;
                 if let Ok(mut t) = self.telemetry.lock() {
                     *t = Some(stats);

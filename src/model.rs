@@ -80,7 +80,10 @@ impl ClassifierConfig {
             if elems > LIMIT {
                 return bad(
                     field,
-                    format!("a tensor of {elems} elements ({} GB in f32): at most {LIMIT}", elems * 4 / 1_000_000_000),
+                    format!(
+                        "a tensor of {elems} elements ({} GB in f32): at most {LIMIT}",
+                        elems * 4 / 1_000_000_000
+                    ),
                 );
             }
         }

@@ -45,7 +45,10 @@ impl Schedule {
                     return bad("schedule.step_size", "must be at least 1".into());
                 }
                 if !(gamma > 0.0 && gamma.is_finite()) {
-                    return bad("schedule.gamma", format!("{gamma} must be a positive number"));
+                    return bad(
+                        "schedule.gamma",
+                        format!("{gamma} must be a positive number"),
+                    );
                 }
             }
             Schedule::OneCycle {
@@ -54,7 +57,10 @@ impl Schedule {
                 final_lr,
             } => {
                 if !(max_lr > 0.0 && max_lr.is_finite()) {
-                    return bad("schedule.max_lr", format!("{max_lr} must be a positive number"));
+                    return bad(
+                        "schedule.max_lr",
+                        format!("{max_lr} must be a positive number"),
+                    );
                 }
                 if !(peak_fraction > 0.0 && peak_fraction < 1.0) {
                     return bad(
@@ -63,7 +69,10 @@ impl Schedule {
                     );
                 }
                 if !(final_lr > 0.0 && final_lr.is_finite()) {
-                    return bad("schedule.final_lr", format!("{final_lr} must be a positive number"));
+                    return bad(
+                        "schedule.final_lr",
+                        format!("{final_lr} must be a positive number"),
+                    );
                 }
             }
             Schedule::Cosine { min_lr } => {

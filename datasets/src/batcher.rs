@@ -92,19 +92,17 @@ impl Batcher {
             .and_then(|v| v.checked_mul(set.width));
         match per_image {
             Some(p) if p > 0 && Some(set.pixels.len()) == p.checked_mul(set.len()) => {}
-            _ => {
-                return Err(DataError::Config {
-                    field: "image set",
-                    reason: format!(
-                        "{} images of {}x{}x{} do not fit {} pixel bytes (empty sizes are not images)",
-                        set.len(),
-                        set.channels,
-                        set.height,
-                        set.width,
-                        set.pixels.len()
-                    ),
-                })
-            }
+            _ => return Err(DataError::Config {
+                field: "image set",
+                reason: format!(
+                    "{} images of {}x{}x{} do not fit {} pixel bytes (empty sizes are not images)",
+                    set.len(),
+                    set.channels,
+                    set.height,
+                    set.width,
+                    set.pixels.len()
+                ),
+            }),
         }
         if cfg.batch_size == 0 {
             return Err(DataError::Config {
@@ -343,7 +341,10 @@ mod tests {
     #[test]
     fn a_panic_in_the_producer_is_an_error_not_the_end_of_the_epoch() {
         // Built around `new`'s check: 8 images of 4 pixels with only 20 bytes.
-        let b = Batcher { set: set(20), cfg: cfg() };
+        let b = Batcher {
+            set: set(20),
+            cfg: cfg(),
+        };
         let items: Vec<_> = b.epoch(0, 0, &Device::Cpu).collect();
         let errors: Vec<String> = items
             .iter()
@@ -358,7 +359,11 @@ mod tests {
         assert!(items.iter().all(|r| r.is_ok()));
         // And `new` refuses the inconsistent or empty set.
         assert!(Batcher::new(set(20), cfg()).is_err());
-        let empty = Arc::new(ImageSet { height: 0, pixels: vec![], ..(*set(0)).clone() });
+        let empty = Arc::new(ImageSet {
+            height: 0,
+            pixels: vec![],
+            ..(*set(0)).clone()
+        });
         assert!(Batcher::new(empty, cfg()).is_err());
     }
 }

@@ -309,6 +309,16 @@ fn iterate<T: Elem>(
     out
 }
 
+crate::kernels::multiversion! {
+    /// inv = r^-T (row-major n x n); `t` (n) and `piv` (n) are scratch. Compiled for AVX2 +
+    /// FMA where the CPU has them (the elimination's fused multiply-adds are otherwise
+    /// library calls).
+    fn inverse_transpose<T>(inv: &mut [T], r: &[T], t: &mut [T], piv: &mut [usize], n: usize) {
+        crate::small::transpose(inv, r, n);
+        crate::small::invert(inv, t, piv, n);
+    }
+}
+
 /// ||r v||_2 in f64, r row-major n x n.
 fn metric_norm<T: Elem>(r: &[T], v: &[T]) -> f64 {
     let n = v.len();
@@ -393,16 +403,15 @@ pub(crate) fn adjoint_samples<T: Elem>(
                     &g[s * n..(s + 1) * n],
                     &r[s * n * n..(s + 1) * n * n],
                 );
-                // r^-T in f64 once: ||u||_{P^-1} = ||r^-T u||_2.
-                let rt = Mat::<f64>::from_fn(n, n, |i, k| rs[k * n + i].to_f64());
-                let lu = rt.partial_piv_lu();
-                let inv = faer::linalg::solvers::Solve::solve(&lu, &Mat::<f64>::identity(n, n));
-                if !inv.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+                // r^-T once: ||u||_{P^-1} = ||r^-T u||_2 (Gauss-Jordan with partial pivoting).
+                let mut inv = vec![T::ZERO; n * n];
+                let (mut t, mut piv) = (vec![T::ZERO; n], vec![0usize; n]);
+                inverse_transpose(&mut inv, rs, &mut t, &mut piv, n);
+                if !inv.iter().all(|v| v.to_f64().is_finite()) {
                     return Err(Error::NonFinite {
                         what: "certified adjoint: r^-T (P is singular)",
                     });
                 }
-                let inv: Vec<f64> = (0..n * n).map(|e| inv[(e / n, e % n)]).collect();
                 let mut u = gs.to_vec();
                 Ok(iterate(
                     &mut u,
@@ -421,14 +430,7 @@ pub(crate) fn adjoint_samples<T: Elem>(
                             }
                         }
                     },
-                    |v| {
-                        let mut s = 0.0f64;
-                        for i in 0..n {
-                            let y: f64 = (0..n).map(|k| inv[i * n + k] * v[k].to_f64()).sum();
-                            s += y * y;
-                        }
-                        s.sqrt()
-                    },
+                    |v| metric_norm(&inv, v),
                     fu,
                     d,
                 ))

@@ -81,7 +81,9 @@ pub fn evaluate(
     }
     let secs = t.elapsed().as_secs_f64();
     if n == 0 {
-        anyhow::bail!("evaluation on 0 samples (an empty test set?): an accuracy of nothing is not a result");
+        anyhow::bail!(
+            "evaluation on 0 samples (an empty test set?): an accuracy of nothing is not a result"
+        );
     }
     let correct: usize = (0..k).map(|i| confusion[i][i]).sum();
     let per_class = (0..k)

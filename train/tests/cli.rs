@@ -78,11 +78,20 @@ fn config_errors_name_the_key_and_exit_nonzero() {
             "data.mean",
         ),
         (base.replace("gamma = 0.5", "gamma = inf"), "schedule.gamma"),
-        (base.replace("train_limit = 2048", "train_limit = 0"), "data.train_limit"),
-        (base.replace("image_size = 32", "image_size = 4294967296"), "image_size"),
+        (
+            base.replace("train_limit = 2048", "train_limit = 0"),
+            "data.train_limit",
+        ),
+        (
+            base.replace("image_size = 32", "image_size = 4294967296"),
+            "image_size",
+        ),
         (base.replace("n = 32\n", "n = 200000\n"), "deq.n"),
         (
-            base.replace("kind = \"step\"\nstep_size = 10\ngamma = 0.5", "kind = \"one_cycle\"\nmax_lr = inf\npeak_fraction = 0.5\nfinal_lr = 1e-4"),
+            base.replace(
+                "kind = \"step\"\nstep_size = 10\ngamma = 0.5",
+                "kind = \"one_cycle\"\nmax_lr = inf\npeak_fraction = 0.5\nfinal_lr = 1e-4",
+            ),
             "schedule.max_lr",
         ),
     ] {
