@@ -374,6 +374,43 @@ impl Optimizer {
         Ok(out)
     }
 
+    /// [`Self::load_state`] for an exact resume: after `step` > 0 updates, every variable
+    /// must have each state its rule keeps (Adam: m and v; SGD with momentum: m), and no
+    /// tensor may name something else, so that a truncated or foreign optimizer file is an
+    /// error instead of moments silently reset to zero.
+    pub fn load_state_exact(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {
+        let needs: &[&str] = match self.cfg.rule() {
+            Rule::Adam(_) => &["m", "v"],
+            Rule::Sgd { momentum, .. } if momentum != 0.0 => &["m"],
+            Rule::Sgd { .. } => &[],
+        };
+        let mut expected = std::collections::HashSet::new();
+        for (name, _) in &self.vars {
+            for p in needs {
+                expected.insert(format!("{p}.{name}"));
+            }
+        }
+        if let Some(k) = state.keys().find(|k| !expected.contains(*k)) {
+            return Err(Error::Config {
+                field: "optimizer state",
+                reason: format!(
+                    "holds `{k}`, which this optimizer and model do not have (another run's file?)"
+                ),
+            });
+        }
+        if step > 0 {
+            if let Some(k) = expected.iter().find(|k| !state.contains_key(*k)) {
+                return Err(Error::Config {
+                    field: "optimizer state",
+                    reason: format!(
+                        "`{k}` is missing after {step} steps: resuming would reset it to zero"
+                    ),
+                });
+            }
+        }
+        self.load_state(state, step)
+    }
+
     /// Restores a state saved by [`Self::state`] with its step count; every tensor must match
     /// a variable's shape.
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {

@@ -92,9 +92,10 @@ impl Batcher {
             .and_then(|v| v.checked_mul(set.width));
         match per_image {
             Some(p) if p > 0 && Some(set.pixels.len()) == p.checked_mul(set.len()) => {}
-            _ => return Err(DataError::Config {
-                field: "image set",
-                reason: format!(
+            _ => {
+                return Err(DataError::Config {
+                    field: "image set",
+                    reason: format!(
                     "{} images of {}x{}x{} do not fit {} pixel bytes (empty sizes are not images)",
                     set.len(),
                     set.channels,
@@ -102,7 +103,8 @@ impl Batcher {
                     set.width,
                     set.pixels.len()
                 ),
-            }),
+                })
+            }
         }
         if cfg.batch_size == 0 {
             return Err(DataError::Config {

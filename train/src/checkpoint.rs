@@ -101,7 +101,7 @@ pub struct Loaded {
     pub config: TrainConfig,
     /// The run state.
     pub state: RunState,
-    /// The optimizer state tensors.
+    /// The optimizer state: empty from [`load`] ([`load_optimizer`] reads it for a resume).
     pub optimizer: HashMap<String, Tensor>,
 }
 
@@ -180,20 +180,27 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
     let state: RunState =
         serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
             .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
-    let opt_path = dir.join("optimizer.safetensors");
-    let optimizer = if opt_path.is_file() {
-        candle_core::safetensors::load(&opt_path, device)
-            .with_context(|| format!("checkpoint {}: corrupt optimizer state", dir.display()))?
-    } else {
-        HashMap::new()
-    };
     Ok(Loaded {
         varmap,
         model,
         config,
         state,
-        optimizer,
+        optimizer: HashMap::new(),
     })
+}
+
+/// The optimizer state of a checkpoint folder, which only a resume needs (`eval`, `predict`
+/// and `certify` do not read it): a missing or corrupt file is an error.
+pub fn load_optimizer(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let opt_path = resolve(path).join("optimizer.safetensors");
+    if !opt_path.is_file() {
+        bail!(
+            "checkpoint {}: optimizer.safetensors is missing (an exact resume needs it)",
+            path.display()
+        );
+    }
+    candle_core::safetensors::load(&opt_path, device)
+        .with_context(|| format!("checkpoint {}: corrupt optimizer state", path.display()))
 }
 
 /// The same model in f64 (its weights converted): what `cdeq certify` checks, so that the

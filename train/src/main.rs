@@ -95,6 +95,10 @@ struct TrainArgs {
     /// Do not draw PNG plots.
     #[arg(long)]
     no_plots: bool,
+    /// Start a fresh run in --out even if it holds another run's checkpoints or metrics
+    /// (they are deleted first); without it such a folder is refused.
+    #[arg(long, conflicts_with = "resume")]
+    force: bool,
     /// Override one config value, KEY=VALUE with KEY a dotted path as in the TOML file
     /// (e.g. --set model.deq.param.rho=0.5 --set 'model.deq.solver.method="anderson"');
     /// repeatable, checked like the file, recorded in the run's config.toml.
@@ -201,8 +205,27 @@ fn load_checkpoint(
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(a) => {
+            if a.resume && !a.set.is_empty() {
+                bail!("--set with --resume: a resumed run keeps the config saved in its checkpoint (only --epochs may change)");
+            }
             let mut cfg = match (&a.config, a.resume) {
-                (Some(p), _) => TrainConfig::load(p)?,
+                (Some(p), true) => {
+                    // The checkpoint's config is the run's: a different file is refused
+                    // rather than silently ignored (only the epochs may change).
+                    let mine = TrainConfig::load(p)?.with_overrides(&a.set)?;
+                    let theirs = checkpoint::load(&a.out.join("last"), &Device::Cpu)?.config;
+                    let mut same = mine.clone();
+                    same.train.epochs = theirs.train.epochs;
+                    if same != theirs {
+                        bail!(
+                            "--resume continues with the config saved in {}; {} differs from it (beyond train.epochs): drop --config to resume, or start a new run",
+                            a.out.join("last/config.toml").display(),
+                            p.display()
+                        );
+                    }
+                    mine
+                }
+                (Some(p), false) => TrainConfig::load(p)?,
                 (None, true) => checkpoint::load(&a.out.join("last"), &Device::Cpu)?.config,
                 (None, false) => {
                     bail!("--config is required (or --resume with --out of an existing run)")
@@ -222,6 +245,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume: a.resume,
                 max_steps: a.max_steps,
                 plots: !a.no_plots,
+                force: a.force,
             };
             let state = train::train(cfg, &opts)?;
             eprintln!(

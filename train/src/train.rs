@@ -28,7 +28,22 @@ pub struct TrainOptions {
     pub max_steps: Option<u64>,
     /// Draw plots after each epoch.
     pub plots: bool,
+    /// Start a fresh run even if `out` holds another run's files (they are deleted first).
+    pub force: bool,
 }
+
+/// The files of a run in its folder, which a fresh run would overwrite.
+const RUN_FILES: &[&str] = &[
+    "last",
+    "best",
+    "metrics.jsonl",
+    ".last.tmp",
+    ".last.old",
+    ".best.tmp",
+    ".best.old",
+    "curves.png",
+    "predictions.png",
+];
 
 fn dropout_seed(seed: u64, step: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.wrapping_mul(0xD1B5_4A32_D192_ED03)
@@ -87,14 +102,31 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         if cfg.train.epochs != c.train.epochs {
             c.train.epochs = cfg.train.epochs;
         }
-        (c, l.varmap, l.model, l.state, l.optimizer)
+        let opt = checkpoint::load_optimizer(&last, &device)?;
+        (c, l.varmap, l.model, l.state, opt)
     } else {
-        if last.exists() {
-            bail!(
-                "{} already holds a run (found {}); pass --resume to continue it or choose another --out",
-                opts.out.display(),
-                last.display()
-            );
+        let found: Vec<&str> = RUN_FILES
+            .iter()
+            .copied()
+            .filter(|f| opts.out.join(f).exists())
+            .collect();
+        if !found.is_empty() {
+            if !opts.force {
+                bail!(
+                    "{} already holds a run ({}); pass --resume to continue it, --force to replace it, or choose another --out",
+                    opts.out.display(),
+                    found.join(", ")
+                );
+            }
+            for f in found {
+                let p = opts.out.join(f);
+                let r = if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                } else {
+                    std::fs::remove_file(&p)
+                };
+                r.with_context(|| format!("--force: cannot remove {}", p.display()))?;
+            }
         }
         let (varmap, model) = checkpoint::build(&cfg, &device)?;
         seeded_init(&varmap, cfg.seed, &cfg.model)?;
@@ -113,7 +145,8 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         (cfg, varmap, model, state, Default::default())
     };
     let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
-    opt.load_state(&opt_state, state.step)?;
+    opt.load_state_exact(&opt_state, state.step)
+        .with_context(|| format!("--resume from {}", last.display()))?;
 
     let split = data::load_split(&cfg, opts.data_dir.as_deref())?;
     state.classes = split.train.classes.clone();

@@ -676,3 +676,115 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
         assert_eq!(e.trim().lines().count(), 1, "one line: {e}");
     }
 }
+
+/// A fresh run never overwrites another run's files unless told to, a resume refuses a
+/// different config and a corrupt optimizer file, and eval does not need the optimizer file.
+#[test]
+fn run_folders_are_protected_and_resume_is_exact_or_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let data = mnist();
+    let out = dir.path().join("run");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("metrics.jsonl"), "{\"epoch\": 1}\n").unwrap();
+    let o = train_tiny(&cfg, &out);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("metrics.jsonl") && e.contains("--force"),
+        "{e}"
+    );
+    let kept = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(kept, "{\"epoch\": 1}\n");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+        "--no-plots",
+        "--max-steps",
+        "3",
+        "--force",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("last/state.json").is_file());
+    // A best/ alone is protected too.
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(other.join("best")).unwrap();
+    let o = train_tiny(&cfg, &other);
+    assert!(
+        !o.status.success() && stderr(&o).contains("best"),
+        "{}",
+        stderr(&o)
+    );
+    // --resume with a different config is refused, naming the saved one; --set too.
+    let changed = dir.path().join("changed.toml");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("lr = 1e-3", "lr = 2e-3");
+    std::fs::write(&changed, text).unwrap();
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--config",
+        s(&changed),
+        "--out",
+        s(&out),
+        "--data-dir",
+        s(&data),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("config.toml"),
+        "{}",
+        stderr(&o)
+    );
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--out",
+        s(&out),
+        "--set",
+        "optimizer.lr=2e-3",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--set"),
+        "{}",
+        stderr(&o)
+    );
+    // A corrupt optimizer file: resume refuses, eval does not care.
+    std::fs::write(out.join("last/optimizer.safetensors"), b"not safetensors").unwrap();
+    let resume = [
+        "train",
+        "--resume",
+        "--out",
+        s(&out),
+        "--data-dir",
+        s(&data),
+        "--no-plots",
+    ];
+    let o = cdeq(&resume);
+    assert!(
+        !o.status.success() && stderr(&o).contains("optimizer"),
+        "{}",
+        stderr(&o)
+    );
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&out.join("last")),
+        "--data-dir",
+        s(&data),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // An optimizer file without the moments: refused, not reset to zero.
+    let empty: std::collections::HashMap<String, candle_core::Tensor> = Default::default();
+    candle_core::safetensors::save(&empty, out.join("last/optimizer.safetensors")).unwrap();
+    let o = cdeq(&resume);
+    assert!(
+        !o.status.success() && stderr(&o).contains("missing"),
+        "{}",
+        stderr(&o)
+    );
+}
