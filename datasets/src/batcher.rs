@@ -291,15 +291,13 @@ impl Iterator for EpochIter {
             }
             Err(_) => {
                 // The channel closed: the end of the epoch only if every batch came.
-                let joined = self.handle.take().map(|h| h.join());
+                // None when the error was reported already.
+                let joined = self.handle.take().map(|h| h.join())?;
                 if self.received == self.expected {
                     return None;
                 }
-                if joined.is_none() {
-                    return None; // the error was reported already
-                }
                 let reason = match joined {
-                    Some(Err(panic)) => panic
+                    Err(panic) => panic
                         .downcast_ref::<String>()
                         .cloned()
                         .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
