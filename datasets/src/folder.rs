@@ -45,8 +45,25 @@ pub fn class_names(dir: &Path) -> Result<Vec<String>> {
 
 /// Decodes one image file into CHW bytes with `channels` (1 or 3) channels.
 pub fn decode(path: &Path, channels: usize) -> Result<(usize, usize, Vec<u8>)> {
+    decode_converting(path, channels).map(|(h, w, v, _)| (h, w, v))
+}
+
+/// [`decode`], also returning the file's own channel count when it differed from `channels`
+/// (a colour image converted to grey, or grey or RGBA to RGB).
+pub fn decode_converting(
+    path: &Path,
+    channels: usize,
+) -> Result<(usize, usize, Vec<u8>, Option<usize>)> {
+    if channels != 1 && channels != 3 {
+        return Err(DataError::Config {
+            field: "channels",
+            reason: format!("images are decoded to 1 (grey) or 3 (RGB) channels, not {channels}"),
+        });
+    }
     let img =
         image::open(path).map_err(|e| DataError::format(path, format!("does not decode: {e}")))?;
+    let own = img.color().channel_count() as usize;
+    let converted = (own != channels).then_some(own);
     let (w, h) = (img.width() as usize, img.height() as usize);
     let hwc: Vec<u8> = if channels == 1 {
         img.into_luma8().into_raw()
@@ -59,7 +76,7 @@ pub fn decode(path: &Path, channels: usize) -> Result<(usize, usize, Vec<u8>)> {
             chw[c * h * w + i] = hwc[i * channels + c];
         }
     }
-    Ok((h, w, chw))
+    Ok((h, w, chw, converted))
 }
 
 /// Reads `dir/<class>/*` with the given class list (labels are indices into it).

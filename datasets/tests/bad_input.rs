@@ -167,6 +167,19 @@ fn image_folder_errors() {
     png(&root.join("test/z/0.png"), 4, 4);
     let e = message(folder::load_split(root).unwrap_err());
     assert!(e.contains("\"z\""), "{e}");
+    std::fs::remove_dir_all(root.join("test/z")).unwrap();
+    // Decoding to a channel count other than 1 or 3 is an error, not an index panic; a
+    // conversion says what it converted from.
+    let e = message(folder::decode(&root.join("train/a/0.png"), 4).unwrap_err());
+    assert!(e.contains("4"), "{e}");
+    let (_, _, grey, from) = folder::decode_converting(&root.join("train/a/0.png"), 1).unwrap();
+    assert_eq!((grey.len(), from), (16, Some(3)));
+    assert_eq!(
+        folder::decode_converting(&root.join("train/a/0.png"), 3)
+            .unwrap()
+            .3,
+        None
+    );
     // Missing folder.
     let e = message(folder::load_split(&root.join("missing")).unwrap_err());
     assert!(e.contains("missing"), "{e}");

@@ -68,6 +68,14 @@ pub fn load_split(cfg: &TrainConfig, data_dir: Option<&Path>) -> Result<Split> {
         .with_context(|| format!("cannot load {} from {}", ds.name(), dir.display()))?;
     truncate(&mut split.train, cfg.data.train_limit);
     truncate(&mut split.test, cfg.data.test_limit);
+    let k = split.train.classes.len();
+    if k != cfg.model.classes {
+        anyhow::bail!(
+            "{} has {k} classes, the config's model.classes is {}",
+            dir.display(),
+            cfg.model.classes
+        );
+    }
     if split.train.channels != cfg.model.in_channels {
         anyhow::bail!(
             "{} images have {} channels, the config's model.in_channels is {}",

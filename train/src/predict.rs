@@ -35,8 +35,14 @@ pub fn predict(
     let mut pixels = Vec::with_capacity(files.len() * c * s * s);
     for f in files {
         let f = f.as_ref();
-        let (h, w, img) =
-            folder::decode(f, c).with_context(|| format!("cannot read image {}", f.display()))?;
+        let (h, w, img, converted) = folder::decode_converting(f, c)
+            .with_context(|| format!("cannot read image {}", f.display()))?;
+        if let Some(own) = converted {
+            eprintln!(
+                "note: {} has {own} channel(s); converted to the model's {c}",
+                f.display()
+            );
+        }
         let mut v: Vec<f32> = img.iter().map(|&p| p as f32 / 255.0).collect();
         if (h, w) != (s, s) {
             v = transforms::resize_bilinear(&v, c, h, w, s, s);

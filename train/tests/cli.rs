@@ -788,3 +788,36 @@ fn run_folders_are_protected_and_resume_is_exact_or_refused() {
         stderr(&o)
     );
 }
+
+/// A data set whose class count differs from the model's is refused up front, naming both.
+#[test]
+fn a_class_count_mismatch_is_named_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("folder");
+    for split in ["train", "test"] {
+        for c in 0..12 {
+            let d = data.join(split).join(format!("class{c:02}"));
+            std::fs::create_dir_all(&d).unwrap();
+            image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8, y as u8, c as u8]))
+                .save(d.join("0.png"))
+                .unwrap();
+        }
+    }
+    let cfg = root().join("train/configs/cifar10-quick.toml");
+    let out = dir.path().join("run");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("12 classes") && e.contains("model.classes is 10"),
+        "{e}"
+    );
+    assert!(!out.join("last").exists());
+}
