@@ -50,7 +50,7 @@
 //! [  rho L' K'       P - 2Q        ]  <= [  rho L' K'       -L' L'^T      ] = -F F^T <= 0,
 //! ```
 //!
-//! F = [rho K'^T; -L'], which is 1. P > 0 iff Kt is invertible iff X1 is (G is).
+//! with F = [rho K'^T; -L'], which proves 1. P > 0 iff Kt is invertible, iff X1 is (G is).
 //!
 //! For 2., let (W, P, Q) satisfy the LMI with G0 = 2Q - P > 0. Its Schur complement on the
 //! (2, 2) block is W^T Q G0^-1 Q W <= rho^2 P. Put D = Q^{1/2}, Pi = D^-1 P D^-1 / 2, so

@@ -61,7 +61,7 @@
 //! The adjoint of the implicit gradient, u = g + W^T J u, iterated as u <- (1 - a) u +
 //! a (g + W^T J u), has the iteration matrix ((1 - a) I + a J W)^T, whose norm induced by
 //! ||u||_{P^-1} = ||r^-T u||_2 equals that of (1 - a) I + a J W in ||.||_P: the same a and
-//! gamma certify it ([`adjoint_samples`]).
+//! gamma certify it (`gradient = "implicit_certified"`, [`crate::implicit::BackwardMode::Certified`]).
 
 use rayon::prelude::*;
 
