@@ -11,18 +11,10 @@ mkdir -p "$out"
 cdeq=target/release/cdeq
 run() { # name c method damping max_iter
   if [ -n "${ONLY:-}" ] && [ "$ONLY" != "$1" ]; then return; fi
-  local cfg="$out/$1.toml"
-  python3 - "$2" "$3" "$4" "$5" > "$cfg" <<'PY'
-import sys
-c, method, damping, max_iter = sys.argv[1:]
-s = open("train/configs/mnist.toml").read()
-s = s.replace("c = 0.01\n", f"c = {c}\n", 1).replace("epochs = 15", "epochs = 3")
-s = s.replace('[model.deq.solver]\nmethod = "anderson"\nmax_iter = 50',
-              f'[model.deq.solver]\nmethod = "{method}"\nmax_iter = {max_iter}\ndamping = {damping}', 1)
-print(s)
-PY
-  rm -rf "$out/$1"
-  "$cdeq" train --config "$cfg" --data-dir "$data" --out "$out/$1" --no-plots 2> "$out/$1.log"
+  "$cdeq" train --config train/configs/mnist.toml --data-dir "$data" --out "$out/$1" --no-plots \
+    --force --epochs 3 \
+    --set "model.deq.param.c=$2" --set "model.deq.solver.method=\"$3\"" \
+    --set "model.deq.solver.damping=$4" --set "model.deq.solver.max_iter=$5" 2> "$out/$1.log"
   python3 - "$out/$1" "$1" <<'PY'
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1] + "/metrics.jsonl")]
