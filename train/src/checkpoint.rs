@@ -113,7 +113,46 @@ pub fn build(cfg: &TrainConfig, device: &Device) -> Result<(VarMap, ImplicitClas
     Ok((varmap, model))
 }
 
-/// Writes a checkpoint folder at `dir` atomically.
+/// The marker written last into a new checkpoint folder: without it a `.NAME.tmp` folder is
+/// an interrupted write.
+const COMPLETE: &str = ".complete";
+
+fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("cannot sync {}", path.display()))
+}
+
+/// Syncs a folder's entries (its renames and new files) to disk; a no-op where folders
+/// cannot be opened for that.
+fn sync_dir(path: &Path) {
+    if let Ok(f) = std::fs::File::open(path) {
+        let _ = f.sync_all();
+    }
+}
+
+/// The temporary and the previous copy of checkpoint folder `dir`: `.NAME.tmp`, `.NAME.old`.
+fn siblings(dir: &Path) -> (PathBuf, PathBuf) {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt");
+    (
+        parent.join(format!(".{name}.tmp")),
+        parent.join(format!(".{name}.old")),
+    )
+}
+
+fn has_files(d: &Path) -> bool {
+    ["config.toml", "weights.safetensors", "state.json"]
+        .iter()
+        .all(|f| d.join(f).is_file())
+}
+
+/// Writes a checkpoint folder at `dir` so that a crash at any point (a killed process or a
+/// power loss) leaves a complete checkpoint that [`load`] finds: the new one is written and
+/// synced in `.NAME.tmp` and marked complete, the current one is renamed to `.NAME.old`,
+/// the new one renamed into place (each rename synced in the parent folder), and only then
+/// is the old one removed. [`resolve`] takes `dir`, else a complete `.NAME.tmp`, else
+/// `.NAME.old`.
 pub fn save(
     dir: &Path,
     varmap: &VarMap,
@@ -124,9 +163,7 @@ pub fn save(
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)
         .with_context(|| format!("cannot create {}", parent.display()))?;
-    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt");
-    let tmp = parent.join(format!(".{name}.tmp"));
-    let old = parent.join(format!(".{name}.old"));
+    let (tmp, old) = siblings(dir);
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp)?;
     varmap
@@ -136,24 +173,59 @@ pub fn save(
         .context("cannot write optimizer state")?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml()?)?;
     std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
-    let _ = std::fs::remove_dir_all(&old);
-    if dir.exists() {
+    for f in [
+        "weights.safetensors",
+        "optimizer.safetensors",
+        "config.toml",
+        "state.json",
+    ] {
+        sync_file(&tmp.join(f))?;
+    }
+    std::fs::write(tmp.join(COMPLETE), b"")?;
+    sync_file(&tmp.join(COMPLETE))?;
+    sync_dir(&tmp);
+    sync_dir(parent);
+    if has_files(dir) {
+        // The current checkpoint becomes the previous one (an older .old goes first).
+        let _ = std::fs::remove_dir_all(&old);
         std::fs::rename(dir, &old)?;
+        sync_dir(parent);
+    } else if dir.exists() {
+        // An incomplete folder under the final name (never left by this function).
+        let _ = std::fs::remove_dir_all(dir);
     }
     std::fs::rename(&tmp, dir)
         .with_context(|| format!("cannot move the checkpoint into {}", dir.display()))?;
+    sync_dir(parent);
     let _ = std::fs::remove_dir_all(&old);
+    sync_dir(parent);
     Ok(())
 }
 
-/// The checkpoint folder for `path`: the folder itself, or a run folder's `best`.
+/// The checkpoint folder for `path`: the folder itself, or a run folder's `best`; when a
+/// crash interrupted [`save`], the complete new copy (`.NAME.tmp` with its marker) or else
+/// the previous one (`.NAME.old`).
 pub fn resolve(path: &Path) -> PathBuf {
-    if !path.join("weights.safetensors").exists() && path.join("best/weights.safetensors").exists()
+    let best = path.join("best");
+    let (bt, bo) = siblings(&best);
+    let dir = if !path.join("weights.safetensors").exists()
+        && (best.join("weights.safetensors").exists() || bt.is_dir() || bo.is_dir())
     {
-        path.join("best")
+        best
     } else {
         path.to_path_buf()
+    };
+    if has_files(&dir) {
+        return dir;
     }
+    let (tmp, old) = siblings(&dir);
+    if has_files(&tmp) && tmp.join(COMPLETE).is_file() {
+        return tmp;
+    }
+    if has_files(&old) {
+        return old;
+    }
+    dir
 }
 
 /// Loads a checkpoint folder: config, weights, optimizer and run state.

@@ -93,7 +93,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     let last = opts.out.join("last");
     let _lock = lock_run_folder(&opts.out)?;
     let (cfg, varmap, model, mut state, opt_state) = if opts.resume {
-        if !last.join("state.json").is_file() {
+        if !checkpoint::resolve(&last).join("state.json").is_file() {
             bail!("--resume: no checkpoint at {}", last.display());
         }
         let l = checkpoint::load(&last, &device)?;

@@ -821,3 +821,66 @@ fn a_class_count_mismatch_is_named_before_training() {
     );
     assert!(!out.join("last").exists());
 }
+
+/// Every state an interrupted checkpoint swap can leave on disk is recovered by `load`:
+/// only the previous copy, only a complete new copy, an incomplete new copy beside the
+/// previous one, and the normal state beside leftovers.
+#[test]
+fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
+    use contractive_deq_train::{checkpoint, config::TrainConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
+    let state = |epoch: usize| checkpoint::RunState {
+        epoch,
+        batch: 0,
+        step: 0,
+        best_accuracy: 0.0,
+        elapsed_seconds: 0.0,
+        history: Vec::new(),
+        partial: None,
+        parameters: 1,
+        classes: Vec::new(),
+    };
+    let last = dir.path().join("last");
+    let (tmp, old) = (dir.path().join(".last.tmp"), dir.path().join(".last.old"));
+    let opt = Default::default();
+    let epoch = |p: &Path| {
+        checkpoint::load(p, &candle_core::Device::Cpu)
+            .unwrap()
+            .state
+            .epoch
+    };
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(1)).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(2)).unwrap();
+    assert_eq!(epoch(&last), 2);
+    assert!(!tmp.exists() && !old.exists());
+    // Crash after "last -> .last.old", before ".last.tmp -> last": the new copy is complete.
+    checkpoint::save(&dir.path().join("scratch"), &vm, &opt, &cfg, &state(3)).unwrap();
+    std::fs::rename(&last, &old).unwrap();
+    std::fs::rename(dir.path().join("scratch"), &tmp).unwrap();
+    std::fs::write(tmp.join(".complete"), b"").unwrap();
+    assert_eq!(epoch(&last), 3);
+    // The same with the new copy not yet marked complete: the previous copy.
+    std::fs::remove_file(tmp.join(".complete")).unwrap();
+    assert_eq!(epoch(&last), 2);
+    // Only the previous copy.
+    std::fs::remove_dir_all(&tmp).unwrap();
+    assert_eq!(epoch(&last), 2);
+    // A save from that state keeps a checkpoint and ends clean.
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(4)).unwrap();
+    assert_eq!(epoch(&last), 4);
+    assert!(!tmp.exists() && !old.exists());
+    // The normal state beside leftovers: the final folder wins.
+    checkpoint::save(&dir.path().join("scratch"), &vm, &opt, &cfg, &state(9)).unwrap();
+    std::fs::rename(dir.path().join("scratch"), &old).unwrap();
+    assert_eq!(epoch(&last), 4);
+    // And a fresh run refuses a folder holding only leftovers.
+    std::fs::remove_dir_all(&last).unwrap();
+    let o = train_tiny(&tiny_config(dir.path(), ""), dir.path());
+    assert!(
+        !o.status.success() && stderr(&o).contains(".last.old"),
+        "{}",
+        stderr(&o)
+    );
+}
