@@ -1,6 +1,10 @@
-//! Downloads into a cache folder: checksums verified, a progress bar, never a half-written
-//! file under its final name (a `.part` file is renamed once complete and verified), and a
-//! clean restart after an interruption (a stale `.part` is discarded).
+//! Downloads into a cache folder: checksums verified (a cached file is checked too and
+//! fetched again when it does not match), a progress bar, connect and read timeouts with a
+//! few retries, never a half-written file under its final name (each download writes its own
+//! temporary file, renamed once complete and verified, and removed on any error), and one
+//! download at a time per cache folder (an OS lock on `.download.lock`, so that two
+//! processes filling an empty cache do not race). Bodies are taken as sent: no
+//! `Content-Encoding` decoding, so the checksum is the file's.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -76,21 +80,101 @@ pub fn md5_file(path: &Path) -> Result<String> {
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
+/// Timeouts and retries of [`fetch_with`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FetchOptions {
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+    /// Limit on connecting (and on the DNS lookup).
+    pub connect_timeout: std::time::Duration,
+    /// Limit on the wait for the response headers after the request.
+    pub response_timeout: std::time::Duration,
+    /// Limit on the whole body (a stalled transfer ends here at the latest).
+    pub body_timeout: std::time::Duration,
+    /// Attempts in all (a failed attempt is retried after 1 s, 2 s, ...).
+    pub attempts: usize,
+}
+
+impl Default for FetchOptions {
+    fn default() -> Self {
+        FetchOptions {
+            progress: true,
+            connect_timeout: std::time::Duration::from_secs(30),
+            response_timeout: std::time::Duration::from_secs(60),
+            body_timeout: std::time::Duration::from_secs(30 * 60),
+            attempts: 3,
+        }
+    }
+}
+
 /// Fetches `remote` into `dir` unless a file with the right checksum is already there.
-/// Returns the final path. `progress` shows a bar on stderr.
+/// Returns the final path. `progress` shows a bar on stderr. Default timeouts and retries
+/// ([`FetchOptions`]).
 pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
+    fetch_with(
+        remote,
+        dir,
+        &FetchOptions {
+            progress,
+            ..Default::default()
+        },
+    )
+}
+
+/// [`fetch`] with explicit timeouts and retries.
+pub fn fetch_with(remote: &Remote, dir: &Path, opts: &FetchOptions) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     let dest = dir.join(&remote.file);
+    // One download at a time into this folder; the loser of a race finds the file done.
+    let lock_path = dir.join(".download.lock");
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .map_err(|e| DataError::io(&lock_path, e))?;
+    lock.lock().map_err(|e| DataError::io(&lock_path, e))?;
     if dest.is_file() && md5_file(&dest)? == remote.md5 {
         return Ok(dest);
     }
-    let part = dir.join(format!("{}.part", remote.file));
-    let _ = std::fs::remove_file(&part); // a stale partial download: start over
+    // Leftovers of the old fixed-name scheme.
+    let _ = std::fs::remove_file(dir.join(format!("{}.part", remote.file)));
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_connect(Some(opts.connect_timeout))
+        .timeout_resolve(Some(opts.connect_timeout))
+        .timeout_recv_response(Some(opts.response_timeout))
+        .timeout_recv_body(Some(opts.body_timeout))
+        .build()
+        .into();
+    let mut last = None;
+    for attempt in 0..opts.attempts.max(1) {
+        if attempt > 0 {
+            std::thread::sleep(std::time::Duration::from_secs(1 << (attempt - 1).min(4)));
+        }
+        match fetch_once(&agent, remote, dir, &dest, opts.progress) {
+            Ok(p) => return Ok(p),
+            // A checksum mismatch is the file, not the network: no retry.
+            Err(e @ DataError::Download { .. }) if e.to_string().contains("md5") => return Err(e),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.expect("at least one attempt"))
+}
+
+fn fetch_once(
+    agent: &ureq::Agent,
+    remote: &Remote,
+    dir: &Path,
+    dest: &Path,
+    progress: bool,
+) -> Result<PathBuf> {
     let dl = |problem: String| DataError::Download {
         url: remote.url.clone(),
         problem,
     };
-    let resp = ureq::get(&remote.url)
+    let resp = agent
+        .get(&remote.url)
+        .header("Accept-Encoding", "identity")
         .call()
         .map_err(|e| dl(e.to_string()))?;
     let len: Option<u64> = resp
@@ -112,7 +196,12 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
         indicatif::ProgressBar::hidden()
     };
     let mut reader = resp.into_body().into_reader();
-    let mut out = std::fs::File::create(&part).map_err(|e| DataError::io(&part, e))?;
+    // Removed when dropped, i.e. on every error path.
+    let mut part = tempfile::Builder::new()
+        .prefix(&format!(".{}.", remote.file))
+        .suffix(".part")
+        .tempfile_in(dir)
+        .map_err(|e| DataError::io(dir, e))?;
     let mut hasher = Md5::new();
     let mut buf = vec![0u8; 1 << 16];
     let mut total = 0u64;
@@ -122,17 +211,17 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
             break;
         }
         hasher.update(&buf[..n]);
-        out.write_all(&buf[..n])
-            .map_err(|e| DataError::io(&part, e))?;
+        part.write_all(&buf[..n])
+            .map_err(|e| DataError::io(part.path(), e))?;
         total += n as u64;
         bar.set_position(total);
     }
-    out.sync_all().map_err(|e| DataError::io(&part, e))?;
-    drop(out);
+    part.as_file()
+        .sync_all()
+        .map_err(|e| DataError::io(part.path(), e))?;
     bar.finish_and_clear();
     if let Some(len) = len {
         if total != len {
-            let _ = std::fs::remove_file(&part);
             return Err(dl(format!("got {total} of {len} bytes")));
         }
     }
@@ -142,14 +231,14 @@ pub fn fetch(remote: &Remote, dir: &Path, progress: bool) -> Result<PathBuf> {
         .map(|b| format!("{b:02x}"))
         .collect();
     if got != remote.md5 {
-        let _ = std::fs::remove_file(&part);
         return Err(dl(format!(
             "md5 {got} does not match the expected {}",
             remote.md5
         )));
     }
-    std::fs::rename(&part, &dest).map_err(|e| DataError::io(&dest, e))?;
-    Ok(dest)
+    part.persist(dest)
+        .map_err(|e| DataError::io(dest, e.error))?;
+    Ok(dest.to_path_buf())
 }
 
 /// Unpacks a .tar.gz into `dest` (through a temporary folder renamed at the end, so that an

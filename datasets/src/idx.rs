@@ -6,18 +6,34 @@ use std::path::{Path, PathBuf};
 use crate::error::{DataError, Result};
 use crate::{ImageSet, Split};
 
-/// Reads a whole file, gunzipping it when it starts with the gzip magic.
+/// Reads a whole IDX file, gunzipping it when it starts with the gzip magic. The
+/// decompression is bounded by the size the IDX header implies (a small `.gz` cannot expand
+/// to gigabytes before any check).
 pub fn read_maybe_gz(path: &Path) -> Result<Vec<u8>> {
     let raw = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-    if raw.starts_with(&[0x1f, 0x8b]) {
-        let mut out = Vec::with_capacity(raw.len() * 4);
-        flate2::read::MultiGzDecoder::new(&raw[..])
-            .read_to_end(&mut out)
-            .map_err(|e| DataError::format(path, format!("corrupt gzip stream: {e}")))?;
-        Ok(out)
-    } else {
-        Ok(raw)
+    if !raw.starts_with(&[0x1f, 0x8b]) {
+        return Ok(raw);
     }
+    let corrupt = |e: std::io::Error| DataError::format(path, format!("corrupt gzip stream: {e}"));
+    let mut dec = flate2::read::MultiGzDecoder::new(&raw[..]);
+    let mut out = vec![0u8; 4];
+    dec.read_exact(&mut out).map_err(corrupt)?;
+    let ndim = (out[3] as usize).min(4);
+    let mut dims = vec![0u8; 4 * ndim];
+    dec.read_exact(&mut dims).map_err(corrupt)?;
+    out.extend_from_slice(&dims);
+    let count = (0..ndim)
+        .map(|i| be_u32(&dims, 4 * i) as u64)
+        .try_fold(1u64, |a, d| a.checked_mul(d))
+        .unwrap_or(u64::MAX);
+    // One byte more than the header allows, so that trailing data is still seen (and refused
+    // by the parser).
+    let limit = count.saturating_add(1);
+    (&mut dec)
+        .take(limit)
+        .read_to_end(&mut out)
+        .map_err(corrupt)?;
+    Ok(out)
 }
 
 fn be_u32(b: &[u8], at: usize) -> u32 {

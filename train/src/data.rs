@@ -100,18 +100,27 @@ pub fn ensure_cached(ds: Dataset) -> Result<PathBuf> {
     let dir = cache_dir(ds);
     match ds {
         Dataset::Mnist => {
+            let base = std::env::var("CDEQ_MNIST_URL")
+                .unwrap_or_else(|_| download::MNIST_BASE.to_string());
+            let files = download::mnist_files(&base);
+            if files.iter().all(|r| dir.join(&r.file).is_file()) {
+                // Downloaded before: checked against the checksums (a corrupt file is
+                // fetched again).
+                for r in &files {
+                    download::fetch(r, &dir, true)?;
+                }
+                return Ok(dir);
+            }
             if idx_present(&dir) {
                 return Ok(dir);
             }
             // CDEQ_MNIST_URL points at a mirror (and lets the tests use a loopback server).
-            let base = std::env::var("CDEQ_MNIST_URL")
-                .unwrap_or_else(|_| download::MNIST_BASE.to_string());
             eprintln!(
                 "MNIST not found in {}: downloading from {base}",
                 dir.display()
             );
-            for r in download::mnist_files(&base) {
-                download::fetch(&r, &dir, true)?;
+            for r in &files {
+                download::fetch(r, &dir, true)?;
             }
             Ok(dir)
         }
