@@ -15,6 +15,8 @@ pub mod cifar;
 pub mod download;
 pub mod error;
 pub mod folder;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod idx;
 pub mod transforms;
 

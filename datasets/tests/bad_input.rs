@@ -210,3 +210,24 @@ fn image_folder_order_is_the_byte_order_of_the_file_names() {
         .collect();
     assert_eq!(got, sorted);
 }
+
+/// The pipeline fuzz target's entry point on random and mutated IDX files: never a panic,
+/// never an epoch that ends early without an error.
+#[test]
+fn parse_transforms_batcher_survive_random_and_mutated_inputs() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let valid = idx_bytes(&[6, 5, 4], &(0..120).map(|i| i as u8).collect::<Vec<_>>());
+    contractive_deq_datasets::fuzzing::pipeline(&valid);
+    for _ in 0..400 {
+        let mut v = valid.clone();
+        for _ in 0..rng.random_range(1..6) {
+            let i = rng.random_range(0..v.len());
+            v[i] = rng.random();
+        }
+        v.truncate(rng.random_range(0..=v.len()));
+        contractive_deq_datasets::fuzzing::pipeline(&v);
+        let junk: Vec<u8> = (0..rng.random_range(0..64)).map(|_| rng.random()).collect();
+        contractive_deq_datasets::fuzzing::pipeline(&junk);
+    }
+}

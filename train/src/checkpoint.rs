@@ -311,3 +311,26 @@ pub fn trainable(varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
+
+/// The checkpoint fuzz target's entry point (`fuzz/fuzz_targets/checkpoint.rs`), also run by
+/// the test suite: `data` split in three at its first two 0xff bytes becomes config.toml,
+/// state.json and weights.safetensors of a checkpoint folder; [`load`] must load it or
+/// refuse it with an error, never panic.
+#[doc(hidden)]
+pub fn fuzz_load(data: &[u8]) {
+    let mut parts = data.splitn(3, |&b| b == 0xff);
+    let (cfg, state, weights) = (
+        parts.next().unwrap_or(&[]),
+        parts.next().unwrap_or(&[]),
+        parts.next().unwrap_or(&[]),
+    );
+    let Ok(dir) = tempfile::tempdir() else { return };
+    let ck = dir.path().join("ck");
+    if std::fs::create_dir_all(&ck).is_err() {
+        return;
+    }
+    let _ = std::fs::write(ck.join("config.toml"), cfg);
+    let _ = std::fs::write(ck.join("state.json"), state);
+    let _ = std::fs::write(ck.join("weights.safetensors"), weights);
+    let _ = load(&ck, &Device::Cpu);
+}

@@ -884,3 +884,67 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
         stderr(&o)
     );
 }
+
+/// The checkpoint fuzz target's entry point on mutations of a real checkpoint's files and on
+/// random bytes: `load` refuses or loads, never panics.
+#[test]
+fn checkpoint_loading_survives_random_and_mutated_bytes() {
+    use contractive_deq_train::{checkpoint, config::TrainConfig};
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
+    let st = checkpoint::RunState {
+        epoch: 1,
+        batch: 0,
+        step: 3,
+        best_accuracy: 0.5,
+        elapsed_seconds: 1.0,
+        history: Vec::new(),
+        partial: None,
+        parameters: 1,
+        classes: Vec::new(),
+    };
+    let ck = dir.path().join("ck");
+    checkpoint::save(&ck, &vm, &Default::default(), &cfg, &st).unwrap();
+    let read = |f: &str| std::fs::read(ck.join(f)).unwrap();
+    let (c, s, w) = (
+        read("config.toml"),
+        read("state.json"),
+        read("weights.safetensors"),
+    );
+    let join = |c: &[u8], s: &[u8], w: &[u8]| [c, &[0xff], s, &[0xff], w].concat();
+    checkpoint::fuzz_load(&join(&c, &s, &w));
+    assert!(checkpoint::load(&ck, &candle_core::Device::Cpu).is_ok());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for k in 0..150 {
+        let (mut c, mut s, mut w) = (c.clone(), s.clone(), w.clone());
+        let target = match k % 3 {
+            0 => &mut c,
+            1 => &mut s,
+            _ => &mut w,
+        };
+        // Header and small files get byte flips; the weights also get truncations.
+        for _ in 0..rng.random_range(1..4) {
+            let i = rng.random_range(0..target.len().min(4096));
+            target[i] = rng.random();
+        }
+        if rng.random_bool(0.3) {
+            let keep = rng.random_range(0..target.len());
+            target.truncate(keep);
+        }
+        let c: Vec<u8> = c
+            .into_iter()
+            .map(|b| if b == 0xff { 0xfe } else { b })
+            .collect();
+        let s: Vec<u8> = s
+            .into_iter()
+            .map(|b| if b == 0xff { 0xfe } else { b })
+            .collect();
+        checkpoint::fuzz_load(&join(&c, &s, &w));
+        let junk: Vec<u8> = (0..rng.random_range(0..200))
+            .map(|_| rng.random())
+            .collect();
+        checkpoint::fuzz_load(&junk);
+    }
+}
