@@ -68,6 +68,10 @@
 //! diag(-(rho'^2 (1 - t) - rho^2) P, -t P) < 0, so it holds, and its (2, 2) block
 //! (1 - t) P - 2Q is negative definite. QED.
 //!
+//! The certificates reached are exactly the pairs with Q = D^2 diagonal positive and
+//! 0 <= P <= 2Q (P = 2 D Kt^T Kt D and Kt^T Kt <= I - Lt Lt^T <= I; conversely Kt = Pi^{1/2},
+//! Lt = 0 reaches any such P, with W = 0), P positive definite when X1 is invertible.
+//!
 //! With the default soft bound on log q (`diagonal = { exp = { bound = 2 } }`) the image is
 //! the subset whose Q has condition number at most e^{4 bound}; part 1 holds as stated.
 //!
