@@ -220,17 +220,7 @@ fn certified_adjoint(
                 cfg.max_iter,
             )
         })??;
-        let mut stats = SolveStats::default();
-        let mut u = Vec::with_capacity(bs * n);
-        for sm in samples {
-            u.extend_from_slice(&sm.x);
-            stats.steps.push(sm.steps);
-            stats.residual.push(sm.residual);
-            stats.status.push(sm.status);
-            stats.fell_back.push(false);
-            stats.error_bound.push(sm.error_bound);
-            stats.apriori_steps.push(sm.apriori);
-        }
+        let (u, stats) = crate::solver::certified::collect(samples);
         Ok((
             Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?,
             stats,

@@ -31,7 +31,7 @@ pub fn pipeline(data: &[u8]) {
         width: w,
         classes: vec!["a".into(), "b".into(), "c".into()],
     };
-    let resize = (data.len() % 2 == 0).then_some((1 + data.len() % 9, 1 + data.len() % 7));
+    let resize = data.len().is_multiple_of(2).then_some((1 + data.len() % 9, 1 + data.len() % 7));
     let Ok(b) = Batcher::new(
         Arc::new(set),
         BatcherConfig {
@@ -41,7 +41,7 @@ pub fn pipeline(data: &[u8]) {
             resize,
             mean: vec![0.5],
             std: vec![0.25],
-            augment: data.len() % 3 == 0,
+            augment: data.len().is_multiple_of(3),
             crop_pad: data.len() % 4,
             ..Default::default()
         },

@@ -72,7 +72,7 @@ use crate::activation::Activation;
 use crate::error::{Error, Result};
 use crate::kernels::{lane_dot, Elem};
 use crate::parameterization::Synaptic;
-use crate::solver::SampleStatus;
+use crate::solver::{matvec, residuals, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
 /// A per-sample proof that x <- (1 - a) x + a Psi(W x + b) contracts: the step a, the factor
 /// gamma < 1 and the norm ||x|| = ||r x||_2 in which it holds.
@@ -319,6 +319,22 @@ crate::kernels::multiversion! {
     }
 }
 
+/// The samples' iterates side by side, and their statistics.
+pub(crate) fn collect<T: Elem>(samples: Vec<CertifiedSample<T>>) -> (Vec<T>, SolveStats) {
+    let mut stats = SolveStats::default();
+    let mut x = Vec::with_capacity(samples.first().map_or(0, |s| s.x.len()) * samples.len());
+    for sm in samples {
+        x.extend_from_slice(&sm.x);
+        stats.steps.push(sm.steps);
+        stats.residual.push(sm.residual);
+        stats.status.push(sm.status);
+        stats.fell_back.push(false);
+        stats.error_bound.push(sm.error_bound);
+        stats.apriori_steps.push(sm.apriori);
+    }
+    (x, stats)
+}
+
 /// ||r v||_2 in f64, r row-major n x n.
 fn metric_norm<T: Elem>(r: &[T], v: &[T]) -> f64 {
     let n = v.len();
@@ -437,4 +453,110 @@ pub(crate) fn adjoint_samples<T: Elem>(
             },
         )
         .collect()
+}
+
+/// [`SolverKind::Certified`] on the CPU: per sample on host slices.
+pub(crate) fn solve_on_host<T: crate::kernels::Elem>(
+    problem: &Equilibrium,
+    cert: &Contraction,
+    cfg: &SolverConfig,
+    x0: &Tensor,
+) -> Result<(Tensor, SolveStats)> {
+    let (bs, n) = (problem.batch(), problem.dim());
+    let act = problem.activation;
+    let metric = cert.metric.to_dtype(problem.w.dtype())?;
+    let samples = crate::kernels::with_slices::<T, _>(
+        &[&problem.w.detach(), &problem.b.detach(), &metric, x0],
+        |s| {
+            solve_samples(
+                s[0],
+                s[1],
+                s[2],
+                Some(s[3]),
+                (bs, n),
+                act,
+                cert,
+                cfg.tol,
+                cfg.max_iter,
+            )
+        },
+    )?;
+    let (x, stats) = collect(samples);
+    Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
+}
+
+/// [`SolverKind::Certified`] in candle tensor ops (any device): every sample iterates until
+/// its own rule fires, then stays where it stopped. The reference of the host loop.
+pub(crate) fn solve_with_ops(
+    problem: &Equilibrium,
+    cert: &Contraction,
+    cfg: &SolverConfig,
+    mut x: Tensor,
+) -> Result<(Tensor, SolveStats)> {
+    let bs = problem.batch();
+    let (dtype, dev) = (problem.w.dtype(), problem.w.device().clone());
+    let metric = cert.metric.to_dtype(dtype)?;
+    let col = |v: &[f64]| -> Result<Tensor> {
+        Ok(Tensor::from_vec(v.to_vec(), (bs, 1), &dev)?.to_dtype(dtype)?)
+    };
+    let step = col(&cert.step)?;
+    let norms = |v: &Tensor| -> Result<Vec<f64>> {
+        Ok(matvec(&metric, v)?
+            .to_dtype(DType::F64)?
+            .sqr()?
+            .sum(1)?
+            .sqrt()?
+            .to_vec1::<f64>()?)
+    };
+    let mut stats = SolveStats {
+        steps: vec![0; bs],
+        residual: vec![f64::INFINITY; bs],
+        status: vec![SampleStatus::MaxIter; bs],
+        fell_back: vec![false; bs],
+        error_bound: vec![f64::INFINITY; bs],
+        apriori_steps: vec![f64::INFINITY; bs],
+    };
+    let mut active = vec![true; bs];
+    let mut delta1 = vec![f64::NAN; bs];
+    for k in 1..=cfg.max_iter {
+        let fx = problem.map(&x)?;
+        let next = (&x + step.broadcast_mul(&(&fx - &x)?)?)?;
+        let mask = col(&active
+            .iter()
+            .map(|&a| if a { 1.0 } else { 0.0 })
+            .collect::<Vec<_>>())?;
+        let d = (&next - &x)?.broadcast_mul(&mask)?;
+        x = (&x + &d)?;
+        let (delta, size) = (norms(&d)?, norms(&x)?);
+        for s in 0..bs {
+            if !active[s] {
+                continue;
+            }
+            if k == 1 {
+                delta1[s] = delta[s];
+            }
+            stats.steps[s] = k;
+            if !(delta[s].is_finite() && size[s].is_finite()) {
+                stats.status[s] = SampleStatus::Diverged;
+                stats.error_bound[s] = f64::NAN;
+                active[s] = false;
+                continue;
+            }
+            let g = cert.factor[s];
+            let e = g / (1.0 - g) * delta[s];
+            stats.error_bound[s] = if delta[s] == 0.0 { 0.0 } else { e / size[s] };
+            if e <= cfg.tol * size[s] {
+                stats.status[s] = SampleStatus::Converged;
+                stats.apriori_steps[s] =
+                    apriori_steps(g, delta1[s], (1.0 - cfg.tol) * size[s], cfg.tol);
+                active[s] = false;
+            }
+        }
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+    }
+    let (_, res) = residuals(&x, &problem.map(&x)?)?;
+    stats.residual = res;
+    Ok((x, stats))
 }

@@ -21,7 +21,9 @@ use crate::error::{check_float, check_shape, Error, Result};
 use crate::linalg::{batched_eye, batched_solve};
 
 pub mod certified;
+mod stats;
 pub use certified::Contraction;
+pub use stats::{SampleStatus, SolveStats};
 
 /// A batch of fixed-point problems x = Psi(W x + b): W [B, n, n], b [B, n].
 #[derive(Debug, Clone)]
@@ -36,7 +38,7 @@ pub struct Equilibrium {
     pub contraction: Option<Contraction>,
 }
 
-fn matvec(w: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
+pub(crate) fn matvec(w: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
     w.matmul(&x.unsqueeze(2)?)?.squeeze(2)
 }
 
@@ -245,136 +247,9 @@ impl SolverConfig {
     }
 }
 
-/// How a sample's solve ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum SampleStatus {
-    /// Relative residual reached the tolerance.
-    Converged,
-    /// Iteration budget spent above the tolerance.
-    MaxIter,
-    /// No 0.1% improvement of the residual within the stall patience.
-    Stalled,
-    /// The residual became NaN or infinite, or grew a million times past its first value.
-    Diverged,
-}
-
-/// Per-sample solver statistics, in the batch's order.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-pub struct SolveStats {
-    /// Iterations taken by each sample.
-    pub steps: Vec<usize>,
-    /// Final relative residual of each sample.
-    pub residual: Vec<f64>,
-    /// How each sample ended.
-    pub status: Vec<SampleStatus>,
-    /// Whether the sample was solved again by the fallback method.
-    #[serde(default)]
-    pub fell_back: Vec<bool>,
-    /// The certified bound on ||x - x*||_P / ||x||_P ([`SolverKind::Certified`]; NaN for the
-    /// other methods, which have none).
-    #[serde(default)]
-    pub error_bound: Vec<f64>,
-    /// The a-priori iteration bound of a certified solve (NaN for the other methods).
-    #[serde(default)]
-    pub apriori_steps: Vec<f64>,
-}
-
-impl SolveStats {
-    /// Number of samples.
-    pub fn len(&self) -> usize {
-        self.steps.len()
-    }
-
-    /// True for an empty batch.
-    pub fn is_empty(&self) -> bool {
-        self.steps.is_empty()
-    }
-
-    /// Fraction of samples that converged.
-    pub fn converged_fraction(&self) -> f64 {
-        if self.status.is_empty() {
-            return 1.0;
-        }
-        self.status
-            .iter()
-            .filter(|s| **s == SampleStatus::Converged)
-            .count() as f64
-            / self.status.len() as f64
-    }
-
-    /// Mean number of iterations.
-    pub fn mean_steps(&self) -> f64 {
-        if self.steps.is_empty() {
-            return 0.0;
-        }
-        self.steps.iter().sum::<usize>() as f64 / self.steps.len() as f64
-    }
-
-    /// Largest number of iterations.
-    pub fn max_steps(&self) -> usize {
-        self.steps.iter().copied().max().unwrap_or(0)
-    }
-
-    /// Largest final residual (NaN if any sample diverged).
-    pub fn max_residual(&self) -> f64 {
-        self.residual.iter().copied().fold(0.0, |a, b| {
-            if b.is_nan() || a.is_nan() {
-                f64::NAN
-            } else {
-                a.max(b)
-            }
-        })
-    }
-
-    /// Number of samples that diverged.
-    pub fn diverged(&self) -> usize {
-        self.status
-            .iter()
-            .filter(|s| **s == SampleStatus::Diverged)
-            .count()
-    }
-
-    /// Number of samples solved again by the fallback method.
-    pub fn fallbacks(&self) -> usize {
-        self.fell_back.iter().filter(|f| **f).count()
-    }
-
-    /// Appends another batch's statistics.
-    pub fn extend(&mut self, other: &SolveStats) {
-        self.steps.extend_from_slice(&other.steps);
-        self.residual.extend_from_slice(&other.residual);
-        self.status.extend_from_slice(&other.status);
-        self.fell_back.extend_from_slice(&other.fell_back);
-        self.error_bound.extend_from_slice(&other.error_bound);
-        self.apriori_steps.extend_from_slice(&other.apriori_steps);
-    }
-
-    /// Largest certified error bound (NaN when a sample has none).
-    pub fn max_error_bound(&self) -> f64 {
-        self.error_bound.iter().copied().fold(0.0, |a, b| {
-            if a.is_nan() || b.is_nan() {
-                f64::NAN
-            } else {
-                a.max(b)
-            }
-        })
-    }
-
-    /// Samples that took more iterations than their a-priori bound (0 for a correct
-    /// certificate; samples without a bound are not counted).
-    pub fn over_apriori(&self) -> usize {
-        self.steps
-            .iter()
-            .zip(&self.apriori_steps)
-            .filter(|(s, a)| a.is_finite() && **s as f64 > **a)
-            .count()
-    }
-}
-
 /// Per-sample absolute residual ||fx - x|| and relative residual ||fx - x|| / max(||fx||, 1e-6),
 /// on the host.
-fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
+pub(crate) fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
     let num = (fx - x)?.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?;
     let den = fx
         .to_dtype(DType::F64)?
@@ -744,11 +619,11 @@ fn solve_once(
         };
         return if fast && problem.w.device().is_cpu() {
             match problem.w.dtype() {
-                DType::F32 => certified_on_host::<f32>(problem, cert, cfg, &x),
-                _ => certified_on_host::<f64>(problem, cert, cfg, &x),
+                DType::F32 => certified::solve_on_host::<f32>(problem, cert, cfg, &x),
+                _ => certified::solve_on_host::<f64>(problem, cert, cfg, &x),
             }
         } else {
-            certified_with_ops(problem, cert, cfg, x)
+            certified::solve_with_ops(problem, cert, cfg, x)
         };
     }
     // The host loops carry no graph: a solve meant to be differentiated (inputs on a graph)
@@ -865,120 +740,4 @@ fn solve_on_host<T: crate::kernels::Elem>(
         stats.status.push(sm.status);
     }
     Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
-}
-
-/// [`SolverKind::Certified`] on the CPU: per sample on host slices.
-fn certified_on_host<T: crate::kernels::Elem>(
-    problem: &Equilibrium,
-    cert: &Contraction,
-    cfg: &SolverConfig,
-    x0: &Tensor,
-) -> Result<(Tensor, SolveStats)> {
-    let (bs, n) = (problem.batch(), problem.dim());
-    let act = problem.activation;
-    let metric = cert.metric.to_dtype(problem.w.dtype())?;
-    let samples = crate::kernels::with_slices::<T, _>(
-        &[&problem.w.detach(), &problem.b.detach(), &metric, x0],
-        |s| {
-            certified::solve_samples(
-                s[0],
-                s[1],
-                s[2],
-                Some(s[3]),
-                (bs, n),
-                act,
-                cert,
-                cfg.tol,
-                cfg.max_iter,
-            )
-        },
-    )?;
-    let mut stats = SolveStats::default();
-    let mut x = Vec::with_capacity(bs * n);
-    for sm in samples {
-        x.extend_from_slice(&sm.x);
-        stats.steps.push(sm.steps);
-        stats.residual.push(sm.residual);
-        stats.status.push(sm.status);
-        stats.fell_back.push(false);
-        stats.error_bound.push(sm.error_bound);
-        stats.apriori_steps.push(sm.apriori);
-    }
-    Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
-}
-
-/// [`SolverKind::Certified`] in candle tensor ops (any device): every sample iterates until
-/// its own rule fires, then stays where it stopped. The reference of the host loop.
-fn certified_with_ops(
-    problem: &Equilibrium,
-    cert: &Contraction,
-    cfg: &SolverConfig,
-    mut x: Tensor,
-) -> Result<(Tensor, SolveStats)> {
-    let bs = problem.batch();
-    let (dtype, dev) = (problem.w.dtype(), problem.w.device().clone());
-    let metric = cert.metric.to_dtype(dtype)?;
-    let col = |v: &[f64]| -> Result<Tensor> {
-        Ok(Tensor::from_vec(v.to_vec(), (bs, 1), &dev)?.to_dtype(dtype)?)
-    };
-    let step = col(&cert.step)?;
-    let norms = |v: &Tensor| -> Result<Vec<f64>> {
-        Ok(matvec(&metric, v)?
-            .to_dtype(DType::F64)?
-            .sqr()?
-            .sum(1)?
-            .sqrt()?
-            .to_vec1::<f64>()?)
-    };
-    let mut stats = SolveStats {
-        steps: vec![0; bs],
-        residual: vec![f64::INFINITY; bs],
-        status: vec![SampleStatus::MaxIter; bs],
-        fell_back: vec![false; bs],
-        error_bound: vec![f64::INFINITY; bs],
-        apriori_steps: vec![f64::INFINITY; bs],
-    };
-    let mut active = vec![true; bs];
-    let mut delta1 = vec![f64::NAN; bs];
-    for k in 1..=cfg.max_iter {
-        let fx = problem.map(&x)?;
-        let next = (&x + step.broadcast_mul(&(&fx - &x)?)?)?;
-        let mask = col(&active
-            .iter()
-            .map(|&a| if a { 1.0 } else { 0.0 })
-            .collect::<Vec<_>>())?;
-        let d = (&next - &x)?.broadcast_mul(&mask)?;
-        x = (&x + &d)?;
-        let (delta, size) = (norms(&d)?, norms(&x)?);
-        for s in 0..bs {
-            if !active[s] {
-                continue;
-            }
-            if k == 1 {
-                delta1[s] = delta[s];
-            }
-            stats.steps[s] = k;
-            if !(delta[s].is_finite() && size[s].is_finite()) {
-                stats.status[s] = SampleStatus::Diverged;
-                stats.error_bound[s] = f64::NAN;
-                active[s] = false;
-                continue;
-            }
-            let g = cert.factor[s];
-            let e = g / (1.0 - g) * delta[s];
-            stats.error_bound[s] = if delta[s] == 0.0 { 0.0 } else { e / size[s] };
-            if e <= cfg.tol * size[s] {
-                stats.status[s] = SampleStatus::Converged;
-                stats.apriori_steps[s] =
-                    certified::apriori_steps(g, delta1[s], (1.0 - cfg.tol) * size[s], cfg.tol);
-                active[s] = false;
-            }
-        }
-        if !active.iter().any(|&a| a) {
-            break;
-        }
-    }
-    let (_, res) = residuals(&x, &problem.map(&x)?)?;
-    stats.residual = res;
-    Ok((x, stats))
 }
