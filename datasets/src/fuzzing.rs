@@ -31,7 +31,10 @@ pub fn pipeline(data: &[u8]) {
         width: w,
         classes: vec!["a".into(), "b".into(), "c".into()],
     };
-    let resize = data.len().is_multiple_of(2).then_some((1 + data.len() % 9, 1 + data.len() % 7));
+    let resize = data
+        .len()
+        .is_multiple_of(2)
+        .then_some((1 + data.len() % 9, 1 + data.len() % 7));
     let Ok(b) = Batcher::new(
         Arc::new(set),
         BatcherConfig {

@@ -1,0 +1,259 @@
+//! Run folders and checkpoints: protection of existing runs, exact or refused resumes,
+//! crash-safe checkpoint swaps, loading arbitrary bytes, and data checked against the model.
+
+mod common;
+
+use common::*;
+use std::path::Path;
+
+/// A fresh run never overwrites another run's files unless told to, a resume refuses a
+/// different config and a corrupt optimizer file, and eval does not need the optimizer file.
+#[test]
+fn run_folders_are_protected_and_resume_is_exact_or_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let data = mnist();
+    let out = dir.path().join("run");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("metrics.jsonl"), "{\"epoch\": 1}\n").unwrap();
+    let o = train_tiny(&cfg, &out);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("metrics.jsonl") && e.contains("--force"),
+        "{e}"
+    );
+    let kept = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(kept, "{\"epoch\": 1}\n");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+        "--no-plots",
+        "--max-steps",
+        "3",
+        "--force",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("last/state.json").is_file());
+    // A best/ alone is protected too.
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(other.join("best")).unwrap();
+    let o = train_tiny(&cfg, &other);
+    assert!(
+        !o.status.success() && stderr(&o).contains("best"),
+        "{}",
+        stderr(&o)
+    );
+    // --resume with a different config is refused, naming the saved one; --set too.
+    let changed = dir.path().join("changed.toml");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("lr = 1e-3", "lr = 2e-3");
+    std::fs::write(&changed, text).unwrap();
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--config",
+        s(&changed),
+        "--out",
+        s(&out),
+        "--data-dir",
+        s(&data),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("config.toml"),
+        "{}",
+        stderr(&o)
+    );
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--out",
+        s(&out),
+        "--set",
+        "optimizer.lr=2e-3",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--set"),
+        "{}",
+        stderr(&o)
+    );
+    // A corrupt optimizer file: resume refuses, eval does not care.
+    std::fs::write(out.join("last/optimizer.safetensors"), b"not safetensors").unwrap();
+    let resume = [
+        "train",
+        "--resume",
+        "--out",
+        s(&out),
+        "--data-dir",
+        s(&data),
+        "--no-plots",
+    ];
+    let o = cdeq(&resume);
+    assert!(
+        !o.status.success() && stderr(&o).contains("optimizer"),
+        "{}",
+        stderr(&o)
+    );
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&out.join("last")),
+        "--data-dir",
+        s(&data),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // An optimizer file without the moments: refused, not reset to zero.
+    let empty: std::collections::HashMap<String, candle_core::Tensor> = Default::default();
+    candle_core::safetensors::save(&empty, out.join("last/optimizer.safetensors")).unwrap();
+    let o = cdeq(&resume);
+    assert!(
+        !o.status.success() && stderr(&o).contains("missing"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+/// A data set whose class count differs from the model's is refused up front, naming both.
+#[test]
+fn a_class_count_mismatch_is_named_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("folder");
+    for split in ["train", "test"] {
+        for c in 0..12 {
+            let d = data.join(split).join(format!("class{c:02}"));
+            std::fs::create_dir_all(&d).unwrap();
+            image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8, y as u8, c as u8]))
+                .save(d.join("0.png"))
+                .unwrap();
+        }
+    }
+    let cfg = root().join("train/configs/cifar10-quick.toml");
+    let out = dir.path().join("run");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("12 classes") && e.contains("model.classes is 10"),
+        "{e}"
+    );
+    assert!(!out.join("last").exists());
+}
+
+/// Every state an interrupted checkpoint swap can leave on disk is recovered by `load`:
+/// only the previous copy, only a complete new copy, an incomplete new copy beside the
+/// previous one, and the normal state beside leftovers.
+#[test]
+fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
+    use contractive_deq_train::{checkpoint, config::TrainConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
+    let state = |epoch: usize| run_state(epoch, 0);
+    let last = dir.path().join("last");
+    let (tmp, old) = (dir.path().join(".last.tmp"), dir.path().join(".last.old"));
+    let opt = Default::default();
+    let epoch = |p: &Path| {
+        checkpoint::load(p, &candle_core::Device::Cpu)
+            .unwrap()
+            .state
+            .epoch
+    };
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(1)).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(2)).unwrap();
+    assert_eq!(epoch(&last), 2);
+    assert!(!tmp.exists() && !old.exists());
+    // Crash after "last -> .last.old", before ".last.tmp -> last": the new copy is complete.
+    checkpoint::save(&dir.path().join("scratch"), &vm, &opt, &cfg, &state(3)).unwrap();
+    std::fs::rename(&last, &old).unwrap();
+    std::fs::rename(dir.path().join("scratch"), &tmp).unwrap();
+    std::fs::write(tmp.join(".complete"), b"").unwrap();
+    assert_eq!(epoch(&last), 3);
+    // The same with the new copy not yet marked complete: the previous copy.
+    std::fs::remove_file(tmp.join(".complete")).unwrap();
+    assert_eq!(epoch(&last), 2);
+    // Only the previous copy.
+    std::fs::remove_dir_all(&tmp).unwrap();
+    assert_eq!(epoch(&last), 2);
+    // A save from that state keeps a checkpoint and ends clean.
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(4)).unwrap();
+    assert_eq!(epoch(&last), 4);
+    assert!(!tmp.exists() && !old.exists());
+    // The normal state beside leftovers: the final folder wins.
+    checkpoint::save(&dir.path().join("scratch"), &vm, &opt, &cfg, &state(9)).unwrap();
+    std::fs::rename(dir.path().join("scratch"), &old).unwrap();
+    assert_eq!(epoch(&last), 4);
+    // And a fresh run refuses a folder holding only leftovers.
+    std::fs::remove_dir_all(&last).unwrap();
+    let o = train_tiny(&tiny_config(dir.path(), ""), dir.path());
+    assert!(
+        !o.status.success() && stderr(&o).contains(".last.old"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+/// The checkpoint fuzz target's entry point on mutations of a real checkpoint's files and on
+/// random bytes: `load` refuses or loads, never panics.
+#[test]
+fn checkpoint_loading_survives_random_and_mutated_bytes() {
+    use contractive_deq_train::{checkpoint, config::TrainConfig};
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
+    let st = run_state(1, 3);
+    let ck = dir.path().join("ck");
+    checkpoint::save(&ck, &vm, &Default::default(), &cfg, &st).unwrap();
+    let read = |f: &str| std::fs::read(ck.join(f)).unwrap();
+    let (c, s, w) = (
+        read("config.toml"),
+        read("state.json"),
+        read("weights.safetensors"),
+    );
+    let join = |c: &[u8], s: &[u8], w: &[u8]| [c, &[0xff], s, &[0xff], w].concat();
+    checkpoint::fuzz_load(&join(&c, &s, &w));
+    assert!(checkpoint::load(&ck, &candle_core::Device::Cpu).is_ok());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for k in 0..150 {
+        let (mut c, mut s, mut w) = (c.clone(), s.clone(), w.clone());
+        let target = match k % 3 {
+            0 => &mut c,
+            1 => &mut s,
+            _ => &mut w,
+        };
+        // Header and small files get byte flips; the weights also get truncations.
+        for _ in 0..rng.random_range(1..4) {
+            let i = rng.random_range(0..target.len().min(4096));
+            target[i] = rng.random();
+        }
+        if rng.random_bool(0.3) {
+            let keep = rng.random_range(0..target.len());
+            target.truncate(keep);
+        }
+        let c: Vec<u8> = c
+            .into_iter()
+            .map(|b| if b == 0xff { 0xfe } else { b })
+            .collect();
+        let s: Vec<u8> = s
+            .into_iter()
+            .map(|b| if b == 0xff { 0xfe } else { b })
+            .collect();
+        checkpoint::fuzz_load(&join(&c, &s, &w));
+        let junk: Vec<u8> = (0..rng.random_range(0..200))
+            .map(|_| rng.random())
+            .collect();
+        checkpoint::fuzz_load(&junk);
+    }
+}
