@@ -1,7 +1,7 @@
 #![allow(dead_code)]
 //! Helpers shared by the integration tests.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::parameterization::FreeVariables;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -67,4 +67,58 @@ pub fn sorted_vars(vm: &candle_nn::VarMap) -> Vec<(String, candle_core::Var)> {
         .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
+}
+
+/// ||a - b|| / ||b||.
+pub fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
+    num / den.max(1e-300)
+}
+
+/// The relative error of autograd's gradient of `loss` against central differences (f64,
+/// step 1e-6) on `coords` coordinates of each variable drawn from `seed`; a variable the
+/// loss does not reach has gradient zero.
+pub fn check_gradient(
+    vars: &[Var],
+    loss: impl Fn(&[Tensor]) -> Tensor,
+    coords: usize,
+    seed: u64,
+) -> f64 {
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let grads = loss(&ts).backward().unwrap();
+    let mut auto = Vec::new();
+    let mut fd = Vec::new();
+    let h = 1e-6;
+    let mut r = rng(seed);
+    for (vi, v) in vars.iter().enumerate() {
+        let g = match grads.get(v) {
+            Some(t) => t.flatten_all().unwrap().to_vec1::<f64>().unwrap(),
+            None => vec![0.0; v.elem_count()],
+        };
+        let base = v
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        for _ in 0..coords {
+            let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
+            let eval = |delta: f64| {
+                let mut p = base.clone();
+                p[e] += delta;
+                let mut t = ts.clone();
+                t[vi] = Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap();
+                loss(&t).to_scalar::<f64>().unwrap()
+            };
+            fd.push((eval(h) - eval(-h)) / (2.0 * h));
+            auto.push(g[e]);
+        }
+    }
+    rel_err(&auto, &fd)
 }

@@ -7,7 +7,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use common::{free_vars, randn, rng};
+use common::{check_gradient, free_vars, randn, rel_err, rng};
 use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
 use contractive_deq::implicit::{BackwardMode, ImplicitGrad};
 use contractive_deq::parameterization::{
@@ -314,56 +314,6 @@ fn a_certified_solve_without_a_certificate_is_an_error() {
     assert!(err.contains("certificate"), "{err}");
 }
 
-fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let num: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt().max(1e-12);
-    num / den
-}
-
-/// d loss / d (free variables) by autograd and by central differences, for the loss
-/// `loss(d, k, l)`.
-fn check_gradient(vars: &[Var], loss: impl Fn(&[Tensor]) -> Tensor, coords: usize) -> f64 {
-    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-    let grads = loss(&ts).backward().unwrap();
-    let mut auto = Vec::new();
-    let mut fd = Vec::new();
-    let h = 1e-6;
-    let mut r = rng(99);
-    for (vi, v) in vars.iter().enumerate() {
-        let g = grads
-            .get(v)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap();
-        let base = v
-            .as_tensor()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap();
-        for _ in 0..coords {
-            let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
-            let eval = |delta: f64| {
-                let mut p = base.clone();
-                p[e] += delta;
-                let mut t = ts.clone();
-                t[vi] = Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap();
-                loss(&t).to_scalar::<f64>().unwrap()
-            };
-            fd.push((eval(h) - eval(-h)) / (2.0 * h));
-            auto.push(g[e]);
-        }
-    }
-    rel_err(&auto, &fd)
-}
-
 #[test]
 fn discrete_parameterization_gradient_matches_finite_differences() {
     let (b, n) = (3, 5);
@@ -388,7 +338,7 @@ fn discrete_parameterization_gradient_matches_finite_differences() {
         ((&syn.w * &wts).unwrap().sum_all().unwrap() + (&syn.r * &wtr).unwrap().sum_all().unwrap())
             .unwrap()
     };
-    let e = check_gradient(&vars, loss, 12);
+    let e = check_gradient(&vars, loss, 12, 99);
     assert!(e < 1e-5, "relative error {e}");
 }
 
@@ -427,7 +377,7 @@ fn certified_adjoint_gradient_matches_finite_differences() {
         let x = op.attach(&syn.w, &t[3], &xs).unwrap();
         (&x * &wts).unwrap().sum_all().unwrap()
     };
-    let e = check_gradient(&vars, loss, 8);
+    let e = check_gradient(&vars, loss, 8, 99);
     assert!(e < 1e-5, "relative error {e}");
 }
 

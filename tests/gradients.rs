@@ -5,7 +5,7 @@ mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use common::{free_vars, randn, rng};
+use common::{free_vars, randn, rel_err, rng};
 use contractive_deq::implicit::{BackwardMode, ImplicitGrad};
 use contractive_deq::linalg::batched_solve;
 use contractive_deq::parameterization::{synaptic_matrix, FreeVariables, ParamConfig};
@@ -170,17 +170,6 @@ impl Problem {
         }
         g
     }
-}
-
-fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let num: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
-    num / den.max(1e-300)
 }
 
 #[test]

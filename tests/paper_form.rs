@@ -6,7 +6,7 @@
 mod common;
 
 use candle_core::{Device, Tensor, Var};
-use common::{free_vars, randn, rng};
+use common::{check_gradient, free_vars, randn, rng};
 use contractive_deq::certificates::certify_sample;
 use contractive_deq::linalg::{sym_fn, MatrixFunction};
 use contractive_deq::parameterization::{
@@ -107,34 +107,6 @@ fn the_normalized_s_is_a_strict_contraction_and_the_gram_r_squares_to_p() {
     assert!(sym_fn(&neg, MatrixFunction::Sqrt).is_err());
 }
 
-fn fd_check(vars: &[Var], loss: &dyn Fn(&[Tensor]) -> f64, grads: &[Vec<f64>]) -> f64 {
-    let h = 1e-6;
-    let (mut num, mut den) = (0.0f64, 0.0f64);
-    let mut r = rng(17);
-    for (vi, v) in vars.iter().enumerate() {
-        let base = v
-            .as_tensor()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap();
-        for _ in 0..10 {
-            let e = (rand::Rng::random::<u64>(&mut r) as usize) % base.len();
-            let eval = |delta: f64| {
-                let mut p = base.clone();
-                p[e] += delta;
-                let mut ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-                ts[vi] = Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap();
-                loss(&ts)
-            };
-            let fd = (eval(h) - eval(-h)) / (2.0 * h);
-            num += (fd - grads[vi][e]).powi(2);
-            den += fd * fd;
-        }
-    }
-    (num / den.max(1e-300)).sqrt()
-}
-
 #[test]
 fn every_form_and_the_matrix_function_match_finite_differences() {
     let (b, n) = (2, 5);
@@ -160,16 +132,7 @@ fn every_form_and_the_matrix_function_match_finite_differences() {
                 + (&syn.r * &wts).unwrap().sum_all().unwrap())
             .unwrap()
         };
-        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-        let g = loss_t(&ts).backward().unwrap();
-        let grads: Vec<Vec<f64>> = vars
-            .iter()
-            .map(|v| match g.get(v.as_tensor()) {
-                Some(t) => t.flatten_all().unwrap().to_vec1::<f64>().unwrap(),
-                None => vec![0.0; v.elem_count()],
-            })
-            .collect();
-        let e = fd_check(&vars, &|t| loss_t(t).to_scalar::<f64>().unwrap(), &grads);
+        let e = check_gradient(&vars, loss_t, 10, 17);
         assert!(
             e < 1e-5,
             "{:?} {:?}: relative error {e}",

@@ -82,9 +82,9 @@
 
 use candle_core::Tensor;
 
-use crate::error::{check_float, check_shape, Error, Result};
+use crate::error::{check_float, Error, Result};
 use crate::linalg::{batched_eye, batched_solve};
-use crate::parameterization::{diagonal, ParamConfig, Synaptic};
+use crate::parameterization::{check_matrices, diagonal, ParamConfig, Synaptic};
 
 /// The free variables of a discrete-time W for a batch: d [B, n], K and L [B, n, n].
 #[derive(Debug, Clone)]
@@ -128,18 +128,11 @@ pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Res
             })
         }
     };
-    for (what, t) in [("free variable K", &free.k), ("free variable L", &free.l)] {
-        check_shape(what, t, &[Some(b), Some(n), Some(n)], || {
-            format!("[{b}, {n}, {n}]")
-        })?;
-        if t.dtype() != free.d.dtype() {
-            return Err(Error::DType {
-                what,
-                expected: "the dtype of d",
-                actual: t.dtype(),
-            });
-        }
-    }
+    check_matrices(
+        &[("free variable K", &free.k), ("free variable L", &free.l)],
+        (b, n),
+        free.d.dtype(),
+    )?;
     let eye = batched_eye(b, n, free.d.dtype(), free.d.device())?;
     let x1 = (&eye + &free.k)?;
     let x2 = &free.l;

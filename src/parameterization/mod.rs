@@ -247,15 +247,29 @@ fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)>
             })
         }
     };
-    for (what, t) in [
-        ("free variable Z", &free.z),
-        ("free variable Y", &free.y),
-        ("free variable V", &free.v),
-    ] {
+    check_matrices(
+        &[
+            ("free variable Z", &free.z),
+            ("free variable Y", &free.y),
+            ("free variable V", &free.v),
+        ],
+        (b, n),
+        free.d.dtype(),
+    )?;
+    Ok((b, n))
+}
+
+/// Checks that every free matrix is [b, n, n] with the dtype of d.
+pub(crate) fn check_matrices(
+    items: &[(&'static str, &Tensor)],
+    (b, n): (usize, usize),
+    dtype: DType,
+) -> Result<()> {
+    for &(what, t) in items {
         check_shape(what, t, &[Some(b), Some(n), Some(n)], || {
             format!("[{b}, {n}, {n}]")
         })?;
-        if t.dtype() != free.d.dtype() {
+        if t.dtype() != dtype {
             return Err(Error::DType {
                 what,
                 expected: "the dtype of d",
@@ -263,7 +277,7 @@ fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)>
             });
         }
     }
-    Ok((b, n))
+    Ok(())
 }
 
 /// The CPU fast path: one fused op ([`crate::param_kernel`]); R and q come from its forward,
