@@ -257,3 +257,16 @@ fn checkpoint_loading_survives_random_and_mutated_bytes() {
         checkpoint::fuzz_load(&junk);
     }
 }
+
+/// `bench` on a training set that gives no batch is an error, not a remainder-by-zero panic
+/// (the config refuses `train_limit = 0`; the library call is checked on its own here).
+#[test]
+fn bench_on_an_empty_training_set_is_an_error() {
+    use contractive_deq_train::{bench, config::TrainConfig};
+    let mut cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    cfg.data.train_limit = Some(0);
+    let e = bench::bench(&cfg, Some(&mnist()), 1, 1, 1, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no batch"), "{e}");
+}
