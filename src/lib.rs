@@ -18,6 +18,7 @@ pub mod activation;
 pub mod certificates;
 pub mod deq;
 pub mod dropout;
+pub mod ema;
 pub mod error;
 mod feature_kernel;
 mod hyper_kernel;

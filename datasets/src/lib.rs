@@ -17,6 +17,7 @@ pub mod error;
 pub mod folder;
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod holdout;
 pub mod idx;
 pub mod transforms;
 

@@ -22,6 +22,18 @@ pub struct EpochRecord {
     pub train_loss: f64,
     /// Training accuracy (fraction).
     pub train_accuracy: f64,
+    /// Validation loss (when the run holds out a validation set).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation_loss: Option<f64>,
+    /// Validation accuracy (fraction).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation_accuracy: Option<f64>,
+    /// Validation accuracy of the weight average (when the run keeps one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema_validation_accuracy: Option<f64>,
+    /// Test accuracy of the weight average.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema_test_accuracy: Option<f64>,
     /// Test loss.
     pub test_loss: f64,
     /// Test accuracy (fraction).
@@ -56,8 +68,15 @@ pub struct RunState {
     pub batch: usize,
     /// Optimizer steps taken.
     pub step: u64,
-    /// Best test accuracy so far.
+    /// Best selection accuracy so far: on the validation set when the run has one, else on
+    /// the test set.
     pub best_accuracy: f64,
+    /// The epoch (1-based) of `best_accuracy`; 0 before the first.
+    #[serde(default)]
+    pub best_epoch: usize,
+    /// Best selection accuracy of the weight average, and its epoch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_ema: Option<(f64, usize)>,
     /// Seconds spent so far.
     pub elapsed_seconds: f64,
     /// Records of the completed epochs.
@@ -113,6 +132,10 @@ pub fn build(cfg: &TrainConfig, device: &Device) -> Result<(VarMap, ImplicitClas
     Ok((varmap, model))
 }
 
+/// The weight average of a run's `last` checkpoint (the `best-ema` folder holds it as its
+/// weights instead).
+const EMA: &str = "ema.safetensors";
+
 /// The marker written last into a new checkpoint folder: without it a `.NAME.tmp` folder is
 /// an interrupted write.
 const COMPLETE: &str = ".complete";
@@ -159,6 +182,7 @@ pub fn save(
     optimizer: &HashMap<String, Tensor>,
     cfg: &TrainConfig,
     state: &RunState,
+    ema: Option<&HashMap<String, Tensor>>,
 ) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)
@@ -173,12 +197,18 @@ pub fn save(
         .context("cannot write optimizer state")?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml()?)?;
     std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
-    for f in [
+    let mut files = vec![
         "weights.safetensors",
         "optimizer.safetensors",
         "config.toml",
         "state.json",
-    ] {
+    ];
+    if let Some(ema) = ema {
+        candle_core::safetensors::save(ema, tmp.join(EMA))
+            .context("cannot write the weight average")?;
+        files.push(EMA);
+    }
+    for f in files {
         sync_file(&tmp.join(f))?;
     }
     std::fs::write(tmp.join(COMPLETE), b"")?;
@@ -273,6 +303,20 @@ pub fn load_optimizer(path: &Path, device: &Device) -> Result<HashMap<String, Te
     }
     candle_core::safetensors::load(&opt_path, device)
         .with_context(|| format!("checkpoint {}: corrupt optimizer state", path.display()))
+}
+
+/// The weight average saved in a checkpoint folder by a run with `train.ema` (a resume needs
+/// it): a missing or corrupt file is an error.
+pub fn load_ema(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let p = resolve(path).join(EMA);
+    if !p.is_file() {
+        bail!(
+            "checkpoint {}: {EMA} is missing (the run keeps a weight average, train.ema)",
+            path.display()
+        );
+    }
+    candle_core::safetensors::load(&p, device)
+        .with_context(|| format!("checkpoint {}: corrupt weight average", path.display()))
 }
 
 /// The same model in f64 (its weights converted): what `cdeq certify` checks, so that the

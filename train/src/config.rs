@@ -50,6 +50,10 @@ pub struct DataConfig {
     /// Use only the first N test images; none uses all.
     #[serde(default)]
     pub test_limit: Option<usize>,
+    /// Hold out N training images (seeded by `seed`, stratified by class) as the validation
+    /// set that chooses the `best` checkpoint; none chooses it on the test set.
+    #[serde(default)]
+    pub validation: Option<usize>,
 }
 
 /// The training-loop section.
@@ -67,6 +71,10 @@ pub struct LoopConfig {
     /// the end of each epoch).
     #[serde(default)]
     pub checkpoint_every: usize,
+    /// Keep an exponential moving average of the weights with this decay (for example
+    /// 0.999), evaluated each epoch and checkpointed as `best-ema`; none keeps no average.
+    #[serde(default)]
+    pub ema: Option<f64>,
 }
 
 /// A whole training run.
@@ -171,9 +179,20 @@ impl TrainConfig {
         for (field, v) in [
             ("data.train_limit", self.data.train_limit),
             ("data.test_limit", self.data.test_limit),
+            ("data.validation", self.data.validation),
         ] {
             if v == Some(0) {
                 bail!("invalid value for `{field}`: 0 images (leave it out to use all)");
+            }
+        }
+        if let (Some(v), Some(t)) = (self.data.validation, self.data.train_limit) {
+            if v >= t {
+                bail!("invalid value for `data.validation`: {v} images of data.train_limit = {t} would leave none to train on");
+            }
+        }
+        if let Some(d) = self.train.ema {
+            if !(d > 0.0 && d < 1.0) {
+                bail!("invalid value for `train.ema`: {d} must be in (0, 1)");
             }
         }
         if let Some(c) = self.train.grad_clip {

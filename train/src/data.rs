@@ -95,6 +95,18 @@ fn truncate(set: &mut ImageSet, limit: Option<usize>) {
     }
 }
 
+/// The training set with the configured validation images taken out, and those images (none
+/// when `data.validation` is not set).
+pub fn holdout(cfg: &TrainConfig, train: ImageSet) -> Result<(ImageSet, Option<ImageSet>)> {
+    match cfg.data.validation {
+        None => Ok((train, None)),
+        Some(n) => {
+            let (t, v) = contractive_deq_datasets::holdout::stratified_split(&train, n, cfg.seed)?;
+            Ok((t, Some(v)))
+        }
+    }
+}
+
 /// The cache folder of `ds`, downloading the data set there first if it is missing.
 pub fn ensure_cached(ds: Dataset) -> Result<PathBuf> {
     let dir = cache_dir(ds);

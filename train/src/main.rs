@@ -247,12 +247,8 @@ fn run(cli: Cli) -> Result<()> {
                 plots: !a.no_plots,
                 force: a.force,
             };
-            let state = train::train(cfg, &opts)?;
-            eprintln!(
-                "done: {} epochs, best test accuracy {:.2}%",
-                state.epoch,
-                100.0 * state.best_accuracy.max(0.0)
-            );
+            let state = train::train(cfg.clone(), &opts)?;
+            eprintln!("{}", train::summary(&cfg, &state));
         }
         Command::Eval(a) => {
             let (l, b) = load_checkpoint(&a.ck)?;

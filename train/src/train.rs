@@ -1,19 +1,22 @@
 //! The training loop: seeded, resumable, with progress, metrics, checkpoints and plots.
 
+use std::collections::HashMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, D};
-use contractive_deq::model::{seeded_init, Mode};
+use candle_core::{DType, Device, Tensor, D};
+use contractive_deq::ema::Ema;
+use contractive_deq::model::{seeded_init, ImplicitClassifier, Mode};
 use contractive_deq::optim::{clip_scale, Optimizer};
+use contractive_deq_datasets::Batcher;
 
 use crate::checkpoint::{self, EpochRecord, RunState};
 use crate::config::TrainConfig;
 use crate::data;
-use crate::evaluate::evaluate;
+use crate::evaluate::{evaluate, EvalReport};
 
 /// Options of one `cdeq train` call.
 #[derive(Debug, Clone)]
@@ -41,6 +44,9 @@ const RUN_FILES: &[&str] = &[
     ".last.old",
     ".best.tmp",
     ".best.old",
+    "best-ema",
+    ".best-ema.tmp",
+    ".best-ema.old",
     "curves.png",
     "predictions.png",
 ];
@@ -87,101 +93,227 @@ pub fn lock_run_folder(out: &Path) -> Result<std::fs::File> {
     }
 }
 
+/// What a run starts from: a fresh initialization or the `last` checkpoint.
+struct Start {
+    cfg: TrainConfig,
+    varmap: candle_nn::VarMap,
+    model: ImplicitClassifier,
+    state: RunState,
+    optimizer: HashMap<String, Tensor>,
+    ema: Option<HashMap<String, Tensor>>,
+}
+
+/// Loads `out/last` for a resume (only the number of epochs of `cfg` may differ).
+fn resume(cfg: &TrainConfig, last: &Path, device: &Device) -> Result<Start> {
+    if !checkpoint::resolve(last).join("state.json").is_file() {
+        bail!("--resume: no checkpoint at {}", last.display());
+    }
+    let l = checkpoint::load(last, device)?;
+    let mut c = l.config;
+    c.train.epochs = cfg.train.epochs;
+    let optimizer = checkpoint::load_optimizer(last, device)?;
+    let ema = match c.train.ema {
+        Some(_) => Some(checkpoint::load_ema(last, device)?),
+        None => None,
+    };
+    Ok(Start {
+        cfg: c,
+        varmap: l.varmap,
+        model: l.model,
+        state: l.state,
+        optimizer,
+        ema,
+    })
+}
+
+/// A fresh run in `opts.out`: refused where another run's files are, unless `--force`.
+fn fresh(cfg: TrainConfig, opts: &TrainOptions, device: &Device) -> Result<Start> {
+    let found: Vec<&str> = RUN_FILES
+        .iter()
+        .copied()
+        .filter(|f| opts.out.join(f).exists())
+        .collect();
+    if !found.is_empty() {
+        if !opts.force {
+            bail!(
+                "{} already holds a run ({}); pass --resume to continue it, --force to replace it, or choose another --out",
+                opts.out.display(),
+                found.join(", ")
+            );
+        }
+        for f in found {
+            let p = opts.out.join(f);
+            let r = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            r.with_context(|| format!("--force: cannot remove {}", p.display()))?;
+        }
+    }
+    let (varmap, model) = checkpoint::build(&cfg, device)?;
+    seeded_init(&varmap, cfg.seed, &cfg.model)?;
+    let parameters = contractive_deq::model::parameter_count(&varmap);
+    let state = RunState {
+        epoch: 0,
+        batch: 0,
+        step: 0,
+        best_accuracy: -1.0,
+        best_epoch: 0,
+        best_ema: None,
+        elapsed_seconds: 0.0,
+        history: Vec::new(),
+        partial: None,
+        parameters,
+        classes: Vec::new(),
+    };
+    Ok(Start {
+        cfg,
+        varmap,
+        model,
+        state,
+        optimizer: Default::default(),
+        ema: None,
+    })
+}
+
+/// The weight average of a run: its model and the running average feeding it.
+struct Averaged {
+    varmap: candle_nn::VarMap,
+    model: ImplicitClassifier,
+    ema: Ema,
+}
+
+/// The end-of-epoch evaluations: the raw weights and (when kept) the average, each on the
+/// validation set (when held out) and the test set.
+struct EpochEval {
+    validation: Option<EvalReport>,
+    test: EvalReport,
+    ema_validation: Option<EvalReport>,
+    ema_test: Option<EvalReport>,
+}
+
+impl EpochEval {
+    /// The accuracy that chooses `best` (validation when held out, else test), and the same
+    /// for the average.
+    fn selection(&self) -> (f64, Option<f64>) {
+        let raw = self.validation.as_ref().unwrap_or(&self.test).accuracy;
+        let ema = self
+            .ema_validation
+            .as_ref()
+            .or(self.ema_test.as_ref())
+            .map(|r| r.accuracy);
+        (raw, ema)
+    }
+}
+
+/// The line `cdeq train` prints at the end: which set chose the checkpoints, and the test
+/// accuracy of each at its chosen epoch and at the last epoch.
+pub fn summary(cfg: &TrainConfig, state: &RunState) -> String {
+    let on = if cfg.data.validation.is_some() {
+        "validation"
+    } else {
+        "test"
+    };
+    let test_at = |epoch: usize, ema: bool| {
+        state
+            .history
+            .get(epoch.wrapping_sub(1))
+            .and_then(|r| {
+                if ema {
+                    r.ema_test_accuracy
+                } else {
+                    Some(r.test_accuracy)
+                }
+            })
+            .map_or("-".to_string(), |a| format!("{:.2}%", 100.0 * a))
+    };
+    let mut s = format!(
+        "done: {} epochs; best/ chosen on {on} accuracy {:.2}% at epoch {}, its test accuracy {}; final-epoch test accuracy {}",
+        state.epoch,
+        100.0 * state.best_accuracy.max(0.0),
+        state.best_epoch,
+        test_at(state.best_epoch, false),
+        test_at(state.epoch, false)
+    );
+    if let Some((acc, epoch)) = state.best_ema {
+        s.push_str(&format!(
+            "; weight average: best-ema/ chosen on {on} accuracy {:.2}% at epoch {epoch}, its test accuracy {}; final-epoch test accuracy {}",
+            100.0 * acc,
+            test_at(epoch, true),
+            test_at(state.epoch, true)
+        ));
+    }
+    s
+}
+
 /// Trains `cfg` (or resumes the run in `opts.out`); returns the final run state.
 pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     let device = Device::Cpu;
     let last = opts.out.join("last");
     let _lock = lock_run_folder(&opts.out)?;
-    let (cfg, varmap, model, mut state, opt_state) = if opts.resume {
-        if !checkpoint::resolve(&last).join("state.json").is_file() {
-            bail!("--resume: no checkpoint at {}", last.display());
-        }
-        let l = checkpoint::load(&last, &device)?;
-        let mut c = l.config;
-        // Only the number of epochs may change on resume (to extend a run).
-        if cfg.train.epochs != c.train.epochs {
-            c.train.epochs = cfg.train.epochs;
-        }
-        let opt = checkpoint::load_optimizer(&last, &device)?;
-        (c, l.varmap, l.model, l.state, opt)
+    let Start {
+        cfg,
+        varmap,
+        model,
+        mut state,
+        optimizer: opt_state,
+        ema: ema_state,
+    } = if opts.resume {
+        resume(&cfg, &last, &device)?
     } else {
-        let found: Vec<&str> = RUN_FILES
-            .iter()
-            .copied()
-            .filter(|f| opts.out.join(f).exists())
-            .collect();
-        if !found.is_empty() {
-            if !opts.force {
-                bail!(
-                    "{} already holds a run ({}); pass --resume to continue it, --force to replace it, or choose another --out",
-                    opts.out.display(),
-                    found.join(", ")
-                );
-            }
-            for f in found {
-                let p = opts.out.join(f);
-                let r = if p.is_dir() {
-                    std::fs::remove_dir_all(&p)
-                } else {
-                    std::fs::remove_file(&p)
-                };
-                r.with_context(|| format!("--force: cannot remove {}", p.display()))?;
-            }
-        }
-        let (varmap, model) = checkpoint::build(&cfg, &device)?;
-        seeded_init(&varmap, cfg.seed, &cfg.model)?;
-        let parameters = contractive_deq::model::parameter_count(&varmap);
-        let state = RunState {
-            epoch: 0,
-            batch: 0,
-            step: 0,
-            best_accuracy: -1.0,
-            elapsed_seconds: 0.0,
-            history: Vec::new(),
-            partial: None,
-            parameters,
-            classes: Vec::new(),
-        };
-        (cfg, varmap, model, state, Default::default())
+        fresh(cfg, opts, &device)?
     };
     let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
     opt.load_state_exact(&opt_state, state.step)
         .with_context(|| format!("--resume from {}", last.display()))?;
+    let mut averaged = match cfg.train.ema {
+        Some(decay) => {
+            let (avg_varmap, avg_model) = checkpoint::build(&cfg, &device)?;
+            let mut ema = Ema::new(&varmap, &avg_varmap, decay)?;
+            if let Some(saved) = &ema_state {
+                ema.load_state(saved)
+                    .with_context(|| format!("--resume from {}", last.display()))?;
+            }
+            Some(Averaged {
+                varmap: avg_varmap,
+                model: avg_model,
+                ema,
+            })
+        }
+        None => None,
+    };
 
     let split = data::load_split(&cfg, opts.data_dir.as_deref())?;
     state.classes = split.train.classes.clone();
-    let train_b = data::batcher(&cfg, Arc::new(split.train), true)?;
+    let (train_set, validation_set) = data::holdout(&cfg, split.train)?;
+    let train_b = data::batcher(&cfg, Arc::new(train_set), true)?;
+    let validation_b = validation_set
+        .map(|v| data::batcher(&cfg, Arc::new(v), false))
+        .transpose()?;
     let test_b = data::batcher(&cfg, Arc::new(split.test), false)?;
     let per_epoch = train_b.num_batches();
     let total = per_epoch * cfg.train.epochs;
     let base_lr = cfg.optimizer.lr();
     let interactive = std::io::stderr().is_terminal();
     eprintln!(
-        "training {} parameters on {} images ({} batches per epoch), {} epochs, into {}",
+        "training {} parameters on {} images ({} batches per epoch){}, {} epochs, into {}",
         state.parameters,
         train_b.set().len(),
         per_epoch,
+        validation_b.as_ref().map_or(String::new(), |v| format!(
+            ", choosing best/ on {} held-out validation images",
+            v.set().len()
+        )),
         cfg.train.epochs,
         opts.out.display()
     );
+    let ema_state_of = |a: &Option<Averaged>| a.as_ref().map(|a| a.ema.state()).transpose();
     let mut steps_this_call = 0u64;
     while state.epoch < cfg.train.epochs {
         let epoch = state.epoch;
         let mut part = state.partial.take().unwrap_or_default();
-        let bar = if interactive {
-            let b = indicatif::ProgressBar::new(per_epoch as u64);
-            b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "epoch {prefix} [{bar:25}] {pos}/{len} {msg} ({eta})",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
-            b.set_prefix(format!("{}/{}", epoch + 1, cfg.train.epochs));
-            b.set_position(state.batch as u64);
-            b
-        } else {
-            indicatif::ProgressBar::hidden()
-        };
+        let bar = progress_bar(interactive, per_epoch, epoch, cfg.train.epochs, state.batch);
         let mut lr = base_lr;
         let mut t_mark = Instant::now();
         for (i, batch) in train_b.epoch(epoch, state.batch, &device).enumerate() {
@@ -206,6 +338,9 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
                 bail!("epoch {} batch {bi}: the gradient norm is {norm}; stopping (the last checkpoint is intact)", epoch + 1);
             }
             opt.step(&grads, lr, clip_scale(norm, cfg.train.grad_clip))?;
+            if let Some(a) = averaged.as_mut() {
+                a.ema.update(opt.step)?;
+            }
             let bs = batch.indices.len();
             let correct = out
                 .logits
@@ -254,7 +389,8 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
                 s.batch = bi + 1;
                 s.step = opt.step;
                 s.partial = Some(part.clone());
-                checkpoint::save(&last, &varmap, &opt.state()?, &cfg, &s)?;
+                let ema = ema_state_of(&averaged)?;
+                checkpoint::save(&last, &varmap, &opt.state()?, &cfg, &s, ema.as_ref())?;
             }
             if stop {
                 bar.abandon();
@@ -263,52 +399,83 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         }
         bar.finish_and_clear();
         let train_secs = part.seconds;
-        let report = evaluate(&model, &test_b, &device)?;
+        let t_eval = Instant::now();
+        let run_on = |m: &ImplicitClassifier, b: &Batcher| evaluate(m, b, &device);
+        let ev = EpochEval {
+            validation: validation_b
+                .as_ref()
+                .map(|b| run_on(&model, b))
+                .transpose()?,
+            test: run_on(&model, &test_b)?,
+            ema_validation: match (&averaged, &validation_b) {
+                (Some(a), Some(b)) => Some(run_on(&a.model, b)?),
+                _ => None,
+            },
+            ema_test: averaged
+                .as_ref()
+                .map(|a| run_on(&a.model, &test_b))
+                .transpose()?,
+        };
+        state.elapsed_seconds += train_secs + t_eval.elapsed().as_secs_f64();
         let seen = part.seen.max(1) as f64;
-        state.elapsed_seconds += train_secs + report.samples as f64 / report.images_per_s.max(1e-9);
         let rec = EpochRecord {
             epoch: epoch + 1,
             train_loss: part.loss_sum / seen,
             train_accuracy: part.correct as f64 / seen,
-            test_loss: report.loss,
-            test_accuracy: report.accuracy,
+            validation_loss: ev.validation.as_ref().map(|r| r.loss),
+            validation_accuracy: ev.validation.as_ref().map(|r| r.accuracy),
+            ema_validation_accuracy: ev.ema_validation.as_ref().map(|r| r.accuracy),
+            ema_test_accuracy: ev.ema_test.as_ref().map(|r| r.accuracy),
+            test_loss: ev.test.loss,
+            test_accuracy: ev.test.accuracy,
             lr,
             epoch_seconds: train_secs,
             elapsed_seconds: state.elapsed_seconds,
             train_mean_steps: part.steps_sum / seen,
             train_converged: part.converged as f64 / seen,
-            test_mean_steps: report.mean_steps,
-            test_converged: report.converged,
+            test_mean_steps: ev.test.mean_steps,
+            test_converged: ev.test.converged,
             train_images_per_s: seen / train_secs.max(1e-9),
             train_fallbacks: part.fallbacks as f64 / seen,
         };
-        eprintln!(
-            "epoch {:>3}/{}: train loss {:.4} acc {:.2}% | test loss {:.4} acc {:.2}% | {:.0} img/s, {:.1} s | solver steps {:.1} (test {:.1}), converged {:.2}% (test {:.2}%), fallbacks {:.2}%",
-            rec.epoch,
-            cfg.train.epochs,
-            rec.train_loss,
-            100.0 * rec.train_accuracy,
-            rec.test_loss,
-            100.0 * rec.test_accuracy,
-            rec.train_images_per_s,
-            rec.epoch_seconds,
-            rec.train_mean_steps,
-            rec.test_mean_steps,
-            100.0 * rec.train_converged,
-            100.0 * rec.test_converged,
-            100.0 * rec.train_fallbacks
-        );
+        eprintln!("{}", epoch_line(&rec, cfg.train.epochs));
         state.history.push(rec);
         state.epoch += 1;
         state.batch = 0;
         state.step = opt.step;
-        let improved = report.accuracy > state.best_accuracy;
+        let (selected, ema_selected) = ev.selection();
+        let improved = selected > state.best_accuracy;
         if improved {
-            state.best_accuracy = report.accuracy;
+            state.best_accuracy = selected;
+            state.best_epoch = state.epoch;
         }
-        checkpoint::save(&last, &varmap, &opt.state()?, &cfg, &state)?;
+        let ema_improved = ema_selected.filter(|a| state.best_ema.is_none_or(|(b, _)| *a > b));
+        if let Some(a) = ema_improved {
+            state.best_ema = Some((a, state.epoch));
+        }
+        let ema = ema_state_of(&averaged)?;
+        checkpoint::save(&last, &varmap, &opt.state()?, &cfg, &state, ema.as_ref())?;
         if improved {
-            checkpoint::save(&opts.out.join("best"), &varmap, &opt.state()?, &cfg, &state)?;
+            checkpoint::save(
+                &opts.out.join("best"),
+                &varmap,
+                &opt.state()?,
+                &cfg,
+                &state,
+                None,
+            )?;
+        }
+        if let (Some(a), Some(_)) = (&averaged, ema_improved) {
+            // A complete checkpoint whose weights are the average: `cdeq eval` reads it as is.
+            let no_optimizer = HashMap::new();
+            checkpoint::save(
+                &opts.out.join("best-ema"),
+                &a.varmap,
+                &no_optimizer,
+                &cfg,
+                &state,
+                None,
+            )?;
         }
         write_metrics(&opts.out, &state.history)?;
         if opts.plots {
@@ -329,4 +496,57 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         }
     }
     Ok(state)
+}
+
+fn progress_bar(
+    interactive: bool,
+    per_epoch: usize,
+    epoch: usize,
+    epochs: usize,
+    position: usize,
+) -> indicatif::ProgressBar {
+    if !interactive {
+        return indicatif::ProgressBar::hidden();
+    }
+    let b = indicatif::ProgressBar::new(per_epoch as u64);
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "epoch {prefix} [{bar:25}] {pos}/{len} {msg} ({eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b.set_prefix(format!("{}/{}", epoch + 1, epochs));
+    b.set_position(position as u64);
+    b
+}
+
+/// The line printed after each epoch.
+fn epoch_line(rec: &EpochRecord, epochs: usize) -> String {
+    let pct = |a: Option<f64>| a.map_or(String::new(), |a| format!("{:.2}%", 100.0 * a));
+    let mut held = String::new();
+    if let Some(v) = rec.validation_accuracy {
+        held.push_str(&format!(" | validation acc {}", pct(Some(v))));
+    }
+    if rec.ema_test_accuracy.is_some() {
+        held.push_str(" | average:");
+        if let Some(v) = rec.ema_validation_accuracy {
+            held.push_str(&format!(" validation {}", pct(Some(v))));
+        }
+        held.push_str(&format!(" test {}", pct(rec.ema_test_accuracy)));
+    }
+    format!(
+        "epoch {:>3}/{epochs}: train loss {:.4} acc {:.2}%{held} | test loss {:.4} acc {:.2}% | {:.0} img/s, {:.1} s | solver steps {:.1} (test {:.1}), converged {:.2}% (test {:.2}%), fallbacks {:.2}%",
+        rec.epoch,
+        rec.train_loss,
+        100.0 * rec.train_accuracy,
+        rec.test_loss,
+        100.0 * rec.test_accuracy,
+        rec.train_images_per_s,
+        rec.epoch_seconds,
+        rec.train_mean_steps,
+        rec.test_mean_steps,
+        100.0 * rec.train_converged,
+        100.0 * rec.test_converged,
+        100.0 * rec.train_fallbacks
+    )
 }

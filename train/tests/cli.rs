@@ -37,6 +37,15 @@ fn config_errors_name_the_key_and_exit_nonzero() {
         ),
         (base.replace("n = 32\n", "n = 200000\n"), "deq.n"),
         (
+            base.replace("validation = 256", "validation = 0"),
+            "data.validation",
+        ),
+        (
+            base.replace("validation = 256", "validation = 2048"),
+            "data.validation",
+        ),
+        (base.replace("ema = 0.99", "ema = 1.0"), "train.ema"),
+        (
             base.replace(
                 "kind = \"step\"\nstep_size = 10\ngamma = 0.5",
                 "kind = \"one_cycle\"\nmax_lr = inf\npeak_fraction = 0.5\nfinal_lr = 1e-4",
@@ -87,6 +96,8 @@ fn anderson_has_no_bound(rows: &[serde_json::Value]) -> bool {
 fn killed_run_resumes_to_the_same_metrics_and_weights() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(dir.path(), "checkpoint_every = 2\n");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    assert!(text.contains("validation = 256") && text.contains("ema = 0.99"));
     let (full, killed) = (dir.path().join("full"), dir.path().join("killed"));
     let o = train_tiny(&cfg, &full);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -141,6 +152,11 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     let wa = std::fs::read(full.join("last/weights.safetensors")).unwrap();
     let wb = std::fs::read(killed.join("last/weights.safetensors")).unwrap();
     assert!(wa == wb, "weights differ after resume");
+    let ea = std::fs::read(full.join("last/ema.safetensors")).unwrap();
+    assert!(
+        ea != wa && ea == std::fs::read(killed.join("last/ema.safetensors")).unwrap(),
+        "weight average differs after resume"
+    );
 
     // A second train into the same folder without --resume is refused, nothing overwritten.
     let o = train_tiny(&cfg, &full);
@@ -166,12 +182,32 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["samples"], 512);
-    // The best checkpoint's accuracy is the best test accuracy that training recorded.
-    let best = metrics(&full)
-        .iter()
-        .map(|r| r["test_accuracy"].as_f64().unwrap())
-        .fold(0.0, f64::max);
+    // best/ is the first epoch of the best validation accuracy, evaluated on the test set.
+    let chosen = |key: &str, test_key: &str| {
+        let m = metrics(&full);
+        let mut pick = &m[0];
+        for r in &m {
+            if r[key].as_f64().unwrap() > pick[key].as_f64().unwrap() {
+                pick = r;
+            }
+        }
+        pick[test_key].as_f64().unwrap()
+    };
+    let best = chosen("validation_accuracy", "test_accuracy");
     assert_eq!(v["accuracy"].as_f64().unwrap(), best, "{v}");
+    // best-ema/ holds the average's weights, chosen the same way on its validation accuracy.
+    let ema_best = chosen("ema_validation_accuracy", "ema_test_accuracy");
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&full.join("best-ema")),
+        "--data-dir",
+        s(&mnist()),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(e["accuracy"].as_f64().unwrap(), ema_best, "{e}");
     let trace: u64 = (0..10)
         .map(|i| v["confusion"][i][i].as_u64().unwrap())
         .sum();

@@ -170,12 +170,20 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
             .state
             .epoch
     };
-    checkpoint::save(&last, &vm, &opt, &cfg, &state(1)).unwrap();
-    checkpoint::save(&last, &vm, &opt, &cfg, &state(2)).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(1), None).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(2), None).unwrap();
     assert_eq!(epoch(&last), 2);
     assert!(!tmp.exists() && !old.exists());
     // Crash after "last -> .last.old", before ".last.tmp -> last": the new copy is complete.
-    checkpoint::save(&dir.path().join("scratch"), &vm, &opt, &cfg, &state(3)).unwrap();
+    checkpoint::save(
+        &dir.path().join("scratch"),
+        &vm,
+        &opt,
+        &cfg,
+        &state(3),
+        None,
+    )
+    .unwrap();
     std::fs::rename(&last, &old).unwrap();
     std::fs::rename(dir.path().join("scratch"), &tmp).unwrap();
     std::fs::write(tmp.join(".complete"), b"").unwrap();
@@ -187,11 +195,19 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
     std::fs::remove_dir_all(&tmp).unwrap();
     assert_eq!(epoch(&last), 2);
     // A save from that state keeps a checkpoint and ends clean.
-    checkpoint::save(&last, &vm, &opt, &cfg, &state(4)).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(4), None).unwrap();
     assert_eq!(epoch(&last), 4);
     assert!(!tmp.exists() && !old.exists());
     // The normal state beside leftovers: the final folder wins.
-    checkpoint::save(&dir.path().join("scratch"), &vm, &opt, &cfg, &state(9)).unwrap();
+    checkpoint::save(
+        &dir.path().join("scratch"),
+        &vm,
+        &opt,
+        &cfg,
+        &state(9),
+        None,
+    )
+    .unwrap();
     std::fs::rename(dir.path().join("scratch"), &old).unwrap();
     assert_eq!(epoch(&last), 4);
     // And a fresh run refuses a folder holding only leftovers.
@@ -215,7 +231,7 @@ fn checkpoint_loading_survives_random_and_mutated_bytes() {
     let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
     let st = run_state(1, 3);
     let ck = dir.path().join("ck");
-    checkpoint::save(&ck, &vm, &Default::default(), &cfg, &st).unwrap();
+    checkpoint::save(&ck, &vm, &Default::default(), &cfg, &st, None).unwrap();
     let read = |f: &str| std::fs::read(ck.join(f)).unwrap();
     let (c, s, w) = (
         read("config.toml"),

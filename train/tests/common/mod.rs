@@ -80,6 +80,8 @@ pub fn run_state(epoch: usize, step: u64) -> contractive_deq_train::checkpoint::
         batch: 0,
         step,
         best_accuracy: 0.0,
+        best_epoch: 0,
+        best_ema: None,
         elapsed_seconds: 0.0,
         history: Vec::new(),
         partial: None,
