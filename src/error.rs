@@ -99,11 +99,11 @@ pub(crate) fn check_float(what: &'static str, t: &candle_core::Tensor) -> Result
 pub(crate) fn check_finite(what: &'static str, t: &candle_core::Tensor) -> Result<()> {
     use candle_core::DType;
     let finite = match t.dtype() {
-        DType::F32 if t.device().is_cpu() => {
-            crate::kernels::with_slices::<f32, _>(&[t], |s| all_finite(s[0], f32::is_finite))?
+        DType::F32 if crate::backend::Backend::Auto.cpu_kernels(t) => {
+            crate::cpu::with_slices::<f32, _>(&[t], |s| all_finite(s[0], f32::is_finite))?
         }
-        DType::F64 if t.device().is_cpu() => {
-            crate::kernels::with_slices::<f64, _>(&[t], |s| all_finite(s[0], f64::is_finite))?
+        DType::F64 if crate::backend::Backend::Auto.cpu_kernels(t) => {
+            crate::cpu::with_slices::<f64, _>(&[t], |s| all_finite(s[0], f64::is_finite))?
         }
         _ => {
             let s = t.flatten_all()?.to_dtype(DType::F64)?;

@@ -11,52 +11,72 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
+use crate::backend::Backend;
+use crate::cpu::by_dtype;
 use crate::error::Result;
-use crate::kernels::by_dtype;
 use crate::linalg::{batched_eye, batched_solve};
 use crate::solver::{solve, Contraction, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
-/// How the adjoint system is solved in the backward pass.
+/// How gradients reach W and b: implicit differentiation (the adjoint system solved one of
+/// three ways, by [`ImplicitGrad`]), or autograd through an unrolled iteration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
-pub enum BackwardMode {
+pub enum GradientMode {
     /// A dense solve of (I - W^T J) u = g per sample (pivoted elimination on host slices on
     /// the CPU; batched candle ops elsewhere).
     #[default]
-    Direct,
+    ImplicitDirect,
     /// The fixed point u = g + W^T J u by the configured solver, from tensor ops (any device).
-    Iterative,
+    ImplicitIterative,
     /// The fixed point u = g + W^T J u by certified iteration ([`crate::solver::certified`]):
     /// the step and factor of the forward solve's contraction certificate, which also
     /// contracts the adjoint, in the norm ||r^-T u||; stops on a proven error bound. Needs
-    /// the certificate ([`ImplicitGrad::with_contraction`]).
-    Certified,
+    /// the certificate ([`ImplicitGrad::with_contraction`]); the choice for discrete-time
+    /// models, whose adjoint contracts with the same factor rho.
+    ImplicitCertified,
+    /// Autograd through `solver.max_iter` damped forward iterations (a reference for checks;
+    /// the layers run it, [`ImplicitGrad`] refuses it).
+    Unrolled,
 }
 
 /// The implicit-gradient op. Build with [`ImplicitGrad::new`], attach with [`ImplicitGrad::attach`].
 #[derive(Debug, Clone)]
 pub struct ImplicitGrad {
     activation: Activation,
-    mode: BackwardMode,
+    mode: GradientMode,
     adjoint: SolverConfig,
     contraction: Option<Contraction>,
+    backend: Backend,
     telemetry: Arc<Mutex<Option<SolveStats>>>,
 }
 
 impl ImplicitGrad {
     /// An op for `activation`, solving the adjoint with `mode` (`adjoint` configures the
     /// iterative mode).
-    pub fn new(activation: Activation, mode: BackwardMode, adjoint: SolverConfig) -> Self {
-        ImplicitGrad {
+    pub fn new(activation: Activation, mode: GradientMode, adjoint: SolverConfig) -> Result<Self> {
+        if mode == GradientMode::Unrolled {
+            return Err(crate::Error::Config {
+                field: "gradient",
+                reason: "unrolled differentiation runs autograd through the iteration, not the implicit-gradient op".into(),
+            });
+        }
+        Ok(ImplicitGrad {
             activation,
             mode,
             adjoint,
             contraction: None,
+            backend: Backend::Auto,
             telemetry: Arc::new(Mutex::new(None)),
-        }
+        })
     }
 
-    /// The contraction certificate of the forward problem, for [`BackwardMode::Certified`].
+    /// Runs the backward on `backend` (the CPU host loops where they apply, or tensor ops).
+    pub fn with_backend(mut self, backend: Backend) -> Self {
+        self.backend = backend;
+        self
+    }
+
+    /// The contraction certificate of the forward problem, for [`GradientMode::ImplicitCertified`].
     pub fn with_contraction(mut self, c: Contraction) -> Self {
         self.contraction = Some(c);
         self
@@ -89,12 +109,12 @@ impl ImplicitGrad {
         // (W^T J)_{ik} = W_{ki} J_k: scale the columns of W^T.
         let wtj = || w.transpose(1, 2)?.broadcast_mul(&j.unsqueeze(1)?);
         let u = match self.mode {
-            BackwardMode::Direct => {
+            GradientMode::ImplicitDirect => {
                 let (bs, n) = (j.dims()[0], j.dims()[1]);
                 let a = (batched_eye(bs, n, w.dtype(), w.device())? - wtj()?)?;
                 batched_solve(&a, &g.unsqueeze(2)?.contiguous()?)?.squeeze(2)?
             }
-            BackwardMode::Certified => {
+            GradientMode::ImplicitCertified => {
                 let cert = self.contraction.as_ref().ok_or_else(|| crate::Error::Config {
                     field: "gradient",
                     reason: "the certified adjoint needs the forward problem's contraction certificate".into(),
@@ -105,8 +125,10 @@ impl ImplicitGrad {
                 }
                 u
             }
-            BackwardMode::Iterative => {
-                let prob = Equilibrium::new(wtj()?, g.clone(), Activation::Identity)?;
+            // Refused by `new`: the iterative rule is its stand-in here.
+            GradientMode::ImplicitIterative | GradientMode::Unrolled => {
+                let prob = Equilibrium::new(wtj()?, g.clone(), Activation::Identity)?
+                    .with_backend(self.backend);
                 let (u, stats) = solve(&prob, &self.adjoint, None)?;
                 if let Ok(mut t) = self.telemetry.lock() {
                     *t = Some(stats);
@@ -169,10 +191,7 @@ impl CustomOp3 for ImplicitGrad {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (w, b, x) = (w.detach(), b.detach(), xstar.detach());
-        if self.mode == BackwardMode::Direct
-            && w.device().is_cpu()
-            && matches!(w.dtype(), candle_core::DType::F32 | candle_core::DType::F64)
-        {
+        if self.mode == GradientMode::ImplicitDirect && self.backend.cpu_kernels(&w) {
             let (dw, v) = crate::profile::time(crate::profile::Span::Adjoint, || {
                 direct_adjoint_on_host(self.activation, &w, &b, &x, grad)
             })?;
@@ -202,13 +221,13 @@ fn certified_adjoint(
             .to_dtype(w.dtype())?)
     };
     let (wc, jc, gc, rc) = (cpu(w)?, cpu(j)?, cpu(g)?, cpu(&cert.metric)?);
-    fn run<T: crate::kernels::Elem>(
+    fn run<T: crate::cpu::Elem>(
         ts: [&Tensor; 4],
         (bs, n): (usize, usize),
         cert: &Contraction,
         cfg: &SolverConfig,
     ) -> Result<(Tensor, SolveStats)> {
-        let samples = crate::kernels::with_slices::<T, _>(&ts, |s| {
+        let samples = crate::cpu::with_slices::<T, _>(&ts, |s| {
             crate::solver::certified::adjoint_samples(
                 s[0],
                 s[1],
@@ -259,7 +278,7 @@ fn direct_adjoint_on_host(
 ) -> candle_core::Result<(Tensor, Tensor)> {
     let (bs, n) = x.dims2()?;
     Ok(by_dtype!(w.dtype(), "direct adjoint", T => {
-        let (dw, v) = crate::kernels::with_slices::<T, _>(&[w, b, x, g], |s| {
+        let (dw, v) = crate::cpu::with_slices::<T, _>(&[w, b, x, g], |s| {
             direct_adjoint::<T>(act, s[0], s[1], s[2], s[3], (bs, n))
         })?;
         (
@@ -269,7 +288,7 @@ fn direct_adjoint_on_host(
     }))
 }
 
-fn direct_adjoint<T: crate::kernels::Elem>(
+fn direct_adjoint<T: crate::cpu::Elem>(
     act: Activation,
     w: &[T],
     b: &[T],
@@ -304,7 +323,7 @@ fn direct_adjoint<T: crate::kernels::Elem>(
     (dw, v)
 }
 
-crate::kernels::multiversion! {
+crate::cpu::multiversion! {
     /// One sample of [`direct_adjoint`]: `a` (n x n) and `j` (n) are scratch.
     fn adjoint_sample<T>(
         act: Activation,
@@ -319,7 +338,7 @@ crate::kernels::multiversion! {
         v: &mut [T],
     ) {
         for k in 0..n {
-            let z = b[k] + crate::kernels::lane_dot(&w[k * n..(k + 1) * n], x);
+            let z = b[k] + crate::cpu::lane_dot(&w[k * n..(k + 1) * n], x);
             j[k] = T::from_f64(act.derivative_at(z.to_f64()));
         }
         // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
@@ -330,7 +349,7 @@ crate::kernels::multiversion! {
             a[i * n + i] += T::from_f64(1.0);
         }
         v.copy_from_slice(g);
-        crate::small::solve_in_place(a, v, n);
+        crate::cpu::small::solve_in_place(a, v, n);
         for k in 0..n {
             v[k] = j[k] * v[k];
         }

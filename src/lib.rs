@@ -7,40 +7,37 @@
 //! - [`parameterization`]: free variables -> a synaptic matrix W that is S-contracting by
 //!   construction (Theorem "Parameterization of weight matrices").
 //! - [`certificates`]: the eight LMIs of Table I, evaluated in f64.
-//! - [`solver`]: forward iteration, Peaceman-Rachford and Anderson, with per-sample stopping.
-//! - [`implicit`]: the implicit-gradient op (adjoint solve, direct or iterative).
-//! - [`deq`], [`model`]: candle-nn style layers and the reference image classifier.
+//! - [`solver`]: forward iteration, Peaceman-Rachford and Anderson (one file each), with
+//!   per-sample stopping and a fallback.
+//! - [`solver::certified`]: certified forward iteration, with a proven error bound.
+//! - [`implicit`]: the implicit-gradient op (adjoint solve: direct, iterative or certified).
+//! - [`layers`], [`model`]: candle-nn style layers and the reference image classifier.
+//! - [`optim`]: optimizers with saveable state, schedules, weight averaging.
+//! - [`Backend`]: the one switch between the CPU kernels (crate-private) and candle's
+//!   tensor ops, which every path obeys.
 
 // `!(x > 0.0)` is deliberate: it also refuses NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod activation;
+pub mod backend;
 pub mod certificates;
-pub mod deq;
-pub mod dropout;
-pub mod ema;
+mod cpu;
 pub mod error;
-mod feature_kernel;
-mod hyper_kernel;
-mod hyper_synaptic;
 pub mod implicit;
-pub mod kernels;
+pub mod layers;
 pub mod linalg;
-pub mod mlp;
 pub mod model;
 pub mod optim;
-mod param_kernel;
 pub mod parameterization;
 pub mod profile;
-pub mod schedule;
-mod small;
 pub mod solver;
-mod solver_kernel;
 pub mod threads;
 
 pub use activation::Activation;
-pub use deq::{ContractiveDeq, DeqConfig, DeqOutput, GradientMode, StaticContractiveDeq};
+pub use backend::Backend;
 pub use error::{Error, Result};
-pub use implicit::{BackwardMode, ImplicitGrad};
+pub use implicit::{GradientMode, ImplicitGrad};
+pub use layers::deq::{ContractiveDeq, DeqConfig, DeqOutput, StaticContractiveDeq};
 pub use parameterization::{DiagonalMap, ParamConfig};
 pub use solver::{Fallback, SolveStats, SolverConfig, SolverKind};

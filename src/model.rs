@@ -5,10 +5,11 @@ use candle_core::{Module, ModuleT, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::deq::{ContractiveDeq, DeqConfig};
-use crate::dropout::{seeded_dropout, SeededDropout};
+use crate::backend::Backend;
+use crate::cpu::feature::feature_layer;
 use crate::error::{check_shape, Error, Result};
-use crate::feature_kernel::feature_layer;
+use crate::layers::deq::{ContractiveDeq, DeqConfig};
+use crate::layers::dropout::{seeded_dropout_on, SeededDropout};
 use crate::solver::SolveStats;
 
 /// Architecture of [`ImplicitClassifier`].
@@ -27,8 +28,10 @@ pub struct ClassifierConfig {
     pub classes: usize,
     /// The implicit layer.
     pub deq: DeqConfig,
-    /// Run the trunk on the fast CPU kernels when on the CPU (false: candle's ops everywhere).
-    pub fast_kernels: bool,
+    /// The CPU kernels where they apply, or candle's tensor ops everywhere, for the whole
+    /// model (its DEQ layer included); a run-time choice, not part of the saved config.
+    #[serde(skip)]
+    pub backend: Backend,
 }
 
 impl Default for ClassifierConfig {
@@ -40,7 +43,7 @@ impl Default for ClassifierConfig {
             dropout: 0.3,
             classes: 10,
             deq: DeqConfig::default(),
-            fast_kernels: true,
+            backend: Backend::Auto,
         }
     }
 }
@@ -255,7 +258,7 @@ fn block(
 }
 
 /// The blocks on the CPU fast path: one fused op for all of them
-/// ([`crate::kernels::FusedTrunk`]), their parameters packed in block order, and the running
+/// ([`crate::cpu::FusedTrunk`]), their parameters packed in block order, and the running
 /// statistics updated from the batch statistics the op reports.
 fn fused_blocks(
     x: &Tensor,
@@ -283,19 +286,19 @@ fn fused_blocks(
             bn.gamma.clone(),
             bn.beta.clone(),
         ]);
-        let stats: crate::kernels::BatchStats = Default::default();
+        let stats: crate::cpu::BatchStats = Default::default();
         let running = if train {
             None
         } else {
             Some((host(&bn.running_mean)?, host(&bn.running_var)?))
         };
         let co = conv.w.dims()[0];
-        ops.push(crate::kernels::FusedBlock {
+        ops.push(crate::cpu::FusedBlock {
             ci,
             co,
             k: conv.k,
             depthwise: dw.is_some(),
-            bn: crate::kernels::BatchNormRelu {
+            bn: crate::cpu::BatchNormRelu {
                 eps: BN_EPS,
                 running,
                 batch_stats: stats.clone(),
@@ -306,7 +309,7 @@ fn fused_blocks(
         (ci, h, w) = (co, h / 2, w / 2);
     }
     let params = Tensor::cat(&parts, 0)?;
-    let y = crate::kernels::fused_trunk(x, &params, crate::kernels::FusedTrunk::new(ops))?;
+    let y = crate::cpu::fused_trunk(x, &params, crate::cpu::FusedTrunk::new(ops))?;
     if train {
         for (stats, bn, count) in reports {
             let st = stats.lock().ok().and_then(|g| g.clone());
@@ -321,8 +324,8 @@ fn fused_blocks(
 /// Conv 3x3 -> BN -> ReLU -> pool, then twice depthwise 3x3 -> pointwise 1x1 -> BN -> ReLU ->
 /// pool, flatten, dropout, linear -> ReLU: the features u of the DEQ.
 ///
-/// On the CPU (f32 or f64) it runs on the fast kernels of [`crate::kernels`]; elsewhere, or
-/// with `fast_kernels = false`, on candle's tensor ops.
+/// On the CPU (f32 or f64) it runs on the fused CPU kernels; elsewhere, or with
+/// [`Backend::TensorOps`], on candle's tensor ops.
 #[derive(Debug, Clone)]
 pub struct Trunk {
     conv1: Conv,
@@ -335,7 +338,7 @@ pub struct Trunk {
     bn3: BatchNorm,
     fc: Linear,
     dropout: f32,
-    fast_kernels: bool,
+    backend: Backend,
 }
 
 impl Trunk {
@@ -353,7 +356,7 @@ impl Trunk {
             bn3: BatchNorm::new(64, vb.pp("bn3"))?,
             fc: candle_nn::linear(flat, cfg.features, vb.pp("fc"))?,
             dropout: cfg.dropout,
-            fast_kernels: cfg.fast_kernels,
+            backend: cfg.backend,
         })
     }
 }
@@ -382,12 +385,7 @@ impl Trunk {
     /// The features u for `xs` in `mode`.
     pub fn forward_mode(&self, xs: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
         let train = mode.is_train();
-        let fast = self.fast_kernels
-            && xs.device().is_cpu()
-            && matches!(
-                xs.dtype(),
-                candle_core::DType::F32 | candle_core::DType::F64
-            );
+        let fast = self.backend.cpu_kernels(xs);
         let h = if fast {
             fused_blocks(
                 xs,
@@ -415,7 +413,7 @@ impl Trunk {
             (true, Some(bias)) => feature_layer(&h, self.fc.weight(), bias, dropout),
             _ => {
                 let h = match dropout {
-                    Some(d) => seeded_dropout(&h, d.p, d.seed)?,
+                    Some(d) => seeded_dropout_on(&h, d.p, d.seed, self.backend)?,
                     None => h,
                 };
                 self.fc.forward(&h)?.relu()
@@ -465,7 +463,15 @@ impl ImplicitClassifier {
         cfg.validate()?;
         Ok(ImplicitClassifier {
             trunk: Trunk::new(&cfg, vb.pp("trunk"))?,
-            deq: ContractiveDeq::new(cfg.features, cfg.deq.clone(), vb.pp("deq"))?,
+            // One switch for the whole model: the layer runs on the classifier's backend.
+            deq: ContractiveDeq::new(
+                cfg.features,
+                DeqConfig {
+                    backend: cfg.backend,
+                    ..cfg.deq.clone()
+                },
+                vb.pp("deq"),
+            )?,
             head: candle_nn::linear(cfg.deq.n, cfg.classes, vb.pp("head"))?,
             cfg,
         })

@@ -9,7 +9,7 @@ mod common;
 use candle_core::{DType, Device, Tensor, Var};
 use common::{check_gradient, free_vars, randn, rel_err, rng};
 use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
-use contractive_deq::implicit::{BackwardMode, ImplicitGrad};
+use contractive_deq::implicit::{GradientMode, ImplicitGrad};
 use contractive_deq::parameterization::{
     certificate_matrices, discrete_synaptic, synaptic_matrix, DiscreteFreeVariables, ParamConfig,
     Synaptic, TimeDomain,
@@ -17,6 +17,7 @@ use contractive_deq::parameterization::{
 use contractive_deq::solver::{
     solve, Contraction, Equilibrium, SampleStatus, SolverConfig, SolverKind,
 };
+use contractive_deq::Backend;
 use contractive_deq::{Activation, DiagonalMap};
 use faer::{MatRef, Side};
 
@@ -372,7 +373,8 @@ fn certified_adjoint_gradient_matches_finite_differences() {
             .unwrap();
         let (xs, st) = solve(&prob, &tight, None).unwrap();
         assert_eq!(st.converged_fraction(), 1.0);
-        let op = ImplicitGrad::new(Activation::Relu, BackwardMode::Certified, tight)
+        let op = ImplicitGrad::new(Activation::Relu, GradientMode::ImplicitCertified, tight)
+            .unwrap()
             .with_contraction(cert);
         let x = op.attach(&syn.w, &t[3], &xs).unwrap();
         (&x * &wts).unwrap().sum_all().unwrap()
@@ -457,7 +459,7 @@ fn discrete_layer_fast_hypernetworks_match_the_tensor_ops_and_train() {
     let slow = ContractiveDeq::new(
         10,
         DeqConfig {
-            fast_kernels: false,
+            backend: Backend::TensorOps,
             ..cfg
         },
         vb,

@@ -6,7 +6,7 @@ mod common;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use common::{free_vars, randn, rel_err, rng};
-use contractive_deq::implicit::{BackwardMode, ImplicitGrad};
+use contractive_deq::implicit::ImplicitGrad;
 use contractive_deq::linalg::batched_solve;
 use contractive_deq::parameterization::{synaptic_matrix, FreeVariables, ParamConfig};
 use contractive_deq::solver::{solve, Equilibrium, SolverConfig, SolverKind};
@@ -90,7 +90,7 @@ impl Problem {
     }
 
     /// Analytic gradient of L with respect to all variables, flattened.
-    fn implicit_grad(&self, solver: &SolverConfig, mode: BackwardMode) -> Vec<f64> {
+    fn implicit_grad(&self, solver: &SolverConfig, mode: GradientMode) -> Vec<f64> {
         let (free, b) = self.free();
         let syn = synaptic_matrix(&free, &PARAM).unwrap();
         let prob = Equilibrium::new(syn.w.detach(), b.detach(), self.activation).unwrap();
@@ -103,7 +103,8 @@ impl Problem {
                 tol: 1e-14,
                 ..tight(SolverKind::Anderson)
             },
-        );
+        )
+        .unwrap();
         let x = op.attach(&syn.w, &b, &xstar).unwrap();
         let loss = (x * &self.weights).unwrap().sum_all().unwrap();
         self.collect(&loss.backward().unwrap())
@@ -118,6 +119,7 @@ impl Problem {
             b: b.clone(),
             activation: self.activation,
             contraction: None,
+            backend: contractive_deq::Backend::Auto,
         };
         let mut x = b.zeros_like().unwrap();
         for _ in 0..iters {
@@ -193,7 +195,10 @@ fn implicit_gradient_matches_finite_differences_for_every_solver_and_mode() {
             if method == SolverKind::PeacemanRachford && act == Activation::Tanh {
                 continue; // no closed-form prox for tanh: refused with an error (tested in solvers.rs)
             }
-            for mode in [BackwardMode::Direct, BackwardMode::Iterative] {
+            for mode in [
+                GradientMode::ImplicitDirect,
+                GradientMode::ImplicitIterative,
+            ] {
                 let g = p.implicit_grad(&tight(method), mode);
                 let e = rel_err(&g, &fd);
                 assert!(
@@ -210,7 +215,10 @@ fn implicit_gradient_matches_unrolled_autograd() {
     for (seed, act) in [(4u64, Activation::Relu), (5, Activation::Sigmoid)] {
         let p = Problem::new(seed, 3, 6, act);
         let unrolled = p.unrolled_grad(1500, 0.3);
-        for mode in [BackwardMode::Direct, BackwardMode::Iterative] {
+        for mode in [
+            GradientMode::ImplicitDirect,
+            GradientMode::ImplicitIterative,
+        ] {
             let g = p.implicit_grad(&tight(SolverKind::Anderson), mode);
             let e = rel_err(&g, &unrolled);
             assert!(
@@ -445,7 +453,8 @@ fn direct_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
             let prob = Equilibrium::new(w.clone(), b.clone(), act).unwrap();
             let (x, _) = solve(&prob, &tight(SolverKind::Anderson), None).unwrap();
             let g = randn(&mut r, &[bs, n], 1.0).to_dtype(dtype).unwrap();
-            let op = ImplicitGrad::new(act, BackwardMode::Direct, SolverConfig::default());
+            let op = ImplicitGrad::new(act, GradientMode::ImplicitDirect, SolverConfig::default())
+                .unwrap();
             let (wv, bv) = (Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap());
             let out = op.attach(wv.as_tensor(), bv.as_tensor(), &x).unwrap();
             let grads = (out * &g).unwrap().sum_all().unwrap().backward().unwrap();

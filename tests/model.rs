@@ -10,6 +10,7 @@ use common::{max_abs, max_abs_diff, randn, rng, sorted_vars};
 use contractive_deq::model::{
     parameter_count, seeded_init, ClassifierConfig, ImplicitClassifier, Mode,
 };
+use contractive_deq::Backend;
 use contractive_deq::{DeqConfig, SolverConfig};
 
 fn build(
@@ -20,7 +21,11 @@ fn build(
     let cfg = ClassifierConfig {
         in_channels,
         features,
-        fast_kernels: fast,
+        backend: if fast {
+            Backend::Auto
+        } else {
+            Backend::TensorOps
+        },
         deq: DeqConfig {
             solver: SolverConfig {
                 tol: 1e-12,
@@ -29,7 +34,11 @@ fn build(
                 ..Default::default()
             },
             init_scale: 0.3,
-            fast_kernels: fast,
+            backend: if fast {
+                Backend::Auto
+            } else {
+                Backend::TensorOps
+            },
             ..Default::default()
         },
         ..Default::default()

@@ -1,8 +1,9 @@
 //! Optimizers and schedules against hand-computed references.
 
 use candle_core::{DType, Device, Tensor, Var};
+use contractive_deq::optim::schedule::Schedule;
 use contractive_deq::optim::{clip_scale, Optimizer, OptimizerConfig};
-use contractive_deq::schedule::Schedule;
+use contractive_deq::Backend;
 
 /// Runs `steps` updates of L = 0.5 * sum(w * x^2) from x0 and returns the trajectory of x[0].
 fn run(cfg: OptimizerConfig, steps: usize, lr: f64) -> Vec<f64> {
@@ -238,7 +239,11 @@ fn host_kernels_match_the_tensor_path() {
                 let x = Var::from_tensor(&init).unwrap();
                 let mut opt = Optimizer::new(cfg, vec![("x".into(), x.clone())])
                     .unwrap()
-                    .with_host_kernels(host);
+                    .with_backend(if host {
+                        Backend::Auto
+                    } else {
+                        Backend::TensorOps
+                    });
                 let mut snapshot = None;
                 for step in 0..6 {
                     // L = sum(x^3 + x^2 / 2): gradients of both signs and sizes.

@@ -10,6 +10,7 @@ use common::{free_vars, max_abs, max_abs_diff, randn, rng};
 use contractive_deq::parameterization::{
     synaptic_matrix, synaptic_matrix_ops, DiagonalMap, FreeVariables, ParamConfig,
 };
+use contractive_deq::Backend;
 
 fn relative(a: &Tensor, b: &Tensor) -> f64 {
     max_abs_diff(a, b) / max_abs(b).max(1e-12)
@@ -123,7 +124,11 @@ fn fused_hypernetworks_match_the_candle_mlps() {
             let cfg = DeqConfig {
                 n,
                 hidden: hidden.clone(),
-                fast_kernels: fast,
+                backend: if fast {
+                    Backend::Auto
+                } else {
+                    Backend::TensorOps
+                },
                 ..Default::default()
             };
             let deq = ContractiveDeq::new(input, cfg, vb).unwrap();

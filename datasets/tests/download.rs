@@ -17,6 +17,19 @@ fn shared() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"))
 }
 
+/// False (and a line saying the test was skipped) when the full data sets are absent: a
+/// fresh clone has only the fixtures of `tests/fixtures`.
+fn have_full_data(test: &str) -> bool {
+    let ok = shared().join("mnist/train-images-idx3-ubyte.gz").is_file();
+    if !ok {
+        eprintln!(
+            "skipped: {test} needs the full data sets in {} (set CDEQ_SHARED_DATA)",
+            shared().display()
+        );
+    }
+    ok
+}
+
 /// Serves files of `root` on a loopback port; `/cut/NAME` sends half the file then hangs up,
 /// `/stall/NAME` reads the request and never answers, `/gzip/NAME` sends the file with a
 /// `Content-Encoding: gzip` header (as some mirrors do for .gz files).
@@ -76,6 +89,9 @@ fn serve(root: PathBuf) -> String {
 
 #[test]
 fn downloads_verify_checksums_and_never_leave_partial_files() {
+    if !have_full_data("downloads_verify_checksums_and_never_leave_partial_files") {
+        return;
+    }
     let base = serve(shared().join("mnist"));
     let cache = tempfile::tempdir().unwrap();
     // An interrupted transfer: an error, and nothing under the final name.
@@ -134,6 +150,9 @@ fn quick() -> FetchOptions {
 
 #[test]
 fn a_stalled_server_times_out_and_gzip_encoded_answers_keep_their_checksum() {
+    if !have_full_data("a_stalled_server_times_out_and_gzip_encoded_answers_keep_their_checksum") {
+        return;
+    }
     let base = serve(shared().join("mnist"));
     let cache = tempfile::tempdir().unwrap();
     let lbl = mnist_files(&base)
@@ -171,6 +190,11 @@ fn a_stalled_server_times_out_and_gzip_encoded_answers_keep_their_checksum() {
 
 #[test]
 fn concurrent_downloads_share_the_cache_and_a_corrupt_cached_file_is_fetched_again() {
+    if !have_full_data(
+        "concurrent_downloads_share_the_cache_and_a_corrupt_cached_file_is_fetched_again",
+    ) {
+        return;
+    }
     let base = serve(shared().join("mnist"));
     let cache = tempfile::tempdir().unwrap();
     let img = mnist_files(&base)

@@ -12,6 +12,19 @@ fn shared() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"))
 }
 
+/// False (and a line saying the test was skipped) when the full data sets are absent: a
+/// fresh clone has only the fixtures of `tests/fixtures`.
+fn have_full_data(test: &str) -> bool {
+    let ok = shared().join("mnist/train-images-idx3-ubyte.gz").is_file();
+    if !ok {
+        eprintln!(
+            "skipped: {test} needs the full data sets in {} (set CDEQ_SHARED_DATA)",
+            shared().display()
+        );
+    }
+    ok
+}
+
 /// The CIFAR-10 JPEG tar, unpacked once into target/.
 fn cifar_root() -> &'static PathBuf {
     static ROOT: OnceLock<PathBuf> = OnceLock::new();
@@ -27,6 +40,9 @@ fn cifar_root() -> &'static PathBuf {
 
 #[test]
 fn mnist_counts_histogram_and_pixels() {
+    if !have_full_data("mnist_counts_histogram_and_pixels") {
+        return;
+    }
     let t = std::time::Instant::now();
     let split = idx::load_mnist(&shared().join("mnist")).unwrap();
     eprintln!(
@@ -57,6 +73,9 @@ fn mnist_counts_histogram_and_pixels() {
 
 #[test]
 fn cifar10_image_folder_counts_and_statistics() {
+    if !have_full_data("cifar10_image_folder_counts_and_statistics") {
+        return;
+    }
     let t = std::time::Instant::now();
     let split = contractive_deq_datasets::load(Kind::Cifar10, cifar_root()).unwrap();
     eprintln!(

@@ -224,10 +224,7 @@ pub struct Synaptic {
 /// ```
 pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
     let (b, n) = check_free(free, cfg)?;
-    if cfg.is_fused_form()
-        && free.d.device().is_cpu()
-        && matches!(free.d.dtype(), DType::F32 | DType::F64)
-    {
+    if cfg.is_fused_form() && crate::backend::Backend::Auto.cpu_kernels(&free.d) {
         return fused(free, cfg, b, n);
     }
     synaptic_matrix_ops(free, cfg)
@@ -280,7 +277,7 @@ pub(crate) fn check_matrices(
     Ok(())
 }
 
-/// The CPU fast path: one fused op ([`crate::param_kernel`]); R and q come from its forward,
+/// The CPU fast path: one fused op ([`crate::cpu::param`]); R and q come from its forward,
 /// without gradients (they serve the certificates).
 fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<Synaptic> {
     let flat = |t: &Tensor| t.reshape((b, n * n));
@@ -302,7 +299,7 @@ pub(crate) fn synaptic_packed(
 ) -> Result<Synaptic> {
     cfg.validate()?;
     let (b, stride) = packed.dims2()?;
-    let op = fused_op(cfg, n, stride, keep && crate::kernels::needs_grad(packed));
+    let op = fused_op(cfg, n, stride, keep && crate::cpu::needs_grad(packed));
     let w = packed.contiguous()?.apply_op1(op.clone())?;
     match take_rq(&op, w.dtype(), b, n, packed.device())? {
         Some((r, q)) => Ok(Synaptic { w, r, q }),
@@ -322,18 +319,18 @@ pub(crate) fn synaptic_packed(
 
 /// W(u) on the CPU fast path straight from the features u [B, input]: the hypernetworks
 /// `bank` (parameters `p`, outputs d, Z, Y, V) and the parameterization as one op (see
-/// [`crate::hyper_synaptic`]). `train`: keep the intermediates for a backward.
+/// [`crate::cpu::hyper_synaptic`]). `train`: keep the intermediates for a backward.
 pub(crate) fn synaptic_from_hypernetworks(
     u: &Tensor,
     p: &Tensor,
-    bank: crate::hyper_kernel::HyperBank,
+    bank: crate::cpu::hyper::HyperBank,
     cfg: &ParamConfig,
     train: bool,
 ) -> Result<Synaptic> {
     cfg.validate()?;
     let (b, n) = (u.dims2()?.0, cfg_n(&bank)?);
-    let keep = train && (crate::kernels::needs_grad(u) || crate::kernels::needs_grad(p));
-    let op = crate::hyper_synaptic::HyperSynaptic {
+    let keep = train && (crate::cpu::needs_grad(u) || crate::cpu::needs_grad(p));
+    let op = crate::cpu::hyper_synaptic::HyperSynaptic {
         param: fused_op(cfg, n, n + 3 * n * n, keep),
         bank,
         free: Default::default(),
@@ -348,7 +345,7 @@ pub(crate) fn synaptic_from_hypernetworks(
 }
 
 /// n for hypernetworks whose outputs are d, Z, Y, V (n, n^2, n^2, n^2).
-fn cfg_n(bank: &crate::hyper_kernel::HyperBank) -> Result<usize> {
+fn cfg_n(bank: &crate::cpu::hyper::HyperBank) -> Result<usize> {
     match bank.outputs[..] {
         [n, a, b, c] if a == n * n && b == a && c == a => Ok(n),
         _ => Err(candle_core::Error::Msg(format!(
@@ -364,8 +361,8 @@ fn fused_op(
     n: usize,
     stride: usize,
     keep: bool,
-) -> crate::param_kernel::FusedSynaptic {
-    crate::param_kernel::FusedSynaptic {
+) -> crate::cpu::param::FusedSynaptic {
+    crate::cpu::param::FusedSynaptic {
         cfg: *cfg,
         n,
         stride,
@@ -377,18 +374,18 @@ fn fused_op(
 
 /// R and q as the op's forward left them, as tensors.
 fn take_rq(
-    op: &crate::param_kernel::FusedSynaptic,
+    op: &crate::cpu::param::FusedSynaptic,
     dtype: DType,
     b: usize,
     n: usize,
     dev: &candle_core::Device,
 ) -> Result<Option<(Tensor, Tensor)>> {
     fn take<T: candle_core::WithDType>(
-        saved: &crate::kernels::SavedActivations,
+        saved: &crate::cpu::SavedActivations,
         (b, n): (usize, usize),
         dev: &candle_core::Device,
     ) -> Result<Option<(Tensor, Tensor)>> {
-        match crate::kernels::take_kept::<(Vec<T>, Vec<T>)>(saved) {
+        match crate::cpu::take_kept::<(Vec<T>, Vec<T>)>(saved) {
             Some((r, q)) => Ok(Some((
                 Tensor::from_vec(r, (b, n, n), dev)?,
                 Tensor::from_vec(q, (b, n), dev)?,

@@ -61,7 +61,7 @@
 //! The adjoint of the implicit gradient, u = g + W^T J u, iterated as u <- (1 - a) u +
 //! a (g + W^T J u), has the iteration matrix ((1 - a) I + a J W)^T, whose norm induced by
 //! ||u||_{P^-1} = ||r^-T u||_2 equals that of (1 - a) I + a J W in ||.||_P: the same a and
-//! gamma certify it (`gradient = "implicit_certified"`, [`crate::implicit::BackwardMode::Certified`]).
+//! gamma certify it (`gradient = "implicit_certified"`, [`crate::implicit::GradientMode::ImplicitCertified`]).
 
 use rayon::prelude::*;
 
@@ -69,8 +69,8 @@ use candle_core::{DType, Tensor};
 use faer::{Mat, Side};
 
 use crate::activation::Activation;
+use crate::cpu::{lane_dot, Elem};
 use crate::error::{Error, Result};
-use crate::kernels::{lane_dot, Elem};
 use crate::parameterization::Synaptic;
 use crate::solver::{matvec, residuals, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
@@ -309,13 +309,13 @@ fn iterate<T: Elem>(
     out
 }
 
-crate::kernels::multiversion! {
+crate::cpu::multiversion! {
     /// inv = r^-T (row-major n x n); `t` (n) and `piv` (n) are scratch. Compiled for AVX2 +
     /// FMA where the CPU has them (the elimination's fused multiply-adds are otherwise
     /// library calls).
     fn inverse_transpose<T>(inv: &mut [T], r: &[T], t: &mut [T], piv: &mut [usize], n: usize) {
-        crate::small::transpose(inv, r, n);
-        crate::small::invert(inv, t, piv, n);
+        crate::cpu::small::transpose(inv, r, n);
+        crate::cpu::small::invert(inv, t, piv, n);
     }
 }
 
@@ -379,7 +379,7 @@ pub(crate) fn solve_samples<T: Elem>(
                     max_iter,
                     |x, fx| {
                         for i in 0..n {
-                            fx[i] = crate::solver_kernel::psi(
+                            fx[i] = crate::cpu::solver::psi(
                                 act,
                                 bv[i] + lane_dot(&ws[i * n..(i + 1) * n], x),
                             );
@@ -456,7 +456,7 @@ pub(crate) fn adjoint_samples<T: Elem>(
 }
 
 /// [`SolverKind::Certified`] on the CPU: per sample on host slices.
-pub(crate) fn solve_on_host<T: crate::kernels::Elem>(
+pub(crate) fn solve_on_host<T: crate::cpu::Elem>(
     problem: &Equilibrium,
     cert: &Contraction,
     cfg: &SolverConfig,
@@ -465,7 +465,7 @@ pub(crate) fn solve_on_host<T: crate::kernels::Elem>(
     let (bs, n) = (problem.batch(), problem.dim());
     let act = problem.activation;
     let metric = cert.metric.to_dtype(problem.w.dtype())?;
-    let samples = crate::kernels::with_slices::<T, _>(
+    let samples = crate::cpu::with_slices::<T, _>(
         &[&problem.w.detach(), &problem.b.detach(), &metric, x0],
         |s| {
             solve_samples(

@@ -4,15 +4,16 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use candle_core::{DType, Device};
+use candle_core::Device;
 use contractive_deq::model::{seeded_init, Mode};
-use contractive_deq::optim::{clip_scale, Optimizer};
+use contractive_deq::optim::Optimizer;
 use contractive_deq::profile;
 use serde::Serialize;
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::data;
+use crate::step::train_step;
 
 /// What `cdeq bench` measures.
 #[derive(Debug, Clone, Serialize)]
@@ -60,7 +61,8 @@ pub fn bench(
             )
         })?;
     }
-    let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
+    let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?
+        .with_backend(cfg.model.backend);
     let split = data::load_split(cfg, data_dir)?;
     let batcher = data::batcher(cfg, Arc::new(split.train), true)?;
     let need = warmup + steps * runs;
@@ -82,25 +84,15 @@ pub fn bench(
             let b = &batches[k % batches.len()];
             profile::take();
             let t0 = Instant::now();
-            let out = model.forward_with_stats(
-                &b.images,
-                Mode::Train {
-                    dropout_seed: k as u64,
-                },
-            )?;
-            let loss = candle_nn::loss::cross_entropy(&out.logits, &b.labels)?;
-            let _ = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-            let t_fwd = t0.elapsed().as_secs_f64();
-            let grads = loss.backward()?;
-            let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
-            let t1 = Instant::now();
-            let norm = opt.grad_norm(&grads)?;
-            opt.step(
-                &grads,
+            let out = train_step(
+                &model,
+                &mut opt,
+                b,
                 cfg.optimizer.lr(),
-                clip_scale(norm, cfg.train.grad_clip),
+                cfg.train.grad_clip,
+                k as u64,
             )?;
-            let t_opt = t1.elapsed().as_secs_f64();
+            let [t_fwd, t_bwd, t_opt] = out.seconds;
             if record {
                 let spans = profile::take();
                 let get = |name: &str| {

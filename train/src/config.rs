@@ -4,8 +4,8 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use contractive_deq::model::ClassifierConfig;
+use contractive_deq::optim::schedule::Schedule;
 use contractive_deq::optim::OptimizerConfig;
-use contractive_deq::schedule::Schedule;
 use serde::{Deserialize, Serialize};
 
 /// Which data set to train on.

@@ -12,5 +12,6 @@ pub mod data;
 pub mod evaluate;
 pub mod plot;
 pub mod predict;
+pub mod step;
 pub mod study;
 pub mod train;

@@ -452,8 +452,7 @@ fn run(cli: Cli) -> Result<()> {
             )?;
             let base = if a.baseline {
                 let mut c = cfg.clone();
-                c.model.fast_kernels = false;
-                c.model.deq.fast_kernels = false;
+                c.model.backend = contractive_deq::Backend::TensorOps;
                 Some(bench::bench(
                     &c,
                     a.data_dir.as_deref(),

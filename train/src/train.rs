@@ -7,16 +7,17 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor, D};
-use contractive_deq::ema::Ema;
-use contractive_deq::model::{seeded_init, ImplicitClassifier, Mode};
-use contractive_deq::optim::{clip_scale, Optimizer};
+use candle_core::{Device, Tensor};
+use contractive_deq::model::{seeded_init, ImplicitClassifier};
+use contractive_deq::optim::ema::Ema;
+use contractive_deq::optim::Optimizer;
 use contractive_deq_datasets::Batcher;
 
 use crate::checkpoint::{self, EpochRecord, RunState};
 use crate::config::TrainConfig;
 use crate::data;
 use crate::evaluate::{evaluate, EvalReport};
+use crate::step::train_step;
 
 /// Options of one `cdeq train` call.
 #[derive(Debug, Clone)]
@@ -264,7 +265,8 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     } else {
         fresh(cfg, opts, &device)?
     };
-    let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
+    let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?
+        .with_backend(cfg.model.backend);
     opt.load_state_exact(&opt_state, state.step)
         .with_context(|| format!("--resume from {}", last.display()))?;
     let mut averaged = match cfg.train.ema {
@@ -321,36 +323,20 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             let batch = batch?;
             let gstep = (epoch * per_epoch + bi) as usize;
             lr = cfg.schedule.lr(base_lr, gstep, epoch, total);
-            let out = model.forward_with_stats(
-                &batch.images,
-                Mode::Train {
-                    dropout_seed: dropout_seed(cfg.seed, opt.step),
-                },
-            )?;
-            let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
-            let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-            if !loss_v.is_finite() {
-                bail!("epoch {} batch {bi}: the loss is {loss_v}; stopping (the last checkpoint is intact)", epoch + 1);
-            }
-            let grads = loss.backward()?;
-            let norm = opt.grad_norm(&grads)?;
-            if !norm.is_finite() {
-                bail!("epoch {} batch {bi}: the gradient norm is {norm}; stopping (the last checkpoint is intact)", epoch + 1);
-            }
-            opt.step(&grads, lr, clip_scale(norm, cfg.train.grad_clip))?;
+            let seed = dropout_seed(cfg.seed, opt.step);
+            let out = train_step(&model, &mut opt, &batch, lr, cfg.train.grad_clip, seed)
+                .with_context(|| {
+                    format!(
+                        "epoch {} batch {bi}: stopping (the last checkpoint is intact)",
+                        epoch + 1
+                    )
+                })?;
             if let Some(a) = averaged.as_mut() {
                 a.ema.update(opt.step)?;
             }
             let bs = batch.indices.len();
-            let correct = out
-                .logits
-                .argmax(D::Minus1)?
-                .eq(&batch.labels)?
-                .to_dtype(DType::F64)?
-                .sum_all()?
-                .to_scalar::<f64>()? as usize;
-            part.loss_sum += loss_v * bs as f64;
-            part.correct += correct;
+            part.loss_sum += out.loss * bs as f64;
+            part.correct += out.correct;
             part.seen += bs;
             part.steps_sum += out.stats.steps.iter().sum::<usize>() as f64;
             part.converged += (out.stats.converged_fraction() * bs as f64).round() as usize;

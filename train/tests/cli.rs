@@ -442,9 +442,13 @@ fn serve(root: PathBuf) -> String {
 
 #[test]
 fn train_without_data_dir_downloads_into_the_cache() {
+    // The download checks the published checksums of the full files.
+    let Some(full) = full_mnist("train_without_data_dir_downloads_into_the_cache") else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let cache = dir.path().join("cache");
-    let base = serve(mnist());
+    let base = serve(full);
     let mut cfg_text = std::fs::read_to_string(tiny_config(dir.path(), "")).unwrap();
     cfg_text = cfg_text.replace("epochs = 2", "epochs = 1");
     let cfg = dir.path().join("one.toml");
@@ -526,4 +530,56 @@ fn bench_from_a_checkpoint() {
         !o.status.success() && e.contains("no weights that fit") && e.lines().count() == 1,
         "{e}"
     );
+}
+
+#[test]
+fn the_cifar10_fixture_trains_and_evaluates_end_to_end() {
+    // The JPEG image-folder fixture (30 training, 20 test images), so that a fresh clone runs
+    // the CIFAR-10 path too: one epoch with a validation split and a weight average.
+    let dir = tempfile::tempdir().unwrap();
+    let data = root().join("tests/fixtures/cifar10");
+    let out = dir.path().join("run");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&root().join("train/configs/cifar10-aug-quick.toml")),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+        "--no-plots",
+        "--set",
+        "data.validation=10",
+        "--set",
+        "train.batch_size=8",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = metrics(&out);
+    assert_eq!(m.len(), 1);
+    for key in [
+        "validation_accuracy",
+        "ema_validation_accuracy",
+        "ema_test_accuracy",
+    ] {
+        assert!(m[0][key].is_number(), "{key}: {}", m[0]);
+    }
+    assert!(
+        stderr(&o).contains("on 20 images") && stderr(&o).contains("10 held-out"),
+        "{}",
+        stderr(&o)
+    );
+    for ck in ["best", "best-ema"] {
+        let o = cdeq(&[
+            "eval",
+            "--checkpoint",
+            s(&out.join(ck)),
+            "--data-dir",
+            s(&data),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(v["samples"], 20);
+        assert_eq!(v["classes"][0], "airplane");
+    }
 }

@@ -8,11 +8,36 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-pub fn mnist() -> PathBuf {
+fn shared() -> PathBuf {
     std::env::var_os("CDEQ_SHARED_DATA")
         .map(PathBuf::from)
         .unwrap_or_else(|| root().join("../shared/data"))
-        .join("mnist")
+}
+
+/// The MNIST folder: the full data set where it is (CI), else the fixture of its first 2,048
+/// training and 1,024 test images, which is all the tests' quick configs read (so both give
+/// the same runs).
+pub fn mnist() -> PathBuf {
+    let full = shared().join("mnist");
+    if full.join("train-images-idx3-ubyte.gz").is_file() {
+        full
+    } else {
+        root().join("tests/fixtures/mnist")
+    }
+}
+
+/// The full MNIST folder, or None with a line saying that `test` was skipped.
+pub fn full_mnist(test: &str) -> Option<PathBuf> {
+    let full = shared().join("mnist");
+    if full.join("train-images-idx3-ubyte.gz").is_file() {
+        Some(full)
+    } else {
+        eprintln!(
+            "skipped: {test} needs the full MNIST files in {} (set CDEQ_SHARED_DATA)",
+            full.display()
+        );
+        None
+    }
 }
 
 pub fn cdeq(args: &[&str]) -> Output {

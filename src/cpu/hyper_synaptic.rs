@@ -1,0 +1,96 @@
+//! u -> W(u) as one CPU op: the hypernetworks of d, Z, Y, V ([`HyperBank`]) and then the
+//! parameterization ([`FusedSynaptic`]), each the op of its own module, composed so that the
+//! free variables (3 n^2 + n values a sample, 1.6 MB a batch of 128 at n = 32) stay inside the
+//! op instead of being a graph node: candle's backward would otherwise allocate a zeroed
+//! gradient for that node, add the incoming one to it and keep both.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
+
+use crate::cpu::hyper::{features_backward, FeaturesBackward, HyperBank};
+use crate::cpu::param::FusedSynaptic;
+use crate::cpu::{by_dtype, keep, pool, slice, take_kept, Elem, SavedActivations};
+use crate::profile::{time, Span};
+
+/// The op: inputs u [B, input] and the networks' packed parameters (as for [`HyperBank`],
+/// whose outputs must be d, Z, Y, V: n, n^2, n^2, n^2); output W [B, n, n]. R and q are left
+/// in `param.rq` as by [`FusedSynaptic`].
+#[derive(Debug, Clone)]
+pub(crate) struct HyperSynaptic {
+    pub bank: HyperBank,
+    pub param: FusedSynaptic,
+    /// The free variables of a training forward, for the backward (`Vec<T>`).
+    pub free: SavedActivations,
+}
+
+impl HyperSynaptic {
+    fn fwd<T: Elem>(&self, u: &[T], p: &[T], b: usize) -> candle_core::Result<Vec<T>> {
+        let free = time(Span::Hypernetworks, || self.bank.fwd(u, p, b));
+        let w = time(Span::Parameterization, || self.param.fwd(&free, b));
+        if self.param.keep {
+            keep(&self.free, free);
+        } else {
+            pool::give(free);
+        }
+        w
+    }
+
+    fn bwd<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
+        let stride = self.param.stride;
+        let free = take_kept::<Vec<T>>(&self.free)
+            .filter(|f| f.len() == b * stride)
+            .unwrap_or_else(|| self.bank.fwd(u, p, b));
+        let dfree = time(Span::ParameterizationBackward, || {
+            self.param.bwd(&free, g, b)
+        });
+        pool::give(free);
+        let grads = time(Span::HypernetworksBackward, || {
+            self.bank.bwd(u, p, &dfree, b)
+        });
+        pool::give(dfree);
+        grads
+    }
+}
+
+impl CustomOp2 for HyperSynaptic {
+    fn name(&self) -> &'static str {
+        "fused-hypernetworks-synaptic-matrix"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let b = self.bank.check_inputs(l1, l2)?;
+        let n = self.param.n;
+        if self.bank.total() != self.param.stride || self.param.stride != n + 3 * n * n {
+            candle_core::bail!(
+                "hypernetworks + parameterization: networks with {} outputs do not give the free variables of n = {n}",
+                self.bank.total()
+            )
+        }
+        let out = by_dtype!(s1.dtype(), "hypernetworks + parameterization", T => {
+            T::to_cpu_storage_owned(self.fwd::<T>(slice(s1, l1)?, slice(s2, l2)?, b)?)
+        });
+        Ok((out, Shape::from((b, n, n))))
+    }
+
+    fn bwd(
+        &self,
+        u: &Tensor,
+        p: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        features_backward(self, u, p, g)
+    }
+}
+
+impl FeaturesBackward for HyperSynaptic {
+    fn backward_slices<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
+        self.bwd(u, p, g, b)
+    }
+}

@@ -1,0 +1,518 @@
+//! Contracting DEQ layers: input-dependent W(u), B(u) from hypernetworks ([`ContractiveDeq`])
+//! and one W for the whole batch ([`StaticContractiveDeq`]).
+
+use candle_core::{Module, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::activation::Activation;
+use crate::backend::Backend;
+use crate::error::{check_shape, Error, Result};
+pub use crate::implicit::GradientMode;
+use crate::implicit::ImplicitGrad;
+use crate::layers::mlp::Mlp;
+use crate::parameterization::{
+    discrete_synaptic, synaptic_matrix, synaptic_matrix_ops, DiscreteFreeVariables, FreeVariables,
+    ParamConfig, Synaptic, TimeDomain,
+};
+use crate::profile::{self, Span};
+use crate::solver::{solve, Contraction, Equilibrium, SolveStats, SolverConfig, SolverKind};
+
+/// Configuration of a contracting DEQ layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeqConfig {
+    /// State dimension n.
+    pub n: usize,
+    /// Hidden sizes of each hypernetwork.
+    pub hidden: Vec<usize>,
+    /// The MONE activation.
+    pub activation: Activation,
+    /// The parameterization (rate c, eps, diagonal map).
+    pub param: ParamConfig,
+    /// Forward solver in training.
+    pub solver: SolverConfig,
+    /// Forward solver in evaluation (defaults to `solver`).
+    pub eval_solver: Option<SolverConfig>,
+    /// Gradient mode.
+    pub gradient: GradientMode,
+    /// Solver of the iterative adjoint (gradient = "implicit_iterative").
+    pub adjoint: SolverConfig,
+    /// Scale of the uniform init of the hypernetworks' last layers.
+    pub init_scale: f64,
+    /// The CPU kernels of the hypernetworks, the parameterization, the solver and the
+    /// adjoint where they apply, or candle's tensor ops everywhere (a run-time choice, not
+    /// part of the saved config).
+    #[serde(skip)]
+    pub backend: Backend,
+}
+
+impl Default for DeqConfig {
+    fn default() -> Self {
+        DeqConfig {
+            n: 32,
+            hidden: vec![16, 16],
+            activation: Activation::Relu,
+            param: ParamConfig::default(),
+            solver: SolverConfig::default(),
+            eval_solver: None,
+            gradient: GradientMode::ImplicitDirect,
+            adjoint: SolverConfig::default(),
+            init_scale: 0.01,
+            backend: Backend::Auto,
+        }
+    }
+}
+
+impl DeqConfig {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<()> {
+        if self.n == 0 {
+            return Err(Error::Config {
+                field: "n",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if self.hidden.contains(&0) {
+            return Err(Error::Config {
+                field: "hidden",
+                reason: "hidden sizes must be at least 1".into(),
+            });
+        }
+        if !(self.init_scale >= 0.0 && self.init_scale.is_finite()) {
+            return Err(Error::Config {
+                field: "init_scale",
+                reason: format!("{} must be >= 0", self.init_scale),
+            });
+        }
+        if self.gradient == GradientMode::ImplicitIterative
+            && (self.adjoint.method == SolverKind::Certified
+                || self.adjoint.fallback == crate::solver::Fallback::Certified)
+        {
+            return Err(Error::Config {
+                field: "adjoint.method",
+                reason: "a certified adjoint is gradient = \"implicit_certified\" (implicit_iterative runs a generic solver on the adjoint problem)".into(),
+            });
+        }
+        self.activation.validate()?;
+        self.param.validate()?;
+        self.solver.validate()?;
+        self.adjoint.validate()?;
+        if let Some(s) = &self.eval_solver {
+            s.validate()?;
+        }
+        Ok(())
+    }
+}
+
+/// The result of a DEQ layer: the equilibrium and how it was found.
+#[derive(Debug, Clone)]
+pub struct DeqOutput {
+    /// The equilibrium x*, [B, n], on the graph (gradients flow to the parameters).
+    pub x: Tensor,
+    /// Per-sample solver statistics.
+    pub stats: SolveStats,
+}
+
+/// The contraction certificate of the layer's iteration, when a solver or the gradient
+/// needs one: plain iteration with factor rho for a discrete-time W, the certified step of
+/// the continuous-time certificate otherwise.
+pub fn contraction(syn: &Synaptic, param: &ParamConfig) -> Result<Contraction> {
+    let syn = Synaptic {
+        w: syn.w.detach(),
+        r: syn.r.detach(),
+        q: syn.q.detach(),
+    };
+    match param.time {
+        TimeDomain::Discrete => Contraction::discrete(&syn, param.rho),
+        TimeDomain::Continuous => Contraction::damped(&syn, param.c),
+    }
+}
+
+/// The names of the matrix free variables: Z, Y, V for the Cayley form (Z alone makes S in
+/// the normalized form), K, L for the discrete-time parameterization.
+fn free_variable_names(param: &ParamConfig) -> &'static [&'static str] {
+    match (param.time, param.s_form) {
+        (TimeDomain::Discrete, _) => &["k", "l"],
+        (TimeDomain::Continuous, crate::parameterization::SForm::Cayley) => &["z", "y", "v"],
+        (TimeDomain::Continuous, crate::parameterization::SForm::Normalized) => &["z", "v"],
+    }
+}
+
+/// The continuous-time free variables from the matrix networks' outputs (in the order of
+/// [`free_variable_names`]); the normalized form has no Y and passes Z in its place (unused).
+fn continuous_free(d: Tensor, mats: Vec<Tensor>) -> FreeVariables {
+    let y = if mats.len() == 3 {
+        mats[1].clone()
+    } else {
+        mats[0].clone()
+    };
+    FreeVariables {
+        d,
+        z: mats[0].clone(),
+        y,
+        v: mats[mats.len() - 1].clone(),
+    }
+}
+
+/// Solves the equilibrium of (W, B) and attaches the configured gradient.
+fn equilibrium(
+    syn: &Synaptic,
+    b: &Tensor,
+    cfg: &DeqConfig,
+    train: bool,
+    x0: Option<&Tensor>,
+) -> Result<DeqOutput> {
+    let w = &syn.w;
+    let solver = if train {
+        cfg.solver
+    } else {
+        cfg.eval_solver.unwrap_or(cfg.solver)
+    };
+    let uses_certificate = |s: &SolverConfig| {
+        s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
+    };
+    let cert = if uses_certificate(&solver) || cfg.gradient == GradientMode::ImplicitCertified {
+        Some(contraction(syn, &cfg.param)?)
+    } else {
+        None
+    };
+    match cfg.gradient {
+        GradientMode::Unrolled => {
+            // Autograd through the damped iteration: the reference the implicit gradient must match.
+            let _ = cert;
+            let prob = Equilibrium::new(w.clone(), b.clone(), cfg.activation)?;
+            let mut x = match x0 {
+                Some(x0) => x0.clone(),
+                None => Tensor::zeros(b.dims(), b.dtype(), b.device())?,
+            };
+            let a = solver.damping;
+            for _ in 0..solver.max_iter {
+                x = ((&x * (1.0 - a))? + (prob.map(&x)? * a)?)?;
+            }
+            let (_, stats) = solve(
+                &Equilibrium::new(w.detach(), b.detach(), cfg.activation)?
+                    .with_backend(cfg.backend),
+                &crate::solver::SolverConfig {
+                    max_iter: 1,
+                    fallback: crate::solver::Fallback::None,
+                    method: if solver.method == SolverKind::Certified {
+                        SolverKind::ForwardIteration
+                    } else {
+                        solver.method
+                    },
+                    ..solver
+                },
+                Some(&x.detach()),
+            )?;
+            Ok(DeqOutput { x, stats })
+        }
+        GradientMode::ImplicitDirect
+        | GradientMode::ImplicitIterative
+        | GradientMode::ImplicitCertified => {
+            let mut prob =
+                Equilibrium::new(w.detach(), b.detach(), cfg.activation)?.with_backend(cfg.backend);
+            if let Some(c) = &cert {
+                prob = prob.with_contraction(c.clone())?;
+            }
+            let (xstar, stats) = profile::time(Span::Solve, || {
+                solve(&prob, &solver, x0.map(|t| t.detach()).as_ref())
+            })?;
+            let mode = cfg.gradient;
+            let mut op =
+                ImplicitGrad::new(cfg.activation, mode, cfg.adjoint)?.with_backend(cfg.backend);
+            if let (GradientMode::ImplicitCertified, Some(c)) = (mode, cert) {
+                op = op.with_contraction(c);
+            }
+            let x = op.attach(w, b, &xstar)?;
+            Ok(DeqOutput { x, stats })
+        }
+    }
+}
+
+/// A contracting DEQ with input-dependent weights: hypernetworks map the features u to the
+/// free variables of W(u) (d, Z, Y, V for the continuous-time parameterization; d, K, L for
+/// the discrete-time one) and to the bias B(u); the layer returns the equilibrium
+/// x* = Psi(W(u) x* + B(u)), which is unique because every W(u) is contracting.
+///
+/// ```
+/// use candle_core::{DType, Device, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use contractive_deq::{ContractiveDeq, DeqConfig};
+/// let vm = VarMap::new();
+/// let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+/// let cfg = DeqConfig { n: 8, ..Default::default() };
+/// let deq = ContractiveDeq::new(24, cfg, vb)?;
+/// let u = Tensor::randn(0f32, 1.0, (4, 24), &Device::Cpu)?;
+/// let out = deq.forward_t(&u, true)?;
+/// assert_eq!(out.x.dims(), &[4, 8]);
+/// assert_eq!(out.stats.converged_fraction(), 1.0);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct ContractiveDeq {
+    d: Mlp,
+    /// The networks of the matrix free variables: Z, Y, V (continuous time) or K, L
+    /// (discrete time).
+    mats: Vec<Mlp>,
+    b: Mlp,
+    input: usize,
+    cfg: DeqConfig,
+}
+
+impl ContractiveDeq {
+    /// A layer taking features of size `input`, with its parameters under `vb`
+    /// ("q", "z", "y", "v", "b"; "q", "k", "l", "b" for the discrete-time parameterization).
+    pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let (n, h, s) = (cfg.n, &cfg.hidden, cfg.init_scale);
+        let names = free_variable_names(&cfg.param);
+        let mats = names
+            .iter()
+            .map(|name| Mlp::new(input, h, n * n, s, vb.pp(name)))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(ContractiveDeq {
+            d: Mlp::new(input, h, n, s, vb.pp("q"))?,
+            mats,
+            b: Mlp::new(input, h, n, s, vb.pp("b"))?,
+            input,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &DeqConfig {
+        &self.cfg
+    }
+
+    /// Replaces the solvers and the gradient mode (the parameterization and sizes stay).
+    pub fn set_solvers(
+        &mut self,
+        solver: SolverConfig,
+        eval_solver: Option<SolverConfig>,
+        gradient: GradientMode,
+        adjoint: SolverConfig,
+    ) -> Result<()> {
+        let cfg = DeqConfig {
+            solver,
+            eval_solver,
+            gradient,
+            adjoint,
+            ..self.cfg.clone()
+        };
+        cfg.validate()?;
+        self.cfg = cfg;
+        Ok(())
+    }
+
+    /// W(u) with its certificate, and B(u).
+    pub fn synaptic(&self, u: &Tensor) -> Result<(Synaptic, Tensor)> {
+        self.synaptic_t(u, true)
+    }
+
+    /// [`Self::synaptic`]; without `train`, the CPU kernels keep nothing for a backward (one
+    /// that comes anyway recomputes what it needs).
+    fn synaptic_t(&self, u: &Tensor, train: bool) -> Result<(Synaptic, Tensor)> {
+        check_shape("ContractiveDeq input", u, &[None, Some(self.input)], || {
+            format!("[batch, {}]", self.input)
+        })?;
+        let (bs, n) = (u.dims()[0], self.cfg.n);
+        let fast = self.cfg.backend.cpu_kernels(u);
+        let params = |nets: &[&Mlp]| -> Result<Tensor> {
+            let mut params = Vec::new();
+            for net in nets {
+                params.extend(net.flat_params()?);
+            }
+            Ok(Tensor::cat(&params, 0)?)
+        };
+        let bank = |outputs: Vec<usize>| crate::cpu::hyper::HyperBank {
+            input: self.input,
+            hidden: self.cfg.hidden.clone(),
+            outputs,
+        };
+        if self.cfg.param.time == TimeDomain::Discrete {
+            let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+                if fast {
+                    // The networks of d, K, L, B as one fused op; its output side by side.
+                    let u = u.contiguous()?;
+                    let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.b])?;
+                    let out = u.apply_op2(&p, bank(vec![n, n * n, n * n, n]))?;
+                    let free = DiscreteFreeVariables {
+                        d: out.narrow(1, 0, n)?,
+                        k: out.narrow(1, n, n * n)?.reshape((bs, n, n))?,
+                        l: out.narrow(1, n + n * n, n * n)?.reshape((bs, n, n))?,
+                    };
+                    return Ok((free, out.narrow(1, n + 2 * n * n, n)?.contiguous()?));
+                }
+                let free = DiscreteFreeVariables {
+                    d: self.d.forward(u)?,
+                    k: self.mats[0].forward(u)?.reshape((bs, n, n))?,
+                    l: self.mats[1].forward(u)?.reshape((bs, n, n))?,
+                };
+                Ok((free, self.b.forward(u)?))
+            })?;
+            let syn = profile::time(Span::Parameterization, || {
+                discrete_synaptic(&free, &self.cfg.param)
+            })?;
+            return Ok((syn, b));
+        }
+        if fast && self.cfg.param.is_fused_form() {
+            // The networks of d, Z, Y, V and the parameterization in one op (the free
+            // variables never become a graph node), and B(u)'s network in another.
+            let u = u.contiguous()?;
+            let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.mats[2]])?;
+            let syn = crate::parameterization::synaptic_from_hypernetworks(
+                &u,
+                &p,
+                bank(vec![n, n * n, n * n, n * n]),
+                &self.cfg.param,
+                train,
+            )?;
+            let b = profile::time(Span::Hypernetworks, || -> Result<_> {
+                Ok(u.apply_op2(&params(&[&self.b])?, bank(vec![n]))?)
+            })?;
+            return Ok((syn, b));
+        }
+        let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+            let mats = self
+                .mats
+                .iter()
+                .map(|m| Ok(m.forward(u)?.reshape((bs, n, n))?))
+                .collect::<Result<Vec<_>>>()?;
+            Ok((
+                continuous_free(self.d.forward(u)?, mats),
+                self.b.forward(u)?,
+            ))
+        })?;
+        let syn = profile::time(Span::Parameterization, || {
+            synaptic_matrix_ops(&free, &self.cfg.param)
+        })?;
+        Ok((syn, b))
+    }
+
+    /// The equilibrium for features u [B, input]; `train` picks the training or eval solver.
+    pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<DeqOutput> {
+        self.forward_from(u, None, train)
+    }
+
+    /// As [`Self::forward_t`], warm-started from `x0` [B, n].
+    pub fn forward_from(&self, u: &Tensor, x0: Option<&Tensor>, train: bool) -> Result<DeqOutput> {
+        let (syn, b) = self.synaptic_t(u, train)?;
+        equilibrium(&syn, &b, &self.cfg, train, x0)
+    }
+}
+
+impl Module for ContractiveDeq {
+    fn forward(&self, u: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.forward_t(u, false)?.x)
+    }
+}
+
+/// A contracting DEQ layer with one synaptic matrix for the whole batch (a plain contracting
+/// implicit layer): x* = Psi(W x* + U u + b), W from free parameters d, Z, Y, V.
+///
+/// ```
+/// use candle_core::{DType, Device, Module, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use contractive_deq::{DeqConfig, StaticContractiveDeq};
+/// let vm = VarMap::new();
+/// let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+/// let deq = StaticContractiveDeq::new(10, DeqConfig { n: 6, ..Default::default() }, vb)?;
+/// let x = deq.forward(&Tensor::randn(0f32, 1.0, (3, 10), &Device::Cpu)?)?;
+/// assert_eq!(x.dims(), &[3, 6]);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct StaticContractiveDeq {
+    d: Tensor,
+    /// Z, Y, V (continuous time) or K, L (discrete time).
+    mats: Vec<Tensor>,
+    input_map: Linear,
+    input: usize,
+    cfg: DeqConfig,
+}
+
+impl StaticContractiveDeq {
+    /// A layer taking inputs of size `input`; parameters "d", "z", "y", "v" ("d", "k", "l"
+    /// for the discrete-time parameterization), "u.weight", "u.bias".
+    pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let n = cfg.n;
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 1.0 / (n as f64).sqrt(),
+        };
+        let names = free_variable_names(&cfg.param);
+        let mats = names
+            .iter()
+            .map(|name| vb.get_with_hints((n, n), name, init))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(StaticContractiveDeq {
+            d: vb.get_with_hints(n, "d", Init::Const(0.0))?,
+            mats,
+            input_map: candle_nn::linear(input, n, vb.pp("u"))?,
+            input,
+            cfg,
+        })
+    }
+
+    /// The shared W with its certificate (batch dimension 1).
+    pub fn synaptic(&self) -> Result<Synaptic> {
+        let m = |i: usize| self.mats[i].unsqueeze(0);
+        match self.cfg.param.time {
+            TimeDomain::Discrete => discrete_synaptic(
+                &DiscreteFreeVariables {
+                    d: self.d.unsqueeze(0)?,
+                    k: m(0)?,
+                    l: m(1)?,
+                },
+                &self.cfg.param,
+            ),
+            TimeDomain::Continuous => {
+                let free = continuous_free(
+                    self.d.unsqueeze(0)?,
+                    (0..self.mats.len())
+                        .map(m)
+                        .collect::<candle_core::Result<Vec<_>>>()?,
+                );
+                if self.cfg.backend.cpu_kernels(&self.d) {
+                    synaptic_matrix(&free, &self.cfg.param)
+                } else {
+                    synaptic_matrix_ops(&free, &self.cfg.param)
+                }
+            }
+        }
+    }
+
+    /// The equilibrium for inputs u [B, input].
+    pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<DeqOutput> {
+        check_shape(
+            "StaticContractiveDeq input",
+            u,
+            &[None, Some(self.input)],
+            || format!("[batch, {}]", self.input),
+        )?;
+        let bs = u.dims()[0];
+        let n = self.cfg.n;
+        let one = self.synaptic()?;
+        let expand = |t: &Tensor| -> Result<Tensor> {
+            let mut dims = t.dims().to_vec();
+            dims[0] = bs;
+            Ok(t.broadcast_as(dims)?.contiguous()?)
+        };
+        let syn = Synaptic {
+            w: expand(&one.w)?,
+            r: expand(&one.r)?,
+            q: expand(&one.q)?,
+        };
+        debug_assert_eq!(syn.w.dims(), &[bs, n, n]);
+        let b = self.input_map.forward(u)?;
+        equilibrium(&syn, &b, &self.cfg, train, None)
+    }
+}
+
+impl Module for StaticContractiveDeq {
+    fn forward(&self, u: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.forward_t(u, false)?.x)
+    }
+}

@@ -1,0 +1,690 @@
+//! Optimizers whose state can be saved and restored exactly (candle's AdamW keeps its moments
+//! private): Adam, AdamW and SGD with momentum, and gradient clipping by global norm.
+
+pub mod ema;
+pub mod schedule;
+
+use std::collections::HashMap;
+
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, DType, InplaceOp3, Layout, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::backend::Backend;
+use crate::cpu::{with_slices, Elem};
+use crate::error::{Error, Result};
+
+/// Optimizer settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum OptimizerConfig {
+    /// Adam with L2 weight decay added to the gradient.
+    Adam {
+        /// Base learning rate.
+        lr: f64,
+        /// First-moment decay.
+        #[serde(default = "beta1")]
+        beta1: f64,
+        /// Second-moment decay.
+        #[serde(default = "beta2")]
+        beta2: f64,
+        /// Denominator epsilon.
+        #[serde(default = "adam_eps")]
+        eps: f64,
+        /// L2 penalty.
+        #[serde(default)]
+        weight_decay: f64,
+    },
+    /// Adam with decoupled weight decay.
+    AdamW {
+        /// Base learning rate.
+        lr: f64,
+        /// First-moment decay.
+        #[serde(default = "beta1")]
+        beta1: f64,
+        /// Second-moment decay.
+        #[serde(default = "beta2")]
+        beta2: f64,
+        /// Denominator epsilon.
+        #[serde(default = "adam_eps")]
+        eps: f64,
+        /// Decoupled weight decay.
+        #[serde(default = "adamw_wd")]
+        weight_decay: f64,
+    },
+    /// SGD with momentum (PyTorch's convention: no dampening).
+    Sgd {
+        /// Base learning rate.
+        lr: f64,
+        /// Momentum.
+        #[serde(default)]
+        momentum: f64,
+        /// L2 penalty added to the gradient.
+        #[serde(default)]
+        weight_decay: f64,
+        /// Nesterov momentum.
+        #[serde(default)]
+        nesterov: bool,
+    },
+}
+
+fn beta1() -> f64 {
+    0.9
+}
+fn beta2() -> f64 {
+    0.999
+}
+fn adam_eps() -> f64 {
+    1e-8
+}
+fn adamw_wd() -> f64 {
+    0.01
+}
+
+impl OptimizerConfig {
+    /// The base learning rate.
+    pub fn lr(&self) -> f64 {
+        match *self {
+            OptimizerConfig::Adam { lr, .. }
+            | OptimizerConfig::AdamW { lr, .. }
+            | OptimizerConfig::Sgd { lr, .. } => lr,
+        }
+    }
+
+    /// The update rule without the learning rate: Adam and AdamW differ only in where the
+    /// weight decay goes, so both update paths and the checks read them from one place.
+    fn rule(&self) -> Rule {
+        match *self {
+            OptimizerConfig::Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            } => Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                decoupled: false,
+            }),
+            OptimizerConfig::AdamW {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            } => Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                decoupled: true,
+            }),
+            OptimizerConfig::Sgd {
+                momentum,
+                weight_decay,
+                nesterov,
+                ..
+            } => Rule::Sgd {
+                momentum,
+                weight_decay,
+                nesterov,
+            },
+        }
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, reason: String| Err(Error::Config { field, reason });
+        let lr = self.lr();
+        if !(lr > 0.0 && lr.is_finite()) {
+            return bad("optimizer.lr", format!("{lr} must be a positive number"));
+        }
+        match self.rule() {
+            Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                ..
+            }) => {
+                if !(0.0..1.0).contains(&beta1) {
+                    return bad("optimizer.beta1", format!("{beta1} is outside [0, 1)"));
+                }
+                if !(0.0..1.0).contains(&beta2) {
+                    return bad("optimizer.beta2", format!("{beta2} is outside [0, 1)"));
+                }
+                if !(eps > 0.0) {
+                    return bad("optimizer.eps", format!("{eps} must be positive"));
+                }
+                if !(weight_decay >= 0.0) {
+                    return bad(
+                        "optimizer.weight_decay",
+                        format!("{weight_decay} must be >= 0"),
+                    );
+                }
+            }
+            Rule::Sgd {
+                momentum,
+                weight_decay,
+                ..
+            } => {
+                if !(0.0..1.0).contains(&momentum) {
+                    return bad(
+                        "optimizer.momentum",
+                        format!("{momentum} is outside [0, 1)"),
+                    );
+                }
+                if !(weight_decay >= 0.0) {
+                    return bad(
+                        "optimizer.weight_decay",
+                        format!("{weight_decay} must be >= 0"),
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// [`OptimizerConfig`]'s update rule, as the update paths read it.
+enum Rule {
+    Adam(Adam),
+    Sgd {
+        momentum: f64,
+        weight_decay: f64,
+        nesterov: bool,
+    },
+}
+
+/// Adam's parameters; `decoupled` is AdamW (decay applied to the weights, not the gradient).
+struct Adam {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    weight_decay: f64,
+    decoupled: bool,
+}
+
+/// An optimizer over named variables, with its state as named tensors.
+pub struct Optimizer {
+    cfg: OptimizerConfig,
+    vars: Vec<(String, Var)>,
+    /// First moments (Adam) or momentum buffers (SGD).
+    m: Vec<Option<Tensor>>,
+    /// Second moments (Adam).
+    v: Vec<Option<Tensor>>,
+    /// Number of steps taken.
+    pub step: u64,
+    /// [`Backend::Auto`]: f32/f64 variables on the CPU updated in place with one pass per
+    /// state tensor (see [`HostUpdate`]); otherwise candle's tensor ops for every variable.
+    backend: Backend,
+}
+
+impl Optimizer {
+    /// An optimizer for `vars` (name, variable), sorted by name for a stable order.
+    pub fn new(cfg: OptimizerConfig, mut vars: Vec<(String, Var)>) -> Result<Self> {
+        cfg.validate()?;
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let k = vars.len();
+        Ok(Optimizer {
+            cfg,
+            vars,
+            m: vec![None; k],
+            v: vec![None; k],
+            step: 0,
+            backend: Backend::Auto,
+        })
+    }
+
+    /// The same optimizer on `backend` (the CPU host loops, the default, or candle's tensor
+    /// ops, as on other devices; the two agree to rounding).
+    pub fn with_backend(mut self, backend: Backend) -> Self {
+        self.backend = backend;
+        self
+    }
+
+    /// The variables, in update order.
+    pub fn vars(&self) -> &[(String, Var)] {
+        &self.vars
+    }
+
+    /// The global L2 norm of the gradients (NaN or Inf when any gradient is not finite).
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut total = 0.0f64;
+        for (_, v) in &self.vars {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                total += match host_dtype(self.backend, g) {
+                    // Summed in f64 on the host: no squared copy, no reduction op.
+                    Some(DType::F32) => with_slices::<f32, _>(&[g], |s| {
+                        s[0].iter().map(|x| (*x as f64) * (*x as f64)).sum::<f64>()
+                    })?,
+                    Some(_) => with_slices::<f64, _>(&[g], |s| s[0].iter().map(|x| x * x).sum())?,
+                    None => g
+                        .sqr()?
+                        .sum_all()?
+                        .to_dtype(DType::F64)?
+                        .to_scalar::<f64>()?,
+                };
+            }
+        }
+        Ok(total.sqrt())
+    }
+
+    /// One update at learning rate `lr`, gradients first scaled by `grad_scale` (clipping).
+    /// Variables without a gradient are left alone. Gradients are not checked for NaN or Inf
+    /// here: [`Self::grad_norm`] is not finite for them (the trainer stops on that).
+    pub fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
+        self.step += 1;
+        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
+        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
+        for i in 0..self.vars.len() {
+            let var = &self.vars[i].1.clone();
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let host = host_dtype(self.backend, g);
+            if host.is_some() && host == host_dtype(self.backend, var) {
+                self.host_step(i, g, lr, grad_scale)?;
+                continue;
+            }
+            // Gradients (and the variable itself) can carry the graph of the step that made
+            // them: work on detached tensors, or the optimizer state would chain every step's
+            // graph and memory would grow without bound.
+            let g = g.detach();
+            let g = if grad_scale != 1.0 {
+                (g * grad_scale)?
+            } else {
+                g
+            };
+            let p = &var.as_tensor().detach();
+            match self.cfg.rule() {
+                Rule::Adam(Adam {
+                    beta1,
+                    beta2,
+                    eps,
+                    weight_decay,
+                    decoupled,
+                }) => {
+                    let g = if !decoupled && weight_decay > 0.0 {
+                        (g + (p * weight_decay)?)?
+                    } else {
+                        g
+                    };
+                    let m = match &self.m[i] {
+                        Some(m) => ((m * beta1)? + (&g * (1.0 - beta1))?)?,
+                        None => (&g * (1.0 - beta1))?,
+                    };
+                    let v = match &self.v[i] {
+                        Some(v) => ((v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?,
+                        None => (g.sqr()? * (1.0 - beta2))?,
+                    };
+                    let mhat = (&m / (1.0 - beta1.powi(t)))?;
+                    let vhat = (&v / (1.0 - beta2.powi(t)))?;
+                    let update = (mhat / (vhat.sqrt()? + eps)?)?;
+                    let mut next = (p - (update * lr)?)?;
+                    if decoupled && weight_decay > 0.0 {
+                        next = (next - (p * (lr * weight_decay))?)?;
+                    }
+                    var.set(&next)?;
+                    self.m[i] = Some(m);
+                    self.v[i] = Some(v);
+                    debug_assert!(self.m[i].as_ref().is_some_and(|m| !m.track_op()));
+                }
+                Rule::Sgd {
+                    momentum,
+                    weight_decay,
+                    nesterov,
+                } => {
+                    let g = if weight_decay > 0.0 {
+                        (g + (p * weight_decay)?)?
+                    } else {
+                        g
+                    };
+                    let dir = if momentum > 0.0 {
+                        let buf = match &self.m[i] {
+                            Some(b) => ((b * momentum)? + &g)?,
+                            None => g.clone(),
+                        };
+                        let d = if nesterov {
+                            (&g + (&buf * momentum)?)?
+                        } else {
+                            buf.clone()
+                        };
+                        self.m[i] = Some(buf);
+                        d
+                    } else {
+                        g
+                    };
+                    var.set(&(p - (dir * lr)?)?)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The state as named tensors ("m.NAME", "v.NAME"), for a checkpoint: copies, since the
+    /// fast path updates the state in place.
+    pub fn state(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            if let Some(m) = &self.m[i] {
+                out.insert(format!("m.{name}"), m.copy()?);
+            }
+            if let Some(v) = &self.v[i] {
+                out.insert(format!("v.{name}"), v.copy()?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// [`Self::load_state`] for an exact resume: after `step` > 0 updates, every variable
+    /// must have each state its rule keeps (Adam: m and v; SGD with momentum: m), and no
+    /// tensor may name something else, so that a truncated or foreign optimizer file is an
+    /// error instead of moments silently reset to zero.
+    pub fn load_state_exact(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {
+        let needs: &[&str] = match self.cfg.rule() {
+            Rule::Adam(_) => &["m", "v"],
+            Rule::Sgd { momentum, .. } if momentum != 0.0 => &["m"],
+            Rule::Sgd { .. } => &[],
+        };
+        let mut expected = std::collections::HashSet::new();
+        for (name, _) in &self.vars {
+            for p in needs {
+                expected.insert(format!("{p}.{name}"));
+            }
+        }
+        if let Some(k) = state.keys().find(|k| !expected.contains(*k)) {
+            return Err(Error::Config {
+                field: "optimizer state",
+                reason: format!(
+                    "holds `{k}`, which this optimizer and model do not have (another run's file?)"
+                ),
+            });
+        }
+        if step > 0 {
+            if let Some(k) = expected.iter().find(|k| !state.contains_key(*k)) {
+                return Err(Error::Config {
+                    field: "optimizer state",
+                    reason: format!(
+                        "`{k}` is missing after {step} steps: resuming would reset it to zero"
+                    ),
+                });
+            }
+        }
+        self.load_state(state, step)
+    }
+
+    /// Restores a state saved by [`Self::state`] with its step count; every tensor must match
+    /// a variable's shape.
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {
+        for (i, (name, var)) in self.vars.iter().enumerate() {
+            for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                *slot = match state.get(&format!("{prefix}.{name}")) {
+                    // A copy: the fast path updates it in place.
+                    Some(t) if t.dims() == var.dims() => {
+                        Some(t.to_dtype(var.dtype())?.to_device(var.device())?.copy()?)
+                    }
+                    Some(t) => {
+                        return Err(Error::Shape {
+                            what: "optimizer state",
+                            expected: format!("{:?} for {prefix}.{name}", var.dims()),
+                            actual: t.dims().to_vec(),
+                        })
+                    }
+                    None => None,
+                };
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+impl Optimizer {
+    /// [`Self::step`] for variable `i` on the CPU fast path: the state updated in place, then
+    /// the variable, one elementwise pass each.
+    fn host_step(&mut self, i: usize, g: &Tensor, lr: f64, scale: f64) -> Result<()> {
+        let p = self.vars[i].1.as_tensor();
+        let g = g.detach().contiguous()?;
+        // A missing state is zeros: the first update then gives what it gives from none.
+        let state = |slot: &mut Option<Tensor>| -> Result<Tensor> {
+            if let Some(t) = slot {
+                return Ok(t.clone());
+            }
+            let zeros = p.zeros_like()?.detach();
+            *slot = Some(zeros.clone());
+            Ok(zeros)
+        };
+        let (m, v) = (state(&mut self.m[i])?, state(&mut self.v[i])?);
+        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
+        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
+        match self.cfg.rule() {
+            Rule::Adam(Adam {
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+                decoupled,
+            }) => {
+                let wd = if decoupled { 0.0 } else { weight_decay };
+                let grad = Grad { scale, wd };
+                m.inplace_op3(
+                    &g,
+                    p,
+                    &HostUpdate::Moment {
+                        decay: beta1,
+                        gain: 1.0 - beta1,
+                        grad,
+                    },
+                )?;
+                v.inplace_op3(
+                    &g,
+                    p,
+                    &HostUpdate::SecondMoment {
+                        decay: beta2,
+                        gain: 1.0 - beta2,
+                        grad,
+                    },
+                )?;
+                p.inplace_op3(
+                    &m,
+                    &v,
+                    &HostUpdate::AdamParam {
+                        lr,
+                        c1: 1.0 - beta1.powi(t),
+                        c2: 1.0 - beta2.powi(t),
+                        eps,
+                        decay: if decoupled { lr * weight_decay } else { 0.0 },
+                    },
+                )?;
+            }
+            Rule::Sgd {
+                momentum,
+                weight_decay,
+                nesterov,
+            } => {
+                let grad = Grad {
+                    scale,
+                    wd: weight_decay,
+                };
+                if momentum > 0.0 {
+                    m.inplace_op3(
+                        &g,
+                        p,
+                        &HostUpdate::Moment {
+                            decay: momentum,
+                            gain: 1.0,
+                            grad,
+                        },
+                    )?;
+                }
+                p.inplace_op3(
+                    &m,
+                    &g,
+                    &HostUpdate::SgdParam {
+                        lr,
+                        momentum,
+                        nesterov: nesterov || momentum == 0.0,
+                        grad,
+                    },
+                )?;
+                // SGD keeps no second moment, and no buffer without momentum.
+                self.v[i] = None;
+                if momentum == 0.0 {
+                    self.m[i] = None;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The dtype of `t` when the host loops update it.
+fn host_dtype(backend: Backend, t: &Tensor) -> Option<DType> {
+    backend.cpu_kernels(t).then(|| t.dtype())
+}
+
+/// The gradient as an update uses it: s g + wd p (clipping scale s, L2 penalty wd).
+#[derive(Debug, Clone, Copy)]
+struct Grad {
+    scale: f64,
+    wd: f64,
+}
+
+/// One elementwise update of the fast path, in place on its first tensor, dst = f(dst, a, b)
+/// (T arithmetic, as candle's ops do it); the comments name a and b.
+#[derive(Debug, Clone, Copy)]
+enum HostUpdate {
+    /// A momentum buffer or first moment, a = g, b = p: dst = decay dst + gain (s g + wd p).
+    Moment { decay: f64, gain: f64, grad: Grad },
+    /// A second moment, a = g, b = p: dst = decay dst + gain (s g + wd p)^2.
+    SecondMoment { decay: f64, gain: f64, grad: Grad },
+    /// An Adam step, a = m, b = v: dst -= lr (m / c1) / (sqrt(v / c2) + eps) + decay dst.
+    AdamParam {
+        lr: f64,
+        c1: f64,
+        c2: f64,
+        eps: f64,
+        decay: f64,
+    },
+    /// An SGD step, a = the buffer, b = g: dst -= lr d with d the buffer, or with `nesterov`
+    /// (s g + wd dst) + momentum buffer.
+    SgdParam {
+        lr: f64,
+        momentum: f64,
+        nesterov: bool,
+        grad: Grad,
+    },
+}
+
+impl HostUpdate {
+    fn apply<T: Elem>(&self, dst: &mut [T], a: &[T], b: &[T]) {
+        let c = |x: f64| T::from_f64(x);
+        let grad = |g: Grad, gv: T, pv: T| {
+            let sg = if g.scale != 1.0 { gv * c(g.scale) } else { gv };
+            if g.wd > 0.0 {
+                sg + pv * c(g.wd)
+            } else {
+                sg
+            }
+        };
+        match *self {
+            HostUpdate::Moment {
+                decay,
+                gain,
+                grad: g,
+            } => {
+                for ((d, gv), pv) in dst.iter_mut().zip(a).zip(b) {
+                    *d = *d * c(decay) + grad(g, *gv, *pv) * c(gain);
+                }
+            }
+            HostUpdate::SecondMoment {
+                decay,
+                gain,
+                grad: g,
+            } => {
+                for ((d, gv), pv) in dst.iter_mut().zip(a).zip(b) {
+                    let x = grad(g, *gv, *pv);
+                    *d = *d * c(decay) + x * x * c(gain);
+                }
+            }
+            HostUpdate::AdamParam {
+                lr,
+                c1,
+                c2,
+                eps,
+                decay,
+            } => {
+                for ((d, m), v) in dst.iter_mut().zip(a).zip(b) {
+                    let update = (*m / c(c1)) / (c((*v / c(c2)).to_f64().sqrt()) + c(eps));
+                    let p = *d;
+                    *d = p - update * c(lr);
+                    if decay > 0.0 {
+                        *d -= p * c(decay);
+                    }
+                }
+            }
+            HostUpdate::SgdParam {
+                lr,
+                momentum,
+                nesterov,
+                grad: g,
+            } => {
+                for ((d, buf), gv) in dst.iter_mut().zip(a).zip(b) {
+                    let dir = if nesterov {
+                        grad(g, *gv, *d) + *buf * c(momentum)
+                    } else {
+                        *buf
+                    };
+                    *d -= dir * c(lr);
+                }
+            }
+        }
+    }
+}
+
+impl InplaceOp3 for HostUpdate {
+    fn name(&self) -> &'static str {
+        "optimizer-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        let range = |l: &Layout| {
+            l.contiguous_offsets().ok_or_else(|| {
+                candle_core::Error::Msg("optimizer: tensors must be contiguous".into())
+            })
+        };
+        let (r1, r2, r3) = (range(l1)?, range(l2)?, range(l3)?);
+        if r1.1 - r1.0 != r2.1 - r2.0 || r1.1 - r1.0 != r3.1 - r3.0 {
+            candle_core::bail!("optimizer: state and gradient sizes differ")
+        }
+        match (s1, s2, s3) {
+            (CpuStorage::F32(d), CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                self.apply(&mut d[r1.0..r1.1], &a[r2.0..r2.1], &b[r3.0..r3.1])
+            }
+            (CpuStorage::F64(d), CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                self.apply(&mut d[r1.0..r1.1], &a[r2.0..r2.1], &b[r3.0..r3.1])
+            }
+            _ => candle_core::bail!("optimizer: f32 or f64 tensors of one dtype expected"),
+        }
+        Ok(())
+    }
+}
+
+/// The factor that clips gradients of global norm `norm` to at most `max_norm`.
+pub fn clip_scale(norm: f64, max_norm: Option<f64>) -> f64 {
+    match max_norm {
+        Some(c) if norm > c => c / (norm + 1e-6),
+        _ => 1.0,
+    }
+}

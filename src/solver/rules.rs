@@ -1,0 +1,129 @@
+//! The rules every solver path shares, the tensor-op solvers and the CPU host loops alike:
+//! residuals, the per-sample stopping test, the Anderson mixing weights.
+
+use candle_core::{DType, Tensor};
+
+use super::config::SolverConfig;
+use super::SampleStatus;
+
+/// Per-sample absolute residual ||fx - x|| and relative residual ||fx - x|| / max(||fx||, 1e-6),
+/// on the host.
+pub(crate) fn residuals(x: &Tensor, fx: &Tensor) -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
+    let num = (fx - x)?.to_dtype(DType::F64)?.sqr()?.sum(1)?.sqrt()?;
+    let den = fx
+        .to_dtype(DType::F64)?
+        .sqr()?
+        .sum(1)?
+        .sqrt()?
+        .maximum(1e-6)?;
+    Ok((num.to_vec1::<f64>()?, (num / den)?.to_vec1::<f64>()?))
+}
+
+/// A sample whose absolute residual grows this many times past its first one is diverging.
+const DIVERGENCE_GROWTH: f64 = 1e6;
+
+/// One sample's stopping rules, applied after each evaluation of f by every solver path.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StopTest {
+    best: f64,
+    last_gain: usize,
+    first_abs: f64,
+}
+
+impl StopTest {
+    pub(crate) fn new() -> Self {
+        StopTest {
+            best: f64::INFINITY,
+            last_gain: 0,
+            first_abs: 0.0,
+        }
+    }
+
+    /// How the sample ends at iteration `it` with absolute residual `abs` and relative
+    /// residual `r`; None: it goes on.
+    pub(crate) fn check(
+        &mut self,
+        it: usize,
+        abs: f64,
+        r: f64,
+        cfg: &SolverConfig,
+    ) -> Option<SampleStatus> {
+        if it == 0 {
+            self.first_abs = abs;
+        }
+        if !r.is_finite() || abs > DIVERGENCE_GROWTH * self.first_abs.max(1e-12) {
+            Some(SampleStatus::Diverged)
+        } else if r <= cfg.tol {
+            Some(SampleStatus::Converged)
+        } else if it == cfg.max_iter {
+            Some(SampleStatus::MaxIter)
+        } else {
+            if r < self.best * (1.0 - 1e-3) {
+                self.best = r;
+                self.last_gain = it;
+            }
+            (cfg.stall_patience > 0 && it - self.last_gain >= cfg.stall_patience)
+                .then_some(SampleStatus::Stalled)
+        }
+    }
+}
+
+/// One solver's iteration state; its tensors have the active samples on dimension 0.
+
+#[allow(clippy::needless_range_loop)]
+/// Solves H a = 1 (H symmetric positive semi-definite, k x k row-major, plus regularization)
+/// and writes a / sum(a) into `w` (k); false when the system is singular or not finite.
+/// `a` is scratch of at least k (k + 1).
+pub(crate) fn anderson_weights(
+    h: &[f64],
+    k: usize,
+    lam: f64,
+    a: &mut [f64],
+    w: &mut [f64],
+) -> bool {
+    let trace: f64 = (0..k).map(|i| h[i * k + i]).sum();
+    let reg = lam * trace / k as f64 + 1e-30;
+    // The augmented k x (k + 1) matrix [H + reg I | 1].
+    let c = k + 1;
+    for i in 0..k {
+        for j in 0..k {
+            a[i * c + j] = h[i * k + j] + if i == j { reg } else { 0.0 };
+        }
+        a[i * c + k] = 1.0;
+    }
+    // Gaussian elimination with partial pivoting.
+    for col in 0..k {
+        let mut piv = col;
+        for i in col + 1..k {
+            if a[i * c + col].abs() > a[piv * c + col].abs() {
+                piv = i;
+            }
+        }
+        if a[piv * c + col].abs() < 1e-300 || !a[piv * c + col].is_finite() {
+            return false;
+        }
+        if piv != col {
+            for j in 0..c {
+                a.swap(col * c + j, piv * c + j);
+            }
+        }
+        for row in col + 1..k {
+            let f = a[row * c + col] / a[col * c + col];
+            for j in col..c {
+                a[row * c + j] -= f * a[col * c + j];
+            }
+        }
+    }
+    for i in (0..k).rev() {
+        let s: f64 = (i + 1..k).map(|j| a[i * c + j] * w[j]).sum();
+        w[i] = (a[i * c + k] - s) / a[i * c + i];
+    }
+    let sum: f64 = w[..k].iter().sum();
+    if !sum.is_finite() || sum.abs() < 1e-300 {
+        return false;
+    }
+    for v in &mut w[..k] {
+        *v /= sum;
+    }
+    w[..k].iter().all(|v| v.is_finite())
+}

@@ -1,0 +1,66 @@
+//! One training step (forward, loss, backward, clipped optimizer update): the step that
+//! `cdeq train` runs and `cdeq bench` times.
+
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use candle_core::{DType, D};
+use contractive_deq::model::{ImplicitClassifier, Mode};
+use contractive_deq::optim::{clip_scale, Optimizer};
+use contractive_deq::SolveStats;
+use contractive_deq_datasets::Batch;
+
+/// What one step measured.
+pub struct StepOutcome {
+    /// Mean cross-entropy of the batch.
+    pub loss: f64,
+    /// Correct predictions in the batch.
+    pub correct: usize,
+    /// Forward-solve statistics of the batch.
+    pub stats: SolveStats,
+    /// Seconds of the forward pass and loss, of the backward pass, of clipping and update.
+    pub seconds: [f64; 3],
+}
+
+/// Runs one step on `batch` at learning rate `lr`, gradients clipped to `grad_clip` (global
+/// L2 norm), dropout masks drawn from `dropout_seed`. A non-finite loss or gradient norm is
+/// an error, before any update.
+pub fn train_step(
+    model: &ImplicitClassifier,
+    opt: &mut Optimizer,
+    batch: &Batch,
+    lr: f64,
+    grad_clip: Option<f64>,
+    dropout_seed: u64,
+) -> Result<StepOutcome> {
+    let t0 = Instant::now();
+    let out = model.forward_with_stats(&batch.images, Mode::Train { dropout_seed })?;
+    let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
+    let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    if !loss_v.is_finite() {
+        bail!("the loss is {loss_v}");
+    }
+    let t_fwd = t0.elapsed().as_secs_f64();
+    let grads = loss.backward()?;
+    let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
+    let t1 = Instant::now();
+    let norm = opt.grad_norm(&grads)?;
+    if !norm.is_finite() {
+        bail!("the gradient norm is {norm}");
+    }
+    opt.step(&grads, lr, clip_scale(norm, grad_clip))?;
+    let t_opt = t1.elapsed().as_secs_f64();
+    let correct = out
+        .logits
+        .argmax(D::Minus1)?
+        .eq(&batch.labels)?
+        .to_dtype(DType::F64)?
+        .sum_all()?
+        .to_scalar::<f64>()? as usize;
+    Ok(StepOutcome {
+        loss: loss_v,
+        correct,
+        stats: out.stats,
+        seconds: [t_fwd, t_bwd, t_opt],
+    })
+}
