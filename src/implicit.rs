@@ -12,7 +12,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
 use crate::backend::Backend;
-use crate::cpu::by_dtype;
 use crate::error::Result;
 use crate::linalg::{batched_eye, batched_solve};
 use crate::solver::{solve, Contraction, Equilibrium, SampleStatus, SolveStats, SolverConfig};
@@ -193,7 +192,7 @@ impl CustomOp3 for ImplicitGrad {
         let (w, b, x) = (w.detach(), b.detach(), xstar.detach());
         if self.mode == GradientMode::ImplicitDirect && self.backend.cpu_kernels(&w) {
             let (dw, v) = crate::profile::time(crate::profile::Span::Adjoint, || {
-                direct_adjoint_on_host(self.activation, &w, &b, &x, grad)
+                crate::cpu::implicit::direct_adjoint_on_host(self.activation, &w, &b, &x, grad)
             })?;
             return Ok((Some(dw), Some(v), None));
         }
@@ -263,101 +262,4 @@ fn certified_adjoint(
         });
     }
     Ok((u.to_device(w.device())?, stats))
-}
-
-/// The direct-mode backward on the CPU fast path: per sample on host slices, J = Psi'(W x* +
-/// b), the solve of (I - W^T J) u = g (pivoted elimination) and then dL/dW = (J u) x*^T,
-/// dL/db = J u, instead of the dozen batched candle ops and the separate LU of
-/// [`ImplicitGrad::adjoint`] (the reference it is tested against).
-fn direct_adjoint_on_host(
-    act: Activation,
-    w: &Tensor,
-    b: &Tensor,
-    x: &Tensor,
-    g: &Tensor,
-) -> candle_core::Result<(Tensor, Tensor)> {
-    let (bs, n) = x.dims2()?;
-    Ok(by_dtype!(w.dtype(), "direct adjoint", T => {
-        let (dw, v) = crate::cpu::with_slices::<T, _>(&[w, b, x, g], |s| {
-            direct_adjoint::<T>(act, s[0], s[1], s[2], s[3], (bs, n))
-        })?;
-        (
-            Tensor::from_vec(dw, (bs, n, n), w.device())?,
-            Tensor::from_vec(v, (bs, n), w.device())?,
-        )
-    }))
-}
-
-fn direct_adjoint<T: crate::cpu::Elem>(
-    act: Activation,
-    w: &[T],
-    b: &[T],
-    x: &[T],
-    g: &[T],
-    (bs, n): (usize, usize),
-) -> (Vec<T>, Vec<T>) {
-    use rayon::prelude::*;
-    let (mut dw, mut v) = (vec![T::ZERO; bs * n * n], vec![T::ZERO; bs * n]);
-    dw.par_chunks_mut(n * n)
-        .zip(v.par_chunks_mut(n))
-        .enumerate()
-        .for_each_init(
-            || (vec![T::ZERO; n * n], vec![T::ZERO; n]),
-            |(a, j), (s, (dws, vs))| {
-                let ws = &w[s * n * n..(s + 1) * n * n];
-                let xs = &x[s * n..(s + 1) * n];
-                adjoint_sample(
-                    act,
-                    ws,
-                    &b[s * n..(s + 1) * n],
-                    xs,
-                    &g[s * n..(s + 1) * n],
-                    n,
-                    a,
-                    j,
-                    dws,
-                    vs,
-                );
-            },
-        );
-    (dw, v)
-}
-
-crate::cpu::multiversion! {
-    /// One sample of [`direct_adjoint`]: `a` (n x n) and `j` (n) are scratch.
-    fn adjoint_sample<T>(
-        act: Activation,
-        w: &[T],
-        b: &[T],
-        x: &[T],
-        g: &[T],
-        n: usize,
-        a: &mut [T],
-        j: &mut [T],
-        dw: &mut [T],
-        v: &mut [T],
-    ) {
-        for k in 0..n {
-            let z = b[k] + crate::cpu::lane_dot(&w[k * n..(k + 1) * n], x);
-            j[k] = T::from_f64(act.derivative_at(z.to_f64()));
-        }
-        // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
-        for i in 0..n {
-            for k in 0..n {
-                a[i * n + k] = T::ZERO - w[k * n + i] * j[k];
-            }
-            a[i * n + i] += T::from_f64(1.0);
-        }
-        v.copy_from_slice(g);
-        crate::cpu::small::solve_in_place(a, v, n);
-        for k in 0..n {
-            v[k] = j[k] * v[k];
-        }
-        for k in 0..n {
-            let row = &mut dw[k * n..(k + 1) * n];
-            for (d, xv) in row.iter_mut().zip(x) {
-                *d = v[k] * *xv;
-            }
-        }
-    }
 }

@@ -30,8 +30,10 @@ mod fused_block;
 mod fused_trunk;
 pub(crate) mod hyper;
 pub(crate) mod hyper_synaptic;
+pub(crate) mod implicit;
 #[cfg(test)]
 mod max_pool;
+pub(crate) mod optim;
 pub(crate) mod param;
 #[cfg(test)]
 mod single_ops;

@@ -2,16 +2,19 @@
 //! private): Adam, AdamW and SGD with momentum, and gradient clipping by global norm.
 
 pub mod ema;
+pub(crate) mod rule;
 pub mod schedule;
+
+use rule::{Adam, Rule};
 
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, InplaceOp3, Layout, Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::Backend;
-use crate::cpu::{with_slices, Elem};
+use crate::cpu::with_slices;
 use crate::error::{Error, Result};
 
 /// Optimizer settings.
@@ -188,25 +191,6 @@ impl OptimizerConfig {
     }
 }
 
-/// [`OptimizerConfig`]'s update rule, as the update paths read it.
-enum Rule {
-    Adam(Adam),
-    Sgd {
-        momentum: f64,
-        weight_decay: f64,
-        nesterov: bool,
-    },
-}
-
-/// Adam's parameters; `decoupled` is AdamW (decay applied to the weights, not the gradient).
-struct Adam {
-    beta1: f64,
-    beta2: f64,
-    eps: f64,
-    weight_decay: f64,
-    decoupled: bool,
-}
-
 /// An optimizer over named variables, with its state as named tensors.
 pub struct Optimizer {
     cfg: OptimizerConfig,
@@ -286,7 +270,10 @@ impl Optimizer {
             };
             let host = host_dtype(self.backend, g);
             if host.is_some() && host == host_dtype(self.backend, var) {
-                self.host_step(i, g, lr, grad_scale)?;
+                let p = self.vars[i].1.as_tensor().clone();
+                let rule = self.cfg.rule();
+                let (m, v) = (&mut self.m[i], &mut self.v[i]);
+                crate::cpu::optim::host_step(rule, self.step, &p, g, m, v, lr, grad_scale)?;
                 continue;
             }
             // Gradients (and the variable itself) can carry the graph of the step that made
@@ -442,243 +429,9 @@ impl Optimizer {
     }
 }
 
-impl Optimizer {
-    /// [`Self::step`] for variable `i` on the CPU fast path: the state updated in place, then
-    /// the variable, one elementwise pass each.
-    fn host_step(&mut self, i: usize, g: &Tensor, lr: f64, scale: f64) -> Result<()> {
-        let p = self.vars[i].1.as_tensor();
-        let g = g.detach().contiguous()?;
-        // A missing state is zeros: the first update then gives what it gives from none.
-        let state = |slot: &mut Option<Tensor>| -> Result<Tensor> {
-            if let Some(t) = slot {
-                return Ok(t.clone());
-            }
-            let zeros = p.zeros_like()?.detach();
-            *slot = Some(zeros.clone());
-            Ok(zeros)
-        };
-        let (m, v) = (state(&mut self.m[i])?, state(&mut self.v[i])?);
-        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
-        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
-        match self.cfg.rule() {
-            Rule::Adam(Adam {
-                beta1,
-                beta2,
-                eps,
-                weight_decay,
-                decoupled,
-            }) => {
-                let wd = if decoupled { 0.0 } else { weight_decay };
-                let grad = Grad { scale, wd };
-                m.inplace_op3(
-                    &g,
-                    p,
-                    &HostUpdate::Moment {
-                        decay: beta1,
-                        gain: 1.0 - beta1,
-                        grad,
-                    },
-                )?;
-                v.inplace_op3(
-                    &g,
-                    p,
-                    &HostUpdate::SecondMoment {
-                        decay: beta2,
-                        gain: 1.0 - beta2,
-                        grad,
-                    },
-                )?;
-                p.inplace_op3(
-                    &m,
-                    &v,
-                    &HostUpdate::AdamParam {
-                        lr,
-                        c1: 1.0 - beta1.powi(t),
-                        c2: 1.0 - beta2.powi(t),
-                        eps,
-                        decay: if decoupled { lr * weight_decay } else { 0.0 },
-                    },
-                )?;
-            }
-            Rule::Sgd {
-                momentum,
-                weight_decay,
-                nesterov,
-            } => {
-                let grad = Grad {
-                    scale,
-                    wd: weight_decay,
-                };
-                if momentum > 0.0 {
-                    m.inplace_op3(
-                        &g,
-                        p,
-                        &HostUpdate::Moment {
-                            decay: momentum,
-                            gain: 1.0,
-                            grad,
-                        },
-                    )?;
-                }
-                p.inplace_op3(
-                    &m,
-                    &g,
-                    &HostUpdate::SgdParam {
-                        lr,
-                        momentum,
-                        nesterov: nesterov || momentum == 0.0,
-                        grad,
-                    },
-                )?;
-                // SGD keeps no second moment, and no buffer without momentum.
-                self.v[i] = None;
-                if momentum == 0.0 {
-                    self.m[i] = None;
-                }
-            }
-        }
-        Ok(())
-    }
-}
-
 /// The dtype of `t` when the host loops update it.
 fn host_dtype(backend: Backend, t: &Tensor) -> Option<DType> {
     backend.cpu_kernels(t).then(|| t.dtype())
-}
-
-/// The gradient as an update uses it: s g + wd p (clipping scale s, L2 penalty wd).
-#[derive(Debug, Clone, Copy)]
-struct Grad {
-    scale: f64,
-    wd: f64,
-}
-
-/// One elementwise update of the fast path, in place on its first tensor, dst = f(dst, a, b)
-/// (T arithmetic, as candle's ops do it); the comments name a and b.
-#[derive(Debug, Clone, Copy)]
-enum HostUpdate {
-    /// A momentum buffer or first moment, a = g, b = p: dst = decay dst + gain (s g + wd p).
-    Moment { decay: f64, gain: f64, grad: Grad },
-    /// A second moment, a = g, b = p: dst = decay dst + gain (s g + wd p)^2.
-    SecondMoment { decay: f64, gain: f64, grad: Grad },
-    /// An Adam step, a = m, b = v: dst -= lr (m / c1) / (sqrt(v / c2) + eps) + decay dst.
-    AdamParam {
-        lr: f64,
-        c1: f64,
-        c2: f64,
-        eps: f64,
-        decay: f64,
-    },
-    /// An SGD step, a = the buffer, b = g: dst -= lr d with d the buffer, or with `nesterov`
-    /// (s g + wd dst) + momentum buffer.
-    SgdParam {
-        lr: f64,
-        momentum: f64,
-        nesterov: bool,
-        grad: Grad,
-    },
-}
-
-impl HostUpdate {
-    fn apply<T: Elem>(&self, dst: &mut [T], a: &[T], b: &[T]) {
-        let c = |x: f64| T::from_f64(x);
-        let grad = |g: Grad, gv: T, pv: T| {
-            let sg = if g.scale != 1.0 { gv * c(g.scale) } else { gv };
-            if g.wd > 0.0 {
-                sg + pv * c(g.wd)
-            } else {
-                sg
-            }
-        };
-        match *self {
-            HostUpdate::Moment {
-                decay,
-                gain,
-                grad: g,
-            } => {
-                for ((d, gv), pv) in dst.iter_mut().zip(a).zip(b) {
-                    *d = *d * c(decay) + grad(g, *gv, *pv) * c(gain);
-                }
-            }
-            HostUpdate::SecondMoment {
-                decay,
-                gain,
-                grad: g,
-            } => {
-                for ((d, gv), pv) in dst.iter_mut().zip(a).zip(b) {
-                    let x = grad(g, *gv, *pv);
-                    *d = *d * c(decay) + x * x * c(gain);
-                }
-            }
-            HostUpdate::AdamParam {
-                lr,
-                c1,
-                c2,
-                eps,
-                decay,
-            } => {
-                for ((d, m), v) in dst.iter_mut().zip(a).zip(b) {
-                    let update = (*m / c(c1)) / (c((*v / c(c2)).to_f64().sqrt()) + c(eps));
-                    let p = *d;
-                    *d = p - update * c(lr);
-                    if decay > 0.0 {
-                        *d -= p * c(decay);
-                    }
-                }
-            }
-            HostUpdate::SgdParam {
-                lr,
-                momentum,
-                nesterov,
-                grad: g,
-            } => {
-                for ((d, buf), gv) in dst.iter_mut().zip(a).zip(b) {
-                    let dir = if nesterov {
-                        grad(g, *gv, *d) + *buf * c(momentum)
-                    } else {
-                        *buf
-                    };
-                    *d -= dir * c(lr);
-                }
-            }
-        }
-    }
-}
-
-impl InplaceOp3 for HostUpdate {
-    fn name(&self) -> &'static str {
-        "optimizer-update"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<()> {
-        let range = |l: &Layout| {
-            l.contiguous_offsets().ok_or_else(|| {
-                candle_core::Error::Msg("optimizer: tensors must be contiguous".into())
-            })
-        };
-        let (r1, r2, r3) = (range(l1)?, range(l2)?, range(l3)?);
-        if r1.1 - r1.0 != r2.1 - r2.0 || r1.1 - r1.0 != r3.1 - r3.0 {
-            candle_core::bail!("optimizer: state and gradient sizes differ")
-        }
-        match (s1, s2, s3) {
-            (CpuStorage::F32(d), CpuStorage::F32(a), CpuStorage::F32(b)) => {
-                self.apply(&mut d[r1.0..r1.1], &a[r2.0..r2.1], &b[r3.0..r3.1])
-            }
-            (CpuStorage::F64(d), CpuStorage::F64(a), CpuStorage::F64(b)) => {
-                self.apply(&mut d[r1.0..r1.1], &a[r2.0..r2.1], &b[r3.0..r3.1])
-            }
-            _ => candle_core::bail!("optimizer: f32 or f64 tensors of one dtype expected"),
-        }
-        Ok(())
-    }
 }
 
 /// The factor that clips gradients of global norm `norm` to at most `max_norm`.

@@ -127,11 +127,13 @@ pub fn evaluate(
 
 impl EvalReport {
     /// A human-readable report.
-    pub fn print(&self) {
-        println!("samples        {}", self.samples);
-        println!("accuracy       {:.2}%", 100.0 * self.accuracy);
-        println!("loss           {:.4}", self.loss);
-        println!(
+    pub fn text(&self) -> String {
+        use std::fmt::Write;
+        let mut t = String::new();
+        let _ = writeln!(t, "samples        {}", self.samples);
+        let _ = writeln!(t, "accuracy       {:.2}%", 100.0 * self.accuracy);
+        let _ = writeln!(t, "loss           {:.4}", self.loss);
+        let _ = writeln!(t,
             "solver         converged {:.2}%, steps mean {:.1} max {}, residual mean {:.1e} max {:.1e}, diverged {}, fallbacks {}",
             100.0 * self.converged,
             self.mean_steps,
@@ -146,18 +148,19 @@ impl EvalReport {
             self.over_apriori,
             self.max_apriori_steps,
         ) {
-            println!(
+            let _ = writeln!(t,
                 "certified      error <= {e:.1e} (relative, P-norm) on every sample; {o} above the a-priori iteration bound (largest bound {a})"
             );
         }
-        println!("speed          {:.0} images/s", self.images_per_s);
-        println!("per class:");
+        let _ = writeln!(t, "speed          {:.0} images/s", self.images_per_s);
+        let _ = writeln!(t, "per class:");
         for (c, a) in self.classes.iter().zip(&self.per_class_accuracy) {
-            println!("  {c:>12} {:.2}%", 100.0 * a);
+            let _ = writeln!(t, "  {c:>12} {:.2}%", 100.0 * a);
         }
-        println!("confusion (rows: true, columns: predicted):");
+        let _ = writeln!(t, "confusion (rows: true, columns: predicted):");
         for row in &self.confusion {
-            println!(
+            let _ = writeln!(
+                t,
                 "  {}",
                 row.iter()
                     .map(|v| format!("{v:5}"))
@@ -165,5 +168,6 @@ impl EvalReport {
                     .join("")
             );
         }
+        t
     }
 }

@@ -1,0 +1,103 @@
+//! `cdeq bench`.
+
+use std::path::PathBuf;
+
+use std::fmt::Write;
+
+use anyhow::{bail, Result};
+
+use clap::Args;
+use contractive_deq_train::config::TrainConfig;
+use contractive_deq_train::{bench, checkpoint};
+
+use super::Report;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// The config to measure (default: the checkpoint's, with --checkpoint).
+    #[arg(long, required_unless_present = "checkpoint")]
+    pub config: Option<PathBuf>,
+    /// Measure from the weights of this checkpoint (or run folder) instead of the seeded
+    /// initialization: the solvers then take as many iterations as in training.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Data folder (default: the cache).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Warm-up steps.
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Steps per measured run.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Measured runs (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub runs: usize,
+    /// Also measure candle's tensor ops (`Backend::TensorOps`: no CPU kernel, host loop or
+    /// in-place optimizer) in the same run, for the ratio.
+    #[arg(long)]
+    pub baseline: bool,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Training and evaluation throughput and the time split of a step.
+pub fn run(a: BenchArgs) -> Result<Report> {
+    let cfg = match (&a.config, &a.checkpoint) {
+        (Some(p), _) => TrainConfig::load(p)?,
+        (None, Some(ck)) => TrainConfig::load(&checkpoint::resolve(ck).join("config.toml"))?,
+        (None, None) => bail!("--config or --checkpoint is required"),
+    };
+    let weights = a.checkpoint.as_deref();
+    let r = bench::bench(
+        &cfg,
+        a.data_dir.as_deref(),
+        a.warmup,
+        a.steps.max(1),
+        a.runs.max(1),
+        weights,
+    )?;
+    let base = if a.baseline {
+        let mut c = cfg.clone();
+        c.model.backend = contractive_deq::Backend::TensorOps;
+        Some(bench::bench(
+            &c,
+            a.data_dir.as_deref(),
+            1,
+            a.steps.clamp(1, 3),
+            1,
+            weights,
+        )?)
+    } else {
+        None
+    };
+    let mut v = serde_json::to_value(&r)?;
+    if let Some(b) = &base {
+        v["baseline_train_images_per_s"] = b.train_images_per_s.into();
+        v["baseline_eval_images_per_s"] = b.eval_images_per_s.into();
+    }
+    let mut t = String::new();
+    if let Some(b) = &base {
+        let _ = writeln!(t,
+            "candle's tensor ops (Backend::TensorOps): training {:.0} images/s, evaluation {:.0} images/s; the CPU kernels: {:.1}x and {:.1}x",
+            b.train_images_per_s,
+            b.eval_images_per_s,
+            r.train_images_per_s / b.train_images_per_s,
+            r.eval_images_per_s / b.eval_images_per_s
+        );
+    }
+    let _ = writeln!(t, "batch {}: training {:.0} images/s, evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.eval_images_per_s, a.runs, a.steps);
+    let _ = writeln!(t, "mean solver iterations: {:.1}", r.mean_solver_steps);
+    let _ = writeln!(t, "time split of a training step (ms):");
+    for (n, v) in &r.split {
+        let _ = writeln!(t, "  {n:<58} {:8.2}", 1e3 * v);
+    }
+    Ok(Report {
+        text: t,
+        json: Some(v),
+        json_mode: a.json,
+        failure: None,
+        stderr: false,
+    })
+}

@@ -1,0 +1,81 @@
+//! `cdeq certify`.
+
+use std::fmt::Write;
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::Args;
+use contractive_deq_train::{certify, checkpoint};
+
+use super::{load_checkpoint, CheckpointArgs, Report};
+
+#[derive(Args)]
+pub struct CertifyArgs {
+    #[command(flatten)]
+    pub ck: CheckpointArgs,
+    /// Check at most this many test samples.
+    #[arg(long, default_value_t = usize::MAX)]
+    pub limit: usize,
+    /// Tolerance on the LMI's largest eigenvalue relative to its norm.
+    #[arg(long, default_value_t = 1e-9)]
+    pub tol: f64,
+}
+
+/// Checks the certificate of every test sample's W(u); a failing sample makes the command
+/// fail after its report.
+pub fn run(a: CertifyArgs) -> Result<Report> {
+    let (l, b) = load_checkpoint(&a.ck)?;
+    // In f64: the certificate is about the parameterization's W(u), not its f32 rounding.
+    let (_vm64, model64) = checkpoint::to_f64(&l, &Device::Cpu)?;
+    let r = certify::certify(
+        &model64,
+        &b,
+        &Device::Cpu,
+        candle_core::DType::F64,
+        a.limit,
+        a.tol,
+    )?;
+    let mut t = String::new();
+    let _ = writeln!(t, "certificate        {}", r.certificate);
+    let _ = writeln!(t, "samples            {}", r.samples);
+    let _ = writeln!(t,
+        "failures           {} (relative largest eigenvalue above {:e}, or P not positive definite)",
+        r.failures, r.tolerance
+    );
+    let _ = writeln!(
+        t,
+        "largest eigenvalue min {:.2e} median {:.2e} max {:.2e} (relative to the LMI's norm)",
+        r.eigenvalue.min, r.eigenvalue.median, r.eigenvalue.max
+    );
+    let _ = writeln!(
+        t,
+        "{}   configured {}, certified with its P and Q: min {:.4} median {:.4} max {:.4}",
+        if r.certificate == "fr_disc_mone" {
+            "contraction factor"
+        } else {
+            "contraction rate  "
+        },
+        r.configured_rate,
+        r.certified_rate.min,
+        r.certified_rate.median,
+        r.certified_rate.max
+    );
+    let _ =
+        writeln!(t,
+        "P conditioning     min {:.2e} median {:.2e} max {:.2e} (smallest over largest eigenvalue)",
+        r.p_conditioning.min, r.p_conditioning.median, r.p_conditioning.max
+    );
+    let _ = writeln!(
+        t,
+        "solver steps       min {} median {} max {}",
+        r.solver_steps.min, r.solver_steps.median, r.solver_steps.max
+    );
+    let mut report = Report::new(t, &r)?.json(a.ck.json);
+    if r.failures > 0 {
+        report.failure = Some(format!(
+            "{} of {} samples fail the certificate",
+            r.failures, r.samples
+        ));
+    }
+    Ok(report)
+}

@@ -1,0 +1,29 @@
+//! `cdeq eval`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::Args;
+use contractive_deq_train::evaluate;
+
+use super::{load_checkpoint, CheckpointArgs, Report};
+
+#[derive(Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub ck: CheckpointArgs,
+    /// Also draw a PNG grid of test predictions here.
+    #[arg(long)]
+    pub predictions: Option<PathBuf>,
+}
+
+/// Evaluates a checkpoint on its test set.
+pub fn run(a: EvalArgs) -> Result<Report> {
+    let (l, b) = load_checkpoint(&a.ck)?;
+    let r = evaluate::evaluate(&l.model, &b, &Device::Cpu)?;
+    if let Some(png) = &a.predictions {
+        contractive_deq_train::plot::prediction_grid(png, &l.model, &b, &Device::Cpu)?;
+    }
+    Ok(Report::new(r.text(), &r)?.json(a.ck.json))
+}

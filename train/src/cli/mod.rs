@@ -1,0 +1,143 @@
+//! The commands of `cdeq`, one module each: each parses its arguments (clap), calls the
+//! library and returns a [`Report`] that `main` prints in one place.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::{Args, Parser, Subcommand};
+use contractive_deq_train::{checkpoint, data};
+
+pub mod bench;
+pub mod certify;
+pub mod eval;
+pub mod info;
+pub mod predict;
+pub mod solvers;
+pub mod train;
+
+/// Train and certify contracting deep equilibrium models on the CPU.
+#[derive(Parser)]
+#[command(name = "cdeq", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Train a model from a TOML config (or resume a run).
+    Train(train::TrainArgs),
+    /// Test accuracy, loss, confusion matrix and solver statistics of a checkpoint.
+    Eval(eval::EvalArgs),
+    /// Check the contraction certificate (LMI) of W(u) for every test sample.
+    Certify(certify::CertifyArgs),
+    /// Classify PNG or JPEG files.
+    Predict(predict::PredictArgs),
+    /// The architecture and parameter count of a config or checkpoint.
+    Info(info::InfoArgs),
+    /// Training and evaluation throughput, and the time split of a training step.
+    Bench(bench::BenchArgs),
+    /// Compare the forward solvers and the backward modes on a trained checkpoint.
+    Solvers(solvers::SolversArgs),
+}
+
+/// What a command has to say: text for people, JSON for programs (printed instead of the
+/// text with `--json`), and a failure that makes the exit status non-zero after the report.
+pub struct Report {
+    /// The human-readable report.
+    pub text: String,
+    /// The machine-readable report, where the command has one.
+    pub json: Option<serde_json::Value>,
+    /// Print the JSON instead of the text.
+    pub json_mode: bool,
+    /// A failure found by the command (the report is printed first).
+    pub failure: Option<String>,
+    /// Print the text on stderr (progress-style output of long commands).
+    pub stderr: bool,
+}
+
+impl Report {
+    /// A text-only report.
+    pub fn text(text: String) -> Self {
+        Report {
+            text,
+            json: None,
+            json_mode: false,
+            failure: None,
+            stderr: false,
+        }
+    }
+
+    /// A report with its JSON form.
+    pub fn new(text: String, value: &impl serde::Serialize) -> Result<Self> {
+        Ok(Report {
+            json: Some(serde_json::to_value(value)?),
+            ..Report::text(text)
+        })
+    }
+
+    /// Prints the JSON form when `on`.
+    pub fn json(mut self, on: bool) -> Self {
+        self.json_mode = on;
+        self
+    }
+
+    /// Prints the text on stderr.
+    pub fn on_stderr(mut self) -> Self {
+        self.stderr = true;
+        self
+    }
+
+    /// Prints the report; the failure, if any, becomes the error.
+    pub fn print(self) -> Result<()> {
+        match (&self.json, self.json_mode) {
+            (Some(v), true) => println!("{v}"),
+            _ if self.stderr => eprint!("{}", self.text),
+            _ => print!("{}", self.text),
+        }
+        match self.failure {
+            Some(f) => anyhow::bail!(f),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Arguments of the commands that read a checkpoint and its test set.
+#[derive(Args)]
+pub struct CheckpointArgs {
+    /// A checkpoint folder (e.g. runs/NAME/best) or a run folder (its best/ is used).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Data folder (default: the cache, as for train).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The checkpoint of `ck` and the batcher of its test set.
+pub fn load_checkpoint(
+    ck: &CheckpointArgs,
+) -> Result<(checkpoint::Loaded, contractive_deq_datasets::Batcher)> {
+    let device = Device::Cpu;
+    let l = checkpoint::load(&ck.checkpoint, &device)?;
+    let split = data::load_split(&l.config, ck.data_dir.as_deref())?;
+    let b = data::batcher(&l.config, Arc::new(split.test), false)?;
+    Ok((l, b))
+}
+
+/// Runs the command.
+pub fn dispatch(cli: Cli) -> Result<Report> {
+    match cli.command {
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Certify(a) => certify::run(a),
+        Command::Predict(a) => predict::run(a),
+        Command::Info(a) => info::run(a),
+        Command::Bench(a) => bench::run(a),
+        Command::Solvers(a) => solvers::run(a),
+    }
+}

@@ -1,0 +1,114 @@
+//! `cdeq solvers`.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use std::fmt::Write;
+
+use anyhow::{bail, Result};
+use candle_core::Device;
+use clap::Args;
+use contractive_deq_train::config::TrainConfig;
+use contractive_deq_train::{checkpoint, data, study};
+
+use super::Report;
+
+#[derive(Args)]
+pub struct SolversArgs {
+    /// A checkpoint folder or a run folder (the trained model).
+    #[arg(long, required_unless_present = "config", conflicts_with = "config")]
+    pub checkpoint: Option<PathBuf>,
+    /// A config: the model at its seeded initialization instead of a checkpoint.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Data folder (default: the cache).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Iteration budget of every forward solver.
+    #[arg(long, default_value_t = 200)]
+    pub max_iter: usize,
+    /// Test images used.
+    #[arg(long, default_value_t = 10000)]
+    pub limit: usize,
+    /// Batches on which the backward modes are compared.
+    #[arg(long, default_value_t = 4)]
+    pub grad_batches: usize,
+}
+
+/// Every forward solver and both backward modes on the same model.
+pub fn run(a: SolversArgs) -> Result<Report> {
+    let (varmap, mut model, cfg) = match (&a.checkpoint, &a.config) {
+        (Some(ck), _) => {
+            let l = checkpoint::load(ck, &Device::Cpu)?;
+            (l.varmap, l.model, l.config)
+        }
+        (None, Some(c)) => {
+            let cfg = TrainConfig::load(c)?;
+            let (vm, m) = checkpoint::build(&cfg, &Device::Cpu)?;
+            contractive_deq::model::seeded_init(&vm, cfg.seed, &cfg.model)?;
+            (vm, m, cfg)
+        }
+        (None, None) => bail!("give --checkpoint DIR or --config FILE"),
+    };
+    let split = data::load_split(&cfg, a.data_dir.as_deref())?;
+    let b = data::batcher(&cfg, Arc::new(split.test), false)?;
+    let vars: Vec<candle_core::Var> = checkpoint::trainable(&varmap)
+        .into_iter()
+        .map(|(_, v)| v)
+        .collect();
+    let r = study::study(
+        &mut model,
+        &vars,
+        &b,
+        &Device::Cpu,
+        a.max_iter,
+        a.limit,
+        a.grad_batches,
+    )?;
+    let mut t = String::new();
+    let _ = writeln!(
+        t,
+        "forward solvers (tolerance {:e}, budget {} iterations):",
+        r.tol, a.max_iter
+    );
+    let _ = writeln!(
+        t,
+        "  {:<34} {:>10} {:>6} {:>10} {:>9} {:>9}",
+        "solver", "mean steps", "max", "converged", "solve s", "accuracy"
+    );
+    for f in &r.forward {
+        let _ = writeln!(
+            t,
+            "  {:<34} {:>10.1} {:>6} {:>9.2}% {:>9.3} {:>8.2}%",
+            f.solver,
+            f.mean_steps,
+            f.max_steps,
+            100.0 * f.converged,
+            f.solve_seconds,
+            100.0 * f.accuracy
+        );
+        if let (Some(e), Some(w), Some(n)) =
+            (f.max_error_bound, f.within_apriori, f.max_apriori_steps)
+        {
+            let _ = writeln!(t,
+                "  {:<34} certified error <= {e:.2e}; {:.2}% converged within the a-priori bound (largest bound {n} iterations)",
+                "",
+                100.0 * w
+            );
+        }
+    }
+    let _ = writeln!(t, "backward modes (training loss, tight forward solve):");
+    for bw in &r.backward {
+        let _ = writeln!(
+            t,
+            "  {:<20} {:>8.1} ms per batch, relative difference from direct {:.2e}",
+            bw.mode,
+            1e3 * bw.backward_seconds,
+            bw.relative_difference
+        );
+    }
+    Ok(Report::new(t, &r)?.json(a.json))
+}
