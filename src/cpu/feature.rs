@@ -21,27 +21,8 @@ pub(crate) struct FeatureLayer {
 
 /// u = relu((m h) W^T + b) as one CPU op, f32 or f64: h [B, F], W [H, F] (candle-nn's
 /// `Linear` layout), b `[H]`, m the mask of `dropout` (none in evaluation), the same mask as
-/// [`crate::layers::dropout::seeded_dropout`] gives for h. Gradients for all three inputs.
-///
-/// ```
-/// use candle_core::{Device, Tensor};
-/// use contractive_deq::layers::dropout::{seeded_dropout, SeededDropout};
-/// use contractive_deq::kernels::feature_layer;
-///
-/// let dev = Device::Cpu;
-/// let (h, w, b) = (
-///     Tensor::randn(0f32, 1.0, (8, 32), &dev)?,
-///     Tensor::randn(0f32, 1.0, (4, 32), &dev)?,
-///     Tensor::randn(0f32, 1.0, 4, &dev)?,
-/// );
-/// let d = SeededDropout { p: 0.3, seed: 1 };
-/// let u = feature_layer(&h, &w, &b, Some(d))?;
-/// // The same as candle's ops on the same mask.
-/// let r = seeded_dropout(&h, 0.3, 1)?.matmul(&w.t()?)?.broadcast_add(&b)?.relu()?;
-/// let diff = (u - r)?.abs()?.max_all()?.to_scalar::<f32>()?;
-/// assert!(diff < 1e-4);
-/// # Ok::<(), candle_core::Error>(())
-/// ```
+/// [`crate::layers::dropout::seeded_dropout`] gives for h. Gradients for all three inputs
+/// (checked against candle's ops on the same mask in `kernel_tests.rs`).
 pub fn feature_layer(
     h: &Tensor,
     w: &Tensor,
