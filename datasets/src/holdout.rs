@@ -46,7 +46,7 @@ pub fn stratified_split(set: &ImageSet, n: usize, seed: u64) -> Result<(ImageSet
     for &k in order.iter().take(short) {
         quota[k] += 1;
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_5A11D_u64);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x05EE_D0F5_A11D_u64);
     let mut held = vec![false; total];
     for (k, &q) in quota.iter().enumerate() {
         let mut members: Vec<usize> = (0..total)

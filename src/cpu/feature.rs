@@ -11,7 +11,7 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType
 use rayon::prelude::*;
 
 use crate::cpu::{by_dtype, gemm, reduce_chunks, run_len, slice, with_slices, Elem};
-use crate::layers::dropout::SeededDropout;
+use crate::layers::dropout::mask::SeededDropout;
 
 /// The op on (h [B, F], W [H, F], b `[H]`); `dropout` None applies no mask (evaluation).
 #[derive(Debug, Clone, Copy)]
@@ -63,7 +63,7 @@ impl FeatureLayer {
         match self.dropout {
             Some(d) => {
                 fac.resize(m * f, T::ZERO);
-                d.factors(r0 * f, fac);
+                crate::cpu::dropout::factors(&d, r0 * f, fac);
                 buf.clear();
                 buf.extend(rows.iter().zip(fac.iter()).map(|(v, k)| *v * *k));
                 buf

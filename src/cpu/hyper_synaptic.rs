@@ -36,7 +36,7 @@ impl HyperSynaptic {
     }
 
     fn bwd<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
-        let stride = self.param.stride;
+        let stride = self.param.packed_len();
         let free = take_kept::<Vec<T>>(&self.free)
             .filter(|f| f.len() == b * stride)
             .unwrap_or_else(|| self.bank.fwd(u, p, b));
@@ -66,7 +66,7 @@ impl CustomOp2 for HyperSynaptic {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let b = self.bank.check_inputs(l1, l2)?;
         let n = self.param.n;
-        if self.bank.total() != self.param.stride || self.param.stride != n + 3 * n * n {
+        if self.bank.total() != self.param.packed_len() {
             candle_core::bail!(
                 "hypernetworks + parameterization: networks with {} outputs do not give the free variables of n = {n}",
                 self.bank.total()

@@ -25,6 +25,7 @@ use rayon::prelude::*;
 mod batch_norm;
 mod conv;
 mod depthwise;
+pub(crate) mod dropout;
 pub(crate) mod feature;
 mod fused_block;
 mod fused_trunk;

@@ -4,148 +4,22 @@
 use candle_core::{CpuStorage, InplaceOp3, Layout, Tensor};
 
 use crate::cpu::Elem;
-use crate::optim::rule::{Adam, Rule};
+use crate::optim::rule::{Grad, Update};
 
-/// One optimizer step of variable `p` on the host: the state `m`, `v` (None: zeros)
-/// updated in place, then the variable, one elementwise pass each. `step` counts from 1.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn host_step(
-    rule: Rule,
-    step: u64,
-    p: &Tensor,
-    g: &Tensor,
-    m_slot: &mut Option<Tensor>,
-    v_slot: &mut Option<Tensor>,
-    lr: f64,
-    scale: f64,
+/// Applies `update` to `dst` in place on the host: dst = f(dst, a, b), one pass (`dst`,
+/// `a`, `b` contiguous, one dtype, f32 or f64).
+pub(crate) fn update_in_place(
+    update: Update,
+    dst: &Tensor,
+    a: &Tensor,
+    b: &Tensor,
 ) -> candle_core::Result<()> {
-    {
-        let g = g.detach().contiguous()?;
-        // A missing state is zeros: the first update then gives what it gives from none.
-        let state = |slot: &mut Option<Tensor>| -> candle_core::Result<Tensor> {
-            if let Some(t) = slot {
-                return Ok(t.clone());
-            }
-            let zeros = p.zeros_like()?.detach();
-            *slot = Some(zeros.clone());
-            Ok(zeros)
-        };
-        let (m, v) = (state(m_slot)?, state(v_slot)?);
-        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
-        let t = i32::try_from(step).unwrap_or(i32::MAX);
-        match rule {
-            Rule::Adam(Adam {
-                beta1,
-                beta2,
-                eps,
-                weight_decay,
-                decoupled,
-            }) => {
-                let wd = if decoupled { 0.0 } else { weight_decay };
-                let grad = Grad { scale, wd };
-                m.inplace_op3(
-                    &g,
-                    p,
-                    &HostUpdate::Moment {
-                        decay: beta1,
-                        gain: 1.0 - beta1,
-                        grad,
-                    },
-                )?;
-                v.inplace_op3(
-                    &g,
-                    p,
-                    &HostUpdate::SecondMoment {
-                        decay: beta2,
-                        gain: 1.0 - beta2,
-                        grad,
-                    },
-                )?;
-                p.inplace_op3(
-                    &m,
-                    &v,
-                    &HostUpdate::AdamParam {
-                        lr,
-                        c1: 1.0 - beta1.powi(t),
-                        c2: 1.0 - beta2.powi(t),
-                        eps,
-                        decay: if decoupled { lr * weight_decay } else { 0.0 },
-                    },
-                )?;
-            }
-            Rule::Sgd {
-                momentum,
-                weight_decay,
-                nesterov,
-            } => {
-                let grad = Grad {
-                    scale,
-                    wd: weight_decay,
-                };
-                if momentum > 0.0 {
-                    m.inplace_op3(
-                        &g,
-                        p,
-                        &HostUpdate::Moment {
-                            decay: momentum,
-                            gain: 1.0,
-                            grad,
-                        },
-                    )?;
-                }
-                p.inplace_op3(
-                    &m,
-                    &g,
-                    &HostUpdate::SgdParam {
-                        lr,
-                        momentum,
-                        nesterov: nesterov || momentum == 0.0,
-                        grad,
-                    },
-                )?;
-                // SGD keeps no second moment, and no buffer without momentum.
-                *v_slot = None;
-                if momentum == 0.0 {
-                    *m_slot = None;
-                }
-            }
-        }
-        Ok(())
-    }
+    dst.inplace_op3(a, b, &HostUpdate(update))
 }
 
-/// The gradient as an update uses it: s g + wd p (clipping scale s, L2 penalty wd).
+/// The in-place candle op of one [`Update`].
 #[derive(Debug, Clone, Copy)]
-struct Grad {
-    scale: f64,
-    wd: f64,
-}
-
-/// One elementwise update of the fast path, in place on its first tensor, dst = f(dst, a, b)
-/// (T arithmetic, as candle's ops do it); the comments name a and b.
-#[derive(Debug, Clone, Copy)]
-enum HostUpdate {
-    /// A momentum buffer or first moment, a = g, b = p: dst = decay dst + gain (s g + wd p).
-    Moment { decay: f64, gain: f64, grad: Grad },
-    /// A second moment, a = g, b = p: dst = decay dst + gain (s g + wd p)^2.
-    SecondMoment { decay: f64, gain: f64, grad: Grad },
-    /// An Adam step, a = m, b = v: dst -= lr (m / c1) / (sqrt(v / c2) + eps) + decay dst.
-    AdamParam {
-        lr: f64,
-        c1: f64,
-        c2: f64,
-        eps: f64,
-        decay: f64,
-    },
-    /// An SGD step, a = the buffer, b = g: dst -= lr d with d the buffer, or with `nesterov`
-    /// (s g + wd dst) + momentum buffer.
-    SgdParam {
-        lr: f64,
-        momentum: f64,
-        nesterov: bool,
-        grad: Grad,
-    },
-}
+struct HostUpdate(Update);
 
 impl HostUpdate {
     fn apply<T: Elem>(&self, dst: &mut [T], a: &[T], b: &[T]) {
@@ -158,8 +32,8 @@ impl HostUpdate {
                 sg
             }
         };
-        match *self {
-            HostUpdate::Moment {
+        match self.0 {
+            Update::Moment {
                 decay,
                 gain,
                 grad: g,
@@ -168,7 +42,7 @@ impl HostUpdate {
                     *d = *d * c(decay) + grad(g, *gv, *pv) * c(gain);
                 }
             }
-            HostUpdate::SecondMoment {
+            Update::SecondMoment {
                 decay,
                 gain,
                 grad: g,
@@ -178,7 +52,7 @@ impl HostUpdate {
                     *d = *d * c(decay) + x * x * c(gain);
                 }
             }
-            HostUpdate::AdamParam {
+            Update::AdamParam {
                 lr,
                 c1,
                 c2,
@@ -194,7 +68,7 @@ impl HostUpdate {
                     }
                 }
             }
-            HostUpdate::SgdParam {
+            Update::SgdParam {
                 lr,
                 momentum,
                 nesterov,

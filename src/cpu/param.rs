@@ -16,16 +16,14 @@ use crate::cpu::{
     by_dtype, keep, lane_dot, lane_sum, multiversion, pool, slice, take_kept, with_fixed_width,
     with_slices, Elem, SavedActivations,
 };
-use crate::parameterization::{DiagonalMap, ParamConfig};
+use crate::parameterization::config::{DiagonalMap, ParamConfig};
 
-/// The op: input the free variables packed per row, [B, stride] (d, then Z, Y, V row-major;
-/// a row may hold more after them, as the hypernetworks' output holds B(u)); output W
-/// [B, n, n].
+/// The op: input the free variables packed per row, [B, n + 3 n^2] (d, then Z, Y, V
+/// row-major); output W [B, n, n].
 #[derive(Debug, Clone)]
 pub(crate) struct FusedSynaptic {
     pub cfg: ParamConfig,
     pub n: usize,
-    pub stride: usize,
     /// R and q, filled by the forward for [`crate::parameterization::Synaptic`]
     /// (`(Vec<T>, Vec<T>)`).
     pub rq: SavedActivations,
@@ -111,10 +109,17 @@ fn r_scale<T: Elem>(v: &[T], cfg: &ParamConfig) -> (f64, f64) {
 }
 
 impl FusedSynaptic {
-    /// W for the free variables packed per row of `free` ([B, stride]: d, then Z, Y, V
+    /// The length of one sample's free variables: d, then Z, Y, V.
+    pub(crate) fn packed_len(&self) -> usize {
+        self.n + 3 * self.n * self.n
+    }
+}
+
+impl FusedSynaptic {
+    /// W for the free variables packed per row of `free` ([B, n + 3 n^2]: d, then Z, Y, V
     /// row-major; the rest of a row is not read).
     pub(crate) fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
-        let (n, stride) = (self.n, self.stride);
+        let (n, stride) = (self.n, self.packed_len());
         let (nn, per) = (n * n, sample_len(n));
         let (mut w, mut r, mut q) = (
             vec![T::ZERO; b * nn],
@@ -172,9 +177,9 @@ impl FusedSynaptic {
         Ok(w)
     }
 
-    /// The gradient with respect to `free` ([B, stride], zero past the free variables).
+    /// The gradient with respect to `free` ([B, n + 3 n^2]).
     pub(crate) fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
-        let (n, stride) = (self.n, self.stride);
+        let (n, stride) = (self.n, self.packed_len());
         let (nn, per) = (n * n, sample_len(n));
         // The forward's intermediates, else recomputed.
         let saved = take_kept::<Saved<T>>(&self.saved)
@@ -192,11 +197,8 @@ impl FusedSynaptic {
                 buf
             });
         // Zero past the free variables; where nothing follows them, every element is written.
-        let mut dfree = if stride == n + 3 * nn {
-            pool::take::<T>(b * stride)
-        } else {
-            vec![T::ZERO; b * stride]
-        };
+        // Every element is written.
+        let mut dfree = pool::take::<T>(b * stride);
         dfree.par_chunks_mut(stride).enumerate().for_each_init(
             || {
                 let z = || vec![T::ZERO; nn];
@@ -373,7 +375,7 @@ impl CustomOp1 for FusedSynaptic {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (b, stride) = l1.shape().dims2()?;
         let n = self.n;
-        if stride != self.stride || stride < n + 3 * n * n {
+        if stride != self.packed_len() {
             candle_core::bail!(
                 "parameterization kernel: free variables {:?} do not fit n = {n}",
                 l1.dims()

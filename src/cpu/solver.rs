@@ -16,7 +16,7 @@ use crate::activation::Activation;
 use crate::cpu::{lane_dot, multiversion, Elem};
 use crate::solver::config::{SolverConfig, SolverKind};
 use crate::solver::rules::{anderson_weights, StopTest};
-use crate::solver::{SampleStatus, SolveStats};
+use crate::solver::stats::{SampleStatus, SolveStats};
 use candle_core::Tensor;
 
 /// One sample's outcome: its last iterate and statistics.

@@ -285,6 +285,12 @@ impl ContractiveDeq {
         &self.cfg
     }
 
+    /// Runs the layer on `backend` from now on (the CPU kernels where they apply, or tensor
+    /// ops only).
+    pub fn set_backend(&mut self, backend: Backend) {
+        self.cfg.backend = backend;
+    }
+
     /// Replaces the solvers and the gradient mode (the parameterization and sizes stay).
     pub fn set_solvers(
         &mut self,

@@ -173,6 +173,13 @@ impl ImplicitClassifier {
         Ok(self.head.forward(x)?)
     }
 
+    /// Runs the whole model on `backend` from now on (its trunk and its DEQ layer).
+    pub fn set_backend(&mut self, backend: Backend) {
+        self.cfg.backend = backend;
+        self.trunk.set_backend(backend);
+        self.deq.set_backend(backend);
+    }
+
     /// The implicit layer, to change its solvers.
     pub fn deq_mut(&mut self) -> &mut ContractiveDeq {
         &mut self.deq

@@ -277,6 +277,11 @@ impl Trunk {
 }
 
 impl Trunk {
+    /// Runs the trunk on `backend` from now on.
+    pub fn set_backend(&mut self, backend: Backend) {
+        self.backend = backend;
+    }
+
     /// The features u for `xs` in `mode`.
     pub fn forward_mode(&self, xs: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
         let train = mode.is_train();

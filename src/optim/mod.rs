@@ -5,7 +5,7 @@ pub mod ema;
 pub(crate) mod rule;
 pub mod schedule;
 
-use rule::{Adam, Rule};
+use rule::{Adam, Rule, Slot};
 
 use std::collections::HashMap;
 
@@ -261,90 +261,63 @@ impl Optimizer {
     /// here: [`Self::grad_norm`] is not finite for them (the trainer stops on that).
     pub fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
         self.step += 1;
-        // Beyond i32::MAX steps beta^t is 0 in f64 anyway; `as` would wrap.
-        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
         for i in 0..self.vars.len() {
-            let var = &self.vars[i].1.clone();
+            let var = self.vars[i].1.clone();
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
             let host = host_dtype(self.backend, g);
-            if host.is_some() && host == host_dtype(self.backend, var) {
-                let p = self.vars[i].1.as_tensor().clone();
-                let rule = self.cfg.rule();
-                let (m, v) = (&mut self.m[i], &mut self.v[i]);
-                crate::cpu::optim::host_step(rule, self.step, &p, g, m, v, lr, grad_scale)?;
-                continue;
-            }
+            let host = host.is_some() && host == host_dtype(self.backend, &var);
             // Gradients (and the variable itself) can carry the graph of the step that made
             // them: work on detached tensors, or the optimizer state would chain every step's
             // graph and memory would grow without bound.
             let g = g.detach();
-            let g = if grad_scale != 1.0 {
-                (g * grad_scale)?
-            } else {
-                g
-            };
-            let p = &var.as_tensor().detach();
-            match self.cfg.rule() {
-                Rule::Adam(Adam {
-                    beta1,
-                    beta2,
-                    eps,
-                    weight_decay,
-                    decoupled,
-                }) => {
-                    let g = if !decoupled && weight_decay > 0.0 {
-                        (g + (p * weight_decay)?)?
-                    } else {
-                        g
-                    };
-                    let m = match &self.m[i] {
-                        Some(m) => ((m * beta1)? + (&g * (1.0 - beta1))?)?,
-                        None => (&g * (1.0 - beta1))?,
-                    };
-                    let v = match &self.v[i] {
-                        Some(v) => ((v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?,
-                        None => (g.sqr()? * (1.0 - beta2))?,
-                    };
-                    let mhat = (&m / (1.0 - beta1.powi(t)))?;
-                    let vhat = (&v / (1.0 - beta2.powi(t)))?;
-                    let update = (mhat / (vhat.sqrt()? + eps)?)?;
-                    let mut next = (p - (update * lr)?)?;
-                    if decoupled && weight_decay > 0.0 {
-                        next = (next - (p * (lr * weight_decay))?)?;
+            let g = if host { g.contiguous()? } else { g };
+            let p = var.as_tensor().detach();
+            let rule = self.cfg.rule();
+            // A missing state is zeros: the first update then gives what it gives from none.
+            let mut state = [self.m[i].take(), self.v[i].take()];
+            let mut p_next = p.clone();
+            for (target, update, a, b) in rule::plan(rule, self.step, lr, grad_scale) {
+                for slot in [target, a, b] {
+                    if let Some(k) = moment_index(slot) {
+                        if state[k].is_none() {
+                            state[k] = Some(p.zeros_like()?.detach());
+                        }
                     }
-                    var.set(&next)?;
-                    self.m[i] = Some(m);
-                    self.v[i] = Some(v);
-                    debug_assert!(self.m[i].as_ref().is_some_and(|m| !m.track_op()));
                 }
-                Rule::Sgd {
-                    momentum,
-                    weight_decay,
-                    nesterov,
-                } => {
-                    let g = if weight_decay > 0.0 {
-                        (g + (p * weight_decay)?)?
-                    } else {
-                        g
-                    };
-                    let dir = if momentum > 0.0 {
-                        let buf = match &self.m[i] {
-                            Some(b) => ((b * momentum)? + &g)?,
-                            None => g.clone(),
-                        };
-                        let d = if nesterov {
-                            (&g + (&buf * momentum)?)?
-                        } else {
-                            buf.clone()
-                        };
-                        self.m[i] = Some(buf);
-                        d
-                    } else {
-                        g
-                    };
-                    var.set(&(p - (dir * lr)?)?)?;
+                let read = |slot: Slot| -> Tensor {
+                    match slot {
+                        Slot::M => state[0].clone().expect("allocated above"),
+                        Slot::V => state[1].clone().expect("allocated above"),
+                        Slot::P => p_next.clone(),
+                        Slot::G => g.clone(),
+                    }
+                };
+                let (dst, a, b) = (read(target), read(a), read(b));
+                if host {
+                    // In place: `dst` shares the storage of the state or the variable.
+                    crate::cpu::optim::update_in_place(update, &dst, &a, &b)?;
+                } else {
+                    let next = update.tensors(&dst, &a, &b)?;
+                    match target {
+                        Slot::M => state[0] = Some(next),
+                        Slot::V => state[1] = Some(next),
+                        Slot::P => p_next = next,
+                        Slot::G => unreachable!("no update writes the gradient"),
+                    }
+                }
+            }
+            if !host {
+                var.set(&p_next)?;
+            }
+            // What the rule keeps: Adam both moments, SGD its momentum buffer (if any).
+            let [m, v] = state;
+            match rule {
+                Rule::Adam(_) => (self.m[i], self.v[i]) = (m, v),
+                Rule::Sgd { momentum, .. } => {
+                    self.m[i] = m.filter(|_| momentum > 0.0);
+                    self.v[i] = None;
                 }
             }
         }
@@ -432,6 +405,15 @@ impl Optimizer {
 /// The dtype of `t` when the host loops update it.
 fn host_dtype(backend: Backend, t: &Tensor) -> Option<DType> {
     backend.cpu_kernels(t).then(|| t.dtype())
+}
+
+/// The index of a moment slot in the optimizer's state (None for the parameter and gradient).
+fn moment_index(slot: Slot) -> Option<usize> {
+    match slot {
+        Slot::M => Some(0),
+        Slot::V => Some(1),
+        _ => None,
+    }
 }
 
 /// The factor that clips gradients of global norm `norm` to at most `max_norm`.

@@ -12,172 +12,17 @@
 //! fr_disc_mone) with factor `rho`, so that plain forward iteration x <- Psi(W x + b)
 //! contracts.
 
+pub mod config;
 pub mod discrete;
+
+pub use config::{DiagonalMap, PForm, ParamConfig, SForm, TimeDomain};
 
 pub use discrete::{discrete_synaptic, DiscreteFreeVariables};
 
 use candle_core::{DType, Tensor};
-use serde::{Deserialize, Serialize};
 
 use crate::error::{check_float, check_shape, Error, Result};
 use crate::linalg::{batched_eye, batched_solve};
-
-/// How the free vector `d` becomes the positive diagonal `q` (Q = diag(q^-2)).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum DiagonalMap {
-    /// q = e^{d} with d softly bounded to [-bound, bound] by `bound * tanh(d / bound)`:
-    /// the paper's e^d, with the conditioning of Q capped at e^{4 bound}. `bound = inf` is
-    /// the paper's exact q = e^d, unbounded.
-    Exp {
-        /// Bound on |log q|; the condition number of Q is at most e^{4 bound} (inf: none).
-        bound: f64,
-    },
-    /// q = max(d, floor): the reference implementation's clamp (floor 1e-5 there).
-    Clamped {
-        /// The smallest value of q.
-        floor: f64,
-    },
-}
-
-impl Default for DiagonalMap {
-    fn default() -> Self {
-        DiagonalMap::Exp { bound: 2.0 }
-    }
-}
-
-/// Which certificate of Table I every W satisfies by construction.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum TimeDomain {
-    /// The continuous-time MONE certificate (eq. fr_cts_mone, S-contraction) with rate `c`:
-    /// the ODE x' = -x + Psi(W x + b) contracts; the map x -> Psi(W x + b) need not.
-    #[default]
-    Continuous,
-    /// The discrete-time MONE certificate (eq. fr_disc_mone) with factor `rho`: the map
-    /// x -> Psi(W x + b) itself contracts with factor rho ([`discrete`]).
-    Discrete,
-}
-
-/// How the contraction S (||S||_2 <= 1) of the continuous-time form is made.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum SForm {
-    /// S = (I + M)^-1 (I - M), M = Z^T Z + eps I + Y - Y^T (Cayley; one solve).
-    #[default]
-    Cayley,
-    /// S = X (I + X^T X)^{-1/2}, X = Z: the paper's remark "Unconstrained Optimization
-    /// Formulation" (an eigendecomposition per sample; CPU only).
-    Normalized,
-}
-
-/// How P of the continuous-time form is made.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum PForm {
-    /// P = R^2 with R = V^T V + eps I (bounded by `r_max`).
-    #[default]
-    Square,
-    /// P = V^T V + eps I, R = P^{1/2}: the paper's remark (an eigendecomposition per sample;
-    /// CPU only; `r_max` does not apply).
-    Gram,
-}
-
-/// Settings of the parameterization.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ParamConfig {
-    /// Continuous-time (rate `c`) or discrete-time (factor `rho`) certificate.
-    pub time: TimeDomain,
-    /// Contraction factor rho in (0, 1) of the discrete-time parameterization.
-    pub rho: f64,
-    /// Contraction rate c in [0, 1) of the continuous-time FRNN.
-    pub c: f64,
-    /// The continuous-time form's S.
-    pub s_form: SForm,
-    /// The continuous-time form's P.
-    pub p_form: PForm,
-    /// The eps added to Z^T Z and V^T V (keeps M and R well conditioned).
-    pub eps: f64,
-    /// How q is made positive.
-    pub diagonal: DiagonalMap,
-    /// Bound on ||R - eps I||_2: V^T V is scaled by r_max / (r_max + ||V||_F^2), which leaves
-    /// small V as they are and keeps R, hence W, bounded for any V. Infinity (`inf` in TOML):
-    /// R = V^T V + eps I unbounded, as the reference (whose W(u) grows to norms of 1e3 and
-    /// more in training).
-    pub r_max: f64,
-}
-
-impl Default for ParamConfig {
-    fn default() -> Self {
-        ParamConfig {
-            time: TimeDomain::Continuous,
-            rho: 0.9,
-            c: 0.01,
-            s_form: SForm::Cayley,
-            p_form: PForm::Square,
-            eps: 0.001,
-            diagonal: DiagonalMap::default(),
-            r_max: 8.0,
-        }
-    }
-}
-
-impl ParamConfig {
-    /// True for the forms the fused CPU kernel computes (Cayley S, P = R^2).
-    pub fn is_fused_form(&self) -> bool {
-        self.s_form == SForm::Cayley && self.p_form == PForm::Square
-    }
-
-    /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound.
-    pub fn validate(&self) -> Result<()> {
-        if !(self.rho > 0.0 && self.rho < 1.0) {
-            return Err(Error::Config {
-                field: "rho",
-                reason: format!("{} is outside (0, 1)", self.rho),
-            });
-        }
-        if self.time == TimeDomain::Discrete && !self.is_fused_form() {
-            return Err(Error::Config {
-                field: "s_form",
-                reason: "s_form and p_form choose the continuous-time form; the discrete-time parameterization has its own".into(),
-            });
-        }
-        if !(0.0..1.0).contains(&self.c) {
-            return Err(Error::Config {
-                field: "c",
-                reason: format!("{} is outside [0, 1)", self.c),
-            });
-        }
-        if !(self.eps > 0.0 && self.eps.is_finite()) {
-            return Err(Error::Config {
-                field: "eps",
-                reason: format!("{} must be a positive number", self.eps),
-            });
-        }
-        if !(self.r_max > 0.0) {
-            return Err(Error::Config {
-                field: "r_max",
-                reason: format!("{} must be positive (inf for no bound)", self.r_max),
-            });
-        }
-        match self.diagonal {
-            DiagonalMap::Exp { bound } if !(bound > 0.0) => Err(Error::Config {
-                field: "diagonal.bound",
-                reason: format!(
-                    "{bound} must be positive (inf: q = e^d unbounded, the paper's form)"
-                ),
-            }),
-            DiagonalMap::Clamped { floor } if !(floor > 0.0 && floor.is_finite()) => {
-                Err(Error::Config {
-                    field: "diagonal.floor",
-                    reason: format!("{floor} must be a positive number"),
-                })
-            }
-            _ => Ok(()),
-        }
-    }
-}
 
 /// The free variables of W for a batch: d [B, n], Z, Y, V [B, n, n].
 #[derive(Debug, Clone)]
@@ -289,7 +134,7 @@ fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<
 }
 
 /// [`synaptic_matrix`] on the CPU fast path for free variables packed per row of `packed`
-/// ([B, stride]: d, then Z, Y, V row-major; the rest of a row is ignored). With `keep`, the
+/// ([B, n + 3 n^2]: d, then Z, Y, V row-major). With `keep`, the
 /// op keeps its intermediates for a backward (when one can come: `packed` is tracked).
 pub(crate) fn synaptic_packed(
     packed: &Tensor,
@@ -298,23 +143,13 @@ pub(crate) fn synaptic_packed(
     keep: bool,
 ) -> Result<Synaptic> {
     cfg.validate()?;
-    let (b, stride) = packed.dims2()?;
-    let op = fused_op(cfg, n, stride, keep && crate::cpu::needs_grad(packed));
+    let b = packed.dims()[0];
+    let op = fused_op(cfg, n, keep && crate::cpu::needs_grad(packed));
     let w = packed.contiguous()?.apply_op1(op.clone())?;
-    match take_rq(&op, w.dtype(), b, n, packed.device())? {
-        Some((r, q)) => Ok(Synaptic { w, r, q }),
-        // The op always keeps them; were it not so, the tensor-op path gives them.
-        None => {
-            let part = |i: usize| packed.narrow(1, n + i * n * n, n * n)?.reshape((b, n, n));
-            let free = FreeVariables {
-                d: packed.narrow(1, 0, n)?,
-                z: part(0)?,
-                y: part(1)?,
-                v: part(2)?,
-            };
-            synaptic_matrix_ops(&free, cfg)
-        }
-    }
+    let (r, q) = take_rq(&op, w.dtype(), b, n, packed.device())?.ok_or_else(|| {
+        Error::LinAlg("parameterization kernel: its forward left no R and q".into())
+    })?;
+    Ok(Synaptic { w, r, q })
 }
 
 /// W(u) on the CPU fast path straight from the features u [B, input]: the hypernetworks
@@ -331,7 +166,7 @@ pub(crate) fn synaptic_from_hypernetworks(
     let (b, n) = (u.dims2()?.0, cfg_n(&bank)?);
     let keep = train && (crate::cpu::needs_grad(u) || crate::cpu::needs_grad(p));
     let op = crate::cpu::hyper_synaptic::HyperSynaptic {
-        param: fused_op(cfg, n, n + 3 * n * n, keep),
+        param: fused_op(cfg, n, keep),
         bank,
         free: Default::default(),
     };
@@ -356,16 +191,10 @@ fn cfg_n(bank: &crate::cpu::hyper::HyperBank) -> Result<usize> {
     }
 }
 
-fn fused_op(
-    cfg: &ParamConfig,
-    n: usize,
-    stride: usize,
-    keep: bool,
-) -> crate::cpu::param::FusedSynaptic {
+fn fused_op(cfg: &ParamConfig, n: usize, keep: bool) -> crate::cpu::param::FusedSynaptic {
     crate::cpu::param::FusedSynaptic {
         cfg: *cfg,
         n,
-        stride,
         rq: Default::default(),
         keep,
         saved: Default::default(),

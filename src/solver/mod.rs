@@ -25,7 +25,7 @@ pub mod config;
 mod forward;
 mod peaceman_rachford;
 pub(crate) mod rules;
-mod stats;
+pub(crate) mod stats;
 
 use anderson::Anderson;
 pub use certified::Contraction;

@@ -4,7 +4,7 @@
 use candle_core::{DType, Tensor};
 
 use super::config::SolverConfig;
-use super::SampleStatus;
+use super::stats::SampleStatus;
 
 /// Per-sample absolute residual ||fx - x|| and relative residual ||fx - x|| / max(||fx||, 1e-6),
 /// on the host.
@@ -68,12 +68,10 @@ impl StopTest {
     }
 }
 
-/// One solver's iteration state; its tensors have the active samples on dimension 0.
-
 #[allow(clippy::needless_range_loop)]
 /// Solves H a = 1 (H symmetric positive semi-definite, k x k row-major, plus regularization)
 /// and writes a / sum(a) into `w` (k); false when the system is singular or not finite.
-/// `a` is scratch of at least k (k + 1).
+/// `a` is scratch of at least k^2.
 pub(crate) fn anderson_weights(
     h: &[f64],
     k: usize,
@@ -83,47 +81,22 @@ pub(crate) fn anderson_weights(
 ) -> bool {
     let trace: f64 = (0..k).map(|i| h[i * k + i]).sum();
     let reg = lam * trace / k as f64 + 1e-30;
-    // The augmented k x (k + 1) matrix [H + reg I | 1].
-    let c = k + 1;
+    // (H + reg I) a = 1, by the crate's one pivoted elimination.
+    let a = &mut a[..k * k];
     for i in 0..k {
         for j in 0..k {
-            a[i * c + j] = h[i * k + j] + if i == j { reg } else { 0.0 };
-        }
-        a[i * c + k] = 1.0;
-    }
-    // Gaussian elimination with partial pivoting.
-    for col in 0..k {
-        let mut piv = col;
-        for i in col + 1..k {
-            if a[i * c + col].abs() > a[piv * c + col].abs() {
-                piv = i;
-            }
-        }
-        if a[piv * c + col].abs() < 1e-300 || !a[piv * c + col].is_finite() {
-            return false;
-        }
-        if piv != col {
-            for j in 0..c {
-                a.swap(col * c + j, piv * c + j);
-            }
-        }
-        for row in col + 1..k {
-            let f = a[row * c + col] / a[col * c + col];
-            for j in col..c {
-                a[row * c + j] -= f * a[col * c + j];
-            }
+            a[i * k + j] = h[i * k + j] + if i == j { reg } else { 0.0 };
         }
     }
-    for i in (0..k).rev() {
-        let s: f64 = (i + 1..k).map(|j| a[i * c + j] * w[j]).sum();
-        w[i] = (a[i * c + k] - s) / a[i * c + i];
-    }
-    let sum: f64 = w[..k].iter().sum();
+    let w = &mut w[..k];
+    w.fill(1.0);
+    crate::cpu::small::solve_in_place(a, w, k);
+    let sum: f64 = w.iter().sum();
     if !sum.is_finite() || sum.abs() < 1e-300 {
         return false;
     }
-    for v in &mut w[..k] {
+    for v in w.iter_mut() {
         *v /= sum;
     }
-    w[..k].iter().all(|v| v.is_finite())
+    w.iter().all(|v| v.is_finite())
 }

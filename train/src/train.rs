@@ -34,6 +34,8 @@ pub struct TrainOptions {
     pub plots: bool,
     /// Start a fresh run even if `out` holds another run's files (they are deleted first).
     pub force: bool,
+    /// The CPU kernels where they apply, or candle's tensor ops everywhere.
+    pub backend: contractive_deq::Backend,
 }
 
 /// The files of a run in its folder, which a fresh run would overwrite.
@@ -254,9 +256,9 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     let last = opts.out.join("last");
     let _lock = lock_run_folder(&opts.out)?;
     let Start {
-        cfg,
+        mut cfg,
         varmap,
-        model,
+        mut model,
         mut state,
         optimizer: opt_state,
         ema: ema_state,
@@ -265,12 +267,15 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     } else {
         fresh(cfg, opts, &device)?
     };
-    let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?
-        .with_backend(cfg.model.backend);
+    cfg.model.backend = opts.backend;
+    model.set_backend(opts.backend);
+    let mut opt =
+        Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?.with_backend(opts.backend);
     opt.load_state_exact(&opt_state, state.step)
         .with_context(|| format!("--resume from {}", last.display()))?;
     let mut averaged = match cfg.train.ema {
         Some(decay) => {
+            // cfg carries the run's backend: the average runs on it too.
             let (avg_varmap, avg_model) = checkpoint::build(&cfg, &device)?;
             let mut ema = Ema::new(&varmap, &avg_varmap, decay)?;
             if let Some(saved) = &ema_state {

@@ -583,3 +583,55 @@ fn the_cifar10_fixture_trains_and_evaluates_end_to_end() {
         assert_eq!(v["classes"][0], "airplane");
     }
 }
+
+#[test]
+fn training_on_the_tensor_ops_alone_matches_the_cpu_kernels() {
+    // The path every other device takes (`--tensor-ops`: no CPU kernel, host loop or in-place
+    // optimizer), end to end through `cdeq train`: the same losses to rounding, step by step.
+    // (Weights are not compared: Adam's first steps are about sign(g) for every element, so
+    // rounding flips the step of elements whose gradient is near 0.)
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let data = mnist();
+    let run = |name: &str, steps: u64, ops: bool| {
+        let out = dir.path().join(format!("{name}{steps}"));
+        let steps = steps.to_string();
+        let mut args = vec![
+            "train",
+            "--config",
+            s(&cfg),
+            "--data-dir",
+            s(&data),
+            "--out",
+            s(&out),
+            "--no-plots",
+            "--max-steps",
+            &steps,
+        ];
+        if ops {
+            args.push("--tensor-ops");
+        }
+        let o = cdeq(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let st: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("last/state.json")).unwrap())
+                .unwrap();
+        let p = &st["partial"];
+        (
+            p["loss_sum"].as_f64().unwrap(),
+            p["correct"].as_u64().unwrap(),
+        )
+    };
+    let mut before = 0.0;
+    for steps in 1..=3 {
+        let (fast, ops) = (run("fast", steps, false), run("ops", steps, true));
+        // The loss of step k alone (the sums accumulate over the steps).
+        let (lf, lo) = (fast.0 - before, ops.0 - before);
+        before = fast.0;
+        assert!(
+            (lf - lo).abs() <= 1e-4 * lf.abs(),
+            "step {steps}: loss {lf} vs {lo}"
+        );
+        assert_eq!(fast.1, ops.1, "step {steps}: correct predictions");
+    }
+}

@@ -44,6 +44,10 @@ pub struct TrainArgs {
     /// (they are deleted first); without it such a folder is refused.
     #[arg(long, conflicts_with = "resume")]
     pub force: bool,
+    /// Run on candle's tensor ops only (`Backend::TensorOps`: no CPU kernel, host loop or
+    /// in-place optimizer), the path other devices take; much slower on the CPU.
+    #[arg(long)]
+    pub tensor_ops: bool,
     /// Override one config value, KEY=VALUE with KEY a dotted path as in the TOML file
     /// (e.g. --set model.deq.param.rho=0.5 --set 'model.deq.solver.method="anderson"');
     /// repeatable, checked like the file, recorded in the run's config.toml.
@@ -94,6 +98,11 @@ pub fn run(a: TrainArgs) -> Result<Report> {
         max_steps: a.max_steps,
         plots: !a.no_plots,
         force: a.force,
+        backend: if a.tensor_ops {
+            contractive_deq::Backend::TensorOps
+        } else {
+            contractive_deq::Backend::Auto
+        },
     };
     let state = train::train(cfg.clone(), &opts)?;
     Ok(Report::text(format!("{}\n", train::summary(&cfg, &state))).on_stderr())
