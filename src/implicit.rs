@@ -227,18 +227,18 @@ fn certified_adjoint(
         cfg: &SolverConfig,
     ) -> Result<(Tensor, SolveStats)> {
         let samples = crate::cpu::with_slices::<T, _>(&ts, |s| {
-            crate::solver::certified::adjoint_samples(
+            crate::cpu::certified::adjoint_samples(
                 s[0],
                 s[1],
                 s[2],
                 s[3],
                 (bs, n),
-                cert,
+                (&cert.step, &cert.factor),
                 cfg.tol,
                 cfg.max_iter,
             )
         })??;
-        let (u, stats) = crate::solver::certified::collect(samples);
+        let (u, stats) = crate::cpu::certified::collect(samples);
         Ok((
             Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?,
             stats,

@@ -68,13 +68,45 @@ pub fn read_batches(files: &[std::path::PathBuf]) -> Result<ImageSet> {
     Ok(set)
 }
 
-/// `dir/data_batch_{1..5}.bin` and `dir/test_batch.bin`.
+/// The class names of `dir/batches.meta.txt` (one a line, label order, as the official
+/// archive ships them), or [`CLASSES`] when the file is absent.
+pub fn class_names(dir: &Path) -> Result<Vec<String>> {
+    let meta = dir.join("batches.meta.txt");
+    if !meta.is_file() {
+        return Ok(CLASSES.iter().map(|s| s.to_string()).collect());
+    }
+    let text = std::fs::read_to_string(&meta).map_err(|e| DataError::io(&meta, e))?;
+    let names: Vec<String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .map(String::from)
+        .collect();
+    if names.len() != CLASSES.len() {
+        return Err(DataError::format(
+            &meta,
+            format!(
+                "{} class names, CIFAR-10 has {}",
+                names.len(),
+                CLASSES.len()
+            ),
+        ));
+    }
+    Ok(names)
+}
+
+/// `dir/data_batch_{1..5}.bin` and `dir/test_batch.bin`, class names from
+/// `dir/batches.meta.txt` when present.
 pub fn load_cifar10(dir: &Path) -> Result<Split> {
     let train: Vec<_> = (1..=5)
         .map(|i| dir.join(format!("data_batch_{i}.bin")))
         .collect();
-    Ok(Split {
+    let classes = class_names(dir)?;
+    let mut split = Split {
         train: read_batches(&train)?,
         test: read_batches(&[dir.join("test_batch.bin")])?,
-    })
+    };
+    split.train.classes = classes.clone();
+    split.test.classes = classes;
+    Ok(split)
 }

@@ -172,7 +172,34 @@ pub fn find_file(dir: &Path, stem: &str) -> Result<PathBuf> {
     ))
 }
 
-/// The standard MNIST names in `dir`: train-images-idx3-ubyte[.gz], ..., t10k-labels-idx1-ubyte[.gz].
+/// The folder holding the MNIST files: `dir` itself, or one level down (`dir/raw`, as
+/// torchvision lays them out, or the first sub-folder in name order that has them, or its
+/// `raw/`). `dir` when none has them (the error then names it).
+pub fn find_mnist_dir(dir: &Path) -> std::path::PathBuf {
+    let has = |d: &Path| find_file(d, "train-images-idx3-ubyte").is_ok();
+    if has(dir) {
+        return dir.to_path_buf();
+    }
+    let mut subs: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+        .map(|it| {
+            it.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_dir())
+                .collect()
+        })
+        .unwrap_or_default();
+    subs.sort();
+    for sub in subs {
+        for d in [sub.clone(), sub.join("raw")] {
+            if has(&d) {
+                return d;
+            }
+        }
+    }
+    dir.to_path_buf()
+}
+
+/// The standard MNIST names in `dir` (or one level down, see [`find_mnist_dir`]):
+/// train-images-idx3-ubyte[.gz], ..., t10k-labels-idx1-ubyte[.gz].
 pub fn load_mnist(dir: &Path) -> Result<Split> {
     if !dir.is_dir() {
         return Err(DataError::io(
@@ -180,6 +207,7 @@ pub fn load_mnist(dir: &Path) -> Result<Split> {
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder"),
         ));
     }
+    let dir = &find_mnist_dir(dir);
     let f = |s: &str| find_file(dir, s);
     Ok(Split {
         train: read_pair(

@@ -106,6 +106,25 @@ fn cifar_binary_roundtrip_and_errors() {
         contractive_deq_datasets::load(contractive_deq_datasets::Kind::Cifar10, dir.path())
             .unwrap();
     assert_eq!(split2.train.len(), 15);
+    assert_eq!(split2.train.classes[9], "truck");
+    // Class names from batches.meta.txt, as the official archive ships them.
+    let names = "plane\ncar\nbird\ncat\ndeer\ndog\nfrog\nhorse\nship\nlorry\n\n";
+    write(&dir.path().join("batches.meta.txt"), names.as_bytes());
+    let split3 = cifar::load_cifar10(dir.path()).unwrap();
+    assert_eq!(
+        (
+            split3.train.classes[0].as_str(),
+            split3.test.classes[9].as_str()
+        ),
+        ("plane", "lorry")
+    );
+    write(&dir.path().join("batches.meta.txt"), b"a\nb\n");
+    let e = message(cifar::load_cifar10(dir.path()).unwrap_err());
+    assert!(
+        e.contains("batches.meta.txt") && e.contains("2 class names"),
+        "{e}"
+    );
+    std::fs::remove_file(dir.path().join("batches.meta.txt")).unwrap();
 
     let mut set = ImageSet {
         pixels: vec![],

@@ -26,6 +26,23 @@ fn mnist_fixture_loads_with_its_labels() {
 }
 
 #[test]
+fn mnist_files_are_found_one_folder_down_as_torchvision_lays_them_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("MNIST/raw");
+    std::fs::create_dir_all(&raw).unwrap();
+    for e in std::fs::read_dir(fixtures().join("mnist")).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, raw.join(p.file_name().unwrap())).unwrap();
+    }
+    let split = load(Kind::Mnist, dir.path()).unwrap();
+    assert_eq!((split.train.len(), split.test.len()), (2048, 1024));
+    // Nothing there: the error names the folder asked for.
+    let empty = tempfile::tempdir().unwrap();
+    let e = load(Kind::Mnist, empty.path()).unwrap_err().to_string();
+    assert!(e.contains(&empty.path().display().to_string()), "{e}");
+}
+
+#[test]
 fn cifar10_fixture_loads_as_an_image_folder() {
     let split = load(Kind::Cifar10, &fixtures().join("cifar10")).unwrap();
     assert_eq!((split.train.len(), split.test.len()), (30, 20));

@@ -1,15 +1,16 @@
 //! Equilibrium solvers for x = Psi(W x + b), batched, with per-sample stopping.
 //!
-//! Three methods behind one interface ([`solve`]): damped forward iteration (the iteration
-//! the contraction design names), Peaceman-Rachford splitting (the reference's method) and
-//! Anderson acceleration. All stop each sample on its own relative residual
+//! Four methods behind one interface ([`solve`]), one file each: damped forward iteration
+//! (`forward.rs`), Peaceman-Rachford splitting (`peaceman_rachford.rs`, the reference's
+//! method), Anderson acceleration (`anderson.rs`) and certified forward iteration
+//! ([`certified`]); their configuration is [`config`], the rules they share `rules.rs`. All stop each sample on its own relative residual
 //! ||f(x) - x|| / max(||f(x)||, 1e-6), f(x) = Psi(W x + b): converged samples leave the
 //! batch and stop costing work. Every sample ends with a [`SampleStatus`]; NaN, divergence and
 //! stalls are reported there, never hidden.
 //!
-//! On the CPU (f32 / f64), forward iteration and Anderson run per sample on host slices,
-//! parallel over the batch, with the same rules (`solver_kernel`); [`solve_with_ops`] is the
-//! tensor-op path, which every device and Peaceman-Rachford use.
+//! With [`Backend::Auto`] on the CPU (f32 / f64), forward iteration and Anderson run per
+//! sample on host slices, parallel over the batch, with the same rules (`cpu::solver`);
+//! [`solve_with_ops`] is the tensor-op path, which every device and Peaceman-Rachford use.
 
 use std::collections::VecDeque;
 

@@ -100,3 +100,18 @@ pub(crate) fn anderson_weights(
     }
     w.iter().all(|v| v.is_finite())
 }
+
+/// The a-priori bound N of `solver::certified`'s module docs, from gamma, Delta_1 and a lower bound of ||x*||.
+pub fn apriori_steps(gamma: f64, delta1: f64, xstar_lower: f64, tol: f64) -> f64 {
+    if delta1 == 0.0 || gamma == 0.0 {
+        return 1.0;
+    }
+    if !(xstar_lower > 0.0) {
+        return f64::INFINITY;
+    }
+    let arg = tol * (1.0 - gamma) * xstar_lower / ((1.0 + tol) * delta1);
+    if arg >= 1.0 {
+        return 1.0;
+    }
+    (arg.ln() / gamma.ln()).ceil().max(1.0)
+}

@@ -54,6 +54,11 @@ pub struct DataConfig {
     /// set that chooses the `best` checkpoint; none chooses it on the test set.
     #[serde(default)]
     pub validation: Option<usize>,
+    /// Class names in label order, instead of those the data gives (image-folder names,
+    /// CIFAR-10's `batches.meta.txt`, MNIST's digits); stored in checkpoints, used by
+    /// `predict` and the plots.
+    #[serde(default)]
+    pub classes: Option<Vec<String>>,
 }
 
 /// The training-loop section.
@@ -188,6 +193,15 @@ impl TrainConfig {
         if let (Some(v), Some(t)) = (self.data.validation, self.data.train_limit) {
             if v >= t {
                 bail!("invalid value for `data.validation`: {v} images of data.train_limit = {t} would leave none to train on");
+            }
+        }
+        if let Some(names) = &self.data.classes {
+            if names.len() != self.model.classes {
+                bail!(
+                    "invalid value for `data.classes`: {} names for model.classes = {}",
+                    names.len(),
+                    self.model.classes
+                );
             }
         }
         if let Some(d) = self.train.ema {

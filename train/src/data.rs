@@ -27,6 +27,10 @@ fn kind(d: Dataset) -> Kind {
 
 /// A folder holding a .tar.gz of the data set is unpacked once into the cache.
 fn unpacked(dir: &Path, dataset: Dataset) -> Result<PathBuf> {
+    if dataset == Dataset::Mnist && idx_present(&contractive_deq_datasets::idx::find_mnist_dir(dir))
+    {
+        return Ok(dir.to_path_buf());
+    }
     let archives: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("cannot read data folder {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -57,10 +61,7 @@ pub fn load_split(cfg: &TrainConfig, data_dir: Option<&Path>) -> Result<Split> {
             if !d.is_dir() {
                 anyhow::bail!("data folder {} does not exist", d.display());
             }
-            match ds {
-                Dataset::Mnist => d.to_path_buf(),
-                Dataset::Cifar10 => unpacked(d, ds)?,
-            }
+            unpacked(d, ds)?
         }
         None => ensure_cached(ds)?,
     };
@@ -68,6 +69,10 @@ pub fn load_split(cfg: &TrainConfig, data_dir: Option<&Path>) -> Result<Split> {
         .with_context(|| format!("cannot load {} from {}", ds.name(), dir.display()))?;
     truncate(&mut split.train, cfg.data.train_limit);
     truncate(&mut split.test, cfg.data.test_limit);
+    if let Some(names) = &cfg.data.classes {
+        split.train.classes = names.clone();
+        split.test.classes = names.clone();
+    }
     let k = split.train.classes.len();
     if k != cfg.model.classes {
         anyhow::bail!(

@@ -552,6 +552,8 @@ fn the_cifar10_fixture_trains_and_evaluates_end_to_end() {
         "data.validation=10",
         "--set",
         "train.batch_size=8",
+        "--set",
+        r#"data.classes=["plane","car","bird","cat","deer","dog","frog","horse","ship","lorry"]"#,
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let m = metrics(&out);
@@ -580,7 +582,11 @@ fn the_cifar10_fixture_trains_and_evaluates_end_to_end() {
         assert!(o.status.success(), "{}", stderr(&o));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         assert_eq!(v["samples"], 20);
-        assert_eq!(v["classes"][0], "airplane");
+        // The config's class names, stored in the checkpoint.
+        assert_eq!(
+            (v["classes"][0].as_str(), v["classes"][9].as_str()),
+            (Some("plane"), Some("lorry"))
+        );
     }
 }
 
@@ -634,4 +640,40 @@ fn training_on_the_tensor_ops_alone_matches_the_cpu_kernels() {
         );
         assert_eq!(fast.1, ops.1, "step {steps}: correct predictions");
     }
+}
+
+#[test]
+fn mnist_in_a_tar_gz_with_torchvision_folders_trains() {
+    // MNIST/raw/*.gz packed in a .tar.gz: unpacked once into the cache, found one level down.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let file = std::fs::File::create(data.join("fixture-mnist.tar.gz")).unwrap();
+    let mut tar = tar::Builder::new(flate2::write::GzEncoder::new(
+        file,
+        flate2::Compression::fast(),
+    ));
+    tar.append_dir_all("MNIST/raw", root().join("tests/fixtures/mnist"))
+        .unwrap();
+    tar.into_inner().unwrap().finish().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let out = dir.path().join("run");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+        "--no-plots",
+        "--max-steps",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let st: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("last/state.json")).unwrap())
+            .unwrap();
+    assert_eq!(st["classes"][3], "3");
+    assert_eq!(st["step"], 1);
 }
