@@ -22,7 +22,9 @@ fn shared() -> PathBuf {
 fn have_full_data(test: &str) -> bool {
     let ok = shared().join("mnist/train-images-idx3-ubyte.gz").is_file();
     if !ok {
-        eprintln!(
+        // Straight to stderr: the harness captures eprintln! of passing tests.
+        let _ = writeln!(
+            std::io::stderr(),
             "skipped: {test} needs the full data sets in {} (set CDEQ_SHARED_DATA)",
             shared().display()
         );

@@ -46,8 +46,9 @@ pub fn bench(
     steps: usize,
     runs: usize,
     weights: Option<&std::path::Path>,
+    device: &Device,
 ) -> Result<BenchReport> {
-    let device = Device::Cpu;
+    let device = device.clone();
     let (mut varmap, model) = checkpoint::build(cfg, &device)?;
     seeded_init(&varmap, cfg.seed, &cfg.model)?;
     if let Some(path) = weights {

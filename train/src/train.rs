@@ -36,6 +36,8 @@ pub struct TrainOptions {
     pub force: bool,
     /// The CPU kernels where they apply, or candle's tensor ops everywhere.
     pub backend: contractive_deq::Backend,
+    /// Where the model and the batches live.
+    pub device: Device,
 }
 
 /// The files of a run in its folder, which a fresh run would overwrite.
@@ -252,7 +254,7 @@ pub fn summary(cfg: &TrainConfig, state: &RunState) -> String {
 
 /// Trains `cfg` (or resumes the run in `opts.out`); returns the final run state.
 pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
-    let device = Device::Cpu;
+    let device = opts.device.clone();
     let last = opts.out.join("last");
     let _lock = lock_run_folder(&opts.out)?;
     let Start {

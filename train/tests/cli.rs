@@ -677,3 +677,24 @@ fn mnist_in_a_tar_gz_with_torchvision_folders_trains() {
     assert_eq!(st["classes"][3], "3");
     assert_eq!(st["step"], 1);
 }
+
+#[test]
+fn device_choice_is_checked_and_cuda_says_how_to_build_it() {
+    let cfg = root().join("train/configs/mnist-quick.toml");
+    let o = cdeq(&["info", "--device", "cpu", "--config", s(&cfg)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cdeq(&["info", "--device", "tpu", "--config", s(&cfg)]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("expected cpu, cuda or cuda:N"),
+        "{}",
+        stderr(&o)
+    );
+    if !cfg!(feature = "cuda") {
+        let o = cdeq(&["info", "--device", "cuda:1", "--config", s(&cfg)]);
+        let e = stderr(&o);
+        assert!(
+            !o.status.success() && e.contains("--features cuda") && e.starts_with("error: "),
+            "{e}"
+        );
+    }
+}

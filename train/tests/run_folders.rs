@@ -281,8 +281,16 @@ fn bench_on_an_empty_training_set_is_an_error() {
     use contractive_deq_train::{bench, config::TrainConfig};
     let mut cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
     cfg.data.train_limit = Some(0);
-    let e = bench::bench(&cfg, Some(&mnist()), 1, 1, 1, None)
-        .unwrap_err()
-        .to_string();
+    let e = bench::bench(
+        &cfg,
+        Some(&mnist()),
+        1,
+        1,
+        1,
+        None,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("no batch"), "{e}");
 }

@@ -6,6 +6,7 @@ use std::fmt::Write;
 
 use anyhow::{bail, Result};
 
+use candle_core::Device;
 use clap::Args;
 use contractive_deq_train::config::TrainConfig;
 use contractive_deq_train::{bench, checkpoint};
@@ -43,7 +44,7 @@ pub struct BenchArgs {
 }
 
 /// Training and evaluation throughput and the time split of a step.
-pub fn run(a: BenchArgs) -> Result<Report> {
+pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
     let cfg = match (&a.config, &a.checkpoint) {
         (Some(p), _) => TrainConfig::load(p)?,
         (None, Some(ck)) => TrainConfig::load(&checkpoint::resolve(ck).join("config.toml"))?,
@@ -57,6 +58,7 @@ pub fn run(a: BenchArgs) -> Result<Report> {
         a.steps.max(1),
         a.runs.max(1),
         weights,
+        device,
     )?;
     let base = if a.baseline {
         let mut c = cfg.clone();
@@ -68,6 +70,7 @@ pub fn run(a: BenchArgs) -> Result<Report> {
             a.steps.clamp(1, 3),
             1,
             weights,
+            device,
         )?)
     } else {
         None

@@ -23,14 +23,14 @@ pub struct CertifyArgs {
 
 /// Checks the certificate of every test sample's W(u); a failing sample makes the command
 /// fail after its report.
-pub fn run(a: CertifyArgs) -> Result<Report> {
-    let (l, b) = load_checkpoint(&a.ck)?;
+pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
+    let (l, b) = load_checkpoint(&a.ck, device)?;
     // In f64: the certificate is about the parameterization's W(u), not its f32 rounding.
-    let (_vm64, model64) = checkpoint::to_f64(&l, &Device::Cpu)?;
+    let (_vm64, model64) = checkpoint::to_f64(&l, device)?;
     let r = certify::certify(
         &model64,
         &b,
-        &Device::Cpu,
+        device,
         candle_core::DType::F64,
         a.limit,
         a.tol,

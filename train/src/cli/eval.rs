@@ -19,11 +19,11 @@ pub struct EvalArgs {
 }
 
 /// Evaluates a checkpoint on its test set.
-pub fn run(a: EvalArgs) -> Result<Report> {
-    let (l, b) = load_checkpoint(&a.ck)?;
-    let r = evaluate::evaluate(&l.model, &b, &Device::Cpu)?;
+pub fn run(a: EvalArgs, device: &Device) -> Result<Report> {
+    let (l, b) = load_checkpoint(&a.ck, device)?;
+    let r = evaluate::evaluate(&l.model, &b, device)?;
     if let Some(png) = &a.predictions {
-        contractive_deq_train::plot::prediction_grid(png, &l.model, &b, &Device::Cpu)?;
+        contractive_deq_train::plot::prediction_grid(png, &l.model, &b, device)?;
     }
     Ok(Report::new(r.text(), &r)?.json(a.ck.json))
 }

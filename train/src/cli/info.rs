@@ -23,14 +23,14 @@ pub struct InfoArgs {
 }
 
 /// Prints the architecture and parameter count.
-pub fn run(a: InfoArgs) -> Result<Report> {
+pub fn run(a: InfoArgs, device: &Device) -> Result<Report> {
     let mut t = String::new();
     let cfg = match (a.config, a.checkpoint) {
         (Some(p), _) => TrainConfig::load(&p)?,
-        (None, Some(c)) => checkpoint::load(&c, &Device::Cpu)?.config,
+        (None, Some(c)) => checkpoint::load(&c, device)?.config,
         (None, None) => bail!("give --config FILE or --checkpoint DIR"),
     };
-    let (vm, _) = checkpoint::build(&cfg, &Device::Cpu)?;
+    let (vm, _) = checkpoint::build(&cfg, device)?;
     let total = contractive_deq::model::parameter_count(&vm);
     let mut groups: std::collections::BTreeMap<String, usize> = Default::default();
     for (name, v) in checkpoint::trainable(&vm) {

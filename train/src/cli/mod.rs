@@ -21,8 +21,37 @@ pub mod train;
 #[derive(Parser)]
 #[command(name = "cdeq", version, about, long_about = None)]
 pub struct Cli {
+    /// Where tensors live: `cpu` (the CPU kernels run there), or `cuda` / `cuda:N` (candle's
+    /// tensor ops on GPU N; needs a build with `--features cuda`).
+    #[arg(long, global = true, default_value = "cpu")]
+    pub device: String,
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// The device named by `--device`.
+pub fn device(name: &str) -> Result<Device> {
+    let index = match name {
+        "cpu" => return Ok(Device::Cpu),
+        "cuda" => 0,
+        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(i)) => i,
+            _ => anyhow::bail!("--device {other}: expected cpu, cuda or cuda:N"),
+        },
+    };
+    cuda(index)
+}
+
+#[cfg(feature = "cuda")]
+fn cuda(index: usize) -> Result<Device> {
+    Ok(Device::new_cuda(index)?)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn cuda(index: usize) -> Result<Device> {
+    anyhow::bail!(
+        "--device cuda:{index}: this cdeq was built without CUDA; build it with `cargo build --release -p contractive-deq-train --features cuda` (needs the CUDA toolkit)"
+    )
 }
 
 #[derive(Subcommand)]
@@ -121,9 +150,9 @@ pub struct CheckpointArgs {
 /// The checkpoint of `ck` and the batcher of its test set.
 pub fn load_checkpoint(
     ck: &CheckpointArgs,
+    device: &Device,
 ) -> Result<(checkpoint::Loaded, contractive_deq_datasets::Batcher)> {
-    let device = Device::Cpu;
-    let l = checkpoint::load(&ck.checkpoint, &device)?;
+    let l = checkpoint::load(&ck.checkpoint, device)?;
     let split = data::load_split(&l.config, ck.data_dir.as_deref())?;
     let b = data::batcher(&l.config, Arc::new(split.test), false)?;
     Ok((l, b))
@@ -131,13 +160,14 @@ pub fn load_checkpoint(
 
 /// Runs the command.
 pub fn dispatch(cli: Cli) -> Result<Report> {
+    let dev = device(&cli.device)?;
     match cli.command {
-        Command::Train(a) => train::run(a),
-        Command::Eval(a) => eval::run(a),
-        Command::Certify(a) => certify::run(a),
-        Command::Predict(a) => predict::run(a),
-        Command::Info(a) => info::run(a),
-        Command::Bench(a) => bench::run(a),
-        Command::Solvers(a) => solvers::run(a),
+        Command::Train(a) => train::run(a, &dev),
+        Command::Eval(a) => eval::run(a, &dev),
+        Command::Certify(a) => certify::run(a, &dev),
+        Command::Predict(a) => predict::run(a, &dev),
+        Command::Info(a) => info::run(a, &dev),
+        Command::Bench(a) => bench::run(a, &dev),
+        Command::Solvers(a) => solvers::run(a, &dev),
     }
 }

@@ -25,14 +25,14 @@ pub struct PredictArgs {
 }
 
 /// Classifies image files.
-pub fn run(a: PredictArgs) -> Result<Report> {
-    let l = checkpoint::load(&a.checkpoint, &Device::Cpu)?;
+pub fn run(a: PredictArgs, device: &Device) -> Result<Report> {
+    let l = checkpoint::load(&a.checkpoint, device)?;
     let classes = if l.state.classes.is_empty() {
         (0..l.config.model.classes).map(|i| i.to_string()).collect()
     } else {
         l.state.classes.clone()
     };
-    let preds = predict::predict(&l.model, &l.config, &classes, &a.images, &Device::Cpu)?;
+    let preds = predict::predict(&l.model, &l.config, &classes, &a.images, device)?;
     let mut t = String::new();
     for p in &preds {
         let probs: Vec<String> = p.probabilities.iter().map(|v| format!("{v:.3}")).collect();

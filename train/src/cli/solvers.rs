@@ -39,15 +39,15 @@ pub struct SolversArgs {
 }
 
 /// Every forward solver and both backward modes on the same model.
-pub fn run(a: SolversArgs) -> Result<Report> {
+pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
     let (varmap, mut model, cfg) = match (&a.checkpoint, &a.config) {
         (Some(ck), _) => {
-            let l = checkpoint::load(ck, &Device::Cpu)?;
+            let l = checkpoint::load(ck, device)?;
             (l.varmap, l.model, l.config)
         }
         (None, Some(c)) => {
             let cfg = TrainConfig::load(c)?;
-            let (vm, m) = checkpoint::build(&cfg, &Device::Cpu)?;
+            let (vm, m) = checkpoint::build(&cfg, device)?;
             contractive_deq::model::seeded_init(&vm, cfg.seed, &cfg.model)?;
             (vm, m, cfg)
         }
@@ -63,7 +63,7 @@ pub fn run(a: SolversArgs) -> Result<Report> {
         &mut model,
         &vars,
         &b,
-        &Device::Cpu,
+        device,
         a.max_iter,
         a.limit,
         a.grad_batches,

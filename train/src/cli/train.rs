@@ -56,7 +56,7 @@ pub struct TrainArgs {
 }
 
 /// Trains (or resumes) and reports the run's summary.
-pub fn run(a: TrainArgs) -> Result<Report> {
+pub fn run(a: TrainArgs, device: &Device) -> Result<Report> {
     if a.resume && !a.set.is_empty() {
         bail!("--set with --resume: a resumed run keeps the config saved in its checkpoint (only --epochs may change)");
     }
@@ -65,7 +65,7 @@ pub fn run(a: TrainArgs) -> Result<Report> {
             // The checkpoint's config is the run's: a different file is refused
             // rather than silently ignored (only the epochs may change).
             let mine = TrainConfig::load(p)?.with_overrides(&a.set)?;
-            let theirs = checkpoint::load(&a.out.join("last"), &Device::Cpu)?.config;
+            let theirs = checkpoint::load(&a.out.join("last"), device)?.config;
             let mut same = mine.clone();
             same.train.epochs = theirs.train.epochs;
             if same != theirs {
@@ -78,7 +78,7 @@ pub fn run(a: TrainArgs) -> Result<Report> {
             mine
         }
         (Some(p), false) => TrainConfig::load(p)?,
-        (None, true) => checkpoint::load(&a.out.join("last"), &Device::Cpu)?.config,
+        (None, true) => checkpoint::load(&a.out.join("last"), device)?.config,
         (None, false) => {
             bail!("--config is required (or --resume with --out of an existing run)")
         }
@@ -98,6 +98,7 @@ pub fn run(a: TrainArgs) -> Result<Report> {
         max_steps: a.max_steps,
         plots: !a.no_plots,
         force: a.force,
+        device: device.clone(),
         backend: if a.tensor_ops {
             contractive_deq::Backend::TensorOps
         } else {

@@ -1,6 +1,7 @@
 //! Helpers of the `cdeq` end-to-end tests.
 #![allow(dead_code)]
 
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -32,7 +33,9 @@ pub fn full_mnist(test: &str) -> Option<PathBuf> {
     if full.join("train-images-idx3-ubyte.gz").is_file() {
         Some(full)
     } else {
-        eprintln!(
+        // Straight to stderr: the harness captures eprintln! of passing tests.
+        let _ = writeln!(
+            std::io::stderr(),
             "skipped: {test} needs the full MNIST files in {} (set CDEQ_SHARED_DATA)",
             full.display()
         );
