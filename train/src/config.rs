@@ -102,11 +102,40 @@ pub struct TrainConfig {
     pub schedule: Schedule,
 }
 
+/// Keys that configs written by earlier versions hold and that mean nothing now:
+/// `model.fast_kernels` and `model.deq.fast_kernels` chose the CPU kernels, which the
+/// default backend still does (the backend is a run-time choice, not saved).
+/// Returns whether there were any.
+fn drop_legacy_keys(table: &mut toml::Table) -> bool {
+    let mut dropped = false;
+    if let Some(toml::Value::Table(model)) = table.get_mut("model") {
+        dropped |= model.remove("fast_kernels").is_some();
+        if let Some(toml::Value::Table(deq)) = model.get_mut("deq") {
+            dropped |= deq.remove("fast_kernels").is_some();
+        }
+    }
+    dropped
+}
+
 impl TrainConfig {
     /// Parses and validates TOML text; `origin` names the file in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: TrainConfig = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end()))?;
+        let err = |e: toml::de::Error| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end());
+        let cfg: TrainConfig = match toml::from_str(text) {
+            Ok(cfg) => cfg,
+            Err(e) => {
+                // A config of an earlier version parses once its legacy keys are dropped;
+                // any other error is reported as the parser gave it (with its line).
+                let mut table: toml::Table = match toml::from_str(text) {
+                    Ok(t) => t,
+                    Err(_) => return Err(err(e)),
+                };
+                if !drop_legacy_keys(&mut table) {
+                    return Err(err(e));
+                }
+                TrainConfig::deserialize(toml::Value::Table(table)).map_err(err)?
+            }
+        };
         cfg.validate()
             .with_context(|| format!("{origin}: invalid config"))?;
         Ok(cfg)
