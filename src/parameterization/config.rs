@@ -38,7 +38,7 @@ pub enum TimeDomain {
     #[default]
     Continuous,
     /// The discrete-time MONE certificate (eq. fr_disc_mone) with factor `rho`: the map
-    /// x -> Psi(W x + b) itself contracts with factor rho ([`discrete`]).
+    /// x -> Psi(W x + b) itself contracts with factor rho ([`super::discrete`]).
     Discrete,
 }
 

@@ -16,7 +16,7 @@ pub enum SolverKind {
     #[default]
     Anderson,
     /// Forward iteration with the step, the factor and the stopping rule of the problem's
-    /// contraction certificate ([`certified`]): the reported error is a proven bound.
+    /// contraction certificate ([`super::certified`]): the reported error is a proven bound.
     Certified,
 }
 
@@ -44,7 +44,7 @@ pub struct SolverConfig {
     /// stopped as stalled (0 disables the check).
     pub stall_patience: usize,
     /// Samples that end without converging are solved again from zero by this method
-    /// (flagged in [`SolveStats::fell_back`]); `none` disables the second try.
+    /// (flagged in [`super::SolveStats::fell_back`]); `none` disables the second try.
     pub fallback: Fallback,
 }
 

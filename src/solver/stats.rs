@@ -28,7 +28,7 @@ pub struct SolveStats {
     /// Whether the sample was solved again by the fallback method.
     #[serde(default)]
     pub fell_back: Vec<bool>,
-    /// The certified bound on ||x - x*||_P / ||x||_P ([`SolverKind::Certified`]; NaN for the
+    /// The certified bound on ||x - x*||_P / ||x||_P ([`super::SolverKind::Certified`]; NaN for the
     /// other methods, which have none).
     #[serde(default)]
     pub error_bound: Vec<f64>,
