@@ -49,15 +49,26 @@ fn quick_configs_are_small() {
 #[test]
 fn configs_of_earlier_versions_load_and_unknown_keys_still_do_not() {
     // Checkpoints written before the backend switch hold `fast_kernels = true` twice.
-    let p = configs().into_iter().find(|p| p.ends_with("mnist.toml")).unwrap();
+    let p = configs()
+        .into_iter()
+        .find(|p| p.ends_with("mnist.toml"))
+        .unwrap();
     let text = std::fs::read_to_string(&p).unwrap();
     let old = text
         .replace("[model.deq]\n", "fast_kernels = true\n\n[model.deq]\n")
-        .replace("init_scale = 0.01\n", "init_scale = 0.01\nfast_kernels = true\n");
+        .replace(
+            "init_scale = 0.01\n",
+            "init_scale = 0.01\nfast_kernels = true\n",
+        );
     assert_eq!(old.matches("fast_kernels").count(), 2);
     let cfg = TrainConfig::from_toml(&old, "old").unwrap();
     assert_eq!(cfg, TrainConfig::load(&p).unwrap());
-    let bad = text.replace("init_scale = 0.01\n", "init_scale = 0.01\nfast_kernel = true\n");
-    let e = TrainConfig::from_toml(&bad, "bad.toml").unwrap_err().to_string();
+    let bad = text.replace(
+        "init_scale = 0.01\n",
+        "init_scale = 0.01\nfast_kernel = true\n",
+    );
+    let e = TrainConfig::from_toml(&bad, "bad.toml")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("bad.toml") && e.contains("fast_kernel"), "{e}");
 }

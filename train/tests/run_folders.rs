@@ -82,8 +82,6 @@ fn run_folders_are_protected_and_resume_is_exact_or_refused() {
         "{}",
         stderr(&o)
     );
-    // A corrupt optimizer file: resume refuses, eval does not care.
-    std::fs::write(out.join("last/optimizer.safetensors"), b"not safetensors").unwrap();
     let resume = [
         "train",
         "--resume",
@@ -93,6 +91,31 @@ fn run_folders_are_protected_and_resume_is_exact_or_refused() {
         s(&data),
         "--no-plots",
     ];
+    // The weight average of a run that keeps one: missing or short of a variable, refused.
+    let ema = out.join("last/ema.safetensors");
+    let saved = std::fs::read(&ema).unwrap();
+    std::fs::remove_file(&ema).unwrap();
+    let o = cdeq(&resume);
+    assert!(
+        !o.status.success() && stderr(&o).contains("ema.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+    let mut partial = std::collections::HashMap::new();
+    partial.insert(
+        "head.bias".to_string(),
+        candle_core::Tensor::zeros(10, candle_core::DType::F32, &candle_core::Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&partial, &ema).unwrap();
+    let o = cdeq(&resume);
+    assert!(
+        !o.status.success() && stderr(&o).contains("no variable"),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::write(&ema, saved).unwrap();
+    // A corrupt optimizer file: resume refuses, eval does not care.
+    std::fs::write(out.join("last/optimizer.safetensors"), b"not safetensors").unwrap();
     let o = cdeq(&resume);
     assert!(
         !o.status.success() && stderr(&o).contains("optimizer"),
