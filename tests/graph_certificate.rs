@@ -1,0 +1,135 @@
+//! The claim the graph layer will rely on (issue: Graph FRNN), checked numerically before
+//! any code depends on it: if W satisfies the discrete-time firing-rate MONE LMI with factor
+//! rho, P and diagonal Q, then the graph map vec(X) -> relu((A^T (x) W) vec(X) + b) satisfies
+//! the same LMI with I (x) P, I (x) Q for every symmetric A with spectrum in [-1, 1] (so the
+//! usual GCN normalization D^-1/2 (A + I) D^-1/2 needs no shift). Why: the eigenvectors of A
+//! block-diagonalize the Kronecker LMI into one LMI per eigenvalue lambda, affine in lambda,
+//! holding at lambda = 1 (W's own) and at lambda = -1 (its congruence by diag(I, -I)).
+//! The case that must fail: a spectrum reaching past 1.
+
+mod common;
+
+use common::{randn, rng};
+use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
+use contractive_deq::parameterization::{
+    certificate_matrices, discrete_synaptic, DiscreteFreeVariables, ParamConfig, TimeDomain,
+};
+use faer::MatRef;
+use rand::Rng;
+
+/// A random symmetric graph on k nodes (self loops added), normalized D^-1/2 (A + I) D^-1/2.
+fn gcn_adjacency(seed: u64, k: usize, density: f64) -> Vec<f64> {
+    let mut r = rng(seed);
+    let mut a = vec![0.0; k * k];
+    for i in 0..k {
+        a[i * k + i] = 1.0;
+        for j in i + 1..k {
+            if r.random::<f64>() < density {
+                a[i * k + j] = 1.0;
+                a[j * k + i] = 1.0;
+            }
+        }
+    }
+    let deg: Vec<f64> = (0..k).map(|i| a[i * k..(i + 1) * k].iter().sum()).collect();
+    for i in 0..k {
+        for j in 0..k {
+            a[i * k + j] /= (deg[i] * deg[j]).sqrt();
+        }
+    }
+    a
+}
+
+/// (A^T (x) W, I (x) P, I (x) q) for A [k x k], W, P [n x n] row-major.
+fn kronecker(
+    a: &[f64],
+    k: usize,
+    w: &[f64],
+    p: &[f64],
+    q: &[f64],
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let n = q.len();
+    let m = k * n;
+    let (mut wk, mut pk) = (vec![0.0; m * m], vec![0.0; m * m]);
+    for bi in 0..k {
+        for bj in 0..k {
+            let at = a[bj * k + bi]; // (A^T)[bi][bj]
+            for i in 0..n {
+                for j in 0..n {
+                    let (r, c) = (bi * n + i, bj * n + j);
+                    wk[r * m + c] = at * w[i * n + j];
+                    if bi == bj {
+                        pk[r * m + c] = p[i * n + j];
+                    }
+                }
+            }
+        }
+    }
+    (wk, pk, q.repeat(k))
+}
+
+fn holds(rho: f64, w: &[f64], p: &[f64], q: &[f64], tol: f64) -> bool {
+    let m = q.len();
+    Certificate {
+        model: Model::FiringRate,
+        nonlinearity: Nonlinearity::Mone,
+        time: Time::Discrete { rho },
+    }
+    .evaluate(
+        MatRef::from_row_major_slice(w, m, m),
+        MatRef::from_row_major_slice(p, m, m),
+        q,
+    )
+    .unwrap()
+    .certified(tol)
+}
+
+#[test]
+fn the_graph_map_keeps_the_discrete_certificate_for_a_spectrum_in_minus_one_one() {
+    let (b, n, k, rho) = (12, 4, 6, 0.9);
+    let mut r = rng(3);
+    let free = DiscreteFreeVariables {
+        d: randn(&mut r, &[b, n], 1.0),
+        k: randn(&mut r, &[b, n, n], 2.0),
+        l: randn(&mut r, &[b, n, n], 2.0),
+    };
+    let cfg = ParamConfig {
+        time: TimeDomain::Discrete,
+        rho,
+        ..Default::default()
+    };
+    let syn = discrete_synaptic(&free, &cfg).unwrap();
+    let (mut failed_past_one, mut checked) = (0, 0);
+    for i in 0..b {
+        let (w, p, q) = certificate_matrices(&syn, i).unwrap();
+        assert!(holds(rho, &w, &p, &q, 1e-9), "sample {i}: W itself");
+        for (g, density) in [(0u64, 0.2), (1, 0.5), (2, 0.9)] {
+            let gcn = gcn_adjacency(100 * i as u64 + g, k, density);
+            // Spectrum in (-1, 1]: the GCN normalization as is, and shifted into [0, 1].
+            let shifted: Vec<f64> = (0..k * k)
+                .map(|t| (gcn[t] + if t / k == t % k { 1.0 } else { 0.0 }) / 2.0)
+                .collect();
+            let negated: Vec<f64> = gcn.iter().map(|v| -v).collect();
+            for a in [&gcn, &shifted, &negated] {
+                let (wk, pk, qk) = kronecker(a, k, &w, &p, &q);
+                assert!(holds(rho, &wk, &pk, &qk, 1e-9), "sample {i}, graph {g}");
+                checked += 1;
+            }
+            // Past 1 the check is not vacuous: scaling the graph by s makes the eigenvalue-1
+            // block s W, and some s > 1 breaks the certificate of every sample.
+            let breaks = [1.3, 2.0, 4.0, 8.0, 16.0].iter().any(|&sc| {
+                let past: Vec<f64> = gcn.iter().map(|v| sc * v).collect();
+                let (wk, pk, qk) = kronecker(&past, k, &w, &p, &q);
+                !holds(rho, &wk, &pk, &qk, 1e-9)
+            });
+            if breaks {
+                failed_past_one += 1;
+            }
+        }
+    }
+    assert_eq!(checked, b * 9);
+    assert_eq!(
+        failed_past_one,
+        b * 3,
+        "a spectrum past 1 left some certificate intact"
+    );
+}
