@@ -19,6 +19,9 @@ pub mod folder;
 pub mod fuzzing;
 pub mod holdout;
 pub mod idx;
+#[doc(hidden)]
+pub mod pickle;
+pub mod planetoid;
 pub mod transforms;
 
 pub use batcher::{Batch, Batcher, BatcherConfig};
