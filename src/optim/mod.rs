@@ -261,6 +261,9 @@ impl Optimizer {
     /// here: [`Self::grad_norm`] is not finite for them (the trainer stops on that).
     pub fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
         self.step += 1;
+        // The same updates for every variable of this step.
+        let rule = self.cfg.rule();
+        let plan = rule::plan(rule, self.step, lr, grad_scale);
         for i in 0..self.vars.len() {
             let var = self.vars[i].1.clone();
             let Some(g) = grads.get(var.as_tensor()) else {
@@ -274,11 +277,10 @@ impl Optimizer {
             let g = g.detach();
             let g = if host { g.contiguous()? } else { g };
             let p = var.as_tensor().detach();
-            let rule = self.cfg.rule();
             // A missing state is zeros: the first update then gives what it gives from none.
             let mut state = [self.m[i].take(), self.v[i].take()];
             let mut p_next = p.clone();
-            for (target, update, a, b) in rule::plan(rule, self.step, lr, grad_scale) {
+            for &(target, update, a, b) in &plan {
                 for slot in [target, a, b] {
                     if let Some(k) = moment_index(slot) {
                         if state[k].is_none() {
