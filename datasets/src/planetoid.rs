@@ -324,32 +324,14 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
     // sorted order of the test nodes) belongs to node test_index[i].
     let mut sorted = test_index.clone();
     sorted.sort_unstable();
-    let mut features = vec![0f32; nodes * f];
-    for (i, v) in allx.values.iter().enumerate() {
-        features[i] = *v as f32;
-    }
-    let (ally_l, ty_l) = (argmax_rows(&ally, &pally)?, argmax_rows(&ty, &pty)?);
-    let mut labels: Vec<u32> = ally_l.clone();
-    labels.resize(nodes, 0);
-    let mut stacked_f = features.clone();
-    for (r, &label) in ty_l.iter().enumerate() {
-        let row = allx.shape[0] + r;
-        for c in 0..f {
-            stacked_f[row * f + c] = tx.values[r * f + c] as f32;
-        }
-        labels[row] = label;
-    }
-    let stacked_l = labels.clone();
-    for (i, &node) in test_index.iter().enumerate() {
-        let src = sorted[i];
+    // The stack of allx and tx (and of their labels), then each test row moved to its node.
+    let stacked_f: Vec<f32> = allx.values.iter().chain(&tx.values).map(|&v| v as f32).collect();
+    let mut stacked_l = argmax_rows(&ally, &pally)?;
+    stacked_l.extend(argmax_rows(&ty, &pty)?);
+    let (mut features, mut labels) = (stacked_f.clone(), stacked_l.clone());
+    for (&node, &src) in test_index.iter().zip(&sorted) {
         features[node * f..(node + 1) * f].copy_from_slice(&stacked_f[src * f..(src + 1) * f]);
         labels[node] = stacked_l[src];
-    }
-    for node in 0..allx.shape[0] {
-        if !test_index.contains(&node) {
-            features[node * f..(node + 1) * f]
-                .copy_from_slice(&stacked_f[node * f..(node + 1) * f]);
-        }
     }
     let mut edges: Vec<(u32, u32)> = Vec::new();
     for (a, b) in adjacency(&graph, &pg)? {
