@@ -325,7 +325,12 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
     let mut sorted = test_index.clone();
     sorted.sort_unstable();
     // The stack of allx and tx (and of their labels), then each test row moved to its node.
-    let stacked_f: Vec<f32> = allx.values.iter().chain(&tx.values).map(|&v| v as f32).collect();
+    let stacked_f: Vec<f32> = allx
+        .values
+        .iter()
+        .chain(&tx.values)
+        .map(|&v| v as f32)
+        .collect();
     let mut stacked_l = argmax_rows(&ally, &pally)?;
     stacked_l.extend(argmax_rows(&ty, &pty)?);
     let (mut features, mut labels) = (stacked_f.clone(), stacked_l.clone());

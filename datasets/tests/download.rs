@@ -1,6 +1,10 @@
 //! Downloads against an HTTP server on 127.0.0.1 that the test starts itself, serving the
 //! real MNIST files of `../shared/data`.
 
+mod common;
+
+use common::*;
+
 use std::io::{BufRead, BufReader, Write};
 use std::net::TcpListener;
 use std::path::PathBuf;
@@ -10,27 +14,6 @@ use std::time::{Duration, Instant};
 use contractive_deq_datasets::download::{
     fetch, fetch_with, md5_file, mnist_files, FetchOptions, Remote,
 };
-
-fn shared() -> PathBuf {
-    std::env::var_os("CDEQ_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"))
-}
-
-/// False (and a line saying the test was skipped) when the full data sets are absent: a
-/// fresh clone has only the fixtures of `tests/fixtures`.
-fn have_full_data(test: &str) -> bool {
-    let ok = shared().join("mnist/train-images-idx3-ubyte.gz").is_file();
-    if !ok {
-        // Straight to stderr: the harness captures eprintln! of passing tests.
-        let _ = writeln!(
-            std::io::stderr(),
-            "skipped: {test} needs the full data sets in {} (set CDEQ_SHARED_DATA)",
-            shared().display()
-        );
-    }
-    ok
-}
 
 /// Serves files of `root` on a loopback port; `/cut/NAME` sends half the file then hangs up,
 /// `/stall/NAME` reads the request and never answers, `/gzip/NAME` sends the file with a
@@ -222,7 +205,6 @@ fn concurrent_downloads_share_the_cache_and_a_corrupt_cached_file_is_fetched_aga
 
 #[test]
 fn gzip_decompression_of_idx_is_bounded_by_its_header() {
-    use std::io::Write as _;
     let dir = tempfile::tempdir().unwrap();
     // A header for 10 bytes of data, then 64 MiB of zeros: a ~64 KB file.
     let mut raw = vec![0u8, 0, 8, 1, 0, 0, 0, 10];

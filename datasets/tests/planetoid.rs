@@ -1,26 +1,20 @@
 //! The raw Planetoid files of Cora read by `planetoid::load`, checked against the converted
 //! copy `cora.safetensors` (features, labels, edges, split), and the counts every paper quotes.
 
-use std::io::Write as _;
-use std::path::PathBuf;
+mod common;
+
+use common::*;
+
 
 use contractive_deq_datasets::planetoid;
-
-fn shared() -> PathBuf {
-    std::env::var_os("CDEQ_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"))
-}
 
 #[test]
 fn cora_raw_files_match_the_converted_copy() {
     let dir = shared().join("planetoid");
-    if !dir.join("raw/ind.cora.x").is_file() {
-        let _ = writeln!(
-            std::io::stderr(),
-            "skipped: needs {}/raw (set CDEQ_SHARED_DATA)",
-            dir.display()
-        );
+    if !present(
+        &dir.join("raw/ind.cora.x"),
+        "cora_raw_files_match_the_converted_copy",
+    ) {
         return;
     }
     let g = planetoid::load(&dir.join("raw"), "cora").unwrap();

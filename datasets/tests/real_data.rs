@@ -1,32 +1,14 @@
 //! The real data sets of `../shared/data`: counts, label histograms, pixel statistics.
 
-use std::io::Write as _;
+mod common;
+
+use common::*;
+
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 use candle_core::Device;
 use contractive_deq_datasets::{download, folder, idx, Batcher, BatcherConfig, Kind};
-
-fn shared() -> PathBuf {
-    std::env::var_os("CDEQ_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"))
-}
-
-/// False (and a line saying the test was skipped) when the full data sets are absent: a
-/// fresh clone has only the fixtures of `tests/fixtures`.
-fn have_full_data(test: &str) -> bool {
-    let ok = shared().join("mnist/train-images-idx3-ubyte.gz").is_file();
-    if !ok {
-        // Straight to stderr: the harness captures eprintln! of passing tests.
-        let _ = writeln!(
-            std::io::stderr(),
-            "skipped: {test} needs the full data sets in {} (set CDEQ_SHARED_DATA)",
-            shared().display()
-        );
-    }
-    ok
-}
 
 /// The CIFAR-10 JPEG tar, unpacked once into target/.
 fn cifar_root() -> &'static PathBuf {
