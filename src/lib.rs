@@ -24,6 +24,7 @@ pub mod backend;
 pub mod certificates;
 mod cpu;
 pub mod error;
+pub mod graph;
 pub mod implicit;
 pub mod layers;
 pub mod linalg;

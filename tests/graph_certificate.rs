@@ -133,3 +133,83 @@ fn the_graph_map_keeps_the_discrete_certificate_for_a_spectrum_in_minus_one_one(
         "a spectrum past 1 left some certificate intact"
     );
 }
+
+fn holds_cts(c: f64, w: &[f64], p: &[f64], q: &[f64], tol: f64) -> bool {
+    let m = q.len();
+    Certificate::s_contraction(c)
+        .evaluate(
+            MatRef::from_row_major_slice(w, m, m),
+            MatRef::from_row_major_slice(p, m, m),
+            q,
+        )
+        .unwrap()
+        .certified(tol)
+}
+
+/// Theorem "Contraction of Graph FRNN" on the Kronecker form: the graph parameterization's
+/// W keeps fr_cts_mone lifted to (I (x) P, I (x) Q) for the paper's shifted normalization
+/// (the library's adjacency, spectrum in [0, 1]); the ordinary continuous-time
+/// parameterization, whose P need not satisfy P <= 4 (1 - c) Q, loses it on graphs with
+/// the eigenvalue 0, as does the graph one on the GCN normalization's negative spectrum.
+#[test]
+fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs() {
+    use contractive_deq::graph::{Adjacency, Normalization};
+    use contractive_deq::parameterization::{graph_synaptic, synaptic_matrix_ops, FreeVariables, GraphFreeVariables};
+    let (b, n, c) = (10, 3, 0.2);
+    let mut r = rng(11);
+    let cfg = ParamConfig { c, ..Default::default() };
+    let graph_w = graph_synaptic(
+        &GraphFreeVariables {
+            d: randn(&mut r, &[b, n], 1.0),
+            z: randn(&mut r, &[b, n, n], 1.0),
+            y: randn(&mut r, &[b, n, n], 1.0),
+            k: randn(&mut r, &[b, n, n], 1.5),
+        },
+        &cfg,
+    )
+    .unwrap();
+    let plain_w = synaptic_matrix_ops(
+        &FreeVariables {
+            d: randn(&mut r, &[b, n], 1.0),
+            z: randn(&mut r, &[b, n, n], 1.0),
+            y: randn(&mut r, &[b, n, n], 1.0),
+            v: randn(&mut r, &[b, n, n], 1.5),
+        },
+        &cfg,
+    )
+    .unwrap();
+    // Graphs with the eigenvalue 0 of the shifted normalization: a single edge, a 4-cycle,
+    // and a random graph.
+    let graphs: Vec<(usize, Vec<(u32, u32)>)> = vec![
+        (2, vec![(0, 1)]),
+        (4, vec![(0, 1), (1, 2), (2, 3), (3, 0)]),
+        (5, vec![(0, 1), (0, 2), (1, 3), (2, 4), (3, 4), (1, 4)]),
+    ];
+    let (mut plain_failed, mut gcn_failed) = (0, 0);
+    for i in 0..b {
+        let (w, p, q) = certificate_matrices(&graph_w, i).unwrap();
+        assert!(holds_cts(c, &w, &p, &q, 1e-9), "sample {i}: W itself");
+        let (pw, pp, pq) = certificate_matrices(&plain_w, i).unwrap();
+        assert!(holds_cts(c, &pw, &pp, &pq, 1e-9), "sample {i}: the plain W itself");
+        let mut plain_ok = true;
+        for (k, edges) in &graphs {
+            let shifted = Adjacency::from_edges(*k, edges, Normalization::Shifted).unwrap().to_dense();
+            let (wk, pk, qk) = kronecker(&shifted, *k, &w, &p, &q);
+            assert!(holds_cts(c, &wk, &pk, &qk, 1e-9), "sample {i}, graph of {k} nodes");
+            let (wk, pk, qk) = kronecker(&shifted, *k, &pw, &pp, &pq);
+            plain_ok &= holds_cts(c, &wk, &pk, &qk, 1e-9);
+        }
+        if !plain_ok {
+            plain_failed += 1;
+        }
+        // The GCN normalization of a bipartite graph (a single edge: eigenvalues 1 and 0;
+        // the 4-cycle: 1, 1/3, 1/3, -1/3) reaches below 0, outside the theorem.
+        let gcn = Adjacency::from_edges(4, &graphs[1].1, Normalization::Gcn).unwrap().to_dense();
+        let (wk, pk, qk) = kronecker(&gcn, 4, &w, &p, &q);
+        if !holds_cts(c, &wk, &pk, &qk, 1e-9) {
+            gcn_failed += 1;
+        }
+    }
+    assert!(plain_failed > 0, "no plain continuous-time W lost the lifted certificate");
+    eprintln!("lifted fr_cts_mone: plain W failed on {plain_failed}/{b}, graph W on the GCN 4-cycle {gcn_failed}/{b}");
+}

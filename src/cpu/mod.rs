@@ -41,6 +41,7 @@ pub(crate) mod param;
 mod single_ops;
 pub(crate) mod small;
 pub(crate) mod solver;
+pub(crate) mod spmm;
 
 pub use batch_norm::*;
 #[cfg(test)]

@@ -3,6 +3,7 @@
 
 pub mod deq;
 pub mod dropout;
+pub mod graph;
 pub mod mlp;
 
 pub use deq::{ContractiveDeq, DeqConfig, DeqOutput, StaticContractiveDeq};

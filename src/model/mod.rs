@@ -10,6 +10,7 @@ use crate::error::{check_shape, Error, Result};
 use crate::layers::deq::{ContractiveDeq, DeqConfig};
 use crate::solver::SolveStats;
 
+pub mod graph;
 mod trunk;
 
 pub use trunk::Trunk;

@@ -14,10 +14,12 @@
 
 pub mod config;
 pub mod discrete;
+pub mod graph;
 
 pub use config::{DiagonalMap, PForm, ParamConfig, SForm, TimeDomain};
 
 pub use discrete::{discrete_synaptic, DiscreteFreeVariables};
+pub use graph::{graph_synaptic, GraphFreeVariables};
 
 use candle_core::{DType, Tensor};
 

@@ -1,0 +1,37 @@
+//! A H for a CSR matrix A and a row-major dense H [n, m]: each output row is a weighted sum
+//! of contiguous rows of H, so rows are independent (split between threads) and every read
+//! of H is a whole cache-friendly row. faer's `sparse_dense_matmul` runs one thread and walks
+//! H column by column, which strides through a row-major H; `benches/graph.rs` measures both
+//! (see docs/performance.md), and this kernel is the CPU path.
+
+use rayon::prelude::*;
+
+use super::Elem;
+
+/// Rows per parallel task: enough work per task to amortize the scheduling.
+const ROWS_PER_TASK: usize = 256;
+
+/// out = A h, A given by CSR `row_ptr`, `cols`, `vals`; h and out row-major [n, m].
+pub(crate) fn spmm<T: Elem>(row_ptr: &[u32], cols: &[u32], vals: &[T], h: &[T], m: usize) -> Vec<T> {
+    let n = row_ptr.len() - 1;
+    let mut out = vec![T::ZERO; n * m];
+    if m == 0 {
+        return out;
+    }
+    out.par_chunks_mut(ROWS_PER_TASK * m)
+        .enumerate()
+        .for_each(|(task, block)| {
+            let first = task * ROWS_PER_TASK;
+            for (r, row) in block.chunks_exact_mut(m).enumerate() {
+                let i = first + r;
+                for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
+                    let a = vals[k];
+                    let src = &h[cols[k] as usize * m..(cols[k] as usize + 1) * m];
+                    for (o, &x) in row.iter_mut().zip(src) {
+                        *o += a * x;
+                    }
+                }
+            }
+        });
+    out
+}

@@ -1,0 +1,149 @@
+//! Implicit differentiation of the graph equilibrium H* = Psi(A H* W^T + F).
+//!
+//! With J = Psi'(A H* W^T + F) (elementwise, [nodes, m]), a perturbation satisfies
+//! dH = J . (A dH W^T + A H* dW^T + dF), so for a loss with gradient G at H*
+//!
+//! ```text
+//! U = G + A (J . U) W        (the adjoint equation, A = A^T)
+//! dL/dF = J . U,   dL/dW = (J . U)^T (A H*)
+//! ```
+//!
+//! The adjoint map U -> A (J . U) W is the transpose of the forward linearization
+//! dH -> J . (A dH W^T), so its damped iteration U <- (1 - a) U + a (G + A (J . U) W)
+//! contracts with the forward factor gamma in the dual norm ||U||_{I (x) P^-1} = ||U r^-1||_F
+//! (as in [`crate::solver::certified`]), and stops on the same certified rule. The solver
+//! that found H* is not differentiated: memory is that of a few states, whatever the
+//! number of iterations.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+
+use crate::error::Result;
+use crate::graph::solve::{iterate, GraphEquilibrium, GraphSolverConfig};
+use crate::linalg::{batched_eye, batched_solve};
+use crate::solver::{SampleStatus, SolveStats};
+
+/// The implicit-gradient op of a graph equilibrium: its forward returns H* unchanged, its
+/// backward solves the adjoint equation by certified iteration.
+#[derive(Debug, Clone)]
+pub struct GraphImplicitGrad {
+    problem: GraphEquilibrium,
+    adjoint: GraphSolverConfig,
+    telemetry: Arc<Mutex<Option<SolveStats>>>,
+}
+
+impl GraphImplicitGrad {
+    /// The op for `problem` (whose W and bias are the values the forward solve used),
+    /// solving the adjoint with `adjoint`.
+    pub fn new(problem: GraphEquilibrium, adjoint: GraphSolverConfig) -> Self {
+        GraphImplicitGrad {
+            problem,
+            adjoint,
+            telemetry: Arc::new(Mutex::new(None)),
+        }
+    }
+
+    /// H* on the graph of `w` [m, m] and `bias` [nodes, m]: gradients reaching it flow to
+    /// them through the adjoint solve. `hstar` should be the detached equilibrium.
+    pub fn attach(&self, w: &Tensor, bias: &Tensor, hstar: &Tensor) -> Result<Tensor> {
+        let hs = hstar.detach().contiguous()?.copy()?;
+        Ok(w.apply_op3_arc(bias, &hs, Arc::new(Box::new(self.clone())))?)
+    }
+
+    /// Statistics of the last adjoint solve (None before a backward pass).
+    pub fn backward_stats(&self) -> Option<SolveStats> {
+        self.telemetry.lock().ok().and_then(|g| g.clone())
+    }
+
+    /// The adjoint solution U and J for the equilibrium `hstar` and the gradient `g`.
+    pub fn adjoint(&self, hstar: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, SolveStats)> {
+        let (w, _, r, activation, backend) = self.problem.parts();
+        let adjacency = self.problem.adjacency();
+        let j = activation.derivative(&self.problem.preactivation(hstar)?)?;
+        let (a, gamma) = self.problem.step_and_factor();
+        let m = w.dims()[0];
+        let eye = batched_eye(1, m, w.dtype(), w.device())?;
+        let r_inv = batched_solve(r, &eye)?.get(0)?;
+        let step = |u: &Tensor| -> Result<Tensor> {
+            let f = (g + adjacency.apply(&(&j * u)?, backend)?.matmul(w)?)?;
+            if a == 1.0 {
+                Ok(f)
+            } else {
+                Ok(((u * (1.0 - a))? + (f * a)?)?)
+            }
+        };
+        let norm = |u: &Tensor| -> Result<f64> {
+            let v = u.matmul(&r_inv)?.sqr()?.sum_all()?;
+            Ok(v.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?.sqrt())
+        };
+        let (u, stats) = iterate(g.clone(), gamma, &self.adjoint, step, norm)?;
+        if stats.status[0] == SampleStatus::Diverged {
+            return Err(crate::Error::NonFinite {
+                what: "graph adjoint",
+            });
+        }
+        Ok((u, j, stats))
+    }
+}
+
+impl CustomOp3 for GraphImplicitGrad {
+    fn name(&self) -> &'static str {
+        "graph-implicit-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        use candle_core::backend::BackendStorage;
+        if !(l3.is_contiguous() && l3.start_offset() == 0) {
+            candle_core::bail!("graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)")
+        }
+        Ok((s3.try_clone(l3)?, l3.shape().clone()))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        _: &candle_core::CudaStorage,
+        _: &Layout,
+        _: &candle_core::CudaStorage,
+        _: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use candle_core::backend::BackendStorage;
+        if !(l3.is_contiguous() && l3.start_offset() == 0) {
+            candle_core::bail!("graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)")
+        }
+        Ok((s3.try_clone(l3)?, l3.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _w: &Tensor,
+        _bias: &Tensor,
+        hstar: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let hstar = hstar.detach();
+        let (u, j, stats) = crate::profile::time(crate::profile::Span::Adjoint, || {
+            self.adjoint(&hstar, &grad.detach())
+        })?;
+        if let Ok(mut t) = self.telemetry.lock() {
+            *t = Some(stats);
+        }
+        let (_, _, _, _, backend) = self.problem.parts();
+        let v = (j * u)?;
+        let ah = self.problem.adjacency().apply(&hstar, backend)?;
+        let dw = v.t()?.matmul(&ah)?;
+        Ok((Some(dw), Some(v), None))
+    }
+}

@@ -1,0 +1,282 @@
+//! The graph equilibrium H* = Psi(A H* W^T + F) (node-major: H [nodes, m], row i the state of
+//! node i; this is X = Psi(W X A + B U) of the paper with X = H^T), found by certified forward
+//! iteration H <- (1 - a) H + a Psi(A H W^T + F) with the step a and factor gamma of W's
+//! contraction certificate ([`crate::solver::Contraction`], see [`crate::graph`] for why it
+//! carries over to the graph), in the norm ||H||_{I (x) P} = ||H r^T||_F.
+//!
+//! Stopping rule and bounds are those of [`crate::solver::certified`] for one problem of
+//! size nodes x m: stop at the first k with gamma / (1 - gamma) ||H_k - H_{k-1}|| <=
+//! tol ||H_k||; that bound on ||H_k - H*|| / ||H_k|| is reported, with the a-priori bound N.
+//! Each iteration is one sparse product, one dense m x m product per node and elementwise
+//! work: A (x) W is never formed.
+
+use std::sync::Arc;
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::activation::Activation;
+use crate::backend::Backend;
+use crate::error::{check_float, Error, Result};
+use crate::graph::Adjacency;
+use crate::solver::certified::apriori_steps;
+use crate::solver::{Contraction, SampleStatus, SolveStats};
+
+/// Settings of the certified graph iteration (forward and adjoint).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GraphSolverConfig {
+    /// Certified relative error at which the iteration stops.
+    pub tol: f64,
+    /// Largest number of iterations.
+    pub max_iter: usize,
+}
+
+impl Default for GraphSolverConfig {
+    fn default() -> Self {
+        GraphSolverConfig {
+            tol: 1e-4,
+            max_iter: 500,
+        }
+    }
+}
+
+impl GraphSolverConfig {
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.tol > 0.0 && self.tol < 1.0) {
+            return Err(Error::Config {
+                field: "tol",
+                reason: format!("{} is outside (0, 1)", self.tol),
+            });
+        }
+        if self.max_iter == 0 {
+            return Err(Error::Config {
+                field: "max_iter",
+                reason: "must be at least 1".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One graph equilibrium problem: A, W [m, m], the bias F [nodes, m] and the contraction
+/// certificate of W (metric r [1, m, m], one step and one factor).
+#[derive(Debug, Clone)]
+pub struct GraphEquilibrium {
+    adjacency: Arc<Adjacency>,
+    w: Tensor,
+    wt: Tensor,
+    bias: Tensor,
+    activation: Activation,
+    contraction: Contraction,
+    backend: Backend,
+}
+
+impl GraphEquilibrium {
+    /// The problem Psi(A H W^T + F) = H; `contraction` must be W's (one sample, size m).
+    pub fn new(
+        adjacency: Arc<Adjacency>,
+        w: Tensor,
+        bias: Tensor,
+        activation: Activation,
+        contraction: Contraction,
+    ) -> Result<Self> {
+        check_float("graph W", &w)?;
+        let m = match w.dims() {
+            &[m, k] if m == k => m,
+            d => {
+                return Err(Error::Shape {
+                    what: "graph W",
+                    expected: "[m, m]".into(),
+                    actual: d.to_vec(),
+                })
+            }
+        };
+        if bias.dims() != [adjacency.nodes(), m] || bias.dtype() != w.dtype() {
+            return Err(Error::Shape {
+                what: "graph bias",
+                expected: format!("[{}, {m}] with the dtype of W", adjacency.nodes()),
+                actual: bias.dims().to_vec(),
+            });
+        }
+        contraction.check(1, m)?;
+        let contraction = Contraction {
+            metric: contraction.metric.to_dtype(w.dtype())?,
+            ..contraction
+        };
+        Ok(GraphEquilibrium {
+            adjacency,
+            wt: w.t()?.contiguous()?,
+            w,
+            bias,
+            activation,
+            contraction,
+            backend: Backend::Auto,
+        })
+    }
+
+    /// Runs on `backend` (the CPU sparse kernel, or candle's gather / scatter-add).
+    pub fn with_backend(mut self, backend: Backend) -> Self {
+        self.backend = backend;
+        self
+    }
+
+    /// The adjacency.
+    pub fn adjacency(&self) -> &Arc<Adjacency> {
+        &self.adjacency
+    }
+
+    /// The step a and the factor gamma of the certified iteration.
+    pub fn step_and_factor(&self) -> (f64, f64) {
+        (self.contraction.step[0], self.contraction.factor[0])
+    }
+
+    /// A H W^T + F: the pre-activation at H.
+    pub fn preactivation(&self, h: &Tensor) -> Result<Tensor> {
+        Ok((self.adjacency.apply(h, self.backend)?.matmul(&self.wt)? + &self.bias)?)
+    }
+
+    /// Psi(A H W^T + F).
+    pub fn map(&self, h: &Tensor) -> Result<Tensor> {
+        Ok(self.activation.apply(&self.preactivation(h)?)?)
+    }
+
+    /// The certified norm ||H||_{I (x) P} = ||H r^T||_F.
+    pub fn norm(&self, h: &Tensor) -> Result<f64> {
+        let r = self.contraction.metric.get(0)?;
+        let v = h.matmul(&r.t()?)?.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?;
+        Ok(v.to_scalar::<f64>()?.sqrt())
+    }
+
+    /// W, the bias and the factor r of P (for the adjoint).
+    pub(crate) fn parts(&self) -> (&Tensor, &Tensor, &Tensor, Activation, Backend) {
+        (&self.w, &self.bias, &self.contraction.metric, self.activation, self.backend)
+    }
+}
+
+/// The certified iteration of `step` from `x0`: H <- step(H) until gamma / (1 - gamma)
+/// ||H_k - H_{k-1}|| <= tol ||H_k|| in `norm`; the statistics of one problem.
+pub(crate) fn iterate(
+    x0: Tensor,
+    gamma: f64,
+    cfg: &GraphSolverConfig,
+    step: impl Fn(&Tensor) -> Result<Tensor>,
+    norm: impl Fn(&Tensor) -> Result<f64>,
+) -> Result<(Tensor, SolveStats)> {
+    cfg.validate()?;
+    let mut x = x0;
+    let mut delta1 = f64::NAN;
+    let (mut status, mut steps, mut bound, mut rel_step, mut size) =
+        (SampleStatus::MaxIter, 0, f64::INFINITY, f64::INFINITY, 0.0);
+    for k in 1..=cfg.max_iter {
+        let next = step(&x)?;
+        let delta = norm(&(&next - &x)?)?;
+        size = norm(&next)?;
+        x = next;
+        steps = k;
+        if k == 1 {
+            delta1 = delta;
+        }
+        if !(delta.is_finite() && size.is_finite()) {
+            status = SampleStatus::Diverged;
+            break;
+        }
+        let e = gamma / (1.0 - gamma) * delta;
+        (bound, rel_step) = if size > 0.0 {
+            (e / size, delta / size)
+        } else if delta == 0.0 {
+            (0.0, 0.0)
+        } else {
+            (f64::INFINITY, f64::INFINITY)
+        };
+        if delta == 0.0 || e <= cfg.tol * size {
+            status = SampleStatus::Converged;
+            break;
+        }
+    }
+    let apriori = apriori_steps(gamma, delta1, (1.0 - cfg.tol) * size, cfg.tol);
+    Ok((
+        x,
+        SolveStats {
+            steps: vec![steps],
+            residual: vec![rel_step],
+            status: vec![status],
+            fell_back: vec![false],
+            error_bound: vec![bound],
+            apriori_steps: vec![apriori],
+        },
+    ))
+}
+
+/// Solves the graph equilibrium from `x0` (zero by default); the result is detached.
+///
+/// ```
+/// use std::sync::Arc;
+/// use candle_core::{DType, Device, Tensor};
+/// use contractive_deq::graph::{solve, Adjacency, GraphEquilibrium, GraphSolverConfig, Normalization};
+/// use contractive_deq::parameterization::{discrete_synaptic, DiscreteFreeVariables, ParamConfig, TimeDomain};
+/// use contractive_deq::solver::Contraction;
+/// let dev = Device::Cpu;
+/// let adj = Arc::new(Adjacency::from_edges(4, &[(0, 1), (1, 2), (2, 3)], Normalization::Gcn)?);
+/// let cfg = ParamConfig { time: TimeDomain::Discrete, rho: 0.8, ..Default::default() };
+/// let free = DiscreteFreeVariables {
+///     d: Tensor::zeros((1, 3), DType::F64, &dev)?,
+///     k: Tensor::randn(0.0, 1.0, (1, 3, 3), &dev)?,
+///     l: Tensor::randn(0.0, 1.0, (1, 3, 3), &dev)?,
+/// };
+/// let syn = discrete_synaptic(&free, &cfg)?;
+/// let problem = GraphEquilibrium::new(
+///     adj,
+///     syn.w.get(0)?,
+///     Tensor::randn(0.0, 1.0, (4, 3), &dev)?,
+///     contractive_deq::Activation::Relu,
+///     Contraction::discrete(&syn, 0.8)?,
+/// )?;
+/// let (h, stats) = solve(&problem, &GraphSolverConfig::default(), None)?;
+/// assert_eq!(h.dims(), &[4, 3]);
+/// assert!(stats.steps[0] as f64 <= stats.apriori_steps[0]);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+pub fn solve(
+    problem: &GraphEquilibrium,
+    cfg: &GraphSolverConfig,
+    x0: Option<&Tensor>,
+) -> Result<(Tensor, SolveStats)> {
+    let (a, gamma) = problem.step_and_factor();
+    let x0 = match x0 {
+        Some(x) if x.dims() == problem.bias.dims() => x.detach(),
+        Some(x) => {
+            return Err(Error::Shape {
+                what: "graph initial state",
+                expected: format!("{:?}", problem.bias.dims()),
+                actual: x.dims().to_vec(),
+            })
+        }
+        None => problem.bias.zeros_like()?,
+    };
+    // The solve is not differentiated: the implicit gradient op attaches the result.
+    let detached = GraphEquilibrium {
+        bias: problem.bias.detach(),
+        w: problem.w.detach(),
+        wt: problem.wt.detach(),
+        ..problem.clone()
+    };
+    iterate(
+        x0,
+        gamma,
+        cfg,
+        |h| step_of(&detached, a, h),
+        |h| detached.norm(h),
+    )
+}
+
+/// One damped step (1 - a) H + a Psi(A H W^T + F).
+pub(crate) fn step_of(p: &GraphEquilibrium, a: f64, h: &Tensor) -> Result<Tensor> {
+    let f = p.map(h)?;
+    if a == 1.0 {
+        Ok(f)
+    } else {
+        Ok(((h * (1.0 - a))? + (f * a)?)?)
+    }
+}

@@ -1,0 +1,227 @@
+//! The contracting implicit graph layer: H* = Psi(A H* W^T + F) for node-major states
+//! H [nodes, m] (X = Psi(W X A + B U) of the paper with X = H^T), one W for the whole graph
+//! from a parameterization that satisfies the graph certificate by construction
+//! ([`crate::graph`] has the theorems), solved by certified forward iteration with sparse
+//! products and differentiated implicitly ([`crate::graph::GraphImplicitGrad`]).
+
+use std::sync::Arc;
+
+use candle_core::Tensor;
+use candle_nn::{Init, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::activation::Activation;
+use crate::backend::Backend;
+use crate::error::{Error, Result};
+use crate::graph::{solve, Adjacency, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig};
+use crate::layers::deq::{contraction, DeqOutput};
+use crate::parameterization::{
+    discrete_synaptic, graph_synaptic, DiscreteFreeVariables, GraphFreeVariables, ParamConfig,
+    Synaptic, TimeDomain,
+};
+use crate::profile::{self, Span};
+
+/// Configuration of [`GraphContractiveDeq`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GraphDeqConfig {
+    /// State size m per node.
+    pub m: usize,
+    /// The MONE activation.
+    pub activation: Activation,
+    /// The parameterization: `time = "discrete"` (factor rho; any symmetric A with spectrum
+    /// in [-1, 1]) or `"continuous"` (rate c; spectrum in [0, 1], the shifted normalization).
+    pub param: ParamConfig,
+    /// The certified forward iteration.
+    pub solver: GraphSolverConfig,
+    /// The certified adjoint iteration.
+    pub adjoint: GraphSolverConfig,
+    /// Scale of the uniform init of W's matrix free variables.
+    pub init_scale: f64,
+    /// The CPU sparse kernel or candle's tensor ops (a run-time choice, not saved).
+    #[serde(skip)]
+    pub backend: Backend,
+}
+
+impl Default for GraphDeqConfig {
+    fn default() -> Self {
+        GraphDeqConfig {
+            m: 32,
+            activation: Activation::Relu,
+            param: ParamConfig {
+                time: TimeDomain::Discrete,
+                rho: 0.9,
+                ..Default::default()
+            },
+            solver: GraphSolverConfig::default(),
+            adjoint: GraphSolverConfig::default(),
+            init_scale: 0.1,
+            backend: Backend::Auto,
+        }
+    }
+}
+
+impl GraphDeqConfig {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<()> {
+        if self.m == 0 {
+            return Err(Error::Config {
+                field: "m",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if !(self.init_scale >= 0.0 && self.init_scale.is_finite()) {
+            return Err(Error::Config {
+                field: "init_scale",
+                reason: format!("{} must be >= 0", self.init_scale),
+            });
+        }
+        if self.param.time == TimeDomain::Continuous && !(self.param.c > 0.0) {
+            return Err(Error::Config {
+                field: "c",
+                reason: "a continuous-time graph layer needs a rate c > 0 for its certified step".into(),
+            });
+        }
+        self.activation.validate()?;
+        self.param.validate()?;
+        self.solver.validate()?;
+        self.adjoint.validate()
+    }
+
+    /// The spectrum interval the certificate needs of A: [-1, 1] in discrete time, [0, 1]
+    /// in continuous time.
+    pub fn spectrum_needed(&self) -> (f64, f64) {
+        match self.param.time {
+            TimeDomain::Discrete => (-1.0, 1.0),
+            TimeDomain::Continuous => (0.0, 1.0),
+        }
+    }
+}
+
+/// A contracting implicit graph layer. Parameters under `vb`: "d" [1, m] and the matrix
+/// free variables "k", "l" (discrete time) or "z", "y", "k" (continuous time), [1, m, m].
+///
+/// ```
+/// use std::sync::Arc;
+/// use candle_core::{DType, Device, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use contractive_deq::graph::{Adjacency, Normalization};
+/// use contractive_deq::layers::graph::{GraphContractiveDeq, GraphDeqConfig};
+/// let vm = VarMap::new();
+/// let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+/// let deq = GraphContractiveDeq::new(GraphDeqConfig { m: 8, ..Default::default() }, vb)?;
+/// let adj = Arc::new(Adjacency::from_edges(5, &[(0, 1), (1, 2), (3, 4)], Normalization::Gcn)?);
+/// let f = Tensor::randn(0f32, 1.0, (5, 8), &Device::Cpu)?;
+/// let out = deq.forward(&adj, &f, None)?;
+/// assert_eq!(out.x.dims(), &[5, 8]);
+/// assert_eq!(out.stats.converged_fraction(), 1.0);
+/// # Ok::<(), contractive_deq::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct GraphContractiveDeq {
+    d: Tensor,
+    mats: Vec<Tensor>,
+    cfg: GraphDeqConfig,
+}
+
+impl GraphContractiveDeq {
+    /// The layer with its parameters under `vb`.
+    pub fn new(cfg: GraphDeqConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let m = cfg.m;
+        let s = cfg.init_scale;
+        let names: &[&str] = match cfg.param.time {
+            TimeDomain::Discrete => &["k", "l"],
+            TimeDomain::Continuous => &["z", "y", "k"],
+        };
+        let mats = names
+            .iter()
+            .map(|name| vb.get_with_hints((1, m, m), name, Init::Uniform { lo: -s, up: s }))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(GraphContractiveDeq {
+            d: vb.get_with_hints((1, m), "d", Init::Const(0.0))?,
+            mats,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &GraphDeqConfig {
+        &self.cfg
+    }
+
+    /// Runs on `backend` from now on.
+    pub fn set_backend(&mut self, backend: Backend) {
+        self.cfg.backend = backend;
+    }
+
+    /// W [1, m, m] with its certificate (r with P = r^T r, q with Q = diag(q^-2)).
+    pub fn synaptic(&self) -> Result<Synaptic> {
+        match self.cfg.param.time {
+            TimeDomain::Discrete => discrete_synaptic(
+                &DiscreteFreeVariables {
+                    d: self.d.clone(),
+                    k: self.mats[0].clone(),
+                    l: self.mats[1].clone(),
+                },
+                &self.cfg.param,
+            ),
+            TimeDomain::Continuous => graph_synaptic(
+                &GraphFreeVariables {
+                    d: self.d.clone(),
+                    z: self.mats[0].clone(),
+                    y: self.mats[1].clone(),
+                    k: self.mats[2].clone(),
+                },
+                &self.cfg.param,
+            ),
+        }
+    }
+
+    /// Checks that `adjacency` is one the certificate admits: symmetric as stored, with its
+    /// proven spectrum interval inside the one the time domain needs.
+    pub fn check_adjacency(&self, adjacency: &Adjacency) -> Result<()> {
+        let (lo, hi) = adjacency.spectrum_bounds();
+        let (need_lo, need_hi) = self.cfg.spectrum_needed();
+        let slack = 1e-9;
+        if lo < need_lo - slack || hi > need_hi + slack {
+            return Err(Error::Config {
+                field: "normalization",
+                reason: format!(
+                    "the adjacency's spectrum is only known to lie in [{lo:.6}, {hi:.6}], and the {} graph certificate needs [{need_lo}, {need_hi}]{}",
+                    match self.cfg.param.time {
+                        TimeDomain::Discrete => "discrete-time",
+                        TimeDomain::Continuous => "continuous-time",
+                    },
+                    if self.cfg.param.time == TimeDomain::Continuous {
+                        " (use normalization = \"shifted\")"
+                    } else {
+                        ""
+                    }
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node
+    /// features), from `x0` (zero by default), on the graph of the parameters and of `f`.
+    pub fn forward(&self, adjacency: &Arc<Adjacency>, f: &Tensor, x0: Option<&Tensor>) -> Result<DeqOutput> {
+        self.check_adjacency(adjacency)?;
+        let syn = self.synaptic()?;
+        let cert = contraction(&syn, &self.cfg.param)?;
+        let w = syn.w.get(0)?;
+        let problem = GraphEquilibrium::new(
+            adjacency.clone(),
+            w.detach(),
+            f.detach(),
+            self.cfg.activation,
+            cert,
+        )?
+        .with_backend(self.cfg.backend);
+        let (hstar, stats) =
+            profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))?;
+        let x = GraphImplicitGrad::new(problem, self.cfg.adjoint).attach(&w, f, &hstar)?;
+        Ok(DeqOutput { x, stats })
+    }
+}
