@@ -15,6 +15,7 @@ pub mod cifar;
 pub mod download;
 pub mod error;
 pub mod folder;
+pub mod graph;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod holdout;

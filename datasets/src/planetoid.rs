@@ -12,33 +12,7 @@ use std::path::{Path, PathBuf};
 use crate::error::{DataError, Result};
 use crate::pickle::{self, Obj, Value};
 
-/// A node-classification graph with its split.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Graph {
-    /// Node features, `nodes x num_features`, row-major.
-    pub features: Vec<f32>,
-    /// Features per node.
-    pub num_features: usize,
-    /// One label per node, `< classes`.
-    pub labels: Vec<u32>,
-    /// Number of classes.
-    pub classes: usize,
-    /// Directed edges (both directions of each undirected one), sorted, no self loops.
-    pub edges: Vec<(u32, u32)>,
-    /// Training, validation and test nodes, ascending.
-    pub train: Vec<u32>,
-    /// Validation nodes.
-    pub validation: Vec<u32>,
-    /// Test nodes.
-    pub test: Vec<u32>,
-}
-
-impl Graph {
-    /// Number of nodes.
-    pub fn nodes(&self) -> usize {
-        self.labels.len()
-    }
-}
+pub use crate::graph::Graph;
 
 /// A dense numpy array read from a pickle.
 struct Array {
