@@ -10,7 +10,9 @@ use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor, Var};
 use common::{check_gradient, max_abs_diff, randn, rng};
-use contractive_deq::graph::{solve, Adjacency, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig, Normalization};
+use contractive_deq::graph::{
+    solve, Adjacency, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig, Normalization,
+};
 use contractive_deq::layers::deq::contraction;
 use contractive_deq::layers::graph::{GraphContractiveDeq, GraphDeqConfig};
 use contractive_deq::parameterization::{
@@ -54,16 +56,25 @@ fn the_sparse_product_matches_a_dense_one_on_both_paths_and_dtypes() {
         (2, 300, 0.02, Normalization::Shifted),
         (3, 1100, 0.004, Normalization::Gcn),
     ] {
-        let adj = Arc::new(Adjacency::from_edges(nodes, &random_edges(seed, nodes, density), norm).unwrap());
+        let adj = Arc::new(
+            Adjacency::from_edges(nodes, &random_edges(seed, nodes, density), norm).unwrap(),
+        );
         assert!(adj.is_symmetric());
         let m = 5;
         let h = randn(&mut rng(seed + 10), &[nodes, m], 1.0);
-        let want = dense_matmul(&adj.to_dense(), nodes, &h.flatten_all().unwrap().to_vec1().unwrap(), m);
+        let want = dense_matmul(
+            &adj.to_dense(),
+            nodes,
+            &h.flatten_all().unwrap().to_vec1().unwrap(),
+            m,
+        );
         let want = Tensor::from_vec(want, (nodes, m), &Device::Cpu).unwrap();
         for backend in [Backend::Auto, Backend::TensorOps] {
             let got = adj.apply(&h, backend).unwrap();
             assert!(max_abs_diff(&got, &want) < 1e-12, "{backend:?} f64");
-            let got32 = adj.apply(&h.to_dtype(DType::F32).unwrap(), backend).unwrap();
+            let got32 = adj
+                .apply(&h.to_dtype(DType::F32).unwrap(), backend)
+                .unwrap();
             assert!(max_abs_diff(&got32, &want) < 1e-5, "{backend:?} f32");
         }
     }
@@ -73,16 +84,25 @@ fn the_sparse_product_matches_a_dense_one_on_both_paths_and_dtypes() {
 fn the_proven_spectrum_interval_holds_the_eigenvalues_and_is_the_normalizations() {
     for (seed, nodes, density) in [(4, 9, 0.3), (5, 40, 0.1), (6, 60, 0.5)] {
         let edges = random_edges(seed, nodes, density);
-        for (norm, lo_want, hi_want) in [(Normalization::Gcn, -1.0, 1.0), (Normalization::Shifted, 0.0, 1.0)] {
+        for (norm, lo_want, hi_want) in [
+            (Normalization::Gcn, -1.0, 1.0),
+            (Normalization::Shifted, 0.0, 1.0),
+        ] {
             let adj = Adjacency::from_edges(nodes, &edges, norm).unwrap();
             let (lo, hi) = adj.spectrum_bounds();
-            assert!(lo >= lo_want - 1e-12 && hi <= hi_want + 1e-12, "{norm:?}: [{lo}, {hi}]");
+            assert!(
+                lo >= lo_want - 1e-12 && hi <= hi_want + 1e-12,
+                "{norm:?}: [{lo}, {hi}]"
+            );
             let a = adj.to_dense();
             let eig = faer::MatRef::from_row_major_slice(&a, nodes, nodes)
                 .self_adjoint_eigenvalues(faer::Side::Lower)
                 .unwrap();
             for &e in &eig {
-                assert!(e >= lo - 1e-12 && e <= hi + 1e-12, "{norm:?}: eigenvalue {e} outside [{lo}, {hi}]");
+                assert!(
+                    e >= lo - 1e-12 && e <= hi + 1e-12,
+                    "{norm:?}: eigenvalue {e} outside [{lo}, {hi}]"
+                );
             }
             // The top eigenvalue of both normalizations is 1 (degree-weighted vector).
             assert!((eig.iter().cloned().fold(f64::MIN, f64::max) - 1.0).abs() < 1e-10);
@@ -104,7 +124,15 @@ fn discrete_w(seed: u64, m: usize, rho: f64, scale: f64) -> Synaptic {
         k: randn(&mut r, &[1, m, m], scale),
         l: randn(&mut r, &[1, m, m], scale),
     };
-    discrete_synaptic(&free, &ParamConfig { time: TimeDomain::Discrete, rho, ..Default::default() }).unwrap()
+    discrete_synaptic(
+        &free,
+        &ParamConfig {
+            time: TimeDomain::Discrete,
+            rho,
+            ..Default::default()
+        },
+    )
+    .unwrap()
 }
 
 fn continuous_w(seed: u64, m: usize, c: f64, scale: f64) -> Synaptic {
@@ -115,7 +143,14 @@ fn continuous_w(seed: u64, m: usize, c: f64, scale: f64) -> Synaptic {
         y: randn(&mut r, &[1, m, m], scale),
         k: randn(&mut r, &[1, m, m], scale),
     };
-    graph_synaptic(&free, &ParamConfig { c, ..Default::default() }).unwrap()
+    graph_synaptic(
+        &free,
+        &ParamConfig {
+            c,
+            ..Default::default()
+        },
+    )
+    .unwrap()
 }
 
 /// The vectorized problem: x = relu((A^T (x) W) x + vec(F^T)), node states stacked.
@@ -144,26 +179,76 @@ fn kron_problem(a: &[f64], nodes: usize, w: &[f64], m: usize, f: &Tensor) -> Equ
 fn the_certified_graph_iteration_meets_its_bounds_against_a_dense_solve() {
     let (nodes, m) = (12, 4);
     let cases: Vec<(Synaptic, ParamConfig, Normalization)> = vec![
-        (discrete_w(7, m, 0.9, 1.5), ParamConfig { time: TimeDomain::Discrete, rho: 0.9, ..Default::default() }, Normalization::Gcn),
-        (discrete_w(8, m, 0.5, 3.0), ParamConfig { time: TimeDomain::Discrete, rho: 0.5, ..Default::default() }, Normalization::Shifted),
-        (continuous_w(9, m, 0.2, 1.0), ParamConfig { c: 0.2, ..Default::default() }, Normalization::Shifted),
+        (
+            discrete_w(7, m, 0.9, 1.5),
+            ParamConfig {
+                time: TimeDomain::Discrete,
+                rho: 0.9,
+                ..Default::default()
+            },
+            Normalization::Gcn,
+        ),
+        (
+            discrete_w(8, m, 0.5, 3.0),
+            ParamConfig {
+                time: TimeDomain::Discrete,
+                rho: 0.5,
+                ..Default::default()
+            },
+            Normalization::Shifted,
+        ),
+        (
+            continuous_w(9, m, 0.2, 1.0),
+            ParamConfig {
+                c: 0.2,
+                ..Default::default()
+            },
+            Normalization::Shifted,
+        ),
     ];
     for (case, (syn, param, norm)) in cases.into_iter().enumerate() {
-        let adj = Arc::new(Adjacency::from_edges(nodes, &random_edges(20 + case as u64, nodes, 0.3), norm).unwrap());
+        let adj = Arc::new(
+            Adjacency::from_edges(nodes, &random_edges(20 + case as u64, nodes, 0.3), norm)
+                .unwrap(),
+        );
         let f = randn(&mut rng(30 + case as u64), &[nodes, m], 1.0);
         let w = syn.w.get(0).unwrap();
-        let cfg = GraphSolverConfig { tol: 1e-6, max_iter: 2000 };
+        let cfg = GraphSolverConfig {
+            tol: 1e-6,
+            max_iter: 2000,
+        };
         for backend in [Backend::Auto, Backend::TensorOps] {
-            let problem = GraphEquilibrium::new(adj.clone(), w.clone(), f.clone(), Activation::Relu, contraction(&syn, &param).unwrap())
-                .unwrap()
-                .with_backend(backend);
+            let problem = GraphEquilibrium::new(
+                adj.clone(),
+                w.clone(),
+                f.clone(),
+                Activation::Relu,
+                contraction(&syn, &param).unwrap(),
+            )
+            .unwrap()
+            .with_backend(backend);
             let (h, stats) = solve(&problem, &cfg, None).unwrap();
             assert_eq!(stats.converged_fraction(), 1.0, "case {case}");
-            assert!(stats.steps[0] as f64 <= stats.apriori_steps[0], "case {case}: {stats:?}");
-            let reference = kron_problem(&adj.to_dense(), nodes, &w.flatten_all().unwrap().to_vec1().unwrap(), m, &f);
+            assert!(
+                stats.steps[0] as f64 <= stats.apriori_steps[0],
+                "case {case}: {stats:?}"
+            );
+            let reference = kron_problem(
+                &adj.to_dense(),
+                nodes,
+                &w.flatten_all().unwrap().to_vec1().unwrap(),
+                m,
+                &f,
+            );
             let (x, rs) = contractive_deq::solver::solve(
                 &reference,
-                &SolverConfig { method: SolverKind::Anderson, tol: 1e-13, max_iter: 500, stall_patience: 0, ..Default::default() },
+                &SolverConfig {
+                    method: SolverKind::Anderson,
+                    tol: 1e-13,
+                    max_iter: 500,
+                    stall_patience: 0,
+                    ..Default::default()
+                },
                 None,
             )
             .unwrap();
@@ -172,7 +257,11 @@ fn the_certified_graph_iteration_meets_its_bounds_against_a_dense_solve() {
             // ||H - H*||_{I (x) P} <= bound * ||H||_{I (x) P}.
             let err = problem.norm(&(&h - &xstar).unwrap()).unwrap();
             let size = problem.norm(&h).unwrap();
-            assert!(err <= stats.error_bound[0] * size * (1.0 + 1e-6) + 1e-12, "case {case}: {err} > {} * {size}", stats.error_bound[0]);
+            assert!(
+                err <= stats.error_bound[0] * size * (1.0 + 1e-6) + 1e-12,
+                "case {case}: {err} > {} * {size}",
+                stats.error_bound[0]
+            );
             assert!(stats.error_bound[0] <= 1e-6);
         }
     }
@@ -184,52 +273,132 @@ fn a_false_factor_is_caught_by_the_dense_reference() {
     // stops early with a bound that the true error exceeds: the check can fail.
     let (nodes, m) = (12, 4);
     let syn = discrete_w(7, m, 0.9, 1.5);
-    let adj = Arc::new(Adjacency::from_edges(nodes, &random_edges(20, nodes, 0.3), Normalization::Gcn).unwrap());
+    let adj = Arc::new(
+        Adjacency::from_edges(nodes, &random_edges(20, nodes, 0.3), Normalization::Gcn).unwrap(),
+    );
     let f = randn(&mut rng(30), &[nodes, m], 1.0);
     let w = syn.w.get(0).unwrap();
     let false_cert = contractive_deq::solver::Contraction::discrete(&syn, 0.05).unwrap();
-    let problem = GraphEquilibrium::new(adj.clone(), w.clone(), f.clone(), Activation::Relu, false_cert).unwrap();
-    let (h, stats) = solve(&problem, &GraphSolverConfig { tol: 1e-6, max_iter: 2000 }, None).unwrap();
-    let reference = kron_problem(&adj.to_dense(), nodes, &w.flatten_all().unwrap().to_vec1().unwrap(), m, &f);
-    let (x, _) = contractive_deq::solver::solve(
-        &reference,
-        &SolverConfig { method: SolverKind::Anderson, tol: 1e-13, max_iter: 500, stall_patience: 0, ..Default::default() },
+    let problem = GraphEquilibrium::new(
+        adj.clone(),
+        w.clone(),
+        f.clone(),
+        Activation::Relu,
+        false_cert,
+    )
+    .unwrap();
+    let (h, stats) = solve(
+        &problem,
+        &GraphSolverConfig {
+            tol: 1e-6,
+            max_iter: 2000,
+        },
         None,
     )
     .unwrap();
-    let err = problem.norm(&(&h - &x.reshape((nodes, m)).unwrap()).unwrap()).unwrap();
-    assert!(err > stats.error_bound[0] * problem.norm(&h).unwrap(), "a false factor went unnoticed");
+    let reference = kron_problem(
+        &adj.to_dense(),
+        nodes,
+        &w.flatten_all().unwrap().to_vec1().unwrap(),
+        m,
+        &f,
+    );
+    let (x, _) = contractive_deq::solver::solve(
+        &reference,
+        &SolverConfig {
+            method: SolverKind::Anderson,
+            tol: 1e-13,
+            max_iter: 500,
+            stall_patience: 0,
+            ..Default::default()
+        },
+        None,
+    )
+    .unwrap();
+    let err = problem
+        .norm(&(&h - &x.reshape((nodes, m)).unwrap()).unwrap())
+        .unwrap();
+    assert!(
+        err > stats.error_bound[0] * problem.norm(&h).unwrap(),
+        "a false factor went unnoticed"
+    );
 }
 
 /// sum(G . H*) + 0.5 sum(H*^2) through the implicit op, for free variables `ts`
 /// (d, k, l for discrete; d, z, y, k for continuous) and the bias as the last tensor.
 fn graph_loss(ts: &[Tensor], adj: &Arc<Adjacency>, param: &ParamConfig, g: &Tensor) -> Tensor {
     let syn = match param.time {
-        TimeDomain::Discrete => discrete_synaptic(&DiscreteFreeVariables { d: ts[0].clone(), k: ts[1].clone(), l: ts[2].clone() }, param),
-        TimeDomain::Continuous => graph_synaptic(&GraphFreeVariables { d: ts[0].clone(), z: ts[1].clone(), y: ts[2].clone(), k: ts[3].clone() }, param),
+        TimeDomain::Discrete => discrete_synaptic(
+            &DiscreteFreeVariables {
+                d: ts[0].clone(),
+                k: ts[1].clone(),
+                l: ts[2].clone(),
+            },
+            param,
+        ),
+        TimeDomain::Continuous => graph_synaptic(
+            &GraphFreeVariables {
+                d: ts[0].clone(),
+                z: ts[1].clone(),
+                y: ts[2].clone(),
+                k: ts[3].clone(),
+            },
+            param,
+        ),
     }
     .unwrap();
     let bias = ts.last().unwrap();
     let w = syn.w.get(0).unwrap();
-    let tight = GraphSolverConfig { tol: 1e-13, max_iter: 20_000 };
-    let problem = GraphEquilibrium::new(adj.clone(), w.detach(), bias.detach(), Activation::Relu, contraction(&syn, param).unwrap()).unwrap();
+    let tight = GraphSolverConfig {
+        tol: 1e-13,
+        max_iter: 20_000,
+    };
+    let problem = GraphEquilibrium::new(
+        adj.clone(),
+        w.detach(),
+        bias.detach(),
+        Activation::Relu,
+        contraction(&syn, param).unwrap(),
+    )
+    .unwrap();
     let (hstar, stats) = solve(&problem, &tight, None).unwrap();
     assert_eq!(stats.converged_fraction(), 1.0);
-    let h = GraphImplicitGrad::new(problem, tight).attach(&w, bias, &hstar).unwrap();
-    ((&h * g).unwrap().sum_all().unwrap() + (h.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap()).unwrap()
+    let h = GraphImplicitGrad::new(problem, tight)
+        .attach(&w, bias, &hstar)
+        .unwrap();
+    ((&h * g).unwrap().sum_all().unwrap() + (h.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap())
+        .unwrap()
 }
 
 #[test]
 fn graph_gradients_match_finite_differences_in_both_time_domains() {
     let (nodes, m) = (10, 3);
     for (case, (param, norm, names)) in [
-        (ParamConfig { time: TimeDomain::Discrete, rho: 0.8, ..Default::default() }, Normalization::Gcn, 3usize),
-        (ParamConfig { c: 0.3, ..Default::default() }, Normalization::Shifted, 4),
+        (
+            ParamConfig {
+                time: TimeDomain::Discrete,
+                rho: 0.8,
+                ..Default::default()
+            },
+            Normalization::Gcn,
+            3usize,
+        ),
+        (
+            ParamConfig {
+                c: 0.3,
+                ..Default::default()
+            },
+            Normalization::Shifted,
+            4,
+        ),
     ]
     .into_iter()
     .enumerate()
     {
-        let adj = Arc::new(Adjacency::from_edges(nodes, &random_edges(40 + case as u64, nodes, 0.35), norm).unwrap());
+        let adj = Arc::new(
+            Adjacency::from_edges(nodes, &random_edges(40 + case as u64, nodes, 0.35), norm)
+                .unwrap(),
+        );
         let mut r = rng(50 + case as u64);
         let mut vars: Vec<Var> = vec![Var::from_tensor(&randn(&mut r, &[1, m], 0.3)).unwrap()];
         for _ in 1..names {
@@ -237,7 +406,12 @@ fn graph_gradients_match_finite_differences_in_both_time_domains() {
         }
         vars.push(Var::from_tensor(&(randn(&mut r, &[nodes, m], 1.0) + 0.3).unwrap()).unwrap());
         let g = randn(&mut r, &[nodes, m], 1.0);
-        let err = check_gradient(&vars, |ts| graph_loss(ts, &adj, &param, &g), 8, 60 + case as u64);
+        let err = check_gradient(
+            &vars,
+            |ts| graph_loss(ts, &adj, &param, &g),
+            8,
+            60 + case as u64,
+        );
         assert!(err < 1e-5, "case {case}: relative error {err}");
     }
 }
@@ -247,8 +421,14 @@ fn a_wrong_adjoint_fails_the_finite_difference_check() {
     // The check is not vacuous: the gradient of a loss whose equilibrium was solved on
     // another bias (a wrong adjoint point) is off by far more than the tolerance.
     let (nodes, m) = (10, 3);
-    let param = ParamConfig { time: TimeDomain::Discrete, rho: 0.8, ..Default::default() };
-    let adj = Arc::new(Adjacency::from_edges(nodes, &random_edges(40, nodes, 0.35), Normalization::Gcn).unwrap());
+    let param = ParamConfig {
+        time: TimeDomain::Discrete,
+        rho: 0.8,
+        ..Default::default()
+    };
+    let adj = Arc::new(
+        Adjacency::from_edges(nodes, &random_edges(40, nodes, 0.35), Normalization::Gcn).unwrap(),
+    );
     let mut r = rng(50);
     let mut vars: Vec<Var> = vec![Var::from_tensor(&randn(&mut r, &[1, m], 0.3)).unwrap()];
     for _ in 1..3 {
@@ -257,15 +437,44 @@ fn a_wrong_adjoint_fails_the_finite_difference_check() {
     vars.push(Var::from_tensor(&(randn(&mut r, &[nodes, m], 1.0) + 0.3).unwrap()).unwrap());
     let g = randn(&mut r, &[nodes, m], 1.0);
     let wrong = |ts: &[Tensor]| {
-        let syn = discrete_synaptic(&DiscreteFreeVariables { d: ts[0].clone(), k: ts[1].clone(), l: ts[2].clone() }, &param).unwrap();
+        let syn = discrete_synaptic(
+            &DiscreteFreeVariables {
+                d: ts[0].clone(),
+                k: ts[1].clone(),
+                l: ts[2].clone(),
+            },
+            &param,
+        )
+        .unwrap();
         let w = syn.w.get(0).unwrap();
         let bias = &ts[3];
-        let tight = GraphSolverConfig { tol: 1e-13, max_iter: 20_000 };
-        let problem = GraphEquilibrium::new(adj.clone(), w.detach(), bias.detach(), Activation::Relu, contraction(&syn, &param).unwrap()).unwrap();
+        let tight = GraphSolverConfig {
+            tol: 1e-13,
+            max_iter: 20_000,
+        };
+        let problem = GraphEquilibrium::new(
+            adj.clone(),
+            w.detach(),
+            bias.detach(),
+            Activation::Relu,
+            contraction(&syn, &param).unwrap(),
+        )
+        .unwrap();
         let (hstar, _) = solve(&problem, &tight, None).unwrap();
-        let off = GraphEquilibrium::new(adj.clone(), w.detach(), (bias.detach() * 0.5).unwrap(), Activation::Relu, contraction(&syn, &param).unwrap()).unwrap();
-        let h = GraphImplicitGrad::new(off, tight).attach(&w, bias, &hstar).unwrap();
-        ((&h * &g).unwrap().sum_all().unwrap() + (h.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap()).unwrap()
+        let off = GraphEquilibrium::new(
+            adj.clone(),
+            w.detach(),
+            (bias.detach() * 0.5).unwrap(),
+            Activation::Relu,
+            contraction(&syn, &param).unwrap(),
+        )
+        .unwrap();
+        let h = GraphImplicitGrad::new(off, tight)
+            .attach(&w, bias, &hstar)
+            .unwrap();
+        ((&h * &g).unwrap().sum_all().unwrap()
+            + (h.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap())
+        .unwrap()
     };
     let err = check_gradient(&vars, wrong, 8, 60);
     assert!(err > 1e-3, "a wrong adjoint passed: {err}");
@@ -275,7 +484,14 @@ fn a_wrong_adjoint_fails_the_finite_difference_check() {
 fn the_layer_refuses_an_adjacency_its_certificate_does_not_cover() {
     let vm = candle_nn::VarMap::new();
     let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
-    let cfg = GraphDeqConfig { m: 3, param: ParamConfig { c: 0.1, ..Default::default() }, ..Default::default() };
+    let cfg = GraphDeqConfig {
+        m: 3,
+        param: ParamConfig {
+            c: 0.1,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
     let deq = GraphContractiveDeq::new(cfg, vb).unwrap();
     let edges = random_edges(70, 8, 0.5);
     let gcn = Arc::new(Adjacency::from_edges(8, &edges, Normalization::Gcn).unwrap());

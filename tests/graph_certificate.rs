@@ -154,10 +154,15 @@ fn holds_cts(c: f64, w: &[f64], p: &[f64], q: &[f64], tol: f64) -> bool {
 #[test]
 fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs() {
     use contractive_deq::graph::{Adjacency, Normalization};
-    use contractive_deq::parameterization::{graph_synaptic, synaptic_matrix_ops, FreeVariables, GraphFreeVariables};
+    use contractive_deq::parameterization::{
+        graph_synaptic, synaptic_matrix_ops, FreeVariables, GraphFreeVariables,
+    };
     let (b, n, c) = (10, 3, 0.2);
     let mut r = rng(11);
-    let cfg = ParamConfig { c, ..Default::default() };
+    let cfg = ParamConfig {
+        c,
+        ..Default::default()
+    };
     let graph_w = graph_synaptic(
         &GraphFreeVariables {
             d: randn(&mut r, &[b, n], 1.0),
@@ -190,12 +195,20 @@ fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs
         let (w, p, q) = certificate_matrices(&graph_w, i).unwrap();
         assert!(holds_cts(c, &w, &p, &q, 1e-9), "sample {i}: W itself");
         let (pw, pp, pq) = certificate_matrices(&plain_w, i).unwrap();
-        assert!(holds_cts(c, &pw, &pp, &pq, 1e-9), "sample {i}: the plain W itself");
+        assert!(
+            holds_cts(c, &pw, &pp, &pq, 1e-9),
+            "sample {i}: the plain W itself"
+        );
         let mut plain_ok = true;
         for (k, edges) in &graphs {
-            let shifted = Adjacency::from_edges(*k, edges, Normalization::Shifted).unwrap().to_dense();
+            let shifted = Adjacency::from_edges(*k, edges, Normalization::Shifted)
+                .unwrap()
+                .to_dense();
             let (wk, pk, qk) = kronecker(&shifted, *k, &w, &p, &q);
-            assert!(holds_cts(c, &wk, &pk, &qk, 1e-9), "sample {i}, graph of {k} nodes");
+            assert!(
+                holds_cts(c, &wk, &pk, &qk, 1e-9),
+                "sample {i}, graph of {k} nodes"
+            );
             let (wk, pk, qk) = kronecker(&shifted, *k, &pw, &pp, &pq);
             plain_ok &= holds_cts(c, &wk, &pk, &qk, 1e-9);
         }
@@ -204,12 +217,17 @@ fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs
         }
         // The GCN normalization of a bipartite graph (a single edge: eigenvalues 1 and 0;
         // the 4-cycle: 1, 1/3, 1/3, -1/3) reaches below 0, outside the theorem.
-        let gcn = Adjacency::from_edges(4, &graphs[1].1, Normalization::Gcn).unwrap().to_dense();
+        let gcn = Adjacency::from_edges(4, &graphs[1].1, Normalization::Gcn)
+            .unwrap()
+            .to_dense();
         let (wk, pk, qk) = kronecker(&gcn, 4, &w, &p, &q);
         if !holds_cts(c, &wk, &pk, &qk, 1e-9) {
             gcn_failed += 1;
         }
     }
-    assert!(plain_failed > 0, "no plain continuous-time W lost the lifted certificate");
+    assert!(
+        plain_failed > 0,
+        "no plain continuous-time W lost the lifted certificate"
+    );
     eprintln!("lifted fr_cts_mone: plain W failed on {plain_failed}/{b}, graph W on the GCN 4-cycle {gcn_failed}/{b}");
 }

@@ -15,3 +15,13 @@ pub fn reps(default: usize) -> usize {
 pub fn flag(flag: &str) -> bool {
     std::env::args().any(|a| a == flag)
 }
+
+/// The value after `name` on the command line, parsed, if there is one.
+#[allow(dead_code)]
+pub fn value<T: std::str::FromStr>(name: &str) -> Option<T> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+}

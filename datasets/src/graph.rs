@@ -95,16 +95,28 @@ impl Default for ChainsConfig {
 pub fn chains(cfg: &ChainsConfig) -> Result<Graph> {
     let bad = |field: &'static str, reason: String| Err(DataError::Config { field, reason });
     if cfg.classes < 2 || cfg.chains_per_class == 0 || cfg.length == 0 {
-        return bad("chains", "needs at least 2 classes, 1 chain per class and chains of 1 node".into());
+        return bad(
+            "chains",
+            "needs at least 2 classes, 1 chain per class and chains of 1 node".into(),
+        );
     }
     if cfg.features < cfg.classes {
-        return bad("features", format!("{} features cannot hold a one-hot of {} classes", cfg.features, cfg.classes));
+        return bad(
+            "features",
+            format!(
+                "{} features cannot hold a one-hot of {} classes",
+                cfg.features, cfg.classes
+            ),
+        );
     }
     let nodes = cfg.classes * cfg.chains_per_class * cfg.length;
     if cfg.train + cfg.validation + cfg.test > nodes || cfg.train == 0 || cfg.test == 0 {
         return bad(
             "train",
-            format!("train {} + validation {} + test {} must be positive and fit {nodes} nodes", cfg.train, cfg.validation, cfg.test),
+            format!(
+                "train {} + validation {} + test {} must be positive and fit {nodes} nodes",
+                cfg.train, cfg.validation, cfg.test
+            ),
         );
     }
     let mut features = vec![0f32; nodes * cfg.features];
@@ -140,14 +152,23 @@ pub fn chains(cfg: &ChainsConfig) -> Result<Graph> {
         edges: symmetric_edges(pairs),
         train: take(0, cfg.train),
         validation: take(cfg.train, cfg.train + cfg.validation),
-        test: take(cfg.train + cfg.validation, cfg.train + cfg.validation + cfg.test),
+        test: take(
+            cfg.train + cfg.validation,
+            cfg.train + cfg.validation + cfg.test,
+        ),
     })
 }
 
 /// A seeded random graph for scale tests: `nodes` nodes, about `degree` edges per node
 /// (nodes x degree / 2 uniform random pairs), standard normal features and uniform random
 /// labels, a random split of 10% / 10% / 10%.
-pub fn random(nodes: usize, degree: usize, features: usize, classes: usize, seed: u64) -> Result<Graph> {
+pub fn random(
+    nodes: usize,
+    degree: usize,
+    features: usize,
+    classes: usize,
+    seed: u64,
+) -> Result<Graph> {
     if nodes < 10 || classes < 2 || features == 0 {
         return Err(DataError::Config {
             field: "random",
@@ -156,7 +177,12 @@ pub fn random(nodes: usize, degree: usize, features: usize, classes: usize, seed
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let pairs: Vec<(u32, u32)> = (0..nodes * degree / 2)
-        .map(|_| (rng.random_range(0..nodes as u32), rng.random_range(0..nodes as u32)))
+        .map(|_| {
+            (
+                rng.random_range(0..nodes as u32),
+                rng.random_range(0..nodes as u32),
+            )
+        })
         .collect();
     let f: Vec<f32> = (0..nodes * features)
         .map(|_| {
@@ -164,7 +190,9 @@ pub fn random(nodes: usize, degree: usize, features: usize, classes: usize, seed
             (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
         })
         .collect();
-    let labels = (0..nodes).map(|_| rng.random_range(0..classes as u32)).collect();
+    let labels = (0..nodes)
+        .map(|_| rng.random_range(0..classes as u32))
+        .collect();
     let tenth = nodes / 10;
     Ok(Graph {
         features: f,
@@ -189,10 +217,15 @@ pub fn read_edge_list(path: &Path) -> Result<Vec<(u32, u32)>> {
         if line.is_empty() || line.starts_with('#') || line.starts_with('%') {
             continue;
         }
-        let mut it = line.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty());
+        let mut it = line
+            .split(|c: char| c.is_whitespace() || c == ',')
+            .filter(|s| !s.is_empty());
         let mut node = || -> Result<u32> {
-            let s = it.next().ok_or_else(|| format_err(path, i, line, "expected two node indices"))?;
-            s.parse().map_err(|_| format_err(path, i, line, &format!("{s:?} is not a node index")))
+            let s = it
+                .next()
+                .ok_or_else(|| format_err(path, i, line, "expected two node indices"))?;
+            s.parse()
+                .map_err(|_| format_err(path, i, line, &format!("{s:?} is not a node index")))
         };
         edges.push((node()?, node()?));
     }
@@ -212,7 +245,11 @@ fn read_column(path: &Path) -> Result<Vec<u32>> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty() && !l.trim().starts_with('#'))
-        .map(|(i, l)| l.trim().parse().map_err(|_| format_err(path, i, l, "not a non-negative integer")))
+        .map(|(i, l)| {
+            l.trim()
+                .parse()
+                .map_err(|_| format_err(path, i, l, "not a non-negative integer"))
+        })
         .collect()
 }
 
@@ -224,12 +261,18 @@ pub fn load_folder(dir: &Path) -> Result<Graph> {
     let labels = read_column(&dir.join("labels.txt"))?;
     let nodes = labels.len();
     if nodes == 0 {
-        return Err(DataError::Format { path: dir.join("labels.txt"), problem: "no nodes".into() });
+        return Err(DataError::Format {
+            path: dir.join("labels.txt"),
+            problem: "no nodes".into(),
+        });
     }
     let classes = *labels.iter().max().unwrap_or(&0) as usize + 1;
     let edges_path = dir.join("edges.txt");
     let raw = read_edge_list(&edges_path)?;
-    if let Some(&(u, v)) = raw.iter().find(|&&(u, v)| u as usize >= nodes || v as usize >= nodes) {
+    if let Some(&(u, v)) = raw
+        .iter()
+        .find(|&&(u, v)| u as usize >= nodes || v as usize >= nodes)
+    {
         return Err(DataError::Format {
             path: edges_path,
             problem: format!("edge ({u}, {v}) names a node outside the {nodes} of labels.txt"),
@@ -245,7 +288,11 @@ pub fn load_folder(dir: &Path) -> Result<Graph> {
             .map(|(i, l)| {
                 l.split(|c: char| c.is_whitespace() || c == ',')
                     .filter(|s| !s.is_empty())
-                    .map(|s| s.parse::<f32>().map_err(|_| format_err(&fpath, i, l, &format!("{s:?} is not a number"))))
+                    .map(|s| {
+                        s.parse::<f32>().map_err(|_| {
+                            format_err(&fpath, i, l, &format!("{s:?} is not a number"))
+                        })
+                    })
                     .collect()
             })
             .collect::<Result<_>>()?;
@@ -264,7 +311,10 @@ pub fn load_folder(dir: &Path) -> Result<Graph> {
         let p = dir.join(name);
         let mut v = read_column(&p)?;
         if let Some(&i) = v.iter().find(|&&i| i as usize >= nodes) {
-            return Err(DataError::Format { path: p, problem: format!("node {i} is outside the {nodes} nodes") });
+            return Err(DataError::Format {
+                path: p,
+                problem: format!("node {i} is outside the {nodes} nodes"),
+            });
         }
         v.sort_unstable();
         v.dedup();

@@ -15,9 +15,9 @@ pub mod cifar;
 pub mod download;
 pub mod error;
 pub mod folder;
-pub mod graph;
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod graph;
 pub mod holdout;
 pub mod idx;
 #[doc(hidden)]

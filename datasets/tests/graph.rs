@@ -4,12 +4,23 @@ use contractive_deq_datasets::graph::{chains, load_folder, random, read_edge_lis
 
 #[test]
 fn chains_are_ignns_construction_undirected() {
-    let cfg = ChainsConfig { length: 7, validation: 60, ..Default::default() };
+    let cfg = ChainsConfig {
+        length: 7,
+        validation: 60,
+        ..Default::default()
+    };
     let g = chains(&cfg).unwrap();
     let nodes = 2 * 20 * 7;
     assert_eq!(g.nodes(), nodes);
-    assert_eq!(g.edges.len(), 2 * 40 * 6, "both directions of 6 links per chain");
-    assert!(g.edges.iter().all(|&(u, v)| (u as i64 - v as i64).abs() == 1 && u / 7 == v / 7));
+    assert_eq!(
+        g.edges.len(),
+        2 * 40 * 6,
+        "both directions of 6 links per chain"
+    );
+    assert!(g
+        .edges
+        .iter()
+        .all(|&(u, v)| (u as i64 - v as i64).abs() == 1 && u / 7 == v / 7));
     for chain in 0..40 {
         let head = chain * 7;
         let class = chain / 20;
@@ -17,16 +28,31 @@ fn chains_are_ignns_construction_undirected() {
         assert_eq!(row.iter().filter(|&&x| x != 0.0).count(), 1);
         assert_eq!(row[class], 1.0);
         assert!((0..7).all(|i| g.labels[head + i] == class as u32));
-        assert!(g.features[(head + 1) * 100..(head + 7) * 100].iter().all(|&x| x == 0.0));
+        assert!(g.features[(head + 1) * 100..(head + 7) * 100]
+            .iter()
+            .all(|&x| x == 0.0));
     }
     let mut all: Vec<u32> = [g.train.clone(), g.validation.clone(), g.test.clone()].concat();
-    assert_eq!((g.train.len(), g.validation.len(), g.test.len()), (20, 60, 200));
+    assert_eq!(
+        (g.train.len(), g.validation.len(), g.test.len()),
+        (20, 60, 200)
+    );
     all.sort_unstable();
     all.dedup();
     assert_eq!(all.len(), 280, "the split's parts are disjoint");
     assert_eq!(chains(&cfg).unwrap(), g, "seeded");
-    assert_ne!(chains(&ChainsConfig { seed: 1, ..cfg }).unwrap().train, g.train);
-    assert!(chains(&ChainsConfig { length: 1, train: 30, validation: 5, test: 5, ..cfg }).is_ok());
+    assert_ne!(
+        chains(&ChainsConfig { seed: 1, ..cfg }).unwrap().train,
+        g.train
+    );
+    assert!(chains(&ChainsConfig {
+        length: 1,
+        train: 30,
+        validation: 5,
+        test: 5,
+        ..cfg
+    })
+    .is_ok());
     let e = chains(&ChainsConfig { length: 2, ..cfg }).unwrap_err();
     assert!(e.to_string().contains("fit 80 nodes"), "{e}");
 }
@@ -44,7 +70,11 @@ fn random_graphs_have_about_the_asked_degree() {
 fn graph_folders_are_read_and_bad_lines_named() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
-    std::fs::write(p.join("edges.txt"), "# a triangle and a tail\n0 1\n1,2\n2\t0\n\n3 2\n").unwrap();
+    std::fs::write(
+        p.join("edges.txt"),
+        "# a triangle and a tail\n0 1\n1,2\n2\t0\n\n3 2\n",
+    )
+    .unwrap();
     std::fs::write(p.join("labels.txt"), "0\n1\n1\n0\n").unwrap();
     std::fs::write(p.join("train.txt"), "0\n1\n").unwrap();
     std::fs::write(p.join("validation.txt"), "2\n").unwrap();
@@ -53,13 +83,27 @@ fn graph_folders_are_read_and_bad_lines_named() {
     assert_eq!((g.nodes(), g.classes, g.num_features), (4, 2, 1));
     assert_eq!(g.edges.len(), 8);
     std::fs::write(p.join("features.txt"), "1 2\n3 4\n5 6\n7 8\n").unwrap();
-    assert_eq!(load_folder(p).unwrap().features, vec![1., 2., 3., 4., 5., 6., 7., 8.]);
+    assert_eq!(
+        load_folder(p).unwrap().features,
+        vec![1., 2., 3., 4., 5., 6., 7., 8.]
+    );
     std::fs::write(p.join("features.txt"), "1 2\n3\n5 6\n7 8\n").unwrap();
-    assert!(load_folder(p).unwrap_err().to_string().contains("features.txt"));
+    assert!(load_folder(p)
+        .unwrap_err()
+        .to_string()
+        .contains("features.txt"));
     std::fs::remove_file(p.join("features.txt")).unwrap();
     std::fs::write(p.join("edges.txt"), "0 1\n1 x\n").unwrap();
-    let e = read_edge_list(&p.join("edges.txt")).unwrap_err().to_string();
-    assert!(e.contains("edges.txt") && e.contains("line 2") && e.contains("\"x\""), "{e}");
+    let e = read_edge_list(&p.join("edges.txt"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("edges.txt") && e.contains("line 2") && e.contains("\"x\""),
+        "{e}"
+    );
     std::fs::write(p.join("edges.txt"), "0 9\n").unwrap();
-    assert!(load_folder(p).unwrap_err().to_string().contains("edge (0, 9)"));
+    assert!(load_folder(p)
+        .unwrap_err()
+        .to_string()
+        .contains("edge (0, 9)"));
 }

@@ -5,7 +5,6 @@ mod common;
 
 use common::*;
 
-
 use contractive_deq_datasets::planetoid;
 
 #[test]

@@ -12,7 +12,13 @@ use super::Elem;
 const ROWS_PER_TASK: usize = 256;
 
 /// out = A h, A given by CSR `row_ptr`, `cols`, `vals`; h and out row-major [n, m].
-pub(crate) fn spmm<T: Elem>(row_ptr: &[u32], cols: &[u32], vals: &[T], h: &[T], m: usize) -> Vec<T> {
+pub(crate) fn spmm<T: Elem>(
+    row_ptr: &[u32],
+    cols: &[u32],
+    vals: &[T],
+    h: &[T],
+    m: usize,
+) -> Vec<T> {
     let n = row_ptr.len() - 1;
     let mut out = vec![T::ZERO; n * m];
     if m == 0 {

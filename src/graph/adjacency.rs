@@ -61,7 +61,11 @@ impl Adjacency {
     /// assert!(lo >= -1.0 - 1e-12 && hi <= 1.0 + 1e-12);
     /// # Ok::<(), contractive_deq::Error>(())
     /// ```
-    pub fn from_edges(nodes: usize, edges: &[(u32, u32)], normalization: Normalization) -> Result<Self> {
+    pub fn from_edges(
+        nodes: usize,
+        edges: &[(u32, u32)],
+        normalization: Normalization,
+    ) -> Result<Self> {
         if nodes == 0 {
             return Err(Error::Config {
                 field: "nodes",
@@ -280,18 +284,29 @@ impl CustomOp1 for Spmm {
                 &h[start..start + n * m],
                 m,
             )),
-            CpuStorage::F64(h) => {
-                CpuStorage::F64(crate::cpu::spmm::spmm(rp, ci, v, &h[start..start + n * m], m))
-            }
+            CpuStorage::F64(h) => CpuStorage::F64(crate::cpu::spmm::spmm(
+                rp,
+                ci,
+                v,
+                &h[start..start + n * m],
+                m,
+            )),
             _ => candle_core::bail!("graph-spmm: f32 or f64 states only"),
         };
         Ok((out, l.shape().clone()))
     }
 
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
         // A is symmetric: d(A H)^T g = A g.
-        Ok(Some(grad.contiguous()?.apply_op1_arc(Arc::new(Box::new(Spmm {
-            adjacency: self.adjacency.clone(),
-        })))?))
+        Ok(Some(grad.contiguous()?.apply_op1_arc(Arc::new(
+            Box::new(Spmm {
+                adjacency: self.adjacency.clone(),
+            }),
+        ))?))
     }
 }

@@ -75,7 +75,9 @@ impl GraphImplicitGrad {
         };
         let norm = |u: &Tensor| -> Result<f64> {
             let v = u.matmul(&r_inv)?.sqr()?.sum_all()?;
-            Ok(v.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?.sqrt())
+            Ok(v.to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?
+                .sqrt())
         };
         let (u, stats) = iterate(g.clone(), gamma, &self.adjoint, step, norm)?;
         if stats.status[0] == SampleStatus::Diverged {
@@ -103,7 +105,9 @@ impl CustomOp3 for GraphImplicitGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         use candle_core::backend::BackendStorage;
         if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!("graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)")
+            candle_core::bail!(
+                "graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)"
+            )
         }
         Ok((s3.try_clone(l3)?, l3.shape().clone()))
     }
@@ -120,7 +124,9 @@ impl CustomOp3 for GraphImplicitGrad {
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
         use candle_core::backend::BackendStorage;
         if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!("graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)")
+            candle_core::bail!(
+                "graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)"
+            )
         }
         Ok((s3.try_clone(l3)?, l3.shape().clone()))
     }

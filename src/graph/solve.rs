@@ -145,13 +145,23 @@ impl GraphEquilibrium {
     /// The certified norm ||H||_{I (x) P} = ||H r^T||_F.
     pub fn norm(&self, h: &Tensor) -> Result<f64> {
         let r = self.contraction.metric.get(0)?;
-        let v = h.matmul(&r.t()?)?.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?;
+        let v = h
+            .matmul(&r.t()?)?
+            .sqr()?
+            .sum_all()?
+            .to_dtype(candle_core::DType::F64)?;
         Ok(v.to_scalar::<f64>()?.sqrt())
     }
 
     /// W, the bias and the factor r of P (for the adjoint).
     pub(crate) fn parts(&self) -> (&Tensor, &Tensor, &Tensor, Activation, Backend) {
-        (&self.w, &self.bias, &self.contraction.metric, self.activation, self.backend)
+        (
+            &self.w,
+            &self.bias,
+            &self.contraction.metric,
+            self.activation,
+            self.backend,
+        )
     }
 }
 

@@ -79,7 +79,8 @@ impl GraphDeqConfig {
         if self.param.time == TimeDomain::Continuous && !(self.param.c > 0.0) {
             return Err(Error::Config {
                 field: "c",
-                reason: "a continuous-time graph layer needs a rate c > 0 for its certified step".into(),
+                reason: "a continuous-time graph layer needs a rate c > 0 for its certified step"
+                    .into(),
             });
         }
         self.activation.validate()?;
@@ -206,7 +207,12 @@ impl GraphContractiveDeq {
 
     /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node
     /// features), from `x0` (zero by default), on the graph of the parameters and of `f`.
-    pub fn forward(&self, adjacency: &Arc<Adjacency>, f: &Tensor, x0: Option<&Tensor>) -> Result<DeqOutput> {
+    pub fn forward(
+        &self,
+        adjacency: &Arc<Adjacency>,
+        f: &Tensor,
+        x0: Option<&Tensor>,
+    ) -> Result<DeqOutput> {
         self.check_adjacency(adjacency)?;
         let syn = self.synaptic()?;
         let cert = contraction(&syn, &self.cfg.param)?;
@@ -219,8 +225,7 @@ impl GraphContractiveDeq {
             cert,
         )?
         .with_backend(self.cfg.backend);
-        let (hstar, stats) =
-            profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))?;
+        let (hstar, stats) = profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))?;
         let x = GraphImplicitGrad::new(problem, self.cfg.adjoint).attach(&w, f, &hstar)?;
         Ok(DeqOutput { x, stats })
     }

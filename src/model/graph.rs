@@ -113,8 +113,17 @@ impl GraphClassifier {
         cfg.validate()?;
         let mut encoder = Vec::with_capacity(cfg.hidden.len() + 1);
         let mut fan_in = cfg.features;
-        for (i, &h) in cfg.hidden.iter().chain(std::iter::once(&cfg.deq.m)).enumerate() {
-            encoder.push(candle_nn::linear(fan_in, h, vb.pp("encoder").pp(i.to_string()))?);
+        for (i, &h) in cfg
+            .hidden
+            .iter()
+            .chain(std::iter::once(&cfg.deq.m))
+            .enumerate()
+        {
+            encoder.push(candle_nn::linear(
+                fan_in,
+                h,
+                vb.pp("encoder").pp(i.to_string()),
+            )?);
             fan_in = h;
         }
         let mut deq_cfg = cfg.deq.clone();

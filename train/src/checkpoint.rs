@@ -184,6 +184,18 @@ pub fn save(
     state: &RunState,
     ema: Option<&HashMap<String, Tensor>>,
 ) -> Result<()> {
+    save_with(dir, varmap, optimizer, &cfg.to_toml()?, state, ema)
+}
+
+/// [`save`] with the config as TOML text (graph runs have their own config type).
+pub fn save_with(
+    dir: &Path,
+    varmap: &VarMap,
+    optimizer: &HashMap<String, Tensor>,
+    config_toml: &str,
+    state: &RunState,
+    ema: Option<&HashMap<String, Tensor>>,
+) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)
         .with_context(|| format!("cannot create {}", parent.display()))?;
@@ -195,7 +207,7 @@ pub fn save(
         .context("cannot write weights")?;
     candle_core::safetensors::save(optimizer, tmp.join("optimizer.safetensors"))
         .context("cannot write optimizer state")?;
-    std::fs::write(tmp.join("config.toml"), cfg.to_toml()?)?;
+    std::fs::write(tmp.join("config.toml"), config_toml)?;
     std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
     let mut files = vec![
         "weights.safetensors",

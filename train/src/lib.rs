@@ -10,6 +10,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod evaluate;
+pub mod graph;
 pub mod plot;
 pub mod predict;
 pub mod step;

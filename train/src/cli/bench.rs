@@ -38,6 +38,10 @@ pub struct BenchArgs {
     /// in-place optimizer) in the same run, for the ratio.
     #[arg(long)]
     pub baseline: bool,
+    /// Override one config value of a graph config (KEY=VALUE, as `cdeq train --set`),
+    /// e.g. --set data.nodes=100000 for the scale table.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
@@ -45,6 +49,16 @@ pub struct BenchArgs {
 
 /// Training and evaluation throughput and the time split of a step.
 pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
+    if let Some(p) = a.config.clone() {
+        if contractive_deq_train::graph::config::is_graph_config(&p)? {
+            return graph(a, &p, device);
+        }
+    }
+    if !a.set.is_empty() {
+        bail!(
+            "--set applies to graph configs (image runs: edit the config, or `cdeq train --set`)"
+        );
+    }
     let cfg = match (&a.config, &a.checkpoint) {
         (Some(p), _) => TrainConfig::load(p)?,
         (None, Some(ck)) => TrainConfig::load(&checkpoint::resolve(ck).join("config.toml"))?,
@@ -103,4 +117,34 @@ pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
         failure: None,
         stderr: false,
     })
+}
+
+/// `cdeq bench` on a graph config: solve and training-step time, iterations, memory.
+fn graph(a: BenchArgs, path: &std::path::Path, device: &Device) -> Result<Report> {
+    use contractive_deq_train::graph;
+    let cfg = graph::config::GraphTrainConfig::load(path)?.with_overrides(&a.set)?;
+    let r = graph::run::bench(cfg, a.data_dir.as_deref(), a.runs.max(1), device)?;
+    let mut t = String::new();
+    let _ = writeln!(
+        t,
+        "graph              {} nodes, {} stored entries, m = {}",
+        r.nodes, r.nnz, r.m
+    );
+    let _ = writeln!(
+        t,
+        "solve              {:.3} s ({} iterations)",
+        r.solve_seconds, r.solve_iterations
+    );
+    let _ = writeln!(
+        t,
+        "training step      {:.3} s (forward {} iterations, then the certified adjoint)",
+        r.step_seconds, r.step_forward_iterations
+    );
+    let _ = writeln!(
+        t,
+        "peak memory        {:.1} MiB",
+        r.peak_rss_bytes as f64 / (1u64 << 20) as f64
+    );
+    let _ = writeln!(t, "dense resolvent    {:.3e} bytes (what Peaceman-Rachford's (I - a A (x) W)^-1 would hold in f32)", r.dense_resolvent_bytes);
+    Ok(Report::new(t, &r)?.json(a.json))
 }

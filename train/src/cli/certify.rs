@@ -24,6 +24,9 @@ pub struct CertifyArgs {
 /// Checks the certificate of every test sample's W(u); a failing sample makes the command
 /// fail after its report.
 pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
+    if contractive_deq_train::graph::is_graph_checkpoint(&a.ck.checkpoint) {
+        return graph(a, device);
+    }
     let (l, b) = load_checkpoint(&a.ck, device)?;
     // In f64: the certificate is about the parameterization's W(u), not its f32 rounding.
     let (_vm64, model64) = checkpoint::to_f64(&l, device)?;
@@ -78,4 +81,66 @@ pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
         ));
     }
     Ok(report)
+}
+
+/// `cdeq certify` on a graph checkpoint: W's LMI (and the graph condition), P > 0, the
+/// adjacency's symmetry and proven spectrum, the equilibrium's certified bound.
+fn graph(a: CertifyArgs, device: &Device) -> Result<Report> {
+    let r = contractive_deq_train::graph::run::certify(
+        &a.ck.checkpoint,
+        a.ck.data_dir.as_deref(),
+        device,
+        a.tol,
+    )?;
+    let mut t = String::new();
+    let _ = writeln!(t, "certificate        {}", r.certificate);
+    let _ = writeln!(
+        t,
+        "LMI max eigenvalue {:.3e} (relative; holds at <= {:.0e})",
+        r.lmi_relative, a.tol
+    );
+    if let Some(g) = r.graph_condition {
+        let _ = writeln!(
+            t,
+            "P - 4 (1 - c) Q    {g:.3e} (largest eigenvalue relative to ||P||; holds at <= {:.0e})",
+            a.tol
+        );
+    }
+    let _ = writeln!(t, "P min eigenvalue   {:.3e}", r.p_min_eigenvalue);
+    let _ = writeln!(
+        t,
+        "adjacency          {}, spectrum proven in [{:.6}, {:.6}], needed [{}, {}]",
+        if r.symmetric {
+            "symmetric"
+        } else {
+            "NOT symmetric"
+        },
+        r.spectrum.0,
+        r.spectrum.1,
+        r.spectrum_needed.0,
+        r.spectrum_needed.1
+    );
+    let _ = writeln!(
+        t,
+        "iteration          step {:.4}, factor {:.4}",
+        r.step, r.factor
+    );
+    let _ = writeln!(
+        t,
+        "equilibrium        {} iterations (a-priori bound {}), certified relative error {:.2e}",
+        r.iterations, r.apriori, r.error_bound
+    );
+    let _ = writeln!(
+        t,
+        "result             {}",
+        if r.certified { "certified" } else { "FAILED" }
+    );
+    for f in &r.failures {
+        let _ = writeln!(t, "  failed: {f}");
+    }
+    let mut rep = Report::new(t, &r)?.json(a.ck.json);
+    if !r.certified {
+        rep.failure = Some("the graph certificate does not hold".into());
+    }
+    Ok(rep)
 }

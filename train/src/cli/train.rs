@@ -7,7 +7,7 @@ use candle_core::Device;
 use clap::Args;
 use contractive_deq_train::checkpoint;
 use contractive_deq_train::config::TrainConfig;
-use contractive_deq_train::train;
+use contractive_deq_train::{graph, train};
 
 use super::Report;
 
@@ -57,6 +57,14 @@ pub struct TrainArgs {
 
 /// Trains (or resumes) and reports the run's summary.
 pub fn run(a: TrainArgs, device: &Device) -> Result<Report> {
+    let graph = match (&a.config, a.resume) {
+        (Some(p), _) => graph::config::is_graph_config(p)?,
+        (None, true) => graph::is_graph_checkpoint(&a.out.join("last")),
+        (None, false) => false,
+    };
+    if graph {
+        return run_graph(a, device);
+    }
     if a.resume && !a.set.is_empty() {
         bail!("--set with --resume: a resumed run keeps the config saved in its checkpoint (only --epochs may change)");
     }
@@ -107,4 +115,40 @@ pub fn run(a: TrainArgs, device: &Device) -> Result<Report> {
     };
     let state = train::train(cfg.clone(), &opts)?;
     Ok(Report::text(format!("{}\n", train::summary(&cfg, &state))).on_stderr())
+}
+
+/// `cdeq train` on a graph config: full-batch node classification.
+fn run_graph(a: TrainArgs, device: &Device) -> Result<Report> {
+    use graph::config::GraphTrainConfig;
+    if a.resume && !a.set.is_empty() {
+        bail!("--set with --resume: a resumed run keeps the config saved in its checkpoint (only --epochs may change)");
+    }
+    let mut cfg = match (&a.config, a.resume) {
+        (_, true) => graph::load(&a.out.join("last"), device, candle_core::DType::F32)?.config,
+        (Some(p), false) => GraphTrainConfig::load(p)?.with_overrides(&a.set)?,
+        (None, false) => bail!("--config is required (or --resume with --out of an existing run)"),
+    };
+    if let Some(e) = a.epochs {
+        cfg.train.epochs = e;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    cfg.validate()?;
+    let opts = train::TrainOptions {
+        out: a.out,
+        data_dir: a.data_dir,
+        resume: a.resume,
+        max_steps: a.max_steps,
+        plots: false,
+        force: a.force,
+        device: device.clone(),
+        backend: if a.tensor_ops {
+            contractive_deq::Backend::TensorOps
+        } else {
+            contractive_deq::Backend::Auto
+        },
+    };
+    let state = graph::run::train(cfg, &opts)?;
+    Ok(Report::text(format!("{}\n", graph::run::summary(&state))).on_stderr())
 }

@@ -1,0 +1,300 @@
+//! Graph runs: node classification with the contracting graph layer, full-batch. The same
+//! run folder, checkpoints (`last/`, `best/`, chosen on validation accuracy), `metrics.jsonl`
+//! records and reports as the image models; the commands detect a graph config or
+//! checkpoint by its `data.dataset` ([`config::is_graph_config`]).
+
+pub mod config;
+pub mod run;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor, D};
+use contractive_deq::graph::Adjacency;
+use contractive_deq::model::graph::GraphClassifier;
+use contractive_deq::SolveStats;
+use contractive_deq_datasets::graph::{chains, load_folder, random, ChainsConfig, Graph};
+use serde::Serialize;
+
+use config::{GraphDataset, GraphTrainConfig};
+
+/// A graph with its tensors.
+pub struct GraphData {
+    /// The graph as read.
+    pub graph: Graph,
+    /// Its normalized adjacency.
+    pub adjacency: Arc<Adjacency>,
+    /// Node features [nodes, features], f32.
+    pub features: Tensor,
+    /// Labels [nodes], u32.
+    pub labels: Tensor,
+    /// Training, validation and test node indices (u32).
+    pub train: Tensor,
+    /// Validation nodes.
+    pub validation: Tensor,
+    /// Test nodes.
+    pub test: Tensor,
+}
+
+/// Loads or generates the graph of `cfg` (`data_dir` for Planetoid and folder graphs).
+pub fn load_data(
+    cfg: &GraphTrainConfig,
+    data_dir: Option<&Path>,
+    device: &Device,
+) -> Result<GraphData> {
+    let d = &cfg.data;
+    let need_dir = || -> Result<&Path> {
+        data_dir.ok_or_else(|| {
+            anyhow::anyhow!(
+                "--data-dir is required for {:?} graphs (the folder that holds them)",
+                d.dataset
+            )
+        })
+    };
+    let graph = match d.dataset {
+        GraphDataset::Planetoid => {
+            let dir = need_dir()?;
+            let name = d.name.as_deref().unwrap_or("cora");
+            let file = format!("ind.{name}.graph");
+            let found = [dir.to_path_buf(), dir.join("raw")]
+                .into_iter()
+                .find(|p| p.join(&file).is_file());
+            match found {
+                Some(p) => contractive_deq_datasets::planetoid::load(&p, name)?,
+                None => bail!(
+                    "{}: no {file} here or in raw/ (the Planetoid raw files ind.{name}.*)",
+                    dir.display()
+                ),
+            }
+        }
+        GraphDataset::Chains => chains(&ChainsConfig {
+            length: d.length.unwrap_or(10),
+            seed: cfg.seed,
+            ..Default::default()
+        })?,
+        GraphDataset::Random => random(
+            d.nodes.unwrap_or(0),
+            d.degree.unwrap_or(0),
+            d.features.unwrap_or(0),
+            d.classes.unwrap_or(0),
+            cfg.seed,
+        )?,
+        GraphDataset::Folder => load_folder(need_dir()?)?,
+    };
+    if graph.train.is_empty() || graph.test.is_empty() {
+        bail!(
+            "the graph has {} training and {} test nodes: both must be at least 1",
+            graph.train.len(),
+            graph.test.len()
+        );
+    }
+    let n = graph.nodes();
+    let adjacency = Arc::new(Adjacency::from_edges(n, &graph.edges, d.normalization)?);
+    let mut feats = graph.features.clone();
+    if d.row_normalize {
+        for row in feats.chunks_mut(graph.num_features) {
+            let s: f32 = row.iter().sum();
+            if s != 0.0 {
+                row.iter_mut().for_each(|x| *x /= s);
+            }
+        }
+    }
+    let idx = |v: &[u32]| Tensor::from_slice(v, v.len(), device);
+    Ok(GraphData {
+        features: Tensor::from_vec(feats, (n, graph.num_features), device)?,
+        labels: idx(&graph.labels)?,
+        train: idx(&graph.train)?,
+        validation: idx(&graph.validation)?,
+        test: idx(&graph.test)?,
+        adjacency,
+        graph,
+    })
+}
+
+/// Loss and accuracy of one set of nodes.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct NodeScore {
+    /// Nodes.
+    pub nodes: usize,
+    /// Mean cross-entropy.
+    pub loss: f64,
+    /// Accuracy (fraction).
+    pub accuracy: f64,
+}
+
+/// Cross-entropy (on the graph) and correct count of `logits` at the nodes `idx`.
+pub fn score(logits: &Tensor, labels: &Tensor, idx: &Tensor) -> Result<(Tensor, NodeScore)> {
+    let n = idx.dims1()?;
+    if n == 0 {
+        bail!("a score over zero nodes");
+    }
+    let l = logits.index_select(idx, 0)?;
+    let y = labels.index_select(idx, 0)?;
+    let loss = candle_nn::loss::cross_entropy(&l, &y)?;
+    let correct = l
+        .argmax(D::Minus1)?
+        .eq(&y)?
+        .to_dtype(DType::F64)?
+        .sum_all()?
+        .to_scalar::<f64>()?;
+    let v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    Ok((
+        loss,
+        NodeScore {
+            nodes: n,
+            loss: v,
+            accuracy: correct / n as f64,
+        },
+    ))
+}
+
+/// An evaluation of a graph model (no dropout).
+#[derive(Debug, Clone, Serialize)]
+pub struct GraphEval {
+    /// Training nodes.
+    pub train: NodeScore,
+    /// Validation nodes (None when the split has none).
+    pub validation: Option<NodeScore>,
+    /// Test nodes.
+    pub test: NodeScore,
+    /// The solve: iterations, certified error bound, a-priori bound, status.
+    pub solve: SolveStats,
+}
+
+/// Evaluates `model` on `data`, warm-started from `x0`; returns the equilibrium too.
+pub fn evaluate(
+    model: &GraphClassifier,
+    data: &GraphData,
+    x0: Option<&Tensor>,
+) -> Result<(GraphEval, Tensor)> {
+    let out = model.forward_t(&data.features, &data.adjacency, None, x0)?;
+    let logits = out.logits.detach();
+    let (_, train) = score(&logits, &data.labels, &data.train)?;
+    let validation = if data.validation.dims1()? > 0 {
+        Some(score(&logits, &data.labels, &data.validation)?.1)
+    } else {
+        None
+    };
+    let (_, test) = score(&logits, &data.labels, &data.test)?;
+    Ok((
+        GraphEval {
+            train,
+            validation,
+            test,
+            solve: out.stats,
+        },
+        out.state,
+    ))
+}
+
+impl GraphEval {
+    /// The report of `cdeq eval`.
+    pub fn text(&self) -> String {
+        let s = &self.solve;
+        let mut t = format!(
+            "test accuracy      {:.2}% ({} nodes)\ntest loss          {:.4}\n",
+            100.0 * self.test.accuracy,
+            self.test.nodes,
+            self.test.loss
+        );
+        if let Some(v) = &self.validation {
+            t += &format!(
+                "validation         {:.2}% ({} nodes)\n",
+                100.0 * v.accuracy,
+                v.nodes
+            );
+        }
+        t += &format!(
+            "train              {:.2}% ({} nodes)\nequilibrium        {} ({} iterations, a-priori bound {}, certified relative error {:.2e})\n",
+            100.0 * self.train.accuracy,
+            self.train.nodes,
+            if s.converged_fraction() == 1.0 { "converged" } else { "NOT converged" },
+            s.max_steps(),
+            s.apriori_steps.first().copied().unwrap_or(f64::NAN),
+            s.error_bound.first().copied().unwrap_or(f64::NAN),
+        );
+        t
+    }
+}
+
+/// A graph checkpoint: its model, config and run state.
+pub struct LoadedGraph {
+    /// The variables.
+    pub varmap: candle_nn::VarMap,
+    /// The model.
+    pub model: GraphClassifier,
+    /// Its config.
+    pub config: GraphTrainConfig,
+    /// Its run state.
+    pub state: crate::checkpoint::RunState,
+}
+
+/// Builds the model of `cfg` (sizes filled in) in `dtype`.
+pub fn build(
+    cfg: &GraphTrainConfig,
+    device: &Device,
+    dtype: DType,
+) -> Result<(candle_nn::VarMap, GraphClassifier)> {
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, dtype, device);
+    let model = GraphClassifier::new(cfg.model.clone(), vb)?;
+    Ok((varmap, model))
+}
+
+/// Loads a graph checkpoint folder (or a run folder's best/) in `dtype`.
+pub fn load(path: &Path, device: &Device, dtype: DType) -> Result<LoadedGraph> {
+    let dir = crate::checkpoint::resolve(path);
+    for f in ["config.toml", "weights.safetensors", "state.json"] {
+        if !dir.join(f).is_file() {
+            bail!(
+                "checkpoint {} is incomplete or missing: no {f}",
+                dir.display()
+            );
+        }
+    }
+    let config = GraphTrainConfig::load(&dir.join("config.toml"))?;
+    let (mut varmap, model) = build(&config, device, DType::F32)?;
+    varmap
+        .load(dir.join("weights.safetensors"))
+        .with_context(|| {
+            format!(
+                "checkpoint {}: weights do not fit the model of its config",
+                dir.display()
+            )
+        })?;
+    let state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
+        .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
+    if dtype == DType::F32 {
+        return Ok(LoadedGraph {
+            varmap,
+            model,
+            config,
+            state,
+        });
+    }
+    let (vm, model) = build(&config, device, dtype)?;
+    for (name, var) in vm.data().lock().expect("VarMap lock").iter() {
+        let src = varmap
+            .data()
+            .lock()
+            .expect("VarMap lock")
+            .get(name)
+            .cloned();
+        if let Some(src) = src {
+            var.set(&src.as_tensor().to_dtype(dtype)?)?;
+        }
+    }
+    Ok(LoadedGraph {
+        varmap: vm,
+        model,
+        config,
+        state,
+    })
+}
+
+/// True when `path` (a checkpoint or run folder) holds a graph checkpoint.
+pub fn is_graph_checkpoint(path: &Path) -> bool {
+    let cfg = crate::checkpoint::resolve(path).join("config.toml");
+    config::is_graph_config(&cfg).unwrap_or(false)
+}

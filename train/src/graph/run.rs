@@ -1,0 +1,464 @@
+//! Training, certification and benchmarks of graph models.
+
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
+use contractive_deq::optim::{clip_scale, Optimizer};
+use contractive_deq::parameterization::{certificate_matrices, TimeDomain};
+use serde::Serialize;
+
+use super::config::GraphTrainConfig;
+use super::{build, evaluate, load_data, score, GraphData};
+use crate::checkpoint::{self, EpochRecord, RunState};
+use crate::train::{lock_run_folder, write_metrics, TrainOptions};
+
+/// Fills the model's sizes from the data (0 = the data's) and checks them against it.
+fn fit_to_data(cfg: &mut GraphTrainConfig, data: &GraphData) -> Result<()> {
+    let (f, c) = (data.graph.num_features, data.graph.classes);
+    for (field, v, want) in [
+        ("model.features", &mut cfg.model.features, f),
+        ("model.classes", &mut cfg.model.classes, c),
+    ] {
+        if *v == 0 {
+            *v = want;
+        } else if *v != want {
+            bail!("`{field}` is {v} but the graph has {want}");
+        }
+    }
+    cfg.model.validate().context("invalid value in [model]")?;
+    Ok(())
+}
+
+/// Trains (or resumes) a graph run; returns its final state.
+pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState> {
+    let _lock = lock_run_folder(&opts.out)?;
+    let last = opts.out.join("last");
+    let metrics = opts.out.join("metrics.jsonl");
+    if !opts.resume && (checkpoint::resolve(&last).join("state.json").exists() || metrics.exists())
+    {
+        if !opts.force {
+            bail!(
+                "{} holds another run (use --resume to continue it, or --force to start over)",
+                opts.out.display()
+            );
+        }
+        for d in ["last", "best"] {
+            let _ = std::fs::remove_dir_all(opts.out.join(d));
+        }
+        let _ = std::fs::remove_file(&metrics);
+    }
+    let device = &opts.device;
+    let data = load_data(&cfg, opts.data_dir.as_deref(), device)?;
+    fit_to_data(&mut cfg, &data)?;
+    cfg.model.backend = opts.backend;
+    let (varmap, model) = build(&cfg, device, DType::F32)?;
+    let mut opt =
+        Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?.with_backend(opts.backend);
+    let parameters: usize = opt.vars().iter().map(|(_, v)| v.elem_count()).sum();
+    let mut state = if opts.resume {
+        let dir = checkpoint::resolve(&last);
+        let loaded = super::load(&dir, device, DType::F32)?;
+        for (name, var) in varmap.data().lock().expect("VarMap lock").iter() {
+            let src = loaded
+                .varmap
+                .data()
+                .lock()
+                .expect("VarMap lock")
+                .get(name)
+                .cloned();
+            match src {
+                Some(src) => var.set(src.as_tensor())?,
+                None => bail!("checkpoint {}: no weights for {name}", dir.display()),
+            }
+        }
+        opt.load_state_exact(
+            &checkpoint::load_optimizer(&dir, device)?,
+            loaded.state.step,
+        )?;
+        loaded.state
+    } else {
+        RunState {
+            epoch: 0,
+            batch: 0,
+            step: 0,
+            best_accuracy: f64::NEG_INFINITY,
+            best_epoch: 0,
+            best_ema: None,
+            elapsed_seconds: 0.0,
+            history: vec![],
+            partial: None,
+            parameters,
+            classes: (0..data.graph.classes).map(|c| c.to_string()).collect(),
+        }
+    };
+    let config_toml = cfg.to_toml()?;
+    let base_lr = cfg.optimizer.lr();
+    let total = cfg.train.epochs;
+    let (mut x_train, mut x_eval): (Option<Tensor>, Option<Tensor>) = (None, None);
+    let has_validation = data.validation.dims1()? > 0;
+    while state.epoch < total {
+        if opts.max_steps.is_some_and(|m| state.step >= m) {
+            break;
+        }
+        let epoch = state.epoch;
+        let t0 = Instant::now();
+        let lr = cfg.schedule.lr(base_lr, epoch, epoch, total);
+        let seed = cfg.seed.wrapping_mul(0x9e37_79b9).wrapping_add(state.step);
+        let out = model.forward_t(
+            &data.features,
+            &data.adjacency,
+            Some(seed),
+            x_train.as_ref(),
+        )?;
+        let (loss, train_score) = score(&out.logits, &data.labels, &data.train)?;
+        if !train_score.loss.is_finite() {
+            bail!("epoch {}: the loss is {}", epoch + 1, train_score.loss);
+        }
+        let grads = loss.backward()?;
+        let norm = opt.grad_norm(&grads)?;
+        if !norm.is_finite() {
+            bail!("epoch {}: the gradient norm is {norm}", epoch + 1);
+        }
+        opt.step(&grads, lr, clip_scale(norm, cfg.train.grad_clip))?;
+        let train_stats = out.stats;
+        if cfg.train.warm_start {
+            x_train = Some(out.state);
+        }
+        let seconds = t0.elapsed().as_secs_f64();
+        let (ev, xe) = evaluate(&model, &data, x_eval.as_ref())?;
+        if cfg.train.warm_start {
+            x_eval = Some(xe);
+        }
+        state.epoch += 1;
+        state.step += 1;
+        state.elapsed_seconds += t0.elapsed().as_secs_f64();
+        let rec = EpochRecord {
+            epoch: state.epoch,
+            train_loss: train_score.loss,
+            train_accuracy: train_score.accuracy,
+            validation_loss: ev.validation.map(|v| v.loss),
+            validation_accuracy: ev.validation.map(|v| v.accuracy),
+            ema_validation_accuracy: None,
+            ema_test_accuracy: None,
+            test_loss: ev.test.loss,
+            test_accuracy: ev.test.accuracy,
+            lr,
+            epoch_seconds: seconds,
+            elapsed_seconds: state.elapsed_seconds,
+            train_mean_steps: train_stats.mean_steps(),
+            train_converged: train_stats.converged_fraction(),
+            test_mean_steps: ev.solve.mean_steps(),
+            test_converged: ev.solve.converged_fraction(),
+            train_images_per_s: data.graph.nodes() as f64 / seconds,
+            train_fallbacks: 0.0,
+        };
+        // Best on validation accuracy (ties: the lower validation loss), or on test
+        // accuracy when the split has no validation nodes.
+        let (sel, sel_loss) = match ev.validation {
+            Some(v) => (v.accuracy, v.loss),
+            None => (ev.test.accuracy, ev.test.loss),
+        };
+        let best_loss = state
+            .history
+            .get(state.best_epoch.wrapping_sub(1))
+            .map(|r| {
+                if has_validation {
+                    r.validation_loss.unwrap_or(f64::INFINITY)
+                } else {
+                    r.test_loss
+                }
+            })
+            .unwrap_or(f64::INFINITY);
+        let better =
+            sel > state.best_accuracy || (sel == state.best_accuracy && sel_loss < best_loss);
+        state.history.push(rec);
+        if better {
+            state.best_accuracy = sel;
+            state.best_epoch = state.epoch;
+            checkpoint::save_with(
+                &opts.out.join("best"),
+                &varmap,
+                &opt.state()?,
+                &config_toml,
+                &state,
+                None,
+            )?;
+        }
+        checkpoint::save_with(&last, &varmap, &opt.state()?, &config_toml, &state, None)?;
+        write_metrics(&opts.out, &state.history)?;
+        let r = state.history.last().expect("pushed");
+        eprintln!(
+            "epoch {}/{total}: loss {:.4} train {:.2}% val {} test {:.2}% | solve {} it (bound {:.0}), certified error {:.1e} | {:.2}s",
+            r.epoch,
+            r.train_loss,
+            100.0 * r.train_accuracy,
+            r.validation_accuracy.map_or("-".into(), |v| format!("{:.2}%", 100.0 * v)),
+            100.0 * r.test_accuracy,
+            train_stats.max_steps(),
+            train_stats.apriori_steps.first().copied().unwrap_or(f64::NAN),
+            train_stats.error_bound.first().copied().unwrap_or(f64::NAN),
+            seconds
+        );
+    }
+    Ok(state)
+}
+
+/// The run's summary line.
+pub fn summary(state: &RunState) -> String {
+    let best = state.history.get(state.best_epoch.wrapping_sub(1));
+    let last = state.history.last();
+    match (best, last) {
+        (Some(b), Some(l)) => format!(
+            "{} epochs: best validation epoch {} (validation {}, test {:.2}%), final test {:.2}%, equilibria converged {:.0}% of epochs",
+            state.epoch,
+            b.epoch,
+            b.validation_accuracy.map_or("-".into(), |v| format!("{:.2}%", 100.0 * v)),
+            100.0 * b.test_accuracy,
+            100.0 * l.test_accuracy,
+            100.0 * state.history.iter().filter(|r| r.train_converged == 1.0 && r.test_converged == 1.0).count() as f64
+                / state.history.len() as f64
+        ),
+        _ => "no epoch completed".into(),
+    }
+}
+
+/// What `cdeq certify` found on a graph checkpoint.
+#[derive(Debug, Clone, Serialize)]
+pub struct GraphCertificate {
+    /// The LMI checked on W (fr_disc_mone with rho, or fr_cts_mone with c).
+    pub certificate: String,
+    /// Its largest eigenvalue relative to the LMI's norm (<= tol: holds).
+    pub lmi_relative: f64,
+    /// Continuous time: the largest eigenvalue of P - 4 (1 - c) Q relative to ||P|| (<= tol).
+    pub graph_condition: Option<f64>,
+    /// Smallest eigenvalue of P.
+    pub p_min_eigenvalue: f64,
+    /// The adjacency is symmetric as stored.
+    pub symmetric: bool,
+    /// The proven interval of A's spectrum, and the one the certificate needs.
+    pub spectrum: (f64, f64),
+    /// The interval the theorem needs.
+    pub spectrum_needed: (f64, f64),
+    /// The contraction factor (discrete) or the certified factor of the damped step.
+    pub factor: f64,
+    /// The step of the certified iteration.
+    pub step: f64,
+    /// The equilibrium's certified relative error (NaN when the adjacency is not covered
+    /// and nothing was solved).
+    pub error_bound: f64,
+    /// Iterations.
+    pub iterations: usize,
+    /// The a-priori bound on them.
+    pub apriori: f64,
+    /// Every check held.
+    pub certified: bool,
+    /// What failed, in words.
+    pub failures: Vec<String>,
+}
+
+/// Checks a graph checkpoint's certificate in f64: the LMI of W with the parameterization's
+/// P and Q, the graph condition (continuous time), P > 0, A's symmetry and proven spectrum,
+/// and solves the equilibrium with its certified bound.
+pub fn certify(
+    path: &std::path::Path,
+    data_dir: Option<&std::path::Path>,
+    device: &Device,
+    tol: f64,
+) -> Result<GraphCertificate> {
+    let l = super::load(path, device, DType::F64)?;
+    let data = load_data(&l.config, data_dir, device)?;
+    let data = GraphData {
+        features: data.features.to_dtype(DType::F64)?,
+        ..data
+    };
+    let deq = l.model.deq();
+    let param = deq.config().param;
+    let syn = deq.synaptic()?;
+    let (w, p, q) = certificate_matrices(&syn, 0)?;
+    let m = q.len();
+    let (cert, label) = match param.time {
+        TimeDomain::Discrete => (
+            Certificate {
+                model: Model::FiringRate,
+                nonlinearity: Nonlinearity::Mone,
+                time: Time::Discrete { rho: param.rho },
+            },
+            format!("fr_disc_mone, rho = {}", param.rho),
+        ),
+        TimeDomain::Continuous => (
+            Certificate::s_contraction(param.c),
+            format!("fr_cts_mone, c = {}, with P <= 4 (1 - c) Q", param.c),
+        ),
+    };
+    let wr = faer::MatRef::from_row_major_slice(&w, m, m);
+    let pr = faer::MatRef::from_row_major_slice(&p, m, m);
+    let report = cert.evaluate(wr, pr, &q)?;
+    let p_eig = pr
+        .self_adjoint_eigenvalues(faer::Side::Lower)
+        .map_err(|e| anyhow::anyhow!("eigenvalues of P: {e:?}"))?;
+    let p_min = p_eig.iter().cloned().fold(f64::INFINITY, f64::min);
+    let p_max = p_eig.iter().cloned().fold(0.0, f64::max);
+    let graph_condition = match param.time {
+        TimeDomain::Continuous => {
+            let g = faer::Mat::<f64>::from_fn(m, m, |i, j| {
+                p[i * m + j]
+                    - if i == j {
+                        4.0 * (1.0 - param.c) * q[i]
+                    } else {
+                        0.0
+                    }
+            });
+            let e = g
+                .self_adjoint_eigenvalues(faer::Side::Lower)
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            Some(e.iter().cloned().fold(f64::NEG_INFINITY, f64::max) / p_max.max(1e-300))
+        }
+        TimeDomain::Discrete => None,
+    };
+    let spectrum = data.adjacency.spectrum_bounds();
+    let needed = deq.config().spectrum_needed();
+    let symmetric = data.adjacency.is_symmetric();
+    let graph_ok = symmetric && spectrum.0 >= needed.0 - 1e-9 && spectrum.1 <= needed.1 + 1e-9;
+    let c = contractive_deq::layers::deq::contraction(&syn, &param)?;
+    // The iteration is only certified on an adjacency the theorem covers: solve there.
+    let solve = if graph_ok {
+        Some(evaluate(&l.model, &data, None)?.0.solve)
+    } else {
+        None
+    };
+    let mut failures = Vec::new();
+    if !report.certified(tol) {
+        failures.push(format!(
+            "the LMI's largest relative eigenvalue {:.3e} exceeds {tol:.0e}",
+            report.relative()
+        ));
+    }
+    if let Some(g) = graph_condition.filter(|&g| g > tol) {
+        failures.push(format!(
+            "P - 4 (1 - c) Q has the eigenvalue {g:.3e} > {tol:.0e} (relative)"
+        ));
+    }
+    if !(p_min > 0.0) {
+        failures.push(format!(
+            "P is not positive definite (smallest eigenvalue {p_min:.3e})"
+        ));
+    }
+    if !symmetric {
+        failures.push("the adjacency is not symmetric".into());
+    }
+    if !(spectrum.0 >= needed.0 - 1e-9 && spectrum.1 <= needed.1 + 1e-9) {
+        failures.push(format!(
+            "A's spectrum is only known to lie in [{:.6}, {:.6}], outside the [{}, {}] the certificate needs",
+            spectrum.0, spectrum.1, needed.0, needed.1
+        ));
+    }
+    if let Some(s) = solve.as_ref().filter(|s| s.converged_fraction() < 1.0) {
+        failures.push(format!(
+            "the equilibrium did not reach the certified tolerance in {} iterations (a-priori bound {})",
+            s.steps[0], s.apriori_steps[0]
+        ));
+    }
+    let certified = failures.is_empty();
+    Ok(GraphCertificate {
+        certificate: label,
+        lmi_relative: report.relative(),
+        graph_condition,
+        p_min_eigenvalue: p_min,
+        symmetric,
+        spectrum,
+        spectrum_needed: needed,
+        factor: c.factor[0],
+        step: c.step[0],
+        error_bound: solve.as_ref().map_or(f64::NAN, |s| s.error_bound[0]),
+        iterations: solve.as_ref().map_or(0, |s| s.steps[0]),
+        apriori: solve.as_ref().map_or(f64::NAN, |s| s.apriori_steps[0]),
+        certified,
+        failures,
+    })
+}
+
+/// One measured graph benchmark.
+#[derive(Debug, Clone, Serialize)]
+pub struct GraphBench {
+    /// Nodes.
+    pub nodes: usize,
+    /// Stored adjacency entries (both directions and the diagonal).
+    pub nnz: usize,
+    /// State size per node.
+    pub m: usize,
+    /// Seconds of one equilibrium solve from zero (median).
+    pub solve_seconds: f64,
+    /// Its iterations.
+    pub solve_iterations: usize,
+    /// Seconds of one training step: forward solve, loss, backward (the certified adjoint
+    /// solve), update (median).
+    pub step_seconds: f64,
+    /// Forward iterations of the step (with dropout, from zero).
+    pub step_forward_iterations: usize,
+    /// Peak resident memory of the process, bytes (Linux; 0 elsewhere).
+    pub peak_rss_bytes: u64,
+    /// Bytes the dense (I - a A (x) W) of Peaceman-Rachford would take in f32.
+    pub dense_resolvent_bytes: f64,
+}
+
+/// Peak resident set size (VmHWM) on Linux.
+pub fn peak_rss() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<u64>().ok())
+            })
+        })
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// Times the solve and a training step of the graph model of `cfg` (seeded initialization),
+/// the median of `runs`.
+pub fn bench(
+    mut cfg: GraphTrainConfig,
+    data_dir: Option<&std::path::Path>,
+    runs: usize,
+    device: &Device,
+) -> Result<GraphBench> {
+    let data = load_data(&cfg, data_dir, device)?;
+    fit_to_data(&mut cfg, &data)?;
+    let (varmap, model) = build(&cfg, device, DType::F32)?;
+    let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mut solve_t, mut step_t) = (Vec::new(), Vec::new());
+    let (mut iters, mut step_iters) = (0, 0);
+    for run in 0..runs.max(1) {
+        let t = Instant::now();
+        let (ev, _) = evaluate(&model, &data, None)?;
+        solve_t.push(t.elapsed().as_secs_f64());
+        iters = ev.solve.steps[0];
+        let t = Instant::now();
+        let out = model.forward_t(&data.features, &data.adjacency, Some(run as u64), None)?;
+        let (loss, _) = score(&out.logits, &data.labels, &data.train)?;
+        let grads = loss.backward()?;
+        opt.step(&grads, cfg.optimizer.lr(), 1.0)?;
+        step_t.push(t.elapsed().as_secs_f64());
+        step_iters = out.stats.steps[0];
+    }
+    let n = data.graph.nodes() as f64;
+    let m = cfg.model.deq.m as f64;
+    Ok(GraphBench {
+        nodes: data.graph.nodes(),
+        nnz: data.adjacency.nnz(),
+        m: cfg.model.deq.m,
+        solve_seconds: median(solve_t),
+        solve_iterations: iters,
+        step_seconds: median(step_t),
+        step_forward_iterations: step_iters,
+        peak_rss_bytes: peak_rss(),
+        dense_resolvent_bytes: (n * m).powi(2) * 4.0,
+    })
+}

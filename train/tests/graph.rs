@@ -1,0 +1,240 @@
+//! `cdeq` on graph configs end to end: train, resume, eval, certify (and its failure), bench,
+//! JSON output, errors that name the file or field. Chains need no data; Cora is read from
+//! the shared data where it is and skipped with a line otherwise.
+
+mod common;
+
+use std::io::Write as _;
+
+use common::{cdeq, root, s, stderr};
+
+fn quick() -> std::path::PathBuf {
+    root().join("train/configs/chains-quick.toml")
+}
+
+#[test]
+fn a_graph_run_trains_resumes_evaluates_and_certifies() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&out),
+        "--epochs",
+        "12",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("epoch 12/12") && err.contains("best validation epoch"),
+        "{err}"
+    );
+    let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 12);
+    let rec: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    assert_eq!(rec["train_converged"], 1.0);
+    assert!(rec["validation_accuracy"].is_number() && rec["test_accuracy"].is_number());
+
+    // Resume to 20 epochs: the history continues.
+    let o = cdeq(&["train", "--resume", "--out", s(&out), "--epochs", "20"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 20);
+    assert!(stderr(&o).contains("epoch 13/20"), "{}", stderr(&o));
+
+    let o = cdeq(&["eval", "--checkpoint", s(&out), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["test"]["nodes"], 200);
+    assert_eq!(v["solve"]["status"][0], "converged");
+    let bound = v["solve"]["error_bound"][0].as_f64().unwrap();
+    assert!(bound <= 1e-4, "certified error {bound}");
+
+    let o = cdeq(&["certify", "--checkpoint", s(&out)]);
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{text}{}", stderr(&o));
+    assert!(
+        text.contains("fr_disc_mone") && text.contains("result             certified"),
+        "{text}"
+    );
+
+    // A certificate that cannot hold fails the command: a continuous-time model (which
+    // needs A's spectrum in [0, 1]) checked on the GCN normalization of its graph.
+    // (Its certified step is small: the iteration budget is raised to its a-priori bound.)
+    let cts = dir.path().join("cts");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&cts),
+        "--epochs",
+        "3",
+        "--set",
+        "model.deq.param.time=\"continuous\"",
+        "--set",
+        "model.deq.param.c=0.1",
+        "--set",
+        "data.normalization=\"shifted\"",
+        "--set",
+        "model.deq.solver.max_iter=40000",
+        "--set",
+        "model.deq.adjoint.max_iter=40000",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cdeq(&["certify", "--checkpoint", s(&cts)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("P <= 4 (1 - c) Q"));
+    let cfg_path = cts.join("best/config.toml");
+    let text = std::fs::read_to_string(&cfg_path).unwrap();
+    assert!(text.contains("normalization = \"shifted\""));
+    std::fs::write(
+        &cfg_path,
+        text.replace("normalization = \"shifted\"", "normalization = \"gcn\""),
+    )
+    .unwrap();
+    let o = cdeq(&["certify", "--checkpoint", s(&cts)]);
+    assert!(
+        !o.status.success(),
+        "a spectrum outside [0, 1] passed certify"
+    );
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("outside the [0, 1] the certificate needs"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert!(stderr(&o).contains("does not hold"), "{}", stderr(&o));
+
+    let o = cdeq(&["bench", "--config", s(&quick()), "--runs", "1", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["nodes"], 400);
+    assert!(v["solve_seconds"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn graph_configs_are_checked_and_errors_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    let text = std::fs::read_to_string(quick()).unwrap();
+    std::fs::write(&bad, text.replace("length = 10", "length = 10\nlenght = 3")).unwrap();
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&bad),
+        "--out",
+        s(&dir.path().join("r")),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("bad.toml") && stderr(&o).contains("lenght"),
+        "{}",
+        stderr(&o)
+    );
+
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&dir.path().join("r")),
+        "--set",
+        "model.deq.param.rho=1.5",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("rho"), "{}", stderr(&o));
+
+    // A continuous-time model on the GCN normalization: the spectrum it needs is named.
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&dir.path().join("r2")),
+        "--set",
+        "model.deq.param.time=\"continuous\"",
+        "--set",
+        "model.deq.param.c=0.1",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("shifted"), "{}", stderr(&o));
+    // With the shifted normalization it trains.
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&dir.path().join("r3")),
+        "--epochs",
+        "3",
+        "--set",
+        "model.deq.param.time=\"continuous\"",
+        "--set",
+        "model.deq.param.c=0.1",
+        "--set",
+        "data.normalization=\"shifted\"",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&root().join("train/configs/cora.toml")),
+        "--out",
+        s(&dir.path().join("r4")),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--data-dir"), "{}", stderr(&o));
+}
+
+#[test]
+fn cora_trains_from_the_raw_planetoid_files() {
+    let dir = std::env::var_os("CDEQ_SHARED_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("planetoid");
+    if !dir.join("raw/ind.cora.graph").is_file() {
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipped: cora_trains_from_the_raw_planetoid_files needs {}",
+            dir.display()
+        );
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("cora");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&root().join("train/configs/cora-quick.toml")),
+        "--data-dir",
+        s(&dir),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&out),
+        "--data-dir",
+        s(&dir),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (
+            v["train"]["nodes"].as_u64(),
+            v["validation"]["nodes"].as_u64(),
+            v["test"]["nodes"].as_u64()
+        ),
+        (Some(140), Some(500), Some(1000))
+    );
+    // The quick config's epochs reach well above chance (1/7).
+    assert!(v["test"]["accuracy"].as_f64().unwrap() > 0.6, "{v}");
+    let o = cdeq(&["certify", "--checkpoint", s(&out), "--data-dir", s(&dir)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+}
