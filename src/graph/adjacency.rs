@@ -97,32 +97,33 @@ impl Adjacency {
         for &(u, _) in &pairs {
             degree[u as usize] += 1.0;
         }
-        let mut triplets = Vec::with_capacity(pairs.len() + nodes);
-        let scale: Vec<f64>;
-        match normalization {
-            Normalization::Gcn => {
-                let inv: Vec<f64> = degree.iter().map(|d| 1.0 / (d + 1.0).sqrt()).collect();
-                for &(u, v) in &pairs {
-                    triplets.push(Triplet::new(u, v, inv[u as usize] * inv[v as usize]));
-                }
-                for i in 0..nodes {
-                    triplets.push(Triplet::new(i as u32, i as u32, inv[i] * inv[i]));
-                }
-                scale = degree.iter().map(|d| (d + 1.0).sqrt()).collect();
-            }
-            Normalization::Shifted => {
-                let inv: Vec<f64> = degree
+        // Per normalization: the factor of the edge entries, the per-node inverse square
+        // roots they use, and the similarity s of the spectral bound (module docs).
+        let (factor, inv, scale): (f64, Vec<f64>, Vec<f64>) = match normalization {
+            Normalization::Gcn => (
+                1.0,
+                degree.iter().map(|d| 1.0 / (d + 1.0).sqrt()).collect(),
+                degree.iter().map(|d| (d + 1.0).sqrt()).collect(),
+            ),
+            Normalization::Shifted => (
+                0.5,
+                degree
                     .iter()
                     .map(|&d| if d > 0.0 { 1.0 / d.sqrt() } else { 0.0 })
-                    .collect();
-                for &(u, v) in &pairs {
-                    triplets.push(Triplet::new(u, v, 0.5 * inv[u as usize] * inv[v as usize]));
-                }
-                for i in 0..nodes {
-                    triplets.push(Triplet::new(i as u32, i as u32, 0.5));
-                }
-                scale = degree.iter().map(|&d| d.max(1.0).sqrt()).collect();
-            }
+                    .collect(),
+                degree.iter().map(|&d| d.max(1.0).sqrt()).collect(),
+            ),
+        };
+        let mut triplets = Vec::with_capacity(pairs.len() + nodes);
+        for &(u, v) in &pairs {
+            triplets.push(Triplet::new(u, v, factor * inv[u as usize] * inv[v as usize]));
+        }
+        for (i, &x) in inv.iter().enumerate() {
+            let diagonal = match normalization {
+                Normalization::Gcn => x * x, // the self loop of Ã + I
+                Normalization::Shifted => 0.5,
+            };
+            triplets.push(Triplet::new(i as u32, i as u32, diagonal));
         }
         let matrix = SparseRowMat::try_new_from_triplets(nodes, nodes, &triplets)
             .map_err(|e| Error::LinAlg(format!("building the sparse adjacency: {e:?}")))?;

@@ -132,8 +132,10 @@ fn graph(a: BenchArgs, path: &std::path::Path, device: &Device) -> Result<Report
     );
     let _ = writeln!(
         t,
-        "solve              {:.3} s ({} iterations)",
-        r.solve_seconds, r.solve_iterations
+        "solve              {:.3} s ({} iterations, {:.4} s each)",
+        r.solve_seconds,
+        r.solve_iterations,
+        r.solve_seconds / r.solve_iterations.max(1) as f64
     );
     let _ = writeln!(
         t,

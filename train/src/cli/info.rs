@@ -24,6 +24,19 @@ pub struct InfoArgs {
 
 /// Prints the architecture and parameter count.
 pub fn run(a: InfoArgs, device: &Device) -> Result<Report> {
+    use contractive_deq_train::graph;
+    let graph_cfg = match (&a.config, &a.checkpoint) {
+        (Some(p), _) if graph::config::is_graph_config(p)? => {
+            Some(graph::config::GraphTrainConfig::load(p)?)
+        }
+        (None, Some(c)) if graph::is_graph_checkpoint(c) => {
+            Some(graph::load(c, device, candle_core::DType::F32)?.config)
+        }
+        _ => None,
+    };
+    if let Some(cfg) = graph_cfg {
+        return graph_info(&cfg, device);
+    }
     let mut t = String::new();
     let cfg = match (a.config, a.checkpoint) {
         (Some(p), _) => TrainConfig::load(&p)?,
@@ -54,5 +67,39 @@ pub fn run(a: InfoArgs, device: &Device) -> Result<Report> {
         let _ = writeln!(t, "  {k:<14} {v:>8}");
     }
     let _ = writeln!(t, "parameters: {total}");
+    Ok(Report::text(t))
+}
+
+/// `cdeq info` of a graph config (sizes not yet filled from the data are reported as such).
+fn graph_info(
+    cfg: &contractive_deq_train::graph::config::GraphTrainConfig,
+    device: &Device,
+) -> Result<Report> {
+    let m = &cfg.model;
+    let mut t = String::new();
+    let _ = writeln!(t, "model: encoder {} -> {:?} -> {} (dropout {}) -> contracting graph layer (m = {}, {:?} time, {}) -> linear {} -> {}",
+        if m.features == 0 { "features of the data".to_string() } else { m.features.to_string() },
+        m.hidden, m.deq.m, m.dropout, m.deq.m, m.deq.param.time, m.deq.activation.name(), m.deq.m,
+        if m.classes == 0 { "classes of the data".to_string() } else { m.classes.to_string() });
+    let _ = writeln!(
+        t,
+        "parameterization: rho = {}, c = {}; adjacency {:?}",
+        m.deq.param.rho, m.deq.param.c, cfg.data.normalization
+    );
+    let _ = writeln!(
+        t,
+        "solver: certified forward iteration, tol {:e}, max_iter {}; adjoint tol {:e}",
+        m.deq.solver.tol, m.deq.solver.max_iter, m.deq.adjoint.tol
+    );
+    if m.features > 0 && m.classes > 0 {
+        let (vm, _) = contractive_deq_train::graph::build(cfg, device, candle_core::DType::F32)?;
+        let _ = writeln!(
+            t,
+            "parameters: {}",
+            contractive_deq::model::parameter_count(&vm)
+        );
+    } else {
+        let _ = writeln!(t, "parameters: known once the data fills in the sizes (`cdeq info --checkpoint` of a run)");
+    }
     Ok(Report::text(t))
 }

@@ -26,6 +26,9 @@ pub struct PredictArgs {
 
 /// Classifies image files.
 pub fn run(a: PredictArgs, device: &Device) -> Result<Report> {
+    if contractive_deq_train::graph::is_graph_checkpoint(&a.checkpoint) {
+        anyhow::bail!("{}: a graph checkpoint classifies the nodes of its graph (`cdeq eval`), not image files", a.checkpoint.display());
+    }
     let l = checkpoint::load(&a.checkpoint, device)?;
     let classes = if l.state.classes.is_empty() {
         (0..l.config.model.classes).map(|i| i.to_string()).collect()

@@ -40,6 +40,12 @@ pub struct SolversArgs {
 
 /// Every forward solver and both backward modes on the same model.
 pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
+    if a.checkpoint
+        .as_deref()
+        .is_some_and(contractive_deq_train::graph::is_graph_checkpoint)
+    {
+        anyhow::bail!("graph models have one solver, certified forward iteration: `cdeq eval` reports it and `cdeq bench` times it");
+    }
     let (varmap, mut model, cfg) = match (&a.checkpoint, &a.config) {
         (Some(ck), _) => {
             let l = checkpoint::load(ck, device)?;

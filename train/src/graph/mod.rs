@@ -206,10 +206,10 @@ impl GraphEval {
             );
         }
         t += &format!(
-            "train              {:.2}% ({} nodes)\nequilibrium        {} ({} iterations, a-priori bound {}, certified relative error {:.2e})\n",
+            "train              {:.2}% ({} nodes)\nconverged          {:.0}% of the equilibria (one solve for the whole graph; {} iterations, a-priori bound {}, certified relative error {:.2e})\n",
             100.0 * self.train.accuracy,
             self.train.nodes,
-            if s.converged_fraction() == 1.0 { "converged" } else { "NOT converged" },
+            100.0 * s.converged_fraction(),
             s.max_steps(),
             s.apriori_steps.first().copied().unwrap_or(f64::NAN),
             s.error_bound.first().copied().unwrap_or(f64::NAN),
