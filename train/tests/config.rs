@@ -4,8 +4,17 @@
 use std::path::PathBuf;
 
 use contractive_deq_train::config::TrainConfig;
+use contractive_deq_train::graph::config::{is_graph_config, GraphTrainConfig};
 
+/// The image configs (the graph configs are checked by `graph_configs_round_trip`).
 fn configs() -> Vec<PathBuf> {
+    all_configs()
+        .into_iter()
+        .filter(|p| !is_graph_config(p).unwrap())
+        .collect()
+}
+
+fn all_configs() -> Vec<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs");
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
         .unwrap()
@@ -28,6 +37,23 @@ fn shipped_configs_round_trip() {
         unbounded.model.deq.param.r_max = f64::INFINITY;
         let back = TrainConfig::from_toml(&unbounded.to_toml().unwrap(), "round trip").unwrap();
         assert_eq!(back.model.deq.param.r_max, f64::INFINITY);
+    }
+}
+
+#[test]
+fn graph_configs_round_trip() {
+    let graphs: Vec<PathBuf> = all_configs()
+        .into_iter()
+        .filter(|p| is_graph_config(p).unwrap())
+        .collect();
+    assert!(graphs.len() >= 5, "{graphs:?}");
+    for p in graphs {
+        let cfg = GraphTrainConfig::load(&p).unwrap();
+        let again = GraphTrainConfig::from_toml(&cfg.to_toml().unwrap(), "round trip").unwrap();
+        assert_eq!(cfg, again, "{}", p.display());
+        // An image loader names the problem instead of misreading a graph config.
+        let e = TrainConfig::load(&p).unwrap_err().to_string();
+        assert!(e.contains(&p.display().to_string()), "{e}");
     }
 }
 
