@@ -12,6 +12,10 @@
 //! - [`solver::certified`]: certified forward iteration, with a proven error bound.
 //! - [`implicit`]: the implicit-gradient op (adjoint solve: direct, iterative or certified).
 //! - [`layers`], [`model`]: candle-nn style layers and the reference image classifier.
+//! - [`graph`]: the contracting graph layer's pieces (sparse adjacency, certified graph
+//!   iteration, implicit gradient).
+//! - [`lipschitz`], [`sdp`]: per-sample Lipschitz bounds of the equilibrium map, and the
+//!   small SDP solver they use.
 //! - [`optim`]: optimizers with saveable state, schedules, weight averaging.
 //! - [`Backend`]: the one switch between the CPU kernels (crate-private) and candle's
 //!   tensor ops, which every path obeys.
@@ -28,10 +32,12 @@ pub mod graph;
 pub mod implicit;
 pub mod layers;
 pub mod linalg;
+pub mod lipschitz;
 pub mod model;
 pub mod optim;
 pub mod parameterization;
 pub mod profile;
+pub mod sdp;
 pub mod solver;
 pub mod threads;
 

@@ -116,7 +116,11 @@ impl Adjacency {
         };
         let mut triplets = Vec::with_capacity(pairs.len() + nodes);
         for &(u, v) in &pairs {
-            triplets.push(Triplet::new(u, v, factor * inv[u as usize] * inv[v as usize]));
+            triplets.push(Triplet::new(
+                u,
+                v,
+                factor * inv[u as usize] * inv[v as usize],
+            ));
         }
         for (i, &x) in inv.iter().enumerate() {
             let diagonal = match normalization {

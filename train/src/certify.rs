@@ -66,6 +66,25 @@ pub struct CertifyReport {
     pub solver_steps: Summary,
     /// The tolerance on the relative eigenvalue.
     pub tolerance: f64,
+    /// Lipschitz bounds of each sample's equilibrium map b -> x*(b) (with `--lipschitz`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lipschitz: Option<LipschitzSummary>,
+}
+
+/// Per-sample Lipschitz bounds of the equilibrium map ([`contractive_deq::lipschitz`]).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct LipschitzSummary {
+    /// From the contraction certificate.
+    pub contraction: Summary,
+    /// From Lyapunov diagonal stability (the paper's Proposition), over the samples that
+    /// have one.
+    pub diagonal_stability: Summary,
+    /// Samples where W - I is diagonally stable.
+    pub diagonally_stable: usize,
+    /// The smaller of the two, per sample.
+    pub bound: Summary,
+    /// Wall-clock seconds per sample for both (samples of a batch in parallel).
+    pub seconds_per_sample: f64,
 }
 
 /// Checks up to `limit` test samples; `model_dtype` is the dtype of the model's weights (the
@@ -77,6 +96,7 @@ pub fn certify(
     model_dtype: candle_core::DType,
     limit: usize,
     tol: f64,
+    lipschitz: bool,
 ) -> Result<CertifyReport> {
     let param = model.deq().config().param;
 
@@ -95,6 +115,8 @@ pub fn certify(
     let (mut eig, mut rates, mut steps, mut pcond) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut failures = 0;
+    let (mut l_con, mut l_lds, mut l_min) = (Vec::new(), Vec::new(), Vec::new());
+    let mut l_seconds = 0.0;
     'outer: for batch in batcher.epoch(0, 0, device) {
         let batch = batch?;
         if eig.len() >= limit {
@@ -103,8 +125,19 @@ pub fn certify(
         let images = batch.images.to_dtype(model_dtype)?;
         let out = model.forward_with_stats(&images, Mode::Eval)?;
         let (syn, _) = model.deq().synaptic(&out.features)?;
+        let contraction = if lipschitz {
+            Some(contractive_deq::layers::deq::contraction(&syn, &param)?)
+        } else {
+            None
+        };
+        let mut pending = Vec::new();
         for i in 0..batch.indices.len() {
             if eig.len() >= limit {
+                lipschitz_batch(
+                    &mut pending,
+                    &mut l_seconds,
+                    [&mut l_con, &mut l_lds, &mut l_min],
+                )?;
                 break 'outer;
             }
             let (w, p, q) = contractive_deq::parameterization::certificate_matrices(&syn, i)?;
@@ -132,7 +165,22 @@ pub fn certify(
             };
             rates.push(r.unwrap_or(f64::NAN));
             steps.push(out.stats.steps[i] as f64);
+
+            if let Some(c) = &contraction {
+                let rr: Vec<f64> = c
+                    .metric
+                    .get(i)?
+                    .to_dtype(candle_core::DType::F64)?
+                    .flatten_all()?
+                    .to_vec1()?;
+                pending.push((w, rr, n, c.step[i], c.factor[i]));
+            }
         }
+        lipschitz_batch(
+            &mut pending,
+            &mut l_seconds,
+            [&mut l_con, &mut l_lds, &mut l_min],
+        )?;
     }
     if eig.is_empty() {
         bail!("no test sample was checked (limit {limit}, or an empty test set): certifying nothing is not a pass");
@@ -149,5 +197,39 @@ pub fn certify(
         p_conditioning: summary(pcond),
         solver_steps: summary(steps),
         tolerance: tol,
+        lipschitz: lipschitz.then(|| LipschitzSummary {
+            diagonally_stable: l_lds.len(),
+            seconds_per_sample: l_seconds / l_min.len().max(1) as f64,
+            contraction: summary(l_con),
+            diagonal_stability: summary(l_lds),
+            bound: summary(l_min),
+        }),
     })
+}
+
+/// The Lipschitz bounds of a batch's samples, in parallel: (W, r, n, step, factor) each;
+/// appended to (contraction, diagonal stability, the smaller).
+#[allow(clippy::type_complexity)]
+fn lipschitz_batch(
+    pending: &mut Vec<(Vec<f64>, Vec<f64>, usize, f64, f64)>,
+    seconds: &mut f64,
+    out: [&mut Vec<f64>; 3],
+) -> Result<()> {
+    use rayon::prelude::*;
+    let t0 = std::time::Instant::now();
+    let bounds: Vec<_> = pending
+        .par_iter()
+        .map(|(w, r, n, a, g)| contractive_deq::lipschitz::bound(w, r, *n, *a, *g))
+        .collect::<std::result::Result<_, _>>()?;
+    *seconds += t0.elapsed().as_secs_f64();
+    let [con, lds, min] = out;
+    for b in bounds {
+        con.push(b.contraction);
+        if let Some(d) = b.diagonal_stability {
+            lds.push(d);
+        }
+        min.push(b.bound());
+    }
+    pending.clear();
+    Ok(())
 }

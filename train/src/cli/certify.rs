@@ -19,6 +19,10 @@ pub struct CertifyArgs {
     /// Tolerance on the LMI's largest eigenvalue relative to its norm.
     #[arg(long, default_value_t = 1e-9)]
     pub tol: f64,
+    /// Also bound each sample's equilibrium map, ||x*(b) - x*(b')|| <= L ||b - b'||, from the
+    /// contraction certificate and from Lyapunov diagonal stability (a small SDP per sample).
+    #[arg(long)]
+    pub lipschitz: bool,
 }
 
 /// Checks the certificate of every test sample's W(u); a failing sample makes the command
@@ -37,6 +41,7 @@ pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
         candle_core::DType::F64,
         a.limit,
         a.tol,
+        a.lipschitz,
     )?;
     let mut t = String::new();
     let _ = writeln!(t, "certificate        {}", r.certificate);
@@ -73,6 +78,24 @@ pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
         "solver steps       min {} median {} max {}",
         r.solver_steps.min, r.solver_steps.median, r.solver_steps.max
     );
+    if let Some(l) = &r.lipschitz {
+        let _ = writeln!(
+            t,
+            "Lipschitz bound of b -> x*(b), per sample ({:.1} ms each):",
+            1e3 * l.seconds_per_sample
+        );
+        let _ = writeln!(
+            t,
+            "  contraction      min {:.3} median {:.3} max {:.3}",
+            l.contraction.min, l.contraction.median, l.contraction.max
+        );
+        let _ = writeln!(t, "  diag. stability  min {:.3} median {:.3} max {:.3} ({} of {} samples diagonally stable)", l.diagonal_stability.min, l.diagonal_stability.median, l.diagonal_stability.max, l.diagonally_stable, r.samples);
+        let _ = writeln!(
+            t,
+            "  the smaller      min {:.3} median {:.3} max {:.3}",
+            l.bound.min, l.bound.median, l.bound.max
+        );
+    }
     let mut report = Report::new(t, &r)?.json(a.ck.json);
     if r.failures > 0 {
         report.failure = Some(format!(
