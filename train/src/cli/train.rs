@@ -13,7 +13,8 @@ use super::Report;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// The run's config, e.g. train/configs/mnist.toml.
+    /// The run's config, e.g. train/configs/mnist.toml, or a graph config such as
+    /// train/configs/cora.toml (node classification, full-batch).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Data folder; without it the data set is looked for (and downloaded) in the cache
