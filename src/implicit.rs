@@ -153,13 +153,7 @@ impl CustomOp3 for ImplicitGrad {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        use candle_core::backend::BackendStorage;
-        if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!(
-                "implicit-grad: x* must be a fresh contiguous tensor (use ImplicitGrad::attach)"
-            )
-        }
-        Ok((s3.try_clone(l3)?, l3.shape().clone()))
+        pass_through(s3, l3, "implicit-grad")
     }
 
     #[cfg(feature = "cuda")]
@@ -172,13 +166,7 @@ impl CustomOp3 for ImplicitGrad {
         s3: &candle_core::CudaStorage,
         l3: &Layout,
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
-        use candle_core::backend::BackendStorage;
-        if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!(
-                "implicit-grad: x* must be a fresh contiguous tensor (use ImplicitGrad::attach)"
-            )
-        }
-        Ok((s3.try_clone(l3)?, l3.shape().clone()))
+        pass_through(s3, l3, "implicit-grad")
     }
 
     fn bwd(
@@ -203,6 +191,19 @@ impl CustomOp3 for ImplicitGrad {
         let dw = v.unsqueeze(2)?.matmul(&x.unsqueeze(1)?)?;
         Ok((Some(dw), Some(v), None))
     }
+}
+
+/// The forward of an implicit-gradient op: its last input, the equilibrium, unchanged (a
+/// fresh contiguous copy that `attach` made, so its storage can be returned as is).
+pub(crate) fn pass_through<S: candle_core::backend::BackendStorage>(
+    s: &S,
+    l: &Layout,
+    op: &str,
+) -> candle_core::Result<(S, Shape)> {
+    if !(l.is_contiguous() && l.start_offset() == 0) {
+        candle_core::bail!("{op}: the equilibrium must be a fresh contiguous tensor (use attach)")
+    }
+    Ok((s.try_clone(l)?, l.shape().clone()))
 }
 
 /// u = g + W^T J u by certified iteration on host slices (any device's tensors are copied

@@ -103,13 +103,7 @@ impl CustomOp3 for GraphImplicitGrad {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        use candle_core::backend::BackendStorage;
-        if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!(
-                "graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)"
-            )
-        }
-        Ok((s3.try_clone(l3)?, l3.shape().clone()))
+        crate::implicit::pass_through(s3, l3, "graph-implicit-grad")
     }
 
     #[cfg(feature = "cuda")]
@@ -122,13 +116,7 @@ impl CustomOp3 for GraphImplicitGrad {
         s3: &candle_core::CudaStorage,
         l3: &Layout,
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
-        use candle_core::backend::BackendStorage;
-        if !(l3.is_contiguous() && l3.start_offset() == 0) {
-            candle_core::bail!(
-                "graph-implicit-grad: H* must be a fresh contiguous tensor (use attach)"
-            )
-        }
-        Ok((s3.try_clone(l3)?, l3.shape().clone()))
+        crate::implicit::pass_through(s3, l3, "graph-implicit-grad")
     }
 
     fn bwd(

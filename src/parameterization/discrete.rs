@@ -82,9 +82,9 @@
 
 use candle_core::Tensor;
 
-use crate::error::{check_float, Error, Result};
+use crate::error::Result;
 use crate::linalg::{batched_eye, batched_solve};
-use crate::parameterization::{check_matrices, diagonal, ParamConfig, Synaptic};
+use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
 /// The free variables of a discrete-time W for a batch: d [B, n], K and L [B, n, n].
 #[derive(Debug, Clone)]
@@ -117,17 +117,7 @@ pub struct DiscreteFreeVariables {
 /// ```
 pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
     cfg.validate()?;
-    check_float("free variable d", &free.d)?;
-    let (b, n) = match free.d.dims() {
-        &[b, n] => (b, n),
-        d => {
-            return Err(Error::Shape {
-                what: "free variable d",
-                expected: "[batch, n]".into(),
-                actual: d.to_vec(),
-            })
-        }
-    };
+    let (b, n) = check_d(&free.d)?;
     check_matrices(
         &[("free variable K", &free.k), ("free variable L", &free.l)],
         (b, n),

@@ -49,9 +49,9 @@
 
 use candle_core::Tensor;
 
-use crate::error::{check_float, Error, Result};
+use crate::error::Result;
 use crate::linalg::{batched_eye, batched_solve};
-use crate::parameterization::{check_matrices, diagonal, ParamConfig, Synaptic};
+use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
 /// The free variables of a graph W for a batch: d [B, m], Z, Y, K [B, m, m].
 #[derive(Debug, Clone)]
@@ -86,17 +86,7 @@ pub struct GraphFreeVariables {
 /// ```
 pub fn graph_synaptic(free: &GraphFreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
     cfg.validate()?;
-    check_float("free variable d", &free.d)?;
-    let (b, n) = match free.d.dims() {
-        &[b, n] => (b, n),
-        d => {
-            return Err(Error::Shape {
-                what: "free variable d",
-                expected: "[batch, m]".into(),
-                actual: d.to_vec(),
-            })
-        }
-    };
+    let (b, n) = check_d(&free.d)?;
     check_matrices(
         &[
             ("free variable Z", &free.z),

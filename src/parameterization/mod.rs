@@ -80,17 +80,7 @@ pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synapt
 /// Validates the config and the shapes and dtypes of the free variables: (batch, n).
 fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)> {
     cfg.validate()?;
-    check_float("free variable d", &free.d)?;
-    let (b, n) = match free.d.dims() {
-        &[b, n] => (b, n),
-        d => {
-            return Err(Error::Shape {
-                what: "free variable d",
-                expected: "[batch, n]".into(),
-                actual: d.to_vec(),
-            })
-        }
-    };
+    let (b, n) = check_d(&free.d)?;
     check_matrices(
         &[
             ("free variable Z", &free.z),
@@ -101,6 +91,19 @@ fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)>
         free.d.dtype(),
     )?;
     Ok((b, n))
+}
+
+/// Checks that d is a float [batch, n]: (batch, n).
+pub(crate) fn check_d(d: &Tensor) -> Result<(usize, usize)> {
+    check_float("free variable d", d)?;
+    match d.dims() {
+        &[b, n] => Ok((b, n)),
+        dims => Err(Error::Shape {
+            what: "free variable d",
+            expected: "[batch, n]".into(),
+            actual: dims.to_vec(),
+        }),
+    }
 }
 
 /// Checks that every free matrix is [b, n, n] with the dtype of d.

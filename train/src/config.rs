@@ -146,50 +146,7 @@ impl TrainConfig {
     /// typed and validated like the file: an unknown key or a bad value is an error naming
     /// the override.
     pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
-        if sets.is_empty() {
-            return Ok(self.clone());
-        }
-        let mut root = toml::Value::try_from(self)?;
-        for set in sets {
-            let (key, raw) = set
-                .split_once('=')
-                .ok_or_else(|| anyhow::anyhow!("--set {set}: expected KEY=VALUE"))?;
-            let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
-                Ok(mut t) => t.remove("v").expect("parsed"),
-                Err(_) => toml::Value::String(raw.to_string()),
-            };
-            let path: Vec<&str> = key.trim().split('.').collect();
-            if path.iter().any(|p| p.is_empty()) {
-                bail!("--set {set}: empty key component");
-            }
-            let mut node = &mut root;
-            for part in &path[..path.len() - 1] {
-                let table = node
-                    .as_table_mut()
-                    .ok_or_else(|| anyhow::anyhow!("--set {set}: `{part}` is not a table"))?;
-                node = table
-                    .entry(part.to_string())
-                    .or_insert_with(|| toml::Value::Table(Default::default()));
-            }
-            node.as_table_mut()
-                .ok_or_else(|| {
-                    anyhow::anyhow!("--set {set}: the parent of the key is not a table")
-                })?
-                .insert(path[path.len() - 1].to_string(), value);
-            let text = toml::to_string(&root)?;
-            // One line: the parser's excerpt of the generated text would point nowhere useful.
-            toml::from_str::<TrainConfig>(&text).map_err(|e| {
-                let msg = e.to_string();
-                let last = msg
-                    .lines()
-                    .rev()
-                    .find(|l| !l.trim().is_empty())
-                    .unwrap_or("");
-                anyhow::anyhow!("--set {set}: {}", last.trim())
-            })?;
-            Self::from_toml(&text, &format!("--set {set}"))?;
-        }
-        Self::from_toml(&toml::to_string(&root)?, "--set")
+        with_overrides(self, sets, Self::from_toml)
     }
 
     /// Reads a config file.
@@ -272,4 +229,60 @@ impl TrainConfig {
     pub fn to_toml(&self) -> Result<String> {
         Ok(toml::to_string_pretty(self)?)
     }
+}
+
+/// `--set KEY=VALUE` overrides of any config type `C`: each is applied to the config's TOML
+/// tree (a value that is not TOML is taken as a string), then the text is parsed as `C`
+/// (an unknown key or a bad value is an error naming the override, in one line) and
+/// validated by `parse` (the type's `from_toml`).
+pub fn with_overrides<C>(
+    cfg: &C,
+    sets: &[String],
+    parse: impl Fn(&str, &str) -> Result<C>,
+) -> Result<C>
+where
+    C: Clone + Serialize + serde::de::DeserializeOwned,
+{
+    if sets.is_empty() {
+        return Ok(cfg.clone());
+    }
+    let mut root = toml::Value::try_from(cfg)?;
+    for set in sets {
+        let (key, raw) = set
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--set {set}: expected KEY=VALUE"))?;
+        let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+            Ok(mut t) => t.remove("v").expect("parsed"),
+            Err(_) => toml::Value::String(raw.to_string()),
+        };
+        let path: Vec<&str> = key.trim().split('.').collect();
+        if path.iter().any(|p| p.is_empty()) {
+            bail!("--set {set}: empty key component");
+        }
+        let mut node = &mut root;
+        for part in &path[..path.len() - 1] {
+            let table = node
+                .as_table_mut()
+                .ok_or_else(|| anyhow::anyhow!("--set {set}: `{part}` is not a table"))?;
+            node = table
+                .entry(part.to_string())
+                .or_insert_with(|| toml::Value::Table(Default::default()));
+        }
+        node.as_table_mut()
+            .ok_or_else(|| anyhow::anyhow!("--set {set}: the parent of the key is not a table"))?
+            .insert(path[path.len() - 1].to_string(), value);
+        let text = toml::to_string(&root)?;
+        // One line: the parser's excerpt of the generated text would point nowhere useful.
+        toml::from_str::<C>(&text).map_err(|e| {
+            let msg = e.to_string();
+            let last = msg
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("");
+            anyhow::anyhow!("--set {set}: {}", last.trim())
+        })?;
+        parse(&text, &format!("--set {set}"))?;
+    }
+    parse(&toml::to_string(&root)?, "--set")
 }

@@ -100,21 +100,7 @@ pub fn run(a: TrainArgs, device: &Device) -> Result<Report> {
         cfg.seed = s;
     }
     cfg.validate()?;
-    let opts = train::TrainOptions {
-        out: a.out,
-        data_dir: a.data_dir,
-        resume: a.resume,
-        max_steps: a.max_steps,
-        plots: !a.no_plots,
-        force: a.force,
-        device: device.clone(),
-        backend: if a.tensor_ops {
-            contractive_deq::Backend::TensorOps
-        } else {
-            contractive_deq::Backend::Auto
-        },
-    };
-    let state = train::train(cfg.clone(), &opts)?;
+    let state = train::train(cfg.clone(), &options(a, device, true))?;
     Ok(Report::text(format!("{}\n", train::summary(&cfg, &state))).on_stderr())
 }
 
@@ -125,7 +111,27 @@ fn run_graph(a: TrainArgs, device: &Device) -> Result<Report> {
         bail!("--set with --resume: a resumed run keeps the config saved in its checkpoint (only --epochs may change)");
     }
     let mut cfg = match (&a.config, a.resume) {
-        (_, true) => graph::load(&a.out.join("last"), device, candle_core::DType::F32)?.config,
+        (Some(p), true) => {
+            // As for image runs: a different config is refused, not silently ignored.
+            let mine = GraphTrainConfig::load(p)?;
+            let theirs = graph::load(&a.out.join("last"), device, candle_core::DType::F32)?.config;
+            let mut same = mine.clone();
+            same.train.epochs = theirs.train.epochs;
+            same.model.features = theirs.model.features;
+            same.model.classes = theirs.model.classes;
+            if same != theirs {
+                bail!(
+                    "--resume continues with the config saved in {}; {} differs from it (beyond train.epochs): drop --config to resume, or start a new run",
+                    a.out.join("last/config.toml").display(),
+                    p.display()
+                );
+            }
+            // The file's epochs count, as for image runs.
+            let mut cfg = theirs;
+            cfg.train.epochs = mine.train.epochs;
+            cfg
+        }
+        (None, true) => graph::load(&a.out.join("last"), device, candle_core::DType::F32)?.config,
         (Some(p), false) => GraphTrainConfig::load(p)?.with_overrides(&a.set)?,
         (None, false) => bail!("--config is required (or --resume with --out of an existing run)"),
     };
@@ -136,12 +142,19 @@ fn run_graph(a: TrainArgs, device: &Device) -> Result<Report> {
         cfg.seed = s;
     }
     cfg.validate()?;
-    let opts = train::TrainOptions {
+    let opts = options(a, device, false);
+    let state = graph::run::train(cfg, &opts)?;
+    Ok(Report::text(format!("{}\n", graph::run::summary(&state))).on_stderr())
+}
+
+/// The run options of the arguments (`plots`: whether the run draws plots).
+fn options(a: TrainArgs, device: &Device, plots: bool) -> train::TrainOptions {
+    train::TrainOptions {
         out: a.out,
         data_dir: a.data_dir,
         resume: a.resume,
         max_steps: a.max_steps,
-        plots: false,
+        plots: plots && !a.no_plots,
         force: a.force,
         device: device.clone(),
         backend: if a.tensor_ops {
@@ -149,7 +162,5 @@ fn run_graph(a: TrainArgs, device: &Device) -> Result<Report> {
         } else {
             contractive_deq::Backend::Auto
         },
-    };
-    let state = graph::run::train(cfg, &opts)?;
-    Ok(Report::text(format!("{}\n", graph::run::summary(&state))).on_stderr())
+    }
 }

@@ -138,44 +138,7 @@ impl GraphTrainConfig {
 
     /// The config with `key=value` overrides (as `cdeq train --set`), checked like the file.
     pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
-        let mut root = toml::Value::try_from(self)?;
-        for set in sets {
-            let (key, raw) = set
-                .split_once('=')
-                .ok_or_else(|| anyhow::anyhow!("--set {set}: expected KEY=VALUE"))?;
-            let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
-                Ok(mut t) => t.remove("v").expect("parsed"),
-                Err(_) => toml::Value::String(raw.to_string()),
-            };
-            let path: Vec<&str> = key.trim().split('.').collect();
-            if path.iter().any(|p| p.is_empty()) {
-                bail!("--set {set}: empty key component");
-            }
-            let mut node = &mut root;
-            for part in &path[..path.len() - 1] {
-                node = node
-                    .as_table_mut()
-                    .ok_or_else(|| anyhow::anyhow!("--set {set}: `{part}` is not a table"))?
-                    .entry(part.to_string())
-                    .or_insert_with(|| toml::Value::Table(Default::default()));
-            }
-            node.as_table_mut()
-                .ok_or_else(|| {
-                    anyhow::anyhow!("--set {set}: the parent of the key is not a table")
-                })?
-                .insert(path[path.len() - 1].to_string(), value);
-            toml::from_str::<GraphTrainConfig>(&toml::to_string(&root)?).map_err(|e| {
-                let msg = e.to_string();
-                let last = msg
-                    .lines()
-                    .rev()
-                    .find(|l| !l.trim().is_empty())
-                    .unwrap_or("")
-                    .to_string();
-                anyhow::anyhow!("--set {set}: {}", last.trim())
-            })?;
-        }
-        Self::from_toml(&toml::to_string(&root)?, "--set")
+        crate::config::with_overrides(self, sets, Self::from_toml)
     }
 
     /// Checks every field that does not depend on the data.
