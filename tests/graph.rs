@@ -325,8 +325,16 @@ fn a_false_factor_is_caught_by_the_dense_reference() {
 }
 
 /// sum(G . H*) + 0.5 sum(H*^2) through the implicit op, for free variables `ts`
-/// (d, k, l for discrete; d, z, y, k for continuous) and the bias as the last tensor.
-fn graph_loss(ts: &[Tensor], adj: &Arc<Adjacency>, param: &ParamConfig, g: &Tensor) -> Tensor {
+/// (d, k, l for discrete; d, z, y, k for continuous) and the bias as the last tensor. The
+/// adjoint is solved at the equilibrium's own problem, or, with `adjoint_bias` != 1, at the
+/// bias scaled by it (a wrong adjoint, which the check must catch).
+fn graph_loss(
+    ts: &[Tensor],
+    adj: &Arc<Adjacency>,
+    param: &ParamConfig,
+    g: &Tensor,
+    adjoint_bias: f64,
+) -> Tensor {
     let syn = match param.time {
         TimeDomain::Discrete => discrete_synaptic(
             &DiscreteFreeVariables {
@@ -353,130 +361,79 @@ fn graph_loss(ts: &[Tensor], adj: &Arc<Adjacency>, param: &ParamConfig, g: &Tens
         tol: 1e-13,
         max_iter: 20_000,
     };
-    let problem = GraphEquilibrium::new(
-        adj.clone(),
-        w.detach(),
-        bias.detach(),
-        Activation::Relu,
-        contraction(&syn, param).unwrap(),
-    )
-    .unwrap();
-    let (hstar, stats) = solve(&problem, &tight, None).unwrap();
+    let problem_at = |b: Tensor| {
+        GraphEquilibrium::new(
+            adj.clone(),
+            w.detach(),
+            b,
+            Activation::Relu,
+            contraction(&syn, param).unwrap(),
+        )
+        .unwrap()
+    };
+    let (hstar, stats) = solve(&problem_at(bias.detach()), &tight, None).unwrap();
     assert_eq!(stats.converged_fraction(), 1.0);
-    let h = GraphImplicitGrad::new(problem, tight)
+    let adjoint = problem_at((bias.detach() * adjoint_bias).unwrap());
+    let h = GraphImplicitGrad::new(adjoint, tight)
         .attach(&w, bias, &hstar)
         .unwrap();
     ((&h * g).unwrap().sum_all().unwrap() + (h.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap())
         .unwrap()
 }
 
-#[test]
-fn graph_gradients_match_finite_differences_in_both_time_domains() {
+/// The relative error of the graph gradient against central differences, on a random
+/// graph of 10 nodes with m = 3 (`matrices` free matrices: 2 discrete, 3 continuous).
+fn graph_gradient_error(
+    case: u64,
+    param: &ParamConfig,
+    norm: Normalization,
+    matrices: usize,
+    adjoint_bias: f64,
+) -> f64 {
     let (nodes, m) = (10, 3);
-    for (case, (param, norm, names)) in [
-        (
-            ParamConfig {
-                time: TimeDomain::Discrete,
-                rho: 0.8,
-                ..Default::default()
-            },
-            Normalization::Gcn,
-            3usize,
-        ),
-        (
-            ParamConfig {
-                c: 0.3,
-                ..Default::default()
-            },
-            Normalization::Shifted,
-            4,
-        ),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let adj = Arc::new(
-            Adjacency::from_edges(nodes, &random_edges(40 + case as u64, nodes, 0.35), norm)
-                .unwrap(),
-        );
-        let mut r = rng(50 + case as u64);
-        let mut vars: Vec<Var> = vec![Var::from_tensor(&randn(&mut r, &[1, m], 0.3)).unwrap()];
-        for _ in 1..names {
-            vars.push(Var::from_tensor(&randn(&mut r, &[1, m, m], 0.8)).unwrap());
-        }
-        vars.push(Var::from_tensor(&(randn(&mut r, &[nodes, m], 1.0) + 0.3).unwrap()).unwrap());
-        let g = randn(&mut r, &[nodes, m], 1.0);
-        let err = check_gradient(
-            &vars,
-            |ts| graph_loss(ts, &adj, &param, &g),
-            8,
-            60 + case as u64,
-        );
-        assert!(err < 1e-5, "case {case}: relative error {err}");
-    }
-}
-
-#[test]
-fn a_wrong_adjoint_fails_the_finite_difference_check() {
-    // The check is not vacuous: the gradient of a loss whose equilibrium was solved on
-    // another bias (a wrong adjoint point) is off by far more than the tolerance.
-    let (nodes, m) = (10, 3);
-    let param = ParamConfig {
-        time: TimeDomain::Discrete,
-        rho: 0.8,
-        ..Default::default()
-    };
     let adj = Arc::new(
-        Adjacency::from_edges(nodes, &random_edges(40, nodes, 0.35), Normalization::Gcn).unwrap(),
+        Adjacency::from_edges(nodes, &random_edges(40 + case, nodes, 0.35), norm).unwrap(),
     );
-    let mut r = rng(50);
+    let mut r = rng(50 + case);
     let mut vars: Vec<Var> = vec![Var::from_tensor(&randn(&mut r, &[1, m], 0.3)).unwrap()];
-    for _ in 1..3 {
+    for _ in 0..matrices {
         vars.push(Var::from_tensor(&randn(&mut r, &[1, m, m], 0.8)).unwrap());
     }
     vars.push(Var::from_tensor(&(randn(&mut r, &[nodes, m], 1.0) + 0.3).unwrap()).unwrap());
     let g = randn(&mut r, &[nodes, m], 1.0);
-    let wrong = |ts: &[Tensor]| {
-        let syn = discrete_synaptic(
-            &DiscreteFreeVariables {
-                d: ts[0].clone(),
-                k: ts[1].clone(),
-                l: ts[2].clone(),
-            },
-            &param,
-        )
-        .unwrap();
-        let w = syn.w.get(0).unwrap();
-        let bias = &ts[3];
-        let tight = GraphSolverConfig {
-            tol: 1e-13,
-            max_iter: 20_000,
-        };
-        let problem = GraphEquilibrium::new(
-            adj.clone(),
-            w.detach(),
-            bias.detach(),
-            Activation::Relu,
-            contraction(&syn, &param).unwrap(),
-        )
-        .unwrap();
-        let (hstar, _) = solve(&problem, &tight, None).unwrap();
-        let off = GraphEquilibrium::new(
-            adj.clone(),
-            w.detach(),
-            (bias.detach() * 0.5).unwrap(),
-            Activation::Relu,
-            contraction(&syn, &param).unwrap(),
-        )
-        .unwrap();
-        let h = GraphImplicitGrad::new(off, tight)
-            .attach(&w, bias, &hstar)
-            .unwrap();
-        ((&h * &g).unwrap().sum_all().unwrap()
-            + (h.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap())
-        .unwrap()
+    check_gradient(
+        &vars,
+        |ts| graph_loss(ts, &adj, param, &g, adjoint_bias),
+        8,
+        60 + case,
+    )
+}
+
+fn discrete_param() -> ParamConfig {
+    ParamConfig {
+        time: TimeDomain::Discrete,
+        rho: 0.8,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn graph_gradients_match_finite_differences_in_both_time_domains() {
+    let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, 2, 1.0);
+    assert!(err < 1e-5, "discrete: relative error {err}");
+    let cts = ParamConfig {
+        c: 0.3,
+        ..Default::default()
     };
-    let err = check_gradient(&vars, wrong, 8, 60);
+    let err = graph_gradient_error(1, &cts, Normalization::Shifted, 3, 1.0);
+    assert!(err < 1e-5, "continuous: relative error {err}");
+}
+
+#[test]
+fn a_wrong_adjoint_fails_the_finite_difference_check() {
+    // The check is not vacuous: the gradient of a loss whose adjoint was solved at another
+    // bias is off by far more than the tolerance.
+    let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, 2, 0.5);
     assert!(err > 1e-3, "a wrong adjoint passed: {err}");
 }
 
