@@ -270,8 +270,9 @@ pub fn resolve(path: &Path) -> PathBuf {
     dir
 }
 
-/// Loads a checkpoint folder: config, weights, optimizer and run state.
-pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
+/// The resolved folder of the checkpoint at `path` ([`resolve`]), with its config, weights
+/// and state present; an error names what is missing.
+pub fn complete_folder(path: &Path) -> Result<PathBuf> {
     let dir = resolve(path);
     if !dir.is_dir() {
         bail!("checkpoint {} does not exist", dir.display());
@@ -281,8 +282,11 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
             bail!("checkpoint {} is incomplete: {f} is missing", dir.display());
         }
     }
-    let config = TrainConfig::load(&dir.join("config.toml"))?;
-    let (mut varmap, model) = build(&config, device)?;
+    Ok(dir)
+}
+
+/// Loads the weights of checkpoint folder `dir` into the variables of `varmap`.
+pub fn load_weights(varmap: &mut VarMap, dir: &Path) -> Result<()> {
     varmap
         .load(dir.join("weights.safetensors"))
         .with_context(|| {
@@ -290,10 +294,42 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
                 "checkpoint {}: weights do not fit the model of its config",
                 dir.display()
             )
-        })?;
-    let state: RunState =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
-            .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
+        })
+}
+
+/// The run state of checkpoint folder `dir`.
+pub fn load_state(dir: &Path) -> Result<RunState> {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
+        .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))
+}
+
+/// Sets every variable of `to` from the one of the same name in `from`, converted to its
+/// dtype; a variable `from` lacks is an error.
+pub fn copy_vars(from: &VarMap, to: &VarMap) -> Result<()> {
+    let src = from
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
+    let dst = to
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
+    for (name, var) in dst.iter() {
+        let v = src
+            .get(name)
+            .ok_or_else(|| anyhow::anyhow!("variable {name} is missing from the checkpoint"))?;
+        var.set(&v.as_tensor().to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint folder: config, weights, optimizer and run state.
+pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
+    let dir = complete_folder(path)?;
+    let config = TrainConfig::load(&dir.join("config.toml"))?;
+    let (mut varmap, model) = build(&config, device)?;
+    load_weights(&mut varmap, &dir)?;
+    let state = load_state(&dir)?;
     Ok(Loaded {
         varmap,
         model,
@@ -337,22 +373,7 @@ pub fn to_f64(l: &Loaded, device: &Device) -> Result<(VarMap, ImplicitClassifier
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F64, device);
     let model = ImplicitClassifier::new(l.config.model.clone(), vb)?;
-    let src = l
-        .varmap
-        .data()
-        .lock()
-        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
-    let dst = varmap
-        .data()
-        .lock()
-        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
-    for (name, var) in dst.iter() {
-        let from = src
-            .get(name)
-            .ok_or_else(|| anyhow::anyhow!("variable {name} is missing from the checkpoint"))?;
-        var.set(&from.as_tensor().to_dtype(DType::F64)?)?;
-    }
-    drop(dst);
+    copy_vars(&l.varmap, &varmap)?;
     Ok((varmap, model))
 }
 

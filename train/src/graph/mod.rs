@@ -9,7 +9,7 @@ pub mod run;
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::{DType, Device, Tensor, D};
 use contractive_deq::graph::Adjacency;
 use contractive_deq::model::graph::GraphClassifier;
@@ -244,27 +244,12 @@ pub fn build(
 
 /// Loads a graph checkpoint folder (or a run folder's best/) in `dtype`.
 pub fn load(path: &Path, device: &Device, dtype: DType) -> Result<LoadedGraph> {
-    let dir = crate::checkpoint::resolve(path);
-    for f in ["config.toml", "weights.safetensors", "state.json"] {
-        if !dir.join(f).is_file() {
-            bail!(
-                "checkpoint {} is incomplete or missing: no {f}",
-                dir.display()
-            );
-        }
-    }
+    use crate::checkpoint::{complete_folder, copy_vars, load_state, load_weights};
+    let dir = complete_folder(path)?;
     let config = GraphTrainConfig::load(&dir.join("config.toml"))?;
     let (mut varmap, model) = build(&config, device, DType::F32)?;
-    varmap
-        .load(dir.join("weights.safetensors"))
-        .with_context(|| {
-            format!(
-                "checkpoint {}: weights do not fit the model of its config",
-                dir.display()
-            )
-        })?;
-    let state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
-        .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
+    load_weights(&mut varmap, &dir)?;
+    let state = load_state(&dir)?;
     if dtype == DType::F32 {
         return Ok(LoadedGraph {
             varmap,
@@ -274,17 +259,7 @@ pub fn load(path: &Path, device: &Device, dtype: DType) -> Result<LoadedGraph> {
         });
     }
     let (vm, model) = build(&config, device, dtype)?;
-    for (name, var) in vm.data().lock().expect("VarMap lock").iter() {
-        let src = varmap
-            .data()
-            .lock()
-            .expect("VarMap lock")
-            .get(name)
-            .cloned();
-        if let Some(src) = src {
-            var.set(&src.as_tensor().to_dtype(dtype)?)?;
-        }
-    }
+    copy_vars(&varmap, &vm)?;
     Ok(LoadedGraph {
         varmap: vm,
         model,

@@ -60,19 +60,7 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
     let mut state = if opts.resume {
         let dir = checkpoint::resolve(&last);
         let loaded = super::load(&dir, device, DType::F32)?;
-        for (name, var) in varmap.data().lock().expect("VarMap lock").iter() {
-            let src = loaded
-                .varmap
-                .data()
-                .lock()
-                .expect("VarMap lock")
-                .get(name)
-                .cloned();
-            match src {
-                Some(src) => var.set(src.as_tensor())?,
-                None => bail!("checkpoint {}: no weights for {name}", dir.display()),
-            }
-        }
+        checkpoint::copy_vars(&loaded.varmap, &varmap)?;
         opt.load_state_exact(
             &checkpoint::load_optimizer(&dir, device)?,
             loaded.state.step,
