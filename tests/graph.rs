@@ -175,6 +175,26 @@ fn kron_problem(a: &[f64], nodes: usize, w: &[f64], m: usize, f: &Tensor) -> Equ
     .unwrap()
 }
 
+/// H* [nodes, m] of the vectorized problem, by Anderson to 1e-13 on the dense A^T (x) W.
+fn dense_reference(adj: &Adjacency, w: &Tensor, f: &Tensor) -> Tensor {
+    let (nodes, m) = f.dims2().unwrap();
+    let w: Vec<f64> = w.flatten_all().unwrap().to_vec1().unwrap();
+    let (x, stats) = contractive_deq::solver::solve(
+        &kron_problem(&adj.to_dense(), nodes, &w, m, f),
+        &SolverConfig {
+            method: SolverKind::Anderson,
+            tol: 1e-13,
+            max_iter: 500,
+            stall_patience: 0,
+            ..Default::default()
+        },
+        None,
+    )
+    .unwrap();
+    assert_eq!(stats.converged_fraction(), 1.0);
+    x.reshape((nodes, m)).unwrap()
+}
+
 #[test]
 fn the_certified_graph_iteration_meets_its_bounds_against_a_dense_solve() {
     let (nodes, m) = (12, 4);
@@ -233,27 +253,7 @@ fn the_certified_graph_iteration_meets_its_bounds_against_a_dense_solve() {
                 stats.steps[0] as f64 <= stats.apriori_steps[0],
                 "case {case}: {stats:?}"
             );
-            let reference = kron_problem(
-                &adj.to_dense(),
-                nodes,
-                &w.flatten_all().unwrap().to_vec1().unwrap(),
-                m,
-                &f,
-            );
-            let (x, rs) = contractive_deq::solver::solve(
-                &reference,
-                &SolverConfig {
-                    method: SolverKind::Anderson,
-                    tol: 1e-13,
-                    max_iter: 500,
-                    stall_patience: 0,
-                    ..Default::default()
-                },
-                None,
-            )
-            .unwrap();
-            assert_eq!(rs.converged_fraction(), 1.0);
-            let xstar = x.reshape((nodes, m)).unwrap();
+            let xstar = dense_reference(&adj, &w, &f);
             // ||H - H*||_{I (x) P} <= bound * ||H||_{I (x) P}.
             let err = problem.norm(&(&h - &xstar).unwrap()).unwrap();
             let size = problem.norm(&h).unwrap();
@@ -296,28 +296,8 @@ fn a_false_factor_is_caught_by_the_dense_reference() {
         None,
     )
     .unwrap();
-    let reference = kron_problem(
-        &adj.to_dense(),
-        nodes,
-        &w.flatten_all().unwrap().to_vec1().unwrap(),
-        m,
-        &f,
-    );
-    let (x, _) = contractive_deq::solver::solve(
-        &reference,
-        &SolverConfig {
-            method: SolverKind::Anderson,
-            tol: 1e-13,
-            max_iter: 500,
-            stall_patience: 0,
-            ..Default::default()
-        },
-        None,
-    )
-    .unwrap();
-    let err = problem
-        .norm(&(&h - &x.reshape((nodes, m)).unwrap()).unwrap())
-        .unwrap();
+    let x = dense_reference(&adj, &w, &f);
+    let err = problem.norm(&(&h - &x).unwrap()).unwrap();
     assert!(
         err > stats.error_bound[0] * problem.norm(&h).unwrap(),
         "a false factor went unnoticed"
