@@ -14,6 +14,8 @@
 //! - [`layers`], [`model`]: candle-nn style layers and the reference image classifier.
 //! - [`graph`]: the contracting graph layer's pieces (sparse adjacency, certified graph
 //!   iteration, implicit gradient).
+//! - [`search`]: the sharpest rate of each condition of Table I for a given W, with the P
+//!   and Q that prove it (method of centers, every answer re-checked exactly).
 //! - [`lipschitz`], [`sdp`]: per-sample Lipschitz bounds of the equilibrium map, and the
 //!   small SDP solver they use.
 //! - [`optim`]: optimizers with saveable state, schedules, weight averaging.
@@ -38,6 +40,7 @@ pub mod optim;
 pub mod parameterization;
 pub mod profile;
 pub mod sdp;
+pub mod search;
 pub mod solver;
 pub mod threads;
 

@@ -1,0 +1,133 @@
+//! The eight conditions of Table I, and the diagonal-scaling problem, as generalized
+//! eigenvalue problems for [`super::centers`].
+//!
+//! Each condition, negated, is S = lambda diag(P, 0) + C(P, Q) >= 0 with lambda = 2 (1 - c)
+//! in continuous time and rho^2 in discrete time, C linear in (P, Q). With the frames
+//! U1 = [I; 0], U2 = [0; I], A1 = [W^T; 0] and A2 = [0; W^T] (2n x n), so that
+//! U1 P U1^T puts P in the top-left block and U2 Q A1^T puts Q W in the bottom-left one:
+//!
+//! | condition | S |
+//! |---|---|
+//! | fr_cts_mone | [[lambda P, -P - W^T Q], [-P - Q W, 2 Q]] |
+//! | fr_cts_cone | [[lambda P - W^T Q W, -P], [-P, Q]] |
+//! | fr_disc_mone | [[lambda P, -W^T Q], [-Q W, 2 Q - P]] |
+//! | fr_disc_cone | [[lambda P - W^T Q W, 0], [0, Q - P]] |
+//! | h_cts_mone | [[lambda P, -P W - Q], [-W^T P - Q, 2 Q]] |
+//! | h_cts_cone | [[lambda P - Q, -P W], [-W^T P, Q]] |
+//! | h_disc_mone | [[lambda P, -Q], [-Q, 2 Q - W^T P W]] |
+//! | h_disc_cone | [[lambda P - Q, 0], [0, Q - W^T P W]] |
+//!
+//! The diagonal scaling problem is S = lambda Q - W^T Q W >= 0 (n x n, q only).
+
+use faer::{Mat, MatRef};
+
+use super::centers::{Piece, Problem, Var};
+use crate::certificates::{Model, Nonlinearity};
+use crate::parameterization::TimeDomain;
+
+const U1: usize = 0;
+const U2: usize = 1;
+const A1: usize = 2;
+const A2: usize = 3;
+
+fn piece(var: Var, f: usize, g: &[(f64, f64, usize)]) -> Piece {
+    Piece {
+        var,
+        f,
+        g: g.to_vec(),
+    }
+}
+
+/// The problem of one condition for W (n x n), with P bounded by `p_bound`.
+pub(crate) fn condition_problem(
+    w: MatRef<'_, f64>,
+    model: Model,
+    nonlinearity: Nonlinearity,
+    time: TimeDomain,
+    p_bound: f64,
+) -> Problem {
+    let n = w.nrows();
+    let frame = |top: bool, m: MatRef<'_, f64>| {
+        Mat::<f64>::from_fn(2 * n, n, |r, c| match (top, r < n) {
+            (true, true) => m[(r, c)],
+            (false, false) => m[(r - n, c)],
+            _ => 0.0,
+        })
+    };
+    let eye = Mat::<f64>::identity(n, n);
+    let frames = vec![
+        frame(true, eye.as_ref()),
+        frame(false, eye.as_ref()),
+        frame(true, w.transpose()),
+        frame(false, w.transpose()),
+    ];
+    // lambda U1 P U1^T, written as the piece F = U1, G = (lambda / 2) U1.
+    let lam = (0.0, 0.5, U1);
+    use Model::*;
+    use Nonlinearity::*;
+    use TimeDomain::*;
+    let pieces = match (model, nonlinearity, time) {
+        (FiringRate, Mone, Continuous) => vec![
+            piece(Var::P, U1, &[lam, (-1.0, 0.0, U2)]),
+            piece(Var::Q, U2, &[(1.0, 0.0, U2), (-1.0, 0.0, A1)]),
+        ],
+        (FiringRate, Cone, Continuous) => vec![
+            piece(Var::P, U1, &[lam, (-1.0, 0.0, U2)]),
+            piece(Var::Q, A1, &[(-0.5, 0.0, A1)]),
+            piece(Var::Q, U2, &[(0.5, 0.0, U2)]),
+        ],
+        (FiringRate, Mone, Discrete) => vec![
+            piece(Var::P, U1, &[lam]),
+            piece(Var::P, U2, &[(-0.5, 0.0, U2)]),
+            piece(Var::Q, U2, &[(1.0, 0.0, U2), (-1.0, 0.0, A1)]),
+        ],
+        (FiringRate, Cone, Discrete) => vec![
+            piece(Var::P, U1, &[lam]),
+            piece(Var::P, U2, &[(-0.5, 0.0, U2)]),
+            piece(Var::Q, A1, &[(-0.5, 0.0, A1)]),
+            piece(Var::Q, U2, &[(0.5, 0.0, U2)]),
+        ],
+        (Hopfield, Mone, Continuous) => vec![
+            piece(Var::P, U1, &[lam, (-1.0, 0.0, A2)]),
+            piece(Var::Q, U2, &[(1.0, 0.0, U2), (-1.0, 0.0, U1)]),
+        ],
+        (Hopfield, Cone, Continuous) => vec![
+            piece(Var::P, U1, &[lam, (-1.0, 0.0, A2)]),
+            piece(Var::Q, U1, &[(-0.5, 0.0, U1)]),
+            piece(Var::Q, U2, &[(0.5, 0.0, U2)]),
+        ],
+        (Hopfield, Mone, Discrete) => vec![
+            piece(Var::P, U1, &[lam]),
+            piece(Var::P, A2, &[(-0.5, 0.0, A2)]),
+            piece(Var::Q, U2, &[(1.0, 0.0, U2), (-1.0, 0.0, U1)]),
+        ],
+        (Hopfield, Cone, Discrete) => vec![
+            piece(Var::P, U1, &[lam]),
+            piece(Var::P, A2, &[(-0.5, 0.0, A2)]),
+            piece(Var::Q, U1, &[(-0.5, 0.0, U1)]),
+            piece(Var::Q, U2, &[(0.5, 0.0, U2)]),
+        ],
+    };
+    Problem {
+        n,
+        frames,
+        pieces,
+        has_p: true,
+        p_bound,
+    }
+}
+
+/// lambda Q - W^T Q W >= 0: the smallest lambda is mu(W)^2 of [`super`]'s CONE theorem.
+pub(crate) fn scaling_problem(w: MatRef<'_, f64>) -> Problem {
+    let n = w.nrows();
+    Problem {
+        n,
+        frames: vec![Mat::<f64>::identity(n, n), w.transpose().to_owned()],
+        pieces: vec![
+            piece(Var::Q, 0, &[(0.0, 0.5, 0)]),
+            piece(Var::Q, 1, &[(-0.5, 0.0, 1)]),
+        ],
+        has_p: false,
+        p_bound: f64::INFINITY,
+    }
+}

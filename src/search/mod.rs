@@ -1,0 +1,428 @@
+//! Certificate search: for a given W, the sharpest rate at which each condition of Table I
+//! holds, with the P > 0 and diagonal Q > 0 that prove it.
+//!
+//! [`certificates`](crate::certificates) checks an LMI for a given (W, P, Q); this module
+//! answers the question a certification tool is asked: is *this* W contracting (trained
+//! without the parameterization, a static layer, a matrix from elsewhere), under which
+//! condition, at what best rate. Every answer is re-checked by
+//! [`Certificate::evaluate`] in f64 at the rate reported, with the P and Q reported; a
+//! condition is [`SearchResult::certified`] only when that exact check passes (largest
+//! eigenvalue < 0, P positive definite, q > 0), so a solver tolerance never becomes a
+//! false "certified".
+//!
+//! # The MONE conditions: a generalized eigenvalue problem
+//!
+//! Each condition, negated, is lambda diag(P, 0) + C(P, Q) >= 0 with lambda = 2 (1 - c)
+//! (continuous time) or rho^2 (discrete time) and C linear in (P, Q) ([`lmi`]): for fixed
+//! lambda a convex set, shrinking with lambda. The sharpest rate is the smallest lambda,
+//! found by the method of centers ([`centers`]), with P and Q normalized by q < 1 (every
+//! condition is homogeneous in (P, Q)).
+//!
+//! # The CONE conditions: one diagonal scaling (a theorem of this crate)
+//!
+//! Let mu(W) = inf over positive diagonal D of ||D^{1/2} W D^{-1/2}||_2. Then the best
+//! factor of both discrete-time CONE conditions (fr_disc_cone, h_disc_cone) is mu(W), and
+//! the best rate of both continuous-time CONE conditions (fr_cts_cone, h_cts_cone) is
+//! 1 - mu(W); for a D attaining ||D^{1/2} W D^{-1/2}||_2 <= mu the certificates are
+//! Q = D with P = D (fr_disc_cone), P = D / mu^2 (h_disc_cone), P = mu D (fr_cts_cone),
+//! P = D / mu (h_cts_cone).
+//!
+//! *Proof.* Write W^ = Q^{1/2} W Q^{-1/2} and, for symmetric X, X^ = Q^{-1/2} X Q^{-1/2}.
+//! - fr_disc_cone is P <= Q and W^T Q W <= rho^2 P; together W^T Q W <= rho^2 Q, i.e.
+//!   ||W^|| <= rho. Conversely P = Q.
+//! - h_disc_cone is Q <= rho^2 P and W^T P W <= Q; then W^T Q W <= rho^2 W^T P W <= rho^2 Q.
+//!   Conversely P = Q / rho^2.
+//! - fr_cts_cone is, by the Schur complement on -Q < 0, 2 (1 - c) P - W^T Q W - P Q^-1 P
+//!   >= 0; congruence with Q^{-1/2}: W^^T W^ <= 2 (1 - c) P^ - P^^2
+//!   = (1 - c)^2 I - ((1 - c) I - P^)^2 <= (1 - c)^2 I, so ||W^|| <= 1 - c, with equality
+//!   in the middle exactly for P^ = (1 - c) I.
+//! - h_cts_cone is, likewise, 2 (1 - c) P - Q - P W Q^-1 W^T P >= 0; congruence with
+//!   Q^{-1/2} and then with P^^-1: W^ W^^T <= 2 (1 - c) P^^-1 - P^^-2
+//!   = (1 - c)^2 I - ((1 - c) I - P^^-1)^2 <= (1 - c)^2 I, so ||W^^T|| = ||W^|| <= 1 - c;
+//!   conversely P^ = I / (1 - c).
+//!
+//! In each case the condition holds for some (P, Q) iff ||Q^{1/2} W Q^{-1/2}|| <= rho
+//! (resp. 1 - c) for some diagonal Q > 0. mu(W)^2 is the smallest lambda with
+//! lambda Q - W^T Q W >= 0: a generalized eigenvalue problem in q alone (n unknowns
+//! instead of n (n + 1) / 2 + n), solved by the same method. [`search`] uses this
+//! reduction; [`search_lmi`] solves the CONE LMIs themselves, which the tests compare.
+
+pub(crate) mod centers;
+pub(crate) mod lmi;
+
+use std::time::Instant;
+
+use faer::{Mat, MatRef};
+use serde::Serialize;
+
+pub use centers::CentersStatus as SearchStatus;
+
+use crate::certificates::{Certificate, LmiReport, Model, Nonlinearity, Time};
+use crate::error::{Error, Result};
+use crate::parameterization::TimeDomain;
+
+/// One condition of Table I, without its rate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Condition {
+    /// Firing-rate or Hopfield.
+    pub model: Model,
+    /// CONE or MONE.
+    pub nonlinearity: Nonlinearity,
+    /// Continuous (rate c) or discrete (factor rho).
+    pub time: TimeDomain,
+}
+
+impl Condition {
+    /// The eight conditions, in the order of their names in [`Condition::name`].
+    pub fn all() -> Vec<Condition> {
+        let mut v = Vec::new();
+        for model in [Model::FiringRate, Model::Hopfield] {
+            for time in [TimeDomain::Continuous, TimeDomain::Discrete] {
+                for nonlinearity in [Nonlinearity::Mone, Nonlinearity::Cone] {
+                    v.push(Condition {
+                        model,
+                        nonlinearity,
+                        time,
+                    });
+                }
+            }
+        }
+        v
+    }
+
+    /// The paper's label: fr_cts_mone, fr_cts_cone, fr_disc_mone, ..., h_disc_cone.
+    pub fn name(&self) -> &'static str {
+        use Model::*;
+        use Nonlinearity::*;
+        use TimeDomain::*;
+        match (self.model, self.time, self.nonlinearity) {
+            (FiringRate, Continuous, Mone) => "fr_cts_mone",
+            (FiringRate, Continuous, Cone) => "fr_cts_cone",
+            (FiringRate, Discrete, Mone) => "fr_disc_mone",
+            (FiringRate, Discrete, Cone) => "fr_disc_cone",
+            (Hopfield, Continuous, Mone) => "h_cts_mone",
+            (Hopfield, Continuous, Cone) => "h_cts_cone",
+            (Hopfield, Discrete, Mone) => "h_disc_mone",
+            (Hopfield, Discrete, Cone) => "h_disc_cone",
+        }
+    }
+
+    /// The condition of a label ([`Condition::name`]); the error lists the labels.
+    pub fn parse(label: &str) -> Result<Condition> {
+        Condition::all()
+            .into_iter()
+            .find(|c| c.name() == label)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Condition::all().iter().map(|c| c.name()).collect();
+                Error::Config {
+                    field: "condition",
+                    reason: format!("unknown `{label}` (expected one of {})", names.join(", ")),
+                }
+            })
+    }
+
+    /// The certificate at generalized eigenvalue lambda (2 (1 - c) or rho^2).
+    fn at(&self, lambda: f64) -> Certificate {
+        Certificate {
+            model: self.model,
+            nonlinearity: self.nonlinearity,
+            time: match self.time {
+                TimeDomain::Continuous => Time::Continuous {
+                    c: 1.0 - 0.5 * lambda,
+                },
+                TimeDomain::Discrete => Time::Discrete {
+                    rho: lambda.max(0.0).sqrt(),
+                },
+            },
+        }
+    }
+
+    /// The rate (c) or factor (rho) of lambda.
+    fn rate(&self, lambda: f64) -> f64 {
+        match self.time {
+            TimeDomain::Continuous => 1.0 - 0.5 * lambda,
+            TimeDomain::Discrete => lambda.max(0.0).sqrt(),
+        }
+    }
+
+    /// Whether a rate means contraction (c > 0, rho < 1).
+    fn contracting(&self, rate: f64) -> bool {
+        match self.time {
+            TimeDomain::Continuous => rate > 0.0,
+            TimeDomain::Discrete => rate < 1.0,
+        }
+    }
+}
+
+/// Tolerances of a search.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SearchConfig {
+    /// Stop when lambda_k - lambda_min(x_k) <= tol lambda (lambda = 2 (1 - c) or rho^2).
+    /// The distance to the optimum is larger than that gap: 1e-4 gave rates within 4e-4
+    /// of a 1e-6 search on n = 32, 1e-3 within 5e-3.
+    pub tol: f64,
+    /// Newton steps in all, per condition.
+    pub max_newton: usize,
+}
+
+impl Default for SearchConfig {
+    fn default() -> Self {
+        SearchConfig {
+            tol: 1e-4,
+            max_newton: 400,
+        }
+    }
+}
+
+/// A certificate found and re-checked.
+#[derive(Debug, Clone)]
+pub struct Found {
+    /// The certificate (with its rate) that holds.
+    pub certificate: Certificate,
+    /// P (n x n, positive definite).
+    pub p: Mat<f64>,
+    /// The diagonal of Q (positive).
+    pub q: Vec<f64>,
+    /// The exact check: largest eigenvalue of the LMI (< 0) and its norm.
+    pub report: LmiReport,
+}
+
+/// The outcome of one condition's search.
+#[derive(Debug, Clone)]
+pub struct SearchResult {
+    /// Which condition.
+    pub condition: Condition,
+    /// The sharpest rate c (continuous) or factor rho (discrete) the search reached; it
+    /// means contraction only when `certified` is Some.
+    pub best_rate: f64,
+    /// The certificate, re-checked exactly; None when the best rate is not contracting or
+    /// the check failed.
+    pub certified: Option<Found>,
+    /// Whether the method of centers converged.
+    pub status: SearchStatus,
+    /// Newton steps.
+    pub newton_steps: usize,
+    /// Wall time of the search, seconds.
+    pub seconds: f64,
+}
+
+impl SearchResult {
+    /// The certified rate, if any.
+    pub fn certified_rate(&self) -> Option<f64> {
+        self.certified.as_ref().map(|f| match f.certificate.time {
+            Time::Continuous { c } => c,
+            Time::Discrete { rho } => rho,
+        })
+    }
+}
+
+/// mu(W) = inf ||D^{1/2} W D^{-1/2}||_2 over positive diagonal D, with the D reached.
+#[derive(Debug, Clone)]
+pub struct Scaling {
+    /// A value of ||D^{1/2} W D^{-1/2}||_2 at which the scaling below is strictly feasible
+    /// (within the tolerance of the infimum).
+    pub mu: f64,
+    /// The diagonal of D (max 1).
+    pub d: Vec<f64>,
+    /// Whether the method of centers converged.
+    pub status: SearchStatus,
+    /// Newton steps.
+    pub newton_steps: usize,
+}
+
+fn check_w(w: MatRef<'_, f64>) -> Result<usize> {
+    let n = w.nrows();
+    if n == 0 || w.ncols() != n {
+        return Err(Error::Shape {
+            what: "certificate search: W",
+            expected: "a non-empty square matrix".into(),
+            actual: vec![w.nrows(), w.ncols()],
+        });
+    }
+    if !w.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+        return Err(Error::NonFinite {
+            what: "certificate search: W",
+        });
+    }
+    Ok(n)
+}
+
+/// The best diagonal scaling of W (see the module docs).
+pub fn diagonal_scaling(w: MatRef<'_, f64>, cfg: &SearchConfig) -> Result<Scaling> {
+    let n = check_w(w)?;
+    let c = lmi::scaling_problem(w).solve(&vec![0.5; n], cfg.tol, cfg.max_newton)?;
+    // Strictly inside: S > 0 on (lambda_min, lambda_level].
+    let lambda = midpoint(c.lambda_min, c.lambda_level);
+    Ok(Scaling {
+        mu: lambda.max(0.0).sqrt(),
+        d: c.q,
+        status: c.status,
+        newton_steps: c.newton_steps,
+    })
+}
+
+fn midpoint(lo: f64, hi: f64) -> f64 {
+    lo + 0.5 * (hi - lo)
+}
+
+/// The exact f64 check of `cert` with (P, q): Some when it holds strictly.
+fn recheck(
+    w: MatRef<'_, f64>,
+    cert: Certificate,
+    p: Mat<f64>,
+    q: Vec<f64>,
+) -> Result<Option<Found>> {
+    if !q.iter().all(|&v| v > 0.0) || p.llt(faer::Side::Lower).is_err() {
+        return Ok(None);
+    }
+    let report = cert.evaluate(w, p.as_ref(), &q)?;
+    Ok((report.max_eigenvalue < 0.0).then_some(Found {
+        certificate: cert,
+        p,
+        q,
+        report,
+    }))
+}
+
+/// Searches one condition, the CONE ones by the diagonal scaling of the module docs.
+pub fn search(
+    w: MatRef<'_, f64>,
+    condition: Condition,
+    cfg: &SearchConfig,
+) -> Result<SearchResult> {
+    match condition.nonlinearity {
+        Nonlinearity::Mone => search_lmi(w, condition, cfg),
+        Nonlinearity::Cone => {
+            let start = Instant::now();
+            let s = diagonal_scaling(w, cfg)?;
+            cone_from_scaling(w, condition, &s, start.elapsed().as_secs_f64())
+        }
+    }
+}
+
+/// The four CONE results from one scaling (module docs, "The CONE conditions").
+fn cone_from_scaling(
+    w: MatRef<'_, f64>,
+    condition: Condition,
+    s: &Scaling,
+    seconds: f64,
+) -> Result<SearchResult> {
+    let n = w.nrows();
+    let mu = s.mu;
+    let dm = Mat::<f64>::from_fn(n, n, |i, j| if i == j { s.d[i] } else { 0.0 });
+    // sigma = ||D^{1/2} W D^{-1/2}|| <= mu: P of the discrete-time conditions is moved off
+    // the boundary of their second block (P = Q, resp. rho^2 P = Q) by t in (sigma^2 / mu^2, 1).
+    let sq: Vec<f64> = s.d.iter().map(|v| v.sqrt()).collect();
+    let scaled = Mat::<f64>::from_fn(n, n, |i, j| sq[i] * w[(i, j)] / sq[j]);
+    let sigma = centers::spectral_norm(scaled.as_ref())?;
+    let t = if mu > 0.0 {
+        0.5 * (1.0 + (sigma / mu).powi(2))
+    } else {
+        0.5
+    };
+    let (lambda, p) = match (condition.model, condition.time) {
+        (Model::FiringRate, TimeDomain::Discrete) => (mu * mu, &dm * t),
+        (Model::Hopfield, TimeDomain::Discrete) => (mu * mu, &dm * (1.0 / (t * mu * mu))),
+        (Model::FiringRate, TimeDomain::Continuous) => (2.0 * mu, &dm * mu),
+        (Model::Hopfield, TimeDomain::Continuous) => (2.0 * mu, &dm * (1.0 / mu)),
+    };
+    let best_rate = condition.rate(lambda);
+    let certified = if condition.contracting(best_rate) && mu > 0.0 {
+        recheck(w, condition.at(lambda), p, s.d.clone())?
+    } else {
+        None
+    };
+    Ok(SearchResult {
+        condition,
+        best_rate,
+        certified,
+        status: s.status,
+        newton_steps: s.newton_steps,
+        seconds,
+    })
+}
+
+/// Searches one condition by its own LMI (the CONE ones too: the reference for the
+/// reduction).
+pub fn search_lmi(
+    w: MatRef<'_, f64>,
+    condition: Condition,
+    cfg: &SearchConfig,
+) -> Result<SearchResult> {
+    let start = Instant::now();
+    let n = check_w(w)?;
+    let norm = centers::spectral_norm(w)?;
+    let problem = lmi::condition_problem(
+        w,
+        condition.model,
+        condition.nonlinearity,
+        condition.time,
+        1e6,
+    );
+    // P = s I, q = 1/2 is strictly feasible for every condition at a large enough lambda:
+    // the lambda-free diagonal blocks are Q, 2Q, Q - P, 2Q - P, Q - W^T P W or 2Q - W^T P W.
+    let s = 0.25 / norm.powi(2).max(1.0);
+    let mut x0 = Vec::with_capacity(n * (n + 1) / 2 + n);
+    for i in 0..n {
+        for j in i..n {
+            x0.push(if i == j { s } else { 0.0 });
+        }
+    }
+    x0.extend(std::iter::repeat_n(0.5, n));
+    let mut c = problem.solve(&x0, cfg.tol, cfg.max_newton)?;
+    let lambda = midpoint(c.lambda_min, c.lambda_level);
+    let best_rate = condition.rate(lambda);
+    let mut certified = None;
+    if condition.contracting(best_rate) {
+        // Near a rate that is not attained (W = 0: c -> 1 with P -> 0) the point can be too
+        // close to the boundary for an f64 eigenvalue to resolve; then give up a little rate
+        // for margin: a center at a slightly larger lambda.
+        for backoff in [0.0, 1e-6, 1e-4, 1e-2] {
+            if backoff > 0.0 {
+                let level = c.lambda_min + backoff * c.lambda_min.abs().max(1.0);
+                c = problem.recenter(&c, level)?;
+            }
+            let lambda = midpoint(c.lambda_min, c.lambda_level);
+            if !condition.contracting(condition.rate(lambda)) {
+                break;
+            }
+            certified = recheck(w, condition.at(lambda), c.p.clone(), c.q.clone())?;
+            if certified.is_some() {
+                break;
+            }
+        }
+    }
+    Ok(SearchResult {
+        condition,
+        best_rate,
+        certified,
+        status: c.status,
+        newton_steps: c.newton_steps,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Searches every condition in `conditions`; the CONE ones share one scaling.
+pub fn search_conditions(
+    w: MatRef<'_, f64>,
+    conditions: &[Condition],
+    cfg: &SearchConfig,
+) -> Result<Vec<SearchResult>> {
+    let mut scaling: Option<(Scaling, f64)> = None;
+    let mut out = Vec::with_capacity(conditions.len());
+    for &condition in conditions {
+        out.push(match condition.nonlinearity {
+            Nonlinearity::Mone => search_lmi(w, condition, cfg)?,
+            Nonlinearity::Cone => {
+                if scaling.is_none() {
+                    let start = Instant::now();
+                    let s = diagonal_scaling(w, cfg)?;
+                    scaling = Some((s, start.elapsed().as_secs_f64()));
+                }
+                let (s, secs) = scaling.as_ref().expect("set above");
+                cone_from_scaling(w, condition, s, *secs)?
+            }
+        });
+    }
+    Ok(out)
+}

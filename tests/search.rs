@@ -1,0 +1,294 @@
+//! Certificate search against the math: exact rates on scalars and on symmetric matrices
+//! (the paper's optimality statement), the CONE reduction against the CONE LMIs
+//! themselves, the structural Theorem's nestings and duality on random matrices, and
+//! matrices that must fail (the paper's LDS counterexample, 2 I).
+
+use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
+use contractive_deq::parameterization::TimeDomain;
+use contractive_deq::search::{
+    search, search_conditions, search_lmi, Condition, SearchConfig, SearchResult,
+};
+use faer::{Mat, MatRef, Side};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use Model::*;
+use Nonlinearity::*;
+use TimeDomain::*;
+
+fn cond(model: Model, nonlinearity: Nonlinearity, time: TimeDomain) -> Condition {
+    Condition {
+        model,
+        nonlinearity,
+        time,
+    }
+}
+
+/// Entries uniform with variance scale^2 / n (spectral radius about `scale`).
+fn random_w(n: usize, scale: f64, seed: u64) -> Mat<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let s = scale * 3f64.sqrt() / (n as f64).sqrt();
+    Mat::from_fn(n, n, |_, _| s * (rng.random::<f64>() * 2.0 - 1.0))
+}
+
+fn symmetric(w: &Mat<f64>) -> Mat<f64> {
+    Mat::from_fn(w.nrows(), w.ncols(), |i, j| 0.5 * (w[(i, j)] + w[(j, i)]))
+}
+
+fn tight() -> SearchConfig {
+    SearchConfig {
+        tol: 1e-6,
+        max_newton: 1000,
+    }
+}
+
+/// The rate reached, as "contraction": c for continuous time, -rho for discrete, so that
+/// larger is better for both.
+fn goodness(r: &SearchResult) -> f64 {
+    match r.condition.time {
+        Continuous => r.best_rate,
+        Discrete => -r.best_rate,
+    }
+}
+
+fn spectral_abscissa_sym(w: &Mat<f64>) -> f64 {
+    let e = w.self_adjoint_eigenvalues(Side::Lower).unwrap();
+    e.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+}
+
+fn holds(cert: Certificate, w: MatRef<'_, f64>, p: MatRef<'_, f64>, q: &[f64]) -> bool {
+    cert.evaluate(w, p, q).unwrap().relative() <= 1e-9
+}
+
+#[test]
+fn scalars_have_their_exact_rates() {
+    for w in [-0.7, -0.2, 0.0, 0.3, 0.6] {
+        let m = Mat::<f64>::from_fn(1, 1, |_, _| w);
+        let got = |c: Condition| search_lmi(m.as_ref(), c, &tight()).unwrap();
+        for model in [FiringRate, Hopfield] {
+            // Continuous MONE: 1 - max(w, 0); discrete: |w|; continuous CONE: 1 - |w|.
+            let r = got(cond(model, Mone, Continuous));
+            assert!(
+                (r.best_rate - (1.0 - w.max(0.0))).abs() < 1e-4,
+                "{model:?} {w}: {r:?}"
+            );
+            let cr = r.certified_rate();
+            assert!(
+                cr.unwrap() <= 1.0 - w.max(0.0) + 1e-12,
+                "{model:?} {w}: {r:?}"
+            );
+            for nl in [Mone, Cone] {
+                let r = got(cond(model, nl, Discrete));
+                assert!(
+                    (r.best_rate - w.abs()).abs() < 1e-3,
+                    "{model:?} {nl:?} {w}: {r:?}"
+                );
+            }
+            let r = got(cond(model, Cone, Continuous));
+            assert!(
+                (r.best_rate - (1.0 - w.abs())).abs() < 1e-4,
+                "{model:?} {w}: {r:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn symmetric_matrices_reach_the_optimal_rate_and_no_better() {
+    // The paper's Proposition "Log-optimal characterization for symmetric weights": the
+    // best rate of fr_cts_mone is 1 - alpha for spectral abscissa alpha in (0, 1), and 1 for
+    // alpha <= 0; no norm does better (x' = -x + W x is in the MONE class).
+    for (seed, n, scale, shift) in [(1, 4, 0.5, 0.0), (2, 8, 0.6, 0.0), (3, 6, 0.5, -1.0)] {
+        let mut w = symmetric(&random_w(n, scale, seed));
+        for i in 0..n {
+            w[(i, i)] += shift;
+        }
+        let alpha = spectral_abscissa_sym(&w);
+        assert!(alpha < 1.0);
+        let optimum = 1.0 - alpha.max(0.0);
+        for model in [FiringRate, Hopfield] {
+            let r = search_lmi(w.as_ref(), cond(model, Mone, Continuous), &tight()).unwrap();
+            let found = r.certified.as_ref().expect("certified");
+            let c = r.certified_rate().unwrap();
+            assert!(
+                c <= optimum + 1e-9,
+                "{model:?} n {n}: {c} above the optimum {optimum}"
+            );
+            assert!(
+                c >= optimum - 2e-3,
+                "{model:?} n {n}: {c} short of {optimum}"
+            );
+            // The same P and Q at a rate 0.01 past the optimum must fail.
+            let past = Certificate {
+                time: Time::Continuous { c: optimum + 0.01 },
+                ..found.certificate
+            };
+            assert!(!holds(past, w.as_ref(), found.p.as_ref(), &found.q));
+        }
+    }
+}
+
+#[test]
+fn the_cone_reduction_matches_the_cone_lmis() {
+    for (seed, n, scale) in [(4, 3, 0.6), (5, 6, 0.8), (6, 8, 0.5)] {
+        let w = random_w(n, scale, seed);
+        for model in [FiringRate, Hopfield] {
+            for time in [Continuous, Discrete] {
+                let c = cond(model, Cone, time);
+                let reduced = search(w.as_ref(), c, &tight()).unwrap();
+                let full = search_lmi(w.as_ref(), c, &tight()).unwrap();
+                assert!(
+                    (reduced.best_rate - full.best_rate).abs() < 2e-3,
+                    "{} n {n}: reduction {} vs LMI {}",
+                    c.name(),
+                    reduced.best_rate,
+                    full.best_rate
+                );
+                // The reduction's certificate passed the exact check.
+                assert_eq!(
+                    reduced.certified.is_some(),
+                    full.certified.is_some(),
+                    "{} n {n}: {reduced:?} {full:?}",
+                    c.name()
+                );
+                if let Some(f) = &reduced.certified {
+                    assert!(f.report.max_eigenvalue < 0.0);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn the_structural_theorem_holds_on_random_matrices() {
+    let cfg = SearchConfig::default();
+    let mut certified = 0;
+    for (seed, n, scale, sym) in [
+        (7, 4, 0.7, false),
+        (8, 6, 0.9, false),
+        (9, 8, 0.6, false),
+        (10, 6, 0.9, true),
+        (11, 10, 1.2, false),
+    ] {
+        let mut w = random_w(n, scale, seed);
+        if sym {
+            w = symmetric(&w);
+        }
+        let all = search_conditions(w.as_ref(), &Condition::all(), &cfg).unwrap();
+        let get = |m: Model, nl: Nonlinearity, t: TimeDomain| {
+            all.iter().find(|r| r.condition == cond(m, nl, t)).unwrap()
+        };
+        for model in [FiringRate, Hopfield] {
+            for time in [Continuous, Discrete] {
+                // 1. CONE within MONE.
+                let (cone, mone) = (get(model, Cone, time), get(model, Mone, time));
+                assert!(
+                    goodness(mone) >= goodness(cone) - 1e-3,
+                    "{model:?} {time:?} n {n}"
+                );
+                if let Some(f) = &cone.certified {
+                    let as_mone = Certificate {
+                        nonlinearity: Mone,
+                        ..f.certificate
+                    };
+                    assert!(holds(as_mone, w.as_ref(), f.p.as_ref(), &f.q));
+                }
+            }
+            for nl in [Cone, Mone] {
+                // 2. Discrete within continuous, with c = (1 - rho^2) / 2.
+                let (disc, cts) = (get(model, nl, Discrete), get(model, nl, Continuous));
+                if let Some(f) = &disc.certified {
+                    certified += 1;
+                    let rho = disc.certified_rate().unwrap();
+                    let c = 0.5 * (1.0 - rho * rho);
+                    assert!(cts.best_rate >= c - 1e-3, "{model:?} {nl:?} n {n}");
+                    let as_cts = Certificate {
+                        time: Time::Continuous { c },
+                        ..f.certificate
+                    };
+                    assert!(holds(as_cts, w.as_ref(), f.p.as_ref(), &f.q));
+                }
+            }
+        }
+        // 3. Duality: W under firing-rate <=> W^T under Hopfield, both ways.
+        let wt = w.transpose().to_owned();
+        let dual = search_conditions(wt.as_ref(), &Condition::all(), &cfg).unwrap();
+        for r in &all {
+            let other = Condition {
+                model: match r.condition.model {
+                    FiringRate => Hopfield,
+                    Hopfield => FiringRate,
+                },
+                ..r.condition
+            };
+            let d = dual.iter().find(|x| x.condition == other).unwrap();
+            assert!(
+                (r.best_rate - d.best_rate).abs() < 2e-3,
+                "{} of W {} vs {} of W^T {}",
+                r.condition.name(),
+                r.best_rate,
+                other.name(),
+                d.best_rate
+            );
+            // The map of the Theorem's proof, checked exactly: firing-rate (P, Q) of W
+            // gives the Hopfield (P^-1, Q^-1) of W^T (rho^-2 P^-1 for discrete MONE).
+            if let (Some(f), FiringRate, Mone) =
+                (&r.certified, r.condition.model, r.condition.nonlinearity)
+            {
+                let n = f.p.nrows();
+                let pinv = faer::linalg::solvers::Solve::solve(
+                    &f.p.partial_piv_lu(),
+                    &Mat::<f64>::identity(n, n),
+                );
+                let qinv: Vec<f64> = f.q.iter().map(|v| 1.0 / v).collect();
+                let p2 = match f.certificate.time {
+                    Time::Continuous { .. } => pinv,
+                    Time::Discrete { rho } => pinv * (1.0 / (rho * rho)),
+                };
+                let hop = Certificate {
+                    model: Hopfield,
+                    ..f.certificate
+                };
+                assert!(
+                    holds(hop, wt.as_ref(), p2.as_ref(), &qinv),
+                    "{}",
+                    r.condition.name()
+                );
+            }
+        }
+    }
+    assert!(
+        certified >= 4,
+        "too few discrete certificates to test the nesting: {certified}"
+    );
+}
+
+#[test]
+fn matrices_that_do_not_contract_get_no_certificate() {
+    // The paper's counterexample (Proposition "Relationship with Lyapunov Diagonal
+    // Stability"): W - I is diagonally stable, yet no fixed norm certifies contraction.
+    let skew = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+        (0, 1) => 4.0,
+        (1, 0) => -4.0,
+        _ => 0.0,
+    });
+    let r = search_lmi(skew.as_ref(), cond(FiringRate, Mone, Continuous), &tight()).unwrap();
+    assert!(r.certified.is_none() && r.best_rate <= 0.0, "{r:?}");
+    // 2 I: the linear system x' = x expands; nothing holds.
+    let two = Mat::<f64>::from_fn(3, 3, |i, j| if i == j { 2.0 } else { 0.0 });
+    for r in search_conditions(two.as_ref(), &Condition::all(), &SearchConfig::default()).unwrap() {
+        assert!(r.certified.is_none(), "{}: {r:?}", r.condition.name());
+    }
+}
+
+#[test]
+fn bad_matrices_are_errors() {
+    let rect = Mat::<f64>::zeros(2, 3);
+    assert!(search(rect.as_ref(), cond(FiringRate, Mone, Continuous), &tight()).is_err());
+    let mut nan = Mat::<f64>::zeros(2, 2);
+    nan[(0, 1)] = f64::NAN;
+    assert!(search(nan.as_ref(), cond(FiringRate, Cone, Discrete), &tight()).is_err());
+    assert!(Condition::parse("fr_cts_mone").is_ok());
+    let e = Condition::parse("fr_mone").unwrap_err().to_string();
+    assert!(e.contains("fr_mone") && e.contains("h_disc_cone"), "{e}");
+}
