@@ -27,19 +27,24 @@
 //! Q = D with P = D (fr_disc_cone), P = D / mu^2 (h_disc_cone), P = mu D (fr_cts_cone),
 //! P = D / mu (h_cts_cone).
 //!
-//! *Proof.* Write W^ = Q^{1/2} W Q^{-1/2} and, for symmetric X, X^ = Q^{-1/2} X Q^{-1/2}.
-//! - fr_disc_cone is P <= Q and W^T Q W <= rho^2 P; together W^T Q W <= rho^2 Q, i.e.
-//!   ||W^|| <= rho. Conversely P = Q.
-//! - h_disc_cone is Q <= rho^2 P and W^T P W <= Q; then W^T Q W <= rho^2 W^T P W <= rho^2 Q.
-//!   Conversely P = Q / rho^2.
-//! - fr_cts_cone is, by the Schur complement on -Q < 0, 2 (1 - c) P - W^T Q W - P Q^-1 P
-//!   >= 0; congruence with Q^{-1/2}: W^^T W^ <= 2 (1 - c) P^ - P^^2
-//!   = (1 - c)^2 I - ((1 - c) I - P^)^2 <= (1 - c)^2 I, so ||W^|| <= 1 - c, with equality
-//!   in the middle exactly for P^ = (1 - c) I.
-//! - h_cts_cone is, likewise, 2 (1 - c) P - Q - P W Q^-1 W^T P >= 0; congruence with
-//!   Q^{-1/2} and then with P^^-1: W^ W^^T <= 2 (1 - c) P^^-1 - P^^-2
-//!   = (1 - c)^2 I - ((1 - c) I - P^^-1)^2 <= (1 - c)^2 I, so ||W^^T|| = ||W^|| <= 1 - c;
-//!   conversely P^ = I / (1 - c).
+//! *Proof.* For symmetric X write Xs = Q^{-1/2} X Q^{-1/2}, and Ws = Q^{1/2} W Q^{-1/2}.
+//!
+//! ```text
+//! fr_disc_cone: P <= Q and W^T Q W <= rho^2 P; together W^T Q W <= rho^2 Q, i.e.
+//!               ||Ws|| <= rho. Conversely P = Q.
+//! h_disc_cone:  Q <= rho^2 P and W^T P W <= Q; then W^T Q W <= rho^2 W^T P W <= rho^2 Q.
+//!               Conversely P = Q / rho^2.
+//! fr_cts_cone:  by the Schur complement on -Q < 0, 2 (1 - c) P - W^T Q W - P Q^-1 P >= 0;
+//!               congruence with Q^{-1/2}:
+//!               Ws^T Ws <= 2 (1 - c) Ps - Ps^2 = (1 - c)^2 I - ((1 - c) I - Ps)^2
+//!                       <= (1 - c)^2 I,
+//!               so ||Ws|| <= 1 - c, with equality in the middle for Ps = (1 - c) I.
+//! h_cts_cone:   likewise 2 (1 - c) P - Q - P W Q^-1 W^T P >= 0; congruence with Q^{-1/2}
+//!               and then with Ps^-1:
+//!               Ws Ws^T <= 2 (1 - c) Ps^-1 - Ps^-2 = (1 - c)^2 I - ((1 - c) I - Ps^-1)^2
+//!                       <= (1 - c)^2 I,
+//!               so ||Ws^T|| = ||Ws|| <= 1 - c; conversely Ps = I / (1 - c).
+//! ```
 //!
 //! In each case the condition holds for some (P, Q) iff ||Q^{1/2} W Q^{-1/2}|| <= rho
 //! (resp. 1 - c) for some diagonal Q > 0. mu(W)^2 is the smallest lambda with

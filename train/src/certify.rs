@@ -25,7 +25,8 @@ pub struct Summary {
     pub max: f64,
 }
 
-fn summary(mut v: Vec<f64>) -> Summary {
+/// Min, median and max of `v` (NaN for none).
+pub fn summary(mut v: Vec<f64>) -> Summary {
     if v.is_empty() {
         return Summary {
             min: f64::NAN,

@@ -13,6 +13,7 @@ pub mod evaluate;
 pub mod graph;
 pub mod plot;
 pub mod predict;
+pub mod search;
 pub mod step;
 pub mod study;
 pub mod train;

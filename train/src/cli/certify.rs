@@ -7,12 +7,134 @@ use candle_core::Device;
 use clap::Args;
 use contractive_deq_train::{certify, checkpoint};
 
+use std::path::PathBuf;
+
+use contractive_deq::search::SearchConfig;
+use contractive_deq_train::search::{self as csearch, SearchReport};
+
 use super::{load_checkpoint, CheckpointArgs, Report};
 
+impl CertifyArgs {
+    fn checkpoint_args(&self) -> CheckpointArgs {
+        CheckpointArgs {
+            checkpoint: self
+                .checkpoint
+                .clone()
+                .expect("clap requires --checkpoint or --matrix"),
+            data_dir: self.data_dir.clone(),
+            json: self.json,
+        }
+    }
+}
+
+/// `--search` / `--matrix`: the best certified rate per condition, per sample.
+fn search(a: CertifyArgs, device: &Device) -> Result<Report> {
+    let conditions = csearch::conditions(&a.conditions)?;
+    if !(a.search_tol > 0.0 && a.search_tol < 1.0) {
+        anyhow::bail!("--search-tol {}: expected a value in (0, 1)", a.search_tol);
+    }
+    let cfg = SearchConfig {
+        tol: a.search_tol,
+        ..SearchConfig::default()
+    };
+    let mut file = match &a.output {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p)
+                .map_err(|e| anyhow::anyhow!("--output {}: {e}", p.display()))?,
+        )),
+        None => None,
+    };
+    let out = file.as_mut().map(|f| f as &mut dyn std::io::Write);
+    let r = match &a.matrix {
+        Some(path) => {
+            csearch::search_file(path, a.tensor.as_deref(), a.limit, conditions, &cfg, out)?
+        }
+        None => {
+            let ck = a.checkpoint_args();
+            if contractive_deq_train::graph::is_graph_checkpoint(&ck.checkpoint) {
+                anyhow::bail!("--search: graph checkpoints have one W; save it and use --matrix");
+            }
+            let (l, b) = load_checkpoint(&ck, device)?;
+            let (_vm64, model64) = checkpoint::to_f64(&l, device)?;
+            csearch::search_checkpoint(&model64, &b, device, a.limit, conditions, &cfg, out)?
+        }
+    };
+    Report::new(search_text(&r), &r).map(|r| r.json(a.json))
+}
+
+fn search_text(r: &SearchReport) -> String {
+    let mut t = String::new();
+    let _ = writeln!(
+        t,
+        "searched {} matrices of size {} in {:.1} s (P > 0 and diagonal Q > 0 per condition, re-checked exactly)",
+        r.samples, r.n, r.seconds
+    );
+    let _ = writeln!(
+        t,
+        "{:<14} {:>10}  {:>5}  {:>27}  {:>10}",
+        "condition", "certified", "rate", "min / median / max", "s/sample"
+    );
+    for c in &r.conditions {
+        let rate = if c.certified > 0 {
+            format!(
+                "{:.4} / {:.4} / {:.4}",
+                c.rate.min, c.rate.median, c.rate.max
+            )
+        } else {
+            "-".to_string()
+        };
+        let _ = writeln!(
+            t,
+            "{:<14} {:>9.1}%  {:>5}  {:>27}  {:>10.3}{}",
+            c.condition,
+            100.0 * c.certified_fraction,
+            c.rate_kind,
+            rate,
+            c.seconds_per_sample,
+            if c.not_converged > 0 {
+                format!("  ({} searches hit the Newton budget)", c.not_converged)
+            } else {
+                String::new()
+            }
+        );
+    }
+    t
+}
+
 #[derive(Args)]
+#[command(group(clap::ArgGroup::new("what").required(true).args(["checkpoint", "matrix"])))]
 pub struct CertifyArgs {
-    #[command(flatten)]
-    pub ck: CheckpointArgs,
+    /// A checkpoint folder (e.g. runs/NAME/best) or a run folder (its best/ is used).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Data folder (default: the cache, as for train).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Certify the W in this file instead of a checkpoint's: a .npy or .safetensors tensor,
+    /// n x n or a batch b x n x n (implies --search).
+    #[arg(long)]
+    pub matrix: Option<PathBuf>,
+    /// The tensor to read from a safetensors file with several.
+    #[arg(long, requires = "matrix")]
+    pub tensor: Option<String>,
+    /// Instead of checking the parameterization's own P and Q, search P > 0 and diagonal
+    /// Q > 0 for each sample's W(u) under the conditions of Table I: the sharpest rate of
+    /// each, every certificate re-checked exactly.
+    #[arg(long)]
+    pub search: bool,
+    /// Conditions to search, comma-separated (default all eight): fr_cts_mone, fr_cts_cone,
+    /// fr_disc_mone, fr_disc_cone, h_cts_mone, h_cts_cone, h_disc_mone, h_disc_cone.
+    #[arg(long, value_delimiter = ',')]
+    pub conditions: Vec<String>,
+    /// Write one JSON line per sample and condition to this file (with --search).
+    #[arg(long)]
+    pub output: Option<PathBuf>,
+    /// Relative tolerance of the search on 2 (1 - c) or rho^2.
+    #[arg(long, default_value_t = 1e-4)]
+    pub search_tol: f64,
     /// Check at most this many test samples.
     #[arg(long, default_value_t = usize::MAX)]
     pub limit: usize,
@@ -28,10 +150,14 @@ pub struct CertifyArgs {
 /// Checks the certificate of every test sample's W(u); a failing sample makes the command
 /// fail after its report.
 pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
-    if contractive_deq_train::graph::is_graph_checkpoint(&a.ck.checkpoint) {
+    if a.matrix.is_some() || a.search {
+        return search(a, device);
+    }
+    let ck = a.checkpoint_args();
+    if contractive_deq_train::graph::is_graph_checkpoint(&ck.checkpoint) {
         return graph(a, device);
     }
-    let (l, b) = load_checkpoint(&a.ck, device)?;
+    let (l, b) = load_checkpoint(&ck, device)?;
     // In f64: the certificate is about the parameterization's W(u), not its f32 rounding.
     let (_vm64, model64) = checkpoint::to_f64(&l, device)?;
     let r = certify::certify(
@@ -96,7 +222,7 @@ pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
             l.bound.min, l.bound.median, l.bound.max
         );
     }
-    let mut report = Report::new(t, &r)?.json(a.ck.json);
+    let mut report = Report::new(t, &r)?.json(a.json);
     if r.failures > 0 {
         report.failure = Some(format!(
             "{} of {} samples fail the certificate",
@@ -110,8 +236,8 @@ pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
 /// adjacency's symmetry and proven spectrum, the equilibrium's certified bound.
 fn graph(a: CertifyArgs, device: &Device) -> Result<Report> {
     let r = contractive_deq_train::graph::run::certify(
-        &a.ck.checkpoint,
-        a.ck.data_dir.as_deref(),
+        &a.checkpoint_args().checkpoint,
+        a.data_dir.as_deref(),
         device,
         a.tol,
     )?;
@@ -161,7 +287,7 @@ fn graph(a: CertifyArgs, device: &Device) -> Result<Report> {
     for f in &r.failures {
         let _ = writeln!(t, "  failed: {f}");
     }
-    let mut rep = Report::new(t, &r)?.json(a.ck.json);
+    let mut rep = Report::new(t, &r)?.json(a.json);
     if !r.certified {
         rep.failure = Some("the graph certificate does not hold".into());
     }

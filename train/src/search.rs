@@ -1,0 +1,293 @@
+//! `cdeq certify --search` and `--matrix`: the sharpest certified rate of each condition of
+//! Table I for each sample's W(u) of a checkpoint, or for matrices from a file
+//! ([`contractive_deq::search`]), with one JSON line per sample and condition and a summary
+//! per condition.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use contractive_deq::model::{ImplicitClassifier, Mode};
+use contractive_deq::search::{search_conditions, Condition, SearchConfig, SearchStatus};
+use contractive_deq_datasets::Batcher;
+use faer::MatRef;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::certify::{summary, Summary};
+
+/// One sample under one condition (a line of `--output`).
+#[derive(Debug, Clone, Serialize)]
+pub struct SearchLine {
+    /// Index of the sample (test-set order, or the matrix's index in the file).
+    pub sample: usize,
+    /// The condition's label (fr_cts_mone, ...).
+    pub condition: &'static str,
+    /// Whether a certificate was found and passed the exact check.
+    pub certified: bool,
+    /// The certified rate c (continuous) or factor rho (discrete), if certified.
+    pub rate: Option<f64>,
+    /// The sharpest rate the search reached (contracting or not).
+    pub best_rate: f64,
+    /// Whether the method of centers converged.
+    pub status: SearchStatus,
+    /// Newton steps.
+    pub newton_steps: usize,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// One condition over all samples.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConditionSummary {
+    /// The condition's label.
+    pub condition: &'static str,
+    /// "c" (continuous time) or "rho" (discrete time).
+    pub rate_kind: &'static str,
+    /// Samples with a certificate.
+    pub certified: usize,
+    /// certified / samples.
+    pub certified_fraction: f64,
+    /// Certified rates, over the certified samples.
+    pub rate: Summary,
+    /// Sharpest rate reached, over all samples.
+    pub best_rate: Summary,
+    /// Samples whose search ran out of Newton steps.
+    pub not_converged: usize,
+    /// Mean seconds per sample.
+    pub seconds_per_sample: f64,
+}
+
+/// What `--search` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct SearchReport {
+    /// Samples searched.
+    pub samples: usize,
+    /// Size of W.
+    pub n: usize,
+    /// One entry per condition, in the order asked.
+    pub conditions: Vec<ConditionSummary>,
+    /// Wall-clock seconds in all (samples in parallel).
+    pub seconds: f64,
+}
+
+/// The conditions named (all eight when empty).
+pub fn conditions(names: &[String]) -> Result<Vec<Condition>> {
+    if names.is_empty() {
+        return Ok(Condition::all());
+    }
+    names
+        .iter()
+        .map(|s| Condition::parse(s.trim()).map_err(|e| anyhow::anyhow!("--conditions: {e}")))
+        .collect()
+}
+
+/// Collects the lines of many samples into the report.
+struct Collector<'a> {
+    conditions: Vec<Condition>,
+    lines: Vec<SearchLine>,
+    output: Option<&'a mut dyn Write>,
+    start: Instant,
+    n: usize,
+    samples: usize,
+}
+
+impl<'a> Collector<'a> {
+    fn new(conditions: Vec<Condition>, output: Option<&'a mut dyn Write>) -> Self {
+        Collector {
+            conditions,
+            lines: Vec::new(),
+            output,
+            start: Instant::now(),
+            n: 0,
+            samples: 0,
+        }
+    }
+
+    /// Searches the row-major n x n matrices `ws` (samples `first..`) in parallel; writes
+    /// their lines at once, so a crash loses nothing already searched.
+    fn add(&mut self, ws: &[Vec<f64>], n: usize, first: usize, cfg: &SearchConfig) -> Result<()> {
+        self.n = n;
+        let conds = &self.conditions;
+        let results: Vec<_> = ws
+            .par_iter()
+            .map(|w| search_conditions(MatRef::from_row_major_slice(w, n, n), conds, cfg))
+            .collect::<std::result::Result<_, _>>()?;
+        for (i, rs) in results.into_iter().enumerate() {
+            for r in rs {
+                let line = SearchLine {
+                    sample: first + i,
+                    condition: r.condition.name(),
+                    certified: r.certified.is_some(),
+                    rate: r.certified_rate(),
+                    best_rate: r.best_rate,
+                    status: r.status,
+                    newton_steps: r.newton_steps,
+                    seconds: r.seconds,
+                };
+                if let Some(out) = self.output.as_deref_mut() {
+                    serde_json::to_writer(&mut *out, &line)?;
+                    writeln!(out)?;
+                }
+                self.lines.push(line);
+            }
+        }
+        if let Some(out) = self.output.as_deref_mut() {
+            out.flush()?;
+        }
+        self.samples += ws.len();
+        Ok(())
+    }
+
+    fn finish(self) -> Result<SearchReport> {
+        if self.samples == 0 {
+            bail!("no matrix was searched: searching nothing is not a result");
+        }
+        let conditions = self
+            .conditions
+            .iter()
+            .map(|c| {
+                let of: Vec<&SearchLine> = self
+                    .lines
+                    .iter()
+                    .filter(|l| l.condition == c.name())
+                    .collect();
+                let certified: Vec<f64> = of.iter().filter_map(|l| l.rate).collect();
+                ConditionSummary {
+                    condition: c.name(),
+                    rate_kind: match c.time {
+                        contractive_deq::parameterization::TimeDomain::Continuous => "c",
+                        contractive_deq::parameterization::TimeDomain::Discrete => "rho",
+                    },
+                    certified: certified.len(),
+                    certified_fraction: certified.len() as f64 / of.len() as f64,
+                    rate: summary(certified),
+                    best_rate: summary(of.iter().map(|l| l.best_rate).collect()),
+                    not_converged: of
+                        .iter()
+                        .filter(|l| l.status != SearchStatus::Converged)
+                        .count(),
+                    seconds_per_sample: of.iter().map(|l| l.seconds).sum::<f64>() / of.len() as f64,
+                }
+            })
+            .collect();
+        Ok(SearchReport {
+            samples: self.samples,
+            n: self.n,
+            conditions,
+            seconds: self.start.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// Searches up to `limit` test samples' W(u) of a model (its f64 copy).
+pub fn search_checkpoint(
+    model: &ImplicitClassifier,
+    batcher: &Batcher,
+    device: &Device,
+    limit: usize,
+    conditions: Vec<Condition>,
+    cfg: &SearchConfig,
+    output: Option<&mut dyn Write>,
+) -> Result<SearchReport> {
+    let mut col = Collector::new(conditions, output);
+    for batch in batcher.epoch(0, 0, device) {
+        if col.samples >= limit {
+            break;
+        }
+        let batch = batch?;
+        let images = batch.images.to_dtype(DType::F64)?;
+        let out = model.forward_with_stats(&images, Mode::Eval)?;
+        let (syn, _) = model.deq().synaptic(&out.features)?;
+        let take = batch.indices.len().min(limit - col.samples);
+        let mut ws = Vec::with_capacity(take);
+        let mut n = 0;
+        for i in 0..take {
+            let (w, _, q) = contractive_deq::parameterization::certificate_matrices(&syn, i)?;
+            n = q.len();
+            ws.push(w);
+        }
+        let first = col.samples;
+        col.add(&ws, n, first, cfg)?;
+        eprintln!(
+            "searched {} samples ({:.1} s)",
+            col.samples,
+            col.start.elapsed().as_secs_f64()
+        );
+    }
+    col.finish()
+}
+
+/// The matrices of a `.npy` or safetensors file: one n x n tensor or a batch b x n x n
+/// (`tensor` names it in a safetensors file with several).
+pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>, usize)> {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let t: Tensor = match ext {
+        "npy" => Tensor::read_npy(path).with_context(|| format!("{}", path.display()))?,
+        "safetensors" => {
+            let all = candle_core::safetensors::load(path, &Device::Cpu)
+                .with_context(|| format!("{}", path.display()))?;
+            match tensor {
+                Some(name) => all.get(name).cloned().with_context(|| {
+                    let mut names: Vec<&String> = all.keys().collect();
+                    names.sort();
+                    format!("{}: no tensor `{name}` (it has {names:?})", path.display())
+                })?,
+                None if all.len() == 1 => all.into_values().next().expect("one tensor"),
+                None => {
+                    let mut names: Vec<&String> = all.keys().collect();
+                    names.sort();
+                    bail!(
+                        "{}: {} tensors ({names:?}); name one with --tensor",
+                        path.display(),
+                        names.len()
+                    )
+                }
+            }
+        }
+        _ => bail!("{}: expected a .npy or .safetensors file", path.display()),
+    };
+    let t = t.to_dtype(DType::F64)?;
+    let dims = t.dims().to_vec();
+    let (b, n) = match dims[..] {
+        [r, c] if r == c && r > 0 => (1, r),
+        [b, r, c] if r == c && r > 0 && b > 0 => (b, r),
+        _ => bail!(
+            "{}: W must be n x n or a batch b x n x n, got shape {dims:?}",
+            path.display()
+        ),
+    };
+    let flat: Vec<f64> = t.flatten_all()?.to_vec1()?;
+    if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
+        bail!("{}: entry {i} is not finite ({})", path.display(), flat[i]);
+    }
+    Ok((
+        flat.chunks(n * n)
+            .map(|c| c.to_vec())
+            .collect::<Vec<_>>()
+            .into_iter()
+            .take(b)
+            .collect(),
+        n,
+    ))
+}
+
+/// Searches the matrices of a file.
+pub fn search_file(
+    path: &Path,
+    tensor: Option<&str>,
+    limit: usize,
+    conditions: Vec<Condition>,
+    cfg: &SearchConfig,
+    output: Option<&mut dyn Write>,
+) -> Result<SearchReport> {
+    let (ws, n) = load_matrices(path, tensor)?;
+    let mut col = Collector::new(conditions, output);
+    let take = ws.len().min(limit);
+    for (k, chunk) in ws[..take].chunks(64).enumerate() {
+        col.add(chunk, n, k * 64, cfg)?;
+    }
+    col.finish()
+}

@@ -1,0 +1,158 @@
+//! `cdeq certify --matrix` / `--search`: matrices from safetensors and .npy files, one
+//! JSON line per sample and condition, the summary per condition, and clear errors on bad
+//! files; and `--search` on a committed checkpoint.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use common::{cdeq, mnist, root, s, stderr};
+
+fn json(o: &std::process::Output) -> serde_json::Value {
+    assert!(o.status.success(), "{}", stderr(o));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn condition<'a>(r: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    r["conditions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["condition"] == name)
+        .unwrap()
+}
+
+#[test]
+fn matrices_from_files_are_searched_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    // Three 3 x 3 matrices: 0.3 I (every condition: c = 0.7, rho = 0.3), the paper's
+    // LDS counterexample padded (no fr_cts_mone), 2 I (nothing).
+    let mut data = vec![0f64; 27];
+    for i in 0..3 {
+        data[i * 4] = 0.3;
+        data[18 + i * 4] = 2.0;
+    }
+    data[9 + 1] = 4.0;
+    data[9 + 3] = -4.0;
+    let t = Tensor::from_vec(data, (3, 3, 3), &Device::Cpu).unwrap();
+    let st = dir.path().join("w.safetensors");
+    t.save_safetensors("w", &st).unwrap();
+    let out = dir.path().join("lines.jsonl");
+    let r = json(&cdeq(&[
+        "certify",
+        "--matrix",
+        s(&st),
+        "--output",
+        s(&out),
+        "--json",
+    ]));
+    assert_eq!(r["samples"], 3);
+    assert_eq!(r["n"], 3);
+    for name in ["fr_cts_mone", "h_disc_cone"] {
+        assert_eq!(condition(&r, name)["certified"], 1, "{name}: {r}");
+    }
+    let c = condition(&r, "fr_cts_mone");
+    assert!(
+        (c["rate"]["max"].as_f64().unwrap() - 0.7).abs() < 1e-3,
+        "{c}"
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3 * 8);
+    assert!(lines.iter().all(|l| l["certified"] == (l["sample"] == 0)
+        || l["condition"].as_str().unwrap().contains("disc")));
+    // The same first matrix as .npy, one condition.
+    let npy = dir.path().join("w.npy");
+    t.get(0).unwrap().write_npy(&npy).unwrap();
+    let r = json(&cdeq(&[
+        "certify",
+        "--matrix",
+        s(&npy),
+        "--conditions",
+        "fr_disc_mone",
+        "--json",
+    ]));
+    let c = condition(&r, "fr_disc_mone");
+    assert_eq!(c["certified"], 1);
+    assert!(
+        (c["rate"]["min"].as_f64().unwrap() - 0.3).abs() < 1e-3,
+        "{c}"
+    );
+}
+
+#[test]
+fn bad_files_and_conditions_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let rect = dir.path().join("rect.npy");
+    Tensor::zeros((2, 3), candle_core::DType::F64, &Device::Cpu)
+        .unwrap()
+        .write_npy(&rect)
+        .unwrap();
+    let o = cdeq(&["certify", "--matrix", s(&rect)]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("rect.npy") && stderr(&o).contains("[2, 3]"),
+        "{}",
+        stderr(&o)
+    );
+    let two = dir.path().join("two.safetensors");
+    let z = Tensor::zeros((2, 2), candle_core::DType::F64, &Device::Cpu).unwrap();
+    candle_core::safetensors::save(
+        &[("a".to_string(), z.clone()), ("b".to_string(), z)]
+            .into_iter()
+            .collect(),
+        &two,
+    )
+    .unwrap();
+    let o = cdeq(&["certify", "--matrix", s(&two)]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--tensor") && stderr(&o).contains("\"b\""),
+        "{}",
+        stderr(&o)
+    );
+    let o = cdeq(&[
+        "certify",
+        "--matrix",
+        s(&two),
+        "--tensor",
+        "a",
+        "--conditions",
+        "fr_mone",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("fr_mone") && stderr(&o).contains("fr_cts_mone"),
+        "{}",
+        stderr(&o)
+    );
+    let o = cdeq(&["certify", "--search"]);
+    assert!(!o.status.success(), "neither --checkpoint nor --matrix");
+}
+
+#[test]
+fn search_on_a_trained_checkpoint() {
+    let o = cdeq(&[
+        "certify",
+        "--checkpoint",
+        s(&root().join("results/mnist/best")),
+        "--data-dir",
+        s(&mnist()),
+        "--search",
+        "--conditions",
+        "fr_cts_mone,fr_cts_cone",
+        "--limit",
+        "2",
+        "--json",
+    ]);
+    let r = json(&o);
+    assert_eq!(r["samples"], 2);
+    // The model is S-contracting by construction: the search must certify it, at least at
+    // its configured rate c = 0.01; its W has a norm far above 1, so no CONE certificate.
+    let c = condition(&r, "fr_cts_mone");
+    assert_eq!(c["certified"], 2, "{c}");
+    assert!(c["rate"]["min"].as_f64().unwrap() >= 0.01, "{c}");
+    assert_eq!(condition(&r, "fr_cts_cone")["certified"], 0);
+}
