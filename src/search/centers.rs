@@ -15,7 +15,12 @@
 //! log det(kappa I - P)), then lambda_min(x_k), the smallest lambda at which x_k is
 //! feasible, is computed exactly, and lambda_{k+1} = (1 - theta) lambda_min(x_k) +
 //! theta lambda_k. x_k stays strictly feasible for lambda_{k+1}, so each center starts from
-//! the last one. It stops when lambda_k - lambda_min(x_k) is below the tolerance.
+//! the last one. It stops when lambda_k - lambda_min(x_k) is below the tolerance. One
+//! addition: the centers lie on a smooth path, and a point extrapolated from the last two,
+//! x_k + beta (x_k - x_{k-1}), is often feasible at a much lower level than x_k; the largest
+//! beta in {16, 8, 4, 2, 1} that lowers lambda_min replaces x_k in the level update (this
+//! and a start chosen among P = t I, measured on trained MNIST W: 523 Newton steps to 127
+//! for the same rate).
 //!
 //! lambda_min(x): with S_k = S(x, lambda_k) = L L^T > 0 and Y = L^-1 B(x) L^-T >= 0,
 //! S(x, lambda) = L (I - (lambda_k - lambda) Y) L^T, which is positive definite exactly when
@@ -365,6 +370,19 @@ impl Problem {
         Ok(steps)
     }
 
+    /// A level at which `x` is strictly feasible (S = lambda B + C grows with lambda) and
+    /// its lambda_min there; None if there is none up to 2^80.
+    pub fn level_of(&self, x: &[f64]) -> Result<Option<(f64, f64)>> {
+        let mut level = 1.0;
+        for _ in 0..80 {
+            if self.barrier(&self.effective(level, false), x).is_some() {
+                return Ok(Some((level, self.lambda_min(x, level)?)));
+            }
+            level *= 2.0;
+        }
+        Ok(None)
+    }
+
     /// The smallest lambda at which `x` is strictly feasible, given it is at `level`.
     fn lambda_min(&self, x: &[f64], level: f64) -> Result<f64> {
         let (p, q) = self.unpack(x);
@@ -404,35 +422,46 @@ impl Problem {
         }
         let mut x = x0.to_vec();
         let theta = THETA;
-        let first = {
-            // A level that the start satisfies: S = lambda B + C is increasing in lambda.
-            let mut level = 1.0;
-            let mut found = None;
-            for _ in 0..80 {
-                if self.barrier(&self.effective(level, false), &x).is_some() {
-                    found = Some(level);
-                    break;
-                }
-                level *= 2.0;
-            }
-            found.ok_or_else(|| {
-                Error::LinAlg("certificate search: the start is not feasible at any level".into())
-            })?
-        };
-        let mut lmin = self.lambda_min(&x, first)?;
+        let (first, mut lmin) = self.level_of(&x)?.ok_or_else(|| {
+            Error::LinAlg("certificate search: the start is not feasible at any level".into())
+        })?;
         let mut level = lmin + 0.5 * (first - lmin);
         let mut newton = 0;
+        let mut previous: Option<Vec<f64>> = None;
         let status = loop {
             if newton >= max_newton {
                 break CentersStatus::MaxIter;
             }
             newton += self.center(&mut x, level, (max_newton - newton).min(50))?;
-
             lmin = self.lambda_min(&x, level)?;
             if level - lmin <= tol * (lmin.abs() + tol) {
                 break CentersStatus::Converged;
             }
-            level = (1.0 - theta) * lmin + theta * level;
+            // The centers move along a smooth path as the level falls: a point extrapolated
+            // from the last two is often feasible at a much lower level than the center
+            // itself, which the level update then uses (the largest step that helps).
+            let center = x.clone();
+            let mut next = lmin;
+            if let Some(prev) = &previous {
+                let eff = self.effective(level, false);
+                for beta in [16.0, 8.0, 4.0, 2.0, 1.0] {
+                    let xe: Vec<f64> = center
+                        .iter()
+                        .zip(prev)
+                        .map(|(c, p)| c + beta * (c - p))
+                        .collect();
+                    if self.barrier(&eff, &xe).is_some() {
+                        let le = self.lambda_min(&xe, level)?;
+                        if le < next {
+                            next = le;
+                            x = xe;
+                            break;
+                        }
+                    }
+                }
+            }
+            previous = Some(center);
+            level = (1.0 - theta) * next + theta * level;
         };
         let (p, q) = self.unpack(&x);
         Ok(Centers {

@@ -364,16 +364,32 @@ pub fn search_lmi(
         condition.time,
         1e6,
     );
-    // P = s I, q = 1/2 is strictly feasible for every condition at a large enough lambda:
-    // the lambda-free diagonal blocks are Q, 2Q, Q - P, 2Q - P, Q - W^T P W or 2Q - W^T P W.
-    let s = 0.25 / norm.powi(2).max(1.0);
-    let mut x0 = Vec::with_capacity(n * (n + 1) / 2 + n);
-    for i in 0..n {
-        for j in i..n {
-            x0.push(if i == j { s } else { 0.0 });
+    // P = t I, q = 1/2 is strictly feasible for every condition at a large enough lambda
+    // when t ||W||^2 < 1/2 (the lambda-free diagonal blocks are Q, 2Q, Q - P, 2Q - P,
+    // Q - W^T P W or 2Q - W^T P W), and for the continuous-time ones at any t; of t from
+    // 1e-8 to 1e4 (half decades), the one with the smallest lambda_min starts the search.
+    let start_at = |t: f64| {
+        let mut x = Vec::with_capacity(n * (n + 1) / 2 + n);
+        for i in 0..n {
+            for j in i..n {
+                x.push(if i == j { t } else { 0.0 });
+            }
+        }
+        x.extend(std::iter::repeat_n(0.5, n));
+        x
+    };
+    let mut best: Option<(f64, Vec<f64>)> = None;
+    for e in -16..=8 {
+        let x = start_at(10f64.powf(e as f64 / 2.0));
+        if let Some((_, lmin)) = problem.level_of(&x)? {
+            if best.as_ref().is_none_or(|(b, _)| lmin < *b) {
+                best = Some((lmin, x));
+            }
         }
     }
-    x0.extend(std::iter::repeat_n(0.5, n));
+    let x0 = best
+        .map(|(_, x)| x)
+        .unwrap_or_else(|| start_at(0.25 / norm.powi(2).max(1.0)));
     let mut c = problem.solve(&x0, cfg.tol, cfg.max_newton)?;
     let lambda = midpoint(c.lambda_min, c.lambda_level);
     let best_rate = condition.rate(lambda);
