@@ -196,3 +196,42 @@ fn a_backward_after_an_eval_forward_recomputes_the_same_gradients() {
         assert!(relative(e, a) < 1e-12, "dL/d{name}: {}", relative(e, a));
     }
 }
+
+#[test]
+fn an_unconstrained_w_comes_straight_from_its_network_and_refuses_certified_solvers() {
+    use candle_nn::{VarBuilder, VarMap};
+    use contractive_deq::{ContractiveDeq, DeqConfig, GradientMode, StaticContractiveDeq};
+    let dev = candle_core::Device::Cpu;
+    let param = ParamConfig {
+        time: contractive_deq::parameterization::TimeDomain::Unconstrained,
+        ..Default::default()
+    };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
+    let cfg = DeqConfig {
+        n: 5,
+        param,
+        init_scale: 1.0,
+        ..Default::default()
+    };
+    let deq = ContractiveDeq::new(7, cfg.clone(), vb).unwrap();
+    // One network for W ("w"), one for B ("b"); none for q.
+    let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+    assert!(names.iter().any(|k| k.starts_with("w.")), "{names:?}");
+    assert!(!names.iter().any(|k| k.starts_with("q.")), "{names:?}");
+    let u = candle_core::Tensor::randn(0f32, 1.0, (3, 7), &dev).unwrap();
+    let (syn, b) = deq.synaptic(&u).unwrap();
+    assert_eq!(syn.w.dims(), &[3, 5, 5]);
+    assert_eq!(b.dims(), &[3, 5]);
+    assert_eq!(deq.forward_t(&u, false).unwrap().x.dims(), &[3, 5]);
+    // No certificate: the certified solver, its gradient and the static layer are refused.
+    let certified = DeqConfig {
+        gradient: GradientMode::ImplicitCertified,
+        ..cfg.clone()
+    };
+    let e = certified.validate().unwrap_err().to_string();
+    assert!(e.contains("time") && e.contains("none"), "{e}");
+    let vm2 = VarMap::new();
+    let vb2 = VarBuilder::from_varmap(&vm2, candle_core::DType::F32, &dev);
+    assert!(StaticContractiveDeq::new(7, cfg, vb2).is_err());
+}

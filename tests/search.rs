@@ -4,7 +4,7 @@
 //! matrices that must fail (the paper's LDS counterexample, 2 I).
 
 use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
-use contractive_deq::parameterization::TimeDomain;
+use contractive_deq::search::Domain;
 use contractive_deq::search::{
     search, search_conditions, search_lmi, Condition, SearchConfig, SearchResult,
 };
@@ -12,11 +12,11 @@ use faer::{Mat, MatRef, Side};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use Domain::*;
 use Model::*;
 use Nonlinearity::*;
-use TimeDomain::*;
 
-fn cond(model: Model, nonlinearity: Nonlinearity, time: TimeDomain) -> Condition {
+fn cond(model: Model, nonlinearity: Nonlinearity, time: Domain) -> Condition {
     Condition {
         model,
         nonlinearity,
@@ -175,7 +175,7 @@ fn the_structural_theorem_holds_on_random_matrices() {
             w = symmetric(&w);
         }
         let all = search_conditions(w.as_ref(), &Condition::all(), &cfg).unwrap();
-        let get = |m: Model, nl: Nonlinearity, t: TimeDomain| {
+        let get = |m: Model, nl: Nonlinearity, t: Domain| {
             all.iter().find(|r| r.condition == cond(m, nl, t)).unwrap()
         };
         for model in [FiringRate, Hopfield] {

@@ -94,6 +94,19 @@ impl DeqConfig {
                 reason: "a certified adjoint is gradient = \"implicit_certified\" (implicit_iterative runs a generic solver on the adjoint problem)".into(),
             });
         }
+        if self.param.time == TimeDomain::Unconstrained {
+            let certified = |s: &SolverConfig| {
+                s.method == SolverKind::Certified
+                    || s.fallback == crate::solver::Fallback::Certified
+            };
+            let eval_certified = self.eval_solver.as_ref().is_some_and(certified);
+            if certified(&self.solver)
+                || eval_certified
+                || self.gradient == GradientMode::ImplicitCertified
+            {
+                return Err(unconstrained_has_no_certificate());
+            }
+        }
         self.activation.validate()?;
         self.param.validate()?;
         self.solver.validate()?;
@@ -126,6 +139,14 @@ pub fn contraction(syn: &Synaptic, param: &ParamConfig) -> Result<Contraction> {
     match param.time {
         TimeDomain::Discrete => Contraction::discrete(&syn, param.rho),
         TimeDomain::Continuous => Contraction::damped(&syn, param.c),
+        TimeDomain::Unconstrained => Err(unconstrained_has_no_certificate()),
+    }
+}
+
+fn unconstrained_has_no_certificate() -> Error {
+    Error::Config {
+        field: "time",
+        reason: "an unconstrained W (time = \"none\") has no certificate: the certified solver, fallback and adjoint need time = \"continuous\" or \"discrete\"".into(),
     }
 }
 
@@ -133,6 +154,7 @@ pub fn contraction(syn: &Synaptic, param: &ParamConfig) -> Result<Contraction> {
 /// the normalized form), K, L for the discrete-time parameterization.
 fn free_variable_names(param: &ParamConfig) -> &'static [&'static str] {
     match (param.time, param.s_form) {
+        (TimeDomain::Unconstrained, _) => &["w"],
         (TimeDomain::Discrete, _) => &["k", "l"],
         (TimeDomain::Continuous, crate::parameterization::SForm::Cayley) => &["z", "y", "v"],
         (TimeDomain::Continuous, crate::parameterization::SForm::Normalized) => &["z", "v"],
@@ -251,7 +273,8 @@ fn equilibrium(
 /// ```
 #[derive(Debug, Clone)]
 pub struct ContractiveDeq {
-    d: Mlp,
+    /// The network of q (none for an unconstrained W).
+    d: Option<Mlp>,
     /// The networks of the matrix free variables: Z, Y, V (continuous time) or K, L
     /// (discrete time).
     mats: Vec<Mlp>,
@@ -272,7 +295,10 @@ impl ContractiveDeq {
             .map(|name| Mlp::new(input, h, n * n, s, vb.pp(name)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(ContractiveDeq {
-            d: Mlp::new(input, h, n, s, vb.pp("q"))?,
+            d: match cfg.param.time {
+                TimeDomain::Unconstrained => None,
+                _ => Some(Mlp::new(input, h, n, s, vb.pp("q"))?),
+            },
             mats,
             b: Mlp::new(input, h, n, s, vb.pp("b"))?,
             input,
@@ -336,12 +362,25 @@ impl ContractiveDeq {
             hidden: self.cfg.hidden.clone(),
             outputs,
         };
+        if self.cfg.param.time == TimeDomain::Unconstrained {
+            // W straight from its network; r = I and q = 1 stand in for a certificate that
+            // does not exist (the P = I, Q = I that `certify` then checks and fails).
+            let w = self.mats[0].forward(u)?.reshape((bs, n, n))?;
+            let eye = crate::linalg::batched_eye(bs, n, w.dtype(), w.device())?;
+            let q = Tensor::ones((bs, n), w.dtype(), w.device())?;
+            let syn = Synaptic { w, r: eye, q };
+            return Ok((syn, self.b.forward(u)?));
+        }
+        let d = self
+            .d
+            .as_ref()
+            .ok_or_else(unconstrained_has_no_certificate)?;
         if self.cfg.param.time == TimeDomain::Discrete {
             let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
                 if fast {
                     // The networks of d, K, L, B as one fused op; its output side by side.
                     let u = u.contiguous()?;
-                    let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.b])?;
+                    let p = params(&[d, &self.mats[0], &self.mats[1], &self.b])?;
                     let out = u.apply_op2(&p, bank(vec![n, n * n, n * n, n]))?;
                     let free = DiscreteFreeVariables {
                         d: out.narrow(1, 0, n)?,
@@ -351,7 +390,7 @@ impl ContractiveDeq {
                     return Ok((free, out.narrow(1, n + 2 * n * n, n)?.contiguous()?));
                 }
                 let free = DiscreteFreeVariables {
-                    d: self.d.forward(u)?,
+                    d: d.forward(u)?,
                     k: self.mats[0].forward(u)?.reshape((bs, n, n))?,
                     l: self.mats[1].forward(u)?.reshape((bs, n, n))?,
                 };
@@ -366,7 +405,7 @@ impl ContractiveDeq {
             // The networks of d, Z, Y, V and the parameterization in one op (the free
             // variables never become a graph node), and B(u)'s network in another.
             let u = u.contiguous()?;
-            let p = params(&[&self.d, &self.mats[0], &self.mats[1], &self.mats[2]])?;
+            let p = params(&[d, &self.mats[0], &self.mats[1], &self.mats[2]])?;
             let syn = crate::parameterization::synaptic_from_hypernetworks(
                 &u,
                 &p,
@@ -385,10 +424,7 @@ impl ContractiveDeq {
                 .iter()
                 .map(|m| Ok(m.forward(u)?.reshape((bs, n, n))?))
                 .collect::<Result<Vec<_>>>()?;
-            Ok((
-                continuous_free(self.d.forward(u)?, mats),
-                self.b.forward(u)?,
-            ))
+            Ok((continuous_free(d.forward(u)?, mats), self.b.forward(u)?))
         })?;
         let syn = profile::time(Span::Parameterization, || {
             synaptic_matrix_ops(&free, &self.cfg.param)
@@ -443,6 +479,12 @@ impl StaticContractiveDeq {
     /// for the discrete-time parameterization), "u.weight", "u.bias".
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
+        if cfg.param.time == TimeDomain::Unconstrained {
+            return Err(Error::Config {
+                field: "time",
+                reason: "the static layer is the parameterized one; an unconstrained static W is a plain matrix (solve it with `solver::solve`)".into(),
+            });
+        }
         let n = cfg.n;
         let init = Init::Randn {
             mean: 0.0,
@@ -474,6 +516,7 @@ impl StaticContractiveDeq {
                 },
                 &self.cfg.param,
             ),
+            TimeDomain::Unconstrained => Err(unconstrained_has_no_certificate()),
             TimeDomain::Continuous => {
                 let free = continuous_free(
                     self.d.unsqueeze(0)?,

@@ -76,6 +76,12 @@ impl GraphDeqConfig {
                 reason: format!("{} must be >= 0", self.init_scale),
             });
         }
+        if self.param.time == TimeDomain::Unconstrained {
+            return Err(Error::Config {
+                field: "time",
+                reason: "the graph layer is solved by certified forward iteration and needs a certificate: time = \"continuous\" or \"discrete\"".into(),
+            });
+        }
         if self.param.time == TimeDomain::Continuous && !(self.param.c > 0.0) {
             return Err(Error::Config {
                 field: "c",
@@ -94,7 +100,8 @@ impl GraphDeqConfig {
     pub fn spectrum_needed(&self) -> (f64, f64) {
         match self.param.time {
             TimeDomain::Discrete => (-1.0, 1.0),
-            TimeDomain::Continuous => (0.0, 1.0),
+            // (Unconstrained is refused by `validate`.)
+            TimeDomain::Continuous | TimeDomain::Unconstrained => (0.0, 1.0),
         }
     }
 }
@@ -133,7 +140,8 @@ impl GraphContractiveDeq {
         let s = cfg.init_scale;
         let names: &[&str] = match cfg.param.time {
             TimeDomain::Discrete => &["k", "l"],
-            TimeDomain::Continuous => &["z", "y", "k"],
+            // (Unconstrained is refused by `validate` above.)
+            TimeDomain::Continuous | TimeDomain::Unconstrained => &["z", "y", "k"],
         };
         let mats = names
             .iter()
@@ -167,6 +175,10 @@ impl GraphContractiveDeq {
                 },
                 &self.cfg.param,
             ),
+            TimeDomain::Unconstrained => Err(Error::Config {
+                field: "time",
+                reason: "the graph layer needs a certificate".into(),
+            }),
             TimeDomain::Continuous => graph_synaptic(
                 &GraphFreeVariables {
                     d: self.d.clone(),
@@ -192,7 +204,7 @@ impl GraphContractiveDeq {
                     "the adjacency's spectrum is only known to lie in [{lo:.6}, {hi:.6}], and the {} graph certificate needs [{need_lo}, {need_hi}]{}",
                     match self.cfg.param.time {
                         TimeDomain::Discrete => "discrete-time",
-                        TimeDomain::Continuous => "continuous-time",
+                        TimeDomain::Continuous | TimeDomain::Unconstrained => "continuous-time",
                     },
                     if self.cfg.param.time == TimeDomain::Continuous {
                         " (use normalization = \"shifted\")"

@@ -40,6 +40,11 @@ pub enum TimeDomain {
     /// The discrete-time MONE certificate (eq. fr_disc_mone) with factor `rho`: the map
     /// x -> Psi(W x + b) itself contracts with factor rho ([`super::discrete`]).
     Discrete,
+    /// No certificate (`time = "none"`): W straight from its hypernetwork, for comparison.
+    /// Nothing guarantees an equilibrium; `cdeq certify --search` reports which W(u) happen
+    /// to contract. The certified solver and adjoint are refused.
+    #[serde(rename = "none")]
+    Unconstrained,
 }
 
 /// How the contraction S (||S||_2 <= 1) of the continuous-time form is made.

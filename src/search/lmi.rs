@@ -22,8 +22,8 @@
 use faer::{Mat, MatRef};
 
 use super::centers::{Piece, Problem, Var};
+use super::Domain;
 use crate::certificates::{Model, Nonlinearity};
-use crate::parameterization::TimeDomain;
 
 const U1: usize = 0;
 const U2: usize = 1;
@@ -43,7 +43,7 @@ pub(crate) fn condition_problem(
     w: MatRef<'_, f64>,
     model: Model,
     nonlinearity: Nonlinearity,
-    time: TimeDomain,
+    time: Domain,
     p_bound: f64,
 ) -> Problem {
     let n = w.nrows();
@@ -63,9 +63,9 @@ pub(crate) fn condition_problem(
     ];
     // lambda U1 P U1^T, written as the piece F = U1, G = (lambda / 2) U1.
     let lam = (0.0, 0.5, U1);
+    use Domain::*;
     use Model::*;
     use Nonlinearity::*;
-    use TimeDomain::*;
     let pieces = match (model, nonlinearity, time) {
         (FiringRate, Mone, Continuous) => vec![
             piece(Var::P, U1, &[lam, (-1.0, 0.0, U2)]),

@@ -64,7 +64,16 @@ pub use centers::CentersStatus as SearchStatus;
 
 use crate::certificates::{Certificate, LmiReport, Model, Nonlinearity, Time};
 use crate::error::{Error, Result};
-use crate::parameterization::TimeDomain;
+
+/// Continuous time (rate c) or discrete time (factor rho): the columns of Table I.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Domain {
+    /// x' = -x + Psi(W x + b) (firing rate) or x' = -x + W Psi(x) + b (Hopfield).
+    Continuous,
+    /// x+ = Psi(W x + b) or x+ = W Psi(x) + b.
+    Discrete,
+}
 
 /// One condition of Table I, without its rate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -74,7 +83,7 @@ pub struct Condition {
     /// CONE or MONE.
     pub nonlinearity: Nonlinearity,
     /// Continuous (rate c) or discrete (factor rho).
-    pub time: TimeDomain,
+    pub time: Domain,
 }
 
 impl Condition {
@@ -82,7 +91,7 @@ impl Condition {
     pub fn all() -> Vec<Condition> {
         let mut v = Vec::new();
         for model in [Model::FiringRate, Model::Hopfield] {
-            for time in [TimeDomain::Continuous, TimeDomain::Discrete] {
+            for time in [Domain::Continuous, Domain::Discrete] {
                 for nonlinearity in [Nonlinearity::Mone, Nonlinearity::Cone] {
                     v.push(Condition {
                         model,
@@ -97,9 +106,9 @@ impl Condition {
 
     /// The paper's label: fr_cts_mone, fr_cts_cone, fr_disc_mone, ..., h_disc_cone.
     pub fn name(&self) -> &'static str {
+        use Domain::*;
         use Model::*;
         use Nonlinearity::*;
-        use TimeDomain::*;
         match (self.model, self.time, self.nonlinearity) {
             (FiringRate, Continuous, Mone) => "fr_cts_mone",
             (FiringRate, Continuous, Cone) => "fr_cts_cone",
@@ -132,10 +141,10 @@ impl Condition {
             model: self.model,
             nonlinearity: self.nonlinearity,
             time: match self.time {
-                TimeDomain::Continuous => Time::Continuous {
+                Domain::Continuous => Time::Continuous {
                     c: 1.0 - 0.5 * lambda,
                 },
-                TimeDomain::Discrete => Time::Discrete {
+                Domain::Discrete => Time::Discrete {
                     rho: lambda.max(0.0).sqrt(),
                 },
             },
@@ -145,16 +154,16 @@ impl Condition {
     /// The rate (c) or factor (rho) of lambda.
     fn rate(&self, lambda: f64) -> f64 {
         match self.time {
-            TimeDomain::Continuous => 1.0 - 0.5 * lambda,
-            TimeDomain::Discrete => lambda.max(0.0).sqrt(),
+            Domain::Continuous => 1.0 - 0.5 * lambda,
+            Domain::Discrete => lambda.max(0.0).sqrt(),
         }
     }
 
     /// Whether a rate means contraction (c > 0, rho < 1).
     fn contracting(&self, rate: f64) -> bool {
         match self.time {
-            TimeDomain::Continuous => rate > 0.0,
-            TimeDomain::Discrete => rate < 1.0,
+            Domain::Continuous => rate > 0.0,
+            Domain::Discrete => rate < 1.0,
         }
     }
 }
@@ -326,10 +335,10 @@ fn cone_from_scaling(
         0.5
     };
     let (lambda, p) = match (condition.model, condition.time) {
-        (Model::FiringRate, TimeDomain::Discrete) => (mu * mu, &dm * t),
-        (Model::Hopfield, TimeDomain::Discrete) => (mu * mu, &dm * (1.0 / (t * mu * mu))),
-        (Model::FiringRate, TimeDomain::Continuous) => (2.0 * mu, &dm * mu),
-        (Model::Hopfield, TimeDomain::Continuous) => (2.0 * mu, &dm * (1.0 / mu)),
+        (Model::FiringRate, Domain::Discrete) => (mu * mu, &dm * t),
+        (Model::Hopfield, Domain::Discrete) => (mu * mu, &dm * (1.0 / (t * mu * mu))),
+        (Model::FiringRate, Domain::Continuous) => (2.0 * mu, &dm * mu),
+        (Model::Hopfield, Domain::Continuous) => (2.0 * mu, &dm * (1.0 / mu)),
     };
     let best_rate = condition.rate(lambda);
     let certified = if condition.contracting(best_rate) && mu > 0.0 {

@@ -100,9 +100,14 @@ pub fn certify(
     lipschitz: bool,
 ) -> Result<CertifyReport> {
     let param = model.deq().config().param;
+    if param.time == TimeDomain::Unconstrained {
+        bail!("this model's W(u) is unconstrained (time = \"none\"): it has no certificate of its own to check; `cdeq certify --search` finds which samples contract, under which condition");
+    }
 
     let (cert, configured, name) = match param.time {
-        TimeDomain::Continuous => (Certificate::s_contraction(param.c), param.c, "fr_cts_mone"),
+        TimeDomain::Continuous | TimeDomain::Unconstrained => {
+            (Certificate::s_contraction(param.c), param.c, "fr_cts_mone")
+        }
         TimeDomain::Discrete => (
             Certificate {
                 model: Model::FiringRate,
@@ -161,7 +166,7 @@ pub fn certify(
             eig.push(rep.relative());
             pcond.push(cond);
             let r = match param.time {
-                TimeDomain::Continuous => best_rate(wm, pm, &q, tol)?,
+                TimeDomain::Continuous | TimeDomain::Unconstrained => best_rate(wm, pm, &q, tol)?,
                 TimeDomain::Discrete => best_factor(wm, pm, &q, tol)?,
             };
             rates.push(r.unwrap_or(f64::NAN));

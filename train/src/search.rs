@@ -158,8 +158,8 @@ impl<'a> Collector<'a> {
                 ConditionSummary {
                     condition: c.name(),
                     rate_kind: match c.time {
-                        contractive_deq::parameterization::TimeDomain::Continuous => "c",
-                        contractive_deq::parameterization::TimeDomain::Discrete => "rho",
+                        contractive_deq::search::Domain::Continuous => "c",
+                        contractive_deq::search::Domain::Discrete => "rho",
                     },
                     certified: certified.len(),
                     certified_fraction: certified.len() as f64 / of.len() as f64,

@@ -275,7 +275,8 @@ pub fn certify(
             },
             format!("fr_disc_mone, rho = {}", param.rho),
         ),
-        TimeDomain::Continuous => (
+        // (A graph layer refuses an unconstrained W when it is built.)
+        TimeDomain::Continuous | TimeDomain::Unconstrained => (
             Certificate::s_contraction(param.c),
             format!("fr_cts_mone, c = {}, with P <= 4 (1 - c) Q", param.c),
         ),
@@ -289,7 +290,7 @@ pub fn certify(
     let p_min = p_eig.iter().cloned().fold(f64::INFINITY, f64::min);
     let p_max = p_eig.iter().cloned().fold(0.0, f64::max);
     let graph_condition = match param.time {
-        TimeDomain::Continuous => {
+        TimeDomain::Continuous | TimeDomain::Unconstrained => {
             let g = faer::Mat::<f64>::from_fn(m, m, |i, j| {
                 p[i * m + j]
                     - if i == j {
