@@ -324,7 +324,7 @@ fn graph_loss(
             },
             param,
         ),
-        TimeDomain::Continuous => graph_synaptic(
+        TimeDomain::Continuous | TimeDomain::Unconstrained => graph_synaptic(
             &GraphFreeVariables {
                 d: ts[0].clone(),
                 z: ts[1].clone(),
