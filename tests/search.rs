@@ -6,7 +6,7 @@
 use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
 use contractive_deq::search::Domain;
 use contractive_deq::search::{
-    search, search_conditions, search_lmi, Condition, SearchConfig, SearchResult,
+    search, search_conditions, search_lmi, Condition, SearchConfig, SearchResult, SearchStatus,
 };
 use faer::{Mat, MatRef, Side};
 use rand::{Rng, SeedableRng};
@@ -175,6 +175,21 @@ fn the_structural_theorem_holds_on_random_matrices() {
             w = symmetric(&w);
         }
         let all = search_conditions(w.as_ref(), &Condition::all(), &cfg).unwrap();
+        // No certificate beats the spectral bound of the linear activations.
+        for r in &all {
+            if let Some(rate) = r.certified_rate() {
+                let ok = match r.condition.time {
+                    Continuous => rate <= r.rate_bound + 1e-9,
+                    Discrete => rate >= r.rate_bound - 1e-9,
+                };
+                assert!(
+                    ok,
+                    "{}: {rate} beats the bound {}",
+                    r.condition.name(),
+                    r.rate_bound
+                );
+            }
+        }
         let get = |m: Model, nl: Nonlinearity, t: Domain| {
             all.iter().find(|r| r.condition == cond(m, nl, t)).unwrap()
         };
@@ -278,6 +293,8 @@ fn matrices_that_do_not_contract_get_no_certificate() {
     let two = Mat::<f64>::from_fn(3, 3, |i, j| if i == j { 2.0 } else { 0.0 });
     for r in search_conditions(two.as_ref(), &Condition::all(), &SearchConfig::default()).unwrap() {
         assert!(r.certified.is_none(), "{}: {r:?}", r.condition.name());
+        // Ruled out by the spectrum (eigenvalue 2) before any search.
+        assert_eq!(r.status, SearchStatus::RuledOut, "{}", r.condition.name());
     }
 }
 

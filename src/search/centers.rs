@@ -88,6 +88,8 @@ pub enum CentersStatus {
     /// The Newton budget ran out first (the point found is still valid, the rate not the
     /// sharpest).
     MaxIter,
+    /// The linear bound ([`super::rate_bound`]) rules contraction out: nothing searched.
+    RuledOut,
 }
 
 /// The result: a strictly feasible point and its levels.

@@ -46,6 +46,28 @@
 //!               so ||Ws^T|| = ||Ws|| <= 1 - c; conversely Ps = I / (1 - c).
 //! ```
 //!
+//! # A bound no certificate can beat
+//!
+//! Every condition proves contraction of the network for *every* activation of its class,
+//! and the class contains the linear ones: Psi = id (slopes 1, both classes), Psi = 0, and
+//! Psi = -id (CONE). A contracting linear system's rate is limited by its spectrum (a
+//! contraction factor is at least the spectral radius, a contraction rate at most minus the
+//! spectral abscissa of the Jacobian, in any norm), and the firing-rate and Hopfield
+//! networks with Psi = +-id are both x' = -x +- W x (x+ = +-W x). So, with alpha(W) the
+//! largest real part and r(W) the largest modulus of W's eigenvalues:
+//!
+//! ```text
+//! continuous MONE:  c <= min(1, 1 - alpha(W))       (Psi = id, Psi = 0)
+//! continuous CONE:  c <= min(1, 1 - max(alpha(W), alpha(-W)))
+//! discrete (both):  rho >= r(W)
+//! ```
+//!
+//! [`rate_bound`] computes it; [`search`] reports it beside the rate found (the gap between
+//! them bounds how far from the sharpest rate the search can be: zero for symmetric W, where
+//! the paper's Proposition attains it) and skips the search when it already rules contraction
+//! out (status [`SearchStatus::RuledOut`]), e.g. every discrete-time condition for a W of
+//! spectral radius above 1.
+//!
 //! In each case the condition holds for some (P, Q) iff ||Q^{1/2} W Q^{-1/2}|| <= rho
 //! (resp. 1 - c) for some diagonal Q > 0. mu(W)^2 is the smallest lambda with
 //! lambda Q - W^T Q W >= 0: a generalized eigenvalue problem in q alone (n unknowns
@@ -212,7 +234,9 @@ pub struct SearchResult {
     /// The certificate, re-checked exactly; None when the best rate is not contracting or
     /// the check failed.
     pub certified: Option<Found>,
-    /// Whether the method of centers converged.
+    /// The spectral bound no certificate of this condition can beat ([`rate_bound`]).
+    pub rate_bound: f64,
+    /// Whether the method of centers converged (or the bound ruled contraction out).
     pub status: SearchStatus,
     /// Newton steps.
     pub newton_steps: usize,
@@ -298,6 +322,36 @@ fn recheck(
     }))
 }
 
+/// The best rate any certificate of `condition` could prove for W (module docs, "A bound
+/// no certificate can beat"): an upper bound on c, a lower bound on rho.
+pub fn rate_bound(w: MatRef<'_, f64>, condition: Condition) -> Result<f64> {
+    check_w(w)?;
+    let e = w
+        .eigenvalues()
+        .map_err(|e| Error::LinAlg(format!("eigenvalues of W: {e:?}")))?;
+    let alpha = e.iter().map(|z| z.re).fold(f64::NEG_INFINITY, f64::max);
+    let alpha_neg = e.iter().map(|z| -z.re).fold(f64::NEG_INFINITY, f64::max);
+    let radius = e.iter().map(|z| z.norm()).fold(0.0, f64::max);
+    Ok(match (condition.time, condition.nonlinearity) {
+        (Domain::Continuous, Nonlinearity::Mone) => (1.0 - alpha).min(1.0),
+        (Domain::Continuous, Nonlinearity::Cone) => (1.0 - alpha.max(alpha_neg)).min(1.0),
+        (Domain::Discrete, _) => radius,
+    })
+}
+
+/// A result for a condition the bound rules out.
+fn ruled_out(condition: Condition, bound: f64, start: Instant) -> SearchResult {
+    SearchResult {
+        condition,
+        best_rate: bound,
+        certified: None,
+        rate_bound: bound,
+        status: SearchStatus::RuledOut,
+        newton_steps: 0,
+        seconds: start.elapsed().as_secs_f64(),
+    }
+}
+
 /// Searches one condition, the CONE ones by the diagonal scaling of the module docs.
 pub fn search(
     w: MatRef<'_, f64>,
@@ -308,8 +362,14 @@ pub fn search(
         Nonlinearity::Mone => search_lmi(w, condition, cfg),
         Nonlinearity::Cone => {
             let start = Instant::now();
+            let bound = rate_bound(w, condition)?;
+            if !condition.contracting(bound) {
+                return Ok(ruled_out(condition, bound, start));
+            }
             let s = diagonal_scaling(w, cfg)?;
-            cone_from_scaling(w, condition, &s, start.elapsed().as_secs_f64())
+            let mut r = cone_from_scaling(w, condition, &s, start.elapsed().as_secs_f64())?;
+            r.rate_bound = bound;
+            Ok(r)
         }
     }
 }
@@ -350,6 +410,7 @@ fn cone_from_scaling(
         condition,
         best_rate,
         certified,
+        rate_bound: f64::NAN,
         status: s.status,
         newton_steps: s.newton_steps,
         seconds,
@@ -365,6 +426,10 @@ pub fn search_lmi(
 ) -> Result<SearchResult> {
     let start = Instant::now();
     let n = check_w(w)?;
+    let bound = rate_bound(w, condition)?;
+    if !condition.contracting(bound) {
+        return Ok(ruled_out(condition, bound, start));
+    }
     let norm = centers::spectral_norm(w)?;
     let problem = lmi::condition_problem(
         w,
@@ -426,6 +491,7 @@ pub fn search_lmi(
         condition,
         best_rate,
         certified,
+        rate_bound: bound,
         status: c.status,
         newton_steps: c.newton_steps,
         seconds: start.elapsed().as_secs_f64(),
@@ -444,13 +510,20 @@ pub fn search_conditions(
         out.push(match condition.nonlinearity {
             Nonlinearity::Mone => search_lmi(w, condition, cfg)?,
             Nonlinearity::Cone => {
-                if scaling.is_none() {
-                    let start = Instant::now();
-                    let s = diagonal_scaling(w, cfg)?;
-                    scaling = Some((s, start.elapsed().as_secs_f64()));
+                let start = Instant::now();
+                let bound = rate_bound(w, condition)?;
+                if !condition.contracting(bound) {
+                    ruled_out(condition, bound, start)
+                } else {
+                    if scaling.is_none() {
+                        let s = diagonal_scaling(w, cfg)?;
+                        scaling = Some((s, start.elapsed().as_secs_f64()));
+                    }
+                    let (s, secs) = scaling.as_ref().expect("set above");
+                    let mut r = cone_from_scaling(w, condition, s, *secs)?;
+                    r.rate_bound = bound;
+                    r
                 }
-                let (s, secs) = scaling.as_ref().expect("set above");
-                cone_from_scaling(w, condition, s, *secs)?
             }
         });
     }

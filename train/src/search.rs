@@ -31,7 +31,9 @@ pub struct SearchLine {
     pub rate: Option<f64>,
     /// The sharpest rate the search reached (contracting or not).
     pub best_rate: f64,
-    /// Whether the method of centers converged.
+    /// The spectral bound no certificate of the condition can beat.
+    pub rate_bound: f64,
+    /// Whether the method of centers converged, or the bound ruled contraction out.
     pub status: SearchStatus,
     /// Newton steps.
     pub newton_steps: usize,
@@ -56,6 +58,8 @@ pub struct ConditionSummary {
     pub best_rate: Summary,
     /// Samples whose search ran out of Newton steps.
     pub not_converged: usize,
+    /// Samples the spectral bound ruled out without a search.
+    pub ruled_out: usize,
     /// Mean seconds per sample.
     pub seconds_per_sample: f64,
 }
@@ -123,6 +127,7 @@ impl<'a> Collector<'a> {
                     certified: r.certified.is_some(),
                     rate: r.certified_rate(),
                     best_rate: r.best_rate,
+                    rate_bound: r.rate_bound,
                     status: r.status,
                     newton_steps: r.newton_steps,
                     seconds: r.seconds,
@@ -167,7 +172,11 @@ impl<'a> Collector<'a> {
                     best_rate: summary(of.iter().map(|l| l.best_rate).collect()),
                     not_converged: of
                         .iter()
-                        .filter(|l| l.status != SearchStatus::Converged)
+                        .filter(|l| l.status == SearchStatus::MaxIter)
+                        .count(),
+                    ruled_out: of
+                        .iter()
+                        .filter(|l| l.status == SearchStatus::RuledOut)
                         .count(),
                     seconds_per_sample: of.iter().map(|l| l.seconds).sum::<f64>() / of.len() as f64,
                 }

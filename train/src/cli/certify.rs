@@ -91,10 +91,12 @@ fn search_text(r: &SearchReport) -> String {
             c.rate_kind,
             rate,
             c.seconds_per_sample,
-            if c.not_converged > 0 {
-                format!("  ({} searches hit the Newton budget)", c.not_converged)
-            } else {
-                String::new()
+            match (c.ruled_out, c.not_converged) {
+                (0, 0) => String::new(),
+                (r, 0) => format!("  ({r} ruled out by the spectrum)"),
+                (0, m) => format!("  ({m} searches hit the Newton budget)"),
+                (r, m) =>
+                    format!("  ({r} ruled out by the spectrum, {m} searches hit the Newton budget)"),
             }
         );
     }
