@@ -73,9 +73,10 @@ pub(crate) struct Problem {
 }
 
 /// Newton decrement (squared) at which a center is close enough: a rough center keeps
-/// lambda_min(x_k) valid (x_k is feasible) and costs a third of the Newton steps of a
-/// tight one for the same final rate (measured on n = 32).
-const CENTER_TOL: f64 = 0.05;
+/// lambda_min(x_k) valid (x_k is feasible) and saves Newton steps for the same final rate
+/// (measured on 8 trained MNIST W and 4 random ones, n = 32: 1e-6 -> 0.05 -> 0.5 took a
+/// third, then 22% fewer steps; 1.0 began to cost rate, 2.0 stopped short).
+const CENTER_TOL: f64 = 0.5;
 /// The level update's theta (0.1 .. 0.35 measured within 10% of each other).
 const THETA: f64 = 0.2;
 
@@ -253,7 +254,11 @@ impl Problem {
             let vf: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.f.as_ref())).collect();
             let vg: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.g.as_ref())).collect();
             let mut g = vec![0.0; m];
-            h.iter_mut().for_each(|v| *v = 0.0);
+            // add_pp assigns the P-P block; the rows' P-Q part and the Q rows are summed into.
+            for u in 0..np {
+                h[u * m + np..(u + 1) * m].iter_mut().for_each(|v| *v = 0.0);
+            }
+            h[np * m..].iter_mut().for_each(|v| *v = 0.0);
             // Gradient of -log det S: -2 tr(X_u G_a^T V F_a).
             for (a, e) in eff.iter().enumerate() {
                 let mga = row_major(&mul(e.g.transpose(), vf[a].as_ref()));
@@ -570,7 +575,8 @@ fn transposed(b: &[f64], n: usize) -> Vec<f64> {
     t
 }
 
-/// The P-P block: h[u, v] += sum over products of tr(X_u A X_v B), from (A, B^T). For
+/// The P-P block: h[u, v] = sum over products of tr(X_u A X_v B), from (A, B^T) (assigned:
+/// every P-P term is among the products). For
 /// u = (i, j): tr(E_ab A E_cd B) = A_bc B_da, so with the n x n matrix
 /// X = sum_p [A_p(j, .) (B_p^T)(i, .)^T + A_p(i, .) (B_p^T)(j, .)^T] (one term for i = j),
 /// h[u, (k, l)] = X_kl + X_lk (k < l) and X_kk (k = l): rank-one updates, one row of h at a
@@ -601,7 +607,7 @@ fn add_pp(
         }
         let row = &mut h[u * m..u * m + pairs.len()];
         for (v, &(k, l)) in pairs.iter().enumerate().skip(u) {
-            row[v] += if k == l {
+            row[v] = if k == l {
                 x[k * n + k]
             } else {
                 x[k * n + l] + x[l * n + k]
