@@ -70,6 +70,8 @@ pub(crate) struct Problem {
     pub has_p: bool,
     /// P < p_bound I (keeps the feasible set bounded when W is singular).
     pub p_bound: f64,
+    /// The Newton system and its factor, reused from center to center.
+    pub buffers: std::cell::RefCell<(Vec<f64>, Vec<f64>)>,
 }
 
 /// Newton decrement (squared) at which a center is close enough: a rough center keeps
@@ -234,9 +236,11 @@ impl Problem {
         let k = self.k();
         let eye = Mat::<f64>::identity(k, k);
         // The Hessian's upper triangle row by row, which is its lower triangle column by
-        // column: what the in-place Cholesky reads. Allocated once per center.
-        let mut h = vec![0.0; m * m];
-        let mut l = vec![0.0; m * m];
+        // column: what the in-place Cholesky reads. Allocated once per problem.
+        let mut buffers = self.buffers.borrow_mut();
+        let (h, l) = &mut *buffers;
+        h.resize(m * m, 0.0);
+        l.resize(m * m, 0.0);
         let mut mem = MemBuffer::new(
             faer::linalg::cholesky::llt::factor::cholesky_in_place_scratch::<f64>(
                 m,
@@ -298,7 +302,7 @@ impl Problem {
                         continue;
                     }
                     for (am, bm) in [(&a1, &b1), (&a2, &b2)] {
-                        add_block(&mut h, ea.var, eb.var, am, bm, 2.0, n, np, &pairs);
+                        add_block(h, ea.var, eb.var, am, bm, 2.0, n, np, &pairs);
                     }
                 }
             }
@@ -323,10 +327,10 @@ impl Problem {
                 }
                 pp.push((zr.clone(), zr));
             }
-            add_pp(&mut h, &pp, n, m, &pairs);
+            add_pp(h, &pp, n, m, &pairs);
             let rhs = Mat::<f64>::from_fn(m, 1, |i, _| -g[i]);
-            l.copy_from_slice(&h);
-            let lm = faer::MatMut::from_column_major_slice_mut(&mut l, m, m);
+            l.copy_from_slice(h);
+            let lm = faer::MatMut::from_column_major_slice_mut(l, m, m);
             let dx = match faer::linalg::cholesky::llt::factor::cholesky_in_place(
                 lm,
                 Default::default(),
@@ -337,7 +341,7 @@ impl Problem {
                 Ok(_) => {
                     let mut x = rhs;
                     faer::linalg::cholesky::llt::solve::solve_in_place(
-                        MatRef::from_column_major_slice(&l, m, m),
+                        MatRef::from_column_major_slice(l, m, m),
                         x.as_mut(),
                         Par::Seq,
                         MemStack::new(&mut MemBuffer::new(StackReq::EMPTY)),

@@ -114,6 +114,7 @@ pub(crate) fn condition_problem(
         pieces,
         has_p: true,
         p_bound,
+        buffers: Default::default(),
     }
 }
 
@@ -129,5 +130,6 @@ pub(crate) fn scaling_problem(w: MatRef<'_, f64>) -> Problem {
         ],
         has_p: false,
         p_bound: f64::INFINITY,
+        buffers: Default::default(),
     }
 }
