@@ -75,10 +75,11 @@ pub(crate) struct Problem {
 }
 
 /// Newton decrement (squared) at which a center is close enough: a rough center keeps
-/// lambda_min(x_k) valid (x_k is feasible) and saves Newton steps for the same final rate
-/// (measured on 8 trained MNIST W and 4 random ones, n = 32: 1e-6 -> 0.05 -> 0.5 took a
-/// third, then 22% fewer steps; 1.0 began to cost rate, 2.0 stopped short).
-const CENTER_TOL: f64 = 0.5;
+/// lambda_min(x_k) valid (x_k is feasible) and saves Newton steps (1e-6 -> 0.05 took a third
+/// of the steps for the same rates, measured on n = 32). Rougher still (0.5: 22% fewer
+/// steps on fr_cts_mone) stopped h_cts_mone short on trained MNIST W (certified 96% of 200
+/// samples instead of 98%, median rate 0.662 instead of 0.680).
+const CENTER_TOL: f64 = 0.05;
 /// The level update's theta (0.1 .. 0.35 measured within 10% of each other).
 const THETA: f64 = 0.2;
 
