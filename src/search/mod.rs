@@ -358,20 +358,8 @@ pub fn search(
     condition: Condition,
     cfg: &SearchConfig,
 ) -> Result<SearchResult> {
-    match condition.nonlinearity {
-        Nonlinearity::Mone => search_lmi(w, condition, cfg),
-        Nonlinearity::Cone => {
-            let start = Instant::now();
-            let bound = rate_bound(w, condition)?;
-            if !condition.contracting(bound) {
-                return Ok(ruled_out(condition, bound, start));
-            }
-            let s = diagonal_scaling(w, cfg)?;
-            let mut r = cone_from_scaling(w, condition, &s, start.elapsed().as_secs_f64())?;
-            r.rate_bound = bound;
-            Ok(r)
-        }
-    }
+    let mut r = search_conditions(w, &[condition], cfg)?;
+    Ok(r.remove(0))
 }
 
 /// The four CONE results from one scaling (module docs, "The CONE conditions").
