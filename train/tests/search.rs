@@ -130,6 +130,10 @@ fn bad_files_and_conditions_are_named() {
     );
     let o = cdeq(&["certify", "--search"]);
     assert!(!o.status.success(), "neither --checkpoint nor --matrix");
+    let ck = root().join("results/mnist/best");
+    let o = cdeq(&["certify", "--checkpoint", s(&ck), "--output", "x.jsonl"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--search"), "{}", stderr(&o));
 }
 
 #[test]

@@ -152,6 +152,9 @@ pub struct CertifyArgs {
 /// Checks the certificate of every test sample's W(u); a failing sample makes the command
 /// fail after its report.
 pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
+    if !(a.matrix.is_some() || a.search) && (a.output.is_some() || !a.conditions.is_empty()) {
+        anyhow::bail!("--output and --conditions belong to --search (or --matrix)");
+    }
     if a.matrix.is_some() || a.search {
         return search(a, device);
     }

@@ -60,7 +60,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Test accuracy, loss, confusion matrix and solver statistics of a checkpoint.
     Eval(eval::EvalArgs),
-    /// Check the contraction certificate (LMI) of W(u) for every test sample.
+    /// Check the contraction certificate (LMI) of W(u) for every test sample, or search one
+    /// for any W (--search, --matrix).
     Certify(certify::CertifyArgs),
     /// Classify PNG or JPEG files.
     Predict(predict::PredictArgs),
