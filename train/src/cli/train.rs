@@ -78,11 +78,7 @@ pub fn run(a: TrainArgs, device: &Device) -> Result<Report> {
             let mut same = mine.clone();
             same.train.epochs = theirs.train.epochs;
             if same != theirs {
-                bail!(
-                    "--resume continues with the config saved in {}; {} differs from it (beyond train.epochs): drop --config to resume, or start a new run",
-                    a.out.join("last/config.toml").display(),
-                    p.display()
-                );
+                return Err(config_differs(&a.out, p));
             }
             mine
         }
@@ -120,11 +116,7 @@ fn run_graph(a: TrainArgs, device: &Device) -> Result<Report> {
             same.model.features = theirs.model.features;
             same.model.classes = theirs.model.classes;
             if same != theirs {
-                bail!(
-                    "--resume continues with the config saved in {}; {} differs from it (beyond train.epochs): drop --config to resume, or start a new run",
-                    a.out.join("last/config.toml").display(),
-                    p.display()
-                );
+                return Err(config_differs(&a.out, p));
             }
             // The file's epochs count, as for image runs.
             let mut cfg = theirs;
@@ -163,4 +155,13 @@ fn options(a: TrainArgs, device: &Device, plots: bool) -> train::TrainOptions {
             contractive_deq::Backend::Auto
         },
     }
+}
+
+/// `--resume --config FILE` where FILE is not the run's saved config (beyond the epochs).
+fn config_differs(out: &std::path::Path, file: &std::path::Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "--resume continues with the config saved in {}; {} differs from it (beyond train.epochs): drop --config to resume, or start a new run",
+        out.join("last/config.toml").display(),
+        file.display()
+    )
 }
