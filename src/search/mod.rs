@@ -164,10 +164,10 @@ impl Condition {
             nonlinearity: self.nonlinearity,
             time: match self.time {
                 Domain::Continuous => Time::Continuous {
-                    c: 1.0 - 0.5 * lambda,
+                    c: self.rate(lambda),
                 },
                 Domain::Discrete => Time::Discrete {
-                    rho: lambda.max(0.0).sqrt(),
+                    rho: self.rate(lambda),
                 },
             },
         }
@@ -367,6 +367,7 @@ fn cone_from_scaling(
     w: MatRef<'_, f64>,
     condition: Condition,
     s: &Scaling,
+    rate_bound: f64,
     seconds: f64,
 ) -> Result<SearchResult> {
     let n = w.nrows();
@@ -398,7 +399,7 @@ fn cone_from_scaling(
         condition,
         best_rate,
         certified,
-        rate_bound: f64::NAN,
+        rate_bound,
         status: s.status,
         newton_steps: s.newton_steps,
         seconds,
@@ -508,9 +509,7 @@ pub fn search_conditions(
                         scaling = Some((s, start.elapsed().as_secs_f64()));
                     }
                     let (s, secs) = scaling.as_ref().expect("set above");
-                    let mut r = cone_from_scaling(w, condition, s, *secs)?;
-                    r.rate_bound = bound;
-                    r
+                    cone_from_scaling(w, condition, s, bound, *secs)?
                 }
             }
         });

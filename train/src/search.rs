@@ -272,15 +272,7 @@ pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>
     if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
         bail!("{}: entry {i} is not finite ({})", path.display(), flat[i]);
     }
-    Ok((
-        flat.chunks(n * n)
-            .map(|c| c.to_vec())
-            .collect::<Vec<_>>()
-            .into_iter()
-            .take(b)
-            .collect(),
-        n,
-    ))
+    Ok((flat.chunks(n * n).take(b).map(<[f64]>::to_vec).collect(), n))
 }
 
 /// Searches the matrices of a file.
