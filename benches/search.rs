@@ -1,6 +1,6 @@
 //! Certificate search time per condition for random W (entries uniform, spectral radius
 //! about 0.7) of sizes 8, 16, 32 (or `--n N`), mean over `--reps` matrices (default 5), one
-//! thread: `cargo bench --bench search -- [--reps N] [--n N]`.
+//! thread: `cargo bench --bench search -- [--reps N] [--n N] [--tol T]`.
 mod common;
 use contractive_deq::search::{search_conditions, Condition, SearchConfig};
 use faer::Mat;
@@ -14,7 +14,10 @@ fn main() {
         None => vec![8, 16, 32],
     };
     let conditions = Condition::all();
-    let cfg = SearchConfig::default();
+    let mut cfg = SearchConfig::default();
+    if let Some(tol) = common::value("--tol") {
+        cfg.tol = tol;
+    }
     println!("n    condition      seconds (mean)  Newton steps (mean)  certified");
     for n in sizes {
         let mut secs = vec![0.0; conditions.len()];

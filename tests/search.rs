@@ -236,7 +236,16 @@ fn the_structural_theorem_holds_on_random_matrices() {
                 },
                 ..r.condition
             };
-            let d = dual.iter().find(|x| x.condition == other).unwrap();
+            // `search` finds the Hopfield MONE rates through this very duality: compare
+            // with the Hopfield LMI searched directly instead.
+            let direct;
+            let d = match other.nonlinearity {
+                Mone => {
+                    direct = search_lmi(wt.as_ref(), other, &cfg).unwrap();
+                    &direct
+                }
+                Cone => dual.iter().find(|x| x.condition == other).unwrap(),
+            };
             assert!(
                 (r.best_rate - d.best_rate).abs() < 2e-3,
                 "{} of W {} vs {} of W^T {}",
@@ -276,6 +285,57 @@ fn the_structural_theorem_holds_on_random_matrices() {
         certified >= 4,
         "too few discrete certificates to test the nesting: {certified}"
     );
+}
+
+#[test]
+fn hopfield_conditions_by_duality_match_the_hopfield_lmi() {
+    // `search` certifies Hopfield MONE through the firing-rate condition of W^T; the
+    // certificate it returns must hold on the Hopfield LMI of W itself, its rate must be as
+    // sharp as the direct search of that LMI, and the same P, Q must fail a sharper rate.
+    let cfg = SearchConfig::default();
+    let mut checked = 0;
+    for (seed, n, scale) in [(21, 5, 0.6), (22, 8, 0.8), (23, 12, 0.7), (24, 6, 1.1)] {
+        let mut w = random_w(n, scale, seed);
+        // A nearly singular W too: the Hopfield form's P is then held only weakly.
+        if seed == 23 {
+            for i in 0..n {
+                w[(i, 0)] *= 1e-3;
+            }
+        }
+        for time in [Continuous, Discrete] {
+            let c = cond(Hopfield, Mone, time);
+            let by_duality = search(w.as_ref(), c, &cfg).unwrap();
+            let direct = search_lmi(w.as_ref(), c, &cfg).unwrap();
+            assert!(
+                goodness(&by_duality) >= goodness(&direct) - 2e-3,
+                "{} n {n}: by duality {} direct {}",
+                c.name(),
+                by_duality.best_rate,
+                direct.best_rate
+            );
+            assert_eq!(by_duality.certified.is_some(), direct.certified.is_some());
+            // The rate is the firing-rate one of W^T (a fallback to the direct search, were
+            // the mapped certificate to fail its check, would give another).
+            let wt = w.transpose().to_owned();
+            let fr = search(wt.as_ref(), cond(FiringRate, Mone, time), &cfg).unwrap();
+            assert_eq!(by_duality.certified_rate(), fr.certified_rate(), "{}", c.name());
+            if let Some(f) = &by_duality.certified {
+                checked += 1;
+                assert_eq!(f.certificate.model, Hopfield);
+                assert!(holds(f.certificate, w.as_ref(), f.p.as_ref(), &f.q));
+                let sharper = Certificate {
+                    time: match f.certificate.time {
+                        Time::Continuous { c } => Time::Continuous { c: c + 0.01 },
+                        Time::Discrete { rho } => Time::Discrete { rho: rho - 0.01 },
+                    },
+                    ..f.certificate
+                };
+                let report = sharper.evaluate(w.as_ref(), f.p.as_ref(), &f.q).unwrap();
+                assert!(report.max_eigenvalue > 0.0, "{} n {n}", c.name());
+            }
+        }
+    }
+    assert!(checked >= 5, "too few certified cases: {checked}");
 }
 
 #[test]

@@ -75,11 +75,10 @@ pub(crate) struct Problem {
 }
 
 /// Newton decrement (squared) at which a center is close enough: a rough center keeps
-/// lambda_min(x_k) valid (x_k is feasible) and saves Newton steps (1e-6 -> 0.05 took a third
-/// of the steps for the same rates, measured on n = 32). Rougher still (0.5: 22% fewer
-/// steps on fr_cts_mone) stopped h_cts_mone short on trained MNIST W (certified 96% of 200
-/// samples instead of 98%, median rate 0.662 instead of 0.680).
-const CENTER_TOL: f64 = 0.05;
+/// lambda_min(x_k) valid (x_k is feasible) and saves Newton steps. Measured on 16 trained
+/// MNIST W(u) (fr_cts_mone, tol 1e-4): 0.05 took 136 steps a search, 0.25 112, 0.5 106, with
+/// the same mean rate (0.7246) for 0.05 and 0.25 and a slightly lower one (0.72457) for 0.5.
+const CENTER_TOL: f64 = 0.25;
 /// The level update's theta (0.1 .. 0.35 measured within 10% of each other).
 const THETA: f64 = 0.2;
 
@@ -328,33 +327,34 @@ impl Problem {
                 }
                 pp.push((zr.clone(), zr));
             }
-            add_pp(h, &pp, n, m, &pairs);
-            let rhs = Mat::<f64>::from_fn(m, 1, |i, _| -g[i]);
+            if self.has_p {
+                add_pp(h, &pp, n, m);
+            }
+            let mut dx: Vec<f64> = g.iter().map(|v| -v).collect();
             l.copy_from_slice(h);
             let lm = faer::MatMut::from_column_major_slice_mut(l, m, m);
-            let dx = match faer::linalg::cholesky::llt::factor::cholesky_in_place(
+            if faer::linalg::cholesky::llt::factor::cholesky_in_place(
                 lm,
                 Default::default(),
                 Par::Seq,
                 MemStack::new(&mut mem),
                 Default::default(),
-            ) {
-                Ok(_) => {
-                    let mut x = rhs;
-                    faer::linalg::cholesky::llt::solve::solve_in_place(
-                        MatRef::from_column_major_slice(l, m, m),
-                        x.as_mut(),
-                        Par::Seq,
-                        MemStack::new(&mut MemBuffer::new(StackReq::EMPTY)),
-                    );
-                    x
-                }
-                Err(_) => {
-                    let full = Mat::<f64>::from_fn(m, m, |r, c| h[r.min(c) * m + r.max(c)]);
-                    faer::linalg::solvers::Solve::solve(&full.partial_piv_lu(), &rhs)
-                }
-            };
-            let dec: f64 = (0..m).map(|i| -g[i] * dx[(i, 0)]).sum();
+            )
+            .is_ok()
+            {
+                faer::linalg::cholesky::llt::solve::solve_in_place(
+                    MatRef::from_column_major_slice(l, m, m),
+                    faer::MatMut::from_column_major_slice_mut(&mut dx, m, 1),
+                    Par::Seq,
+                    MemStack::new(&mut MemBuffer::new(StackReq::EMPTY)),
+                );
+            } else {
+                let full = Mat::<f64>::from_fn(m, m, |r, c| h[r.min(c) * m + r.max(c)]);
+                let b = Mat::<f64>::from_fn(m, 1, |i, _| -g[i]);
+                let x = faer::linalg::solvers::Solve::solve(&full.partial_piv_lu(), &b);
+                dx = (0..m).map(|i| x[(i, 0)]).collect();
+            }
+            let dec: f64 = (0..m).map(|i| -g[i] * dx[i]).sum();
             steps += 1;
             if !(dec > 1e-9) {
                 break;
@@ -365,7 +365,7 @@ impl Problem {
             let mut t = 1.0;
             let mut moved = false;
             for _ in 0..50 {
-                let cand: Vec<f64> = (0..m).map(|i| x[i] + t * dx[(i, 0)]).collect();
+                let cand: Vec<f64> = (0..m).map(|i| x[i] + t * dx[i]).collect();
                 if let Some(f) = self.barrier(&eff, &cand) {
                     if f <= f0 - 0.25 * t * dec {
                         x.copy_from_slice(&cand);
@@ -383,14 +383,21 @@ impl Problem {
     }
 
     /// A level at which `x` is strictly feasible (S = lambda B + C grows with lambda) and
-    /// its lambda_min there; None if there is none up to 2^80.
+    /// its lambda_min there; None if there is none up to 2^80. The first feasible level of
+    /// 1, 16, 256, ... gives lambda_min, recomputed at a level just above it where the
+    /// subtraction `level - 1 / top` of [`Problem::lambda_min`] keeps its digits.
     pub fn level_of(&self, x: &[f64]) -> Result<Option<(f64, f64)>> {
         let mut level = 1.0;
-        for _ in 0..80 {
+        for _ in 0..=20 {
             if self.barrier(&self.effective(level, false), x).is_some() {
-                return Ok(Some((level, self.lambda_min(x, level)?)));
+                let lmin = self.lambda_min(x, level)?;
+                let near = lmin + lmin.abs().max(1.0);
+                if near < level && self.barrier(&self.effective(near, false), x).is_some() {
+                    return Ok(Some((near, self.lambda_min(x, near)?)));
+                }
+                return Ok(Some((level, lmin)));
             }
-            level *= 2.0;
+            level *= 16.0;
         }
         Ok(None)
     }
@@ -580,43 +587,62 @@ fn transposed(b: &[f64], n: usize) -> Vec<f64> {
     t
 }
 
-/// The P-P block: h[u, v] = sum over products of tr(X_u A X_v B), from (A, B^T) (assigned:
-/// every P-P term is among the products). For
-/// u = (i, j): tr(E_ab A E_cd B) = A_bc B_da, so with the n x n matrix
-/// X = sum_p [A_p(j, .) (B_p^T)(i, .)^T + A_p(i, .) (B_p^T)(j, .)^T] (one term for i = j),
-/// h[u, (k, l)] = X_kl + X_lk (k < l) and X_kk (k = l): rank-one updates, one row of h at a
-/// time.
-fn add_pp(
-    h: &mut [f64],
-    pp: &[(Vec<f64>, Vec<f64>)],
-    n: usize,
-    m: usize,
-    pairs: &[(usize, usize)],
-) {
-    let mut x = vec![0.0; n * n];
-    for (u, &(i, j)) in pairs.iter().enumerate() {
-        x.iter_mut().for_each(|v| *v = 0.0);
-        for (a, bt) in pp {
-            let terms: &[(usize, usize)] = if i == j { &[(i, i)] } else { &[(j, i), (i, j)] };
-            for &(ra, rb) in terms {
-                let arow = &a[ra * n..ra * n + n];
-                let brow = &bt[rb * n..rb * n + n];
-                for k in 0..n {
-                    let ak = arow[k];
-                    let xr = &mut x[k * n..k * n + n];
-                    for (xv, bv) in xr.iter_mut().zip(brow) {
-                        *xv += ak * bv;
-                    }
-                }
+/// The P-P block: h[u, v] = sum over products p of tr(X_u A_p X_v B_p), from (A_p, B_p^T)
+/// (assigned: every P-P term is among the products). For u = (i, j):
+/// tr(E_ab A E_cd B) = A_bc B_da, so with
+/// X_u[k, l] = sum_p A_p[j, k] B_p^T[i, l] + A_p[i, k] B_p^T[j, l] (one term for i = j),
+/// h[u, (k, l)] = X_u[k, l] + X_u[l, k] (k < l) and X_u[k, k] (k = l). With the n^2 x n
+/// matrix T_i[(j, r), c] = sum_p A_p[j, r] B_p^T[i, c] + B_p^T[j, r] A_p[i, c], one product
+/// [vec A_p .. vec B_p^T ..] [B_p^T[i, :] ..; A_p[i, :] ..] for each i,
+/// X_u[k, l] + X_u[l, k] = T_i[(j, k), l] + T_i[(j, l), k] (halved for i = j): the whole
+/// block in n products of (n^2 x 2p) (2p x n), rows j >= i only.
+fn add_pp(h: &mut [f64], pp: &[(Vec<f64>, Vec<f64>)], n: usize, m: usize) {
+    let nn = n * n;
+    let c = pp.len();
+    let mut left = vec![0.0; nn * 2 * c];
+    for (p, (a, bt)) in pp.iter().enumerate() {
+        left[p * nn..(p + 1) * nn].copy_from_slice(a);
+        left[(c + p) * nn..(c + p + 1) * nn].copy_from_slice(bt);
+    }
+    let mut right = Mat::<f64>::zeros(2 * c, n);
+    let mut t = vec![0.0; nn * n];
+    let mut u = 0;
+    for i in 0..n {
+        for (p, (a, bt)) in pp.iter().enumerate() {
+            for l in 0..n {
+                right[(p, l)] = bt[i * n + l];
+                right[(c + p, l)] = a[i * n + l];
             }
         }
-        let row = &mut h[u * m..u * m + pairs.len()];
-        for (v, &(k, l)) in pairs.iter().enumerate().skip(u) {
-            row[v] = if k == l {
-                x[k * n + k]
-            } else {
-                x[k * n + l] + x[l * n + k]
-            };
+        let rows = nn - i * n;
+        let lhs = MatRef::from_column_major_slice_with_stride(&left[i * n..], rows, 2 * c, nn);
+        faer::linalg::matmul::matmul(
+            faer::MatMut::from_column_major_slice_mut(&mut t[..rows * n], rows, n),
+            Accum::Replace,
+            lhs,
+            right.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        let at = |r: usize, col: usize| t[col * rows + r];
+        for j in i..n {
+            let half = if j == i { 0.5 } else { 1.0 };
+            let base = (j - i) * n;
+            let row = &mut h[u * m..u * m + packed_len(n)];
+            // v = (k, l) >= (i, j) in the packed order; (k, k) starts at k n - k (k - 1) / 2.
+            for k in i..n {
+                let first = if k == i { j } else { k };
+                let vk = k * n - k * k.saturating_sub(1) / 2 - k;
+                for l in first..n {
+                    row[vk + l] = half
+                        * if k == l {
+                            at(base + k, k)
+                        } else {
+                            at(base + k, l) + at(base + l, k)
+                        };
+                }
+            }
+            u += 1;
         }
     }
 }
@@ -637,23 +663,6 @@ fn add_block(
 ) {
     let m = np + n;
     match (va, vb) {
-        (Var::P, Var::P) => {
-            for (u, &(i, j)) in pairs.iter().enumerate() {
-                for (v, &(k, l)) in pairs.iter().enumerate().skip(u) {
-                    let mut t = a[j * n + k] * b[l * n + i];
-                    if k != l {
-                        t += a[j * n + l] * b[k * n + i];
-                    }
-                    if i != j {
-                        t += a[i * n + k] * b[l * n + j];
-                        if k != l {
-                            t += a[i * n + l] * b[k * n + j];
-                        }
-                    }
-                    h[u * m + v] += coef * t;
-                }
-            }
-        }
         (Var::P, Var::Q) => {
             for (u, &(i, j)) in pairs.iter().enumerate() {
                 for kk in 0..n {
@@ -672,7 +681,9 @@ fn add_block(
                 }
             }
         }
-        (Var::Q, Var::P) => unreachable!("the Q-P block is mirrored"),
+        (Var::P, Var::P) | (Var::Q, Var::P) => {
+            unreachable!("P-P products go to add_pp, the Q-P block is mirrored")
+        }
     }
 }
 

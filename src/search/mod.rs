@@ -73,12 +73,41 @@
 //! lambda Q - W^T Q W >= 0: a generalized eigenvalue problem in q alone (n unknowns
 //! instead of n (n + 1) / 2 + n), solved by the same method. [`search`] uses this
 //! reduction; [`search_lmi`] solves the CONE LMIs themselves, which the tests compare.
+//!
+//! # The Hopfield MONE conditions: by duality
+//!
+//! h_cts_mone for W holds with (P, Q) at rate c iff fr_cts_mone holds for W^T with
+//! (P^-1, Q^-1) at the same c, and h_disc_mone for W with (P, Q) at factor rho iff
+//! fr_disc_mone holds for W^T with (rho^-2 P^-1, Q^-1):
+//!
+//! ```text
+//! continuous: congruence of fr_cts_mone(W^T; P, Q) = [[lambda P, -P - W Q], [-P - Q W^T, 2 Q]]
+//!             with diag(P^-1, Q^-1) is [[lambda P^-1, -Q^-1 - P^-1 W], [., 2 Q^-1]],
+//!             which is h_cts_mone(W; P^-1, Q^-1) = [[lambda P~, -P~ W - Q~], [., 2 Q~]].
+//! discrete:   h_disc_mone(W; P~, Q~) = [[rho^2 P~, -Q~], [-Q~, 2 Q~ - W^T P~ W]] with
+//!             P~ = rho^-2 P^-1, Q~ = Q^-1 has the Schur complement (of P^-1 > 0)
+//!             2 Q^-1 - rho^-2 W^T P^-1 W - Q^-1 P Q^-1, congruent (with Q) to
+//!             2 Q - P - rho^-2 Q W^T P^-1 W Q: the Schur complement (of rho^2 P > 0) of
+//!             fr_disc_mone(W^T; P, Q) = [[rho^2 P, -W Q], [-Q W^T, 2 Q - P]].
+//! ```
+//!
+//! So both have the same sharpest rate, and [`search`] finds the Hopfield ones by searching
+//! the firing-rate condition of W^T and mapping its certificate (re-checked exactly on the
+//! Hopfield LMI of W; if rounding defeats the mapped one, the Hopfield LMI is searched
+//! directly). The reason is conditioning: in the firing-rate form the LMI bounds P by Q
+//! (lambda P >= (P + W^T Q) (2 Q)^-1 (P + Q W) >= 0, resp. P <= 2 Q), while in the Hopfield
+//! form P is held only through W (P W Q^-1 W^T P, W^T P W), so along directions W^T nearly
+//! annihilates the analytic centers drift to the bound on P. On trained MNIST W(u) the direct
+//! Hopfield search ended with P's eigenvalues spanning 1e-4 to the bound 1e6 and stopped
+//! short (rates 0.55-0.72 where the dual search certifies 0.61-0.78, depending on the start);
+//! [`search_lmi`] keeps the direct search, which the tests compare.
 
 pub(crate) mod centers;
 pub(crate) mod lmi;
 
 use std::time::Instant;
 
+use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef};
 use serde::Serialize;
 
@@ -487,6 +516,55 @@ pub fn search_lmi(
     })
 }
 
+/// A Hopfield MONE condition of W from the firing-rate one of W^T (module docs, "The
+/// Hopfield MONE conditions: by duality").
+fn hopfield_by_duality(
+    w: MatRef<'_, f64>,
+    condition: Condition,
+    cfg: &SearchConfig,
+) -> Result<SearchResult> {
+    let start = Instant::now();
+    check_w(w)?;
+    let wt = w.transpose().to_owned();
+    let firing_rate = Condition {
+        model: Model::FiringRate,
+        ..condition
+    };
+    let dual = search_lmi(wt.as_ref(), firing_rate, cfg)?;
+    let mut certified = None;
+    if let Some(f) = &dual.certified {
+        let n = f.p.nrows();
+        let pinv = f
+            .p
+            .llt(faer::Side::Lower)
+            .map_err(|e| Error::LinAlg(format!("certificate search: P^-1: {e:?}")))?
+            .solve(Mat::<f64>::identity(n, n));
+        let qinv: Vec<f64> = f.q.iter().map(|v| 1.0 / v).collect();
+        // Homogeneous in (P, Q): scaled to max q = 1 like the searched ones.
+        let scale = 1.0 / qinv.iter().cloned().fold(0.0, f64::max);
+        let p_scale = match f.certificate.time {
+            Time::Continuous { .. } => scale,
+            Time::Discrete { rho } => scale / (rho * rho),
+        };
+        let p = Mat::<f64>::from_fn(n, n, |i, j| p_scale * 0.5 * (pinv[(i, j)] + pinv[(j, i)]));
+        let q = qinv.iter().map(|v| v * scale).collect();
+        let cert = Certificate {
+            model: Model::Hopfield,
+            ..f.certificate
+        };
+        certified = recheck(w, cert, p, q)?;
+        if certified.is_none() {
+            return search_lmi(w, condition, cfg);
+        }
+    }
+    Ok(SearchResult {
+        condition,
+        certified,
+        seconds: start.elapsed().as_secs_f64(),
+        ..dual
+    })
+}
+
 /// Searches every condition in `conditions`; the CONE ones share one scaling.
 pub fn search_conditions(
     w: MatRef<'_, f64>,
@@ -496,9 +574,10 @@ pub fn search_conditions(
     let mut scaling: Option<(Scaling, f64)> = None;
     let mut out = Vec::with_capacity(conditions.len());
     for &condition in conditions {
-        out.push(match condition.nonlinearity {
-            Nonlinearity::Mone => search_lmi(w, condition, cfg)?,
-            Nonlinearity::Cone => {
+        out.push(match (condition.nonlinearity, condition.model) {
+            (Nonlinearity::Mone, Model::FiringRate) => search_lmi(w, condition, cfg)?,
+            (Nonlinearity::Mone, Model::Hopfield) => hopfield_by_duality(w, condition, cfg)?,
+            (Nonlinearity::Cone, _) => {
                 let start = Instant::now();
                 let bound = rate_bound(w, condition)?;
                 if !condition.contracting(bound) {
