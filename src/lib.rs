@@ -50,4 +50,4 @@ pub use error::{Error, Result};
 pub use implicit::{GradientMode, ImplicitGrad};
 pub use layers::deq::{ContractiveDeq, DeqConfig, DeqOutput, StaticContractiveDeq};
 pub use parameterization::{DiagonalMap, ParamConfig};
-pub use solver::{Fallback, SolveStats, SolverConfig, SolverKind};
+pub use solver::{CertificateSource, Fallback, SolveStats, SolverConfig, SolverKind};

@@ -305,6 +305,78 @@ fn certified_step_contracts_continuous_time_models() {
 }
 
 #[test]
+fn searched_certificate_contracts_continuous_time_models_with_larger_steps() {
+    for (seed, &(n, c, scale)) in [(4, 0.3, 0.5), (8, 0.1, 1.0), (16, 0.05, 0.3)]
+        .iter()
+        .enumerate()
+    {
+        let b = 12;
+        let cfg = ParamConfig {
+            c,
+            ..Default::default()
+        };
+        let syn =
+            synaptic_matrix(&free_vars(&mut rng(seed as u64 + 7), b, n, scale), &cfg).unwrap();
+        let own = Contraction::damped(&syn, c).unwrap();
+        let (cert, kept) = Contraction::searched(&syn, &own, &Default::default()).unwrap();
+        assert_eq!(kept, 0, "n {n}: every sample gets a searched certificate");
+        let bias = randn(&mut rng(seed as u64 + 70), &[b, n], 1.0);
+        let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu).unwrap();
+        // Random pairs of points: ||T x - T x'||_P <= gamma ||x - x'||_P in the searched metric.
+        let mut r = rng(seed as u64 + 700);
+        let step = Tensor::from_vec(cert.step.clone(), (b, 1), &Device::Cpu).unwrap();
+        let t = |x: &Tensor| {
+            (x + step
+                .broadcast_mul(&(prob.map(x).unwrap() - x).unwrap())
+                .unwrap())
+            .unwrap()
+        };
+        for _ in 0..20 {
+            let x = randn(&mut r, &[b, n], 3.0);
+            let y = randn(&mut r, &[b, n], 3.0);
+            let before = p_norm(&cert.metric, &(&x - &y).unwrap());
+            let after = p_norm(&cert.metric, &(t(&x) - t(&y)).unwrap());
+            for i in 0..b {
+                assert!(
+                    after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9),
+                    "n {n} sample {i}"
+                );
+            }
+        }
+        // Fewer iterations than the parameterization's worst-case certificate promises.
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let rate = |g: &[f64]| mean(&g.iter().map(|g| -g.ln()).collect::<Vec<_>>());
+        assert!(
+            rate(&cert.factor) > 2.0 * rate(&own.factor),
+            "n {n}: searched {:?} vs own {:?}",
+            cert.factor,
+            own.factor
+        );
+        // The certified solver reaches its bound within the a-priori count, and the bound
+        // holds against a tight independent reference.
+        let prob = prob.with_contraction(cert.clone()).unwrap();
+        let tol = 1e-4;
+        let (x, st) = solve(&prob, &certified_cfg(tol, 100_000), None).unwrap();
+        assert_eq!(st.converged_fraction(), 1.0);
+        assert_eq!(st.over_apriori(), 0);
+        let reference = SolverConfig {
+            method: SolverKind::Anderson,
+            tol: 1e-13,
+            max_iter: 5000,
+            stall_patience: 0,
+            ..Default::default()
+        };
+        let (xref, sref) = solve(&prob, &reference, None).unwrap();
+        assert_eq!(sref.converged_fraction(), 1.0);
+        let err = p_norm(&cert.metric, &(&x - &xref).unwrap());
+        let size = p_norm(&cert.metric, &x);
+        for i in 0..b {
+            assert!(err[i] <= st.error_bound[i] * size[i] * (1.0 + 1e-6) + 1e-12);
+        }
+    }
+}
+
+#[test]
 fn a_certified_solve_without_a_certificate_is_an_error() {
     let w = Tensor::zeros((1, 2, 2), DType::F64, &Device::Cpu).unwrap();
     let b = Tensor::ones((1, 2), DType::F64, &Device::Cpu).unwrap();

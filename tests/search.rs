@@ -6,7 +6,8 @@
 use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
 use contractive_deq::search::Domain;
 use contractive_deq::search::{
-    search, search_conditions, search_lmi, Condition, SearchConfig, SearchResult, SearchStatus,
+    damped_iteration, damped_report, largest_damped_step, search, search_conditions, search_lmi,
+    Condition, SearchConfig, SearchResult, SearchStatus,
 };
 use faer::{Mat, MatRef, Side};
 use rand::{Rng, SeedableRng};
@@ -336,6 +337,55 @@ fn hopfield_conditions_by_duality_match_the_hopfield_lmi() {
         }
     }
     assert!(checked >= 5, "too few certified cases: {checked}");
+}
+
+#[test]
+fn damped_iteration_certificates_hold_and_fail_just_past_their_factor() {
+    let cfg = SearchConfig::default();
+    for (seed, n, scale) in [(31, 4, 0.8), (32, 8, 1.5), (33, 12, 3.0)] {
+        // Shifted left, like trained W(u): eigenvalues of real part below 1, some far below.
+        let mut w = random_w(n, scale, seed);
+        for i in 0..n {
+            w[(i, i)] -= scale;
+        }
+        let a_max = largest_damped_step(w.as_ref()).unwrap();
+        assert!(a_max > 0.0 && a_max <= 1.0);
+        let d = damped_iteration(w.as_ref(), &[0.5, 0.85], &cfg)
+            .unwrap()
+            .expect("a damped step contracts a W whose eigenvalues have real part below 1");
+        assert!(d.factor < 1.0 && d.step <= a_max);
+        let r = damped_report(w.as_ref(), d.step, d.factor, d.p.as_ref(), &d.q).unwrap();
+        assert!(r.max_eigenvalue < 0.0);
+        let sharper = damped_report(w.as_ref(), d.step, d.factor - 0.01, d.p.as_ref(), &d.q);
+        assert!(sharper.unwrap().max_eigenvalue > 0.0, "n {n}");
+        // No certificate beats the linear network's spectral radius at the same step.
+        let lin = Mat::<f64>::from_fn(n, n, |i, j| {
+            d.step * w[(i, j)] + if i == j { 1.0 - d.step } else { 0.0 }
+        });
+        let radius = lin
+            .eigenvalues()
+            .unwrap()
+            .iter()
+            .map(|z| z.norm())
+            .fold(0.0, f64::max);
+        assert!(d.factor >= radius - 1e-9, "n {n}: {} < {radius}", d.factor);
+    }
+    // At a = 1 the damped iteration is the plain one: its factor is fr_disc_mone's.
+    let w = random_w(6, 0.6, 34);
+    assert_eq!(largest_damped_step(w.as_ref()).unwrap(), 1.0);
+    let d = damped_iteration(w.as_ref(), &[1.0], &cfg).unwrap().unwrap();
+    let fr = search(w.as_ref(), cond(FiringRate, Mone, Discrete), &cfg).unwrap();
+    assert!(
+        (d.factor - fr.certified_rate().unwrap()).abs() < 2e-3,
+        "{} vs {}",
+        d.factor,
+        fr.best_rate
+    );
+    // A W with an eigenvalue of real part >= 1 has no contracting step.
+    let two = Mat::<f64>::from_fn(3, 3, |i, j| if i == j { 1.5 } else { 0.0 });
+    assert_eq!(largest_damped_step(two.as_ref()).unwrap(), 0.0);
+    assert!(damped_iteration(two.as_ref(), &[0.5], &cfg).unwrap().is_none());
+    assert!(damped_iteration(w.as_ref(), &[1.5], &cfg).is_err());
 }
 
 #[test]

@@ -16,7 +16,9 @@ use crate::parameterization::{
     ParamConfig, Synaptic, TimeDomain,
 };
 use crate::profile::{self, Span};
-use crate::solver::{solve, Contraction, Equilibrium, SolveStats, SolverConfig, SolverKind};
+use crate::solver::{
+    solve, CertificateSource, Contraction, Equilibrium, SolveStats, SolverConfig, SolverKind,
+};
 
 /// Configuration of a contracting DEQ layer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -195,7 +197,18 @@ fn equilibrium(
         s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
     };
     let cert = if uses_certificate(&solver) || cfg.gradient == GradientMode::ImplicitCertified {
-        Some(contraction(syn, &cfg.param)?)
+        let own = contraction(syn, &cfg.param)?;
+        Some(match solver.certificate {
+            CertificateSource::Parameterization => own,
+            CertificateSource::Search => {
+                let detached = Synaptic {
+                    w: syn.w.detach(),
+                    r: syn.r.detach(),
+                    q: syn.q.detach(),
+                };
+                Contraction::searched(&detached, &own, &Default::default())?.0
+            }
+        })
     } else {
         None
     };

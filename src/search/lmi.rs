@@ -17,7 +17,11 @@
 //! | h_disc_mone | [[lambda P, -Q], [-Q, 2 Q - W^T P W]] |
 //! | h_disc_cone | [[lambda P - Q, 0], [0, Q - W^T P W]] |
 //!
-//! The diagonal scaling problem is S = lambda Q - W^T Q W >= 0 (n x n, q only).
+//! The diagonal scaling problem is S = lambda Q - W^T Q W >= 0 (n x n, q only), and the
+//! damped firing-rate iteration x <- (1 - a) x + a Psi(W x + b) with factor gamma
+//! (lambda = gamma^2, [`super::damped_iteration`]) is
+//! S = [[(lambda - (1 - a)^2) P, -a (1 - a) P - W^T Q], [-a (1 - a) P - Q W, 2 Q - a^2 P]]
+//! (fr_disc_mone at a = 1).
 
 use faer::{Mat, MatRef};
 
@@ -132,4 +136,22 @@ pub(crate) fn scaling_problem(w: MatRef<'_, f64>) -> Problem {
         p_bound: f64::INFINITY,
         buffers: Default::default(),
     }
+}
+
+/// The damped firing-rate iteration with step `a` (see the module docs).
+pub(crate) fn damped_problem(w: MatRef<'_, f64>, a: f64, p_bound: f64) -> Problem {
+    let mut problem = condition_problem(
+        w,
+        Model::FiringRate,
+        Nonlinearity::Mone,
+        Domain::Discrete,
+        p_bound,
+    );
+    let b = 1.0 - a;
+    problem.pieces = vec![
+        piece(Var::P, U1, &[(-0.5 * b * b, 0.5, U1), (-a * b, 0.0, U2)]),
+        piece(Var::P, U2, &[(-0.5 * a * a, 0.0, U2)]),
+        piece(Var::Q, U2, &[(1.0, 0.0, U2), (-1.0, 0.0, A1)]),
+    ];
+    problem
 }

@@ -143,6 +143,82 @@ impl Contraction {
         })
     }
 
+    /// A certificate searched per sample for the damped iteration itself
+    /// ([`crate::search::damped_iteration`], steps of 0.85 and 1 times the largest step the
+    /// spectrum of W allows, else 0.5, else 0.25): the metric, step and factor of the best one
+    /// found, re-checked exactly in f64. A sample for which none is found keeps the parameterization's
+    /// certificate (`fallback`, e.g. [`Contraction::damped`]); the count is returned.
+    pub fn searched(
+        syn: &Synaptic,
+        fallback: &Contraction,
+        cfg: &crate::search::SearchConfig,
+    ) -> Result<(Self, usize)> {
+        let (b, n) = (syn.w.dims()[0], syn.w.dims()[1]);
+        fallback.check(b, n)?;
+        let w: Vec<f64> = syn.w.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+        let per: Vec<Result<Option<(Vec<f64>, f64, f64)>>> = (0..b)
+            .into_par_iter()
+            .map(|s| {
+                let ws = faer::MatRef::from_row_major_slice(&w[s * n * n..(s + 1) * n * n], n, n);
+                let mut found = None;
+                for fractions in SEARCH_STEP_FRACTIONS {
+                    found = crate::search::damped_iteration(ws, fractions, cfg)?;
+                    if found.is_some() {
+                        break;
+                    }
+                }
+                let Some(c) = found else {
+                    return Ok(None);
+                };
+                // r = L^T for P = L L^T, so that P = r^T r.
+                let l = c
+                    .p
+                    .llt(Side::Lower)
+                    .map_err(|e| Error::LinAlg(format!("searched metric: {e:?}")))?;
+                let l = l.L();
+                let mut r = vec![0.0; n * n];
+                for i in 0..n {
+                    for j in i..n {
+                        r[i * n + j] = l[(j, i)];
+                    }
+                }
+                Ok(Some((r, c.step, c.factor)))
+            })
+            .collect();
+        let old: Vec<f64> = fallback
+            .metric
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1()?;
+        let (mut metric, mut step, mut factor) = (Vec::with_capacity(b * n * n), vec![], vec![]);
+        let mut kept = 0;
+        for (s, p) in per.into_iter().enumerate() {
+            match p? {
+                Some((r, a, g)) => {
+                    metric.extend(r);
+                    step.push(a);
+                    factor.push(g);
+                }
+                None => {
+                    kept += 1;
+                    metric.extend_from_slice(&old[s * n * n..(s + 1) * n * n]);
+                    step.push(fallback.step[s]);
+                    factor.push(fallback.factor[s]);
+                }
+            }
+        }
+        let metric = Tensor::from_vec(metric, (b, n, n), fallback.metric.device())?
+            .to_dtype(fallback.metric.dtype())?;
+        Ok((
+            Contraction {
+                metric,
+                step,
+                factor,
+            },
+            kept,
+        ))
+    }
+
     /// The rows `idx` of every field.
     pub(crate) fn select(&self, idx: &Tensor) -> Result<Self> {
         let rows: Vec<u32> = idx.to_vec1()?;
@@ -173,6 +249,14 @@ impl Contraction {
         Ok(())
     }
 }
+
+/// The steps [`Contraction::searched`] tries, as fractions of the largest step the spectrum
+/// allows, group after group until one certifies: on trained MNIST W(u) the factor fell from
+/// 0.94-0.99 (0.3) to 0.83-0.97 (0.8) and 0.84-0.96 (0.9) and rose again at 0.95; 1 is the
+/// plain iteration of a W whose spectrum allows it (discrete-time models, searched only
+/// then). The nonlinear iteration can need a smaller step than the linear one (0.85 of it
+/// certified nothing for one of 12 random continuous-time W of size 16, 0.5 did).
+const SEARCH_STEP_FRACTIONS: [&[f64]; 3] = [&[0.85, 1.0], &[0.5], &[0.25]];
 
 /// The step a and factor gamma certified for Lipschitz bound `l` and rate `c` (module docs).
 pub fn damped_step(l: f64, c: f64) -> (f64, f64) {

@@ -46,6 +46,22 @@ pub struct SolverConfig {
     /// Samples that end without converging are solved again from zero by this method
     /// (flagged in [`super::SolveStats::fell_back`]); `none` disables the second try.
     pub fallback: Fallback,
+    /// Where the certified solver's step and factor come from.
+    pub certificate: CertificateSource,
+}
+
+/// The contraction certificate behind certified forward iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CertificateSource {
+    /// The parameterization's own P and Q: the factor rho of a discrete-time W, the
+    /// worst-case step of the continuous-time certificate ([`super::Contraction::damped`]).
+    #[default]
+    Parameterization,
+    /// A metric searched per sample for the damped iteration itself
+    /// ([`super::Contraction::searched`], [`crate::search::damped_iteration`]): far larger
+    /// steps for continuous-time models, about 0.3 s a sample for n = 32.
+    Search,
 }
 
 /// The method of the second try for samples that did not converge.
@@ -91,6 +107,7 @@ impl Default for SolverConfig {
             anderson_beta: 1.0,
             stall_patience: 30,
             fallback: Fallback::PeacemanRachford,
+            certificate: CertificateSource::Parameterization,
         }
     }
 }

@@ -30,7 +30,7 @@ pub(crate) mod stats;
 
 use anderson::Anderson;
 pub use certified::Contraction;
-pub use config::{Fallback, SolverConfig, SolverKind};
+pub use config::{CertificateSource, Fallback, SolverConfig, SolverKind};
 use forward::ForwardIteration;
 use peaceman_rachford::PeacemanRachford;
 pub(crate) use rules::{residuals, StopTest};

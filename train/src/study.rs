@@ -5,7 +5,7 @@ use std::time::Instant;
 use anyhow::Result;
 use candle_core::{DType, Device, D};
 use contractive_deq::model::{ImplicitClassifier, Mode};
-use contractive_deq::{Fallback, GradientMode, SolverConfig, SolverKind};
+use contractive_deq::{CertificateSource, Fallback, GradientMode, SolverConfig, SolverKind};
 use contractive_deq_datasets::Batcher;
 use serde::Serialize;
 
@@ -56,7 +56,7 @@ pub struct Study {
     pub tol: f64,
 }
 
-fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)> {
+fn variants(base: &SolverConfig, max_iter: usize, searched: bool) -> Vec<(String, SolverConfig)> {
     let mut v = Vec::new();
     for a in [1.0, 0.5, 0.2] {
         v.push((
@@ -93,6 +93,18 @@ fn variants(base: &SolverConfig, max_iter: usize) -> Vec<(String, SolverConfig)>
             ..*base
         },
     ));
+    if searched {
+        v.push((
+            "certified forward iteration (searched certificate)".to_string(),
+            SolverConfig {
+                method: SolverKind::Certified,
+                certificate: CertificateSource::Search,
+                max_iter,
+                fallback: Fallback::None,
+                ..*base
+            },
+        ));
+    }
     for m in [3usize, 6] {
         v.push((
             format!("anderson (m {m})"),
@@ -120,6 +132,7 @@ pub fn study(
     max_iter: usize,
     limit: usize,
     grad_batches: usize,
+    searched: bool,
 ) -> Result<Study> {
     let base = model.deq().config().clone();
     // Features once (the trunk does not depend on the solver).
@@ -138,7 +151,7 @@ pub fn study(
         seen += batch.indices.len();
     }
     let mut forward = Vec::new();
-    for (label, cfg) in variants(&base.solver, max_iter) {
+    for (label, cfg) in variants(&base.solver, max_iter, searched) {
         model
             .deq_mut()
             .set_solvers(cfg, Some(cfg), base.gradient, base.adjoint)?;

@@ -36,6 +36,10 @@ pub struct SolversArgs {
     /// Batches on which the backward modes are compared.
     #[arg(long, default_value_t = 4)]
     pub grad_batches: usize,
+    /// Also run certified forward iteration with a certificate searched per sample for the
+    /// damped iteration (about 0.3 s a sample for n = 32; see docs/forward-iteration.md).
+    #[arg(long)]
+    pub searched_certificate: bool,
 }
 
 /// Every forward solver and both backward modes on the same model.
@@ -73,6 +77,7 @@ pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
         a.max_iter,
         a.limit,
         a.grad_batches,
+        a.searched_certificate,
     )?;
     let mut t = String::new();
     let _ = writeln!(
@@ -82,13 +87,13 @@ pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
     );
     let _ = writeln!(
         t,
-        "  {:<34} {:>10} {:>6} {:>10} {:>9} {:>9}",
+        "  {:<50} {:>10} {:>6} {:>10} {:>9} {:>9}",
         "solver", "mean steps", "max", "converged", "solve s", "accuracy"
     );
     for f in &r.forward {
         let _ = writeln!(
             t,
-            "  {:<34} {:>10.1} {:>6} {:>9.2}% {:>9.3} {:>8.2}%",
+            "  {:<50} {:>10.1} {:>6} {:>9.2}% {:>9.3} {:>8.2}%",
             f.solver,
             f.mean_steps,
             f.max_steps,
@@ -100,7 +105,7 @@ pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
             (f.max_error_bound, f.within_apriori, f.max_apriori_steps)
         {
             let _ = writeln!(t,
-                "  {:<34} certified error <= {e:.2e}; {:.2}% converged within the a-priori bound (largest bound {n} iterations)",
+                "  {:<50} certified error <= {e:.2e}; {:.2}% converged within the a-priori bound (largest bound {n} iterations)",
                 "",
                 100.0 * w
             );
