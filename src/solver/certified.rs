@@ -156,7 +156,7 @@ impl Contraction {
         let (b, n) = (syn.w.dims()[0], syn.w.dims()[1]);
         fallback.check(b, n)?;
         let w: Vec<f64> = syn.w.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
-        let per: Vec<Result<Option<(Vec<f64>, f64, f64)>>> = (0..b)
+        let per: Vec<Result<Option<SampleCertificate>>> = (0..b)
             .into_par_iter()
             .map(|s| {
                 let ws = faer::MatRef::from_row_major_slice(&w[s * n * n..(s + 1) * n * n], n, n);
@@ -249,6 +249,9 @@ impl Contraction {
         Ok(())
     }
 }
+
+/// One sample's searched certificate: the metric's factor r (row-major), the step, the factor.
+type SampleCertificate = (Vec<f64>, f64, f64);
 
 /// The steps [`Contraction::searched`] tries, as fractions of the largest step the spectrum
 /// allows, group after group until one certifies: on trained MNIST W(u) the factor fell from

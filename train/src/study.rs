@@ -122,6 +122,19 @@ fn variants(base: &SolverConfig, max_iter: usize, searched: bool) -> Vec<(String
     v
 }
 
+/// What [`study`] runs.
+#[derive(Debug, Clone, Copy)]
+pub struct StudyOptions {
+    /// Iteration budget of every forward solver.
+    pub max_iter: usize,
+    /// Test images used.
+    pub limit: usize,
+    /// Batches on which the backward modes are compared.
+    pub grad_batches: usize,
+    /// Also certified forward iteration with a certificate searched per sample.
+    pub searched: bool,
+}
+
 /// Runs the study on up to `limit` test images and, for the backward modes, on `grad_batches`
 /// of those batches with the training loss (gradients of `vars`).
 pub fn study(
@@ -129,11 +142,14 @@ pub fn study(
     vars: &[candle_core::Var],
     test: &Batcher,
     device: &Device,
-    max_iter: usize,
-    limit: usize,
-    grad_batches: usize,
-    searched: bool,
+    options: StudyOptions,
 ) -> Result<Study> {
+    let StudyOptions {
+        max_iter,
+        limit,
+        grad_batches,
+        searched,
+    } = options;
     let base = model.deq().config().clone();
     // Features once (the trunk does not depend on the solver).
     let mut feats = Vec::new();

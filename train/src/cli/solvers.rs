@@ -74,10 +74,12 @@ pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
         &vars,
         &b,
         device,
-        a.max_iter,
-        a.limit,
-        a.grad_batches,
-        a.searched_certificate,
+        study::StudyOptions {
+            max_iter: a.max_iter,
+            limit: a.limit,
+            grad_batches: a.grad_batches,
+            searched: a.searched_certificate,
+        },
     )?;
     let mut t = String::new();
     let _ = writeln!(
