@@ -155,6 +155,20 @@ fn p_norm(r: &Tensor, v: &Tensor) -> Vec<f64> {
         .unwrap()
 }
 
+/// A tight independent reference equilibrium: Anderson to 1e-13, every sample converged.
+fn tight_reference(prob: &Equilibrium) -> Tensor {
+    let reference = SolverConfig {
+        method: SolverKind::Anderson,
+        tol: 1e-13,
+        max_iter: 5000,
+        stall_patience: 0,
+        ..Default::default()
+    };
+    let (x, st) = solve(prob, &reference, None).unwrap();
+    assert_eq!(st.converged_fraction(), 1.0);
+    x
+}
+
 #[test]
 fn forward_iteration_converges_within_the_apriori_bound_and_its_error_is_below_the_bound() {
     for (seed, &(n, rho, scale)) in [
@@ -177,16 +191,7 @@ fn forward_iteration_converges_within_the_apriori_bound_and_its_error_is_below_t
             .unwrap();
         let tol = 1e-4;
         let (x, st) = solve(&prob, &certified_cfg(tol, 10_000), None).unwrap();
-        // A tight independent reference: Anderson to 1e-13.
-        let reference = SolverConfig {
-            method: SolverKind::Anderson,
-            tol: 1e-13,
-            max_iter: 5000,
-            stall_patience: 0,
-            ..Default::default()
-        };
-        let (xref, sref) = solve(&prob, &reference, None).unwrap();
-        assert_eq!(sref.converged_fraction(), 1.0);
+        let xref = tight_reference(&prob);
         let err = p_norm(&syn.r, &(&x - &xref).unwrap());
         let size = p_norm(&syn.r, &x);
         for i in 0..b {
@@ -242,14 +247,7 @@ fn a_wrong_certificate_is_caught_by_the_reference() {
         .with_contraction(cert)
         .unwrap();
     let (x, st) = solve(&prob, &certified_cfg(1e-4, 10_000), None).unwrap();
-    let reference = SolverConfig {
-        method: SolverKind::Anderson,
-        tol: 1e-13,
-        max_iter: 5000,
-        stall_patience: 0,
-        ..Default::default()
-    };
-    let (xref, _) = solve(&prob, &reference, None).unwrap();
+    let xref = tight_reference(&prob);
     let err = p_norm(&syn.r, &(&x - &xref).unwrap());
     let size = p_norm(&syn.r, &x);
     let violated = (0..b)
@@ -258,54 +256,35 @@ fn a_wrong_certificate_is_caught_by_the_reference() {
     assert!(violated > 0, "a false factor went unnoticed");
 }
 
-#[test]
-fn certified_step_contracts_continuous_time_models() {
-    for (seed, &(n, c, scale)) in [(4, 0.3, 0.5), (8, 0.1, 1.0), (16, 0.05, 0.3)]
-        .iter()
-        .enumerate()
-    {
-        let b = 12;
-        let cfg = ParamConfig {
-            c,
-            ..Default::default()
-        };
-        let syn =
-            synaptic_matrix(&free_vars(&mut rng(seed as u64 + 7), b, n, scale), &cfg).unwrap();
-        let cert = Contraction::damped(&syn, c).unwrap();
-        let bias = randn(&mut rng(seed as u64 + 70), &[b, n], 1.0);
-        let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu).unwrap();
-        // Random pairs of points: ||T x - T x'||_P <= gamma ||x - x'||_P.
-        let mut r = rng(seed as u64 + 700);
-        let step = Tensor::from_vec(cert.step.clone(), (b, 1), &Device::Cpu).unwrap();
-        let t = |x: &Tensor| {
-            (x + step
-                .broadcast_mul(&(prob.map(x).unwrap() - x).unwrap())
-                .unwrap())
-            .unwrap()
-        };
-        for _ in 0..20 {
-            let x = randn(&mut r, &[b, n], 3.0);
-            let y = randn(&mut r, &[b, n], 3.0);
-            let before = p_norm(&syn.r, &(&x - &y).unwrap());
-            let after = p_norm(&syn.r, &(t(&x) - t(&y)).unwrap());
-            for i in 0..b {
-                assert!(
-                    after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9),
-                    "sample {i}"
-                );
-                assert!(cert.factor[i] < 1.0 && cert.step[i] > 0.0);
-            }
+/// Random pairs of points: ||T x - T x'||_P <= gamma ||x - x'||_P for the damped map T of
+/// each sample's step, in the certificate's metric.
+fn assert_contracts_on_random_pairs(prob: &Equilibrium, cert: &Contraction, seed: u64) {
+    let (b, n) = (cert.step.len(), cert.metric.dims()[1]);
+    let mut r = rng(seed);
+    let step = Tensor::from_vec(cert.step.clone(), (b, 1), &Device::Cpu).unwrap();
+    let t = |x: &Tensor| {
+        (x + step
+            .broadcast_mul(&(prob.map(x).unwrap() - x).unwrap())
+            .unwrap())
+        .unwrap()
+    };
+    for _ in 0..20 {
+        let x = randn(&mut r, &[b, n], 3.0);
+        let y = randn(&mut r, &[b, n], 3.0);
+        let before = p_norm(&cert.metric, &(&x - &y).unwrap());
+        let after = p_norm(&cert.metric, &(t(&x) - t(&y)).unwrap());
+        for i in 0..b {
+            assert!(
+                after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9),
+                "n {n} sample {i}"
+            );
+            assert!(cert.factor[i] < 1.0 && cert.step[i] > 0.0);
         }
-        // And the certified solver reaches its bound within the a-priori count.
-        let prob = prob.with_contraction(cert).unwrap();
-        let (_, st) = solve(&prob, &certified_cfg(1e-4, 2_000_000), None).unwrap();
-        assert_eq!(st.converged_fraction(), 1.0);
-        assert_eq!(st.over_apriori(), 0);
     }
 }
 
 #[test]
-fn searched_certificate_contracts_continuous_time_models_with_larger_steps() {
+fn certified_steps_contract_continuous_time_models_and_the_searched_ones_are_larger() {
     for (seed, &(n, c, scale)) in [(4, 0.3, 0.5), (8, 0.1, 1.0), (16, 0.05, 0.3)]
         .iter()
         .enumerate()
@@ -317,32 +296,19 @@ fn searched_certificate_contracts_continuous_time_models_with_larger_steps() {
         };
         let syn =
             synaptic_matrix(&free_vars(&mut rng(seed as u64 + 7), b, n, scale), &cfg).unwrap();
-        let own = Contraction::damped(&syn, c).unwrap();
-        let (cert, kept) = Contraction::searched(&syn, &own, &Default::default()).unwrap();
-        assert_eq!(kept, 0, "n {n}: every sample gets a searched certificate");
         let bias = randn(&mut rng(seed as u64 + 70), &[b, n], 1.0);
         let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu).unwrap();
-        // Random pairs of points: ||T x - T x'||_P <= gamma ||x - x'||_P in the searched metric.
-        let mut r = rng(seed as u64 + 700);
-        let step = Tensor::from_vec(cert.step.clone(), (b, 1), &Device::Cpu).unwrap();
-        let t = |x: &Tensor| {
-            (x + step
-                .broadcast_mul(&(prob.map(x).unwrap() - x).unwrap())
-                .unwrap())
-            .unwrap()
-        };
-        for _ in 0..20 {
-            let x = randn(&mut r, &[b, n], 3.0);
-            let y = randn(&mut r, &[b, n], 3.0);
-            let before = p_norm(&cert.metric, &(&x - &y).unwrap());
-            let after = p_norm(&cert.metric, &(t(&x) - t(&y)).unwrap());
-            for i in 0..b {
-                assert!(
-                    after[i] <= cert.factor[i] * before[i] * (1.0 + 1e-9),
-                    "n {n} sample {i}"
-                );
-            }
-        }
+        // The parameterization's certified step (module docs' formula).
+        let own = Contraction::damped(&syn, c).unwrap();
+        assert_contracts_on_random_pairs(&prob, &own, seed as u64 + 700);
+        let with_own = prob.clone().with_contraction(own.clone()).unwrap();
+        let (_, st) = solve(&with_own, &certified_cfg(1e-4, 2_000_000), None).unwrap();
+        assert_eq!(st.converged_fraction(), 1.0);
+        assert_eq!(st.over_apriori(), 0);
+        // A certificate searched for the damped iteration itself.
+        let (cert, kept) = Contraction::searched(&syn, &own, &Default::default()).unwrap();
+        assert_eq!(kept, 0, "n {n}: every sample gets a searched certificate");
+        assert_contracts_on_random_pairs(&prob, &cert, seed as u64 + 700);
         // Fewer iterations than the parameterization's worst-case certificate promises.
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
         let rate = |g: &[f64]| mean(&g.iter().map(|g| -g.ln()).collect::<Vec<_>>());
@@ -359,15 +325,7 @@ fn searched_certificate_contracts_continuous_time_models_with_larger_steps() {
         let (x, st) = solve(&prob, &certified_cfg(tol, 100_000), None).unwrap();
         assert_eq!(st.converged_fraction(), 1.0);
         assert_eq!(st.over_apriori(), 0);
-        let reference = SolverConfig {
-            method: SolverKind::Anderson,
-            tol: 1e-13,
-            max_iter: 5000,
-            stall_patience: 0,
-            ..Default::default()
-        };
-        let (xref, sref) = solve(&prob, &reference, None).unwrap();
-        assert_eq!(sref.converged_fraction(), 1.0);
+        let xref = tight_reference(&prob);
         let err = p_norm(&cert.metric, &(&x - &xref).unwrap());
         let size = p_norm(&cert.metric, &x);
         for i in 0..b {
