@@ -244,11 +244,21 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
         "1",
         "--max-iter",
         "300",
+        "--searched-certificate",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let rows = v["forward"].as_array().unwrap();
-    assert_eq!(rows.len(), 9);
+    assert_eq!(rows.len(), 10);
+    // The searched certificate: every sample within its certified tolerance and its a-priori
+    // bound.
+    let searched = rows
+        .iter()
+        .find(|r| r["solver"].as_str().unwrap().contains("searched"))
+        .unwrap();
+    assert_eq!(searched["converged"].as_f64(), Some(1.0), "{searched}");
+    assert_eq!(searched["within_apriori"].as_f64(), Some(1.0), "{searched}");
+    assert!(searched["max_error_bound"].as_f64().unwrap() <= 1e-4, "{searched}");
     // The certified row carries its bounds; the others prove nothing and say so.
     let certified = rows
         .iter()
