@@ -319,7 +319,12 @@ fn hopfield_conditions_by_duality_match_the_hopfield_lmi() {
             // the mapped certificate to fail its check, would give another).
             let wt = w.transpose().to_owned();
             let fr = search(wt.as_ref(), cond(FiringRate, Mone, time), &cfg).unwrap();
-            assert_eq!(by_duality.certified_rate(), fr.certified_rate(), "{}", c.name());
+            assert_eq!(
+                by_duality.certified_rate(),
+                fr.certified_rate(),
+                "{}",
+                c.name()
+            );
             if let Some(f) = &by_duality.certified {
                 checked += 1;
                 assert_eq!(f.certificate.model, Hopfield);
@@ -384,7 +389,9 @@ fn damped_iteration_certificates_hold_and_fail_just_past_their_factor() {
     // A W with an eigenvalue of real part >= 1 has no contracting step.
     let two = Mat::<f64>::from_fn(3, 3, |i, j| if i == j { 1.5 } else { 0.0 });
     assert_eq!(largest_damped_step(two.as_ref()).unwrap(), 0.0);
-    assert!(damped_iteration(two.as_ref(), &[0.5], &cfg).unwrap().is_none());
+    assert!(damped_iteration(two.as_ref(), &[0.5], &cfg)
+        .unwrap()
+        .is_none());
     assert!(damped_iteration(w.as_ref(), &[1.5], &cfg).is_err());
 }
 

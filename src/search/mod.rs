@@ -556,11 +556,10 @@ fn hopfield_by_duality(
     let mut certified = None;
     if let Some(f) = &dual.certified {
         let n = f.p.nrows();
-        let pinv = f
-            .p
-            .llt(faer::Side::Lower)
-            .map_err(|e| Error::LinAlg(format!("certificate search: P^-1: {e:?}")))?
-            .solve(Mat::<f64>::identity(n, n));
+        let pinv =
+            f.p.llt(faer::Side::Lower)
+                .map_err(|e| Error::LinAlg(format!("certificate search: P^-1: {e:?}")))?
+                .solve(Mat::<f64>::identity(n, n));
         let qinv: Vec<f64> = f.q.iter().map(|v| 1.0 / v).collect();
         // Homogeneous in (P, Q): scaled to max q = 1 like the searched ones.
         let scale = 1.0 / qinv.iter().cloned().fold(0.0, f64::max);

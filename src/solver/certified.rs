@@ -171,10 +171,9 @@ impl Contraction {
                     return Ok(None);
                 };
                 // r = L^T for P = L L^T, so that P = r^T r.
-                let l = c
-                    .p
-                    .llt(Side::Lower)
-                    .map_err(|e| Error::LinAlg(format!("searched metric: {e:?}")))?;
+                let l =
+                    c.p.llt(Side::Lower)
+                        .map_err(|e| Error::LinAlg(format!("searched metric: {e:?}")))?;
                 let l = l.L();
                 let mut r = vec![0.0; n * n];
                 for i in 0..n {

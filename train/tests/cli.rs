@@ -258,7 +258,10 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
         .unwrap();
     assert_eq!(searched["converged"].as_f64(), Some(1.0), "{searched}");
     assert_eq!(searched["within_apriori"].as_f64(), Some(1.0), "{searched}");
-    assert!(searched["max_error_bound"].as_f64().unwrap() <= 1e-4, "{searched}");
+    assert!(
+        searched["max_error_bound"].as_f64().unwrap() <= 1e-4,
+        "{searched}"
+    );
     // The certified row carries its bounds; the others prove nothing and say so.
     let certified = rows
         .iter()
