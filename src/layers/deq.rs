@@ -200,14 +200,8 @@ fn equilibrium(
         let own = contraction(syn, &cfg.param)?;
         Some(match solver.certificate {
             CertificateSource::Parameterization => own,
-            CertificateSource::Search => {
-                let detached = Synaptic {
-                    w: syn.w.detach(),
-                    r: syn.r.detach(),
-                    q: syn.q.detach(),
-                };
-                Contraction::searched(&detached, &own, &Default::default())?.0
-            }
+            // It reads W's values only: no graph to detach from.
+            CertificateSource::Search => Contraction::searched(syn, &own, &Default::default())?.0,
         })
     } else {
         None

@@ -253,7 +253,8 @@ impl Contraction {
 type SampleCertificate = (Vec<f64>, f64, f64);
 
 /// The steps [`Contraction::searched`] tries, as fractions of the largest step the spectrum
-/// allows, group after group until one certifies: on trained MNIST W(u) the factor fell from
+/// allows, group after group until one certifies: on 6 trained MNIST W(u) (a probe, not in the
+/// repo) the factor fell from
 /// 0.94-0.99 (0.3) to 0.83-0.97 (0.8) and 0.84-0.96 (0.9) and rose again at 0.95; 1 is the
 /// plain iteration of a W whose spectrum allows it (discrete-time models, searched only
 /// then). The nonlinear iteration can need a smaller step than the linear one (0.85 of it
