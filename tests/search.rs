@@ -288,44 +288,128 @@ fn the_structural_theorem_holds_on_random_matrices() {
     );
 }
 
+/// The negated LMI of a MONE condition at lambda, formed here from Table I (not by the
+/// crate): [[lambda P, X], [X^T, Y]].
+fn mone_matrix(
+    model: Model,
+    time: Domain,
+    w: &Mat<f64>,
+    p: &Mat<f64>,
+    q: &[f64],
+    lambda: f64,
+) -> Mat<f64> {
+    let n = w.nrows();
+    let qm = Mat::<f64>::from_fn(n, n, |i, j| if i == j { q[i] } else { 0.0 });
+    let (x, y) = match (model, time) {
+        (FiringRate, Continuous) => (-(p + w.transpose() * &qm), &qm * 2.0),
+        (FiringRate, Discrete) => (-(w.transpose() * &qm), &qm * 2.0 - p),
+        (Hopfield, Continuous) => (-(p * w + &qm), &qm * 2.0),
+        (Hopfield, Discrete) => (-qm.clone(), &qm * 2.0 - w.transpose() * p * w),
+    };
+    Mat::from_fn(2 * n, 2 * n, |r, c| match (r < n, c < n) {
+        (true, true) => lambda * p[(r, c)],
+        (true, false) => x[(r, c - n)],
+        (false, true) => x[(c, r - n)],
+        (false, false) => y[(r - n, c - n)],
+    })
+}
+
 #[test]
-fn hopfield_conditions_by_duality_match_the_hopfield_lmi() {
-    // `search` certifies Hopfield MONE through the firing-rate condition of W^T; the
-    // certificate it returns must hold on the Hopfield LMI of W itself, its rate must be as
-    // sharp as the direct search of that LMI, and the same P, Q must fail a sharper rate.
+fn firing_rate_and_hopfield_mone_are_congruent_through_w() {
+    // The theorem behind mapping Hopfield MONE certificates from firing-rate ones (module
+    // docs of `search`): with T = diag(W, I) and P~ = W^-T P W^-1,
+    // T^T H(W; P~, Q) T = FR(W; P, Q) at every lambda, continuous and discrete, for any P, Q.
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    for (n, seed) in [(3, 1), (7, 2), (12, 3)] {
+        let w = random_w(n, 1.3, seed);
+        let a = Mat::<f64>::from_fn(n, n, |_, _| rng.random::<f64>() - 0.5);
+        let p = &a * a.transpose() + Mat::<f64>::identity(n, n) * 0.1;
+        let q: Vec<f64> = (0..n).map(|_| 0.1 + rng.random::<f64>()).collect();
+        let winv =
+            faer::linalg::solvers::Solve::solve(&w.partial_piv_lu(), &Mat::<f64>::identity(n, n));
+        let pt = winv.transpose() * &p * &winv;
+        let t = Mat::<f64>::from_fn(2 * n, 2 * n, |r, c| match (r < n, c < n) {
+            (true, true) => w[(r, c)],
+            (false, false) if r == c => 1.0,
+            _ => 0.0,
+        });
+        for time in [Continuous, Discrete] {
+            for lambda in [0.3, 1.7] {
+                let fr = mone_matrix(FiringRate, time, &w, &p, &q, lambda);
+                let h = mone_matrix(Hopfield, time, &w, &pt, &q, lambda);
+                let diff = t.transpose() * &h * &t - &fr;
+                assert!(
+                    diff.norm_max() <= 1e-10 * fr.norm_max(),
+                    "{time:?} n {n}: {}",
+                    diff.norm_max()
+                );
+                // Not an identity of any two matrices: P itself in place of P~ breaks it.
+                let wrong = t.transpose() * mone_matrix(Hopfield, time, &w, &p, &q, lambda) * &t;
+                assert!((wrong - &fr).norm_max() > 1e-3);
+            }
+        }
+    }
+}
+
+#[test]
+fn hopfield_mone_certificates_hold_on_the_hopfield_lmi() {
+    // `search` certifies Hopfield MONE through the firing-rate condition of W (conjugacy)
+    // and, for a singular W, of W^T (duality); the certificate it returns must hold on the
+    // Hopfield LMI of W itself, its rate must be as sharp as the direct search of that LMI,
+    // and the same P, Q must fail a sharper rate.
     let cfg = SearchConfig::default();
     let mut checked = 0;
-    for (seed, n, scale) in [(21, 5, 0.6), (22, 8, 0.8), (23, 12, 0.7), (24, 6, 1.1)] {
+    for (seed, n, scale) in [
+        (21, 5, 0.6),
+        (22, 8, 0.8),
+        (23, 12, 0.7),
+        (24, 6, 1.1),
+        (25, 7, 0.7),
+    ] {
         let mut w = random_w(n, scale, seed);
-        // A nearly singular W too: the Hopfield form's P is then held only weakly.
+        // A nearly singular W (the Hopfield form's P is then held only weakly) and a
+        // singular one (no conjugacy: the duality route).
+        let singular = seed == 25;
         if seed == 23 {
             for i in 0..n {
                 w[(i, 0)] *= 1e-3;
             }
         }
+        if singular {
+            for i in 0..n {
+                w[(i, 2)] = 0.0;
+            }
+        }
         for time in [Continuous, Discrete] {
             let c = cond(Hopfield, Mone, time);
-            let by_duality = search(w.as_ref(), c, &cfg).unwrap();
+            let mapped = search(w.as_ref(), c, &cfg).unwrap();
             let direct = search_lmi(w.as_ref(), c, &cfg).unwrap();
             assert!(
-                goodness(&by_duality) >= goodness(&direct) - 2e-3,
-                "{} n {n}: by duality {} direct {}",
+                goodness(&mapped) >= goodness(&direct) - 2e-3,
+                "{} n {n}: mapped {} direct {}",
                 c.name(),
-                by_duality.best_rate,
+                mapped.best_rate,
                 direct.best_rate
             );
-            assert_eq!(by_duality.certified.is_some(), direct.certified.is_some());
-            // The rate is the firing-rate one of W^T (a fallback to the direct search, were
-            // the mapped certificate to fail its check, would give another).
-            let wt = w.transpose().to_owned();
-            let fr = search(wt.as_ref(), cond(FiringRate, Mone, time), &cfg).unwrap();
-            assert_eq!(
-                by_duality.certified_rate(),
-                fr.certified_rate(),
-                "{}",
-                c.name()
-            );
-            if let Some(f) = &by_duality.certified {
+            assert_eq!(mapped.certified.is_some(), direct.certified.is_some());
+            // The rate is exactly the firing-rate one of W (of W^T for the singular W): a
+            // fallback to the direct search, were the map to fail its check, gives another.
+            let source = if singular {
+                w.transpose().to_owned()
+            } else {
+                w.clone()
+            };
+            let fr = search(source.as_ref(), cond(FiringRate, Mone, time), &cfg).unwrap();
+            assert_eq!(mapped.certified_rate(), fr.certified_rate(), "{}", c.name());
+            assert_eq!(mapped.best_rate, fr.best_rate, "{}", c.name());
+            // Searched together, the firing-rate search is shared: no Newton step of its own.
+            let both =
+                search_conditions(w.as_ref(), &[cond(FiringRate, Mone, time), c], &cfg).unwrap();
+            assert_eq!(both[1].best_rate, mapped.best_rate);
+            if !singular && both[0].status != SearchStatus::RuledOut {
+                assert_eq!(both[1].newton_steps, 0);
+            }
+            if let Some(f) = &mapped.certified {
                 checked += 1;
                 assert_eq!(f.certificate.model, Hopfield);
                 assert!(holds(f.certificate, w.as_ref(), f.p.as_ref(), &f.q));
@@ -341,7 +425,7 @@ fn hopfield_conditions_by_duality_match_the_hopfield_lmi() {
             }
         }
     }
-    assert!(checked >= 5, "too few certified cases: {checked}");
+    assert!(checked >= 6, "too few certified cases: {checked}");
 }
 
 #[test]

@@ -191,7 +191,10 @@ impl<'a> Collector<'a> {
     }
 }
 
-/// Searches up to `limit` test samples' W(u) of a model (its f64 copy).
+/// Searches up to `limit` test samples' W(u) of a model (its f64 copy); with `save`, also
+/// writes those matrices to a `.npy` file (b x n x n, f64, test-set order) that
+/// [`search_file`] reads back.
+#[allow(clippy::too_many_arguments)]
 pub fn search_checkpoint(
     model: &ImplicitClassifier,
     batcher: &Batcher,
@@ -200,7 +203,14 @@ pub fn search_checkpoint(
     conditions: Vec<Condition>,
     cfg: &SearchConfig,
     output: Option<&mut dyn Write>,
+    save: Option<&Path>,
 ) -> Result<SearchReport> {
+    if let Some(path) = save {
+        if path.extension().and_then(|e| e.to_str()) != Some("npy") {
+            bail!("--save-matrices {}: expected a .npy file", path.display());
+        }
+    }
+    let mut saved: Vec<f64> = Vec::new();
     let mut col = Collector::new(conditions, output);
     for batch in batcher.epoch(0, 0, device) {
         if col.samples >= limit {
@@ -220,11 +230,22 @@ pub fn search_checkpoint(
         }
         let first = col.samples;
         col.add(&ws, n, first, cfg)?;
+        if save.is_some() {
+            saved.extend(ws.iter().flatten());
+        }
         eprintln!(
             "searched {} samples ({:.1} s)",
             col.samples,
             col.start.elapsed().as_secs_f64()
         );
+    }
+    if let (Some(path), n) = (save, col.n) {
+        if n > 0 {
+            let b = saved.len() / (n * n);
+            Tensor::from_vec(saved, (b, n, n), &Device::Cpu)?
+                .write_npy(path)
+                .with_context(|| format!("--save-matrices {}", path.display()))?;
+        }
     }
     col.finish()
 }

@@ -138,6 +138,9 @@ fn bad_files_and_conditions_are_named() {
 
 #[test]
 fn search_on_a_trained_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let saved = dir.path().join("w.npy");
+    let conditions = "fr_cts_mone,fr_cts_cone,h_cts_mone";
     let o = cdeq(&[
         "certify",
         "--checkpoint",
@@ -146,9 +149,11 @@ fn search_on_a_trained_checkpoint() {
         s(&mnist()),
         "--search",
         "--conditions",
-        "fr_cts_mone,fr_cts_cone",
+        conditions,
         "--limit",
         "2",
+        "--save-matrices",
+        s(&saved),
         "--json",
     ]);
     let r = json(&o);
@@ -159,4 +164,39 @@ fn search_on_a_trained_checkpoint() {
     assert_eq!(c["certified"], 2, "{c}");
     assert!(c["rate"]["min"].as_f64().unwrap() >= 0.01, "{c}");
     assert_eq!(condition(&r, "fr_cts_cone")["certified"], 0);
+    // Hopfield MONE has the firing-rate rate of the same W (the conjugacy theorem).
+    let h = condition(&r, "h_cts_mone");
+    assert_eq!(h["certified"], 2, "{h}");
+    assert_eq!(h["rate"], c["rate"]);
+    // The saved W(u) reproduce the search without the model or the data.
+    let w = Tensor::read_npy(&saved).unwrap();
+    assert_eq!(w.dims(), &[2, 32, 32]);
+    let again = json(&cdeq(&[
+        "certify",
+        "--matrix",
+        s(&saved),
+        "--conditions",
+        conditions,
+        "--json",
+    ]));
+    assert_eq!(again["conditions"][0]["rate"], r["conditions"][0]["rate"]);
+    // Only with --search, only to .npy.
+    let o = cdeq(&[
+        "certify",
+        "--checkpoint",
+        s(&root().join("results/mnist/best")),
+        "--data-dir",
+        s(&mnist()),
+        "--search",
+        "--limit",
+        "1",
+        "--save-matrices",
+        s(&dir.path().join("w.txt")),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("expected a .npy file"),
+        "{}",
+        stderr(&o)
+    );
 }

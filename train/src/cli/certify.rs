@@ -56,7 +56,16 @@ fn search(a: CertifyArgs, device: &Device) -> Result<Report> {
             }
             let (l, b) = load_checkpoint(&ck, device)?;
             let (_vm64, model64) = checkpoint::to_f64(&l, device)?;
-            csearch::search_checkpoint(&model64, &b, device, a.limit, conditions, &cfg, out)?
+            csearch::search_checkpoint(
+                &model64,
+                &b,
+                device,
+                a.limit,
+                conditions,
+                &cfg,
+                out,
+                a.save_matrices.as_deref(),
+            )?
         }
     };
     Report::new(search_text(&r), &r).map(|r| r.json(a.json))
@@ -134,6 +143,10 @@ pub struct CertifyArgs {
     /// Write one JSON line per sample and condition to this file (with --search).
     #[arg(long)]
     pub output: Option<PathBuf>,
+    /// Also write the searched samples' W(u) to this .npy file (b x n x n, f64, test-set
+    /// order), so that `--matrix FILE` reproduces the search without the model or the data.
+    #[arg(long, requires = "search", conflicts_with = "matrix")]
+    pub save_matrices: Option<PathBuf>,
     /// Relative tolerance of the search on 2 (1 - c) or rho^2.
     #[arg(long, default_value_t = 1e-4)]
     pub search_tol: f64,
