@@ -33,7 +33,24 @@
 //! sum over pieces a, b of 2 [tr(X_u A1 X_v B1) + tr(X_u A2 X_v B2)] with A1 = G_a^T V F_b,
 //! B1 = G_b^T V F_a, A2 = G_a^T V G_b, B2 = F_b^T V F_a, and tr(E_ab A E_cd B) = A_bc B_da.
 //! That is O(n^4) for the P-P block instead of the O(n^6) of dense constraint matrices;
-//! the Newton solve itself is a Cholesky of n (n + 1) / 2 + n unknowns.
+//! the Newton solve itself is a Cholesky of n (n + 1) / 2 + n unknowns, O(n^6).
+//!
+//! # Conjugate gradients
+//!
+//! Where P enters through one piece (the continuous-time conditions: F = U1), the Newton
+//! step is found by preconditioned conjugate gradients instead, never forming H: H d is the
+//! sum over pairs of pieces of 2 (A1 D_b B1 + A2 D_b B2) (D_b the direction's P or diag(q)),
+//! O(n^3) an iteration. The preconditioner is block diagonal: for P the pair's Kronecker
+//! term K(X, Y) = 2 tr(X N1 Y N2), N1 = G^T V G, N2 = F^T V F, inverted in O(n^3) by the
+//! congruence T with T^T N2 T = I, T^T N1 T = diag(mu) (then N1 D N2 + N2 D N1 = R reads
+//! mu_i D~_ij + D~_ij mu_j = (T^T R T)_ij with D = T D~ T^T); for q the Hessian's own Q block.
+//! Why it is a good one: with f = V^{1/2} F, g = V^{1/2} G and A = f X g^T, the P-P block is
+//! H(X, X) = ||A + A^T||_F^2 = 2 (||A||^2 + <A, A^T>) in [0, 2 K(X, X)], since
+//! K(X, X) = 2 ||A||^2. Measured on trained MNIST W(u) (fr_cts_mone): the spectrum of K^-1 H
+//! (Q block included) lies in [0.1, 3] but for 1 to 5 small outliers near the optimum, and
+//! CG reaches a relative residual of 1e-3 in about 18 iterations (26 for 1e-6), with the
+//! same rates as the factored step (within 1e-4) and half the time per search. The other
+//! conditions (P in two pieces) form and factor H.
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, Mat, MatRef, Par, Side};
@@ -79,6 +96,10 @@ pub(crate) struct Problem {
 /// MNIST W(u) (fr_cts_mone, tol 1e-4): 0.05 took 136 steps a search, 0.25 112, 0.5 106, with
 /// the same mean rate (0.7246) for 0.05 and 0.25 and a slightly lower one (0.72457) for 0.5.
 const CENTER_TOL: f64 = 0.25;
+/// Conjugate gradients stop at this preconditioned residual, relative to the first.
+const PCG_TOL: f64 = 1e-3;
+/// ... or give up after this many iterations (the step is then formed and factored).
+const PCG_MAX_ITER: usize = 150;
 /// The level update's theta (0.1 .. 0.35 measured within 10% of each other).
 const THETA: f64 = 0.2;
 
@@ -228,26 +249,8 @@ impl Problem {
         let n = self.n;
         let np = if self.has_p { packed_len(n) } else { 0 };
         let m = self.nvars();
-        let pairs = if self.has_p {
-            packed_pairs(n)
-        } else {
-            Vec::new()
-        };
         let k = self.k();
         let eye = Mat::<f64>::identity(k, k);
-        // The Hessian's upper triangle row by row, which is its lower triangle column by
-        // column: what the in-place Cholesky reads. Allocated once per problem.
-        let mut buffers = self.buffers.borrow_mut();
-        let (h, l) = &mut *buffers;
-        h.resize(m * m, 0.0);
-        l.resize(m * m, 0.0);
-        let mut mem = MemBuffer::new(
-            faer::linalg::cholesky::llt::factor::cholesky_in_place_scratch::<f64>(
-                m,
-                Par::Seq,
-                Default::default(),
-            ),
-        );
         let mut steps = 0;
         while steps < budget {
             let (p, q) = self.unpack(x);
@@ -257,103 +260,39 @@ impl Problem {
             let v = chol_solve(&ls, &eye);
             let vf: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.f.as_ref())).collect();
             let vg: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.g.as_ref())).collect();
-            let mut g = vec![0.0; m];
-            // add_pp assigns the P-P block; the rows' P-Q part and the Q rows are summed into.
-            for u in 0..np {
-                h[u * m + np..(u + 1) * m].iter_mut().for_each(|v| *v = 0.0);
-            }
-            h[np * m..].iter_mut().for_each(|v| *v = 0.0);
-            // Gradient of -log det S: -2 tr(X_u G_a^T V F_a).
-            for (a, e) in eff.iter().enumerate() {
-                let mga = row_major(&mul(e.g.transpose(), vf[a].as_ref()));
-                match e.var {
-                    Var::P => {
-                        for (u, &(i, j)) in pairs.iter().enumerate() {
-                            let t = if i == j {
-                                mga[i * n + i]
-                            } else {
-                                mga[j * n + i] + mga[i * n + j]
-                            };
-                            g[u] -= 2.0 * t;
-                        }
-                    }
-                    Var::Q => {
-                        for i in 0..n {
-                            g[np + i] -= 2.0 * mga[i * n + i];
-                        }
-                    }
-                }
-            }
-            // Hessian: sum over ordered pairs of pieces (the P-P products gathered for one
-            // pass).
-            let mut pp: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
-            for (a, ea) in eff.iter().enumerate() {
-                for (b, eb) in eff.iter().enumerate() {
-                    if ea.var == Var::Q && eb.var == Var::P {
-                        continue; // the P-Q block is mirrored from (P, Q) pairs
-                    }
-                    let a1 = row_major(&mul(ea.g.transpose(), vf[b].as_ref()));
-                    let b1 = row_major(&mul(eb.g.transpose(), vf[a].as_ref()));
-                    let a2 = row_major(&mul(ea.g.transpose(), vg[b].as_ref()));
-                    let b2 = row_major(&mul(eb.f.transpose(), vf[a].as_ref()));
-                    if ea.var == Var::P && eb.var == Var::P {
-                        pp.push((scaled(&a1, 2.0), transposed(&b1, n)));
-                        pp.push((scaled(&a2, 2.0), transposed(&b2, n)));
-                        continue;
-                    }
-                    for (am, bm) in [(&a1, &b1), (&a2, &b2)] {
-                        add_block(h, ea.var, eb.var, am, bm, 2.0, n, np, &pairs);
-                    }
-                }
-            }
-            for i in 0..n {
-                let d = 1.0 - q[i];
-                g[np + i] += 1.0 / d;
-                h[(np + i) * m + np + i] += 1.0 / (d * d);
-            }
-            if self.has_p {
+            // (kappa I - P)^-1, of the barrier on P's bound.
+            let z = if self.has_p {
                 let bound = Mat::<f64>::identity(n, n) * self.p_bound - &p;
                 let bl = cholesky(&bound).ok_or_else(|| {
                     Error::LinAlg("certificate search: lost feasibility (P bound)".into())
                 })?;
-                let z = chol_solve(&bl, &Mat::<f64>::identity(n, n));
-                let zr = row_major(&z);
-                for (u, &(i, j)) in pairs.iter().enumerate() {
-                    g[u] += if i == j {
-                        zr[i * n + i]
-                    } else {
-                        2.0 * zr[i * n + j]
-                    };
-                }
-                pp.push((zr.clone(), zr));
-            }
-            if self.has_p {
-                add_pp(h, &pp, n, m);
-            }
-            let mut dx: Vec<f64> = g.iter().map(|v| -v).collect();
-            l.copy_from_slice(h);
-            let lm = faer::MatMut::from_column_major_slice_mut(l, m, m);
-            if faer::linalg::cholesky::llt::factor::cholesky_in_place(
-                lm,
-                Default::default(),
-                Par::Seq,
-                MemStack::new(&mut mem),
-                Default::default(),
-            )
-            .is_ok()
-            {
-                faer::linalg::cholesky::llt::solve::solve_in_place(
-                    MatRef::from_column_major_slice(l, m, m),
-                    faer::MatMut::from_column_major_slice_mut(&mut dx, m, 1),
-                    Par::Seq,
-                    MemStack::new(&mut MemBuffer::new(StackReq::EMPTY)),
-                );
+                Some(chol_solve(&bl, &Mat::<f64>::identity(n, n)))
             } else {
-                let full = Mat::<f64>::from_fn(m, m, |r, c| h[r.min(c) * m + r.max(c)]);
-                let b = Mat::<f64>::from_fn(m, 1, |i, _| -g[i]);
-                let x = faer::linalg::solvers::Solve::solve(&full.partial_piv_lu(), &b);
-                dx = (0..m).map(|i| x[(i, 0)]).collect();
+                None
+            };
+            let mut g = vec![0.0; m];
+            // Gradient of -log det S: -2 tr(X_u G_a^T V F_a).
+            for (a, e) in eff.iter().enumerate() {
+                let mga = mul(e.g.transpose(), vf[a].as_ref());
+                add_dual(&mut g, e.var, &mga, -2.0, n, np);
             }
+            for i in 0..n {
+                g[np + i] += 1.0 / (1.0 - q[i]);
+            }
+            if let Some(z) = &z {
+                add_dual(&mut g, Var::P, z, 1.0, n, np);
+            }
+            let newton = Newton {
+                eff: &eff,
+                vf: &vf,
+                vg: &vg,
+                q: &q,
+                z: z.as_ref(),
+            };
+            let dx = match self.pcg_direction(&newton, &g)? {
+                Some(dx) => dx,
+                None => self.dense_direction(&newton, &g)?,
+            };
             let dec: f64 = (0..m).map(|i| -g[i] * dx[i]).sum();
             steps += 1;
             if !(dec > 1e-9) {
@@ -380,6 +319,283 @@ impl Problem {
             }
         }
         Ok(steps)
+    }
+
+    /// The Newton step from the Hessian formed and factored (module docs).
+    fn dense_direction(&self, nt: &Newton<'_>, g: &[f64]) -> Result<Vec<f64>> {
+        let n = self.n;
+        let np = if self.has_p { packed_len(n) } else { 0 };
+        let m = self.nvars();
+        let pairs = if self.has_p {
+            packed_pairs(n)
+        } else {
+            Vec::new()
+        };
+        // The Hessian's upper triangle row by row, which is its lower triangle column by
+        // column: what the in-place Cholesky reads. Allocated once per problem.
+        let mut buffers = self.buffers.borrow_mut();
+        let (h, l) = &mut *buffers;
+        h.resize(m * m, 0.0);
+        l.resize(m * m, 0.0);
+        // add_pp assigns the P-P block; the rows' P-Q part and the Q rows are summed into.
+        for u in 0..np {
+            h[u * m + np..(u + 1) * m].iter_mut().for_each(|v| *v = 0.0);
+        }
+        h[np * m..].iter_mut().for_each(|v| *v = 0.0);
+        let (eff, vf, vg) = (nt.eff, nt.vf, nt.vg);
+        // Hessian: sum over ordered pairs of pieces (the P-P products gathered for one pass).
+        let mut pp: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
+        for (a, ea) in eff.iter().enumerate() {
+            for (b, eb) in eff.iter().enumerate() {
+                if ea.var == Var::Q && eb.var == Var::P {
+                    continue; // the P-Q block is mirrored from (P, Q) pairs
+                }
+                let a1 = row_major(&mul(ea.g.transpose(), vf[b].as_ref()));
+                let b1 = row_major(&mul(eb.g.transpose(), vf[a].as_ref()));
+                let a2 = row_major(&mul(ea.g.transpose(), vg[b].as_ref()));
+                let b2 = row_major(&mul(eb.f.transpose(), vf[a].as_ref()));
+                if ea.var == Var::P && eb.var == Var::P {
+                    pp.push((scaled(&a1, 2.0), transposed(&b1, n)));
+                    pp.push((scaled(&a2, 2.0), transposed(&b2, n)));
+                    continue;
+                }
+                for (am, bm) in [(&a1, &b1), (&a2, &b2)] {
+                    add_block(h, ea.var, eb.var, am, bm, 2.0, n, np, &pairs);
+                }
+            }
+        }
+        for i in 0..n {
+            let d = 1.0 - nt.q[i];
+            h[(np + i) * m + np + i] += 1.0 / (d * d);
+        }
+        if let Some(z) = nt.z {
+            let zr = row_major(z);
+            pp.push((zr.clone(), zr));
+            add_pp(h, &pp, n, m);
+        }
+        let mut dx: Vec<f64> = g.iter().map(|v| -v).collect();
+        l.copy_from_slice(h);
+        let lm = faer::MatMut::from_column_major_slice_mut(l, m, m);
+        let mut mem = MemBuffer::new(
+            faer::linalg::cholesky::llt::factor::cholesky_in_place_scratch::<f64>(
+                m,
+                Par::Seq,
+                Default::default(),
+            ),
+        );
+        if faer::linalg::cholesky::llt::factor::cholesky_in_place(
+            lm,
+            Default::default(),
+            Par::Seq,
+            MemStack::new(&mut mem),
+            Default::default(),
+        )
+        .is_ok()
+        {
+            faer::linalg::cholesky::llt::solve::solve_in_place(
+                MatRef::from_column_major_slice(l, m, m),
+                faer::MatMut::from_column_major_slice_mut(&mut dx, m, 1),
+                Par::Seq,
+                MemStack::new(&mut MemBuffer::new(StackReq::EMPTY)),
+            );
+        } else {
+            let full = Mat::<f64>::from_fn(m, m, |r, c| h[r.min(c) * m + r.max(c)]);
+            let b = Mat::<f64>::from_fn(m, 1, |i, _| -g[i]);
+            let x = faer::linalg::solvers::Solve::solve(&full.partial_piv_lu(), &b);
+            dx = (0..m).map(|i| x[(i, 0)]).collect();
+        }
+        Ok(dx)
+    }
+
+    /// The Newton step by conjugate gradients, for a problem with one P piece F P G^T +
+    /// G P F^T, preconditioned by that piece's Kronecker term (module docs, "Conjugate
+    /// gradients"); None where it does not apply or does not converge (then the step is
+    /// formed and factored).
+    fn pcg_direction(&self, nt: &Newton<'_>, g: &[f64]) -> Result<Option<Vec<f64>>> {
+        let n = self.n;
+        let np = packed_len(n);
+        let m = self.nvars();
+        let p_pieces: Vec<usize> = (0..nt.eff.len())
+            .filter(|&a| nt.eff[a].var == Var::P)
+            .collect();
+        if !self.has_p || p_pieces.len() != 1 {
+            return Ok(None);
+        }
+        let a = p_pieces[0];
+        let e = &nt.eff[a];
+        // P-P preconditioner: X -> N1 X N2 + N2 X N1 with N1 = G^T V G, N2 = F^T V F, by
+        // the congruence T with T^T N2 T = I, T^T N1 T = diag(mu).
+        let n2 = mul(e.f.transpose(), nt.vf[a].as_ref());
+        let n1 = mul(e.g.transpose(), nt.vg[a].as_ref());
+        let Some(l2) = cholesky(&symmetrized(&n2)) else {
+            return Ok(None);
+        };
+        let mut c = symmetrized(&n1);
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+            l2.as_ref(),
+            c.as_mut(),
+            Par::Seq,
+        );
+        let mut c = c.transpose().to_owned();
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+            l2.as_ref(),
+            c.as_mut(),
+            Par::Seq,
+        );
+        let Ok(evd) = symmetrized(&c).self_adjoint_eigen(Side::Lower) else {
+            return Ok(None);
+        };
+        let mu: Vec<f64> = (0..n).map(|i| evd.S()[i]).collect();
+        if !mu.iter().all(|&v| v > 0.0 && v.is_finite()) {
+            return Ok(None);
+        }
+        // T = L2^-T U.
+        let mut t = evd.U().to_owned();
+        faer::linalg::triangular_solve::solve_upper_triangular_in_place(
+            l2.transpose(),
+            t.as_mut(),
+            Par::Seq,
+        );
+        // The Hessian's n x n factors for each ordered pair of pieces (module docs):
+        // H(X_u, X_v) = sum 2 [tr(X_u A1 X_v B1) + tr(X_u A2 X_v B2)].
+        struct Pair {
+            a: Var,
+            b: Var,
+            m: [Mat<f64>; 4],
+        }
+        let mut pairs = Vec::new();
+        for (ai, ea) in nt.eff.iter().enumerate() {
+            for (bi, eb) in nt.eff.iter().enumerate() {
+                pairs.push(Pair {
+                    a: ea.var,
+                    b: eb.var,
+                    m: [
+                        mul(ea.g.transpose(), nt.vf[bi].as_ref()),
+                        mul(eb.g.transpose(), nt.vf[ai].as_ref()),
+                        mul(ea.g.transpose(), nt.vg[bi].as_ref()),
+                        mul(eb.f.transpose(), nt.vf[ai].as_ref()),
+                    ],
+                });
+            }
+        }
+        // Q-Q preconditioner: the Hessian's Q block itself (n x n).
+        let mut hqq = Mat::<f64>::zeros(n, n);
+        for pr in pairs.iter().filter(|p| p.a == Var::Q && p.b == Var::Q) {
+            let [a1, b1, a2, b2] = &pr.m;
+            for kk in 0..n {
+                for l in 0..n {
+                    hqq[(kk, l)] += 2.0 * (a1[(kk, l)] * b1[(l, kk)] + a2[(kk, l)] * b2[(l, kk)]);
+                }
+            }
+        }
+        for i in 0..n {
+            hqq[(i, i)] += 1.0 / (1.0 - nt.q[i]).powi(2);
+        }
+        let Some(lq) = cholesky(&symmetrized(&hqq)) else {
+            return Ok(None);
+        };
+        let precondition = |r: &[f64]| -> Vec<f64> {
+            let rm = unpack_dual(&r[..np], n);
+            let mut d = mul(mul(t.transpose(), rm.as_ref()).as_ref(), t.as_ref());
+            for i in 0..n {
+                for j in 0..n {
+                    d[(i, j)] /= mu[i] + mu[j];
+                }
+            }
+            let d = mul(mul(t.as_ref(), d.as_ref()).as_ref(), t.transpose());
+            let mut out = pack_primal(&d);
+            let rq = Mat::<f64>::from_fn(n, 1, |i, _| r[np + i]);
+            let zq = chol_solve(&lq, &rq);
+            out.extend((0..n).map(|i| zq[(i, 0)]));
+            out
+        };
+        // H d from the pair factors: O(n^3) a pair (O(n^2) where the output or the input
+        // is Q's diagonal) instead of the O(n^4) entries of H.
+        let hessian = |d: &[f64]| -> Vec<f64> {
+            let (dp, dq) = self.unpack(d);
+            let mut out_p = Mat::<f64>::zeros(n, n);
+            let mut out_q = vec![0.0; n];
+            for pr in &pairs {
+                for (x, y) in [(&pr.m[0], &pr.m[1]), (&pr.m[2], &pr.m[3])] {
+                    match (pr.a, pr.b) {
+                        (Var::P, Var::P) => {
+                            let xd = mul(x.as_ref(), dp.as_ref());
+                            faer::linalg::matmul::matmul(
+                                out_p.as_mut(),
+                                Accum::Add,
+                                xd.as_ref(),
+                                y.as_ref(),
+                                2.0,
+                                Par::Seq,
+                            );
+                        }
+                        (Var::P, Var::Q) => {
+                            let xd = Mat::<f64>::from_fn(n, n, |i, k| x[(i, k)] * dq[k]);
+                            faer::linalg::matmul::matmul(
+                                out_p.as_mut(),
+                                Accum::Add,
+                                xd.as_ref(),
+                                y.as_ref(),
+                                2.0,
+                                Par::Seq,
+                            );
+                        }
+                        (Var::Q, Var::P) => {
+                            let xd = mul(x.as_ref(), dp.as_ref());
+                            for (i, o) in out_q.iter_mut().enumerate() {
+                                *o += 2.0 * (0..n).map(|k| xd[(i, k)] * y[(k, i)]).sum::<f64>();
+                            }
+                        }
+                        (Var::Q, Var::Q) => {
+                            for (i, o) in out_q.iter_mut().enumerate() {
+                                *o += 2.0
+                                    * (0..n).map(|k| x[(i, k)] * dq[k] * y[(k, i)]).sum::<f64>();
+                            }
+                        }
+                    }
+                }
+            }
+            let mut out = vec![0.0; m];
+            add_dual(&mut out, Var::P, &out_p, 1.0, n, np);
+            for i in 0..n {
+                out[np + i] = out_q[i] + dq[i] / (1.0 - nt.q[i]).powi(2);
+            }
+            if let Some(z) = nt.z {
+                let zdz = mul(mul(z.as_ref(), dp.as_ref()).as_ref(), z.as_ref());
+                add_dual(&mut out, Var::P, &zdz, 1.0, n, np);
+            }
+            out
+        };
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let mut x = vec![0.0; m];
+        let mut r: Vec<f64> = g.iter().map(|v| -v).collect();
+        let mut zr = precondition(&r);
+        let mut dir = zr.clone();
+        let mut rz = dot(&r, &zr);
+        let target = PCG_TOL * PCG_TOL * rz;
+        for _ in 0..PCG_MAX_ITER {
+            let hd = hessian(&dir);
+            let curvature = dot(&dir, &hd);
+            if !(curvature > 0.0) {
+                return Ok(None);
+            }
+            let alpha = rz / curvature;
+            for i in 0..m {
+                x[i] += alpha * dir[i];
+                r[i] -= alpha * hd[i];
+            }
+            zr = precondition(&r);
+            let rz_next = dot(&r, &zr);
+            if rz_next <= target {
+                return Ok(Some(x));
+            }
+            let beta = rz_next / rz;
+            rz = rz_next;
+            for i in 0..m {
+                dir[i] = zr[i] + beta * dir[i];
+            }
+        }
+        Ok(None)
     }
 
     /// A level at which `x` is strictly feasible (S = lambda B + C grows with lambda) and
@@ -566,6 +782,65 @@ impl Problem {
             newton_steps: c.newton_steps + steps,
         })
     }
+}
+
+/// What one Newton step is formed from: the pieces at the level, V F and V G of each piece
+/// (V = S^-1), q, and (kappa I - P)^-1.
+struct Newton<'a> {
+    eff: &'a [Eff<'a>],
+    vf: &'a [Mat<f64>],
+    vg: &'a [Mat<f64>],
+    q: &'a [f64],
+    z: Option<&'a Mat<f64>>,
+}
+
+/// out += coef tr(X_u M) for the variables u of `var`: M_ii for q_i and P_ii, M_ij + M_ji
+/// for P_ij (i < j): a derivative in the packed coordinates.
+fn add_dual(out: &mut [f64], var: Var, m: &Mat<f64>, coef: f64, n: usize, np: usize) {
+    match var {
+        Var::P => {
+            let mut u = 0;
+            for i in 0..n {
+                for j in i..n {
+                    out[u] += coef
+                        * if i == j {
+                            m[(i, i)]
+                        } else {
+                            m[(i, j)] + m[(j, i)]
+                        };
+                    u += 1;
+                }
+            }
+        }
+        Var::Q => {
+            for i in 0..n {
+                out[np + i] += coef * m[(i, i)];
+            }
+        }
+    }
+}
+
+/// The symmetric R with tr(X_u R) = r_u (the inverse of [`add_dual`] on symmetric R).
+fn unpack_dual(r: &[f64], n: usize) -> Mat<f64> {
+    let mut m = Mat::<f64>::zeros(n, n);
+    for (u, (i, j)) in packed_pairs(n).into_iter().enumerate() {
+        let v = if i == j { r[u] } else { 0.5 * r[u] };
+        m[(i, j)] = v;
+        m[(j, i)] = v;
+    }
+    m
+}
+
+/// The packed upper triangle of a symmetric matrix (its average with the transpose).
+fn pack_primal(d: &Mat<f64>) -> Vec<f64> {
+    packed_pairs(d.nrows())
+        .into_iter()
+        .map(|(i, j)| 0.5 * (d[(i, j)] + d[(j, i)]))
+        .collect()
+}
+
+fn symmetrized(a: &Mat<f64>) -> Mat<f64> {
+    Mat::<f64>::from_fn(a.nrows(), a.ncols(), |i, j| 0.5 * (a[(i, j)] + a[(j, i)]))
 }
 
 fn log_det(s: &Mat<f64>) -> Option<f64> {
