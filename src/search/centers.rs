@@ -246,53 +246,15 @@ impl Problem {
     /// Newton's method for the analytic center at `lambda`, from the strictly feasible `x`.
     fn center(&self, x: &mut [f64], lambda: f64, budget: usize) -> Result<usize> {
         let eff = self.effective(lambda, false);
-        let n = self.n;
-        let np = if self.has_p { packed_len(n) } else { 0 };
         let m = self.nvars();
-        let k = self.k();
-        let eye = Mat::<f64>::identity(k, k);
         let mut steps = 0;
         while steps < budget {
-            let (p, q) = self.unpack(x);
-            let s = self.assemble(&eff, &p, &q);
-            let ls = cholesky(&s)
-                .ok_or_else(|| Error::LinAlg("certificate search: lost feasibility".into()))?;
-            let v = chol_solve(&ls, &eye);
-            let vf: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.f.as_ref())).collect();
-            let vg: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.g.as_ref())).collect();
-            // (kappa I - P)^-1, of the barrier on P's bound.
-            let z = if self.has_p {
-                let bound = Mat::<f64>::identity(n, n) * self.p_bound - &p;
-                let bl = cholesky(&bound).ok_or_else(|| {
-                    Error::LinAlg("certificate search: lost feasibility (P bound)".into())
-                })?;
-                Some(chol_solve(&bl, &Mat::<f64>::identity(n, n)))
-            } else {
-                None
-            };
-            let mut g = vec![0.0; m];
-            // Gradient of -log det S: -2 tr(X_u G_a^T V F_a).
-            for (a, e) in eff.iter().enumerate() {
-                let mga = mul(e.g.transpose(), vf[a].as_ref());
-                add_dual(&mut g, e.var, &mga, -2.0, n, np);
-            }
-            for i in 0..n {
-                g[np + i] += 1.0 / (1.0 - q[i]);
-            }
-            if let Some(z) = &z {
-                add_dual(&mut g, Var::P, z, 1.0, n, np);
-            }
-            let newton = Newton {
-                eff: &eff,
-                vf: &vf,
-                vg: &vg,
-                q: &q,
-                z: z.as_ref(),
-            };
-            let dx = match self.pcg_direction(&newton, &g)? {
+            let nt = self.newton_system(&eff, x)?;
+            let dx = match self.pcg_direction(&nt, PCG_TOL)? {
                 Some(dx) => dx,
-                None => self.dense_direction(&newton, &g)?,
+                None => self.dense_direction(&nt)?,
             };
+            let g = &nt.g;
             let dec: f64 = (0..m).map(|i| -g[i] * dx[i]).sum();
             steps += 1;
             if !(dec > 1e-9) {
@@ -321,8 +283,52 @@ impl Problem {
         Ok(steps)
     }
 
+    /// What the Newton step at `x` is formed from (the pieces `eff` at the level).
+    fn newton_system<'a>(&self, eff: &'a [Eff<'a>], x: &[f64]) -> Result<Newton<'a>> {
+        let (n, m, k) = (self.n, self.nvars(), self.k());
+        let np = if self.has_p { packed_len(n) } else { 0 };
+        let (p, q) = self.unpack(x);
+        let s = self.assemble(eff, &p, &q);
+        let ls = cholesky(&s)
+            .ok_or_else(|| Error::LinAlg("certificate search: lost feasibility".into()))?;
+        let v = chol_solve(&ls, &Mat::<f64>::identity(k, k));
+        let vf: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.f.as_ref())).collect();
+        let vg: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.g.as_ref())).collect();
+        // (kappa I - P)^-1, of the barrier on P's bound.
+        let z = if self.has_p {
+            let bound = Mat::<f64>::identity(n, n) * self.p_bound - &p;
+            let bl = cholesky(&bound).ok_or_else(|| {
+                Error::LinAlg("certificate search: lost feasibility (P bound)".into())
+            })?;
+            Some(chol_solve(&bl, &Mat::<f64>::identity(n, n)))
+        } else {
+            None
+        };
+        let mut g = vec![0.0; m];
+        // Gradient of -log det S: -2 tr(X_u G_a^T V F_a).
+        for (a, e) in eff.iter().enumerate() {
+            let mga = mul(e.g.transpose(), vf[a].as_ref());
+            add_dual(&mut g, e.var, &mga, -2.0, n, np);
+        }
+        for i in 0..n {
+            g[np + i] += 1.0 / (1.0 - q[i]);
+        }
+        if let Some(z) = &z {
+            add_dual(&mut g, Var::P, z, 1.0, n, np);
+        }
+        Ok(Newton {
+            eff,
+            vf,
+            vg,
+            q,
+            z,
+            g,
+        })
+    }
+
     /// The Newton step from the Hessian formed and factored (module docs).
-    fn dense_direction(&self, nt: &Newton<'_>, g: &[f64]) -> Result<Vec<f64>> {
+    fn dense_direction(&self, nt: &Newton<'_>) -> Result<Vec<f64>> {
+        let g = &nt.g;
         let n = self.n;
         let np = if self.has_p { packed_len(n) } else { 0 };
         let m = self.nvars();
@@ -342,7 +348,7 @@ impl Problem {
             h[u * m + np..(u + 1) * m].iter_mut().for_each(|v| *v = 0.0);
         }
         h[np * m..].iter_mut().for_each(|v| *v = 0.0);
-        let (eff, vf, vg) = (nt.eff, nt.vf, nt.vg);
+        let (eff, vf, vg) = (nt.eff, &nt.vf, &nt.vg);
         // Hessian: sum over ordered pairs of pieces (the P-P products gathered for one pass).
         let mut pp: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
         for (a, ea) in eff.iter().enumerate() {
@@ -368,7 +374,7 @@ impl Problem {
             let d = 1.0 - nt.q[i];
             h[(np + i) * m + np + i] += 1.0 / (d * d);
         }
-        if let Some(z) = nt.z {
+        if let Some(z) = &nt.z {
             let zr = row_major(z);
             pp.push((zr.clone(), zr));
             add_pp(h, &pp, n, m);
@@ -411,7 +417,8 @@ impl Problem {
     /// G P F^T, preconditioned by that piece's Kronecker term (module docs, "Conjugate
     /// gradients"); None where it does not apply or does not converge (then the step is
     /// formed and factored).
-    fn pcg_direction(&self, nt: &Newton<'_>, g: &[f64]) -> Result<Option<Vec<f64>>> {
+    fn pcg_direction(&self, nt: &Newton<'_>, tol: f64) -> Result<Option<Vec<f64>>> {
+        let g = &nt.g;
         let n = self.n;
         let np = packed_len(n);
         let m = self.nvars();
@@ -560,7 +567,7 @@ impl Problem {
             for i in 0..n {
                 out[np + i] = out_q[i] + dq[i] / (1.0 - nt.q[i]).powi(2);
             }
-            if let Some(z) = nt.z {
+            if let Some(z) = &nt.z {
                 let zdz = mul(mul(z.as_ref(), dp.as_ref()).as_ref(), z.as_ref());
                 add_dual(&mut out, Var::P, &zdz, 1.0, n, np);
             }
@@ -572,7 +579,7 @@ impl Problem {
         let mut zr = precondition(&r);
         let mut dir = zr.clone();
         let mut rz = dot(&r, &zr);
-        let target = PCG_TOL * PCG_TOL * rz;
+        let target = tol * tol * rz;
         for _ in 0..PCG_MAX_ITER {
             let hd = hessian(&dir);
             let curvature = dot(&dir, &hd);
@@ -785,13 +792,15 @@ impl Problem {
 }
 
 /// What one Newton step is formed from: the pieces at the level, V F and V G of each piece
-/// (V = S^-1), q, and (kappa I - P)^-1.
+/// (V = S^-1), q, and (kappa I - P)^-1, and the gradient.
 struct Newton<'a> {
     eff: &'a [Eff<'a>],
-    vf: &'a [Mat<f64>],
-    vg: &'a [Mat<f64>],
-    q: &'a [f64],
-    z: Option<&'a Mat<f64>>,
+    vf: Vec<Mat<f64>>,
+    vg: Vec<Mat<f64>>,
+    q: Vec<f64>,
+    z: Option<Mat<f64>>,
+    /// The gradient.
+    g: Vec<f64>,
 }
 
 /// out += coef tr(X_u M) for the variables u of `var`: M_ii for q_i and P_ii, M_ij + M_ji
@@ -968,4 +977,100 @@ pub(crate) fn spectral_norm(w: MatRef<'_, f64>) -> Result<f64> {
         .singular_values()
         .map_err(|e| Error::LinAlg(format!("singular values: {e:?}")))?;
     Ok(s.iter().cloned().fold(0.0, f64::max))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::certificates::{Model, Nonlinearity};
+    use crate::search::{lmi, Domain};
+    use rand::{Rng, SeedableRng};
+
+    /// A strictly feasible point of fr_cts_mone for a random W, and its level.
+    fn problem_and_point(n: usize, seed: u64) -> (Problem, Vec<f64>, f64) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let s = 1.5 * 3f64.sqrt() / (n as f64).sqrt();
+        let w = Mat::<f64>::from_fn(n, n, |_, _| s * (2.0 * rng.random::<f64>() - 1.0));
+        let problem = lmi::condition_problem(
+            w.as_ref(),
+            Model::FiringRate,
+            Nonlinearity::Mone,
+            Domain::Continuous,
+            1e6,
+        );
+        // A P with off-diagonal entries and an uneven q, so that every block of H is used.
+        let a = Mat::<f64>::from_fn(n, n, |_, _| rng.random::<f64>() - 0.5);
+        let p = &a * a.transpose() * (0.1 / n as f64) + Mat::<f64>::identity(n, n) * 0.05;
+        let mut x: Vec<f64> = packed_pairs(n)
+            .into_iter()
+            .map(|(i, j)| p[(i, j)])
+            .collect();
+        x.extend((0..n).map(|_| 0.2 + 0.6 * rng.random::<f64>()));
+        let (level, _) = problem
+            .level_of(&x)
+            .unwrap()
+            .expect("feasible at some level");
+        (problem, x, level)
+    }
+
+    #[test]
+    fn conjugate_gradient_steps_match_the_factored_ones() {
+        for (n, seed) in [(3, 1), (6, 2), (10, 3)] {
+            let (problem, x, level) = problem_and_point(n, seed);
+            let eff = problem.effective(level, false);
+            let nt = problem.newton_system(&eff, &x).unwrap();
+            let dense = problem.dense_direction(&nt).unwrap();
+            let norm = dense.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let err = |dx: &[f64]| {
+                dx.iter()
+                    .zip(&dense)
+                    .map(|(a, b)| (a - b).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+                    / norm
+            };
+            let tight = problem
+                .pcg_direction(&nt, 1e-12)
+                .unwrap()
+                .expect("converges");
+            assert!(err(&tight) < 1e-8, "n {n}: {}", err(&tight));
+            // At the search's own tolerance: a descent direction with the same decrement
+            // to within 1e-3.
+            let loose = problem
+                .pcg_direction(&nt, PCG_TOL)
+                .unwrap()
+                .expect("converges");
+            let dec = |dx: &[f64]| -> f64 { dx.iter().zip(&nt.g).map(|(d, g)| -d * g).sum() };
+            assert!(dec(&loose) > 0.0);
+            assert!(
+                (dec(&loose) - dec(&dense)).abs() <= 1e-3 * dec(&dense),
+                "n {n}: {} vs {}",
+                dec(&loose),
+                dec(&dense)
+            );
+        }
+    }
+
+    #[test]
+    fn problems_with_p_in_two_pieces_are_factored() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let n = 4;
+        let w = Mat::<f64>::from_fn(n, n, |_, _| 0.3 * (rng.random::<f64>() - 0.5));
+        let problem = lmi::condition_problem(
+            w.as_ref(),
+            Model::FiringRate,
+            Nonlinearity::Mone,
+            Domain::Discrete,
+            1e6,
+        );
+        let mut x: Vec<f64> = packed_pairs(n)
+            .into_iter()
+            .map(|(i, j)| if i == j { 0.1 } else { 0.0 })
+            .collect();
+        x.extend(vec![0.5; n]);
+        let (level, _) = problem.level_of(&x).unwrap().unwrap();
+        let eff = problem.effective(level, false);
+        let nt = problem.newton_system(&eff, &x).unwrap();
+        assert!(problem.pcg_direction(&nt, PCG_TOL).unwrap().is_none());
+    }
 }
