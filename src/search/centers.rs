@@ -141,15 +141,14 @@ fn packed_len(n: usize) -> usize {
     n * (n + 1) / 2
 }
 
-/// The packed upper triangle, row by row: (i, j) with i <= j.
+/// The packed upper triangle, row by row: (i, j) with i <= j (without allocating).
+fn packed(n: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..n).flat_map(move |i| (i..n).map(move |j| (i, j)))
+}
+
+/// [`packed`] as a vector.
 fn packed_pairs(n: usize) -> Vec<(usize, usize)> {
-    let mut v = Vec::with_capacity(packed_len(n));
-    for i in 0..n {
-        for j in i..n {
-            v.push((i, j));
-        }
-    }
-    v
+    packed(n).collect()
 }
 
 fn row_major(m: &Mat<f64>) -> Vec<f64> {
@@ -182,7 +181,7 @@ impl Problem {
             return (Mat::zeros(0, 0), x.to_vec());
         }
         let mut p = Mat::<f64>::zeros(n, n);
-        for (idx, (i, j)) in packed_pairs(n).into_iter().enumerate() {
+        for (idx, (i, j)) in packed(n).enumerate() {
             p[(i, j)] = x[idx];
             p[(j, i)] = x[idx];
         }
@@ -772,7 +771,7 @@ impl Problem {
     pub fn recenter(&self, c: &Centers, level: f64) -> Result<Centers> {
         let mut x = Vec::with_capacity(self.nvars());
         if self.has_p {
-            for (i, j) in packed_pairs(self.n) {
+            for (i, j) in packed(self.n) {
                 x.push(c.p[(i, j)]);
             }
         }
@@ -832,7 +831,7 @@ fn add_dual(out: &mut [f64], var: Var, m: &Mat<f64>, coef: f64, n: usize, np: us
 /// The symmetric R with tr(X_u R) = r_u (the inverse of [`add_dual`] on symmetric R).
 fn unpack_dual(r: &[f64], n: usize) -> Mat<f64> {
     let mut m = Mat::<f64>::zeros(n, n);
-    for (u, (i, j)) in packed_pairs(n).into_iter().enumerate() {
+    for (u, (i, j)) in packed(n).enumerate() {
         let v = if i == j { r[u] } else { 0.5 * r[u] };
         m[(i, j)] = v;
         m[(j, i)] = v;
@@ -842,8 +841,7 @@ fn unpack_dual(r: &[f64], n: usize) -> Mat<f64> {
 
 /// The packed upper triangle of a symmetric matrix (its average with the transpose).
 fn pack_primal(d: &Mat<f64>) -> Vec<f64> {
-    packed_pairs(d.nrows())
-        .into_iter()
+    packed(d.nrows())
         .map(|(i, j)| 0.5 * (d[(i, j)] + d[(j, i)]))
         .collect()
 }
