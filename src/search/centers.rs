@@ -515,47 +515,32 @@ impl Problem {
             out.extend((0..n).map(|i| zq[(i, 0)]));
             out
         };
-        // H d from the pair factors: O(n^3) a pair (O(n^2) where the output or the input
-        // is Q's diagonal) instead of the O(n^4) entries of H.
+        // H d from the pair factors: O(n^3) a pair (O(n^2) where both the output and the
+        // input are Q's diagonal) instead of the O(n^4) entries of H.
         let hessian = |d: &[f64]| -> Vec<f64> {
             let (dp, dq) = self.unpack(d);
             let mut out_p = Mat::<f64>::zeros(n, n);
             let mut out_q = vec![0.0; n];
             for pr in &pairs {
                 for (x, y) in [(&pr.m[0], &pr.m[1]), (&pr.m[2], &pr.m[3])] {
-                    match (pr.a, pr.b) {
-                        (Var::P, Var::P) => {
-                            let xd = mul(x.as_ref(), dp.as_ref());
-                            faer::linalg::matmul::matmul(
-                                out_p.as_mut(),
-                                Accum::Add,
-                                xd.as_ref(),
-                                y.as_ref(),
-                                2.0,
-                                Par::Seq,
-                            );
-                        }
-                        (Var::P, Var::Q) => {
-                            let xd = Mat::<f64>::from_fn(n, n, |i, k| x[(i, k)] * dq[k]);
-                            faer::linalg::matmul::matmul(
-                                out_p.as_mut(),
-                                Accum::Add,
-                                xd.as_ref(),
-                                y.as_ref(),
-                                2.0,
-                                Par::Seq,
-                            );
-                        }
-                        (Var::Q, Var::P) => {
-                            let xd = mul(x.as_ref(), dp.as_ref());
+                    // X D_b, D_b the direction's P or diag(q).
+                    let xd = match pr.b {
+                        Var::P => mul(x.as_ref(), dp.as_ref()),
+                        Var::Q => Mat::<f64>::from_fn(n, n, |i, k| x[(i, k)] * dq[k]),
+                    };
+                    match pr.a {
+                        Var::P => faer::linalg::matmul::matmul(
+                            out_p.as_mut(),
+                            Accum::Add,
+                            xd.as_ref(),
+                            y.as_ref(),
+                            2.0,
+                            Par::Seq,
+                        ),
+                        // Only the diagonal of X D_b Y is needed.
+                        Var::Q => {
                             for (i, o) in out_q.iter_mut().enumerate() {
                                 *o += 2.0 * (0..n).map(|k| xd[(i, k)] * y[(k, i)]).sum::<f64>();
-                            }
-                        }
-                        (Var::Q, Var::Q) => {
-                            for (i, o) in out_q.iter_mut().enumerate() {
-                                *o += 2.0
-                                    * (0..n).map(|k| x[(i, k)] * dq[k] * y[(k, i)]).sum::<f64>();
                             }
                         }
                     }

@@ -136,18 +136,28 @@ fn bad_files_and_conditions_are_named() {
     assert!(stderr(&o).contains("--search"), "{}", stderr(&o));
 }
 
+/// `cdeq certify --search` on the committed MNIST checkpoint, with more arguments.
+fn search_mnist(extra: &[&str]) -> std::process::Output {
+    let checkpoint = root().join("results/mnist/best");
+    let data = mnist();
+    let mut args = vec![
+        "certify",
+        "--checkpoint",
+        s(&checkpoint),
+        "--data-dir",
+        s(&data),
+        "--search",
+    ];
+    args.extend_from_slice(extra);
+    cdeq(&args)
+}
+
 #[test]
 fn search_on_a_trained_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let saved = dir.path().join("w.npy");
     let conditions = "fr_cts_mone,fr_cts_cone,h_cts_mone";
-    let o = cdeq(&[
-        "certify",
-        "--checkpoint",
-        s(&root().join("results/mnist/best")),
-        "--data-dir",
-        s(&mnist()),
-        "--search",
+    let r = json(&search_mnist(&[
         "--conditions",
         conditions,
         "--limit",
@@ -155,8 +165,7 @@ fn search_on_a_trained_checkpoint() {
         "--save-matrices",
         s(&saved),
         "--json",
-    ]);
-    let r = json(&o);
+    ]));
     assert_eq!(r["samples"], 2);
     // The model is S-contracting by construction: the search must certify it, at least at
     // its configured rate c = 0.01; its W has a norm far above 1, so no CONE certificate.
@@ -180,19 +189,9 @@ fn search_on_a_trained_checkpoint() {
         "--json",
     ]));
     assert_eq!(again["conditions"][0]["rate"], r["conditions"][0]["rate"]);
-    // Only with --search, only to .npy.
-    let o = cdeq(&[
-        "certify",
-        "--checkpoint",
-        s(&root().join("results/mnist/best")),
-        "--data-dir",
-        s(&mnist()),
-        "--search",
-        "--limit",
-        "1",
-        "--save-matrices",
-        s(&dir.path().join("w.txt")),
-    ]);
+    // Only to .npy.
+    let txt = dir.path().join("w.txt");
+    let o = search_mnist(&["--limit", "1", "--save-matrices", s(&txt)]);
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("expected a .npy file"),
