@@ -13,9 +13,9 @@
 //! # The MONE conditions: a generalized eigenvalue problem
 //!
 //! Each condition, negated, is lambda diag(P, 0) + C(P, Q) >= 0 with lambda = 2 (1 - c)
-//! (continuous time) or rho^2 (discrete time) and C linear in (P, Q) ([`lmi`]): for fixed
+//! (continuous time) or rho^2 (discrete time) and C linear in (P, Q) (`lmi.rs`): for fixed
 //! lambda a convex set, shrinking with lambda. The sharpest rate is the smallest lambda,
-//! found by the method of centers ([`centers`]), with P and Q normalized by q < 1 (every
+//! found by the method of centers (`centers.rs`), with P and Q normalized by q < 1 (every
 //! condition is homogeneous in (P, Q)).
 //!
 //! # The CONE conditions: one diagonal scaling (a theorem of this crate)
@@ -74,88 +74,29 @@
 //! instead of n (n + 1) / 2 + n), solved by the same method. [`search`] uses this
 //! reduction; [`search_lmi`] solves the CONE LMIs themselves, which the tests compare.
 //!
-//! # The Hopfield MONE conditions: the firing-rate ones of the same W (a theorem of this crate)
+//! # The Hopfield MONE conditions: the firing-rate ones of the same W
 //!
-//! For invertible W, h_cts_mone (resp. h_disc_mone) holds for W with (W^-T P W^-1, Q) at
-//! rate c (factor rho) iff fr_cts_mone (fr_disc_mone) holds for W with (P, Q) at the same
-//! rate. So the two have the same sharpest rate, and one search gives both.
-//!
-//! *Proof.* The networks are conjugate: if y solves the firing-rate network of W
-//! (y' = -y + Psi(W y + b), resp. y+ = Psi(W y + b)), then x = W y + b solves the Hopfield
-//! network of the same W (x' = -x + W Psi(x) + b, resp. x+ = W Psi(x) + b), and the LMIs
-//! follow the change of variables dx = W dy. In both, the multiplier acts on the same
-//! dphi = Psi(W y + b) - Psi(W y' + b) = Psi(x) - Psi(x') with the same sector term
-//! dphi^T Q (W dy - dphi) = dphi^T Q (dx - dphi). With T = diag(W, I) and P~ = W^-T P W^-1
-//! (so W^T P~ W = P), the congruence of the Hopfield matrices of [`lmi`] is
-//!
-//! ```text
-//! continuous: T^T [[lambda P~, -P~ W - Q], [-W^T P~ - Q, 2 Q]] T
-//!               = [[lambda P, -P - W^T Q], [-P - Q W, 2 Q]]          (fr_cts_mone),
-//! discrete:   T^T [[lambda P~, -Q], [-Q, 2 Q - W^T P~ W]] T
-//!               = [[lambda P, -W^T Q], [-Q W, 2 Q - P]]              (fr_disc_mone),
-//! ```
-//!
-//! and T is invertible, so one is positive definite iff the other is (Sylvester's law of
-//! inertia), at every lambda. (Before this map the empirical observation was that the
-//! firing-rate rates of W and W^T agree; with the duality below it is now a corollary.)
-//!
-//! [`search_conditions`] therefore searches the firing-rate condition of W once and maps its
-//! certificate, re-checked exactly on the Hopfield LMI of W. For a W that is singular or too
-//! ill-conditioned for the map to survive rounding, it falls back to duality:
-//!
-//! h_cts_mone for W holds with (P, Q) at rate c iff fr_cts_mone holds for W^T with
-//! (P^-1, Q^-1) at the same c, and h_disc_mone for W with (P, Q) at factor rho iff
-//! fr_disc_mone holds for W^T with (rho^-2 P^-1, Q^-1):
-//!
-//! ```text
-//! continuous: congruence of fr_cts_mone(W^T; P, Q) = [[lambda P, -P - W Q], [-P - Q W^T, 2 Q]]
-//!             with diag(P^-1, Q^-1) is [[lambda P^-1, -Q^-1 - P^-1 W], [., 2 Q^-1]],
-//!             which is h_cts_mone(W; P^-1, Q^-1) = [[lambda P~, -P~ W - Q~], [., 2 Q~]].
-//! discrete:   h_disc_mone(W; P~, Q~) = [[rho^2 P~, -Q~], [-Q~, 2 Q~ - W^T P~ W]] with
-//!             P~ = rho^-2 P^-1, Q~ = Q^-1 has the Schur complement (of P^-1 > 0)
-//!             2 Q^-1 - rho^-2 W^T P^-1 W - Q^-1 P Q^-1, congruent (with Q) to
-//!             2 Q - P - rho^-2 Q W^T P^-1 W Q: the Schur complement (of rho^2 P > 0) of
-//!             fr_disc_mone(W^T; P, Q) = [[rho^2 P, -W Q], [-Q W^T, 2 Q - P]].
-//! ```
-//!
-//! (the firing-rate search of W^T, mapped and re-checked; if rounding defeats that too, the
-//! Hopfield LMI is searched directly). Searching a firing-rate form is the point of both
-//! routes: there the LMI bounds P by Q (lambda P >= (P + W^T Q) (2 Q)^-1 (P + Q W) >= 0,
-//! resp. P <= 2 Q), while in the Hopfield form P is held only through W (P W Q^-1 W^T P,
-//! W^T P W), so along directions W^T nearly annihilates the analytic centers drift to the
-//! bound on P. On trained MNIST W(u) the direct Hopfield search ended with P's eigenvalues
-//! spanning 1e-4 to the bound 1e6 and stopped short (rates 0.55-0.72 where the firing-rate
-//! search certifies 0.61-0.78, depending on the start); [`search_lmi`] keeps the direct
-//! search, which the tests compare.
+//! For invertible W, h_cts_mone (h_disc_mone) holds for W with (W^-T P W^-1, Q) iff
+//! fr_cts_mone (fr_disc_mone) holds for W with (P, Q), at the same rate (a theorem of this
+//! crate, proven in `hopfield.rs`); [`search_conditions`] searches the firing-rate condition
+//! once and maps its certificate, with the duality to W^T as the fallback for singular W.
 //!
 //! # The damped firing-rate iteration
 //!
-//! [`damped_iteration`] certifies T(x) = (1 - a) x + a Psi(W x + b) (Psi MONE, a in (0, 1])
-//! directly: with dx = x - x', dy = Psi(W x + b) - Psi(W x' + b) (so dy_i (W dx - dy)_i >= 0),
-//!
-//! ```text
-//! ||T x - T x'||_P^2 - gamma^2 ||dx||_P^2 + 2 dy^T Q (W dx - dy)
-//!   = [dx; dy]^T [[((1 - a)^2 - gamma^2) P, a (1 - a) P + W^T Q],
-//!                 [a (1 - a) P + Q W,       a^2 P - 2 Q        ]] [dx; dy],
-//! ```
-//!
-//! so if that matrix is negative semidefinite for a diagonal Q > 0, T contracts with factor
-//! gamma in ||.||_P (the last term of the left side is >= 0). Negated, it is
-//! gamma^2 diag(P, 0) + C_a(P, Q) >= 0: the same generalized eigenvalue problem as Table I
-//! (fr_disc_mone is a = 1), solved by the same method for each step in a list, the best kept.
-//! Psi = id and Psi = 0 are MONE, so gamma >= max(1 - a, r((1 - a) I + a W)) for any
-//! certificate: steps where that is >= 1 are not searched.
+//! [`damped_iteration`] certifies x <- (1 - a) x + a Psi(W x + b) itself (`damped.rs`).
 
 pub(crate) mod centers;
+mod damped;
+mod hopfield;
 pub(crate) mod lmi;
 
 use std::time::Instant;
 
-use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef};
 use serde::Serialize;
 
 pub use centers::CentersStatus as SearchStatus;
+pub use damped::{damped_iteration, damped_report, largest_damped_step, DampedCertificate};
 
 use crate::certificates::{Certificate, LmiReport, Model, Nonlinearity, Time};
 use crate::error::{Error, Result};
@@ -564,113 +505,6 @@ pub fn search_lmi(
     })
 }
 
-/// A Hopfield MONE condition of W from the firing-rate one of W^T (module docs, "The
-/// Hopfield MONE conditions").
-fn hopfield_by_duality(
-    w: MatRef<'_, f64>,
-    condition: Condition,
-    cfg: &SearchConfig,
-) -> Result<SearchResult> {
-    let start = Instant::now();
-    check_w(w)?;
-    let wt = w.transpose().to_owned();
-    let firing_rate = Condition {
-        model: Model::FiringRate,
-        ..condition
-    };
-    let dual = search_lmi(wt.as_ref(), firing_rate, cfg)?;
-    let mut certified = None;
-    if let Some(f) = &dual.certified {
-        let n = f.p.nrows();
-        let pinv =
-            f.p.llt(faer::Side::Lower)
-                .map_err(|e| Error::LinAlg(format!("certificate search: P^-1: {e:?}")))?
-                .solve(Mat::<f64>::identity(n, n));
-        let qinv: Vec<f64> = f.q.iter().map(|v| 1.0 / v).collect();
-        // Homogeneous in (P, Q): scaled to max q = 1 like the searched ones.
-        let scale = 1.0 / qinv.iter().cloned().fold(0.0, f64::max);
-        let p_scale = match f.certificate.time {
-            Time::Continuous { .. } => scale,
-            Time::Discrete { rho } => scale / (rho * rho),
-        };
-        let p = symmetric_part(&pinv, p_scale);
-        let q = qinv.iter().map(|v| v * scale).collect();
-        let cert = Certificate {
-            model: Model::Hopfield,
-            ..f.certificate
-        };
-        certified = recheck(w, cert, p, q)?;
-        if certified.is_none() {
-            return search_lmi(w, condition, cfg);
-        }
-    }
-    Ok(SearchResult {
-        condition,
-        certified,
-        seconds: start.elapsed().as_secs_f64(),
-        ..dual
-    })
-}
-
-/// s (A + A^T) / 2.
-fn symmetric_part(a: &Mat<f64>, s: f64) -> Mat<f64> {
-    Mat::<f64>::from_fn(a.nrows(), a.ncols(), |i, j| {
-        s * 0.5 * (a[(i, j)] + a[(j, i)])
-    })
-}
-
-/// Below this reciprocal condition number W is treated as singular by the conjugacy map.
-const INVERTIBLE_RCOND: f64 = 1e-10;
-
-/// A Hopfield MONE condition of W from the firing-rate one of the same W, `firing_rate`
-/// (module docs, "The Hopfield MONE conditions"): P~ = W^-T P W^-1, the same Q and rate.
-/// None when W is (numerically) singular or the mapped certificate fails its exact check.
-fn hopfield_by_conjugacy(
-    w: MatRef<'_, f64>,
-    condition: Condition,
-    firing_rate: &SearchResult,
-    start: Instant,
-) -> Result<Option<SearchResult>> {
-    let n = check_w(w)?;
-    let s = w
-        .singular_values()
-        .map_err(|e| Error::LinAlg(format!("singular values of W: {e:?}")))?;
-    let (smax, smin) = (
-        s.iter().cloned().fold(0.0, f64::max),
-        s.iter().cloned().fold(f64::INFINITY, f64::min),
-    );
-    if !(smin > INVERTIBLE_RCOND * smax) {
-        return Ok(None);
-    }
-    let mut certified = None;
-    if let Some(f) = &firing_rate.certified {
-        let winv = w.partial_piv_lu().solve(Mat::<f64>::identity(n, n));
-        let pt = winv.transpose() * &f.p * &winv;
-        // Homogeneous in (P, Q): P~ scaled to trace n, so that its size does not follow W's.
-        let trace: f64 = (0..n).map(|i| pt[(i, i)]).sum();
-        if !(trace > 0.0 && trace.is_finite()) {
-            return Ok(None);
-        }
-        let scale = n as f64 / trace;
-        let p = symmetric_part(&pt, scale);
-        let q = f.q.iter().map(|v| v * scale).collect();
-        let cert = Certificate {
-            model: Model::Hopfield,
-            ..f.certificate
-        };
-        certified = recheck(w, cert, p, q)?;
-        if certified.is_none() {
-            return Ok(None);
-        }
-    }
-    Ok(Some(SearchResult {
-        condition,
-        certified,
-        seconds: start.elapsed().as_secs_f64(),
-        ..firing_rate.clone()
-    }))
-}
-
 /// Searches every condition in `conditions`: the CONE ones share one scaling, and each
 /// Hopfield MONE condition is mapped from the firing-rate one of the same domain (searched
 /// once, module docs).
@@ -704,14 +538,14 @@ pub fn search_conditions(
                 match model {
                     Model::FiringRate => fr.clone(),
                     Model::Hopfield => {
-                        match hopfield_by_conjugacy(w, condition, fr, start)? {
+                        match hopfield::by_conjugacy(w, condition, fr, start)? {
                             // Searched for this condition alone: the search is its cost.
                             Some(h) if !fresh => SearchResult {
                                 newton_steps: 0,
                                 ..h
                             },
                             Some(h) => h,
-                            None => hopfield_by_duality(w, condition, cfg)?,
+                            None => hopfield::by_duality(w, condition, cfg)?,
                         }
                     }
                 }
@@ -732,143 +566,4 @@ pub fn search_conditions(
         });
     }
     Ok(out)
-}
-
-/// A certified step and factor of the damped firing-rate iteration (module docs, "The damped
-/// firing-rate iteration").
-#[derive(Debug, Clone)]
-pub struct DampedCertificate {
-    /// The step a in (0, 1].
-    pub step: f64,
-    /// The proven factor gamma in [0, 1): ||T x - T y||_P <= gamma ||x - y||_P.
-    pub factor: f64,
-    /// P (n x n, positive definite).
-    pub p: Mat<f64>,
-    /// The diagonal of Q (positive).
-    pub q: Vec<f64>,
-    /// The exact check of the LMI at (step, factor, P, Q): largest eigenvalue (< 0).
-    pub report: LmiReport,
-}
-
-/// The damped iteration's LMI (module docs) at step a, factor gamma, as a negative
-/// semidefinite condition, evaluated in f64.
-pub fn damped_report(
-    w: MatRef<'_, f64>,
-    a: f64,
-    gamma: f64,
-    p: MatRef<'_, f64>,
-    q: &[f64],
-) -> Result<LmiReport> {
-    let n = check_w(w)?;
-    if p.nrows() != n || p.ncols() != n || q.len() != n {
-        return Err(Error::Shape {
-            what: "damped iteration certificate",
-            expected: format!("P {n} x {n} and q of {n}"),
-            actual: vec![p.nrows(), p.ncols(), q.len()],
-        });
-    }
-    let b = 1.0 - a;
-    let m = Mat::<f64>::from_fn(2 * n, 2 * n, |r, c| match (r < n, c < n) {
-        (true, true) => (b * b - gamma * gamma) * p[(r, c)],
-        (true, false) => a * b * p[(r, c - n)] + w[(c - n, r)] * q[c - n],
-        (false, true) => a * b * p[(r - n, c)] + q[r - n] * w[(r - n, c)],
-        (false, false) => {
-            let (i, j) = (r - n, c - n);
-            a * a * p[(i, j)] - if i == j { 2.0 * q[i] } else { 0.0 }
-        }
-    });
-    if !m.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
-        return Err(Error::NonFinite {
-            what: "damped iteration certificate",
-        });
-    }
-    let eig = m
-        .self_adjoint_eigenvalues(faer::Side::Lower)
-        .map_err(|e| Error::LinAlg(format!("eigenvalues of the certificate: {e:?}")))?;
-    Ok(LmiReport {
-        max_eigenvalue: eig.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
-        norm: eig.iter().map(|v| v.abs()).fold(0.0, f64::max),
-    })
-}
-
-/// The largest step a in (0, 1] for which (1 - a) I + a W, the damped iteration with
-/// Psi = id, has spectral radius below 1 (a sup: that radius is 1 at a itself when a < 1);
-/// 0 if there is none. For an eigenvalue mu of W, |1 - a (1 - mu)| < 1 iff
-/// 0 < a < 2 Re(1 - mu) / |1 - mu|^2.
-pub fn largest_damped_step(w: MatRef<'_, f64>) -> Result<f64> {
-    check_w(w)?;
-    let e = w
-        .eigenvalues()
-        .map_err(|e| Error::LinAlg(format!("eigenvalues of W: {e:?}")))?;
-    Ok(e.iter().fold(1.0f64, |a, mu| {
-        let (re, im) = (1.0 - mu.re, -mu.im);
-        if re <= 0.0 {
-            0.0
-        } else {
-            a.min(2.0 * re / (re * re + im * im))
-        }
-    }))
-}
-
-/// The smallest certified factor of x <- (1 - a) x + a Psi(W x + b) over the steps
-/// a = f a_max for f in `fractions` (each in (0, 1]; a_max from [`largest_damped_step`]),
-/// with its P and Q, re-checked exactly; None when no step contracts.
-pub fn damped_iteration(
-    w: MatRef<'_, f64>,
-    fractions: &[f64],
-    cfg: &SearchConfig,
-) -> Result<Option<DampedCertificate>> {
-    let n = check_w(w)?;
-    if fractions.is_empty() || fractions.iter().any(|a| !(*a > 0.0 && *a <= 1.0)) {
-        return Err(Error::Config {
-            field: "fractions",
-            reason: format!("{fractions:?}: give at least one step fraction, each in (0, 1]"),
-        });
-    }
-    let a_max = largest_damped_step(w)?;
-    let steps: Vec<f64> = fractions.iter().map(|f| f * a_max).collect();
-    let norm = centers::spectral_norm(w)?;
-    let mut best: Option<DampedCertificate> = None;
-    for &a in &steps {
-        // Psi = id: (1 - a) I + a W; Psi = 0: (1 - a) I.
-        let linear = Mat::<f64>::from_fn(n, n, |i, j| {
-            a * w[(i, j)] + if i == j { 1.0 - a } else { 0.0 }
-        });
-        let radius = linear
-            .eigenvalues()
-            .map_err(|e| Error::LinAlg(format!("eigenvalues: {e:?}")))?
-            .iter()
-            .map(|z| z.norm())
-            .fold(1.0 - a, f64::max);
-        if !(a > 0.0) || radius >= 1.0 || best.as_ref().is_some_and(|b| b.factor <= radius) {
-            continue;
-        }
-        let problem = lmi::damped_problem(w, a, 1e6);
-        let mut c = problem.solve(&best_start(&problem, n, norm)?, cfg.tol, cfg.max_newton)?;
-        for backoff in [0.0, 1e-6, 1e-4, 1e-2] {
-            if backoff > 0.0 {
-                let level = c.lambda_min + backoff * c.lambda_min.abs().max(1.0);
-                c = problem.recenter(&c, level)?;
-            }
-            let gamma = midpoint(c.lambda_min, c.lambda_level).max(0.0).sqrt();
-            if gamma >= 1.0 || best.as_ref().is_some_and(|b| b.factor <= gamma) {
-                break;
-            }
-            if !c.q.iter().all(|&v| v > 0.0) || c.p.llt(faer::Side::Lower).is_err() {
-                continue;
-            }
-            let report = damped_report(w, a, gamma, c.p.as_ref(), &c.q)?;
-            if report.max_eigenvalue < 0.0 {
-                best = Some(DampedCertificate {
-                    step: a,
-                    factor: gamma,
-                    p: c.p.clone(),
-                    q: c.q.clone(),
-                    report,
-                });
-                break;
-            }
-        }
-    }
-    Ok(best)
 }

@@ -1,0 +1,159 @@
+//! The damped firing-rate iteration: [`damped_iteration`] certifies
+//! T(x) = (1 - a) x + a Psi(W x + b) (Psi MONE, a in (0, 1]) directly: with dx = x - x', dy = Psi(W x + b) - Psi(W x' + b) (so dy_i (W dx - dy)_i >= 0),
+//!
+//! ```text
+//! ||T x - T x'||_P^2 - gamma^2 ||dx||_P^2 + 2 dy^T Q (W dx - dy)
+//!   = [dx; dy]^T [[((1 - a)^2 - gamma^2) P, a (1 - a) P + W^T Q],
+//!                 [a (1 - a) P + Q W,       a^2 P - 2 Q        ]] [dx; dy],
+//! ```
+//!
+//! so if that matrix is negative semidefinite for a diagonal Q > 0, T contracts with factor
+//! gamma in ||.||_P (the last term of the left side is >= 0). Negated, it is
+//! gamma^2 diag(P, 0) + C_a(P, Q) >= 0: the same generalized eigenvalue problem as Table I
+//! (fr_disc_mone is a = 1), solved by the same method for each step in a list, the best kept.
+//! Psi = id and Psi = 0 are MONE, so gamma >= max(1 - a, r((1 - a) I + a W)) for any
+//! certificate: steps where that is >= 1 are not searched.
+
+use faer::{Mat, MatRef};
+
+use super::{best_start, centers, check_w, lmi, midpoint, SearchConfig};
+use crate::certificates::LmiReport;
+use crate::error::{Error, Result};
+
+/// A certified step and factor of the damped firing-rate iteration (module docs).
+#[derive(Debug, Clone)]
+pub struct DampedCertificate {
+    /// The step a in (0, 1].
+    pub step: f64,
+    /// The proven factor gamma in [0, 1): ||T x - T y||_P <= gamma ||x - y||_P.
+    pub factor: f64,
+    /// P (n x n, positive definite).
+    pub p: Mat<f64>,
+    /// The diagonal of Q (positive).
+    pub q: Vec<f64>,
+    /// The exact check of the LMI at (step, factor, P, Q): largest eigenvalue (< 0).
+    pub report: LmiReport,
+}
+
+/// The damped iteration's LMI (module docs) at step a, factor gamma, as a negative
+/// semidefinite condition, evaluated in f64.
+pub fn damped_report(
+    w: MatRef<'_, f64>,
+    a: f64,
+    gamma: f64,
+    p: MatRef<'_, f64>,
+    q: &[f64],
+) -> Result<LmiReport> {
+    let n = check_w(w)?;
+    if p.nrows() != n || p.ncols() != n || q.len() != n {
+        return Err(Error::Shape {
+            what: "damped iteration certificate",
+            expected: format!("P {n} x {n} and q of {n}"),
+            actual: vec![p.nrows(), p.ncols(), q.len()],
+        });
+    }
+    let b = 1.0 - a;
+    let m = Mat::<f64>::from_fn(2 * n, 2 * n, |r, c| match (r < n, c < n) {
+        (true, true) => (b * b - gamma * gamma) * p[(r, c)],
+        (true, false) => a * b * p[(r, c - n)] + w[(c - n, r)] * q[c - n],
+        (false, true) => a * b * p[(r - n, c)] + q[r - n] * w[(r - n, c)],
+        (false, false) => {
+            let (i, j) = (r - n, c - n);
+            a * a * p[(i, j)] - if i == j { 2.0 * q[i] } else { 0.0 }
+        }
+    });
+    if !m.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+        return Err(Error::NonFinite {
+            what: "damped iteration certificate",
+        });
+    }
+    let eig = m
+        .self_adjoint_eigenvalues(faer::Side::Lower)
+        .map_err(|e| Error::LinAlg(format!("eigenvalues of the certificate: {e:?}")))?;
+    Ok(LmiReport {
+        max_eigenvalue: eig.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+        norm: eig.iter().map(|v| v.abs()).fold(0.0, f64::max),
+    })
+}
+
+/// The largest step a in (0, 1] for which (1 - a) I + a W, the damped iteration with
+/// Psi = id, has spectral radius below 1 (a sup: that radius is 1 at a itself when a < 1);
+/// 0 if there is none. For an eigenvalue mu of W, |1 - a (1 - mu)| < 1 iff
+/// 0 < a < 2 Re(1 - mu) / |1 - mu|^2.
+pub fn largest_damped_step(w: MatRef<'_, f64>) -> Result<f64> {
+    check_w(w)?;
+    let e = w
+        .eigenvalues()
+        .map_err(|e| Error::LinAlg(format!("eigenvalues of W: {e:?}")))?;
+    Ok(e.iter().fold(1.0f64, |a, mu| {
+        let (re, im) = (1.0 - mu.re, -mu.im);
+        if re <= 0.0 {
+            0.0
+        } else {
+            a.min(2.0 * re / (re * re + im * im))
+        }
+    }))
+}
+
+/// The smallest certified factor of x <- (1 - a) x + a Psi(W x + b) over the steps
+/// a = f a_max for f in `fractions` (each in (0, 1]; a_max from [`largest_damped_step`]),
+/// with its P and Q, re-checked exactly; None when no step contracts.
+pub fn damped_iteration(
+    w: MatRef<'_, f64>,
+    fractions: &[f64],
+    cfg: &SearchConfig,
+) -> Result<Option<DampedCertificate>> {
+    let n = check_w(w)?;
+    if fractions.is_empty() || fractions.iter().any(|a| !(*a > 0.0 && *a <= 1.0)) {
+        return Err(Error::Config {
+            field: "fractions",
+            reason: format!("{fractions:?}: give at least one step fraction, each in (0, 1]"),
+        });
+    }
+    let a_max = largest_damped_step(w)?;
+    let steps: Vec<f64> = fractions.iter().map(|f| f * a_max).collect();
+    let norm = centers::spectral_norm(w)?;
+    let mut best: Option<DampedCertificate> = None;
+    for &a in &steps {
+        // Psi = id: (1 - a) I + a W; Psi = 0: (1 - a) I.
+        let linear = Mat::<f64>::from_fn(n, n, |i, j| {
+            a * w[(i, j)] + if i == j { 1.0 - a } else { 0.0 }
+        });
+        let radius = linear
+            .eigenvalues()
+            .map_err(|e| Error::LinAlg(format!("eigenvalues: {e:?}")))?
+            .iter()
+            .map(|z| z.norm())
+            .fold(1.0 - a, f64::max);
+        if !(a > 0.0) || radius >= 1.0 || best.as_ref().is_some_and(|b| b.factor <= radius) {
+            continue;
+        }
+        let problem = lmi::damped_problem(w, a, 1e6);
+        let mut c = problem.solve(&best_start(&problem, n, norm)?, cfg.tol, cfg.max_newton)?;
+        for backoff in [0.0, 1e-6, 1e-4, 1e-2] {
+            if backoff > 0.0 {
+                let level = c.lambda_min + backoff * c.lambda_min.abs().max(1.0);
+                c = problem.recenter(&c, level)?;
+            }
+            let gamma = midpoint(c.lambda_min, c.lambda_level).max(0.0).sqrt();
+            if gamma >= 1.0 || best.as_ref().is_some_and(|b| b.factor <= gamma) {
+                break;
+            }
+            if !c.q.iter().all(|&v| v > 0.0) || c.p.llt(faer::Side::Lower).is_err() {
+                continue;
+            }
+            let report = damped_report(w, a, gamma, c.p.as_ref(), &c.q)?;
+            if report.max_eigenvalue < 0.0 {
+                best = Some(DampedCertificate {
+                    step: a,
+                    factor: gamma,
+                    p: c.p.clone(),
+                    q: c.q.clone(),
+                    report,
+                });
+                break;
+            }
+        }
+    }
+    Ok(best)
+}
