@@ -16,7 +16,7 @@
 
 use faer::{Mat, MatRef};
 
-use super::{best_start, centers, check_w, lmi, midpoint, SearchConfig};
+use super::{best_start, centers, check_w, lmi, with_margin, Attempt, SearchConfig};
 use crate::certificates::LmiReport;
 use crate::error::{Error, Result};
 
@@ -130,29 +130,29 @@ pub fn damped_iteration(
         }
         let problem = lmi::damped_problem(w, a, 1e6);
         let mut c = problem.solve(&best_start(&problem, n, norm)?, cfg.tol, cfg.max_newton)?;
-        for backoff in [0.0, 1e-6, 1e-4, 1e-2] {
-            if backoff > 0.0 {
-                let level = c.lambda_min + backoff * c.lambda_min.abs().max(1.0);
-                c = problem.recenter(&c, level)?;
-            }
-            let gamma = midpoint(c.lambda_min, c.lambda_level).max(0.0).sqrt();
+        let found = with_margin(&problem, &mut c, |c, lambda| {
+            let gamma = lambda.max(0.0).sqrt();
             if gamma >= 1.0 || best.as_ref().is_some_and(|b| b.factor <= gamma) {
-                break;
+                return Ok(Attempt::GiveUp);
             }
             if !c.q.iter().all(|&v| v > 0.0) || c.p.llt(faer::Side::Lower).is_err() {
-                continue;
+                return Ok(Attempt::Retry);
             }
             let report = damped_report(w, a, gamma, c.p.as_ref(), &c.q)?;
-            if report.max_eigenvalue < 0.0 {
-                best = Some(DampedCertificate {
+            Ok(if report.max_eigenvalue < 0.0 {
+                Attempt::Holds(DampedCertificate {
                     step: a,
                     factor: gamma,
                     p: c.p.clone(),
                     q: c.q.clone(),
                     report,
-                });
-                break;
-            }
+                })
+            } else {
+                Attempt::Retry
+            })
+        })?;
+        if found.is_some() {
+            best = found;
         }
     }
     Ok(best)

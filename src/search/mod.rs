@@ -449,6 +449,39 @@ fn best_start(problem: &centers::Problem, n: usize, norm: f64) -> Result<Vec<f64
         .unwrap_or_else(|| start_at(0.25 / norm.powi(2).max(1.0))))
 }
 
+/// What an exact check of a search's point says ([`with_margin`]).
+enum Attempt<T> {
+    /// It holds: the certificate.
+    Holds(T),
+    /// It fails: try again with more margin.
+    Retry,
+    /// More margin cannot help (the rate it would prove is no use).
+    GiveUp,
+}
+
+/// Checks the point of `c` at the midpoint of (lambda_min, lambda_level) with `check`.
+/// Near a rate that is not attained (W = 0: c -> 1 with P -> 0) the point can be too close
+/// to the boundary for an f64 eigenvalue to resolve; then give up a little rate for margin:
+/// a center at 1e-6, 1e-4, 1e-2 (relative) above lambda_min, checked again.
+fn with_margin<T>(
+    problem: &centers::Problem,
+    c: &mut centers::Centers,
+    mut check: impl FnMut(&centers::Centers, f64) -> Result<Attempt<T>>,
+) -> Result<Option<T>> {
+    for backoff in [0.0, 1e-6, 1e-4, 1e-2] {
+        if backoff > 0.0 {
+            let level = c.lambda_min + backoff * c.lambda_min.abs().max(1.0);
+            *c = problem.recenter(c, level)?;
+        }
+        match check(c, midpoint(c.lambda_min, c.lambda_level))? {
+            Attempt::Holds(t) => return Ok(Some(t)),
+            Attempt::Retry => {}
+            Attempt::GiveUp => return Ok(None),
+        }
+    }
+    Ok(None)
+}
+
 /// Searches one condition by its own LMI (the CONE ones too: the reference for the
 /// reduction).
 pub fn search_lmi(
@@ -476,23 +509,17 @@ pub fn search_lmi(
     let best_rate = condition.rate(lambda);
     let mut certified = None;
     if condition.contracting(best_rate) {
-        // Near a rate that is not attained (W = 0: c -> 1 with P -> 0) the point can be too
-        // close to the boundary for an f64 eigenvalue to resolve; then give up a little rate
-        // for margin: a center at a slightly larger lambda.
-        for backoff in [0.0, 1e-6, 1e-4, 1e-2] {
-            if backoff > 0.0 {
-                let level = c.lambda_min + backoff * c.lambda_min.abs().max(1.0);
-                c = problem.recenter(&c, level)?;
-            }
-            let lambda = midpoint(c.lambda_min, c.lambda_level);
+        certified = with_margin(&problem, &mut c, |c, lambda| {
             if !condition.contracting(condition.rate(lambda)) {
-                break;
+                return Ok(Attempt::GiveUp);
             }
-            certified = recheck(w, condition.at(lambda), c.p.clone(), c.q.clone())?;
-            if certified.is_some() {
-                break;
-            }
-        }
+            Ok(
+                match recheck(w, condition.at(lambda), c.p.clone(), c.q.clone())? {
+                    Some(found) => Attempt::Holds(found),
+                    None => Attempt::Retry,
+                },
+            )
+        })?;
     }
     Ok(SearchResult {
         condition,
