@@ -1,12 +1,14 @@
 #!/bin/bash
 # The chains table: test accuracy at the best validation epoch against chain length.
 #   scripts/chains.sh OUT_PREFIX [LENGTHS...]   (default 10 50 100 200)
+# Extra overrides for every run in CHAINS_SET, for example
+#   CHAINS_SET="--set data.directed=false" scripts/chains.sh runs/undirected
 set -euo pipefail
 prefix=$1; shift
 lengths=${*:-10 50 100 200}
 bin=${CDEQ:-target/release/cdeq}
 for l in $lengths; do
-  "$bin" train --config train/configs/chains.toml --set data.length=$l --out "$prefix-$l" --force 2> "$prefix-$l.log" | true
+  "$bin" train --config train/configs/chains.toml --set data.length=$l ${CHAINS_SET:-} --out "$prefix-$l" --force 2> "$prefix-$l.log" | true
   python3 - "$prefix-$l" $l <<'PY'
 import json, sys
 st = json.load(open(sys.argv[1] + "/best/state.json"))

@@ -1,8 +1,9 @@
-//! The graph layer's numerics against independent references: the sparse product against a
-//! dense one (CPU kernel and tensor ops), the proven spectrum interval against the
-//! eigenvalues, the certified graph iteration against a dense solve of the vectorized FRNN
-//! (A^T (x) W) at 1e-12, its gradient against central differences (f64), and the layer's
-//! refusal of an adjacency its certificate does not cover.
+//! The graph layer's numerics against independent references, on undirected and directed
+//! graphs: the sparse products A H and A^T H against dense ones (CPU kernel and tensor ops),
+//! the proven spectrum interval against the eigenvalues and the proven norm bound against the
+//! singular values, the certified graph iteration against a dense solve of the vectorized
+//! FRNN (A^T (x) W) at 1e-12, its gradient against central differences (f64), and the
+//! layer's refusal of an adjacency its certificate does not cover.
 
 mod common;
 
@@ -35,6 +36,25 @@ fn random_edges(seed: u64, nodes: usize, density: f64) -> Vec<(u32, u32)> {
         }
     }
     e
+}
+
+/// A random directed graph: each ordered pair (i, j), i != j, an edge with probability
+/// `density`.
+fn random_directed_edges(seed: u64, nodes: usize, density: f64) -> Vec<(u32, u32)> {
+    let mut r = rng(seed);
+    let mut e = Vec::new();
+    for i in 0..nodes {
+        for j in 0..nodes {
+            if i != j && r.random::<f64>() < density {
+                e.push((i as u32, j as u32));
+            }
+        }
+    }
+    e
+}
+
+fn dense_transpose(a: &[f64], n: usize) -> Vec<f64> {
+    (0..n * n).map(|t| a[(t % n) * n + t / n]).collect()
 }
 
 fn dense_matmul(a: &[f64], n: usize, h: &[f64], m: usize) -> Vec<f64> {
@@ -89,7 +109,9 @@ fn the_proven_spectrum_interval_holds_the_eigenvalues_and_is_the_normalizations(
             (Normalization::Shifted, 0.0, 1.0),
         ] {
             let adj = Adjacency::from_edges(nodes, &edges, norm).unwrap();
-            let (lo, hi) = adj.spectrum_bounds();
+            let (lo, hi) = adj.spectrum_bounds().unwrap();
+            let norm_bound = adj.norm_bound();
+            assert!(norm_bound <= 1.0 + 1e-12, "{norm:?}: ||A|| <= {norm_bound}");
             assert!(
                 lo >= lo_want - 1e-12 && hi <= hi_want + 1e-12,
                 "{norm:?}: [{lo}, {hi}]"
@@ -104,10 +126,94 @@ fn the_proven_spectrum_interval_holds_the_eigenvalues_and_is_the_normalizations(
                     "{norm:?}: eigenvalue {e} outside [{lo}, {hi}]"
                 );
             }
-            // The top eigenvalue of both normalizations is 1 (degree-weighted vector).
+            // The top eigenvalue of both normalizations is 1 (degree-weighted vector), so
+            // the norm bound 1 is tight.
             assert!((eig.iter().cloned().fold(f64::MIN, f64::max) - 1.0).abs() < 1e-10);
+            assert!(norm_bound >= 1.0 - 1e-12);
         }
     }
+}
+
+#[test]
+fn directed_graphs_have_a_proven_norm_bound_and_their_transpose_products_match() {
+    for (seed, nodes, density) in [(11, 9, 0.3), (12, 40, 0.08), (13, 300, 0.01)] {
+        let edges = random_directed_edges(seed, nodes, density);
+        let adj =
+            Arc::new(Adjacency::from_directed_edges(nodes, &edges, Normalization::Gcn).unwrap());
+        assert!(!adj.is_symmetric() && adj.spectrum_bounds().is_none());
+        let a = adj.to_dense();
+        // Messages flow along the edges: a_vu != 0 for the edge (u, v).
+        let (u, v) = edges[0];
+        assert!(a[v as usize * nodes + u as usize] > 0.0);
+        assert!(edges.contains(&(v, u)) || a[u as usize * nodes + v as usize] == 0.0);
+        // The Schur-test bound is an upper bound on the largest singular value, and <= 1.
+        let sigma = faer::MatRef::from_row_major_slice(&a, nodes, nodes)
+            .singular_values()
+            .unwrap()[0];
+        let bound = adj.norm_bound();
+        assert!(
+            sigma <= bound + 1e-12 && bound <= 1.0 + 1e-12,
+            "sigma {sigma}, bound {bound}"
+        );
+        assert!(sigma > 0.5, "a degenerate test graph: sigma {sigma}");
+        let m = 4;
+        let h = randn(&mut rng(seed + 10), &[nodes, m], 1.0);
+        let hv: Vec<f64> = h.flatten_all().unwrap().to_vec1().unwrap();
+        let want =
+            Tensor::from_vec(dense_matmul(&a, nodes, &hv, m), (nodes, m), &Device::Cpu).unwrap();
+        let want_t = Tensor::from_vec(
+            dense_matmul(&dense_transpose(&a, nodes), nodes, &hv, m),
+            (nodes, m),
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert!(
+            max_abs_diff(&want, &want_t) > 1e-3,
+            "A H = A^T H: not a directed test"
+        );
+        for backend in [Backend::Auto, Backend::TensorOps] {
+            assert!(max_abs_diff(&adj.apply(&h, backend).unwrap(), &want) < 1e-12);
+            assert!(max_abs_diff(&adj.apply_transpose(&h, backend).unwrap(), &want_t) < 1e-12);
+            // The backward of A H is A^T times the gradient (d/dH sum(G . A H) = A^T G).
+            let hv = Var::from_tensor(&h).unwrap();
+            let g = randn(&mut rng(seed + 20), &[nodes, m], 1.0);
+            let loss = (adj.apply(hv.as_tensor(), backend).unwrap() * &g)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let grad = loss
+                .backward()
+                .unwrap()
+                .get(hv.as_tensor())
+                .unwrap()
+                .clone();
+            let gv: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+            let want_grad = Tensor::from_vec(
+                dense_matmul(&dense_transpose(&a, nodes), nodes, &gv, m),
+                (nodes, m),
+                &Device::Cpu,
+            )
+            .unwrap();
+            assert!(
+                max_abs_diff(&grad, &want_grad) < 1e-12,
+                "{backend:?} backward"
+            );
+        }
+    }
+    // Edges in both directions make the same matrix as the undirected graph.
+    let und = random_edges(14, 12, 0.3);
+    let both: Vec<(u32, u32)> = und.iter().flat_map(|&(u, v)| [(u, v), (v, u)]).collect();
+    let d = Adjacency::from_directed_edges(12, &both, Normalization::Gcn).unwrap();
+    assert!(d.is_symmetric());
+    assert_eq!(
+        d.to_dense(),
+        Adjacency::from_edges(12, &und, Normalization::Gcn)
+            .unwrap()
+            .to_dense()
+    );
+    // The shifted normalization is for undirected graphs.
+    let e = Adjacency::from_directed_edges(3, &[(0, 1)], Normalization::Shifted).unwrap_err();
+    assert!(e.to_string().contains("undirected"), "{e}");
 }
 
 #[test]
@@ -153,16 +259,18 @@ fn continuous_w(seed: u64, m: usize, c: f64, scale: f64) -> Synaptic {
     .unwrap()
 }
 
-/// The vectorized problem: x = relu((A^T (x) W) x + vec(F^T)), node states stacked.
+/// The vectorized problem, node states stacked: x = relu((A (x) W) x + vec(F^T)), block
+/// (i, j) = a_ij W since (A H W^T)_i = sum_j a_ij W H_j (the paper's A^T (x) W with its A
+/// the transpose of ours: X = H^T, X A_paper = (A H)^T).
 fn kron_problem(a: &[f64], nodes: usize, w: &[f64], m: usize, f: &Tensor) -> Equilibrium {
     let d = nodes * m;
     let mut wk = vec![0.0; d * d];
     for bi in 0..nodes {
         for bj in 0..nodes {
-            let at = a[bj * nodes + bi];
+            let aij = a[bi * nodes + bj];
             for i in 0..m {
                 for j in 0..m {
-                    wk[(bi * m + i) * d + bj * m + j] = at * w[i * m + j];
+                    wk[(bi * m + i) * d + bj * m + j] = aij * w[i * m + j];
                 }
             }
         }
@@ -208,6 +316,16 @@ fn the_certified_graph_iteration_meets_its_bounds_against_a_dense_solve() {
             },
             Normalization::Gcn,
         ),
+        // Case 1: the same on a directed graph (built below).
+        (
+            discrete_w(10, m, 0.95, 1.5),
+            ParamConfig {
+                time: TimeDomain::Discrete,
+                rho: 0.95,
+                ..Default::default()
+            },
+            Normalization::Gcn,
+        ),
         (
             discrete_w(8, m, 0.5, 3.0),
             ParamConfig {
@@ -227,10 +345,13 @@ fn the_certified_graph_iteration_meets_its_bounds_against_a_dense_solve() {
         ),
     ];
     for (case, (syn, param, norm)) in cases.into_iter().enumerate() {
-        let adj = Arc::new(
-            Adjacency::from_edges(nodes, &random_edges(20 + case as u64, nodes, 0.3), norm)
-                .unwrap(),
-        );
+        let adj = Arc::new(if case == 1 {
+            Adjacency::from_directed_edges(nodes, &random_directed_edges(20, nodes, 0.2), norm)
+                .unwrap()
+        } else {
+            Adjacency::from_edges(nodes, &random_edges(20 + case as u64, nodes, 0.3), norm).unwrap()
+        });
+        assert_eq!(adj.is_symmetric(), case != 1);
         let f = randn(&mut rng(30 + case as u64), &[nodes, m], 1.0);
         let w = syn.w.get(0).unwrap();
         let cfg = GraphSolverConfig {
@@ -367,13 +488,18 @@ fn graph_gradient_error(
     case: u64,
     param: &ParamConfig,
     norm: Normalization,
+    directed: bool,
     matrices: usize,
     adjoint_bias: f64,
 ) -> f64 {
     let (nodes, m) = (10, 3);
-    let adj = Arc::new(
-        Adjacency::from_edges(nodes, &random_edges(40 + case, nodes, 0.35), norm).unwrap(),
-    );
+    let adj = Arc::new(if directed {
+        Adjacency::from_directed_edges(nodes, &random_directed_edges(40 + case, nodes, 0.25), norm)
+            .unwrap()
+    } else {
+        Adjacency::from_edges(nodes, &random_edges(40 + case, nodes, 0.35), norm).unwrap()
+    });
+    assert_eq!(adj.is_symmetric(), !directed);
     let mut r = rng(50 + case);
     let mut vars: Vec<Var> = vec![Var::from_tensor(&randn(&mut r, &[1, m], 0.3)).unwrap()];
     for _ in 0..matrices {
@@ -398,14 +524,17 @@ fn discrete_param() -> ParamConfig {
 }
 
 #[test]
-fn graph_gradients_match_finite_differences_in_both_time_domains() {
-    let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, 2, 1.0);
+fn graph_gradients_match_finite_differences_in_both_time_domains_and_on_directed_graphs() {
+    let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, false, 2, 1.0);
     assert!(err < 1e-5, "discrete: relative error {err}");
+    // A directed graph: the adjoint runs on A^T (with A in its place this fails).
+    let err = graph_gradient_error(2, &discrete_param(), Normalization::Gcn, true, 2, 1.0);
+    assert!(err < 1e-5, "discrete, directed: relative error {err}");
     let cts = ParamConfig {
         c: 0.3,
         ..Default::default()
     };
-    let err = graph_gradient_error(1, &cts, Normalization::Shifted, 3, 1.0);
+    let err = graph_gradient_error(1, &cts, Normalization::Shifted, false, 3, 1.0);
     assert!(err < 1e-5, "continuous: relative error {err}");
 }
 
@@ -413,7 +542,7 @@ fn graph_gradients_match_finite_differences_in_both_time_domains() {
 fn a_wrong_adjoint_fails_the_finite_difference_check() {
     // The check is not vacuous: the gradient of a loss whose adjoint was solved at another
     // bias is off by far more than the tolerance.
-    let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, 2, 0.5);
+    let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, false, 2, 0.5);
     assert!(err > 1e-3, "a wrong adjoint passed: {err}");
 }
 
@@ -438,4 +567,55 @@ fn the_layer_refuses_an_adjacency_its_certificate_does_not_cover() {
     let shifted = Arc::new(Adjacency::from_edges(8, &edges, Normalization::Shifted).unwrap());
     let out = deq.forward(&shifted, &f, None).unwrap();
     assert_eq!(out.stats.converged_fraction(), 1.0);
+    // A directed graph has no real spectrum to prove: continuous time refuses it, discrete
+    // time (which needs only ||A||_2 <= 1) takes it.
+    let directed = Arc::new(
+        Adjacency::from_directed_edges(8, &random_directed_edges(72, 8, 0.3), Normalization::Gcn)
+            .unwrap(),
+    );
+    let e = deq.forward(&directed, &f, None).unwrap_err();
+    assert!(e.to_string().contains("not symmetric"), "{e}");
+    let vm = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+    let discrete = GraphContractiveDeq::new(
+        GraphDeqConfig {
+            m: 3,
+            param: discrete_param(),
+            ..Default::default()
+        },
+        vb,
+    )
+    .unwrap();
+    let out = discrete.forward(&directed, &f, None).unwrap();
+    assert_eq!(out.stats.converged_fraction(), 1.0);
+}
+
+#[test]
+fn init_gain_starts_w_at_that_fraction_of_rho_times_the_identity() {
+    for gain in [1.0, 0.9, 0.5] {
+        let vm = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+        let cfg = GraphDeqConfig {
+            m: 4,
+            param: discrete_param(),
+            init_scale: 0.0,
+            init_gain: gain,
+            ..Default::default()
+        };
+        let deq = GraphContractiveDeq::new(cfg, vb).unwrap();
+        let w = deq.synaptic().unwrap().w.get(0).unwrap();
+        let want = (Tensor::eye(4, DType::F64, &Device::Cpu).unwrap() * (gain * 0.8)).unwrap();
+        assert!(max_abs_diff(&w, &want) < 1e-12, "gain {gain}: {w}");
+    }
+    for bad in [-0.1, 1.5] {
+        let vm = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+        let cfg = GraphDeqConfig {
+            param: discrete_param(),
+            init_gain: bad,
+            ..Default::default()
+        };
+        let e = GraphContractiveDeq::new(cfg, vb).unwrap_err();
+        assert!(e.to_string().contains("init_gain"), "{e}");
+    }
 }

@@ -6,6 +6,11 @@
 //! block-diagonalize the Kronecker LMI into one LMI per eigenvalue lambda, affine in lambda,
 //! holding at lambda = 1 (W's own) and at lambda = -1 (its congruence by diag(I, -I)).
 //! The case that must fail: a spectrum reaching past 1.
+//!
+//! The same holds for any A, symmetric or not, with ||A||_2 <= 1 (directed graphs): the
+//! quadratic form of the lifted LMI is bounded by rho^2 u^T ((A A^T - I) (x) P) u <= 0 (proof
+//! in `src/graph/mod.rs`). Checked on directed GCN-normalized graphs and on random signed
+//! matrices scaled to norm 1, with the case that must fail: a norm past 1.
 
 mod common;
 
@@ -230,4 +235,108 @@ fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs
         "no plain continuous-time W lost the lifted certificate"
     );
     eprintln!("lifted fr_cts_mone: plain W failed on {plain_failed}/{b}, graph W on the GCN 4-cycle {gcn_failed}/{b}");
+}
+
+/// A random directed graph on k nodes, normalized (D_in + I)^-1/2 (A + I) (D_out + I)^-1/2
+/// (row i: the messages node i receives), as `Adjacency::from_directed_edges` builds it;
+/// returned with its edges.
+fn directed_gcn_adjacency(seed: u64, k: usize, density: f64) -> (Vec<f64>, Vec<(u32, u32)>) {
+    let mut r = rng(seed);
+    let mut a = vec![0.0; k * k];
+    let mut edges = Vec::new();
+    for i in 0..k {
+        a[i * k + i] = 1.0;
+        for j in 0..k {
+            if i != j && r.random::<f64>() < density {
+                a[j * k + i] = 1.0; // i sends to j
+                edges.push((i as u32, j as u32));
+            }
+        }
+    }
+    let rows: Vec<f64> = (0..k).map(|i| a[i * k..(i + 1) * k].iter().sum()).collect();
+    let cols: Vec<f64> = (0..k).map(|j| (0..k).map(|i| a[i * k + j]).sum()).collect();
+    for i in 0..k {
+        for j in 0..k {
+            a[i * k + j] /= (rows[i] * cols[j]).sqrt();
+        }
+    }
+    (a, edges)
+}
+
+fn spectral_norm(a: &[f64], k: usize) -> f64 {
+    MatRef::from_row_major_slice(a, k, k)
+        .singular_values()
+        .unwrap()[0]
+}
+
+#[test]
+fn the_graph_map_keeps_the_discrete_certificate_for_any_a_of_norm_at_most_one() {
+    let (b, n, k, rho) = (10, 4, 6, 0.9);
+    let mut r = rng(5);
+    let free = DiscreteFreeVariables {
+        d: randn(&mut r, &[b, n], 1.0),
+        k: randn(&mut r, &[b, n, n], 2.0),
+        l: randn(&mut r, &[b, n, n], 2.0),
+    };
+    let cfg = ParamConfig {
+        time: TimeDomain::Discrete,
+        rho,
+        ..Default::default()
+    };
+    let syn = discrete_synaptic(&free, &cfg).unwrap();
+    let (mut checked, mut failed_past_one, mut nonsymmetric) = (0, 0, 0);
+    for i in 0..b {
+        let (w, p, q) = certificate_matrices(&syn, i).unwrap();
+        for g in 0..3u64 {
+            let (directed, edges) = directed_gcn_adjacency(100 * i as u64 + g, k, 0.3);
+            // The library builds the same matrix, and its proven bound holds.
+            let lib = contractive_deq::graph::Adjacency::from_directed_edges(
+                k,
+                &edges,
+                contractive_deq::graph::Normalization::Gcn,
+            )
+            .unwrap();
+            let diff = lib
+                .to_dense()
+                .iter()
+                .zip(&directed)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            assert!(diff < 1e-14, "library adjacency differs by {diff}");
+            assert!(spectral_norm(&directed, k) <= lib.norm_bound() + 1e-12);
+            // A random signed, non-symmetric matrix scaled to norm exactly 1.
+            let raw: Vec<f64> = (0..k * k).map(|_| r.random::<f64>() * 2.0 - 1.0).collect();
+            let s = spectral_norm(&raw, k);
+            let signed: Vec<f64> = raw.iter().map(|v| v / s).collect();
+            for a in [&directed, &signed] {
+                if (0..k * k).any(|t| (a[t] - a[(t % k) * k + t / k]).abs() > 1e-3) {
+                    nonsymmetric += 1;
+                }
+                assert!(spectral_norm(a, k) <= 1.0 + 1e-12);
+                let (wk, pk, qk) = kronecker(a, k, &w, &p, &q);
+                assert!(holds(rho, &wk, &pk, &qk, 1e-9), "sample {i}, graph {g}");
+                checked += 1;
+            }
+            // Past norm 1 the check is not vacuous.
+            let breaks = [1.3, 2.0, 4.0, 8.0, 16.0].iter().any(|&sc| {
+                let past: Vec<f64> = signed.iter().map(|v| sc * v).collect();
+                let (wk, pk, qk) = kronecker(&past, k, &w, &p, &q);
+                !holds(rho, &wk, &pk, &qk, 1e-9)
+            });
+            if breaks {
+                failed_past_one += 1;
+            }
+        }
+    }
+    assert_eq!(checked, b * 6);
+    assert_eq!(
+        nonsymmetric,
+        b * 6,
+        "a symmetric test matrix: not a directed test"
+    );
+    assert_eq!(
+        failed_past_one,
+        b * 3,
+        "a norm past 1 left some certificate intact"
+    );
 }

@@ -20,8 +20,11 @@ pub struct Graph {
     pub labels: Vec<u32>,
     /// Number of classes.
     pub classes: usize,
-    /// Directed edges (both directions of each undirected one), sorted, no self loops.
+    /// The edges (u, v), sorted, no self loops: with `directed`, u sends to v; without, both
+    /// directions of each undirected edge are listed.
     pub edges: Vec<(u32, u32)>,
+    /// Whether the edges are directed (messages flow from u to v only).
+    pub directed: bool,
     /// Training nodes, ascending.
     pub train: Vec<u32>,
     /// Validation nodes, ascending.
@@ -54,8 +57,9 @@ pub fn symmetric_edges(pairs: impl IntoIterator<Item = (u32, u32)>) -> Vec<(u32,
 /// class as a one-hot in its first `classes` features, every other feature of every node is
 /// 0 (IGNN's noise is 0); every node is labelled with its chain's class, so a node far from
 /// its chain's head must get the class over up to `length - 1` hops. `train`, `validation`,
-/// `test` nodes are drawn at random. IGNN's chains are directed shifts; ours are undirected
-/// (the certificates need A = A^T), and the draw is ChaCha8 with `seed`, not numpy's.
+/// `test` nodes are drawn at random. With `directed` (IGNN's), each chain's edges point away
+/// from its head (node i sends to node i + 1); without, they are undirected. The draw is
+/// ChaCha8 with `seed`, not numpy's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ChainsConfig {
     /// Classes (IGNN: 2).
@@ -74,6 +78,8 @@ pub struct ChainsConfig {
     pub test: usize,
     /// Seed of the split.
     pub seed: u64,
+    /// Edges from each node to the next only (IGNN's), or in both directions.
+    pub directed: bool,
 }
 
 impl Default for ChainsConfig {
@@ -87,6 +93,7 @@ impl Default for ChainsConfig {
             validation: 100,
             test: 200,
             seed: 42,
+            directed: true,
         }
     }
 }
@@ -149,7 +156,13 @@ pub fn chains(cfg: &ChainsConfig) -> Result<Graph> {
         num_features: cfg.features,
         labels,
         classes: cfg.classes,
-        edges: symmetric_edges(pairs),
+        edges: if cfg.directed {
+            pairs.sort_unstable();
+            pairs
+        } else {
+            symmetric_edges(pairs)
+        },
+        directed: cfg.directed,
         train: take(0, cfg.train),
         validation: take(cfg.train, cfg.train + cfg.validation),
         test: take(
@@ -200,6 +213,7 @@ pub fn random(
         labels,
         classes,
         edges: symmetric_edges(pairs),
+        directed: false,
         train: (0..tenth as u32).collect(),
         validation: (tenth as u32..2 * tenth as u32).collect(),
         test: (2 * tenth as u32..3 * tenth as u32).collect(),
@@ -256,8 +270,9 @@ fn read_column(path: &Path) -> Result<Vec<u32>> {
 /// A graph folder: `edges.txt` (an edge list, [`read_edge_list`]), `labels.txt` (one class
 /// index per node, the node count), `train.txt`, `validation.txt`, `test.txt` (node indices)
 /// and optionally `features.txt` (one row of numbers per node; without it every node has the
-/// single feature 1).
-pub fn load_folder(dir: &Path) -> Result<Graph> {
+/// single feature 1). With `directed`, each line `u v` of the edge list is an edge from u to
+/// v; without, an undirected edge.
+pub fn load_folder(dir: &Path, directed: bool) -> Result<Graph> {
     let labels = read_column(&dir.join("labels.txt"))?;
     let nodes = labels.len();
     if nodes == 0 {
@@ -325,7 +340,15 @@ pub fn load_folder(dir: &Path) -> Result<Graph> {
         num_features,
         labels,
         classes,
-        edges: symmetric_edges(raw),
+        edges: if directed {
+            let mut e: Vec<_> = raw.into_iter().filter(|(u, v)| u != v).collect();
+            e.sort_unstable();
+            e.dedup();
+            e
+        } else {
+            symmetric_edges(raw)
+        },
+        directed,
         train: split("train.txt")?,
         validation: split("validation.txt")?,
         test: split("test.txt")?,

@@ -335,6 +335,7 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
         labels,
         classes,
         edges,
+        directed: false,
         train: (0..n_train as u32).collect(),
         validation: (n_train as u32..val_end as u32).collect(),
         test: sorted.iter().map(|&i| i as u32).collect(),

@@ -3,24 +3,39 @@
 use contractive_deq_datasets::graph::{chains, load_folder, random, read_edge_list, ChainsConfig};
 
 #[test]
-fn chains_are_ignns_construction_undirected() {
+fn chains_are_ignns_construction_directed_or_undirected() {
     let cfg = ChainsConfig {
         length: 7,
         validation: 60,
         ..Default::default()
     };
+    // IGNN's: each chain's 6 links point away from its head (node i sends to i + 1).
     let g = chains(&cfg).unwrap();
-    let nodes = 2 * 20 * 7;
-    assert_eq!(g.nodes(), nodes);
+    assert!(g.directed);
+    assert_eq!(g.edges.len(), 40 * 6);
+    assert!(g.edges.iter().all(|&(u, v)| v == u + 1 && u / 7 == v / 7));
+    let undirected = chains(&ChainsConfig {
+        directed: false,
+        ..cfg
+    })
+    .unwrap();
+    assert!(!undirected.directed);
     assert_eq!(
-        g.edges.len(),
+        undirected.edges.len(),
         2 * 40 * 6,
         "both directions of 6 links per chain"
     );
-    assert!(g
+    assert!(undirected
         .edges
         .iter()
         .all(|&(u, v)| (u as i64 - v as i64).abs() == 1 && u / 7 == v / 7));
+    assert_eq!(
+        (&undirected.features, &undirected.labels, &undirected.train),
+        (&g.features, &g.labels, &g.train),
+        "only the edges differ"
+    );
+    let nodes = 2 * 20 * 7;
+    assert_eq!(g.nodes(), nodes);
     for chain in 0..40 {
         let head = chain * 7;
         let class = chain / 20;
@@ -79,16 +94,21 @@ fn graph_folders_are_read_and_bad_lines_named() {
     std::fs::write(p.join("train.txt"), "0\n1\n").unwrap();
     std::fs::write(p.join("validation.txt"), "2\n").unwrap();
     std::fs::write(p.join("test.txt"), "3\n").unwrap();
-    let g = load_folder(p).unwrap();
+    let g = load_folder(p, false).unwrap();
     assert_eq!((g.nodes(), g.classes, g.num_features), (4, 2, 1));
     assert_eq!(g.edges.len(), 8);
+    assert!(!g.directed);
+    // Directed: each line is one edge from its first node to its second.
+    let d = load_folder(p, true).unwrap();
+    assert!(d.directed);
+    assert_eq!(d.edges, vec![(0, 1), (1, 2), (2, 0), (3, 2)]);
     std::fs::write(p.join("features.txt"), "1 2\n3 4\n5 6\n7 8\n").unwrap();
     assert_eq!(
-        load_folder(p).unwrap().features,
+        load_folder(p, false).unwrap().features,
         vec![1., 2., 3., 4., 5., 6., 7., 8.]
     );
     std::fs::write(p.join("features.txt"), "1 2\n3\n5 6\n7 8\n").unwrap();
-    assert!(load_folder(p)
+    assert!(load_folder(p, false)
         .unwrap_err()
         .to_string()
         .contains("features.txt"));
@@ -102,7 +122,7 @@ fn graph_folders_are_read_and_bad_lines_named() {
         "{e}"
     );
     std::fs::write(p.join("edges.txt"), "0 9\n").unwrap();
-    assert!(load_folder(p)
+    assert!(load_folder(p, false)
         .unwrap_err()
         .to_string()
         .contains("edge (0, 9)"));

@@ -1,21 +1,34 @@
-//! The normalized adjacency matrix of an undirected graph, stored sparse (faer's CSR), and
-//! its product with node-major states, `A H` for H [nodes, m].
+//! The normalized adjacency matrix of a graph, stored sparse (faer's CSR), and its products
+//! with node-major states, `A H` and `A^T H` for H [nodes, m].
 //!
-//! Two normalizations, with Ã the 0/1 adjacency of the undirected graph (no self loops) and
-//! D̃ its degree matrix:
-//! - [`Normalization::Gcn`]: A = (D̃ + I)^-1/2 (Ã + I) (D̃ + I)^-1/2, Kipf & Welling's; its
-//!   spectrum lies in (-1, 1], which the discrete-time graph certificate admits.
-//! - [`Normalization::Shifted`]: A = (D̃^-1/2 Ã D̃^-1/2 + I) / 2, the paper's (remark
-//!   "Assumptions on Graph Structure"); its spectrum lies in [0, 1], which the
-//!   continuous-time Theorem "Contraction of Graph FRNN" needs. An isolated node's row is
-//!   that of I / 2.
+//! Row i of A weighs the messages node i receives: (A H)_i = sum_j a_ij H_j. With Ã the 0/1
+//! adjacency (ã_ij = 1 when j sends to i; both directions for an undirected edge), no self
+//! loops, and D̃ its degree matrix:
+//! - [`Normalization::Gcn`]: A = (D_in + I)^-1/2 (Ã + I) (D_out + I)^-1/2, with D_in and
+//!   D_out the in- and out-degrees; for an undirected graph D_in = D_out = D̃ and this is
+//!   Kipf & Welling's (D̃ + I)^-1/2 (Ã + I) (D̃ + I)^-1/2, spectrum in (-1, 1]. For any graph
+//!   ||A||_2 <= 1, which is all the discrete-time graph certificate needs.
+//! - [`Normalization::Shifted`] (undirected graphs only): A = (D̃^-1/2 Ã D̃^-1/2 + I) / 2,
+//!   the paper's (remark "Assumptions on Graph Structure"); its spectrum lies in [0, 1],
+//!   which the continuous-time Theorem "Contraction of Graph FRNN" needs. An isolated
+//!   node's row is that of I / 2.
 //!
-//! [`Adjacency::spectrum_bounds`] proves the interval on the stored matrix itself: with
-//! s_i = sqrt(deg_i), S^-1 A S has A's eigenvalues (a similarity), and Gershgorin's discs of
-//! S^-1 A S are centred at a_ii with radii sum_{j != i} |a_ij| s_j / s_i. For both
-//! normalizations these rows are those of a row-stochastic matrix (D^-1 (Ã + I), or
-//! (I + D̃^-1 Ã) / 2), so the bound is [-1, 1] (respectively [0, 1]) up to rounding, and a
-//! matrix that is not normalized fails it.
+//! Both facts are proven on the stored matrix itself, once, when it is built:
+//! - [`Adjacency::norm_bound`], Schur's test: for a matrix with entries of either sign and
+//!   positive vectors p, q with sum_j |a_ij| q_j <= alpha p_i for every row and
+//!   sum_i |a_ij| p_i <= beta q_j for every column, ||A||_2 <= sqrt(alpha beta) (Cauchy-
+//!   Schwarz: |x^T A y| <= sum |a_ij| |x_i| |y_j| <= (sum |a_ij| x_i^2 q_j / p_i)^1/2
+//!   (sum |a_ij| y_j^2 p_i / q_j)^1/2 <= sqrt(alpha beta) ||x|| ||y||). With p_i = sqrt of
+//!   row i's weight before normalization and q_j = sqrt of column j's, the GCN
+//!   normalization gives alpha = beta = 1 exactly (up to rounding); the shifted one, with
+//!   p = q = sqrt(max(deg, 1)), also 1.
+//! - [`Adjacency::spectrum_bounds`] (symmetric A): with s_i = sqrt(deg_i), S^-1 A S has A's
+//!   eigenvalues (a similarity), and Gershgorin's discs of S^-1 A S are centred at a_ii with
+//!   radii sum_{j != i} |a_ij| s_j / s_i. For both normalizations these rows are those of a
+//!   row-stochastic matrix (D^-1 (Ã + I), or (I + D̃^-1 Ã) / 2), so the bound is [-1, 1]
+//!   (respectively [0, 1]) up to rounding.
+//!
+//! A matrix that is not normalized fails both.
 
 use std::sync::Arc;
 
@@ -29,22 +42,65 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Normalization {
-    /// (D̃ + I)^-1/2 (Ã + I) (D̃ + I)^-1/2: spectrum in (-1, 1] (GCN's).
+    /// (D_in + I)^-1/2 (Ã + I) (D_out + I)^-1/2: ||A||_2 <= 1, and for an undirected graph
+    /// GCN's, spectrum in (-1, 1].
     #[default]
     Gcn,
-    /// (D̃^-1/2 Ã D̃^-1/2 + I) / 2: spectrum in [0, 1] (the paper's).
+    /// (D̃^-1/2 Ã D̃^-1/2 + I) / 2, undirected graphs: spectrum in [0, 1] (the paper's).
     Shifted,
 }
 
-/// A symmetric normalized adjacency matrix, CSR (rows sorted, no duplicates).
+/// What a graph certificate needs of the adjacency (see [`crate::graph`]'s theorems).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AdjacencyCondition {
+    /// ||A||_2 <= 1, A of any graph (discrete time, Theorem 2).
+    NormAtMostOne,
+    /// A = A^T with its spectrum in the interval (continuous time, Theorem 1: [0, 1]).
+    SymmetricSpectrumIn(f64, f64),
+}
+
+impl std::fmt::Display for AdjacencyCondition {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            AdjacencyCondition::NormAtMostOne => write!(f, "||A||_2 <= 1"),
+            AdjacencyCondition::SymmetricSpectrumIn(lo, hi) => {
+                write!(f, "A = A^T with its spectrum in [{lo}, {hi}]")
+            }
+        }
+    }
+}
+
+/// One stored CSR matrix (rows sorted, no duplicates) with an f32 copy of its values.
 #[derive(Debug, Clone)]
-pub struct Adjacency {
+struct Csr {
     matrix: SparseRowMat<u32, f64>,
     values_f32: Vec<f32>,
-    /// s_i = sqrt(weight of row i before normalization): the similarity of the spectral bound.
-    scale: Vec<f64>,
+}
+
+impl Csr {
+    fn from_triplets(nodes: usize, triplets: &[Triplet<u32, u32, f64>]) -> Result<Self> {
+        let matrix = SparseRowMat::try_new_from_triplets(nodes, nodes, triplets)
+            .map_err(|e| Error::LinAlg(format!("building the sparse adjacency: {e:?}")))?;
+        let values_f32 = matrix.val().iter().map(|&v| v as f32).collect();
+        Ok(Csr { matrix, values_f32 })
+    }
+
+    fn parts(&self) -> (&[u32], &[u32], &[f64]) {
+        let s = self.matrix.symbolic();
+        (s.row_ptr(), s.col_idx(), self.matrix.val())
+    }
+}
+
+/// A normalized adjacency matrix, CSR, with its transpose where A != A^T, and the proven
+/// bounds of the module docs.
+#[derive(Debug, Clone)]
+pub struct Adjacency {
+    forward: Csr,
+    /// A^T, stored when A is not symmetric (the adjoint and backward passes use it).
+    transpose: Option<Csr>,
     normalization: Normalization,
-    bounds: (f64, f64),
+    norm_bound: f64,
+    spectrum: Option<(f64, f64)>,
 }
 
 impl Adjacency {
@@ -57,7 +113,7 @@ impl Adjacency {
     /// let a = Adjacency::from_edges(3, &[(0, 1), (1, 2)], Normalization::Gcn)?;
     /// assert_eq!(a.nodes(), 3);
     /// assert_eq!(a.nnz(), 7); // 4 edge entries and 3 self loops
-    /// let (lo, hi) = a.spectrum_bounds();
+    /// let (lo, hi) = a.spectrum_bounds().unwrap();
     /// assert!(lo >= -1.0 - 1e-12 && hi <= 1.0 + 1e-12);
     /// # Ok::<(), contractive_deq::Error>(())
     /// ```
@@ -66,91 +122,130 @@ impl Adjacency {
         edges: &[(u32, u32)],
         normalization: Normalization,
     ) -> Result<Self> {
-        if nodes == 0 {
+        let pairs = check_edges(nodes, edges)?
+            .flat_map(|(u, v)| [(u, v), (v, u)])
+            .collect();
+        Self::build(nodes, pairs, normalization)
+    }
+
+    /// The normalized adjacency of the directed graph on `nodes` nodes where each edge
+    /// (u, v) sends u's state to v (a_vu != 0; messages flow along the edges, as in PyG's
+    /// `edge_index`). Only [`Normalization::Gcn`] applies (its ||A||_2 <= 1 holds for any
+    /// graph); duplicates and self loops are dropped.
+    ///
+    /// ```
+    /// use contractive_deq::graph::{Adjacency, Normalization};
+    /// // A chain 0 -> 1 -> 2: node 2 hears node 1, node 1 hears node 0.
+    /// let a = Adjacency::from_directed_edges(3, &[(0, 1), (1, 2)], Normalization::Gcn)?;
+    /// assert!(!a.is_symmetric() && a.spectrum_bounds().is_none());
+    /// assert!(a.norm_bound() <= 1.0 + 1e-12);
+    /// # Ok::<(), contractive_deq::Error>(())
+    /// ```
+    pub fn from_directed_edges(
+        nodes: usize,
+        edges: &[(u32, u32)],
+        normalization: Normalization,
+    ) -> Result<Self> {
+        if normalization == Normalization::Shifted {
             return Err(Error::Config {
-                field: "nodes",
-                reason: "a graph needs at least one node".into(),
+                field: "normalization",
+                reason: "the shifted normalization (spectrum in [0, 1]) needs an undirected graph; a directed one takes \"gcn\"".into(),
             });
         }
-        if nodes > u32::MAX as usize {
-            return Err(Error::Config {
-                field: "nodes",
-                reason: format!("{nodes} nodes do not fit 32-bit indices"),
-            });
-        }
-        let mut pairs = Vec::with_capacity(2 * edges.len());
-        for &(u, v) in edges {
-            if u as usize >= nodes || v as usize >= nodes {
-                return Err(Error::Config {
-                    field: "edges",
-                    reason: format!("edge ({u}, {v}) names a node outside 0..{nodes}"),
-                });
-            }
-            if u != v {
-                pairs.push((u, v));
-                pairs.push((v, u));
-            }
-        }
+        // Stored as (receiver, sender).
+        let pairs = check_edges(nodes, edges)?.map(|(u, v)| (v, u)).collect();
+        Self::build(nodes, pairs, normalization)
+    }
+
+    /// A from its (receiver, sender) pairs, no self loops.
+    fn build(
+        nodes: usize,
+        mut pairs: Vec<(u32, u32)>,
+        normalization: Normalization,
+    ) -> Result<Self> {
         pairs.sort_unstable();
         pairs.dedup();
-        let mut degree = vec![0f64; nodes];
-        for &(u, _) in &pairs {
-            degree[u as usize] += 1.0;
+        let (mut in_degree, mut out_degree) = (vec![0f64; nodes], vec![0f64; nodes]);
+        for &(i, j) in &pairs {
+            in_degree[i as usize] += 1.0;
+            out_degree[j as usize] += 1.0;
         }
-        // Per normalization: the factor of the edge entries, the per-node inverse square
-        // roots they use, and the similarity s of the spectral bound (module docs).
-        let (factor, inv, scale): (f64, Vec<f64>, Vec<f64>) = match normalization {
+        // Per normalization: a_ij = factor r_i c_j on the edges and the diagonal given, and
+        // the vectors p, q of Schur's test (module docs).
+        let inv_sqrt = |d: &[f64], shift: f64| -> Vec<f64> {
+            d.iter()
+                .map(|&x| {
+                    if x + shift > 0.0 {
+                        1.0 / (x + shift).sqrt()
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        };
+        let (factor, r, c, p, q) = match normalization {
             Normalization::Gcn => (
                 1.0,
-                degree.iter().map(|d| 1.0 / (d + 1.0).sqrt()).collect(),
-                degree.iter().map(|d| (d + 1.0).sqrt()).collect(),
-            ),
-            Normalization::Shifted => (
-                0.5,
-                degree
+                inv_sqrt(&in_degree, 1.0),
+                inv_sqrt(&out_degree, 1.0),
+                in_degree
                     .iter()
-                    .map(|&d| if d > 0.0 { 1.0 / d.sqrt() } else { 0.0 })
-                    .collect(),
-                degree.iter().map(|&d| d.max(1.0).sqrt()).collect(),
+                    .map(|d| (d + 1.0).sqrt())
+                    .collect::<Vec<_>>(),
+                out_degree
+                    .iter()
+                    .map(|d| (d + 1.0).sqrt())
+                    .collect::<Vec<_>>(),
             ),
+            Normalization::Shifted => {
+                let s: Vec<f64> = in_degree.iter().map(|&d| d.max(1.0).sqrt()).collect();
+                let inv = inv_sqrt(&in_degree, 0.0);
+                (0.5, inv.clone(), inv, s.clone(), s)
+            }
         };
         let mut triplets = Vec::with_capacity(pairs.len() + nodes);
-        for &(u, v) in &pairs {
-            triplets.push(Triplet::new(
-                u,
-                v,
-                factor * inv[u as usize] * inv[v as usize],
-            ));
+        for &(i, j) in &pairs {
+            triplets.push(Triplet::new(i, j, factor * r[i as usize] * c[j as usize]));
         }
-        for (i, &x) in inv.iter().enumerate() {
+        for i in 0..nodes {
             let diagonal = match normalization {
-                Normalization::Gcn => x * x, // the self loop of Ã + I
+                Normalization::Gcn => r[i] * c[i], // the self loop of Ã + I
                 Normalization::Shifted => 0.5,
             };
             triplets.push(Triplet::new(i as u32, i as u32, diagonal));
         }
-        let matrix = SparseRowMat::try_new_from_triplets(nodes, nodes, &triplets)
-            .map_err(|e| Error::LinAlg(format!("building the sparse adjacency: {e:?}")))?;
-        let values_f32 = matrix.val().iter().map(|&v| v as f32).collect();
-        let mut adjacency = Adjacency {
-            matrix,
-            values_f32,
-            scale,
-            normalization,
-            bounds: (0.0, 0.0),
+        let forward = Csr::from_triplets(nodes, &triplets)?;
+        let transposed: Vec<_> = triplets
+            .iter()
+            .map(|t| Triplet::new(t.col, t.row, t.val))
+            .collect();
+        let transpose = Csr::from_triplets(nodes, &transposed)?;
+        let symmetric = {
+            let (a, b) = (forward.parts(), transpose.parts());
+            a.0 == b.0 && a.1 == b.1 && a.2 == b.2
         };
-        adjacency.bounds = adjacency.gershgorin();
+        let mut adjacency = Adjacency {
+            forward,
+            transpose: (!symmetric).then_some(transpose),
+            normalization,
+            norm_bound: 0.0,
+            spectrum: None,
+        };
+        adjacency.norm_bound = adjacency.schur_test(&p, &q);
+        if symmetric {
+            adjacency.spectrum = Some(adjacency.gershgorin(&p));
+        }
         Ok(adjacency)
     }
 
     /// Number of nodes.
     pub fn nodes(&self) -> usize {
-        self.matrix.nrows()
+        self.forward.matrix.nrows()
     }
 
-    /// Stored entries (both directions of every edge, and the diagonal).
+    /// Stored entries of A (both directions of every undirected edge, and the diagonal).
     pub fn nnz(&self) -> usize {
-        self.matrix.val().len()
+        self.forward.matrix.val().len()
     }
 
     /// The normalization it was built with.
@@ -158,23 +253,17 @@ impl Adjacency {
         self.normalization
     }
 
-    /// The faer matrix.
+    /// The faer matrix A.
     pub fn matrix(&self) -> &SparseRowMat<u32, f64> {
-        &self.matrix
+        &self.forward.matrix
     }
 
-    /// CSR parts: row pointers, column indices, values.
+    /// CSR parts of A: row pointers, column indices, values.
     pub(crate) fn csr(&self) -> (&[u32], &[u32], &[f64]) {
-        let s = self.matrix.symbolic();
-        (s.row_ptr(), s.col_idx(), self.matrix.val())
+        self.forward.parts()
     }
 
-    /// The f32 copy of the values (for f32 states).
-    pub(crate) fn values_f32(&self) -> &[f32] {
-        &self.values_f32
-    }
-
-    /// A dense row-major copy (small graphs: tests and the Kronecker certificate).
+    /// A dense row-major copy of A (small graphs: tests and the Kronecker certificate).
     pub fn to_dense(&self) -> Vec<f64> {
         let n = self.nodes();
         let (rp, ci, v) = self.csr();
@@ -187,14 +276,68 @@ impl Adjacency {
         a
     }
 
-    /// An interval that provably holds A's spectrum (module docs): Gershgorin's discs of
-    /// S^-1 A S with the stored similarity s, rounded outward by the accumulated rounding
-    /// (computed once, when A is built).
-    pub fn spectrum_bounds(&self) -> (f64, f64) {
-        self.bounds
+    /// Whether A = A^T exactly as stored (always, for an undirected graph).
+    pub fn is_symmetric(&self) -> bool {
+        self.transpose.is_none()
     }
 
-    fn gershgorin(&self) -> (f64, f64) {
+    /// A proven upper bound on ||A||_2 (Schur's test, module docs), rounded outward.
+    pub fn norm_bound(&self) -> f64 {
+        self.norm_bound
+    }
+
+    /// For a symmetric A, an interval that provably holds its spectrum (Gershgorin's discs
+    /// of S^-1 A S, module docs), rounded outward; None for a directed one.
+    pub fn spectrum_bounds(&self) -> Option<(f64, f64)> {
+        self.spectrum
+    }
+
+    /// Checks `condition` on the proven bounds; the error says what is known and needed.
+    pub fn satisfies(&self, condition: AdjacencyCondition) -> std::result::Result<(), String> {
+        let slack = 1e-9;
+        match condition {
+            AdjacencyCondition::NormAtMostOne if self.norm_bound <= 1.0 + slack => Ok(()),
+            AdjacencyCondition::NormAtMostOne => Err(format!(
+                "||A||_2 is only known to be at most {:.6}, and the certificate needs {condition}",
+                self.norm_bound
+            )),
+            AdjacencyCondition::SymmetricSpectrumIn(lo, hi) => match self.spectrum {
+                None => Err(format!(
+                    "A is not symmetric (a directed graph), and the certificate needs {condition}"
+                )),
+                Some((a, b)) if a >= lo - slack && b <= hi + slack => Ok(()),
+                Some((a, b)) => Err(format!(
+                    "A's spectrum is only known to lie in [{a:.6}, {b:.6}], and the certificate needs {condition}"
+                )),
+            },
+        }
+    }
+
+    fn schur_test(&self, p: &[f64], q: &[f64]) -> f64 {
+        let (rp, ci, v) = self.csr();
+        let (mut alpha, mut column, mut count) =
+            (0f64, vec![0f64; self.nodes()], vec![0f64; self.nodes()]);
+        for i in 0..self.nodes() {
+            let mut row = 0.0;
+            let entries = (rp[i + 1] - rp[i]) as f64;
+            for k in rp[i] as usize..rp[i + 1] as usize {
+                let j = ci[k] as usize;
+                row += v[k].abs() * q[j];
+                column[j] += v[k].abs() * p[i];
+                count[j] += 1.0;
+            }
+            alpha = alpha.max(row / p[i] * (1.0 + 4.0 * (entries + 2.0) * f64::EPSILON));
+        }
+        let beta = column
+            .iter()
+            .zip(q)
+            .zip(&count)
+            .map(|((s, qj), k)| s / qj * (1.0 + 4.0 * (k + 2.0) * f64::EPSILON))
+            .fold(0.0, f64::max);
+        (alpha * beta).sqrt() * (1.0 + 2.0 * f64::EPSILON)
+    }
+
+    fn gershgorin(&self, scale: &[f64]) -> (f64, f64) {
         let (rp, ci, v) = self.csr();
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for i in 0..self.nodes() {
@@ -204,7 +347,7 @@ impl Adjacency {
                 if j == i {
                     diag += v[k];
                 } else {
-                    radius += v[k].abs() * self.scale[j] / self.scale[i];
+                    radius += v[k].abs() * scale[j] / scale[i];
                 }
                 count += 1.0;
             }
@@ -215,26 +358,26 @@ impl Adjacency {
         (lo, hi)
     }
 
-    /// Checks that A is exactly symmetric as stored (the certificates assume A = A^T).
-    pub fn is_symmetric(&self) -> bool {
-        let (rp, ci, v) = self.csr();
-        let n = self.nodes();
-        (0..n).all(|i| {
-            (rp[i] as usize..rp[i + 1] as usize).all(|k| {
-                let j = ci[k] as usize;
-                let row = &ci[rp[j] as usize..rp[j + 1] as usize];
-                match row.binary_search(&(i as u32)) {
-                    Ok(p) => v[rp[j] as usize + p] == v[k],
-                    Err(_) => false,
-                }
-            })
-        })
-    }
-
     /// A H for node-major states H [nodes, m] (f32 or f64): the CPU kernel on the CPU,
     /// candle's `index_select` / `index_add` elsewhere (or with [`Backend::TensorOps`]).
-    /// Differentiable in H (A is symmetric: the backward is A times the gradient).
+    /// Differentiable in H (the backward is A^T times the gradient).
     pub fn apply(self: &Arc<Self>, h: &Tensor, backend: Backend) -> Result<Tensor> {
+        self.product(h, backend, false)
+    }
+
+    /// A^T H, as [`Adjacency::apply`] (the same product when A is symmetric).
+    pub fn apply_transpose(self: &Arc<Self>, h: &Tensor, backend: Backend) -> Result<Tensor> {
+        self.product(h, backend, true)
+    }
+
+    fn stored(&self, transposed: bool) -> &Csr {
+        match (&self.transpose, transposed) {
+            (Some(t), true) => t,
+            _ => &self.forward,
+        }
+    }
+
+    fn product(self: &Arc<Self>, h: &Tensor, backend: Backend, transposed: bool) -> Result<Tensor> {
         let (n, _) = h.dims2()?;
         if n != self.nodes() {
             return Err(Error::Shape {
@@ -246,30 +389,62 @@ impl Adjacency {
         if backend.cpu_kernels(h) {
             return Ok(h.contiguous()?.apply_op1_arc(Arc::new(Box::new(Spmm {
                 adjacency: self.clone(),
+                transposed,
             })))?);
         }
-        self.apply_tensor_ops(h)
+        self.product_tensor_ops(h, transposed)
     }
 
-    /// A H from candle's gather and scatter-add (any device): rows of H gathered at the
-    /// column indices, weighted, added into their rows.
-    fn apply_tensor_ops(&self, h: &Tensor) -> Result<Tensor> {
-        let (rp, ci, v) = self.csr();
+    /// A H (or A^T H) from candle's gather and scatter-add (any device): rows of H gathered
+    /// at the column indices, weighted, added into their rows. Differentiable by candle.
+    fn product_tensor_ops(&self, h: &Tensor, transposed: bool) -> Result<Tensor> {
+        let (rp, ci, v) = self.stored(transposed).parts();
         let dev = h.device();
+        let nnz = v.len();
         let rows: Vec<u32> = (0..self.nodes())
             .flat_map(|i| std::iter::repeat_n(i as u32, (rp[i + 1] - rp[i]) as usize))
             .collect();
-        let rows = Tensor::from_vec(rows, self.nnz(), dev)?;
-        let cols = Tensor::from_slice(ci, self.nnz(), dev)?;
-        let vals = Tensor::from_slice(v, (self.nnz(), 1), dev)?.to_dtype(h.dtype())?;
+        let rows = Tensor::from_vec(rows, nnz, dev)?;
+        let cols = Tensor::from_slice(ci, nnz, dev)?;
+        let vals = Tensor::from_slice(v, (nnz, 1), dev)?.to_dtype(h.dtype())?;
         let gathered = h.index_select(&cols, 0)?.broadcast_mul(&vals)?;
         Ok(h.zeros_like()?.index_add(&rows, &gathered, 0)?)
     }
 }
 
-/// The candle op of A H on the CPU ([`crate::cpu::spmm`]).
+/// The edges, checked against `nodes`, without self loops.
+fn check_edges(
+    nodes: usize,
+    edges: &[(u32, u32)],
+) -> Result<impl Iterator<Item = (u32, u32)> + '_> {
+    if nodes == 0 {
+        return Err(Error::Config {
+            field: "nodes",
+            reason: "a graph needs at least one node".into(),
+        });
+    }
+    if nodes > u32::MAX as usize {
+        return Err(Error::Config {
+            field: "nodes",
+            reason: format!("{nodes} nodes do not fit 32-bit indices"),
+        });
+    }
+    if let Some(&(u, v)) = edges
+        .iter()
+        .find(|&&(u, v)| u as usize >= nodes || v as usize >= nodes)
+    {
+        return Err(Error::Config {
+            field: "edges",
+            reason: format!("edge ({u}, {v}) names a node outside 0..{nodes}"),
+        });
+    }
+    Ok(edges.iter().copied().filter(|(u, v)| u != v))
+}
+
+/// The candle op of A H (or A^T H) on the CPU ([`crate::cpu::spmm`]).
 struct Spmm {
     adjacency: Arc<Adjacency>,
+    transposed: bool,
 }
 
 impl CustomOp1 for Spmm {
@@ -279,13 +454,14 @@ impl CustomOp1 for Spmm {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (n, m) = l.shape().dims2()?;
-        let (rp, ci, v) = self.adjacency.csr();
+        let stored = self.adjacency.stored(self.transposed);
+        let (rp, ci, v) = stored.parts();
         let start = l.start_offset();
         let out = match s {
             CpuStorage::F32(h) => CpuStorage::F32(crate::cpu::spmm::spmm(
                 rp,
                 ci,
-                self.adjacency.values_f32(),
+                &stored.values_f32,
                 &h[start..start + n * m],
                 m,
             )),
@@ -307,10 +483,11 @@ impl CustomOp1 for Spmm {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
-        // A is symmetric: d(A H)^T g = A g.
+        // d(A H)^T g = A^T g.
         Ok(Some(grad.contiguous()?.apply_op1_arc(Arc::new(
             Box::new(Spmm {
                 adjacency: self.adjacency.clone(),
+                transposed: !self.transposed,
             }),
         ))?))
     }

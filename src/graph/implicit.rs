@@ -4,11 +4,11 @@
 //! dH = J . (A dH W^T + A H* dW^T + dF), so for a loss with gradient G at H*
 //!
 //! ```text
-//! U = G + A (J . U) W        (the adjoint equation, A = A^T)
+//! U = G + A^T (J . U) W      (the adjoint equation)
 //! dL/dF = J . U,   dL/dW = (J . U)^T (A H*)
 //! ```
 //!
-//! The adjoint map U -> A (J . U) W is the transpose of the forward linearization
+//! The adjoint map U -> A^T (J . U) W is the transpose of the forward linearization
 //! dH -> J . (A dH W^T), so its damped iteration U <- (1 - a) U + a (G + A (J . U) W)
 //! contracts with the forward factor gamma in the dual norm ||U||_{I (x) P^-1} = ||U r^-1||_F
 //! (as in [`crate::solver::certified`]), and stops on the same certified rule. The solver
@@ -66,7 +66,7 @@ impl GraphImplicitGrad {
         let eye = batched_eye(1, m, w.dtype(), w.device())?;
         let r_inv = batched_solve(r, &eye)?.get(0)?;
         let step = |u: &Tensor| -> Result<Tensor> {
-            let f = (g + adjacency.apply(&(&j * u)?, backend)?.matmul(w)?)?;
+            let f = (g + adjacency.apply_transpose(&(&j * u)?, backend)?.matmul(w)?)?;
             if a == 1.0 {
                 Ok(f)
             } else {

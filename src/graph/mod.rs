@@ -1,14 +1,18 @@
 //! Contracting implicit graph networks: the graph FRNN X = Psi(W X A + B U), X [m, nodes],
-//! computed node-major as H = X^T [nodes, m], H = Psi(A H W^T + F), with A a symmetric
-//! normalized adjacency stored sparse ([`Adjacency`]), solved by certified forward
-//! iteration ([`solve`]: one sparse product per step, A (x) W never formed) and
+//! computed node-major as H = X^T [nodes, m], H = Psi(A H W^T + F), with A a normalized
+//! adjacency stored sparse ([`Adjacency`]; undirected or directed), solved by certified
+//! forward iteration ([`solve`]: one sparse product per step, A (x) W never formed) and
 //! differentiated implicitly ([`GraphImplicitGrad`]). The layer is
 //! [`crate::layers::graph::GraphContractiveDeq`]; a node classifier around it is
 //! [`crate::model::graph::GraphClassifier`].
 //!
 //! In vectorized form, vec(X) = the node states stacked, the graph FRNN is an FRNN with the
-//! synaptic matrix A^T (x) W (the paper's eq. cts_graph_implicit_dynamics_vectorized); its
-//! certificates are W's, lifted to I (x) P and I (x) Q by the two theorems below.
+//! synaptic matrix A^T (x) W in the paper's notation (the paper's eq.
+//! cts_graph_implicit_dynamics_vectorized). Row i of our A holds what node i receives,
+//! (A H)_i = sum_j a_ij H_j, so our A is the transpose of the paper's and the stacked map
+//! is A (x) W; the conditions below (symmetry, the spectrum, ||A||_2) do not see the
+//! difference. Its certificates are W's, lifted to I (x) P and I (x) Q by the two theorems
+//! below.
 //!
 //! # Theorem 1 (continuous time; the paper's Theorem "Contraction of Graph FRNN")
 //!
@@ -30,31 +34,39 @@
 //!
 //! # Theorem 2 (discrete time)
 //!
-//! If A = A^T has its spectrum in [-1, 1] and W satisfies fr_disc_mone with factor rho, P > 0
-//! and diagonal Q > 0, then A^T (x) W satisfies fr_disc_mone with factor rho and
-//! (I (x) P, I (x) Q): plain iteration H <- Psi(A H W^T + F) contracts with factor rho in
-//! ||H||_{I (x) P} = ||H r^T||_F.
+//! If ||A||_2 <= 1 (any graph, directed or not) and W satisfies fr_disc_mone with factor
+//! rho, P > 0 and diagonal Q > 0, then A^T (x) W (and A (x) W) satisfies fr_disc_mone with
+//! factor rho and (I (x) P, I (x) Q): plain iteration H <- Psi(A H W^T + F) contracts with
+//! factor rho in ||H||_{I (x) P} = ||H r^T||_F.
 //!
-//! *Proof.* With the mixed-product rule, (A^T (x) W)^T (I (x) Q) = A (x) W^T Q and the lifted
-//! LMI is [[-rho^2 I (x) P, A (x) W^T Q], [A (x) Q W, I (x) (P - 2Q)]] <= 0. With
-//! A = U Lambda U^T, the congruence by diag(U (x) I, U (x) I) replaces A by Lambda, and the
-//! perfect-shuffle permutation splits the matrix into the blocks
-//! M(lambda_i) = [[-rho^2 P, lambda_i W^T Q], [lambda_i Q W, P - 2Q]], one per eigenvalue.
-//! M is affine in lambda; M(1) <= 0 is W's certificate, and M(-1) = T M(1) T with
-//! T = diag(I, -I), so M(-1) <= 0. For lambda in [-1, 1], M(lambda) = (1 + lambda) / 2 M(1)
-//! + (1 - lambda) / 2 M(-1) <= 0. QED.
+//! *Proof.* The lifted LMI is [[-rho^2 I (x) P, (A^T (x) W)^T (I (x) Q)], [(I (x) Q)
+//! (A^T (x) W), I (x) (P - 2Q)]] <= 0. Take u = (u_1, ..., u_n), v = (v_1, ..., v_n) in
+//! node blocks and z = (A^T (x) I) u, so that block i of (A^T (x) W) u is W z_i. The
+//! quadratic form of the LMI matrix is
+//! -rho^2 sum_i u_i^T P u_i + sum_i (2 v_i^T Q W z_i + v_i^T (P - 2Q) v_i). W's own LMI at
+//! (z_i, v_i) bounds each term of the second sum by rho^2 z_i^T P z_i, so the form is at
+//! most rho^2 (z^T (I (x) P) z - u^T (I (x) P) u) = rho^2 u^T ((A A^T - I) (x) P) u <= 0,
+//! since A A^T <= I and P >= 0 (a Kronecker product of a negative and a positive
+//! semidefinite matrix is negative semidefinite). For A^T in place of A, ||A^T||_2 = ||A||_2.
+//! QED.
+//!
+//! For a symmetric A, ||A||_2 <= 1 means its spectrum lies in [-1, 1] (the eigenvector
+//! proof: the congruence by diag(U (x) I, U (x) I) with A = U Lambda U^T splits the lifted
+//! LMI into M(lambda) = [[-rho^2 P, lambda W^T Q], [lambda Q W, P - 2Q]], affine in lambda,
+//! M(1) <= 0 is W's certificate and M(-1) = T M(1) T with T = diag(I, -I)).
 //!
 //! So the usual GCN normalization (spectrum in (-1, 1]) needs no shift in discrete time,
 //! and the discrete-time parameterization ([`crate::parameterization::discrete`]) serves
-//! graphs as it is. Both theorems are checked numerically on the Kronecker form of small
-//! graphs (`tests/graph.rs`, `tests/graph_certificate.rs`), with cases that must fail.
-//! Every adjacency's spectrum interval is proven on the stored matrix
-//! ([`Adjacency::spectrum_bounds`]) and checked by the layer before it solves.
+//! graphs, undirected and directed, as it is. Both theorems are checked numerically on the
+//! Kronecker form of small graphs (`tests/graph.rs`, `tests/graph_certificate.rs`), with
+//! cases that must fail. What each theorem needs of A is proven on the stored matrix
+//! ([`Adjacency::norm_bound`], [`Adjacency::spectrum_bounds`]) and checked by the layer
+//! before it solves ([`AdjacencyCondition`]).
 
 mod adjacency;
 mod implicit;
 mod solve;
 
-pub use adjacency::{Adjacency, Normalization};
+pub use adjacency::{Adjacency, AdjacencyCondition, Normalization};
 pub use implicit::GraphImplicitGrad;
 pub use solve::{solve, GraphEquilibrium, GraphSolverConfig};

@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 use crate::activation::Activation;
 use crate::backend::Backend;
 use crate::error::{Error, Result};
-use crate::graph::{solve, Adjacency, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig};
+use crate::graph::{
+    solve, Adjacency, AdjacencyCondition, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig,
+};
 use crate::layers::deq::{contraction, DeqOutput};
 use crate::parameterization::{
     discrete_synaptic, graph_synaptic, DiscreteFreeVariables, GraphFreeVariables, ParamConfig,
@@ -38,6 +40,12 @@ pub struct GraphDeqConfig {
     pub adjoint: GraphSolverConfig,
     /// Scale of the uniform init of W's matrix free variables.
     pub init_scale: f64,
+    /// Discrete time: W starts at init_gain rho I (plus the uniform init), a fraction of
+    /// the largest gain per hop the certificate allows, so that a signal crosses many hops
+    /// from the first step (long-range tasks); 0 starts W near 0. In [0, 1]. The matrix
+    /// free variables are then offsets from that point (saved with the config, so a
+    /// checkpoint reloads the same W).
+    pub init_gain: f64,
     /// The CPU sparse kernel or candle's tensor ops (a run-time choice, not saved).
     #[serde(skip)]
     pub backend: Backend,
@@ -56,6 +64,7 @@ impl Default for GraphDeqConfig {
             solver: GraphSolverConfig::default(),
             adjoint: GraphSolverConfig::default(),
             init_scale: 0.1,
+            init_gain: 0.0,
             backend: Backend::Auto,
         }
     }
@@ -74,6 +83,17 @@ impl GraphDeqConfig {
             return Err(Error::Config {
                 field: "init_scale",
                 reason: format!("{} must be >= 0", self.init_scale),
+            });
+        }
+        if !(0.0..=1.0).contains(&self.init_gain)
+            || (self.init_gain > 0.0 && self.param.time != TimeDomain::Discrete)
+        {
+            return Err(Error::Config {
+                field: "init_gain",
+                reason: format!(
+                    "{} must be in [0, 1], and above 0 only in discrete time",
+                    self.init_gain
+                ),
             });
         }
         if self.param.time == TimeDomain::Unconstrained {
@@ -95,13 +115,15 @@ impl GraphDeqConfig {
         self.adjoint.validate()
     }
 
-    /// The spectrum interval the certificate needs of A: [-1, 1] in discrete time, [0, 1]
-    /// in continuous time.
-    pub fn spectrum_needed(&self) -> (f64, f64) {
+    /// What the certificate needs of A: ||A||_2 <= 1 in discrete time (any graph), a
+    /// symmetric A with its spectrum in [0, 1] in continuous time.
+    pub fn adjacency_condition(&self) -> AdjacencyCondition {
         match self.param.time {
-            TimeDomain::Discrete => (-1.0, 1.0),
+            TimeDomain::Discrete => AdjacencyCondition::NormAtMostOne,
             // (Unconstrained is refused by `validate`.)
-            TimeDomain::Continuous | TimeDomain::Unconstrained => (0.0, 1.0),
+            TimeDomain::Continuous | TimeDomain::Unconstrained => {
+                AdjacencyCondition::SymmetricSpectrumIn(0.0, 1.0)
+            }
         }
     }
 }
@@ -145,7 +167,15 @@ impl GraphContractiveDeq {
         };
         let mats = names
             .iter()
-            .map(|name| vb.get_with_hints((1, m, m), name, Init::Uniform { lo: -s, up: s }))
+            .map(|name| {
+                // (candle's uniform init refuses an empty interval.)
+                let init = if s > 0.0 {
+                    Init::Uniform { lo: -s, up: s }
+                } else {
+                    Init::Const(0.0)
+                };
+                vb.get_with_hints((1, m, m), name, init)
+            })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(GraphContractiveDeq {
             d: vb.get_with_hints((1, m), "d", Init::Const(0.0))?,
@@ -167,14 +197,32 @@ impl GraphContractiveDeq {
     /// W [1, m, m] with its certificate (r with P = r^T r, q with Q = diag(q^-2)).
     pub fn synaptic(&self) -> Result<Synaptic> {
         match self.cfg.param.time {
-            TimeDomain::Discrete => discrete_synaptic(
-                &DiscreteFreeVariables {
-                    d: self.d.clone(),
-                    k: self.mats[0].clone(),
-                    l: self.mats[1].clone(),
-                },
-                &self.cfg.param,
-            ),
+            TimeDomain::Discrete => {
+                let (k, l) = match self.cfg.init_gain {
+                    0.0 => (self.mats[0].clone(), self.mats[1].clone()),
+                    g => {
+                        // The variables are offsets from the point where W = g rho I: with
+                        // D = I, K = (t - 1) I and L = t I give Lt Kt = 4 t^2 / (1 + 2 t^2)^2 I
+                        // (module docs of the discrete parameterization), which is g / 2 I
+                        // for 2 t^2 = (1 - sqrt(1 - g))^2 / g (t = 1 / sqrt(2): W = rho I).
+                        let t = ((1.0 - (1.0 - g).sqrt()).powi(2) / g / 2.0).sqrt();
+                        let m = self.cfg.m;
+                        let eye = Tensor::eye(m, self.d.dtype(), self.d.device())?.unsqueeze(0)?;
+                        (
+                            (&self.mats[0] + (&eye * (t - 1.0))?)?,
+                            (&self.mats[1] + (&eye * t)?)?,
+                        )
+                    }
+                };
+                discrete_synaptic(
+                    &DiscreteFreeVariables {
+                        d: self.d.clone(),
+                        k,
+                        l,
+                    },
+                    &self.cfg.param,
+                )
+            }
             TimeDomain::Unconstrained => Err(Error::Config {
                 field: "time",
                 reason: "the graph layer needs a certificate".into(),
@@ -191,30 +239,19 @@ impl GraphContractiveDeq {
         }
     }
 
-    /// Checks that `adjacency` is one the certificate admits: symmetric as stored, with its
-    /// proven spectrum interval inside the one the time domain needs.
+    /// Checks that `adjacency` is one the certificate admits
+    /// ([`GraphDeqConfig::adjacency_condition`]), on its proven bounds.
     pub fn check_adjacency(&self, adjacency: &Adjacency) -> Result<()> {
-        let (lo, hi) = adjacency.spectrum_bounds();
-        let (need_lo, need_hi) = self.cfg.spectrum_needed();
-        let slack = 1e-9;
-        if lo < need_lo - slack || hi > need_hi + slack {
-            return Err(Error::Config {
+        adjacency
+            .satisfies(self.cfg.adjacency_condition())
+            .map_err(|reason| Error::Config {
                 field: "normalization",
-                reason: format!(
-                    "the adjacency's spectrum is only known to lie in [{lo:.6}, {hi:.6}], and the {} graph certificate needs [{need_lo}, {need_hi}]{}",
-                    match self.cfg.param.time {
-                        TimeDomain::Discrete => "discrete-time",
-                        TimeDomain::Continuous | TimeDomain::Unconstrained => "continuous-time",
-                    },
-                    if self.cfg.param.time == TimeDomain::Continuous {
-                        " (use normalization = \"shifted\")"
-                    } else {
-                        ""
-                    }
-                ),
-            });
-        }
-        Ok(())
+                reason: if self.cfg.param.time == TimeDomain::Continuous {
+                    format!("{reason} (continuous time: an undirected graph with normalization = \"shifted\")")
+                } else {
+                    reason
+                },
+            })
     }
 
     /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node

@@ -23,8 +23,12 @@ use crate::solver::SolveStats;
 pub struct GraphClassifierConfig {
     /// Node feature size (the data's; filled in from it when 0).
     pub features: usize,
-    /// Hidden sizes of the encoder (empty: f(U) = B U, one linear map).
+    /// Hidden sizes of the encoder (empty: f(U) = B U + b, one linear map).
     pub hidden: Vec<usize>,
+    /// Whether the encoder's linear maps have biases. Without (IGNN's f(U) = B U), a node
+    /// whose features are 0 starts at rest, so that only what reaches it over the graph
+    /// sets its state (the chains benchmark).
+    pub encoder_bias: bool,
     /// Dropout rate on the node features and on the equilibrium before the readout.
     pub dropout: f32,
     /// Number of classes (the data's; filled in from it when 0).
@@ -41,6 +45,7 @@ impl Default for GraphClassifierConfig {
         GraphClassifierConfig {
             features: 0,
             hidden: vec![],
+            encoder_bias: true,
             dropout: 0.5,
             classes: 0,
             deq: GraphDeqConfig::default(),
@@ -119,11 +124,12 @@ impl GraphClassifier {
             .chain(std::iter::once(&cfg.deq.m))
             .enumerate()
         {
-            encoder.push(candle_nn::linear(
-                fan_in,
-                h,
-                vb.pp("encoder").pp(i.to_string()),
-            )?);
+            let vb = vb.pp("encoder").pp(i.to_string());
+            encoder.push(if cfg.encoder_bias {
+                candle_nn::linear(fan_in, h, vb)?
+            } else {
+                candle_nn::linear_no_bias(fan_in, h, vb)?
+            });
             fan_in = h;
         }
         let mut deq_cfg = cfg.deq.clone();

@@ -101,11 +101,51 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
         "a spectrum outside [0, 1] passed certify"
     );
     assert!(
-        String::from_utf8_lossy(&o.stdout).contains("outside the [0, 1] the certificate needs"),
+        String::from_utf8_lossy(&o.stdout)
+            .contains("the certificate needs A = A^T with its spectrum in [0, 1]"),
         "{}",
         String::from_utf8_lossy(&o.stdout)
     );
     assert!(stderr(&o).contains("does not hold"), "{}", stderr(&o));
+
+    // Directed chains (IGNN's): the discrete-time certificate needs only ||A||_2 <= 1, and
+    // certify says which it checked; continuous time refuses a directed graph.
+    let directed = dir.path().join("directed");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&directed),
+        "--epochs",
+        "3",
+        "--set",
+        "data.directed=true",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cdeq(&["certify", "--checkpoint", s(&directed)]);
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{text}{}", stderr(&o));
+    assert!(
+        text.contains("directed, ||A||_2 proven <= 1.0000")
+            && text.contains("needed: ||A||_2 <= 1"),
+        "{text}"
+    );
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&dir.path().join("directed-cts")),
+        "--set",
+        "data.directed=true",
+        "--set",
+        "model.deq.param.time=\"continuous\"",
+        "--set",
+        "model.deq.param.c=0.1",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not symmetric"), "{}", stderr(&o));
 
     let o = cdeq(&["bench", "--config", s(&quick()), "--runs", "1", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -187,6 +227,18 @@ fn graph_configs_are_checked_and_errors_named() {
     ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--data-dir"), "{}", stderr(&o));
+    // Planetoid graphs are undirected.
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&root().join("train/configs/cora.toml")),
+        "--out",
+        s(&dir.path().join("r5")),
+        "--set",
+        "data.directed=true",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("data.directed"), "{}", stderr(&o));
 }
 
 #[test]

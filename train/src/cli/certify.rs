@@ -276,16 +276,13 @@ fn graph(a: CertifyArgs, device: &Device) -> Result<Report> {
     let _ = writeln!(t, "P min eigenvalue   {:.3e}", r.p_min_eigenvalue);
     let _ = writeln!(
         t,
-        "adjacency          {}, spectrum proven in [{:.6}, {:.6}], needed [{}, {}]",
-        if r.symmetric {
-            "symmetric"
-        } else {
-            "NOT symmetric"
-        },
-        r.spectrum.0,
-        r.spectrum.1,
-        r.spectrum_needed.0,
-        r.spectrum_needed.1
+        "adjacency          {}, ||A||_2 proven <= {:.6}{}; needed: {}",
+        if r.symmetric { "symmetric" } else { "directed" },
+        r.norm_bound,
+        r.spectrum.map_or(String::new(), |(lo, hi)| format!(
+            ", spectrum proven in [{lo:.6}, {hi:.6}]"
+        )),
+        r.adjacency_needed
     );
     let _ = writeln!(
         t,

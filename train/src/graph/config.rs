@@ -38,13 +38,19 @@ pub struct GraphDataConfig {
     /// The Planetoid graph's name (cora, citeseer, pubmed).
     #[serde(default)]
     pub name: Option<String>,
-    /// The adjacency's normalization: "gcn" (spectrum in (-1, 1]; discrete-time models) or
-    /// "shifted" (the paper's, spectrum in [0, 1]; needed by continuous-time models).
+    /// The adjacency's normalization: "gcn" (||A||_2 <= 1; discrete-time models) or
+    /// "shifted" (the paper's, spectrum in [0, 1]; undirected graphs, needed by
+    /// continuous-time models).
     #[serde(default)]
     pub normalization: Normalization,
     /// Divide each node's features by their sum (Kipf & Welling's preprocessing).
     #[serde(default)]
     pub row_normalize: bool,
+    /// Chains and folder graphs: directed edges (chains: from each node to the next, IGNN's,
+    /// the default; folders: each listed edge from its first node to its second; off by
+    /// default). Directed graphs need the discrete-time certificate and "gcn".
+    #[serde(default)]
+    pub directed: Option<bool>,
     /// Chains: nodes per chain.
     #[serde(default)]
     pub length: Option<usize>,
@@ -169,6 +175,14 @@ impl GraphTrainConfig {
                 }
             }
             _ => {}
+        }
+        if d.directed == Some(true)
+            && matches!(d.dataset, GraphDataset::Planetoid | GraphDataset::Random)
+        {
+            bail!(
+                "invalid value for `data.directed`: {:?} graphs are undirected (directed edges: chains or folder)",
+                d.dataset
+            );
         }
         // The model's sizes may still be 0 (filled from the data); check the rest.
         let mut m = self.model.clone();

@@ -71,6 +71,7 @@ pub fn load_data(
         GraphDataset::Chains => chains(&ChainsConfig {
             length: d.length.unwrap_or(10),
             seed: cfg.seed,
+            directed: d.directed.unwrap_or(true),
             ..Default::default()
         })?,
         GraphDataset::Random => random(
@@ -80,7 +81,7 @@ pub fn load_data(
             d.classes.unwrap_or(0),
             cfg.seed,
         )?,
-        GraphDataset::Folder => load_folder(need_dir()?)?,
+        GraphDataset::Folder => load_folder(need_dir()?, d.directed.unwrap_or(false))?,
     };
     if graph.train.is_empty() || graph.test.is_empty() {
         bail!(
@@ -90,7 +91,11 @@ pub fn load_data(
         );
     }
     let n = graph.nodes();
-    let adjacency = Arc::new(Adjacency::from_edges(n, &graph.edges, d.normalization)?);
+    let adjacency = Arc::new(if graph.directed {
+        Adjacency::from_directed_edges(n, &graph.edges, d.normalization)?
+    } else {
+        Adjacency::from_edges(n, &graph.edges, d.normalization)?
+    });
     let mut feats = graph.features.clone();
     if d.row_normalize {
         for row in feats.chunks_mut(graph.num_features) {

@@ -223,12 +223,14 @@ pub struct GraphCertificate {
     pub graph_condition: Option<f64>,
     /// Smallest eigenvalue of P.
     pub p_min_eigenvalue: f64,
-    /// The adjacency is symmetric as stored.
+    /// The adjacency is symmetric as stored (an undirected graph).
     pub symmetric: bool,
-    /// The proven interval of A's spectrum, and the one the certificate needs.
-    pub spectrum: (f64, f64),
-    /// The interval the theorem needs.
-    pub spectrum_needed: (f64, f64),
+    /// The proven bound on ||A||_2.
+    pub norm_bound: f64,
+    /// The proven interval of A's spectrum (symmetric A only).
+    pub spectrum: Option<(f64, f64)>,
+    /// What the certificate needs of A, in words.
+    pub adjacency_needed: String,
     /// The contraction factor (discrete) or the certified factor of the damped step.
     pub factor: f64,
     /// The step of the certified iteration.
@@ -247,7 +249,8 @@ pub struct GraphCertificate {
 }
 
 /// Checks a graph checkpoint's certificate in f64: the LMI of W with the parameterization's
-/// P and Q, the graph condition (continuous time), P > 0, A's symmetry and proven spectrum,
+/// P and Q, the graph condition (continuous time), P > 0, what the certificate needs of A
+/// (its proven norm bound, or its symmetry and proven spectrum),
 /// and solves the equilibrium with its certified bound.
 pub fn certify(
     path: &std::path::Path,
@@ -306,10 +309,9 @@ pub fn certify(
         }
         TimeDomain::Discrete => None,
     };
-    let spectrum = data.adjacency.spectrum_bounds();
-    let needed = deq.config().spectrum_needed();
-    let symmetric = data.adjacency.is_symmetric();
-    let graph_ok = symmetric && spectrum.0 >= needed.0 - 1e-9 && spectrum.1 <= needed.1 + 1e-9;
+    let condition = deq.config().adjacency_condition();
+    let adjacency_check = data.adjacency.satisfies(condition);
+    let graph_ok = adjacency_check.is_ok();
     let c = contractive_deq::layers::deq::contraction(&syn, &param)?;
     // The iteration is only certified on an adjacency the theorem covers: solve there.
     let solve = if graph_ok {
@@ -334,14 +336,8 @@ pub fn certify(
             "P is not positive definite (smallest eigenvalue {p_min:.3e})"
         ));
     }
-    if !symmetric {
-        failures.push("the adjacency is not symmetric".into());
-    }
-    if !(spectrum.0 >= needed.0 - 1e-9 && spectrum.1 <= needed.1 + 1e-9) {
-        failures.push(format!(
-            "A's spectrum is only known to lie in [{:.6}, {:.6}], outside the [{}, {}] the certificate needs",
-            spectrum.0, spectrum.1, needed.0, needed.1
-        ));
+    if let Err(reason) = adjacency_check {
+        failures.push(reason);
     }
     if let Some(s) = solve.as_ref().filter(|s| s.converged_fraction() < 1.0) {
         failures.push(format!(
@@ -355,9 +351,10 @@ pub fn certify(
         lmi_relative: report.relative(),
         graph_condition,
         p_min_eigenvalue: p_min,
-        symmetric,
-        spectrum,
-        spectrum_needed: needed,
+        symmetric: data.adjacency.is_symmetric(),
+        norm_bound: data.adjacency.norm_bound(),
+        spectrum: data.adjacency.spectrum_bounds(),
+        adjacency_needed: condition.to_string(),
         factor: c.factor[0],
         step: c.step[0],
         error_bound: solve.as_ref().map_or(f64::NAN, |s| s.error_bound[0]),
