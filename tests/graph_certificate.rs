@@ -88,21 +88,41 @@ fn holds(rho: f64, w: &[f64], p: &[f64], q: &[f64], tol: f64) -> bool {
     .certified(tol)
 }
 
-#[test]
-fn the_graph_map_keeps_the_discrete_certificate_for_a_spectrum_in_minus_one_one() {
-    let (b, n, k, rho) = (12, 4, 6, 0.9);
-    let mut r = rng(3);
+/// b random W of size n from the discrete-time parameterization (factor rho), with their
+/// certificates.
+fn discrete_certified(
+    r: &mut rand_chacha::ChaCha8Rng,
+    b: usize,
+    n: usize,
+    rho: f64,
+) -> contractive_deq::parameterization::Synaptic {
     let free = DiscreteFreeVariables {
-        d: randn(&mut r, &[b, n], 1.0),
-        k: randn(&mut r, &[b, n, n], 2.0),
-        l: randn(&mut r, &[b, n, n], 2.0),
+        d: randn(r, &[b, n], 1.0),
+        k: randn(r, &[b, n, n], 2.0),
+        l: randn(r, &[b, n, n], 2.0),
     };
     let cfg = ParamConfig {
         time: TimeDomain::Discrete,
         rho,
         ..Default::default()
     };
-    let syn = discrete_synaptic(&free, &cfg).unwrap();
+    discrete_synaptic(&free, &cfg).unwrap()
+}
+
+/// The lifted certificate fails for some multiple s > 1 of A (scaling A by s scales the
+/// blocks of the lifted map by s): the check is not vacuous past norm 1.
+fn breaks_when_scaled(rho: f64, a: &[f64], k: usize, w: &[f64], p: &[f64], q: &[f64]) -> bool {
+    [1.3, 2.0, 4.0, 8.0, 16.0].iter().any(|&sc| {
+        let past: Vec<f64> = a.iter().map(|v| sc * v).collect();
+        let (wk, pk, qk) = kronecker(&past, k, w, p, q);
+        !holds(rho, &wk, &pk, &qk, 1e-9)
+    })
+}
+
+#[test]
+fn the_graph_map_keeps_the_discrete_certificate_for_a_spectrum_in_minus_one_one() {
+    let (b, n, k, rho) = (12, 4, 6, 0.9);
+    let syn = discrete_certified(&mut rng(3), b, n, rho);
     let (mut failed_past_one, mut checked) = (0, 0);
     for i in 0..b {
         let (w, p, q) = certificate_matrices(&syn, i).unwrap();
@@ -121,12 +141,7 @@ fn the_graph_map_keeps_the_discrete_certificate_for_a_spectrum_in_minus_one_one(
             }
             // Past 1 the check is not vacuous: scaling the graph by s makes the eigenvalue-1
             // block s W, and some s > 1 breaks the certificate of every sample.
-            let breaks = [1.3, 2.0, 4.0, 8.0, 16.0].iter().any(|&sc| {
-                let past: Vec<f64> = gcn.iter().map(|v| sc * v).collect();
-                let (wk, pk, qk) = kronecker(&past, k, &w, &p, &q);
-                !holds(rho, &wk, &pk, &qk, 1e-9)
-            });
-            if breaks {
+            if breaks_when_scaled(rho, &gcn, k, &w, &p, &q) {
                 failed_past_one += 1;
             }
         }
@@ -273,17 +288,7 @@ fn spectral_norm(a: &[f64], k: usize) -> f64 {
 fn the_graph_map_keeps_the_discrete_certificate_for_any_a_of_norm_at_most_one() {
     let (b, n, k, rho) = (10, 4, 6, 0.9);
     let mut r = rng(5);
-    let free = DiscreteFreeVariables {
-        d: randn(&mut r, &[b, n], 1.0),
-        k: randn(&mut r, &[b, n, n], 2.0),
-        l: randn(&mut r, &[b, n, n], 2.0),
-    };
-    let cfg = ParamConfig {
-        time: TimeDomain::Discrete,
-        rho,
-        ..Default::default()
-    };
-    let syn = discrete_synaptic(&free, &cfg).unwrap();
+    let syn = discrete_certified(&mut r, b, n, rho);
     let (mut checked, mut failed_past_one, mut nonsymmetric) = (0, 0, 0);
     for i in 0..b {
         let (w, p, q) = certificate_matrices(&syn, i).unwrap();
@@ -318,12 +323,7 @@ fn the_graph_map_keeps_the_discrete_certificate_for_any_a_of_norm_at_most_one() 
                 checked += 1;
             }
             // Past norm 1 the check is not vacuous.
-            let breaks = [1.3, 2.0, 4.0, 8.0, 16.0].iter().any(|&sc| {
-                let past: Vec<f64> = signed.iter().map(|v| sc * v).collect();
-                let (wk, pk, qk) = kronecker(&past, k, &w, &p, &q);
-                !holds(rho, &wk, &pk, &qk, 1e-9)
-            });
-            if breaks {
+            if breaks_when_scaled(rho, &signed, k, &w, &p, &q) {
                 failed_past_one += 1;
             }
         }
