@@ -89,6 +89,21 @@ impl Csr {
         let s = self.matrix.symbolic();
         (s.row_ptr(), s.col_idx(), self.matrix.val())
     }
+
+    /// Whether a_ji == a_ij for every stored entry (rows are sorted: a binary search each).
+    fn is_symmetric(&self) -> bool {
+        let (rp, ci, v) = self.parts();
+        (0..rp.len() - 1).all(|i| {
+            (rp[i] as usize..rp[i + 1] as usize).all(|k| {
+                let j = ci[k] as usize;
+                let row = &ci[rp[j] as usize..rp[j + 1] as usize];
+                match row.binary_search(&(i as u32)) {
+                    Ok(p) => v[rp[j] as usize + p] == v[k],
+                    Err(_) => false,
+                }
+            })
+        })
+    }
 }
 
 /// A normalized adjacency matrix, CSR, with its transpose where A != A^T, and the proven
@@ -215,18 +230,20 @@ impl Adjacency {
             triplets.push(Triplet::new(i as u32, i as u32, diagonal));
         }
         let forward = Csr::from_triplets(nodes, &triplets)?;
-        let transposed: Vec<_> = triplets
-            .iter()
-            .map(|t| Triplet::new(t.col, t.row, t.val))
-            .collect();
-        let transpose = Csr::from_triplets(nodes, &transposed)?;
-        let symmetric = {
-            let (a, b) = (forward.parts(), transpose.parts());
-            a.0 == b.0 && a.1 == b.1 && a.2 == b.2
+        // A^T is stored only when it differs from A (checked on the stored values).
+        let symmetric = forward.is_symmetric();
+        let transpose = if symmetric {
+            None
+        } else {
+            let transposed: Vec<_> = triplets
+                .iter()
+                .map(|t| Triplet::new(t.col, t.row, t.val))
+                .collect();
+            Some(Csr::from_triplets(nodes, &transposed)?)
         };
         let mut adjacency = Adjacency {
             forward,
-            transpose: (!symmetric).then_some(transpose),
+            transpose,
             normalization,
             norm_bound: 0.0,
             spectrum: None,
