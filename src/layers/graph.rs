@@ -31,8 +31,9 @@ pub struct GraphDeqConfig {
     pub m: usize,
     /// The MONE activation.
     pub activation: Activation,
-    /// The parameterization: `time = "discrete"` (factor rho; any symmetric A with spectrum
-    /// in [-1, 1]) or `"continuous"` (rate c; spectrum in [0, 1], the shifted normalization).
+    /// The parameterization: `time = "discrete"` (factor rho; any A with ||A||_2 <= 1,
+    /// directed graphs included) or `"continuous"` (rate c; a symmetric A with spectrum in
+    /// [0, 1], the shifted normalization).
     pub param: ParamConfig,
     /// The certified forward iteration.
     pub solver: GraphSolverConfig,
@@ -198,21 +199,21 @@ impl GraphContractiveDeq {
     pub fn synaptic(&self) -> Result<Synaptic> {
         match self.cfg.param.time {
             TimeDomain::Discrete => {
-                let (k, l) = match self.cfg.init_gain {
-                    0.0 => (self.mats[0].clone(), self.mats[1].clone()),
-                    g => {
-                        // The variables are offsets from the point where W = g rho I: with
-                        // D = I, K = (t - 1) I and L = t I give Lt Kt = 4 t^2 / (1 + 2 t^2)^2 I
-                        // (module docs of the discrete parameterization), which is g / 2 I
-                        // for 2 t^2 = (1 - sqrt(1 - g))^2 / g (t = 1 / sqrt(2): W = rho I).
-                        let t = ((1.0 - (1.0 - g).sqrt()).powi(2) / g / 2.0).sqrt();
-                        let m = self.cfg.m;
-                        let eye = Tensor::eye(m, self.d.dtype(), self.d.device())?.unsqueeze(0)?;
-                        (
-                            (&self.mats[0] + (&eye * (t - 1.0))?)?,
-                            (&self.mats[1] + (&eye * t)?)?,
-                        )
-                    }
+                let g = self.cfg.init_gain;
+                let (k, l) = if g == 0.0 {
+                    (self.mats[0].clone(), self.mats[1].clone())
+                } else {
+                    // The variables are offsets from the point where W = g rho I: with D = I,
+                    // K = (t - 1) I and L = t I give Lt Kt = 4 t^2 / (1 + 2 t^2)^2 I (module
+                    // docs of the discrete parameterization), which is g / 2 I for
+                    // 2 t^2 = (1 - sqrt(1 - g))^2 / g (t = 1 / sqrt(2): W = rho I).
+                    let t = ((1.0 - (1.0 - g).sqrt()).powi(2) / g / 2.0).sqrt();
+                    let eye =
+                        Tensor::eye(self.cfg.m, self.d.dtype(), self.d.device())?.unsqueeze(0)?;
+                    (
+                        (&self.mats[0] + (&eye * (t - 1.0))?)?,
+                        (&self.mats[1] + (&eye * t)?)?,
+                    )
                 };
                 discrete_synaptic(
                     &DiscreteFreeVariables {
