@@ -185,11 +185,14 @@ impl Adjacency {
             in_degree[i as usize] += 1.0;
             out_degree[j as usize] += 1.0;
         }
-        // Per normalization: a_ij = factor r_i c_j on the edges and the diagonal given, and
-        // the vectors p, q of Schur's test (module docs).
-        let inv_sqrt = |d: &[f64], shift: f64| -> Vec<f64> {
-            d.iter()
-                .map(|&x| {
+        // a_ij = factor r_i c_j on the edges; for an undirected graph c = r (not stored).
+        let (factor, shift) = match normalization {
+            Normalization::Gcn => (1.0, 1.0),
+            Normalization::Shifted => (0.5, 0.0),
+        };
+        let inv_sqrt = |d: Vec<f64>| -> Vec<f64> {
+            d.into_iter()
+                .map(|x| {
                     if x + shift > 0.0 {
                         1.0 / (x + shift).sqrt()
                     } else {
@@ -198,30 +201,15 @@ impl Adjacency {
                 })
                 .collect()
         };
-        let (factor, r, c, p, q) = match normalization {
-            Normalization::Gcn => (
-                1.0,
-                inv_sqrt(&in_degree, 1.0),
-                inv_sqrt(&out_degree, 1.0),
-                in_degree
-                    .iter()
-                    .map(|d| (d + 1.0).sqrt())
-                    .collect::<Vec<_>>(),
-                out_degree
-                    .iter()
-                    .map(|d| (d + 1.0).sqrt())
-                    .collect::<Vec<_>>(),
-            ),
-            Normalization::Shifted => {
-                let s: Vec<f64> = in_degree.iter().map(|&d| d.max(1.0).sqrt()).collect();
-                let inv = inv_sqrt(&in_degree, 0.0);
-                (0.5, inv.clone(), inv, s.clone(), s)
-            }
-        };
+        let same_degrees = in_degree == out_degree;
+        let r = inv_sqrt(in_degree);
+        let c_own = (!same_degrees).then(|| inv_sqrt(out_degree));
+        let c = c_own.as_deref().unwrap_or(&r);
         let mut triplets = Vec::with_capacity(pairs.len() + nodes);
         for &(i, j) in &pairs {
             triplets.push(Triplet::new(i, j, factor * r[i as usize] * c[j as usize]));
         }
+        drop(pairs);
         for i in 0..nodes {
             let diagonal = match normalization {
                 Normalization::Gcn => r[i] * c[i], // the self loop of Ã + I
@@ -241,6 +229,7 @@ impl Adjacency {
                 .collect();
             Some(Csr::from_triplets(nodes, &transposed)?)
         };
+        drop(triplets);
         let mut adjacency = Adjacency {
             forward,
             transpose,
@@ -248,9 +237,9 @@ impl Adjacency {
             norm_bound: 0.0,
             spectrum: None,
         };
-        adjacency.norm_bound = adjacency.schur_test(&p, &q);
+        adjacency.norm_bound = adjacency.schur_test(&r, c, symmetric);
         if symmetric {
-            adjacency.spectrum = Some(adjacency.gershgorin(&p));
+            adjacency.spectrum = Some(adjacency.gershgorin(&r));
         }
         Ok(adjacency)
     }
@@ -330,31 +319,46 @@ impl Adjacency {
         }
     }
 
-    fn schur_test(&self, p: &[f64], q: &[f64]) -> f64 {
+    /// Schur's test (module docs) with p_i = 1 / r_i and q_j = 1 / c_j, the square roots of
+    /// the row and column weights before normalization (1 for an isolated node of the
+    /// shifted normalization, r = 0 there). For a symmetric A, r = c and the column test is
+    /// the row test.
+    fn schur_test(&self, r: &[f64], c: &[f64], symmetric: bool) -> f64 {
+        let weight = |x: f64| if x > 0.0 { 1.0 / x } else { 1.0 };
         let (rp, ci, v) = self.csr();
-        let (mut alpha, mut column, mut count) =
-            (0f64, vec![0f64; self.nodes()], vec![0f64; self.nodes()]);
-        for i in 0..self.nodes() {
+        let n = self.nodes();
+        let rounding = |entries: f64| 1.0 + 4.0 * (entries + 2.0) * f64::EPSILON;
+        let mut alpha = 0f64;
+        let (mut column, mut count) = if symmetric {
+            (Vec::new(), Vec::new())
+        } else {
+            (vec![0f64; n], vec![0f64; n])
+        };
+        for i in 0..n {
             let mut row = 0.0;
-            let entries = (rp[i + 1] - rp[i]) as f64;
             for k in rp[i] as usize..rp[i + 1] as usize {
                 let j = ci[k] as usize;
-                row += v[k].abs() * q[j];
-                column[j] += v[k].abs() * p[i];
-                count[j] += 1.0;
+                row += v[k].abs() * weight(c[j]);
+                if !symmetric {
+                    column[j] += v[k].abs() * weight(r[i]);
+                    count[j] += 1.0;
+                }
             }
-            alpha = alpha.max(row / p[i] * (1.0 + 4.0 * (entries + 2.0) * f64::EPSILON));
+            alpha = alpha.max(row / weight(r[i]) * rounding((rp[i + 1] - rp[i]) as f64));
         }
-        let beta = column
-            .iter()
-            .zip(q)
-            .zip(&count)
-            .map(|((s, qj), k)| s / qj * (1.0 + 4.0 * (k + 2.0) * f64::EPSILON))
-            .fold(0.0, f64::max);
+        let beta = if symmetric {
+            alpha
+        } else {
+            (0..n)
+                .map(|j| column[j] / weight(c[j]) * rounding(count[j]))
+                .fold(0.0, f64::max)
+        };
         (alpha * beta).sqrt() * (1.0 + 2.0 * f64::EPSILON)
     }
 
-    fn gershgorin(&self, scale: &[f64]) -> (f64, f64) {
+    /// Gershgorin's discs of S^-1 A S with s_i = 1 / r_i (module docs; symmetric A).
+    fn gershgorin(&self, r: &[f64]) -> (f64, f64) {
+        let weight = |x: f64| if x > 0.0 { 1.0 / x } else { 1.0 };
         let (rp, ci, v) = self.csr();
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for i in 0..self.nodes() {
@@ -364,7 +368,7 @@ impl Adjacency {
                 if j == i {
                     diag += v[k];
                 } else {
-                    radius += v[k].abs() * scale[j] / scale[i];
+                    radius += v[k].abs() * weight(r[j]) / weight(r[i]);
                 }
                 count += 1.0;
             }
