@@ -202,3 +202,56 @@ impl GraphClassifier {
         })
     }
 }
+
+/// Re-initializes every variable of a [`GraphClassifier`]'s `varmap` from `seed`, with the
+/// distributions candle's constructors draw from, so that a run is reproducible (candle's
+/// CPU RNG cannot be seeded): linear weights normal with standard deviation
+/// sqrt(2 / fan_in) (candle's Kaiming default), biases uniform in +-1/sqrt(fan_in), the
+/// graph layer's "d" 0 and its matrix free variables uniform in +-`init_scale`. Variables
+/// are visited in name order.
+pub fn seeded_init(
+    varmap: &candle_nn::VarMap,
+    seed: u64,
+    cfg: &GraphClassifierConfig,
+) -> Result<()> {
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let n: usize = dims.iter().product();
+        let leaf = name.rsplit('.').next().unwrap_or("");
+        let fan_in = |weight: &str| -> f64 {
+            data.get(weight)
+                .map_or(1, |w| w.dims()[1..].iter().product::<usize>())
+                .max(1) as f64
+        };
+        let values: Vec<f64> = if name.starts_with("deq.") {
+            let s = cfg.deq.init_scale;
+            if leaf == "d" || s == 0.0 {
+                vec![0.0; n]
+            } else {
+                (0..n).map(|_| rng.random_range(-s..=s)).collect()
+            }
+        } else if leaf == "weight" {
+            let normal = Normal::new(0.0, (2.0 / fan_in(name)).sqrt())
+                .map_err(|e| Error::LinAlg(format!("initializing {name}: {e}")))?;
+            (0..n).map(|_| normal.sample(&mut rng)).collect()
+        } else {
+            let bound = 1.0 / fan_in(&format!("{}weight", &name[..name.len() - leaf.len()])).sqrt();
+            (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
+        };
+        let t = Tensor::from_vec(values, dims, &candle_core::Device::Cpu)?
+            .to_dtype(var.dtype())?
+            .to_device(var.device())?;
+        var.set(&t)?;
+    }
+    Ok(())
+}

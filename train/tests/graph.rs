@@ -155,6 +155,38 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
 }
 
 #[test]
+fn a_graph_run_is_reproduced_by_its_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let losses = |name: &str, seed: &str| -> Vec<f64> {
+        let out = dir.path().join(name);
+        let o = cdeq(&[
+            "train",
+            "--config",
+            s(&quick()),
+            "--out",
+            s(&out),
+            "--epochs",
+            "4",
+            "--seed",
+            seed,
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::read_to_string(out.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v["train_loss"].as_f64().unwrap()
+            })
+            .collect()
+    };
+    let a = losses("a", "3");
+    assert_eq!(a.len(), 4);
+    assert_eq!(a, losses("b", "3"), "the same seed gave another run");
+    assert_ne!(a, losses("c", "4"), "another seed gave the same run");
+}
+
+#[test]
 fn graph_configs_are_checked_and_errors_named() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");

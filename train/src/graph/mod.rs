@@ -235,7 +235,7 @@ pub struct LoadedGraph {
     pub state: crate::checkpoint::RunState,
 }
 
-/// Builds the model of `cfg` (sizes filled in) in `dtype`.
+/// Builds the model of `cfg` (sizes filled in) in `dtype`, initialized from `cfg.seed`.
 pub fn build(
     cfg: &GraphTrainConfig,
     device: &Device,
@@ -244,6 +244,7 @@ pub fn build(
     let varmap = candle_nn::VarMap::new();
     let vb = candle_nn::VarBuilder::from_varmap(&varmap, dtype, device);
     let model = GraphClassifier::new(cfg.model.clone(), vb)?;
+    contractive_deq::model::graph::seeded_init(&varmap, cfg.seed, &cfg.model)?;
     Ok((varmap, model))
 }
 
