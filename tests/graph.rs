@@ -591,31 +591,28 @@ fn the_layer_refuses_an_adjacency_its_certificate_does_not_cover() {
 }
 
 #[test]
-fn init_gain_starts_w_at_that_fraction_of_rho_times_the_identity() {
-    for gain in [1.0, 0.9, 0.5] {
-        let vm = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
-        let cfg = GraphDeqConfig {
-            m: 4,
-            param: discrete_param(),
-            init_scale: 0.0,
-            init_gain: gain,
-            ..Default::default()
-        };
-        let deq = GraphContractiveDeq::new(cfg, vb).unwrap();
-        let w = deq.synaptic().unwrap().w.get(0).unwrap();
-        let want = (Tensor::eye(4, DType::F64, &Device::Cpu).unwrap() * (gain * 0.8)).unwrap();
-        assert!(max_abs_diff(&w, &want) < 1e-12, "gain {gain}: {w}");
-    }
-    for bad in [-0.1, 1.5] {
-        let vm = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
-        let cfg = GraphDeqConfig {
-            param: discrete_param(),
-            init_gain: bad,
-            ..Default::default()
-        };
-        let e = GraphContractiveDeq::new(cfg, vb).unwrap_err();
-        assert!(e.to_string().contains("init_gain"), "{e}");
-    }
+fn a_zero_init_scale_starts_w_at_zero() {
+    // K = L = 0 is the point where the discrete-time parameterization gives W = 0.
+    let vm = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+    let cfg = GraphDeqConfig {
+        m: 4,
+        param: discrete_param(),
+        init_scale: 0.0,
+        ..Default::default()
+    };
+    let w = GraphContractiveDeq::new(cfg, vb)
+        .unwrap()
+        .synaptic()
+        .unwrap()
+        .w;
+    assert_eq!(
+        w.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap(),
+        0.0
+    );
 }

@@ -41,12 +41,6 @@ pub struct GraphDeqConfig {
     pub adjoint: GraphSolverConfig,
     /// Scale of the uniform init of W's matrix free variables.
     pub init_scale: f64,
-    /// Discrete time: W starts at init_gain rho I (plus the uniform init), a fraction of
-    /// the largest gain per hop the certificate allows, so that a signal crosses many hops
-    /// from the first step (long-range tasks); 0 starts W near 0. In [0, 1]. The matrix
-    /// free variables are then offsets from that point (saved with the config, so a
-    /// checkpoint reloads the same W).
-    pub init_gain: f64,
     /// The CPU sparse kernel or candle's tensor ops (a run-time choice, not saved).
     #[serde(skip)]
     pub backend: Backend,
@@ -65,7 +59,6 @@ impl Default for GraphDeqConfig {
             solver: GraphSolverConfig::default(),
             adjoint: GraphSolverConfig::default(),
             init_scale: 0.1,
-            init_gain: 0.0,
             backend: Backend::Auto,
         }
     }
@@ -84,17 +77,6 @@ impl GraphDeqConfig {
             return Err(Error::Config {
                 field: "init_scale",
                 reason: format!("{} must be >= 0", self.init_scale),
-            });
-        }
-        if !(0.0..=1.0).contains(&self.init_gain)
-            || (self.init_gain > 0.0 && self.param.time != TimeDomain::Discrete)
-        {
-            return Err(Error::Config {
-                field: "init_gain",
-                reason: format!(
-                    "{} must be in [0, 1], and above 0 only in discrete time",
-                    self.init_gain
-                ),
             });
         }
         if self.param.time == TimeDomain::Unconstrained {
@@ -198,32 +180,14 @@ impl GraphContractiveDeq {
     /// W [1, m, m] with its certificate (r with P = r^T r, q with Q = diag(q^-2)).
     pub fn synaptic(&self) -> Result<Synaptic> {
         match self.cfg.param.time {
-            TimeDomain::Discrete => {
-                let g = self.cfg.init_gain;
-                let (k, l) = if g == 0.0 {
-                    (self.mats[0].clone(), self.mats[1].clone())
-                } else {
-                    // The variables are offsets from the point where W = g rho I: with D = I,
-                    // K = (t - 1) I and L = t I give Lt Kt = 4 t^2 / (1 + 2 t^2)^2 I (module
-                    // docs of the discrete parameterization), which is g / 2 I for
-                    // 2 t^2 = (1 - sqrt(1 - g))^2 / g (t = 1 / sqrt(2): W = rho I).
-                    let t = ((1.0 - (1.0 - g).sqrt()).powi(2) / g / 2.0).sqrt();
-                    let eye =
-                        Tensor::eye(self.cfg.m, self.d.dtype(), self.d.device())?.unsqueeze(0)?;
-                    (
-                        (&self.mats[0] + (&eye * (t - 1.0))?)?,
-                        (&self.mats[1] + (&eye * t)?)?,
-                    )
-                };
-                discrete_synaptic(
-                    &DiscreteFreeVariables {
-                        d: self.d.clone(),
-                        k,
-                        l,
-                    },
-                    &self.cfg.param,
-                )
-            }
+            TimeDomain::Discrete => discrete_synaptic(
+                &DiscreteFreeVariables {
+                    d: self.d.clone(),
+                    k: self.mats[0].clone(),
+                    l: self.mats[1].clone(),
+                },
+                &self.cfg.param,
+            ),
             TimeDomain::Unconstrained => Err(Error::Config {
                 field: "time",
                 reason: "the graph layer needs a certificate".into(),
