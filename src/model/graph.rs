@@ -214,26 +214,11 @@ pub fn seeded_init(
     seed: u64,
     cfg: &GraphClassifierConfig,
 ) -> Result<()> {
-    use rand::{Rng, SeedableRng};
+    use rand::Rng;
     use rand_distr::{Distribution, Normal};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for name in names {
-        let var = &data[name];
-        let dims = var.dims().to_vec();
-        let n: usize = dims.iter().product();
+    super::reinit_in_name_order(varmap, seed, |name, n, fan_in, rng| {
         let leaf = name.rsplit('.').next().unwrap_or("");
-        let fan_in = |weight: &str| -> f64 {
-            data.get(weight)
-                .map_or(1, |w| w.dims()[1..].iter().product::<usize>())
-                .max(1) as f64
-        };
-        let values: Vec<f64> = if name.starts_with("deq.") {
+        Ok(if name.starts_with("deq.") {
             let s = cfg.deq.init_scale;
             if leaf == "d" || s == 0.0 {
                 vec![0.0; n]
@@ -241,17 +226,12 @@ pub fn seeded_init(
                 (0..n).map(|_| rng.random_range(-s..=s)).collect()
             }
         } else if leaf == "weight" {
-            let normal = Normal::new(0.0, (2.0 / fan_in(name)).sqrt())
+            let normal = Normal::new(0.0, (2.0 / fan_in).sqrt())
                 .map_err(|e| Error::LinAlg(format!("initializing {name}: {e}")))?;
-            (0..n).map(|_| normal.sample(&mut rng)).collect()
+            (0..n).map(|_| normal.sample(rng)).collect()
         } else {
-            let bound = 1.0 / fan_in(&format!("{}weight", &name[..name.len() - leaf.len()])).sqrt();
+            let bound = 1.0 / fan_in.sqrt();
             (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
-        };
-        let t = Tensor::from_vec(values, dims, &candle_core::Device::Cpu)?
-            .to_dtype(var.dtype())?
-            .to_device(var.device())?;
-        var.set(&t)?;
-    }
-    Ok(())
+        })
+    })
 }

@@ -234,19 +234,9 @@ impl ModuleT for ImplicitClassifier {
 /// (1, 0) with running statistics (0, 1), and the hypernetworks' last layers uniform in
 /// +-`init_scale` with zero bias. Variables are visited in name order.
 pub fn seeded_init(varmap: &candle_nn::VarMap, seed: u64, cfg: &ClassifierConfig) -> Result<()> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
+    use rand::Rng;
     let last = cfg.deq.hidden.len().to_string();
-    for name in names {
-        let var = &data[name];
-        let dims = var.dims().to_vec();
-        let n: usize = dims.iter().product();
+    reinit_in_name_order(varmap, seed, |name, n, fan_in, rng| {
         let parts: Vec<&str> = name.split('.').collect();
         let leaf = *parts.last().unwrap_or(&"");
         let layer = parts
@@ -255,26 +245,53 @@ pub fn seeded_init(varmap: &candle_nn::VarMap, seed: u64, cfg: &ClassifierConfig
             .unwrap_or("");
         let is_bn = parts.iter().any(|p| p.starts_with("bn"));
         let is_hyper_last = parts.first() == Some(&"deq") && layer == last;
-        let values: Vec<f64> = if leaf == "running_mean"
-            || (is_bn && leaf == "bias")
-            || (is_hyper_last && leaf == "bias")
-        {
-            vec![0.0; n]
-        } else if leaf == "running_var" || (is_bn && leaf == "weight") {
-            vec![1.0; n]
-        } else if is_hyper_last {
-            (0..n)
-                .map(|_| rng.random_range(-cfg.deq.init_scale..=cfg.deq.init_scale))
-                .collect()
-        } else {
-            let prefix = &name[..name.len() - leaf.len()];
-            let fan_in: usize = match data.get(&format!("{prefix}weight")) {
-                Some(w) => w.dims()[1..].iter().product(),
-                None => 1,
-            };
-            let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
-            (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
-        };
+        Ok(
+            if leaf == "running_mean"
+                || (is_bn && leaf == "bias")
+                || (is_hyper_last && leaf == "bias")
+            {
+                vec![0.0; n]
+            } else if leaf == "running_var" || (is_bn && leaf == "weight") {
+                vec![1.0; n]
+            } else if is_hyper_last {
+                (0..n)
+                    .map(|_| rng.random_range(-cfg.deq.init_scale..=cfg.deq.init_scale))
+                    .collect()
+            } else {
+                let bound = 1.0 / fan_in.sqrt();
+                (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
+            },
+        )
+    })
+}
+
+/// Sets every variable of `varmap`, visited in name order, to the values `draw` returns
+/// for it from its name, its element count, its layer's fan-in (the trailing dimensions of
+/// the sibling "weight", at least 1) and one RNG seeded with `seed`: the shared walk of the
+/// seeded initializations.
+pub(crate) fn reinit_in_name_order(
+    varmap: &candle_nn::VarMap,
+    seed: u64,
+    mut draw: impl FnMut(&str, usize, f64, &mut rand_chacha::ChaCha8Rng) -> Result<Vec<f64>>,
+) -> Result<()> {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::LinAlg("poisoned VarMap lock".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let leaf = name.rsplit('.').next().unwrap_or("");
+        let prefix = &name[..name.len() - leaf.len()];
+        let fan_in = data
+            .get(&format!("{prefix}weight"))
+            .map_or(1, |w| w.dims()[1..].iter().product::<usize>())
+            .max(1) as f64;
+        let values = draw(name, dims.iter().product(), fan_in, &mut rng)?;
         let t = Tensor::from_vec(values, dims, &candle_core::Device::Cpu)?
             .to_dtype(var.dtype())?
             .to_device(var.device())?;
