@@ -12,19 +12,19 @@ fn quick() -> std::path::PathBuf {
     root().join("train/configs/chains-quick.toml")
 }
 
+/// `cdeq train --config chains-quick.toml --out OUT ARGS...`.
+fn train_quick(out: &std::path::Path, args: &[&str]) -> std::process::Output {
+    let config = quick();
+    let mut all = vec!["train", "--config", s(&config), "--out", s(out)];
+    all.extend_from_slice(args);
+    cdeq(&all)
+}
+
 #[test]
 fn a_graph_run_trains_resumes_evaluates_and_certifies() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&out),
-        "--epochs",
-        "12",
-    ]);
+    let o = train_quick(&out, &["--epochs", "12"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
     assert!(
@@ -64,25 +64,23 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
     // needs A's spectrum in [0, 1]) checked on the GCN normalization of its graph.
     // (Its certified step is small: the iteration budget is raised to its a-priori bound.)
     let cts = dir.path().join("cts");
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&cts),
-        "--epochs",
-        "3",
-        "--set",
-        "model.deq.param.time=\"continuous\"",
-        "--set",
-        "model.deq.param.c=0.1",
-        "--set",
-        "data.normalization=\"shifted\"",
-        "--set",
-        "model.deq.solver.max_iter=40000",
-        "--set",
-        "model.deq.adjoint.max_iter=40000",
-    ]);
+    let o = train_quick(
+        &cts,
+        &[
+            "--epochs",
+            "3",
+            "--set",
+            "model.deq.param.time=\"continuous\"",
+            "--set",
+            "model.deq.param.c=0.1",
+            "--set",
+            "data.normalization=\"shifted\"",
+            "--set",
+            "model.deq.solver.max_iter=40000",
+            "--set",
+            "model.deq.adjoint.max_iter=40000",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let o = cdeq(&["certify", "--checkpoint", s(&cts)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
@@ -111,17 +109,7 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
     // Directed chains (IGNN's): the discrete-time certificate needs only ||A||_2 <= 1, and
     // certify says which it checked; continuous time refuses a directed graph.
     let directed = dir.path().join("directed");
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&directed),
-        "--epochs",
-        "3",
-        "--set",
-        "data.directed=true",
-    ]);
+    let o = train_quick(&directed, &["--epochs", "3", "--set", "data.directed=true"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let o = cdeq(&["certify", "--checkpoint", s(&directed)]);
     let text = String::from_utf8_lossy(&o.stdout).to_string();
@@ -131,19 +119,17 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
             && text.contains("needed: ||A||_2 <= 1"),
         "{text}"
     );
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&dir.path().join("directed-cts")),
-        "--set",
-        "data.directed=true",
-        "--set",
-        "model.deq.param.time=\"continuous\"",
-        "--set",
-        "model.deq.param.c=0.1",
-    ]);
+    let o = train_quick(
+        &dir.path().join("directed-cts"),
+        &[
+            "--set",
+            "data.directed=true",
+            "--set",
+            "model.deq.param.time=\"continuous\"",
+            "--set",
+            "model.deq.param.c=0.1",
+        ],
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("not symmetric"), "{}", stderr(&o));
 
@@ -159,17 +145,7 @@ fn a_graph_run_is_reproduced_by_its_seed() {
     let dir = tempfile::tempdir().unwrap();
     let losses = |name: &str, seed: &str| -> Vec<f64> {
         let out = dir.path().join(name);
-        let o = cdeq(&[
-            "train",
-            "--config",
-            s(&quick()),
-            "--out",
-            s(&out),
-            "--epochs",
-            "4",
-            "--seed",
-            seed,
-        ]);
+        let o = train_quick(&out, &["--epochs", "4", "--seed", seed]);
         assert!(o.status.success(), "{}", stderr(&o));
         std::fs::read_to_string(out.join("metrics.jsonl"))
             .unwrap()
@@ -206,48 +182,36 @@ fn graph_configs_are_checked_and_errors_named() {
         stderr(&o)
     );
 
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&dir.path().join("r")),
-        "--set",
-        "model.deq.param.rho=1.5",
-    ]);
+    let o = train_quick(&dir.path().join("r"), &["--set", "model.deq.param.rho=1.5"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("rho"), "{}", stderr(&o));
 
     // A continuous-time model on the GCN normalization: the spectrum it needs is named.
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&dir.path().join("r2")),
-        "--set",
-        "model.deq.param.time=\"continuous\"",
-        "--set",
-        "model.deq.param.c=0.1",
-    ]);
+    let o = train_quick(
+        &dir.path().join("r2"),
+        &[
+            "--set",
+            "model.deq.param.time=\"continuous\"",
+            "--set",
+            "model.deq.param.c=0.1",
+        ],
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("shifted"), "{}", stderr(&o));
     // With the shifted normalization it trains.
-    let o = cdeq(&[
-        "train",
-        "--config",
-        s(&quick()),
-        "--out",
-        s(&dir.path().join("r3")),
-        "--epochs",
-        "3",
-        "--set",
-        "model.deq.param.time=\"continuous\"",
-        "--set",
-        "model.deq.param.c=0.1",
-        "--set",
-        "data.normalization=\"shifted\"",
-    ]);
+    let o = train_quick(
+        &dir.path().join("r3"),
+        &[
+            "--epochs",
+            "3",
+            "--set",
+            "model.deq.param.time=\"continuous\"",
+            "--set",
+            "model.deq.param.c=0.1",
+            "--set",
+            "data.normalization=\"shifted\"",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
 
     let o = cdeq(&[
