@@ -38,6 +38,26 @@ pub enum GradientMode {
     Unrolled,
 }
 
+/// Where an implicit-gradient op's backward pass leaves the statistics of its adjoint solve:
+/// a handle returned with the forward's output ([`crate::DeqOutput::adjoint`]), read after
+/// `backward()`. Empty before the backward pass and for the direct solve (which has no
+/// iteration to report).
+#[derive(Debug, Clone, Default)]
+pub struct AdjointReport(Arc<Mutex<Option<SolveStats>>>);
+
+impl AdjointReport {
+    /// The statistics of the last adjoint solve of the op this handle belongs to.
+    pub fn stats(&self) -> Option<SolveStats> {
+        self.0.lock().ok().and_then(|g| g.clone())
+    }
+
+    pub(crate) fn set(&self, stats: SolveStats) {
+        if let Ok(mut t) = self.0.lock() {
+            *t = Some(stats);
+        }
+    }
+}
+
 /// The implicit-gradient op. Build with [`ImplicitGrad::new`], attach with [`ImplicitGrad::attach`].
 #[derive(Debug, Clone)]
 pub struct ImplicitGrad {
@@ -46,7 +66,7 @@ pub struct ImplicitGrad {
     adjoint: SolverConfig,
     contraction: Option<Contraction>,
     backend: Backend,
-    telemetry: Arc<Mutex<Option<SolveStats>>>,
+    report: AdjointReport,
 }
 
 impl ImplicitGrad {
@@ -65,7 +85,7 @@ impl ImplicitGrad {
             adjoint,
             contraction: None,
             backend: Backend::Auto,
-            telemetry: Arc::new(Mutex::new(None)),
+            report: AdjointReport::default(),
         })
     }
 
@@ -81,10 +101,10 @@ impl ImplicitGrad {
         self
     }
 
-    /// Statistics of the last iterative or certified adjoint solve (None before a backward
-    /// pass, or in direct mode).
-    pub fn backward_stats(&self) -> Option<SolveStats> {
-        self.telemetry.lock().ok().and_then(|g| g.clone())
+    /// The handle to the statistics of this op's adjoint solves (iterative and certified
+    /// modes), filled by each backward pass.
+    pub fn report(&self) -> AdjointReport {
+        self.report.clone()
     }
 
     /// Returns x* (a copy, on the graph of `w` and `b`): gradients that reach it flow to W
@@ -119,9 +139,7 @@ impl ImplicitGrad {
                     reason: "the certified adjoint needs the forward problem's contraction certificate".into(),
                 })?;
                 let (u, stats) = certified_adjoint(w, &j, g, cert, &self.adjoint)?;
-                if let Ok(mut t) = self.telemetry.lock() {
-                    *t = Some(stats);
-                }
+                self.report.set(stats);
                 u
             }
             // Refused by `new`: the iterative rule is its stand-in here.
@@ -129,9 +147,7 @@ impl ImplicitGrad {
                 let prob = Equilibrium::new(wtj()?, g.clone(), Activation::Identity)?
                     .with_backend(self.backend);
                 let (u, stats) = solve(&prob, &self.adjoint, None)?;
-                if let Ok(mut t) = self.telemetry.lock() {
-                    *t = Some(stats);
-                }
+                self.report.set(stats);
                 u
             }
         };
@@ -206,8 +222,11 @@ pub(crate) fn pass_through<S: candle_core::backend::BackendStorage>(
     Ok((s.try_clone(l)?, l.shape().clone()))
 }
 
-/// u = g + W^T J u by certified iteration on host slices (any device's tensors are copied
-/// to the host), with its statistics.
+/// u = g + W^T J u by certified iteration on host slices, in f64 whatever the model's dtype
+/// (any device's tensors are copied to the host), with its statistics. The adjoint is cheap
+/// next to the forward pass, and f32 cannot deliver its tolerances: with gamma = 0.9 the
+/// rule needs steps below (1 - gamma) / gamma tol = 1e-7 relative at tol 1e-6, the size of
+/// f32's rounding of u itself (measured: 2 of 128 samples stopped at the 300-step budget).
 fn certified_adjoint(
     w: &Tensor,
     j: &Tensor,
@@ -216,47 +235,37 @@ fn certified_adjoint(
     cfg: &SolverConfig,
 ) -> Result<(Tensor, SolveStats)> {
     let (bs, n) = j.dims2()?;
-    let cpu = |t: &Tensor| -> Result<Tensor> {
-        Ok(t.to_device(&candle_core::Device::Cpu)?
-            .to_dtype(w.dtype())?)
+    let host = |t: &Tensor| -> Result<Vec<f64>> {
+        Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
     };
-    let (wc, jc, gc, rc) = (cpu(w)?, cpu(j)?, cpu(g)?, cpu(&cert.metric)?);
-    fn run<T: crate::cpu::Elem>(
-        ts: [&Tensor; 4],
-        (bs, n): (usize, usize),
-        cert: &Contraction,
-        cfg: &SolverConfig,
-    ) -> Result<(Tensor, SolveStats)> {
-        let samples = crate::cpu::with_slices::<T, _>(&ts, |s| {
-            crate::cpu::certified::adjoint_samples(
-                s[0],
-                s[1],
-                s[2],
-                s[3],
-                (bs, n),
-                (&cert.step, &cert.factor),
-                cfg.tol,
-                cfg.max_iter,
-            )
-        })??;
-        let (u, stats) = crate::cpu::certified::collect(samples);
-        Ok((
-            Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?,
-            stats,
-        ))
+    let (wc, jc, gc, rc) = (host(w)?, host(j)?, host(g)?, host(&cert.metric)?);
+    let samples = crate::cpu::certified::adjoint_samples(
+        &wc,
+        &jc,
+        &gc,
+        &rc,
+        (bs, n),
+        (&cert.step, &cert.factor),
+        cfg.tol,
+        cfg.max_iter,
+    )?;
+    let (mut u, mut stats) = crate::cpu::certified::collect(samples);
+    if w.dtype() == DType::F32 {
+        // The gradient uses u in the model's dtype: the bound is proven for that u.
+        u.iter_mut().for_each(|v| *v = *v as f32 as f64);
     }
-    let ts = [&wc, &jc, &gc, &rc];
-    let (u, stats) = match w.dtype() {
-        DType::F32 => run::<f32>(ts, (bs, n), cert, cfg)?,
-        DType::F64 => run::<f64>(ts, (bs, n), cert, cfg)?,
-        dtype => {
-            return Err(crate::Error::DType {
-                what: "certified adjoint",
-                expected: "f32 or f64",
-                actual: dtype,
-            })
-        }
-    };
+    crate::solver::verify::prove_adjoint_bounds(
+        &wc,
+        &jc,
+        &gc,
+        &rc,
+        &u,
+        (bs, n),
+        cert,
+        cfg.tol,
+        &mut stats,
+    );
+    let u = Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
     if stats.status.contains(&SampleStatus::Diverged) {
         return Err(crate::Error::NonFinite {
             what: "certified adjoint",

@@ -47,7 +47,7 @@ pub mod threads;
 pub use activation::Activation;
 pub use backend::Backend;
 pub use error::{Error, Result};
-pub use implicit::{GradientMode, ImplicitGrad};
+pub use implicit::{AdjointReport, GradientMode, ImplicitGrad};
 pub use layers::deq::{ContractiveDeq, DeqConfig, DeqOutput, StaticContractiveDeq};
 pub use parameterization::{DiagonalMap, ParamConfig};
 pub use solver::{CertificateSource, Fallback, SolveStats, SolverConfig, SolverKind};

@@ -53,6 +53,7 @@ proptest! {
             eps: 1e-3,
             diagonal: if clamped { DiagonalMap::Clamped { floor: 1e-3 } } else { DiagonalMap::Exp { bound: 3.0 } },
             r_max: if bounded { 8.0 } else { f64::INFINITY },
+            ..Default::default()
         };
         let syn = synaptic_matrix(&free, &cfg).unwrap();
         let rep = certify_sample(&syn, 0, c).unwrap();
@@ -220,8 +221,14 @@ fn inclusions_and_duality_hold_on_random_samples() {
             holds(cert(hop, cone, disc), wt, qd.as_ref(), &qinv),
             "case {case}: duality (disc CONE)"
         );
-        // And the Hopfield MONE continuous certificate of W^T then gives back the firing-rate one.
-        assert!(holds(cert(fr, mone, cts), w, p, &q));
+        // And back: the Hopfield MONE certificate of W^T with (P^-1, Q^-1), dualized again
+        // (inverses of the computed inverses), gives the firing-rate one of W.
+        let pback = pinv.partial_piv_lu().inverse();
+        let qback: Vec<f64> = qinv.iter().map(|v| 1.0 / v).collect();
+        assert!(
+            holds(cert(fr, mone, cts), wt.transpose(), pback.as_ref(), &qback),
+            "case {case}: duality back (cts MONE)"
+        );
     }
 }
 
@@ -259,6 +266,7 @@ fn bounded_parameterization_keeps_w_bounded_for_any_free_variables() {
             eps: 1e-3,
             diagonal: DiagonalMap::Exp { bound },
             r_max: rmax,
+            ..Default::default()
         };
         let syn = synaptic_matrix(&free, &cfg).unwrap();
         for i in 0..4 {

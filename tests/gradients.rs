@@ -21,6 +21,8 @@ const PARAM: ParamConfig = ParamConfig {
     eps: 1e-3,
     diagonal: contractive_deq::DiagonalMap::Exp { bound: 3.0 },
     r_max: 4.0,
+    margin: 0.0,
+    p_floor: 0.0,
 };
 
 fn tight(method: SolverKind) -> SolverConfig {

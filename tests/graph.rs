@@ -459,7 +459,7 @@ fn graph_loss(
     let bias = ts.last().unwrap();
     let w = syn.w.get(0).unwrap();
     let tight = GraphSolverConfig {
-        tol: 1e-13,
+        tol: 1e-11,
         max_iter: 20_000,
     };
     let problem_at = |b: Tensor| {

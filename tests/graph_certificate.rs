@@ -249,6 +249,13 @@ fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs
         plain_failed > 0,
         "no plain continuous-time W lost the lifted certificate"
     );
+    // The theorem's spectrum condition is needed: outside it (the GCN normalization of a
+    // bipartite graph reaches -1/3) the graph parameterization's W loses the lifted
+    // certificate (measured: all 10 samples).
+    assert!(
+        gcn_failed > 0,
+        "every graph W kept the lifted certificate on the GCN 4-cycle, outside the theorem"
+    );
     eprintln!("lifted fr_cts_mone: plain W failed on {plain_failed}/{b}, graph W on the GCN 4-cycle {gcn_failed}/{b}");
 }
 

@@ -154,9 +154,10 @@ fn random_perturbations_never_exceed_the_bounds() {
 }
 
 #[test]
-fn the_diagonal_stability_sdp_at_n_32_is_fast() {
-    // Timing is printed, not asserted (machines differ); the bound must exist and hold
-    // its exact recheck, which `diagonal_stability_bound` does itself.
+fn the_diagonal_stability_sdp_at_n_32_finds_a_bound_within_a_time_budget() {
+    // The bound must exist and hold its exact recheck (which `diagonal_stability_bound`
+    // does itself), well within a budget that only a hang or an order-of-magnitude
+    // regression can exceed (measured: tens of ms per matrix on a 2-core CI machine).
     let n = 32;
     let cfg = ParamConfig {
         time: TimeDomain::Discrete,
@@ -185,8 +186,10 @@ fn the_diagonal_stability_sdp_at_n_32_is_fast() {
             .unwrap();
         assert!(diagonal_stability_bound(&w, n).unwrap().is_some());
     }
+    let per_matrix = t.elapsed().as_secs_f64() / 4.0;
     eprintln!(
         "diagonal-stability bound, n = 32: {:.1} ms per matrix",
-        t.elapsed().as_secs_f64() * 250.0
+        per_matrix * 1e3
     );
+    assert!(per_matrix < 5.0, "{per_matrix:.2} s per matrix");
 }

@@ -274,7 +274,7 @@ multiversion! {
             mm(sr, s, false, r, n, false);
             mm(r2, r, false, r, n, false);
             // W = k diag(q) S R - diag(q^2) R R.
-            let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+            let k = T::from_f64(2.0 * (1.0 - cfg.construction_rate()).sqrt());
             for i in 0..n {
                 let qi = T::from_f64(diag_map(d[i].to_f64(), cfg.diagonal).0);
                 q[i] = qi;
@@ -308,7 +308,7 @@ multiversion! {
             let (z, v) = (&zyv[..nn], &zyv[2 * nn..3 * nn]);
             let (dz, rest) = dzyv.split_at_mut(nn);
             let (dy, dv) = rest.split_at_mut(nn);
-            let k = T::from_f64(2.0 * (1.0 - cfg.c).sqrt());
+            let k = T::from_f64(2.0 * (1.0 - cfg.construction_rate()).sqrt());
             let [dsr, dr2, ds, dr, tr] = t;
             let (dsr, dr2, ds, dr, tr) = (&mut dsr[..nn], &mut dr2[..nn], &mut ds[..nn], &mut dr[..nn], &mut tr[..nn]);
             // W = k diag(q) SR - diag(q^2) R2: dq_i = sum_j g_ij (k SR_ij - 2 q_i R2_ij).

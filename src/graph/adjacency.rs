@@ -269,6 +269,11 @@ impl Adjacency {
         self.forward.parts()
     }
 
+    /// CSR parts of A^T (A's own where A is symmetric).
+    pub(crate) fn csr_transpose(&self) -> (&[u32], &[u32], &[f64]) {
+        self.transpose.as_ref().unwrap_or(&self.forward).parts()
+    }
+
     /// A dense row-major copy of A (small graphs: tests and the Kronecker certificate).
     pub fn to_dense(&self) -> Vec<f64> {
         let n = self.nodes();

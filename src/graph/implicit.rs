@@ -15,12 +15,13 @@
 //! that found H* is not differentiated: memory is that of a few states, whatever the
 //! number of iterations.
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
 use crate::error::Result;
 use crate::graph::solve::{iterate, GraphEquilibrium, GraphSolverConfig};
+use crate::implicit::AdjointReport;
 use crate::linalg::{batched_eye, batched_solve};
 use crate::solver::{SampleStatus, SolveStats};
 
@@ -30,7 +31,7 @@ use crate::solver::{SampleStatus, SolveStats};
 pub struct GraphImplicitGrad {
     problem: GraphEquilibrium,
     adjoint: GraphSolverConfig,
-    telemetry: Arc<Mutex<Option<SolveStats>>>,
+    report: AdjointReport,
 }
 
 impl GraphImplicitGrad {
@@ -40,7 +41,7 @@ impl GraphImplicitGrad {
         GraphImplicitGrad {
             problem,
             adjoint,
-            telemetry: Arc::new(Mutex::new(None)),
+            report: AdjointReport::default(),
         }
     }
 
@@ -51,22 +52,37 @@ impl GraphImplicitGrad {
         Ok(w.apply_op3_arc(bias, &hs, Arc::new(Box::new(self.clone())))?)
     }
 
-    /// Statistics of the last adjoint solve (None before a backward pass).
-    pub fn backward_stats(&self) -> Option<SolveStats> {
-        self.telemetry.lock().ok().and_then(|g| g.clone())
+    /// The handle to the statistics of this op's adjoint solves, filled by each backward
+    /// pass.
+    pub fn report(&self) -> AdjointReport {
+        self.report.clone()
     }
 
-    /// The adjoint solution U and J for the equilibrium `hstar` and the gradient `g`.
+    /// The adjoint solution U (in the dtype of `g`) and J for the equilibrium `hstar` and
+    /// the gradient `g`. The iteration runs in f64 whatever the model's dtype (f32 cannot
+    /// resolve the steps the rule needs at gamma = 0.99); its bound is proven for U as
+    /// returned, rounded to the model's dtype ([`crate::solver::verify`]).
     pub fn adjoint(&self, hstar: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, SolveStats)> {
+        use candle_core::DType;
         let (w, _, r, activation, backend) = self.problem.parts();
         let adjacency = self.problem.adjacency();
         let j = activation.derivative(&self.problem.preactivation(hstar)?)?;
         let (a, gamma) = self.problem.step_and_factor();
         let m = w.dims()[0];
-        let eye = batched_eye(1, m, w.dtype(), w.device())?;
-        let r_inv = batched_solve(r, &eye)?.get(0)?;
+        let dtype = g.dtype();
+        let (w64, j64, g64, r64) = (
+            w.to_dtype(DType::F64)?,
+            j.to_dtype(DType::F64)?,
+            g.to_dtype(DType::F64)?,
+            r.to_dtype(DType::F64)?,
+        );
+        let eye = batched_eye(1, m, DType::F64, w.device())?;
+        let r_inv = batched_solve(&r64, &eye)?.get(0)?;
         let step = |u: &Tensor| -> Result<Tensor> {
-            let f = (g + adjacency.apply_transpose(&(&j * u)?, backend)?.matmul(w)?)?;
+            let f = (&g64
+                + adjacency
+                    .apply_transpose(&(&j64 * u)?, backend)?
+                    .matmul(&w64)?)?;
             if a == 1.0 {
                 Ok(f)
             } else {
@@ -75,11 +91,25 @@ impl GraphImplicitGrad {
         };
         let norm = |u: &Tensor| -> Result<f64> {
             let v = u.matmul(&r_inv)?.sqr()?.sum_all()?;
-            Ok(v.to_dtype(candle_core::DType::F64)?
-                .to_scalar::<f64>()?
-                .sqrt())
+            Ok(v.to_scalar::<f64>()?.sqrt())
         };
-        let (u, stats) = iterate(g.clone(), gamma, &self.adjoint, step, norm)?;
+        let (u, mut stats) = iterate(g64.clone(), gamma, &self.adjoint, step, norm)?;
+        let u = u.to_dtype(dtype)?;
+        let host = |t: &Tensor| -> Result<Vec<f64>> {
+            Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+        };
+        let bound = crate::solver::verify::graph_adjoint_bound(
+            adjacency.csr_transpose(),
+            &host(w)?,
+            &host(&j)?,
+            &host(g)?,
+            &host(r)?,
+            &host(&u)?,
+            m,
+            a,
+            gamma,
+        );
+        crate::solver::verify::apply_bounds(vec![bound], self.adjoint.tol, &mut stats);
         if stats.status[0] == SampleStatus::Diverged {
             return Err(crate::Error::NonFinite {
                 what: "graph adjoint",
@@ -131,9 +161,7 @@ impl CustomOp3 for GraphImplicitGrad {
         let (u, j, stats) = crate::profile::time(crate::profile::Span::Adjoint, || {
             self.adjoint(&hstar, &grad.detach())
         })?;
-        if let Ok(mut t) = self.telemetry.lock() {
-            *t = Some(stats);
-        }
+        self.report.set(stats);
         let (_, _, _, _, backend) = self.problem.parts();
         let v = (j * u)?;
         let ah = self.problem.adjacency().apply(&hstar, backend)?;

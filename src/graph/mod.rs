@@ -69,4 +69,4 @@ mod solve;
 
 pub use adjacency::{Adjacency, AdjacencyCondition, Normalization};
 pub use implicit::GraphImplicitGrad;
-pub use solve::{solve, GraphEquilibrium, GraphSolverConfig};
+pub use solve::{check_bound, solve, GraphEquilibrium, GraphSolverConfig};

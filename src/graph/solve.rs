@@ -6,13 +6,15 @@
 //!
 //! Stopping rule and bounds are those of [`crate::solver::certified`] for one problem of
 //! size nodes x m: stop at the first k with gamma / (1 - gamma) ||H_k - H_{k-1}|| <=
-//! tol ||H_k||; that bound on ||H_k - H*|| / ||H_k|| is reported, with the a-priori bound N.
+//! tol ||H_k||, with the a-priori bound N. The bound reported is then proven for the H
+//! returned, with T evaluated in f64 and every rounding bounded
+//! ([`crate::solver::verify`]); a solve whose proven bound is above tol is not converged.
 //! Each iteration is one sparse product, one dense m x m product per node and elementwise
 //! work: A (x) W is never formed.
 
 use std::sync::Arc;
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
@@ -272,13 +274,30 @@ pub fn solve(
         wt: problem.wt.detach(),
         ..problem.clone()
     };
-    iterate(
+    let (h, mut stats) = iterate(
         x0,
         gamma,
         cfg,
         |h| step_of(&detached, a, h),
         |h| detached.norm(h),
-    )
+    )?;
+    let host = |t: &Tensor| -> Result<Vec<f64>> {
+        Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+    };
+    let m = problem.w.dims()[0];
+    let bound = crate::solver::verify::graph_bound(
+        problem.adjacency.csr(),
+        &host(&problem.w)?,
+        &host(&problem.bias)?,
+        &host(&problem.contraction.metric)?,
+        &host(&h)?,
+        m,
+        problem.activation,
+        a,
+        gamma,
+    );
+    crate::solver::verify::apply_bounds(vec![bound], cfg.tol, &mut stats);
+    Ok((h, stats))
 }
 
 /// One damped step (1 - a) H + a Psi(A H W^T + F).
@@ -289,4 +308,45 @@ pub(crate) fn step_of(p: &GraphEquilibrium, a: f64, h: &Tensor) -> Result<Tensor
     } else {
         Ok(((h * (1.0 - a))? + (f * a)?)?)
     }
+}
+
+/// Solves `problem` again in f64 from `h` (the iterate a solve returned, with its
+/// `reported` bound) to `reference_tol`, and measures the error of `h` in
+/// ||.||_{I (x) P}: one sample, the whole graph ([`crate::solver::check_bounds`] for
+/// batches of vectors).
+pub fn check_bound(
+    problem: &GraphEquilibrium,
+    h: &Tensor,
+    reported: f64,
+    reference_tol: f64,
+) -> Result<crate::solver::BoundCheck> {
+    let f64_of = |t: &Tensor| t.detach().to_dtype(DType::F64);
+    let reference = GraphEquilibrium::new(
+        problem.adjacency.clone(),
+        f64_of(&problem.w)?,
+        f64_of(&problem.bias)?,
+        problem.activation,
+        Contraction {
+            metric: f64_of(&problem.contraction.metric)?,
+            ..problem.contraction.clone()
+        },
+    )?
+    .with_backend(problem.backend);
+    let cfg = GraphSolverConfig {
+        tol: reference_tol,
+        max_iter: 200_000,
+    };
+    let h64 = f64_of(h)?;
+    let (hr, stats) = solve(&reference, &cfg, Some(&h64))?;
+    let e = reference.norm(&(&h64 - &hr)?)?;
+    let true_error = if e == 0.0 {
+        0.0
+    } else {
+        e / reference.norm(&h64)?
+    };
+    Ok(crate::solver::BoundCheck {
+        true_error: vec![true_error],
+        reported: vec![reported],
+        reference_bound: stats.error_bound,
+    })
 }

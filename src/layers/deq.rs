@@ -9,7 +9,7 @@ use crate::activation::Activation;
 use crate::backend::Backend;
 use crate::error::{check_shape, Error, Result};
 pub use crate::implicit::GradientMode;
-use crate::implicit::ImplicitGrad;
+use crate::implicit::{AdjointReport, ImplicitGrad};
 use crate::layers::mlp::Mlp;
 use crate::parameterization::{
     discrete_synaptic, synaptic_matrix, synaptic_matrix_ops, DiscreteFreeVariables, FreeVariables,
@@ -17,7 +17,8 @@ use crate::parameterization::{
 };
 use crate::profile::{self, Span};
 use crate::solver::{
-    solve, CertificateSource, Contraction, Equilibrium, SolveStats, SolverConfig, SolverKind,
+    solve, BoundCheck, CertificateSource, Contraction, Equilibrium, SolveStats, SolverConfig,
+    SolverKind,
 };
 
 /// Configuration of a contracting DEQ layer.
@@ -96,6 +97,17 @@ impl DeqConfig {
                 reason: "a certified adjoint is gradient = \"implicit_certified\" (implicit_iterative runs a generic solver on the adjoint problem)".into(),
             });
         }
+        if self.gradient == GradientMode::ImplicitCertified
+            && self.param.time == TimeDomain::Continuous
+            && self.solver.certificate == CertificateSource::Parameterization
+        {
+            // Measured on results/mnist: gamma rounds to 1 (a-priori bound infinite), no
+            // sample's adjoint reached 1e-4 in 5,000 iterations, the gradient was 41% off.
+            return Err(Error::Config {
+                field: "gradient",
+                reason: "\"implicit_certified\" needs a certificate whose factor makes the adjoint converge: the continuous-time parameterization's damped step gives a factor within rounding of 1. Use time = \"discrete\" (the adjoint contracts with factor rho), solver.certificate = \"search\", or gradient = \"implicit_direct\"".into(),
+            });
+        }
         if self.param.time == TimeDomain::Unconstrained {
             let certified = |s: &SolverConfig| {
                 s.method == SolverKind::Certified
@@ -127,6 +139,12 @@ pub struct DeqOutput {
     pub x: Tensor,
     /// Per-sample solver statistics.
     pub stats: SolveStats,
+    /// The adjoint solve's statistics, filled by the backward pass (empty for the direct
+    /// and unrolled gradients).
+    pub adjoint: AdjointReport,
+    /// Samples whose searched certificate was not found and which kept the
+    /// parameterization's (weaker) one (`solver.certificate = "search"`; else 0).
+    pub weaker_certificates: usize,
 }
 
 /// The contraction certificate of the layer's iteration, when a solver or the gradient
@@ -179,6 +197,30 @@ fn continuous_free(d: Tensor, mats: Vec<Tensor>) -> FreeVariables {
     }
 }
 
+/// The contraction certificate a solve with `solver` uses, when it or the gradient needs
+/// one, and the count of samples that kept the parameterization's weaker certificate.
+fn solve_certificate(
+    syn: &Synaptic,
+    cfg: &DeqConfig,
+    solver: &SolverConfig,
+) -> Result<(Option<Contraction>, usize)> {
+    let uses_certificate = |s: &SolverConfig| {
+        s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
+    };
+    if !(uses_certificate(solver) || cfg.gradient == GradientMode::ImplicitCertified) {
+        return Ok((None, 0));
+    }
+    let own = contraction(syn, &cfg.param)?;
+    Ok(match solver.certificate {
+        CertificateSource::Parameterization => (Some(own), 0),
+        // It reads W's values only: no graph to detach from.
+        CertificateSource::Search => {
+            let (c, kept) = Contraction::searched(syn, &own, &Default::default())?;
+            (Some(c), kept)
+        }
+    })
+}
+
 /// Solves the equilibrium of (W, B) and attaches the configured gradient.
 fn equilibrium(
     syn: &Synaptic,
@@ -193,19 +235,7 @@ fn equilibrium(
     } else {
         cfg.eval_solver.unwrap_or(cfg.solver)
     };
-    let uses_certificate = |s: &SolverConfig| {
-        s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
-    };
-    let cert = if uses_certificate(&solver) || cfg.gradient == GradientMode::ImplicitCertified {
-        let own = contraction(syn, &cfg.param)?;
-        Some(match solver.certificate {
-            CertificateSource::Parameterization => own,
-            // It reads W's values only: no graph to detach from.
-            CertificateSource::Search => Contraction::searched(syn, &own, &Default::default())?.0,
-        })
-    } else {
-        None
-    };
+    let (cert, weaker_certificates) = solve_certificate(syn, cfg, &solver)?;
     match cfg.gradient {
         GradientMode::Unrolled => {
             // Autograd through the damped iteration: the reference the implicit gradient must match.
@@ -234,7 +264,12 @@ fn equilibrium(
                 },
                 Some(&x.detach()),
             )?;
-            Ok(DeqOutput { x, stats })
+            Ok(DeqOutput {
+                x,
+                stats,
+                adjoint: AdjointReport::default(),
+                weaker_certificates,
+            })
         }
         GradientMode::ImplicitDirect
         | GradientMode::ImplicitIterative
@@ -254,7 +289,12 @@ fn equilibrium(
                 op = op.with_contraction(c);
             }
             let x = op.attach(w, b, &xstar)?;
-            Ok(DeqOutput { x, stats })
+            Ok(DeqOutput {
+                x,
+                stats,
+                adjoint: op.report(),
+                weaker_certificates,
+            })
         }
     }
 }
@@ -442,6 +482,31 @@ impl ContractiveDeq {
     /// The equilibrium for features u [B, input]; `train` picks the training or eval solver.
     pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<DeqOutput> {
         self.forward_from(u, None, train)
+    }
+
+    /// Checks the eval solve's reported error bounds on features u [B, input]: the
+    /// equilibrium is found as [`Self::forward_t`] finds it in eval mode, then every sample
+    /// is solved again in f64 from it to a tolerance of `reference_tol`
+    /// ([`crate::solver::check_bounds`]). Needs the certified eval solver (the bound it
+    /// reports is what is checked).
+    pub fn check_bounds(&self, u: &Tensor, reference_tol: f64) -> Result<BoundCheck> {
+        let solver = self.cfg.eval_solver.unwrap_or(self.cfg.solver);
+        let (syn, b) = self.synaptic_t(u, false)?;
+        let (cert, _) = solve_certificate(&syn, &self.cfg, &solver)?;
+        let cert = match (solver.method, cert) {
+            (SolverKind::Certified, Some(c)) => c,
+            _ => {
+                return Err(Error::Config {
+                    field: "solver.method",
+                    reason: "checking error bounds needs the certified solver (the other solvers report no bound)".into(),
+                })
+            }
+        };
+        let prob = Equilibrium::new(syn.w.detach(), b.detach(), self.cfg.activation)?
+            .with_backend(self.cfg.backend)
+            .with_contraction(cert.clone())?;
+        let (x, stats) = solve(&prob, &solver, None)?;
+        crate::solver::check_bounds(&prob, &cert, &x, &stats.error_bound, reference_tol)
     }
 
     /// As [`Self::forward_t`], warm-started from `x0` [B, n].

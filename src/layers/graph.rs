@@ -219,6 +219,30 @@ impl GraphContractiveDeq {
             })
     }
 
+    /// Checks the reported error bound of the solve for the bias `f` [nodes, m]: H is found
+    /// as [`Self::forward`] finds it from zero, then solved again in f64 from H to
+    /// `reference_tol` ([`crate::graph::check_bound`]).
+    pub fn check_bound(
+        &self,
+        adjacency: &Arc<Adjacency>,
+        f: &Tensor,
+        reference_tol: f64,
+    ) -> Result<crate::solver::BoundCheck> {
+        self.check_adjacency(adjacency)?;
+        let syn = self.synaptic()?;
+        let cert = contraction(&syn, &self.cfg.param)?;
+        let problem = GraphEquilibrium::new(
+            adjacency.clone(),
+            syn.w.get(0)?.detach(),
+            f.detach(),
+            self.cfg.activation,
+            cert,
+        )?
+        .with_backend(self.cfg.backend);
+        let (h, stats) = solve(&problem, &self.cfg.solver, None)?;
+        crate::graph::check_bound(&problem, &h, stats.error_bound[0], reference_tol)
+    }
+
     /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node
     /// features), from `x0` (zero by default), on the graph of the parameters and of `f`.
     pub fn forward(
@@ -240,7 +264,13 @@ impl GraphContractiveDeq {
         )?
         .with_backend(self.cfg.backend);
         let (hstar, stats) = profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))?;
-        let x = GraphImplicitGrad::new(problem, self.cfg.adjoint).attach(&w, f, &hstar)?;
-        Ok(DeqOutput { x, stats })
+        let op = GraphImplicitGrad::new(problem, self.cfg.adjoint);
+        let x = op.attach(&w, f, &hstar)?;
+        Ok(DeqOutput {
+            x,
+            stats,
+            adjoint: op.report(),
+            weaker_certificates: 0,
+        })
     }
 }

@@ -83,6 +83,8 @@ pub struct GraphOutput {
     pub state: Tensor,
     /// The forward solve's statistics (one problem: the whole graph).
     pub stats: SolveStats,
+    /// The adjoint solve's statistics, filled by the backward pass.
+    pub adjoint: crate::AdjointReport,
 }
 
 /// Encoder, contracting graph layer, readout. Parameters under `vb`: "encoder.0", ...,
@@ -182,6 +184,18 @@ impl GraphClassifier {
         }
     }
 
+    /// Checks the evaluation solve's reported error bound: solved again in f64 to
+    /// `reference_tol` ([`crate::graph::check_bound`]).
+    pub fn check_bound(
+        &self,
+        u: &Tensor,
+        adjacency: &Arc<Adjacency>,
+        reference_tol: f64,
+    ) -> Result<crate::solver::BoundCheck> {
+        let f = self.encode(u, None)?;
+        self.deq.check_bound(adjacency, &f, reference_tol)
+    }
+
     /// Logits of every node. `dropout_seed`: training (dropout with masks of that seed);
     /// None: evaluation. `x0` warm-starts the solve (any start converges).
     pub fn forward_t(
@@ -199,6 +213,7 @@ impl GraphClassifier {
             logits: self.readout.forward(&h)?,
             state,
             stats: out.stats,
+            adjoint: out.adjoint,
         })
     }
 }

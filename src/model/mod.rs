@@ -137,6 +137,10 @@ pub struct ClassifierOutput {
     pub equilibrium: Tensor,
     /// Per-sample solver statistics.
     pub stats: SolveStats,
+    /// The adjoint solve's statistics, filled by the backward pass.
+    pub adjoint: crate::AdjointReport,
+    /// Samples that kept the parameterization's weaker certificate (searched certificates).
+    pub weaker_certificates: usize,
 }
 
 impl ImplicitClassifier {
@@ -211,6 +215,8 @@ impl ImplicitClassifier {
             features,
             equilibrium: out.x,
             stats: out.stats,
+            adjoint: out.adjoint,
+            weaker_certificates: out.weaker_certificates,
         })
     }
 }

@@ -94,6 +94,18 @@ pub struct ParamConfig {
     /// R = V^T V + eps I unbounded, as the reference (whose W(u) grows to norms of 1e3 and
     /// more in training).
     pub r_max: f64,
+    /// Room the construction leaves inside the certificate, so that it survives rounding W
+    /// to the model's precision. Continuous time: W is built at rate `c + margin` and
+    /// certified at `c`, so the Schur complement of the LMI's Q-block is at most
+    /// `-2 margin P`. Discrete time: W is built at factor `sqrt(rho^2 - margin (1 + rho^2))`
+    /// with P scaled by `1 - margin`, and the LMI at `rho` is at most
+    /// `-margin / (1 - margin) diag(P, P)` ([`super::discrete`]). 0: the boundary of the
+    /// certified set is reachable (the paper's construction).
+    pub margin: f64,
+    /// Floor on the discrete-time metric: P >= 2 p_floor Q, so that P's condition number is
+    /// at most cond(Q) / p_floor. 0: none (P is singular when I + K is). The
+    /// continuous-time P is bounded by `eps` and `r_max` instead.
+    pub p_floor: f64,
 }
 
 impl Default for ParamConfig {
@@ -107,6 +119,8 @@ impl Default for ParamConfig {
             eps: 0.001,
             diagonal: DiagonalMap::default(),
             r_max: 8.0,
+            margin: 0.0,
+            p_floor: 0.0,
         }
     }
 }
@@ -117,7 +131,62 @@ impl ParamConfig {
         self.s_form == SForm::Cayley && self.p_form == PForm::Square
     }
 
-    /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound.
+    /// The rate the continuous-time W is built at: `c + margin`.
+    pub fn construction_rate(&self) -> f64 {
+        self.c + self.margin
+    }
+
+    /// The factor the discrete-time W is built at: `sqrt(rho^2 - margin (1 + rho^2))`.
+    pub fn construction_factor(&self) -> f64 {
+        (self.rho * self.rho - self.margin * (1.0 + self.rho * self.rho)).sqrt()
+    }
+
+    fn validate_margin(&self) -> Result<()> {
+        if !(self.margin >= 0.0 && self.margin.is_finite()) {
+            return Err(Error::Config {
+                field: "margin",
+                reason: format!("{} must be a number >= 0", self.margin),
+            });
+        }
+        match self.time {
+            TimeDomain::Continuous if self.construction_rate() >= 1.0 => {
+                return Err(Error::Config {
+                    field: "margin",
+                    reason: format!("c + margin = {} + {} must be below 1", self.c, self.margin),
+                })
+            }
+            TimeDomain::Discrete
+                if self.construction_factor().is_nan() || self.construction_factor() <= 0.0 =>
+            {
+                return Err(Error::Config {
+                    field: "margin",
+                    reason: format!(
+                        "{} must be below rho^2 / (1 + rho^2) = {:.6} at rho = {}",
+                        self.margin,
+                        self.rho * self.rho / (1.0 + self.rho * self.rho),
+                        self.rho
+                    ),
+                })
+            }
+            _ => {}
+        }
+        if !(0.0..1.0).contains(&self.p_floor) {
+            return Err(Error::Config {
+                field: "p_floor",
+                reason: format!("{} is outside [0, 1)", self.p_floor),
+            });
+        }
+        if self.p_floor > 0.0 && self.time != TimeDomain::Discrete {
+            return Err(Error::Config {
+                field: "p_floor",
+                reason: "applies to the discrete-time parameterization (time = \"discrete\"); the continuous-time P is bounded by eps and r_max".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound, the margin inside the
+    /// certificate.
     pub fn validate(&self) -> Result<()> {
         if !(self.rho > 0.0 && self.rho < 1.0) {
             return Err(Error::Config {
@@ -137,6 +206,7 @@ impl ParamConfig {
                 reason: format!("{} is outside [0, 1)", self.c),
             });
         }
+        self.validate_margin()?;
         if !(self.eps > 0.0 && self.eps.is_finite()) {
             return Err(Error::Config {
                 field: "eps",

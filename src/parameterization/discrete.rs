@@ -75,14 +75,37 @@
 //! With the default soft bound on log q (`diagonal = { exp = { bound = 2 } }`) the image is
 //! the subset whose Q has condition number at most e^{4 bound}; part 1 holds as stated.
 //!
+//! # Margin and metric floor (`margin` = m, `p_floor` = beta)
+//!
+//! Rounding W to f32 moves it by about 6e-8 ||W||: a W on the boundary of the certified set
+//! may leave it. With 0 <= beta < 1 and 0 <= m < rho^2 / (1 + rho^2), put
+//! rho_b = (rho^2 - m (1 + rho^2))^{1/2} and build
+//!
+//! ```text
+//! W = 2 rho_b (1 - beta) D^-1 Lt Kt D,   P = 2 (1 - m) D ((1 - beta) Kt^T Kt + beta I) D,   Q = D^2.
+//! ```
+//!
+//! *Claim.* The LMI at factor rho is at most -m diag(P_b, P_b) with P_b = P / (1 - m), and
+//! P >= 2 (1 - m) beta Q, so cond(P) <= cond(Q) / beta.
+//!
+//! *Proof.* Stack K' = sqrt(2) [(1 - beta)^{1/2} Kt; beta^{1/2} I] D (2n x n) and
+//! L' = sqrt(2) D [(1 - beta)^{1/2} Lt, 0] (n x 2n): P_b = K'^T K', Q W = rho_b L' K', and
+//! 2Q - P_b = 2 (1 - beta) D (I - Kt^T Kt) D >= L' L'^T. The proof of part 1 holds word for
+//! word (it never used K' square): the LMI at rho_b with (P_b, Q) is <= 0. At rho with
+//! P = (1 - m) P_b the matrix is that one plus diag(-(rho^2 (1 - m) - rho_b^2) P_b, -m P_b),
+//! and rho^2 (1 - m) - rho_b^2 = m. QED. With beta > 0 the factor r of P is its Cholesky
+//! factor (computed in f64, no gradient); with beta = 0, r = (2 (1 - m))^{1/2} Kt D.
+//!
 //! Through the paper's Theorem "Reductions and duality of the certificates" (item
 //! "discretization"), the same W also satisfies the continuous-time MONE certificate
 //! (fr_cts_mone) with c = (1 - rho^2) / 2 and the same P, Q: a discrete-time model is also
 //! S-contracting.
 
-use candle_core::Tensor;
+use candle_core::{DType, Device, Tensor};
+use faer::Mat;
 
-use crate::error::Result;
+use crate::certificates::definite::cholesky;
+use crate::error::{Error, Result};
 use crate::linalg::{batched_eye, batched_solve};
 use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
@@ -136,10 +159,43 @@ pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Res
     let q = diagonal(&free.d, cfg.diagonal)?;
     let qcol = q.unsqueeze(2)?; // diag(q) X scales rows
     let qinv_row = q.recip()?.unsqueeze(1)?; // X diag(q^-1) scales columns
+    let beta = cfg.p_floor;
     let w = (qcol
         .broadcast_mul(&lt.matmul(&kt)?)?
         .broadcast_mul(&qinv_row)?
-        * (2.0 * cfg.rho))?;
-    let r = (kt.broadcast_mul(&qinv_row)? * std::f64::consts::SQRT_2)?;
+        * (2.0 * cfg.construction_factor() * (1.0 - beta)))?;
+    let kd = kt.broadcast_mul(&qinv_row)?; // Kt D
+    let r = if beta == 0.0 {
+        (kd * (2.0 * (1.0 - cfg.margin)).sqrt())?
+    } else {
+        // P = 2 (1 - m) D ((1 - beta) Kt^T Kt + beta I) D, factored on the host: r = L^T.
+        let p = ((kd.transpose(1, 2)?.matmul(&kd)? * (1.0 - beta))?
+            + (batched_eye(b, n, free.d.dtype(), free.d.device())?
+                .broadcast_mul(&qinv_row.sqr()?)?
+                * beta)?)?;
+        cholesky_factor(&(p * (2.0 * (1.0 - cfg.margin)))?.detach())?
+    };
     Ok(Synaptic { w, r, q })
+}
+
+/// The upper factor r = L^T of each P = L L^T of a batch [B, n, n], computed in f64 on the
+/// host and returned in P's dtype and device (no gradient: the metric only judges).
+fn cholesky_factor(p: &Tensor) -> Result<Tensor> {
+    let (b, n) = (p.dims()[0], p.dims()[1]);
+    let host = p.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+    let mut out = vec![0.0f64; b * n * n];
+    for s in 0..b {
+        let ps = Mat::from_fn(n, n, |i, j| host[s * n * n + i * n + j]);
+        let l = cholesky(ps.as_ref()).ok_or(Error::NonFinite {
+            what: "discrete-time metric P (its Cholesky factorization failed)",
+        })?;
+        for i in 0..n {
+            for j in i..n {
+                out[s * n * n + i * n + j] = l[(j, i)];
+            }
+        }
+    }
+    Ok(Tensor::from_vec(out, (b, n, n), &Device::Cpu)?
+        .to_dtype(p.dtype())?
+        .to_device(p.device())?)
 }

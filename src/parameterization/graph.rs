@@ -43,6 +43,9 @@
 //! i.e. S := Q^-1/2 (P + Q W) r^-1 / (2 sqrt(1 - c)) has ||S||_2 <= 1, and solving for W
 //! gives the form above. QED.
 //!
+//! With `margin` = m > 0 the map is built at rate c + m: the Schur complement above is then
+//! at most -2 m P and P <= 4 (1 - c) Q - 4 m Q, both strict, at the configured rate c.
+//!
 //! The continuous-time parameterization ([`super::synaptic_matrix`]) is the same with a
 //! symmetric R in place of r and no tie between R and q: its P need not satisfy
 //! P <= 4 (1 - c) Q, which is why graphs have their own.
@@ -105,7 +108,7 @@ pub fn graph_synaptic(free: &GraphFreeVariables, cfg: &ParamConfig) -> Result<Sy
     // T = 2 X G^-1 = 2 (G^-1 X^T)^T with G = I + X^T X symmetric.
     let t = (batched_solve(&(&eye + xt.matmul(&x)?)?, &xt)?.transpose(1, 2)? * 2.0)?;
     let q = diagonal(&free.d, cfg.diagonal)?;
-    let k = 2.0 * (1.0 - cfg.c).sqrt();
+    let k = 2.0 * (1.0 - cfg.construction_rate()).sqrt();
     let r = (t.broadcast_mul(&q.recip()?.unsqueeze(1)?)? * k)?;
     let qcol = q.unsqueeze(2)?;
     let first = (qcol.broadcast_mul(&s.matmul(&r)?)? * k)?;

@@ -279,7 +279,8 @@ pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Sy
 
     // diag(q) X scales the rows of X: broadcast q over the columns.
     let qcol = q.unsqueeze(2)?;
-    let first = (qcol.broadcast_mul(&s.matmul(&r)?)? * (2.0 * (1.0 - cfg.c).sqrt()))?;
+    let first =
+        (qcol.broadcast_mul(&s.matmul(&r)?)? * (2.0 * (1.0 - cfg.construction_rate()).sqrt()))?;
     let second = qcol.sqr()?.broadcast_mul(&r.matmul(&r)?)?;
     let w = (first - second)?;
     Ok(Synaptic { w, r, q })

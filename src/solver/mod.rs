@@ -25,15 +25,17 @@ pub mod certified;
 pub mod config;
 mod forward;
 mod peaceman_rachford;
+pub mod reference;
 pub(crate) mod rules;
 pub(crate) mod stats;
-mod verify;
+pub(crate) mod verify;
 
 use anderson::Anderson;
 pub use certified::Contraction;
 pub use config::{CertificateSource, Fallback, SolverConfig, SolverKind};
 use forward::ForwardIteration;
 use peaceman_rachford::PeacemanRachford;
+pub use reference::{check_bounds, BoundCheck};
 pub(crate) use rules::{residuals, StopTest};
 pub use stats::{SampleStatus, SolveStats};
 

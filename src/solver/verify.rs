@@ -21,11 +21,26 @@
 //! The reported relative bound is that upper bound over (1 - gamma) times a lower bound of
 //! ||x||_P, so it holds for the iterate returned, rounding included. A sample whose proven
 //! bound is above the tolerance is not reported as converged.
+//!
+//! # The adjoint and the graph
+//!
+//! The certified adjoint iterates T'(u) = (1 - a) u + a (g + W^T J u), which contracts with
+//! the same gamma in the dual norm ||u||_{P^-1} = ||r^-T u||_2 (its matrix is the transpose
+//! of the forward Jacobian's), so the same theorem holds with that norm. T'(u) - u is
+//! evaluated in f64 with the dot-product bound; ||r^-T v|| is bounded through y = r^-T v
+//! computed in f64 and the residual e = r^T y - v (itself evaluated with its bound):
+//! ||r^-T v|| <= ||y|| + ||e|| / sigma_min(r) and >= ||y|| - ||e|| / sigma_min(r), with
+//! sigma_min(r)^2 = lambda_min(r^T r) bounded below by the rule of
+//! [`crate::certificates::definite`]. For the graph equilibrium H = Psi(A H W^T + F) the map
+//! is evaluated node by node: z_i = sum_j A_ij (W h_j) + f_i with |fl(z_i) - z_i| <=
+//! gamma_{m + deg_i + 1} (sum_j |A_ij| |W| |h_j| + |f_i|), the norm ||H r^T||_F row by row;
+//! the graph adjoint U = G + A^T (J . U) W likewise, in ||U r^-1||_F.
 
 use candle_core::{DType, Tensor};
+use faer::linalg::solvers::Solve;
 
 use crate::activation::Activation;
-use crate::certificates::enclosure::{gamma, inflate, sub_down, UNIT_ROUNDOFF};
+use crate::certificates::enclosure::{gamma, inflate, sub_down, Enclosure, UNIT_ROUNDOFF};
 use crate::error::Result;
 use crate::solver::{Contraction, Equilibrium, SampleStatus, SolveStats};
 
@@ -63,6 +78,13 @@ pub(crate) fn prove_bounds(
             )
         })
         .collect();
+    apply_bounds(bounds, tol, stats);
+    Ok(())
+}
+
+/// Writes proven bounds into `stats`: each bound replaces the reported one, and a
+/// `Converged` status above `tol` becomes `MaxIter` (diverged samples keep theirs).
+pub(crate) fn apply_bounds(bounds: Vec<f64>, tol: f64, stats: &mut SolveStats) {
     for (s, e) in bounds.into_iter().enumerate() {
         if stats.status[s] == SampleStatus::Diverged {
             continue;
@@ -72,7 +94,6 @@ pub(crate) fn prove_bounds(
             stats.status[s] = SampleStatus::MaxIter;
         }
     }
-    Ok(())
 }
 
 /// Psi in f64 and a bound on its own evaluation error.
@@ -99,6 +120,170 @@ fn psi(act: Activation, z: f64) -> (f64, f64) {
     (y, err)
 }
 
+/// Psi(z) for z known within ez: the value and a bound on |Psi(z_exact) - y| (Psi is
+/// 1-Lipschitz; a relu proven negative is exactly 0).
+fn activate(act: Activation, z: f64, ez: f64) -> (f64, f64) {
+    if act == Activation::Relu && z + ez < 0.0 {
+        (0.0, 0.0)
+    } else {
+        let (y, e) = psi(act, z);
+        (y, ez + e)
+    }
+}
+
+/// d = a (y - x) for y known within ey: (d, a bound on |d_exact - d|).
+fn damped_difference(y: f64, ey: f64, x: f64, a: f64) -> (f64, f64) {
+    let t = y - x;
+    let d = a * t;
+    let e = if ey == 0.0 && t == 0.0 {
+        0.0 // y and x agree exactly: T(x)_i = x_i
+    } else {
+        inflate(
+            a * ey + a * UNIT_ROUNDOFF * t.abs() + UNIT_ROUNDOFF * d.abs(),
+            6,
+        )
+    };
+    (d, e)
+}
+
+/// Proven bounds of ||r v||_2 for one vector (r row-major n x n): an upper bound for every
+/// v_exact with |v_exact - v| <= ev, and a lower bound for v itself.
+fn metric_bounds(r: &[f64], v: &[f64], ev: &[f64]) -> (f64, f64) {
+    let n = v.len();
+    let gn = gamma(n);
+    let (mut sq, mut sq_err, mut lo_err) = (0.0f64, 0.0f64, 0.0f64);
+    for k in 0..n {
+        let row = &r[k * n..(k + 1) * n];
+        let (mut y, mut mag, mut prop) = (0.0, 0.0, 0.0);
+        for j in 0..n {
+            y += row[j] * v[j];
+            mag += (row[j] * v[j]).abs();
+            prop += row[j].abs() * ev[j];
+        }
+        let e_up = inflate(gn * mag + prop, 3 * n + 3);
+        let e_lo = inflate(gn * mag, 2 * n + 2);
+        sq += y * y;
+        sq_err += e_up * e_up;
+        lo_err += e_lo * e_lo;
+    }
+    norm_pair(sq, sq_err, lo_err, n)
+}
+
+/// From the squared norm of the computed vector and the squared norms of its error bounds:
+/// (upper bound with `sq_up_err`, lower bound with `sq_lo_err`).
+fn norm_pair(sq: f64, sq_up_err: f64, sq_lo_err: f64, n: usize) -> (f64, f64) {
+    let upper = if sq == 0.0 && sq_up_err == 0.0 {
+        0.0
+    } else {
+        inflate(
+            inflate(sq, 2 * n).sqrt() + inflate(sq_up_err, 2 * n).sqrt(),
+            4,
+        )
+    };
+    let lower = sub_down(
+        (sq * (1.0 - 2.0 * (n as f64 + 2.0) * UNIT_ROUNDOFF))
+            .max(0.0)
+            .sqrt()
+            * (1.0 - 2.0 * UNIT_ROUNDOFF),
+        inflate(inflate(sq_lo_err, 2 * n).sqrt(), 1),
+    );
+    (upper, lower)
+}
+
+/// The dual norm ||r^-T v||_2 with proven bounds (module docs), from `inv` = r^-T computed
+/// in f64 (any accuracy: the residual accounts for it) and a proven lower bound on
+/// sigma_min(r).
+struct DualMetric<'a> {
+    r: &'a [f64],
+    inv: Vec<f64>,
+    sigma_min: f64,
+}
+
+impl<'a> DualMetric<'a> {
+    /// None when r's smallest singular value cannot be proven positive.
+    fn new(r: &'a [f64], n: usize) -> Option<Self> {
+        let rm = faer::MatRef::from_row_major_slice(r, n, n);
+        let lower = crate::certificates::definite::positive_definite(&Enclosure::gram(rm))
+            .ok()?
+            .lower;
+        if !(lower > 0.0) {
+            return None;
+        }
+        let inv = rm
+            .transpose()
+            .partial_piv_lu()
+            .solve(faer::Mat::<f64>::identity(n, n));
+        let inv: Vec<f64> = (0..n * n).map(|k| inv[(k / n, k % n)]).collect();
+        if !inv.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        // sqrt of a lower bound, rounded down.
+        Some(DualMetric {
+            r,
+            inv,
+            sigma_min: lower.sqrt() * (1.0 - 4.0 * UNIT_ROUNDOFF),
+        })
+    }
+
+    /// (upper bound of ||r^-T v_exact|| for |v_exact - v| <= ev, lower bound of ||r^-T v||).
+    fn bounds(&self, v: &[f64], ev: &[f64]) -> (f64, f64) {
+        let n = v.len();
+        let y: Vec<f64> = (0..n)
+            .map(|i| (0..n).map(|j| self.inv[i * n + j] * v[j]).sum())
+            .collect();
+        // e = r^T y - v: e_k = sum_j r_jk y_j - v_k, with |fl(e_k) - e_k| <= gamma_{n+1} (...).
+        let g = gamma(n + 1);
+        let (mut res, mut res_err, mut ysq) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..n {
+            let (mut e, mut mag) = (-v[k], v[k].abs());
+            for (j, yj) in y.iter().enumerate() {
+                e += self.r[j * n + k] * yj;
+                mag += (self.r[j * n + k] * yj).abs();
+            }
+            let ee = inflate(g * mag, 2 * n + 2);
+            res += e * e;
+            res_err += ee * ee;
+            ysq += y[k] * y[k];
+        }
+        let evsq: f64 = ev.iter().map(|e| e * e).sum();
+        let (res_up, _) = norm_pair(res, res_err, 0.0, n);
+        let (y_up, y_lo) = norm_pair(ysq, 0.0, 0.0, n);
+        let off = inflate(res_up / self.sigma_min, 2);
+        let prop = inflate(inflate(evsq, 2 * n).sqrt() / self.sigma_min, 3);
+        (inflate(y_up + off + prop, 3), sub_down(y_lo, off))
+    }
+}
+
+/// The relative bound num / ((1 - factor) size) rounded up: infinite when size > 0 or
+/// factor < 1 cannot be proven, 0 when the step is proven 0.
+fn relative_bound(num_upper: f64, size_lower: f64, factor: f64) -> f64 {
+    if !(num_upper.is_finite() && size_lower.is_finite()) {
+        return f64::NAN;
+    }
+    if num_upper == 0.0 {
+        return 0.0;
+    }
+    let one_minus = sub_down(1.0, factor);
+    if !(size_lower > 0.0 && one_minus > 0.0) {
+        return f64::INFINITY;
+    }
+    inflate(num_upper / one_minus / size_lower, 3)
+}
+
+/// sqrt of a sum of squares of upper bounds, rounded up; of lower bounds, rounded down.
+fn combine(pairs: &[(f64, f64)]) -> (f64, f64) {
+    let k = pairs.len();
+    let up: f64 = pairs.iter().map(|p| p.0 * p.0).sum();
+    let lo: f64 = pairs.iter().map(|p| p.1.max(0.0) * p.1.max(0.0)).sum();
+    (
+        inflate(inflate(up, 2 * k + 2).sqrt(), 1),
+        (lo * (1.0 - 2.0 * (k as f64 + 2.0) * UNIT_ROUNDOFF))
+            .max(0.0)
+            .sqrt()
+            * (1.0 - 2.0 * UNIT_ROUNDOFF),
+    )
+}
+
 /// The proven bound on ||x - x*||_P / ||x||_P for one sample (module docs); infinite when
 /// ||x||_P > 0 cannot be proven but T(x) != x, NaN for non-finite inputs.
 pub(crate) fn sample_bound(
@@ -120,69 +305,209 @@ pub(crate) fn sample_bound(
             z += row[j] * x[j];
             mag += (row[j] * x[j]).abs();
         }
-        let ez = inflate(g * mag, 2 * n + 2);
-        let (y, ey) = if act == Activation::Relu && z + ez < 0.0 {
-            (0.0, 0.0) // proven negative: Psi is exactly 0
-        } else {
-            let (y, e) = psi(act, z);
-            (y, ez + e)
-        };
-        let t = y - x[i];
-        let di = a * t;
-        d[i] = di;
-        ed[i] = if ey == 0.0 && t == 0.0 {
-            0.0 // y and x agree exactly: T(x)_i = x_i
-        } else {
-            inflate(
-                a * ey + a * UNIT_ROUNDOFF * t.abs() + UNIT_ROUNDOFF * di.abs(),
-                6,
-            )
-        };
+        let (y, ey) = activate(act, z, inflate(g * mag, 2 * n + 2));
+        (d[i], ed[i]) = damped_difference(y, ey, x[i], a);
     }
     if !(d.iter().chain(&ed).chain(x).all(|v| v.is_finite())) {
         return f64::NAN;
     }
-    let gn = gamma(n);
-    // ||r d|| from above and ||r x|| from below.
-    let (mut num, mut num_err, mut size, mut size_err) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-    for k in 0..n {
-        let row = &r[k * n..(k + 1) * n];
-        let (mut v, mut vmag, mut vprop, mut sx, mut smag) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for j in 0..n {
-            v += row[j] * d[j];
-            vmag += (row[j] * d[j]).abs();
-            vprop += row[j].abs() * ed[j];
-            sx += row[j] * x[j];
-            smag += (row[j] * x[j]).abs();
-        }
-        let ev = inflate(gn * vmag + vprop, 3 * n + 3);
-        let es = inflate(gn * smag, 2 * n + 2);
-        num += v * v;
-        num_err += ev * ev;
-        size += sx * sx;
-        size_err += es * es;
-    }
-    let num_upper = if num == 0.0 && num_err == 0.0 {
-        0.0
-    } else {
-        inflate(
-            inflate(num, 2 * n).sqrt() + inflate(num_err, 2 * n).sqrt(),
-            4,
-        )
-    };
-    if num_upper == 0.0 {
-        return 0.0;
-    }
-    let size_lower = sub_down(
-        (size * (1.0 - 2.0 * (n as f64 + 2.0) * UNIT_ROUNDOFF))
-            .max(0.0)
-            .sqrt()
-            * (1.0 - 2.0 * UNIT_ROUNDOFF),
-        inflate(inflate(size_err, 2 * n).sqrt(), 1),
-    );
-    let one_minus = sub_down(1.0, factor);
-    if !(size_lower > 0.0 && one_minus > 0.0) {
+    let (num, _) = metric_bounds(r, &d, &ed);
+    let (_, size) = metric_bounds(r, x, &vec![0.0; n]);
+    relative_bound(num, size, factor)
+}
+
+/// The proven bound on ||u - u*||_{P^-1} / ||u||_{P^-1} for one sample of the certified
+/// adjoint u = g + W^T J u (module docs).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn adjoint_sample_bound(
+    w: &[f64],
+    j: &[f64],
+    g: &[f64],
+    r: &[f64],
+    u: &[f64],
+    a: f64,
+    factor: f64,
+) -> f64 {
+    let n = u.len();
+    let Some(dual) = DualMetric::new(r, n) else {
         return f64::INFINITY;
+    };
+    let gm = gamma(n + 2);
+    let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
+    for i in 0..n {
+        // f_i = g_i + sum_k W_ki (J_k u_k).
+        let (mut f, mut mag) = (g[i], g[i].abs());
+        for k in 0..n {
+            let t = w[k * n + i] * (j[k] * u[k]);
+            f += t;
+            mag += t.abs();
+        }
+        (d[i], ed[i]) = damped_difference(f, inflate(gm * mag, 2 * n + 2), u[i], a);
     }
-    inflate(num_upper / one_minus / size_lower, 3)
+    if !(d.iter().chain(&ed).chain(u).all(|v| v.is_finite())) {
+        return f64::NAN;
+    }
+    let (num, _) = dual.bounds(&d, &ed);
+    let (_, size) = dual.bounds(u, &vec![0.0; n]);
+    relative_bound(num, size, factor)
+}
+
+/// Proven bounds of the certified adjoint's samples (module docs), written into `stats`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn prove_adjoint_bounds(
+    w: &[f64],
+    j: &[f64],
+    g: &[f64],
+    r: &[f64],
+    u: &[f64],
+    (bs, n): (usize, usize),
+    cert: &Contraction,
+    tol: f64,
+    stats: &mut SolveStats,
+) {
+    use rayon::prelude::*;
+    let bounds: Vec<f64> = (0..bs)
+        .into_par_iter()
+        .map(|s| {
+            adjoint_sample_bound(
+                &w[s * n * n..(s + 1) * n * n],
+                &j[s * n..(s + 1) * n],
+                &g[s * n..(s + 1) * n],
+                &r[s * n * n..(s + 1) * n * n],
+                &u[s * n..(s + 1) * n],
+                cert.step[s],
+                cert.factor[s],
+            )
+        })
+        .collect();
+    apply_bounds(bounds, tol, stats);
+}
+
+/// The proven bound on ||H - H*||_{I (x) P} / ||H||_{I (x) P} for the graph equilibrium
+/// H = Psi(A H W^T + F) at the iterate `h` [nodes, m] (module docs). `csr` is A's.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn graph_bound(
+    csr: (&[u32], &[u32], &[f64]),
+    w: &[f64],
+    f: &[f64],
+    r: &[f64],
+    h: &[f64],
+    m: usize,
+    act: Activation,
+    a: f64,
+    factor: f64,
+) -> f64 {
+    use rayon::prelude::*;
+    let (rp, ci, av) = csr;
+    let nodes = h.len() / m;
+    // y_j = W h_j and |W| |h_j| for every node.
+    let (y, mag): (Vec<f64>, Vec<f64>) = (0..nodes * m)
+        .into_par_iter()
+        .map(|k| {
+            let (node, i) = (k / m, k % m);
+            let hj = &h[node * m..(node + 1) * m];
+            let row = &w[i * m..(i + 1) * m];
+            let (mut v, mut mg) = (0.0, 0.0);
+            for l in 0..m {
+                v += row[l] * hj[l];
+                mg += (row[l] * hj[l]).abs();
+            }
+            (v, inflate(mg, m + 1))
+        })
+        .unzip();
+    let rows: Vec<((f64, f64), bool)> = (0..nodes)
+        .into_par_iter()
+        .map(|node| {
+            let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
+            let gk = gamma(m + (hi - lo) + 1);
+            let (mut d, mut ed) = (vec![0.0; m], vec![0.0; m]);
+            for i in 0..m {
+                let fi = f[node * m + i];
+                let (mut z, mut zm) = (fi, fi.abs());
+                for k in lo..hi {
+                    let c = ci[k] as usize * m + i;
+                    z += av[k] * y[c];
+                    zm += av[k].abs() * mag[c];
+                }
+                let (yv, ey) = activate(act, z, inflate(gk * zm, 2 * (hi - lo) + 4));
+                (d[i], ed[i]) = damped_difference(yv, ey, h[node * m + i], a);
+            }
+            let hn = &h[node * m..(node + 1) * m];
+            let finite = d.iter().chain(&ed).chain(hn).all(|v| v.is_finite());
+            let (num, _) = metric_bounds(r, &d, &ed);
+            let (_, size) = metric_bounds(r, hn, &vec![0.0; m]);
+            ((num, size), finite)
+        })
+        .collect();
+    if rows.iter().any(|(_, ok)| !ok) {
+        return f64::NAN;
+    }
+    let pairs: Vec<(f64, f64)> = rows.into_iter().map(|(p, _)| p).collect();
+    let (num, size) = combine(&pairs);
+    relative_bound(num, size, factor)
+}
+
+/// The proven bound for the graph adjoint U = G + A^T (J . U) W at `u` [nodes, m], in
+/// ||U r^-1||_F (module docs). `csr_t` is A^T's.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn graph_adjoint_bound(
+    csr_t: (&[u32], &[u32], &[f64]),
+    w: &[f64],
+    j: &[f64],
+    g: &[f64],
+    r: &[f64],
+    u: &[f64],
+    m: usize,
+    a: f64,
+    factor: f64,
+) -> f64 {
+    use rayon::prelude::*;
+    let Some(dual) = DualMetric::new(r, m) else {
+        return f64::INFINITY;
+    };
+    let (rp, ci, av) = csr_t;
+    let nodes = u.len() / m;
+    let rows: Vec<((f64, f64), bool)> = (0..nodes)
+        .into_par_iter()
+        .map(|node| {
+            let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
+            // s = sum_j (A^T)_ij (J_j . u_j), then f = g_i + W^T s.
+            let (mut s, mut sm) = (vec![0.0; m], vec![0.0; m]);
+            for k in lo..hi {
+                let c = ci[k] as usize * m;
+                for l in 0..m {
+                    let t = av[k] * (j[c + l] * u[c + l]);
+                    s[l] += t;
+                    sm[l] += t.abs();
+                }
+            }
+            let gk = gamma(m + (hi - lo) + 2);
+            let (mut d, mut ed) = (vec![0.0; m], vec![0.0; m]);
+            for i in 0..m {
+                let gi = g[node * m + i];
+                let (mut fv, mut fm) = (gi, gi.abs());
+                for l in 0..m {
+                    fv += w[l * m + i] * s[l];
+                    fm += w[l * m + i].abs() * inflate(sm[l], hi - lo + 1);
+                }
+                (d[i], ed[i]) = damped_difference(
+                    fv,
+                    inflate(gk * fm, 2 * (hi - lo) + 2 * m + 4),
+                    u[node * m + i],
+                    a,
+                );
+            }
+            let un = &u[node * m..(node + 1) * m];
+            let finite = d.iter().chain(&ed).chain(un).all(|v| v.is_finite());
+            let (num, _) = dual.bounds(&d, &ed);
+            let (_, size) = dual.bounds(un, &vec![0.0; m]);
+            ((num, size), finite)
+        })
+        .collect();
+    if rows.iter().any(|(_, ok)| !ok) {
+        return f64::NAN;
+    }
+    let pairs: Vec<(f64, f64)> = rows.into_iter().map(|(p, _)| p).collect();
+    let (num, size) = combine(&pairs);
+    relative_bound(num, size, factor)
 }

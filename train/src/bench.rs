@@ -92,6 +92,7 @@ pub fn bench(
                 cfg.optimizer.lr(),
                 cfg.train.grad_clip,
                 k as u64,
+                cfg.train.max_unconverged_adjoint,
             )?;
             let [t_fwd, t_bwd, t_opt] = out.seconds;
             if record {

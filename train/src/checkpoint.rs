@@ -57,6 +57,20 @@ pub struct EpochRecord {
     /// Fraction of training samples solved again by the fallback method.
     #[serde(default)]
     pub train_fallbacks: f64,
+    /// Mean adjoint iterations in training (0 for the direct gradient).
+    #[serde(default)]
+    pub train_adjoint_steps: f64,
+    /// Fraction of training samples whose adjoint solve stopped above its tolerance.
+    #[serde(default)]
+    pub train_adjoint_unconverged: f64,
+    /// The largest proven relative error bound of the certified adjoint in training (in
+    /// its norm ||r^-T u||; the gradient's error bound): none for the other gradients.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_adjoint_error_bound: Option<f64>,
+    /// Fraction of training samples that kept the parameterization's weaker certificate
+    /// (searched certificates).
+    #[serde(default)]
+    pub train_weaker_certificates: f64,
 }
 
 /// The run state saved beside the weights.
@@ -108,6 +122,18 @@ pub struct PartialEpoch {
     /// Samples solved again by the fallback method.
     #[serde(default)]
     pub fallbacks: usize,
+    /// Sum of adjoint iterations.
+    #[serde(default)]
+    pub adjoint_steps_sum: f64,
+    /// Samples whose adjoint solve stopped above its tolerance.
+    #[serde(default)]
+    pub adjoint_unconverged: usize,
+    /// Samples that kept the parameterization's weaker certificate.
+    #[serde(default)]
+    pub weaker_certificates: usize,
+    /// The largest proven relative error bound of a certified adjoint (None without one).
+    #[serde(default)]
+    pub adjoint_max_bound: Option<f64>,
 }
 
 /// A model with its variables.

@@ -80,6 +80,23 @@ pub struct LoopConfig {
     /// 0.999), evaluated each epoch and checkpointed as `best-ema`; none keeps no average.
     #[serde(default)]
     pub ema: Option<f64>,
+    /// The share of a batch's adjoint solves allowed to stop above their tolerance before
+    /// the step is refused as an error (their count is reported either way).
+    #[serde(default = "default_max_unconverged_adjoint")]
+    pub max_unconverged_adjoint: f64,
+}
+
+/// 1%: a gradient with a few samples' adjoint slightly off still trains; more is a defect.
+pub fn default_max_unconverged_adjoint() -> f64 {
+    0.01
+}
+
+/// Checks `train.max_unconverged_adjoint` is a share in [0, 1].
+pub fn check_max_unconverged_adjoint(v: f64) -> Result<()> {
+    if !(0.0..=1.0).contains(&v) {
+        bail!("invalid value for `train.max_unconverged_adjoint`: {v} must be a share in [0, 1]");
+    }
+    Ok(())
 }
 
 /// A whole training run.
@@ -200,6 +217,7 @@ impl TrainConfig {
                 bail!("invalid value for `train.grad_clip`: {c} must be positive");
             }
         }
+        check_max_unconverged_adjoint(self.train.max_unconverged_adjoint)?;
         let ch = self.model.in_channels;
         if self.data.mean.len() != ch || self.data.std.len() != ch {
             bail!(

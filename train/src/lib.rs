@@ -17,3 +17,4 @@ pub mod search;
 pub mod step;
 pub mod study;
 pub mod train;
+pub mod verify;

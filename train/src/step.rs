@@ -7,6 +7,7 @@ use anyhow::{bail, Result};
 use candle_core::{DType, D};
 use contractive_deq::model::{ImplicitClassifier, Mode};
 use contractive_deq::optim::{clip_scale, Optimizer};
+use contractive_deq::solver::SampleStatus;
 use contractive_deq::SolveStats;
 use contractive_deq_datasets::Batch;
 
@@ -18,13 +19,18 @@ pub struct StepOutcome {
     pub correct: usize,
     /// Forward-solve statistics of the batch.
     pub stats: SolveStats,
+    /// The adjoint solve's statistics (none for the direct and unrolled gradients).
+    pub adjoint: Option<SolveStats>,
+    /// Samples that kept the parameterization's weaker certificate.
+    pub weaker_certificates: usize,
     /// Seconds of the forward pass and loss, of the backward pass, of clipping and update.
     pub seconds: [f64; 3],
 }
 
 /// Runs one step on `batch` at learning rate `lr`, gradients clipped to `grad_clip` (global
-/// L2 norm), dropout masks drawn from `dropout_seed`. A non-finite loss or gradient norm is
-/// an error, before any update.
+/// L2 norm), dropout masks drawn from `dropout_seed`. A non-finite loss or gradient norm, or
+/// more than `max_unconverged_adjoint` of the batch's adjoint solves stopping above their
+/// tolerance, is an error, before any update.
 pub fn train_step(
     model: &ImplicitClassifier,
     opt: &mut Optimizer,
@@ -32,6 +38,7 @@ pub fn train_step(
     lr: f64,
     grad_clip: Option<f64>,
     dropout_seed: u64,
+    max_unconverged_adjoint: f64,
 ) -> Result<StepOutcome> {
     let t0 = Instant::now();
     let out = model.forward_with_stats(&batch.images, Mode::Train { dropout_seed })?;
@@ -43,6 +50,8 @@ pub fn train_step(
     let t_fwd = t0.elapsed().as_secs_f64();
     let grads = loss.backward()?;
     let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
+    let adjoint = out.adjoint.stats();
+    check_adjoint(adjoint.as_ref(), max_unconverged_adjoint)?;
     let t1 = Instant::now();
     let norm = opt.grad_norm(&grads)?;
     if !norm.is_finite() {
@@ -61,6 +70,40 @@ pub fn train_step(
         loss: loss_v,
         correct,
         stats: out.stats,
+        adjoint,
+        weaker_certificates: out.weaker_certificates,
         seconds: [t_fwd, t_bwd, t_opt],
     })
+}
+
+/// Samples of an adjoint solve that stopped above their tolerance.
+pub fn unconverged(stats: &SolveStats) -> usize {
+    stats
+        .status
+        .iter()
+        .filter(|s| **s != SampleStatus::Converged)
+        .count()
+}
+
+/// The largest proven error bound of a certified adjoint solve (None for the other
+/// adjoints, whose bounds are NaN).
+pub fn proven_bound(stats: &SolveStats) -> Option<f64> {
+    let b = stats.max_error_bound();
+    (!stats.is_empty() && !b.is_nan()).then_some(b)
+}
+
+/// Refuses a gradient whose adjoint solves stopped above their tolerance in more than the
+/// share `limit` of the samples (`train.max_unconverged_adjoint`).
+pub fn check_adjoint(stats: Option<&SolveStats>, limit: f64) -> Result<()> {
+    let Some(stats) = stats else { return Ok(()) };
+    let bad = unconverged(stats);
+    if bad as f64 > limit * stats.len() as f64 {
+        bail!(
+            "the adjoint solve stopped above its tolerance for {bad} of {} samples (more than train.max_unconverged_adjoint = {limit}; largest residual {:.3e} after {} iterations): the gradient would be wrong. Raise model.deq.adjoint.max_iter, loosen model.deq.adjoint.tol, or use gradient = \"implicit_direct\"",
+            stats.len(),
+            stats.max_residual(),
+            stats.max_steps()
+        );
+    }
+    Ok(())
 }

@@ -52,6 +52,8 @@ pub struct Study {
     pub forward: Vec<ForwardRow>,
     /// Backward modes.
     pub backward: Vec<BackwardRow>,
+    /// Backward modes the model's config refuses, with the reason.
+    pub skipped: Vec<String>,
     /// Tolerance used.
     pub tol: f64,
 }
@@ -237,6 +239,7 @@ pub fn study(
         ..adjoint
     };
     let mut grads: Vec<(String, f64, Vec<f64>)> = Vec::new();
+    let mut skipped = Vec::new();
     for (name, mode) in [
         ("implicit_direct", GradientMode::ImplicitDirect),
         ("implicit_iterative", GradientMode::ImplicitIterative),
@@ -248,7 +251,14 @@ pub fn study(
             } else {
                 adjoint
             };
-        model.deq_mut().set_solvers(tight, Some(tight), mode, adj)?;
+        match model.deq_mut().set_solvers(tight, Some(tight), mode, adj) {
+            // The continuous-time certificate does not cover the certified adjoint.
+            Err(e) if mode == GradientMode::ImplicitCertified => {
+                skipped.push(format!("{name}: {e}"));
+                continue;
+            }
+            r => r?,
+        }
         let mut secs = 0.0;
         let mut flat = Vec::new();
         for (_, labels, images) in feats.iter().take(grad_batches) {
@@ -292,6 +302,7 @@ pub fn study(
     Ok(Study {
         forward,
         backward,
+        skipped,
         tol: base.solver.tol,
     })
 }

@@ -331,13 +331,21 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             let gstep = (epoch * per_epoch + bi) as usize;
             lr = cfg.schedule.lr(base_lr, gstep, epoch, total);
             let seed = dropout_seed(cfg.seed, opt.step);
-            let out = train_step(&model, &mut opt, &batch, lr, cfg.train.grad_clip, seed)
-                .with_context(|| {
-                    format!(
-                        "epoch {} batch {bi}: stopping (the last checkpoint is intact)",
-                        epoch + 1
-                    )
-                })?;
+            let out = train_step(
+                &model,
+                &mut opt,
+                &batch,
+                lr,
+                cfg.train.grad_clip,
+                seed,
+                cfg.train.max_unconverged_adjoint,
+            )
+            .with_context(|| {
+                format!(
+                    "epoch {} batch {bi}: stopping (the last checkpoint is intact)",
+                    epoch + 1
+                )
+            })?;
             if let Some(a) = averaged.as_mut() {
                 a.ema.update(opt.step)?;
             }
@@ -348,17 +356,32 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             part.steps_sum += out.stats.steps.iter().sum::<usize>() as f64;
             part.converged += (out.stats.converged_fraction() * bs as f64).round() as usize;
             part.fallbacks += out.stats.fallbacks();
+            if let Some(a) = &out.adjoint {
+                part.adjoint_steps_sum += a.steps.iter().sum::<usize>() as f64;
+                part.adjoint_unconverged += crate::step::unconverged(a);
+                if let Some(b) = crate::step::proven_bound(a) {
+                    part.adjoint_max_bound = Some(part.adjoint_max_bound.map_or(b, |m| m.max(b)));
+                }
+            }
+            part.weaker_certificates += out.weaker_certificates;
             let now = Instant::now();
             part.seconds += (now - t_mark).as_secs_f64();
             t_mark = now;
             let msg = format!(
-                "loss {:.4} acc {:.2}% {:.0} img/s steps {:.1} conv {:.1}% fallbacks {}",
+                "loss {:.4} acc {:.2}% {:.0} img/s steps {:.1} conv {:.1}% fallbacks {} adjoint steps {:.1} unconverged {}{}",
                 part.loss_sum / part.seen as f64,
                 100.0 * part.correct as f64 / part.seen as f64,
                 part.seen as f64 / part.seconds.max(1e-9),
                 part.steps_sum / part.seen as f64,
                 100.0 * part.converged as f64 / part.seen as f64,
-                part.fallbacks
+                part.fallbacks,
+                part.adjoint_steps_sum / part.seen as f64,
+                part.adjoint_unconverged,
+                if part.weaker_certificates > 0 {
+                    format!(" weaker certificates {}", part.weaker_certificates)
+                } else {
+                    String::new()
+                }
             );
             bar.set_position(bi as u64 + 1);
             bar.set_message(msg.clone());
@@ -430,6 +453,10 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
             test_converged: ev.test.converged,
             train_images_per_s: seen / train_secs.max(1e-9),
             train_fallbacks: part.fallbacks as f64 / seen,
+            train_adjoint_steps: part.adjoint_steps_sum / seen,
+            train_adjoint_unconverged: part.adjoint_unconverged as f64 / seen,
+            train_adjoint_error_bound: part.adjoint_max_bound,
+            train_weaker_certificates: part.weaker_certificates as f64 / seen,
         };
         eprintln!("{}", epoch_line(&rec, cfg.train.epochs));
         state.history.push(rec);
@@ -516,6 +543,17 @@ fn progress_bar(
 /// The line printed after each epoch.
 fn epoch_line(rec: &EpochRecord, epochs: usize) -> String {
     let pct = |a: Option<f64>| a.map_or(String::new(), |a| format!("{:.2}%", 100.0 * a));
+    let adjoint_bound = rec
+        .train_adjoint_error_bound
+        .map_or(String::new(), |b| format!(", proven error <= {b:.1e}"));
+    let weaker = if rec.train_weaker_certificates > 0.0 {
+        format!(
+            ", weaker certificates {:.2}%",
+            100.0 * rec.train_weaker_certificates
+        )
+    } else {
+        String::new()
+    };
     let mut held = String::new();
     if let Some(v) = rec.validation_accuracy {
         held.push_str(&format!(" | validation acc {}", pct(Some(v))));
@@ -528,7 +566,7 @@ fn epoch_line(rec: &EpochRecord, epochs: usize) -> String {
         held.push_str(&format!(" test {}", pct(rec.ema_test_accuracy)));
     }
     format!(
-        "epoch {:>3}/{epochs}: train loss {:.4} acc {:.2}%{held} | test loss {:.4} acc {:.2}% | {:.0} img/s, {:.1} s | solver steps {:.1} (test {:.1}), converged {:.2}% (test {:.2}%), fallbacks {:.2}%",
+        "epoch {:>3}/{epochs}: train loss {:.4} acc {:.2}%{held} | test loss {:.4} acc {:.2}% | {:.0} img/s, {:.1} s | solver steps {:.1} (test {:.1}), converged {:.2}% (test {:.2}%), fallbacks {:.2}% | adjoint steps {:.1}, unconverged {:.2}%{adjoint_bound}{weaker}",
         rec.epoch,
         rec.train_loss,
         100.0 * rec.train_accuracy,
@@ -540,6 +578,8 @@ fn epoch_line(rec: &EpochRecord, epochs: usize) -> String {
         rec.test_mean_steps,
         100.0 * rec.train_converged,
         100.0 * rec.test_converged,
-        100.0 * rec.train_fallbacks
+        100.0 * rec.train_fallbacks,
+        rec.train_adjoint_steps,
+        100.0 * rec.train_adjoint_unconverged,
     )
 }

@@ -288,6 +288,15 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
         "{rows:?}"
     );
     let bw = v["backward"].as_array().unwrap();
+    // A continuous-time model: the certified adjoint is refused, and the study says why.
+    assert_eq!(bw.len(), 2, "{bw:?}");
+    assert!(
+        v["skipped"][0]
+            .as_str()
+            .unwrap()
+            .starts_with("implicit_certified"),
+        "{v}"
+    );
     assert_eq!(bw[0]["relative_difference"].as_f64().unwrap(), 0.0);
     assert!(
         bw[1]["relative_difference"].as_f64().unwrap() < 1e-3,

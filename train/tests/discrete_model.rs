@@ -44,6 +44,44 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
             .all(|r| r["train_fallbacks"] == 0.0 || r["train_fallbacks"] == 0),
         "{m:?}"
     );
+    // The certified adjoint is counted: it ran, and every sample met its tolerance.
+    assert!(
+        m.iter()
+            .all(|r| r["train_adjoint_steps"].as_f64().unwrap() > 1.0
+                && r["train_adjoint_unconverged"] == 0.0),
+        "{m:?}"
+    );
+    // An adjoint that cannot meet its tolerance is an error past the configured share...
+    let short = ["--set", "model.deq.adjoint.max_iter=2"];
+    let data = mnist();
+    let run = |extra: &[&str], out: &std::path::Path| {
+        let mut args = vec![
+            "train",
+            "--config",
+            s(&cfg),
+            "--data-dir",
+            s(&data),
+            "--out",
+            s(out),
+            "--no-plots",
+            "--max-steps",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        cdeq(&args)
+    };
+    let o = run(&short, &dir.path().join("short"));
+    assert!(
+        !o.status.success() && stderr(&o).contains("adjoint solve stopped above its tolerance"),
+        "{}",
+        stderr(&o)
+    );
+    // ... and counted in the training line when the share allows it.
+    let mut allowed = short.to_vec();
+    allowed.extend_from_slice(&["--set", "train.max_unconverged_adjoint=1", "--epochs", "1"]);
+    let o = run(&allowed[..], &dir.path().join("allowed"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("unconverged"), "{}", stderr(&o));
     let saved = std::fs::read_to_string(out.join("last/config.toml")).unwrap();
     assert!(
         saved.contains("rho = 0.8") && saved.contains("time = \"discrete\""),
@@ -72,11 +110,6 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
         "--json",
         "--limit",
         "64",
-        // The parameterization's map in f64. Its f32 W(u) is not always proven: on this
-        // model 11 of 64 samples have a computed largest eigenvalue up to +2.4e-8 relative
-        // (the parameterization has no margin for rounding yet, issue 29 item 2).
-        "--precision",
-        "f64",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -88,6 +121,25 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
         "{v}"
     );
     assert!(v["p_conditioning"]["min"].as_f64().unwrap() > 0.0, "{v}");
+    // W(u) as the model computes it (f32) is proven with the configured margin: without it
+    // 11 of these 64 samples were not (a computed eigenvalue up to +2.4e-8 relative).
+    assert!(v["margin"]["min"].as_f64().unwrap() > 1e-6, "{v}");
+    // The reported bounds against an f64 reference, every test sample.
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&full),
+        "--data-dir",
+        s(&mnist()),
+        "--json",
+        "--verify",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["verify"]["samples"], 256, "{v}");
+    assert_eq!(v["verify"]["exceeded"], 0, "{v}");
+    let ratio = v["verify"]["worst_ratio"].as_f64().unwrap();
+    assert!(ratio > 0.0 && ratio <= 1.0, "{v}");
     // Checking nothing is not a pass.
     let o = cdeq(&[
         "certify",
@@ -109,6 +161,8 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
         ("model.deq.param.rho=1.5", "rho"),
         ("model.deq.solver.method=newton", "newton"),
         ("novalue", "KEY=VALUE"),
+        // The continuous-time certificate does not make the certified adjoint converge.
+        ("model.deq.param.time=\"continuous\"", "implicit_certified"),
     ] {
         let o = cdeq(&[
             "train",

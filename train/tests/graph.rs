@@ -210,6 +210,12 @@ fn graph_configs_are_checked_and_errors_named() {
             "model.deq.param.c=0.1",
             "--set",
             "data.normalization=\"shifted\"",
+            // The continuous-time step makes gamma close to 1 (a-priori bound ~14,000
+            // iterations): the adjoint is refused, not used, below its tolerance.
+            "--set",
+            "model.deq.solver.max_iter=20000",
+            "--set",
+            "model.deq.adjoint.max_iter=20000",
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));

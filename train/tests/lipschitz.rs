@@ -8,7 +8,14 @@ use candle_core::{DType, Device, Tensor};
 use common::{cdeq, mnist, root, s, stderr};
 use contractive_deq::model::Mode;
 use contractive_deq::solver::{solve, Equilibrium, SolverConfig, SolverKind};
+use rand::{Rng, SeedableRng};
 use std::sync::Arc;
+
+/// A standard normal draw (Box-Muller).
+fn rand_distr_normal(g: &mut impl Rng) -> f64 {
+    let (u1, u2): (f64, f64) = (g.random_range(f64::EPSILON..1.0), g.random());
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
 
 fn norm(t: &Tensor) -> f64 {
     t.sqr()
@@ -82,7 +89,10 @@ fn perturbations_of_trained_models_stay_within_their_bounds() {
             .unwrap();
             assert_eq!(st.converged_fraction(), 1.0);
             for (k, scale) in [1e-3, 1e-2, 0.1, 1.0].into_iter().enumerate() {
-                let db = (Tensor::randn(0f64, 1.0, (1, n), &dev).unwrap() * scale).unwrap();
+                // Seeded per sample and scale, so that a failure can be replayed.
+                let mut g = rand::rngs::StdRng::seed_from_u64((i * 4 + k) as u64);
+                let v: Vec<f64> = (0..n).map(|_| scale * rand_distr_normal(&mut g)).collect();
+                let db = Tensor::from_vec(v, (1, n), &dev).unwrap();
                 let (x2, st) = solve(
                     &Equilibrium::new(
                         wi.clone(),

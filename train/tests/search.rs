@@ -61,8 +61,10 @@ fn matrices_from_files_are_searched_and_reported() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), 3 * 8);
-    assert!(lines.iter().all(|l| l["certified"] == (l["sample"] == 0)
-        || l["condition"].as_str().unwrap().contains("disc")));
+    // 0.3 I is certified by every condition; the skew-dominated and the 2 I samples by none.
+    for l in &lines {
+        assert_eq!(l["certified"], l["sample"] == 0, "{l}");
+    }
     // The same first matrix as .npy, one condition.
     let npy = dir.path().join("w.npy");
     t.get(0).unwrap().write_npy(&npy).unwrap();

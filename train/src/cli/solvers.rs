@@ -123,5 +123,8 @@ pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
             bw.relative_difference
         );
     }
+    for why in &r.skipped {
+        let _ = writeln!(t, "  skipped {why}");
+    }
     Ok(Report::new(t, &r)?.json(a.json))
 }

@@ -81,6 +81,10 @@ pub struct GraphLoopConfig {
     /// iterations).
     #[serde(default = "yes")]
     pub warm_start: bool,
+    /// Refuse a step whose adjoint solve stopped above its tolerance (a graph is one
+    /// sample: any share below 1 refuses it; 1 accepts and reports it).
+    #[serde(default = "crate::config::default_max_unconverged_adjoint")]
+    pub max_unconverged_adjoint: f64,
 }
 
 fn yes() -> bool {
@@ -152,6 +156,7 @@ impl GraphTrainConfig {
         if self.train.epochs == 0 {
             bail!("invalid value for `train.epochs`: must be at least 1");
         }
+        crate::config::check_max_unconverged_adjoint(self.train.max_unconverged_adjoint)?;
         self.optimizer.validate()?;
         self.schedule.validate()?;
         let d = &self.data;

@@ -105,6 +105,9 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
             bail!("epoch {}: the loss is {}", epoch + 1, train_score.loss);
         }
         let grads = loss.backward()?;
+        let adjoint = out.adjoint.stats();
+        crate::step::check_adjoint(adjoint.as_ref(), cfg.train.max_unconverged_adjoint)
+            .with_context(|| format!("epoch {}", epoch + 1))?;
         let norm = opt.grad_norm(&grads)?;
         if !norm.is_finite() {
             bail!("epoch {}: the gradient norm is {norm}", epoch + 1);
@@ -141,6 +144,12 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
             test_converged: ev.solve.converged_fraction(),
             train_images_per_s: data.graph.nodes() as f64 / seconds,
             train_fallbacks: 0.0,
+            train_adjoint_steps: adjoint.as_ref().map_or(0.0, |a| a.mean_steps()),
+            train_adjoint_unconverged: adjoint.as_ref().map_or(0.0, |a| {
+                crate::step::unconverged(a) as f64 / a.len().max(1) as f64
+            }),
+            train_adjoint_error_bound: adjoint.as_ref().and_then(crate::step::proven_bound),
+            train_weaker_certificates: 0.0,
         };
         // Best on validation accuracy (ties: the lower validation loss), or on test
         // accuracy when the split has no validation nodes.
@@ -178,7 +187,7 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
         write_metrics(&opts.out, &state.history)?;
         let r = state.history.last().expect("pushed");
         eprintln!(
-            "epoch {}/{total}: loss {:.4} train {:.2}% val {} test {:.2}% | solve {} it (bound {:.0}), certified error {:.1e} | {:.2}s",
+            "epoch {}/{total}: loss {:.4} train {:.2}% val {} test {:.2}% | solve {} it (bound {:.0}), certified error {:.1e} | adjoint {:.0} it, certified error {} | {:.2}s",
             r.epoch,
             r.train_loss,
             100.0 * r.train_accuracy,
@@ -187,6 +196,9 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
             train_stats.max_steps(),
             train_stats.apriori_steps.first().copied().unwrap_or(f64::NAN),
             train_stats.error_bound.first().copied().unwrap_or(f64::NAN),
+            r.train_adjoint_steps,
+            r.train_adjoint_error_bound
+                .map_or("-".into(), |b| format!("{b:.1e}")),
             seconds
         );
     }
