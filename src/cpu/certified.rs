@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use crate::activation::Activation;
 use crate::cpu::{lane_dot, multiversion, Elem};
 use crate::error::{Error, Result};
-use crate::solver::rules::apriori_steps;
+use crate::solver::rules::{CertifiedRule, Verdict};
 use crate::solver::stats::{SampleStatus, SolveStats};
 
 /// One sample's outcome of a certified iteration.
@@ -38,6 +38,7 @@ fn iterate<T: Elem>(
     d: &mut [T],
 ) -> CertifiedSample<T> {
     let n = x.len();
+    let rule = CertifiedRule { gamma, tol };
     let (ca, cb) = (T::from_f64(1.0 - a), T::from_f64(a));
     let mut delta1 = f64::NAN;
     let mut out = CertifiedSample {
@@ -65,16 +66,18 @@ fn iterate<T: Elem>(
             delta1 = delta;
         }
         out.steps = k;
-        if !(delta.is_finite() && size.is_finite()) {
-            out.status = SampleStatus::Diverged;
-            out.error_bound = f64::NAN;
-            break;
-        }
-        let e = gamma / (1.0 - gamma) * delta;
-        out.error_bound = if delta == 0.0 { 0.0 } else { e / size };
-        if e <= tol * size {
-            out.status = SampleStatus::Converged;
-            break;
+        match rule.judge(delta, size) {
+            Verdict::Diverged => {
+                out.status = SampleStatus::Diverged;
+                out.error_bound = f64::NAN;
+                break;
+            }
+            Verdict::Stop(bound) => {
+                out.error_bound = bound;
+                out.status = SampleStatus::Converged;
+                break;
+            }
+            Verdict::Continue(bound) => out.error_bound = bound,
         }
     }
     // The residual of the returned iterate, as the other solvers report it.
@@ -87,7 +90,7 @@ fn iterate<T: Elem>(
     }
     out.residual = num.sqrt() / den.sqrt().max(1e-6);
     if out.status == SampleStatus::Converged {
-        out.apriori = apriori_steps(gamma, delta1, (1.0 - tol) * norm(x), tol);
+        out.apriori = rule.apriori(delta1, norm(x));
     }
     out.x = x.to_vec();
     out

@@ -21,7 +21,7 @@ use crate::activation::Activation;
 use crate::backend::Backend;
 use crate::error::{check_float, Error, Result};
 use crate::graph::Adjacency;
-use crate::solver::certified::apriori_steps;
+use crate::solver::rules::{CertifiedRule, Verdict};
 use crate::solver::{Contraction, SampleStatus, SolveStats};
 
 /// Settings of the certified graph iteration (forward and adjoint).
@@ -177,6 +177,10 @@ pub(crate) fn iterate(
     norm: impl Fn(&Tensor) -> Result<f64>,
 ) -> Result<(Tensor, SolveStats)> {
     cfg.validate()?;
+    let rule = CertifiedRule {
+        gamma,
+        tol: cfg.tol,
+    };
     let mut x = x0;
     let mut delta1 = f64::NAN;
     let (mut status, mut steps, mut bound, mut rel_step, mut size) =
@@ -190,24 +194,27 @@ pub(crate) fn iterate(
         if k == 1 {
             delta1 = delta;
         }
-        if !(delta.is_finite() && size.is_finite()) {
-            status = SampleStatus::Diverged;
-            break;
-        }
-        let e = gamma / (1.0 - gamma) * delta;
-        (bound, rel_step) = if size > 0.0 {
-            (e / size, delta / size)
+        let rel = if size > 0.0 {
+            delta / size
         } else if delta == 0.0 {
-            (0.0, 0.0)
+            0.0
         } else {
-            (f64::INFINITY, f64::INFINITY)
+            f64::INFINITY
         };
-        if delta == 0.0 || e <= cfg.tol * size {
-            status = SampleStatus::Converged;
-            break;
+        match rule.judge(delta, size) {
+            Verdict::Diverged => {
+                status = SampleStatus::Diverged;
+                break;
+            }
+            Verdict::Stop(b) => {
+                (bound, rel_step) = (b, rel);
+                status = SampleStatus::Converged;
+                break;
+            }
+            Verdict::Continue(b) => (bound, rel_step) = (b, rel),
         }
     }
-    let apriori = apriori_steps(gamma, delta1, (1.0 - cfg.tol) * size, cfg.tol);
+    let apriori = rule.apriori(delta1, size);
     Ok((
         x,
         SolveStats {

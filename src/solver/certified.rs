@@ -71,6 +71,7 @@ use faer::{Mat, Side};
 use crate::error::{Error, Result};
 use crate::parameterization::Synaptic;
 pub use crate::solver::rules::apriori_steps;
+use crate::solver::rules::{CertifiedRule, Verdict};
 use crate::solver::{matvec, residuals, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
 /// A per-sample proof that x <- (1 - a) x + a Psi(W x + b) contracts: the step a, the factor
@@ -421,20 +422,23 @@ pub(crate) fn solve_with_ops(
                 delta1[s] = delta[s];
             }
             stats.steps[s] = k;
-            if !(delta[s].is_finite() && size[s].is_finite()) {
-                stats.status[s] = SampleStatus::Diverged;
-                stats.error_bound[s] = f64::NAN;
-                active[s] = false;
-                continue;
-            }
-            let g = cert.factor[s];
-            let e = g / (1.0 - g) * delta[s];
-            stats.error_bound[s] = if delta[s] == 0.0 { 0.0 } else { e / size[s] };
-            if e <= cfg.tol * size[s] {
-                stats.status[s] = SampleStatus::Converged;
-                stats.apriori_steps[s] =
-                    apriori_steps(g, delta1[s], (1.0 - cfg.tol) * size[s], cfg.tol);
-                active[s] = false;
+            let rule = CertifiedRule {
+                gamma: cert.factor[s],
+                tol: cfg.tol,
+            };
+            match rule.judge(delta[s], size[s]) {
+                Verdict::Diverged => {
+                    stats.status[s] = SampleStatus::Diverged;
+                    stats.error_bound[s] = f64::NAN;
+                    active[s] = false;
+                }
+                Verdict::Stop(bound) => {
+                    stats.error_bound[s] = bound;
+                    stats.status[s] = SampleStatus::Converged;
+                    stats.apriori_steps[s] = rule.apriori(delta1[s], size[s]);
+                    active[s] = false;
+                }
+                Verdict::Continue(bound) => stats.error_bound[s] = bound,
             }
         }
         if !active.iter().any(|&a| a) {

@@ -101,6 +101,51 @@ pub(crate) fn anderson_weights(
     w.iter().all(|v| v.is_finite())
 }
 
+/// The certified stopping rule of [`super::certified`] (the theorem is in its module docs),
+/// the one rule of every certified iteration: image host loop (`cpu::certified`), tensor ops
+/// (`solver::certified`), graph solve and adjoint (`graph::solve`). Judges a step of size
+/// delta = ||x_k - x_{k-1}|| to an iterate of size ||x_k||, in the certificate's norm.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct CertifiedRule {
+    /// The contraction factor.
+    pub gamma: f64,
+    /// The relative tolerance.
+    pub tol: f64,
+}
+
+/// What [`CertifiedRule::judge`] says about a step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Verdict {
+    /// A non-finite step or iterate.
+    Diverged,
+    /// The a-posteriori bound gamma / (1 - gamma) delta / ||x_k|| (0 for a zero step) meets
+    /// the tolerance: stop.
+    Stop(f64),
+    /// Above the tolerance: iterate on.
+    Continue(f64),
+}
+
+impl CertifiedRule {
+    /// The verdict on a step of size `delta` to an iterate of size `size`.
+    pub fn judge(&self, delta: f64, size: f64) -> Verdict {
+        if !(delta.is_finite() && size.is_finite()) {
+            return Verdict::Diverged;
+        }
+        let e = self.gamma / (1.0 - self.gamma) * delta;
+        let bound = if delta == 0.0 { 0.0 } else { e / size };
+        if e <= self.tol * size {
+            Verdict::Stop(bound)
+        } else {
+            Verdict::Continue(bound)
+        }
+    }
+
+    /// The a-priori iteration bound from the first step's size and the size at the stop.
+    pub fn apriori(&self, delta1: f64, size: f64) -> f64 {
+        apriori_steps(self.gamma, delta1, (1.0 - self.tol) * size, self.tol)
+    }
+}
+
 /// The a-priori bound N of `solver::certified`'s module docs, from gamma, Delta_1 and a lower bound of ||x*||.
 pub fn apriori_steps(gamma: f64, delta1: f64, xstar_lower: f64, tol: f64) -> f64 {
     if delta1 == 0.0 || gamma == 0.0 {

@@ -329,6 +329,10 @@ pub(crate) fn adjoint_sample_bound(
     factor: f64,
 ) -> f64 {
     let n = u.len();
+    if g.iter().chain(u).all(|v| *v == 0.0) {
+        // g = 0: the unique solution is u* = 0, which the iteration returns exactly.
+        return 0.0;
+    }
     let Some(dual) = DualMetric::new(r, n) else {
         return f64::INFINITY;
     };
@@ -462,6 +466,9 @@ pub(crate) fn graph_adjoint_bound(
     factor: f64,
 ) -> f64 {
     use rayon::prelude::*;
+    if g.iter().chain(u).all(|v| *v == 0.0) {
+        return 0.0; // G = 0: U* = 0, returned exactly
+    }
     let Some(dual) = DualMetric::new(r, m) else {
         return f64::INFINITY;
     };
