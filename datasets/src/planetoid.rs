@@ -6,6 +6,9 @@
 //! `ally` / `ty` stacked, the test rows put at the nodes `test.index` names; training nodes
 //! are the first `len(y)`, validation the next 500, test the nodes of `test.index`. Edges come
 //! from the adjacency dict, both directions, without self loops or duplicates, sorted.
+//! Where `test.index` has gaps (CiteSeer: 15 isolated nodes have no row in `tx` / `ty`),
+//! those nodes get zero features and class 0 and are in no split, as the standard readers
+//! do; a node listed twice is an error.
 
 use std::path::{Path, PathBuf};
 
@@ -287,26 +290,55 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
     if ty.shape.get(1) != Some(&classes) || ally.shape[0] != allx.shape[0] {
         return Err(bad(&pally, "labels and features disagree in shape"));
     }
-    let nodes = allx.shape[0] + tx.shape[0];
-    if test_index.iter().any(|&i| i >= nodes) {
-        return Err(bad(
-            &index_path,
-            format!("a test node index at or above {nodes} nodes"),
-        ));
-    }
-    // vstack(allx, tx), then the test rows at the nodes test.index names: row i of tx (in the
-    // sorted order of the test nodes) belongs to node test_index[i].
     let mut sorted = test_index.clone();
     sorted.sort_unstable();
-    // The stack of allx and tx (and of their labels), then each test row moved to its node.
-    let stacked_f: Vec<f32> = allx
-        .values
-        .iter()
-        .chain(&tx.values)
-        .map(|&v| v as f32)
-        .collect();
+    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        return Err(bad(
+            &index_path,
+            format!("node {} is listed twice (each test node once)", w[0]),
+        ));
+    }
+    // The test nodes are the block after allx: test.index from allx's row count up. Its
+    // gaps (CiteSeer's 15 isolated nodes, absent from tx and ty) get zero feature rows and
+    // no label, in no split, as Kipf's and PyG's readers do.
+    let first = allx.shape[0];
+    let block = match (sorted.first(), sorted.last()) {
+        (Some(&lo), Some(&hi)) if lo == first => hi - lo + 1,
+        (Some(&lo), _) => {
+            return Err(bad(
+                &index_path,
+                format!(
+                    "the smallest test node is {lo}, expected {first} (the first node after allx)"
+                ),
+            ))
+        }
+        (None, _) => 0,
+    };
+    if block > (1 << 26) {
+        return Err(bad(
+            &index_path,
+            format!(
+                "a test node index of {} ({block} test rows) is beyond any Planetoid graph",
+                first + block - 1
+            ),
+        ));
+    }
+    let nodes = first + block;
+    // vstack(allx, tx extended over the block), then the test rows at the nodes test.index
+    // names: row i of tx (in the sorted order of the test nodes) belongs to node
+    // test_index[i].
+    let mut stacked_f: Vec<f32> = allx.values.iter().map(|&v| v as f32).collect();
+    stacked_f.resize(nodes * f, 0.0);
     let mut stacked_l = argmax_rows(&ally, &pally)?;
-    stacked_l.extend(argmax_rows(&ty, &pty)?);
+    stacked_l.resize(nodes, 0);
+    let test_labels = argmax_rows(&ty, &pty)?;
+    for (i, &node) in sorted.iter().enumerate() {
+        stacked_f[node * f..(node + 1) * f]
+            .iter_mut()
+            .zip(&tx.values[i * f..(i + 1) * f])
+            .for_each(|(d, &v)| *d = v as f32);
+        stacked_l[node] = test_labels[i];
+    }
     let (mut features, mut labels) = (stacked_f.clone(), stacked_l.clone());
     for (&node, &src) in test_index.iter().zip(&sorted) {
         features[node * f..(node + 1) * f].copy_from_slice(&stacked_f[src * f..(src + 1) * f]);

@@ -1,5 +1,6 @@
-//! The raw Planetoid files of Cora read by `planetoid::load`, checked against the converted
-//! copy `cora.safetensors` (features, labels, edges, split), and the counts every paper quotes.
+//! The raw Planetoid files of Cora and CiteSeer read by `planetoid::load`, checked against
+//! the converted copies `cora.safetensors` and `citeseer.safetensors` (features, labels,
+//! edges, split), and the counts every paper quotes.
 
 mod common;
 
@@ -7,34 +8,46 @@ use common::*;
 
 use contractive_deq_datasets::planetoid;
 
-#[test]
-fn cora_raw_files_match_the_converted_copy() {
+/// Reads `name` from the raw files and compares it with its converted copy; returns the
+/// graph (None when the data are absent).
+fn matches_the_converted_copy(
+    name: &str,
+    counts: (usize, usize, usize, usize),
+    splits: (usize, usize, usize),
+) -> Option<planetoid::Graph> {
     let dir = shared().join("planetoid");
     if !present(
-        &dir.join("raw/ind.cora.x"),
-        "cora_raw_files_match_the_converted_copy",
+        &dir.join(format!("raw/ind.{name}.x")),
+        &format!("{name}_raw_files_match_the_converted_copy"),
     ) {
-        return;
+        return None;
     }
-    let g = planetoid::load(&dir.join("raw"), "cora").unwrap();
-    assert_eq!((g.nodes(), g.num_features, g.classes), (2708, 1433, 7));
-    assert_eq!(g.edges.len(), 10556);
+    let g = planetoid::load(&dir.join("raw"), name).unwrap();
     assert_eq!(
-        (g.train.len(), g.validation.len(), g.test.len()),
-        (140, 500, 1000)
+        (g.nodes(), g.num_features, g.classes, g.edges.len()),
+        counts
     );
-    let t = candle_core::safetensors::load(dir.join("cora.safetensors"), &candle_core::Device::Cpu)
-        .unwrap();
+    assert_eq!((g.train.len(), g.validation.len(), g.test.len()), splits);
+    let t = candle_core::safetensors::load(
+        dir.join(format!("{name}.safetensors")),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
     let features: Vec<u8> = t["features"].flatten_all().unwrap().to_vec1().unwrap();
     let mine: Vec<u8> = g.features.iter().map(|&v| v as u8).collect();
     assert!(g.features.iter().all(|&v| v == 0.0 || v == 1.0));
     assert_eq!(mine, features, "features");
+    // The copy marks nodes without a label -1; the loader gives them class 0, in no split.
     let labels: Vec<i64> = t["labels"].to_vec1().unwrap();
-    assert_eq!(
-        g.labels.iter().map(|&l| l as i64).collect::<Vec<_>>(),
-        labels,
-        "labels"
-    );
+    for (i, (&mine, &theirs)) in g.labels.iter().zip(&labels).enumerate() {
+        if theirs < 0 {
+            assert_eq!(mine, 0, "node {i}");
+            let i = i as u32;
+            assert!(!g.train.contains(&i) && !g.validation.contains(&i) && !g.test.contains(&i));
+        } else {
+            assert_eq!(mine as i64, theirs, "label of node {i}");
+        }
+    }
     let ei: Vec<Vec<i64>> = t["edge_index"].to_vec2().unwrap();
     let edges: Vec<(u32, u32)> = ei[0]
         .iter()
@@ -53,6 +66,48 @@ fn cora_raw_files_match_the_converted_copy() {
             .collect();
         assert_eq!(&from_mask, nodes, "{mask}");
     }
+    Some(g)
+}
+
+#[test]
+fn cora_raw_files_match_the_converted_copy() {
+    matches_the_converted_copy("cora", (2708, 1433, 7, 10556), (140, 500, 1000));
+}
+
+#[test]
+fn citeseer_raw_files_match_the_converted_copy() {
+    // CiteSeer's test.index has gaps: 15 isolated nodes without a row in tx / ty.
+    let Some(g) = matches_the_converted_copy("citeseer", (3327, 3703, 6, 9104), (120, 500, 1000))
+    else {
+        return;
+    };
+    let f = g.num_features;
+    let empty = (0..g.nodes())
+        .filter(|&i| g.features[i * f..(i + 1) * f].iter().all(|&v| v == 0.0))
+        .count();
+    assert!(empty >= 15, "{empty} nodes without features");
+}
+
+#[test]
+fn a_test_node_listed_twice_is_an_error() {
+    let dir = shared().join("planetoid/raw");
+    if !present(
+        &dir.join("ind.cora.x"),
+        "a_test_node_listed_twice_is_an_error",
+    ) {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    for part in ["x", "y", "tx", "ty", "allx", "ally", "graph"] {
+        let name = format!("ind.cora.{part}");
+        std::fs::copy(dir.join(&name), tmp.path().join(&name)).unwrap();
+    }
+    let index = std::fs::read_to_string(dir.join("ind.cora.test.index")).unwrap();
+    let mut lines: Vec<&str> = index.lines().collect();
+    lines[1] = lines[0];
+    std::fs::write(tmp.path().join("ind.cora.test.index"), lines.join("\n")).unwrap();
+    let e = planetoid::load(tmp.path(), "cora").unwrap_err().to_string();
+    assert!(e.contains("test.index") && e.contains("twice"), "{e}");
 }
 
 #[test]

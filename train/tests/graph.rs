@@ -292,3 +292,57 @@ fn cora_trains_from_the_raw_planetoid_files() {
     let o = cdeq(&["certify", "--checkpoint", s(&out), "--data-dir", s(&dir)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
 }
+
+#[test]
+fn citeseer_trains_from_the_raw_planetoid_files() {
+    // CiteSeer as released: test.index has gaps (15 isolated nodes without rows).
+    let dir = std::env::var_os("CDEQ_SHARED_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("planetoid");
+    if !dir.join("raw/ind.citeseer.graph").is_file() {
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipped: citeseer_trains_from_the_raw_planetoid_files needs {}",
+            dir.display()
+        );
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("citeseer");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&root().join("train/configs/citeseer.toml")),
+        "--data-dir",
+        s(&dir),
+        "--out",
+        s(&out),
+        "--epochs",
+        "20",
+        "--no-plots",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&out),
+        "--data-dir",
+        s(&dir),
+        "--json",
+        "--verify",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (
+            v["train"]["nodes"].as_u64(),
+            v["validation"]["nodes"].as_u64(),
+            v["test"]["nodes"].as_u64()
+        ),
+        (Some(120), Some(500), Some(1000))
+    );
+    // 20 epochs reach well above chance (1/6).
+    assert!(v["test"]["accuracy"].as_f64().unwrap() > 0.5, "{v}");
+    assert_eq!(v["verify"]["exceeded"], 0, "{v}");
+}
