@@ -29,10 +29,10 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
     /// Steps per measured run.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = super::at_least_one)]
     pub steps: usize,
     /// Measured runs (the median is reported).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = super::at_least_one)]
     pub runs: usize,
     /// Also measure candle's tensor ops (`Backend::TensorOps`: no CPU kernel, host loop or
     /// in-place optimizer) in the same run, for the ratio.

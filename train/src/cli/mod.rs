@@ -172,3 +172,17 @@ pub fn dispatch(cli: Cli) -> Result<Report> {
         Command::Solvers(a) => solvers::run(a, &dev),
     }
 }
+
+/// A count that must be at least 1: a measurement of nothing is not a result.
+pub fn at_least_one(v: &str) -> std::result::Result<usize, String> {
+    match v.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// [`at_least_one`] for u64 counts.
+pub fn at_least_one_u64(v: &str) -> std::result::Result<u64, String> {
+    at_least_one(v).map(|n| n as u64)
+}

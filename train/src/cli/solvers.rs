@@ -31,7 +31,7 @@ pub struct SolversArgs {
     #[arg(long, default_value_t = 200)]
     pub max_iter: usize,
     /// Test images used.
-    #[arg(long, default_value_t = 10000)]
+    #[arg(long, default_value_t = 10000, value_parser = super::at_least_one)]
     pub limit: usize,
     /// Batches on which the backward modes are compared.
     #[arg(long, default_value_t = 4)]

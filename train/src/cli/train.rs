@@ -36,7 +36,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Stop after this many optimizer steps (a checkpoint is written first).
-    #[arg(long)]
+    #[arg(long, value_parser = super::at_least_one_u64)]
     pub max_steps: Option<u64>,
     /// Do not draw PNG plots.
     #[arg(long)]
