@@ -320,7 +320,35 @@ pub fn load_weights(varmap: &mut VarMap, dir: &Path) -> Result<()> {
                 "checkpoint {}: weights do not fit the model of its config",
                 dir.display()
             )
-        })
+        })?;
+    check_weights(varmap).with_context(|| format!("checkpoint {}", dir.display()))
+}
+
+/// Refuses weights no trained model holds: a NaN or infinite value in any variable, a
+/// batch-norm running variance below 0. Every variable, in name order (the first named).
+pub fn check_weights(varmap: &VarMap) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let v: Vec<f64> = data[name]
+            .as_tensor()
+            .flatten_all()?
+            .to_dtype(DType::F64)?
+            .to_vec1()?;
+        if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
+            bail!("variable {name} holds {bad} (a corrupt or diverged checkpoint): refused");
+        }
+        if name.ends_with("running_var") {
+            if let Some(neg) = v.iter().find(|x| **x < 0.0) {
+                bail!("variable {name}: a batch-norm running variance of {neg}, below 0: refused");
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The run state of checkpoint folder `dir`.
