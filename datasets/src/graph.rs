@@ -303,10 +303,15 @@ pub fn load_folder(dir: &Path, directed: bool) -> Result<Graph> {
             .map(|(i, l)| {
                 l.split(|c: char| c.is_whitespace() || c == ',')
                     .filter(|s| !s.is_empty())
-                    .map(|s| {
-                        s.parse::<f32>().map_err(|_| {
-                            format_err(&fpath, i, l, &format!("{s:?} is not a number"))
-                        })
+                    .map(|s| match s.parse::<f32>() {
+                        Ok(v) if v.is_finite() => Ok(v),
+                        Ok(_) => Err(format_err(
+                            &fpath,
+                            i,
+                            l,
+                            &format!("{s:?} is not a finite number"),
+                        )),
+                        Err(_) => Err(format_err(&fpath, i, l, &format!("{s:?} is not a number"))),
                     })
                     .collect()
             })

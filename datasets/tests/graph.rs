@@ -107,6 +107,14 @@ fn graph_folders_are_read_and_bad_lines_named() {
         load_folder(p, false).unwrap().features,
         vec![1., 2., 3., 4., 5., 6., 7., 8.]
     );
+    for bad in ["nan", "inf", "-inf"] {
+        std::fs::write(p.join("features.txt"), format!("1 2\n3 {bad}\n5 6\n7 8\n")).unwrap();
+        let e = load_folder(p, false).unwrap_err().to_string();
+        assert!(
+            e.contains("features.txt") && e.contains("finite"),
+            "{bad}: {e}"
+        );
+    }
     std::fs::write(p.join("features.txt"), "1 2\n3\n5 6\n7 8\n").unwrap();
     assert!(load_folder(p, false)
         .unwrap_err()

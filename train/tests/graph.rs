@@ -346,3 +346,25 @@ fn citeseer_trains_from_the_raw_planetoid_files() {
     assert!(v["test"]["accuracy"].as_f64().unwrap() > 0.5, "{v}");
     assert_eq!(v["verify"]["exceeded"], 0, "{v}");
 }
+
+#[test]
+fn graph_features_are_row_normalized_in_f64() {
+    use contractive_deq_train::graph::{config::GraphTrainConfig, load_data};
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path();
+    std::fs::write(p.join("edges.txt"), "0 1\n1 2\n").unwrap();
+    std::fs::write(p.join("labels.txt"), "0\n1\n0\n").unwrap();
+    std::fs::write(p.join("train.txt"), "0\n").unwrap();
+    std::fs::write(p.join("validation.txt"), "1\n").unwrap();
+    std::fs::write(p.join("test.txt"), "2\n").unwrap();
+    // A row whose f32 sum overflows (3e38 + 3e38): normalized in f64 it is (0.5, 0.5).
+    std::fs::write(p.join("features.txt"), "3e38 3e38\n1 3\n0 0\n").unwrap();
+    let cfg = GraphTrainConfig::from_toml(
+        "seed = 1\n[data]\ndataset = \"folder\"\nrow_normalize = true\n[model]\n[model.deq]\nm = 4\n[train]\nepochs = 1\n[optimizer]\nkind = \"adam\"\nlr = 0.01\n",
+        "test",
+    )
+    .unwrap();
+    let d = load_data(&cfg, Some(p), &candle_core::Device::Cpu).unwrap();
+    let f: Vec<Vec<f32>> = d.features.to_vec2().unwrap();
+    assert_eq!(f, vec![vec![0.5, 0.5], vec![0.25, 0.75], vec![0.0, 0.0]]);
+}

@@ -96,12 +96,22 @@ pub fn load_data(
     } else {
         Adjacency::from_edges(n, &graph.edges, d.normalization)?
     });
+    if let Some(k) = graph.features.iter().position(|v| !v.is_finite()) {
+        let f = graph.num_features.max(1);
+        bail!(
+            "node {}, feature {}: {} (node features must be finite numbers)",
+            k / f,
+            k % f,
+            graph.features[k]
+        );
+    }
     let mut feats = graph.features.clone();
     if d.row_normalize {
+        // In f64: a row of large f32 values would overflow an f32 sum (and become zeros).
         for row in feats.chunks_mut(graph.num_features) {
-            let s: f32 = row.iter().sum();
+            let s: f64 = row.iter().map(|&x| x as f64).sum();
             if s != 0.0 {
-                row.iter_mut().for_each(|x| *x /= s);
+                row.iter_mut().for_each(|x| *x = (*x as f64 / s) as f32);
             }
         }
     }
