@@ -45,6 +45,48 @@ pub enum Value {
     },
 }
 
+impl Value {
+    /// Moves the children out (Object's class and args become `None`).
+    fn take_children(&mut self) -> Vec<Obj> {
+        match self {
+            Value::Tuple(v) | Value::List(v) => std::mem::take(v),
+            Value::Dict(d) => std::mem::take(d)
+                .into_iter()
+                .flat_map(|(k, v)| [k, v])
+                .collect(),
+            Value::Object {
+                class,
+                args,
+                state,
+                items,
+            } => {
+                let mut out = vec![
+                    std::mem::replace(class, obj(Value::None)),
+                    std::mem::replace(args, obj(Value::None)),
+                ];
+                out.extend(state.take());
+                out.extend(std::mem::take(items).into_iter().flat_map(|(k, v)| [k, v]));
+                out
+            }
+            _ => Vec::new(),
+        }
+    }
+}
+
+impl Drop for Value {
+    /// Iterative: a value nested a million deep (a hostile file) is freed without recursing
+    /// once per level, which would overflow the stack.
+    fn drop(&mut self) {
+        let mut pending = self.take_children();
+        while let Some(o) = pending.pop() {
+            if let Ok(cell) = Rc::try_unwrap(o) {
+                let mut v = cell.into_inner();
+                pending.extend(v.take_children());
+            }
+        }
+    }
+}
+
 fn obj(v: Value) -> Obj {
     Rc::new(RefCell::new(v))
 }

@@ -95,10 +95,22 @@ fn array(o: &Obj, path: &Path) -> Result<Array> {
         .and_then(|s| s.get(1).and_then(bytes))
         .is_some_and(|e| e == b">");
     let descr = String::from_utf8_lossy(&descr).to_string();
-    let (kind, size) = descr.split_at(1);
-    let size: usize = size.parse().map_err(|_| err("dtype"))?;
+    // Only the dtypes these files hold: f4, f8, i1..i8, u1..u8, b1.
+    let (kind, size) = match (descr.get(..1), descr.get(1..).map(str::parse::<usize>)) {
+        (Some(k @ "f"), Some(Ok(s @ (4 | 8))))
+        | (Some(k @ ("i" | "u")), Some(Ok(s @ (1 | 2 | 4 | 8))))
+        | (Some(k @ "b"), Some(Ok(s @ 1))) => (k, s),
+        _ => {
+            return Err(err(&format!(
+                "dtype {descr:?} (read: f4, f8, i1-i8, u1-u8, b1)"
+            )))
+        }
+    };
     let raw = bytes(raw).ok_or_else(|| err("data"))?;
-    let count: usize = shape.iter().product();
+    let count = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| err(&format!("shape {shape:?} overflows")))?;
     if count.checked_mul(size) != Some(raw.len()) {
         return Err(err(&format!(
             "{} bytes for shape {shape:?} of {descr}",
@@ -170,6 +182,14 @@ fn csr_dense(o: &Obj, path: &Path) -> Result<Array> {
     let indptr = array(&get("indptr").ok_or_else(|| err("indptr"))?, path)?;
     if indptr.values.len() != rows + 1 || data.values.len() != indices.values.len() {
         return Err(err("inconsistent indptr / indices / data"));
+    }
+    // The dense matrix is allocated from the declared shape: bounded (PubMed's largest is
+    // 19,717 x 500), whatever the file claims.
+    const MAX_DENSE: usize = 1 << 28;
+    if rows.checked_mul(cols).is_none_or(|n| n > MAX_DENSE) {
+        return Err(err(&format!(
+            "_shape {rows} x {cols} is beyond the {MAX_DENSE} entries this reader makes dense"
+        )));
     }
     let mut dense = vec![0.0; rows * cols];
     for r in 0..rows {

@@ -144,3 +144,62 @@ fn truncated_and_foreign_pickles_are_errors_naming_the_file() {
         let _ = contractive_deq_datasets::pickle::load(&[&b"\x80\x02"[..], &bytes].concat());
     }
 }
+
+#[test]
+fn a_pickle_nested_a_million_deep_is_freed_without_overflowing_the_stack() {
+    // A million empty lists, each appended into the one below: a list nested 10^6 deep.
+    let depth = 1_000_000;
+    let mut p = b"\x80\x02".to_vec();
+    p.extend(std::iter::repeat_n(b']', depth));
+    p.extend(std::iter::repeat_n(b'a', depth - 1));
+    p.push(b'.');
+    let v = contractive_deq_datasets::pickle::load(&p).unwrap();
+    drop(v);
+}
+
+/// A numpy array pickle of one element of dtype `descr` with `raw` as its data, as numpy's
+/// `_reconstruct` writes it (protocol 2).
+fn numpy_pickle(descr: &[u8], raw: &[u8]) -> Vec<u8> {
+    let mut p =
+        b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85U\x01b\x87R"
+            .to_vec();
+    p.extend(b"(K\x01K\x01\x85cnumpy\ndtype\nU");
+    p.push(descr.len() as u8);
+    p.extend(descr);
+    p.extend(b"K\x00K\x01\x87R(K\x03U\x01<NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb\x89U");
+    p.push(raw.len() as u8);
+    p.extend(raw);
+    p.extend(b"tb.");
+    p
+}
+
+#[test]
+fn unknown_numpy_dtypes_are_errors_not_panics() {
+    let dir = shared().join("planetoid/raw");
+    if !present(
+        &dir.join("ind.cora.x"),
+        "unknown_numpy_dtypes_are_errors_not_panics",
+    ) {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    for part in ["x", "y", "tx", "allx", "ally", "graph", "test.index"] {
+        let name = format!("ind.cora.{part}");
+        std::fs::copy(dir.join(&name), tmp.path().join(&name)).unwrap();
+    }
+    // A 16-byte float (its size matches the data, so only the dtype is wrong), an empty
+    // descr, a multi-byte first character, a zero size.
+    for (descr, raw) in [
+        (&b"f16"[..], vec![0u8; 16]),
+        (&b""[..], vec![]),
+        ("\u{e9}8".as_bytes(), vec![0u8; 8]),
+        (&b"i0"[..], vec![]),
+    ] {
+        std::fs::write(tmp.path().join("ind.cora.ty"), numpy_pickle(descr, &raw)).unwrap();
+        let e = planetoid::load(tmp.path(), "cora").unwrap_err().to_string();
+        assert!(
+            e.contains("ind.cora.ty") && e.contains("dtype"),
+            "{descr:?}: {e}"
+        );
+    }
+}
