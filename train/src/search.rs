@@ -73,6 +73,8 @@ pub struct SearchReport {
     pub n: usize,
     /// One entry per condition, in the order asked.
     pub conditions: Vec<ConditionSummary>,
+    /// Samples certified under none of the conditions asked (`cdeq certify` then exits 1).
+    pub uncertified: usize,
     /// Wall-clock seconds in all (samples in parallel).
     pub seconds: f64,
 }
@@ -182,10 +184,19 @@ impl<'a> Collector<'a> {
                 }
             })
             .collect();
+        let mut certified_samples: Vec<usize> = self
+            .lines
+            .iter()
+            .filter(|l| l.certified)
+            .map(|l| l.sample)
+            .collect();
+        certified_samples.sort_unstable();
+        certified_samples.dedup();
         Ok(SearchReport {
             samples: self.samples,
             n: self.n,
             conditions,
+            uncertified: self.samples - certified_samples.len(),
             seconds: self.start.elapsed().as_secs_f64(),
         })
     }
@@ -250,6 +261,9 @@ pub fn search_checkpoint(
     col.finish()
 }
 
+/// The largest n the semidefinite search takes from a file.
+pub const MAX_SEARCH_N: usize = 256;
+
 /// The matrices of a `.npy` or safetensors file: one n x n tensor or a batch b x n x n
 /// (`tensor` names it in a safetensors file with several).
 pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>, usize)> {
@@ -289,6 +303,19 @@ pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>
             path.display()
         ),
     };
+    if n > MAX_SEARCH_N {
+        bail!(
+            "{}: n = {n} is beyond the search's limit of {MAX_SEARCH_N} (its time grows about as n^3: measured on 2 cores, 0.8 s per matrix and condition at n = 64, so about a minute at 256 and days at 5,000)",
+            path.display()
+        );
+    }
+    if b.checked_mul(n * n) != Some(t.elem_count()) {
+        bail!(
+            "{}: the header's shape {dims:?} does not match its {} values",
+            path.display(),
+            t.elem_count()
+        );
+    }
     let flat: Vec<f64> = t.flatten_all()?.to_vec1()?;
     if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
         bail!("{}: entry {i} is not finite ({})", path.display(), flat[i]);

@@ -37,14 +37,12 @@ fn matrices_from_files_are_searched_and_reported() {
     let st = dir.path().join("w.safetensors");
     t.save_safetensors("w", &st).unwrap();
     let out = dir.path().join("lines.jsonl");
-    let r = json(&cdeq(&[
-        "certify",
-        "--matrix",
-        s(&st),
-        "--output",
-        s(&out),
-        "--json",
-    ]));
+    // Two of the three are certified under no condition: exit status 1, the report printed.
+    let o = cdeq(&["certify", "--matrix", s(&st), "--output", s(&out), "--json"]);
+    assert!(!o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("2 of 3 matrices"), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["uncertified"], 2);
     assert_eq!(r["samples"], 3);
     assert_eq!(r["n"], 3);
     for name in ["fr_cts_mone", "h_disc_cone"] {
@@ -127,6 +125,32 @@ fn bad_files_and_conditions_are_named() {
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("fr_mone") && stderr(&o).contains("fr_cts_mone"),
+        "{}",
+        stderr(&o)
+    );
+    // A header of 2^32 x 2^32 (and no data): refused, no panic; a matrix past the size
+    // limit: refused with the measured cost.
+    let huge = dir.path().join("huge.npy");
+    let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296), }";
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    let padded = format!("{header:<117}\n");
+    bytes.extend((padded.len() as u16).to_le_bytes());
+    bytes.extend(padded.as_bytes());
+    std::fs::write(&huge, bytes).unwrap();
+    let o = cdeq(&["certify", "--matrix", s(&huge)]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("huge.npy") && !e.contains("panicked"),
+        "{e}"
+    );
+    let big = dir.path().join("big.npy");
+    Tensor::zeros((300, 300), candle_core::DType::F64, &Device::Cpu)
+        .unwrap()
+        .write_npy(&big)
+        .unwrap();
+    let o = cdeq(&["certify", "--matrix", s(&big)]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("limit of 256"),
         "{}",
         stderr(&o)
     );

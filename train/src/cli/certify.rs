@@ -68,7 +68,14 @@ fn search(a: CertifyArgs, device: &Device) -> Result<Report> {
             )?
         }
     };
-    Report::new(search_text(&r), &r).map(|r| r.json(a.json))
+    let mut report = Report::new(search_text(&r), &r)?.json(a.json);
+    if r.uncertified > 0 {
+        report.failure = Some(format!(
+            "{} of {} matrices are certified under none of the conditions asked",
+            r.uncertified, r.samples
+        ));
+    }
+    Ok(report)
 }
 
 fn search_text(r: &SearchReport) -> String {
