@@ -271,7 +271,7 @@ fn read_column(path: &Path) -> Result<Vec<u32>> {
 /// index per node, the node count), `train.txt`, `validation.txt`, `test.txt` (node indices)
 /// and optionally `features.txt` (one row of numbers per node; without it every node has the
 /// single feature 1). With `directed`, each line `u v` of the edge list is an edge from u to
-/// v; without, an undirected edge.
+/// v; without, an undirected edge. Splits that share a node are refused.
 pub fn load_folder(dir: &Path, directed: bool) -> Result<Graph> {
     let labels = read_column(&dir.join("labels.txt"))?;
     let nodes = labels.len();
@@ -340,6 +340,24 @@ pub fn load_folder(dir: &Path, directed: bool) -> Result<Graph> {
         v.dedup();
         Ok(v)
     };
+    let (train, validation, test) = (
+        split("train.txt")?,
+        split("validation.txt")?,
+        split("test.txt")?,
+    );
+    // Overlapping splits would score a node the model trained on: refused, naming it.
+    for (a, an, b, bn) in [
+        (&train, "train.txt", &validation, "validation.txt"),
+        (&train, "train.txt", &test, "test.txt"),
+        (&validation, "validation.txt", &test, "test.txt"),
+    ] {
+        if let Some(node) = a.iter().find(|i| b.binary_search(i).is_ok()) {
+            return Err(DataError::Format {
+                path: dir.join(bn),
+                problem: format!("node {node} is also in {an}: the splits must not overlap"),
+            });
+        }
+    }
     Ok(Graph {
         features,
         num_features,
@@ -354,8 +372,8 @@ pub fn load_folder(dir: &Path, directed: bool) -> Result<Graph> {
             symmetric_edges(raw)
         },
         directed,
-        train: split("train.txt")?,
-        validation: split("validation.txt")?,
-        test: split("test.txt")?,
+        train,
+        validation,
+        test,
     })
 }

@@ -94,6 +94,14 @@ fn graph_folders_are_read_and_bad_lines_named() {
     std::fs::write(p.join("train.txt"), "0\n1\n").unwrap();
     std::fs::write(p.join("validation.txt"), "2\n").unwrap();
     std::fs::write(p.join("test.txt"), "3\n").unwrap();
+    // A node in two splits is refused, naming both files.
+    std::fs::write(p.join("test.txt"), "3\n1\n").unwrap();
+    let e = load_folder(p, false).unwrap_err().to_string();
+    assert!(
+        e.contains("test.txt") && e.contains("node 1") && e.contains("train.txt"),
+        "{e}"
+    );
+    std::fs::write(p.join("test.txt"), "3\n").unwrap();
     let g = load_folder(p, false).unwrap();
     assert_eq!((g.nodes(), g.classes, g.num_features), (4, 2, 1));
     assert_eq!(g.edges.len(), 8);
