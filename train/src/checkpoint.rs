@@ -234,7 +234,16 @@ pub fn save_with(
     candle_core::safetensors::save(optimizer, tmp.join("optimizer.safetensors"))
         .context("cannot write optimizer state")?;
     std::fs::write(tmp.join("config.toml"), config_toml)?;
-    std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
+    // The config the weights were trained with, bound to them: `load` refuses a config.toml
+    // edited since (a changed rate keeps every shape and changes every result).
+    let mut state_json = serde_json::to_value(state)?;
+    if let serde_json::Value::Object(m) = &mut state_json {
+        m.insert(TRAINED_CONFIG.into(), config_toml.into());
+    }
+    std::fs::write(
+        tmp.join("state.json"),
+        serde_json::to_string_pretty(&state_json)?,
+    )?;
     let mut files = vec![
         "weights.safetensors",
         "optimizer.safetensors",
@@ -351,10 +360,70 @@ pub fn check_weights(varmap: &VarMap) -> Result<()> {
     Ok(())
 }
 
-/// The run state of checkpoint folder `dir`.
+/// The key of state.json that holds the config the weights were trained with.
+const TRAINED_CONFIG: &str = "trained_config";
+
+/// The run state of checkpoint folder `dir`, after checking that its config.toml is the one
+/// its weights were trained with (checkpoints written before that record pass unchecked).
 pub fn load_state(dir: &Path) -> Result<RunState> {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
+    let text = std::fs::read_to_string(dir.join("state.json"))?;
+    let value: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
+    if let Some(trained) = value.get(TRAINED_CONFIG).and_then(|v| v.as_str()) {
+        let now = std::fs::read_to_string(dir.join("config.toml"))?;
+        let keys = differing_keys(trained, &now)
+            .with_context(|| format!("checkpoint {}: config.toml", dir.display()))?;
+        if !keys.is_empty() {
+            bail!(
+                "checkpoint {}: config.toml differs from the config its weights were trained with ({}); restore it (state.json's `{TRAINED_CONFIG}` holds the original)",
+                dir.display(),
+                keys.join(", ")
+            );
+        }
+    }
+    serde_json::from_value(value)
         .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))
+}
+
+/// The dotted keys whose values differ between two TOML texts (added or removed included).
+fn differing_keys(a: &str, b: &str) -> Result<Vec<String>> {
+    fn flatten(
+        prefix: &str,
+        v: &toml::Value,
+        out: &mut std::collections::BTreeMap<String, String>,
+    ) {
+        match v {
+            toml::Value::Table(t) => {
+                for (k, v) in t {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    flatten(&key, v, out);
+                }
+            }
+            other => {
+                out.insert(prefix.to_string(), other.to_string());
+            }
+        }
+    }
+    let parse = |t: &str| -> Result<std::collections::BTreeMap<String, String>> {
+        let v: toml::Value = toml::from_str(t)?;
+        let mut out = Default::default();
+        flatten("", &v, &mut out);
+        Ok(out)
+    };
+    let (a, b) = (parse(a)?, parse(b)?);
+    let mut keys: Vec<String> = a
+        .iter()
+        .filter(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, _)| k.clone())
+        .chain(b.keys().filter(|k| !a.contains_key(*k)).cloned())
+        .collect();
+    keys.sort();
+    keys.dedup();
+    Ok(keys)
 }
 
 /// Sets every variable of `to` from the one of the same name in `from`, converted to its

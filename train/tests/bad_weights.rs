@@ -61,3 +61,30 @@ fn corrupt_weights_are_refused_naming_the_variable() {
     corrupted(&graph, &ck, &readout, f32::NAN);
     refused(&ck, &[], &readout);
 }
+
+#[test]
+fn a_config_edited_after_training_is_refused_naming_the_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = tmp.path().join("ck");
+    std::fs::create_dir_all(&ck).unwrap();
+    let from = root().join("results/mnist/best");
+    for e in std::fs::read_dir(&from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), ck.join(e.file_name())).unwrap();
+    }
+    // The contraction rate keeps every shape and changes every result.
+    let cfg = std::fs::read_to_string(ck.join("config.toml")).unwrap();
+    assert!(cfg.contains("c = 0.01"), "{cfg}");
+    std::fs::write(ck.join("config.toml"), cfg.replace("c = 0.01", "c = 0.2")).unwrap();
+    let data = mnist();
+    let o = cdeq(&["eval", "--checkpoint", s(&ck), "--data-dir", s(&data)]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("model.deq.param.c") && e.contains("trained with"),
+        "{e}"
+    );
+    // Formatting alone (comments, blank lines) is not a change.
+    std::fs::write(ck.join("config.toml"), format!("# a note\n\n{cfg}")).unwrap();
+    let o = cdeq(&["eval", "--checkpoint", s(&ck), "--data-dir", s(&data)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

@@ -93,6 +93,24 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
         text.replace("normalization = \"shifted\"", "normalization = \"gcn\""),
     )
     .unwrap();
+    // The weights are bound to the config they were trained with: an edit is refused,
+    // naming the key.
+    let o = cdeq(&["certify", "--checkpoint", s(&cts)]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("trained with (data.normalization)"),
+        "{}",
+        stderr(&o)
+    );
+    // Edited in both places (as if trained so), certify itself must refuse the spectrum.
+    let state_path = cts.join("best/state.json");
+    let mut state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    let trained = state["trained_config"]
+        .as_str()
+        .unwrap()
+        .replace("normalization = \"shifted\"", "normalization = \"gcn\"");
+    state["trained_config"] = trained.into();
+    std::fs::write(&state_path, state.to_string()).unwrap();
     let o = cdeq(&["certify", "--checkpoint", s(&cts)]);
     assert!(
         !o.status.success(),
