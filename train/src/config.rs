@@ -119,6 +119,24 @@ pub struct TrainConfig {
     pub schedule: Schedule,
 }
 
+/// A TOML error on one line, the reason first: `REASON (FILE, line L, column C)`.
+pub fn toml_error(origin: &str, text: &str, e: &toml::de::Error) -> anyhow::Error {
+    let reason = e.message().trim().replace('\n', " ");
+    match e.span().and_then(|sp| text.get(..sp.start)) {
+        Some(before) => {
+            let line = before.matches('\n').count() + 1;
+            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            anyhow::anyhow!("{reason} ({origin}, line {line}, column {column})")
+        }
+        None => anyhow::anyhow!("{reason} ({origin})"),
+    }
+}
+
+/// A validation error on one line, the reason first: `REASON (FILE)`.
+pub fn invalid(origin: &str, e: anyhow::Error) -> anyhow::Error {
+    anyhow::anyhow!("{} ({origin})", format!("{e:#}").replace('\n', " "))
+}
+
 /// Keys that configs written by earlier versions hold and that mean nothing now:
 /// `model.fast_kernels` and `model.deq.fast_kernels` chose the CPU kernels, which the
 /// default backend still does (the backend is a run-time choice, not saved).
@@ -137,7 +155,7 @@ fn drop_legacy_keys(table: &mut toml::Table) -> bool {
 impl TrainConfig {
     /// Parses and validates TOML text; `origin` names the file in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let err = |e: toml::de::Error| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end());
+        let err = |e: toml::de::Error| toml_error(origin, text, &e);
         let cfg: TrainConfig = match toml::from_str(text) {
             Ok(cfg) => cfg,
             Err(e) => {
@@ -153,8 +171,7 @@ impl TrainConfig {
                 TrainConfig::deserialize(toml::Value::Table(table)).map_err(err)?
             }
         };
-        cfg.validate()
-            .with_context(|| format!("{origin}: invalid config"))?;
+        cfg.validate().map_err(|e| invalid(origin, e))?;
         Ok(cfg)
     }
 
@@ -270,7 +287,19 @@ where
             .split_once('=')
             .ok_or_else(|| anyhow::anyhow!("--set {set}: expected KEY=VALUE"))?;
         let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+            // More than the one value (a newline and a table after it): not one override.
+            Ok(t) if t.len() != 1 => bail!(
+                "--set {set:?}: the value must be one TOML value (it also holds {})",
+                t.keys()
+                    .filter(|k| *k != "v")
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
             Ok(mut t) => t.remove("v").expect("parsed"),
+            Err(_) if raw.contains('\n') => {
+                bail!("--set {set:?}: a value spanning lines must be one TOML value")
+            }
             Err(_) => toml::Value::String(raw.to_string()),
         };
         let path: Vec<&str> = key.trim().split('.').collect();

@@ -132,10 +132,10 @@ pub fn is_graph_toml(text: &str) -> bool {
 impl GraphTrainConfig {
     /// Parses and validates TOML text; `origin` names the file in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: GraphTrainConfig = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end()))?;
+        let cfg: GraphTrainConfig =
+            toml::from_str(text).map_err(|e| crate::config::toml_error(origin, text, &e))?;
         cfg.validate()
-            .with_context(|| format!("{origin}: invalid config"))?;
+            .map_err(|e| crate::config::invalid(origin, e))?;
         Ok(cfg)
     }
 
