@@ -282,6 +282,15 @@ pub fn load_folder(dir: &Path, directed: bool) -> Result<Graph> {
         });
     }
     let classes = *labels.iter().max().unwrap_or(&0) as usize + 1;
+    if classes > nodes {
+        return Err(DataError::Format {
+            path: dir.join("labels.txt"),
+            problem: format!(
+                "label {} implies {classes} classes for {nodes} nodes (labels are 0, 1, ... up to the class count)",
+                classes - 1
+            ),
+        });
+    }
     let edges_path = dir.join("edges.txt");
     let raw = read_edge_list(&edges_path)?;
     if let Some(&(u, v)) = raw

@@ -70,9 +70,37 @@ impl GraphClassifierConfig {
         if !(0.0..1.0).contains(&self.dropout) {
             return bad("dropout", format!("{} is outside [0, 1)", self.dropout));
         }
+        // The largest weights, in u128 so that no product wraps: W (m x m) and each layer
+        // of the encoder and readout.
+        let m = self.deq.m as u128;
+        let mut widths = vec![self.features as u128];
+        widths.extend(self.hidden.iter().map(|&h| h as u128));
+        widths.push(m);
+        let mut largest = ("deq.m", m * m);
+        for w in widths.windows(2) {
+            if w[0] * w[1] > largest.1 {
+                largest = ("hidden", w[0] * w[1]);
+            }
+        }
+        if m * self.classes as u128 > largest.1 {
+            largest = ("classes", m * self.classes as u128);
+        }
+        if largest.1 > GRAPH_TENSOR_LIMIT {
+            return bad(
+                largest.0,
+                format!(
+                    "a weight of {} elements ({} GB in f32): at most {GRAPH_TENSOR_LIMIT}",
+                    largest.1,
+                    largest.1 * 4 / 1_000_000_000
+                ),
+            );
+        }
         self.deq.validate()
     }
 }
+
+/// The largest tensor a graph model's config may ask for, in elements (as images: 2^30).
+pub const GRAPH_TENSOR_LIMIT: u128 = 1 << 30;
 
 /// What [`GraphClassifier::forward_t`] returns.
 #[derive(Debug, Clone)]

@@ -386,3 +386,44 @@ fn graph_features_are_row_normalized_in_f64() {
     let f: Vec<Vec<f32>> = d.features.to_vec2().unwrap();
     assert_eq!(f, vec![vec![0.5, 0.5], vec![0.25, 0.75], vec![0.0, 0.0]]);
 }
+
+#[test]
+fn graph_sizes_are_checked_before_allocating() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scale = root().join("train/configs/random-scale.toml");
+    for (set, needle) in [
+        ("data.nodes=100000000000", "data.nodes"),
+        ("model.deq.m=1000000", "deq.m"),
+    ] {
+        let o = cdeq(&[
+            "train",
+            "--config",
+            s(&scale),
+            "--out",
+            s(&tmp.path().join("o")),
+            "--set",
+            set,
+        ]);
+        let e = stderr(&o);
+        assert!(
+            !o.status.success() && e.contains(needle) && e.contains("GB"),
+            "{set}: {e}"
+        );
+        assert_eq!(e.trim().lines().count(), 1, "one line: {e}");
+    }
+    // A label of 2^32 - 1 in an edge-list folder: 2^32 classes for 3 nodes.
+    let p = tmp.path().join("folder");
+    std::fs::create_dir_all(&p).unwrap();
+    std::fs::write(p.join("edges.txt"), "0 1\n1 2\n").unwrap();
+    std::fs::write(p.join("labels.txt"), "0\n4294967295\n0\n").unwrap();
+    for f in ["train.txt", "validation.txt", "test.txt"] {
+        std::fs::write(p.join(f), "").unwrap();
+    }
+    let e = contractive_deq_datasets::graph::load_folder(&p, false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("labels.txt") && e.contains("4294967296 classes"),
+        "{e}"
+    );
+}

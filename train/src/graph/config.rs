@@ -178,6 +178,21 @@ impl GraphTrainConfig {
                         bail!("`data.{k}` (at least 1) is required for random graphs");
                     }
                 }
+                // Before generating: the features, the edge list and the states.
+                let n = d.nodes.unwrap_or(0) as u128;
+                let limit = contractive_deq::model::graph::GRAPH_TENSOR_LIMIT;
+                for (what, elems) in [
+                    ("data.features", n * d.features.unwrap_or(0) as u128),
+                    ("data.degree", n * d.degree.unwrap_or(0) as u128),
+                    ("model.deq.m", n * self.model.deq.m as u128),
+                ] {
+                    if elems > limit {
+                        bail!(
+                            "invalid value for `data.nodes`: {n} nodes with this `{what}` make a tensor of {elems} elements ({} GB in f32), at most {limit}",
+                            elems * 4 / 1_000_000_000
+                        );
+                    }
+                }
             }
             _ => {}
         }

@@ -91,6 +91,16 @@ pub fn load_data(
         );
     }
     let n = graph.nodes();
+    let states = n as u128 * cfg.model.deq.m.max(graph.num_features) as u128;
+    let limit = contractive_deq::model::graph::GRAPH_TENSOR_LIMIT;
+    if states > limit {
+        bail!(
+            "the graph's {n} nodes with model.deq.m = {} and {} features make a tensor of {states} elements ({} GB in f32), at most {limit}",
+            cfg.model.deq.m,
+            graph.num_features,
+            states * 4 / 1_000_000_000
+        );
+    }
     let adjacency = Arc::new(if graph.directed {
         Adjacency::from_directed_edges(n, &graph.edges, d.normalization)?
     } else {
