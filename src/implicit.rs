@@ -249,23 +249,22 @@ fn certified_adjoint(
         cfg.tol,
         cfg.max_iter,
     )?;
-    let (mut u, mut stats) = crate::cpu::certified::collect(samples);
-    if w.dtype() == DType::F32 {
-        // The gradient uses u in the model's dtype: the bound is proven for that u.
-        u.iter_mut().for_each(|v| *v = *v as f32 as f64);
-    }
+    let (u, mut stats) = crate::cpu::certified::collect(samples);
+    // The gradient uses u in the model's dtype (whatever it is): the bound is proven for
+    // that u, rounded as the tensor conversion rounds it.
+    let u = Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
+    let u_as_used = host(&u)?;
     crate::solver::verify::prove_adjoint_bounds(
         &wc,
         &jc,
         &gc,
         &rc,
-        &u,
+        &u_as_used,
         (bs, n),
         cert,
         cfg.tol,
         &mut stats,
     );
-    let u = Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
     if stats.status.contains(&SampleStatus::Diverged) {
         return Err(crate::Error::NonFinite {
             what: "certified adjoint",

@@ -270,6 +270,17 @@ fn relative_bound(num_upper: f64, size_lower: f64, factor: f64) -> f64 {
     inflate(num_upper / one_minus / size_lower, 3)
 }
 
+/// The graph's relative bound from its rows' (step upper bound, size lower bound) and
+/// whether each row was finite: NaN if any was not.
+fn graph_relative_bound(rows: Vec<((f64, f64), bool)>, factor: f64) -> f64 {
+    if rows.iter().any(|(_, ok)| !ok) {
+        return f64::NAN;
+    }
+    let pairs: Vec<(f64, f64)> = rows.into_iter().map(|(p, _)| p).collect();
+    let (num, size) = combine(&pairs);
+    relative_bound(num, size, factor)
+}
+
 /// sqrt of a sum of squares of upper bounds, rounded up; of lower bounds, rounded down.
 fn combine(pairs: &[(f64, f64)]) -> (f64, f64) {
     let k = pairs.len();
@@ -443,12 +454,7 @@ pub(crate) fn graph_bound(
             ((num, size), finite)
         })
         .collect();
-    if rows.iter().any(|(_, ok)| !ok) {
-        return f64::NAN;
-    }
-    let pairs: Vec<(f64, f64)> = rows.into_iter().map(|(p, _)| p).collect();
-    let (num, size) = combine(&pairs);
-    relative_bound(num, size, factor)
+    graph_relative_bound(rows, factor)
 }
 
 /// The proven bound for the graph adjoint U = G + A^T (J . U) W at `u` [nodes, m], in
@@ -511,10 +517,5 @@ pub(crate) fn graph_adjoint_bound(
             ((num, size), finite)
         })
         .collect();
-    if rows.iter().any(|(_, ok)| !ok) {
-        return f64::NAN;
-    }
-    let pairs: Vec<(f64, f64)> = rows.into_iter().map(|(p, _)| p).collect();
-    let (num, size) = combine(&pairs);
-    relative_bound(num, size, factor)
+    graph_relative_bound(rows, factor)
 }
