@@ -241,8 +241,22 @@ fn fetch_once(
     Ok(dest.to_path_buf())
 }
 
+/// The most bytes a `.tar.gz` may unpack to in all (the CIFAR-10 archives unpack to
+/// 180 MB).
+pub const MAX_UNPACKED_BYTES: u64 = 16 << 30;
+
+/// The most a `.tar.gz` may expand, as a multiple of its size (image archives expand about
+/// 1.1x; gzip's own limit is about 1032x).
+pub const MAX_UNPACK_RATIO: u64 = 64;
+
+/// The most members a `.tar.gz` may hold (CIFAR-10's image folder has 60,000).
+pub const MAX_MEMBERS: u64 = 1 << 22;
+
 /// Unpacks a .tar.gz into `dest` (through a temporary folder renamed at the end, so that an
-/// interrupted unpack never looks complete).
+/// interrupted unpack never looks complete). The members' declared sizes are checked before
+/// each is written: in all at most [`MAX_UNPACKED_BYTES`] and [`MAX_UNPACK_RATIO`] times the
+/// archive's size, at most [`MAX_MEMBERS`] members; a tar member holds exactly the bytes
+/// its header declares, so the check bounds what is written.
 pub fn unpack_tar_gz(archive: &Path, dest: &Path) -> Result<()> {
     let parent = dest.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
@@ -251,11 +265,42 @@ pub fn unpack_tar_gz(archive: &Path, dest: &Path) -> Result<()> {
         dest.file_name().and_then(|n| n.to_str()).unwrap_or("data")
     ));
     let _ = std::fs::remove_dir_all(&tmp);
-    let f = std::fs::File::open(archive).map_err(|e| DataError::io(archive, e))?;
-    tar::Archive::new(flate2::read::GzDecoder::new(f))
-        .unpack(&tmp)
-        .map_err(|e| DataError::format(archive, format!("cannot unpack: {e}")))?;
+    std::fs::create_dir_all(&tmp).map_err(|e| DataError::io(&tmp, e))?;
+    let result = unpack_bounded(archive, &tmp);
+    if let Err(e) = result {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
     let _ = std::fs::remove_dir_all(dest);
     std::fs::rename(&tmp, dest).map_err(|e| DataError::io(dest, e))?;
+    Ok(())
+}
+
+fn unpack_bounded(archive: &Path, into: &Path) -> Result<()> {
+    let f = std::fs::File::open(archive).map_err(|e| DataError::io(archive, e))?;
+    let size = f.metadata().map_err(|e| DataError::io(archive, e))?.len();
+    let cap = MAX_UNPACKED_BYTES.min(MAX_UNPACK_RATIO.saturating_mul(size));
+    let bad = |m: String| DataError::format(archive, m);
+    let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(f));
+    let entries = tar
+        .entries()
+        .map_err(|e| bad(format!("cannot unpack: {e}")))?;
+    let (mut total, mut members) = (0u64, 0u64);
+    for entry in entries {
+        let mut entry = entry.map_err(|e| bad(format!("cannot unpack: {e}")))?;
+        members += 1;
+        total = total.saturating_add(entry.header().size().unwrap_or(u64::MAX));
+        if members > MAX_MEMBERS {
+            return Err(bad(format!("more than {MAX_MEMBERS} members: refused")));
+        }
+        if total > cap {
+            return Err(bad(format!(
+                "its members declare more than {cap} bytes (at most {MAX_UNPACK_RATIO} times the archive's {size} bytes and {MAX_UNPACKED_BYTES} in all): refused"
+            )));
+        }
+        entry
+            .unpack_in(into)
+            .map_err(|e| bad(format!("cannot unpack: {e}")))?;
+    }
     Ok(())
 }

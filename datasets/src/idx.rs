@@ -6,9 +6,18 @@ use std::path::{Path, PathBuf};
 use crate::error::{DataError, Result};
 use crate::{ImageSet, Split};
 
+/// The most bytes an IDX file may decompress to (the largest released IDX set, EMNIST
+/// ByClass's training images, is 547 MB).
+pub const MAX_IDX_BYTES: u64 = 1 << 30;
+
+/// The most a gzipped IDX file may expand, as a multiple of its compressed size (MNIST's
+/// files expand 1.8-5x; gzip's own limit is about 1032x).
+pub const MAX_GZIP_RATIO: u64 = 256;
+
 /// Reads a whole IDX file, gunzipping it when it starts with the gzip magic. The
-/// decompression is bounded by the size the IDX header implies (a small `.gz` cannot expand
-/// to gigabytes before any check).
+/// decompression is bounded before it starts: by the size the IDX header declares, and that
+/// declaration itself by [`MAX_IDX_BYTES`] and [`MAX_GZIP_RATIO`] times the file's size (a
+/// small `.gz` whose header claims billions of images is refused, not expanded).
 pub fn read_maybe_gz(path: &Path) -> Result<Vec<u8>> {
     let raw = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
     if !raw.starts_with(&[0x1f, 0x8b]) {
@@ -26,6 +35,16 @@ pub fn read_maybe_gz(path: &Path) -> Result<Vec<u8>> {
         .map(|i| be_u32(&dims, 4 * i) as u64)
         .try_fold(1u64, |a, d| a.checked_mul(d))
         .unwrap_or(u64::MAX);
+    let cap = MAX_IDX_BYTES.min(MAX_GZIP_RATIO.saturating_mul(raw.len() as u64));
+    if count > cap {
+        return Err(DataError::format(
+            path,
+            format!(
+                "its IDX header declares {count} bytes of data, more than a {} byte gzip file may expand to (at most {MAX_GZIP_RATIO} times its size and {MAX_IDX_BYTES} bytes): refused",
+                raw.len()
+            ),
+        ));
+    }
     // One byte more than the header allows, so that trailing data is still seen (and refused
     // by the parser).
     let limit = count.saturating_add(1);

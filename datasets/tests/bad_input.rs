@@ -250,3 +250,83 @@ fn parse_transforms_batcher_survive_random_and_mutated_inputs() {
         contractive_deq_datasets::fuzzing::pipeline(&junk);
     }
 }
+
+fn gzip(bytes: &[u8]) -> Vec<u8> {
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    enc.write_all(bytes).unwrap();
+    enc.finish().unwrap()
+}
+
+#[test]
+fn a_gzipped_idx_header_cannot_claim_more_than_the_file_may_expand_to() {
+    let dir = tempfile::tempdir().unwrap();
+    // A million 28 x 28 images declared (784 MB) in a file of about 100 bytes.
+    let p = dir.path().join("bomb-idx3-ubyte.gz");
+    write(&p, &gzip(&idx_bytes(&[1_000_000, 28, 28], &[0; 784])));
+    let e = message(idx::read_maybe_gz(&p).unwrap_err());
+    assert!(
+        e.contains("declares 784000000 bytes") && e.contains("bomb-idx3"),
+        "{e}"
+    );
+    // The largest u32 dimensions: the product overflows u64 and is refused the same way.
+    let p = dir.path().join("huge-idx3-ubyte.gz");
+    write(&p, &gzip(&idx_bytes(&[u32::MAX, u32::MAX, u32::MAX], &[])));
+    let e = message(idx::read_maybe_gz(&p).unwrap_err());
+    assert!(e.contains("refused"), "{e}");
+    // A real file's ratio passes: 50 images of noise-free strokes.
+    let pixels: Vec<u8> = (0..50 * 784).map(|i| ((i % 784) / 28 * 9) as u8).collect();
+    let p = dir.path().join("ok-idx3-ubyte.gz");
+    write(&p, &gzip(&idx_bytes(&[50, 28, 28], &pixels)));
+    let (dims, data) = idx::parse_idx(&idx::read_maybe_gz(&p).unwrap(), &p).unwrap();
+    assert_eq!((dims, data.len()), (vec![50, 28, 28], 50 * 784));
+}
+
+/// A .tar.gz holding `header` (its size field as given) then `data`.
+fn tar_gz(path: &Path, declared: u64, data: &[u8]) {
+    let mut h = tar::Header::new_gnu();
+    h.set_path("member.bin").unwrap();
+    h.set_size(declared);
+    h.set_mode(0o644);
+    h.set_cksum();
+    let mut raw = h.as_bytes().to_vec();
+    raw.extend_from_slice(data);
+    raw.resize(raw.len().next_multiple_of(512) + 1024, 0);
+    write(path, &gzip(&raw));
+}
+
+#[test]
+fn a_tar_gz_cannot_unpack_to_more_than_its_size_allows() {
+    use contractive_deq_datasets::download::unpack_tar_gz;
+    let dir = tempfile::tempdir().unwrap();
+    let dest = dir.path().join("out");
+    // A member that declares 1 GiB in an archive of about 1 KB: refused before any byte.
+    let a = dir.path().join("declared.tar.gz");
+    tar_gz(&a, 1 << 30, &[1, 2, 3]);
+    let e = message(unpack_tar_gz(&a, &dest).unwrap_err());
+    assert!(
+        e.contains("declare more than") && e.contains("declared.tar.gz"),
+        "{e}"
+    );
+    assert!(!dest.exists(), "a refused archive left {}", dest.display());
+    assert!(
+        std::fs::read_dir(dir.path()).unwrap().all(|e| !e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .ends_with(".unpacking")),
+        "a refused archive left its temporary folder"
+    );
+    // 8 MB of zeros, compressed about 1000x: past the ratio.
+    let a = dir.path().join("zeros.tar.gz");
+    tar_gz(&a, 8 << 20, &vec![0u8; 8 << 20]);
+    let e = message(unpack_tar_gz(&a, &dest).unwrap_err());
+    assert!(e.contains("times the archive"), "{e}");
+    // An ordinary archive unpacks.
+    let a = dir.path().join("ok.tar.gz");
+    let noise: Vec<u8> = (0..4096u32)
+        .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+        .collect();
+    tar_gz(&a, noise.len() as u64, &noise);
+    unpack_tar_gz(&a, &dest).unwrap();
+    assert_eq!(std::fs::read(dest.join("member.bin")).unwrap(), noise);
+}

@@ -1,7 +1,7 @@
 //! Contracting DEQ layers: input-dependent W(u), B(u) from hypernetworks ([`ContractiveDeq`])
 //! and one W for the whole batch ([`StaticContractiveDeq`]).
 
-use candle_core::{Module, Tensor};
+use candle_core::{DType, Module, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -129,6 +129,55 @@ impl DeqConfig {
             s.validate()?;
         }
         Ok(())
+    }
+}
+
+impl DeqConfig {
+    /// Refuses a certified tolerance below what iterates stored in `dtype` can be proven to
+    /// meet at the discrete-time factor rho ([`crate::solver::tolerance_floor`]); the
+    /// continuous-time factor is known only per sample, where an unmet bound is reported as
+    /// not converged.
+    pub fn check_precision(&self, dtype: DType) -> Result<()> {
+        if self.param.time != TimeDomain::Discrete {
+            return Ok(());
+        }
+        let floor = crate::solver::tolerance_floor(dtype, self.param.rho);
+        let certified = |s: &SolverConfig| {
+            s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
+        };
+        let mut solves = vec![];
+        if certified(&self.solver) {
+            solves.push(("solver.tol", self.solver.tol));
+        }
+        if let Some(s) = self.eval_solver.as_ref().filter(|s| certified(s)) {
+            solves.push(("eval_solver.tol", s.tol));
+        }
+        if self.gradient == GradientMode::ImplicitCertified {
+            solves.push(("adjoint.tol", self.adjoint.tol));
+        }
+        for (field, tol) in solves {
+            if tol < floor {
+                return Err(below_floor(field, tol, dtype, self.param.rho, floor));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The error of a certified tolerance below [`crate::solver::tolerance_floor`].
+pub(crate) fn below_floor(
+    field: &'static str,
+    tol: f64,
+    dtype: DType,
+    rho: f64,
+    floor: f64,
+) -> Error {
+    Error::Config {
+        field,
+        reason: format!(
+            "{tol:e} is below what {} iterates can be proven to meet at factor rho = {rho}: their rounding alone makes the proven bound about u / (1 - rho) = {floor:.2e}; use a tolerance of at least that, or a model in f64",
+            dtype.as_str()
+        ),
     }
 }
 
@@ -335,6 +384,7 @@ impl ContractiveDeq {
     /// ("q", "z", "y", "v", "b"; "q", "k", "l", "b" for the discrete-time parameterization).
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
+        cfg.check_precision(vb.dtype())?;
         let (n, h, s) = (cfg.n, &cfg.hidden, cfg.init_scale);
         let names = free_variable_names(&cfg.param);
         let mats = names
@@ -551,6 +601,7 @@ impl StaticContractiveDeq {
     /// for the discrete-time parameterization), "u.weight", "u.bias".
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
+        cfg.check_precision(vb.dtype())?;
         if cfg.param.time == TimeDomain::Unconstrained {
             return Err(Error::Config {
                 field: "time",

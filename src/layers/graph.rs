@@ -98,6 +98,30 @@ impl GraphDeqConfig {
         self.adjoint.validate()
     }
 
+    /// Refuses a solve or adjoint tolerance below what iterates stored in `dtype` can be
+    /// proven to meet at the discrete-time factor rho ([`crate::solver::tolerance_floor`]).
+    pub fn check_precision(&self, dtype: candle_core::DType) -> Result<()> {
+        if self.param.time != TimeDomain::Discrete {
+            return Ok(());
+        }
+        let floor = crate::solver::tolerance_floor(dtype, self.param.rho);
+        for (field, tol) in [
+            ("solver.tol", self.solver.tol),
+            ("adjoint.tol", self.adjoint.tol),
+        ] {
+            if tol < floor {
+                return Err(crate::layers::deq::below_floor(
+                    field,
+                    tol,
+                    dtype,
+                    self.param.rho,
+                    floor,
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// What the certificate needs of A: ||A||_2 <= 1 in discrete time (any graph), a
     /// symmetric A with its spectrum in [0, 1] in continuous time.
     pub fn adjacency_condition(&self) -> AdjacencyCondition {
@@ -141,6 +165,7 @@ impl GraphContractiveDeq {
     /// The layer with its parameters under `vb`.
     pub fn new(cfg: GraphDeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
+        cfg.check_precision(vb.dtype())?;
         let m = cfg.m;
         let s = cfg.init_scale;
         let names: &[&str] = match cfg.param.time {

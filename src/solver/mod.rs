@@ -37,6 +37,7 @@ use forward::ForwardIteration;
 use peaceman_rachford::PeacemanRachford;
 pub use reference::{check_bounds, BoundCheck};
 pub(crate) use rules::{residuals, StopTest};
+pub use rules::{tolerance_floor, unit_roundoff};
 pub use stats::{SampleStatus, SolveStats};
 
 /// A batch of fixed-point problems x = Psi(W x + b): W [B, n, n], b [B, n].

@@ -146,6 +146,35 @@ impl CertifiedRule {
     }
 }
 
+/// The unit roundoff of `dtype`'s arithmetic (half the distance from 1 to the next number);
+/// `None` for integer types.
+pub fn unit_roundoff(dtype: DType) -> Option<f64> {
+    Some(match dtype {
+        DType::F64 => f64::EPSILON / 2.0,
+        DType::F32 => f32::EPSILON as f64 / 2.0,
+        DType::F16 => 2f64.powi(-11),
+        DType::BF16 => 2f64.powi(-8),
+        _ => return None,
+    })
+}
+
+/// The smallest relative tolerance a certified solve at contraction factor `gamma` accepts
+/// for iterates stored in `dtype`: u / (1 - gamma), u its unit roundoff.
+///
+/// Why: the proven bound of a returned iterate x is ||T(x) - x|| / (1 - gamma) over ||x||
+/// (`solver::verify`), and the residual of a vector stored in working precision is,
+/// generically, of the size of its own rounding, u ||x||: T(x) - x = (I - J)(x - x*) with
+/// x - x* at least the distance from x* to the nearest stored vector. Below this floor a
+/// tolerance is met only where x* happens to lie near stored numbers (measured in
+/// docs/design.md "What certified means"), so it is refused when the layer is built rather
+/// than left unmet at every solve.
+pub fn tolerance_floor(dtype: DType, gamma: f64) -> f64 {
+    match unit_roundoff(dtype) {
+        Some(u) if gamma < 1.0 => u / (1.0 - gamma),
+        _ => f64::INFINITY,
+    }
+}
+
 /// The a-priori bound N of `solver::certified`'s module docs, from gamma, Delta_1 and a lower bound of ||x*||.
 pub fn apriori_steps(gamma: f64, delta1: f64, xstar_lower: f64, tol: f64) -> f64 {
     if delta1 == 0.0 || gamma == 0.0 {

@@ -45,7 +45,10 @@ fn unpacked(dir: &Path, dataset: Dataset) -> Result<PathBuf> {
         .unwrap_or("data")
         .trim_end_matches(".tar.gz")
         .to_string();
-    let dest = cache_dir(dataset).join(stem);
+    // Keyed by content: another archive of the same name (a new release, a truncated copy)
+    // is unpacked afresh, never served the old folder.
+    let digest = download::md5_file(archive)?;
+    let dest = cache_dir(dataset).join(format!("{stem}-{}", &digest[..16]));
     if !dest.is_dir() {
         eprintln!("unpacking {} into {}", archive.display(), dest.display());
         download::unpack_tar_gz(archive, &dest)?;

@@ -701,6 +701,45 @@ fn mnist_in_a_tar_gz_with_torchvision_folders_trains() {
 }
 
 #[test]
+fn another_archive_of_the_same_name_is_unpacked_afresh() {
+    // The unpack cache is keyed by content: a truncated copy under the old name fails to
+    // unpack (exit 1, naming it) instead of training on the folder unpacked before.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let archive = data.join("content-key-mnist.tar.gz");
+    let mut tar = tar::Builder::new(flate2::write::GzEncoder::new(
+        std::fs::File::create(&archive).unwrap(),
+        flate2::Compression::fast(),
+    ));
+    tar.append_dir_all("MNIST/raw", root().join("tests/fixtures/mnist"))
+        .unwrap();
+    tar.into_inner().unwrap().finish().unwrap();
+    let cfg = tiny_config(dir.path(), "");
+    let train = |out: &str| {
+        cdeq(&[
+            "train",
+            "--config",
+            s(&cfg),
+            "--data-dir",
+            s(&data),
+            "--out",
+            s(&dir.path().join(out)),
+            "--no-plots",
+            "--max-steps",
+            "1",
+        ])
+    };
+    let o = train("first");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&archive).unwrap();
+    std::fs::write(&archive, &bytes[..bytes.len() / 2]).unwrap();
+    let o = train("second");
+    assert!(!o.status.success(), "a truncated archive trained on the old unpacked folder");
+    assert!(stderr(&o).contains("content-key-mnist.tar.gz"), "{}", stderr(&o));
+}
+
+#[test]
 fn device_choice_is_checked_and_cuda_says_how_to_build_it() {
     let cfg = root().join("train/configs/mnist-quick.toml");
     let o = cdeq(&["info", "--device", "cpu", "--config", s(&cfg)]);
