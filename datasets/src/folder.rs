@@ -32,11 +32,20 @@ fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// The sorted class folder names under `dir`.
 pub fn class_names(dir: &Path) -> Result<Vec<String>> {
-    let names: Vec<String> = sorted_entries(dir)?
-        .into_iter()
-        .filter(|p| p.is_dir())
-        .filter_map(|p| p.file_name().and_then(|n| n.to_str()).map(str::to_string))
-        .collect();
+    let mut names = Vec::new();
+    for p in sorted_entries(dir)?.into_iter().filter(|p| p.is_dir()) {
+        // A class is named in checkpoints and predictions: a name that is not UTF-8 is
+        // refused rather than skipped (its images would vanish from the set).
+        match p.file_name().and_then(|n| n.to_str()) {
+            Some(n) => names.push(n.to_string()),
+            None => {
+                return Err(DataError::format(
+                    &p,
+                    "class folder name is not valid UTF-8: rename it",
+                ))
+            }
+        }
+    }
     if names.is_empty() {
         return Err(DataError::format(dir, "no class folders"));
     }
@@ -64,6 +73,12 @@ pub fn decode_converting(
         image::open(path).map_err(|e| DataError::format(path, format!("does not decode: {e}")))?;
     let own = img.color().channel_count() as usize;
     let converted = (own != channels).then_some(own);
+    let (h, w, chw) = to_chw(img, channels);
+    Ok((h, w, chw, converted))
+}
+
+/// An image as CHW bytes with `channels` (1: luma, 3: RGB) channels.
+fn to_chw(img: image::DynamicImage, channels: usize) -> (usize, usize, Vec<u8>) {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let hwc: Vec<u8> = if channels == 1 {
         img.into_luma8().into_raw()
@@ -76,11 +91,22 @@ pub fn decode_converting(
             chw[c * h * w + i] = hwc[i * channels + c];
         }
     }
-    Ok((h, w, chw, converted))
+    (h, w, chw)
 }
 
-/// Reads `dir/<class>/*` with the given class list (labels are indices into it).
+/// Reads `dir/<class>/*` with the given class list (labels are indices into it), decoded
+/// to `channels` (1 or 3) channels.
 pub fn read_split(dir: &Path, classes: &[String], channels: usize) -> Result<ImageSet> {
+    let files = list_split(dir, classes)?;
+    let decoded: Vec<(usize, usize, Vec<u8>)> = files
+        .par_iter()
+        .map(|(p, _)| decode(p, channels))
+        .collect::<Result<_>>()?;
+    assemble(dir, &files, decoded, channels, classes)
+}
+
+/// The image files of `dir/<class>/*` with their labels, in class then byte order.
+fn list_split(dir: &Path, classes: &[String]) -> Result<Vec<(PathBuf, u32)>> {
     let mut files = Vec::new();
     let present = class_names(dir)?;
     if let Some(extra) = present.iter().find(|c| !classes.contains(c)) {
@@ -106,16 +132,23 @@ pub fn read_split(dir: &Path, classes: &[String], channels: usize) -> Result<Ima
         }
         files.extend(imgs.into_iter().map(|p| (p, label as u32)));
     }
-    let decoded: Vec<(usize, usize, Vec<u8>)> = files
-        .par_iter()
-        .map(|(p, _)| decode(p, channels))
-        .collect::<Result<_>>()?;
+    Ok(files)
+}
+
+/// One set from decoded CHW images, all of the first one's size.
+fn assemble(
+    dir: &Path,
+    files: &[(PathBuf, u32)],
+    decoded: Vec<(usize, usize, Vec<u8>)>,
+    channels: usize,
+    classes: &[String],
+) -> Result<ImageSet> {
     let (h, w) = match decoded.first() {
         Some((h, w, _)) => (*h, *w),
         None => return Err(DataError::format(dir, "no images")),
     };
     let mut pixels = Vec::with_capacity(decoded.len() * channels * h * w);
-    for ((ih, iw, px), (p, _)) in decoded.into_iter().zip(&files) {
+    for ((ih, iw, px), (p, _)) in decoded.into_iter().zip(files) {
         if (ih, iw) != (h, w) {
             return Err(DataError::format(
                 p,
@@ -134,21 +167,33 @@ pub fn read_split(dir: &Path, classes: &[String], channels: usize) -> Result<Ima
     })
 }
 
-/// Detects 1 (grayscale) or 3 channels from the first image under `dir`.
-fn detect_channels(dir: &Path, classes: &[String]) -> Result<usize> {
-    for c in classes {
-        for p in sorted_entries(&dir.join(c))? {
-            if p.is_file() && is_image(&p) {
-                let img = image::open(&p)
-                    .map_err(|e| DataError::format(&p, format!("does not decode: {e}")))?;
-                return Ok(if img.color().has_color() { 3 } else { 1 });
-            }
-        }
-    }
-    Err(DataError::format(dir, "no images"))
+/// Decoded RGB images of one split, with whether any of them has colour.
+type RgbSplit = (Vec<(PathBuf, u32)>, Vec<(usize, usize, Vec<u8>)>, bool);
+
+/// `dir`'s images decoded to RGB, with whether any of them has colour.
+fn read_split_rgb(dir: &Path, classes: &[String]) -> Result<RgbSplit> {
+    let files = list_split(dir, classes)?;
+    let decoded: Vec<(usize, usize, Vec<u8>, bool)> = files
+        .par_iter()
+        .map(|(p, _)| {
+            let img = image::open(p)
+                .map_err(|e| DataError::format(p, format!("does not decode: {e}")))?;
+            let color = img.color().has_color();
+            let (h, w, chw) = to_chw(img, 3);
+            Ok((h, w, chw, color))
+        })
+        .collect::<Result<_>>()?;
+    let any_color = decoded.iter().any(|d| d.3);
+    Ok((
+        files,
+        decoded.into_iter().map(|(h, w, v, _)| (h, w, v)).collect(),
+        any_color,
+    ))
 }
 
 /// Reads `root/train` and `root/test`; classes come from `root/train`, in sorted order.
+/// The channel count is decided by every image of both splits: 3 if any has colour (grey
+/// images then repeat their one channel, as torchvision's `convert("RGB")`), else 1.
 pub fn load_split(root: &Path) -> Result<Split> {
     let (tr, te) = (root.join("train"), root.join("test"));
     for d in [&tr, &te] {
@@ -160,10 +205,25 @@ pub fn load_split(root: &Path) -> Result<Split> {
         }
     }
     let classes = class_names(&tr)?;
-    let channels = detect_channels(&tr, &classes)?;
+    let (train_files, train, train_color) = read_split_rgb(&tr, &classes)?;
+    let (test_files, test, test_color) = read_split_rgb(&te, &classes)?;
+    let channels = if train_color || test_color { 3 } else { 1 };
+    // A grey image decoded to RGB holds its one channel three times: keep the first plane.
+    let planes = |decoded: Vec<(usize, usize, Vec<u8>)>| -> Vec<(usize, usize, Vec<u8>)> {
+        if channels == 3 {
+            return decoded;
+        }
+        decoded
+            .into_iter()
+            .map(|(h, w, mut v)| {
+                v.truncate(h * w);
+                (h, w, v)
+            })
+            .collect()
+    };
     Ok(Split {
-        train: read_split(&tr, &classes, channels)?,
-        test: read_split(&te, &classes, channels)?,
+        train: assemble(&tr, &train_files, planes(train), channels, &classes)?,
+        test: assemble(&te, &test_files, planes(test), channels, &classes)?,
     })
 }
 

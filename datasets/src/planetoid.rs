@@ -4,7 +4,8 @@
 //!
 //! The reading is the usual one (Kipf & Welling's): features and labels are `allx` / `tx` and
 //! `ally` / `ty` stacked, the test rows put at the nodes `test.index` names; training nodes
-//! are the first `len(y)`, validation the next 500, test the nodes of `test.index`. Edges come
+//! are the first `len(y)`, validation the next 500 (never into the test block), test the nodes
+//! of `test.index`; features may be any float (PubMed's are TF-IDF weights). Edges come
 //! from the adjacency dict, both directions, without self loops or duplicates, sorted.
 //! Where `test.index` has gaps (CiteSeer: 15 isolated nodes have no row in `tx` / `ty`),
 //! those nodes get zero features and class 0 and are in no split, as the standard readers
@@ -274,8 +275,19 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
     let (pally, ally) = read_pickle(dir, name, "ally")?;
     let (pty, ty) = read_pickle(dir, name, "ty")?;
     let (pg, graph) = read_pickle(dir, name, "graph")?;
-    let n_train = csr_dense(&x, &px)?.shape[0];
+    let x = csr_dense(&x, &px)?;
+    let n_train = x.shape[0];
     let allx = csr_dense(&allx, &pallx)?;
+    // x is allx's first rows (the labelled training nodes).
+    if n_train > allx.shape[0] || x.shape[1] != allx.shape[1] {
+        return Err(bad(
+            &px,
+            format!(
+                "{} x {} training features, but allx (whose first rows they are) is {} x {}",
+                n_train, x.shape[1], allx.shape[0], allx.shape[1]
+            ),
+        ));
+    }
     let tx = csr_dense(&tx, &ptx)?;
     let ally = array(&ally, &pally)?;
     let ty = array(&ty, &pty)?;
@@ -344,9 +356,9 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
         ));
     }
     let nodes = first + block;
-    // vstack(allx, tx extended over the block), then the test rows at the nodes test.index
-    // names: row i of tx (in the sorted order of the test nodes) belongs to node
-    // test_index[i].
+    // Row k of tx belongs to node test_index[k] (the file's order), as Kipf's reader reads
+    // it: vstack(allx, tx extended over the block), then features[test_index] =
+    // features[sorted(test_index)].
     let mut stacked_f: Vec<f32> = allx.values.iter().map(|&v| v as f32).collect();
     stacked_f.resize(nodes * f, 0.0);
     let mut stacked_l = argmax_rows(&ally, &pally)?;
@@ -380,7 +392,8 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
     }
     edges.sort_unstable();
     edges.dedup();
-    let val_end = (n_train + 500).min(nodes);
+    // The next 500 nodes, as Kipf's reader, but never into the test block.
+    let val_end = (n_train + 500).min(first);
     Ok(Graph {
         features,
         num_features: f,

@@ -330,3 +330,55 @@ fn a_tar_gz_cannot_unpack_to_more_than_its_size_allows() {
     unpack_tar_gz(&a, &dest).unwrap();
     assert_eq!(std::fs::read(dest.join("member.bin")).unwrap(), noise);
 }
+
+fn grey_png(path: &Path, w: u32, h: u32, v: u8) {
+    image::GrayImage::from_pixel(w, h, image::Luma([v]))
+        .save(path)
+        .unwrap();
+}
+
+#[test]
+fn the_channel_count_is_decided_by_every_image_not_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    for split in ["train", "test"] {
+        std::fs::create_dir_all(root.join(split).join("a")).unwrap();
+    }
+    // The first image (by name) is grey, the second has colour, the test image is grey.
+    grey_png(&root.join("train/a/0.png"), 2, 2, 200);
+    png(&root.join("train/a/1.png"), 2, 2);
+    grey_png(&root.join("test/a/0.png"), 2, 2, 9);
+    let s = folder::load_split(root).unwrap();
+    assert_eq!((s.train.channels, s.test.channels), (3, 3));
+    // The grey image repeats its value in all three planes.
+    assert_eq!(&s.train.pixels[..12], &[200; 12]);
+    assert_eq!(&s.test.pixels[..12], &[9; 12]);
+    // Colour only in the test split: still 3 channels for both.
+    std::fs::remove_file(root.join("train/a/1.png")).unwrap();
+    png(&root.join("test/a/1.png"), 2, 2);
+    let s = folder::load_split(root).unwrap();
+    assert_eq!((s.train.channels, s.test.channels), (3, 3));
+    // No colour anywhere: 1 channel.
+    std::fs::remove_file(root.join("test/a/1.png")).unwrap();
+    let s = folder::load_split(root).unwrap();
+    assert_eq!((s.train.channels, s.train.pixels.len()), (1, 4));
+    assert_eq!(s.test.pixels, vec![9; 4]);
+}
+
+#[cfg(unix)]
+#[test]
+fn a_class_folder_whose_name_is_not_utf8_is_refused() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let bad = std::ffi::OsStr::from_bytes(b"cl\xffss");
+    for split in ["train", "test"] {
+        for class in [std::ffi::OsStr::new("a"), bad] {
+            let d = root.join(split).join(class);
+            std::fs::create_dir_all(&d).unwrap();
+            png(&d.join("0.png"), 2, 2);
+        }
+    }
+    let e = message(folder::load_split(root).unwrap_err());
+    assert!(e.contains("not valid UTF-8") && e.contains("cl"), "{e}");
+}

@@ -203,3 +203,61 @@ fn unknown_numpy_dtypes_are_errors_not_panics() {
         );
     }
 }
+
+/// `tests/fixtures/planetoid/` (written by its make.py).
+fn fixtures() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/planetoid")
+}
+
+#[test]
+fn pubmeds_format_reads_with_float_features_and_the_releases_irregularities() {
+    let g = planetoid::load(&fixtures(), "pubtoy").unwrap();
+    let (f, c) = (6, 3);
+    assert_eq!((g.nodes(), g.num_features, g.classes), (30, f, c));
+    // make.py's TF-IDF rows, as f32, for every node but the gap.
+    for node in (0..30).filter(|&n| n != 26) {
+        let mut want = vec![0f32; f];
+        want[(node * 7 + 3) % f] = (0.125 / (1.0 + node as f64)) as f32;
+        want[node % f] = (0.05 + 0.01 * node as f64) as f32;
+        assert_eq!(
+            &g.features[node * f..(node + 1) * f],
+            &want[..],
+            "node {node}"
+        );
+        assert_eq!(g.labels[node], (node % c) as u32, "node {node}");
+    }
+    // Node 26 has no row in tx / ty: zero features, in no split.
+    assert!(g.features[26 * f..27 * f].iter().all(|&v| v == 0.0));
+    assert_eq!(g.train, (0..3).collect::<Vec<u32>>());
+    // The next 500 nodes, but never into the test block (which starts at node 20).
+    assert_eq!(g.validation, (3..20).collect::<Vec<u32>>());
+    assert_eq!(g.test, vec![20, 21, 22, 23, 24, 25, 27, 28, 29]);
+    // Both directions once, no self-loop: (0, 1) was listed twice, (0, 5) both ways.
+    assert_eq!(g.edges.iter().filter(|e| **e == (0, 1)).count(), 1);
+    assert!(g.edges.contains(&(1, 0)) && g.edges.contains(&(5, 0)));
+    assert!(g
+        .edges
+        .iter()
+        .all(|(a, b)| a != b && g.edges.contains(&(*b, *a))));
+}
+
+#[test]
+fn training_features_with_more_rows_than_allx_are_refused_naming_x() {
+    let tmp = tempfile::tempdir().unwrap();
+    for part in ["x", "y", "tx", "ty", "allx", "ally", "graph", "test.index"] {
+        let name = format!("ind.pubtoy.{part}");
+        std::fs::copy(fixtures().join(&name), tmp.path().join(&name)).unwrap();
+    }
+    // x and allx swapped: 20 training rows, allx 3.
+    let p = |s: &str| tmp.path().join(format!("ind.pubtoy.{s}"));
+    std::fs::copy(fixtures().join("ind.pubtoy.allx"), p("x")).unwrap();
+    std::fs::copy(fixtures().join("ind.pubtoy.x"), p("allx")).unwrap();
+    std::fs::copy(fixtures().join("ind.pubtoy.y"), p("ally")).unwrap();
+    let e = planetoid::load(tmp.path(), "pubtoy")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ind.pubtoy.x") && e.contains("20 x 6 training features"),
+        "{e}"
+    );
+}

@@ -735,8 +735,15 @@ fn another_archive_of_the_same_name_is_unpacked_afresh() {
     let bytes = std::fs::read(&archive).unwrap();
     std::fs::write(&archive, &bytes[..bytes.len() / 2]).unwrap();
     let o = train("second");
-    assert!(!o.status.success(), "a truncated archive trained on the old unpacked folder");
-    assert!(stderr(&o).contains("content-key-mnist.tar.gz"), "{}", stderr(&o));
+    assert!(
+        !o.status.success(),
+        "a truncated archive trained on the old unpacked folder"
+    );
+    assert!(
+        stderr(&o).contains("content-key-mnist.tar.gz"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]

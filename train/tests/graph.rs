@@ -427,3 +427,50 @@ fn graph_sizes_are_checked_before_allocating() {
         "{e}"
     );
 }
+
+#[test]
+fn pubmeds_config_trains_on_a_fixture_of_its_format() {
+    // datasets/tests/fixtures/planetoid: PubMed's format (TF-IDF floats, int64 labels) with a
+    // gap in test.index; train/configs/pubmed.toml run on it under the fixture's name.
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("pubtoy.toml");
+    let text = std::fs::read_to_string(root().join("train/configs/pubmed.toml")).unwrap();
+    std::fs::write(&cfg, text.replace("name = \"pubmed\"", "name = \"pubtoy\"")).unwrap();
+    let data = root().join("datasets/tests/fixtures/planetoid");
+    let out = tmp.path().join("run");
+    let o = cdeq(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(&out),
+        "--epochs",
+        "3",
+        "--no-plots",
+        "--set",
+        "model.deq.m=8",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cdeq(&[
+        "eval",
+        "--checkpoint",
+        s(&out),
+        "--data-dir",
+        s(&data),
+        "--json",
+        "--verify",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (
+            v["train"]["nodes"].as_u64(),
+            v["validation"]["nodes"].as_u64(),
+            v["test"]["nodes"].as_u64()
+        ),
+        (Some(3), Some(17), Some(9))
+    );
+    assert_eq!(v["verify"]["exceeded"], 0, "{v}");
+}
