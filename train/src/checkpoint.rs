@@ -320,16 +320,125 @@ pub fn complete_folder(path: &Path) -> Result<PathBuf> {
     Ok(dir)
 }
 
+/// The files a reader needs of one checkpoint, read into memory as one consistent copy.
+#[derive(Debug)]
+pub struct Snapshot {
+    /// The folder they were read from.
+    pub dir: PathBuf,
+    /// config.toml.
+    pub config: String,
+    /// state.json.
+    pub state: String,
+    /// weights.safetensors.
+    pub weights: Vec<u8>,
+}
+
+/// How often [`snapshot`] reads again when a writer replaced the folder meanwhile.
+const SNAPSHOT_TRIES: u32 = 50;
+
+/// Reads the checkpoint at `path` ([`complete_folder`]) whole, beside a training run that
+/// may be replacing it ([`save`] renames the folder away and a new one into place): the
+/// folder's identity (device, inode and change time) is taken before and after the reads,
+/// and a copy whose folder changed or vanished meanwhile is read again, so that a reader
+/// sees the old checkpoint or the new one, never a mix or the swap. An error in a folder
+/// that did not change is returned at once.
+pub fn snapshot(path: &Path) -> Result<Snapshot> {
+    for attempt in 1..=SNAPSHOT_TRIES {
+        let dir = complete_folder(path);
+        let id = dir.as_ref().ok().and_then(|d| folder_id(d));
+        let read = dir.and_then(|dir| {
+            let text = |f: &str| {
+                std::fs::read_to_string(dir.join(f))
+                    .with_context(|| format!("checkpoint {}: cannot read {f}", dir.display()))
+            };
+            Ok(Snapshot {
+                config: text("config.toml")?,
+                state: text("state.json")?,
+                weights: std::fs::read(dir.join("weights.safetensors")).with_context(|| {
+                    format!(
+                        "checkpoint {}: cannot read weights.safetensors",
+                        dir.display()
+                    )
+                })?,
+                dir,
+            })
+        });
+        let unchanged = |d: &Path| id.is_some() && folder_id(d) == id;
+        match read {
+            Ok(snap) if unchanged(&snap.dir) => return Ok(snap),
+            Err(e) if attempt == SNAPSHOT_TRIES || !replaced(path, id) => return Err(e),
+            _ => std::thread::sleep(std::time::Duration::from_millis(10 * attempt as u64)),
+        }
+    }
+    bail!(
+        "checkpoint {}: replaced {SNAPSHOT_TRIES} times while being read",
+        path.display()
+    )
+}
+
+/// Whether the checkpoint at `path` is no longer the folder whose identity was `id` (a
+/// missing folder counts as replaced: a writer is between its renames).
+fn replaced(path: &Path, id: Option<FolderId>) -> bool {
+    let dir = resolve(path);
+    id.is_none() || !dir.is_dir() || folder_id(&dir) != id
+}
+
+#[cfg(unix)]
+type FolderId = (u64, u64, i64, i64);
+#[cfg(not(unix))]
+type FolderId = std::time::SystemTime;
+
+/// A folder's identity: a renamed-in replacement has another inode (and change time).
+#[cfg(unix)]
+fn folder_id(dir: &Path) -> Option<FolderId> {
+    use std::os::unix::fs::MetadataExt;
+    let m = std::fs::metadata(dir).ok()?;
+    Some((m.dev(), m.ino(), m.ctime(), m.ctime_nsec()))
+}
+
+#[cfg(not(unix))]
+fn folder_id(dir: &Path) -> Option<FolderId> {
+    std::fs::metadata(dir).ok()?.modified().ok()
+}
+
 /// Loads the weights of checkpoint folder `dir` into the variables of `varmap`.
 pub fn load_weights(varmap: &mut VarMap, dir: &Path) -> Result<()> {
-    varmap
-        .load(dir.join("weights.safetensors"))
-        .with_context(|| {
-            format!(
-                "checkpoint {}: weights do not fit the model of its config",
-                dir.display()
-            )
-        })?;
+    let bytes = std::fs::read(dir.join("weights.safetensors")).with_context(|| {
+        format!(
+            "checkpoint {}: cannot read weights.safetensors",
+            dir.display()
+        )
+    })?;
+    load_weights_from(varmap, &bytes, dir)
+}
+
+/// Sets the variables of `varmap` from the bytes of a weights.safetensors of checkpoint
+/// folder `dir` (named in errors), then checks them ([`check_weights`]).
+pub fn load_weights_from(varmap: &mut VarMap, bytes: &[u8], dir: &Path) -> Result<()> {
+    let misfit = || {
+        format!(
+            "checkpoint {}: weights do not fit the model of its config",
+            dir.display()
+        )
+    };
+    {
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned VarMap lock"))?;
+        let device = data
+            .values()
+            .next()
+            .map(|v| v.device().clone())
+            .unwrap_or(Device::Cpu);
+        let saved = candle_core::safetensors::load_buffer(bytes, &device).with_context(misfit)?;
+        for (name, var) in data.iter() {
+            let t = saved
+                .get(name)
+                .with_context(|| format!("{}: variable {name} is missing", misfit()))?;
+            var.set(&t.to_dtype(var.dtype())?).with_context(misfit)?;
+        }
+    }
     check_weights(varmap).with_context(|| format!("checkpoint {}", dir.display()))
 }
 
@@ -367,11 +476,16 @@ const TRAINED_CONFIG: &str = "trained_config";
 /// its weights were trained with (checkpoints written before that record pass unchecked).
 pub fn load_state(dir: &Path) -> Result<RunState> {
     let text = std::fs::read_to_string(dir.join("state.json"))?;
-    let value: serde_json::Value = serde_json::from_str(&text)
+    let now = std::fs::read_to_string(dir.join("config.toml"))?;
+    parse_state(&text, &now, dir)
+}
+
+/// [`load_state`] of the texts of state.json and config.toml of checkpoint folder `dir`.
+pub fn parse_state(text: &str, now: &str, dir: &Path) -> Result<RunState> {
+    let value: serde_json::Value = serde_json::from_str(text)
         .with_context(|| format!("checkpoint {}: corrupt state.json", dir.display()))?;
     if let Some(trained) = value.get(TRAINED_CONFIG).and_then(|v| v.as_str()) {
-        let now = std::fs::read_to_string(dir.join("config.toml"))?;
-        let keys = differing_keys(trained, &now)
+        let keys = differing_keys(trained, now)
             .with_context(|| format!("checkpoint {}: config.toml", dir.display()))?;
         if !keys.is_empty() {
             bail!(
@@ -448,11 +562,13 @@ pub fn copy_vars(from: &VarMap, to: &VarMap) -> Result<()> {
 
 /// Loads a checkpoint folder: config, weights, optimizer and run state.
 pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
-    let dir = complete_folder(path)?;
-    let config = TrainConfig::load(&dir.join("config.toml"))?;
+    let snap = snapshot(path)?;
+    let dir = &snap.dir;
+    let config =
+        TrainConfig::from_toml(&snap.config, &dir.join("config.toml").display().to_string())?;
     let (mut varmap, model) = build(&config, device)?;
-    load_weights(&mut varmap, &dir)?;
-    let state = load_state(&dir)?;
+    load_weights_from(&mut varmap, &snap.weights, dir)?;
+    let state = parse_state(&snap.state, &snap.config, dir)?;
     Ok(Loaded {
         varmap,
         model,

@@ -243,6 +243,73 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
     );
 }
 
+#[test]
+fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() {
+    use contractive_deq_train::{checkpoint, config::TrainConfig};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    let dev = candle_core::Device::Cpu;
+    let (vm, _) = checkpoint::build(&cfg, &dev).unwrap();
+    let last = dir.path().join("last");
+    // Each save's weights carry its epoch (one variable filled with it), so that a mix of
+    // one save's state and another's weights is seen.
+    let marker = {
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names[0].clone()
+    };
+    let stamp = |vm: &candle_nn::VarMap, epoch: usize| {
+        let data = vm.data().lock().unwrap();
+        let v = &data[&marker];
+        v.set(&(v.ones_like().unwrap() * epoch as f64).unwrap())
+            .unwrap();
+    };
+    let opt = Default::default();
+    stamp(&vm, 1);
+    checkpoint::save(&last, &vm, &opt, &cfg, &run_state(1, 0), None).unwrap();
+    let stop = AtomicBool::new(false);
+    // Stops the writer however the reads end (a failed read must fail the test, not hang it).
+    struct StopOnDrop<'a>(&'a AtomicBool);
+    impl Drop for StopOnDrop<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
+    std::thread::scope(|scope| {
+        let _stop = StopOnDrop(&stop);
+        let writer = scope.spawn(|| {
+            let mut epoch = 1;
+            while !stop.load(Ordering::Relaxed) {
+                epoch += 1;
+                stamp(&vm, epoch);
+                checkpoint::save(&last, &vm, &opt, &cfg, &run_state(epoch, 0), None).unwrap();
+            }
+            epoch
+        });
+        for i in 0..300 {
+            let l = checkpoint::load(&last, &dev)
+                .unwrap_or_else(|e| panic!("read {i} beside the writer: {e:#}"));
+            let data = l.varmap.data().lock().unwrap();
+            let w: Vec<f32> = data[&marker]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert_eq!(
+                w[0] as usize, l.state.epoch,
+                "read {i}: the weights of one save with the state of another"
+            );
+        }
+        stop.store(true, Ordering::Relaxed);
+        let saves = writer.join().unwrap();
+        // Not vacuous: the folder was replaced many times during the reads.
+        assert!(saves > 20, "only {saves} saves during 300 reads");
+    });
+}
+
 /// The checkpoint fuzz target's entry point on mutations of a real checkpoint's files and on
 /// random bytes: `load` refuses or loads, never panics.
 #[test]

@@ -270,12 +270,14 @@ pub fn build(
 
 /// Loads a graph checkpoint folder (or a run folder's best/) in `dtype`.
 pub fn load(path: &Path, device: &Device, dtype: DType) -> Result<LoadedGraph> {
-    use crate::checkpoint::{complete_folder, copy_vars, load_state, load_weights};
-    let dir = complete_folder(path)?;
-    let config = GraphTrainConfig::load(&dir.join("config.toml"))?;
+    use crate::checkpoint::{copy_vars, load_weights_from, parse_state, snapshot};
+    let snap = snapshot(path)?;
+    let dir = &snap.dir;
+    let config =
+        GraphTrainConfig::from_toml(&snap.config, &dir.join("config.toml").display().to_string())?;
     let (mut varmap, model) = build(&config, device, DType::F32)?;
-    load_weights(&mut varmap, &dir)?;
-    let state = load_state(&dir)?;
+    load_weights_from(&mut varmap, &snap.weights, dir)?;
+    let state = parse_state(&snap.state, &snap.config, dir)?;
     if dtype == DType::F32 {
         return Ok(LoadedGraph {
             varmap,
@@ -296,6 +298,17 @@ pub fn load(path: &Path, device: &Device, dtype: DType) -> Result<LoadedGraph> {
 
 /// True when `path` (a checkpoint or run folder) holds a graph checkpoint.
 pub fn is_graph_checkpoint(path: &Path) -> bool {
-    let cfg = crate::checkpoint::resolve(path).join("config.toml");
-    config::is_graph_config(&cfg).unwrap_or(false)
+    // Its config alone, read whole beside a writer that may be replacing the folder
+    // (`checkpoint::snapshot` reads the weights too).
+    for attempt in 1..=10u64 {
+        let cfg = crate::checkpoint::resolve(path).join("config.toml");
+        match std::fs::read_to_string(&cfg) {
+            Ok(text) => return config::is_graph_toml(&text),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound && path.exists() => {
+                std::thread::sleep(std::time::Duration::from_millis(5 * attempt))
+            }
+            Err(_) => return false,
+        }
+    }
+    false
 }
