@@ -255,7 +255,11 @@ pub fn save_with(
             .context("cannot write the weight average")?;
         files.push(EMA);
     }
+    // One mode for every file: the safetensors writer creates its files 0600, the others
+    // get the usual 0666 less the umask; config.toml's is the one a user expects.
+    let mode = std::fs::metadata(tmp.join("config.toml"))?.permissions();
     for f in files {
+        std::fs::set_permissions(tmp.join(f), mode.clone())?;
         sync_file(&tmp.join(f))?;
     }
     std::fs::write(tmp.join(COMPLETE), b"")?;

@@ -38,77 +38,120 @@ fn font() -> Result<()> {
     }
 }
 
-/// Accuracy and loss per epoch, train and test.
+/// One curve of a panel: its legend label, colour and points (epoch, value).
+type Curve = (&'static str, RGBColor, Vec<(f64, f64)>);
+
+/// The learning curves of a run, three panels: accuracy (train, validation and test, and the
+/// weight average's validation and test when the run keeps one: the curves that choose
+/// best/ and best-ema/), loss (train, validation, test) and the forward solver's mean
+/// iterations per epoch (train, test). Every epoch is marked, so that a one-epoch run shows
+/// its points.
 pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
     font()?;
-    let root = BitMapBackend::new(path, (1000, 420)).into_drawing_area();
+    let root = BitMapBackend::new(path, (1500, 440)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let (left, right) = root.split_horizontally(500);
-    let n = history.len().max(2) as f64;
-    let err = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
-    {
-        let lo = history
+    let panels = root.split_evenly((1, 3));
+    let pts = |f: &dyn Fn(&EpochRecord) -> Option<f64>| -> Vec<(f64, f64)> {
+        history
             .iter()
-            .flat_map(|r| [r.train_accuracy, r.test_accuracy])
-            .fold(1.0, f64::min)
-            * 100.0;
-        let mut c = ChartBuilder::on(&left)
-            .caption("accuracy (%)", ("sans-serif", 20))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(45)
-            .build_cartesian_2d(1f64..n, (lo - 1.0).max(0.0)..100.0)
-            .map_err(err)?;
-        c.configure_mesh().x_desc("epoch").draw().map_err(err)?;
-        c.draw_series(LineSeries::new(
-            history
-                .iter()
-                .map(|r| (r.epoch as f64, 100.0 * r.train_accuracy)),
-            &BLUE,
-        ))
-        .map_err(err)?
-        .label("train")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
-        c.draw_series(LineSeries::new(
-            history
-                .iter()
-                .map(|r| (r.epoch as f64, 100.0 * r.test_accuracy)),
-            &RED,
-        ))
-        .map_err(err)?
-        .label("test")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
-        c.configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE)
-            .draw()
-            .map_err(err)?;
-    }
-    {
-        let hi = history
-            .iter()
-            .flat_map(|r| [r.train_loss, r.test_loss])
-            .fold(0.0, f64::max);
-        let mut c = ChartBuilder::on(&right)
-            .caption("loss", ("sans-serif", 20))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(45)
-            .build_cartesian_2d(1f64..n, 0.0..hi * 1.05 + 1e-9)
-            .map_err(err)?;
-        c.configure_mesh().x_desc("epoch").draw().map_err(err)?;
-        c.draw_series(LineSeries::new(
-            history.iter().map(|r| (r.epoch as f64, r.train_loss)),
-            &BLUE,
-        ))
-        .map_err(err)?;
-        c.draw_series(LineSeries::new(
-            history.iter().map(|r| (r.epoch as f64, r.test_loss)),
-            &RED,
-        ))
-        .map_err(err)?;
-    }
+            .filter_map(|r| f(r).filter(|v| v.is_finite()).map(|v| (r.epoch as f64, v)))
+            .collect()
+    };
+    let pct = |v: f64| Some(100.0 * v);
+    let (ema_val, ema_test) = (RGBColor(150, 60, 200), RGBColor(230, 140, 20));
+    let green = RGBColor(30, 150, 60);
+    let accuracy: Vec<Curve> = vec![
+        ("train", BLUE, pts(&|r| pct(r.train_accuracy))),
+        (
+            "validation",
+            green,
+            pts(&|r| r.validation_accuracy.and_then(pct)),
+        ),
+        ("test", RED, pts(&|r| pct(r.test_accuracy))),
+        (
+            "average, validation",
+            ema_val,
+            pts(&|r| r.ema_validation_accuracy.and_then(pct)),
+        ),
+        (
+            "average, test",
+            ema_test,
+            pts(&|r| r.ema_test_accuracy.and_then(pct)),
+        ),
+    ];
+    let loss: Vec<Curve> = vec![
+        ("train", BLUE, pts(&|r| Some(r.train_loss))),
+        ("validation", green, pts(&|r| r.validation_loss)),
+        ("test", RED, pts(&|r| Some(r.test_loss))),
+    ];
+    let steps: Vec<Curve> = vec![
+        ("train", BLUE, pts(&|r| Some(r.train_mean_steps))),
+        ("test", RED, pts(&|r| Some(r.test_mean_steps))),
+    ];
+    panel(&panels[0], "accuracy (%)", accuracy, Some(100.0))?;
+    panel(&panels[1], "loss", loss, None)?;
+    panel(&panels[2], "solver iterations (mean)", steps, None)?;
     root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// One panel of [`curves`]: lines with a marker at every point; curves without points are
+/// left out (and out of the legend). The y axis spans the points (up to `top` if given).
+fn panel(
+    area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    title: &str,
+    curves: Vec<Curve>,
+    top: Option<f64>,
+) -> Result<()> {
+    let err = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
+    let curves: Vec<Curve> = curves.into_iter().filter(|c| !c.2.is_empty()).collect();
+    let all = || curves.iter().flat_map(|c| c.2.iter());
+    let (x0, x1) = all().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+        (a.min(p.0), b.max(p.0))
+    });
+    let (y0, y1) = all().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+        (a.min(p.1), b.max(p.1))
+    });
+    let (x0, x1) = if x0.is_finite() {
+        (x0 - 0.5, x1 + 0.5)
+    } else {
+        (0.0, 1.0)
+    };
+    let (y0, y1) = if y0.is_finite() { (y0, y1) } else { (0.0, 1.0) };
+    let pad = ((y1 - y0) * 0.05).max(1e-3 * y1.abs().max(1.0));
+    let (y0, y1) = (
+        y0 - pad,
+        match top {
+            Some(t) => (y1 + pad).min(t),
+            None => y1 + pad,
+        },
+    );
+    let mut c = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0..x1, y0..y1.max(y0 + 1e-9))
+        .map_err(err)?;
+    c.configure_mesh().x_desc("epoch").draw().map_err(err)?;
+    for (label, color, points) in curves {
+        c.draw_series(LineSeries::new(points.clone(), color.stroke_width(2)))
+            .map_err(err)?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+        c.draw_series(
+            points
+                .into_iter()
+                .map(|p| Circle::new(p, 3, color.filled())),
+        )
+        .map_err(err)?;
+    }
+    c.configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(err)?;
     Ok(())
 }
 

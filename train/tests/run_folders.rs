@@ -243,6 +243,43 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
     );
 }
 
+#[cfg(unix)]
+#[test]
+fn every_file_of_a_checkpoint_has_one_mode() {
+    use contractive_deq_train::{checkpoint, config::TrainConfig};
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
+    let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
+    let last = dir.path().join("last");
+    let ema = std::collections::HashMap::new();
+    checkpoint::save(
+        &last,
+        &vm,
+        &Default::default(),
+        &cfg,
+        &run_state(1, 0),
+        Some(&ema),
+    )
+    .unwrap();
+    let mode = |f: &str| {
+        std::fs::metadata(last.join(f))
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777
+    };
+    let want = mode("config.toml");
+    for f in [
+        "weights.safetensors",
+        "optimizer.safetensors",
+        "ema.safetensors",
+        "state.json",
+    ] {
+        assert_eq!(mode(f), want, "{f}: {:o}, config.toml {want:o}", mode(f));
+    }
+}
+
 #[test]
 fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() {
     use contractive_deq_train::{checkpoint, config::TrainConfig};
