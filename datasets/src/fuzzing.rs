@@ -64,3 +64,9 @@ pub fn pipeline(data: &[u8]) {
         "an epoch ended early without an error"
     );
 }
+
+/// The Planetoid pickle reader on `data`: the pickle machine, then every reading of its
+/// result the loader makes (numpy array, scipy CSR matrix, adjacency dict).
+pub fn planetoid_pickle(data: &[u8]) {
+    crate::planetoid::fuzz_parts(data);
+}

@@ -406,3 +406,21 @@ pub fn load(dir: &Path, name: &str) -> Result<Graph> {
         test: sorted.iter().map(|&i| i as u32).collect(),
     })
 }
+
+/// The pickle fuzz target's work: `data` parsed as a pickle and, what parses, read as each
+/// of the Planetoid parts (a numpy array and its row argmax, a CSR matrix made dense, an
+/// adjacency dict). Any of them may refuse with an error, none may panic
+/// ([`crate::fuzzing::planetoid_pickle`]).
+pub(crate) fn fuzz_parts(data: &[u8]) {
+    let Ok(o) = pickle::load(data) else {
+        return;
+    };
+    let path = Path::new("fuzz.pickle");
+    if let Ok(a) = array(&o, path) {
+        let _ = argmax_rows(&a, path);
+    }
+    if let Ok(a) = csr_dense(&o, path) {
+        let _ = argmax_rows(&a, path);
+    }
+    let _ = adjacency(&o, path);
+}

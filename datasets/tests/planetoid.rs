@@ -261,3 +261,42 @@ fn training_features_with_more_rows_than_allx_are_refused_naming_x() {
         "{e}"
     );
 }
+
+/// The pickle fuzz target's entry point on mutations of the fixture's eight parts and on
+/// random bytes: errors, never a panic.
+#[test]
+fn the_pickle_reader_survives_mutated_and_random_pickles() {
+    let mut seed = 5u64;
+    let mut next = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 33) as usize
+    };
+    for part in ["x", "y", "tx", "ty", "allx", "ally", "graph"] {
+        let bytes = std::fs::read(fixtures().join(format!("ind.pubtoy.{part}"))).unwrap();
+        contractive_deq_datasets::fuzzing::planetoid_pickle(&bytes);
+        for _ in 0..400 {
+            let mut m = bytes.clone();
+            match next() % 3 {
+                0 => {
+                    for _ in 0..1 + next() % 4 {
+                        let i = next() % m.len();
+                        m[i] = next() as u8;
+                    }
+                }
+                1 => m.truncate(next() % m.len()),
+                _ => {
+                    let i = next() % m.len();
+                    let piece = m[i..(i + 1 + next() % 24).min(m.len())].to_vec();
+                    m.splice(i..i, piece);
+                }
+            }
+            contractive_deq_datasets::fuzzing::planetoid_pickle(&m);
+        }
+    }
+    for len in 0..300 {
+        let junk: Vec<u8> = (0..len).map(|_| next() as u8).collect();
+        contractive_deq_datasets::fuzzing::planetoid_pickle(&[&b"\x80\x02"[..], &junk].concat());
+    }
+}

@@ -269,7 +269,10 @@ pub const MAX_SEARCH_N: usize = 256;
 pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>, usize)> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     let t: Tensor = match ext {
-        "npy" => Tensor::read_npy(path).with_context(|| format!("{}", path.display()))?,
+        "npy" => {
+            check_npy(path)?;
+            Tensor::read_npy(path).with_context(|| format!("{}", path.display()))?
+        }
         "safetensors" => {
             let all = candle_core::safetensors::load(path, &Device::Cpu)
                 .with_context(|| format!("{}", path.display()))?;
@@ -321,6 +324,83 @@ pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>
         bail!("{}: entry {i} is not finite ({})", path.display(), flat[i]);
     }
     Ok((flat.chunks(n * n).take(b).map(<[f64]>::to_vec).collect(), n))
+}
+
+/// Checks a `.npy` file's header against the file before any reader allocates what it
+/// declares: the magic, a version 1 to 3 header, a `descr` of a numeric dtype, a `shape`
+/// whose element count times the dtype's size is exactly the bytes after the header.
+fn check_npy(path: &Path) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let bad = |why: String| anyhow::anyhow!("{}: not a valid .npy file: {why}", path.display());
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err(bad("no .npy magic".into()));
+    }
+    let (len, start): (usize, usize) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        v => return Err(bad(format!("format version {v}"))),
+    };
+    let end = start
+        .checked_add(len)
+        .filter(|&e| e <= bytes.len())
+        .ok_or_else(|| {
+            bad(format!(
+                "a {len}-byte header in a {}-byte file",
+                bytes.len()
+            ))
+        })?;
+    let header = std::str::from_utf8(&bytes[start..end])
+        .map_err(|_| bad("a header that is not text".into()))?;
+    let field = |key: &str| -> Option<&str> {
+        let at = header.find(&format!("'{key}'"))? + key.len() + 2;
+        Some(header[at..].trim_start().strip_prefix(':')?.trim_start())
+    };
+    let descr = field("descr")
+        .and_then(|d| d.strip_prefix('\''))
+        .and_then(|d| d.split('\'').next())
+        .ok_or_else(|| bad("no 'descr'".into()))?;
+    let size: usize = match descr.trim_start_matches(['<', '>', '|', '=']) {
+        "f8" | "i8" | "u8" => 8,
+        "f4" | "i4" | "u4" => 4,
+        "f2" | "i2" | "u2" => 2,
+        "i1" | "u1" | "b1" => 1,
+        other => return Err(bad(format!("dtype {other:?} (numeric dtypes only)"))),
+    };
+    let shape = field("shape")
+        .and_then(|s| s.strip_prefix('('))
+        .and_then(|s| s.split(')').next())
+        .ok_or_else(|| bad("no 'shape'".into()))?;
+    let mut count: Option<usize> = Some(1);
+    for d in shape.split(',').map(str::trim).filter(|d| !d.is_empty()) {
+        let d: usize = d
+            .trim_end_matches('L')
+            .parse()
+            .map_err(|_| bad(format!("a shape entry {d:?}")))?;
+        count = count.and_then(|c| c.checked_mul(d));
+    }
+    let want = count.and_then(|c| c.checked_mul(size));
+    if want != Some(bytes.len() - end) {
+        return Err(bad(format!(
+            "its header's shape ({shape}) of {descr} declares {} bytes of data, the file holds {}",
+            want.map_or("more than 2^64".to_string(), |w| w.to_string()),
+            bytes.len() - end
+        )));
+    }
+    Ok(())
+}
+
+/// The `.npy` fuzz target's work: `data` written as a `.npy` file and read by
+/// [`load_matrices`], which must refuse it with an error or read it, never panic.
+#[doc(hidden)]
+pub fn fuzz_matrices(data: &[u8]) {
+    let Ok(dir) = tempfile::tempdir() else { return };
+    let p = dir.path().join("fuzz.npy");
+    if std::fs::write(&p, data).is_ok() {
+        let _ = load_matrices(&p, None);
+    }
 }
 
 /// Searches the matrices of a file.

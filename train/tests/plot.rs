@@ -41,11 +41,8 @@ fn middle(p: u32) -> Option<std::ops::Range<u32>> {
 #[test]
 fn every_curve_is_drawn_and_one_epoch_shows_its_points() {
     let dir = tempfile::tempdir().unwrap();
-    if contractive_deq_train::plot::curves(
-        &dir.path().join("probe.png"),
-        &[record(1, false)],
-    )
-    .is_err_and(|e| e.to_string().contains("font"))
+    if contractive_deq_train::plot::curves(&dir.path().join("probe.png"), &[record(1, false)])
+        .is_err_and(|e| e.to_string().contains("font"))
     {
         eprintln!(
             "skipped: every_curve_is_drawn_and_one_epoch_shows_its_points needs a TrueType font"

@@ -233,3 +233,68 @@ fn search_on_a_trained_checkpoint() {
         stderr(&o)
     );
 }
+
+#[test]
+fn the_npy_reader_checks_the_header_against_the_file_and_survives_mutations() {
+    use contractive_deq_train::search::{fuzz_matrices, load_matrices};
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("w.npy");
+    (Tensor::eye(4, candle_core::DType::F64, &Device::Cpu).unwrap() * -1.0)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap()
+        .repeat((2, 1, 1))
+        .unwrap()
+        .write_npy(&good)
+        .unwrap();
+    let (ws, n) = load_matrices(&good, None).unwrap();
+    assert_eq!((ws.len(), n, ws[1][5]), (2, 4, -1.0));
+    let bytes = std::fs::read(&good).unwrap();
+    // A header that declares a 100,000 x 100,000 matrix (80 GB) over 16 values: refused by
+    // the check, before any reader allocates.
+    let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (100000, 100000), }";
+    let mut lie = b"\x93NUMPY\x01\x00".to_vec();
+    let padded = format!("{header:<117}\n");
+    lie.extend((padded.len() as u16).to_le_bytes());
+    lie.extend(padded.as_bytes());
+    lie.extend(&bytes[bytes.len() - 16 * 8..]);
+    let p = dir.path().join("lie.npy");
+    std::fs::write(&p, &lie).unwrap();
+    let e = format!("{:#}", load_matrices(&p, None).unwrap_err());
+    assert!(
+        e.contains("lie.npy")
+            && e.contains("declares 80000000000 bytes")
+            && e.contains("holds 128"),
+        "{e}"
+    );
+    // Mutations (byte flips, truncations, repeats) and random bytes: errors, never a panic.
+    let mut seed = 11u64;
+    let mut next = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 33) as usize
+    };
+    for _ in 0..1500 {
+        let mut m = bytes.clone();
+        match next() % 3 {
+            0 => {
+                for _ in 0..1 + next() % 4 {
+                    let i = next() % m.len();
+                    m[i] = next() as u8;
+                }
+            }
+            1 => m.truncate(next() % m.len()),
+            _ => {
+                let i = next() % m.len();
+                let piece = m[i..(i + 1 + next() % 16).min(m.len())].to_vec();
+                m.splice(i..i, piece);
+            }
+        }
+        fuzz_matrices(&m);
+    }
+    for len in 0..200 {
+        let junk: Vec<u8> = (0..len).map(|_| next() as u8).collect();
+        fuzz_matrices(&[&b"\x93NUMPY\x01\x00"[..], &junk].concat());
+    }
+}
