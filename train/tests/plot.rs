@@ -54,7 +54,8 @@ fn every_curve_is_drawn_and_one_epoch_shows_its_points() {
     // One epoch: train, validation, test and both averages as markers.
     let one = dir.path().join("one.png");
     contractive_deq_train::plot::curves(&one, &[record(1, true)]).unwrap();
-    let panels: [(u32, &[(&str, [u8; 3])]); 3] = [
+    type Panel<'a> = (u32, &'a [(&'a str, [u8; 3])]);
+    let panels: [Panel; 3] = [
         (
             0,
             &[
