@@ -234,11 +234,11 @@ pub(crate) fn iterate(
 /// use std::sync::Arc;
 /// use candle_core::{DType, Device, Tensor};
 /// use contractive_deq::graph::{solve, Adjacency, GraphEquilibrium, GraphSolverConfig, Normalization};
-/// use contractive_deq::parameterization::{discrete_synaptic, DiscreteFreeVariables, ParamConfig, TimeDomain};
+/// use contractive_deq::parameterization::{discrete_synaptic, DiscreteFreeVariables, ParamConfig};
 /// use contractive_deq::solver::Contraction;
 /// let dev = Device::Cpu;
 /// let adj = Arc::new(Adjacency::from_edges(4, &[(0, 1), (1, 2), (2, 3)], Normalization::Gcn)?);
-/// let cfg = ParamConfig { time: TimeDomain::Discrete, rho: 0.8, ..Default::default() };
+/// let cfg = ParamConfig::discrete(0.8);
 /// let free = DiscreteFreeVariables {
 ///     d: Tensor::zeros((1, 3), DType::F64, &dev)?,
 ///     k: Tensor::randn(0.0, 1.0, (1, 3, 3), &dev)?,

@@ -12,8 +12,7 @@ pub use crate::implicit::GradientMode;
 use crate::implicit::{AdjointReport, ImplicitGrad};
 use crate::layers::mlp::Mlp;
 use crate::parameterization::{
-    discrete_synaptic, synaptic_matrix, synaptic_matrix_ops, DiscreteFreeVariables, FreeVariables,
-    ParamConfig, Synaptic, TimeDomain,
+    for_layer, no_certificate, Guarantee, Hypernetworks, ParamConfig, Synaptic,
 };
 use crate::profile::{self, Span};
 use crate::solver::{
@@ -97,8 +96,9 @@ impl DeqConfig {
                 reason: "a certified adjoint is gradient = \"implicit_certified\" (implicit_iterative runs a generic solver on the adjoint problem)".into(),
             });
         }
+        let guarantee = for_layer(&self.param).guarantee();
         if self.gradient == GradientMode::ImplicitCertified
-            && self.param.time == TimeDomain::Continuous
+            && matches!(guarantee, Guarantee::Rate(_))
             && self.solver.certificate == CertificateSource::Parameterization
         {
             // Measured on results/mnist: gamma rounds to 1 (a-priori bound infinite), no
@@ -108,7 +108,7 @@ impl DeqConfig {
                 reason: "\"implicit_certified\" needs a certificate whose factor makes the adjoint converge: the continuous-time parameterization's damped step gives a factor within rounding of 1. Use time = \"discrete\" (the adjoint contracts with factor rho), solver.certificate = \"search\", or gradient = \"implicit_direct\"".into(),
             });
         }
-        if self.param.time == TimeDomain::Unconstrained {
+        if guarantee == Guarantee::None {
             let certified = |s: &SolverConfig| {
                 s.method == SolverKind::Certified
                     || s.fallback == crate::solver::Fallback::Certified
@@ -118,7 +118,7 @@ impl DeqConfig {
                 || eval_certified
                 || self.gradient == GradientMode::ImplicitCertified
             {
-                return Err(unconstrained_has_no_certificate());
+                return Err(no_certificate());
             }
         }
         self.activation.validate()?;
@@ -138,10 +138,10 @@ impl DeqConfig {
     /// continuous-time factor is known only per sample, where an unmet bound is reported as
     /// not converged.
     pub fn check_precision(&self, dtype: DType) -> Result<()> {
-        if self.param.time != TimeDomain::Discrete {
+        let Guarantee::Factor(rho) = for_layer(&self.param).guarantee() else {
             return Ok(());
-        }
-        let floor = crate::solver::tolerance_floor(dtype, self.param.rho);
+        };
+        let floor = crate::solver::tolerance_floor(dtype, rho);
         let certified = |s: &SolverConfig| {
             s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
         };
@@ -157,7 +157,7 @@ impl DeqConfig {
         }
         for (field, tol) in solves {
             if tol < floor {
-                return Err(below_floor(field, tol, dtype, self.param.rho, floor));
+                return Err(below_floor(field, tol, dtype, rho, floor));
             }
         }
         Ok(())
@@ -205,45 +205,7 @@ pub fn contraction(syn: &Synaptic, param: &ParamConfig) -> Result<Contraction> {
         r: syn.r.detach(),
         q: syn.q.detach(),
     };
-    match param.time {
-        TimeDomain::Discrete => Contraction::discrete(&syn, param.rho),
-        TimeDomain::Continuous => Contraction::damped(&syn, param.c),
-        TimeDomain::Unconstrained => Err(unconstrained_has_no_certificate()),
-    }
-}
-
-fn unconstrained_has_no_certificate() -> Error {
-    Error::Config {
-        field: "time",
-        reason: "an unconstrained W (time = \"none\") has no certificate: the certified solver, fallback and adjoint need time = \"continuous\" or \"discrete\"".into(),
-    }
-}
-
-/// The names of the matrix free variables: Z, Y, V for the Cayley form (Z alone makes S in
-/// the normalized form), K, L for the discrete-time parameterization.
-fn free_variable_names(param: &ParamConfig) -> &'static [&'static str] {
-    match (param.time, param.s_form) {
-        (TimeDomain::Unconstrained, _) => &["w"],
-        (TimeDomain::Discrete, _) => &["k", "l"],
-        (TimeDomain::Continuous, crate::parameterization::SForm::Cayley) => &["z", "y", "v"],
-        (TimeDomain::Continuous, crate::parameterization::SForm::Normalized) => &["z", "v"],
-    }
-}
-
-/// The continuous-time free variables from the matrix networks' outputs (in the order of
-/// [`free_variable_names`]); the normalized form has no Y and passes Z in its place (unused).
-fn continuous_free(d: Tensor, mats: Vec<Tensor>) -> FreeVariables {
-    let y = if mats.len() == 3 {
-        mats[1].clone()
-    } else {
-        mats[0].clone()
-    };
-    FreeVariables {
-        d,
-        z: mats[0].clone(),
-        y,
-        v: mats[mats.len() - 1].clone(),
-    }
+    for_layer(param).guarantee().contraction(&syn)
 }
 
 /// The contraction certificate a solve with `solver` uses, when it or the gradient needs
@@ -386,15 +348,17 @@ impl ContractiveDeq {
         cfg.validate()?;
         cfg.check_precision(vb.dtype())?;
         let (n, h, s) = (cfg.n, &cfg.hidden, cfg.init_scale);
-        let names = free_variable_names(&cfg.param);
-        let mats = names
+        let param = for_layer(&cfg.param);
+        let mats = param
+            .matrix_names()
             .iter()
             .map(|name| Mlp::new(input, h, n * n, s, vb.pp(name)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(ContractiveDeq {
-            d: match cfg.param.time {
-                TimeDomain::Unconstrained => None,
-                _ => Some(Mlp::new(input, h, n, s, vb.pp("q"))?),
+            d: if param.has_diagonal() {
+                Some(Mlp::new(input, h, n, s, vb.pp("q"))?)
+            } else {
+                None
             },
             mats,
             b: Mlp::new(input, h, n, s, vb.pp("b"))?,
@@ -459,72 +423,60 @@ impl ContractiveDeq {
             hidden: self.cfg.hidden.clone(),
             outputs,
         };
-        if self.cfg.param.time == TimeDomain::Unconstrained {
-            // W straight from its network; r = I and q = 1 stand in for a certificate that
-            // does not exist (the P = I, Q = I that `certify` then checks and fails).
-            let w = self.mats[0].forward(u)?.reshape((bs, n, n))?;
-            let eye = crate::linalg::batched_eye(bs, n, w.dtype(), w.device())?;
-            let q = Tensor::ones((bs, n), w.dtype(), w.device())?;
-            let syn = Synaptic { w, r: eye, q };
-            return Ok((syn, self.b.forward(u)?));
-        }
-        let d = self
-            .d
-            .as_ref()
-            .ok_or_else(unconstrained_has_no_certificate)?;
-        if self.cfg.param.time == TimeDomain::Discrete {
-            let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
-                if fast {
-                    // The networks of d, K, L, B as one fused op; its output side by side.
-                    let u = u.contiguous()?;
-                    let p = params(&[d, &self.mats[0], &self.mats[1], &self.b])?;
-                    let out = u.apply_op2(&p, bank(vec![n, n * n, n * n, n]))?;
-                    let free = DiscreteFreeVariables {
-                        d: out.narrow(1, 0, n)?,
-                        k: out.narrow(1, n, n * n)?.reshape((bs, n, n))?,
-                        l: out.narrow(1, n + n * n, n * n)?.reshape((bs, n, n))?,
-                    };
-                    return Ok((free, out.narrow(1, n + 2 * n * n, n)?.contiguous()?));
-                }
-                let free = DiscreteFreeVariables {
-                    d: d.forward(u)?,
-                    k: self.mats[0].forward(u)?.reshape((bs, n, n))?,
-                    l: self.mats[1].forward(u)?.reshape((bs, n, n))?,
-                };
-                Ok((free, self.b.forward(u)?))
-            })?;
-            let syn = profile::time(Span::Parameterization, || {
-                discrete_synaptic(&free, &self.cfg.param)
-            })?;
-            return Ok((syn, b));
-        }
-        if fast && self.cfg.param.is_fused_form() {
-            // The networks of d, Z, Y, V and the parameterization in one op (the free
-            // variables never become a graph node), and B(u)'s network in another.
+        let param = for_layer(&self.cfg.param);
+        let nets: Vec<&Mlp> = self.d.iter().chain(&self.mats).collect();
+        let mut outputs: Vec<usize> = self.d.iter().map(|_| n).collect();
+        outputs.extend(self.mats.iter().map(|_| n * n));
+        if fast {
             let u = u.contiguous()?;
-            let p = params(&[d, &self.mats[0], &self.mats[1], &self.mats[2]])?;
-            let syn = crate::parameterization::synaptic_from_hypernetworks(
-                &u,
-                &p,
-                bank(vec![n, n * n, n * n, n * n]),
-                &self.cfg.param,
+            let fused = param.synaptic_from_hypernetworks(Hypernetworks {
+                u: &u,
+                nets: &nets,
+                bank: bank(outputs.clone()),
                 train,
-            )?;
-            let b = profile::time(Span::Hypernetworks, || -> Result<_> {
-                Ok(u.apply_op2(&params(&[&self.b])?, bank(vec![n]))?)
-            })?;
-            return Ok((syn, b));
+            });
+            if let Some(syn) = fused {
+                // The networks of the free variables and the parameterization in one op (the
+                // free variables never become a graph node), and B(u)'s network in another.
+                let syn = syn?;
+                let b = profile::time(Span::Hypernetworks, || -> Result<_> {
+                    Ok(u.apply_op2(&params(&[&self.b])?, bank(vec![n]))?)
+                })?;
+                return Ok((syn, b));
+            }
         }
-        let (free, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+        let (d, mats, b) = profile::time(Span::Hypernetworks, || -> Result<_> {
+            if fast {
+                // Every network, B(u)'s included, as one fused op; its outputs side by side.
+                let u = u.contiguous()?;
+                let mut all = nets.clone();
+                all.push(&self.b);
+                let mut sizes = outputs.clone();
+                sizes.push(n);
+                let out = u.apply_op2(&params(&all)?, bank(sizes))?;
+                let mut at = 0;
+                let mut take = |k: usize| -> Result<Tensor> {
+                    let t = out.narrow(1, at, k)?;
+                    at += k;
+                    Ok(t)
+                };
+                let d = self.d.as_ref().map(|_| take(n)).transpose()?;
+                let mats = (0..self.mats.len())
+                    .map(|_| Ok(take(n * n)?.reshape((bs, n, n))?))
+                    .collect::<Result<Vec<_>>>()?;
+                let b = take(n)?.contiguous()?;
+                return Ok((d, mats, b));
+            }
+            let d = self.d.as_ref().map(|d| d.forward(u)).transpose()?;
             let mats = self
                 .mats
                 .iter()
                 .map(|m| Ok(m.forward(u)?.reshape((bs, n, n))?))
                 .collect::<Result<Vec<_>>>()?;
-            Ok((continuous_free(d.forward(u)?, mats), self.b.forward(u)?))
+            Ok((d, mats, self.b.forward(u)?))
         })?;
         let syn = profile::time(Span::Parameterization, || {
-            synaptic_matrix_ops(&free, &self.cfg.param)
+            param.synaptic(d.as_ref(), &mats, self.cfg.backend)
         })?;
         Ok((syn, b))
     }
@@ -602,7 +554,8 @@ impl StaticContractiveDeq {
     pub fn new(input: usize, cfg: DeqConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         cfg.check_precision(vb.dtype())?;
-        if cfg.param.time == TimeDomain::Unconstrained {
+        let param = for_layer(&cfg.param);
+        if param.guarantee() == Guarantee::None {
             return Err(Error::Config {
                 field: "time",
                 reason: "the static layer is the parameterized one; an unconstrained static W is a plain matrix (solve it with `solver::solve`)".into(),
@@ -613,8 +566,8 @@ impl StaticContractiveDeq {
             mean: 0.0,
             stdev: 1.0 / (n as f64).sqrt(),
         };
-        let names = free_variable_names(&cfg.param);
-        let mats = names
+        let mats = param
+            .matrix_names()
             .iter()
             .map(|name| vb.get_with_hints((n, n), name, init))
             .collect::<candle_core::Result<Vec<_>>>()?;
@@ -629,31 +582,12 @@ impl StaticContractiveDeq {
 
     /// The shared W with its certificate (batch dimension 1).
     pub fn synaptic(&self) -> Result<Synaptic> {
-        let m = |i: usize| self.mats[i].unsqueeze(0);
-        match self.cfg.param.time {
-            TimeDomain::Discrete => discrete_synaptic(
-                &DiscreteFreeVariables {
-                    d: self.d.unsqueeze(0)?,
-                    k: m(0)?,
-                    l: m(1)?,
-                },
-                &self.cfg.param,
-            ),
-            TimeDomain::Unconstrained => Err(unconstrained_has_no_certificate()),
-            TimeDomain::Continuous => {
-                let free = continuous_free(
-                    self.d.unsqueeze(0)?,
-                    (0..self.mats.len())
-                        .map(m)
-                        .collect::<candle_core::Result<Vec<_>>>()?,
-                );
-                if self.cfg.backend.cpu_kernels(&self.d) {
-                    synaptic_matrix(&free, &self.cfg.param)
-                } else {
-                    synaptic_matrix_ops(&free, &self.cfg.param)
-                }
-            }
-        }
+        let mats = self
+            .mats
+            .iter()
+            .map(|m| m.unsqueeze(0))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        for_layer(&self.cfg.param).synaptic(Some(&self.d.unsqueeze(0)?), &mats, self.cfg.backend)
     }
 
     /// The equilibrium for inputs u [B, input].

@@ -17,10 +17,7 @@ use crate::graph::{
     solve, Adjacency, AdjacencyCondition, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig,
 };
 use crate::layers::deq::{contraction, DeqOutput};
-use crate::parameterization::{
-    discrete_synaptic, graph_synaptic, DiscreteFreeVariables, GraphFreeVariables, ParamConfig,
-    Synaptic, TimeDomain,
-};
+use crate::parameterization::{for_graph, Guarantee, ParamConfig, Synaptic};
 use crate::profile::{self, Span};
 
 /// Configuration of [`GraphContractiveDeq`].
@@ -51,11 +48,7 @@ impl Default for GraphDeqConfig {
         GraphDeqConfig {
             m: 32,
             activation: Activation::Relu,
-            param: ParamConfig {
-                time: TimeDomain::Discrete,
-                rho: 0.9,
-                ..Default::default()
-            },
+            param: ParamConfig::discrete(0.9),
             solver: GraphSolverConfig::default(),
             adjoint: GraphSolverConfig::default(),
             init_scale: 0.1,
@@ -79,13 +72,8 @@ impl GraphDeqConfig {
                 reason: format!("{} must be >= 0", self.init_scale),
             });
         }
-        if self.param.time == TimeDomain::Unconstrained {
-            return Err(Error::Config {
-                field: "time",
-                reason: "the graph layer is solved by certified forward iteration and needs a certificate: time = \"continuous\" or \"discrete\"".into(),
-            });
-        }
-        if self.param.time == TimeDomain::Continuous && !(self.param.c > 0.0) {
+        let param = for_graph(&self.param)?;
+        if matches!(param.guarantee(), Guarantee::Rate(_)) && !(self.param.c > 0.0) {
             return Err(Error::Config {
                 field: "c",
                 reason: "a continuous-time graph layer needs a rate c > 0 for its certified step"
@@ -101,21 +89,17 @@ impl GraphDeqConfig {
     /// Refuses a solve or adjoint tolerance below what iterates stored in `dtype` can be
     /// proven to meet at the discrete-time factor rho ([`crate::solver::tolerance_floor`]).
     pub fn check_precision(&self, dtype: candle_core::DType) -> Result<()> {
-        if self.param.time != TimeDomain::Discrete {
+        let Guarantee::Factor(rho) = for_graph(&self.param)?.guarantee() else {
             return Ok(());
-        }
-        let floor = crate::solver::tolerance_floor(dtype, self.param.rho);
+        };
+        let floor = crate::solver::tolerance_floor(dtype, rho);
         for (field, tol) in [
             ("solver.tol", self.solver.tol),
             ("adjoint.tol", self.adjoint.tol),
         ] {
             if tol < floor {
                 return Err(crate::layers::deq::below_floor(
-                    field,
-                    tol,
-                    dtype,
-                    self.param.rho,
-                    floor,
+                    field, tol, dtype, rho, floor,
                 ));
             }
         }
@@ -125,12 +109,10 @@ impl GraphDeqConfig {
     /// What the certificate needs of A: ||A||_2 <= 1 in discrete time (any graph), a
     /// symmetric A with its spectrum in [0, 1] in continuous time.
     pub fn adjacency_condition(&self) -> AdjacencyCondition {
-        match self.param.time {
-            TimeDomain::Discrete => AdjacencyCondition::NormAtMostOne,
-            // (Unconstrained is refused by `validate`.)
-            TimeDomain::Continuous | TimeDomain::Unconstrained => {
-                AdjacencyCondition::SymmetricSpectrumIn(0.0, 1.0)
-            }
+        match for_graph(&self.param).map(|p| p.guarantee()) {
+            Ok(Guarantee::Factor(_)) => AdjacencyCondition::NormAtMostOne,
+            // (A W without a certificate is refused by `validate`.)
+            _ => AdjacencyCondition::SymmetricSpectrumIn(0.0, 1.0),
         }
     }
 }
@@ -168,12 +150,8 @@ impl GraphContractiveDeq {
         cfg.check_precision(vb.dtype())?;
         let m = cfg.m;
         let s = cfg.init_scale;
-        let names: &[&str] = match cfg.param.time {
-            TimeDomain::Discrete => &["k", "l"],
-            // (Unconstrained is refused by `validate` above.)
-            TimeDomain::Continuous | TimeDomain::Unconstrained => &["z", "y", "k"],
-        };
-        let mats = names
+        let mats = for_graph(&cfg.param)?
+            .matrix_names()
             .iter()
             .map(|name| {
                 // (candle's uniform init refuses an empty interval.)
@@ -204,29 +182,7 @@ impl GraphContractiveDeq {
 
     /// W [1, m, m] with its certificate (r with P = r^T r, q with Q = diag(q^-2)).
     pub fn synaptic(&self) -> Result<Synaptic> {
-        match self.cfg.param.time {
-            TimeDomain::Discrete => discrete_synaptic(
-                &DiscreteFreeVariables {
-                    d: self.d.clone(),
-                    k: self.mats[0].clone(),
-                    l: self.mats[1].clone(),
-                },
-                &self.cfg.param,
-            ),
-            TimeDomain::Unconstrained => Err(Error::Config {
-                field: "time",
-                reason: "the graph layer needs a certificate".into(),
-            }),
-            TimeDomain::Continuous => graph_synaptic(
-                &GraphFreeVariables {
-                    d: self.d.clone(),
-                    z: self.mats[0].clone(),
-                    y: self.mats[1].clone(),
-                    k: self.mats[2].clone(),
-                },
-                &self.cfg.param,
-            ),
-        }
+        for_graph(&self.cfg.param)?.synaptic(Some(&self.d), &self.mats, self.cfg.backend)
     }
 
     /// Checks that `adjacency` is one the certificate admits
@@ -236,7 +192,10 @@ impl GraphContractiveDeq {
             .satisfies(self.cfg.adjacency_condition())
             .map_err(|reason| Error::Config {
                 field: "normalization",
-                reason: if self.cfg.param.time == TimeDomain::Continuous {
+                reason: if matches!(
+                    for_graph(&self.cfg.param).map(|p| p.guarantee()),
+                    Ok(Guarantee::Rate(_))
+                ) {
                     format!("{reason} (continuous time: an undirected graph with normalization = \"shifted\")")
                 } else {
                     reason

@@ -126,6 +126,15 @@ impl Default for ParamConfig {
 }
 
 impl ParamConfig {
+    /// The discrete-time parameterization at factor `rho`, the other settings default.
+    pub fn discrete(rho: f64) -> Self {
+        ParamConfig {
+            time: TimeDomain::Discrete,
+            rho,
+            ..Default::default()
+        }
+    }
+
     /// True for the forms the fused CPU kernel computes (Cayley S, P = R^2).
     pub fn is_fused_form(&self) -> bool {
         self.s_form == SForm::Cayley && self.p_form == PForm::Square

@@ -109,6 +109,41 @@ use crate::error::{Error, Result};
 use crate::linalg::{batched_eye, batched_solve};
 use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
+/// The discrete-time parameterization at factor `rho` ([`ParamConfig::rho`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Discrete(pub ParamConfig);
+
+impl super::Parameterization for Discrete {
+    fn config(&self) -> &ParamConfig {
+        &self.0
+    }
+
+    fn matrix_names(&self) -> &'static [&'static str] {
+        &["k", "l"]
+    }
+
+    fn synaptic(
+        &self,
+        d: Option<&Tensor>,
+        mats: &[Tensor],
+        _backend: crate::backend::Backend,
+    ) -> Result<Synaptic> {
+        let [k, l] = mats else {
+            return Err(super::wrong_count(self, mats.len()));
+        };
+        let free = DiscreteFreeVariables {
+            d: super::need_diagonal(d)?.clone(),
+            k: k.clone(),
+            l: l.clone(),
+        };
+        discrete_synaptic(&free, &self.0)
+    }
+
+    fn guarantee(&self) -> super::Guarantee {
+        super::Guarantee::Factor(self.0.rho)
+    }
+}
+
 /// The free variables of a discrete-time W for a batch: d [B, n], K and L [B, n, n].
 #[derive(Debug, Clone)]
 pub struct DiscreteFreeVariables {

@@ -56,6 +56,52 @@ use crate::error::Result;
 use crate::linalg::{batched_eye, batched_solve};
 use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
+/// The continuous-time graph parameterization at rate `c` ([`ParamConfig::c`], which must be
+/// positive: the certified step needs it).
+#[derive(Debug, Clone, Copy)]
+pub struct GraphContinuous(pub ParamConfig);
+
+impl super::Parameterization for GraphContinuous {
+    fn config(&self) -> &ParamConfig {
+        &self.0
+    }
+
+    fn matrix_names(&self) -> &'static [&'static str] {
+        &["z", "y", "k"]
+    }
+
+    fn synaptic(
+        &self,
+        d: Option<&Tensor>,
+        mats: &[Tensor],
+        _backend: crate::backend::Backend,
+    ) -> Result<Synaptic> {
+        let [z, y, k] = mats else {
+            return Err(super::wrong_count(self, mats.len()));
+        };
+        let free = GraphFreeVariables {
+            d: super::need_diagonal(d)?.clone(),
+            z: z.clone(),
+            y: y.clone(),
+            k: k.clone(),
+        };
+        graph_synaptic(&free, &self.0)
+    }
+
+    fn guarantee(&self) -> super::Guarantee {
+        super::Guarantee::Rate(self.0.c)
+    }
+
+    fn label(&self) -> String {
+        format!("fr_cts_mone, c = {}, with P <= 4 (1 - c) Q", self.0.c)
+    }
+
+    /// P <= 4 (1 - c) Q (module docs).
+    fn metric_bound(&self) -> Option<f64> {
+        Some(4.0 * (1.0 - self.0.c))
+    }
+}
+
 /// The free variables of a graph W for a batch: d [B, m], Z, Y, K [B, m, m].
 #[derive(Debug, Clone)]
 pub struct GraphFreeVariables {

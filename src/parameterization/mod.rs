@@ -1,43 +1,38 @@
-//! The unconstrained S-contracting parameterization (Theorem "Parameterization of weight
-//! matrices"): every value of the free variables gives a synaptic matrix W that satisfies the
-//! continuous-time MONE firing-rate certificate (Table I, eq. fr_cts_mone) with
-//! P = R^2 and Q = diag(q^-2):
+//! Parameterizations: maps from unconstrained free variables to a synaptic matrix W with the
+//! certificate it satisfies by construction (Theorem "Parameterization of weight matrices"
+//! and its discrete-time and graph counterparts). Each is one implementation of
+//! [`Parameterization`], in its own file:
 //!
-//! W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2,
-//! S = (I + M)^-1 (I - M),  M = Z^T Z + eps I + Y - Y^T   (Cayley: ||S||_2 < 1),
-//! R = V^T V + eps I (optionally bounded, see [`ParamConfig::r_max`]), q = map(d) > 0.
+//! - [`continuous`]: the S-contracting parameterization, continuous-time MONE certificate
+//!   (Table I, eq. fr_cts_mone) at rate c: W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2;
+//! - [`discrete`]: the discrete-time MONE certificate (eq. fr_disc_mone) at factor rho, under
+//!   which plain forward iteration contracts;
+//! - [`graph`]: the continuous-time graph form of Theorem "Contraction of Graph FRNN";
+//! - [`unconstrained`]: W straight from its free variable, no certificate (for comparison).
 //!
-//! With `time = "discrete"` ([`TimeDomain::Discrete`]) the parameterization of [`discrete`]
-//! is used instead: every W then satisfies the discrete-time MONE certificate (eq.
-//! fr_disc_mone) with factor `rho`, so that plain forward iteration x <- Psi(W x + b)
-//! contracts.
+//! [`for_layer`] and [`for_graph`] pick one from a [`ParamConfig`]: the only place that
+//! matches on its time domain.
 
 pub mod config;
+pub mod continuous;
 pub mod discrete;
 pub mod graph;
+pub mod unconstrained;
 
 pub use config::{DiagonalMap, PForm, ParamConfig, SForm, TimeDomain};
 
-pub use discrete::{discrete_synaptic, DiscreteFreeVariables};
-pub use graph::{graph_synaptic, GraphFreeVariables};
+pub use continuous::{synaptic_matrix, synaptic_matrix_ops, FreeVariables, SContracting};
+
+pub use discrete::{discrete_synaptic, Discrete, DiscreteFreeVariables};
+pub use graph::{graph_synaptic, GraphContinuous, GraphFreeVariables};
+pub use unconstrained::Unconstrained;
 
 use candle_core::{DType, Tensor};
 
+use crate::backend::Backend;
+use crate::certificates::Certificate;
 use crate::error::{check_float, check_shape, Error, Result};
-use crate::linalg::{batched_eye, batched_solve};
-
-/// The free variables of W for a batch: d [B, n], Z, Y, V [B, n, n].
-#[derive(Debug, Clone)]
-pub struct FreeVariables {
-    /// Pre-image of the positive diagonal q.
-    pub d: Tensor,
-    /// Symmetric part of M: Z^T Z.
-    pub z: Tensor,
-    /// Skew part of M: Y - Y^T (the Cayley form only; ignored by `s_form = "normalized"`).
-    pub y: Tensor,
-    /// Square root of P: R = V^T V + eps I.
-    pub v: Tensor,
-}
+use crate::solver::Contraction;
 
 /// A synaptic matrix with its certificate: W [B, n, n], a factor r of P = r^T r [B, n, n],
 /// q [B, n] with Q = diag(q^-2).
@@ -53,44 +48,164 @@ pub struct Synaptic {
     pub q: Tensor,
 }
 
-/// Maps free variables to a certified synaptic matrix (differentiable in all of them).
-///
-/// ```
-/// use candle_core::{Device, Tensor};
-/// use contractive_deq::parameterization::{synaptic_matrix, FreeVariables, ParamConfig};
-/// let dev = Device::Cpu;
-/// let free = FreeVariables {
-///     d: Tensor::zeros((2, 4), candle_core::DType::F64, &dev)?,
-///     z: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
-///     y: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
-///     v: Tensor::randn(0.0, 1.0, (2, 4, 4), &dev)?,
-/// };
-/// let syn = synaptic_matrix(&free, &ParamConfig::default())?;
-/// assert_eq!(syn.w.dims(), &[2, 4, 4]);
-/// # Ok::<(), contractive_deq::Error>(())
-/// ```
-pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
-    let (b, n) = check_free(free, cfg)?;
-    if cfg.is_fused_form() && crate::backend::Backend::Auto.cpu_kernels(&free.d) {
-        return fused(free, cfg, b, n);
-    }
-    synaptic_matrix_ops(free, cfg)
+/// What every W of a parameterization satisfies by construction: the certificate `certify`
+/// checks and the certified solver and adjoint iterate with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Guarantee {
+    /// The continuous-time MONE certificate (eq. fr_cts_mone) at rate c: the ODE
+    /// x' = -x + Psi(W x + b) contracts; iteration needs the certificate's damped step.
+    Rate(f64),
+    /// The discrete-time MONE certificate (eq. fr_disc_mone) at factor rho: the map
+    /// x -> Psi(W x + b) itself contracts.
+    Factor(f64),
+    /// None: nothing guarantees an equilibrium.
+    None,
 }
 
-/// Validates the config and the shapes and dtypes of the free variables: (batch, n).
-fn check_free(free: &FreeVariables, cfg: &ParamConfig) -> Result<(usize, usize)> {
-    cfg.validate()?;
-    let (b, n) = check_d(&free.d)?;
-    check_matrices(
-        &[
-            ("free variable Z", &free.z),
-            ("free variable Y", &free.y),
-            ("free variable V", &free.v),
-        ],
-        (b, n),
-        free.d.dtype(),
-    )?;
-    Ok((b, n))
+impl Guarantee {
+    /// The row of Table I it is ([`Certificate`]), None without one.
+    pub fn certificate(&self) -> Option<Certificate> {
+        match *self {
+            Guarantee::Rate(c) => Some(Certificate::s_contraction(c)),
+            Guarantee::Factor(rho) => Some(Certificate {
+                model: crate::certificates::Model::FiringRate,
+                nonlinearity: crate::certificates::Nonlinearity::Mone,
+                time: crate::certificates::Time::Discrete { rho },
+            }),
+            Guarantee::None => None,
+        }
+    }
+
+    /// The contraction of the layer's iteration it gives for `syn` (plain iteration with
+    /// factor rho, or the continuous-time certificate's damped step).
+    pub fn contraction(&self, syn: &Synaptic) -> Result<Contraction> {
+        match *self {
+            Guarantee::Rate(c) => Contraction::damped(syn, c),
+            Guarantee::Factor(rho) => Contraction::discrete(syn, rho),
+            Guarantee::None => Err(no_certificate()),
+        }
+    }
+}
+
+/// The error of a certified solve, fallback or adjoint asked of a W without a certificate.
+pub fn no_certificate() -> Error {
+    Error::Config {
+        field: "time",
+        reason: "an unconstrained W (time = \"none\") has no certificate: the certified solver, fallback and adjoint need time = \"continuous\" or \"discrete\"".into(),
+    }
+}
+
+/// A map from free variables to a synaptic matrix W with the certificate it satisfies by
+/// construction. The layers ([`crate::layers`]) own the free variables (hypernetwork outputs
+/// or static matrices, named by [`Self::matrix_names`]) and call this; nothing outside this
+/// module matches on the time domain. Adding one: a file with its free variables, its map
+/// and its [`Guarantee`], and one line in [`for_layer`] (docs/design.md shows an example).
+pub trait Parameterization: std::fmt::Debug + Send + Sync {
+    /// Its settings.
+    fn config(&self) -> &ParamConfig;
+
+    /// The names of the matrix free variables, each n x n, in the order [`Self::synaptic`]
+    /// takes them (the diagonal one, when there is one, is "q" or "d").
+    fn matrix_names(&self) -> &'static [&'static str];
+
+    /// Whether it has the diagonal free variable d [B, n] (q = map(d) > 0).
+    fn has_diagonal(&self) -> bool {
+        true
+    }
+
+    /// W [B, n, n] with its certificate (r with P = r^T r, q with Q = diag(q^-2)) from the
+    /// free variables d [B, n] and the matrices [B, n, n]; `backend` picks the CPU kernels
+    /// where they apply. Differentiable in the free variables.
+    fn synaptic(&self, d: Option<&Tensor>, mats: &[Tensor], backend: Backend) -> Result<Synaptic>;
+
+    /// W straight from a layer's features through its hypernetworks, as one CPU op, where
+    /// this parameterization has one; None: the layer runs the networks and then
+    /// [`Self::synaptic`].
+    fn synaptic_from_hypernetworks(&self, _nets: Hypernetworks) -> Option<Result<Synaptic>> {
+        None
+    }
+
+    /// What every W satisfies.
+    fn guarantee(&self) -> Guarantee;
+
+    /// The certificate in words, as reports print it.
+    fn label(&self) -> String {
+        match self.guarantee() {
+            Guarantee::Rate(c) => format!("fr_cts_mone, c = {c}"),
+            Guarantee::Factor(rho) => format!("fr_disc_mone, rho = {rho}"),
+            Guarantee::None => "none".into(),
+        }
+    }
+
+    /// A bound k with P <= k Q that the guarantee also needs (the graph form's condition of
+    /// Theorem "Contraction of Graph FRNN"), checked by `certify`; None: no such condition.
+    fn metric_bound(&self) -> Option<f64> {
+        None
+    }
+}
+
+/// A layer's features with its hypernetworks (d's network, then the matrices'), as the CPU
+/// kernels take them; built by the layers.
+pub struct Hypernetworks<'a> {
+    pub(crate) u: &'a Tensor,
+    pub(crate) nets: &'a [&'a crate::layers::mlp::Mlp],
+    pub(crate) bank: crate::cpu::hyper::HyperBank,
+    pub(crate) train: bool,
+}
+
+impl Hypernetworks<'_> {
+    /// The networks' parameters as one flat tensor, in their order.
+    pub(crate) fn params(&self) -> Result<Tensor> {
+        let mut params = Vec::new();
+        for net in self.nets {
+            params.extend(net.flat_params()?);
+        }
+        Ok(Tensor::cat(&params, 0)?)
+    }
+}
+
+/// The parameterization of an image (or any vector) DEQ layer that `cfg` names: the one
+/// registration of every parameterization a [`crate::ContractiveDeq`] takes.
+pub fn for_layer(cfg: &ParamConfig) -> Box<dyn Parameterization> {
+    match cfg.time {
+        TimeDomain::Continuous => Box::new(SContracting(*cfg)),
+        TimeDomain::Discrete => Box::new(Discrete(*cfg)),
+        TimeDomain::Unconstrained => Box::new(Unconstrained(*cfg)),
+    }
+}
+
+/// The parameterization of a graph layer that `cfg` names (the graph registration): the
+/// discrete-time one is the image layer's, the continuous-time one the graph form; an
+/// unconstrained W is refused (the graph layer is solved by certified iteration).
+pub fn for_graph(cfg: &ParamConfig) -> Result<Box<dyn Parameterization>> {
+    match cfg.time {
+        TimeDomain::Discrete => Ok(Box::new(Discrete(*cfg))),
+        TimeDomain::Continuous => Ok(Box::new(GraphContinuous(*cfg))),
+        TimeDomain::Unconstrained => Err(Error::Config {
+            field: "time",
+            reason: "the graph layer is solved by certified forward iteration and needs a certificate: time = \"continuous\" or \"discrete\"".into(),
+        }),
+    }
+}
+
+/// d, which a parameterization with a diagonal needs.
+pub(crate) fn need_diagonal(d: Option<&Tensor>) -> Result<&Tensor> {
+    d.ok_or(Error::Config {
+        field: "d",
+        reason: "this parameterization needs its diagonal free variable d".into(),
+    })
+}
+
+/// The error of a wrong number of matrix free variables.
+pub(crate) fn wrong_count(p: &dyn Parameterization, got: usize) -> Error {
+    Error::Config {
+        field: "free variables",
+        reason: format!(
+            "{} matrices given, the parameterization takes {:?}",
+            got,
+            p.matrix_names()
+        ),
+    }
 }
 
 /// Checks that d is a float [batch, n]: (batch, n).
@@ -125,165 +240,6 @@ pub(crate) fn check_matrices(
         }
     }
     Ok(())
-}
-
-/// The CPU fast path: one fused op ([`crate::cpu::param`]); R and q come from its forward,
-/// without gradients (they serve the certificates).
-fn fused(free: &FreeVariables, cfg: &ParamConfig, b: usize, n: usize) -> Result<Synaptic> {
-    let flat = |t: &Tensor| t.reshape((b, n * n));
-    let packed = Tensor::cat(
-        &[&free.d, &flat(&free.z)?, &flat(&free.y)?, &flat(&free.v)?],
-        1,
-    )?;
-    synaptic_packed(&packed, n, cfg, true)
-}
-
-/// [`synaptic_matrix`] on the CPU fast path for free variables packed per row of `packed`
-/// ([B, n + 3 n^2]: d, then Z, Y, V row-major). With `keep`, the
-/// op keeps its intermediates for a backward (when one can come: `packed` is tracked).
-pub(crate) fn synaptic_packed(
-    packed: &Tensor,
-    n: usize,
-    cfg: &ParamConfig,
-    keep: bool,
-) -> Result<Synaptic> {
-    cfg.validate()?;
-    let b = packed.dims()[0];
-    let op = fused_op(cfg, n, keep && crate::cpu::needs_grad(packed));
-    let w = packed.contiguous()?.apply_op1(op.clone())?;
-    let (r, q) = take_rq(&op, w.dtype(), b, n, packed.device())?.ok_or_else(|| {
-        Error::LinAlg("parameterization kernel: its forward left no R and q".into())
-    })?;
-    Ok(Synaptic { w, r, q })
-}
-
-/// W(u) on the CPU fast path straight from the features u [B, input]: the hypernetworks
-/// `bank` (parameters `p`, outputs d, Z, Y, V) and the parameterization as one op (see
-/// [`crate::cpu::hyper_synaptic`]). `train`: keep the intermediates for a backward.
-pub(crate) fn synaptic_from_hypernetworks(
-    u: &Tensor,
-    p: &Tensor,
-    bank: crate::cpu::hyper::HyperBank,
-    cfg: &ParamConfig,
-    train: bool,
-) -> Result<Synaptic> {
-    cfg.validate()?;
-    let (b, n) = (u.dims2()?.0, cfg_n(&bank)?);
-    let keep = train && (crate::cpu::needs_grad(u) || crate::cpu::needs_grad(p));
-    let op = crate::cpu::hyper_synaptic::HyperSynaptic {
-        param: fused_op(cfg, n, keep),
-        bank,
-        free: Default::default(),
-    };
-    let w = u.apply_op2(p, op.clone())?;
-    match take_rq(&op.param, w.dtype(), b, n, u.device())? {
-        Some((r, q)) => Ok(Synaptic { w, r, q }),
-        None => Err(
-            candle_core::Error::Msg("the parameterization kernel left no R and q".into()).into(),
-        ),
-    }
-}
-
-/// n for hypernetworks whose outputs are d, Z, Y, V (n, n^2, n^2, n^2).
-fn cfg_n(bank: &crate::cpu::hyper::HyperBank) -> Result<usize> {
-    match bank.outputs[..] {
-        [n, a, b, c] if a == n * n && b == a && c == a => Ok(n),
-        _ => Err(candle_core::Error::Msg(format!(
-            "hypernetwork outputs {:?} are not those of d, Z, Y, V",
-            bank.outputs
-        ))
-        .into()),
-    }
-}
-
-fn fused_op(cfg: &ParamConfig, n: usize, keep: bool) -> crate::cpu::param::FusedSynaptic {
-    crate::cpu::param::FusedSynaptic {
-        cfg: *cfg,
-        n,
-        rq: Default::default(),
-        keep,
-        saved: Default::default(),
-    }
-}
-
-/// R and q as the op's forward left them, as tensors.
-fn take_rq(
-    op: &crate::cpu::param::FusedSynaptic,
-    dtype: DType,
-    b: usize,
-    n: usize,
-    dev: &candle_core::Device,
-) -> Result<Option<(Tensor, Tensor)>> {
-    fn take<T: candle_core::WithDType>(
-        saved: &crate::cpu::SavedActivations,
-        (b, n): (usize, usize),
-        dev: &candle_core::Device,
-    ) -> Result<Option<(Tensor, Tensor)>> {
-        match crate::cpu::take_kept::<(Vec<T>, Vec<T>)>(saved) {
-            Some((r, q)) => Ok(Some((
-                Tensor::from_vec(r, (b, n, n), dev)?,
-                Tensor::from_vec(q, (b, n), dev)?,
-            ))),
-            None => Ok(None),
-        }
-    }
-    match dtype {
-        DType::F32 => take::<f32>(&op.rq, (b, n), dev),
-        _ => take::<f64>(&op.rq, (b, n), dev),
-    }
-}
-
-/// [`synaptic_matrix`] composed of candle tensor ops: any device and dtype, differentiable in
-/// all outputs (W, R and q). The CPU fast path is tested against it.
-pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
-    let (b, n) = check_free(free, cfg)?;
-    let dtype = free.d.dtype();
-    let dev = free.d.device();
-    let eye = batched_eye(b, n, dtype, dev)?;
-    let eps_eye = (&eye * cfg.eps)?;
-
-    let s = match cfg.s_form {
-        SForm::Cayley => {
-            let zt = free.z.transpose(1, 2)?;
-            let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
-            batched_solve(&(&eye + &m)?, &(&eye - &m)?)?
-        }
-        SForm::Normalized => {
-            // ||X (I + X^T X)^{-1/2}||_2 = max s / sqrt(1 + s^2) < 1 over X's singular values.
-            let xtx = free.z.transpose(1, 2)?.matmul(&free.z)?;
-            free.z.matmul(&crate::linalg::sym_fn(
-                &(&eye + xtx)?,
-                crate::linalg::MatrixFunction::InvSqrt,
-            )?)?
-        }
-    };
-
-    let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
-    let r = match cfg.p_form {
-        PForm::Gram => {
-            crate::linalg::sym_fn(&(vtv + &eps_eye)?, crate::linalg::MatrixFunction::Sqrt)?
-        }
-        PForm::Square => {
-            let vtv = if cfg.r_max.is_finite() {
-                // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.
-                let rmax = cfg.r_max;
-                let f = free.v.sqr()?.sum_keepdim(2)?.sum_keepdim(1)?;
-                vtv.broadcast_mul(&(f + rmax)?.recip()?.affine(rmax, 0.0)?)?
-            } else {
-                vtv
-            };
-            (vtv + &eps_eye)?
-        }
-    };
-    let q = diagonal(&free.d, cfg.diagonal)?;
-
-    // diag(q) X scales the rows of X: broadcast q over the columns.
-    let qcol = q.unsqueeze(2)?;
-    let first =
-        (qcol.broadcast_mul(&s.matmul(&r)?)? * (2.0 * (1.0 - cfg.construction_rate()).sqrt()))?;
-    let second = qcol.sqr()?.broadcast_mul(&r.matmul(&r)?)?;
-    let w = (first - second)?;
-    Ok(Synaptic { w, r, q })
 }
 
 /// q = map(d), elementwise.

@@ -5,12 +5,9 @@
 
 use anyhow::{bail, Result};
 use candle_core::Device;
-use contractive_deq::certificates::{
-    best_factor, best_rate, definite, parameterization_inputs, Certificate, Model, Nonlinearity,
-    Time,
-};
+use contractive_deq::certificates::{best_factor, best_rate, definite, parameterization_inputs};
 use contractive_deq::model::{ImplicitClassifier, Mode};
-use contractive_deq::parameterization::TimeDomain;
+use contractive_deq::parameterization::{for_layer, Guarantee};
 use contractive_deq_datasets::Batcher;
 use serde::Serialize;
 
@@ -112,24 +109,15 @@ pub fn certify(
         bail!("the required margin {min_margin} must be in [0, 1): a negative one would accept a violated LMI");
     }
     let param = model.deq().config().param;
-    if param.time == TimeDomain::Unconstrained {
-        bail!("this model's W(u) is unconstrained (time = \"none\"): it has no certificate of its own to check; `cdeq certify --search` finds which samples contract, under which condition");
-    }
-
-    let (cert, configured, name) = match param.time {
-        TimeDomain::Continuous | TimeDomain::Unconstrained => {
-            (Certificate::s_contraction(param.c), param.c, "fr_cts_mone")
-        }
-        TimeDomain::Discrete => (
-            Certificate {
-                model: Model::FiringRate,
-                nonlinearity: Nonlinearity::Mone,
-                time: Time::Discrete { rho: param.rho },
-            },
-            param.rho,
-            "fr_disc_mone",
-        ),
+    let guarantee = for_layer(&param).guarantee();
+    let (configured, name) = match guarantee {
+        Guarantee::Rate(c) => (c, "fr_cts_mone"),
+        Guarantee::Factor(rho) => (rho, "fr_disc_mone"),
+        Guarantee::None => bail!("this model's W(u) is unconstrained (time = \"none\"): it has no certificate of its own to check; `cdeq certify --search` finds which samples contract, under which condition"),
     };
+    let cert = guarantee
+        .certificate()
+        .expect("a guarantee with a certificate");
     let (mut eig, mut margins, mut rates, mut steps, mut pcond) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut failures = 0;
@@ -168,9 +156,9 @@ pub fn certify(
             eig.push(rep.relative());
             margins.push(rep.relative_margin());
             pcond.push(cond);
-            let r = match param.time {
-                TimeDomain::Continuous | TimeDomain::Unconstrained => best_rate(&we, &pe, &qe)?,
-                TimeDomain::Discrete => best_factor(&we, &pe, &qe)?,
+            let r = match guarantee {
+                Guarantee::Factor(_) => best_factor(&we, &pe, &qe)?,
+                _ => best_rate(&we, &pe, &qe)?,
             };
             rates.push(r.unwrap_or(f64::NAN));
             let (w, n) = (we.mid, pe.shape().0);

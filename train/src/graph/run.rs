@@ -4,9 +4,8 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use contractive_deq::certificates::{Certificate, Model, Nonlinearity, Time};
 use contractive_deq::optim::{clip_scale, Optimizer};
-use contractive_deq::parameterization::TimeDomain;
+use contractive_deq::parameterization::{for_graph, Guarantee};
 use serde::Serialize;
 
 use super::config::GraphTrainConfig;
@@ -284,32 +283,24 @@ pub fn certify(
     let param = deq.config().param;
     let syn = deq.synaptic()?;
     let (we, pe, qe) = contractive_deq::certificates::parameterization_inputs(&syn, 0)?;
-    let (cert, label) = match param.time {
-        TimeDomain::Discrete => (
-            Certificate {
-                model: Model::FiringRate,
-                nonlinearity: Nonlinearity::Mone,
-                time: Time::Discrete { rho: param.rho },
-            },
-            format!("fr_disc_mone, rho = {}", param.rho),
-        ),
-        // (A graph layer refuses an unconstrained W when it is built.)
-        TimeDomain::Continuous | TimeDomain::Unconstrained => (
-            Certificate::s_contraction(param.c),
-            format!("fr_cts_mone, c = {}, with P <= 4 (1 - c) Q", param.c),
-        ),
-    };
+    let parameterization = for_graph(&param)?;
+    let guarantee = parameterization.guarantee();
+    if guarantee == Guarantee::None {
+        // (A graph layer refuses a W without a certificate when it is built.)
+        bail!("a graph W without a certificate");
+    }
+    let label = parameterization.label();
+    let cert = guarantee
+        .certificate()
+        .expect("a guarantee with a certificate");
     let report = cert.evaluate_enclosed(&we, &pe, &qe)?;
     let p_def = contractive_deq::certificates::definite::positive_definite(&pe)?;
-    // Continuous time: P - 4 (1 - c) Q < 0, proven (its `lower` bounds -lambda_max).
-    let graph_condition = match param.time {
-        TimeDomain::Continuous | TimeDomain::Unconstrained => {
-            let g = pe.sub(&qe.scale(4.0 * (1.0 - param.c)));
-            Some(contractive_deq::certificates::definite::negative_definite(
-                &g,
-            )?)
-        }
-        TimeDomain::Discrete => None,
+    // The graph form's P - k Q < 0 (k = 4 (1 - c)), proven (its `lower` bounds -lambda_max).
+    let graph_condition = match parameterization.metric_bound() {
+        Some(k) => Some(contractive_deq::certificates::definite::negative_definite(
+            &pe.sub(&qe.scale(k)),
+        )?),
+        None => None,
     };
     let condition = deq.config().adjacency_condition();
     let adjacency_check = data.adjacency.satisfies(condition);
