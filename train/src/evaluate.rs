@@ -7,6 +7,30 @@ use contractive_deq::SolveStats;
 use contractive_deq_datasets::Batcher;
 use serde::Serialize;
 
+/// The fields every `cdeq eval --json` carries at its top level, for image and graph
+/// checkpoints alike (docs/json.md): the test set's accuracy and loss, and how its
+/// equilibria were solved (a graph has one equilibrium, the whole graph's).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct EvalSummary {
+    /// Test accuracy, a fraction.
+    pub accuracy: f64,
+    /// Mean test cross-entropy.
+    pub loss: f64,
+    /// Test samples (images, or a graph's test nodes).
+    pub samples: usize,
+    /// Fraction of the equilibria that met the solver tolerance within its budget.
+    pub converged: f64,
+    /// Mean solver iterations.
+    pub mean_steps: f64,
+    /// Largest solver iterations.
+    pub max_steps: usize,
+    /// Equilibria that diverged.
+    pub diverged: usize,
+    /// Certified solver: the largest proven bound on ||x - x*|| / ||x|| in the certificate's
+    /// norm (null for solvers that prove none).
+    pub max_error_bound: Option<f64>,
+}
+
 /// What `cdeq eval` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {

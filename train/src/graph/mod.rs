@@ -177,6 +177,10 @@ pub fn score(logits: &Tensor, labels: &Tensor, idx: &Tensor) -> Result<(Tensor, 
 /// An evaluation of a graph model (no dropout).
 #[derive(Debug, Clone, Serialize)]
 pub struct GraphEval {
+    /// The test nodes' accuracy and loss and the solve, under the names every `cdeq eval`
+    /// uses at its top level.
+    #[serde(flatten)]
+    pub summary: crate::evaluate::EvalSummary,
     /// Training nodes.
     pub train: NodeScore,
     /// Validation nodes (None when the split has none).
@@ -202,8 +206,21 @@ pub fn evaluate(
         None
     };
     let (_, test) = score(&logits, &data.labels, &data.test)?;
+    let stats = &out.stats;
+    let summary = crate::evaluate::EvalSummary {
+        accuracy: test.accuracy,
+        loss: test.loss,
+        samples: test.nodes,
+        converged: stats.converged_fraction(),
+        mean_steps: stats.mean_steps(),
+        max_steps: stats.max_steps(),
+        diverged: stats.diverged(),
+        // The graph solve is always certified.
+        max_error_bound: Some(stats.max_error_bound()),
+    };
     Ok((
         GraphEval {
+            summary,
             train,
             validation,
             test,

@@ -1,0 +1,51 @@
+//! One schema for `cdeq eval --json`: an image checkpoint and a graph checkpoint read with
+//! one reader (`EvalSummary`: accuracy, loss, samples, converged, steps, diverged, the
+//! largest proven error bound at the top level).
+
+mod common;
+
+use common::*;
+use contractive_deq_train::evaluate::EvalSummary;
+
+fn eval(args: &[&str]) -> (serde_json::Value, EvalSummary) {
+    let mut all = vec!["eval", "--json"];
+    all.extend_from_slice(args);
+    let o = cdeq(&all);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s: EvalSummary = serde_json::from_value(v.clone())
+        .unwrap_or_else(|e| panic!("{e}: not the one schema: {v}"));
+    (v, s)
+}
+
+#[test]
+fn image_and_graph_evaluations_share_their_top_level_fields() {
+    // The committed discrete-time MNIST checkpoint (certified solver: a proven bound) on
+    // the MNIST folder, and the committed chains graph.
+    let ck = root().join("results/mnist-discrete/best");
+    let (_, image) = eval(&["--checkpoint", s(&ck), "--data-dir", s(&mnist())]);
+    assert!(
+        image.samples >= 1024 && (0.9..=1.0).contains(&image.accuracy),
+        "{image:?}"
+    );
+    assert!(
+        image.max_error_bound.is_some_and(|b| b <= 1e-4),
+        "{image:?}"
+    );
+    assert_eq!(image.converged, 1.0);
+
+    let ck = root().join("results/chains/length-200/best");
+    let (v, graph) = eval(&["--checkpoint", s(&ck)]);
+    // The same things as the nested report, under the shared names.
+    assert_eq!(Some(graph.accuracy), v["test"]["accuracy"].as_f64());
+    assert_eq!(Some(graph.samples as u64), v["test"]["nodes"].as_u64());
+    assert_eq!(
+        graph.max_steps as u64,
+        v["solve"]["steps"][0].as_u64().unwrap()
+    );
+    assert_eq!(graph.converged, 1.0, "{v}");
+    assert!(
+        graph.max_error_bound.is_some_and(|b| b <= 2e-5),
+        "{graph:?}"
+    );
+}
