@@ -1,7 +1,7 @@
 //! A H for a CSR matrix A and a row-major dense H [n, m]: each output row is a weighted sum
 //! of contiguous rows of H, so rows are independent (split between threads) and every read
 //! of H is a whole cache-friendly row. faer's `sparse_dense_matmul` runs one thread and walks
-//! H column by column, which strides through a row-major H; `benches/graph.rs` measures both
+//! H column by column, which strides through a row-major H; `benches/spmm.rs` measures both
 //! (see docs/performance.md), and this kernel is the CPU path.
 
 use rayon::prelude::*;

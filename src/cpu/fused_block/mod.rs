@@ -33,7 +33,7 @@ pub struct FusedBlock {
 
 /// Blocks without the depthwise stage whose convolution has at most this many inputs per
 /// output (ci k k) train from their input's Gram statistics instead of keeping the
-/// convolution output ([`FusedBlock::gram_forward`]). Measured (`cdeq bench`, `examples/ops`):
+/// convolution output ([`FusedBlock::gram_forward`]). Measured (`cdeq bench`):
 /// MNIST's first block (ci k k = 9) trains faster that way (training step 5,556 against
 /// 4,869 images/s in one session); CIFAR-10's (27) does not, as the 27 x 27 Gram product costs
 /// what the saved memory traffic gains.

@@ -22,7 +22,8 @@ pub enum GraphDataset {
     Chains,
     /// A seeded random graph for scale tests, generated.
     Random,
-    /// A graph folder: edges.txt, labels.txt, train/validation/test.txt, features.txt.
+    /// A graph folder: edges.txt, labels.txt, train.txt, validation.txt, test.txt,
+    /// features.txt.
     Folder,
 }
 
