@@ -616,3 +616,52 @@ fn a_zero_init_scale_starts_w_at_zero() {
         0.0
     );
 }
+
+#[test]
+fn the_graph_solves_residual_is_the_relative_residual_at_the_returned_state() {
+    // SolveStats::residual holds ||Psi(A H W^T + F) - H||_F / ||Psi(A H W^T + F)||_F at the
+    // returned H (it held the last step's ratio in the certificate's norm).
+    let nodes = 30;
+    let adj = Arc::new(
+        Adjacency::from_edges(nodes, &random_edges(90, nodes, 0.2), Normalization::Gcn).unwrap(),
+    );
+    let mut r = rng(91);
+    let free = DiscreteFreeVariables {
+        d: randn(&mut r, &[1, 4], 0.5),
+        k: randn(&mut r, &[1, 4, 4], 1.0),
+        l: randn(&mut r, &[1, 4, 4], 1.0),
+    };
+    let syn = discrete_synaptic(&free, &ParamConfig::discrete(0.9)).unwrap();
+    let problem = GraphEquilibrium::new(
+        adj,
+        syn.w.get(0).unwrap(),
+        randn(&mut r, &[nodes, 4], 1.0),
+        Activation::Relu,
+        contraction(&syn, &ParamConfig::discrete(0.9)).unwrap(),
+    )
+    .unwrap();
+    for tol in [1e-3, 1e-8] {
+        let cfg = GraphSolverConfig {
+            tol,
+            max_iter: 1000,
+        };
+        let (h, stats) = solve(&problem, &cfg, None).unwrap();
+        let fh = problem.map(&h).unwrap();
+        let norm = |t: &Tensor| {
+            t.sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+                .sqrt()
+        };
+        let want = norm(&(&fh - &h).unwrap()) / norm(&fh);
+        let got = stats.residual[0];
+        assert!(
+            (got - want).abs() <= 1e-9 * want.max(1e-300) + 1e-15,
+            "tol {tol}: residual {got}, measured {want}"
+        );
+        assert!(want > 0.0 && want < 10.0 * tol, "tol {tol}: {want}");
+    }
+}

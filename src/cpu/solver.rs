@@ -244,20 +244,13 @@ pub(crate) fn solve_on_host<T: Elem>(
     let samples = crate::cpu::with_slices::<T, _>(&[w, b, x0], |s| {
         solve_samples(s[0], s[1], Some(s[2]), (bs, n), act, cfg)
     })?;
-    let mut stats = SolveStats {
-        steps: Vec::with_capacity(bs),
-        residual: Vec::with_capacity(bs),
-        status: Vec::with_capacity(bs),
-        fell_back: vec![false; bs],
-        error_bound: vec![f64::NAN; bs],
-        apriori_steps: vec![f64::NAN; bs],
-    };
+    let mut stats = SolveStats::start(bs, false);
     let mut x = Vec::with_capacity(bs * n);
-    for sm in samples {
+    for (i, sm) in samples.into_iter().enumerate() {
         x.extend_from_slice(&sm.x);
-        stats.steps.push(sm.steps);
-        stats.residual.push(sm.residual);
-        stats.status.push(sm.status);
+        stats.steps[i] = sm.steps;
+        stats.residual[i] = sm.residual;
+        stats.status[i] = sm.status;
     }
     Ok((Tensor::from_vec(x, (bs, n), w.device())?, stats))
 }

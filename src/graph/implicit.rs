@@ -98,7 +98,7 @@ impl GraphImplicitGrad {
         let host = |t: &Tensor| -> Result<Vec<f64>> {
             Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
         };
-        let bound = crate::solver::verify::graph_adjoint_bound(
+        let (bound, residual) = crate::solver::verify::graph_adjoint_bound(
             adjacency.csr_transpose(),
             &host(w)?,
             &host(&j)?,
@@ -110,6 +110,7 @@ impl GraphImplicitGrad {
             gamma,
         );
         crate::solver::verify::apply_bounds(vec![bound], self.adjoint.tol, &mut stats);
+        stats.residual = vec![residual];
         if stats.status[0] == SampleStatus::Diverged {
             return Err(crate::Error::NonFinite {
                 what: "graph adjoint",

@@ -215,17 +215,12 @@ pub(crate) fn iterate(
         }
     }
     let apriori = rule.apriori(delta1, size);
-    Ok((
-        x,
-        SolveStats {
-            steps: vec![steps],
-            residual: vec![rel_step],
-            status: vec![status],
-            fell_back: vec![false],
-            error_bound: vec![bound],
-            apriori_steps: vec![apriori],
-        },
-    ))
+    // The residual is the caller's to measure at the returned x (its proof evaluates the
+    // map there); the step ratio stands in until then.
+    let mut stats = SolveStats::start(1, true);
+    (stats.steps[0], stats.residual[0], stats.status[0]) = (steps, rel_step, status);
+    (stats.error_bound[0], stats.apriori_steps[0]) = (bound, apriori);
+    Ok((x, stats))
 }
 
 /// Solves the graph equilibrium from `x0` (zero by default); the result is detached.
@@ -292,7 +287,7 @@ pub fn solve(
         Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
     };
     let m = problem.w.dims()[0];
-    let bound = crate::solver::verify::graph_bound(
+    let (bound, residual) = crate::solver::verify::graph_bound(
         problem.adjacency.csr(),
         &host(&problem.w)?,
         &host(&problem.bias)?,
@@ -304,6 +299,7 @@ pub fn solve(
         gamma,
     );
     crate::solver::verify::apply_bounds(vec![bound], cfg.tol, &mut stats);
+    stats.residual = vec![residual];
     Ok((h, stats))
 }
 

@@ -394,14 +394,7 @@ pub(crate) fn solve_with_ops(
             .sqrt()?
             .to_vec1::<f64>()?)
     };
-    let mut stats = SolveStats {
-        steps: vec![0; bs],
-        residual: vec![f64::INFINITY; bs],
-        status: vec![SampleStatus::MaxIter; bs],
-        fell_back: vec![false; bs],
-        error_bound: vec![f64::INFINITY; bs],
-        apriori_steps: vec![f64::INFINITY; bs],
-    };
+    let mut stats = SolveStats::start(bs, true);
     let mut active = vec![true; bs];
     let mut delta1 = vec![f64::NAN; bs];
     for k in 1..=cfg.max_iter {

@@ -315,14 +315,7 @@ fn solve_once(
             gs: VecDeque::new(),
         }),
     };
-    let mut stats = SolveStats {
-        steps: vec![0; bs],
-        residual: vec![f64::INFINITY; bs],
-        status: vec![SampleStatus::MaxIter; bs],
-        fell_back: vec![false; bs],
-        error_bound: vec![f64::NAN; bs],
-        apriori_steps: vec![f64::NAN; bs],
-    };
+    let mut stats = SolveStats::start(bs, false);
     let mut stop = vec![StopTest::new(); bs];
     let mut active: Vec<usize> = (0..bs).collect();
     let mut rows: Vec<Option<Tensor>> = vec![None; bs];

@@ -28,16 +28,33 @@ pub struct SolveStats {
     /// Whether the sample was solved again by the fallback method.
     #[serde(default)]
     pub fell_back: Vec<bool>,
-    /// The certified bound on ||x - x*||_P / ||x||_P ([`super::SolverKind::Certified`]; NaN for the
-    /// other methods, which have none).
+    /// The certified bound on ||x - x*||_P / ||x||_P ([`super::SolverKind::Certified`]):
+    /// NaN for the methods that prove none; infinity for a certified solve that could not
+    /// bound its iterate (no finite step, or a norm that cannot be proven positive).
     #[serde(default)]
     pub error_bound: Vec<f64>,
-    /// The a-priori iteration bound of a certified solve (NaN for the other methods).
+    /// The a-priori iteration bound of a certified solve (NaN for the other methods;
+    /// infinity where the first step gives none).
     #[serde(default)]
     pub apriori_steps: Vec<f64>,
 }
 
 impl SolveStats {
+    /// The statistics every solve of `bs` samples starts from (the one place they are
+    /// built): no step taken, an infinite residual, `MaxIter`, no fallback; no error bound
+    /// (NaN), or, for a `certified` solve, an infinite one until its rule bounds the sample.
+    pub(crate) fn start(bs: usize, certified: bool) -> Self {
+        let none = if certified { f64::INFINITY } else { f64::NAN };
+        SolveStats {
+            steps: vec![0; bs],
+            residual: vec![f64::INFINITY; bs],
+            status: vec![SampleStatus::MaxIter; bs],
+            fell_back: vec![false; bs],
+            error_bound: vec![none; bs],
+            apriori_steps: vec![none; bs],
+        }
+    }
+
     /// Number of samples.
     pub fn len(&self) -> usize {
         self.steps.len()

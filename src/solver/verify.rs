@@ -399,7 +399,9 @@ pub(crate) fn prove_adjoint_bounds(
 }
 
 /// The proven bound on ||H - H*||_{I (x) P} / ||H||_{I (x) P} for the graph equilibrium
-/// H = Psi(A H W^T + F) at the iterate `h` [nodes, m] (module docs). `csr` is A's.
+/// H = Psi(A H W^T + F) at the iterate `h` [nodes, m] (module docs), and the relative
+/// residual ||Psi(A H W^T + F) - H||_F / ||Psi(A H W^T + F)||_F there (measured in f64, the
+/// image solvers' residual). `csr` is A's.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn graph_bound(
     csr: (&[u32], &[u32], &[f64]),
@@ -411,7 +413,7 @@ pub(crate) fn graph_bound(
     act: Activation,
     a: f64,
     factor: f64,
-) -> f64 {
+) -> (f64, f64) {
     use rayon::prelude::*;
     let (rp, ci, av) = csr;
     let nodes = h.len() / m;
@@ -430,7 +432,7 @@ pub(crate) fn graph_bound(
             (v, inflate(mg, m + 1))
         })
         .unzip();
-    let rows: Vec<((f64, f64), bool)> = (0..nodes)
+    let rows: Vec<(((f64, f64), bool), (f64, f64))> = (0..nodes)
         .into_par_iter()
         .map(|node| {
             let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
@@ -451,14 +453,29 @@ pub(crate) fn graph_bound(
             let finite = d.iter().chain(&ed).chain(hn).all(|v| v.is_finite());
             let (num, _) = metric_bounds(r, &d, &ed);
             let (_, size) = metric_bounds(r, hn, &vec![0.0; m]);
-            ((num, size), finite)
+            // The residual's squares: ||Psi(z) - h||^2 = ||d / a||^2 and ||Psi(z)||^2.
+            let res = d.iter().map(|v| (v / a) * (v / a)).sum::<f64>();
+            let map = d
+                .iter()
+                .zip(hn)
+                .map(|(v, x)| (x + v / a).powi(2))
+                .sum::<f64>();
+            (((num, size), finite), (res, map))
         })
         .collect();
-    graph_relative_bound(rows, factor)
+    let (rows, sums): (Vec<_>, Vec<(f64, f64)>) = rows.into_iter().unzip();
+    let (res, map) = sums
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (r, m)| (a + r, b + m));
+    (
+        graph_relative_bound(rows, factor),
+        res.sqrt() / map.sqrt().max(1e-6),
+    )
 }
 
 /// The proven bound for the graph adjoint U = G + A^T (J . U) W at `u` [nodes, m], in
-/// ||U r^-1||_F (module docs). `csr_t` is A^T's.
+/// ||U r^-1||_F (module docs), and the relative residual ||T'(U) - U||_F / ||T'(U)||_F there
+/// (measured in f64). `csr_t` is A^T's.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn graph_adjoint_bound(
     csr_t: (&[u32], &[u32], &[f64]),
@@ -470,17 +487,17 @@ pub(crate) fn graph_adjoint_bound(
     m: usize,
     a: f64,
     factor: f64,
-) -> f64 {
+) -> (f64, f64) {
     use rayon::prelude::*;
     if g.iter().chain(u).all(|v| *v == 0.0) {
-        return 0.0; // G = 0: U* = 0, returned exactly
+        return (0.0, 0.0); // G = 0: U* = 0, returned exactly
     }
     let Some(dual) = DualMetric::new(r, m) else {
-        return f64::INFINITY;
+        return (f64::INFINITY, f64::NAN);
     };
     let (rp, ci, av) = csr_t;
     let nodes = u.len() / m;
-    let rows: Vec<((f64, f64), bool)> = (0..nodes)
+    let rows: Vec<(((f64, f64), bool), (f64, f64))> = (0..nodes)
         .into_par_iter()
         .map(|node| {
             let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
@@ -514,8 +531,22 @@ pub(crate) fn graph_adjoint_bound(
             let finite = d.iter().chain(&ed).chain(un).all(|v| v.is_finite());
             let (num, _) = dual.bounds(&d, &ed);
             let (_, size) = dual.bounds(un, &vec![0.0; m]);
-            ((num, size), finite)
+            // The residual's squares: ||T'(u) - u||^2 = ||d / a||^2 and ||u + d / a||^2.
+            let res = d.iter().map(|v| (v / a) * (v / a)).sum::<f64>();
+            let map = d
+                .iter()
+                .zip(un)
+                .map(|(v, x)| (x + v / a).powi(2))
+                .sum::<f64>();
+            (((num, size), finite), (res, map))
         })
         .collect();
-    graph_relative_bound(rows, factor)
+    let (rows, sums): (Vec<_>, Vec<(f64, f64)>) = rows.into_iter().unzip();
+    let (res, map) = sums
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (r, m)| (a + r, b + m));
+    (
+        graph_relative_bound(rows, factor),
+        res.sqrt() / map.sqrt().max(1e-6),
+    )
 }
