@@ -270,9 +270,13 @@ fn relative_bound(num_upper: f64, size_lower: f64, factor: f64) -> f64 {
     inflate(num_upper / one_minus / size_lower, 3)
 }
 
+/// One node's (step upper bound, size lower bound) in the certificate's norm and whether its
+/// values were finite.
+type GraphRow = ((f64, f64), bool);
+
 /// The graph's relative bound from its rows' (step upper bound, size lower bound) and
 /// whether each row was finite: NaN if any was not.
-fn graph_relative_bound(rows: Vec<((f64, f64), bool)>, factor: f64) -> f64 {
+fn graph_relative_bound(rows: Vec<GraphRow>, factor: f64) -> f64 {
     if rows.iter().any(|(_, ok)| !ok) {
         return f64::NAN;
     }
@@ -432,7 +436,7 @@ pub(crate) fn graph_bound(
             (v, inflate(mg, m + 1))
         })
         .unzip();
-    let rows: Vec<(((f64, f64), bool), (f64, f64))> = (0..nodes)
+    let rows: Vec<(GraphRow, (f64, f64))> = (0..nodes)
         .into_par_iter()
         .map(|node| {
             let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
@@ -497,7 +501,7 @@ pub(crate) fn graph_adjoint_bound(
     };
     let (rp, ci, av) = csr_t;
     let nodes = u.len() / m;
-    let rows: Vec<(((f64, f64), bool), (f64, f64))> = (0..nodes)
+    let rows: Vec<(GraphRow, (f64, f64))> = (0..nodes)
         .into_par_iter()
         .map(|node| {
             let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
