@@ -39,6 +39,23 @@ pub fn summary(mut v: Vec<f64>) -> Summary {
     }
 }
 
+/// The fields every `cdeq certify --json` carries at its top level, for image and graph
+/// checkpoints alike (docs/json.md).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct CertifySummary {
+    /// The Table I condition checked: "fr_cts_mone" or "fr_disc_mone".
+    pub certificate: String,
+    /// Equilibrium problems checked (test images; a graph is one).
+    pub samples: usize,
+    /// Those whose certificate is not proven.
+    pub failures: usize,
+    /// No failure.
+    pub certified: bool,
+    /// The smallest proven relative margin of the LMI over the samples (lambda_max(M) <=
+    /// -margin ||M||; -inf where one is not proven).
+    pub worst_margin: f64,
+}
+
 /// What `cdeq certify` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct CertifyReport {
@@ -70,6 +87,10 @@ pub struct CertifyReport {
     pub solver_steps: Summary,
     /// The proven relative margin each sample must have (>= 0).
     pub min_margin: f64,
+    /// No failure.
+    pub certified: bool,
+    /// The smallest proven relative margin over the samples (`margin.min`).
+    pub worst_margin: f64,
     /// The dtype of the W(u) certified (the one the model runs in).
     pub dtype: String,
     /// Lipschitz bounds of each sample's equilibrium map b -> x*(b) (with `--lipschitz`).
@@ -185,7 +206,10 @@ pub fn certify(
         bail!("no test sample was checked (limit {limit}, or an empty test set): certifying nothing is not a pass");
     }
     let max = eig.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let worst_margin = margins.iter().cloned().fold(f64::INFINITY, f64::min);
     Ok(CertifyReport {
+        certified: failures == 0,
+        worst_margin,
         certificate: name.to_string(),
         samples: eig.len(),
         failures,

@@ -49,3 +49,49 @@ fn image_and_graph_evaluations_share_their_top_level_fields() {
         "{graph:?}"
     );
 }
+
+#[test]
+fn image_and_graph_certificates_share_their_top_level_fields() {
+    use contractive_deq_train::certify::CertifySummary;
+    let run = |args: &[&str]| -> (serde_json::Value, CertifySummary) {
+        let mut all = vec!["certify", "--json"];
+        all.extend_from_slice(args);
+        let o = cdeq(&all);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let c: CertifySummary = serde_json::from_value(v.clone())
+            .unwrap_or_else(|e| panic!("{e}: not the one schema: {v}"));
+        (v, c)
+    };
+    let ck = root().join("results/mnist-discrete/best");
+    let (v, image) = run(&[
+        "--checkpoint",
+        s(&ck),
+        "--data-dir",
+        s(&mnist()),
+        "--limit",
+        "64",
+    ]);
+    assert_eq!(
+        (image.certificate.as_str(), image.samples),
+        ("fr_disc_mone", 64)
+    );
+    assert!(image.certified && image.failures == 0, "{v}");
+    assert_eq!(Some(image.worst_margin), v["margin"]["min"].as_f64());
+    assert!(image.worst_margin > 0.0);
+
+    let ck = root().join("results/chains/length-200/best");
+    let (v, graph) = run(&["--checkpoint", s(&ck)]);
+    assert_eq!(
+        (graph.certificate.as_str(), graph.samples),
+        ("fr_disc_mone", 1)
+    );
+    assert!(graph.certified && graph.failures == 0, "{v}");
+    assert_eq!(Some(graph.worst_margin), v["lmi_margin"].as_f64());
+    assert!(
+        v["failure_reasons"]
+            .as_array()
+            .is_some_and(|f| f.is_empty()),
+        "{v}"
+    );
+}

@@ -311,7 +311,7 @@ fn graph(a: CertifyArgs, device: &Device) -> Result<Report> {
         a.min_margin,
     )?;
     let mut t = String::new();
-    let _ = writeln!(t, "certificate        {}", r.certificate);
+    let _ = writeln!(t, "certificate        {}", r.condition);
     let _ = writeln!(
         t,
         "LMI proven margin  {:.3e} (relative; required >= {:e}; computed largest eigenvalue {:.3e})",
@@ -351,13 +351,17 @@ fn graph(a: CertifyArgs, device: &Device) -> Result<Report> {
     let _ = writeln!(
         t,
         "result             {}",
-        if r.certified { "certified" } else { "FAILED" }
+        if r.summary.certified {
+            "certified"
+        } else {
+            "FAILED"
+        }
     );
-    for f in &r.failures {
+    for f in &r.failure_reasons {
         let _ = writeln!(t, "  failed: {f}");
     }
     let mut rep = Report::new(t, &r)?.json(a.json);
-    if !r.certified {
+    if !r.summary.certified {
         rep.failure = Some("the graph certificate does not hold".into());
     }
     Ok(rep)

@@ -226,8 +226,13 @@ pub fn summary(state: &RunState) -> String {
 /// What `cdeq certify` found on a graph checkpoint.
 #[derive(Debug, Clone, Serialize)]
 pub struct GraphCertificate {
-    /// The LMI checked on W (fr_disc_mone with rho, or fr_cts_mone with c).
-    pub certificate: String,
+    /// The fields every `cdeq certify` has: the condition's name, one sample, the failures
+    /// counted, the LMI's proven margin as the worst.
+    #[serde(flatten)]
+    pub summary: crate::certify::CertifySummary,
+    /// The LMI checked on W in words (fr_disc_mone with rho, or fr_cts_mone with c and the
+    /// graph condition).
+    pub condition: String,
     /// Its computed largest eigenvalue relative to the LMI's norm bound (an estimate).
     pub lmi_relative: f64,
     /// Its proven relative margin: lambda_max <= -margin ||M|| (> 0: the LMI is proven).
@@ -257,10 +262,8 @@ pub struct GraphCertificate {
     pub iterations: usize,
     /// The a-priori bound on them.
     pub apriori: f64,
-    /// Every check held.
-    pub certified: bool,
     /// What failed, in words.
-    pub failures: Vec<String>,
+    pub failure_reasons: Vec<String>,
 }
 
 /// Checks a graph checkpoint's certificate in f64: the LMI of W with the parameterization's
@@ -341,9 +344,20 @@ pub fn certify(
             s.steps[0], s.apriori_steps[0]
         ));
     }
-    let certified = failures.is_empty();
+    let summary = crate::certify::CertifySummary {
+        certificate: match guarantee {
+            Guarantee::Factor(_) => "fr_disc_mone",
+            _ => "fr_cts_mone",
+        }
+        .into(),
+        samples: 1,
+        failures: failures.len(),
+        certified: failures.is_empty(),
+        worst_margin: report.relative_margin(),
+    };
     Ok(GraphCertificate {
-        certificate: label,
+        summary,
+        condition: label,
         lmi_relative: report.relative(),
         lmi_margin: report.relative_margin(),
         graph_condition: graph_condition.map(|g| g.relative()),
@@ -358,8 +372,7 @@ pub fn certify(
         error_bound: solve.as_ref().map_or(f64::NAN, |s| s.error_bound[0]),
         iterations: solve.as_ref().map_or(0, |s| s.steps[0]),
         apriori: solve.as_ref().map_or(f64::NAN, |s| s.apriori_steps[0]),
-        certified,
-        failures,
+        failure_reasons: failures,
     })
 }
 
