@@ -474,3 +474,17 @@ fn pubmeds_config_trains_on_a_fixture_of_its_format() {
     );
     assert_eq!(v["verify"]["exceeded"], 0, "{v}");
 }
+
+#[test]
+fn bench_measures_a_graph_checkpoint_from_its_weights() {
+    // It was refused ("unknown variant chains"): bench read every checkpoint as an image one.
+    let ck = root().join("results/chains/length-200/best");
+    let o = cdeq(&["bench", "--checkpoint", s(&ck), "--runs", "1", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = cdeq(&["eval", "--checkpoint", s(&ck), "--json"]);
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // The trained weights, not the seeded initialization: the same solve as eval's.
+    assert_eq!(b["solve_iterations"], e["solve"]["steps"][0], "{b}");
+    assert_eq!(b["nodes"], 8000);
+}

@@ -53,6 +53,10 @@ pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
         if contractive_deq_train::graph::config::is_graph_config(&p)? {
             return graph(a, &p, device);
         }
+    } else if let Some(ck) = a.checkpoint.clone() {
+        if contractive_deq_train::graph::is_graph_checkpoint(&ck) {
+            return graph(a, &checkpoint::resolve(&ck).join("config.toml"), device);
+        }
     }
     if !a.set.is_empty() {
         bail!(
@@ -123,7 +127,13 @@ pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
 fn graph(a: BenchArgs, path: &std::path::Path, device: &Device) -> Result<Report> {
     use contractive_deq_train::graph;
     let cfg = graph::config::GraphTrainConfig::load(path)?.with_overrides(&a.set)?;
-    let r = graph::run::bench(cfg, a.data_dir.as_deref(), a.runs.max(1), device)?;
+    let r = graph::run::bench(
+        cfg,
+        a.data_dir.as_deref(),
+        a.runs.max(1),
+        a.checkpoint.as_deref(),
+        device,
+    )?;
     let mut t = String::new();
     let _ = writeln!(
         t,

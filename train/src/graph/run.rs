@@ -420,11 +420,16 @@ pub fn bench(
     mut cfg: GraphTrainConfig,
     data_dir: Option<&std::path::Path>,
     runs: usize,
+    weights: Option<&std::path::Path>,
     device: &Device,
 ) -> Result<GraphBench> {
     let data = load_data(&cfg, data_dir, device)?;
     fit_to_data(&mut cfg, &data)?;
-    let (varmap, model) = build(&cfg, device, DType::F32)?;
+    let (mut varmap, model) = build(&cfg, device, DType::F32)?;
+    if let Some(ck) = weights {
+        // A trained checkpoint's weights: the solves take the iterations they take there.
+        checkpoint::load_weights(&mut varmap, &checkpoint::complete_folder(ck)?)?;
+    }
     let mut opt = Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?;
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
