@@ -33,12 +33,8 @@ mod fused_trunk;
 pub(crate) mod hyper;
 pub(crate) mod hyper_synaptic;
 pub(crate) mod implicit;
-#[cfg(test)]
-mod max_pool;
 pub(crate) mod optim;
 pub(crate) mod param;
-#[cfg(test)]
-mod single_ops;
 pub(crate) mod small;
 pub(crate) mod solver;
 pub(crate) mod spmm;
@@ -49,9 +45,7 @@ pub use feature::feature_layer;
 pub use fused_block::*;
 pub use fused_trunk::*;
 #[cfg(test)]
-pub use max_pool::*;
-#[cfg(test)]
-pub use single_ops::*;
+pub use testing::*;
 
 /// The element types the kernels run on.
 pub trait Elem:
@@ -494,7 +488,7 @@ pub(crate) mod pool {
 }
 
 #[cfg(test)]
-mod kernel_tests;
+mod testing;
 
 #[cfg(test)]
 mod tests {

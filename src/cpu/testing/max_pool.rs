@@ -1,6 +1,6 @@
 //! 2x2 max-pooling with stride 2.
 
-use super::*;
+use crate::cpu::*;
 use candle_core::CustomOp1;
 
 /// 2x2 max-pooling with stride 2 (an odd last row or column is dropped, as candle and PyTorch

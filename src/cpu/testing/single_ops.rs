@@ -1,12 +1,12 @@
 //! The fused block's stages as single candle ops (dense convolution, depthwise convolution,
 //! batch norm + ReLU) and one block as an op: the units the kernel tests check against
 //! candle's own ops, one stage at a time. The model runs the whole trunk as one op
-//! ([`super::FusedTrunk`]); these wrappers exist for the tests only.
+//! ([`crate::cpu::FusedTrunk`]); these wrappers exist for the tests only.
 
-use super::batch_norm::*;
-use super::conv::*;
-use super::depthwise::*;
-use super::*;
+use crate::cpu::batch_norm::*;
+use crate::cpu::conv::*;
+use crate::cpu::depthwise::*;
+use crate::cpu::*;
 use candle_core::CustomOp3;
 
 // --- conv ---
