@@ -7,7 +7,7 @@ use contractive_deq::{ContractiveDeq, DeqConfig};
 use std::time::Instant;
 fn main() -> anyhow::Result<()> {
     // As the `cdeq` binary: the thread settings the kernels are measured with.
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let deq = ContractiveDeq::new(

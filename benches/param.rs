@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor, Var};
 use contractive_deq::parameterization::{synaptic_matrix, FreeVariables, ParamConfig};
 use std::time::Instant;
 fn main() {
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     let dev = Device::Cpu;
     let (b, n) = (128, 32);
     let mk = |s: &[usize], sd: f32| {

@@ -23,7 +23,7 @@ fn best(reps: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     let reps = common::reps(5);
     let nodes: Vec<usize> = match common::value("--nodes") {
         Some(n) => vec![n],

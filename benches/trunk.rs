@@ -11,7 +11,7 @@ use std::time::Instant;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 fn main() -> anyhow::Result<()> {
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     let dev = Device::Cpu;
     let mnist = common::flag("--mnist");
     let cfg = ClassifierConfig {

@@ -16,8 +16,8 @@
 //!   iteration, implicit gradient).
 //! - [`search`]: the sharpest rate of each condition of Table I for a given W, with the P
 //!   and Q that prove it (method of centers, every answer re-checked exactly).
-//! - [`lipschitz`], [`sdp`]: per-sample Lipschitz bounds of the equilibrium map, and the
-//!   small SDP solver they use.
+//! - [`lipschitz`]: per-sample Lipschitz bounds of the equilibrium map (with a small SDP
+//!   solver of its own, crate-private).
 //! - [`optim`]: optimizers with saveable state, schedules, weight averaging.
 //! - [`Backend`]: the one switch between the CPU kernels (crate-private) and candle's
 //!   tensor ops, which every path obeys.
@@ -39,10 +39,10 @@ pub mod model;
 pub mod optim;
 pub mod parameterization;
 pub mod profile;
-pub mod sdp;
+mod sdp;
 pub mod search;
 pub mod solver;
-pub mod threads;
+mod threads;
 
 pub use activation::Activation;
 pub use backend::Backend;
@@ -51,3 +51,4 @@ pub use implicit::{AdjointReport, GradientMode, ImplicitGrad};
 pub use layers::deq::{ContractiveDeq, DeqConfig, DeqOutput, StaticContractiveDeq};
 pub use parameterization::{DiagonalMap, ParamConfig};
 pub use solver::{CertificateSource, Fallback, SolveStats, SolverConfig, SolverKind};
+pub use threads::configure_threads;

@@ -56,13 +56,11 @@ pub struct Sdp<'a> {
     pub upper: &'a [f64],
 }
 
-/// The result: the point, the objective, the status and the Newton steps taken.
+/// The result: the point, the status and the Newton steps taken.
 #[derive(Debug, Clone)]
 pub struct SdpSolution {
     /// The last (strictly feasible) point.
     pub x: Vec<f64>,
-    /// c^T x.
-    pub objective: f64,
     /// How it ended.
     pub status: SdpStatus,
     /// Newton steps in all.
@@ -179,7 +177,7 @@ pub fn maximize(p: &Sdp<'_>, x0: &[f64], tol: f64, max_newton: usize) -> Result<
     loop {
         loop {
             if steps >= max_newton {
-                return Ok(finish(p, x, SdpStatus::MaxIter, steps));
+                return Ok(finish(x, SdpStatus::MaxIter, steps));
             }
             let s = p.matrix(&x);
             let llt = s
@@ -236,17 +234,15 @@ pub fn maximize(p: &Sdp<'_>, x0: &[f64], tol: f64, max_newton: usize) -> Result<
             }
         }
         if m / t < tol * (1.0 + dot(&x, p.c).abs()) {
-            return Ok(finish(p, x, SdpStatus::Optimal, steps));
+            return Ok(finish(x, SdpStatus::Optimal, steps));
         }
         t *= 32.0;
     }
 }
 
-fn finish(p: &Sdp<'_>, x: Vec<f64>, status: SdpStatus, newton_steps: usize) -> SdpSolution {
-    let objective = dot(&x, p.c);
+fn finish(x: Vec<f64>, status: SdpStatus, newton_steps: usize) -> SdpSolution {
     SdpSolution {
         x,
-        objective,
         status,
         newton_steps,
     }

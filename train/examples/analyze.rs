@@ -6,7 +6,7 @@ use contractive_deq_train::{checkpoint, data};
 use std::sync::Arc;
 fn main() -> anyhow::Result<()> {
     // As the `cdeq` binary: the thread settings the kernels are measured with.
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     let args: Vec<String> = std::env::args().collect();
     let dev = Device::Cpu;
     let l = checkpoint::load(std::path::Path::new(&args[1]), &dev)?;

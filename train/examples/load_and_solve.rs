@@ -16,7 +16,7 @@ use contractive_deq::{SolverConfig, SolverKind};
 use contractive_deq_train::{checkpoint, data};
 
 fn main() -> anyhow::Result<()> {
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     let mut args = std::env::args().skip(1);
     let Some(ck) = args.next() else {
         bail!("usage: load_and_solve CHECKPOINT [DATA_DIR]");

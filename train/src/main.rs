@@ -29,7 +29,7 @@ fn without_backtrace(msg: &str) -> String {
 
 fn main() -> ExitCode {
     // Thread settings the kernels are measured with (a value set by the user wins).
-    contractive_deq::threads::configure_threads();
+    contractive_deq::configure_threads();
     // mimalloc returns freed pages to the OS after 10 ms and faults them in again on the next
     // step (the kernel's page clearing was 11% of a training step): keep them. The option is
     // `mi_option_purge_delay` (index 15 in mimalloc v2 and v3), -1 = never purge.
