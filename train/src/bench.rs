@@ -18,6 +18,9 @@ use crate::step::train_step;
 /// What `cdeq bench` measures.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
+    /// The fields every `cdeq bench` has (docs/json.md).
+    #[serde(flatten)]
+    pub summary: BenchSummary,
     /// Median training throughput (forward, backward, optimizer step), images/s.
     pub train_images_per_s: f64,
     /// Median evaluation throughput, images/s.
@@ -27,7 +30,17 @@ pub struct BenchReport {
     /// Seconds per training step, by part (medians over the measured steps are not taken:
     /// these are totals over all measured steps divided by their number).
     pub split: Vec<(String, f64)>,
-    /// Mean forward solver iterations in the measured training steps.
+}
+
+/// The fields every `cdeq bench --json` carries at its top level, for image and graph
+/// configs and checkpoints alike (docs/json.md).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct BenchSummary {
+    /// Seconds of one training step (forward, backward, optimizer step): the median.
+    pub train_step_seconds: f64,
+    /// Seconds of evaluating one batch (a graph: its one solve): the median.
+    pub eval_seconds: f64,
+    /// Mean forward solver iterations of the measured training steps.
     pub mean_solver_steps: f64,
 }
 
@@ -182,11 +195,16 @@ pub fn bench(
         "data (prepared ahead on a background thread)".into(),
         data_per_batch,
     ));
+    let (train, eval) = (median(train_rates), median(eval_rates));
     Ok(BenchReport {
-        train_images_per_s: median(train_rates),
-        eval_images_per_s: median(eval_rates),
+        summary: BenchSummary {
+            train_step_seconds: bs as f64 / train,
+            eval_seconds: bs as f64 / eval,
+            mean_solver_steps: solver_steps / m,
+        },
+        train_images_per_s: train,
+        eval_images_per_s: eval,
         batch_size: bs,
         split,
-        mean_solver_steps: solver_steps / m,
     })
 }

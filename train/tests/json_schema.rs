@@ -95,3 +95,53 @@ fn image_and_graph_certificates_share_their_top_level_fields() {
         "{v}"
     );
 }
+
+#[test]
+fn image_and_graph_benchmarks_share_their_top_level_fields() {
+    use contractive_deq_train::bench::BenchSummary;
+    let run = |args: &[&str]| -> (serde_json::Value, BenchSummary) {
+        let mut all = vec!["bench", "--json", "--runs", "1"];
+        all.extend_from_slice(args);
+        let o = cdeq(&all);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let b: BenchSummary = serde_json::from_value(v.clone())
+            .unwrap_or_else(|e| panic!("{e}: not the one schema: {v}"));
+        (v, b)
+    };
+    let ck = root().join("results/mnist-discrete/best");
+    let (v, image) = run(&[
+        "--checkpoint",
+        s(&ck),
+        "--data-dir",
+        s(&mnist()),
+        "--warmup",
+        "1",
+        "--steps",
+        "2",
+    ]);
+    let bs = v["batch_size"].as_f64().unwrap();
+    let rel = |a: f64, b: f64| (a - b).abs() / b;
+    assert!(
+        rel(
+            image.train_step_seconds,
+            bs / v["train_images_per_s"].as_f64().unwrap()
+        ) < 1e-9
+    );
+    assert!(
+        rel(
+            image.eval_seconds,
+            bs / v["eval_images_per_s"].as_f64().unwrap()
+        ) < 1e-9
+    );
+    assert!(image.mean_solver_steps >= 1.0, "{v}");
+
+    let ck = root().join("results/chains/length-200/best");
+    let (v, graph) = run(&["--checkpoint", s(&ck)]);
+    assert_eq!(Some(graph.train_step_seconds), v["step_seconds"].as_f64());
+    assert_eq!(Some(graph.eval_seconds), v["solve_seconds"].as_f64());
+    assert_eq!(
+        Some(graph.mean_solver_steps),
+        v["step_forward_iterations"].as_f64()
+    );
+}

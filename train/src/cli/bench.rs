@@ -109,7 +109,11 @@ pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
         );
     }
     let _ = writeln!(t, "batch {}: training {:.0} images/s, evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.eval_images_per_s, a.runs, a.steps);
-    let _ = writeln!(t, "mean solver iterations: {:.1}", r.mean_solver_steps);
+    let _ = writeln!(
+        t,
+        "mean solver iterations: {:.1}",
+        r.summary.mean_solver_steps
+    );
     let _ = writeln!(t, "time split of a training step (ms):");
     for (n, v) in &r.split {
         let _ = writeln!(t, "  {n:<58} {:8.2}", 1e3 * v);

@@ -379,6 +379,9 @@ pub fn certify(
 /// One measured graph benchmark.
 #[derive(Debug, Clone, Serialize)]
 pub struct GraphBench {
+    /// The fields every `cdeq bench` has: the step, the solve, its iterations.
+    #[serde(flatten)]
+    pub summary: crate::bench::BenchSummary,
     /// Nodes.
     pub nodes: usize,
     /// Stored adjacency entries (both directions and the diagonal).
@@ -452,13 +455,19 @@ pub fn bench(
     }
     let n = data.graph.nodes() as f64;
     let m = cfg.model.deq.m as f64;
+    let (solve_seconds, step_seconds) = (median(solve_t), median(step_t));
     Ok(GraphBench {
+        summary: crate::bench::BenchSummary {
+            train_step_seconds: step_seconds,
+            eval_seconds: solve_seconds,
+            mean_solver_steps: step_iters as f64,
+        },
         nodes: data.graph.nodes(),
         nnz: data.adjacency.nnz(),
         m: cfg.model.deq.m,
-        solve_seconds: median(solve_t),
+        solve_seconds,
         solve_iterations: iters,
-        step_seconds: median(step_t),
+        step_seconds,
         step_forward_iterations: step_iters,
         peak_rss_bytes: peak_rss(),
         dense_resolvent_bytes: (n * m).powi(2) * 4.0,
