@@ -5,7 +5,7 @@
 //! [`configure_threads`] belongs at the top of `main`, before any tensor work.
 //!
 //! ```
-//! contractive_deq::threads::configure_threads();
+//! contractive_deq::configure_threads();
 //! assert!(std::env::var("RAYON_NUM_THREADS").is_ok());
 //! ```
 
