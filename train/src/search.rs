@@ -330,7 +330,14 @@ pub fn load_matrices(path: &Path, tensor: Option<&str>) -> Result<(Vec<Vec<f64>>
 /// declares: the magic, a version 1 to 3 header, a `descr` of a numeric dtype, a `shape`
 /// whose element count times the dtype's size is exactly the bytes after the header.
 fn check_npy(path: &Path) -> Result<()> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    use std::io::Read;
+    let cannot = || format!("cannot read {}", path.display());
+    let mut file = std::fs::File::open(path).with_context(cannot)?;
+    let file_len = file.metadata().with_context(cannot)?.len() as usize;
+    // The header alone (its length field says how much): the data are read once, by the
+    // reader that follows.
+    let mut bytes = vec![0u8; 12.min(file_len)];
+    file.read_exact(&mut bytes).with_context(cannot)?;
     let bad = |why: String| anyhow::anyhow!("{}: not a valid .npy file: {why}", path.display());
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("no .npy magic".into()));
@@ -345,13 +352,12 @@ fn check_npy(path: &Path) -> Result<()> {
     };
     let end = start
         .checked_add(len)
-        .filter(|&e| e <= bytes.len())
-        .ok_or_else(|| {
-            bad(format!(
-                "a {len}-byte header in a {}-byte file",
-                bytes.len()
-            ))
-        })?;
+        .filter(|&e| e <= file_len)
+        .ok_or_else(|| bad(format!("a {len}-byte header in a {file_len}-byte file")))?;
+    bytes.resize(end, 0);
+    if end > 12 {
+        file.read_exact(&mut bytes[12..]).with_context(cannot)?;
+    }
     let header = std::str::from_utf8(&bytes[start..end])
         .map_err(|_| bad("a header that is not text".into()))?;
     let field = |key: &str| -> Option<&str> {
@@ -382,11 +388,11 @@ fn check_npy(path: &Path) -> Result<()> {
         count = count.and_then(|c| c.checked_mul(d));
     }
     let want = count.and_then(|c| c.checked_mul(size));
-    if want != Some(bytes.len() - end) {
+    if want != Some(file_len - end) {
         return Err(bad(format!(
             "its header's shape ({shape}) of {descr} declares {} bytes of data, the file holds {}",
             want.map_or("more than 2^64".to_string(), |w| w.to_string()),
-            bytes.len() - end
+            file_len - end
         )));
     }
     Ok(())
