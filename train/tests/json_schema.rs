@@ -1,21 +1,26 @@
-//! One schema for `cdeq eval --json`: an image checkpoint and a graph checkpoint read with
-//! one reader (`EvalSummary`: accuracy, loss, samples, converged, steps, diverged, the
-//! largest proven error bound at the top level).
+//! One schema for `cdeq eval`, `certify` and `bench --json`: an image checkpoint and a graph
+//! checkpoint read with one reader per command (`EvalSummary`, `CertifySummary`,
+//! `BenchSummary`: the fields docs/json.md lists at the top level).
 
 mod common;
 
 use common::*;
 use contractive_deq_train::evaluate::EvalSummary;
 
-fn eval(args: &[&str]) -> (serde_json::Value, EvalSummary) {
-    let mut all = vec!["eval", "--json"];
+/// `cdeq COMMAND --json ARGS`: its JSON, and the same read as the command's shared summary.
+fn run<T: serde::de::DeserializeOwned>(command: &str, args: &[&str]) -> (serde_json::Value, T) {
+    let mut all = vec![command, "--json"];
     all.extend_from_slice(args);
     let o = cdeq(&all);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let s: EvalSummary = serde_json::from_value(v.clone())
+    let s: T = serde_json::from_value(v.clone())
         .unwrap_or_else(|e| panic!("{e}: not the one schema: {v}"));
     (v, s)
+}
+
+fn eval(args: &[&str]) -> (serde_json::Value, EvalSummary) {
+    run("eval", args)
 }
 
 #[test]
@@ -53,16 +58,7 @@ fn image_and_graph_evaluations_share_their_top_level_fields() {
 #[test]
 fn image_and_graph_certificates_share_their_top_level_fields() {
     use contractive_deq_train::certify::CertifySummary;
-    let run = |args: &[&str]| -> (serde_json::Value, CertifySummary) {
-        let mut all = vec!["certify", "--json"];
-        all.extend_from_slice(args);
-        let o = cdeq(&all);
-        assert!(o.status.success(), "{}", stderr(&o));
-        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        let c: CertifySummary = serde_json::from_value(v.clone())
-            .unwrap_or_else(|e| panic!("{e}: not the one schema: {v}"));
-        (v, c)
-    };
+    let run = |args: &[&str]| run::<CertifySummary>("certify", args);
     let ck = root().join("results/mnist-discrete/best");
     let (v, image) = run(&[
         "--checkpoint",
@@ -99,15 +95,10 @@ fn image_and_graph_certificates_share_their_top_level_fields() {
 #[test]
 fn image_and_graph_benchmarks_share_their_top_level_fields() {
     use contractive_deq_train::bench::BenchSummary;
-    let run = |args: &[&str]| -> (serde_json::Value, BenchSummary) {
-        let mut all = vec!["bench", "--json", "--runs", "1"];
+    let run = |args: &[&str]| {
+        let mut all = vec!["--runs", "1"];
         all.extend_from_slice(args);
-        let o = cdeq(&all);
-        assert!(o.status.success(), "{}", stderr(&o));
-        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        let b: BenchSummary = serde_json::from_value(v.clone())
-            .unwrap_or_else(|e| panic!("{e}: not the one schema: {v}"));
-        (v, b)
+        run::<BenchSummary>("bench", &all)
     };
     let ck = root().join("results/mnist-discrete/best");
     let (v, image) = run(&[
