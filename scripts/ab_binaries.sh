@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Compares two cdeq binaries on this machine, in the same minutes:
-#  1. the same short training runs (MNIST 30 steps, CIFAR-10 20 steps) must give byte-identical
+#  1. the same short training runs (MNIST 30 steps, CIFAR-10 20 steps, MNIST discrete-time 30 steps,
+#     MNIST unconstrained 20 steps, chains and Cora quick) must give byte-identical
 #     weights, optimizer state and weight average;
 #  2. `cdeq bench` from the trained checkpoints, the two binaries alternated ROUNDS times.
 # Usage: scripts/ab_binaries.sh OLD_CDEQ NEW_CDEQ [ROUNDS] (data in ../shared/data).
@@ -12,9 +13,14 @@ for v in old new; do
   bin=${!v}
   "$bin" train --config train/configs/mnist-quick.toml --data-dir "$data/mnist" --out "$tmp/m-$v" --max-steps 30 --no-plots 2>/dev/null
   "$bin" train --config train/configs/cifar10-aug-quick.toml --data-dir "$data/cifar10" --out "$tmp/c-$v" --max-steps 20 --no-plots 2>/dev/null
+  "$bin" train --config train/configs/mnist-quick-discrete.toml --data-dir "$data/mnist" --out "$tmp/d-$v" --max-steps 30 --no-plots 2>/dev/null
+  "$bin" train --config train/configs/mnist-unconstrained.toml --data-dir "$data/mnist" --out "$tmp/u-$v" --max-steps 20 --no-plots 2>/dev/null
+  "$bin" train --config train/configs/chains-quick.toml --out "$tmp/ch-$v" --no-plots 2>/dev/null
+  "$bin" train --config train/configs/cora-quick.toml --data-dir "$data/planetoid" --out "$tmp/co-$v" --no-plots 2>/dev/null
 done
-for run in m c; do
+for run in m c d u ch co; do
   for f in weights optimizer ema; do
+    [ -f "$tmp/$run-old/last/$f.safetensors" ] || continue
     if cmp -s "$tmp/$run-old/last/$f.safetensors" "$tmp/$run-new/last/$f.safetensors"; then
       echo "$run $f: identical"
     else
