@@ -239,7 +239,7 @@ fn certified_adjoint(
         Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
     };
     let (wc, jc, gc, rc) = (host(w)?, host(j)?, host(g)?, host(&cert.metric)?);
-    let samples = crate::cpu::certified::adjoint_samples(
+    let samples = crate::solver::certified::host::adjoint_samples(
         &wc,
         &jc,
         &gc,
@@ -249,7 +249,7 @@ fn certified_adjoint(
         cfg.tol,
         cfg.max_iter,
     )?;
-    let (u, mut stats) = crate::cpu::certified::collect(samples);
+    let (u, mut stats) = crate::solver::certified::host::collect(samples);
     // The gradient uses u in the model's dtype (whatever it is): the bound is proven for
     // that u, rounded as the tensor conversion rounds it.
     let u = Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;

@@ -23,7 +23,6 @@ use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 mod batch_norm;
-pub(crate) mod certified;
 mod conv;
 mod depthwise;
 pub(crate) mod dropout;

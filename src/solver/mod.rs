@@ -3,14 +3,17 @@
 //! Four methods behind one interface ([`solve`]), one file each: damped forward iteration
 //! (`forward.rs`), Peaceman-Rachford splitting (`peaceman_rachford.rs`, the reference's
 //! method), Anderson acceleration (`anderson.rs`) and certified forward iteration
-//! ([`certified`]); their configuration is [`config`], the rules they share `rules.rs`. All stop each sample on its own relative residual
-//! ||f(x) - x|| / max(||f(x)||, 1e-6), f(x) = Psi(W x + b): converged samples leave the
-//! batch and stop costing work. Every sample ends with a [`SampleStatus`]; NaN, divergence and
-//! stalls are reported there, never hidden.
+//! ([`certified`]); their configuration is [`config`], the rules they share `rules.rs`. All
+//! stop each sample on its own relative residual ||f(x) - x|| / max(||f(x)||, 1e-6),
+//! f(x) = Psi(W x + b): converged samples leave the batch and stop costing work. Every sample
+//! ends with a [`SampleStatus`]; NaN, divergence and stalls are reported there, never hidden.
 //!
-//! With [`Backend::Auto`] on the CPU (f32 / f64), forward iteration and Anderson run per
-//! sample on host slices, parallel over the batch, with the same rules (`cpu::solver`);
-//! [`solve_with_ops`] is the tensor-op path, which every device and Peaceman-Rachford use.
+//! A method's file holds its tensor-op step (a `Method`) and, where it has one, its step on
+//! one sample's host slices; this file registers both (`tensor_method`, `HostStep`, the only
+//! matches on [`SolverKind`]) and runs the loop around them. With [`Backend::Auto`] on the
+//! CPU (f32 / f64, no graph to differentiate), methods with a host step run per sample on
+//! host slices, parallel over the batch, with the same rules (the driver is `cpu::solver`);
+//! [`solve_with_ops`] is the tensor-op path, which every device and every method uses.
 
 use std::collections::VecDeque;
 
@@ -287,7 +290,7 @@ fn solve_once(
     if backend.cpu_kernels(&problem.w)
         && !crate::cpu::needs_grad(&problem.w)
         && !crate::cpu::needs_grad(&problem.b)
-        && crate::cpu::solver::supports(cfg)
+        && HostStep::<f32>::new(cfg, 0).is_some()
     {
         return match problem.w.dtype() {
             DType::F32 => host::<f32>(problem, cfg, &x),
@@ -295,26 +298,7 @@ fn solve_once(
         };
     }
     let mut prob = problem.clone();
-    let mut method: Box<dyn Method> = match cfg.method {
-        SolverKind::ForwardIteration => Box::new(ForwardIteration { a: cfg.damping }),
-        SolverKind::Certified => unreachable!("handled above"),
-        SolverKind::PeacemanRachford => {
-            let pr = PeacemanRachford::new(&prob, &x, cfg.alpha)?;
-            x = prob
-                .activation
-                .scaled_prox(&x, cfg.alpha)
-                .expect("checked")?;
-            Box::new(pr)
-        }
-        SolverKind::Anderson => Box::new(Anderson {
-            m: cfg.anderson_m,
-            lam: cfg.anderson_lam,
-            beta: cfg.anderson_beta,
-            a: cfg.damping,
-            xs: VecDeque::new(),
-            gs: VecDeque::new(),
-        }),
-    };
+    let mut method = tensor_method(cfg, &prob, &mut x)?;
     let mut stats = SolveStats::start(bs, false);
     let mut stop = vec![StopTest::new(); bs];
     let mut active: Vec<usize> = (0..bs).collect();
@@ -358,6 +342,80 @@ fn solve_once(
         .map(|r| r.expect("every sample ends with a status"))
         .collect();
     Ok((Tensor::stack(&rows, 0)?, stats))
+}
+
+/// The methods' registry, tensor-op side: the [`Method`] of `cfg.method` for the problem `prob`
+/// from `x` (which a method may move to its own starting point).
+fn tensor_method(
+    cfg: &SolverConfig,
+    prob: &Equilibrium,
+    x: &mut Tensor,
+) -> Result<Box<dyn Method>> {
+    Ok(match cfg.method {
+        SolverKind::ForwardIteration => Box::new(ForwardIteration { a: cfg.damping }),
+        SolverKind::Anderson => Box::new(Anderson {
+            m: cfg.anderson_m,
+            lam: cfg.anderson_lam,
+            beta: cfg.anderson_beta,
+            a: cfg.damping,
+            xs: VecDeque::new(),
+            gs: VecDeque::new(),
+        }),
+        SolverKind::PeacemanRachford => {
+            let pr = PeacemanRachford::new(prob, x, cfg.alpha)?;
+            *x = match prob.activation.scaled_prox(x, cfg.alpha) {
+                Some(z) => z?,
+                None => unreachable!("PeacemanRachford::new refuses activations without a prox"),
+            };
+            Box::new(pr)
+        }
+        SolverKind::Certified => {
+            return Err(Error::Config {
+                field: "solver.method",
+                reason: "certified forward iteration has its own loop (solver::certified)".into(),
+            })
+        }
+    })
+}
+
+/// The methods' registry, CPU side: one sample's step on host slices, for the methods that
+/// have one (the host driver, `cpu::solver`, computes f(x), residuals and stopping around it).
+/// `None` for the others, which then run as tensor ops: no method is ever run as another.
+pub(crate) enum HostStep<T> {
+    Forward(forward::HostForward),
+    Anderson(Box<anderson::HostAnderson<T>>),
+}
+
+impl<T: crate::cpu::Elem> HostStep<T> {
+    /// The host step of `cfg.method` for states of size n, if it has one.
+    pub(crate) fn new(cfg: &SolverConfig, n: usize) -> Option<Self> {
+        match cfg.method {
+            SolverKind::ForwardIteration => {
+                Some(HostStep::Forward(forward::HostForward { a: cfg.damping }))
+            }
+            SolverKind::Anderson => Some(HostStep::Anderson(Box::new(
+                anderson::HostAnderson::new(cfg, n),
+            ))),
+            SolverKind::PeacemanRachford | SolverKind::Certified => None,
+        }
+    }
+
+    /// Readies the step for a new sample.
+    pub(crate) fn reset(&mut self) {
+        match self {
+            HostStep::Forward(_) => {}
+            HostStep::Anderson(a) => a.reset(),
+        }
+    }
+
+    /// The next iterate from x and f(x), written into x.
+    #[inline(always)]
+    pub(crate) fn step(&mut self, x: &mut [T], fx: &[T]) {
+        match self {
+            HostStep::Forward(f) => f.step(x, fx),
+            HostStep::Anderson(a) => a.step(x, fx),
+        }
+    }
 }
 
 fn host<T: crate::cpu::Elem>(

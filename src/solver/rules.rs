@@ -102,7 +102,7 @@ pub(crate) fn anderson_weights(
 }
 
 /// The certified stopping rule of [`super::certified`] (the theorem is in its module docs),
-/// the one rule of every certified iteration: image host loop (`cpu::certified`), tensor ops
+/// the one rule of every certified iteration: image host loop (`solver/certified/host.rs`), tensor ops
 /// (`solver::certified`), graph solve and adjoint (`graph::solve`). Judges a step of size
 /// delta = ||x_k - x_{k-1}|| to an iterate of size ||x_k||, in the certificate's norm.
 #[derive(Debug, Clone, Copy)]

@@ -111,8 +111,16 @@ pub struct PartialEpoch {
     pub loss_sum: f64,
     /// Correct predictions.
     pub correct: usize,
-    /// Images seen.
+    /// Labelled examples scored (images, or a graph's training nodes).
     pub seen: usize,
+    /// Equilibria solved (one per image, one per graph); 0 in checkpoints written before
+    /// the field, where it was `seen`.
+    #[serde(default)]
+    pub solves: usize,
+    /// Items the model processed (images, or every node of the graph); 0 in checkpoints
+    /// written before the field, where it was `seen`.
+    #[serde(default)]
+    pub processed: usize,
     /// Sum of solver steps.
     pub steps_sum: f64,
     /// Converged samples.
@@ -134,6 +142,26 @@ pub struct PartialEpoch {
     /// The largest proven relative error bound of a certified adjoint (None without one).
     #[serde(default)]
     pub adjoint_max_bound: Option<f64>,
+}
+
+impl PartialEpoch {
+    /// Equilibria solved (see the field).
+    pub fn solves(&self) -> usize {
+        if self.solves == 0 {
+            self.seen
+        } else {
+            self.solves
+        }
+    }
+
+    /// Items processed (see the field).
+    pub fn processed(&self) -> usize {
+        if self.processed == 0 {
+            self.seen
+        } else {
+            self.processed
+        }
+    }
 }
 
 /// A model with its variables.

@@ -182,21 +182,29 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["samples"], 512);
-    // best/ is the first epoch of the best validation accuracy, evaluated on the test set.
-    let chosen = |key: &str, test_key: &str| {
+    // best/ is the epoch of the best validation accuracy (ties: the lower validation loss,
+    // then the first), evaluated on the test set.
+    let chosen = |key: &str, loss_key: Option<&str>, test_key: &str| {
         let m = metrics(&full);
         let mut pick = &m[0];
         for r in &m {
-            if r[key].as_f64().unwrap() > pick[key].as_f64().unwrap() {
+            let (a, b) = (r[key].as_f64().unwrap(), pick[key].as_f64().unwrap());
+            let lower = |r: &serde_json::Value| loss_key.map(|k| r[k].as_f64().unwrap());
+            if a > b || (a == b && lower(r) < lower(pick)) {
                 pick = r;
             }
         }
         pick[test_key].as_f64().unwrap()
     };
-    let best = chosen("validation_accuracy", "test_accuracy");
+    let best = chosen(
+        "validation_accuracy",
+        Some("validation_loss"),
+        "test_accuracy",
+    );
     assert_eq!(v["accuracy"].as_f64().unwrap(), best, "{v}");
-    // best-ema/ holds the average's weights, chosen the same way on its validation accuracy.
-    let ema_best = chosen("ema_validation_accuracy", "ema_test_accuracy");
+    // best-ema/ holds the average's weights, chosen on its validation accuracy (the first
+    // of a tie: the average's loss is not recorded).
+    let ema_best = chosen("ema_validation_accuracy", None, "ema_test_accuracy");
     let o = cdeq(&[
         "eval",
         "--checkpoint",

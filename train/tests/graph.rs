@@ -181,6 +181,95 @@ fn a_graph_run_is_reproduced_by_its_seed() {
 }
 
 #[test]
+fn a_graph_run_in_the_one_loop_resumes_exactly_and_its_folder_is_guarded() {
+    // Without warm starts (whose equilibria live in memory only) a run stopped by
+    // --max-steps and resumed, twice, ends with the weights and records of one unbroken run.
+    let dir = tempfile::tempdir().unwrap();
+    let cold = ["--set", "train.warm_start=false", "--epochs", "6"];
+    let (full, parts) = (dir.path().join("full"), dir.path().join("parts"));
+    let o = train_quick(&full, &cold);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut args = cold.to_vec();
+    args.extend(["--max-steps", "2"]);
+    let o = train_quick(&parts, &args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let st: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(parts.join("last/state.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        (st["step"].as_u64(), st["epoch"].as_u64()),
+        (Some(2), Some(1)),
+        "{st}"
+    );
+    for extra in [&["--max-steps", "3"][..], &[]] {
+        let mut a = vec!["train", "--resume", "--out", s(&parts)];
+        a.extend_from_slice(extra);
+        let o = cdeq(&a);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let weights = |d: &std::path::Path| std::fs::read(d.join("last/weights.safetensors")).unwrap();
+    assert!(
+        weights(&full) == weights(&parts),
+        "weights differ after two resumes"
+    );
+    let records = |d: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
+                    v.as_object_mut().unwrap().remove(k);
+                }
+                v
+            })
+            .collect()
+    };
+    assert_eq!(records(&full).len(), 6);
+    assert_eq!(records(&full), records(&parts));
+
+    // A fresh graph run is refused where any of a run's files is (the image runs' list),
+    // and --force removes them.
+    for leftover in ["best-ema", ".last.tmp", "curves.png", "metrics.jsonl"] {
+        let out = dir
+            .path()
+            .join(format!("left-{}", leftover.trim_start_matches('.')));
+        std::fs::create_dir_all(&out).unwrap();
+        if leftover.contains('.') {
+            std::fs::write(out.join(leftover), b"x").unwrap();
+        } else {
+            std::fs::create_dir_all(out.join(leftover)).unwrap();
+        }
+        let o = train_quick(&out, &["--epochs", "1"]);
+        assert!(
+            !o.status.success() && stderr(&o).contains(leftover) && stderr(&o).contains("--force"),
+            "{leftover}: {}",
+            stderr(&o)
+        );
+        let o = train_quick(&out, &["--epochs", "1", "--force"]);
+        assert!(o.status.success(), "{leftover}: {}", stderr(&o));
+        assert!(
+            leftover == "metrics.jsonl" || !out.join(leftover).exists(),
+            "{leftover}"
+        );
+    }
+    // A resume with nothing to resume names the folder.
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--config",
+        s(&quick()),
+        "--out",
+        s(&dir.path().join("none")),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("none/last"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
 fn graph_configs_are_checked_and_errors_named() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");

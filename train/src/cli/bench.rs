@@ -1,5 +1,6 @@
 //! `cdeq bench`.
 
+use contractive_deq_train::kind::RunKind;
 use std::path::PathBuf;
 
 use std::fmt::Write;
@@ -48,14 +49,14 @@ pub struct BenchArgs {
 }
 
 /// Training and evaluation throughput and the time split of a step.
-pub fn run(a: BenchArgs, device: &Device) -> Result<Report> {
-    if let Some(p) = a.config.clone() {
-        if contractive_deq_train::graph::config::is_graph_config(&p)? {
-            return graph(a, &p, device);
-        }
-    } else if let Some(ck) = a.checkpoint.clone() {
-        if contractive_deq_train::graph::is_graph_checkpoint(&ck) {
-            return graph(a, &checkpoint::resolve(&ck).join("config.toml"), device);
+pub fn run(a: BenchArgs, kind: RunKind, device: &Device) -> Result<Report> {
+    if kind == RunKind::Graph {
+        match (a.config.clone(), a.checkpoint.clone()) {
+            (Some(p), _) => return graph(a, &p, device),
+            (None, Some(ck)) => {
+                return graph(a, &checkpoint::resolve(&ck).join("config.toml"), device)
+            }
+            (None, None) => {}
         }
     }
     if !a.set.is_empty() {

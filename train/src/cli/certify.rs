@@ -1,5 +1,6 @@
 //! `cdeq certify`.
 
+use contractive_deq_train::kind::RunKind;
 use std::fmt::Write;
 
 use anyhow::Result;
@@ -28,7 +29,7 @@ impl CertifyArgs {
 }
 
 /// `--search` / `--matrix`: the best certified rate per condition, per sample.
-fn search(a: CertifyArgs, device: &Device) -> Result<Report> {
+fn search(a: CertifyArgs, kind: RunKind, device: &Device) -> Result<Report> {
     let conditions = csearch::conditions(&a.conditions)?;
     if !(a.search_tol > 0.0 && a.search_tol < 1.0) {
         anyhow::bail!("--search-tol {}: expected a value in (0, 1)", a.search_tol);
@@ -51,7 +52,7 @@ fn search(a: CertifyArgs, device: &Device) -> Result<Report> {
         }
         None => {
             let ck = a.checkpoint_args();
-            if contractive_deq_train::graph::is_graph_checkpoint(&ck.checkpoint) {
+            if kind == RunKind::Graph {
                 anyhow::bail!("--search: graph checkpoints have one W; save it and use --matrix");
             }
             let (l, b) = load_checkpoint(&ck, device)?;
@@ -186,15 +187,15 @@ pub enum Precision {
 
 /// Checks the certificate of every test sample's W(u); a failing sample makes the command
 /// fail after its report.
-pub fn run(a: CertifyArgs, device: &Device) -> Result<Report> {
+pub fn run(a: CertifyArgs, kind: RunKind, device: &Device) -> Result<Report> {
     if !(a.matrix.is_some() || a.search) && (a.output.is_some() || !a.conditions.is_empty()) {
         anyhow::bail!("--output and --conditions belong to --search (or --matrix)");
     }
     if a.matrix.is_some() || a.search {
-        return search(a, device);
+        return search(a, kind, device);
     }
     let ck = a.checkpoint_args();
-    if contractive_deq_train::graph::is_graph_checkpoint(&ck.checkpoint) {
+    if kind == RunKind::Graph {
         return graph(a, device);
     }
     if !(a.min_margin >= 0.0 && a.min_margin < 1.0) {

@@ -1,5 +1,6 @@
 //! `cdeq eval`.
 
+use contractive_deq_train::kind::RunKind;
 use std::path::PathBuf;
 
 use anyhow::Result;
@@ -26,8 +27,8 @@ pub struct EvalArgs {
 }
 
 /// Evaluates a checkpoint on its test set.
-pub fn run(a: EvalArgs, device: &Device) -> Result<Report> {
-    if contractive_deq_train::graph::is_graph_checkpoint(&a.ck.checkpoint) {
+pub fn run(a: EvalArgs, kind: RunKind, device: &Device) -> Result<Report> {
+    if kind == RunKind::Graph {
         use contractive_deq_train::graph;
         let l = graph::load(&a.ck.checkpoint, device, candle_core::DType::F32)?;
         let data = graph::load_data(&l.config, a.ck.data_dir.as_deref(), device)?;

@@ -1,5 +1,6 @@
 //! `cdeq info`.
 
+use contractive_deq_train::kind::RunKind;
 use std::path::PathBuf;
 
 use std::fmt::Write;
@@ -23,13 +24,11 @@ pub struct InfoArgs {
 }
 
 /// Prints the architecture and parameter count.
-pub fn run(a: InfoArgs, device: &Device) -> Result<Report> {
+pub fn run(a: InfoArgs, kind: RunKind, device: &Device) -> Result<Report> {
     use contractive_deq_train::graph;
-    let graph_cfg = match (&a.config, &a.checkpoint) {
-        (Some(p), _) if graph::config::is_graph_config(p)? => {
-            Some(graph::config::GraphTrainConfig::load(p)?)
-        }
-        (None, Some(c)) if graph::is_graph_checkpoint(c) => {
+    let graph_cfg = match (kind, &a.config, &a.checkpoint) {
+        (RunKind::Graph, Some(p), _) => Some(graph::config::GraphTrainConfig::load(p)?),
+        (RunKind::Graph, None, Some(c)) => {
             Some(graph::load(c, device, candle_core::DType::F32)?.config)
         }
         _ => None,

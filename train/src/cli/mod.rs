@@ -7,6 +7,7 @@ use std::sync::Arc;
 use anyhow::Result;
 use candle_core::Device;
 use clap::{Args, Parser, Subcommand};
+use contractive_deq_train::kind::RunKind;
 use contractive_deq_train::{checkpoint, data};
 
 pub mod bench;
@@ -159,17 +160,35 @@ pub fn load_checkpoint(
     Ok((l, b))
 }
 
+/// Whether the command works on an image run or a graph run: the one place that asks,
+/// from the config or checkpoint its arguments name.
+fn kind_of(command: &Command) -> Result<RunKind> {
+    let p = |o: &Option<PathBuf>| o.clone();
+    let (config, checkpoint) = match command {
+        // A resume's run is its folder's last checkpoint.
+        Command::Train(a) => (p(&a.config), a.resume.then(|| a.out.join("last"))),
+        Command::Eval(a) => (None, Some(a.ck.checkpoint.clone())),
+        Command::Certify(a) => (None, p(&a.checkpoint)),
+        Command::Predict(a) => (None, Some(a.checkpoint.clone())),
+        Command::Info(a) => (p(&a.config), p(&a.checkpoint)),
+        Command::Bench(a) => (p(&a.config), p(&a.checkpoint)),
+        Command::Solvers(a) => (p(&a.config), p(&a.checkpoint)),
+    };
+    RunKind::of(config.as_deref(), checkpoint.as_deref())
+}
+
 /// Runs the command.
 pub fn dispatch(cli: Cli) -> Result<Report> {
     let dev = device(&cli.device)?;
+    let kind = kind_of(&cli.command)?;
     match cli.command {
-        Command::Train(a) => train::run(a, &dev),
-        Command::Eval(a) => eval::run(a, &dev),
-        Command::Certify(a) => certify::run(a, &dev),
-        Command::Predict(a) => predict::run(a, &dev),
-        Command::Info(a) => info::run(a, &dev),
-        Command::Bench(a) => bench::run(a, &dev),
-        Command::Solvers(a) => solvers::run(a, &dev),
+        Command::Train(a) => train::run(a, kind, &dev),
+        Command::Eval(a) => eval::run(a, kind, &dev),
+        Command::Certify(a) => certify::run(a, kind, &dev),
+        Command::Predict(a) => predict::run(a, kind, &dev),
+        Command::Info(a) => info::run(a, kind, &dev),
+        Command::Bench(a) => bench::run(a, kind, &dev),
+        Command::Solvers(a) => solvers::run(a, kind, &dev),
     }
 }
 

@@ -1,5 +1,6 @@
 //! `cdeq predict`.
 
+use contractive_deq_train::kind::RunKind;
 use std::path::PathBuf;
 
 use std::fmt::Write;
@@ -25,8 +26,8 @@ pub struct PredictArgs {
 }
 
 /// Classifies image files.
-pub fn run(a: PredictArgs, device: &Device) -> Result<Report> {
-    if contractive_deq_train::graph::is_graph_checkpoint(&a.checkpoint) {
+pub fn run(a: PredictArgs, kind: RunKind, device: &Device) -> Result<Report> {
+    if kind == RunKind::Graph {
         anyhow::bail!("{}: a graph checkpoint classifies the nodes of its graph (`cdeq eval`), not image files", a.checkpoint.display());
     }
     let l = checkpoint::load(&a.checkpoint, device)?;

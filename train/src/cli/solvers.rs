@@ -1,5 +1,6 @@
 //! `cdeq solvers`.
 
+use contractive_deq_train::kind::RunKind;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -43,11 +44,8 @@ pub struct SolversArgs {
 }
 
 /// Every forward solver and both backward modes on the same model.
-pub fn run(a: SolversArgs, device: &Device) -> Result<Report> {
-    if a.checkpoint
-        .as_deref()
-        .is_some_and(contractive_deq_train::graph::is_graph_checkpoint)
-    {
+pub fn run(a: SolversArgs, kind: RunKind, device: &Device) -> Result<Report> {
+    if kind == RunKind::Graph {
         anyhow::bail!("graph models have one solver, certified forward iteration: `cdeq eval` reports it and `cdeq bench` times it");
     }
     let (varmap, mut model, cfg) = match (&a.checkpoint, &a.config) {

@@ -7,6 +7,7 @@ use candle_core::Device;
 use clap::Args;
 use contractive_deq_train::checkpoint;
 use contractive_deq_train::config::TrainConfig;
+use contractive_deq_train::kind::RunKind;
 use contractive_deq_train::{graph, train};
 
 use super::Report;
@@ -57,13 +58,8 @@ pub struct TrainArgs {
 }
 
 /// Trains (or resumes) and reports the run's summary.
-pub fn run(a: TrainArgs, device: &Device) -> Result<Report> {
-    let graph = match (&a.config, a.resume) {
-        (Some(p), _) => graph::config::is_graph_config(p)?,
-        (None, true) => graph::is_graph_checkpoint(&a.out.join("last")),
-        (None, false) => false,
-    };
-    if graph {
+pub fn run(a: TrainArgs, kind: RunKind, device: &Device) -> Result<Report> {
+    if kind == RunKind::Graph {
         return run_graph(a, device);
     }
     if a.resume && !a.set.is_empty() {

@@ -1,5 +1,6 @@
 //! Training, certification and benchmarks of graph models.
 
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -10,8 +11,8 @@ use serde::Serialize;
 
 use super::config::GraphTrainConfig;
 use super::{build, evaluate, load_data, score, GraphData};
-use crate::checkpoint::{self, EpochRecord, RunState};
-use crate::train::{lock_run_folder, write_metrics, TrainOptions};
+use crate::checkpoint::{self, EpochRecord, PartialEpoch, RunState};
+use crate::run::{EpochEval, LoopConfig, Score, Slot, TrainOptions, Trainee};
 
 /// Fills the model's sizes from the data (0 = the data's) and checks them against it.
 fn fit_to_data(cfg: &mut GraphTrainConfig, data: &GraphData) -> Result<()> {
@@ -30,24 +31,140 @@ fn fit_to_data(cfg: &mut GraphTrainConfig, data: &GraphData) -> Result<()> {
     Ok(())
 }
 
+/// A graph model in training: one full-batch step an epoch, with warm starts when the
+/// config asks for them.
+struct GraphTrainee {
+    cfg: GraphTrainConfig,
+    config_toml: String,
+    varmap: candle_nn::VarMap,
+    model: super::GraphClassifier,
+    opt: Optimizer,
+    data: GraphData,
+    /// The last training and evaluation equilibria (warm starts).
+    x_train: Option<Tensor>,
+    x_eval: Option<Tensor>,
+    /// The last training solve, for the epoch line.
+    last_solve: Option<contractive_deq::SolveStats>,
+}
+
+impl Trainee for GraphTrainee {
+    type Batch = ();
+
+    fn batches_per_epoch(&self) -> usize {
+        1
+    }
+
+    fn batches(&self, _epoch: usize, start: usize) -> Box<dyn Iterator<Item = Result<()>>> {
+        Box::new((start..1).map(|_| Ok(())))
+    }
+
+    fn optimizer_step(&self) -> u64 {
+        self.opt.step
+    }
+
+    fn train_batch(&mut self, _batch: (), lr: f64, seed: u64) -> Result<PartialEpoch> {
+        let data = &self.data;
+        let out = self.model.forward_t(
+            &data.features,
+            &data.adjacency,
+            Some(seed),
+            self.x_train.as_ref(),
+        )?;
+        let (loss, train_score) = score(&out.logits, &data.labels, &data.train)?;
+        if !train_score.loss.is_finite() {
+            bail!("the loss is {}", train_score.loss);
+        }
+        let grads = loss.backward()?;
+        let adjoint = out.adjoint.stats();
+        crate::step::check_adjoint(adjoint.as_ref(), self.cfg.train.max_unconverged_adjoint)?;
+        let norm = self.opt.grad_norm(&grads)?;
+        if !norm.is_finite() {
+            bail!("the gradient norm is {norm}");
+        }
+        self.opt
+            .step(&grads, lr, clip_scale(norm, self.cfg.train.grad_clip))?;
+        if self.cfg.train.warm_start {
+            self.x_train = Some(out.state);
+        }
+        let stats = out.stats;
+        let nodes = train_score.nodes;
+        let mut d = PartialEpoch {
+            loss_sum: train_score.loss * nodes as f64,
+            correct: (train_score.accuracy * nodes as f64).round() as usize,
+            seen: nodes,
+            solves: stats.len(),
+            processed: data.graph.nodes(),
+            steps_sum: stats.steps.iter().sum::<usize>() as f64,
+            converged: (stats.converged_fraction() * stats.len() as f64).round() as usize,
+            ..Default::default()
+        };
+        if let Some(a) = &adjoint {
+            d.adjoint_steps_sum = a.steps.iter().sum::<usize>() as f64;
+            d.adjoint_unconverged = crate::step::unconverged(a);
+            d.adjoint_max_bound = crate::step::proven_bound(a);
+        }
+        self.last_solve = Some(stats);
+        Ok(d)
+    }
+
+    fn evaluate(&mut self) -> Result<EpochEval> {
+        let (ev, xe) = evaluate(&self.model, &self.data, self.x_eval.as_ref())?;
+        if self.cfg.train.warm_start {
+            self.x_eval = Some(xe);
+        }
+        let on = |s: super::NodeScore| Score {
+            loss: s.loss,
+            accuracy: s.accuracy,
+            mean_steps: ev.solve.mean_steps(),
+            converged: ev.solve.converged_fraction(),
+        };
+        Ok(EpochEval {
+            validation: ev.validation.map(on),
+            test: on(ev.test),
+            ema_validation: None,
+            ema_test: None,
+        })
+    }
+
+    fn save(&self, slot: Slot, dir: &Path, state: &RunState) -> Result<()> {
+        match slot {
+            Slot::Last | Slot::Best => checkpoint::save_with(
+                dir,
+                &self.varmap,
+                &self.opt.state()?,
+                &self.config_toml,
+                state,
+                None,
+            ),
+            // Graph runs keep no weight average.
+            Slot::BestEma => Ok(()),
+        }
+    }
+
+    fn epoch_line(&self, r: &EpochRecord, epochs: usize) -> String {
+        let s = self.last_solve.as_ref();
+        format!(
+            "epoch {}/{epochs}: loss {:.4} train {:.2}% val {} test {:.2}% | solve {} it (bound {:.0}), certified error {:.1e} | adjoint {:.0} it, certified error {} | {:.2}s",
+            r.epoch,
+            r.train_loss,
+            100.0 * r.train_accuracy,
+            r.validation_accuracy
+                .map_or("-".into(), |v| format!("{:.2}%", 100.0 * v)),
+            100.0 * r.test_accuracy,
+            s.map_or(0, |s| s.max_steps()),
+            s.and_then(|s| s.apriori_steps.first().copied()).unwrap_or(f64::NAN),
+            s.and_then(|s| s.error_bound.first().copied()).unwrap_or(f64::NAN),
+            r.train_adjoint_steps,
+            r.train_adjoint_error_bound
+                .map_or("-".into(), |b| format!("{b:.1e}")),
+            r.epoch_seconds
+        )
+    }
+}
+
 /// Trains (or resumes) a graph run; returns its final state.
 pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState> {
-    let _lock = lock_run_folder(&opts.out)?;
-    let last = opts.out.join("last");
-    let metrics = opts.out.join("metrics.jsonl");
-    if !opts.resume && (checkpoint::resolve(&last).join("state.json").exists() || metrics.exists())
-    {
-        if !opts.force {
-            bail!(
-                "{} holds another run (use --resume to continue it, or --force to start over)",
-                opts.out.display()
-            );
-        }
-        for d in ["last", "best"] {
-            let _ = std::fs::remove_dir_all(opts.out.join(d));
-        }
-        let _ = std::fs::remove_file(&metrics);
-    }
+    let _lock = crate::run::open_run_folder(opts)?;
     let device = &opts.device;
     let data = load_data(&cfg, opts.data_dir.as_deref(), device)?;
     fit_to_data(&mut cfg, &data)?;
@@ -56,8 +173,8 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
     let mut opt =
         Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?.with_backend(opts.backend);
     let parameters: usize = opt.vars().iter().map(|(_, v)| v.elem_count()).sum();
-    let mut state = if opts.resume {
-        let dir = checkpoint::resolve(&last);
+    let state = if opts.resume {
+        let dir = checkpoint::resolve(&opts.out.join("last"));
         let loaded = super::load(&dir, device, DType::F32)?;
         checkpoint::copy_vars(&loaded.varmap, &varmap)?;
         opt.load_state_exact(
@@ -66,142 +183,30 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
         )?;
         loaded.state
     } else {
-        RunState {
-            epoch: 0,
-            batch: 0,
-            step: 0,
-            best_accuracy: f64::NEG_INFINITY,
-            best_epoch: 0,
-            best_ema: None,
-            elapsed_seconds: 0.0,
-            history: vec![],
-            partial: None,
+        crate::run::fresh_state(
             parameters,
-            classes: (0..data.graph.classes).map(|c| c.to_string()).collect(),
-        }
+            (0..data.graph.classes).map(|c| c.to_string()).collect(),
+        )
     };
-    let config_toml = cfg.to_toml()?;
-    let base_lr = cfg.optimizer.lr();
-    let total = cfg.train.epochs;
-    let (mut x_train, mut x_eval): (Option<Tensor>, Option<Tensor>) = (None, None);
-    let has_validation = data.validation.dims1()? > 0;
-    while state.epoch < total {
-        if opts.max_steps.is_some_and(|m| state.step >= m) {
-            break;
-        }
-        let epoch = state.epoch;
-        let t0 = Instant::now();
-        let lr = cfg.schedule.lr(base_lr, epoch, epoch, total);
-        let seed = cfg.seed.wrapping_mul(0x9e37_79b9).wrapping_add(state.step);
-        let out = model.forward_t(
-            &data.features,
-            &data.adjacency,
-            Some(seed),
-            x_train.as_ref(),
-        )?;
-        let (loss, train_score) = score(&out.logits, &data.labels, &data.train)?;
-        if !train_score.loss.is_finite() {
-            bail!("epoch {}: the loss is {}", epoch + 1, train_score.loss);
-        }
-        let grads = loss.backward()?;
-        let adjoint = out.adjoint.stats();
-        crate::step::check_adjoint(adjoint.as_ref(), cfg.train.max_unconverged_adjoint)
-            .with_context(|| format!("epoch {}", epoch + 1))?;
-        let norm = opt.grad_norm(&grads)?;
-        if !norm.is_finite() {
-            bail!("epoch {}: the gradient norm is {norm}", epoch + 1);
-        }
-        opt.step(&grads, lr, clip_scale(norm, cfg.train.grad_clip))?;
-        let train_stats = out.stats;
-        if cfg.train.warm_start {
-            x_train = Some(out.state);
-        }
-        let seconds = t0.elapsed().as_secs_f64();
-        let (ev, xe) = evaluate(&model, &data, x_eval.as_ref())?;
-        if cfg.train.warm_start {
-            x_eval = Some(xe);
-        }
-        state.epoch += 1;
-        state.step += 1;
-        state.elapsed_seconds += t0.elapsed().as_secs_f64();
-        let rec = EpochRecord {
-            epoch: state.epoch,
-            train_loss: train_score.loss,
-            train_accuracy: train_score.accuracy,
-            validation_loss: ev.validation.map(|v| v.loss),
-            validation_accuracy: ev.validation.map(|v| v.accuracy),
-            ema_validation_accuracy: None,
-            ema_test_accuracy: None,
-            test_loss: ev.test.loss,
-            test_accuracy: ev.test.accuracy,
-            lr,
-            epoch_seconds: seconds,
-            elapsed_seconds: state.elapsed_seconds,
-            train_mean_steps: train_stats.mean_steps(),
-            train_converged: train_stats.converged_fraction(),
-            test_mean_steps: ev.solve.mean_steps(),
-            test_converged: ev.solve.converged_fraction(),
-            train_images_per_s: data.graph.nodes() as f64 / seconds,
-            train_fallbacks: 0.0,
-            train_adjoint_steps: adjoint.as_ref().map_or(0.0, |a| a.mean_steps()),
-            train_adjoint_unconverged: adjoint.as_ref().map_or(0.0, |a| {
-                crate::step::unconverged(a) as f64 / a.len().max(1) as f64
-            }),
-            train_adjoint_error_bound: adjoint.as_ref().and_then(crate::step::proven_bound),
-            train_weaker_certificates: 0.0,
-        };
-        // Best on validation accuracy (ties: the lower validation loss), or on test
-        // accuracy when the split has no validation nodes.
-        let (sel, sel_loss) = match ev.validation {
-            Some(v) => (v.accuracy, v.loss),
-            None => (ev.test.accuracy, ev.test.loss),
-        };
-        let best_loss = state
-            .history
-            .get(state.best_epoch.wrapping_sub(1))
-            .map(|r| {
-                if has_validation {
-                    r.validation_loss.unwrap_or(f64::INFINITY)
-                } else {
-                    r.test_loss
-                }
-            })
-            .unwrap_or(f64::INFINITY);
-        let better =
-            sel > state.best_accuracy || (sel == state.best_accuracy && sel_loss < best_loss);
-        state.history.push(rec);
-        if better {
-            state.best_accuracy = sel;
-            state.best_epoch = state.epoch;
-            checkpoint::save_with(
-                &opts.out.join("best"),
-                &varmap,
-                &opt.state()?,
-                &config_toml,
-                &state,
-                None,
-            )?;
-        }
-        checkpoint::save_with(&last, &varmap, &opt.state()?, &config_toml, &state, None)?;
-        write_metrics(&opts.out, &state.history)?;
-        let r = state.history.last().expect("pushed");
-        eprintln!(
-            "epoch {}/{total}: loss {:.4} train {:.2}% val {} test {:.2}% | solve {} it (bound {:.0}), certified error {:.1e} | adjoint {:.0} it, certified error {} | {:.2}s",
-            r.epoch,
-            r.train_loss,
-            100.0 * r.train_accuracy,
-            r.validation_accuracy.map_or("-".into(), |v| format!("{:.2}%", 100.0 * v)),
-            100.0 * r.test_accuracy,
-            train_stats.max_steps(),
-            train_stats.apriori_steps.first().copied().unwrap_or(f64::NAN),
-            train_stats.error_bound.first().copied().unwrap_or(f64::NAN),
-            r.train_adjoint_steps,
-            r.train_adjoint_error_bound
-                .map_or("-".into(), |b| format!("{b:.1e}")),
-            seconds
-        );
-    }
-    Ok(state)
+    let schedule = LoopConfig {
+        epochs: cfg.train.epochs,
+        seed: cfg.seed,
+        lr: cfg.schedule,
+        base_lr: cfg.optimizer.lr(),
+        checkpoint_every: 0,
+    };
+    let mut trainee = GraphTrainee {
+        config_toml: cfg.to_toml()?,
+        cfg,
+        varmap,
+        model,
+        opt,
+        data,
+        x_train: None,
+        x_eval: None,
+        last_solve: None,
+    };
+    crate::run::run(&mut trainee, &schedule, opts, state)
 }
 
 /// The run's summary line.

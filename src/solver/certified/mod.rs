@@ -63,6 +63,8 @@
 //! ||u||_{P^-1} = ||r^-T u||_2 equals that of (1 - a) I + a J W in ||.||_P: the same a and
 //! gamma certify it (`gradient = "implicit_certified"`, [`crate::implicit::GradientMode::ImplicitCertified`]).
 
+pub(crate) mod host;
+
 use rayon::prelude::*;
 
 use candle_core::{DType, Tensor};
@@ -354,7 +356,7 @@ pub(crate) fn solve_on_host<T: crate::cpu::Elem>(
     let samples = crate::cpu::with_slices::<T, _>(
         &[&problem.w.detach(), &problem.b.detach(), &metric, x0],
         |s| {
-            crate::cpu::certified::solve_samples(
+            crate::solver::certified::host::solve_samples(
                 s[0],
                 s[1],
                 s[2],
@@ -367,7 +369,7 @@ pub(crate) fn solve_on_host<T: crate::cpu::Elem>(
             )
         },
     )?;
-    let (x, stats) = crate::cpu::certified::collect(samples);
+    let (x, stats) = crate::solver::certified::host::collect(samples);
     Ok((Tensor::from_vec(x, (bs, n), problem.w.device())?, stats))
 }
 

@@ -1,5 +1,6 @@
-//! Certified forward iteration and its adjoint on the host, per sample and parallel over the
-//! batch, with the stopping rule and bounds of [`crate::solver::certified`].
+//! Certified forward iteration and its adjoint on CPU host slices (the method's host loop,
+//! beside its tensor-op form in `mod.rs`), per sample and parallel over the batch, with the
+//! stopping rule and bounds of [`crate::solver::certified`].
 
 use rayon::prelude::*;
 
