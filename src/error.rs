@@ -96,20 +96,24 @@ pub(crate) fn check_float(what: &'static str, t: &candle_core::Tensor) -> Result
 /// Errors with [`Error::NonFinite`] when `t` holds NaN or Inf. On the CPU the values are
 /// read in place (the tensor path converts the whole tensor to f64 first: a 1 MB allocation
 /// for each W(u) of a batch of 128 at n = 32).
-pub(crate) fn check_finite(what: &'static str, t: &candle_core::Tensor) -> Result<()> {
+pub(crate) fn check_finite(
+    what: &'static str,
+    t: &candle_core::Tensor,
+    backend: crate::backend::Backend,
+) -> Result<()> {
     use candle_core::DType;
     let finite = match t.dtype() {
-        DType::F32 if crate::backend::Backend::Auto.cpu_kernels(t) => {
+        DType::F32 if backend.cpu_kernels(t) => {
             crate::cpu::with_slices::<f32, _>(&[t], |s| all_finite(s[0], f32::is_finite))?
         }
-        DType::F64 if crate::backend::Backend::Auto.cpu_kernels(t) => {
+        DType::F64 if backend.cpu_kernels(t) => {
             crate::cpu::with_slices::<f64, _>(&[t], |s| all_finite(s[0], f64::is_finite))?
         }
         _ => {
             let s = t.flatten_all()?.to_dtype(DType::F64)?;
-            // The f64 sum of finite f32/f64 values is finite; NaN or Inf anywhere makes it
-            // NaN or Inf.
-            s.sum_all()?.to_scalar::<f64>()?.is_finite()
+            // s - s is 0 where s is finite and NaN where it is NaN or Inf, so its sum is 0 or
+            // NaN (a plain sum of finite values may overflow to Inf).
+            (&s - &s)?.sum_all()?.to_scalar::<f64>()?.is_finite()
         }
     };
     if finite {
@@ -129,26 +133,31 @@ fn all_finite<T: Copy>(v: &[T], finite: fn(T) -> bool) -> bool {
 #[cfg(test)]
 mod tests {
     use super::check_finite;
+    use crate::backend::Backend;
     use candle_core::{Device, Tensor};
 
     #[test]
     fn check_finite_finds_one_bad_value_anywhere() {
-        let n = 1000;
-        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
-            for at in [0, 255, 256, 999] {
-                let mut v = vec![1e30; n];
-                v[at] = bad;
-                let t = Tensor::from_vec(v, (10, 100), &Device::Cpu).unwrap();
-                assert!(check_finite("t", &t).is_err(), "f64 {bad} at {at}");
-                let t32 = t.to_dtype(candle_core::DType::F32).unwrap();
-                assert!(check_finite("t", &t32).is_err(), "f32 {bad} at {at}");
-                // Strided (transposed) views are read in their own order.
-                assert!(check_finite("t", &t32.t().unwrap()).is_err());
+        // On both backends: the values read in place, and the tensor-op sum.
+        for backend in [Backend::Auto, Backend::TensorOps] {
+            let check = |t: &Tensor| check_finite("t", t, backend);
+            let n = 1000;
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                for at in [0, 255, 256, 999] {
+                    let mut v = vec![1e30; n];
+                    v[at] = bad;
+                    let t = Tensor::from_vec(v, (10, 100), &Device::Cpu).unwrap();
+                    assert!(check(&t).is_err(), "f64 {bad} at {at}, {backend:?}");
+                    let t32 = t.to_dtype(candle_core::DType::F32).unwrap();
+                    assert!(check(&t32).is_err(), "f32 {bad} at {at}, {backend:?}");
+                    // Strided (transposed) views are read in their own order.
+                    assert!(check(&t32.t().unwrap()).is_err());
+                }
             }
+            let ok = Tensor::from_vec(vec![f32::MAX; n], n, &Device::Cpu).unwrap();
+            assert!(check(&ok).is_ok());
+            let ok = Tensor::from_vec(vec![f64::MAX; n], n, &Device::Cpu).unwrap();
+            assert!(check(&ok).is_ok());
         }
-        let ok = Tensor::from_vec(vec![f32::MAX; n], n, &Device::Cpu).unwrap();
-        assert!(check_finite("t", &ok).is_ok());
-        let ok = Tensor::from_vec(vec![f64::MAX; n], n, &Device::Cpu).unwrap();
-        assert!(check_finite("t", &ok).is_ok());
     }
 }

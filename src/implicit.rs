@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::activation::Activation;
 use crate::backend::Backend;
 use crate::error::Result;
-use crate::linalg::{batched_eye, batched_solve};
+use crate::linalg::{batched_eye, batched_solve_on};
 use crate::solver::{solve, Contraction, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
 /// How gradients reach W and b: implicit differentiation (the adjoint system solved one of
@@ -131,7 +131,7 @@ impl ImplicitGrad {
             GradientMode::ImplicitDirect => {
                 let (bs, n) = (j.dims()[0], j.dims()[1]);
                 let a = (batched_eye(bs, n, w.dtype(), w.device())? - wtj()?)?;
-                batched_solve(&a, &g.unsqueeze(2)?.contiguous()?)?.squeeze(2)?
+                batched_solve_on(&a, &g.unsqueeze(2)?.contiguous()?, self.backend)?.squeeze(2)?
             }
             GradientMode::ImplicitCertified => {
                 let cert = self.contraction.as_ref().ok_or_else(|| crate::Error::Config {
@@ -144,8 +144,8 @@ impl ImplicitGrad {
             }
             // Refused by `new`: the iterative rule is its stand-in here.
             GradientMode::ImplicitIterative | GradientMode::Unrolled => {
-                let prob = Equilibrium::new(wtj()?, g.clone(), Activation::Identity)?
-                    .with_backend(self.backend);
+                let prob =
+                    Equilibrium::new_on(wtj()?, g.clone(), Activation::Identity, self.backend)?;
                 let (u, stats) = solve(&prob, &self.adjoint, None)?;
                 self.report.set(stats);
                 u

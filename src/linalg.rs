@@ -7,6 +7,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use faer::prelude::*;
 use rayon::prelude::*;
 
+use crate::backend::Backend;
 use crate::error::{check_float, Error, Result};
 
 /// Solves A X = R for every sample: `a` is [B, n, n], `r` is [B, n, k]; returns X, [B, n, k].
@@ -23,6 +24,12 @@ use crate::error::{check_float, Error, Result};
 /// # Ok::<(), contractive_deq::Error>(())
 /// ```
 pub fn batched_solve(a: &Tensor, r: &Tensor) -> Result<Tensor> {
+    batched_solve_on(a, r, Backend::default())
+}
+
+/// [`batched_solve`] on `backend`: the LU kernel where the CPU kernels run, else
+/// [`gauss_jordan`] in candle tensor ops (the path of every other device).
+pub fn batched_solve_on(a: &Tensor, r: &Tensor, backend: Backend) -> Result<Tensor> {
     check_float("batched_solve: A", a)?;
     let (b, n) = match a.dims() {
         &[b, n, m] if n == m => (b, n),
@@ -55,7 +62,7 @@ pub fn batched_solve(a: &Tensor, r: &Tensor) -> Result<Tensor> {
             actual: r.dtype(),
         });
     }
-    if !a.device().is_cpu() {
+    if !backend.cpu_kernels(a) {
         return gauss_jordan(a, r);
     }
     let a = a.contiguous()?;
@@ -250,6 +257,8 @@ pub fn sym_fn(a: &Tensor, f: MatrixFunction) -> Result<Tensor> {
             })
         }
     }
+    // Not a choice of implementation: the eigendecomposition exists on the CPU only, for
+    // either backend.
     if !a.device().is_cpu() {
         return Err(Error::LinAlg(
             "sym_fn (an eigendecomposition) runs on the CPU only: use the default Cayley / square forms of the parameterization on other devices".into(),

@@ -175,7 +175,7 @@ fn holds_cts(c: f64, w: &[f64], p: &[f64], q: &[f64]) -> bool {
 fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs() {
     use contractive_deq::graph::{Adjacency, Normalization};
     use contractive_deq::parameterization::{
-        graph_synaptic, synaptic_matrix_ops, FreeVariables, GraphFreeVariables,
+        graph_synaptic, synaptic_matrix_with_ops, FreeVariables, GraphFreeVariables,
     };
     let (b, n, c) = (10, 3, 0.2);
     let mut r = rng(11);
@@ -193,7 +193,7 @@ fn the_graph_parameterization_keeps_the_continuous_certificate_on_shifted_graphs
         &cfg,
     )
     .unwrap();
-    let plain_w = synaptic_matrix_ops(
+    let plain_w = synaptic_matrix_with_ops(
         &FreeVariables {
             d: randn(&mut r, &[b, n], 1.0),
             z: randn(&mut r, &[b, n, n], 1.0),

@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use common::{free_vars, randn, rng};
 use contractive_deq::lipschitz::{bound, diagonal_stability_bound};
 use contractive_deq::parameterization::{
-    discrete_synaptic, synaptic_matrix_ops, DiscreteFreeVariables, ParamConfig, Synaptic,
+    discrete_synaptic, synaptic_matrix_with_ops, DiscreteFreeVariables, ParamConfig, Synaptic,
     TimeDomain,
 };
 use contractive_deq::solver::{solve, Contraction, Equilibrium, SolverConfig, SolverKind};
@@ -127,7 +127,8 @@ fn random_perturbations_never_exceed_the_bounds() {
             ..Default::default()
         };
         let syn =
-            synaptic_matrix_ops(&free_vars(&mut rng(10 + case as u64), 6, n, scale), &cfg).unwrap();
+            synaptic_matrix_with_ops(&free_vars(&mut rng(10 + case as u64), 6, n, scale), &cfg)
+                .unwrap();
         let cert = Contraction::damped(&syn, 0.1).unwrap();
         let t = check(&syn, &cert, 20 + case as u64);
         let dcfg = ParamConfig {

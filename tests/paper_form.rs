@@ -10,7 +10,7 @@ use common::{check_gradient, free_vars, randn, rng};
 use contractive_deq::certificates::certify_sample;
 use contractive_deq::linalg::{sym_fn, MatrixFunction};
 use contractive_deq::parameterization::{
-    synaptic_matrix, synaptic_matrix_ops, FreeVariables, PForm, ParamConfig, SForm,
+    synaptic_matrix, synaptic_matrix_with_ops, FreeVariables, PForm, ParamConfig, SForm,
 };
 use contractive_deq::DiagonalMap;
 
@@ -118,7 +118,7 @@ fn every_form_and_the_matrix_function_match_finite_differences() {
             .collect();
         let wts = randn(&mut rng(6), &[b, n, n], 1.0);
         let loss_t = |t: &[Tensor]| {
-            let syn = synaptic_matrix_ops(
+            let syn = synaptic_matrix_with_ops(
                 &FreeVariables {
                     d: t[0].clone(),
                     z: t[1].clone(),

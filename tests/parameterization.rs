@@ -8,7 +8,7 @@ mod common;
 use candle_core::{DType, Tensor, Var};
 use common::{free_vars, max_abs, max_abs_diff, randn, rng};
 use contractive_deq::parameterization::{
-    synaptic_matrix, synaptic_matrix_ops, DiagonalMap, FreeVariables, ParamConfig,
+    synaptic_matrix, synaptic_matrix_with_ops, DiagonalMap, FreeVariables, ParamConfig,
 };
 use contractive_deq::Backend;
 
@@ -62,7 +62,7 @@ fn fused_parameterization_matches_the_tensor_ops() {
                     v: vars[3].as_tensor().clone(),
                 };
                 let fast = synaptic_matrix(&free, cfg).unwrap();
-                let slow = synaptic_matrix_ops(&free, cfg).unwrap();
+                let slow = synaptic_matrix_with_ops(&free, cfg).unwrap();
                 let tol = if dtype == DType::F64 { 1e-11 } else { 2e-5 };
                 let what = format!("config {ci}, b={b}, n={n}, Y x{y_scale}, {dtype:?}");
                 assert!(relative(&fast.w, &slow.w) < tol, "W: {what}");

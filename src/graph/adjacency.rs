@@ -418,12 +418,12 @@ impl Adjacency {
                 transposed,
             })))?);
         }
-        self.product_tensor_ops(h, transposed)
+        self.product_with_ops(h, transposed)
     }
 
     /// A H (or A^T H) from candle's gather and scatter-add (any device): rows of H gathered
     /// at the column indices, weighted, added into their rows. Differentiable by candle.
-    fn product_tensor_ops(&self, h: &Tensor, transposed: bool) -> Result<Tensor> {
+    fn product_with_ops(&self, h: &Tensor, transposed: bool) -> Result<Tensor> {
         let (rp, ci, v) = self.stored(transposed).parts();
         let dev = h.device();
         let nnz = v.len();

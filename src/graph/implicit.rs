@@ -22,7 +22,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use crate::error::Result;
 use crate::graph::solve::{iterate, GraphEquilibrium, GraphSolverConfig};
 use crate::implicit::AdjointReport;
-use crate::linalg::{batched_eye, batched_solve};
+use crate::linalg::{batched_eye, batched_solve_on};
 use crate::solver::{SampleStatus, SolveStats};
 
 /// The implicit-gradient op of a graph equilibrium: its forward returns H* unchanged, its
@@ -77,7 +77,7 @@ impl GraphImplicitGrad {
             r.to_dtype(DType::F64)?,
         );
         let eye = batched_eye(1, m, DType::F64, w.device())?;
-        let r_inv = batched_solve(&r64, &eye)?.get(0)?;
+        let r_inv = batched_solve_on(&r64, &eye, backend)?.get(0)?;
         let step = |u: &Tensor| -> Result<Tensor> {
             let f = (&g64
                 + adjacency

@@ -251,7 +251,7 @@ fn equilibrium(
         GradientMode::Unrolled => {
             // Autograd through the damped iteration: the reference the implicit gradient must match.
             let _ = cert;
-            let prob = Equilibrium::new(w.clone(), b.clone(), cfg.activation)?;
+            let prob = Equilibrium::new_on(w.clone(), b.clone(), cfg.activation, cfg.backend)?;
             let mut x = match x0 {
                 Some(x0) => x0.clone(),
                 None => Tensor::zeros(b.dims(), b.dtype(), b.device())?,
@@ -261,8 +261,7 @@ fn equilibrium(
                 x = ((&x * (1.0 - a))? + (prob.map(&x)? * a)?)?;
             }
             let (_, stats) = solve(
-                &Equilibrium::new(w.detach(), b.detach(), cfg.activation)?
-                    .with_backend(cfg.backend),
+                &Equilibrium::new_on(w.detach(), b.detach(), cfg.activation, cfg.backend)?,
                 &crate::solver::SolverConfig {
                     max_iter: 1,
                     fallback: crate::solver::Fallback::None,
@@ -286,7 +285,7 @@ fn equilibrium(
         | GradientMode::ImplicitIterative
         | GradientMode::ImplicitCertified => {
             let mut prob =
-                Equilibrium::new(w.detach(), b.detach(), cfg.activation)?.with_backend(cfg.backend);
+                Equilibrium::new_on(w.detach(), b.detach(), cfg.activation, cfg.backend)?;
             if let Some(c) = &cert {
                 prob = prob.with_contraction(c.clone())?;
             }
@@ -504,9 +503,13 @@ impl ContractiveDeq {
                 })
             }
         };
-        let prob = Equilibrium::new(syn.w.detach(), b.detach(), self.cfg.activation)?
-            .with_backend(self.cfg.backend)
-            .with_contraction(cert.clone())?;
+        let prob = Equilibrium::new_on(
+            syn.w.detach(),
+            b.detach(),
+            self.cfg.activation,
+            self.cfg.backend,
+        )?
+        .with_contraction(cert.clone())?;
         let (x, stats) = solve(&prob, &solver, None)?;
         crate::solver::check_bounds(&prob, &cert, &x, &stats.error_bound, reference_tol)
     }

@@ -15,7 +15,7 @@ use super::{
 };
 use crate::backend::Backend;
 use crate::error::{Error, Result};
-use crate::linalg::{batched_eye, batched_solve};
+use crate::linalg::{batched_eye, batched_solve_on};
 
 /// The continuous-time S-contracting parameterization at rate `c` ([`ParamConfig::c`]), in
 /// the form its config names (`s_form`, `p_form`).
@@ -53,11 +53,7 @@ impl Parameterization for SContracting {
             },
             _ => return Err(super::wrong_count(self, mats.len())),
         };
-        let (b, n) = check_free(&free, &self.0)?;
-        if self.0.is_fused_form() && backend.cpu_kernels(&free.d) {
-            return fused(&free, &self.0, b, n);
-        }
-        synaptic_matrix_ops(&free, &self.0)
+        synaptic_matrix_on(&free, &self.0, backend)
     }
 
     fn synaptic_from_hypernetworks(&self, nets: Hypernetworks) -> Option<Result<Synaptic>> {
@@ -102,11 +98,21 @@ pub struct FreeVariables {
 /// # Ok::<(), contractive_deq::Error>(())
 /// ```
 pub fn synaptic_matrix(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    synaptic_matrix_on(free, cfg, Backend::default())
+}
+
+/// [`synaptic_matrix`] on `backend`: the fused CPU kernel where it applies, else the
+/// composition of tensor ops with its solve on `backend`.
+pub(crate) fn synaptic_matrix_on(
+    free: &FreeVariables,
+    cfg: &ParamConfig,
+    backend: Backend,
+) -> Result<Synaptic> {
     let (b, n) = check_free(free, cfg)?;
-    if cfg.is_fused_form() && crate::backend::Backend::Auto.cpu_kernels(&free.d) {
+    if cfg.is_fused_form() && backend.cpu_kernels(&free.d) {
         return fused(free, cfg, b, n);
     }
-    synaptic_matrix_ops(free, cfg)
+    compose(free, cfg, backend)
 }
 
 /// Validates the config and the shapes and dtypes of the free variables: (batch, n).
@@ -233,7 +239,13 @@ fn take_rq(
 
 /// [`synaptic_matrix`] composed of candle tensor ops: any device and dtype, differentiable in
 /// all outputs (W, R and q). The CPU fast path is tested against it.
-pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+pub fn synaptic_matrix_with_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    check_free(free, cfg)?;
+    compose(free, cfg, Backend::TensorOps)
+}
+
+/// The tensor-op composition, its Cayley solve on `backend`.
+fn compose(free: &FreeVariables, cfg: &ParamConfig, backend: Backend) -> Result<Synaptic> {
     let (b, n) = check_free(free, cfg)?;
     let dtype = free.d.dtype();
     let dev = free.d.device();
@@ -244,7 +256,7 @@ pub fn synaptic_matrix_ops(free: &FreeVariables, cfg: &ParamConfig) -> Result<Sy
         SForm::Cayley => {
             let zt = free.z.transpose(1, 2)?;
             let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
-            batched_solve(&(&eye + &m)?, &(&eye - &m)?)?
+            batched_solve_on(&(&eye + &m)?, &(&eye - &m)?, backend)?
         }
         SForm::Normalized => {
             // ||X (I + X^T X)^{-1/2}||_2 = max s / sqrt(1 + s^2) < 1 over X's singular values.

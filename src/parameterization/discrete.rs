@@ -104,9 +104,10 @@
 use candle_core::{DType, Device, Tensor};
 use faer::Mat;
 
+use crate::backend::Backend;
 use crate::certificates::definite::cholesky;
 use crate::error::{Error, Result};
-use crate::linalg::{batched_eye, batched_solve};
+use crate::linalg::{batched_eye, batched_solve_on};
 use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
 /// The discrete-time parameterization at factor `rho` ([`ParamConfig::rho`]).
@@ -122,12 +123,7 @@ impl super::Parameterization for Discrete {
         &["k", "l"]
     }
 
-    fn synaptic(
-        &self,
-        d: Option<&Tensor>,
-        mats: &[Tensor],
-        _backend: crate::backend::Backend,
-    ) -> Result<Synaptic> {
+    fn synaptic(&self, d: Option<&Tensor>, mats: &[Tensor], backend: Backend) -> Result<Synaptic> {
         let [k, l] = mats else {
             return Err(super::wrong_count(self, mats.len()));
         };
@@ -136,7 +132,7 @@ impl super::Parameterization for Discrete {
             k: k.clone(),
             l: l.clone(),
         };
-        discrete_synaptic(&free, &self.0)
+        discrete_synaptic_on(&free, &self.0, backend)
     }
 
     fn guarantee(&self) -> super::Guarantee {
@@ -174,6 +170,15 @@ pub struct DiscreteFreeVariables {
 /// # Ok::<(), contractive_deq::Error>(())
 /// ```
 pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    discrete_synaptic_on(free, cfg, Backend::default())
+}
+
+/// [`discrete_synaptic`] with its solve on `backend`.
+pub(crate) fn discrete_synaptic_on(
+    free: &DiscreteFreeVariables,
+    cfg: &ParamConfig,
+    backend: Backend,
+) -> Result<Synaptic> {
     cfg.validate()?;
     let (b, n) = check_d(&free.d)?;
     check_matrices(
@@ -188,7 +193,7 @@ pub fn discrete_synaptic(free: &DiscreteFreeVariables, cfg: &ParamConfig) -> Res
     let x2t = x2.transpose(1, 2)?;
     let g = ((&eye + x1t.matmul(&x1)?)? + x2t.matmul(x2)?)?;
     // One solve for both blocks: G^-1 [X1^T, X2^T].
-    let sol = batched_solve(&g, &Tensor::cat(&[&x1t, &x2t], 2)?.contiguous()?)?;
+    let sol = batched_solve_on(&g, &Tensor::cat(&[&x1t, &x2t], 2)?.contiguous()?, backend)?;
     let kt = (sol.narrow(2, 0, n)?.transpose(1, 2)? * 2.0)?; // 2 X1 G^-1 (G symmetric)
     let lt = (sol.narrow(2, n, n)? * 2.0)?; // 2 G^-1 X2^T
     let q = diagonal(&free.d, cfg.diagonal)?;

@@ -52,8 +52,9 @@
 
 use candle_core::Tensor;
 
+use crate::backend::Backend;
 use crate::error::Result;
-use crate::linalg::{batched_eye, batched_solve};
+use crate::linalg::{batched_eye, batched_solve_on};
 use crate::parameterization::{check_d, check_matrices, diagonal, ParamConfig, Synaptic};
 
 /// The continuous-time graph parameterization at rate `c` ([`ParamConfig::c`], which must be
@@ -70,12 +71,7 @@ impl super::Parameterization for GraphContinuous {
         &["z", "y", "k"]
     }
 
-    fn synaptic(
-        &self,
-        d: Option<&Tensor>,
-        mats: &[Tensor],
-        _backend: crate::backend::Backend,
-    ) -> Result<Synaptic> {
+    fn synaptic(&self, d: Option<&Tensor>, mats: &[Tensor], backend: Backend) -> Result<Synaptic> {
         let [z, y, k] = mats else {
             return Err(super::wrong_count(self, mats.len()));
         };
@@ -85,7 +81,7 @@ impl super::Parameterization for GraphContinuous {
             y: y.clone(),
             k: k.clone(),
         };
-        graph_synaptic(&free, &self.0)
+        graph_synaptic_on(&free, &self.0, backend)
     }
 
     fn guarantee(&self) -> super::Guarantee {
@@ -134,6 +130,15 @@ pub struct GraphFreeVariables {
 /// # Ok::<(), contractive_deq::Error>(())
 /// ```
 pub fn graph_synaptic(free: &GraphFreeVariables, cfg: &ParamConfig) -> Result<Synaptic> {
+    graph_synaptic_on(free, cfg, Backend::default())
+}
+
+/// [`graph_synaptic`] with its solves on `backend`.
+pub(crate) fn graph_synaptic_on(
+    free: &GraphFreeVariables,
+    cfg: &ParamConfig,
+    backend: Backend,
+) -> Result<Synaptic> {
     cfg.validate()?;
     let (b, n) = check_d(&free.d)?;
     check_matrices(
@@ -148,11 +153,11 @@ pub fn graph_synaptic(free: &GraphFreeVariables, cfg: &ParamConfig) -> Result<Sy
     let eye = batched_eye(b, n, free.d.dtype(), free.d.device())?;
     let zt = free.z.transpose(1, 2)?;
     let m = ((zt.matmul(&free.z)? + (&eye * cfg.eps)?)? + (&free.y - free.y.transpose(1, 2)?)?)?;
-    let s = batched_solve(&(&eye + &m)?, &(&eye - &m)?)?;
+    let s = batched_solve_on(&(&eye + &m)?, &(&eye - &m)?, backend)?;
     let x = (&eye + &free.k)?;
     let xt = x.transpose(1, 2)?.contiguous()?;
     // T = 2 X G^-1 = 2 (G^-1 X^T)^T with G = I + X^T X symmetric.
-    let t = (batched_solve(&(&eye + xt.matmul(&x)?)?, &xt)?.transpose(1, 2)? * 2.0)?;
+    let t = (batched_solve_on(&(&eye + xt.matmul(&x)?)?, &xt, backend)?.transpose(1, 2)? * 2.0)?;
     let q = diagonal(&free.d, cfg.diagonal)?;
     let k = 2.0 * (1.0 - cfg.construction_rate()).sqrt();
     let r = (t.broadcast_mul(&q.recip()?.unsqueeze(1)?)? * k)?;

@@ -21,7 +21,7 @@ pub mod unconstrained;
 
 pub use config::{DiagonalMap, PForm, ParamConfig, SForm, TimeDomain};
 
-pub use continuous::{synaptic_matrix, synaptic_matrix_ops, FreeVariables, SContracting};
+pub use continuous::{synaptic_matrix, synaptic_matrix_with_ops, FreeVariables, SContracting};
 
 pub use discrete::{discrete_synaptic, Discrete, DiscreteFreeVariables};
 pub use graph::{graph_synaptic, GraphContinuous, GraphFreeVariables};

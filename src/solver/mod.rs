@@ -64,8 +64,14 @@ pub(crate) fn matvec(w: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
 
 impl Equilibrium {
     /// Checks shapes, dtypes and finiteness: W must be [B, n, n] and b [B, n], both f32 or
-    /// both f64, without NaN or Inf.
+    /// both f64, without NaN or Inf. Solves on the default backend ([`Equilibrium::new_on`]
+    /// chooses).
     pub fn new(w: Tensor, b: Tensor, activation: Activation) -> Result<Self> {
+        Self::new_on(w, b, activation, Backend::default())
+    }
+
+    /// [`Equilibrium::new`], checked and solved on `backend`.
+    pub fn new_on(w: Tensor, b: Tensor, activation: Activation, backend: Backend) -> Result<Self> {
         activation.validate()?;
         check_float("equilibrium: W", &w)?;
         let (bs, n) = match w.dims() {
@@ -88,14 +94,14 @@ impl Equilibrium {
                 actual: b.dtype(),
             });
         }
-        crate::error::check_finite("equilibrium: W", &w)?;
-        crate::error::check_finite("equilibrium: b", &b)?;
+        crate::error::check_finite("equilibrium: W", &w, backend)?;
+        crate::error::check_finite("equilibrium: b", &b, backend)?;
         Ok(Equilibrium {
             w,
             b,
             activation,
             contraction: None,
-            backend: Backend::Auto,
+            backend,
         })
     }
 

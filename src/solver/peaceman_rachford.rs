@@ -4,7 +4,7 @@ use candle_core::Tensor;
 
 use super::{matvec, Equilibrium, Method};
 use crate::error::{Error, Result};
-use crate::linalg::{batched_eye, batched_solve};
+use crate::linalg::{batched_eye, batched_solve_on};
 
 pub(super) struct PeacemanRachford {
     alpha: f64,
@@ -27,7 +27,7 @@ impl PeacemanRachford {
         let (b, n) = (prob.batch(), prob.dim());
         let eye = batched_eye(b, n, prob.w.dtype(), prob.w.device())?;
         let a = ((&eye * (1.0 + alpha))? - (&prob.w * alpha)?)?;
-        let resolvent = batched_solve(&a, &eye.contiguous()?)?;
+        let resolvent = batched_solve_on(&a, &eye.contiguous()?, prob.backend)?;
         Ok(PeacemanRachford {
             alpha,
             resolvent,

@@ -31,7 +31,7 @@ pub use mask::SeededDropout;
 /// # Ok::<(), candle_core::Error>(())
 /// ```
 pub fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
-    seeded_dropout_on(xs, p, seed, crate::backend::Backend::Auto)
+    seeded_dropout_on(xs, p, seed, crate::backend::Backend::default())
 }
 
 /// [`seeded_dropout`] on `backend` (the CPU op or a mask tensor: the same values).
