@@ -111,9 +111,9 @@ pub(crate) fn check_finite(
         }
         _ => {
             let s = t.flatten_all()?.to_dtype(DType::F64)?;
-            // s - s is 0 where s is finite and NaN where it is NaN or Inf, so its sum is 0 or
+            // 0 * s is 0 where s is finite and NaN where it is NaN or Inf, so its sum is 0 or
             // NaN (a plain sum of finite values may overflow to Inf).
-            (&s - &s)?.sum_all()?.to_scalar::<f64>()?.is_finite()
+            (s * 0.0)?.sum_all()?.to_scalar::<f64>()?.is_finite()
         }
     };
     if finite {
