@@ -4,7 +4,7 @@
 #     MNIST unconstrained 20 steps, chains and Cora quick) must give byte-identical
 #     weights, optimizer state and weight average;
 #  2. `cdeq bench` from the trained checkpoints, the two binaries alternated ROUNDS times.
-# Usage: scripts/ab_binaries.sh OLD_CDEQ NEW_CDEQ [ROUNDS] (data in ../shared/data).
+# Usage: [BENCH_ARGS="--steps 30 --runs 5"] scripts/ab_binaries.sh OLD_CDEQ NEW_CDEQ [ROUNDS] (data in ../shared/data).
 set -euo pipefail
 old=$1 new=$2 rounds=${3:-9}
 data=${CDEQ_SHARED_DATA:-../shared/data}
@@ -34,7 +34,7 @@ for r in $(seq 1 "$rounds"); do
     bin=${!v}
     for m in mnist cifar10; do
       ck=results/mnist/best; [ $m = cifar10 ] && ck=results/cifar10-aug-200/best
-      "$bin" bench --checkpoint $ck --data-dir "$data/$m" --json 2>/dev/null |
+      "$bin" bench --checkpoint $ck --data-dir "$data/$m" ${BENCH_ARGS:-} --json 2>/dev/null |
         python3 -c 'import json,sys; d=json.load(sys.stdin); print("round '"$r $v $m"' train %.0f eval %.0f steps %.1f" % (d["train_images_per_s"], d["eval_images_per_s"], d["mean_solver_steps"]))'
     done
   done

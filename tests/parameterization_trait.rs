@@ -85,3 +85,76 @@ fn a_parameterization_written_outside_the_crate_certifies_and_solves() {
         "{stats:?}"
     );
 }
+
+#[test]
+fn each_parameterization_validates_its_own_settings() {
+    use contractive_deq::parameterization::{SForm, TimeDomain};
+    use contractive_deq::Error;
+    let field_of = |cfg: ParamConfig| match cfg.validate() {
+        Err(Error::Config { field, .. }) => Some(field),
+        Err(e) => panic!("{e}"),
+        Ok(()) => None,
+    };
+    let cts = ParamConfig {
+        c: 0.5,
+        ..Default::default()
+    };
+    let disc = ParamConfig::discrete(0.9);
+    let free = ParamConfig {
+        time: TimeDomain::Unconstrained,
+        ..Default::default()
+    };
+    // Continuous time: c + margin below 1; no p_floor.
+    assert_eq!(field_of(ParamConfig { margin: 0.4, ..cts }), None);
+    assert_eq!(field_of(ParamConfig { margin: 0.6, ..cts }), Some("margin"));
+    assert_eq!(
+        field_of(ParamConfig {
+            p_floor: 0.1,
+            ..cts
+        }),
+        Some("p_floor")
+    );
+    // Discrete time: margin below rho^2 / (1 + rho^2) = 0.4475 at 0.9; p_floor taken;
+    // the continuous forms refused.
+    assert_eq!(
+        field_of(ParamConfig {
+            margin: 0.44,
+            ..disc
+        }),
+        None
+    );
+    assert_eq!(
+        field_of(ParamConfig {
+            margin: 0.45,
+            ..disc
+        }),
+        Some("margin")
+    );
+    assert_eq!(
+        field_of(ParamConfig {
+            p_floor: 0.1,
+            ..disc
+        }),
+        None
+    );
+    let normalized = ParamConfig {
+        s_form: SForm::Normalized,
+        ..disc
+    };
+    assert_eq!(field_of(normalized), Some("s_form"));
+    // Unconstrained: no certificate, so no margin to fit; no p_floor.
+    assert_eq!(
+        field_of(ParamConfig {
+            margin: 0.9,
+            ..free
+        }),
+        None
+    );
+    assert_eq!(
+        field_of(ParamConfig {
+            p_floor: 0.1,
+            ..free
+        }),
+        Some("p_floor")
+    );
+}

@@ -157,56 +157,24 @@ impl ParamConfig {
                 reason: format!("{} must be a number >= 0", self.margin),
             });
         }
-        match self.time {
-            TimeDomain::Continuous if self.construction_rate() >= 1.0 => {
-                return Err(Error::Config {
-                    field: "margin",
-                    reason: format!("c + margin = {} + {} must be below 1", self.c, self.margin),
-                })
-            }
-            TimeDomain::Discrete
-                if self.construction_factor().is_nan() || self.construction_factor() <= 0.0 =>
-            {
-                return Err(Error::Config {
-                    field: "margin",
-                    reason: format!(
-                        "{} must be below rho^2 / (1 + rho^2) = {:.6} at rho = {}",
-                        self.margin,
-                        self.rho * self.rho / (1.0 + self.rho * self.rho),
-                        self.rho
-                    ),
-                })
-            }
-            _ => {}
-        }
         if !(0.0..1.0).contains(&self.p_floor) {
             return Err(Error::Config {
                 field: "p_floor",
                 reason: format!("{} is outside [0, 1)", self.p_floor),
             });
         }
-        if self.p_floor > 0.0 && self.time != TimeDomain::Discrete {
-            return Err(Error::Config {
-                field: "p_floor",
-                reason: "applies to the discrete-time parameterization (time = \"discrete\"); the continuous-time P is bounded by eps and r_max".into(),
-            });
-        }
         Ok(())
     }
 
-    /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound, the margin inside the
-    /// certificate.
+    /// Checks ranges: c in [0, 1), eps > 0, positive floor or bound, then what the
+    /// parameterization `time` names asks of the config
+    /// ([`super::Parameterization::validate`]: the margin inside its certificate, the
+    /// settings it takes).
     pub fn validate(&self) -> Result<()> {
         if !(self.rho > 0.0 && self.rho < 1.0) {
             return Err(Error::Config {
                 field: "rho",
                 reason: format!("{} is outside (0, 1)", self.rho),
-            });
-        }
-        if self.time == TimeDomain::Discrete && !self.is_fused_form() {
-            return Err(Error::Config {
-                field: "s_form",
-                reason: "s_form and p_form choose the continuous-time form; the discrete-time parameterization has its own".into(),
             });
         }
         if !(0.0..1.0).contains(&self.c) {
@@ -242,6 +210,7 @@ impl ParamConfig {
                 })
             }
             _ => Ok(()),
-        }
+        }?;
+        super::for_layer(self).validate()
     }
 }

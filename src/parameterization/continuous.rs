@@ -66,6 +66,10 @@ impl Parameterization for SContracting {
     fn guarantee(&self) -> Guarantee {
         Guarantee::Rate(self.0.c)
     }
+
+    fn validate(&self) -> Result<()> {
+        super::check_rate_margin(&self.0)
+    }
 }
 
 /// The free variables of W for a batch: d [B, n], Z, Y, V [B, n, n].

@@ -138,6 +138,29 @@ impl super::Parameterization for Discrete {
     fn guarantee(&self) -> super::Guarantee {
         super::Guarantee::Factor(self.0.rho)
     }
+
+    fn validate(&self) -> Result<()> {
+        let cfg = &self.0;
+        if !cfg.is_fused_form() {
+            return Err(crate::error::Error::Config {
+                field: "s_form",
+                reason: "s_form and p_form choose the continuous-time form; the discrete-time parameterization has its own".into(),
+            });
+        }
+        let f = cfg.construction_factor();
+        if f.is_nan() || f <= 0.0 {
+            return Err(crate::error::Error::Config {
+                field: "margin",
+                reason: format!(
+                    "{} must be below rho^2 / (1 + rho^2) = {:.6} at rho = {}",
+                    cfg.margin,
+                    cfg.rho * cfg.rho / (1.0 + cfg.rho * cfg.rho),
+                    cfg.rho
+                ),
+            });
+        }
+        Ok(())
+    }
 }
 
 /// The free variables of a discrete-time W for a batch: d [B, n], K and L [B, n, n].

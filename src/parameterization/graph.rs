@@ -88,6 +88,10 @@ impl super::Parameterization for GraphContinuous {
         super::Guarantee::Rate(self.0.c)
     }
 
+    fn validate(&self) -> Result<()> {
+        super::check_rate_margin(&self.0)
+    }
+
     fn label(&self) -> String {
         format!("fr_cts_mone, c = {}, with P <= 4 (1 - c) Q", self.0.c)
     }

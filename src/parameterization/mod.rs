@@ -128,6 +128,13 @@ pub trait Parameterization: std::fmt::Debug + Send + Sync {
     /// What every W satisfies.
     fn guarantee(&self) -> Guarantee;
 
+    /// What this parameterization asks of its config beyond the shared ranges of
+    /// [`ParamConfig::validate`] (which calls it): settings it does not take are refused by
+    /// name, the margin must fit inside its certificate.
+    fn validate(&self) -> Result<()> {
+        Ok(())
+    }
+
     /// The certificate in words, as reports print it.
     fn label(&self) -> String {
         match self.guarantee() {
@@ -186,6 +193,28 @@ pub fn for_graph(cfg: &ParamConfig) -> Result<Box<dyn Parameterization>> {
             reason: "the graph layer is solved by certified forward iteration and needs a certificate: time = \"continuous\" or \"discrete\"".into(),
         }),
     }
+}
+
+/// `p_floor` is a discrete-time setting: refused by the other parameterizations.
+pub(crate) fn refuse_p_floor(cfg: &ParamConfig) -> Result<()> {
+    if cfg.p_floor > 0.0 {
+        return Err(Error::Config {
+            field: "p_floor",
+            reason: "applies to the discrete-time parameterization (time = \"discrete\"); the continuous-time P is bounded by eps and r_max".into(),
+        });
+    }
+    Ok(())
+}
+
+/// The continuous-time margin: the W is built at rate c + margin, which must be below 1.
+pub(crate) fn check_rate_margin(cfg: &ParamConfig) -> Result<()> {
+    if cfg.construction_rate() >= 1.0 {
+        return Err(Error::Config {
+            field: "margin",
+            reason: format!("c + margin = {} + {} must be below 1", cfg.c, cfg.margin),
+        });
+    }
+    refuse_p_floor(cfg)
 }
 
 /// d, which a parameterization with a diagonal needs.

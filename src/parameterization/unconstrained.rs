@@ -44,4 +44,8 @@ impl Parameterization for Unconstrained {
     fn guarantee(&self) -> Guarantee {
         Guarantee::None
     }
+
+    fn validate(&self) -> Result<()> {
+        super::refuse_p_floor(&self.0)
+    }
 }
