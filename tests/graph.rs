@@ -562,10 +562,10 @@ fn the_layer_refuses_an_adjacency_its_certificate_does_not_cover() {
     let edges = random_edges(70, 8, 0.5);
     let gcn = Arc::new(Adjacency::from_edges(8, &edges, Normalization::Gcn).unwrap());
     let f = randn(&mut rng(71), &[8, 3], 1.0);
-    let e = deq.forward(&gcn, &f, None).unwrap_err();
+    let e = deq.forward_from(&gcn, &f, None).unwrap_err();
     assert!(e.to_string().contains("shifted"), "{e}");
     let shifted = Arc::new(Adjacency::from_edges(8, &edges, Normalization::Shifted).unwrap());
-    let out = deq.forward(&shifted, &f, None).unwrap();
+    let out = deq.forward_from(&shifted, &f, None).unwrap();
     assert_eq!(out.stats.converged_fraction(), 1.0);
     // A directed graph has no real spectrum to prove: continuous time refuses it, discrete
     // time (which needs only ||A||_2 <= 1) takes it.
@@ -573,7 +573,7 @@ fn the_layer_refuses_an_adjacency_its_certificate_does_not_cover() {
         Adjacency::from_directed_edges(8, &random_directed_edges(72, 8, 0.3), Normalization::Gcn)
             .unwrap(),
     );
-    let e = deq.forward(&directed, &f, None).unwrap_err();
+    let e = deq.forward_from(&directed, &f, None).unwrap_err();
     assert!(e.to_string().contains("not symmetric"), "{e}");
     let vm = candle_nn::VarMap::new();
     let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
@@ -586,7 +586,7 @@ fn the_layer_refuses_an_adjacency_its_certificate_does_not_cover() {
         vb,
     )
     .unwrap();
-    let out = discrete.forward(&directed, &f, None).unwrap();
+    let out = discrete.forward_from(&directed, &f, None).unwrap();
     assert_eq!(out.stats.converged_fraction(), 1.0);
 }
 

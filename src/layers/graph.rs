@@ -131,7 +131,7 @@ impl GraphDeqConfig {
 /// let deq = GraphContractiveDeq::new(GraphDeqConfig { m: 8, ..Default::default() }, vb)?;
 /// let adj = Arc::new(Adjacency::from_edges(5, &[(0, 1), (1, 2), (3, 4)], Normalization::Gcn)?);
 /// let f = Tensor::randn(0f32, 1.0, (5, 8), &Device::Cpu)?;
-/// let out = deq.forward(&adj, &f, None)?;
+/// let out = deq.forward_from(&adj, &f, None)?;
 /// assert_eq!(out.x.dims(), &[5, 8]);
 /// assert_eq!(out.stats.converged_fraction(), 1.0);
 /// # Ok::<(), contractive_deq::Error>(())
@@ -229,7 +229,7 @@ impl GraphContractiveDeq {
 
     /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node
     /// features), from `x0` (zero by default), on the graph of the parameters and of `f`.
-    pub fn forward(
+    pub fn forward_from(
         &self,
         adjacency: &Arc<Adjacency>,
         f: &Tensor,

@@ -234,7 +234,7 @@ impl GraphClassifier {
         x0: Option<&Tensor>,
     ) -> Result<GraphOutput> {
         let f = self.encode(u, dropout_seed)?;
-        let out = self.deq.forward(adjacency, &f, x0)?;
+        let out = self.deq.forward_from(adjacency, &f, x0)?;
         let state = out.x.detach();
         let h = self.dropout(&out.x, dropout_seed.map(|s| s ^ 0x9e37_79b9_7f4a_7c15))?;
         Ok(GraphOutput {

@@ -205,8 +205,9 @@ impl ImplicitClassifier {
         )?)
     }
 
-    /// Full forward pass with the equilibrium's statistics.
-    pub fn forward_with_stats(&self, images: &Tensor, mode: Mode) -> Result<ClassifierOutput> {
+    /// Full forward pass in `mode` (evaluation, or training with seeded dropout), with the
+    /// equilibrium's statistics.
+    pub fn forward_mode(&self, images: &Tensor, mode: Mode) -> Result<ClassifierOutput> {
         let features = self.features(images, mode)?;
         let out = self.deq.forward_t(&features, mode.is_train())?;
         let logits = self.head.forward(&out.x)?;
@@ -230,7 +231,7 @@ impl ModuleT for ImplicitClassifier {
         } else {
             Mode::Eval
         };
-        Ok(self.forward_with_stats(xs, mode)?.logits)
+        Ok(self.forward_mode(xs, mode)?.logits)
     }
 }
 

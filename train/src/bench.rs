@@ -184,7 +184,7 @@ pub fn bench(
         let t = Instant::now();
         for k in 0..steps {
             let b = &batches[k % batches.len()];
-            let out = model.forward_with_stats(&b.images, Mode::Eval)?;
+            let out = model.forward_mode(&b.images, Mode::Eval)?;
             let _ = out.logits.sum_all()?.to_scalar::<f32>()?;
         }
         eval_rates.push((steps * bs) as f64 / t.elapsed().as_secs_f64());

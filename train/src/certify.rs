@@ -150,7 +150,7 @@ pub fn certify(
             break;
         }
         let images = batch.images.to_dtype(model_dtype)?;
-        let out = model.forward_with_stats(&images, Mode::Eval)?;
+        let out = model.forward_mode(&images, Mode::Eval)?;
         let (syn, _) = model.deq().synaptic(&out.features)?;
         let contraction = if lipschitz {
             Some(contractive_deq::layers::deq::contraction(&syn, &param)?)

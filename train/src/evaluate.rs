@@ -88,7 +88,7 @@ pub fn evaluate(
     let t = std::time::Instant::now();
     for batch in batcher.epoch(0, 0, device) {
         let batch = batch?;
-        let out = model.forward_with_stats(&batch.images, Mode::Eval)?;
+        let out = model.forward_mode(&batch.images, Mode::Eval)?;
         let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?
             .to_dtype(DType::F64)?
             .to_scalar::<f64>()?;

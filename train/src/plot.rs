@@ -168,7 +168,7 @@ pub fn prediction_grid(
     let n = batcher.set().len();
     let picks: Vec<usize> = (0..32.min(n)).map(|k| k * n / 32.min(n).max(1)).collect();
     let batch = batcher.batch_of(&picks, device)?;
-    let logits = model.forward_with_stats(&batch.images, Mode::Eval)?.logits;
+    let logits = model.forward_mode(&batch.images, Mode::Eval)?.logits;
     let pred = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
     let set = batcher.set();
     let (cols, rows, cell) = (8usize, 4usize, 96usize);

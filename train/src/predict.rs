@@ -51,7 +51,7 @@ pub fn predict(
         pixels.extend(v);
     }
     let x = Tensor::from_vec(pixels, (files.len(), c, s, s), device)?;
-    let logits = model.forward_with_stats(&x, Mode::Eval)?.logits;
+    let logits = model.forward_mode(&x, Mode::Eval)?.logits;
     let probs = candle_nn::ops::softmax_last_dim(&logits)?.to_vec2::<f32>()?;
     Ok(files
         .iter()

@@ -229,7 +229,7 @@ pub fn search_checkpoint(
         }
         let batch = batch?;
         let images = batch.images.to_dtype(DType::F64)?;
-        let out = model.forward_with_stats(&images, Mode::Eval)?;
+        let out = model.forward_mode(&images, Mode::Eval)?;
         let (syn, _) = model.deq().synaptic(&out.features)?;
         let take = batch.indices.len().min(limit - col.samples);
         let mut ws = Vec::with_capacity(take);

@@ -41,7 +41,7 @@ pub fn train_step(
     max_unconverged_adjoint: f64,
 ) -> Result<StepOutcome> {
     let t0 = Instant::now();
-    let out = model.forward_with_stats(&batch.images, Mode::Train { dropout_seed })?;
+    let out = model.forward_mode(&batch.images, Mode::Train { dropout_seed })?;
     let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
     let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
     if !loss_v.is_finite() {

@@ -262,7 +262,7 @@ pub fn study(
         let mut secs = 0.0;
         let mut flat = Vec::new();
         for (_, labels, images) in feats.iter().take(grad_batches) {
-            let out = model.forward_with_stats(images, Mode::Eval)?;
+            let out = model.forward_mode(images, Mode::Eval)?;
             let loss = candle_nn::loss::cross_entropy(&out.logits, labels)?;
             let t = Instant::now();
             let g = loss.backward()?;

@@ -45,7 +45,7 @@ fn perturbations_of_trained_models_stay_within_their_bounds() {
             .unwrap()
             .to_dtype(DType::F64)
             .unwrap();
-        let out = model.forward_with_stats(&images, Mode::Eval).unwrap();
+        let out = model.forward_mode(&images, Mode::Eval).unwrap();
         let (syn, bias) = model.deq().synaptic(&out.features).unwrap();
         let cert =
             contractive_deq::layers::deq::contraction(&syn, &model.deq().config().param).unwrap();
