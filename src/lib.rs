@@ -7,8 +7,8 @@
 //! - [`parameterization`]: free variables -> a synaptic matrix W that is S-contracting by
 //!   construction (Theorem "Parameterization of weight matrices").
 //! - [`certificates`]: the eight LMIs of Table I, evaluated in f64.
-//! - [`solver`]: forward iteration, Peaceman-Rachford and Anderson (one file each), with
-//!   per-sample stopping and a fallback.
+//! - [`solver`]: forward iteration, Peaceman-Rachford and Anderson (one file each, with
+//!   its CPU host step), per-sample stopping and a fallback.
 //! - [`solver::certified`]: certified forward iteration, with a proven error bound.
 //! - [`implicit`]: the implicit-gradient op (adjoint solve: direct, iterative or certified).
 //! - [`layers`], [`model`]: candle-nn style layers and the reference image classifier.
@@ -21,6 +21,14 @@
 //! - [`optim`]: optimizers with saveable state, schedules, weight averaging.
 //! - [`Backend`]: the one switch between the CPU kernels (crate-private) and candle's
 //!   tensor ops, which every path obeys.
+//! - [`linalg`]: the batched solve (differentiable, on either backend) and symmetric matrix
+//!   functions that a new parameterization is built from (docs/design.md's recipe).
+//! - [`profile`]: the timing spans the library records, which `cdeq bench` reads to split a
+//!   training step.
+//!
+//! Internals stay private: the CPU kernels and host drivers (`cpu`), the SDP solver behind
+//! the Lipschitz bounds (`sdp`) and the thread settings (`threads`, whose one entry point is
+//! [`configure_threads`]).
 
 // `!(x > 0.0)` is deliberate: it also refuses NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

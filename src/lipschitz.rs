@@ -20,7 +20,7 @@
 //! Lyapunov diagonally stable), the MONE multiplier gives ||x - x'||_Q^2 <= (x - x')^T Q
 //! (W (x - x') + (b - b')), hence delta ||x - x'||^2 <= (x - x')^T Q (b - b') and
 //! L = max_i q_i / delta. The best such bound is a small SDP: maximize delta over
-//! 0 <= q <= 1 ([`crate::sdp`]); the delta of its answer is then proven by the rule of
+//! 0 <= q <= 1 (the crate-private `sdp`); the delta of its answer is then proven by the rule of
 //! [`crate::certificates::definite`] (a lower bound of the smallest eigenvalue that
 //! accounts for rounding), so the solver's tolerance never makes the bound smaller than
 //! proven, and a W - I that is not proven diagonally stable gets no bound.

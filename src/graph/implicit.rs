@@ -61,7 +61,7 @@ impl GraphImplicitGrad {
     /// The adjoint solution U (in the dtype of `g`) and J for the equilibrium `hstar` and
     /// the gradient `g`. The iteration runs in f64 whatever the model's dtype (f32 cannot
     /// resolve the steps the rule needs at gamma = 0.99); its bound is proven for U as
-    /// returned, rounded to the model's dtype ([`crate::solver::verify`]).
+    /// returned, rounded to the model's dtype (`solver::verify`).
     pub fn adjoint(&self, hstar: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, SolveStats)> {
         use candle_core::DType;
         let (w, _, r, activation, backend) = self.problem.parts();

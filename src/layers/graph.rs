@@ -204,7 +204,7 @@ impl GraphContractiveDeq {
     }
 
     /// Checks the reported error bound of the solve for the bias `f` [nodes, m]: H is found
-    /// as [`Self::forward`] finds it from zero, then solved again in f64 from H to
+    /// as [`Self::forward_from`] finds it from zero, then solved again in f64 from H to
     /// `reference_tol` ([`crate::graph::check_bound`]).
     pub fn check_bound(
         &self,

@@ -176,7 +176,7 @@ pub struct DiscreteFreeVariables {
 
 /// Maps free variables to a W certified by fr_disc_mone with factor `cfg.rho`, with its
 /// certificate (`r` with P = r^T r, and q with Q = diag(q^-2)). Candle tensor ops and the
-/// differentiable [`batched_solve`]: any device, differentiable in all outputs.
+/// differentiable [`crate::linalg::batched_solve`]: any device, differentiable in all outputs.
 ///
 /// ```
 /// use candle_core::{DType, Device, Tensor};

@@ -62,7 +62,7 @@ pub struct EvalReport {
     pub over_apriori: Option<usize>,
     /// Certified solver: the largest a-priori iteration bound.
     pub max_apriori_steps: Option<f64>,
-    /// confusion[true][predicted].
+    /// `confusion[true][predicted]`.
     pub confusion: Vec<Vec<usize>>,
     /// Accuracy of each class.
     pub per_class_accuracy: Vec<f64>,

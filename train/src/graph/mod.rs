@@ -27,7 +27,7 @@ pub struct GraphData {
     pub adjacency: Arc<Adjacency>,
     /// Node features [nodes, features], f32.
     pub features: Tensor,
-    /// Labels [nodes], u32.
+    /// Labels, `[nodes]`, u32.
     pub labels: Tensor,
     /// Training, validation and test node indices (u32).
     pub train: Tensor,
