@@ -297,22 +297,29 @@ fn batched_solve_gradient_matches_finite_differences() {
 #[test]
 fn layer_gradients_reach_the_hypernetworks_and_agree_across_modes() {
     // The full layer: hypernetwork parameters get the same gradient from the implicit
-    // (direct and iterative) and unrolled modes.
+    // (direct and iterative) and unrolled modes, and with Broyden as the forward and the
+    // adjoint solver.
     let u = randn(&mut rng(21), &[4, 6], 1.0);
     let wts = randn(&mut rng(22), &[4, 5], 1.0);
     let mut grads: Vec<Vec<f64>> = Vec::new();
-    for gradient in [
-        GradientMode::ImplicitDirect,
-        GradientMode::ImplicitIterative,
-        GradientMode::Unrolled,
+    for (gradient, broyden) in [
+        (GradientMode::ImplicitDirect, false),
+        (GradientMode::ImplicitIterative, false),
+        (GradientMode::Unrolled, false),
+        (GradientMode::ImplicitIterative, true),
     ] {
+        let method = if broyden {
+            SolverKind::Broyden
+        } else {
+            SolverKind::Anderson
+        };
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
         let solver = SolverConfig {
             method: if gradient == GradientMode::Unrolled {
                 SolverKind::ForwardIteration
             } else {
-                SolverKind::Anderson
+                method
             },
             max_iter: if gradient == GradientMode::Unrolled {
                 4000
@@ -337,6 +344,7 @@ fn layer_gradients_reach_the_hypernetworks_and_agree_across_modes() {
             },
             solver,
             adjoint: SolverConfig {
+                method,
                 tol: 1e-13,
                 max_iter: 500,
                 stall_patience: 0,
@@ -385,6 +393,11 @@ fn layer_gradients_reach_the_hypernetworks_and_agree_across_modes() {
         rel_err(&grads[2], &grads[0]) < 1e-6,
         "unrolled vs direct: {}",
         rel_err(&grads[2], &grads[0])
+    );
+    assert!(
+        rel_err(&grads[3], &grads[0]) < 1e-7,
+        "Broyden forward and adjoint vs direct: {}",
+        rel_err(&grads[3], &grads[0])
     );
 }
 

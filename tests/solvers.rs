@@ -51,7 +51,11 @@ fn solvers_agree_with_each_other_and_satisfy_the_fixed_point() {
         assert_eq!(s.converged_fraction(), 1.0, "{s:?}");
         // The fixed-point equation itself, independently of the solver's residual.
         assert!(max_abs_diff(&prob.map(&x_ref).unwrap(), &x_ref) < 1e-9);
-        for method in [SolverKind::ForwardIteration, SolverKind::PeacemanRachford] {
+        for method in [
+            SolverKind::ForwardIteration,
+            SolverKind::PeacemanRachford,
+            SolverKind::Broyden,
+        ] {
             let (x, s) = solve(&prob, &cfg(method, 1e-12), None).unwrap();
             assert_eq!(s.converged_fraction(), 1.0, "{method:?}: {s:?}");
             assert!(
@@ -70,8 +74,68 @@ fn solvers_match_an_unrolled_plain_iteration() {
     for _ in 0..20000 {
         x = ((&x * 0.98).unwrap() + (prob.map(&x).unwrap() * 0.02).unwrap()).unwrap();
     }
-    let (xa, _) = solve(&prob, &cfg(SolverKind::Anderson, 1e-12), None).unwrap();
-    assert!(max_abs_diff(&xa, &x) < 1e-9, "{}", max_abs_diff(&xa, &x));
+    for method in [SolverKind::Anderson, SolverKind::Broyden] {
+        let (xa, s) = solve(&prob, &cfg(method, 1e-12), None).unwrap();
+        assert_eq!(s.converged_fraction(), 1.0, "{method:?}");
+        assert!(
+            max_abs_diff(&xa, &x) < 1e-9,
+            "{method:?}: {}",
+            max_abs_diff(&xa, &x)
+        );
+    }
+}
+
+#[test]
+fn broyden_memory_is_bounded_and_its_iterations_beat_forward_iteration() {
+    // A slowly contracting problem (small c): the rank-one history, capped at m pairs,
+    // still cuts the iterations against the damped iteration it starts from, for m = 1 to
+    // 16; and a tiny budget with m = 1 ends as a reported max_iter, not a failure.
+    let prob = problem(12, 8, 16, 0.3, 0.05, Activation::Relu);
+    let plain = SolverConfig {
+        method: SolverKind::ForwardIteration,
+        damping: 0.3,
+        tol: 1e-8,
+        max_iter: 20000,
+        fallback: Fallback::None,
+        stall_patience: 0,
+        ..Default::default()
+    };
+    let (x_ref, s_ref) = solve(&prob, &plain, None).unwrap();
+    assert_eq!(s_ref.converged_fraction(), 1.0);
+    for m in [1, 2, 4, 16] {
+        let c = SolverConfig {
+            method: SolverKind::Broyden,
+            broyden_m: m,
+            damping: 0.5,
+            ..plain
+        };
+        let (x, s) = solve(&prob, &c, None).unwrap();
+        assert_eq!(s.converged_fraction(), 1.0, "m = {m}: {s:?}");
+        assert!(max_abs_diff(&x, &x_ref) < 1e-6, "m = {m}");
+        assert!(
+            s.mean_steps() < s_ref.mean_steps(),
+            "m = {m}: {} against {}",
+            s.mean_steps(),
+            s_ref.mean_steps()
+        );
+    }
+    let c = SolverConfig {
+        method: SolverKind::Broyden,
+        broyden_m: 1,
+        max_iter: 2,
+        ..plain
+    };
+    let (_, s) = solve(&prob, &c, None).unwrap();
+    assert!(
+        s.status.iter().all(|st| *st == SampleStatus::MaxIter),
+        "{:?}",
+        s.status
+    );
+    let bad = SolverConfig { broyden_m: 0, ..c };
+    assert!(solve(&prob, &bad, None)
+        .unwrap_err()
+        .to_string()
+        .contains("broyden_m"));
 }
 
 #[test]
@@ -270,7 +334,8 @@ fn f32_and_f64_agree() {
 #[test]
 fn the_cpu_fast_path_matches_the_tensor_op_solver() {
     // Per-sample host loops against the batched candle-op solver: the same iterates, steps,
-    // statuses and residuals, for both methods it runs, damping and Anderson mixing, short
+    // statuses and residuals, for the methods it runs (forward iteration, Anderson, Broyden),
+    // damping and Anderson mixing, short
     // budgets (some samples stop at the cap while others converge), stalls, warm starts,
     // every activation, f64 and f32.
     let acts = [
@@ -305,6 +370,15 @@ fn the_cpu_fast_path_matches_the_tensor_op_solver() {
             fallback: Fallback::None,
             ..Default::default()
         },
+        SolverConfig {
+            method: SolverKind::Broyden,
+            broyden_m: 3,
+            damping: 0.8,
+            tol: 1e-9,
+            max_iter: 25,
+            fallback: Fallback::None,
+            ..Default::default()
+        },
         // The default fallback (Peaceman-Rachford, on the tensor path) for what is left.
         SolverConfig {
             method: SolverKind::ForwardIteration,
@@ -314,7 +388,7 @@ fn the_cpu_fast_path_matches_the_tensor_op_solver() {
     ];
     for (ai, act) in acts.iter().enumerate() {
         for (ci, c) in configs.iter().enumerate() {
-            if ci == 3 && matches!(act, Activation::Tanh | Activation::Sigmoid) {
+            if ci == 4 && matches!(act, Activation::Tanh | Activation::Sigmoid) {
                 continue; // no closed-form prox for the fallback
             }
             for dtype in [DType::F64, DType::F32] {
@@ -337,11 +411,21 @@ fn the_cpu_fast_path_matches_the_tensor_op_solver() {
                     // rounding makes unconverged iterates incomparable, and converged ones may
                     // stop at different points within the tolerance: the same equilibrium is
                     // what is checked there, on the samples both converged.
-                    if dtype == DType::F64 {
+                    // Broyden's rank-one updates amplify rounding the same way on the samples it
+                    // does not converge on (this problem is not a contraction of the damped
+                    // map): there the iterates are compared through their steps, statuses and
+                    // residuals below, the converged ones as values.
+                    let chaotic = c.method == SolverKind::Broyden;
+                    if dtype == DType::F64 && !chaotic {
                         let d = max_abs_diff(&xf, &xo);
                         assert!(d < 1e-6, "x: {what}: {d}");
                     } else {
+                        let (xf, xo) = (
+                            xf.to_dtype(DType::F32).unwrap(),
+                            xo.to_dtype(DType::F32).unwrap(),
+                        );
                         let (a, e) = (xf.to_vec2::<f32>().unwrap(), xo.to_vec2::<f32>().unwrap());
+                        let tol = if dtype == DType::F64 { 1e-6 } else { 1e-2 };
                         for i in 0..a.len() {
                             let both = sf.status[i] == SampleStatus::Converged
                                 && so.status[i] == SampleStatus::Converged;
@@ -350,7 +434,7 @@ fn the_cpu_fast_path_matches_the_tensor_op_solver() {
                                 .zip(&e[i])
                                 .map(|(p, q)| (p - q).abs())
                                 .fold(0f32, f32::max);
-                            assert!(!both || d < 1e-2, "x of sample {i}: {what}: {d}");
+                            assert!(!both || d < tol, "x of sample {i}: {what}: {d}");
                         }
                     }
                     if dtype == DType::F64 {
@@ -358,7 +442,11 @@ fn the_cpu_fast_path_matches_the_tensor_op_solver() {
                         assert_eq!(sf.status, so.status, "status: {what}");
                         assert_eq!(sf.fell_back, so.fell_back, "fallback: {what}");
                         for (a, e) in sf.residual.iter().zip(&so.residual) {
-                            assert!((a - e).abs() <= 1e-6, "residual: {what}: {a} vs {e}");
+                            // Relative above 1: a diverging Broyden sample ends at 4e8.
+                            assert!(
+                                (a - e).abs() <= 1e-6 * e.abs().max(1.0),
+                                "residual: {what}: {a} vs {e}"
+                            );
                         }
                     }
                 }

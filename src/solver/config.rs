@@ -15,6 +15,8 @@ pub enum SolverKind {
     /// Anderson acceleration of the damped forward map.
     #[default]
     Anderson,
+    /// Broyden's method with limited memory (`broyden_m` rank-one pairs, the oldest dropped).
+    Broyden,
     /// Forward iteration with the step, the factor and the stopping rule of the problem's
     /// contraction certificate ([`super::certified`]): the reported error is a proven bound.
     Certified,
@@ -40,6 +42,9 @@ pub struct SolverConfig {
     pub anderson_lam: f64,
     /// Anderson mixing beta in (0, 1].
     pub anderson_beta: f64,
+    /// Broyden's memory: the rank-one pairs kept (>= 1); its memory is 2 m n a sample
+    /// whatever the iteration count.
+    pub broyden_m: usize,
     /// A sample whose best residual has not improved by 0.1% in this many iterations is
     /// stopped as stalled (0 disables the check).
     pub stall_patience: usize,
@@ -105,6 +110,7 @@ impl Default for SolverConfig {
             anderson_m: 6,
             anderson_lam: 1e-6,
             anderson_beta: 1.0,
+            broyden_m: 8,
             stall_patience: 30,
             fallback: Fallback::PeacemanRachford,
             certificate: CertificateSource::Parameterization,
@@ -136,6 +142,9 @@ impl SolverConfig {
                 "anderson_lam",
                 format!("{} must be >= 0", self.anderson_lam),
             );
+        }
+        if self.broyden_m == 0 {
+            return bad("broyden_m", "must be at least 1".into());
         }
         if !(self.anderson_beta > 0.0 && self.anderson_beta <= 1.0) {
             return bad(

@@ -1,8 +1,9 @@
 //! Equilibrium solvers for x = Psi(W x + b), batched, with per-sample stopping.
 //!
-//! Four methods behind one interface ([`solve`]), one file each: damped forward iteration
+//! Five methods behind one interface ([`solve`]), one file each: damped forward iteration
 //! (`forward.rs`), Peaceman-Rachford splitting (`peaceman_rachford.rs`, the reference's
-//! method), Anderson acceleration (`anderson.rs`) and certified forward iteration
+//! method), Anderson acceleration (`anderson.rs`), limited-memory Broyden (`broyden.rs`,
+//! bounded memory) and certified forward iteration
 //! ([`certified`]); their configuration is [`config`], the rules they share `rules.rs`. All
 //! stop each sample on its own relative residual ||f(x) - x|| / max(||f(x)||, 1e-6),
 //! f(x) = Psi(W x + b): converged samples leave the batch and stop costing work. Every sample
@@ -24,6 +25,7 @@ use crate::backend::Backend;
 use crate::error::{check_float, check_shape, Error, Result};
 
 mod anderson;
+mod broyden;
 pub mod certified;
 pub mod config;
 mod forward;
@@ -34,6 +36,7 @@ pub(crate) mod stats;
 pub(crate) mod verify;
 
 use anderson::Anderson;
+use broyden::Broyden;
 pub use certified::Contraction;
 pub use config::{CertificateSource, Fallback, SolverConfig, SolverKind};
 use forward::ForwardIteration;
@@ -367,6 +370,13 @@ fn tensor_method(
             xs: VecDeque::new(),
             gs: VecDeque::new(),
         }),
+        SolverKind::Broyden => Box::new(Broyden {
+            m: cfg.broyden_m,
+            a: cfg.damping,
+            us: VecDeque::new(),
+            vs: VecDeque::new(),
+            prev: None,
+        }),
         SolverKind::PeacemanRachford => {
             let pr = PeacemanRachford::new(prob, x, cfg.alpha)?;
             *x = match prob.activation.scaled_prox(x, cfg.alpha) {
@@ -390,6 +400,7 @@ fn tensor_method(
 pub(crate) enum HostStep<T> {
     Forward(forward::HostForward),
     Anderson(Box<anderson::HostAnderson<T>>),
+    Broyden(Box<broyden::HostBroyden<T>>),
 }
 
 impl<T: crate::cpu::Elem> HostStep<T> {
@@ -402,6 +413,9 @@ impl<T: crate::cpu::Elem> HostStep<T> {
             SolverKind::Anderson => Some(HostStep::Anderson(Box::new(
                 anderson::HostAnderson::new(cfg, n),
             ))),
+            SolverKind::Broyden => Some(HostStep::Broyden(Box::new(broyden::HostBroyden::new(
+                cfg, n,
+            )))),
             SolverKind::PeacemanRachford | SolverKind::Certified => None,
         }
     }
@@ -411,6 +425,7 @@ impl<T: crate::cpu::Elem> HostStep<T> {
         match self {
             HostStep::Forward(_) => {}
             HostStep::Anderson(a) => a.reset(),
+            HostStep::Broyden(b) => b.reset(),
         }
     }
 
@@ -420,6 +435,7 @@ impl<T: crate::cpu::Elem> HostStep<T> {
         match self {
             HostStep::Forward(f) => f.step(x, fx),
             HostStep::Anderson(a) => a.step(x, fx),
+            HostStep::Broyden(b) => b.step(x, fx),
         }
     }
 }

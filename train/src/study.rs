@@ -121,6 +121,20 @@ fn variants(base: &SolverConfig, max_iter: usize, searched: bool) -> Vec<(String
             },
         ));
     }
+    for m in [4usize, 8] {
+        v.push((
+            format!("broyden (m {m})"),
+            SolverConfig {
+                method: SolverKind::Broyden,
+                broyden_m: m,
+                damping: 1.0,
+                max_iter,
+                // Each solver on its own: no second try by another method.
+                fallback: Fallback::None,
+                ..*base
+            },
+        ));
+    }
     v
 }
 
@@ -240,17 +254,29 @@ pub fn study(
     };
     let mut grads: Vec<(String, f64, Vec<f64>)> = Vec::new();
     let mut skipped = Vec::new();
-    for (name, mode) in [
-        ("implicit_direct", GradientMode::ImplicitDirect),
-        ("implicit_iterative", GradientMode::ImplicitIterative),
-        ("implicit_certified", GradientMode::ImplicitCertified),
+    let broyden_adjoint = SolverConfig {
+        method: SolverKind::Broyden,
+        fallback: Fallback::None,
+        ..adjoint
+    };
+    for (name, mode, broyden) in [
+        ("implicit_direct", GradientMode::ImplicitDirect, false),
+        ("implicit_iterative", GradientMode::ImplicitIterative, false),
+        (
+            "implicit_iterative (broyden adjoint)",
+            GradientMode::ImplicitIterative,
+            true,
+        ),
+        ("implicit_certified", GradientMode::ImplicitCertified, false),
     ] {
-        let adj =
-            if mode == GradientMode::ImplicitIterative && adjoint.method == SolverKind::Certified {
-                generic_adjoint
-            } else {
-                adjoint
-            };
+        let adj = if broyden {
+            broyden_adjoint
+        } else if mode == GradientMode::ImplicitIterative && adjoint.method == SolverKind::Certified
+        {
+            generic_adjoint
+        } else {
+            adjoint
+        };
         match model.deq_mut().set_solvers(tight, Some(tight), mode, adj) {
             // The continuous-time certificate does not cover the certified adjoint.
             Err(e) if mode == GradientMode::ImplicitCertified => {

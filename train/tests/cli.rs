@@ -257,7 +257,7 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let rows = v["forward"].as_array().unwrap();
-    assert_eq!(rows.len(), 10);
+    assert_eq!(rows.len(), 12);
     // The searched certificate: every sample within its certified tolerance and its a-priori
     // bound.
     let searched = rows
@@ -295,9 +295,27 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
         accs.len() >= 2 && accs.iter().all(|a| (a - accs[0]).abs() < 0.01),
         "{rows:?}"
     );
+    // Broyden's rows: limited memory, each on its own, on the same equilibria.
+    let broyden: Vec<_> = rows
+        .iter()
+        .filter(|r| r["solver"].as_str().unwrap().starts_with("broyden"))
+        .collect();
+    assert_eq!(broyden.len(), 2, "{rows:?}");
+    assert!(
+        broyden
+            .iter()
+            .all(|r| r["converged"].as_f64().unwrap() >= 0.99),
+        "{broyden:?}"
+    );
     let bw = v["backward"].as_array().unwrap();
-    // A continuous-time model: the certified adjoint is refused, and the study says why.
-    assert_eq!(bw.len(), 2, "{bw:?}");
+    // A continuous-time model: the certified adjoint is refused, and the study says why;
+    // the iterative mode runs with Anderson and with Broyden on the adjoint problem.
+    assert_eq!(bw.len(), 3, "{bw:?}");
+    assert!(
+        bw[2]["mode"].as_str().unwrap().contains("broyden")
+            && bw[2]["relative_difference"].as_f64().unwrap() < 1e-3,
+        "{bw:?}"
+    );
     assert!(
         v["skipped"][0]
             .as_str()
