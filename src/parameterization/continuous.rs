@@ -6,6 +6,8 @@
 //! W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2,
 //! S = (I + M)^-1 (I - M),  M = Z^T Z + eps I + Y - Y^T   (Cayley: ||S||_2 < 1),
 //! R = V^T V + eps I (optionally bounded, see [`ParamConfig::r_max`]), q = map(d) > 0.
+//!
+//! The paper's own S and R (`s_form = "normalized"`, `p_form = "gram"`) are in `paper.rs`.
 
 use candle_core::{DType, Tensor};
 
@@ -262,22 +264,13 @@ fn compose(free: &FreeVariables, cfg: &ParamConfig, backend: Backend) -> Result<
             let m = ((zt.matmul(&free.z)? + &eps_eye)? + (&free.y - free.y.transpose(1, 2)?)?)?;
             batched_solve_on(&(&eye + &m)?, &(&eye - &m)?, backend)?
         }
-        SForm::Normalized => {
-            // ||X (I + X^T X)^{-1/2}||_2 = max s / sqrt(1 + s^2) < 1 over X's singular values.
-            let xtx = free.z.transpose(1, 2)?.matmul(&free.z)?;
-            free.z.matmul(&crate::linalg::sym_fn(
-                &(&eye + xtx)?,
-                crate::linalg::MatrixFunction::InvSqrt,
-            )?)?
-        }
+        SForm::Normalized => super::paper::normalized_s(&free.z, &eye)?,
     };
 
-    let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
     let r = match cfg.p_form {
-        PForm::Gram => {
-            crate::linalg::sym_fn(&(vtv + &eps_eye)?, crate::linalg::MatrixFunction::Sqrt)?
-        }
+        PForm::Gram => super::paper::gram_r(&free.v, &eps_eye)?,
         PForm::Square => {
+            let vtv = free.v.transpose(1, 2)?.matmul(&free.v)?;
             let vtv = if cfg.r_max.is_finite() {
                 // ||V^T V||_2 <= ||V||_F^2 = f, so the scaled term has norm below r_max f / (r_max + f) < r_max.
                 let rmax = cfg.r_max;

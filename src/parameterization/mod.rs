@@ -4,7 +4,9 @@
 //! [`Parameterization`], in its own file:
 //!
 //! - [`continuous`]: the S-contracting parameterization, continuous-time MONE certificate
-//!   (Table I, eq. fr_cts_mone) at rate c: W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2;
+//!   (Table I, eq. fr_cts_mone) at rate c: W = 2 sqrt(1 - c) diag(q) S R - diag(q^2) R^2,
+//!   with the Cayley S and square R, or the paper's exact S and R (`paper.rs`: remark
+//!   "Unconstrained Optimization Formulation"; `s_form = "normalized"`, `p_form = "gram"`);
 //! - [`discrete`]: the discrete-time MONE certificate (eq. fr_disc_mone) at factor rho, under
 //!   which plain forward iteration contracts;
 //! - [`graph`]: the continuous-time graph form of Theorem "Contraction of Graph FRNN";
@@ -17,6 +19,7 @@ pub mod config;
 pub mod continuous;
 pub mod discrete;
 pub mod graph;
+mod paper;
 pub mod unconstrained;
 
 pub use config::{DiagonalMap, PForm, ParamConfig, SForm, TimeDomain};
