@@ -121,13 +121,15 @@ fn variants(base: &SolverConfig, max_iter: usize, searched: bool) -> Vec<(String
             },
         ));
     }
-    for m in [4usize, 8] {
+    // Broyden starts from the damped step (H0 = -a I): where undamped iteration diverges (a
+    // continuous-time model), a small a is its safe start.
+    for a in [1.0, 0.2] {
         v.push((
-            format!("broyden (m {m})"),
+            format!("broyden (m 8, damping {a})"),
             SolverConfig {
                 method: SolverKind::Broyden,
-                broyden_m: m,
-                damping: 1.0,
+                broyden_m: 8,
+                damping: a,
                 max_iter,
                 // Each solver on its own: no second try by another method.
                 fallback: Fallback::None,
