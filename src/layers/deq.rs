@@ -141,7 +141,6 @@ impl DeqConfig {
         let Guarantee::Factor(rho) = for_layer(&self.param).guarantee() else {
             return Ok(());
         };
-        let floor = crate::solver::tolerance_floor(dtype, rho);
         let certified = |s: &SolverConfig| {
             s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
         };
@@ -156,28 +155,9 @@ impl DeqConfig {
             solves.push(("adjoint.tol", self.adjoint.tol));
         }
         for (field, tol) in solves {
-            if tol < floor {
-                return Err(below_floor(field, tol, dtype, rho, floor));
-            }
+            crate::solver::rules::check_tolerance(field, tol, dtype, rho)?;
         }
         Ok(())
-    }
-}
-
-/// The error of a certified tolerance below [`crate::solver::tolerance_floor`].
-pub(crate) fn below_floor(
-    field: &'static str,
-    tol: f64,
-    dtype: DType,
-    rho: f64,
-    floor: f64,
-) -> Error {
-    Error::Config {
-        field,
-        reason: format!(
-            "{tol:e} is below what {} iterates can be proven to meet at factor rho = {rho}: their rounding alone makes the proven bound about u / (1 - rho) = {floor:.2e}; use a tolerance of at least that, or a model in f64",
-            dtype.as_str()
-        ),
     }
 }
 

@@ -92,16 +92,11 @@ impl GraphDeqConfig {
         let Guarantee::Factor(rho) = for_graph(&self.param)?.guarantee() else {
             return Ok(());
         };
-        let floor = crate::solver::tolerance_floor(dtype, rho);
         for (field, tol) in [
             ("solver.tol", self.solver.tol),
             ("adjoint.tol", self.adjoint.tol),
         ] {
-            if tol < floor {
-                return Err(crate::layers::deq::below_floor(
-                    field, tol, dtype, rho, floor,
-                ));
-            }
+            crate::solver::rules::check_tolerance(field, tol, dtype, rho)?;
         }
         Ok(())
     }

@@ -5,6 +5,7 @@ use candle_core::{DType, Tensor};
 
 use super::config::SolverConfig;
 use super::stats::SampleStatus;
+use crate::error::{Error, Result};
 
 /// Per-sample absolute residual ||fx - x|| and relative residual ||fx - x|| / max(||fx||, 1e-6),
 /// on the host.
@@ -173,6 +174,22 @@ pub fn tolerance_floor(dtype: DType, gamma: f64) -> f64 {
         Some(u) if gamma < 1.0 => u / (1.0 - gamma),
         _ => f64::INFINITY,
     }
+}
+
+/// Refuses a certified tolerance `tol` (the config field `field`) below
+/// [`tolerance_floor`]`(dtype, rho)`, naming the floor and the way out.
+pub(crate) fn check_tolerance(field: &'static str, tol: f64, dtype: DType, rho: f64) -> Result<()> {
+    let floor = tolerance_floor(dtype, rho);
+    if tol < floor {
+        return Err(Error::Config {
+            field,
+            reason: format!(
+                "{tol:e} is below what {} iterates can be proven to meet at factor rho = {rho}: their rounding alone makes the proven bound about u / (1 - rho) = {floor:.2e}; use a tolerance of at least that, or a model in f64",
+                dtype.as_str()
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// The a-priori bound N of `solver::certified`'s module docs, from gamma, Delta_1 and a lower bound of ||x*||.
