@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 
 use candle_core::{DType, Device, Tensor};
 
-use super::rules::anderson_weights;
+use super::rules::{anderson_weights, ring_push};
 use super::{Equilibrium, Method, SolverConfig};
 use crate::cpu::{lane_dot, Elem};
 use crate::error::Result;
@@ -133,14 +133,7 @@ impl<T: Elem> HostAnderson<T> {
                 self.g[i] = x[i] * ca + fx[i] * cb;
             }
         }
-        let slot = if self.len == m {
-            let s = self.head;
-            self.head = (self.head + 1) % m;
-            s
-        } else {
-            self.len += 1;
-            (self.head + self.len - 1) % m
-        };
+        let slot = ring_push(&mut self.head, &mut self.len, m);
         self.xs[slot * n..(slot + 1) * n].copy_from_slice(x);
         self.gs[slot * n..(slot + 1) * n].copy_from_slice(&self.g);
         let k = self.len;

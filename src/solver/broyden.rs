@@ -22,8 +22,7 @@
 //! contracting layer, where a quasi-Newton step need not).
 //!
 //! Broyden reports a residual, not a proven bound: for a certified equilibrium use
-//! `method = "certified"`; under a contraction certificate, any iterate's distance to the
-//! equilibrium is still bounded by its residual (`solver::verify`).
+//! `method = "certified"`.
 
 // The host step indexes the ring and x at once.
 #![allow(clippy::needless_range_loop)]
@@ -32,6 +31,7 @@ use std::collections::VecDeque;
 
 use candle_core::{DType, Tensor, D};
 
+use super::rules::ring_push;
 use super::{Equilibrium, Method, SolverConfig};
 use crate::cpu::{lane_dot, Elem};
 use crate::error::Result;
@@ -255,14 +255,7 @@ impl<T: Elem> HostBroyden<T> {
             };
             let mut v = std::mem::take(&mut self.v);
             self.apply(&self.s, &mut v, true);
-            let slot = if self.len == self.m {
-                let s = self.head;
-                self.head = (self.head + 1) % self.m;
-                s
-            } else {
-                self.len += 1;
-                (self.head + self.len - 1) % self.m
-            };
+            let slot = ring_push(&mut self.head, &mut self.len, self.m);
             let o = slot * n;
             for j in 0..n {
                 self.us[o + j] = (self.s[j] - hy[j]) * inv;

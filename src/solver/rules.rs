@@ -176,6 +176,20 @@ pub fn tolerance_floor(dtype: DType, gamma: f64) -> f64 {
     }
 }
 
+/// The slot of a history ring of `m` rows (`len` filled, the oldest at `head`) that the next
+/// row goes to: the next free one, or the oldest, which is dropped (Anderson's and
+/// Broyden's host steps).
+pub(crate) fn ring_push(head: &mut usize, len: &mut usize, m: usize) -> usize {
+    if *len == m {
+        let s = *head;
+        *head = (*head + 1) % m;
+        s
+    } else {
+        *len += 1;
+        (*head + *len - 1) % m
+    }
+}
+
 /// Refuses a certified tolerance `tol` (the config field `field`) below
 /// [`tolerance_floor`]`(dtype, rho)`, naming the floor and the way out.
 pub(crate) fn check_tolerance(field: &'static str, tol: f64, dtype: DType, rho: f64) -> Result<()> {

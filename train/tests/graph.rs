@@ -6,7 +6,7 @@ mod common;
 
 use std::io::Write as _;
 
-use common::{cdeq, root, s, stderr};
+use common::{cdeq, metrics, root, s, stderr};
 
 fn quick() -> std::path::PathBuf {
     root().join("train/configs/chains-quick.toml")
@@ -212,21 +212,8 @@ fn a_graph_run_in_the_one_loop_resumes_exactly_and_its_folder_is_guarded() {
         weights(&full) == weights(&parts),
         "weights differ after two resumes"
     );
-    let records = |d: &std::path::Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(d.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-                for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
-                    v.as_object_mut().unwrap().remove(k);
-                }
-                v
-            })
-            .collect()
-    };
-    assert_eq!(records(&full).len(), 6);
-    assert_eq!(records(&full), records(&parts));
+    assert_eq!(metrics(&full).len(), 6);
+    assert_eq!(metrics(&full), metrics(&parts));
 
     // A fresh graph run is refused where any of a run's files is (the image runs' list),
     // and --force removes them.
