@@ -14,6 +14,7 @@ use crate::activation::Activation;
 use crate::backend::Backend;
 use crate::error::Result;
 use crate::linalg::{batched_eye, batched_solve_on};
+use crate::phantom::PhantomConfig;
 use crate::solver::{solve, Contraction, Equilibrium, SampleStatus, SolveStats, SolverConfig};
 
 /// How gradients reach W and b: implicit differentiation (the adjoint system solved one of
@@ -36,6 +37,32 @@ pub enum GradientMode {
     /// Autograd through `solver.max_iter` damped forward iterations (a reference for checks;
     /// the layers run it, [`ImplicitGrad`] refuses it).
     Unrolled,
+    /// The Jacobian-free gradient: the adjoint replaced by g ([`crate::phantom`]); its error
+    /// is bounded by the certificate and proven per sample.
+    JacobianFree,
+    /// The phantom gradient: k damped adjoint steps from 0 (`phantom.steps`,
+    /// `phantom.damping`; [`crate::phantom`]), with the same bounds.
+    Phantom,
+}
+
+impl GradientMode {
+    /// The mode's name in a config (`gradient = "..."`).
+    pub fn name(self) -> &'static str {
+        match self {
+            GradientMode::ImplicitDirect => "implicit_direct",
+            GradientMode::ImplicitIterative => "implicit_iterative",
+            GradientMode::ImplicitCertified => "implicit_certified",
+            GradientMode::Unrolled => "unrolled",
+            GradientMode::JacobianFree => "jacobian_free",
+            GradientMode::Phantom => "phantom",
+        }
+    }
+
+    /// Whether the mode approximates the adjoint by a fixed number of steps (Jacobian-free,
+    /// phantom) rather than solving it.
+    pub fn is_approximate(self) -> bool {
+        matches!(self, GradientMode::JacobianFree | GradientMode::Phantom)
+    }
 }
 
 /// Where an implicit-gradient op's backward pass leaves the statistics of its adjoint solve:
@@ -43,17 +70,40 @@ pub enum GradientMode {
 /// `backward()`. Empty before the backward pass and for the direct solve (which has no
 /// iteration to report).
 #[derive(Debug, Clone, Default)]
-pub struct AdjointReport(Arc<Mutex<Option<SolveStats>>>);
+pub struct AdjointReport(Arc<Mutex<Option<Reported>>>);
+
+/// What one backward pass leaves: the adjoint's statistics and, for the Jacobian-free and
+/// phantom gradients, the largest a-priori bound.
+type Reported = (SolveStats, Option<f64>);
 
 impl AdjointReport {
-    /// The statistics of the last adjoint solve of the op this handle belongs to.
+    /// The statistics of the last adjoint solve of the op this handle belongs to. For the
+    /// Jacobian-free and phantom gradients: k steps per sample and the proven bound on each
+    /// sample's relative adjoint error ([`crate::phantom`]).
     pub fn stats(&self) -> Option<SolveStats> {
-        self.0.lock().ok().and_then(|g| g.clone())
+        self.0
+            .lock()
+            .ok()
+            .and_then(|g| g.as_ref().map(|r| r.0.clone()))
+    }
+
+    /// The largest a-priori bound theta^k on the relative adjoint error of the last
+    /// Jacobian-free or phantom backward pass ([`crate::phantom::apriori_bound`]; infinite
+    /// where the certificate proves none); None for the other modes.
+    pub fn apriori_bound(&self) -> Option<f64> {
+        self.0
+            .lock()
+            .ok()
+            .and_then(|g| g.as_ref().and_then(|r| r.1))
     }
 
     pub(crate) fn set(&self, stats: SolveStats) {
+        self.set_with_apriori(stats, None);
+    }
+
+    pub(crate) fn set_with_apriori(&self, stats: SolveStats, apriori: Option<f64>) {
         if let Ok(mut t) = self.0.lock() {
-            *t = Some(stats);
+            *t = Some((stats, apriori));
         }
     }
 }
@@ -65,6 +115,7 @@ pub struct ImplicitGrad {
     mode: GradientMode,
     adjoint: SolverConfig,
     contraction: Option<Contraction>,
+    phantom: PhantomConfig,
     backend: Backend,
     report: AdjointReport,
 }
@@ -84,6 +135,7 @@ impl ImplicitGrad {
             mode,
             adjoint,
             contraction: None,
+            phantom: PhantomConfig::default(),
             backend: Backend::Auto,
             report: AdjointReport::default(),
         })
@@ -95,7 +147,16 @@ impl ImplicitGrad {
         self
     }
 
-    /// The contraction certificate of the forward problem, for [`GradientMode::ImplicitCertified`].
+    /// The steps and damping of [`GradientMode::Phantom`] (checked by `validate`).
+    pub fn with_phantom(mut self, cfg: PhantomConfig) -> Result<Self> {
+        cfg.validate()?;
+        self.phantom = cfg;
+        Ok(self)
+    }
+
+    /// The contraction certificate of the forward problem, for [`GradientMode::ImplicitCertified`]
+    /// (needed) and the Jacobian-free and phantom gradients (their bounds; without it they
+    /// report none).
     pub fn with_contraction(mut self, c: Contraction) -> Self {
         self.contraction = Some(c);
         self
@@ -140,6 +201,17 @@ impl ImplicitGrad {
                 })?;
                 let (u, stats) = certified_adjoint(w, &j, g, cert, &self.adjoint)?;
                 self.report.set(stats);
+                u
+            }
+            GradientMode::JacobianFree | GradientMode::Phantom => {
+                let cfg = if self.mode == GradientMode::JacobianFree {
+                    PhantomConfig::JACOBIAN_FREE
+                } else {
+                    self.phantom
+                };
+                let (u, stats, apriori) =
+                    phantom_adjoint(w, &j, g, self.contraction.as_ref(), &cfg)?;
+                self.report.set_with_apriori(stats, apriori);
                 u
             }
             // Refused by `new`: the iterative rule is its stand-in here.
@@ -271,4 +343,64 @@ fn certified_adjoint(
         });
     }
     Ok((u.to_device(w.device())?, stats))
+}
+
+/// The Jacobian-free or phantom adjoint ([`crate::phantom`]) in f64 on the host, rounded to
+/// the model's dtype, with k steps per sample, the proven bound of each sample at the u
+/// returned and the largest a-priori bound (both only with a certificate; NaN and None
+/// without).
+fn phantom_adjoint(
+    w: &Tensor,
+    j: &Tensor,
+    g: &Tensor,
+    cert: Option<&Contraction>,
+    cfg: &PhantomConfig,
+) -> Result<(Tensor, SolveStats, Option<f64>)> {
+    let (bs, n) = j.dims2()?;
+    let host = |t: &Tensor| -> Result<Vec<f64>> {
+        Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+    };
+    let (wc, jc, gc) = (host(w)?, host(j)?, host(g)?);
+    let u = crate::phantom::adjoint_samples(&wc, &jc, &gc, (bs, n), cfg);
+    let u = Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
+    let u_as_used = host(&u)?;
+    let mut stats = SolveStats::start(bs, false);
+    stats.steps = vec![cfg.steps; bs];
+    // Nothing is solved, so there is no residual to report.
+    stats.residual = vec![f64::NAN; bs];
+    for s in 0..bs {
+        let finite = u_as_used[s * n..(s + 1) * n].iter().all(|v| v.is_finite());
+        stats.status[s] = if finite {
+            SampleStatus::Converged
+        } else {
+            SampleStatus::Diverged
+        };
+    }
+    if stats.status.contains(&SampleStatus::Diverged) {
+        return Err(crate::Error::NonFinite {
+            what: "phantom adjoint",
+        });
+    }
+    let mut apriori = None;
+    if let Some(cert) = cert {
+        let rc = host(&cert.metric)?;
+        // No tolerance: every finite sample keeps `Converged`, its bound is what it reports.
+        crate::solver::verify::prove_adjoint_bounds(
+            &wc,
+            &jc,
+            &gc,
+            &rc,
+            &u_as_used,
+            (bs, n),
+            cert,
+            f64::INFINITY,
+            &mut stats,
+        );
+        apriori = Some(
+            (0..bs)
+                .map(|s| crate::phantom::apriori_bound(cert.step[s], cert.factor[s], cfg))
+                .fold(0.0, f64::max),
+        );
+    }
+    Ok((u.to_device(w.device())?, stats, apriori))
 }

@@ -11,6 +11,7 @@
 //!   its CPU host step), per-sample stopping and a fallback.
 //! - [`solver::certified`]: certified forward iteration, with a proven error bound.
 //! - [`implicit`]: the implicit-gradient op (adjoint solve: direct, iterative or certified).
+//! - [`phantom`]: the Jacobian-free and phantom gradients, with bounds from the certificate.
 //! - [`layers`], [`model`]: candle-nn style layers and the reference image classifier.
 //! - [`graph`]: the contracting graph layer's pieces (sparse adjacency, certified graph
 //!   iteration, implicit gradient).
@@ -46,6 +47,7 @@ pub mod lipschitz;
 pub mod model;
 pub mod optim;
 pub mod parameterization;
+pub mod phantom;
 pub mod profile;
 mod sdp;
 pub mod search;

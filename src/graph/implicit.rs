@@ -23,6 +23,7 @@ use crate::error::Result;
 use crate::graph::solve::{iterate, GraphEquilibrium, GraphSolverConfig};
 use crate::implicit::AdjointReport;
 use crate::linalg::{batched_eye, batched_solve_on};
+use crate::phantom::PhantomConfig;
 use crate::solver::{SampleStatus, SolveStats};
 
 /// The implicit-gradient op of a graph equilibrium: its forward returns H* unchanged, its
@@ -31,6 +32,9 @@ use crate::solver::{SampleStatus, SolveStats};
 pub struct GraphImplicitGrad {
     problem: GraphEquilibrium,
     adjoint: GraphSolverConfig,
+    /// The phantom gradient's steps and damping in place of the certified solve (the
+    /// Jacobian-free gradient is one undamped step; [`crate::phantom`]).
+    phantom: Option<PhantomConfig>,
     report: AdjointReport,
 }
 
@@ -41,8 +45,18 @@ impl GraphImplicitGrad {
         GraphImplicitGrad {
             problem,
             adjoint,
+            phantom: None,
             report: AdjointReport::default(),
         }
+    }
+
+    /// Replaces the certified adjoint solve by `cfg`'s damped steps from 0 (the phantom
+    /// gradient; [`PhantomConfig::JACOBIAN_FREE`] for the Jacobian-free one), whose bound is
+    /// proven for the U returned as the certified one's is.
+    pub fn with_phantom(mut self, cfg: PhantomConfig) -> Result<Self> {
+        cfg.validate()?;
+        self.phantom = Some(cfg);
+        Ok(self)
     }
 
     /// H* on the graph of `w` [m, m] and `bias` [nodes, m]: gradients reaching it flow to
@@ -62,7 +76,13 @@ impl GraphImplicitGrad {
     /// the gradient `g`. The iteration runs in f64 whatever the model's dtype (f32 cannot
     /// resolve the steps the rule needs at gamma = 0.99); its bound is proven for U as
     /// returned, rounded to the model's dtype (`solver::verify`).
-    pub fn adjoint(&self, hstar: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, SolveStats)> {
+    /// With [`Self::with_phantom`], the phantom adjoint and also its a-priori bound
+    /// ([`crate::phantom::apriori_bound`]; None for the certified solve).
+    pub fn adjoint(
+        &self,
+        hstar: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Tensor, Tensor, SolveStats, Option<f64>)> {
         use candle_core::DType;
         let (w, _, r, activation, backend) = self.problem.parts();
         let adjacency = self.problem.adjacency();
@@ -78,22 +98,48 @@ impl GraphImplicitGrad {
         );
         let eye = batched_eye(1, m, DType::F64, w.device())?;
         let r_inv = batched_solve_on(&r64, &eye, backend)?.get(0)?;
-        let step = |u: &Tensor| -> Result<Tensor> {
+        // U <- (1 - l) U + l (G + A^T (J . U) W).
+        let damped = |u: &Tensor, l: f64| -> Result<Tensor> {
             let f = (&g64
                 + adjacency
                     .apply_transpose(&(&j64 * u)?, backend)?
                     .matmul(&w64)?)?;
-            if a == 1.0 {
+            if l == 1.0 {
                 Ok(f)
             } else {
-                Ok(((u * (1.0 - a))? + (f * a)?)?)
+                Ok(((u * (1.0 - l))? + (f * l)?)?)
             }
         };
         let norm = |u: &Tensor| -> Result<f64> {
             let v = u.matmul(&r_inv)?.sqr()?.sum_all()?;
             Ok(v.to_scalar::<f64>()?.sqrt())
         };
-        let (u, mut stats) = iterate(g64.clone(), gamma, &self.adjoint, step, norm)?;
+        let (u, mut stats, apriori) = match &self.phantom {
+            None => {
+                let (u, stats) =
+                    iterate(g64.clone(), gamma, &self.adjoint, |u| damped(u, a), norm)?;
+                (u, stats, None)
+            }
+            Some(cfg) => {
+                let mut u = g64.zeros_like()?;
+                for _ in 0..cfg.steps {
+                    u = damped(&u, cfg.damping)?;
+                }
+                let mut stats = SolveStats::start(1, true);
+                (stats.steps[0], stats.status[0]) = (cfg.steps, SampleStatus::Converged);
+                let finite = u.abs()?.max_all()?.to_scalar::<f64>()?.is_finite();
+                if !finite {
+                    stats.status[0] = SampleStatus::Diverged;
+                }
+                (u, stats, Some(crate::phantom::apriori_bound(a, gamma, cfg)))
+            }
+        };
+        // The phantom steps have no tolerance: their bound is what they report.
+        let tol = if self.phantom.is_some() {
+            f64::INFINITY
+        } else {
+            self.adjoint.tol
+        };
         let u = u.to_dtype(dtype)?;
         let host = |t: &Tensor| -> Result<Vec<f64>> {
             Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
@@ -109,14 +155,14 @@ impl GraphImplicitGrad {
             a,
             gamma,
         );
-        crate::solver::verify::apply_bounds(vec![bound], self.adjoint.tol, &mut stats);
+        crate::solver::verify::apply_bounds(vec![bound], tol, &mut stats);
         stats.residual = vec![residual];
         if stats.status[0] == SampleStatus::Diverged {
             return Err(crate::Error::NonFinite {
                 what: "graph adjoint",
             });
         }
-        Ok((u, j, stats))
+        Ok((u, j, stats, apriori))
     }
 }
 
@@ -159,10 +205,10 @@ impl CustomOp3 for GraphImplicitGrad {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let hstar = hstar.detach();
-        let (u, j, stats) = crate::profile::time(crate::profile::Span::Adjoint, || {
+        let (u, j, stats, apriori) = crate::profile::time(crate::profile::Span::Adjoint, || {
             self.adjoint(&hstar, &grad.detach())
         })?;
-        self.report.set(stats);
+        self.report.set_with_apriori(stats, apriori);
         let (_, _, _, _, backend) = self.problem.parts();
         let v = (j * u)?;
         let ah = self.problem.adjacency().apply(&hstar, backend)?;

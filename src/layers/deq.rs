@@ -14,6 +14,7 @@ use crate::layers::mlp::Mlp;
 use crate::parameterization::{
     for_layer, no_certificate, Guarantee, Hypernetworks, ParamConfig, Synaptic,
 };
+use crate::phantom::PhantomConfig;
 use crate::profile::{self, Span};
 use crate::solver::{
     solve, BoundCheck, CertificateSource, Contraction, Equilibrium, SolveStats, SolverConfig,
@@ -40,6 +41,8 @@ pub struct DeqConfig {
     pub gradient: GradientMode,
     /// Solver of the iterative adjoint (gradient = "implicit_iterative").
     pub adjoint: SolverConfig,
+    /// Steps and damping of the phantom gradient (gradient = "phantom").
+    pub phantom: PhantomConfig,
     /// Scale of the uniform init of the hypernetworks' last layers.
     pub init_scale: f64,
     /// The CPU kernels of the hypernetworks, the parameterization, the solver and the
@@ -60,6 +63,7 @@ impl Default for DeqConfig {
             eval_solver: None,
             gradient: GradientMode::ImplicitDirect,
             adjoint: SolverConfig::default(),
+            phantom: PhantomConfig::default(),
             init_scale: 0.01,
             backend: Backend::Auto,
         }
@@ -125,6 +129,7 @@ impl DeqConfig {
         self.param.validate()?;
         self.solver.validate()?;
         self.adjoint.validate()?;
+        self.phantom.validate()?;
         if let Some(s) = &self.eval_solver {
             s.validate()?;
         }
@@ -198,7 +203,10 @@ fn solve_certificate(
     let uses_certificate = |s: &SolverConfig| {
         s.method == SolverKind::Certified || s.fallback == crate::solver::Fallback::Certified
     };
-    if !(uses_certificate(solver) || cfg.gradient == GradientMode::ImplicitCertified) {
+    // The approximate gradients report bounds from the certificate where there is one.
+    let bounded_gradient = cfg.gradient == GradientMode::ImplicitCertified
+        || (cfg.gradient.is_approximate() && for_layer(&cfg.param).guarantee() != Guarantee::None);
+    if !(uses_certificate(solver) || bounded_gradient) {
         return Ok((None, 0));
     }
     let own = contraction(syn, &cfg.param)?;
@@ -263,7 +271,9 @@ fn equilibrium(
         }
         GradientMode::ImplicitDirect
         | GradientMode::ImplicitIterative
-        | GradientMode::ImplicitCertified => {
+        | GradientMode::ImplicitCertified
+        | GradientMode::JacobianFree
+        | GradientMode::Phantom => {
             let mut prob =
                 Equilibrium::new_on(w.detach(), b.detach(), cfg.activation, cfg.backend)?;
             if let Some(c) = &cert {
@@ -273,9 +283,12 @@ fn equilibrium(
                 solve(&prob, &solver, x0.map(|t| t.detach()).as_ref())
             })?;
             let mode = cfg.gradient;
-            let mut op =
-                ImplicitGrad::new(cfg.activation, mode, cfg.adjoint)?.with_backend(cfg.backend);
-            if let (GradientMode::ImplicitCertified, Some(c)) = (mode, cert) {
+            let mut op = ImplicitGrad::new(cfg.activation, mode, cfg.adjoint)?
+                .with_backend(cfg.backend)
+                .with_phantom(cfg.phantom)?;
+            if let Some(c) =
+                cert.filter(|_| mode == GradientMode::ImplicitCertified || mode.is_approximate())
+            {
                 op = op.with_contraction(c);
             }
             let x = op.attach(w, b, &xstar)?;
@@ -355,6 +368,13 @@ impl ContractiveDeq {
     /// ops only).
     pub fn set_backend(&mut self, backend: Backend) {
         self.cfg.backend = backend;
+    }
+
+    /// Replaces the phantom gradient's steps and damping.
+    pub fn set_phantom(&mut self, phantom: PhantomConfig) -> Result<()> {
+        phantom.validate()?;
+        self.cfg.phantom = phantom;
+        Ok(())
     }
 
     /// Replaces the solvers and the gradient mode (the parameterization and sizes stay).

@@ -18,7 +18,9 @@ use crate::graph::{
 };
 use crate::layers::deq::{contraction, DeqOutput};
 use crate::parameterization::{for_graph, Guarantee, ParamConfig, Synaptic};
+use crate::phantom::PhantomConfig;
 use crate::profile::{self, Span};
+use crate::GradientMode;
 
 /// Configuration of [`GraphContractiveDeq`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -34,8 +36,13 @@ pub struct GraphDeqConfig {
     pub param: ParamConfig,
     /// The certified forward iteration.
     pub solver: GraphSolverConfig,
-    /// The certified adjoint iteration.
+    /// The certified adjoint iteration (gradient = "implicit_certified").
     pub adjoint: GraphSolverConfig,
+    /// The gradient: "implicit_certified" (the adjoint solved by certified iteration),
+    /// "jacobian_free" or "phantom" ([`crate::phantom`]).
+    pub gradient: GradientMode,
+    /// Steps and damping of the phantom gradient.
+    pub phantom: PhantomConfig,
     /// Scale of the uniform init of W's matrix free variables.
     pub init_scale: f64,
     /// The CPU sparse kernel or candle's tensor ops (a run-time choice, not saved).
@@ -51,6 +58,8 @@ impl Default for GraphDeqConfig {
             param: ParamConfig::discrete(0.9),
             solver: GraphSolverConfig::default(),
             adjoint: GraphSolverConfig::default(),
+            gradient: GradientMode::ImplicitCertified,
+            phantom: PhantomConfig::default(),
             init_scale: 0.1,
             backend: Backend::Auto,
         }
@@ -80,10 +89,20 @@ impl GraphDeqConfig {
                     .into(),
             });
         }
+        if !(self.gradient == GradientMode::ImplicitCertified || self.gradient.is_approximate()) {
+            return Err(Error::Config {
+                field: "gradient",
+                reason: format!(
+                    "\"{}\": the graph layer's gradients are \"implicit_certified\", \"jacobian_free\" and \"phantom\" (a dense adjoint of every node at once is out of reach)",
+                    self.gradient.name()
+                ),
+            });
+        }
         self.activation.validate()?;
         self.param.validate()?;
         self.solver.validate()?;
-        self.adjoint.validate()
+        self.adjoint.validate()?;
+        self.phantom.validate()
     }
 
     /// Refuses a solve or adjoint tolerance below what iterates stored in `dtype` can be
@@ -243,7 +262,12 @@ impl GraphContractiveDeq {
         )?
         .with_backend(self.cfg.backend);
         let (hstar, stats) = profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))?;
-        let op = GraphImplicitGrad::new(problem, self.cfg.adjoint);
+        let mut op = GraphImplicitGrad::new(problem, self.cfg.adjoint);
+        match self.cfg.gradient {
+            GradientMode::JacobianFree => op = op.with_phantom(PhantomConfig::JACOBIAN_FREE)?,
+            GradientMode::Phantom => op = op.with_phantom(self.cfg.phantom)?,
+            _ => {}
+        }
         let x = op.attach(&w, f, &hstar)?;
         Ok(DeqOutput {
             x,

@@ -67,6 +67,11 @@ pub struct EpochRecord {
     /// its norm ||r^-T u||; the gradient's error bound): none for the other gradients.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub train_adjoint_error_bound: Option<f64>,
+    /// The largest a-priori bound theta^k on the relative adjoint error of the Jacobian-free
+    /// or phantom gradient in training (from the certificate alone; exact arithmetic): none
+    /// for the other gradients.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_adjoint_apriori_bound: Option<f64>,
     /// Fraction of training samples that kept the parameterization's weaker certificate
     /// (searched certificates).
     #[serde(default)]
@@ -142,6 +147,9 @@ pub struct PartialEpoch {
     /// The largest proven relative error bound of a certified adjoint (None without one).
     #[serde(default)]
     pub adjoint_max_bound: Option<f64>,
+    /// The largest a-priori bound of a Jacobian-free or phantom gradient (None without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adjoint_max_apriori: Option<f64>,
 }
 
 impl PartialEpoch {

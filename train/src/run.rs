@@ -278,6 +278,9 @@ fn accumulate(part: &mut PartialEpoch, d: &PartialEpoch) {
     if let Some(b) = d.adjoint_max_bound {
         part.adjoint_max_bound = Some(part.adjoint_max_bound.map_or(b, |m| m.max(b)));
     }
+    if let Some(b) = d.adjoint_max_apriori {
+        part.adjoint_max_apriori = Some(part.adjoint_max_apriori.map_or(b, |m| m.max(b)));
+    }
     part.weaker_certificates += d.weaker_certificates;
 }
 
@@ -454,6 +457,7 @@ fn record(
         train_adjoint_steps: part.adjoint_steps_sum / solves,
         train_adjoint_unconverged: part.adjoint_unconverged as f64 / solves,
         train_adjoint_error_bound: part.adjoint_max_bound,
+        train_adjoint_apriori_bound: part.adjoint_max_apriori,
         train_weaker_certificates: part.weaker_certificates as f64 / solves,
     }
 }

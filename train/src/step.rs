@@ -21,6 +21,9 @@ pub struct StepOutcome {
     pub stats: SolveStats,
     /// The adjoint solve's statistics (none for the direct and unrolled gradients).
     pub adjoint: Option<SolveStats>,
+    /// The largest a-priori bound on the relative adjoint error of a Jacobian-free or
+    /// phantom gradient (`contractive_deq::phantom`); none for the other gradients.
+    pub adjoint_apriori: Option<f64>,
     /// Samples that kept the parameterization's weaker certificate.
     pub weaker_certificates: usize,
     /// Seconds of the forward pass and loss, of the backward pass, of clipping and update.
@@ -71,6 +74,7 @@ pub fn train_step(
         correct,
         stats: out.stats,
         adjoint,
+        adjoint_apriori: out.adjoint.apriori_bound(),
         weaker_certificates: out.weaker_certificates,
         seconds: [t_fwd, t_bwd, t_opt],
     })

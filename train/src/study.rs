@@ -43,6 +43,13 @@ pub struct BackwardRow {
     pub backward_seconds: f64,
     /// Relative L2 difference of all parameter gradients from the direct solve's.
     pub relative_difference: f64,
+    /// The largest proven bound on a sample's relative adjoint error that the mode reported
+    /// (certified adjoint, Jacobian-free, phantom; in the certificate's dual norm).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_error_bound: Option<f64>,
+    /// The largest a-priori bound theta^k of the Jacobian-free and phantom gradients.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_apriori_bound: Option<f64>,
 }
 
 /// The solver study.
@@ -254,7 +261,9 @@ pub fn study(
         fallback: Fallback::None,
         ..adjoint
     };
-    let mut grads: Vec<(String, f64, Vec<f64>)> = Vec::new();
+    // Each mode's row (its difference filled in below) and its flat gradient.
+    let mut grads: Vec<(BackwardRow, Vec<f64>)> = Vec::new();
+    let phantom = contractive_deq::phantom::PhantomConfig::default();
     let mut skipped = Vec::new();
     let broyden_adjoint = SolverConfig {
         method: SolverKind::Broyden,
@@ -270,6 +279,12 @@ pub fn study(
             true,
         ),
         ("implicit_certified", GradientMode::ImplicitCertified, false),
+        ("jacobian_free", GradientMode::JacobianFree, false),
+        (
+            &format!("phantom (k {}, damping {})", phantom.steps, phantom.damping),
+            GradientMode::Phantom,
+            false,
+        ),
     ] {
         let adj = if broyden {
             broyden_adjoint
@@ -287,23 +302,43 @@ pub fn study(
             }
             r => r?,
         }
+        model.deq_mut().set_phantom(phantom)?;
         let mut secs = 0.0;
         let mut flat = Vec::new();
+        let (mut proven, mut apriori) = (None::<f64>, None::<f64>);
         for (_, labels, images) in feats.iter().take(grad_batches) {
             let out = model.forward_mode(images, Mode::Eval)?;
             let loss = candle_nn::loss::cross_entropy(&out.logits, labels)?;
             let t = Instant::now();
             let g = loss.backward()?;
             secs += t.elapsed().as_secs_f64();
+            if let Some(b) = out
+                .adjoint
+                .stats()
+                .as_ref()
+                .and_then(crate::step::proven_bound)
+            {
+                proven = Some(proven.map_or(b, |m| m.max(b)));
+            }
+            if let Some(b) = out.adjoint.apriori_bound() {
+                apriori = Some(apriori.map_or(b, |m| m.max(b)));
+            }
             for v in vars {
                 if let Some(gv) = g.get(v.as_tensor()) {
                     flat.extend(gv.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?);
                 }
             }
         }
-        grads.push((name.to_string(), secs / grad_batches.max(1) as f64, flat));
+        let row = BackwardRow {
+            mode: name.to_string(),
+            backward_seconds: secs / grad_batches.max(1) as f64,
+            relative_difference: f64::NAN,
+            max_error_bound: proven,
+            max_apriori_bound: apriori,
+        };
+        grads.push((row, flat));
     }
-    let reference = grads[0].2.clone();
+    let reference = grads[0].1.clone();
     let norm = reference
         .iter()
         .map(|v| v * v)
@@ -312,9 +347,7 @@ pub fn study(
         .max(1e-300);
     let backward = grads
         .into_iter()
-        .map(|(mode, backward_seconds, g)| BackwardRow {
-            mode,
-            backward_seconds,
+        .map(|(row, g)| BackwardRow {
             relative_difference: g
                 .iter()
                 .zip(&reference)
@@ -322,6 +355,7 @@ pub fn study(
                 .sum::<f64>()
                 .sqrt()
                 / norm,
+            ..row
         })
         .collect();
     model

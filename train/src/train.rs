@@ -187,6 +187,7 @@ impl Trainee for ImageTrainee {
             d.adjoint_steps_sum = a.steps.iter().sum::<usize>() as f64;
             d.adjoint_unconverged = crate::step::unconverged(a);
             d.adjoint_max_bound = crate::step::proven_bound(a);
+            d.adjoint_max_apriori = out.adjoint_apriori;
         }
         Ok(d)
     }
@@ -362,6 +363,10 @@ fn epoch_line(rec: &EpochRecord, epochs: usize) -> String {
     let adjoint_bound = rec
         .train_adjoint_error_bound
         .map_or(String::new(), |b| format!(", proven error <= {b:.1e}"));
+    let adjoint_bound = match rec.train_adjoint_apriori_bound {
+        Some(a) => format!("{adjoint_bound} (a priori {a:.1e})"),
+        None => adjoint_bound,
+    };
     let weaker = if rec.train_weaker_certificates > 0.0 {
         format!(
             ", weaker certificates {:.2}%",

@@ -310,8 +310,14 @@ fn killed_run_resumes_to_the_same_metrics_and_weights() {
     );
     let bw = v["backward"].as_array().unwrap();
     // A continuous-time model: the certified adjoint is refused, and the study says why;
-    // the iterative mode runs with Anderson and with Broyden on the adjoint problem.
-    assert_eq!(bw.len(), 3, "{bw:?}");
+    // the iterative mode runs with Anderson and with Broyden on the adjoint problem; the
+    // Jacobian-free and phantom rows run too (their bounds are weak on this certificate).
+    assert_eq!(bw.len(), 5, "{bw:?}");
+    assert_eq!(bw[3]["mode"], "jacobian_free", "{bw:?}");
+    assert!(
+        bw[4]["mode"].as_str().unwrap().starts_with("phantom"),
+        "{bw:?}"
+    );
     assert!(
         bw[2]["mode"].as_str().unwrap().contains("broyden")
             && bw[2]["relative_difference"].as_f64().unwrap() < 1e-3,

@@ -181,3 +181,93 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
         assert_eq!(e.trim().lines().count(), 1, "one line: {e}");
     }
 }
+
+/// The Jacobian-free and phantom gradients through `cdeq`: a run trains with each and
+/// records its bounds (a priori 0.8^k at rho = 0.8), and `cdeq solvers` compares them with
+/// the implicit gradient on the trained model.
+#[test]
+fn the_jacobian_free_and_phantom_gradients_train_and_report_their_bounds() {
+    let dir = tempfile::tempdir().unwrap();
+    let base =
+        std::fs::read_to_string(root().join("train/configs/mnist-quick-discrete.toml")).unwrap();
+    let cfg = dir.path().join("disc.toml");
+    std::fs::write(
+        &cfg,
+        base.replace("train_limit = 2048", "train_limit = 512")
+            .replace("test_limit = 1024", "test_limit = 128"),
+    )
+    .unwrap();
+    let data = mnist();
+    for (gradient, steps) in [("jacobian_free", 1), ("phantom", 3)] {
+        let out = dir.path().join(gradient);
+        let set = format!("model.deq.gradient=\"{gradient}\"");
+        let o = cdeq(&[
+            "train",
+            "--config",
+            s(&cfg),
+            "--data-dir",
+            s(&data),
+            "--out",
+            s(&out),
+            "--no-plots",
+            "--epochs",
+            "1",
+            "--set",
+            "model.deq.param.rho=0.8",
+            "--set",
+            &set,
+            "--set",
+            "model.deq.phantom.steps=3",
+        ]);
+        assert!(o.status.success(), "{gradient}: {}", stderr(&o));
+        assert!(stderr(&o).contains("a priori"), "{}", stderr(&o));
+        let r = &metrics(&out)[0];
+        assert_eq!(r["train_adjoint_steps"].as_f64(), Some(steps as f64), "{r}");
+        let apriori = r["train_adjoint_apriori_bound"].as_f64().unwrap();
+        let theta_k = 0.8f64.powi(steps);
+        assert!(
+            apriori >= theta_k && apriori < theta_k * (1.0 + 1e-12),
+            "{r}"
+        );
+        let proven = r["train_adjoint_error_bound"].as_f64().unwrap();
+        assert!(proven > 0.0 && proven.is_finite(), "{r}");
+    }
+    let o = cdeq(&[
+        "solvers",
+        "--checkpoint",
+        s(&dir.path().join("phantom/best")),
+        "--data-dir",
+        s(&data),
+        "--json",
+        "--limit",
+        "64",
+        "--grad-batches",
+        "1",
+        "--max-iter",
+        "300",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let bw = v["backward"].as_array().unwrap();
+    let row = |name: &str| {
+        bw.iter()
+            .find(|r| r["mode"].as_str().unwrap().starts_with(name))
+            .unwrap_or_else(|| panic!("no {name} row: {bw:?}"))
+    };
+    let (jf, ph) = (row("jacobian_free"), row("phantom"));
+    // Five phantom steps are closer to the implicit gradient than none, and both report
+    // their bounds: 0.8 and 0.8^5 a priori.
+    let d = |r: &serde_json::Value| r["relative_difference"].as_f64().unwrap();
+    assert!(d(ph) < d(jf) && d(jf) > 0.0, "{bw:?}");
+    assert!(
+        (jf["max_apriori_bound"].as_f64().unwrap() - 0.8).abs() < 1e-12,
+        "{jf}"
+    );
+    assert!(
+        (ph["max_apriori_bound"].as_f64().unwrap() - 0.8f64.powi(5)).abs() < 1e-12,
+        "{ph}"
+    );
+    assert!(ph["max_error_bound"].as_f64().unwrap() < jf["max_error_bound"].as_f64().unwrap());
+    // The certified adjoint is the study's tightest row after the direct one.
+    assert!(d(row("implicit_certified")) < d(ph), "{bw:?}");
+}

@@ -564,3 +564,47 @@ fn bench_measures_a_graph_checkpoint_from_its_weights() {
     assert_eq!(b["solve_iterations"], e["solve"]["steps"][0], "{b}");
     assert_eq!(b["nodes"], 8000);
 }
+
+#[test]
+fn a_graph_run_trains_with_the_jacobian_free_and_phantom_gradients_and_reports_their_bounds() {
+    let dir = tempfile::tempdir().unwrap();
+    for (gradient, steps) in [("jacobian_free", 1.0), ("phantom", 4.0)] {
+        let out = dir.path().join(gradient);
+        let set = format!("model.deq.gradient=\"{gradient}\"");
+        let o = train_quick(
+            &out,
+            &[
+                "--epochs",
+                "3",
+                "--set",
+                &set,
+                "--set",
+                "model.deq.phantom.steps=4",
+            ],
+        );
+        assert!(o.status.success(), "{gradient}: {}", stderr(&o));
+        assert!(stderr(&o).contains("a priori"), "{}", stderr(&o));
+        for r in metrics(&out) {
+            assert_eq!(r["train_adjoint_steps"].as_f64(), Some(steps), "{r}");
+            let apriori = r["train_adjoint_apriori_bound"].as_f64().unwrap();
+            // chains-quick: rho = 0.9 and the certified step 1, so theta^k = 0.9^k.
+            let theta_k = 0.9f64.powi(steps as i32);
+            assert!(
+                apriori >= theta_k && apriori < theta_k * (1.0 + 1e-12),
+                "{r}"
+            );
+            let proven = r["train_adjoint_error_bound"].as_f64().unwrap();
+            assert!(proven > 0.0 && proven.is_finite(), "{r}");
+        }
+    }
+    // A gradient the graph layer cannot run is refused by name.
+    let o = train_quick(
+        &dir.path().join("direct"),
+        &["--set", "model.deq.gradient=\"implicit_direct\""],
+    );
+    assert!(
+        !o.status.success() && stderr(&o).contains("gradient"),
+        "{}",
+        stderr(&o)
+    );
+}

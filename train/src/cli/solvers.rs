@@ -113,9 +113,16 @@ pub fn run(a: SolversArgs, kind: RunKind, device: &Device) -> Result<Report> {
     }
     let _ = writeln!(t, "backward modes (training loss, tight forward solve):");
     for bw in &r.backward {
+        let bounds = match (bw.max_error_bound, bw.max_apriori_bound) {
+            (Some(b), Some(a)) => {
+                format!("; adjoint error <= {b:.2e} proven, <= {a:.2e} a priori")
+            }
+            (Some(b), None) => format!("; adjoint error <= {b:.2e} proven"),
+            _ => String::new(),
+        };
         let _ = writeln!(
             t,
-            "  {:<20} {:>8.1} ms per batch, relative difference from direct {:.2e}",
+            "  {:<36} {:>8.1} ms per batch, relative difference from direct {:.2e}{bounds}",
             bw.mode,
             1e3 * bw.backward_seconds,
             bw.relative_difference

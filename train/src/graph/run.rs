@@ -102,6 +102,7 @@ impl Trainee for GraphTrainee {
             d.adjoint_steps_sum = a.steps.iter().sum::<usize>() as f64;
             d.adjoint_unconverged = crate::step::unconverged(a);
             d.adjoint_max_bound = crate::step::proven_bound(a);
+            d.adjoint_max_apriori = out.adjoint.apriori_bound();
         }
         self.last_solve = Some(stats);
         Ok(d)
@@ -155,8 +156,11 @@ impl Trainee for GraphTrainee {
             s.and_then(|s| s.apriori_steps.first().copied()).unwrap_or(f64::NAN),
             s.and_then(|s| s.error_bound.first().copied()).unwrap_or(f64::NAN),
             r.train_adjoint_steps,
-            r.train_adjoint_error_bound
-                .map_or("-".into(), |b| format!("{b:.1e}")),
+            match (r.train_adjoint_error_bound, r.train_adjoint_apriori_bound) {
+                (Some(b), Some(a)) => format!("{b:.1e} (a priori {a:.1e})"),
+                (Some(b), None) => format!("{b:.1e}"),
+                _ => "-".into(),
+            },
             r.epoch_seconds
         )
     }
