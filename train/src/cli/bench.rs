@@ -39,8 +39,8 @@ pub struct BenchArgs {
     /// in-place optimizer) in the same run, for the ratio.
     #[arg(long)]
     pub baseline: bool,
-    /// Override one config value of a graph config (KEY=VALUE, as `cdeq train --set`),
-    /// e.g. --set data.nodes=100000 for the scale table.
+    /// Override one config value (KEY=VALUE, as `cdeq train --set`), e.g. --set
+    /// data.nodes=100000 for the graph scale table, or --set 'model.deq.gradient="phantom"'.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Print one JSON object on stdout.
@@ -59,16 +59,12 @@ pub fn run(a: BenchArgs, kind: RunKind, device: &Device) -> Result<Report> {
             (None, None) => {}
         }
     }
-    if !a.set.is_empty() {
-        bail!(
-            "--set applies to graph configs (image runs: edit the config, or `cdeq train --set`)"
-        );
-    }
     let cfg = match (&a.config, &a.checkpoint) {
         (Some(p), _) => TrainConfig::load(p)?,
         (None, Some(ck)) => TrainConfig::load(&checkpoint::resolve(ck).join("config.toml"))?,
         (None, None) => bail!("--config or --checkpoint is required"),
-    };
+    }
+    .with_overrides(&a.set)?;
     let weights = a.checkpoint.as_deref();
     let r = bench::bench(
         &cfg,
