@@ -525,3 +525,52 @@ fn discrete_layer_fast_hypernetworks_match_the_tensor_ops_and_train() {
     assert!(e < 1e-10, "{e}");
     assert!(grads[0].1.iter().any(|v| *v != 0.0));
 }
+
+#[test]
+fn a_warm_start_keeps_the_certified_rule_and_its_apriori_bound_comes_from_its_first_step() {
+    let (b, n, rho, tol) = (16, 12, 0.9, 1e-5);
+    let syn = discrete_synaptic(&free(77, b, n, 2.0), &discrete(rho, 2.0)).unwrap();
+    let bias = randn(&mut rng(78), &[b, n], 2.0);
+    let cert = Contraction::discrete(&syn, rho).unwrap();
+    let prob = Equilibrium::new(syn.w.clone(), bias.clone(), Activation::Relu)
+        .unwrap()
+        .with_contraction(cert)
+        .unwrap();
+    let xref = tight_reference(&prob);
+    let (_, cold) = solve(&prob, &certified_cfg(tol, 10_000), None).unwrap();
+    // A start near the equilibrium (as last epoch's, for a model that moved a little).
+    let x0 = (&xref + randn(&mut rng(79), &[b, n], 1e-3)).unwrap();
+    let (x, warm) = solve(&prob, &certified_cfg(tol, 10_000), Some(&x0)).unwrap();
+    let err = p_norm(&syn.r, &(&x - &xref).unwrap());
+    let size = p_norm(&syn.r, &x);
+    // The first step from x0, in the certificate's norm: Delta_1 = ||Psi(W x0 + b) - x0||_P.
+    let delta1 = p_norm(&syn.r, &(prob.map(&x0).unwrap() - &x0).unwrap());
+    for i in 0..b {
+        assert_eq!(warm.status[i], SampleStatus::Converged);
+        assert!(
+            err[i] <= warm.error_bound[i] * size[i] * (1.0 + 1e-6) + 1e-12,
+            "sample {i}"
+        );
+        assert!(warm.steps[i] as f64 <= warm.apriori_steps[i], "sample {i}");
+        assert!(
+            warm.steps[i] < cold.steps[i],
+            "sample {i}: {} vs {}",
+            warm.steps[i],
+            cold.steps[i]
+        );
+        // The reported a-priori bound is the formula at the warm start's first step (with
+        // ||x*|| replaced by its certified lower bound at the last iterate).
+        let expected = contractive_deq::solver::certified::apriori_steps(
+            rho,
+            delta1[i],
+            (1.0 - tol) * size[i],
+            tol,
+        );
+        assert!(
+            (warm.apriori_steps[i] - expected).abs() <= 1.0,
+            "sample {i}: {} vs {expected}",
+            warm.apriori_steps[i]
+        );
+        assert!(warm.apriori_steps[i] < cold.apriori_steps[i], "sample {i}");
+    }
+}

@@ -208,8 +208,21 @@ impl ImplicitClassifier {
     /// Full forward pass in `mode` (evaluation, or training with seeded dropout), with the
     /// equilibrium's statistics.
     pub fn forward_mode(&self, images: &Tensor, mode: Mode) -> Result<ClassifierOutput> {
+        self.forward_from(images, mode, None)
+    }
+
+    /// [`Self::forward_mode`] with the equilibrium solve started from `x0` [B, n] (a warm
+    /// start, e.g. each sample's equilibrium from the previous epoch): the solution and the
+    /// certified rule do not depend on the start (the iteration contracts from anywhere),
+    /// the iterations and the a-priori bound, computed from the first step taken from `x0`, do.
+    pub fn forward_from(
+        &self,
+        images: &Tensor,
+        mode: Mode,
+        x0: Option<&Tensor>,
+    ) -> Result<ClassifierOutput> {
         let features = self.features(images, mode)?;
-        let out = self.deq.forward_t(&features, mode.is_train())?;
+        let out = self.deq.forward_from(&features, x0, mode.is_train())?;
         let logits = self.head.forward(&out.x)?;
         Ok(ClassifierOutput {
             logits,

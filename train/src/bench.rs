@@ -106,6 +106,7 @@ pub fn bench(
                 cfg.train.grad_clip,
                 k as u64,
                 cfg.train.max_unconverged_adjoint,
+                None,
             )?;
             let [t_fwd, t_bwd, t_opt] = out.seconds;
             if record {

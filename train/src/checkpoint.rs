@@ -197,6 +197,8 @@ pub fn build(cfg: &TrainConfig, device: &Device) -> Result<(VarMap, ImplicitClas
 /// The weight average of a run's `last` checkpoint (the `best-ema` folder holds it as its
 /// weights instead).
 const EMA: &str = "ema.safetensors";
+/// The warm starts of a run (`train.warm_start`): the equilibria its next solves start from.
+const EQUILIBRIA: &str = "equilibria.safetensors";
 
 /// The marker written last into a new checkpoint folder: without it a `.NAME.tmp` folder is
 /// an interrupted write.
@@ -245,8 +247,17 @@ pub fn save(
     cfg: &TrainConfig,
     state: &RunState,
     ema: Option<&HashMap<String, Tensor>>,
+    equilibria: Option<&HashMap<String, Tensor>>,
 ) -> Result<()> {
-    save_with(dir, varmap, optimizer, &cfg.to_toml()?, state, ema)
+    save_with(
+        dir,
+        varmap,
+        optimizer,
+        &cfg.to_toml()?,
+        state,
+        ema,
+        equilibria,
+    )
 }
 
 /// [`save`] with the config as TOML text (graph runs have their own config type).
@@ -257,6 +268,7 @@ pub fn save_with(
     config_toml: &str,
     state: &RunState,
     ema: Option<&HashMap<String, Tensor>>,
+    equilibria: Option<&HashMap<String, Tensor>>,
 ) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)
@@ -290,6 +302,11 @@ pub fn save_with(
         candle_core::safetensors::save(ema, tmp.join(EMA))
             .context("cannot write the weight average")?;
         files.push(EMA);
+    }
+    if let Some(eq) = equilibria {
+        candle_core::safetensors::save(eq, tmp.join(EQUILIBRIA))
+            .context("cannot write the warm starts")?;
+        files.push(EQUILIBRIA);
     }
     // One mode for every file: the safetensors writer creates its files 0600, the others
     // get the usual 0666 less the umask; config.toml's is the one a user expects.
@@ -630,6 +647,20 @@ pub fn load_optimizer(path: &Path, device: &Device) -> Result<HashMap<String, Te
     }
     candle_core::safetensors::load(&opt_path, device)
         .with_context(|| format!("checkpoint {}: corrupt optimizer state", path.display()))
+}
+
+/// The warm starts saved in a checkpoint folder by a run with `train.warm_start`, which an
+/// exact resume needs: a missing or corrupt file is an error.
+pub fn load_equilibria(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let p = resolve(path).join(EQUILIBRIA);
+    if !p.is_file() {
+        bail!(
+            "checkpoint {}: {EQUILIBRIA} is missing (the run starts its solves from its last equilibria, train.warm_start)",
+            path.display()
+        );
+    }
+    candle_core::safetensors::load(&p, device)
+        .with_context(|| format!("checkpoint {}: corrupt warm starts", path.display()))
 }
 
 /// The weight average saved in a checkpoint folder by a run with `train.ema` (a resume needs

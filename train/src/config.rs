@@ -84,6 +84,11 @@ pub struct LoopConfig {
     /// the step is refused as an error (their count is reported either way).
     #[serde(default = "default_max_unconverged_adjoint")]
     pub max_unconverged_adjoint: f64,
+    /// Start each training image's equilibrium solve from its equilibrium of the previous
+    /// epoch (zero on the first visit), kept in `last/` for an exact resume. The solution and
+    /// the certified rule do not depend on the start; iterations and the a-priori bound do.
+    #[serde(default)]
+    pub warm_start: bool,
 }
 
 /// 1%: a gradient with a few samples' adjoint slightly off still trains; more is a defect.

@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use anyhow::{bail, Result};
-use candle_core::{DType, D};
+use candle_core::{DType, Tensor, D};
 use contractive_deq::model::{ImplicitClassifier, Mode};
 use contractive_deq::optim::{clip_scale, Optimizer};
 use contractive_deq::solver::SampleStatus;
@@ -26,6 +26,8 @@ pub struct StepOutcome {
     pub adjoint_apriori: Option<f64>,
     /// Samples that kept the parameterization's weaker certificate.
     pub weaker_certificates: usize,
+    /// The batch's equilibria (detached), for warm starts.
+    pub equilibrium: Tensor,
     /// Seconds of the forward pass and loss, of the backward pass, of clipping and update.
     pub seconds: [f64; 3],
 }
@@ -33,7 +35,9 @@ pub struct StepOutcome {
 /// Runs one step on `batch` at learning rate `lr`, gradients clipped to `grad_clip` (global
 /// L2 norm), dropout masks drawn from `dropout_seed`. A non-finite loss or gradient norm, or
 /// more than `max_unconverged_adjoint` of the batch's adjoint solves stopping above their
-/// tolerance, is an error, before any update.
+/// tolerance, is an error, before any update. The equilibrium solve starts from `x0` (warm
+/// starts) or zero.
+#[allow(clippy::too_many_arguments)]
 pub fn train_step(
     model: &ImplicitClassifier,
     opt: &mut Optimizer,
@@ -42,9 +46,10 @@ pub fn train_step(
     grad_clip: Option<f64>,
     dropout_seed: u64,
     max_unconverged_adjoint: f64,
+    x0: Option<&Tensor>,
 ) -> Result<StepOutcome> {
     let t0 = Instant::now();
-    let out = model.forward_mode(&batch.images, Mode::Train { dropout_seed })?;
+    let out = model.forward_from(&batch.images, Mode::Train { dropout_seed }, x0)?;
     let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
     let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
     if !loss_v.is_finite() {
@@ -75,6 +80,7 @@ pub fn train_step(
         stats: out.stats,
         adjoint,
         adjoint_apriori: out.adjoint.apriori_bound(),
+        equilibrium: out.equilibrium.detach(),
         weaker_certificates: out.weaker_certificates,
         seconds: [t_fwd, t_bwd, t_opt],
     })

@@ -29,6 +29,66 @@ struct Start {
     state: RunState,
     optimizer: HashMap<String, Tensor>,
     ema: Option<HashMap<String, Tensor>>,
+    /// The saved warm starts of a resumed run with `train.warm_start`.
+    warm: Option<Tensor>,
+}
+
+/// Each training image's last equilibrium (`train.warm_start`), on the host in f64 (rows of
+/// `n`, zero before the image's first visit: the cold start).
+struct WarmStarts {
+    x: Vec<f64>,
+    n: usize,
+}
+
+impl WarmStarts {
+    fn new(images: usize, n: usize, saved: Option<Tensor>) -> Result<Self> {
+        let Some(t) = saved else {
+            return Ok(WarmStarts {
+                x: vec![0.0; images * n],
+                n,
+            });
+        };
+        anyhow::ensure!(
+            t.dims() == [images, n],
+            "the saved warm starts have shape {:?}, the run needs [{images}, {n}]",
+            t.dims()
+        );
+        Ok(WarmStarts {
+            x: t.flatten_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_vec1()?,
+            n,
+        })
+    }
+
+    /// The starts of the images `idx` [len, n], in `dtype` on `device`.
+    fn gather(&self, idx: &[usize], dtype: candle_core::DType, device: &Device) -> Result<Tensor> {
+        let n = self.n;
+        let mut rows = Vec::with_capacity(idx.len() * n);
+        for &i in idx {
+            rows.extend_from_slice(&self.x[i * n..(i + 1) * n]);
+        }
+        Ok(Tensor::from_vec(rows, (idx.len(), n), device)?.to_dtype(dtype)?)
+    }
+
+    /// Stores the equilibria `x` [len, n] of the images `idx`.
+    fn scatter(&mut self, idx: &[usize], x: &Tensor) -> Result<()> {
+        let n = self.n;
+        let rows: Vec<f64> = x
+            .to_dtype(candle_core::DType::F64)?
+            .flatten_all()?
+            .to_vec1()?;
+        for (k, &i) in idx.iter().enumerate() {
+            self.x[i * n..(i + 1) * n].copy_from_slice(&rows[k * n..(k + 1) * n]);
+        }
+        Ok(())
+    }
+
+    fn saved(&self) -> Result<HashMap<String, Tensor>> {
+        let rows = self.x.len() / self.n;
+        let t = Tensor::from_vec(self.x.clone(), (rows, self.n), &Device::Cpu)?;
+        Ok(HashMap::from([("train".to_string(), t)]))
+    }
 }
 
 /// Loads `out/last` for a resume (only the number of epochs of `cfg` may differ).
@@ -41,6 +101,11 @@ fn resume(cfg: &TrainConfig, last: &Path, device: &Device) -> Result<Start> {
         Some(_) => Some(checkpoint::load_ema(last, device)?),
         None => None,
     };
+    let warm = if c.train.warm_start && l.state.step > 0 {
+        checkpoint::load_equilibria(last, device)?.remove("train")
+    } else {
+        None
+    };
     Ok(Start {
         cfg: c,
         varmap: l.varmap,
@@ -48,6 +113,7 @@ fn resume(cfg: &TrainConfig, last: &Path, device: &Device) -> Result<Start> {
         state: l.state,
         optimizer,
         ema,
+        warm,
     })
 }
 
@@ -64,6 +130,7 @@ fn fresh(cfg: TrainConfig, device: &Device) -> Result<Start> {
         state,
         optimizer: Default::default(),
         ema: None,
+        warm: None,
     })
 }
 
@@ -127,6 +194,7 @@ struct ImageTrainee {
     test: Batcher,
     device: Device,
     plots: bool,
+    warm: Option<WarmStarts>,
 }
 
 fn score(r: &EvalReport) -> Score {
@@ -158,6 +226,10 @@ impl Trainee for ImageTrainee {
     }
 
     fn train_batch(&mut self, batch: Self::Batch, lr: f64, seed: u64) -> Result<PartialEpoch> {
+        let x0 = match &self.warm {
+            Some(w) => Some(w.gather(&batch.indices, batch.images.dtype(), &self.device)?),
+            None => None,
+        };
         let out = train_step(
             &self.model,
             &mut self.opt,
@@ -166,7 +238,11 @@ impl Trainee for ImageTrainee {
             self.cfg.train.grad_clip,
             seed,
             self.cfg.train.max_unconverged_adjoint,
+            x0.as_ref(),
         )?;
+        if let Some(w) = self.warm.as_mut() {
+            w.scatter(&batch.indices, &out.equilibrium)?;
+        }
         if let Some(a) = self.averaged.as_mut() {
             a.ema.update(self.opt.step)?;
         }
@@ -218,6 +294,7 @@ impl Trainee for ImageTrainee {
         match slot {
             Slot::Last => {
                 let ema = self.averaged.as_ref().map(|a| a.ema.state()).transpose()?;
+                let warm = self.warm.as_ref().map(|w| w.saved()).transpose()?;
                 checkpoint::save(
                     dir,
                     &self.varmap,
@@ -225,6 +302,7 @@ impl Trainee for ImageTrainee {
                     &self.cfg,
                     state,
                     ema.as_ref(),
+                    warm.as_ref(),
                 )
             }
             Slot::Best => checkpoint::save(
@@ -234,12 +312,19 @@ impl Trainee for ImageTrainee {
                 &self.cfg,
                 state,
                 None,
+                None,
             ),
             Slot::BestEma => match &self.averaged {
                 // A complete checkpoint whose weights are the average: `cdeq eval` reads it as is.
-                Some(a) => {
-                    checkpoint::save(dir, &a.varmap, &HashMap::new(), &self.cfg, state, None)
-                }
+                Some(a) => checkpoint::save(
+                    dir,
+                    &a.varmap,
+                    &HashMap::new(),
+                    &self.cfg,
+                    state,
+                    None,
+                    None,
+                ),
                 None => Ok(()),
             },
         }
@@ -286,6 +371,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         mut state,
         optimizer: opt_state,
         ema: ema_state,
+        warm: warm_state,
     } = if opts.resume {
         resume(&cfg, &last, &device)?
     } else {
@@ -342,6 +428,15 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         base_lr: cfg.optimizer.lr(),
         checkpoint_every: cfg.train.checkpoint_every,
     };
+    let warm = if cfg.train.warm_start {
+        let images = train_b.set().len();
+        Some(
+            WarmStarts::new(images, cfg.model.deq.n, warm_state)
+                .with_context(|| format!("--resume from {}", last.display()))?,
+        )
+    } else {
+        None
+    };
     let mut trainee = ImageTrainee {
         cfg,
         varmap,
@@ -353,6 +448,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
         test: test_b,
         device,
         plots: opts.plots,
+        warm,
     };
     crate::run::run(&mut trainee, &schedule, opts, state)
 }

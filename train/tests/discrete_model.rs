@@ -271,3 +271,110 @@ fn the_jacobian_free_and_phantom_gradients_train_and_report_their_bounds() {
     // The certified adjoint is the study's tightest row after the direct one.
     assert!(d(row("implicit_certified")) < d(ph), "{bw:?}");
 }
+
+/// Warm starts (`train.warm_start`): each training image's solve starts from its equilibrium
+/// of the previous epoch, with every equilibrium still within its certified tolerance; a run
+/// stopped mid-epoch and resumed ends as the unbroken run (the warm starts are in `last/`).
+#[test]
+fn warm_starts_keep_the_certified_rule_and_resume_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let base =
+        std::fs::read_to_string(root().join("train/configs/mnist-quick-discrete.toml")).unwrap();
+    let cfg = dir.path().join("disc.toml");
+    std::fs::write(
+        &cfg,
+        base.replace("train_limit = 2048", "train_limit = 640")
+            .replace("test_limit = 1024", "test_limit = 128")
+            .replace("ema = 0.99\n", ""),
+    )
+    .unwrap();
+    let data = mnist();
+    let train = |out: &std::path::Path, extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--config",
+            s(&cfg),
+            "--data-dir",
+            s(&data),
+            "--out",
+            s(out),
+            "--no-plots",
+            "--epochs",
+            "3",
+        ];
+        a.extend_from_slice(extra);
+        let o = cdeq(&a);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    let warm = ["--set", "train.warm_start=true"];
+    let (cold_run, warm_run) = (dir.path().join("cold"), dir.path().join("warm"));
+    train(&cold_run, &[]);
+    train(&warm_run, &warm);
+    let (mc, mw) = (metrics(&cold_run), metrics(&warm_run));
+    let steps = |m: &[serde_json::Value], e: usize| m[e]["train_mean_steps"].as_f64().unwrap();
+    // The first epoch starts every image from zero in both runs.
+    assert_eq!(steps(&mc, 0), steps(&mw, 0));
+    // From the second epoch the warm starts are used (fewer iterations only once the model
+    // changes slowly: measured on MNIST in docs/results.md; these 3-step epochs do not),
+    // and every equilibrium still meets its certified tolerance.
+    for e in 1..3 {
+        assert_ne!(steps(&mw, e), steps(&mc, e), "epoch {e}: {mw:?} vs {mc:?}");
+        assert_eq!(mw[e]["train_converged"], 1.0, "{mw:?}");
+    }
+    assert!(warm_run.join("last/equilibria.safetensors").is_file());
+    assert!(!cold_run.join("last/equilibria.safetensors").exists());
+    // Stopped mid-epoch (384 training images: 3 batches an epoch) and resumed twice.
+    let parts = dir.path().join("parts");
+    let mut a = warm.to_vec();
+    a.extend(["--max-steps", "4"]);
+    train(&parts, &a);
+    for extra in [&["--max-steps", "2"][..], &[]] {
+        let mut a = vec![
+            "train",
+            "--resume",
+            "--out",
+            s(&parts),
+            "--no-plots",
+            "--data-dir",
+            s(&data),
+        ];
+        a.extend_from_slice(extra);
+        let o = cdeq(&a);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let weights = |d: &std::path::Path| std::fs::read(d.join("last/weights.safetensors")).unwrap();
+    assert!(
+        weights(&warm_run) == weights(&parts),
+        "weights differ after two resumes"
+    );
+    assert_eq!(metrics(&parts).len(), 3);
+    let drop_time = |m: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
+        m.into_iter()
+            .map(|mut r| {
+                for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
+                    r[k] = serde_json::Value::Null;
+                }
+                r
+            })
+            .collect()
+    };
+    assert_eq!(drop_time(metrics(&parts)), drop_time(mw));
+    // A resume whose warm starts are gone says so.
+    std::fs::remove_file(parts.join("last/equilibria.safetensors")).unwrap();
+    let o = cdeq(&[
+        "train",
+        "--resume",
+        "--out",
+        s(&parts),
+        "--epochs",
+        "4",
+        "--no-plots",
+        "--data-dir",
+        s(&data),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("equilibria.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+}

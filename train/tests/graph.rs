@@ -182,38 +182,58 @@ fn a_graph_run_is_reproduced_by_its_seed() {
 
 #[test]
 fn a_graph_run_in_the_one_loop_resumes_exactly_and_its_folder_is_guarded() {
-    // Without warm starts (whose equilibria live in memory only) a run stopped by
-    // --max-steps and resumed, twice, ends with the weights and records of one unbroken run.
+    // A run stopped by --max-steps and resumed, twice, ends with the weights and records of
+    // one unbroken run: with warm starts (the default; `last/` keeps them) and without.
     let dir = tempfile::tempdir().unwrap();
-    let cold = ["--set", "train.warm_start=false", "--epochs", "6"];
-    let (full, parts) = (dir.path().join("full"), dir.path().join("parts"));
-    let o = train_quick(&full, &cold);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let mut args = cold.to_vec();
-    args.extend(["--max-steps", "2"]);
-    let o = train_quick(&parts, &args);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let st: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(parts.join("last/state.json")).unwrap())
-            .unwrap();
-    assert_eq!(
-        (st["step"].as_u64(), st["epoch"].as_u64()),
-        (Some(2), Some(1)),
-        "{st}"
-    );
-    for extra in [&["--max-steps", "3"][..], &[]] {
-        let mut a = vec!["train", "--resume", "--out", s(&parts)];
-        a.extend_from_slice(extra);
-        let o = cdeq(&a);
+    for warm in ["true", "false"] {
+        let set = format!("train.warm_start={warm}");
+        let cold = ["--set", set.as_str(), "--epochs", "6"];
+        let root = dir.path().join(format!("warm-{warm}"));
+        let (full, parts) = (root.join("full"), root.join("parts"));
+        let o = train_quick(&full, &cold);
         assert!(o.status.success(), "{}", stderr(&o));
+        let mut args = cold.to_vec();
+        args.extend(["--max-steps", "2"]);
+        let o = train_quick(&parts, &args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let st: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(parts.join("last/state.json")).unwrap())
+                .unwrap();
+        assert_eq!(
+            (st["step"].as_u64(), st["epoch"].as_u64()),
+            (Some(2), Some(1)),
+            "{st}"
+        );
+        for extra in [&["--max-steps", "3"][..], &[]] {
+            let mut a = vec!["train", "--resume", "--out", s(&parts)];
+            a.extend_from_slice(extra);
+            let o = cdeq(&a);
+            assert!(o.status.success(), "{}", stderr(&o));
+        }
+        let weights =
+            |d: &std::path::Path| std::fs::read(d.join("last/weights.safetensors")).unwrap();
+        assert!(
+            weights(&full) == weights(&parts),
+            "weights differ after two resumes"
+        );
+        assert_eq!(metrics(&full).len(), 6);
+        let untimed = |m: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
+            m.into_iter()
+                .map(|mut r| {
+                    for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
+                        r[k] = serde_json::Value::Null;
+                    }
+                    r
+                })
+                .collect()
+        };
+        assert_eq!(untimed(metrics(&full)), untimed(metrics(&parts)));
+        assert_eq!(
+            parts.join("last/equilibria.safetensors").is_file(),
+            warm == "true"
+        );
     }
-    let weights = |d: &std::path::Path| std::fs::read(d.join("last/weights.safetensors")).unwrap();
-    assert!(
-        weights(&full) == weights(&parts),
-        "weights differ after two resumes"
-    );
-    assert_eq!(metrics(&full).len(), 6);
-    assert_eq!(metrics(&full), metrics(&parts));
+    let dir = tempfile::tempdir().unwrap();
 
     // A fresh graph run is refused where any of a run's files is (the image runs' list),
     // and --force removes them.

@@ -193,8 +193,8 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
             .state
             .epoch
     };
-    checkpoint::save(&last, &vm, &opt, &cfg, &state(1), None).unwrap();
-    checkpoint::save(&last, &vm, &opt, &cfg, &state(2), None).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(1), None, None).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(2), None, None).unwrap();
     assert_eq!(epoch(&last), 2);
     assert!(!tmp.exists() && !old.exists());
     // Crash after "last -> .last.old", before ".last.tmp -> last": the new copy is complete.
@@ -204,6 +204,7 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
         &opt,
         &cfg,
         &state(3),
+        None,
         None,
     )
     .unwrap();
@@ -218,7 +219,7 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
     std::fs::remove_dir_all(&tmp).unwrap();
     assert_eq!(epoch(&last), 2);
     // A save from that state keeps a checkpoint and ends clean.
-    checkpoint::save(&last, &vm, &opt, &cfg, &state(4), None).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &state(4), None, None).unwrap();
     assert_eq!(epoch(&last), 4);
     assert!(!tmp.exists() && !old.exists());
     // The normal state beside leftovers: the final folder wins.
@@ -228,6 +229,7 @@ fn an_interrupted_checkpoint_swap_is_recovered_at_every_point() {
         &opt,
         &cfg,
         &state(9),
+        None,
         None,
     )
     .unwrap();
@@ -260,6 +262,7 @@ fn every_file_of_a_checkpoint_has_one_mode() {
         &cfg,
         &run_state(1, 0),
         Some(&ema),
+        None,
     )
     .unwrap();
     let mode = |f: &str| {
@@ -305,7 +308,7 @@ fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() 
     };
     let opt = Default::default();
     stamp(&vm, 1);
-    checkpoint::save(&last, &vm, &opt, &cfg, &run_state(1, 0), None).unwrap();
+    checkpoint::save(&last, &vm, &opt, &cfg, &run_state(1, 0), None, None).unwrap();
     let stop = AtomicBool::new(false);
     // Stops the writer however the reads end (a failed read must fail the test, not hang it).
     struct StopOnDrop<'a>(&'a AtomicBool);
@@ -321,7 +324,7 @@ fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() 
             while !stop.load(Ordering::Relaxed) {
                 epoch += 1;
                 stamp(&vm, epoch);
-                checkpoint::save(&last, &vm, &opt, &cfg, &run_state(epoch, 0), None).unwrap();
+                checkpoint::save(&last, &vm, &opt, &cfg, &run_state(epoch, 0), None, None).unwrap();
             }
             epoch
         });
@@ -358,7 +361,7 @@ fn checkpoint_loading_survives_random_and_mutated_bytes() {
     let (vm, _) = checkpoint::build(&cfg, &candle_core::Device::Cpu).unwrap();
     let st = run_state(1, 3);
     let ck = dir.path().join("ck");
-    checkpoint::save(&ck, &vm, &Default::default(), &cfg, &st, None).unwrap();
+    checkpoint::save(&ck, &vm, &Default::default(), &cfg, &st, None, None).unwrap();
     let read = |f: &str| std::fs::read(ck.join(f)).unwrap();
     let (c, s, w) = (
         read("config.toml"),

@@ -1,5 +1,6 @@
 //! Training, certification and benchmarks of graph models.
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
 
@@ -129,14 +130,26 @@ impl Trainee for GraphTrainee {
 
     fn save(&self, slot: Slot, dir: &Path, state: &RunState) -> Result<()> {
         match slot {
-            Slot::Last | Slot::Best => checkpoint::save_with(
-                dir,
-                &self.varmap,
-                &self.opt.state()?,
-                &self.config_toml,
-                state,
-                None,
-            ),
+            Slot::Last | Slot::Best => {
+                // `last/` keeps the warm starts, so that a resume starts where the run was.
+                let mut warm = HashMap::new();
+                if slot == Slot::Last {
+                    for (key, x) in [("train", &self.x_train), ("eval", &self.x_eval)] {
+                        if let Some(x) = x {
+                            warm.insert(key.to_string(), x.clone());
+                        }
+                    }
+                }
+                checkpoint::save_with(
+                    dir,
+                    &self.varmap,
+                    &self.opt.state()?,
+                    &self.config_toml,
+                    state,
+                    None,
+                    (!warm.is_empty()).then_some(&warm),
+                )
+            }
             // Graph runs keep no weight average.
             Slot::BestEma => Ok(()),
         }
@@ -177,6 +190,7 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
     let mut opt =
         Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?.with_backend(opts.backend);
     let parameters: usize = opt.vars().iter().map(|(_, v)| v.elem_count()).sum();
+    let (mut x_train, mut x_eval) = (None, None);
     let state = if opts.resume {
         let dir = checkpoint::resolve(&opts.out.join("last"));
         let loaded = super::load(&dir, device, DType::F32)?;
@@ -185,6 +199,12 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
             &checkpoint::load_optimizer(&dir, device)?,
             loaded.state.step,
         )?;
+        // A run with warm starts saved them once it had any (after its first step).
+        if cfg.train.warm_start && loaded.state.step > 0 {
+            let mut warm = checkpoint::load_equilibria(&dir, device)?;
+            x_train = warm.remove("train");
+            x_eval = warm.remove("eval");
+        }
         loaded.state
     } else {
         crate::run::fresh_state(
@@ -206,8 +226,8 @@ pub fn train(mut cfg: GraphTrainConfig, opts: &TrainOptions) -> Result<RunState>
         model,
         opt,
         data,
-        x_train: None,
-        x_eval: None,
+        x_train,
+        x_eval,
         last_solve: None,
     };
     crate::run::run(&mut trainee, &schedule, opts, state)
