@@ -41,5 +41,5 @@ for name in ["implicit", "jacobian_free", "phantom"]:
     proven = [r.get("train_adjoint_error_bound") for r in h if r.get("train_adjoint_error_bound") is not None]
     apriori = [r.get("train_adjoint_apriori_bound") for r in h if r.get("train_adjoint_apriori_bound") is not None]
     f = lambda v: f"{max(v):.2e}" if v else "-"
-    print(f"| {name} | {100*rec['test_accuracy']:.2f}% (epoch {rec['epoch']} of {len(h)}) | {secs:.1f} | {steps:.1f} | {f(proven)} | {f(apriori)} |")
+    print(f"| {name} | {100*rec['test_accuracy']:.2f}% (epoch {rec['epoch']} of {len(h)}) | {secs:.2f} | {steps:.1f} | {f(proven)} | {f(apriori)} |")
 PY
