@@ -184,6 +184,13 @@ impl GraphContractiveDeq {
         })
     }
 
+    /// Replaces the forward solve's settings (tolerance, iteration budget).
+    pub fn set_solver(&mut self, solver: GraphSolverConfig) -> Result<()> {
+        solver.validate()?;
+        self.cfg.solver = solver;
+        Ok(())
+    }
+
     /// The configuration.
     pub fn config(&self) -> &GraphDeqConfig {
         &self.cfg

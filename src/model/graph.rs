@@ -188,6 +188,11 @@ impl GraphClassifier {
         self.deq.set_backend(backend);
     }
 
+    /// Replaces the forward solve's settings (tolerance, iteration budget).
+    pub fn set_solver(&mut self, solver: crate::graph::GraphSolverConfig) -> Result<()> {
+        self.deq.set_solver(solver)
+    }
+
     /// f(U) [nodes, m]: the bias of the equilibrium.
     pub fn encode(&self, u: &Tensor, dropout_seed: Option<u64>) -> Result<Tensor> {
         check_shape("node features", u, &[None, Some(self.cfg.features)], || {

@@ -88,9 +88,47 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
         ("train", BLUE, pts(&|r| Some(r.train_mean_steps))),
         ("test", RED, pts(&|r| Some(r.test_mean_steps))),
     ];
-    panel(&panels[0], "accuracy (%)", accuracy, Some(100.0))?;
-    panel(&panels[1], "loss", loss, None)?;
-    panel(&panels[2], "solver iterations (mean)", steps, None)?;
+    panel(&panels[0], "accuracy (%)", "epoch", accuracy, Some(100.0))?;
+    panel(&panels[1], "loss", "epoch", loss, None)?;
+    panel(&panels[2], "solver iterations (mean)", "epoch", steps, None)?;
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// Anytime inference (`cdeq solvers --budget-curve`), two panels over the iteration budget:
+/// test accuracy, and log10 of the largest certified error bound (the a-posteriori bound every
+/// sample's iterate carries at that budget; absent where the solver proves none).
+pub fn budget_curve(path: &Path, title: &str, rows: &[crate::study::BudgetRow]) -> Result<()> {
+    font()?;
+    let root = BitMapBackend::new(path, (1100, 440)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let (top, body) = root.split_vertically(30);
+    top.titled(title, ("sans-serif", 18))
+        .map_err(|e| anyhow!("{e}"))?;
+    let panels = body.split_evenly((1, 2));
+    let acc: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| (r.budget as f64, 100.0 * r.accuracy))
+        .collect();
+    let bound: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.max_error_bound.is_finite() && r.max_error_bound > 0.0)
+        .map(|r| (r.budget as f64, r.max_error_bound.log10()))
+        .collect();
+    panel(
+        &panels[0],
+        "test accuracy (%)",
+        "iteration budget",
+        vec![("accuracy", BLUE, acc)],
+        Some(100.0),
+    )?;
+    panel(
+        &panels[1],
+        "largest certified error bound (log10)",
+        "iteration budget",
+        vec![("every sample within", RED, bound)],
+        None,
+    )?;
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
@@ -100,6 +138,7 @@ pub fn curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
 fn panel(
     area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
     title: &str,
+    x_desc: &str,
     curves: Vec<Curve>,
     top: Option<f64>,
 ) -> Result<()> {
@@ -133,7 +172,7 @@ fn panel(
         .y_label_area_size(50)
         .build_cartesian_2d(x0..x1, y0..y1.max(y0 + 1e-9))
         .map_err(err)?;
-    c.configure_mesh().x_desc("epoch").draw().map_err(err)?;
+    c.configure_mesh().x_desc(x_desc).draw().map_err(err)?;
     for (label, color, points) in curves {
         c.draw_series(LineSeries::new(points.clone(), color.stroke_width(2)))
             .map_err(err)?

@@ -160,6 +160,107 @@ pub struct StudyOptions {
     pub searched: bool,
 }
 
+/// One iteration budget of the anytime-inference curve (`cdeq solvers --budget-curve`).
+#[derive(Debug, Clone, Serialize)]
+pub struct BudgetRow {
+    /// The largest number of iterations each sample may take.
+    pub budget: usize,
+    /// Test accuracy of the iterates at that budget.
+    pub accuracy: f64,
+    /// The largest certified relative error bound over the samples (NaN for a solver that
+    /// proves none; infinite where a sample's cannot be bounded).
+    pub max_error_bound: f64,
+    /// The share of samples whose solve met its tolerance within the budget.
+    pub converged: f64,
+    /// Mean iterations taken.
+    pub mean_steps: f64,
+}
+
+/// The budgets of a curve up to `max_iter`: 1, 2, 3, 4, 6, 8, 12, 16, ... (about sqrt(2)
+/// apart), and `max_iter` itself.
+pub fn budgets(max_iter: usize) -> Vec<usize> {
+    let mut v = vec![];
+    let mut k = 1usize;
+    while k < max_iter {
+        v.push(k);
+        let half = if k.is_power_of_two() { k / 2 } else { k / 3 };
+        k += half.max(1);
+    }
+    v.push(max_iter);
+    v
+}
+
+/// The eval solver of the model (`model.deq.eval_solver`, else its solver) stopped at each
+/// budget, on up to `limit` test images: accuracy, the largest certified error bound, the
+/// share converged. No fallback runs (the curve is of the solver itself).
+pub fn budget_curve(
+    model: &mut ImplicitClassifier,
+    test: &Batcher,
+    device: &Device,
+    budgets: &[usize],
+    limit: usize,
+) -> Result<Vec<BudgetRow>> {
+    let base = model.deq().config().clone();
+    let eval = base.eval_solver.unwrap_or(base.solver);
+    let mut feats = Vec::new();
+    let mut seen = 0;
+    for batch in test.epoch(0, 0, device) {
+        let batch = batch?;
+        if seen >= limit {
+            break;
+        }
+        let take = batch.indices.len().min(limit - seen);
+        let features = model
+            .features(&batch.images, Mode::Eval)?
+            .narrow(0, 0, take)?;
+        feats.push((features, batch.labels.narrow(0, 0, take)?));
+        seen += take;
+    }
+    if seen == 0 {
+        anyhow::bail!("no test image to run the budget curve on");
+    }
+    let mut rows = Vec::new();
+    for &budget in budgets {
+        let cfg = SolverConfig {
+            max_iter: budget,
+            fallback: Fallback::None,
+            ..eval
+        };
+        model
+            .deq_mut()
+            .set_solvers(cfg, Some(cfg), base.gradient, base.adjoint)?;
+        let (mut correct, mut conv, mut steps, mut bound) = (0usize, 0.0, 0.0, f64::NAN);
+        for (u, labels) in &feats {
+            let out = model.deq().forward_t(u, false)?;
+            let logits = model.head_forward(&out.x)?;
+            correct += logits
+                .argmax(D::Minus1)?
+                .eq(labels)?
+                .to_dtype(DType::F64)?
+                .sum_all()?
+                .to_scalar::<f64>()? as usize;
+            let bs = labels.dims()[0] as f64;
+            conv += out.stats.converged_fraction() * bs;
+            steps += out.stats.mean_steps() * bs;
+            let b = out.stats.max_error_bound();
+            if !b.is_nan() {
+                bound = if bound.is_nan() { b } else { bound.max(b) };
+            }
+        }
+        rows.push(BudgetRow {
+            budget,
+            accuracy: correct as f64 / seen as f64,
+            max_error_bound: bound,
+            converged: conv / seen as f64,
+            mean_steps: steps / seen as f64,
+        });
+    }
+    model
+        .deq_mut()
+        .set_solvers(base.solver, base.eval_solver, base.gradient, base.adjoint)?;
+    Ok(rows)
+}
+
 /// Runs the study on up to `limit` test images and, for the backward modes, on `grad_batches`
 /// of those batches with the training loss (gradients of `vars`).
 pub fn study(

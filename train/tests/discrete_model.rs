@@ -378,3 +378,44 @@ fn warm_starts_keep_the_certified_rule_and_resume_exactly() {
         stderr(&o)
     );
 }
+
+/// Anytime inference on the committed discrete-time checkpoint: the certified bound at each
+/// iteration budget, the accuracy, and the plot.
+#[test]
+fn the_budget_curve_reports_a_certified_bound_at_every_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("curve.png");
+    let o = cdeq(&[
+        "solvers",
+        "--checkpoint",
+        s(&root().join("results/mnist-discrete/best")),
+        "--data-dir",
+        s(&mnist()),
+        "--budget-curve",
+        s(&png),
+        "--max-iter",
+        "40",
+        "--limit",
+        "64",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = v["budgets"].as_array().unwrap();
+    let budgets: Vec<u64> = rows.iter().map(|r| r["budget"].as_u64().unwrap()).collect();
+    assert_eq!(budgets, [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 40]);
+    let tol = v["tol"].as_f64().unwrap();
+    let bound = |r: &serde_json::Value| r["max_error_bound"].as_f64().unwrap();
+    // One step proves little; the full budget proves every sample within the tolerance.
+    assert!(
+        bound(&rows[0]) > tol && rows[0]["converged"] == 0.0,
+        "{rows:?}"
+    );
+    let last = rows.last().unwrap();
+    assert!(bound(last) <= tol && last["converged"] == 1.0, "{last}");
+    // Each sample takes at most its budget.
+    for r in rows {
+        assert!(r["mean_steps"].as_f64().unwrap() <= r["budget"].as_f64().unwrap());
+    }
+}

@@ -52,6 +52,32 @@ fn a_graph_run_trains_resumes_evaluates_and_certifies() {
     let bound = v["solve"]["error_bound"][0].as_f64().unwrap();
     assert!(bound <= 1e-4, "certified error {bound}");
 
+    // Anytime inference: the certified bound at each budget, down to the tolerance.
+    let png = dir.path().join("budget.png");
+    let o = cdeq(&[
+        "solvers",
+        "--checkpoint",
+        s(&out),
+        "--budget-curve",
+        s(&png),
+        "--max-iter",
+        "500",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(png.is_file());
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = v["budgets"].as_array().unwrap();
+    let last = rows.last().unwrap();
+    assert!(
+        last["converged"] == 1.0 && last["max_error_bound"].as_f64().unwrap() <= 1e-4,
+        "{rows:?}"
+    );
+    assert!(
+        rows[0]["max_error_bound"].as_f64().unwrap() > 1e-4,
+        "{rows:?}"
+    );
+
     let o = cdeq(&["certify", "--checkpoint", s(&out)]);
     let text = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success(), "{text}{}", stderr(&o));

@@ -41,10 +41,18 @@ pub struct SolversArgs {
     /// damped iteration (about 0.3 s a sample for n = 32; see docs/forward-iteration.md).
     #[arg(long)]
     pub searched_certificate: bool,
+    /// Anytime inference instead of the study: the eval solver stopped at iteration budgets
+    /// 1, 2, 3, 4, 6, 8, ... up to --max-iter, with the test accuracy and the largest
+    /// certified error bound at each, as a table and as this PNG plot (image and graph models).
+    #[arg(long, value_name = "PNG")]
+    pub budget_curve: Option<PathBuf>,
 }
 
 /// Every forward solver and both backward modes on the same model.
 pub fn run(a: SolversArgs, kind: RunKind, device: &Device) -> Result<Report> {
+    if let Some(png) = a.budget_curve.clone() {
+        return budget_curve(a, &png, kind, device);
+    }
     if kind == RunKind::Graph {
         anyhow::bail!("graph models have one solver, certified forward iteration: `cdeq eval` reports it and `cdeq bench` times it");
     }
@@ -132,4 +140,93 @@ pub fn run(a: SolversArgs, kind: RunKind, device: &Device) -> Result<Report> {
         let _ = writeln!(t, "  skipped {why}");
     }
     Ok(Report::new(t, &r)?.json(a.json))
+}
+
+/// `cdeq solvers --budget-curve PNG`.
+fn budget_curve(
+    a: SolversArgs,
+    png: &std::path::Path,
+    kind: RunKind,
+    device: &Device,
+) -> Result<Report> {
+    let budgets = study::budgets(a.max_iter.max(1));
+    let (rows, what, tol) = if kind == RunKind::Graph {
+        use contractive_deq_train::graph;
+        let Some(ck) = &a.checkpoint else {
+            bail!("--budget-curve on a graph model needs --checkpoint DIR");
+        };
+        let mut l = graph::load(ck, device, candle_core::DType::F32)?;
+        let data = graph::load_data(&l.config, a.data_dir.as_deref(), device)?;
+        let tol = l.model.deq().config().solver.tol;
+        let rows = graph::budget_curve(&mut l.model, &data, &budgets)?;
+        (
+            rows,
+            format!(
+                "{} (graph, {} test nodes)",
+                ck.display(),
+                data.test.dims1()?
+            ),
+            tol,
+        )
+    } else {
+        let (mut model, cfg, name) = match (&a.checkpoint, &a.config) {
+            (Some(ck), _) => {
+                let l = checkpoint::load(ck, device)?;
+                (l.model, l.config, ck.display().to_string())
+            }
+            (None, Some(c)) => {
+                let cfg = TrainConfig::load(c)?;
+                let (vm, m) = checkpoint::build(&cfg, device)?;
+                contractive_deq::model::seeded_init(&vm, cfg.seed, &cfg.model)?;
+                (m, cfg, format!("{} (seeded initialization)", c.display()))
+            }
+            (None, None) => bail!("give --checkpoint DIR or --config FILE"),
+        };
+        let split = data::load_split(&cfg, a.data_dir.as_deref())?;
+        let b = data::batcher(&cfg, Arc::new(split.test), false)?;
+        let deq = model.deq().config();
+        let tol = deq.eval_solver.unwrap_or(deq.solver).tol;
+        let rows = study::budget_curve(&mut model, &b, device, &budgets, a.limit)?;
+        let n = a.limit.min(b.set().len());
+        (rows, format!("{name} ({n} test images)"), tol)
+    };
+    contractive_deq_train::plot::budget_curve(png, &format!("anytime inference: {what}"), &rows)?;
+    let mut t = String::new();
+    let _ = writeln!(t, "anytime inference: {what}, the eval solver stopped at each budget (tolerance {tol:e}, no fallback)");
+    let _ = writeln!(
+        t,
+        "  {:>7} {:>9} {:>26} {:>10} {:>11}",
+        "budget", "accuracy", "largest certified error", "converged", "mean steps"
+    );
+    for r in &rows {
+        let bound = if r.max_error_bound.is_nan() {
+            "- (no bound)".to_string()
+        } else {
+            format!("{:.2e}", r.max_error_bound)
+        };
+        let _ = writeln!(
+            t,
+            "  {:>7} {:>8.2}% {:>26} {:>9.2}% {:>11.1}",
+            r.budget,
+            100.0 * r.accuracy,
+            bound,
+            100.0 * r.converged,
+            r.mean_steps
+        );
+    }
+    let _ = writeln!(t, "plot: {}", png.display());
+    #[derive(serde::Serialize)]
+    struct Curve<'a> {
+        model: &'a str,
+        tol: f64,
+        plot: String,
+        budgets: &'a [study::BudgetRow],
+    }
+    let curve = Curve {
+        model: &what,
+        tol,
+        plot: png.display().to_string(),
+        budgets: &rows,
+    };
+    Ok(Report::new(t, &curve)?.json(a.json))
 }

@@ -230,6 +230,33 @@ pub fn evaluate(
     ))
 }
 
+/// The anytime-inference curve of a graph model (`cdeq solvers --budget-curve`): its
+/// certified solve stopped at each budget, with the test accuracy and the certified bound.
+pub fn budget_curve(
+    model: &mut GraphClassifier,
+    data: &GraphData,
+    budgets: &[usize],
+) -> Result<Vec<crate::study::BudgetRow>> {
+    let base = model.deq().config().solver;
+    let mut rows = Vec::new();
+    for &budget in budgets {
+        model.set_solver(contractive_deq::graph::GraphSolverConfig {
+            max_iter: budget,
+            ..base
+        })?;
+        let (ev, _) = evaluate(model, data, None)?;
+        rows.push(crate::study::BudgetRow {
+            budget,
+            accuracy: ev.test.accuracy,
+            max_error_bound: ev.solve.max_error_bound(),
+            converged: ev.solve.converged_fraction(),
+            mean_steps: ev.solve.mean_steps(),
+        });
+    }
+    model.set_solver(base)?;
+    Ok(rows)
+}
+
 impl GraphEval {
     /// The report of `cdeq eval`.
     pub fn text(&self) -> String {
