@@ -273,8 +273,8 @@ impl TrainConfig {
 
 /// `--set KEY=VALUE` overrides of any config type `C`: each is applied to the config's TOML
 /// tree (a value that is not TOML is taken as a string), then the text is parsed as `C`
-/// (an unknown key or a bad value is an error naming the override, in one line) and
-/// validated by `parse` (the type's `from_toml`).
+/// (an unknown key or a bad value is an error naming the override, in one line), and the
+/// result of all of them is validated by `parse` (the type's `from_toml`).
 pub fn with_overrides<C>(
     cfg: &C,
     sets: &[String],
@@ -334,7 +334,9 @@ where
                 .unwrap_or("");
             anyhow::anyhow!("--set {set}: {}", last.trim())
         })?;
-        parse(&text, &format!("--set {set}"))?;
     }
-    parse(&toml::to_string(&root)?, "--set")
+    // Validated once all are applied: one override may make room for the next (a smaller
+    // `data.validation` before a smaller `data.train_limit`, in either order).
+    let label = format!("--set {}", sets.join(" --set "));
+    parse(&toml::to_string(&root)?, &label)
 }

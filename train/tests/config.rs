@@ -98,3 +98,30 @@ fn configs_of_earlier_versions_load_and_unknown_keys_still_do_not() {
         .to_string();
     assert!(e.contains("bad.toml") && e.contains("fast_kernel"), "{e}");
 }
+
+#[test]
+fn overrides_are_validated_together_in_either_order() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let cfg = TrainConfig::load(&dir.join("mnist-discrete.toml")).unwrap();
+    let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    // A smaller training set with a validation share that fits it, in either order.
+    for sets in [
+        s(&["data.train_limit=1000", "data.validation=100"]),
+        s(&["data.validation=100", "data.train_limit=1000"]),
+    ] {
+        let c = cfg.with_overrides(&sets).unwrap();
+        assert_eq!(
+            (c.data.train_limit, c.data.validation),
+            (Some(1000), Some(100))
+        );
+    }
+    // What does not fit is refused, naming the overrides.
+    let e = cfg
+        .with_overrides(&s(&["data.train_limit=1000"]))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("data.validation") && e.contains("--set data.train_limit=1000"),
+        "{e}"
+    );
+}
