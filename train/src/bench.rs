@@ -27,6 +27,12 @@ pub struct BenchReport {
     pub eval_images_per_s: f64,
     /// Batch size.
     pub batch_size: usize,
+    /// Peak resident memory of the process over the training steps, bytes (Linux; 0
+    /// elsewhere): the model, the batches held for the bench and what a step allocates.
+    pub train_peak_rss_bytes: u64,
+    /// That peak less what was resident before the first step: the memory of a training
+    /// step itself (activations, solver buffers, the backward pass), bytes.
+    pub train_step_memory_bytes: u64,
     /// Seconds per training step, by part (medians over the measured steps are not taken:
     /// these are totals over all measured steps divided by their number).
     pub split: Vec<(String, f64)>,
@@ -93,6 +99,7 @@ pub fn bench(
     let mut solver_steps = 0.0;
     let mut train_rates = Vec::new();
     let mut step_idx = 0usize;
+    let resident_before = crate::graph::run::reset_peak_rss();
     let mut one_step =
         |k: usize, record: bool, split_tot: &mut Vec<(String, f64)>| -> Result<f64> {
             let b = &batches[k % batches.len()];
@@ -169,6 +176,7 @@ pub fn bench(
         }
         train_rates.push((steps * bs) as f64 / t.elapsed().as_secs_f64());
     }
+    let train_peak = crate::graph::run::peak_rss();
     // Data preparation is timed on its own, as training consumes it (an epoch's batches in
     // order, prepared by the batcher's thread) with nothing else running: the producer's pace.
     let t = Instant::now();
@@ -206,6 +214,8 @@ pub fn bench(
         train_images_per_s: train,
         eval_images_per_s: eval,
         batch_size: bs,
+        train_peak_rss_bytes: train_peak,
+        train_step_memory_bytes: train_peak.saturating_sub(resident_before),
         split,
     })
 }

@@ -566,6 +566,13 @@ fn bench_from_a_checkpoint() {
     for r in [&init, &trained] {
         assert!(r["train_images_per_s"].as_f64().unwrap() > 0.0, "{r}");
         assert!(r["eval_images_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        // Peak memory: a step's own share is part of the process's peak, and is not 0
+        // (Linux: the test machines).
+        let (peak, step) = (
+            r["train_peak_rss_bytes"].as_u64().unwrap(),
+            r["train_step_memory_bytes"].as_u64().unwrap(),
+        );
+        assert!(step > 0 && step < peak, "{r}");
     }
     assert_ne!(
         init["mean_solver_steps"], trained["mean_solver_steps"],

@@ -111,6 +111,13 @@ pub fn run(a: BenchArgs, kind: RunKind, device: &Device) -> Result<Report> {
         "mean solver iterations: {:.1}",
         r.summary.mean_solver_steps
     );
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    let _ = writeln!(
+        t,
+        "peak resident memory over the training steps: {:.0} MiB, of which a step: {:.0} MiB",
+        mib(r.train_peak_rss_bytes),
+        mib(r.train_step_memory_bytes)
+    );
     let _ = writeln!(t, "time split of a training step (ms):");
     for (n, v) in &r.split {
         let _ = writeln!(t, "  {n:<58} {:8.2}", 1e3 * v);

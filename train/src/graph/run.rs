@@ -432,12 +432,23 @@ pub struct GraphBench {
     pub dense_resolvent_bytes: f64,
 }
 
-/// Peak resident set size (VmHWM) on Linux.
+/// Peak resident set size (VmHWM) on Linux, bytes (0 elsewhere).
 pub fn peak_rss() -> u64 {
+    status_bytes("VmHWM:")
+}
+
+/// Resets the peak resident set size to what is resident now (Linux's clear_refs), and
+/// returns that resident size, bytes (0 where it cannot).
+pub fn reset_peak_rss() -> u64 {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    status_bytes("VmRSS:")
+}
+
+fn status_bytes(field: &str) -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+            s.lines().find(|l| l.starts_with(field)).and_then(|l| {
                 l.split_whitespace()
                     .nth(1)
                     .and_then(|v| v.parse::<u64>().ok())
