@@ -54,7 +54,7 @@ pub fn run(a: SolversArgs, kind: RunKind, device: &Device) -> Result<Report> {
         return budget_curve(a, &png, kind, device);
     }
     if kind == RunKind::Graph {
-        anyhow::bail!("graph models have one solver, certified forward iteration: `cdeq eval` reports it and `cdeq bench` times it");
+        anyhow::bail!("graph models have one solver, certified forward iteration: `cdeq eval` reports it, `cdeq bench` times it and `cdeq solvers --budget-curve PNG` gives its accuracy and certified bound at each iteration budget");
     }
     let (varmap, mut model, cfg) = match (&a.checkpoint, &a.config) {
         (Some(ck), _) => {
