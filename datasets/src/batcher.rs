@@ -150,6 +150,11 @@ impl Batcher {
         self.cfg.resize.unwrap_or((self.set.height, self.set.width))
     }
 
+    /// Images per batch (every batch of an epoch but the last is full).
+    pub fn batch_size(&self) -> usize {
+        self.cfg.batch_size
+    }
+
     /// Batches per epoch.
     pub fn num_batches(&self) -> usize {
         let (n, b) = (self.set.len(), self.cfg.batch_size);

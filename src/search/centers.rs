@@ -81,7 +81,7 @@ const CENTER_TOL: f64 = 0.25;
 const THETA: f64 = 0.2;
 
 /// How a search ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CentersStatus {
     /// lambda_k - lambda_min(x_k) fell below the tolerance.

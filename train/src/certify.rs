@@ -139,16 +139,18 @@ pub fn certify(
     let cert = guarantee
         .certificate()
         .expect("a guarantee with a certificate");
-    let (mut eig, mut margins, mut rates, mut steps, mut pcond) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut failures = 0;
-    let (mut l_con, mut l_lds, mut l_min) = (Vec::new(), Vec::new(), Vec::new());
-    let mut l_seconds = 0.0;
-    'outer: for batch in batcher.epoch(0, 0, device) {
-        let batch = batch?;
-        if eig.len() >= limit {
+    crate::dist::check_agree("the test set", &crate::dist::fingerprint(batcher.set()))?;
+    let bs = batcher.batch_size();
+    let mut mine: Vec<CheckedBatch> = Vec::new();
+    // Over several MPI ranks each checks every N-th batch (all are folded in order below).
+    for (index, batch) in crate::dist::my_batches(batcher, device) {
+        // Samples before this batch: every batch but the last is full.
+        let before = index * bs;
+        if before >= limit {
             break;
         }
+        let batch = batch?;
+        let take = batch.indices.len().min(limit - before);
         let images = batch.images.to_dtype(model_dtype)?;
         let out = model.forward_mode(&images, Mode::Eval)?;
         let (syn, _) = model.deq().synaptic(&out.features)?;
@@ -157,36 +159,28 @@ pub fn certify(
         } else {
             None
         };
+        let mut rows = Vec::with_capacity(take);
         let mut pending = Vec::new();
-        for i in 0..batch.indices.len() {
-            if eig.len() >= limit {
-                lipschitz_batch(
-                    &mut pending,
-                    &mut l_seconds,
-                    [&mut l_con, &mut l_lds, &mut l_min],
-                )?;
-                break 'outer;
-            }
+        for i in 0..take {
             let (we, pe, qe) = parameterization_inputs(&syn, i)?;
             let rep = cert.evaluate_enclosed(&we, &pe, &qe)?;
             let pd = definite::positive_definite(&pe)?;
-            let cond = pd.relative();
-            if !rep.certified() || !pd.proven() || !(rep.relative_margin() >= min_margin) {
-                failures += 1;
-            }
-            eig.push(rep.relative());
-            margins.push(rep.relative_margin());
-            pcond.push(cond);
             let r = match guarantee {
                 Guarantee::Factor(_) => best_factor(&we, &pe, &qe)?,
                 _ => best_rate(&we, &pe, &qe)?,
             };
-            rates.push(r.unwrap_or(f64::NAN));
-            let (w, n) = (we.mid, pe.shape().0);
-            let w: Vec<f64> = (0..n * n).map(|k| w[(k / n, k % n)]).collect();
-            steps.push(out.stats.steps[i] as f64);
-
+            rows.push(CheckedSample {
+                failed: !rep.certified() || !pd.proven() || !(rep.relative_margin() >= min_margin),
+                eigenvalue: rep.relative(),
+                margin: rep.relative_margin(),
+                p_conditioning: pd.relative(),
+                rate: r.unwrap_or(f64::NAN),
+                steps: out.stats.steps[i] as f64,
+                lipschitz: None,
+            });
             if let Some(c) = &contraction {
+                let (w, n) = (we.mid, pe.shape().0);
+                let w: Vec<f64> = (0..n * n).map(|k| w[(k / n, k % n)]).collect();
                 let rr: Vec<f64> = c
                     .metric
                     .get(i)?
@@ -196,11 +190,44 @@ pub fn certify(
                 pending.push((w, rr, n, c.step[i], c.factor[i]));
             }
         }
-        lipschitz_batch(
-            &mut pending,
-            &mut l_seconds,
-            [&mut l_con, &mut l_lds, &mut l_min],
-        )?;
+        let mut lipschitz_seconds = 0.0;
+        if !pending.is_empty() {
+            let (bounds, secs) = lipschitz_batch(&pending)?;
+            lipschitz_seconds = secs;
+            for (row, b) in rows.iter_mut().zip(bounds) {
+                row.lipschitz = Some(b);
+            }
+        }
+        mine.push(CheckedBatch {
+            index,
+            rows,
+            lipschitz_seconds,
+        });
+    }
+    let mut all = crate::dist::all_gather(mine)?;
+    all.sort_by_key(|b| b.index);
+    let (mut eig, mut margins, mut rates, mut steps, mut pcond) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut failures = 0;
+    let (mut l_con, mut l_lds, mut l_min) = (Vec::new(), Vec::new(), Vec::new());
+    let mut l_seconds = 0.0;
+    for b in all {
+        l_seconds += b.lipschitz_seconds;
+        for r in b.rows {
+            failures += r.failed as usize;
+            eig.push(r.eigenvalue);
+            margins.push(r.margin);
+            pcond.push(r.p_conditioning);
+            rates.push(r.rate);
+            steps.push(r.steps);
+            if let Some((con, lds, min)) = r.lipschitz {
+                l_con.push(con);
+                if let Some(d) = lds {
+                    l_lds.push(d);
+                }
+                l_min.push(min);
+            }
+        }
     }
     if eig.is_empty() {
         bail!("no test sample was checked (limit {limit}, or an empty test set): certifying nothing is not a pass");
@@ -232,29 +259,42 @@ pub fn certify(
     })
 }
 
-/// The Lipschitz bounds of a batch's samples, in parallel: (W, r, n, step, factor) each;
-/// appended to (contraction, diagonal stability, the smaller).
+/// The Lipschitz bounds of a batch's samples, in parallel, from (W, r, n, step, factor)
+/// each: (contraction, diagonal stability where it holds, the smaller) per sample, and the
+/// seconds they took.
 #[allow(clippy::type_complexity)]
 fn lipschitz_batch(
-    pending: &mut Vec<(Vec<f64>, Vec<f64>, usize, f64, f64)>,
-    seconds: &mut f64,
-    out: [&mut Vec<f64>; 3],
-) -> Result<()> {
+    pending: &[(Vec<f64>, Vec<f64>, usize, f64, f64)],
+) -> Result<(Vec<(f64, Option<f64>, f64)>, f64)> {
     use rayon::prelude::*;
     let t0 = std::time::Instant::now();
     let bounds: Vec<_> = pending
         .par_iter()
         .map(|(w, r, n, a, g)| contractive_deq::lipschitz::bound(w, r, *n, *a, *g))
         .collect::<std::result::Result<_, _>>()?;
-    *seconds += t0.elapsed().as_secs_f64();
-    let [con, lds, min] = out;
-    for b in bounds {
-        con.push(b.contraction);
-        if let Some(d) = b.diagonal_stability {
-            lds.push(d);
-        }
-        min.push(b.bound());
-    }
-    pending.clear();
-    Ok(())
+    let rows = bounds
+        .into_iter()
+        .map(|b| (b.contraction, b.diagonal_stability, b.bound()))
+        .collect();
+    Ok((rows, t0.elapsed().as_secs_f64()))
+}
+
+/// One checked sample (what the report folds, in sample order).
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+struct CheckedSample {
+    failed: bool,
+    eigenvalue: f64,
+    margin: f64,
+    p_conditioning: f64,
+    rate: f64,
+    steps: f64,
+    lipschitz: Option<(f64, Option<f64>, f64)>,
+}
+
+/// The checked samples of one batch.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+struct CheckedBatch {
+    index: usize,
+    rows: Vec<CheckedSample>,
+    lipschitz_seconds: f64,
 }

@@ -75,33 +75,56 @@ pub struct EvalReport {
     pub stats: SolveStats,
 }
 
-/// Runs the model in eval mode over every batch of `batcher`.
+/// One evaluated batch: what the report folds, in batch order.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+struct BatchResult {
+    index: usize,
+    loss: f64,
+    pred: Vec<u32>,
+    labels: Vec<u32>,
+    stats: SolveStats,
+}
+
+/// Runs the model in eval mode over every batch of `batcher`. Over several MPI ranks each
+/// evaluates its share of the batches (every N-th) and every rank folds all of them in batch
+/// order: the report is the one process's, its timing aside.
 pub fn evaluate(
     model: &ImplicitClassifier,
     batcher: &Batcher,
     device: &Device,
 ) -> Result<EvalReport> {
     let k = batcher.set().classes.len();
-    let mut confusion = vec![vec![0usize; k]; k];
-    let (mut loss_sum, mut n) = (0.0f64, 0usize);
-    let mut stats = SolveStats::default();
+    crate::dist::check_agree("the test set", &crate::dist::fingerprint(batcher.set()))?;
     let t = std::time::Instant::now();
-    for batch in batcher.epoch(0, 0, device) {
+    let mut mine = Vec::new();
+    for (index, batch) in crate::dist::my_batches(batcher, device) {
         let batch = batch?;
         let out = model.forward_mode(&batch.images, Mode::Eval)?;
         let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?
             .to_dtype(DType::F64)?
             .to_scalar::<f64>()?;
-        let pred = out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
-        let labels = batch.labels.to_vec1::<u32>()?;
-        for (p, l) in pred.iter().zip(&labels) {
+        mine.push(BatchResult {
+            index,
+            loss,
+            pred: out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?,
+            labels: batch.labels.to_vec1::<u32>()?,
+            stats: out.stats,
+        });
+    }
+    let mut all = crate::dist::all_gather(mine)?;
+    all.sort_by_key(|b| b.index);
+    let mut confusion = vec![vec![0usize; k]; k];
+    let (mut loss_sum, mut n) = (0.0f64, 0usize);
+    let mut stats = SolveStats::default();
+    for b in &all {
+        for (p, l) in b.pred.iter().zip(&b.labels) {
             if (*l as usize) < k && (*p as usize) < k {
                 confusion[*l as usize][*p as usize] += 1;
             }
         }
-        loss_sum += loss * labels.len() as f64;
-        n += labels.len();
-        stats.extend(&out.stats);
+        loss_sum += b.loss * b.labels.len() as f64;
+        n += b.labels.len();
+        stats.extend(&b.stats);
     }
     let secs = t.elapsed().as_secs_f64();
     if n == 0 {

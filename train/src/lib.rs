@@ -9,6 +9,7 @@ pub mod certify;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod dist;
 pub mod evaluate;
 pub mod graph;
 pub mod kind;

@@ -38,7 +38,17 @@ fn main() -> ExitCode {
         unsafe { libmimalloc_sys::mi_option_set(15, -1) };
     }
     let args = cli::Cli::parse();
-    match cli::dispatch(args).and_then(cli::Report::print) {
+    // One process, or the ranks of `mpirun -np N` (feature `mpi`): rank 0 prints the report.
+    contractive_deq_train::dist::init();
+    let result = cli::dispatch(args).and_then(|r| {
+        if contractive_deq_train::dist::is_root() {
+            r.print()
+        } else {
+            Ok(())
+        }
+    });
+    contractive_deq_train::dist::finish();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             // One line: the error and its causes (without the backtrace candle appends to
@@ -48,7 +58,11 @@ fn main() -> ExitCode {
                 .map(|c| without_backtrace(&c.to_string()))
                 .filter(|l| !l.is_empty())
                 .collect();
-            eprintln!("error: {}", chain.join(": "));
+            let rank = match contractive_deq_train::dist::size() {
+                1 => String::new(),
+                _ => format!(" (rank {})", contractive_deq_train::dist::rank()),
+            };
+            eprintln!("error{rank}: {}", chain.join(": "));
             ExitCode::FAILURE
         }
     }

@@ -221,6 +221,12 @@ pub fn search_checkpoint(
             bail!("--save-matrices {}: expected a .npy file", path.display());
         }
     }
+    if crate::dist::size() > 1 {
+        if save.is_some() {
+            bail!("--save-matrices over several MPI ranks: each rank holds only its share of the matrices; save them from one process");
+        }
+        return search_sharded(model, batcher, device, limit, conditions, cfg, output);
+    }
     let mut saved: Vec<f64> = Vec::new();
     let mut col = Collector::new(conditions, output);
     for batch in batcher.epoch(0, 0, device) {
@@ -257,6 +263,111 @@ pub fn search_checkpoint(
                 .write_npy(path)
                 .with_context(|| format!("--save-matrices {}", path.display()))?;
         }
+    }
+    col.finish()
+}
+
+/// One search line as ranks exchange it (the condition by its index in the list asked).
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+struct WireLine {
+    sample: usize,
+    condition: usize,
+    certified: bool,
+    rate: Option<f64>,
+    best_rate: f64,
+    rate_bound: f64,
+    status: SearchStatus,
+    newton_steps: usize,
+    seconds: f64,
+}
+
+/// [`search_checkpoint`] over several MPI ranks: each searches every N-th batch, and every
+/// rank gathers all lines; they are written and summarized in sample order, as one process
+/// writes them (rank 0 writes the output, at the end rather than batch by batch).
+fn search_sharded(
+    model: &ImplicitClassifier,
+    batcher: &Batcher,
+    device: &Device,
+    limit: usize,
+    conditions: Vec<Condition>,
+    cfg: &SearchConfig,
+    output: Option<&mut dyn Write>,
+) -> Result<SearchReport> {
+    let bs = batcher.batch_size();
+    let mut local = Collector::new(conditions.clone(), None);
+    for (index, batch) in crate::dist::my_batches(batcher, device) {
+        let before = index * bs;
+        if before >= limit {
+            break;
+        }
+        let batch = batch?;
+        let images = batch.images.to_dtype(DType::F64)?;
+        let out = model.forward_mode(&images, Mode::Eval)?;
+        let (syn, _) = model.deq().synaptic(&out.features)?;
+        let take = batch.indices.len().min(limit - before);
+        let mut ws = Vec::with_capacity(take);
+        let mut n = 0;
+        for i in 0..take {
+            let (w, _, q) = contractive_deq::parameterization::certificate_matrices(&syn, i)?;
+            n = q.len();
+            ws.push(w);
+        }
+        local.add(&ws, n, before, cfg)?;
+        if crate::dist::is_root() {
+            eprintln!(
+                "rank 0 of {}: searched {} samples ({:.1} s)",
+                crate::dist::size(),
+                local.samples,
+                local.start.elapsed().as_secs_f64()
+            );
+        }
+    }
+    let index_of = |name: &str| conditions.iter().position(|c| c.name() == name);
+    let wire: Vec<WireLine> = local
+        .lines
+        .iter()
+        .map(|l| WireLine {
+            sample: l.sample,
+            condition: index_of(l.condition).expect("a condition asked"),
+            certified: l.certified,
+            rate: l.rate,
+            best_rate: l.best_rate,
+            rate_bound: l.rate_bound,
+            status: l.status,
+            newton_steps: l.newton_steps,
+            seconds: l.seconds,
+        })
+        .collect();
+    let parts = crate::dist::all_gather(vec![(local.n, local.samples, wire)])?;
+    let mut col = Collector::new(conditions, output);
+    col.start = local.start;
+    let mut lines = Vec::new();
+    for (n, samples, wire) in parts {
+        col.n = col.n.max(n);
+        col.samples += samples;
+        lines.extend(wire);
+    }
+    lines.sort_by_key(|l| (l.sample, l.condition));
+    for l in lines {
+        let line = SearchLine {
+            sample: l.sample,
+            condition: col.conditions[l.condition].name(),
+            certified: l.certified,
+            rate: l.rate,
+            best_rate: l.best_rate,
+            rate_bound: l.rate_bound,
+            status: l.status,
+            newton_steps: l.newton_steps,
+            seconds: l.seconds,
+        };
+        if let Some(out) = col.output.as_deref_mut() {
+            serde_json::to_writer(&mut *out, &line)?;
+            writeln!(out)?;
+        }
+        col.lines.push(line);
+    }
+    if let Some(out) = col.output.as_deref_mut() {
+        out.flush()?;
     }
     col.finish()
 }

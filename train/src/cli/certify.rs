@@ -38,7 +38,12 @@ fn search(a: CertifyArgs, kind: RunKind, device: &Device) -> Result<Report> {
         tol: a.search_tol,
         ..SearchConfig::default()
     };
-    let mut file = match &a.output {
+    // Over several MPI ranks only rank 0 writes the lines.
+    let mut file = match a
+        .output
+        .as_ref()
+        .filter(|_| contractive_deq_train::dist::is_root())
+    {
         Some(p) => Some(std::io::BufWriter::new(
             std::fs::File::create(p)
                 .map_err(|e| anyhow::anyhow!("--output {}: {e}", p.display()))?,

@@ -181,6 +181,16 @@ fn kind_of(command: &Command) -> Result<RunKind> {
 pub fn dispatch(cli: Cli) -> Result<Report> {
     let dev = device(&cli.device)?;
     let kind = kind_of(&cli.command)?;
+    if contractive_deq_train::dist::size() > 1 {
+        // Every rank must run the same command (one mpirun line gives them the same).
+        let line: Vec<String> = std::env::args().skip(1).collect();
+        contractive_deq_train::dist::check_agree("the command line", line.join("\0").as_bytes())?;
+        if matches!(cli.command, Command::Train(_)) {
+            anyhow::bail!(
+                "cdeq train does not run over several MPI ranks yet (data-parallel training is not implemented): run it as one process; eval and certify split their test samples over the ranks"
+            );
+        }
+    }
     match cli.command {
         Command::Train(a) => train::run(a, kind, &dev),
         Command::Eval(a) => eval::run(a, kind, &dev),
