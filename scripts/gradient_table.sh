@@ -3,8 +3,8 @@
 # and prints docs/results.md's training table: test accuracy at the best validation epoch,
 # mean epoch time, and the largest gradient bounds the runs reported (proven, a priori).
 #   scripts/gradient_table.sh CONFIG DATA_DIR OUT_PREFIX [EPOCHS]
-# e.g. scripts/gradient_table.sh train/configs/mnist-discrete.toml ../shared/data/mnist runs/grad-mnist 15
-# A run stopped part way is resumed; a finished one is kept. SUMMARY_ONLY=1 prints the table.
+# e.g. scripts/gradient_table.sh train/configs/mnist-discrete.toml ../shared/data/mnist runs/grad 15
+# A stopped run is resumed, a finished one kept; SUMMARY_ONLY=1: the table alone
 set -euo pipefail
 cfg=$1; data=$2; prefix=$3; epochs=${4:-}
 bin=${CDEQ:-target/release/cdeq}
@@ -15,7 +15,7 @@ run() { # NAME SET...
   [ -n "${SUMMARY_ONLY:-}" ] && return 0
   local sets=(); for s in "$@"; do sets+=(--set "$s"); done
   if [ -f "$out/last/state.json" ]; then
-    "$bin" train --resume --out "$out" "${ep[@]}" --no-plots 2>> "$out.log" || true
+    "$bin" train --resume --out "$out" --data-dir "$data" "${ep[@]}" --no-plots 2>> "$out.log" || true
   else
     "$bin" train --config "$cfg" --data-dir "$data" --out "$out" "${ep[@]}" --force --no-plots "${sets[@]}" 2> "$out.log" || true
   fi
