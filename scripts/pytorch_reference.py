@@ -136,6 +136,29 @@ def load(source, data, count):
     return (x - mean) / std, y
 
 
+def status_bytes(field):
+    """A /proc/self/status field in bytes (Linux; 0 elsewhere)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def reset_peak():
+    """Resets the peak resident size to what is resident now, as `cdeq bench` does
+    (Linux's clear_refs); returns that resident size in bytes."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+    return status_bytes("VmRSS:")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", choices=["cifar10", "mnist"], required=True)
@@ -183,7 +206,9 @@ def main():
         return statistics.median(out), min(out), max(out)
 
     params = sum(p.numel() for p in model.parameters())
+    resident = reset_peak()
     tr = rate(train_steps)
+    peak = status_bytes("VmHWM:")
     ev = rate(eval_steps)
     print(f"pytorch {torch.__version__}, {a.data}, {params} parameters, batch {batch}, "
           f"{torch.get_num_threads()} threads, mean solver iterations "
@@ -191,6 +216,9 @@ def main():
     print(f"training {tr[0]:.0f} images/s (runs {tr[1]:.0f}-{tr[2]:.0f}), "
           f"evaluation {ev[0]:.0f} images/s (runs {ev[1]:.0f}-{ev[2]:.0f}), "
           f"median of {a.runs} runs of {a.steps} steps")
+    mib = 1024 * 1024
+    print(f"peak resident memory over the training steps: {peak / mib:.0f} MiB, "
+          f"of which a step: {(peak - resident) / mib:.0f} MiB")
 
 
 if __name__ == "__main__":
