@@ -12,6 +12,9 @@ sdk=${CUDA_SDK:-$PWD/target/cuda-sdk}
 wheels=(nvidia-cuda-nvcc==13.0.88 nvidia-nvvm==13.0.88 nvidia-cuda-runtime==13.0.96
         nvidia-cuda-crt==13.0.88 nvidia-cuda-cccl==13.0.85)
 if ! [ -x "$sdk/nvidia/cu13/bin/nvcc" ]; then
+  if ! python3 -m pip --version >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q python3-pip >/dev/null
+  fi
   python3 -m pip install --quiet --no-deps --target "$sdk" "${wheels[@]}"
 fi
 export CUDA_HOME="$sdk/nvidia/cu13" CUDA_PATH="$sdk/nvidia/cu13"
