@@ -348,17 +348,7 @@ fn warm_starts_keep_the_certified_rule_and_resume_exactly() {
         "weights differ after two resumes"
     );
     assert_eq!(metrics(&parts).len(), 3);
-    let drop_time = |m: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
-        m.into_iter()
-            .map(|mut r| {
-                for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
-                    r[k] = serde_json::Value::Null;
-                }
-                r
-            })
-            .collect()
-    };
-    assert_eq!(drop_time(metrics(&parts)), drop_time(mw));
+    assert_eq!(metrics(&parts), mw);
     // A resume whose warm starts are gone says so.
     std::fs::remove_file(parts.join("last/equilibria.safetensors")).unwrap();
     let o = cdeq(&[

@@ -243,17 +243,7 @@ fn a_graph_run_in_the_one_loop_resumes_exactly_and_its_folder_is_guarded() {
             "weights differ after two resumes"
         );
         assert_eq!(metrics(&full).len(), 6);
-        let untimed = |m: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
-            m.into_iter()
-                .map(|mut r| {
-                    for k in ["epoch_seconds", "elapsed_seconds", "train_images_per_s"] {
-                        r[k] = serde_json::Value::Null;
-                    }
-                    r
-                })
-                .collect()
-        };
-        assert_eq!(untimed(metrics(&full)), untimed(metrics(&parts)));
+        assert_eq!(metrics(&full), metrics(&parts));
         assert_eq!(
             parts.join("last/equilibria.safetensors").is_file(),
             warm == "true"
