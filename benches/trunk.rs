@@ -27,12 +27,7 @@ fn main() -> anyhow::Result<()> {
     for k in 0..reps {
         profile::take();
         let t = Instant::now();
-        let u = trunk.forward_mode(
-            &x,
-            Mode::Train {
-                dropout_seed: k as u64,
-            },
-        )?;
+        let u = trunk.forward_mode(&x, Mode::train(k as u64))?;
         let loss = u.sum_all()?;
         fwd.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();

@@ -24,6 +24,7 @@
 //!   tensor ops, which every path obeys.
 //! - [`linalg`]: the batched solve (differentiable, on either backend) and symmetric matrix
 //!   functions that a new parameterization is built from (docs/design.md's recipe).
+//! - [`replica`]: the hook through which data-parallel training synchronizes batch norm.
 //! - [`profile`]: the timing spans the library records, which `cdeq bench` reads to split a
 //!   training step.
 //!
@@ -49,6 +50,7 @@ pub mod optim;
 pub mod parameterization;
 pub mod phantom;
 pub mod profile;
+pub mod replica;
 mod sdp;
 pub mod search;
 pub mod solver;

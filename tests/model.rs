@@ -67,7 +67,7 @@ fn fast_and_generic_paths_agree() {
     let (vg, mg, _) = build(false, 3, 16);
     let x = randn(&mut rng(3), &[4, 3, 32, 32], 1.0);
     let labels = candle_core::Tensor::new(&[1u32, 0, 3, 9], &Device::Cpu).unwrap();
-    for mode in [Mode::Train { dropout_seed: 11 }, Mode::Eval] {
+    for mode in [Mode::train(11), Mode::Eval] {
         let of = mf.forward_mode(&x, mode).unwrap();
         let og = mg.forward_mode(&x, mode).unwrap();
         let d = max_abs_diff(&of.logits, &og.logits);

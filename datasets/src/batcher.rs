@@ -60,6 +60,7 @@ impl Default for BatcherConfig {
 }
 
 /// One batch: images [B, C, H, W] f32, labels [B] u32, and the images' indices in the set.
+/// From a sharded batcher ([`Batcher::shard`]) it is this shard's rows of the whole batch.
 #[derive(Debug, Clone)]
 pub struct Batch {
     /// Normalized images.
@@ -68,6 +69,10 @@ pub struct Batch {
     pub labels: Tensor,
     /// Index of each image in the set.
     pub indices: Vec<usize>,
+    /// The first row's position in the whole batch (0 unless sharded).
+    pub first_row: usize,
+    /// Rows of the whole batch (this batch's own unless sharded).
+    pub whole_rows: usize,
 }
 
 /// Makes batches of an [`ImageSet`].
@@ -75,12 +80,22 @@ pub struct Batch {
 pub struct Batcher {
     set: Arc<ImageSet>,
     cfg: BatcherConfig,
+    /// (this shard, shards): every batch is then the shard's contiguous rows of the batch.
+    shard: (usize, usize),
 }
 
 struct RawBatch {
     pixels: Vec<f32>,
     labels: Vec<u32>,
     indices: Vec<usize>,
+    first_row: usize,
+    whole_rows: usize,
+}
+
+/// Rows `lo .. hi` of a batch of `rows` that shard `k` of `shards` takes: contiguous and
+/// balanced (sizes differ by at most one), in shard order.
+pub fn shard_rows(rows: usize, k: usize, shards: usize) -> (usize, usize) {
+    (k * rows / shards, (k + 1) * rows / shards)
 }
 
 impl Batcher {
@@ -137,7 +152,11 @@ impl Batcher {
                 });
             }
         }
-        Ok(Batcher { set, cfg })
+        Ok(Batcher {
+            set,
+            cfg,
+            shard: (0, 1),
+        })
     }
 
     /// The image set.
@@ -177,11 +196,42 @@ impl Batcher {
         idx
     }
 
+    /// The batcher of shard `k` of `shards` (data-parallel training): every batch it makes
+    /// is that shard's rows of the whole batch ([`shard_rows`]), each image prepared (and
+    /// augmented) exactly as the whole batch's, so the shards together are the whole batch.
+    /// An error unless `k < shards`, or where a batch would leave a shard without rows.
+    pub fn shard(mut self, k: usize, shards: usize) -> Result<Self> {
+        if k >= shards {
+            return Err(DataError::Config {
+                field: "shard",
+                reason: format!("shard {k} of {shards} does not exist"),
+            });
+        }
+        let smallest = match self.set.len() % self.cfg.batch_size {
+            r if r > 0 && !self.cfg.drop_last => r,
+            _ => self.cfg.batch_size.min(self.set.len()),
+        };
+        if smallest < shards {
+            return Err(DataError::Config {
+                field: "batch_size",
+                reason: format!(
+                    "a batch of {smallest} images (of {} images in batches of {}) cannot be shared by {shards} shards: every shard needs a row of every batch",
+                    self.set.len(),
+                    self.cfg.batch_size
+                ),
+            });
+        }
+        self.shard = (k, shards);
+        Ok(self)
+    }
+
     fn prepare(&self, epoch: usize, order: &[usize], batch: usize) -> RawBatch {
         let b = self.cfg.batch_size;
-        let start = batch * b;
-        let end = (start + b).min(order.len());
-        let indices = order[start..end].to_vec();
+        let whole = batch * b..(batch * b + b).min(order.len());
+        let (lo, hi) = shard_rows(whole.len(), self.shard.0, self.shard.1);
+        // `start`: the position in the epoch of this shard's first image.
+        let start = whole.start + lo;
+        let indices = order[start..whole.start + hi].to_vec();
         let (c, h, w) = (self.set.channels, self.set.height, self.set.width);
         let (oh, ow) = self.output_size();
         let per = c * oh * ow;
@@ -214,6 +264,8 @@ impl Batcher {
             pixels,
             labels,
             indices,
+            first_row: lo,
+            whole_rows: whole.len(),
         }
     }
 
@@ -224,6 +276,8 @@ impl Batcher {
             images: Tensor::from_vec(raw.pixels, (n, self.set.channels, oh, ow), device)?,
             labels: Tensor::from_vec(raw.labels, n, device)?,
             indices: raw.indices,
+            first_row: raw.first_row,
+            whole_rows: raw.whole_rows,
         })
     }
 
@@ -248,7 +302,11 @@ impl Batcher {
                 reason: format!("{bad} >= {} images", self.set.len()),
             });
         }
-        self.to_batch(self.prepare(0, indices, 0), device)
+        let whole = Batcher {
+            shard: (0, 1),
+            ..self.clone()
+        };
+        whole.to_batch(whole.prepare(0, indices, 0), device)
     }
 
     /// The batches of epoch `epoch` from batch `start` on, prepared ahead on a background thread.
@@ -344,11 +402,65 @@ mod tests {
     }
 
     #[test]
+    fn shards_of_every_batch_are_the_whole_batch_with_its_augmentation() {
+        // 11 images of 4x4 with distinct pixels in batches of 5: the last batch holds one.
+        let (n, hw) = (11, 16);
+        let pixels: Vec<u8> = (0..n * hw).map(|i| (i * 7 % 251) as u8).collect();
+        let set = Arc::new(ImageSet {
+            pixels,
+            labels: (0..n as u32).collect(),
+            channels: 1,
+            height: 4,
+            width: 4,
+            classes: vec!["a".into()],
+        });
+        let cfg = BatcherConfig {
+            batch_size: 5,
+            augment: true,
+            crop_pad: 1,
+            seed: 3,
+            ..cfg()
+        };
+        let whole = Batcher::new(set.clone(), cfg.clone()).unwrap();
+        // The last batch holds one image: two shards cannot share it.
+        let err = whole.clone().shard(0, 2).unwrap_err().to_string();
+        assert!(err.contains("a batch of 1 images"), "{err}");
+        let cfg = BatcherConfig {
+            drop_last: true,
+            ..cfg
+        };
+        let whole = Batcher::new(set, cfg).unwrap();
+        let shards: Vec<Batcher> = (0..3).map(|k| whole.clone().shard(k, 3).unwrap()).collect();
+        for epoch in 0..2 {
+            for (i, b) in whole.epoch(epoch, 0, &Device::Cpu).enumerate() {
+                let b = b.unwrap();
+                let parts: Vec<Batch> = shards
+                    .iter()
+                    .map(|s| s.batch(epoch, i, &Device::Cpu).unwrap())
+                    .collect();
+                let rows: Vec<usize> = parts.iter().map(|p| p.indices.len()).collect();
+                assert_eq!(rows, [1, 2, 2]);
+                let firsts: Vec<usize> = parts.iter().map(|p| p.first_row).collect();
+                assert_eq!(firsts, [0, 1, 3]);
+                assert!(parts.iter().all(|p| p.whole_rows == 5) && b.whole_rows == 5);
+                let images: Vec<Tensor> = parts.iter().map(|p| p.images.clone()).collect();
+                let images = Tensor::cat(&images, 0).unwrap();
+                let diff = (images - &b.images).unwrap().abs().unwrap();
+                assert_eq!(diff.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+                let indices: Vec<usize> = parts.iter().flat_map(|p| p.indices.clone()).collect();
+                assert_eq!(indices, b.indices);
+            }
+        }
+        assert!(whole.clone().shard(3, 3).is_err());
+    }
+
+    #[test]
     fn a_panic_in_the_producer_is_an_error_not_the_end_of_the_epoch() {
         // Built around `new`'s check: 8 images of 4 pixels with only 20 bytes.
         let b = Batcher {
             set: set(20),
             cfg: cfg(),
+            shard: (0, 1),
         };
         let items: Vec<_> = b.epoch(0, 0, &Device::Cpu).collect();
         let errors: Vec<String> = items

@@ -25,7 +25,7 @@ pub mod pickle;
 pub mod planetoid;
 pub mod transforms;
 
-pub use batcher::{Batch, Batcher, BatcherConfig};
+pub use batcher::{shard_rows, Batch, Batcher, BatcherConfig};
 pub use error::{DataError, Result};
 
 /// Images stored as bytes, channel-major (N x C x H x W), with labels and class names.

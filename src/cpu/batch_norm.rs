@@ -2,9 +2,9 @@
 
 use super::*;
 
-/// Mean and biased variance per channel from per-sample [sums (C), sums of squares (C)].
-pub(super) fn finish_stats(partial: &[f64], c: usize, n: f64) -> (Vec<f64>, Vec<f64>) {
-    let tot = reduce_chunks(partial, 2 * c);
+/// Mean and biased variance per channel from the batch's [sums (C), sums of squares (C)]
+/// over `n` values each.
+pub(super) fn finish_stats(tot: &[f64], c: usize, n: f64) -> (Vec<f64>, Vec<f64>) {
     let mean: Vec<f64> = tot[..c].iter().map(|s| s / n).collect();
     let var = (0..c)
         .map(|ch| (tot[c + ch] / n - mean[ch] * mean[ch]).max(0.0))
@@ -77,4 +77,48 @@ pub struct BatchNormRelu {
     pub running: Option<(Vec<f64>, Vec<f64>)>,
     /// Where the batch statistics of a training forward go.
     pub batch_stats: BatchStats,
+    /// The replicas that share the batch (data-parallel training): the statistics are then
+    /// the whole batch's ([`crate::replica`]).
+    pub replicas: Option<Arc<dyn crate::replica::ReplicaSum>>,
+}
+
+impl BatchNormRelu {
+    /// The whole batch's sums and count from this shard's (`sums` over `n` values each):
+    /// summed over the replicas in training when there are some, else these.
+    pub(super) fn whole_batch(&self, sums: &[f64], n: f64) -> (Vec<f64>, f64) {
+        match &self.replicas {
+            Some(r) if self.running.is_none() => {
+                let mut all = Vec::with_capacity(sums.len() + 1);
+                all.extend_from_slice(sums);
+                all.push(n);
+                r.sum(&mut all);
+                let n = all.pop().unwrap_or(n);
+                (all, n)
+            }
+            _ => (sums.to_vec(), n),
+        }
+    }
+
+    /// [`bn_backward`] for a shard: the input-gradient coefficients from the whole batch's
+    /// sums ([`Self::whole_batch`]), dgamma and dbeta from this shard's `sums` [sum g',
+    /// sum g' x] alone (the caller sums the parameter gradients over the replicas).
+    #[allow(clippy::type_complexity)]
+    pub(super) fn shard_backward<T: Elem>(
+        &self,
+        gamma: &[T],
+        mean: &[f64],
+        invstd: &[f64],
+        sums: &[f64],
+        n: f64,
+    ) -> (Vec<(T, T, T)>, Vec<f64>, Vec<f64>) {
+        let train = self.running.is_none();
+        let c = gamma.len();
+        let local = bn_backward(gamma, mean, invstd, &sums[..c], &sums[c..], n, train);
+        if !train || self.replicas.is_none() {
+            return local;
+        }
+        let (all, n_all) = self.whole_batch(sums, n);
+        let (coef, _, _) = bn_backward(gamma, mean, invstd, &all[..c], &all[c..], n_all, train);
+        (coef, local.1, local.2)
+    }
 }

@@ -15,12 +15,12 @@ pub(crate) fn apply_op(xs: &Tensor, d: SeededDropout) -> candle_core::Result<Ten
 #[derive(Debug, Clone, Copy)]
 struct DropoutOp(SeededDropout);
 
-/// The mask's values at elements `start .. start + out.len()`, exactly [`Self::factor`]'s
+/// The mask's values at elements `start .. start + out.len()` (after `d.offset`), exactly [`Self::factor`]'s
 /// (converted to T), with the key, the threshold and the scale computed once and no
 /// division per element.
 pub(crate) fn factors<T: Elem>(d: &SeededDropout, start: usize, out: &mut [T]) {
     let scale = T::from_f64((1.0f32 / (1.0 - d.p)) as f64);
-    let (mut i, mut rest) = (start as u64, out);
+    let (mut i, mut rest) = (start as u64 + d.offset, out);
     while !rest.is_empty() {
         // The run of indices with the same top 32 bits (the whole slice, in practice).
         let room = (1u64 << 32) - (i & 0xFFFF_FFFF);

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::backend::Backend;
 use crate::error::{check_shape, Error, Result};
 use crate::graph::Adjacency;
-use crate::layers::dropout::seeded_dropout_on;
+use crate::layers::dropout::{seeded_dropout_on, SeededDropout};
 use crate::layers::graph::{GraphContractiveDeq, GraphDeqConfig};
 use crate::solver::SolveStats;
 
@@ -211,7 +211,12 @@ impl GraphClassifier {
     fn dropout(&self, x: &Tensor, seed: Option<u64>) -> Result<Tensor> {
         match seed {
             Some(s) if self.cfg.dropout > 0.0 => {
-                Ok(seeded_dropout_on(x, self.cfg.dropout, s, self.cfg.backend)?)
+                let mask = SeededDropout {
+                    p: self.cfg.dropout,
+                    seed: s,
+                    offset: 0,
+                };
+                Ok(seeded_dropout_on(x, mask, self.cfg.backend)?)
             }
             _ => Ok(x.clone()),
         }

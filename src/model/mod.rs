@@ -107,10 +107,22 @@ pub enum Mode {
     Train {
         /// Seed of the dropout mask.
         dropout_seed: u64,
+        /// The batch's first row in the whole batch: 0, unless the batch is a replica's
+        /// shard (data-parallel training), whose dropout masks are then the rows' masks in
+        /// the whole batch.
+        first_row: usize,
     },
 }
 
 impl Mode {
+    /// Training of a whole batch with dropout masks from `dropout_seed`.
+    pub fn train(dropout_seed: u64) -> Self {
+        Mode::Train {
+            dropout_seed,
+            first_row: 0,
+        }
+    }
+
     /// True in training mode.
     pub fn is_train(&self) -> bool {
         matches!(self, Mode::Train { .. })
@@ -185,6 +197,16 @@ impl ImplicitClassifier {
         self.deq.set_backend(backend);
     }
 
+    /// Synchronizes the trunk's batch norm over the `replicas` that share each training
+    /// batch (data-parallel training; [`crate::replica`]); None: each batch its own. Runs on
+    /// the CPU kernels only.
+    pub fn set_replicas(
+        &mut self,
+        replicas: Option<std::sync::Arc<dyn crate::replica::ReplicaSum>>,
+    ) {
+        self.trunk.set_replicas(replicas);
+    }
+
     /// The implicit layer, to change its solvers.
     pub fn deq_mut(&mut self) -> &mut ContractiveDeq {
         &mut self.deq
@@ -238,9 +260,7 @@ impl ImplicitClassifier {
 impl ModuleT for ImplicitClassifier {
     fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         let mode = if train {
-            Mode::Train {
-                dropout_seed: rand::random(),
-            }
+            Mode::train(rand::random())
         } else {
             Mode::Eval
         };

@@ -8,6 +8,8 @@ use crate::backend::Backend;
 use crate::cpu::feature::feature_layer;
 use crate::error::Result;
 use crate::layers::dropout::{seeded_dropout_on, SeededDropout};
+use crate::replica::ReplicaSum;
+use std::sync::Arc;
 
 /// A convolution's parameters (candle-nn's names: `weight` [Co, Ci / groups, k, k], `bias`).
 #[derive(Debug, Clone)]
@@ -179,6 +181,7 @@ fn fused_blocks(
     x: &Tensor,
     blocks: &[(Option<&Conv>, &Conv, &BatchNorm)],
     train: bool,
+    replicas: Option<&Arc<dyn ReplicaSum>>,
 ) -> candle_core::Result<Tensor> {
     let host = |v: &candle_core::Var| {
         v.as_tensor()
@@ -217,6 +220,7 @@ fn fused_blocks(
                 eps: BN_EPS,
                 running,
                 batch_stats: stats.clone(),
+                replicas: replicas.cloned(),
             },
             saved: Default::default(),
         });
@@ -226,7 +230,17 @@ fn fused_blocks(
     let params = Tensor::cat(&parts, 0)?;
     let y = crate::cpu::fused_trunk(x, &params, crate::cpu::FusedTrunk::new(ops))?;
     if train {
+        // The running averages take the whole batch's count (its unbiased variance).
+        let share = match replicas {
+            Some(r) => {
+                let mut rows = [b as f64];
+                r.sum(&mut rows);
+                rows[0] / b.max(1) as f64
+            }
+            None => 1.0,
+        };
         for (stats, bn, count) in reports {
+            let count = (count as f64 * share).round() as usize;
             let st = stats.lock().ok().and_then(|g| g.clone());
             if let Some((m, v)) = st {
                 bn.update_running(&m, &v, count)?;
@@ -254,6 +268,8 @@ pub struct Trunk {
     fc: Linear,
     dropout: f32,
     backend: Backend,
+    /// The replicas sharing each training batch (synchronized batch norm), if any.
+    replicas: Option<Arc<dyn ReplicaSum>>,
 }
 
 impl Trunk {
@@ -272,6 +288,7 @@ impl Trunk {
             fc: candle_nn::linear(flat, cfg.features, vb.pp("fc"))?,
             dropout: cfg.dropout,
             backend: cfg.backend,
+            replicas: None,
         })
     }
 }
@@ -280,6 +297,13 @@ impl Trunk {
     /// Runs the trunk on `backend` from now on.
     pub fn set_backend(&mut self, backend: Backend) {
         self.backend = backend;
+    }
+
+    /// Normalizes training batches with the statistics of the whole batch shared by
+    /// `replicas` (each holding a shard of its rows; [`crate::replica`]); None: each batch
+    /// its own. Runs on the CPU kernels only.
+    pub fn set_replicas(&mut self, replicas: Option<Arc<dyn ReplicaSum>>) {
+        self.replicas = replicas;
     }
 
     /// The features u for `xs` in `mode`.
@@ -295,17 +319,29 @@ impl Trunk {
                     (Some(&self.dw3), &self.pw3, &self.bn3),
                 ],
                 train,
+                self.replicas.as_ref(),
             )?
         } else {
+            if train && self.replicas.is_some() {
+                candle_core::bail!(
+                    "batch norm synchronized over replicas runs on the CPU kernels only (this batch is on {:?} with the {:?} backend)",
+                    xs.device(),
+                    self.backend
+                )
+            }
             let h = block(xs, None, &self.conv1, &self.bn1, train)?;
             let h = block(&h, Some(&self.dw2), &self.pw2, &self.bn2, train)?;
             block(&h, Some(&self.dw3), &self.pw3, &self.bn3, train)?
         };
         let h = h.flatten_from(1)?;
         let dropout = match mode {
-            Mode::Train { dropout_seed } if self.dropout > 0.0 => Some(SeededDropout {
+            Mode::Train {
+                dropout_seed,
+                first_row,
+            } if self.dropout > 0.0 => Some(SeededDropout {
                 p: self.dropout,
                 seed: dropout_seed,
+                offset: (first_row * h.dims()[1]) as u64,
             }),
             _ => None,
         };
@@ -313,7 +349,7 @@ impl Trunk {
             (true, Some(bias)) => feature_layer(&h, self.fc.weight(), bias, dropout),
             _ => {
                 let h = match dropout {
-                    Some(d) => seeded_dropout_on(&h, d.p, d.seed, self.backend)?,
+                    Some(d) => seeded_dropout_on(&h, d, self.backend)?,
                     None => h,
                 };
                 self.fc.forward(&h)?.relu()
@@ -325,9 +361,7 @@ impl Trunk {
 impl ModuleT for Trunk {
     fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         let mode = if train {
-            Mode::Train {
-                dropout_seed: rand::random(),
-            }
+            Mode::train(rand::random())
         } else {
             Mode::Eval
         };

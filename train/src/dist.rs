@@ -100,6 +100,103 @@ pub fn my_batches<'a>(
     }
 }
 
+/// Replaces `values` by their elementwise sum over the ranks (one process: unchanged).
+pub fn sum_f64(values: &mut [f64]) {
+    all_reduce(values, false)
+}
+
+/// Replaces `values` by their elementwise maximum over the ranks (one process: unchanged).
+pub fn max_f64(values: &mut [f64]) {
+    all_reduce(values, true)
+}
+
+/// Replaces `values` by their elementwise sum over the ranks (one process: unchanged): the
+/// gradients' one flat buffer a step.
+pub fn sum_f32(values: &mut [f32]) {
+    if size() == 1 {
+        return;
+    }
+    #[cfg(feature = "mpi")]
+    world::WORLD.with(|w| {
+        use mpi::collective::{CommunicatorCollectives, SystemOperation};
+        if let Some((_, c)) = w.borrow().as_ref() {
+            let mine = values.to_vec();
+            c.all_reduce_into(&mine[..], values, SystemOperation::sum());
+        }
+    });
+    #[cfg(not(feature = "mpi"))]
+    let _ = values;
+}
+
+fn all_reduce(values: &mut [f64], max: bool) {
+    if size() == 1 {
+        return;
+    }
+    #[cfg(feature = "mpi")]
+    world::WORLD.with(|w| {
+        use mpi::collective::{CommunicatorCollectives, SystemOperation};
+        if let Some((_, c)) = w.borrow().as_ref() {
+            let mine = values.to_vec();
+            let op = if max {
+                SystemOperation::max()
+            } else {
+                SystemOperation::sum()
+            };
+            c.all_reduce_into(&mine[..], values, op);
+        }
+    });
+    #[cfg(not(feature = "mpi"))]
+    let _ = (values, max);
+}
+
+/// Ends every rank of the job at once with exit code `code` (after an error on some of the
+/// ranks, the others would wait for them forever in their next collective).
+pub fn abort(code: i32) -> ! {
+    #[cfg(feature = "mpi")]
+    world::WORLD.with(|w| {
+        use mpi::traits::Communicator;
+        if let Some((_, c)) = w.borrow().as_ref() {
+            c.abort(code);
+        }
+    });
+    std::process::exit(code)
+}
+
+/// The ranks of this job as the library's [`contractive_deq::replica::ReplicaSum`]: batch
+/// norm's statistics summed over them (synchronized batch norm). Its sums are MPI calls on
+/// the calling thread, which the library's batch norm makes from the thread that runs the
+/// step (the main thread, as MPI's single-threaded support requires).
+#[derive(Debug)]
+pub struct Ranks {
+    size: usize,
+}
+
+impl Ranks {
+    /// This job's ranks (see [`size`]).
+    pub fn new() -> Self {
+        Ranks { size: size() }
+    }
+}
+
+impl Default for Ranks {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl contractive_deq::replica::ReplicaSum for Ranks {
+    fn sum(&self, values: &mut [f64]) {
+        // The world lives on the main thread: a sum from another thread would see one
+        // process and silently skip the others.
+        assert_eq!(
+            size(),
+            self.size,
+            "batch-norm statistics summed off the main thread"
+        );
+        sum_f64(values)
+    }
+}
+
 /// Every rank's `bytes`, on rank 0 in rank order (empty elsewhere).
 pub fn gather_bytes(bytes: Vec<u8>) -> Result<Vec<Vec<u8>>> {
     if size() == 1 {
@@ -207,6 +304,36 @@ pub fn fingerprint(set: &contractive_deq_datasets::ImageSet) -> Vec<u8> {
         eat(&(d as u64).to_le_bytes());
     }
     h.to_le_bytes().to_vec()
+}
+
+/// A fingerprint of every variable of `varmap` (names and values in name order, FNV-1a),
+/// for [`check_agree`]: ranks that start from different weights would train different
+/// models.
+pub fn parameters_fingerprint(varmap: &candle_nn::VarMap) -> Result<Vec<u8>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("the variables' lock is poisoned"))?;
+    let mut vars: Vec<_> = data.iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(b.0));
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for b in bytes {
+            h = (h ^ *b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for (name, var) in vars {
+        eat(name.as_bytes());
+        let values: Vec<f64> = var
+            .as_tensor()
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F64)?
+            .to_vec1()?;
+        for v in values {
+            eat(&v.to_le_bytes());
+        }
+    }
+    Ok(h.to_le_bytes().to_vec())
 }
 
 /// Refuses to go on unless every rank holds the same `what` (its bytes: a config, a data

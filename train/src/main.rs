@@ -47,7 +47,10 @@ fn main() -> ExitCode {
             Ok(())
         }
     });
-    contractive_deq_train::dist::finish();
+    // After an error over several ranks, abort (below) ends the job instead.
+    if result.is_ok() || contractive_deq_train::dist::size() == 1 {
+        contractive_deq_train::dist::finish();
+    }
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -63,6 +66,10 @@ fn main() -> ExitCode {
                 _ => format!(" (rank {})", contractive_deq_train::dist::rank()),
             };
             eprintln!("error{rank}: {}", chain.join(": "));
+            if contractive_deq_train::dist::size() > 1 {
+                // The other ranks may be waiting in a collective for this one: end them all.
+                contractive_deq_train::dist::abort(1);
+            }
             ExitCode::FAILURE
         }
     }

@@ -99,7 +99,27 @@ pub fn lock_run_folder(out: &Path) -> Result<std::fs::File> {
 /// Locks the run folder and readies it: for a resume, `out/last` must hold a checkpoint; a
 /// fresh run is refused where another run's files are, unless `--force`, which deletes them
 /// (every deletion checked). Keep the returned lock for the whole run.
-pub fn open_run_folder(opts: &TrainOptions) -> Result<std::fs::File> {
+///
+/// Over several MPI ranks only rank 0 takes the folder (the one that writes; the others
+/// get None), and every rank learns whether it could.
+pub fn open_run_folder(opts: &TrainOptions) -> Result<Option<std::fs::File>> {
+    if crate::dist::size() == 1 {
+        return take_run_folder(opts).map(Some);
+    }
+    let opened = crate::dist::is_root().then(|| take_run_folder(opts));
+    let ok = opened.as_ref().is_none_or(|r| r.is_ok());
+    let verdict = crate::dist::broadcast_bytes(vec![ok as u8])?;
+    match opened {
+        Some(r) => r.map(Some),
+        None if verdict == [1] => Ok(None),
+        None => bail!(
+            "rank 0 could not open the run folder {}",
+            opts.out.display()
+        ),
+    }
+}
+
+fn take_run_folder(opts: &TrainOptions) -> Result<std::fs::File> {
     let lock = lock_run_folder(&opts.out)?;
     let last = opts.out.join("last");
     if opts.resume {
@@ -314,12 +334,15 @@ pub fn run<T: Trainee>(
     mut state: RunState,
 ) -> Result<RunState> {
     let last = opts.out.join("last");
+    // Over several MPI ranks every rank runs the loop (the same state, the same decisions);
+    // rank 0 alone writes and prints.
+    let root = crate::dist::is_root();
     let per_epoch = t.batches_per_epoch();
     if per_epoch == 0 {
         bail!("an epoch of zero batches: nothing to train on");
     }
     let total = per_epoch * schedule.epochs;
-    let interactive = std::io::stderr().is_terminal() && t.batch_progress();
+    let interactive = root && std::io::stderr().is_terminal() && t.batch_progress();
     let mut steps_this_call = 0u64;
     while state.epoch < schedule.epochs {
         let epoch = state.epoch;
@@ -347,7 +370,7 @@ pub fn run<T: Trainee>(
                 let msg = progress_message(&part);
                 bar.set_position(bi as u64 + 1);
                 bar.set_message(msg.clone());
-                if !interactive && (bi + 1).is_multiple_of((per_epoch / 10).max(1)) {
+                if root && !interactive && (bi + 1).is_multiple_of((per_epoch / 10).max(1)) {
                     eprintln!(
                         "epoch {}/{} batch {}/{}: {msg}",
                         epoch + 1,
@@ -368,7 +391,9 @@ pub fn run<T: Trainee>(
                 s.batch = bi + 1;
                 s.step = t.optimizer_step();
                 s.partial = Some(part.clone());
-                t.save(Slot::Last, &last, &s)?;
+                if root {
+                    t.save(Slot::Last, &last, &s)?;
+                }
             }
             if stop {
                 bar.abandon();
@@ -381,7 +406,9 @@ pub fn run<T: Trainee>(
         let ev = t.evaluate()?;
         state.elapsed_seconds += train_secs + t_eval.elapsed().as_secs_f64();
         let rec = record(epoch + 1, &part, &ev, lr, state.elapsed_seconds);
-        eprintln!("{}", t.epoch_line(&rec, schedule.epochs));
+        if root {
+            eprintln!("{}", t.epoch_line(&rec, schedule.epochs));
+        }
         let (selected, ema_selected) = ev.selection();
         // Best on the selection accuracy; ties go to the lower selection loss.
         let best_loss = state
@@ -406,18 +433,20 @@ pub fn run<T: Trainee>(
         if let Some(a) = ema_improved {
             state.best_ema = Some((a, state.epoch));
         }
-        t.save(Slot::Last, &last, &state)?;
-        if improved {
-            t.save(Slot::Best, &opts.out.join(Slot::Best.folder()), &state)?;
+        if root {
+            t.save(Slot::Last, &last, &state)?;
+            if improved {
+                t.save(Slot::Best, &opts.out.join(Slot::Best.folder()), &state)?;
+            }
+            if ema_improved.is_some() {
+                t.save(
+                    Slot::BestEma,
+                    &opts.out.join(Slot::BestEma.folder()),
+                    &state,
+                )?;
+            }
+            write_metrics(&opts.out, &state.history)?;
         }
-        if ema_improved.is_some() {
-            t.save(
-                Slot::BestEma,
-                &opts.out.join(Slot::BestEma.folder()),
-                &state,
-            )?;
-        }
-        write_metrics(&opts.out, &state.history)?;
         t.after_epoch(&opts.out, &state)?;
     }
     t.finish(&opts.out)?;

@@ -37,6 +37,14 @@ pub struct StepOutcome {
 /// more than `max_unconverged_adjoint` of the batch's adjoint solves stopping above their
 /// tolerance, is an error, before any update. The equilibrium solve starts from `x0` (warm
 /// starts) or zero.
+///
+/// A batch that is one rank's shard of a whole batch (`batch.whole_rows` above its rows: a
+/// sharded batcher, `cdeq train` over MPI ranks) takes the whole batch's step: its loss is
+/// its share of the whole batch's mean (its rows' sum over the whole batch's rows), its
+/// dropout masks are its rows' in the whole batch, the gradients are summed over the ranks
+/// in one flat buffer, and the checks above judge the whole batch, on every rank alike, so
+/// that every rank takes the same update or stops with the same error. Each rank must call
+/// it for its shard of the same batch (the sums are collectives).
 #[allow(clippy::too_many_arguments)]
 pub fn train_step(
     model: &ImplicitClassifier,
@@ -48,19 +56,33 @@ pub fn train_step(
     max_unconverged_adjoint: f64,
     x0: Option<&Tensor>,
 ) -> Result<StepOutcome> {
+    let rows = batch.indices.len();
+    let sharded = batch.whole_rows > rows;
     let t0 = Instant::now();
-    let out = model.forward_from(&batch.images, Mode::Train { dropout_seed }, x0)?;
-    let loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
+    let mode = Mode::Train {
+        dropout_seed,
+        first_row: batch.first_row,
+    };
+    let out = model.forward_from(&batch.images, mode, x0)?;
+    let mut loss = candle_nn::loss::cross_entropy(&out.logits, &batch.labels)?;
     let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-    if !loss_v.is_finite() {
-        bail!("the loss is {loss_v}");
+    let mut whole_loss = [loss_v * rows as f64 / batch.whole_rows as f64];
+    if sharded {
+        crate::dist::sum_f64(&mut whole_loss);
+        loss = (loss * (rows as f64 / batch.whole_rows as f64))?;
+    }
+    if !whole_loss[0].is_finite() {
+        bail!("the loss is {}", whole_loss[0]);
     }
     let t_fwd = t0.elapsed().as_secs_f64();
-    let grads = loss.backward()?;
+    let mut grads = loss.backward()?;
     let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
     let adjoint = out.adjoint.stats();
-    check_adjoint(adjoint.as_ref(), max_unconverged_adjoint)?;
+    check_adjoint(adjoint.as_ref(), max_unconverged_adjoint, sharded)?;
     let t1 = Instant::now();
+    if sharded {
+        sum_gradients(opt, &mut grads)?;
+    }
     let norm = opt.grad_norm(&grads)?;
     if !norm.is_finite() {
         bail!("the gradient norm is {norm}");
@@ -86,6 +108,33 @@ pub fn train_step(
     })
 }
 
+/// Sums every trainable variable's gradient over the ranks, in one flat f32 buffer in the
+/// optimizer's (name) order. A variable without a gradient counts as zeros (every rank runs
+/// the same graph, so it has none on any rank, and stays without).
+fn sum_gradients(opt: &Optimizer, grads: &mut candle_core::backprop::GradStore) -> Result<()> {
+    let mut flat: Vec<f32> = Vec::new();
+    let mut shapes = Vec::with_capacity(opt.vars().len());
+    for (_, v) in opt.vars() {
+        let n = v.elem_count();
+        match grads.get(v.as_tensor()) {
+            Some(g) => flat.extend(g.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            None => flat.extend(std::iter::repeat_n(0.0, n)),
+        }
+        shapes.push(n);
+    }
+    crate::dist::sum_f32(&mut flat);
+    let mut at = 0;
+    for ((_, v), n) in opt.vars().iter().zip(shapes) {
+        let part = &flat[at..at + n];
+        at += n;
+        if let Some(g) = grads.get(v.as_tensor()) {
+            let summed = Tensor::from_slice(part, v.shape(), g.device())?.to_dtype(g.dtype())?;
+            grads.insert(v.as_tensor(), summed);
+        }
+    }
+    Ok(())
+}
+
 /// Samples of an adjoint solve that stopped above their tolerance.
 pub fn unconverged(stats: &SolveStats) -> usize {
     stats
@@ -103,16 +152,23 @@ pub fn proven_bound(stats: &SolveStats) -> Option<f64> {
 }
 
 /// Refuses a gradient whose adjoint solves stopped above their tolerance in more than the
-/// share `limit` of the samples (`train.max_unconverged_adjoint`).
-pub fn check_adjoint(stats: Option<&SolveStats>, limit: f64) -> Result<()> {
+/// share `limit` of the samples (`train.max_unconverged_adjoint`); `sharded`: of the whole
+/// batch's samples, counted over the ranks (every rank reaches the same verdict).
+pub fn check_adjoint(stats: Option<&SolveStats>, limit: f64, sharded: bool) -> Result<()> {
     let Some(stats) = stats else { return Ok(()) };
-    let bad = unconverged(stats);
-    if bad as f64 > limit * stats.len() as f64 {
+    // [unconverged, samples, largest residual, most iterations]
+    let mut counts = [unconverged(stats) as f64, stats.len() as f64];
+    let mut worst = [stats.max_residual(), stats.max_steps() as f64];
+    if sharded {
+        crate::dist::sum_f64(&mut counts);
+        crate::dist::max_f64(&mut worst);
+    }
+    let [bad, len] = counts;
+    if bad > limit * len {
         bail!(
-            "the adjoint solve stopped above its tolerance for {bad} of {} samples (more than train.max_unconverged_adjoint = {limit}; largest residual {:.3e} after {} iterations): the gradient would be wrong. Raise model.deq.adjoint.max_iter, loosen model.deq.adjoint.tol, or use gradient = \"implicit_direct\"",
-            stats.len(),
-            stats.max_residual(),
-            stats.max_steps()
+            "the adjoint solve stopped above its tolerance for {bad} of {len} samples (more than train.max_unconverged_adjoint = {limit}; largest residual {:.3e} after {} iterations): the gradient would be wrong. Raise model.deq.adjoint.max_iter, loosen model.deq.adjoint.tol, or use gradient = \"implicit_direct\"",
+            worst[0],
+            worst[1]
         );
     }
     Ok(())

@@ -197,6 +197,47 @@ struct ImageTrainee {
     warm: Option<WarmStarts>,
 }
 
+/// A shard's sums made the whole batch's: summed (and the bounds' maxima taken) over the
+/// ranks, so that every rank's epoch record is one process's.
+fn whole_batch(d: &mut PartialEpoch) {
+    let mut sums = [
+        d.loss_sum,
+        d.correct as f64,
+        d.seen as f64,
+        d.solves as f64,
+        d.processed as f64,
+        d.steps_sum,
+        d.converged as f64,
+        d.fallbacks as f64,
+        d.weaker_certificates as f64,
+        d.adjoint_steps_sum,
+        d.adjoint_unconverged as f64,
+    ];
+    crate::dist::sum_f64(&mut sums);
+    let count = |v: f64| v.round() as usize;
+    d.loss_sum = sums[0];
+    (d.correct, d.seen, d.solves, d.processed) = (
+        count(sums[1]),
+        count(sums[2]),
+        count(sums[3]),
+        count(sums[4]),
+    );
+    d.steps_sum = sums[5];
+    (d.converged, d.fallbacks, d.weaker_certificates) =
+        (count(sums[6]), count(sums[7]), count(sums[8]));
+    d.adjoint_steps_sum = sums[9];
+    d.adjoint_unconverged = count(sums[10]);
+    // Every rank has a bound or none (the same gradient mode); -inf stands for none.
+    let none = f64::NEG_INFINITY;
+    let mut bounds = [
+        d.adjoint_max_bound.unwrap_or(none),
+        d.adjoint_max_apriori.unwrap_or(none),
+    ];
+    crate::dist::max_f64(&mut bounds);
+    let some = |v: f64| (v > none).then_some(v);
+    (d.adjoint_max_bound, d.adjoint_max_apriori) = (some(bounds[0]), some(bounds[1]));
+}
+
 fn score(r: &EvalReport) -> Score {
     Score {
         loss: r.loss,
@@ -241,7 +282,21 @@ impl Trainee for ImageTrainee {
             x0.as_ref(),
         )?;
         if let Some(w) = self.warm.as_mut() {
-            w.scatter(&batch.indices, &out.equilibrium)?;
+            if crate::dist::size() > 1 {
+                // Every rank keeps the whole table: the equilibria of the whole batch.
+                let rows: Vec<f64> = out
+                    .equilibrium
+                    .to_dtype(candle_core::DType::F64)?
+                    .flatten_all()?
+                    .to_vec1()?;
+                let all = crate::dist::all_gather(vec![(batch.indices.clone(), rows)])?;
+                for (idx, rows) in all {
+                    let x = Tensor::from_vec(rows, (idx.len(), w.n), &Device::Cpu)?;
+                    w.scatter(&idx, &x)?;
+                }
+            } else {
+                w.scatter(&batch.indices, &out.equilibrium)?;
+            }
         }
         if let Some(a) = self.averaged.as_mut() {
             a.ema.update(self.opt.step)?;
@@ -264,6 +319,9 @@ impl Trainee for ImageTrainee {
             d.adjoint_unconverged = crate::step::unconverged(a);
             d.adjoint_max_bound = crate::step::proven_bound(a);
             d.adjoint_max_apriori = out.adjoint_apriori;
+        }
+        if crate::dist::size() > 1 {
+            whole_batch(&mut d);
         }
         Ok(d)
     }
@@ -335,7 +393,7 @@ impl Trainee for ImageTrainee {
     }
 
     fn after_epoch(&mut self, out: &Path, state: &RunState) -> Result<()> {
-        if self.plots {
+        if self.plots && crate::dist::is_root() {
             if let Err(e) = crate::plot::curves(&out.join("curves.png"), &state.history) {
                 eprintln!("warning: could not draw curves.png: {e:#}");
             }
@@ -344,7 +402,7 @@ impl Trainee for ImageTrainee {
     }
 
     fn finish(&mut self, out: &Path) -> Result<()> {
-        if self.plots {
+        if self.plots && crate::dist::is_root() {
             let best = checkpoint::load(&out.join("best"), &self.device)?;
             if let Err(e) = crate::plot::prediction_grid(
                 &out.join("predictions.png"),
@@ -364,6 +422,16 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     let device = opts.device.clone();
     let last = opts.out.join("last");
     let _lock = crate::run::open_run_folder(opts)?;
+    let ranks = crate::dist::size();
+    if ranks > 1 {
+        // Data-parallel: each rank its shard of every batch, batch norm over the whole batch.
+        if !device.is_cpu() {
+            anyhow::bail!("cdeq train over {ranks} MPI ranks runs on the CPU (--device cpu)");
+        }
+        if opts.backend != contractive_deq::Backend::Auto {
+            anyhow::bail!("cdeq train over {ranks} MPI ranks needs the CPU kernels backend: its synchronized batch norm lives there");
+        }
+    }
     let Start {
         mut cfg,
         varmap,
@@ -379,6 +447,14 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     };
     cfg.model.backend = opts.backend;
     model.set_backend(opts.backend);
+    if ranks > 1 {
+        crate::dist::check_agree("the run's config", toml::to_string(&cfg)?.as_bytes())?;
+        crate::dist::check_agree(
+            "the model's parameters (the checkpoint resumed from)",
+            &crate::dist::parameters_fingerprint(&varmap)?,
+        )?;
+        model.set_replicas(Some(Arc::new(crate::dist::Ranks::new())));
+    }
     let mut opt =
         Optimizer::new(cfg.optimizer, checkpoint::trainable(&varmap))?.with_backend(opts.backend);
     opt.load_state_exact(&opt_state, state.step)
@@ -404,7 +480,12 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions) -> Result<RunState> {
     let split = data::load_split(&cfg, opts.data_dir.as_deref())?;
     state.classes = split.train.classes.clone();
     let (train_set, validation_set) = data::holdout(&cfg, split.train)?;
-    let train_b = data::batcher(&cfg, Arc::new(train_set), true)?;
+    if ranks > 1 {
+        crate::dist::check_agree("the training set", &crate::dist::fingerprint(&train_set))?;
+    }
+    let train_b = data::batcher(&cfg, Arc::new(train_set), true)?
+        .shard(crate::dist::rank(), ranks)
+        .context("splitting every batch over the MPI ranks")?;
     let validation_b = validation_set
         .map(|v| data::batcher(&cfg, Arc::new(v), false))
         .transpose()?;

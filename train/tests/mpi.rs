@@ -1,6 +1,8 @@
 //! `cdeq` over two MPI ranks on loopback (feature `mpi`; needs Open MPI's `mpirun`):
 //! `eval` and `certify` split the test samples over the ranks and report what one process
-//! reports; ranks that disagree stop with a clear error; training over ranks is refused.
+//! reports; `train` takes each batch's step over both ranks' shards, as one process takes it
+//! (and resumes with another number of ranks); ranks that disagree stop with a clear error;
+//! graph training over ranks is refused.
 #![cfg(feature = "mpi")]
 
 mod common;
@@ -189,22 +191,153 @@ fn ranks_that_disagree_or_train_are_refused() {
         !o.status.success() && e.contains("disagree on the command line"),
         "{e}"
     );
+    // A graph's one batch is the whole graph: its training stays one process.
     let dir = tempfile::tempdir().unwrap();
     let o = mpirun(
         2,
         &[
             "train",
             "--config",
-            s(&root().join("train/configs/mnist-quick-discrete.toml")),
-            "--data-dir",
-            s(&data),
+            s(&root().join("train/configs/cora-quick.toml")),
             "--out",
             s(&dir.path().join("run")),
         ],
     );
     let e = stderr(&o);
     assert!(
-        !o.status.success() && e.contains("several MPI ranks"),
+        !o.status.success() && e.contains("graph model runs as one process"),
         "{e}"
     );
+}
+
+/// Every variable of the checkpoint at `dir`, in name order, as f64.
+fn weights(dir: &std::path::Path) -> Vec<(String, Vec<f64>)> {
+    let l = contractive_deq_train::checkpoint::load(dir, &candle_core::Device::Cpu).unwrap();
+    let data = l.varmap.data().lock().unwrap();
+    let mut v: Vec<(String, Vec<f64>)> = data
+        .iter()
+        .map(|(n, t)| {
+            let x = t.as_tensor().flatten_all().unwrap();
+            (
+                n.clone(),
+                x.to_dtype(candle_core::DType::F64)
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap(),
+            )
+        })
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// The largest difference between two runs' final weights.
+fn weight_gap(a: &std::path::Path, b: &std::path::Path) -> f64 {
+    let (wa, wb) = (weights(&a.join("last")), weights(&b.join("last")));
+    assert_eq!(wa.len(), wb.len());
+    let mut gap = 0.0f64;
+    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
+        assert_eq!(na, nb);
+        for (x, y) in va.iter().zip(vb) {
+            gap = gap.max((x - y).abs());
+        }
+    }
+    gap
+}
+
+/// Two runs' epoch records agree: counts and accuracies exactly, losses to `rel`, mean
+/// iteration counts to 1% (a sample may stop an iteration apart) and the proven error bounds
+/// (the largest over the samples, computed from rounding-level residuals) to 5%.
+fn same_records(a: &std::path::Path, b: &std::path::Path, rel: f64) {
+    let (ra, rb) = (common::metrics(a), common::metrics(b));
+    assert_eq!(ra.len(), rb.len());
+    for (x, y) in ra.iter().zip(&rb) {
+        for (k, va) in x.as_object().unwrap() {
+            let vb = &y[k];
+            let tol = if k.contains("loss") {
+                rel
+            } else if k.contains("steps") {
+                1e-2
+            } else if k.contains("bound") {
+                5e-2
+            } else {
+                0.0
+            };
+            match (va.as_f64(), vb.as_f64()) {
+                (Some(p), Some(q)) if tol > 0.0 => {
+                    assert!((p - q).abs() <= tol * p.abs().max(1e-12), "{k}: {p} vs {q}")
+                }
+                _ => assert_eq!(va, vb, "{k}"),
+            }
+        }
+    }
+}
+
+#[test]
+fn two_ranks_train_as_one_process_and_resume_with_either() {
+    let data = mnist();
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str| dir.path().join(name);
+    // Dropout, warm starts, batch norm in every block, SGD with momentum (Adam's first steps
+    // turn the rounding noise of zero gradients into whole steps: docs/distributed.md).
+    let cfg = root().join("train/configs/mnist-quick-discrete.toml");
+    let config: Vec<String> = [
+        "--config",
+        s(&cfg),
+        "--data-dir",
+        s(&data),
+        "--no-plots",
+        "--epochs",
+        "2",
+        "--set",
+        "data.train_limit=1024",
+        "--set",
+        "data.test_limit=512",
+        "--set",
+        "train.warm_start=true",
+        "--set",
+        "optimizer={kind=\"sgd\",lr=0.05,momentum=0.9}",
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect();
+    let train = |out: &std::path::Path, extra: &[&str]| -> Vec<String> {
+        let mut a = vec!["train".to_string(), "--out".into(), s(out).into()];
+        a.extend(config.iter().cloned());
+        a.extend(extra.iter().map(|e| e.to_string()));
+        a
+    };
+    let resume = |out: &std::path::Path| -> Vec<String> {
+        [
+            "train",
+            "--resume",
+            "--no-plots",
+            "--data-dir",
+            s(&data),
+            "--out",
+            s(out),
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect()
+    };
+    let ok = |o: Output| assert!(o.status.success(), "{}", stderr(&o));
+    let call = |np: usize, args: Vec<String>| {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        ok(if np == 1 { one(&a) } else { mpirun(np, &a) })
+    };
+    call(1, train(&run("one"), &[]));
+    call(2, train(&run("two"), &[]));
+    // Two ranks to the middle of the first epoch, then one process; and the other way round.
+    call(2, train(&run("two-one"), &["--max-steps", "5"]));
+    call(1, resume(&run("two-one")));
+    call(1, train(&run("one-two"), &["--max-steps", "8"]));
+    call(2, resume(&run("one-two")));
+    for other in ["two", "two-one", "one-two"] {
+        same_records(&run("one"), &run(other), 1e-6);
+        let gap = weight_gap(&run("one"), &run(other));
+        assert!(gap < 1e-6, "{other}: the weights differ by {gap:e}");
+    }
+    // Only rank 0 wrote: one metrics file with one line an epoch.
+    assert_eq!(common::metrics(&run("two")).len(), 2);
 }

@@ -139,8 +139,10 @@ impl FusedBlock {
                 }
             });
         let sums = reduce_chunks(&partial, kk * kk + kk);
-        let (g, m) = sums.split_at(kk * kk);
-        let n = (b * hw) as f64;
+        // The statistics are the whole batch's (over the replicas, if any); the backward
+        // keeps this shard's G and m for its own parameter gradients.
+        let (all, n) = self.bn.whole_batch(&sums, (b * hw) as f64);
+        let (g, m) = all.split_at(kk * kk);
         let (mut mean, mut var) = (vec![0.0; co], vec![0.0; co]);
         for c in 0..co {
             let wc: Vec<f64> = p.w[c * kk..(c + 1) * kk]
@@ -163,7 +165,7 @@ impl FusedBlock {
             h1: Vec::new(),
             argmax: pool::take::<u8>(b * co * ohw),
             hmax: pool::take::<T>(b * co * ohw),
-            gram: Some((g.to_vec(), m.to_vec())),
+            gram: Some((sums[..kk * kk].to_vec(), sums[kk * kk..].to_vec())),
         };
         let (scale, shift, _) = self.scale_shift(p, &mean, &var);
         let ss = (&scale[..], &shift[..]);
@@ -220,8 +222,7 @@ impl FusedBlock {
                 bn_sums_sample(&y[r.clone()], &g[r.clone()], &acts.hmax[r], (co, ohw), part);
             });
         let sums = reduce_chunks(&partial, 2 * co);
-        let (coef, dgamma, dbeta) =
-            bn_backward(p.gamma, mean, &invstd, &sums[..co], &sums[co..], n, true);
+        let (coef, dgamma, dbeta) = self.bn.shard_backward(p.gamma, mean, &invstd, &sums, n);
         // A = sum_s (k g')_s cols_s^T, per thread.
         let run = run_len(b);
         let chunks = b.div_ceil(run);
@@ -343,7 +344,10 @@ impl FusedBlock {
                     conv_sample(self, xs, p, (h, w), &mut sc, h1, h2, part);
                 }
             });
-        let stats = finish_stats(&partial, co, (b * hw) as f64);
+        let (tot, n) = self
+            .bn
+            .whole_batch(&reduce_chunks(&partial, 2 * co), (b * hw) as f64);
+        let stats = finish_stats(&tot, co, n);
         (acts, stats)
     }
 
@@ -426,8 +430,7 @@ impl FusedBlock {
             });
         let sums = reduce_chunks(&partial, 2 * co);
         // gh2 = k g' + alpha h2 + beta per channel.
-        let (coef, dgamma, dbeta) =
-            bn_backward(p.gamma, &mean, &invstd, &sums[..co], &sums[co..], n, train);
+        let (coef, dgamma, dbeta) = self.bn.shard_backward(p.gamma, &mean, &invstd, &sums, n);
         // Pass 2: per sample, the convolution's parameter gradients and the input gradient.
         let kk = ci * self.k * self.k;
         let dw_len = if self.depthwise { ci * 10 } else { 0 };

@@ -222,6 +222,7 @@ fn batch_norm_relu_matches_the_formula_in_train_and_eval_modes() {
                 eps: 1e-5,
                 running: None,
                 batch_stats: stats.clone(),
+                replicas: None,
             };
             check(
                 &format!("bn-relu train {b}x{c}x{h}x{w}"),
@@ -258,6 +259,7 @@ fn batch_norm_relu_matches_the_formula_in_train_and_eval_modes() {
                 eps: 1e-5,
                 running: Some((rm.clone(), rv.clone())),
                 batch_stats: Arc::default(),
+                replicas: None,
             };
             check(
                 &format!("bn-relu eval {b}x{c}x{h}x{w}"),
@@ -356,6 +358,7 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
                         eps: 1e-5,
                         running: (!train).then(|| (rm.clone(), rv.clone())),
                         batch_stats: Arc::default(),
+                        replicas: None,
                     },
                     saved: Arc::default(),
                 };
@@ -427,6 +430,7 @@ fn fused_trunk_matches_its_blocks_in_sequence() {
                 )
             }),
             batch_stats: Arc::default(),
+            replicas: None,
         },
         saved: Arc::default(),
     };
@@ -494,6 +498,7 @@ fn fused_trunk_rejects_mismatched_blocks() {
             eps: 1e-5,
             running: None,
             batch_stats: Arc::default(),
+            replicas: None,
         },
         saved: Arc::default(),
     };
@@ -518,7 +523,14 @@ fn feature_layer_matches_candle() {
     use crate::layers::dropout::{seeded_dropout, SeededDropout};
     for dtype in [DType::F64, DType::F32] {
         for &(b, f, h) in &[(1, 8, 3), (3, 17, 5), (131, 33, 7)] {
-            for dropout in [None, Some(SeededDropout { p: 0.3, seed: 5 })] {
+            for dropout in [
+                None,
+                Some(SeededDropout {
+                    p: 0.3,
+                    seed: 5,
+                    offset: 0,
+                }),
+            ] {
                 let mut r = rng(11);
                 let x = randn(&mut r, &[b, f], 1.0);
                 let w = randn(&mut r, &[h, f], 0.5);
@@ -553,7 +565,11 @@ fn feature_layer_matches_candle() {
     // So are empty feature sizes (no panic) and a rate outside [0, 1).
     assert!(kernels::feature_layer(&z(&[2, 0]), &z(&[3, 0]), &z(&[3]), None).is_err());
     assert!(kernels::feature_layer(&z(&[2, 4]), &z(&[0, 4]), &z(&[0]), None).is_err());
-    let d = SeededDropout { p: 1.0, seed: 0 };
+    let d = SeededDropout {
+        p: 1.0,
+        seed: 0,
+        offset: 0,
+    };
     let e = kernels::feature_layer(&z(&[2, 4]), &z(&[3, 4]), &z(&[3]), Some(d))
         .unwrap_err()
         .to_string();

@@ -343,7 +343,7 @@ pub(super) fn channel_stats<T: Elem>(
                 part[c + ch] = a2;
             }
         });
-    finish_stats(&partial, c, (b * hw) as f64)
+    finish_stats(&reduce_chunks(&partial, 2 * c), c, (b * hw) as f64)
 }
 
 impl BatchNormRelu {

@@ -7,6 +7,10 @@ pub struct SeededDropout {
     pub p: f32,
     /// The seed of the mask.
     pub seed: u64,
+    /// The index of the tensor's first element in the mask: 0, unless the tensor is a shard
+    /// of a batch split over replicas (rows from `r` on: `r` times the row length), so that
+    /// each shard draws the mask one process draws for those rows.
+    pub offset: u64,
 }
 
 impl SeededDropout {
@@ -20,7 +24,8 @@ impl SeededDropout {
 
     /// The mask's value at element i: 0 or 1 / (1 - p).
     pub fn factor(&self, i: usize) -> f32 {
-        let h = lowbias32(i as u32 ^ self.key((i as u64 >> 32) as u32));
+        let i = i as u64 + self.offset;
+        let h = lowbias32(i as u32 ^ self.key((i >> 32) as u32));
         let keep = (h >= self.threshold()) as u8 as f32;
         keep / (1.0 - self.p)
     }

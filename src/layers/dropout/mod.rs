@@ -31,19 +31,18 @@ pub use mask::SeededDropout;
 /// # Ok::<(), candle_core::Error>(())
 /// ```
 pub fn seeded_dropout(xs: &Tensor, p: f32, seed: u64) -> candle_core::Result<Tensor> {
-    seeded_dropout_on(xs, p, seed, crate::backend::Backend::default())
+    let mask = SeededDropout { p, seed, offset: 0 };
+    seeded_dropout_on(xs, mask, crate::backend::Backend::default())
 }
 
-/// [`seeded_dropout`] on `backend` (the CPU op or a mask tensor: the same values).
+/// The dropout `op` of `xs` on `backend` (the CPU op or a mask tensor: the same values).
 pub(crate) fn seeded_dropout_on(
     xs: &Tensor,
-    p: f32,
-    seed: u64,
+    op: SeededDropout,
     backend: crate::backend::Backend,
 ) -> candle_core::Result<Tensor> {
-    let op = SeededDropout { p, seed };
     op.check()?;
-    if p == 0.0 {
+    if op.p == 0.0 {
         return Ok(xs.clone());
     }
     if backend.cpu_kernels(xs) {
@@ -78,7 +77,11 @@ mod tests {
             .unwrap();
         assert_eq!(a, again);
         // The host mask (the path of other devices) is the same mask.
-        let op = SeededDropout { p: 0.3, seed: 5 };
+        let op = SeededDropout {
+            p: 0.3,
+            seed: 5,
+            offset: 0,
+        };
         let host: Vec<f32> = (0..a.len()).map(|i| op.factor(i)).collect();
         assert_eq!(a, host);
         // The backward multiplies by the same mask.
@@ -122,7 +125,11 @@ mod tests {
 
     #[test]
     fn factors_are_the_mask_of_factor_also_across_2_pow_32_elements() {
-        let op = SeededDropout { p: 0.3, seed: 9 };
+        let op = SeededDropout {
+            p: 0.3,
+            seed: 9,
+            offset: 0,
+        };
         for start in [0usize, 1000, (1 << 32) - 700] {
             let mut f32s = vec![0f32; 1500];
             let mut f64s = vec![0f64; 1500];

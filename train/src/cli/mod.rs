@@ -185,9 +185,9 @@ pub fn dispatch(cli: Cli) -> Result<Report> {
         // Every rank must run the same command (one mpirun line gives them the same).
         let line: Vec<String> = std::env::args().skip(1).collect();
         contractive_deq_train::dist::check_agree("the command line", line.join("\0").as_bytes())?;
-        if matches!(cli.command, Command::Train(_)) {
+        if matches!(cli.command, Command::Train(_)) && kind == RunKind::Graph {
             anyhow::bail!(
-                "cdeq train does not run over several MPI ranks yet (data-parallel training is not implemented): run it as one process; eval and certify split their test samples over the ranks"
+                "cdeq train of a graph model runs as one process (its one batch is the whole graph; docs/distributed.md says why): start it without mpirun"
             );
         }
     }

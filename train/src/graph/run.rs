@@ -77,7 +77,11 @@ impl Trainee for GraphTrainee {
         }
         let grads = loss.backward()?;
         let adjoint = out.adjoint.stats();
-        crate::step::check_adjoint(adjoint.as_ref(), self.cfg.train.max_unconverged_adjoint)?;
+        crate::step::check_adjoint(
+            adjoint.as_ref(),
+            self.cfg.train.max_unconverged_adjoint,
+            false,
+        )?;
         let norm = self.opt.grad_norm(&grads)?;
         if !norm.is_finite() {
             bail!("the gradient norm is {norm}");
