@@ -1,4 +1,6 @@
 //! `cdeq solvers`: the forward solvers and the backward modes compared on a trained model.
+//! Over several MPI ranks each rank takes every N-th test batch and the sums are merged:
+//! the report is one process's (timings aside).
 
 use std::time::Instant;
 
@@ -202,20 +204,25 @@ pub fn budget_curve(
 ) -> Result<Vec<BudgetRow>> {
     let base = model.deq().config().clone();
     let eval = base.eval_solver.unwrap_or(base.solver);
+    // This rank's batches of the first `limit` images (all of them for one process).
     let mut feats = Vec::new();
     let mut seen = 0;
-    for batch in test.epoch(0, 0, device) {
-        let batch = batch?;
-        if seen >= limit {
+    for (index, batch) in crate::dist::my_batches(test, device) {
+        let before = index * test.batch_size();
+        if before >= limit {
             break;
         }
-        let take = batch.indices.len().min(limit - seen);
+        let batch = batch?;
+        let take = batch.indices.len().min(limit - before);
         let features = model
             .features(&batch.images, Mode::Eval)?
             .narrow(0, 0, take)?;
         feats.push((features, batch.labels.narrow(0, 0, take)?));
         seen += take;
     }
+    let mut all = [seen as f64];
+    crate::dist::sum_f64(&mut all);
+    let seen = all[0] as usize;
     if seen == 0 {
         anyhow::bail!("no test image to run the budget curve on");
     }
@@ -229,36 +236,56 @@ pub fn budget_curve(
         model
             .deq_mut()
             .set_solvers(cfg, Some(cfg), base.gradient, base.adjoint)?;
-        let (mut correct, mut conv, mut steps, mut bound) = (0usize, 0.0, 0.0, f64::NAN);
+        // [correct, converged, steps] summed, the largest bound (-inf: none) over the ranks.
+        let (mut sums, mut bound) = ([0.0f64; 3], [f64::NEG_INFINITY]);
         for (u, labels) in &feats {
             let out = model.deq().forward_t(u, false)?;
             let logits = model.head_forward(&out.x)?;
-            correct += logits
-                .argmax(D::Minus1)?
-                .eq(labels)?
-                .to_dtype(DType::F64)?
-                .sum_all()?
-                .to_scalar::<f64>()? as usize;
-            let bs = labels.dims()[0] as f64;
-            conv += out.stats.converged_fraction() * bs;
-            steps += out.stats.mean_steps() * bs;
+            sums[0] += correct(&logits, labels)?;
+            sums[1] += converged(&out.stats);
+            sums[2] += out.stats.steps.iter().sum::<usize>() as f64;
             let b = out.stats.max_error_bound();
             if !b.is_nan() {
-                bound = if bound.is_nan() { b } else { bound.max(b) };
+                bound[0] = bound[0].max(b);
             }
         }
+        crate::dist::sum_f64(&mut sums);
+        crate::dist::max_f64(&mut bound);
         rows.push(BudgetRow {
             budget,
-            accuracy: correct as f64 / seen as f64,
-            max_error_bound: bound,
-            converged: conv / seen as f64,
-            mean_steps: steps / seen as f64,
+            accuracy: sums[0] / seen as f64,
+            max_error_bound: if bound[0] == f64::NEG_INFINITY {
+                f64::NAN
+            } else {
+                bound[0]
+            },
+            converged: sums[1] / seen as f64,
+            mean_steps: sums[2] / seen as f64,
         });
     }
     model
         .deq_mut()
         .set_solvers(base.solver, base.eval_solver, base.gradient, base.adjoint)?;
     Ok(rows)
+}
+
+/// Correct predictions of `logits` for `labels`, as f64.
+fn correct(logits: &candle_core::Tensor, labels: &candle_core::Tensor) -> Result<f64> {
+    Ok(logits
+        .argmax(D::Minus1)?
+        .eq(labels)?
+        .to_dtype(DType::F64)?
+        .sum_all()?
+        .to_scalar::<f64>()?)
+}
+
+/// Samples of a solve that met their tolerance.
+fn converged(stats: &contractive_deq::SolveStats) -> f64 {
+    stats
+        .status
+        .iter()
+        .filter(|s| **s == contractive_deq::solver::SampleStatus::Converged)
+        .count() as f64
 }
 
 /// Runs the study on up to `limit` test images and, for the backward modes, on `grad_batches`
@@ -277,69 +304,69 @@ pub fn study(
         searched,
     } = options;
     let base = model.deq().config().clone();
-    // Features once (the trunk does not depend on the solver).
+    // Features once (the trunk does not depend on the solver), of this rank's batches (every
+    // N-th over N ranks) among those that start within `limit` images, with their index.
     let mut feats = Vec::new();
-    let mut seen = 0;
-    for batch in test.epoch(0, 0, device) {
-        let batch = batch?;
-        if seen >= limit {
+    for (index, batch) in crate::dist::my_batches(test, device) {
+        if index * test.batch_size() >= limit {
             break;
         }
+        let batch = batch?;
         feats.push((
+            index,
             model.features(&batch.images, Mode::Eval)?,
             batch.labels.clone(),
             batch.images.clone(),
         ));
-        seen += batch.indices.len();
     }
     let mut forward = Vec::new();
     for (label, cfg) in variants(&base.solver, max_iter, searched) {
         model
             .deq_mut()
             .set_solvers(cfg, Some(cfg), base.gradient, base.adjoint)?;
-        let (mut steps, mut conv, mut n, mut correct, mut max_steps) =
-            (0.0, 0.0, 0usize, 0usize, 0usize);
-        let mut secs = 0.0;
+        // Summed over the ranks: [steps, converged, samples, correct, seconds, within the
+        // a-priori bound] (counts: exact in any order); their maxima: [steps, error bound,
+        // a-priori bound].
+        let (mut sums, mut maxima) = ([0.0f64; 6], [0.0f64; 3]);
         let certified = cfg.method == SolverKind::Certified;
-        let (mut bound, mut within, mut apriori) = (0.0f64, 0usize, 0.0f64);
-        for (u, labels, _) in &feats {
+        for (_, u, labels, _) in &feats {
             let t = Instant::now();
             let out = model.deq().forward_t(u, false)?;
-            secs += t.elapsed().as_secs_f64();
+            sums[4] += t.elapsed().as_secs_f64();
             let logits = model.head_forward(&out.x)?;
-            let bs = labels.dims()[0];
-            correct += logits
-                .argmax(D::Minus1)?
-                .eq(labels)?
-                .to_dtype(DType::F64)?
-                .sum_all()?
-                .to_scalar::<f64>()? as usize;
-            steps += out.stats.mean_steps() * bs as f64;
-            conv += out.stats.converged_fraction() * bs as f64;
-            max_steps = max_steps.max(out.stats.max_steps());
+            let st = &out.stats;
+            sums[0] += st.steps.iter().sum::<usize>() as f64;
+            sums[1] += converged(st);
+            sums[2] += labels.dims()[0] as f64;
+            sums[3] += correct(&logits, labels)?;
+            maxima[0] = maxima[0].max(st.max_steps() as f64);
             if certified {
-                let st = &out.stats;
-                bound = bound.max(st.max_error_bound());
-                within += (0..st.len())
+                maxima[1] = maxima[1].max(st.max_error_bound());
+                sums[5] += (0..st.len())
                     .filter(|&i| {
                         st.status[i] == contractive_deq::solver::SampleStatus::Converged
                             && st.steps[i] as f64 <= st.apriori_steps[i]
                     })
-                    .count();
-                apriori = st.apriori_steps.iter().copied().fold(apriori, f64::max);
+                    .count() as f64;
+                maxima[2] = st.apriori_steps.iter().copied().fold(maxima[2], f64::max);
             }
-            n += bs;
+        }
+        crate::dist::sum_f64(&mut sums);
+        crate::dist::max_f64(&mut maxima);
+        let n = sums[2];
+        if n == 0.0 {
+            anyhow::bail!("no test image to compare the solvers on");
         }
         forward.push(ForwardRow {
             solver: label,
-            mean_steps: steps / n as f64,
-            max_steps,
-            converged: conv / n as f64,
-            solve_seconds: secs,
-            accuracy: correct as f64 / n as f64,
-            max_error_bound: certified.then_some(bound),
-            within_apriori: certified.then_some(within as f64 / n as f64),
-            max_apriori_steps: certified.then_some(apriori),
+            mean_steps: sums[0] / n,
+            max_steps: maxima[0] as usize,
+            converged: sums[1] / n,
+            solve_seconds: sums[4],
+            accuracy: sums[3] / n,
+            max_error_bound: certified.then_some(maxima[1]),
+            within_apriori: certified.then_some(sums[5] / n),
+            max_apriori_steps: certified.then_some(maxima[2]),
         });
     }
     // Backward modes: the gradient of the training loss with each mode, from a tight forward solve.
@@ -404,38 +431,50 @@ pub fn study(
             r => r?,
         }
         model.deq_mut().set_phantom(phantom)?;
-        let mut secs = 0.0;
-        let mut flat = Vec::new();
-        let (mut proven, mut apriori) = (None::<f64>, None::<f64>);
-        for (_, labels, images) in feats.iter().take(grad_batches) {
+        let mut secs = [0.0];
+        // Each of this rank's first `grad_batches` batches: (its index, its gradients).
+        let mut mine: Vec<(usize, Vec<f64>)> = Vec::new();
+        // The largest proven and a-priori bounds (-inf: none).
+        let mut bounds = [f64::NEG_INFINITY; 2];
+        for (index, _, labels, images) in feats.iter().filter(|f| f.0 < grad_batches) {
             let out = model.forward_mode(images, Mode::Eval)?;
             let loss = candle_nn::loss::cross_entropy(&out.logits, labels)?;
             let t = Instant::now();
             let g = loss.backward()?;
-            secs += t.elapsed().as_secs_f64();
+            secs[0] += t.elapsed().as_secs_f64();
             if let Some(b) = out
                 .adjoint
                 .stats()
                 .as_ref()
                 .and_then(crate::step::proven_bound)
             {
-                proven = Some(proven.map_or(b, |m| m.max(b)));
+                bounds[0] = bounds[0].max(b);
             }
             if let Some(b) = out.adjoint.apriori_bound() {
-                apriori = Some(apriori.map_or(b, |m| m.max(b)));
+                bounds[1] = bounds[1].max(b);
             }
+            let mut flat = Vec::new();
             for v in vars {
                 if let Some(gv) = g.get(v.as_tensor()) {
                     flat.extend(gv.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?);
                 }
             }
+            mine.push((*index, flat));
         }
+        // Every rank's batches, in batch order: one process's gradients.
+        let mut all = crate::dist::all_gather(mine)?;
+        all.sort_by_key(|(i, _)| *i);
+        let batches = all.len();
+        let flat: Vec<f64> = all.into_iter().flat_map(|(_, g)| g).collect();
+        crate::dist::sum_f64(&mut secs);
+        crate::dist::max_f64(&mut bounds);
+        let some = |b: f64| (b > f64::NEG_INFINITY).then_some(b);
         let row = BackwardRow {
             mode: name.to_string(),
-            backward_seconds: secs / grad_batches.max(1) as f64,
+            backward_seconds: secs[0] / batches.max(1) as f64,
             relative_difference: f64::NAN,
-            max_error_bound: proven,
-            max_apriori_bound: apriori,
+            max_error_bound: some(bounds[0]),
+            max_apriori_bound: some(bounds[1]),
         };
         grads.push((row, flat));
     }

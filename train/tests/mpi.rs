@@ -147,6 +147,54 @@ fn two_ranks_evaluate_and_certify_as_one_process() {
     let (l1, l2) = (lines(&o1), lines(&o2));
     assert_eq!(l1.len(), 140);
     assert_eq!(l1, l2);
+    // The solver study on 3 batches (the third a partial one), 3 of them with gradients.
+    let solvers = [
+        "solvers",
+        "--checkpoint",
+        s(&ck),
+        "--data-dir",
+        s(&data),
+        "--json",
+        "--limit",
+        "300",
+        "--grad-batches",
+        "3",
+        "--max-iter",
+        "60",
+    ];
+    let study = |o: &Output| {
+        let mut v = untimed(o);
+        for part in ["forward", "backward"] {
+            for row in v[part].as_array_mut().unwrap() {
+                let row = row.as_object_mut().unwrap();
+                row.remove("solve_seconds");
+                row.remove("backward_seconds");
+            }
+        }
+        v
+    };
+    let single = study(&one(&solvers));
+    assert_eq!(single, study(&mpirun(2, &solvers)));
+    assert!(single["backward"].as_array().unwrap().len() >= 5);
+    // Its anytime-inference curve (rank 0 draws the plot).
+    let png = dir.path().join("curve.png");
+    let curve = [
+        "solvers",
+        "--checkpoint",
+        s(&ck),
+        "--data-dir",
+        s(&data),
+        "--json",
+        "--limit",
+        "200",
+        "--max-iter",
+        "8",
+        "--budget-curve",
+        s(&png),
+    ];
+    let single = untimed(&one(&curve));
+    assert_eq!(single, untimed(&mpirun(2, &curve)));
+    assert!(png.is_file());
 }
 
 #[test]
@@ -205,7 +253,7 @@ fn ranks_that_disagree_or_train_are_refused() {
     );
     let e = stderr(&o);
     assert!(
-        !o.status.success() && e.contains("graph model runs as one process"),
+        !o.status.success() && e.contains("of a graph model run as one process"),
         "{e}"
     );
 }

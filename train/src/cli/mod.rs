@@ -185,9 +185,10 @@ pub fn dispatch(cli: Cli) -> Result<Report> {
         // Every rank must run the same command (one mpirun line gives them the same).
         let line: Vec<String> = std::env::args().skip(1).collect();
         contractive_deq_train::dist::check_agree("the command line", line.join("\0").as_bytes())?;
-        if matches!(cli.command, Command::Train(_)) && kind == RunKind::Graph {
+        if kind == RunKind::Graph && matches!(cli.command, Command::Train(_) | Command::Solvers(_))
+        {
             anyhow::bail!(
-                "cdeq train of a graph model runs as one process (its one batch is the whole graph; docs/distributed.md says why): start it without mpirun"
+                "cdeq train and cdeq solvers of a graph model run as one process (its one batch is the whole graph; docs/distributed.md says why): start them without mpirun"
             );
         }
     }

@@ -190,7 +190,14 @@ fn budget_curve(
         let n = a.limit.min(b.set().len());
         (rows, format!("{name} ({n} test images)"), tol)
     };
-    contractive_deq_train::plot::budget_curve(png, &format!("anytime inference: {what}"), &rows)?;
+    // Over several MPI ranks rank 0 alone draws.
+    if contractive_deq_train::dist::is_root() {
+        contractive_deq_train::plot::budget_curve(
+            png,
+            &format!("anytime inference: {what}"),
+            &rows,
+        )?;
+    }
     let mut t = String::new();
     let _ = writeln!(t, "anytime inference: {what}, the eval solver stopped at each budget (tolerance {tol:e}, no fallback)");
     let _ = writeln!(
