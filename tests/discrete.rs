@@ -344,16 +344,11 @@ fn discrete_parameterization_gradient_matches_finite_differences() {
     let wts = randn(&mut rng(12), &[b, n, n], 1.0);
     let wtr = randn(&mut rng(13), &[b, n, n], 1.0);
     let cfg = discrete(0.9, 2.0);
+    // The tensor-op composition, differentiable in r too (the CPU kernel's r is a value:
+    // tests/discrete_kernel.rs checks its W's gradient).
+    let p = contractive_deq::parameterization::for_layer(&cfg);
     let loss = |t: &[Tensor]| {
-        let syn = discrete_synaptic(
-            &DiscreteFreeVariables {
-                d: t[0].clone(),
-                k: t[1].clone(),
-                l: t[2].clone(),
-            },
-            &cfg,
-        )
-        .unwrap();
+        let syn = p.synaptic(Some(&t[0]), &t[1..], Backend::TensorOps).unwrap();
         ((&syn.w * &wts).unwrap().sum_all().unwrap() + (&syn.r * &wtr).unwrap().sum_all().unwrap())
             .unwrap()
     };

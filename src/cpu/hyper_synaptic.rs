@@ -1,5 +1,7 @@
-//! u -> W(u) as one CPU op: the hypernetworks of d, Z, Y, V ([`HyperBank`]) and then the
-//! parameterization ([`FusedSynaptic`]), each the op of its own module, composed so that the
+//! u -> W(u) as one CPU op: the hypernetworks of the free variables ([`HyperBank`]) and then
+//! a fused parameterization ([`PackedParam`]: the continuous-time [`FusedSynaptic`] or the
+//! discrete-time [`crate::cpu::param_discrete::FusedDiscrete`]), each the op of its own
+//! module, composed so that the
 //! free variables (3 n^2 + n values a sample, 1.6 MB a batch of 128 at n = 32) stay inside the
 //! op instead of being a graph node: candle's backward would otherwise allocate a zeroed
 //! gradient for that node, add the incoming one to it and keep both.
@@ -12,22 +14,37 @@ use crate::cpu::param::FusedSynaptic;
 use crate::cpu::{by_dtype, keep, pool, slice, take_kept, Elem, SavedActivations};
 use crate::profile::{time, Span};
 
+/// A parameterization as a fused CPU op on its free variables packed per row: W from them,
+/// their gradient from W's, and the certificate (r, q) its forward leaves.
+pub(crate) trait PackedParam: Clone + std::fmt::Debug + Send + Sync + 'static {
+    /// n of the n x n W.
+    fn n(&self) -> usize;
+    /// The free variables of one sample, in the hypernetworks' output order.
+    fn packed_len(&self) -> usize;
+    /// Whether the forward keeps its intermediates for a backward.
+    fn keeps(&self) -> bool;
+    /// W [B, n, n] from the packed free variables [B, packed_len].
+    fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>>;
+    /// The free variables' gradient from W's.
+    fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T>;
+}
+
 /// The op: inputs u [B, input] and the networks' packed parameters (as for [`HyperBank`],
-/// whose outputs must be d, Z, Y, V: n, n^2, n^2, n^2); output W [B, n, n]. R and q are left
-/// in `param.rq` as by [`FusedSynaptic`].
+/// whose outputs must be the free variables of `param`, in its order); output W [B, n, n].
+/// r and q are left in `param`'s [`PackedParam::rq`].
 #[derive(Debug, Clone)]
-pub(crate) struct HyperSynaptic {
+pub(crate) struct HyperSynaptic<P = FusedSynaptic> {
     pub bank: HyperBank,
-    pub param: FusedSynaptic,
+    pub param: P,
     /// The free variables of a training forward, for the backward (`Vec<T>`).
     pub free: SavedActivations,
 }
 
-impl HyperSynaptic {
+impl<P: PackedParam> HyperSynaptic<P> {
     fn fwd<T: Elem>(&self, u: &[T], p: &[T], b: usize) -> candle_core::Result<Vec<T>> {
         let free = time(Span::Hypernetworks, || self.bank.fwd(u, p, b));
         let w = time(Span::Parameterization, || self.param.fwd(&free, b));
-        if self.param.keep {
+        if self.param.keeps() {
             keep(&self.free, free);
         } else {
             pool::give(free);
@@ -52,7 +69,7 @@ impl HyperSynaptic {
     }
 }
 
-impl CustomOp2 for HyperSynaptic {
+impl<P: PackedParam> CustomOp2 for HyperSynaptic<P> {
     fn name(&self) -> &'static str {
         "fused-hypernetworks-synaptic-matrix"
     }
@@ -65,7 +82,7 @@ impl CustomOp2 for HyperSynaptic {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let b = self.bank.check_inputs(l1, l2)?;
-        let n = self.param.n;
+        let n = self.param.n();
         if self.bank.total() != self.param.packed_len() {
             candle_core::bail!(
                 "hypernetworks + parameterization: networks with {} outputs do not give the free variables of n = {n}",
@@ -89,7 +106,7 @@ impl CustomOp2 for HyperSynaptic {
     }
 }
 
-impl FeaturesBackward for HyperSynaptic {
+impl<P: PackedParam> FeaturesBackward for HyperSynaptic<P> {
     fn backward_slices<T: Elem>(&self, u: &[T], p: &[T], g: &[T], b: usize) -> (Vec<T>, Vec<T>) {
         self.bwd(u, p, g, b)
     }

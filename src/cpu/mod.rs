@@ -34,6 +34,7 @@ pub(crate) mod hyper_synaptic;
 pub(crate) mod implicit;
 pub(crate) mod optim;
 pub(crate) mod param;
+pub(crate) mod param_discrete;
 pub(crate) mod small;
 pub(crate) mod solver;
 pub(crate) mod spmm;

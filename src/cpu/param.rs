@@ -75,7 +75,7 @@ fn split_sample<T>(part: &[T], n: usize) -> SampleRef<'_, T> {
 
 /// q = map(d) and dq/dd, elementwise.
 #[inline(always)]
-fn diag_map(d: f64, map: DiagonalMap) -> (f64, f64) {
+pub(crate) fn diag_map(d: f64, map: DiagonalMap) -> (f64, f64) {
     match map {
         DiagonalMap::Exp { bound } if bound.is_infinite() => {
             let q = d.exp();
@@ -399,5 +399,23 @@ impl CustomOp1 for FusedSynaptic {
                 Tensor::from_vec(df, free.dims(), free.device())?
             }),
         ))
+    }
+}
+
+impl crate::cpu::hyper_synaptic::PackedParam for FusedSynaptic {
+    fn n(&self) -> usize {
+        self.n
+    }
+    fn packed_len(&self) -> usize {
+        FusedSynaptic::packed_len(self)
+    }
+    fn keeps(&self) -> bool {
+        self.keep
+    }
+    fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>> {
+        FusedSynaptic::fwd(self, free, b)
+    }
+    fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
+        FusedSynaptic::bwd(self, free, g, b)
     }
 }

@@ -161,7 +161,7 @@ pub(crate) fn synaptic_packed(
     let b = packed.dims()[0];
     let op = fused_op(cfg, n, keep && crate::cpu::needs_grad(packed));
     let w = packed.contiguous()?.apply_op1(op.clone())?;
-    let (r, q) = take_rq(&op, w.dtype(), b, n, packed.device())?.ok_or_else(|| {
+    let (r, q) = take_rq(&op.rq, w.dtype(), b, n, packed.device())?.ok_or_else(|| {
         Error::LinAlg("parameterization kernel: its forward left no R and q".into())
     })?;
     Ok(Synaptic { w, r, q })
@@ -186,7 +186,7 @@ pub(crate) fn synaptic_from_hypernetworks(
         free: Default::default(),
     };
     let w = u.apply_op2(p, op.clone())?;
-    match take_rq(&op.param, w.dtype(), b, n, u.device())? {
+    match take_rq(&op.param.rq, w.dtype(), b, n, u.device())? {
         Some((r, q)) => Ok(Synaptic { w, r, q }),
         None => Err(
             candle_core::Error::Msg("the parameterization kernel left no R and q".into()).into(),
@@ -216,9 +216,9 @@ fn fused_op(cfg: &ParamConfig, n: usize, keep: bool) -> crate::cpu::param::Fused
     }
 }
 
-/// R and q as the op's forward left them, as tensors.
-fn take_rq(
-    op: &crate::cpu::param::FusedSynaptic,
+/// R and q as a fused op's forward left them in `rq`, as tensors.
+pub(crate) fn take_rq(
+    rq: &crate::cpu::SavedActivations,
     dtype: DType,
     b: usize,
     n: usize,
@@ -238,8 +238,8 @@ fn take_rq(
         }
     }
     match dtype {
-        DType::F32 => take::<f32>(&op.rq, (b, n), dev),
-        _ => take::<f64>(&op.rq, (b, n), dev),
+        DType::F32 => take::<f32>(rq, (b, n), dev),
+        _ => take::<f64>(rq, (b, n), dev),
     }
 }
 

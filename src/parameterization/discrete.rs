@@ -135,6 +135,10 @@ impl super::Parameterization for Discrete {
         discrete_synaptic_on(&free, &self.0, backend)
     }
 
+    fn synaptic_from_hypernetworks(&self, nets: super::Hypernetworks) -> Option<Result<Synaptic>> {
+        Some(fused_from_hypernetworks(nets, &self.0))
+    }
+
     fn guarantee(&self) -> super::Guarantee {
         super::Guarantee::Factor(self.0.rho)
     }
@@ -175,8 +179,11 @@ pub struct DiscreteFreeVariables {
 }
 
 /// Maps free variables to a W certified by fr_disc_mone with factor `cfg.rho`, with its
-/// certificate (`r` with P = r^T r, and q with Q = diag(q^-2)). Candle tensor ops and the
-/// differentiable [`crate::linalg::batched_solve`]: any device, differentiable in all outputs.
+/// certificate (`r` with P = r^T r, and q with Q = diag(q^-2)). On the CPU (f32, f64) one
+/// fused kernel ([`crate::cpu`]), differentiable in W, with r and q as values (they serve the
+/// certificates); elsewhere candle tensor ops and the differentiable
+/// [`crate::linalg::batched_solve`], differentiable in all outputs (r too with `p_floor = 0`;
+/// `Parameterization::synaptic` with `Backend::TensorOps` takes this path on the CPU).
 ///
 /// ```
 /// use candle_core::{DType, Device, Tensor};
@@ -209,6 +216,13 @@ pub(crate) fn discrete_synaptic_on(
         (b, n),
         free.d.dtype(),
     )?;
+    if backend.cpu_kernels(&free.d) {
+        let flat = |t: &Tensor| t.reshape((b, n * n));
+        let packed = Tensor::cat(&[&free.d, &flat(&free.k)?, &flat(&free.l)?], 1)?.contiguous()?;
+        let op = fused_op(cfg, n, crate::cpu::needs_grad(&packed));
+        let w = packed.apply_op1(op.clone())?;
+        return rq_of(&op, w, b, n);
+    }
     let eye = batched_eye(b, n, free.d.dtype(), free.d.device())?;
     let x1 = (&eye + &free.k)?;
     let x2 = &free.l;
@@ -239,6 +253,58 @@ pub(crate) fn discrete_synaptic_on(
         cholesky_factor(&(p * (2.0 * (1.0 - cfg.margin)))?.detach())?
     };
     Ok(Synaptic { w, r, q })
+}
+
+/// The CPU fast path: the op of [`crate::cpu::param_discrete`].
+fn fused_op(cfg: &ParamConfig, n: usize, keep: bool) -> crate::cpu::param_discrete::FusedDiscrete {
+    crate::cpu::param_discrete::FusedDiscrete {
+        cfg: *cfg,
+        n,
+        rq: Default::default(),
+        keep,
+        saved: Default::default(),
+    }
+}
+
+/// The op's W with the r and q its forward left.
+fn rq_of(
+    op: &crate::cpu::param_discrete::FusedDiscrete,
+    w: Tensor,
+    b: usize,
+    n: usize,
+) -> Result<Synaptic> {
+    let (r, q) =
+        super::continuous::take_rq(&op.rq, w.dtype(), b, n, w.device())?.ok_or_else(|| {
+            Error::LinAlg(
+                "discrete-time parameterization kernel: its forward left no r and q".into(),
+            )
+        })?;
+    Ok(Synaptic { w, r, q })
+}
+
+/// W(u) on the CPU fast path straight from the features: the hypernetworks of d, K, L and
+/// the parameterization as one op ([`crate::cpu::hyper_synaptic`]).
+fn fused_from_hypernetworks(nets: super::Hypernetworks, cfg: &ParamConfig) -> Result<Synaptic> {
+    cfg.validate()?;
+    let p = nets.params()?;
+    let b = nets.u.dims2()?.0;
+    let n = match nets.bank.outputs[..] {
+        [n, a, c] if a == n * n && c == a => n,
+        _ => {
+            return Err(Error::LinAlg(format!(
+                "hypernetwork outputs {:?} are not those of d, K, L",
+                nets.bank.outputs
+            )))
+        }
+    };
+    let keep = nets.train && (crate::cpu::needs_grad(nets.u) || crate::cpu::needs_grad(&p));
+    let op = crate::cpu::hyper_synaptic::HyperSynaptic {
+        param: fused_op(cfg, n, keep),
+        bank: nets.bank,
+        free: Default::default(),
+    };
+    let w = nets.u.apply_op2(&p, op.clone())?;
+    rq_of(&op.param, w, b, n)
 }
 
 /// The upper factor r = L^T of each P = L L^T of a batch [B, n, n], computed in f64 on the
