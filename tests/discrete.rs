@@ -348,7 +348,9 @@ fn discrete_parameterization_gradient_matches_finite_differences() {
     // tests/discrete_kernel.rs checks its W's gradient).
     let p = contractive_deq::parameterization::for_layer(&cfg);
     let loss = |t: &[Tensor]| {
-        let syn = p.synaptic(Some(&t[0]), &t[1..], Backend::TensorOps).unwrap();
+        let syn = p
+            .synaptic(Some(&t[0]), &t[1..], Backend::TensorOps)
+            .unwrap();
         ((&syn.w * &wts).unwrap().sum_all().unwrap() + (&syn.r * &wtr).unwrap().sum_all().unwrap())
             .unwrap()
     };

@@ -135,6 +135,24 @@ pub fn negative_definite(m: &Enclosure) -> Result<Definiteness> {
     positive_definite(&m.neg())
 }
 
+/// A proven lower bound on the smallest eigenvalue of the symmetric matrix enclosed by `m`
+/// (the module's theorem), from the first shift c > 0 of `shifts` at which the factorization
+/// of S - c I succeeds with a positive bound: no eigenvalue computation (the caller brings
+/// its estimates, e.g. from an inverse it has anyway). None when no shift proves one, or `m`
+/// is not square and finite.
+pub fn lower_bound_with_shifts(m: &Enclosure, shifts: &[f64]) -> Option<f64> {
+    let (r, c) = m.shape();
+    if r != c || r == 0 || !m.is_finite() {
+        return None;
+    }
+    let s = m.symmetrized();
+    let rho = frobenius_upper(s.rad.as_ref());
+    shifts
+        .iter()
+        .filter(|c| **c > 0.0 && c.is_finite())
+        .find_map(|&c| shifted_bound(s.mid.as_ref(), c, rho).filter(|l| *l > 0.0))
+}
+
 /// The theorem's bound for one shift c, or None when the factorization of S - c I fails.
 fn shifted_bound(s: MatRef<'_, f64>, c: f64, rho: f64) -> Option<f64> {
     let n = s.nrows();

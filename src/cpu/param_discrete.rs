@@ -106,7 +106,7 @@ impl FusedDiscrete {
             discrete_fwd(self, ds, kl, n, part, t, w);
             let (kt, qs) = (&part[nn..2 * nn], &part[SAVED_MATRICES * nn..]);
             q.copy_from_slice(qs);
-            *ok = self.metric_factor(kt, qs, r);
+            *ok = self.metric_factor(kt, qs, r, &mut t.m[0][..nn]);
         };
         let outs = w
             .par_chunks_mut(nn)
@@ -145,38 +145,59 @@ impl FusedDiscrete {
         Ok(w)
     }
 
-    /// The factor r of the metric P = r^T r from Kt and q (f64, written in T); false where P
-    /// is not positive definite.
-    fn metric_factor<T: Elem>(&self, kt: &[T], q: &[T], r: &mut [T]) -> bool {
+    /// The factor r of the metric P = r^T r from Kt and q (its Cholesky factor in f64,
+    /// written in T); false where P is not positive definite. `kd` (n x n) is scratch.
+    fn metric_factor<T: Elem>(&self, kt: &[T], q: &[T], r: &mut [T], kd: &mut [T]) -> bool {
         let n = self.n;
         let (m, beta) = (self.cfg.margin, self.cfg.p_floor);
         // Kt D: column j scaled by 1 / q_j.
-        let kd: Vec<f64> = (0..n * n)
-            .map(|k| kt[k].to_f64() / q[k % n].to_f64())
-            .collect();
+        for (k, v) in kd.iter_mut().enumerate() {
+            *v = kt[k] / q[k % n];
+        }
         if beta == 0.0 {
-            let s = (2.0 * (1.0 - m)).sqrt();
-            for (rv, v) in r.iter_mut().zip(&kd) {
-                *rv = T::from_f64(s * v);
+            let s = T::from_f64((2.0 * (1.0 - m)).sqrt());
+            for (rv, v) in r.iter_mut().zip(kd.iter()) {
+                *rv = s * *v;
             }
             return true;
         }
+        // P = s ((1 - beta) (Kt D)^T (Kt D) + beta D^2), the product in T (as the tensor-op
+        // path forms it), the rest in f64.
+        gram(r, kd, n);
         let s = 2.0 * (1.0 - m);
-        let p = faer::Mat::from_fn(n, n, |i, j| {
-            let dot: f64 = (0..n).map(|k| kd[k * n + i] * kd[k * n + j]).sum();
-            let floor = if i == j {
-                beta / (q[i].to_f64() * q[i].to_f64())
-            } else {
-                0.0
-            };
-            s * ((1.0 - beta) * dot + floor)
-        });
-        let Some(l) = crate::certificates::definite::cholesky(p.as_ref()) else {
-            return false;
-        };
+        let mut p: Vec<f64> = r.iter().map(|v| v.to_f64()).collect();
         for i in 0..n {
             for j in 0..n {
-                r[i * n + j] = T::from_f64(if j >= i { l[(j, i)] } else { 0.0 });
+                let floor = if i == j {
+                    beta / (q[i].to_f64() * q[i].to_f64())
+                } else {
+                    0.0
+                };
+                p[i * n + j] = s * ((1.0 - beta) * p[i * n + j] + floor);
+            }
+        }
+        // Its Cholesky factor P = L L^T, row by row of L (the certificate only needs some
+        // factor r with r^T r = P: what the verification proves with is r itself).
+        let l = &mut p;
+        for i in 0..n {
+            for j in 0..=i {
+                let mut v = l[i * n + j];
+                for k in 0..j {
+                    v -= l[i * n + k] * l[j * n + k];
+                }
+                if i == j {
+                    if !(v > 0.0 && v.is_finite()) {
+                        return false;
+                    }
+                    l[i * n + i] = v.sqrt();
+                } else {
+                    l[i * n + j] = v / l[j * n + j];
+                }
+            }
+        }
+        for i in 0..n {
+            for j in 0..n {
+                r[i * n + j] = T::from_f64(if j >= i { l[j * n + i] } else { 0.0 });
             }
         }
         true
@@ -238,6 +259,16 @@ impl<T: Elem> Scratch<T> {
             m: [z(), z(), z(), z(), z(), z()],
             perm: vec![0; n],
         }
+    }
+}
+
+multiversion! {
+    /// c = a^T a (n x n row-major), vectorized (mm's FMA needs the function's target
+    /// features).
+    fn gram<T>(c: &mut [T], a: &[T], n: usize) {
+        with_fixed_width!(n, {
+            mm(c, a, true, a, n, false);
+        })
     }
 }
 

@@ -202,19 +202,20 @@ struct DualMetric<'a> {
 impl<'a> DualMetric<'a> {
     /// None when r's smallest singular value cannot be proven positive.
     fn new(r: &'a [f64], n: usize) -> Option<Self> {
+        use crate::certificates::definite::{lower_bound_with_shifts, positive_definite};
         let rm = faer::MatRef::from_row_major_slice(r, n, n);
-        let lower = crate::certificates::definite::positive_definite(&Enclosure::gram(rm))
-            .ok()?
-            .lower;
-        if !(lower > 0.0) {
+        let inv = inverse_transpose(r, n);
+        if !inv.iter().all(|v| v.is_finite()) {
             return None;
         }
-        let inv = rm
-            .transpose()
-            .partial_piv_lu()
-            .solve(faer::Mat::<f64>::identity(n, n));
-        let inv: Vec<f64> = (0..n * n).map(|k| inv[(k / n, k % n)]).collect();
-        if !inv.iter().all(|v| v.is_finite()) {
+        // lambda_min(r^T r) = 1 / ||r^-T||_2^2, estimated from the inverse by a few power
+        // steps; the proof below is at shifts under the estimate (the eigenvalue solver's
+        // full search only when none of them proves a bound).
+        let gram = Enclosure::gram(rm);
+        let est = 1.0 / inverse_norm_squared(&inv, n);
+        let lower = lower_bound_with_shifts(&gram, &[0.5 * est, 0.1 * est, 0.01 * est])
+            .or_else(|| positive_definite(&gram).ok().map(|d| d.lower))?;
+        if !(lower > 0.0) {
             return None;
         }
         // sqrt of a lower bound, rounded down.
@@ -252,6 +253,57 @@ impl<'a> DualMetric<'a> {
         let prop = inflate(inflate(evsq, 2 * n).sqrt() / self.sigma_min, 3);
         (inflate(y_up + off + prop, 3), sub_down(y_lo, off))
     }
+}
+
+/// r^-T computed in f64, row-major (any accuracy: [`DualMetric`]'s residual accounts for
+/// it): by substitution when r is upper triangular (the Cholesky factor of the
+/// discrete-time metric), else by an LU factorization.
+fn inverse_transpose(r: &[f64], n: usize) -> Vec<f64> {
+    let upper = (0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0));
+    if !upper {
+        let rm = faer::MatRef::from_row_major_slice(r, n, n);
+        let inv = rm
+            .transpose()
+            .partial_piv_lu()
+            .solve(faer::Mat::<f64>::identity(n, n));
+        return (0..n * n).map(|k| inv[(k / n, k % n)]).collect();
+    }
+    // r^T X = I with r^T lower triangular ((r^T)_ik = r_ki): X lower triangular, row by row.
+    let mut x = vec![0.0f64; n * n];
+    for i in 0..n {
+        let d = r[i * n + i];
+        for j in 0..=i {
+            let mut v = if i == j { 1.0 } else { 0.0 };
+            for k in j..i {
+                v -= r[k * n + i] * x[k * n + j];
+            }
+            x[i * n + j] = v / d;
+        }
+    }
+    x
+}
+
+/// An estimate of ||X||_2^2 for X n x n row-major: eight power steps on X^T X from the
+/// all-ones vector (an estimate only: what uses it proves its own bound).
+fn inverse_norm_squared(x: &[f64], n: usize) -> f64 {
+    let mut v = vec![1.0 / (n as f64).sqrt(); n];
+    let mut w = vec![0.0; n];
+    let mut est = 0.0;
+    for _ in 0..8 {
+        for (i, wi) in w.iter_mut().enumerate() {
+            *wi = (0..n).map(|j| x[i * n + j] * v[j]).sum();
+        }
+        for (j, vj) in v.iter_mut().enumerate() {
+            *vj = (0..n).map(|i| x[i * n + j] * w[i]).sum();
+        }
+        let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        if !(norm > 0.0 && norm.is_finite()) {
+            return f64::INFINITY;
+        }
+        est = norm;
+        v.iter_mut().for_each(|a| *a /= norm);
+    }
+    est
 }
 
 /// The relative bound num / ((1 - factor) size) rounded up: infinite when size > 0 or
