@@ -200,3 +200,31 @@ fn shards_without_the_sums_or_the_row_offsets_differ_from_the_whole_batch() {
         "dropout without row offsets gave the whole batch's logits ({gap:e})"
     );
 }
+
+#[test]
+fn the_tensor_op_path_refuses_synchronized_batch_norm() {
+    let cfg = ClassifierConfig {
+        in_channels: 1,
+        features: 16,
+        backend: contractive_deq::Backend::TensorOps,
+        ..Default::default()
+    };
+    let vm = VarMap::new();
+    let mut model =
+        ImplicitClassifier::new(cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu))
+            .unwrap();
+    let all = Arc::new(Threads {
+        barrier: Barrier::new(1),
+        slots: Mutex::new(vec![Vec::new()]),
+    });
+    model.set_replicas(Some(Arc::new(Replica { k: 0, all })));
+    let x = randn(&mut rng(1), &[2, 1, 32, 32], 1.0);
+    let e = model
+        .forward_mode(&x, Mode::train(3))
+        .err()
+        .expect("the tensor-op path ran with replicas")
+        .to_string();
+    assert!(e.contains("CPU kernels only"), "{e}");
+    // Evaluation uses the running statistics: nothing to synchronize.
+    assert!(model.forward_mode(&x, Mode::Eval).is_ok());
+}

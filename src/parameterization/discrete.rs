@@ -180,8 +180,8 @@ pub struct DiscreteFreeVariables {
 
 /// Maps free variables to a W certified by fr_disc_mone with factor `cfg.rho`, with its
 /// certificate (`r` with P = r^T r, and q with Q = diag(q^-2)). On the CPU (f32, f64) one
-/// fused kernel ([`crate::cpu`]), differentiable in W, with r and q as values (they serve the
-/// certificates); elsewhere candle tensor ops and the differentiable
+/// fused kernel (the crate-private `cpu::param_discrete`), differentiable in W, with r and q
+/// as values (they serve the certificates); elsewhere candle tensor ops and the differentiable
 /// [`crate::linalg::batched_solve`], differentiable in all outputs (r too with `p_floor = 0`;
 /// `Parameterization::synaptic` with `Backend::TensorOps` takes this path on the CPU).
 ///
