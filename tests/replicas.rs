@@ -219,11 +219,10 @@ fn the_tensor_op_path_refuses_synchronized_batch_norm() {
     });
     model.set_replicas(Some(Arc::new(Replica { k: 0, all })));
     let x = randn(&mut rng(1), &[2, 1, 32, 32], 1.0);
-    let e = model
-        .forward_mode(&x, Mode::train(3))
-        .err()
-        .expect("the tensor-op path ran with replicas")
-        .to_string();
+    let e = match model.forward_mode(&x, Mode::train(3)) {
+        Ok(_) => panic!("the tensor-op path ran with replicas"),
+        Err(e) => e.to_string(),
+    };
     assert!(e.contains("CPU kernels only"), "{e}");
     // Evaluation uses the running statistics: nothing to synchronize.
     assert!(model.forward_mode(&x, Mode::Eval).is_ok());
