@@ -31,7 +31,12 @@
 //! computed in f64 and the residual e = r^T y - v (itself evaluated with its bound):
 //! ||r^-T v|| <= ||y|| + ||e|| / sigma_min(r) and >= ||y|| - ||e|| / sigma_min(r), with
 //! sigma_min(r)^2 = lambda_min(r^T r) bounded below by the rule of
-//! [`crate::certificates::definite`]. For the graph equilibrium H = Psi(A H W^T + F) the map
+//! [`crate::certificates::definite`]; or, for an upper-triangular r (the discrete-time
+//! metric's Cholesky factor), from X = r^-T computed by substitution: with E = I - r^T X and
+//! ||E||_2 <= ||E||_F <= e < 1, r^-T = X (I - E)^-1, so ||r^-T||_2 <= ||X||_F / (1 - e) and
+//! sigma_min(r) >= (1 - e) / ||X||_F, where each E_ij is evaluated in f64 with the
+//! dot-product bound (looser than the eigenvalue rule by up to sqrt(n), which only scales the
+//! rounding terms of the dual norm). For the graph equilibrium H = Psi(A H W^T + F) the map
 //! is evaluated node by node: z_i = sum_j A_ij (W h_j) + f_i with |fl(z_i) - z_i| <=
 //! gamma_{m + deg_i + 1} (sum_j |A_ij| |W| |h_j| + |f_i|), the norm ||H r^T||_F row by row;
 //! the graph adjoint U = G + A^T (J . U) W likewise, in ||U r^-1||_F.
@@ -208,6 +213,9 @@ impl<'a> DualMetric<'a> {
         if !inv.iter().all(|v| v.is_finite()) {
             return None;
         }
+        if let Some(sigma_min) = triangular_sigma_min(r, &inv, n) {
+            return Some(DualMetric { r, inv, sigma_min });
+        }
         // lambda_min(r^T r) = 1 / ||r^-T||_2^2, estimated from the inverse by a few power
         // steps; the proof below is at shifts under the estimate (the eigenvalue solver's
         // full search only when none of them proves a bound).
@@ -281,6 +289,40 @@ fn inverse_transpose(r: &[f64], n: usize) -> Vec<f64> {
         }
     }
     x
+}
+
+/// For an upper-triangular r and X ~ r^-T (lower triangular, row-major): a proven lower
+/// bound (1 - e) / ||X||_F on sigma_min(r) (module docs), or None when r is not upper
+/// triangular or e < 1 cannot be proven.
+fn triangular_sigma_min(r: &[f64], x: &[f64], n: usize) -> Option<f64> {
+    if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
+        return None;
+    }
+    let g = gamma(n + 1);
+    let (mut esq, mut xsq) = (0.0f64, 0.0f64);
+    for i in 0..n {
+        for j in 0..n {
+            xsq += x[i * n + j] * x[i * n + j];
+            // (r^T X)_ij = sum_k r_ki X_kj, nonzero terms for j <= k <= i only (r upper, X
+            // lower triangular as stored: entries above X's diagonal enter as they are).
+            let one = if i == j { 1.0 } else { 0.0 };
+            let (mut e, mut mag) = (one, one);
+            for k in 0..n {
+                let t = r[k * n + i] * x[k * n + j];
+                e -= t;
+                mag += t.abs();
+            }
+            let bound = e.abs() + inflate(g * mag, 2 * n + 2);
+            esq += bound * bound;
+        }
+    }
+    let e_up = inflate(inflate(esq, 2 * n * n + 2).sqrt(), 2);
+    let (x_up, _) = norm_pair(xsq, 0.0, 0.0, n * n);
+    if !(e_up < 1.0 && x_up > 0.0 && x_up.is_finite()) {
+        return None;
+    }
+    let lower = sub_down(1.0, e_up) / x_up * (1.0 - 4.0 * UNIT_ROUNDOFF);
+    (lower > 0.0).then_some(lower)
 }
 
 /// An estimate of ||X||_2^2 for X n x n row-major: eight power steps on X^T X from the
@@ -605,4 +647,63 @@ pub(crate) fn graph_adjoint_bound(
         graph_relative_bound(rows, factor),
         res.sqrt() / map.sqrt().max(1e-6),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// sigma_min of a row-major n x n matrix (faer's SVD in f64: a reference, not a proof).
+    fn sigma_min(r: &[f64], n: usize) -> f64 {
+        let m = faer::MatRef::from_row_major_slice(r, n, n);
+        m.singular_values()
+            .unwrap()
+            .into_iter()
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn the_triangular_bound_is_below_sigma_min_and_within_sqrt_n_of_it() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [1usize, 4, 32] {
+            for scale in [1e-3, 1.0, 1e3] {
+                // Upper triangular with a positive diagonal (a Cholesky factor's shape).
+                let mut r = vec![0.0f64; n * n];
+                for i in 0..n {
+                    r[i * n + i] = scale * (0.5 + rng.random::<f64>());
+                    for j in i + 1..n {
+                        r[i * n + j] = scale * (rng.random::<f64>() - 0.5) * 0.3;
+                    }
+                }
+                let x = inverse_transpose(&r, n);
+                let proven = triangular_sigma_min(&r, &x, n).expect("a bound");
+                let exact = sigma_min(&r, n);
+                assert!(proven <= exact, "n {n}, scale {scale}: {proven} > {exact}");
+                assert!(
+                    proven >= exact / (n as f64).sqrt() * 0.99,
+                    "n {n}, scale {scale}: {proven} far below {exact}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_triangular_bound_refuses_other_matrices_and_bad_inverses() {
+        // Not upper triangular.
+        let r = [1.0, 0.0, 0.5, 1.0];
+        assert!(triangular_sigma_min(&r, &inverse_transpose(&r, 2), 2).is_none());
+        // An "inverse" too far off for the residual to be below 1: no bound, not a wrong one.
+        let r = [2.0, 1.0, 0.0, 3.0];
+        assert!(triangular_sigma_min(&r, &[5.0, 0.0, 0.0, 5.0], 2).is_none());
+        // A singular triangular r: no positive bound.
+        let r = [1.0, 1.0, 0.0, 0.0];
+        let x = inverse_transpose(&r, 2);
+        assert!(triangular_sigma_min(&r, &x, 2).is_none());
+        // The dual metric of an identity is exact up to rounding terms.
+        let eye = [1.0, 0.0, 0.0, 1.0];
+        let d = DualMetric::new(&eye, 2).unwrap();
+        let (up, lo) = d.bounds(&[3.0, 4.0], &[0.0, 0.0]);
+        assert!(lo <= 5.0 && 5.0 <= up && up - lo < 1e-12, "{lo} {up}");
+    }
 }
