@@ -298,16 +298,18 @@ fn triangular_sigma_min(r: &[f64], x: &[f64], n: usize) -> Option<f64> {
     if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
         return None;
     }
+    // (r^T X)_ij = sum_k r_ki X_kj: with r upper and X lower triangular (as stored, exact
+    // zeros) only the terms j <= k <= i are nonzero, and E is zero above the diagonal.
+    let lower = (0..n).all(|i| (i + 1..n).all(|j| x[i * n + j] == 0.0));
     let g = gamma(n + 1);
     let (mut esq, mut xsq) = (0.0f64, 0.0f64);
     for i in 0..n {
         for j in 0..n {
             xsq += x[i * n + j] * x[i * n + j];
-            // (r^T X)_ij = sum_k r_ki X_kj, nonzero terms for j <= k <= i only (r upper, X
-            // lower triangular as stored: entries above X's diagonal enter as they are).
+            let terms = if lower { j..(i + 1).max(j) } else { 0..n };
             let one = if i == j { 1.0 } else { 0.0 };
             let (mut e, mut mag) = (one, one);
-            for k in 0..n {
+            for k in terms {
                 let t = r[k * n + i] * x[k * n + j];
                 e -= t;
                 mag += t.abs();

@@ -123,15 +123,25 @@ pub(crate) fn collect<T: Elem>(samples: Vec<CertifiedSample<T>>) -> (Vec<T>, Sol
     (x, stats)
 }
 
+multiversion! {
+    /// ||r v||_2 in f64 into `out`, r row-major n x n (compiled for AVX2 + FMA where the CPU
+    /// has them: the certified iterations evaluate two of these a step).
+    fn metric_norm_into<T>(r: &[T], v: &[T], out: &mut f64) {
+        let n = v.len();
+        let mut s = 0.0f64;
+        for i in 0..n {
+            let y = lane_dot(&r[i * n..(i + 1) * n], v).to_f64();
+            s += y * y;
+        }
+        *out = s.sqrt();
+    }
+}
+
 /// ||r v||_2 in f64, r row-major n x n.
 fn metric_norm<T: Elem>(r: &[T], v: &[T]) -> f64 {
-    let n = v.len();
-    let mut s = 0.0f64;
-    for i in 0..n {
-        let y = lane_dot(&r[i * n..(i + 1) * n], v).to_f64();
-        s += y * y;
-    }
-    s.sqrt()
+    let mut out = 0.0;
+    metric_norm_into(r, v, &mut out);
+    out
 }
 
 /// Solves x = Psi(W x + b) per sample (host slices, row-major) by certified iteration from
