@@ -7,16 +7,18 @@
 //! gradient for that node, add the incoming one to it and keep both.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 
 use crate::cpu::hyper::{features_backward, FeaturesBackward, HyperBank};
 use crate::cpu::param::FusedSynaptic;
-use crate::cpu::{by_dtype, keep, pool, slice, take_kept, Elem, SavedActivations};
+use crate::cpu::{by_dtype, keep, pool, slice, take_kept, with_slices, Elem, SavedActivations};
 use crate::profile::{time, Span};
 
 /// A parameterization as a fused CPU op on its free variables packed per row: W from them,
 /// their gradient from W's, and the certificate (r, q) its forward leaves.
 pub(crate) trait PackedParam: Clone + std::fmt::Debug + Send + Sync + 'static {
+    /// The op's name (candle's, for errors and profiles).
+    const NAME: &'static str;
     /// n of the n x n W.
     fn n(&self) -> usize;
     /// The free variables of one sample, in the hypernetworks' output order.
@@ -27,6 +29,43 @@ pub(crate) trait PackedParam: Clone + std::fmt::Debug + Send + Sync + 'static {
     fn fwd<T: Elem>(&self, free: &[T], b: usize) -> candle_core::Result<Vec<T>>;
     /// The free variables' gradient from W's.
     fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T>;
+}
+
+/// A [`PackedParam`] alone as a candle op: input its free variables packed per row,
+/// [B, packed_len]; output W [B, n, n] (r and q left as by its forward).
+#[derive(Debug, Clone)]
+pub(crate) struct ParamOp<P>(pub P);
+
+impl<P: PackedParam> CustomOp1 for ParamOp<P> {
+    fn name(&self) -> &'static str {
+        P::NAME
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, stride) = l1.shape().dims2()?;
+        let n = self.0.n();
+        if stride != self.0.packed_len() {
+            candle_core::bail!(
+                "{}: free variables {:?} do not fit n = {n}",
+                P::NAME,
+                l1.dims()
+            )
+        }
+        let out = by_dtype!(s1.dtype(), P::NAME, T => {
+            T::to_cpu_storage_owned(self.0.fwd::<T>(slice(s1, l1)?, b)?)
+        });
+        Ok((out, Shape::from((b, n, n))))
+    }
+
+    fn bwd(&self, free: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let b = free.dims2()?.0;
+        Ok(Some(by_dtype!(free.dtype(), P::NAME, T => {
+            let df = with_slices::<T, _>(&[free, g], |s| {
+                time(Span::ParameterizationBackward, || self.0.bwd::<T>(s[0], s[1], b))
+            })?;
+            Tensor::from_vec(df, free.dims(), free.device())?
+        })))
+    }
 }
 
 /// The op: inputs u [B, input] and the networks' packed parameters (as for [`HyperBank`],

@@ -7,14 +7,12 @@
 // Per-sample matrix loops index several n x n arrays at once.
 #![allow(clippy::needless_range_loop)]
 
-use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use crate::cpu::small::{invert, mm, transpose};
 use crate::cpu::{
-    by_dtype, keep, lane_dot, lane_sum, multiversion, pool, slice, take_kept, with_fixed_width,
-    with_slices, Elem, SavedActivations,
+    keep, lane_dot, lane_sum, multiversion, pool, take_kept, with_fixed_width, Elem,
+    SavedActivations,
 };
 use crate::parameterization::config::{DiagonalMap, ParamConfig};
 
@@ -367,42 +365,8 @@ multiversion! {
     }
 }
 
-impl CustomOp1 for FusedSynaptic {
-    fn name(&self) -> &'static str {
-        "fused-synaptic-matrix"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (b, stride) = l1.shape().dims2()?;
-        let n = self.n;
-        if stride != self.packed_len() {
-            candle_core::bail!(
-                "parameterization kernel: free variables {:?} do not fit n = {n}",
-                l1.dims()
-            )
-        }
-        let out = by_dtype!(s1.dtype(), "parameterization kernel", T => {
-            T::to_cpu_storage_owned(self.fwd::<T>(slice(s1, l1)?, b)?)
-        });
-        Ok((out, Shape::from((b, n, n))))
-    }
-
-    fn bwd(&self, free: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let b = free.dims2()?.0;
-        Ok(Some(
-            by_dtype!(free.dtype(), "parameterization backward", T => {
-                let df = with_slices::<T, _>(&[free, g], |s| {
-                    crate::profile::time(crate::profile::Span::ParameterizationBackward, || {
-                        self.bwd::<T>(s[0], s[1], b)
-                    })
-                })?;
-                Tensor::from_vec(df, free.dims(), free.device())?
-            }),
-        ))
-    }
-}
-
 impl crate::cpu::hyper_synaptic::PackedParam for FusedSynaptic {
+    const NAME: &'static str = "fused-synaptic-matrix";
     fn n(&self) -> usize {
         self.n
     }

@@ -160,7 +160,9 @@ pub(crate) fn synaptic_packed(
     cfg.validate()?;
     let b = packed.dims()[0];
     let op = fused_op(cfg, n, keep && crate::cpu::needs_grad(packed));
-    let w = packed.contiguous()?.apply_op1(op.clone())?;
+    let w = packed
+        .contiguous()?
+        .apply_op1(crate::cpu::hyper_synaptic::ParamOp(op.clone()))?;
     let (r, q) = take_rq(&op.rq, w.dtype(), b, n, packed.device())?.ok_or_else(|| {
         Error::LinAlg("parameterization kernel: its forward left no R and q".into())
     })?;

@@ -220,7 +220,7 @@ pub(crate) fn discrete_synaptic_on(
         let flat = |t: &Tensor| t.reshape((b, n * n));
         let packed = Tensor::cat(&[&free.d, &flat(&free.k)?, &flat(&free.l)?], 1)?.contiguous()?;
         let op = fused_op(cfg, n, crate::cpu::needs_grad(&packed));
-        let w = packed.apply_op1(op.clone())?;
+        let w = packed.apply_op1(crate::cpu::hyper_synaptic::ParamOp(op.clone()))?;
         return rq_of(&op, w, b, n);
     }
     let eye = batched_eye(b, n, free.d.dtype(), free.d.device())?;

@@ -113,22 +113,18 @@ pub fn max_f64(values: &mut [f64]) {
 /// Replaces `values` by their elementwise sum over the ranks (one process: unchanged): the
 /// gradients' one flat buffer a step.
 pub fn sum_f32(values: &mut [f32]) {
-    if size() == 1 {
-        return;
-    }
-    #[cfg(feature = "mpi")]
-    world::WORLD.with(|w| {
-        use mpi::collective::{CommunicatorCollectives, SystemOperation};
-        if let Some((_, c)) = w.borrow().as_ref() {
-            let mine = values.to_vec();
-            c.all_reduce_into(&mine[..], values, SystemOperation::sum());
-        }
-    });
-    #[cfg(not(feature = "mpi"))]
-    let _ = values;
+    all_reduce(values, false)
 }
 
-fn all_reduce(values: &mut [f64], max: bool) {
+/// The element types the collectives reduce.
+#[cfg(feature = "mpi")]
+trait Number: Copy + mpi::datatype::Equivalence {}
+#[cfg(not(feature = "mpi"))]
+trait Number: Copy {}
+impl Number for f32 {}
+impl Number for f64 {}
+
+fn all_reduce<T: Number>(values: &mut [T], max: bool) {
     if size() == 1 {
         return;
     }
