@@ -179,30 +179,45 @@ fn shifted_bound(s: MatRef<'_, f64>, c: f64, rho: f64) -> Option<f64> {
 /// finite. The algorithm of Higham's Theorem 10.3.
 pub fn cholesky(h: MatRef<'_, f64>) -> Option<Mat<f64>> {
     let n = h.nrows();
-    let mut l = Mat::<f64>::zeros(n, n);
+    let mut a: Vec<f64> = (0..n * n).map(|k| h[(k / n, k % n)]).collect();
+    if !cholesky_in_place(&mut a, n) {
+        return None;
+    }
+    Some(Mat::from_fn(
+        n,
+        n,
+        |i, j| if j <= i { a[i * n + j] } else { 0.0 },
+    ))
+}
+
+/// [`cholesky`] on a row-major n x n slice, in place: its lower triangle (read as H's)
+/// becomes L, the strict upper triangle is left as it was; false when a pivot is not
+/// positive and finite. The same operations in the same order as [`cholesky`], for callers
+/// that hold their matrices as slices.
+pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
     for j in 0..n {
-        let mut d = h[(j, j)];
+        let mut d = a[j * n + j];
         for k in 0..j {
-            d -= l[(j, k)] * l[(j, k)];
+            d -= a[j * n + k] * a[j * n + k];
         }
         if !(d > 0.0 && d.is_finite()) {
-            return None;
+            return false;
         }
         let ljj = d.sqrt();
-        l[(j, j)] = ljj;
+        a[j * n + j] = ljj;
         for i in j + 1..n {
-            let mut v = h[(i, j)];
+            let mut v = a[i * n + j];
             for k in 0..j {
-                v -= l[(i, k)] * l[(j, k)];
+                v -= a[i * n + k] * a[j * n + k];
             }
             let x = v / ljj;
             if !x.is_finite() {
-                return None;
+                return false;
             }
-            l[(i, j)] = x;
+            a[i * n + j] = x;
         }
     }
-    Some(l)
+    true
 }
 
 /// A proven upper bound on the largest eigenvalue of every symmetric matrix in `m`: s - t

@@ -171,24 +171,11 @@ impl FusedDiscrete {
                 p[i * n + j] = s * ((1.0 - beta) * p[i * n + j] + floor);
             }
         }
-        // Its Cholesky factor P = L L^T, row by row of L (the certificate only needs some
-        // factor r with r^T r = P: what the verification proves with is r itself).
+        // Its Cholesky factor P = L L^T (the certificate only needs some factor r with
+        // r^T r = P: what the verification proves with is r itself).
         let l = &mut p;
-        for i in 0..n {
-            for j in 0..=i {
-                let mut v = l[i * n + j];
-                for k in 0..j {
-                    v -= l[i * n + k] * l[j * n + k];
-                }
-                if i == j {
-                    if !(v > 0.0 && v.is_finite()) {
-                        return false;
-                    }
-                    l[i * n + i] = v.sqrt();
-                } else {
-                    l[i * n + j] = v / l[j * n + j];
-                }
-            }
+        if !crate::certificates::definite::cholesky_in_place(l, n) {
+            return false;
         }
         for i in 0..n {
             for j in 0..n {
