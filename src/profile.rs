@@ -23,9 +23,12 @@ pub enum Span {
     ParameterizationBackward,
     /// The hypernetworks kernel, backward (on the fast CPU path).
     HypernetworksBackward,
+    /// The proof of a graph solve's error bound, evaluated once after its iterations (inside
+    /// [`Span::Solve`]).
+    GraphProof,
 }
 
-const SPANS: [Span; 8] = [
+const SPANS: [Span; 9] = [
     Span::TrunkForward,
     Span::Hypernetworks,
     Span::Parameterization,
@@ -34,8 +37,9 @@ const SPANS: [Span; 8] = [
     Span::TrunkBackward,
     Span::ParameterizationBackward,
     Span::HypernetworksBackward,
+    Span::GraphProof,
 ];
-static NANOS: [AtomicU64; 8] = [const { AtomicU64::new(0) }; 8];
+static NANOS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
 
 impl Span {
     /// A stable name for reports.
@@ -49,6 +53,7 @@ impl Span {
             Span::TrunkBackward => "trunk_backward",
             Span::ParameterizationBackward => "parameterization_backward",
             Span::HypernetworksBackward => "hypernetworks_backward",
+            Span::GraphProof => "graph_proof",
         }
     }
 }

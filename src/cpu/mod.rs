@@ -29,6 +29,7 @@ pub(crate) mod dropout;
 pub(crate) mod feature;
 mod fused_block;
 mod fused_trunk;
+pub(crate) mod graph_step;
 pub(crate) mod hyper;
 pub(crate) mod hyper_synaptic;
 pub(crate) mod implicit;

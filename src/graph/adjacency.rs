@@ -269,6 +269,11 @@ impl Adjacency {
         self.forward.parts()
     }
 
+    /// A's values rounded to f32, in the order of [`Adjacency::csr`]'s.
+    pub(crate) fn values_f32(&self) -> &[f32] {
+        &self.forward.values_f32
+    }
+
     /// CSR parts of A^T (A's own where A is symmetric).
     pub(crate) fn csr_transpose(&self) -> (&[u32], &[u32], &[f64]) {
         self.transpose.as_ref().unwrap_or(&self.forward).parts()

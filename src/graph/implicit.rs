@@ -20,7 +20,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
 use crate::error::Result;
-use crate::graph::solve::{iterate, GraphEquilibrium, GraphSolverConfig};
+use crate::graph::solve::{iterate, tensor_step, GraphEquilibrium, GraphSolverConfig};
 use crate::implicit::AdjointReport;
 use crate::linalg::{batched_eye, batched_solve_on};
 use crate::phantom::PhantomConfig;
@@ -116,8 +116,13 @@ impl GraphImplicitGrad {
         };
         let (u, mut stats, apriori) = match &self.phantom {
             None => {
-                let (u, stats) =
-                    iterate(g64.clone(), gamma, &self.adjoint, |u| damped(u, a), norm)?;
+                let mut u = g64.clone();
+                let stats = iterate(
+                    &mut u,
+                    gamma,
+                    &self.adjoint,
+                    tensor_step(|u| damped(u, a), norm),
+                )?;
                 (u, stats, None)
             }
             Some(cfg) => {

@@ -167,29 +167,26 @@ impl GraphEquilibrium {
     }
 }
 
-/// The certified iteration of `step` from `x0`: H <- step(H) until gamma / (1 - gamma)
-/// ||H_k - H_{k-1}|| <= tol ||H_k|| in `norm`; the statistics of one problem.
-pub(crate) fn iterate(
-    x0: Tensor,
+/// The certified iteration from `x`: `step` replaces x by T(x) and returns
+/// (||T(x) - x||, ||T(x)||) in the certified norm; stops when gamma / (1 - gamma)
+/// ||H_k - H_{k-1}|| <= tol ||H_k||. The statistics of one problem.
+pub(crate) fn iterate<X>(
+    x: &mut X,
     gamma: f64,
     cfg: &GraphSolverConfig,
-    step: impl Fn(&Tensor) -> Result<Tensor>,
-    norm: impl Fn(&Tensor) -> Result<f64>,
-) -> Result<(Tensor, SolveStats)> {
+    mut step: impl FnMut(&mut X) -> Result<(f64, f64)>,
+) -> Result<SolveStats> {
     cfg.validate()?;
     let rule = CertifiedRule {
         gamma,
         tol: cfg.tol,
     };
-    let mut x = x0;
     let mut delta1 = f64::NAN;
     let (mut status, mut steps, mut bound, mut rel_step, mut size) =
         (SampleStatus::MaxIter, 0, f64::INFINITY, f64::INFINITY, 0.0);
     for k in 1..=cfg.max_iter {
-        let next = step(&x)?;
-        let delta = norm(&(&next - &x)?)?;
-        size = norm(&next)?;
-        x = next;
+        let delta;
+        (delta, size) = step(x)?;
         steps = k;
         if k == 1 {
             delta1 = delta;
@@ -220,7 +217,21 @@ pub(crate) fn iterate(
     let mut stats = SolveStats::start(1, true);
     (stats.steps[0], stats.residual[0], stats.status[0]) = (steps, rel_step, status);
     (stats.error_bound[0], stats.apriori_steps[0]) = (bound, apriori);
-    Ok((x, stats))
+    Ok(stats)
+}
+
+/// The in-place step of [`iterate`] for a tensor map `map` and norm `norm`.
+pub(crate) fn tensor_step<'a>(
+    map: impl Fn(&Tensor) -> Result<Tensor> + 'a,
+    norm: impl Fn(&Tensor) -> Result<f64> + 'a,
+) -> impl FnMut(&mut Tensor) -> Result<(f64, f64)> + 'a {
+    move |x: &mut Tensor| {
+        let next = map(x)?;
+        let delta = norm(&(&next - &*x)?)?;
+        let size = norm(&next)?;
+        *x = next;
+        Ok((delta, size))
+    }
 }
 
 /// Solves the graph equilibrium from `x0` (zero by default); the result is detached.
@@ -259,7 +270,7 @@ pub fn solve(
 ) -> Result<(Tensor, SolveStats)> {
     let (a, gamma) = problem.step_and_factor();
     let x0 = match x0 {
-        Some(x) if x.dims() == problem.bias.dims() => x.detach(),
+        Some(x) if x.dims() == problem.bias.dims() => Some(x.detach()),
         Some(x) => {
             return Err(Error::Shape {
                 what: "graph initial state",
@@ -267,7 +278,7 @@ pub fn solve(
                 actual: x.dims().to_vec(),
             })
         }
-        None => problem.bias.zeros_like()?,
+        None => None,
     };
     // The solve is not differentiated: the implicit gradient op attaches the result.
     let detached = GraphEquilibrium {
@@ -276,31 +287,114 @@ pub fn solve(
         wt: problem.wt.detach(),
         ..problem.clone()
     };
-    let (h, mut stats) = iterate(
-        x0,
-        gamma,
-        cfg,
-        |h| step_of(&detached, a, h),
-        |h| detached.norm(h),
-    )?;
+    let (h, mut stats) = if problem.backend.cpu_kernels(&problem.bias) {
+        let (row_ptr, cols, vals) = problem.adjacency.csr();
+        let x0 = x0.as_ref();
+        match problem.bias.dtype() {
+            DType::F32 => host_solve(
+                &detached,
+                (row_ptr, cols, problem.adjacency.values_f32()),
+                a,
+                gamma,
+                cfg,
+                x0,
+            )?,
+            _ => host_solve(&detached, (row_ptr, cols, vals), a, gamma, cfg, x0)?,
+        }
+    } else {
+        let mut h = match x0 {
+            Some(x) => x,
+            None => problem.bias.zeros_like()?,
+        };
+        let stats = iterate(
+            &mut h,
+            gamma,
+            cfg,
+            tensor_step(|h| step_of(&detached, a, h), |h| detached.norm(h)),
+        )?;
+        (h, stats)
+    };
     let host = |t: &Tensor| -> Result<Vec<f64>> {
         Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
     };
     let m = problem.w.dims()[0];
-    let (bound, residual) = crate::solver::verify::graph_bound(
-        problem.adjacency.csr(),
-        &host(&problem.w)?,
-        &host(&problem.bias)?,
-        &host(&problem.contraction.metric)?,
-        &host(&h)?,
-        m,
-        problem.activation,
-        a,
-        gamma,
-    );
+    let (w, r) = (host(&problem.w)?, host(&problem.contraction.metric)?);
+    macro_rules! prove {
+        ($f:expr, $h:expr) => {
+            crate::solver::verify::graph_bound(
+                problem.adjacency.csr(),
+                &w,
+                $f,
+                &r,
+                $h,
+                m,
+                problem.activation,
+                a,
+                gamma,
+            )
+        };
+    }
+    // The proof reads the states and the bias where they lie (f32 values are exact in f64,
+    // widened a row at a time): no f64 copy of either.
+    let cpu = candle_core::Device::Cpu;
+    let (bias, states) = (problem.bias.to_device(&cpu)?, h.to_device(&cpu)?);
+    let (bound, residual) =
+        crate::profile::time(crate::profile::Span::GraphProof, || -> Result<_> {
+            Ok(match h.dtype() {
+                DType::F32 => {
+                    crate::cpu::with_slices::<f32, _>(&[&bias, &states], |s| prove!(s[0], s[1]))?
+                }
+                DType::F64 => {
+                    crate::cpu::with_slices::<f64, _>(&[&bias, &states], |s| prove!(s[0], s[1]))?
+                }
+                _ => prove!(&host(&bias)?, &host(&states)?),
+            })
+        })?;
     crate::solver::verify::apply_bounds(vec![bound], cfg.tol, &mut stats);
     stats.residual = vec![residual];
     Ok((h, stats))
+}
+
+/// [`solve`] on host slices ([`crate::cpu::graph_step`]): one pass over the nodes an
+/// iteration, two state buffers swapped, A's values `csr.2` in the states' dtype.
+fn host_solve<T: crate::cpu::Elem>(
+    p: &GraphEquilibrium,
+    csr: (&[u32], &[u32], &[T]),
+    a: f64,
+    gamma: f64,
+    cfg: &GraphSolverConfig,
+    x0: Option<&Tensor>,
+) -> Result<(Tensor, SolveStats)> {
+    let m = p.w.dims()[0];
+    let host =
+        |t: &Tensor| -> Result<Vec<T>> { Ok(t.to_dtype(T::DTYPE)?.flatten_all()?.to_vec1::<T>()?) };
+    let wt = host(&p.wt)?;
+    let rt = host(&p.contraction.metric.get(0)?.t()?.contiguous()?)?;
+    let mut h = match x0 {
+        Some(x) => host(x)?,
+        None => vec![T::ZERO; p.bias.elem_count()],
+    };
+    let mut next = vec![T::ZERO; h.len()];
+    let stats = crate::cpu::with_slices::<T, _>(&[&p.bias], |bias| {
+        let kernel = crate::cpu::graph_step::GraphStep {
+            row_ptr: csr.0,
+            cols: csr.1,
+            vals: csr.2,
+            wt: &wt,
+            rt: &rt,
+            bias: bias[0],
+            step: T::from_f64(a),
+            activation: p.activation,
+            m,
+        };
+        iterate(&mut h, gamma, cfg, |h| {
+            let (delta, size) = kernel.apply(h, &mut next);
+            std::mem::swap(h, &mut next);
+            Ok((delta.sqrt(), size.sqrt()))
+        })
+    })??;
+    let dims = p.bias.dims();
+    Ok((Tensor::from_vec(h, dims, p.bias.device())?, stats))
 }
 
 /// One damped step (1 - a) H + a Psi(A H W^T + F).

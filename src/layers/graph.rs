@@ -248,14 +248,13 @@ impl GraphContractiveDeq {
         crate::graph::check_bound(&problem, &h, stats.error_bound[0], reference_tol)
     }
 
-    /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node
-    /// features), from `x0` (zero by default), on the graph of the parameters and of `f`.
-    pub fn forward_from(
+    /// The equilibrium problem of the bias `f` [nodes, m] on `adjacency` (checked against the
+    /// certificate), with W as computed from the parameters (on their graph).
+    fn problem(
         &self,
         adjacency: &Arc<Adjacency>,
         f: &Tensor,
-        x0: Option<&Tensor>,
-    ) -> Result<DeqOutput> {
+    ) -> Result<(GraphEquilibrium, Tensor)> {
         self.check_adjacency(adjacency)?;
         let syn = self.synaptic()?;
         let cert = contraction(&syn, &self.cfg.param)?;
@@ -268,6 +267,30 @@ impl GraphContractiveDeq {
             cert,
         )?
         .with_backend(self.cfg.backend);
+        Ok((problem, w))
+    }
+
+    /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] and its statistics, from
+    /// `x0` (zero by default), detached: [`Self::forward_from`] without the gradient op.
+    pub fn solve(
+        &self,
+        adjacency: &Arc<Adjacency>,
+        f: &Tensor,
+        x0: Option<&Tensor>,
+    ) -> Result<(Tensor, crate::solver::SolveStats)> {
+        let (problem, _) = self.problem(adjacency, f)?;
+        profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))
+    }
+
+    /// The equilibrium H* [nodes, m] for the bias `f` [nodes, m] (the encoded node
+    /// features), from `x0` (zero by default), on the graph of the parameters and of `f`.
+    pub fn forward_from(
+        &self,
+        adjacency: &Arc<Adjacency>,
+        f: &Tensor,
+        x0: Option<&Tensor>,
+    ) -> Result<DeqOutput> {
+        let (problem, w) = self.problem(adjacency, f)?;
         let (hstar, stats) = profile::time(Span::Solve, || solve(&problem, &self.cfg.solver, x0))?;
         let mut op = GraphImplicitGrad::new(problem, self.cfg.adjoint);
         match self.cfg.gradient {

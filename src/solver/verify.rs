@@ -155,23 +155,96 @@ fn damped_difference(y: f64, ey: f64, x: f64, a: f64) -> (f64, f64) {
 /// v_exact with |v_exact - v| <= ev, and a lower bound for v itself.
 fn metric_bounds(r: &[f64], v: &[f64], ev: &[f64]) -> (f64, f64) {
     let n = v.len();
+    metric_bounds_t(&transpose(r, n), v, ev, &mut vec![0.0; 4 * n])
+}
+
+/// [`metric_bounds`] from rt = r^T; `scratch` holds 4 n values.
+fn metric_bounds_t(rt: &[f64], v: &[f64], ev: &[f64], scratch: &mut [f64]) -> (f64, f64) {
+    let n = v.len();
     let gn = gamma(n);
+    let (y, rest) = scratch.split_at_mut(n);
+    let (mag, rest) = rest.split_at_mut(n);
+    let (prop, av) = rest.split_at_mut(n);
+    y.fill(0.0);
+    mag.fill(0.0);
+    prop.fill(0.0);
+    for (a, x) in av.iter_mut().zip(v) {
+        *a = x.abs();
+    }
+    // y_k = sum_j r_kj v_j in j order for each k, |r_kj v_j| = |r_kj| |v_j| exactly.
+    products_t(rt, v, av, y, mag, n);
+    if ev.iter().any(|&e| e != 0.0) {
+        // |r| ev, in the same loop form (prop stays 0 for an exact v).
+        abs_products_t(rt, ev, prop, n);
+    }
     let (mut sq, mut sq_err, mut lo_err) = (0.0f64, 0.0f64, 0.0f64);
     for k in 0..n {
-        let row = &r[k * n..(k + 1) * n];
-        let (mut y, mut mag, mut prop) = (0.0, 0.0, 0.0);
-        for j in 0..n {
-            y += row[j] * v[j];
-            mag += (row[j] * v[j]).abs();
-            prop += row[j].abs() * ev[j];
-        }
-        let e_up = inflate(gn * mag + prop, 3 * n + 3);
-        let e_lo = inflate(gn * mag, 2 * n + 2);
-        sq += y * y;
+        let e_up = inflate(gn * mag[k] + prop[k], 3 * n + 3);
+        let e_lo = inflate(gn * mag[k], 2 * n + 2);
+        sq += y[k] * y[k];
         sq_err += e_up * e_up;
         lo_err += e_lo * e_lo;
     }
     norm_pair(sq, sq_err, lo_err, n)
+}
+
+/// A row-major n x n matrix transposed.
+fn transpose(r: &[f64], n: usize) -> Vec<f64> {
+    let mut t = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            t[j * n + i] = r[i * n + j];
+        }
+    }
+    t
+}
+
+crate::cpu::multiversion! {
+    /// out_k += sum_j |m_kj| x_j in j order, from mt = m^T (n x n, lanes along k).
+    fn abs_products_t<T>(mt: &[T], x: &[T], out: &mut [T], n: usize) {
+        crate::cpu::with_fixed_width!(n, {
+            let out = &mut out[..n];
+            for (row, &xj) in mt.chunks_exact(n).zip(&x[..n]) {
+                for (o, &v) in out.iter_mut().zip(&row[..n]) {
+                    let abs = if v < T::ZERO { T::ZERO - v } else { v };
+                    *o += abs * xj;
+                }
+            }
+        });
+    }
+}
+
+crate::cpu::multiversion! {
+    /// out_k += sum_j m_kj x_j and (when `out_mag` is not empty) out_mag_k += sum_j |m_kj|
+    /// xmag_j, each sum in j order, from mt = m^T (n x n, lanes along k).
+    fn products_t<T>(
+        mt: &[T],
+        x: &[T],
+        xmag: &[T],
+        out: &mut [T],
+        out_mag: &mut [T],
+        n: usize,
+    ) {
+        crate::cpu::with_fixed_width!(n, {
+            let out = &mut out[..n];
+            if out_mag.is_empty() {
+                for (row, &xj) in mt.chunks_exact(n).zip(&x[..n]) {
+                    for (o, &v) in out.iter_mut().zip(&row[..n]) {
+                        *o += v * xj;
+                    }
+                }
+            } else {
+                let out_mag = &mut out_mag[..n];
+                for ((row, &xj), &mj) in mt.chunks_exact(n).zip(&x[..n]).zip(&xmag[..n]) {
+                    for ((o, om), &v) in out.iter_mut().zip(out_mag.iter_mut()).zip(&row[..n]) {
+                        *o += v * xj;
+                        let abs = if v < T::ZERO { T::ZERO - v } else { v };
+                        *om += abs * mj;
+                    }
+                }
+            }
+        });
+    }
 }
 
 /// From the squared norm of the computed vector and the squared norms of its error bounds:
@@ -383,9 +456,14 @@ fn graph_relative_bound(rows: Vec<GraphRow>, factor: f64) -> f64 {
 
 /// sqrt of a sum of squares of upper bounds, rounded up; of lower bounds, rounded down.
 fn combine(pairs: &[(f64, f64)]) -> (f64, f64) {
-    let k = pairs.len();
     let up: f64 = pairs.iter().map(|p| p.0 * p.0).sum();
     let lo: f64 = pairs.iter().map(|p| p.1.max(0.0) * p.1.max(0.0)).sum();
+    combine_squares(up, lo, pairs.len())
+}
+
+/// [`combine`] from the sums of the k upper bounds' squares and of the k lower bounds'
+/// squares (in any order: the rounding terms count k terms).
+fn combine_squares(up: f64, lo: f64, k: usize) -> (f64, f64) {
     (
         inflate(inflate(up, 2 * k + 2).sqrt(), 1),
         (lo * (1.0 - 2.0 * (k as f64 + 2.0) * UNIT_ROUNDOFF))
@@ -499,78 +577,130 @@ pub(crate) fn prove_adjoint_bounds(
 }
 
 /// The proven bound on ||H - H*||_{I (x) P} / ||H||_{I (x) P} for the graph equilibrium
-/// H = Psi(A H W^T + F) at the iterate `h` [nodes, m] (module docs), and the relative
-/// residual ||Psi(A H W^T + F) - H||_F / ||Psi(A H W^T + F)||_F there (measured in f64, the
-/// image solvers' residual). `csr` is A's.
+/// H = Psi(A H W^T + F) at `h` [nodes, m] (module docs), and the relative residual
+/// ||T(H) - H||_F / ||T(H)||_F there (measured in f64). `h` and `f` in the model's dtype
+/// (exact in f64), widened a row at a time; `w` and `r` [m, m].
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn graph_bound(
+pub(crate) fn graph_bound<T: crate::cpu::Elem>(
     csr: (&[u32], &[u32], &[f64]),
     w: &[f64],
-    f: &[f64],
+    f: &[T],
     r: &[f64],
-    h: &[f64],
+    h: &[T],
     m: usize,
     act: Activation,
     a: f64,
     factor: f64,
 ) -> (f64, f64) {
     use rayon::prelude::*;
-    let (rp, ci, av) = csr;
     let nodes = h.len() / m;
-    // y_j = W h_j and |W| |h_j| for every node.
-    let (y, mag): (Vec<f64>, Vec<f64>) = (0..nodes * m)
+    let (wt, rt) = (transpose(w, m), transpose(r, m));
+    // Per task of nodes: (sum of the step bounds' squares, sum of the size bounds' squares,
+    // residual squares, map squares, all finite), summed in task order.
+    let tasks: Vec<[f64; 5]> = (0..nodes.div_ceil(GRAPH_TASK))
         .into_par_iter()
-        .map(|k| {
-            let (node, i) = (k / m, k % m);
-            let hj = &h[node * m..(node + 1) * m];
-            let row = &w[i * m..(i + 1) * m];
-            let (mut v, mut mg) = (0.0, 0.0);
-            for l in 0..m {
-                v += row[l] * hj[l];
-                mg += (row[l] * hj[l]).abs();
+        .map(|task| {
+            let mut scratch = vec![0.0; 11 * m];
+            let mut acc = [0.0, 0.0, 0.0, 0.0, 1.0];
+            for node in task * GRAPH_TASK..((task + 1) * GRAPH_TASK).min(nodes) {
+                let mut out = [0.0; 5];
+                graph_row(csr, &wt, f, &rt, h, m, act, a, node, &mut scratch, &mut out);
+                acc[0] += out[0] * out[0];
+                acc[1] += out[1].max(0.0) * out[1].max(0.0);
+                acc[2] += out[2];
+                acc[3] += out[3];
+                acc[4] = acc[4].min(out[4]);
             }
-            (v, inflate(mg, m + 1))
-        })
-        .unzip();
-    let rows: Vec<(GraphRow, (f64, f64))> = (0..nodes)
-        .into_par_iter()
-        .map(|node| {
-            let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
-            let gk = gamma(m + (hi - lo) + 1);
-            let (mut d, mut ed) = (vec![0.0; m], vec![0.0; m]);
-            for i in 0..m {
-                let fi = f[node * m + i];
-                let (mut z, mut zm) = (fi, fi.abs());
-                for k in lo..hi {
-                    let c = ci[k] as usize * m + i;
-                    z += av[k] * y[c];
-                    zm += av[k].abs() * mag[c];
-                }
-                let (yv, ey) = activate(act, z, inflate(gk * zm, 2 * (hi - lo) + 4));
-                (d[i], ed[i]) = damped_difference(yv, ey, h[node * m + i], a);
-            }
-            let hn = &h[node * m..(node + 1) * m];
-            let finite = d.iter().chain(&ed).chain(hn).all(|v| v.is_finite());
-            let (num, _) = metric_bounds(r, &d, &ed);
-            let (_, size) = metric_bounds(r, hn, &vec![0.0; m]);
-            // The residual's squares: ||Psi(z) - h||^2 = ||d / a||^2 and ||Psi(z)||^2.
-            let res = d.iter().map(|v| (v / a) * (v / a)).sum::<f64>();
-            let map = d
-                .iter()
-                .zip(hn)
-                .map(|(v, x)| (x + v / a).powi(2))
-                .sum::<f64>();
-            (((num, size), finite), (res, map))
+            acc
         })
         .collect();
-    let (rows, sums): (Vec<_>, Vec<(f64, f64)>) = rows.into_iter().unzip();
-    let (res, map) = sums
-        .iter()
-        .fold((0.0, 0.0), |(a, b), (r, m)| (a + r, b + m));
-    (
-        graph_relative_bound(rows, factor),
-        res.sqrt() / map.sqrt().max(1e-6),
-    )
+    let sum = tasks.iter().fold([0.0, 0.0, 0.0, 0.0, 1.0], |s, t| {
+        [
+            s[0] + t[0],
+            s[1] + t[1],
+            s[2] + t[2],
+            s[3] + t[3],
+            s[4].min(t[4]),
+        ]
+    });
+    let bound = if sum[4] == 0.0 {
+        f64::NAN
+    } else {
+        let (num, size) = combine_squares(sum[0], sum[1], nodes);
+        relative_bound(num, size, factor)
+    };
+    (bound, sum[2].sqrt() / sum[3].sqrt().max(1e-6))
+}
+
+/// Nodes per parallel task of [`graph_bound`].
+const GRAPH_TASK: usize = 256;
+
+crate::cpu::multiversion! {
+    /// One node of [`graph_bound`]: s = sum_k A_ik h_k and sigma = sum_k |A_ik| |h_k| in f64
+    /// (the rows gathered whole), z = W s + f_i with |fl(z) - z| <= gamma_{m + deg + 1}
+    /// (|W| sigma + |f_i|) (the nested sum of the module docs, in the order (A H) W^T), then
+    /// Psi, the damped difference and its metric norm. `out` = (step norm upper bound, size
+    /// lower bound, residual squares, map squares, finite as 1 or 0).
+    fn graph_row<T>(
+        csr: (&[u32], &[u32], &[f64]),
+        wt: &[f64],
+        f: &[T],
+        rt: &[f64],
+        h: &[T],
+        m: usize,
+        act: Activation,
+        a: f64,
+        node: usize,
+        scratch: &mut [f64],
+        out: &mut [f64; 5],
+    ) {
+        let (rp, ci, av) = csr;
+        let (s, rest) = scratch.split_at_mut(m);
+        let (sigma, rest) = rest.split_at_mut(m);
+        let (z, rest) = rest.split_at_mut(m);
+        let (zm, rest) = rest.split_at_mut(m);
+        let (hn, rest) = rest.split_at_mut(m);
+        let (d, rest) = rest.split_at_mut(m);
+        let (ed, metric) = rest.split_at_mut(m);
+        let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
+        s.fill(0.0);
+        sigma.fill(0.0);
+        for k in lo..hi {
+            if let Some(&ahead) = ci.get(k + 16) {
+                crate::cpu::graph_step::prefetch_row(h, ahead as usize * m, m);
+            }
+            let (c, v) = (ci[k] as usize * m, av[k]);
+            let row = &h[c..c + m];
+            for l in 0..m {
+                let x = row[l].to_f64();
+                s[l] += v * x;
+                sigma[l] += v.abs() * x.abs();
+            }
+        }
+        for i in 0..m {
+            let fi = f[node * m + i].to_f64();
+            (z[i], zm[i]) = (fi, fi.abs());
+            hn[i] = h[node * m + i].to_f64();
+        }
+        products_t(wt, s, sigma, z, zm, m);
+        let deg = hi - lo;
+        let gk = gamma(m + deg + 1);
+        for i in 0..m {
+            let (yv, ey) = activate(act, z[i], inflate(gk * zm[i], 2 * deg + 2 * m + 4));
+            (d[i], ed[i]) = damped_difference(yv, ey, hn[i], a);
+        }
+        let finite = d.iter().chain(&*ed).chain(&*hn).all(|v| v.is_finite());
+        let (num, _) = metric_bounds_t(rt, d, ed, metric);
+        ed.fill(0.0);
+        let (_, size) = metric_bounds_t(rt, hn, ed, metric);
+        // The residual's squares: ||Psi(z) - h||^2 = ||d / a||^2 and ||Psi(z)||^2.
+        let (mut res, mut map) = (0.0, 0.0);
+        for i in 0..m {
+            res += (d[i] / a) * (d[i] / a);
+            map += (hn[i] + d[i] / a).powi(2);
+        }
+        *out = [num, size, res, map, if finite { 1.0 } else { 0.0 }];
+    }
 }
 
 /// The proven bound for the graph adjoint U = G + A^T (J . U) W at `u` [nodes, m], in

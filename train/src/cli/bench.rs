@@ -148,12 +148,22 @@ fn graph(a: BenchArgs, path: &std::path::Path, device: &Device) -> Result<Report
         "graph              {} nodes, {} stored entries, m = {}",
         r.nodes, r.nnz, r.m
     );
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
     let _ = writeln!(
         t,
-        "solve              {:.3} s ({} iterations, {:.4} s each)",
-        r.solve_seconds,
-        r.solve_iterations,
-        r.solve_seconds / r.solve_iterations.max(1) as f64
+        "solve              {:.3} s ({} iterations; encoder, solve, proof, readout)",
+        r.solve_seconds, r.solve_iterations
+    );
+    let _ = writeln!(
+        t,
+        "iteration          {:.4} s (the certified loop per iteration), proof {:.3} s once a solve",
+        r.iteration_seconds, r.proof_seconds
+    );
+    let _ = writeln!(
+        t,
+        "solve memory       peak {:.1} MiB (the process through graph building and a solve), {:.1} MiB resident before the solve",
+        mib(r.solve_peak_rss_bytes),
+        mib(r.resident_before_solve_bytes)
     );
     let _ = writeln!(
         t,
@@ -162,8 +172,8 @@ fn graph(a: BenchArgs, path: &std::path::Path, device: &Device) -> Result<Report
     );
     let _ = writeln!(
         t,
-        "peak memory        {:.1} MiB",
-        r.peak_rss_bytes as f64 / (1u64 << 20) as f64
+        "peak memory        {:.1} MiB (the process, graph building and training steps included)",
+        mib(r.peak_rss_bytes)
     );
     let _ = writeln!(t, "dense resolvent    {:.3e} bytes (what Peaceman-Rachford's (I - a A (x) W)^-1 would hold in f32)", r.dense_resolvent_bytes);
     Ok(Report::new(t, &r)?.json(a.json))

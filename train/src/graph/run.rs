@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use contractive_deq::optim::{clip_scale, Optimizer};
 use contractive_deq::parameterization::{for_graph, Guarantee};
+use contractive_deq::profile::{self, Span};
 use serde::Serialize;
 
 use super::config::GraphTrainConfig;
@@ -421,10 +422,21 @@ pub struct GraphBench {
     pub nnz: usize,
     /// State size per node.
     pub m: usize,
-    /// Seconds of one equilibrium solve from zero (median).
+    /// Seconds of one evaluation from zero (median): the encoder, the equilibrium solve with
+    /// the proof of its bound, the readout.
     pub solve_seconds: f64,
     /// Its iterations.
     pub solve_iterations: usize,
+    /// Seconds of one certified iteration: the layer's solve less its proof, over its
+    /// iterations (median over the runs).
+    pub iteration_seconds: f64,
+    /// Seconds of the proof of the solve's error bound (once a solve, after the loop).
+    pub proof_seconds: f64,
+    /// Peak resident memory of the process up to the end of the first equilibrium solve (the
+    /// layer's, on the encoded bias; graph building included), bytes (Linux; 0 elsewhere),
+    /// and what was resident just before that solve.
+    pub solve_peak_rss_bytes: u64,
+    pub resident_before_solve_bytes: u64,
     /// Seconds of one training step: forward solve, loss, backward (the certified adjoint
     /// solve), update (median).
     pub step_seconds: f64,
@@ -439,6 +451,11 @@ pub struct GraphBench {
 /// Peak resident set size (VmHWM) on Linux, bytes (0 elsewhere).
 pub fn peak_rss() -> u64 {
     status_bytes("VmHWM:")
+}
+
+/// The resident set size now (VmRSS) on Linux, bytes (0 elsewhere).
+pub fn rss() -> u64 {
+    status_bytes("VmRSS:")
 }
 
 /// Resets the peak resident set size to what is resident now (Linux's clear_refs), and
@@ -482,9 +499,29 @@ pub fn bench(
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (mut solve_t, mut step_t) = (Vec::new(), Vec::new());
+    let (mut solve_t, mut step_t, mut iter_t, mut proof_t) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut iters, mut step_iters) = (0, 0);
+    let (mut resident_before_solve, mut solve_peak) = (0, 0);
     for run in 0..runs.max(1) {
+        // The equilibrium solve alone, on the encoded bias: its time without the proof per
+        // iteration, the proof's, and the process's peak memory up to the end of the first
+        // one (graph building included: the peer's figures).
+        let f = model.encode(&data.features, None)?;
+        if run == 0 {
+            resident_before_solve = rss();
+        }
+        profile::take();
+        let (h, stats) = model.deq().solve(&data.adjacency, &f, None)?;
+        if run == 0 {
+            solve_peak = peak_rss();
+        }
+        drop((h, f));
+        let spans = profile::take();
+        let span = |s: Span| spans.iter().find(|x| x.0 == s).map_or(0.0, |x| x.1);
+        let proof = span(Span::GraphProof);
+        iter_t.push((span(Span::Solve) - proof) / stats.steps[0].max(1) as f64);
+        proof_t.push(proof);
         let t = Instant::now();
         let (ev, _) = evaluate(&model, &data, None)?;
         solve_t.push(t.elapsed().as_secs_f64());
@@ -511,6 +548,10 @@ pub fn bench(
         m: cfg.model.deq.m,
         solve_seconds,
         solve_iterations: iters,
+        iteration_seconds: median(iter_t),
+        proof_seconds: median(proof_t),
+        solve_peak_rss_bytes: solve_peak,
+        resident_before_solve_bytes: resident_before_solve,
         step_seconds,
         step_forward_iterations: step_iters,
         peak_rss_bytes: peak_rss(),
