@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The image models against the paper's model in PyTorch (scripts/pytorch_reference.py), in
+# the same minutes, alternated ROUNDS times (default 3):
+#   scripts/images_vs_pytorch.sh [ROUNDS]
+# Each round: `cdeq bench` of mnist.toml, mnist-discrete.toml and cifar10-aug.toml (training
+# and evaluation images/s, the process's peak memory over the training steps and a step's
+# share of it), then the PyTorch reference on MNIST and CIFAR-10 (the same figures, measured
+# the same way). CDEQ (default target/release/cdeq), PYTHON (default python3, with torch,
+# numpy, pillow), DATA (default ../shared/data). CIFAR-10's JPEG folder for PyTorch is the
+# one `cdeq` unpacks into ~/.cache/contractive-deq (run any cdeq command on CIFAR-10 first).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CDEQ=${CDEQ:-target/release/cdeq}
+PYTHON=${PYTHON:-python3}
+DATA=${DATA:-../shared/data}
+ROUNDS=${1:-3}
+cifar_jpeg=$(ls -d "$HOME"/.cache/contractive-deq/cifar10/cifar10-jpeg-*/cifar10-jpeg 2>/dev/null | head -1)
+[ -n "$cifar_jpeg" ] || { echo "no unpacked CIFAR-10 folder under ~/.cache/contractive-deq: run cdeq bench on cifar10-aug.toml once" >&2; exit 1; }
+echo "# $(date -u +%F) $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores; $($CDEQ --version); $($PYTHON -c 'import torch; print("torch", torch.__version__)')"
+for round in $(seq 1 "$ROUNDS"); do
+  for cfg in mnist mnist-discrete cifar10-aug; do
+    case $cfg in cifar10*) dir=cifar10 ;; *) dir=mnist ;; esac
+    echo "# round $round $cfg cdeq $(date -u +%T)"
+    "$CDEQ" bench --config "train/configs/$cfg.toml" --data-dir "$DATA/$dir" --runs 5 | grep -E "^batch|peak|mean solver"
+  done
+  echo "# round $round mnist pytorch $(date -u +%T)"
+  "$PYTHON" scripts/pytorch_reference.py --data mnist --source "$DATA/mnist" --runs 5
+  echo "# round $round cifar10 pytorch $(date -u +%T)"
+  "$PYTHON" scripts/pytorch_reference.py --data cifar10 --source "$cifar_jpeg" --runs 5
+done
