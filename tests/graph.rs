@@ -754,3 +754,65 @@ fn the_fused_host_iteration_takes_the_tensor_ops_steps() {
         }
     }
 }
+
+#[test]
+fn the_host_adjoint_takes_the_tensor_ops_steps() {
+    // The certified adjoint U = G + A^T (J . U) W on host slices against the tensor ops, past
+    // one parallel task, on a directed graph (A^T != A) and an undirected one.
+    let (nodes, m) = (600, 32);
+    for (case, directed) in [false, true].into_iter().enumerate() {
+        let syn = discrete_w(70 + case as u64, m, 0.8, 1.0);
+        let adj = Arc::new(if directed {
+            Adjacency::from_directed_edges(
+                nodes,
+                &random_directed_edges(71, nodes, 0.01),
+                Normalization::Gcn,
+            )
+            .unwrap()
+        } else {
+            Adjacency::from_edges(nodes, &random_edges(72, nodes, 0.01), Normalization::Gcn)
+                .unwrap()
+        });
+        let f = randn(&mut rng(73 + case as u64), &[nodes, m], 1.0);
+        let g = randn(&mut rng(74 + case as u64), &[nodes, m], 1.0);
+        let cfg = GraphSolverConfig {
+            tol: 1e-8,
+            max_iter: 2000,
+        };
+        let solved: Vec<_> = [Backend::Auto, Backend::TensorOps]
+            .into_iter()
+            .map(|backend| {
+                let problem = GraphEquilibrium::new(
+                    adj.clone(),
+                    syn.w.get(0).unwrap(),
+                    f.clone(),
+                    Activation::Tanh,
+                    contraction(&syn, &discrete_param()).unwrap(),
+                )
+                .unwrap()
+                .with_backend(backend);
+                let (h, _) = solve(&problem, &cfg, None).unwrap();
+                let (u, _, stats, _) = GraphImplicitGrad::new(problem, cfg)
+                    .adjoint(&h, &g)
+                    .unwrap();
+                assert_eq!(stats.converged_fraction(), 1.0, "case {case} {backend:?}");
+                assert!(stats.error_bound[0] <= cfg.tol, "case {case}: {stats:?}");
+                (u, stats)
+            })
+            .collect();
+        let ((host, hs), (ops, os)) = (&solved[0], &solved[1]);
+        assert!(
+            hs.steps[0].abs_diff(os.steps[0]) <= 1,
+            "case {case}: {hs:?} {os:?}"
+        );
+        let scale = ops
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        let diff = max_abs_diff(host, ops);
+        assert!(diff <= 1e-10 * scale, "case {case}: {diff}");
+    }
+}

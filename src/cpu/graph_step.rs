@@ -1,6 +1,6 @@
 //! One damped graph iteration H' = (1 - a) H + a Psi(A H W^T + F) in a single pass over the
 //! nodes, with the two norms the stopping rule needs: ||(H' - H) r^T||_F^2 and
-//! ||H' r^T||_F^2. Per block of nodes (small enough to stay in cache): S = the block's rows
+//! ||H' r^T||_F^2 (and the adjoint's iteration, the same form: [`GraphStep`]). Per block of nodes (small enough to stay in cache): S = the block's rows
 //! of A H (rows of H gathered by the CSR, the next rows prefetched: a random graph has no
 //! locality, so the gather waits on memory and the prefetch overlaps those waits), then
 //! Z = F + S W^T, (H' - H) r^T and H' r^T as matrix products of the block (faer's kernels),
@@ -25,14 +25,17 @@ pub(crate) const ROWS_PER_TASK: usize = 256;
 /// of 10^6 nodes, m = 32: 16 entries 2.1x faster than none, 8 and 32 slower).
 const PREFETCH_AHEAD: usize = 16;
 
-/// The CSR A, W, F, the metric factor r and the step of one graph equilibrium, as host
-/// slices (row-major; `wt` = W^T and `rt` = r^T, so that a node's products run along rows).
+/// One damped step X' = (1 - a) X + a Psi(F + (A V) M) of a graph iteration and the norms
+/// ||(X' - X) N||_F and ||X' N||_F, as host slices (row-major). The forward iteration:
+/// V = X = H, M = W^T, N = r^T (||H||_{I (x) P} = ||H r^T||_F), Psi the activation; the
+/// adjoint: V = J . U, X = U, A^T for A, F = G, M = W, N = r^-1 (the dual norm), Psi the
+/// identity.
 pub(crate) struct GraphStep<'a, T> {
     pub row_ptr: &'a [u32],
     pub cols: &'a [u32],
     pub vals: &'a [T],
-    pub wt: &'a [T],
-    pub rt: &'a [T],
+    pub weight: &'a [T],
+    pub norm: &'a [T],
     pub bias: &'a [T],
     pub step: T,
     pub activation: Activation,
@@ -40,16 +43,21 @@ pub(crate) struct GraphStep<'a, T> {
 }
 
 impl<T: Elem> GraphStep<'_, T> {
-    /// Writes one damped step from `h` into `out` and returns (||(out - h) r^T||_F^2,
-    /// ||out r^T||_F^2).
+    /// Writes one damped step from `h` into `out` (V = X = `h`) and returns the squares of
+    /// the two norms.
     pub(crate) fn apply(&self, h: &[T], out: &mut [T]) -> (f64, f64) {
+        self.apply_from(h, h, out)
+    }
+
+    /// The step from X = `x` with the gathered rows from `v`.
+    pub(crate) fn apply_from(&self, v: &[T], x: &[T], out: &mut [T]) -> (f64, f64) {
         let m = self.m;
         let sums: Vec<(f64, f64)> = out
             .par_chunks_mut(ROWS_PER_TASK * m)
             .enumerate()
             .map_init(
                 || vec![T::ZERO; 3 * ROWS_PER_TASK * m],
-                |scratch, (task, block)| self.block(task * ROWS_PER_TASK, h, block, scratch),
+                |scratch, (task, block)| self.block(task * ROWS_PER_TASK, v, x, block, scratch),
             )
             .collect();
         sums.iter()
@@ -57,21 +65,28 @@ impl<T: Elem> GraphStep<'_, T> {
     }
 
     /// The nodes of `out` from node `first`; `scratch` holds three blocks.
-    fn block(&self, first: usize, h: &[T], out: &mut [T], scratch: &mut [T]) -> (f64, f64) {
+    fn block(
+        &self,
+        first: usize,
+        v: &[T],
+        x: &[T],
+        out: &mut [T],
+        scratch: &mut [T],
+    ) -> (f64, f64) {
         let m = self.m;
         let rows = out.len() / m;
         let (s, rest) = scratch.split_at_mut(rows * m);
         let (rd, rest) = rest.split_at_mut(rows * m);
         let rh = &mut rest[..rows * m];
-        gather_rows(self.row_ptr, self.cols, self.vals, h, m, first, s);
-        // Z = F + S W^T, written into `out`.
+        gather_rows(self.row_ptr, self.cols, self.vals, v, m, first, s);
+        // Z = F + S M, written into `out`.
         out.copy_from_slice(&self.bias[first * m..(first + rows) * m]);
-        gemm(out, rows, m, m, s, false, self.wt, false, true);
-        let old = &h[first * m..(first + rows) * m];
+        gemm(out, rows, m, m, s, false, self.weight, false, true);
+        let old = &x[first * m..(first + rows) * m];
         update(self.activation, self.step, out, old, s);
-        // (H' - H) r^T and H' r^T.
-        gemm(rd, rows, m, m, s, false, self.rt, false, false);
-        gemm(rh, rows, m, m, out, false, self.rt, false, false);
+        // (X' - X) N and X' N.
+        gemm(rd, rows, m, m, s, false, self.norm, false, false);
+        gemm(rh, rows, m, m, out, false, self.norm, false, false);
         row_squares(rd, rh, m)
     }
 }

@@ -115,6 +115,10 @@ impl GraphImplicitGrad {
             Ok(v.to_scalar::<f64>()?.sqrt())
         };
         let (u, mut stats, apriori) = match &self.phantom {
+            None if backend.cpu_kernels(&g64) => {
+                let (u, stats) = self.host_adjoint(&w64, &j64, &g64, &r_inv, a, gamma)?;
+                (u, stats, None)
+            }
             None => {
                 let mut u = g64.clone();
                 let stats = iterate(
@@ -168,6 +172,54 @@ impl GraphImplicitGrad {
             });
         }
         Ok((u, j, stats, apriori))
+    }
+}
+
+impl GraphImplicitGrad {
+    /// The certified adjoint iteration of [`Self::adjoint`] on host slices, in f64: each step
+    /// V = J . U elementwise, then one pass over the nodes ([`crate::cpu::graph_step`] with
+    /// A^T, M = W, the dual norm's r^-1 and no activation).
+    fn host_adjoint(
+        &self,
+        w: &Tensor,
+        j: &Tensor,
+        g: &Tensor,
+        r_inv: &Tensor,
+        a: f64,
+        gamma: f64,
+    ) -> Result<(Tensor, SolveStats)> {
+        use rayon::prelude::*;
+        let host = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.flatten_all()?.to_vec1::<f64>()?) };
+        let (w, j, gv, r_inv) = (host(w)?, host(j)?, host(g)?, host(r_inv)?);
+        let m = self.problem.parts().0.dims()[0];
+        let (row_ptr, cols, vals) = self.problem.adjacency().csr_transpose();
+        let kernel = crate::cpu::graph_step::GraphStep {
+            row_ptr,
+            cols,
+            vals,
+            weight: &w,
+            norm: &r_inv,
+            bias: &gv,
+            step: a,
+            activation: crate::Activation::Identity,
+            m,
+        };
+        let mut u = gv.clone();
+        let (mut v, mut next) = (vec![0.0; u.len()], vec![0.0; u.len()]);
+        let stats = iterate(&mut u, gamma, &self.adjoint, |u| {
+            v.par_chunks_mut(1 << 14)
+                .zip(j.par_chunks(1 << 14))
+                .zip(u.par_chunks(1 << 14))
+                .for_each(|((v, j), u)| {
+                    for ((v, &j), &u) in v.iter_mut().zip(j).zip(u) {
+                        *v = j * u;
+                    }
+                });
+            let (delta, size) = kernel.apply_from(&v, u, &mut next);
+            std::mem::swap(u, &mut next);
+            Ok((delta.sqrt(), size.sqrt()))
+        })?;
+        Ok((Tensor::from_vec(u, g.dims(), g.device())?, stats))
     }
 }
 

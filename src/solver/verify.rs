@@ -37,9 +37,13 @@
 //! sigma_min(r) >= (1 - e) / ||X||_F, where each E_ij is evaluated in f64 with the
 //! dot-product bound (looser than the eigenvalue rule by up to sqrt(n), which only scales the
 //! rounding terms of the dual norm). For the graph equilibrium H = Psi(A H W^T + F) the map
-//! is evaluated node by node: z_i = sum_j A_ij (W h_j) + f_i with |fl(z_i) - z_i| <=
-//! gamma_{m + deg_i + 1} (sum_j |A_ij| |W| |h_j| + |f_i|), the norm ||H r^T||_F row by row;
-//! the graph adjoint U = G + A^T (J . U) W likewise, in ||U r^-1||_F.
+//! is evaluated node by node, as z_i = f_i + W s_i with s_i = sum_j A_ij h_j: the computed
+//! s_i is within gamma_{deg_i} sigma_i of s_i, sigma_i = sum_j |A_ij| |h_j|, and the computed
+//! z_i within gamma_{m+1} (|f_i| + |W| |s_i|) of f_i + W s_i for the computed s_i, so
+//! |fl(z_i) - z_i| <= gamma_{m + deg_i + 1} (|f_i| + |W| sigma_i) (gamma_a + gamma_b +
+//! gamma_a gamma_b <= gamma_{a+b}, Higham's Lemma 3.3), the nonnegative sums evaluated with
+//! their own roundings bounded; then the norm ||H r^T||_F row by row. The graph adjoint
+//! U = G + A^T (J . U) W likewise, in ||U r^-1||_F.
 
 use candle_core::{DType, Tensor};
 use faer::linalg::solvers::Solve;
@@ -273,7 +277,8 @@ fn norm_pair(sq: f64, sq_up_err: f64, sq_lo_err: f64, n: usize) -> (f64, f64) {
 /// sigma_min(r).
 struct DualMetric<'a> {
     r: &'a [f64],
-    inv: Vec<f64>,
+    /// r^-1 (the transpose of r^-T), for the products along rows.
+    inv_t: Vec<f64>,
     sigma_min: f64,
 }
 
@@ -286,8 +291,13 @@ impl<'a> DualMetric<'a> {
         if !inv.iter().all(|v| v.is_finite()) {
             return None;
         }
+        let inv_t = transpose(&inv, n);
         if let Some(sigma_min) = triangular_sigma_min(r, &inv, n) {
-            return Some(DualMetric { r, inv, sigma_min });
+            return Some(DualMetric {
+                r,
+                inv_t,
+                sigma_min,
+            });
         }
         // lambda_min(r^T r) = 1 / ||r^-T||_2^2, estimated from the inverse by a few power
         // steps; the proof below is at shifts under the estimate (the eigenvalue solver's
@@ -302,7 +312,7 @@ impl<'a> DualMetric<'a> {
         // sqrt of a lower bound, rounded down.
         Some(DualMetric {
             r,
-            inv,
+            inv_t,
             sigma_min: lower.sqrt() * (1.0 - 4.0 * UNIT_ROUNDOFF),
         })
     }
@@ -310,20 +320,20 @@ impl<'a> DualMetric<'a> {
     /// (upper bound of ||r^-T v_exact|| for |v_exact - v| <= ev, lower bound of ||r^-T v||).
     fn bounds(&self, v: &[f64], ev: &[f64]) -> (f64, f64) {
         let n = v.len();
-        let y: Vec<f64> = (0..n)
-            .map(|i| (0..n).map(|j| self.inv[i * n + j] * v[j]).sum())
-            .collect();
-        // e = r^T y - v: e_k = sum_j r_jk y_j - v_k, with |fl(e_k) - e_k| <= gamma_{n+1} (...).
+        // y = r^-T v (each y_i summed in j order) and e = r^T y - v: e_k = sum_j r_jk y_j -
+        // v_k, with |fl(e_k) - e_k| <= gamma_{n+1} (|v_k| + sum_j |r_jk y_j|), |r_jk y_j| =
+        // |r_jk| |y_j| exactly; lanes along i and k (`products_t`).
+        let mut y = vec![0.0; n];
+        products_t(&self.inv_t, v, v, &mut y, &mut [], n);
+        let ay: Vec<f64> = y.iter().map(|x| x.abs()).collect();
+        let mut e: Vec<f64> = v.iter().map(|x| -x).collect();
+        let mut mag: Vec<f64> = v.iter().map(|x| x.abs()).collect();
+        products_t(self.r, &y, &ay, &mut e, &mut mag, n);
         let g = gamma(n + 1);
         let (mut res, mut res_err, mut ysq) = (0.0f64, 0.0f64, 0.0f64);
         for k in 0..n {
-            let (mut e, mut mag) = (-v[k], v[k].abs());
-            for (j, yj) in y.iter().enumerate() {
-                e += self.r[j * n + k] * yj;
-                mag += (self.r[j * n + k] * yj).abs();
-            }
-            let ee = inflate(g * mag, 2 * n + 2);
-            res += e * e;
+            let ee = inflate(g * mag[k], 2 * n + 2);
+            res += e[k] * e[k];
             res_err += ee * ee;
             ysq += y[k] * y[k];
         }
@@ -439,30 +449,8 @@ fn relative_bound(num_upper: f64, size_lower: f64, factor: f64) -> f64 {
     inflate(num_upper / one_minus / size_lower, 3)
 }
 
-/// One node's (step upper bound, size lower bound) in the certificate's norm and whether its
-/// values were finite.
-type GraphRow = ((f64, f64), bool);
-
-/// The graph's relative bound from its rows' (step upper bound, size lower bound) and
-/// whether each row was finite: NaN if any was not.
-fn graph_relative_bound(rows: Vec<GraphRow>, factor: f64) -> f64 {
-    if rows.iter().any(|(_, ok)| !ok) {
-        return f64::NAN;
-    }
-    let pairs: Vec<(f64, f64)> = rows.into_iter().map(|(p, _)| p).collect();
-    let (num, size) = combine(&pairs);
-    relative_bound(num, size, factor)
-}
-
-/// sqrt of a sum of squares of upper bounds, rounded up; of lower bounds, rounded down.
-fn combine(pairs: &[(f64, f64)]) -> (f64, f64) {
-    let up: f64 = pairs.iter().map(|p| p.0 * p.0).sum();
-    let lo: f64 = pairs.iter().map(|p| p.1.max(0.0) * p.1.max(0.0)).sum();
-    combine_squares(up, lo, pairs.len())
-}
-
-/// [`combine`] from the sums of the k upper bounds' squares and of the k lower bounds'
-/// squares (in any order: the rounding terms count k terms).
+/// Proven bounds of sqrt(sum of k squares) from the sum of the k upper bounds' squares and
+/// the sum of the k lower bounds' squares (in any order: the rounding terms count k terms).
 fn combine_squares(up: f64, lo: f64, k: usize) -> (f64, f64) {
     (
         inflate(inflate(up, 2 * k + 2).sqrt(), 1),
@@ -614,22 +602,7 @@ pub(crate) fn graph_bound<T: crate::cpu::Elem>(
             acc
         })
         .collect();
-    let sum = tasks.iter().fold([0.0, 0.0, 0.0, 0.0, 1.0], |s, t| {
-        [
-            s[0] + t[0],
-            s[1] + t[1],
-            s[2] + t[2],
-            s[3] + t[3],
-            s[4].min(t[4]),
-        ]
-    });
-    let bound = if sum[4] == 0.0 {
-        f64::NAN
-    } else {
-        let (num, size) = combine_squares(sum[0], sum[1], nodes);
-        relative_bound(num, size, factor)
-    };
-    (bound, sum[2].sqrt() / sum[3].sqrt().max(1e-6))
+    sum_graph_tasks(&tasks, nodes, factor)
 }
 
 /// Nodes per parallel task of [`graph_bound`].
@@ -725,60 +698,109 @@ pub(crate) fn graph_adjoint_bound(
     let Some(dual) = DualMetric::new(r, m) else {
         return (f64::INFINITY, f64::NAN);
     };
-    let (rp, ci, av) = csr_t;
     let nodes = u.len() / m;
-    let rows: Vec<(GraphRow, (f64, f64))> = (0..nodes)
+    let tasks: Vec<[f64; 5]> = (0..nodes.div_ceil(GRAPH_TASK))
         .into_par_iter()
-        .map(|node| {
-            let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
-            // s = sum_j (A^T)_ij (J_j . u_j), then f = g_i + W^T s.
-            let (mut s, mut sm) = (vec![0.0; m], vec![0.0; m]);
-            for k in lo..hi {
-                let c = ci[k] as usize * m;
-                for l in 0..m {
-                    let t = av[k] * (j[c + l] * u[c + l]);
-                    s[l] += t;
-                    sm[l] += t.abs();
-                }
+        .map(|task| {
+            let mut scratch = vec![0.0; 6 * m];
+            let mut acc = [0.0, 0.0, 0.0, 0.0, 1.0];
+            for node in task * GRAPH_TASK..((task + 1) * GRAPH_TASK).min(nodes) {
+                let out = adjoint_row(csr_t, w, j, g, u, m, a, &dual, node, &mut scratch);
+                acc[0] += out[0] * out[0];
+                acc[1] += out[1].max(0.0) * out[1].max(0.0);
+                acc[2] += out[2];
+                acc[3] += out[3];
+                acc[4] = acc[4].min(out[4]);
             }
-            let gk = gamma(m + (hi - lo) + 2);
-            let (mut d, mut ed) = (vec![0.0; m], vec![0.0; m]);
-            for i in 0..m {
-                let gi = g[node * m + i];
-                let (mut fv, mut fm) = (gi, gi.abs());
-                for l in 0..m {
-                    fv += w[l * m + i] * s[l];
-                    fm += w[l * m + i].abs() * inflate(sm[l], hi - lo + 1);
-                }
-                (d[i], ed[i]) = damped_difference(
-                    fv,
-                    inflate(gk * fm, 2 * (hi - lo) + 2 * m + 4),
-                    u[node * m + i],
-                    a,
-                );
-            }
-            let un = &u[node * m..(node + 1) * m];
-            let finite = d.iter().chain(&ed).chain(un).all(|v| v.is_finite());
-            let (num, _) = dual.bounds(&d, &ed);
-            let (_, size) = dual.bounds(un, &vec![0.0; m]);
-            // The residual's squares: ||T'(u) - u||^2 = ||d / a||^2 and ||u + d / a||^2.
-            let res = d.iter().map(|v| (v / a) * (v / a)).sum::<f64>();
-            let map = d
-                .iter()
-                .zip(un)
-                .map(|(v, x)| (x + v / a).powi(2))
-                .sum::<f64>();
-            (((num, size), finite), (res, map))
+            acc
         })
         .collect();
-    let (rows, sums): (Vec<_>, Vec<(f64, f64)>) = rows.into_iter().unzip();
-    let (res, map) = sums
-        .iter()
-        .fold((0.0, 0.0), |(a, b), (r, m)| (a + r, b + m));
-    (
-        graph_relative_bound(rows, factor),
-        res.sqrt() / map.sqrt().max(1e-6),
-    )
+    sum_graph_tasks(&tasks, nodes, factor)
+}
+
+/// One node of [`graph_adjoint_bound`]: (step norm upper bound, size lower bound, residual
+/// squares, map squares, finite as 1 or 0).
+#[allow(clippy::too_many_arguments)]
+fn adjoint_row(
+    csr_t: (&[u32], &[u32], &[f64]),
+    w: &[f64],
+    j: &[f64],
+    g: &[f64],
+    u: &[f64],
+    m: usize,
+    a: f64,
+    dual: &DualMetric,
+    node: usize,
+    scratch: &mut [f64],
+) -> [f64; 5] {
+    let (rp, ci, av) = csr_t;
+    let (s, rest) = scratch.split_at_mut(m);
+    let (sm, rest) = rest.split_at_mut(m);
+    let (fv, rest) = rest.split_at_mut(m);
+    let (fm, rest) = rest.split_at_mut(m);
+    let (d, ed) = rest.split_at_mut(m);
+    let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
+    // s = sum_j (A^T)_ij (J_j . u_j), then f = g_i + W^T s.
+    s.fill(0.0);
+    sm.fill(0.0);
+    for k in lo..hi {
+        let c = ci[k] as usize * m;
+        for l in 0..m {
+            let t = av[k] * (j[c + l] * u[c + l]);
+            s[l] += t;
+            sm[l] += t.abs();
+        }
+    }
+    for v in sm.iter_mut() {
+        *v = inflate(*v, hi - lo + 1);
+    }
+    for i in 0..m {
+        let gi = g[node * m + i];
+        (fv[i], fm[i]) = (gi, gi.abs());
+    }
+    products_t(w, s, sm, fv, fm, m);
+    let gk = gamma(m + (hi - lo) + 2);
+    for i in 0..m {
+        (d[i], ed[i]) = damped_difference(
+            fv[i],
+            inflate(gk * fm[i], 2 * (hi - lo) + 2 * m + 4),
+            u[node * m + i],
+            a,
+        );
+    }
+    let un = &u[node * m..(node + 1) * m];
+    let finite = d.iter().chain(&*ed).chain(un).all(|v| v.is_finite());
+    let (num, _) = dual.bounds(d, ed);
+    ed.fill(0.0);
+    let (_, size) = dual.bounds(un, ed);
+    // The residual's squares: ||T'(u) - u||^2 = ||d / a||^2 and ||u + d / a||^2.
+    let (mut res, mut map) = (0.0, 0.0);
+    for i in 0..m {
+        res += (d[i] / a) * (d[i] / a);
+        map += (un[i] + d[i] / a).powi(2);
+    }
+    [num, size, res, map, if finite { 1.0 } else { 0.0 }]
+}
+
+/// The relative bound and the residual from [`graph_bound`]'s or
+/// [`graph_adjoint_bound`]'s per-task sums (in task order).
+fn sum_graph_tasks(tasks: &[[f64; 5]], nodes: usize, factor: f64) -> (f64, f64) {
+    let sum = tasks.iter().fold([0.0, 0.0, 0.0, 0.0, 1.0], |s, t| {
+        [
+            s[0] + t[0],
+            s[1] + t[1],
+            s[2] + t[2],
+            s[3] + t[3],
+            s[4].min(t[4]),
+        ]
+    });
+    let bound = if sum[4] == 0.0 {
+        f64::NAN
+    } else {
+        let (num, size) = combine_squares(sum[0], sum[1], nodes);
+        relative_bound(num, size, factor)
+    };
+    (bound, sum[2].sqrt() / sum[3].sqrt().max(1e-6))
 }
 
 #[cfg(test)]
