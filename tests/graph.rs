@@ -816,3 +816,19 @@ fn the_host_adjoint_takes_the_tensor_ops_steps() {
         assert!(diff <= 1e-10 * scale, "case {case}: {diff}");
     }
 }
+
+#[test]
+fn an_empty_state_is_refused() {
+    // m = 0 has no iteration to run (and no block to split the nodes into): an error.
+    let adj = Arc::new(Adjacency::from_edges(3, &[(0, 1)], Normalization::Gcn).unwrap());
+    let syn = discrete_w(1, 2, 0.8, 1.0);
+    let e = GraphEquilibrium::new(
+        adj,
+        Tensor::zeros((0, 0), DType::F64, &Device::Cpu).unwrap(),
+        Tensor::zeros((3, 0), DType::F64, &Device::Cpu).unwrap(),
+        Activation::Relu,
+        contraction(&syn, &discrete_param()).unwrap(),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("m >= 1"), "{e}");
+}

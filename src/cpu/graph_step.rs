@@ -1,15 +1,15 @@
 //! One damped graph iteration H' = (1 - a) H + a Psi(A H W^T + F) in a single pass over the
-//! nodes, with the two norms the stopping rule needs: ||(H' - H) r^T||_F^2 and
-//! ||H' r^T||_F^2 (and the adjoint's iteration, the same form: [`GraphStep`]). Per block of nodes (small enough to stay in cache): S = the block's rows
-//! of A H (rows of H gathered by the CSR, the next rows prefetched: a random graph has no
-//! locality, so the gather waits on memory and the prefetch overlaps those waits), then
-//! Z = F + S W^T, (H' - H) r^T and H' r^T as matrix products of the block (faer's kernels),
-//! the activation and the damped update elementwise; nothing of size nodes x m is written but
-//! H'. The tensor-op path (`graph::solve`) does the same arithmetic in ten passes over H. The
-//! norms sum each node's squares in T and the nodes' sums in f64 in a fixed order, so a
-//! result does not depend on the number of threads. The stopping rule only reads these
-//! norms: the bound reported is proven afterwards at the returned H
-//! (`solver::verify::graph_bound`).
+//! nodes, with the two norms the stopping rule needs, ||(H' - H) r^T||_F^2 and
+//! ||H' r^T||_F^2 (the adjoint's iteration has the same form: [`GraphStep`]). Per block of
+//! nodes (small enough to stay in cache): S = the block's rows of A H (rows of H gathered by
+//! the CSR, the next rows prefetched: a random graph has no locality, so the gather waits on
+//! memory and the prefetch overlaps those waits), then Z = F + S W^T, (H' - H) r^T and
+//! H' r^T as matrix products of the block (faer's kernels), the activation and the damped
+//! update elementwise; nothing of size nodes x m is written but H'. The tensor-op path
+//! (`graph::solve`) does the same arithmetic in ten passes over H. The norms sum each node's
+//! squares in T and the nodes' sums in f64 in a fixed order, so a result does not depend on
+//! the number of threads. The stopping rule only reads these norms: the bound reported is
+//! proven afterwards at the returned H (`solver::verify::graph_bound`).
 
 use rayon::prelude::*;
 
@@ -21,8 +21,9 @@ use crate::cpu::{gemm, multiversion, Elem};
 /// 256 x m values stay in the core's cache.
 pub(crate) const ROWS_PER_TASK: usize = 256;
 
-/// How many stored entries ahead the gather prefetches its rows (measured on a random graph
-/// of 10^6 nodes, m = 32: 16 entries 2.1x faster than none, 8 and 32 slower).
+/// How many stored entries ahead the gather prefetches its rows: chosen by timing 0, 4, 8,
+/// 16 and 32 on a random graph of 10^6 nodes, m = 32, f32 (a one-off program on a 2-core
+/// EPYC: 16 was best, 2.1x faster than no prefetch; 8 and 32 slower than 16).
 const PREFETCH_AHEAD: usize = 16;
 
 /// One damped step X' = (1 - a) X + a Psi(F + (A V) M) of a graph iteration and the norms

@@ -86,11 +86,11 @@ impl GraphEquilibrium {
     ) -> Result<Self> {
         check_float("graph W", &w)?;
         let m = match w.dims() {
-            &[m, k] if m == k => m,
+            &[m, k] if m == k && m > 0 => m,
             d => {
                 return Err(Error::Shape {
                     what: "graph W",
-                    expected: "[m, m]".into(),
+                    expected: "[m, m] with m >= 1".into(),
                     actual: d.to_vec(),
                 })
             }
