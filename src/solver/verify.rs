@@ -42,7 +42,9 @@
 //! z_i within gamma_{m+1} (|f_i| + |W| |s_i|) of f_i + W s_i for the computed s_i, so
 //! |fl(z_i) - z_i| <= gamma_{m + deg_i + 1} (|f_i| + |W| sigma_i) (gamma_a + gamma_b +
 //! gamma_a gamma_b <= gamma_{a+b}, Higham's Lemma 3.3), the nonnegative sums evaluated with
-//! their own roundings bounded; then the norm ||H r^T||_F row by row. The graph adjoint
+//! their own roundings bounded; then the norm ||H r^T||_F row by row, each row's rounding
+//! terms bounded through Cauchy-Schwarz (sum_j |r_kj| |x_j| <= ||r_k|| ||x||, so one product
+//! r x a row: `metric_bounds_cs`). The graph adjoint
 //! U = G + A^T (J . U) W likewise, in ||U r^-1||_F.
 
 use candle_core::{DType, Tensor};
@@ -190,6 +192,32 @@ fn metric_bounds_t(rt: &[f64], v: &[f64], ev: &[f64], scratch: &mut [f64]) -> (f
         lo_err += e_lo * e_lo;
     }
     norm_pair(sq, sq_err, lo_err, n)
+}
+
+/// [`metric_bounds`] with the rounding terms bounded by Cauchy-Schwarz, from rt = r^T and
+/// `r_frob` >= ||r||_F: with e_k = gamma_n sum_j |r_kj| |v_j| + sum_j |r_kj| ev_j (the bound
+/// on the k-th entry's error, as in [`metric_bounds`]), sum_j |r_kj| x_j <= ||r_k||_2 ||x||_2
+/// gives ||e||_2 <= ||r||_F (gamma_n ||v||_2 + ||ev||_2). One product r v instead of three;
+/// the bounds are looser only in the rounding terms (by at most sqrt(n)). `ev` empty: exact v.
+/// `y` holds n values.
+fn metric_bounds_cs(rt: &[f64], r_frob: f64, v: &[f64], ev: &[f64], y: &mut [f64]) -> (f64, f64) {
+    let n = v.len();
+    let gn = gamma(n);
+    let y = &mut y[..n];
+    y.fill(0.0);
+    products_t(rt, v, v, y, &mut [], n);
+    let sq: f64 = y.iter().map(|x| x * x).sum();
+    let vn = norm_upper(v);
+    let en = if ev.is_empty() { 0.0 } else { norm_upper(ev) };
+    let lo_err = inflate(r_frob * gn * vn, 2);
+    let up_err = inflate(r_frob * (gn * vn + en), 3);
+    norm_pair(sq, up_err * up_err, lo_err * lo_err, n)
+}
+
+/// An upper bound of ||x||_2 (the sum of squares and the square root rounded up).
+fn norm_upper(x: &[f64]) -> f64 {
+    let sq: f64 = x.iter().map(|v| v * v).sum();
+    inflate(inflate(sq, 2 * x.len()).sqrt(), 1)
 }
 
 /// A row-major n x n matrix transposed.
@@ -583,6 +611,7 @@ pub(crate) fn graph_bound<T: crate::cpu::Elem>(
     use rayon::prelude::*;
     let nodes = h.len() / m;
     let (wt, rt) = (transpose(w, m), transpose(r, m));
+    let r_frob = norm_upper(r);
     // Per task of nodes: (sum of the step bounds' squares, sum of the size bounds' squares,
     // residual squares, map squares, all finite), summed in task order.
     let tasks: Vec<[f64; 5]> = (0..nodes.div_ceil(GRAPH_TASK))
@@ -592,7 +621,20 @@ pub(crate) fn graph_bound<T: crate::cpu::Elem>(
             let mut acc = [0.0, 0.0, 0.0, 0.0, 1.0];
             for node in task * GRAPH_TASK..((task + 1) * GRAPH_TASK).min(nodes) {
                 let mut out = [0.0; 5];
-                graph_row(csr, &wt, f, &rt, h, m, act, a, node, &mut scratch, &mut out);
+                graph_row(
+                    csr,
+                    &wt,
+                    f,
+                    &rt,
+                    r_frob,
+                    h,
+                    m,
+                    act,
+                    a,
+                    node,
+                    &mut scratch,
+                    &mut out,
+                );
                 acc[0] += out[0] * out[0];
                 acc[1] += out[1].max(0.0) * out[1].max(0.0);
                 acc[2] += out[2];
@@ -612,13 +654,15 @@ crate::cpu::multiversion! {
     /// One node of [`graph_bound`]: s = sum_k A_ik h_k and sigma = sum_k |A_ik| |h_k| in f64
     /// (the rows gathered whole), z = W s + f_i with |fl(z) - z| <= gamma_{m + deg + 1}
     /// (|W| sigma + |f_i|) (the nested sum of the module docs, in the order (A H) W^T), then
-    /// Psi, the damped difference and its metric norm. `out` = (step norm upper bound, size
-    /// lower bound, residual squares, map squares, finite as 1 or 0).
+    /// Psi, the damped difference and its metric norm ([`metric_bounds_cs`], `r_frob` >=
+    /// ||r||_F). `out` = (step norm upper bound, size lower bound, residual squares, map
+    /// squares, finite as 1 or 0).
     fn graph_row<T>(
         csr: (&[u32], &[u32], &[f64]),
         wt: &[f64],
         f: &[T],
         rt: &[f64],
+        r_frob: f64,
         h: &[T],
         m: usize,
         act: Activation,
@@ -663,9 +707,8 @@ crate::cpu::multiversion! {
             (d[i], ed[i]) = damped_difference(yv, ey, hn[i], a);
         }
         let finite = d.iter().chain(&*ed).chain(&*hn).all(|v| v.is_finite());
-        let (num, _) = metric_bounds_t(rt, d, ed, metric);
-        ed.fill(0.0);
-        let (_, size) = metric_bounds_t(rt, hn, ed, metric);
+        let (num, _) = metric_bounds_cs(rt, r_frob, d, ed, metric);
+        let (_, size) = metric_bounds_cs(rt, r_frob, hn, &[], metric);
         // The residual's squares: ||Psi(z) - h||^2 = ||d / a||^2 and ||Psi(z)||^2.
         let (mut res, mut map) = (0.0, 0.0);
         for i in 0..m {
@@ -859,5 +902,38 @@ mod tests {
         let d = DualMetric::new(&eye, 2).unwrap();
         let (up, lo) = d.bounds(&[3.0, 4.0], &[0.0, 0.0]);
         assert!(lo <= 5.0 && 5.0 <= up && up - lo < 1e-12, "{lo} {up}");
+    }
+    #[test]
+    fn the_cauchy_schwarz_metric_bounds_enclose_the_norm() {
+        // ||r v|| against the bounds: enclosed, the lower bound within 1e-12 of it, the upper
+        // within ||r||_F ||ev|| (what the error of v may add) plus rounding; and a vector
+        // 1e-6 longer than v escapes the upper bound computed for v exactly (the case that
+        // must fail).
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let norm = |r: &[f64], v: &[f64], n: usize| {
+            (0..n)
+                .map(|k| (0..n).map(|j| r[k * n + j] * v[j]).sum::<f64>().powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        for n in [1, 5, 32] {
+            let r: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let ev: Vec<f64> = (0..n).map(|_| 1e-3 * rng.random::<f64>()).collect();
+            let (rt, rf) = (transpose(&r, n), norm_upper(&r));
+            let mut y = vec![0.0; n];
+            let (up, _) = metric_bounds_cs(&rt, rf, &v, &ev, &mut y);
+            let (up0, lo) = metric_bounds_cs(&rt, rf, &v, &[], &mut y);
+            let exact = norm(&r, &v, n);
+            assert!(lo <= exact && exact <= up0 && up0 <= up, "n = {n}");
+            assert!(exact - lo <= 1e-12 * exact, "n = {n}: {lo} against {exact}");
+            assert!(
+                up0 - exact <= 1e-12 * exact,
+                "n = {n}: {up0} against {exact}"
+            );
+            assert!(up <= exact + rf * norm_upper(&ev) * (1.0 + 1e-9), "n = {n}");
+            let longer: Vec<f64> = v.iter().map(|x| x * (1.0 + 1e-6)).collect();
+            assert!(norm(&r, &longer, n) > up0, "n = {n}");
+        }
     }
 }
