@@ -1,0 +1,226 @@
+//! The dual norm ||r^-T v||_2 of the certified adjoint with proven bounds, and the proven
+//! lower bound on sigma_min(r) it rests on (the argument in [`super`]'s module docs).
+
+use faer::linalg::solvers::Solve;
+
+use super::{gamma, inflate, norm_pair, products_t, sub_down, transpose, Enclosure, UNIT_ROUNDOFF};
+
+/// The dual norm ||r^-T v||_2 with proven bounds (module docs), from `inv` = r^-T computed
+/// in f64 (any accuracy: the residual accounts for it) and a proven lower bound on
+/// sigma_min(r).
+pub(super) struct DualMetric<'a> {
+    r: &'a [f64],
+    /// r^-1 (the transpose of r^-T), for the products along rows.
+    inv_t: Vec<f64>,
+    sigma_min: f64,
+}
+
+impl<'a> DualMetric<'a> {
+    /// None when r's smallest singular value cannot be proven positive.
+    pub(super) fn new(r: &'a [f64], n: usize) -> Option<Self> {
+        use crate::certificates::definite::{lower_bound_with_shifts, positive_definite};
+        let rm = faer::MatRef::from_row_major_slice(r, n, n);
+        let inv = inverse_transpose(r, n);
+        if !inv.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let inv_t = transpose(&inv, n);
+        if let Some(sigma_min) = triangular_sigma_min(r, &inv, n) {
+            return Some(DualMetric {
+                r,
+                inv_t,
+                sigma_min,
+            });
+        }
+        // lambda_min(r^T r) = 1 / ||r^-T||_2^2, estimated from the inverse by a few power
+        // steps; the proof below is at shifts under the estimate (the eigenvalue solver's
+        // full search only when none of them proves a bound).
+        let gram = Enclosure::gram(rm);
+        let est = 1.0 / inverse_norm_squared(&inv, n);
+        let lower = lower_bound_with_shifts(&gram, &[0.5 * est, 0.1 * est, 0.01 * est])
+            .or_else(|| positive_definite(&gram).ok().map(|d| d.lower))?;
+        if !(lower > 0.0) {
+            return None;
+        }
+        // sqrt of a lower bound, rounded down.
+        Some(DualMetric {
+            r,
+            inv_t,
+            sigma_min: lower.sqrt() * (1.0 - 4.0 * UNIT_ROUNDOFF),
+        })
+    }
+
+    /// (upper bound of ||r^-T v_exact|| for |v_exact - v| <= ev, lower bound of ||r^-T v||).
+    pub(super) fn bounds(&self, v: &[f64], ev: &[f64]) -> (f64, f64) {
+        let n = v.len();
+        // y = r^-T v (each y_i summed in j order) and e = r^T y - v: e_k = sum_j r_jk y_j -
+        // v_k, with |fl(e_k) - e_k| <= gamma_{n+1} (|v_k| + sum_j |r_jk y_j|), |r_jk y_j| =
+        // |r_jk| |y_j| exactly; lanes along i and k (`products_t`).
+        let mut y = vec![0.0; n];
+        products_t(&self.inv_t, v, v, &mut y, &mut [], n);
+        let ay: Vec<f64> = y.iter().map(|x| x.abs()).collect();
+        let mut e: Vec<f64> = v.iter().map(|x| -x).collect();
+        let mut mag: Vec<f64> = v.iter().map(|x| x.abs()).collect();
+        products_t(self.r, &y, &ay, &mut e, &mut mag, n);
+        let g = gamma(n + 1);
+        let (mut res, mut res_err, mut ysq) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..n {
+            let ee = inflate(g * mag[k], 2 * n + 2);
+            res += e[k] * e[k];
+            res_err += ee * ee;
+            ysq += y[k] * y[k];
+        }
+        let evsq: f64 = ev.iter().map(|e| e * e).sum();
+        let (res_up, _) = norm_pair(res, res_err, 0.0, n);
+        let (y_up, y_lo) = norm_pair(ysq, 0.0, 0.0, n);
+        let off = inflate(res_up / self.sigma_min, 2);
+        let prop = inflate(inflate(evsq, 2 * n).sqrt() / self.sigma_min, 3);
+        (inflate(y_up + off + prop, 3), sub_down(y_lo, off))
+    }
+}
+
+/// r^-T computed in f64, row-major (any accuracy: [`DualMetric`]'s residual accounts for
+/// it): by substitution when r is upper triangular (the Cholesky factor of the
+/// discrete-time metric), else by an LU factorization.
+fn inverse_transpose(r: &[f64], n: usize) -> Vec<f64> {
+    let upper = (0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0));
+    if !upper {
+        let rm = faer::MatRef::from_row_major_slice(r, n, n);
+        let inv = rm
+            .transpose()
+            .partial_piv_lu()
+            .solve(faer::Mat::<f64>::identity(n, n));
+        return (0..n * n).map(|k| inv[(k / n, k % n)]).collect();
+    }
+    // r^T X = I with r^T lower triangular ((r^T)_ik = r_ki): X lower triangular, row by row.
+    let mut x = vec![0.0f64; n * n];
+    for i in 0..n {
+        let d = r[i * n + i];
+        for j in 0..=i {
+            let mut v = if i == j { 1.0 } else { 0.0 };
+            for k in j..i {
+                v -= r[k * n + i] * x[k * n + j];
+            }
+            x[i * n + j] = v / d;
+        }
+    }
+    x
+}
+
+/// For an upper-triangular r and X ~ r^-T (lower triangular, row-major): a proven lower
+/// bound (1 - e) / ||X||_F on sigma_min(r) (module docs), or None when r is not upper
+/// triangular or e < 1 cannot be proven.
+fn triangular_sigma_min(r: &[f64], x: &[f64], n: usize) -> Option<f64> {
+    if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
+        return None;
+    }
+    // (r^T X)_ij = sum_k r_ki X_kj: with r upper and X lower triangular (as stored, exact
+    // zeros) only the terms j <= k <= i are nonzero, and E is zero above the diagonal.
+    let lower = (0..n).all(|i| (i + 1..n).all(|j| x[i * n + j] == 0.0));
+    let g = gamma(n + 1);
+    let (mut esq, mut xsq) = (0.0f64, 0.0f64);
+    for i in 0..n {
+        for j in 0..n {
+            xsq += x[i * n + j] * x[i * n + j];
+            let terms = if lower { j..(i + 1).max(j) } else { 0..n };
+            let one = if i == j { 1.0 } else { 0.0 };
+            let (mut e, mut mag) = (one, one);
+            for k in terms {
+                let t = r[k * n + i] * x[k * n + j];
+                e -= t;
+                mag += t.abs();
+            }
+            let bound = e.abs() + inflate(g * mag, 2 * n + 2);
+            esq += bound * bound;
+        }
+    }
+    let e_up = inflate(inflate(esq, 2 * n * n + 2).sqrt(), 2);
+    let (x_up, _) = norm_pair(xsq, 0.0, 0.0, n * n);
+    if !(e_up < 1.0 && x_up > 0.0 && x_up.is_finite()) {
+        return None;
+    }
+    let lower = sub_down(1.0, e_up) / x_up * (1.0 - 4.0 * UNIT_ROUNDOFF);
+    (lower > 0.0).then_some(lower)
+}
+
+/// An estimate of ||X||_2^2 for X n x n row-major: eight power steps on X^T X from the
+/// all-ones vector (an estimate only: what uses it proves its own bound).
+fn inverse_norm_squared(x: &[f64], n: usize) -> f64 {
+    let mut v = vec![1.0 / (n as f64).sqrt(); n];
+    let mut w = vec![0.0; n];
+    let mut est = 0.0;
+    for _ in 0..8 {
+        for (i, wi) in w.iter_mut().enumerate() {
+            *wi = (0..n).map(|j| x[i * n + j] * v[j]).sum();
+        }
+        for (j, vj) in v.iter_mut().enumerate() {
+            *vj = (0..n).map(|i| x[i * n + j] * w[i]).sum();
+        }
+        let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        if !(norm > 0.0 && norm.is_finite()) {
+            return f64::INFINITY;
+        }
+        est = norm;
+        v.iter_mut().for_each(|a| *a /= norm);
+    }
+    est
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// sigma_min of a row-major n x n matrix (faer's SVD in f64: a reference, not a proof).
+    fn sigma_min(r: &[f64], n: usize) -> f64 {
+        let m = faer::MatRef::from_row_major_slice(r, n, n);
+        m.singular_values()
+            .unwrap()
+            .into_iter()
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn the_triangular_bound_is_below_sigma_min_and_within_sqrt_n_of_it() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [1usize, 4, 32] {
+            for scale in [1e-3, 1.0, 1e3] {
+                // Upper triangular with a positive diagonal (a Cholesky factor's shape).
+                let mut r = vec![0.0f64; n * n];
+                for i in 0..n {
+                    r[i * n + i] = scale * (0.5 + rng.random::<f64>());
+                    for j in i + 1..n {
+                        r[i * n + j] = scale * (rng.random::<f64>() - 0.5) * 0.3;
+                    }
+                }
+                let x = inverse_transpose(&r, n);
+                let proven = triangular_sigma_min(&r, &x, n).expect("a bound");
+                let exact = sigma_min(&r, n);
+                assert!(proven <= exact, "n {n}, scale {scale}: {proven} > {exact}");
+                assert!(
+                    proven >= exact / (n as f64).sqrt() * 0.99,
+                    "n {n}, scale {scale}: {proven} far below {exact}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_triangular_bound_refuses_other_matrices_and_bad_inverses() {
+        // Not upper triangular.
+        let r = [1.0, 0.0, 0.5, 1.0];
+        assert!(triangular_sigma_min(&r, &inverse_transpose(&r, 2), 2).is_none());
+        // An "inverse" too far off for the residual to be below 1: no bound, not a wrong one.
+        let r = [2.0, 1.0, 0.0, 3.0];
+        assert!(triangular_sigma_min(&r, &[5.0, 0.0, 0.0, 5.0], 2).is_none());
+        // A singular triangular r: no positive bound.
+        let r = [1.0, 1.0, 0.0, 0.0];
+        let x = inverse_transpose(&r, 2);
+        assert!(triangular_sigma_min(&r, &x, 2).is_none());
+        // The dual metric of an identity is exact up to rounding terms.
+        let eye = [1.0, 0.0, 0.0, 1.0];
+        let d = DualMetric::new(&eye, 2).unwrap();
+        let (up, lo) = d.bounds(&[3.0, 4.0], &[0.0, 0.0]);
+        assert!(lo <= 5.0 && 5.0 <= up && up - lo < 1e-12, "{lo} {up}");
+    }
+}
