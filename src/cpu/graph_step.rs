@@ -94,7 +94,7 @@ impl<T: Elem> GraphStep<'_, T> {
 
 multiversion! {
     /// The rows `first..` of A H into `s` (rows x m).
-    fn gather_rows<T>(
+    pub(crate) fn gather_rows<T>(
         row_ptr: &[u32],
         cols: &[u32],
         vals: &[T],
@@ -149,7 +149,7 @@ fn row_squares<T: Elem>(rd: &[T], rh: &[T], m: usize) -> (f64, f64) {
 /// s = sum_k A_ik h_k over node i's stored entries, prefetching the rows
 /// [`PREFETCH_AHEAD`] entries ahead.
 #[inline(always)]
-pub(crate) fn gather_row<T: Elem>(
+fn gather_row<T: Elem>(
     row_ptr: &[u32],
     cols: &[u32],
     vals: &[T],
