@@ -10,6 +10,9 @@ mod common;
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor, Var};
+use common::graph::{
+    continuous_w, discrete_param, discrete_w, random_directed_edges, random_edges,
+};
 use common::{check_gradient, max_abs_diff, randn, rng};
 use contractive_deq::graph::{
     solve, Adjacency, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig, Normalization,
@@ -22,36 +25,6 @@ use contractive_deq::parameterization::{
 };
 use contractive_deq::solver::{Equilibrium, SolverConfig, SolverKind};
 use contractive_deq::{Activation, Backend};
-use rand::Rng;
-
-/// A random undirected graph: `nodes` nodes, each pair an edge with probability `density`.
-fn random_edges(seed: u64, nodes: usize, density: f64) -> Vec<(u32, u32)> {
-    let mut r = rng(seed);
-    let mut e = Vec::new();
-    for i in 0..nodes {
-        for j in i + 1..nodes {
-            if r.random::<f64>() < density {
-                e.push((i as u32, j as u32));
-            }
-        }
-    }
-    e
-}
-
-/// A random directed graph: each ordered pair (i, j), i != j, an edge with probability
-/// `density`.
-fn random_directed_edges(seed: u64, nodes: usize, density: f64) -> Vec<(u32, u32)> {
-    let mut r = rng(seed);
-    let mut e = Vec::new();
-    for i in 0..nodes {
-        for j in 0..nodes {
-            if i != j && r.random::<f64>() < density {
-                e.push((i as u32, j as u32));
-            }
-        }
-    }
-    e
-}
 
 fn dense_transpose(a: &[f64], n: usize) -> Vec<f64> {
     (0..n * n).map(|t| a[(t % n) * n + t / n]).collect()
@@ -221,42 +194,6 @@ fn bad_edges_are_named() {
     let e = Adjacency::from_edges(3, &[(0, 1), (2, 3)], Normalization::Gcn).unwrap_err();
     assert!(e.to_string().contains("edge (2, 3)"), "{e}");
     assert!(Adjacency::from_edges(0, &[], Normalization::Gcn).is_err());
-}
-
-fn discrete_w(seed: u64, m: usize, rho: f64, scale: f64) -> Synaptic {
-    let mut r = rng(seed);
-    let free = DiscreteFreeVariables {
-        d: randn(&mut r, &[1, m], 0.5),
-        k: randn(&mut r, &[1, m, m], scale),
-        l: randn(&mut r, &[1, m, m], scale),
-    };
-    discrete_synaptic(
-        &free,
-        &ParamConfig {
-            time: TimeDomain::Discrete,
-            rho,
-            ..Default::default()
-        },
-    )
-    .unwrap()
-}
-
-fn continuous_w(seed: u64, m: usize, c: f64, scale: f64) -> Synaptic {
-    let mut r = rng(seed);
-    let free = GraphFreeVariables {
-        d: randn(&mut r, &[1, m], 0.5),
-        z: randn(&mut r, &[1, m, m], scale),
-        y: randn(&mut r, &[1, m, m], scale),
-        k: randn(&mut r, &[1, m, m], scale),
-    };
-    graph_synaptic(
-        &free,
-        &ParamConfig {
-            c,
-            ..Default::default()
-        },
-    )
-    .unwrap()
 }
 
 /// The vectorized problem, node states stacked: x = relu((A (x) W) x + vec(F^T)), block
@@ -515,14 +452,6 @@ fn graph_gradient_error(
     )
 }
 
-fn discrete_param() -> ParamConfig {
-    ParamConfig {
-        time: TimeDomain::Discrete,
-        rho: 0.8,
-        ..Default::default()
-    }
-}
-
 #[test]
 fn graph_gradients_match_finite_differences_in_both_time_domains_and_on_directed_graphs() {
     let err = graph_gradient_error(0, &discrete_param(), Normalization::Gcn, false, 2, 1.0);
@@ -663,157 +592,6 @@ fn the_graph_solves_residual_is_the_relative_residual_at_the_returned_state() {
             "tol {tol}: residual {got}, measured {want}"
         );
         assert!(want > 0.0 && want < 10.0 * tol, "tol {tol}: {want}");
-    }
-}
-
-#[test]
-fn the_fused_host_iteration_takes_the_tensor_ops_steps() {
-    // The CPU path (one fused pass a step, `cpu::graph_step`) against candle's tensor ops on
-    // graphs past one parallel task (256 nodes), undirected and directed, relu and tanh,
-    // damped (continuous time) and undamped, m = 32 (the fixed-width loops) and m = 5, f64 and
-    // f32: the same number of steps, the same states up to the order of the sums, proven bounds
-    // below the tolerance on both.
-    let nodes = 700;
-    for (case, (m, time, act, directed)) in [
-        (32, TimeDomain::Discrete, Activation::Relu, false),
-        (32, TimeDomain::Continuous, Activation::Tanh, false),
-        (5, TimeDomain::Discrete, Activation::Tanh, true),
-        (5, TimeDomain::Continuous, Activation::Relu, false),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        // Continuous time holds on undirected graphs with the shifted normalization.
-        let (syn, param, norm) = match time {
-            TimeDomain::Discrete => (
-                discrete_w(40 + case as u64, m, 0.8, 1.0),
-                discrete_param(),
-                Normalization::Gcn,
-            ),
-            _ => (
-                continuous_w(40 + case as u64, m, 0.5, 1.0),
-                ParamConfig {
-                    c: 0.5,
-                    ..Default::default()
-                },
-                Normalization::Shifted,
-            ),
-        };
-        let adj = Arc::new(if directed {
-            Adjacency::from_directed_edges(nodes, &random_directed_edges(50, nodes, 0.01), norm)
-                .unwrap()
-        } else {
-            Adjacency::from_edges(nodes, &random_edges(51, nodes, 0.01), norm).unwrap()
-        });
-        let f = randn(&mut rng(60 + case as u64), &[nodes, m], 1.0);
-        for dtype in [DType::F64, DType::F32] {
-            let tol = if dtype == DType::F64 { 1e-8 } else { 1e-4 };
-            let cfg = GraphSolverConfig {
-                tol,
-                max_iter: 5000,
-            };
-            let solved: Vec<_> = [Backend::Auto, Backend::TensorOps]
-                .into_iter()
-                .map(|backend| {
-                    let problem = GraphEquilibrium::new(
-                        adj.clone(),
-                        syn.w.get(0).unwrap().to_dtype(dtype).unwrap(),
-                        f.to_dtype(dtype).unwrap(),
-                        act,
-                        contraction(&syn, &param).unwrap(),
-                    )
-                    .unwrap()
-                    .with_backend(backend);
-                    let (h, stats) = solve(&problem, &cfg, None).unwrap();
-                    assert_eq!(
-                        stats.converged_fraction(),
-                        1.0,
-                        "case {case} {backend:?} {dtype:?} {stats:?}"
-                    );
-                    assert!(stats.error_bound[0] <= tol, "case {case}: {stats:?}");
-                    (h.to_dtype(DType::F64).unwrap(), stats)
-                })
-                .collect();
-            let ((host, hs), (ops, os)) = (&solved[0], &solved[1]);
-            assert!(
-                hs.steps[0].abs_diff(os.steps[0]) <= 1,
-                "case {case} {dtype:?}: {} against {} steps",
-                hs.steps[0],
-                os.steps[0]
-            );
-            let scale = ops
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
-            let diff = max_abs_diff(host, ops);
-            let limit = if dtype == DType::F64 { 1e-12 } else { 1e-4 } * scale;
-            assert!(diff <= limit, "case {case} {dtype:?}: {diff} > {limit}");
-        }
-    }
-}
-
-#[test]
-fn the_host_adjoint_takes_the_tensor_ops_steps() {
-    // The certified adjoint U = G + A^T (J . U) W on host slices against the tensor ops, past
-    // one parallel task, on a directed graph (A^T != A) and an undirected one.
-    let (nodes, m) = (600, 32);
-    for (case, directed) in [false, true].into_iter().enumerate() {
-        let syn = discrete_w(70 + case as u64, m, 0.8, 1.0);
-        let adj = Arc::new(if directed {
-            Adjacency::from_directed_edges(
-                nodes,
-                &random_directed_edges(71, nodes, 0.01),
-                Normalization::Gcn,
-            )
-            .unwrap()
-        } else {
-            Adjacency::from_edges(nodes, &random_edges(72, nodes, 0.01), Normalization::Gcn)
-                .unwrap()
-        });
-        let f = randn(&mut rng(73 + case as u64), &[nodes, m], 1.0);
-        let g = randn(&mut rng(74 + case as u64), &[nodes, m], 1.0);
-        let cfg = GraphSolverConfig {
-            tol: 1e-8,
-            max_iter: 2000,
-        };
-        let solved: Vec<_> = [Backend::Auto, Backend::TensorOps]
-            .into_iter()
-            .map(|backend| {
-                let problem = GraphEquilibrium::new(
-                    adj.clone(),
-                    syn.w.get(0).unwrap(),
-                    f.clone(),
-                    Activation::Tanh,
-                    contraction(&syn, &discrete_param()).unwrap(),
-                )
-                .unwrap()
-                .with_backend(backend);
-                let (h, _) = solve(&problem, &cfg, None).unwrap();
-                let (u, _, stats, _) = GraphImplicitGrad::new(problem, cfg)
-                    .adjoint(&h, &g)
-                    .unwrap();
-                assert_eq!(stats.converged_fraction(), 1.0, "case {case} {backend:?}");
-                assert!(stats.error_bound[0] <= cfg.tol, "case {case}: {stats:?}");
-                (u, stats)
-            })
-            .collect();
-        let ((host, hs), (ops, os)) = (&solved[0], &solved[1]);
-        assert!(
-            hs.steps[0].abs_diff(os.steps[0]) <= 1,
-            "case {case}: {hs:?} {os:?}"
-        );
-        let scale = ops
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
-        let diff = max_abs_diff(host, ops);
-        assert!(diff <= 1e-10 * scale, "case {case}: {diff}");
     }
 }
 

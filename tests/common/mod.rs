@@ -1,6 +1,8 @@
 #![allow(dead_code)]
 //! Helpers shared by the integration tests.
 
+pub mod graph;
+
 use candle_core::{DType, Device, Tensor, Var};
 use contractive_deq::parameterization::FreeVariables;
 use rand::{Rng, SeedableRng};
