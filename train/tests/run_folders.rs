@@ -286,7 +286,7 @@ fn every_file_of_a_checkpoint_has_one_mode() {
 #[test]
 fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() {
     use contractive_deq_train::{checkpoint, config::TrainConfig};
-    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let dir = tempfile::tempdir().unwrap();
     let cfg = TrainConfig::load(&root().join("train/configs/mnist-quick.toml")).unwrap();
     let dev = candle_core::Device::Cpu;
@@ -310,6 +310,7 @@ fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() 
     stamp(&vm, 1);
     checkpoint::save(&last, &vm, &opt, &cfg, &run_state(1, 0), None, None).unwrap();
     let stop = AtomicBool::new(false);
+    let saves = AtomicUsize::new(0);
     // Stops the writer however the reads end (a failed read must fail the test, not hang it).
     struct StopOnDrop<'a>(&'a AtomicBool);
     impl Drop for StopOnDrop<'_> {
@@ -325,10 +326,19 @@ fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() 
                 epoch += 1;
                 stamp(&vm, epoch);
                 checkpoint::save(&last, &vm, &opt, &cfg, &run_state(epoch, 0), None, None).unwrap();
+                saves.fetch_add(1, Ordering::Relaxed);
             }
-            epoch
         });
-        for i in 0..300 {
+        // Reads go on until the folder was replaced many times during them (not vacuous),
+        // however fast this machine's disk writes compared with its reads.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        let mut i = 0;
+        while i < 300 || saves.load(Ordering::Relaxed) < 30 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "only {} saves during {i} reads in 120 s",
+                saves.load(Ordering::Relaxed)
+            );
             let l = checkpoint::load(&last, &dev)
                 .unwrap_or_else(|e| panic!("read {i} beside the writer: {e:#}"));
             let data = l.varmap.data().lock().unwrap();
@@ -342,11 +352,10 @@ fn a_reader_beside_a_writer_sees_the_old_or_the_new_checkpoint_never_the_swap() 
                 w[0] as usize, l.state.epoch,
                 "read {i}: the weights of one save with the state of another"
             );
+            i += 1;
         }
         stop.store(true, Ordering::Relaxed);
-        let saves = writer.join().unwrap();
-        // Not vacuous: the folder was replaced many times during the reads.
-        assert!(saves > 20, "only {saves} saves during 300 reads");
+        writer.join().unwrap();
     });
 }
 
