@@ -511,3 +511,68 @@ fn bad_matrices_are_errors() {
     let e = Condition::parse("fr_mone").unwrap_err().to_string();
     assert!(e.contains("fr_mone") && e.contains("h_disc_cone"), "{e}");
 }
+
+/// Three W(u) of the trained MNIST model (`results/mnist/best`, test samples 0, 3 and 1),
+/// 32 x 32, f64 little-endian, row-major: ill-conditioned (sigma_min / sigma_max about
+/// 1e-5), as trained W(u) are.
+fn trained_ws() -> Vec<Mat<f64>> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/search/mnist-w.bin"
+    );
+    let bytes = std::fs::read(path).unwrap();
+    let n = 32;
+    bytes
+        .chunks_exact(n * n * 8)
+        .map(|m| {
+            let v: Vec<f64> = m
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                .collect();
+            Mat::from_fn(n, n, |i, j| v[i * n + j])
+        })
+        .collect()
+}
+
+#[test]
+fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_recentered_or_searched() {
+    // On trained W(u) the firing-rate point maps to a Hopfield matrix whose margin f64
+    // cannot always prove: then it is recentered in the Hopfield problem (a few Newton
+    // steps), and where that fails too the duality search runs. Each route's certificate
+    // holds on the Hopfield LMI of W, at a rate within 1e-3 lambda of the firing-rate one.
+    let cfg = SearchConfig::default();
+    let conditions = [
+        cond(FiringRate, Mone, Continuous),
+        cond(Hopfield, Mone, Continuous),
+    ];
+    let mut routes = Vec::new();
+    for (i, w) in trained_ws().iter().enumerate() {
+        let s = w.singular_values().unwrap();
+        let (smax, smin) = (s[0].max(s[31]), s[0].min(s[31]));
+        assert!(smin < 1e-3 * smax, "sample {i}: not ill-conditioned");
+        let r = search_conditions(w.as_ref(), &conditions, &cfg).unwrap();
+        let (fr, h) = (&r[0], &r[1]);
+        let f = h.certified.as_ref().expect("certified");
+        assert_eq!(f.certificate.model, Hopfield);
+        assert!(f.report.certified());
+        assert!(holds(f.certificate, w.as_ref(), f.p.as_ref(), &f.q));
+        let (c_fr, c_h) = (fr.certified_rate().unwrap(), h.certified_rate().unwrap());
+        assert!(
+            (c_fr - c_h).abs() <= 1e-3 * 2.0 * (1.0 - c_fr),
+            "sample {i}: {c_fr} vs {c_h}"
+        );
+        // ... and no sharper: the same P and Q fail 0.01 past it.
+        let sharper = Certificate {
+            time: Time::Continuous { c: c_h + 0.01 },
+            ..f.certificate
+        };
+        let report = sharper.evaluate(w.as_ref(), f.p.as_ref(), &f.q).unwrap();
+        assert!(report.max_eigenvalue > 0.0, "sample {i}");
+        routes.push(h.newton_steps);
+    }
+    // The three samples take the three routes: the map itself (no Newton step), the
+    // recentering (a few), the duality search (a search's worth).
+    assert_eq!(routes[0], 0, "{routes:?}");
+    assert!(routes[1] > 0 && routes[1] < 40, "{routes:?}");
+    assert!(routes[2] >= 40, "{routes:?}");
+}

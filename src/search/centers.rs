@@ -264,15 +264,23 @@ impl Problem {
     /// 1, 16, 256, ... gives lambda_min, recomputed at a level just above it where the
     /// subtraction `level - 1 / top` of [`Problem::lambda_min`] keeps its digits.
     pub fn level_of(&self, x: &[f64]) -> Result<Option<(f64, f64)>> {
+        let Some((level, lmin)) = self.first_level(x)? else {
+            return Ok(None);
+        };
+        let near = lmin + lmin.abs().max(1.0);
+        if near < level && self.barrier(&self.effective(near, false), x).is_some() {
+            return Ok(Some((near, self.lambda_min(x, near)?)));
+        }
+        Ok(Some((level, lmin)))
+    }
+
+    /// The first feasible level of 1, 16, 256, ... and lambda_min computed there (good to
+    /// the digits the subtraction leaves: enough to rank starts).
+    pub fn first_level(&self, x: &[f64]) -> Result<Option<(f64, f64)>> {
         let mut level = 1.0;
         for _ in 0..=20 {
             if self.barrier(&self.effective(level, false), x).is_some() {
-                let lmin = self.lambda_min(x, level)?;
-                let near = lmin + lmin.abs().max(1.0);
-                if near < level && self.barrier(&self.effective(near, false), x).is_some() {
-                    return Ok(Some((near, self.lambda_min(x, near)?)));
-                }
-                return Ok(Some((level, lmin)));
+                return Ok(Some((level, self.lambda_min(x, level)?)));
             }
             level *= 16.0;
         }
@@ -283,28 +291,71 @@ impl Problem {
     fn lambda_min(&self, x: &[f64], level: f64) -> Result<f64> {
         let (p, q) = self.unpack(x);
         let s = self.assemble(&self.effective(level, false), &p, &q);
-        let b = self.assemble(&self.effective(level, true), &p, &q);
         let lf = cholesky(&s)
             .ok_or_else(|| Error::LinAlg("certificate search: point not feasible".into()))?;
-        let l = lf.as_ref();
-        // Y = L^-1 B L^-T.
-        let mut y = b.clone();
-        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, y.as_mut(), Par::Seq);
-        let mut yt = y.transpose().to_owned();
-        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, yt.as_mut(), Par::Seq);
-        let ys = Mat::<f64>::from_fn(yt.nrows(), yt.ncols(), |i, j| {
-            0.5 * (yt[(i, j)] + yt[(j, i)])
-        });
-        let e = ys
-            .self_adjoint_eigenvalues(Side::Lower)
-            .map_err(|e| Error::LinAlg(format!("certificate search: eigenvalues: {e:?}")))?;
-        let top = e.iter().cloned().fold(0.0, f64::max);
+        let top = match self.low_rank_top(lf.as_ref(), &p, &q) {
+            Some(top) => top,
+            None => self.dense_top(
+                lf.as_ref(),
+                &self.assemble(&self.effective(level, true), &p, &q),
+            )?,
+        };
         if !(top > 0.0) {
             return Err(Error::LinAlg(
                 "certificate search: the rate does not enter the condition".into(),
             ));
         }
         Ok(level - 1.0 / top)
+    }
+
+    /// lambda_max(Y), Y = L^-1 B L^-T, from all k eigenvalues of Y.
+    fn dense_top(&self, l: MatRef<'_, f64>, b: &Mat<f64>) -> Result<f64> {
+        let mut y = b.clone();
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, y.as_mut(), Par::Seq);
+        let mut yt = y.transpose().to_owned();
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, yt.as_mut(), Par::Seq);
+        top_eigenvalue(&symmetrized(&yt))
+    }
+
+    /// lambda_max(Y) when lambda enters through one piece whose G is a multiple of its F,
+    /// B = beta F X F^T (every condition of Table I: beta U1 P U1^T; the scaling problem:
+    /// Q): with M = L^-1 F and X = R R^T, Y = beta M X M^T has the nonzero eigenvalues of
+    /// beta R^T (M^T M) R, an n x n problem instead of k x k. None when it does not apply
+    /// (or X is not positive definite); then [`Problem::dense_top`].
+    fn low_rank_top(&self, l: MatRef<'_, f64>, p: &Mat<f64>, q: &[f64]) -> Option<f64> {
+        let mut lambda_pieces = self
+            .pieces
+            .iter()
+            .filter(|piece| piece.g.iter().any(|&(_, b, _)| b != 0.0));
+        let piece = lambda_pieces.next()?;
+        if lambda_pieces.next().is_some()
+            || piece.g.iter().any(|&(_, b, j)| b != 0.0 && j != piece.f)
+        {
+            return None;
+        }
+        // F X G^T + G X F^T with G = (sum b) F.
+        let beta = 2.0 * piece.g.iter().map(|&(_, b, _)| b).sum::<f64>();
+        if !(beta > 0.0) {
+            return None;
+        }
+        let mut m = self.frames[piece.f].clone();
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, m.as_mut(), Par::Seq);
+        let mtm = mul(m.transpose(), m.as_ref());
+        let r = match piece.var {
+            Var::P => cholesky(p)?,
+            Var::Q => {
+                if !q.iter().all(|&v| v > 0.0) {
+                    return None;
+                }
+                Mat::from_fn(
+                    self.n,
+                    self.n,
+                    |i, j| if i == j { q[i].sqrt() } else { 0.0 },
+                )
+            }
+        };
+        let c = mul(mul(r.transpose(), mtm.as_ref()).as_ref(), r.as_ref());
+        top_eigenvalue(&symmetrized(&c)).ok().map(|t| beta * t)
     }
 
     /// Method of centers from the strictly feasible start `x0` (any level above its
@@ -339,7 +390,9 @@ impl Problem {
             let center = x.clone();
             let mut next = lmin;
             if let Some(prev) = &previous {
-                let eff = self.effective(level, false);
+                // Feasible at lmin is lambda_min < lmin (S grows with lambda): a Cholesky
+                // decides each beta, the eigenvalues are computed for the one taken.
+                let eff = self.effective(lmin, false);
                 for beta in [16.0, 8.0, 4.0, 2.0, 1.0] {
                     let xe: Vec<f64> = center
                         .iter()
@@ -445,6 +498,14 @@ impl Problem {
     }
 }
 
+/// The largest eigenvalue of a symmetric matrix (0 for an empty one).
+fn top_eigenvalue(a: &Mat<f64>) -> Result<f64> {
+    let e = a
+        .self_adjoint_eigenvalues(Side::Lower)
+        .map_err(|e| Error::LinAlg(format!("certificate search: eigenvalues: {e:?}")))?;
+    Ok(e.iter().cloned().fold(0.0, f64::max))
+}
+
 fn symmetrized(a: &Mat<f64>) -> Mat<f64> {
     Mat::<f64>::from_fn(a.nrows(), a.ncols(), |i, j| 0.5 * (a[(i, j)] + a[(j, i)]))
 }
@@ -460,4 +521,74 @@ pub(crate) fn spectral_norm(w: MatRef<'_, f64>) -> Result<f64> {
         .singular_values()
         .map_err(|e| Error::LinAlg(format!("singular values: {e:?}")))?;
     Ok(s.iter().cloned().fold(0.0, f64::max))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::certificates::{Model, Nonlinearity};
+    use crate::search::{lmi, Domain};
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_low_rank_top_eigenvalue_is_the_dense_one() {
+        // lambda_min from the n x n problem against all k eigenvalues of L^-1 B L^-T, on
+        // every condition of Table I and the scaling problem, at feasible points.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut compared = 0;
+        for n in [3, 8, 16] {
+            let w = Mat::<f64>::from_fn(n, n, |_, _| 0.6 * (rng.random::<f64>() - 0.5));
+            let mut problems = vec![lmi::scaling_problem(w.as_ref())];
+            for model in [Model::FiringRate, Model::Hopfield] {
+                for nl in [Nonlinearity::Mone, Nonlinearity::Cone] {
+                    for time in [Domain::Continuous, Domain::Discrete] {
+                        problems.push(lmi::condition_problem(w.as_ref(), model, nl, time, 1e6));
+                    }
+                }
+            }
+            for problem in &problems {
+                let mut x: Vec<f64> = if problem.has_p {
+                    packed(n)
+                        .map(|(i, j)| if i == j { 0.1 } else { 0.0 })
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                x.extend((0..n).map(|i| 0.3 + 0.4 * i as f64 / n as f64));
+                let Some((level, _)) = problem.level_of(&x).unwrap() else {
+                    continue;
+                };
+                let (p, q) = problem.unpack(&x);
+                let s = problem.assemble(&problem.effective(level, false), &p, &q);
+                let l = cholesky(&s).unwrap();
+                let b = problem.assemble(&problem.effective(level, true), &p, &q);
+                let dense = problem.dense_top(l.as_ref(), &b).unwrap();
+                let low = problem.low_rank_top(l.as_ref(), &p, &q).expect("applies");
+                assert!(
+                    (low - dense).abs() <= 1e-12 * dense,
+                    "n {n}: {low} vs {dense}"
+                );
+                compared += 1;
+            }
+        }
+        assert!(compared >= 20, "{compared}");
+        // lambda through a G that is not a multiple of F: the dense path.
+        let w = Mat::<f64>::from_fn(3, 3, |i, j| 0.1 * (i + 2 * j) as f64);
+        let problem = Problem {
+            n: 3,
+            frames: vec![Mat::<f64>::identity(3, 3), w.transpose().to_owned()],
+            pieces: vec![Piece {
+                var: Var::Q,
+                f: 0,
+                g: vec![(0.0, 0.5, 1)],
+            }],
+            has_p: false,
+            p_bound: f64::INFINITY,
+            buffers: Default::default(),
+        };
+        let l = Mat::<f64>::identity(3, 3);
+        assert!(problem
+            .low_rank_top(l.as_ref(), &Mat::zeros(0, 0), &[0.5; 3])
+            .is_none());
+    }
 }

@@ -58,7 +58,8 @@ use std::time::Instant;
 use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef};
 
-use super::{check_w, recheck, search_lmi, Condition, SearchConfig, SearchResult};
+use super::centers::Centers;
+use super::{check_w, lmi, recheck, search_lmi, Condition, Found, SearchConfig, SearchResult};
 use crate::certificates::{Certificate, Model, Time};
 use crate::error::{Error, Result};
 
@@ -121,7 +122,18 @@ const INVERTIBLE_RCOND: f64 = 1e-10;
 
 /// A Hopfield MONE condition of W from the firing-rate one of the same W, `firing_rate`
 /// (module docs): P~ = W^-T P W^-1, the same Q and rate.
-/// None when W is (numerically) singular or the mapped certificate fails its exact check.
+///
+/// The map multiplies the LMI's margin by as little as 1 / sigma_max(W)^2 and its norm by
+/// as much as 1 / sigma_min(W)^2: for the ill-conditioned W(u) of trained models
+/// (sigma_min / sigma_max down to 1e-6) the firing-rate point, just feasible at its rate,
+/// maps to a Hopfield matrix whose margin (1e-13 of its norm) f64 cannot prove. That point
+/// is still feasible (or nearly) for the Hopfield problem at a level a little above, so it
+/// is recentered there (Newton steps of the Hopfield problem, at [`RECENTER`] above the
+/// firing-rate lambda), which moves it off the boundary, and checked at the midpoint of
+/// its levels as a searched point is. Its rate is then within that margin of the
+/// firing-rate one (and may be sharper: the recentered point's lambda_min can be lower).
+/// `newton_steps` counts the recentering only.
+/// None when W is (numerically) singular or no mapped certificate passes its exact check.
 pub(super) fn by_conjugacy(
     w: MatRef<'_, f64>,
     condition: Condition,
@@ -140,6 +152,7 @@ pub(super) fn by_conjugacy(
         return Ok(None);
     }
     let mut certified = None;
+    let mut newton_steps = 0;
     if let Some(f) = &firing_rate.certified {
         let winv = w.partial_piv_lu().solve(Mat::<f64>::identity(n, n));
         let pt = winv.transpose() * &f.p * &winv;
@@ -150,12 +163,17 @@ pub(super) fn by_conjugacy(
         }
         let scale = n as f64 / trace;
         let p = symmetric_part(&pt, scale);
-        let q = f.q.iter().map(|v| v * scale).collect();
+        let q: Vec<f64> = f.q.iter().map(|v| v * scale).collect();
         let cert = Certificate {
             model: Model::Hopfield,
             ..f.certificate
         };
-        certified = recheck(w, cert, p, q)?;
+        certified = recheck(w, cert, p.clone(), q.clone())?;
+        if certified.is_none() {
+            let (found, steps) = recentered(w, condition, firing_rate.status, cert, p, q)?;
+            certified = found;
+            newton_steps = steps;
+        }
         if certified.is_none() {
             return Ok(None);
         }
@@ -163,7 +181,69 @@ pub(super) fn by_conjugacy(
     Ok(Some(SearchResult {
         condition,
         certified,
+        newton_steps,
         seconds: start.elapsed().as_secs_f64(),
         ..firing_rate.clone()
     }))
+}
+
+/// The levels, relative to the firing-rate lambda, at which [`by_conjugacy`] recenters a
+/// mapped point that its check cannot resolve. Measured on trained MNIST W(u): about half
+/// of the points that fail at the rate itself pass at 1e-4 after 3 to 20 Newton steps,
+/// most of the rest at 1e-3.
+const RECENTER: [f64; 2] = [1e-4, 1e-3];
+
+/// The mapped point (p, q) of `cert`, recentered in the Hopfield problem at each of
+/// [`RECENTER`] above its lambda and checked at the midpoint of its levels: the first
+/// certificate proven, with the Newton steps taken.
+fn recentered(
+    w: MatRef<'_, f64>,
+    condition: Condition,
+    status: super::SearchStatus,
+    cert: Certificate,
+    p: Mat<f64>,
+    q: Vec<f64>,
+) -> Result<(Option<Found>, usize)> {
+    let n = w.nrows();
+    let lambda = match cert.time {
+        Time::Continuous { c } => 2.0 * (1.0 - c),
+        Time::Discrete { rho } => rho * rho,
+    };
+    // The problem's normalization: q < 1 (here max q = 1/2), and a bound on P above the
+    // mapped P~ (of trace n / 2 after this scaling, so below the bound 4 n).
+    let half = 0.5 / q.iter().cloned().fold(0.0, f64::max);
+    let problem = lmi::condition_problem(
+        w,
+        Model::Hopfield,
+        condition.nonlinearity,
+        condition.time,
+        4.0 * n as f64 * half,
+    );
+    let mut point = Centers {
+        p: &p * half,
+        q: q.iter().map(|v| v * half).collect(),
+        lambda_min: lambda,
+        lambda_level: lambda,
+        status,
+        newton_steps: 0,
+    };
+    for margin in RECENTER {
+        // The mapped point may be infeasible in f64 even at the higher level: then no
+        // certificate from it.
+        let Ok(c) = problem.recenter(&point, lambda * (1.0 + margin)) else {
+            break;
+        };
+        // The midpoint of its levels, as a searched point; then the level of the center
+        // itself, where its margin is the largest.
+        let mid = c.lambda_min + 0.5 * (c.lambda_level - c.lambda_min);
+        for at in [mid, c.lambda_level] {
+            if condition.contracting(condition.rate(at)) {
+                if let Some(found) = recheck(w, condition.at(at), c.p.clone(), c.q.clone())? {
+                    return Ok((Some(found), c.newton_steps));
+                }
+            }
+        }
+        point = c;
+    }
+    Ok((None, point.newton_steps))
 }

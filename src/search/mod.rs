@@ -172,7 +172,7 @@ impl Condition {
     }
 
     /// The certificate at generalized eigenvalue lambda (2 (1 - c) or rho^2).
-    fn at(&self, lambda: f64) -> Certificate {
+    pub(super) fn at(&self, lambda: f64) -> Certificate {
         Certificate {
             model: self.model,
             nonlinearity: self.nonlinearity,
@@ -188,7 +188,7 @@ impl Condition {
     }
 
     /// The rate (c) or factor (rho) of lambda.
-    fn rate(&self, lambda: f64) -> f64 {
+    pub(super) fn rate(&self, lambda: f64) -> f64 {
         match self.time {
             Domain::Continuous => 1.0 - 0.5 * lambda,
             Domain::Discrete => lambda.max(0.0).sqrt(),
@@ -196,7 +196,7 @@ impl Condition {
     }
 
     /// Whether a rate means contraction (c > 0, rho < 1).
-    fn contracting(&self, rate: f64) -> bool {
+    pub(super) fn contracting(&self, rate: f64) -> bool {
         match self.time {
             Domain::Continuous => rate > 0.0,
             Domain::Discrete => rate < 1.0,
@@ -439,7 +439,7 @@ fn best_start(problem: &centers::Problem, n: usize, norm: f64) -> Result<Vec<f64
     let mut best: Option<(f64, Vec<f64>)> = None;
     for e in -16..=8 {
         let x = start_at(10f64.powf(e as f64 / 2.0));
-        if let Some((_, lmin)) = problem.level_of(&x)? {
+        if let Some((_, lmin)) = problem.first_level(&x)? {
             if best.as_ref().is_none_or(|(b, _)| lmin < *b) {
                 best = Some((lmin, x));
             }
@@ -567,9 +567,9 @@ pub fn search_conditions(
                     Model::FiringRate => fr.clone(),
                     Model::Hopfield => {
                         match hopfield::by_conjugacy(w, condition, fr, start)? {
-                            // Searched for this condition alone: the search is its cost.
-                            Some(h) if !fresh => SearchResult {
-                                newton_steps: 0,
+                            // Searched for this condition alone: the search is its cost too.
+                            Some(h) if fresh => SearchResult {
+                                newton_steps: h.newton_steps + fr.newton_steps,
                                 ..h
                             },
                             Some(h) => h,

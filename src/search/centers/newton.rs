@@ -32,7 +32,7 @@ use super::{Eff, Problem, Var};
 use crate::error::{Error, Result};
 
 /// Conjugate gradients stop at this preconditioned residual, relative to the first.
-pub(super) const PCG_TOL: f64 = 1e-3;
+pub(super) const PCG_TOL: f64 = 1e-1;
 /// ... or give up after this many iterations (the step is then formed and factored).
 const PCG_MAX_ITER: usize = 150;
 
@@ -570,16 +570,16 @@ mod tests {
                 .unwrap()
                 .expect("converges");
             assert!(err(&tight) < 1e-8, "n {n}: {}", err(&tight));
-            // At the search's own tolerance: a descent direction with the same decrement
-            // to within 1e-3.
+            // At the search's own tolerance: a descent direction whose decrement is below the
+            // exact one (CG from zero underestimates it: -g^T x_k = x_k^T H x_k) and within
+            // a factor 0.1^2 kappa of it (kappa of the preconditioned H, about 30 here).
             let loose = problem
                 .pcg_direction(&nt, PCG_TOL)
                 .unwrap()
                 .expect("converges");
             let dec = |dx: &[f64]| -> f64 { dx.iter().zip(&nt.g).map(|(d, g)| -d * g).sum() };
-            assert!(dec(&loose) > 0.0);
             assert!(
-                (dec(&loose) - dec(&dense)).abs() <= 1e-3 * dec(&dense),
+                dec(&loose) > 0.5 * dec(&dense) && dec(&loose) <= dec(&dense) * (1.0 + 1e-9),
                 "n {n}: {} vs {}",
                 dec(&loose),
                 dec(&dense)
