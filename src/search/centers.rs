@@ -108,9 +108,9 @@ pub(crate) struct Centers {
 }
 
 /// A piece with its G evaluated at one lambda.
-struct Eff<'a> {
+struct Eff {
     var: Var,
-    f: &'a Mat<f64>,
+    f: Mat<f64>,
     g: Mat<f64>,
 }
 
@@ -165,7 +165,113 @@ impl Problem {
         (p, x[packed_len(n)..].to_vec())
     }
 
-    fn effective(&self, lambda: f64, lambda_part: bool) -> Vec<Eff<'_>> {
+    /// The pieces at `lambda` (or only their lambda coefficients).
+    fn effective(&self, lambda: f64, lambda_part: bool) -> Vec<Eff> {
+        self.pieces_at(lambda, lambda_part)
+    }
+
+    /// The pieces the Newton step is formed from at `lambda`: `eff` with its P pieces
+    /// merged into one where [`Problem::merged_p`] can (then conjugate gradients apply).
+    /// The barrier, the levels and the proof keep `eff`, evaluated as the pieces are given.
+    fn newton_pieces(&self, eff: Vec<Eff>, lambda: f64) -> (Vec<Eff>, Option<Vec<Eff>>) {
+        let Some(merged) = self.merged_p(lambda) else {
+            return (eff, None);
+        };
+        let mut pieces: Vec<Eff> = eff
+            .iter()
+            .filter(|e| e.var != Var::P)
+            .map(|e| Eff {
+                var: e.var,
+                f: e.f.clone(),
+                g: e.g.clone(),
+            })
+            .collect();
+        pieces.insert(0, merged);
+        (eff, Some(pieces))
+    }
+
+    /// The P part of S as one piece, where the P pieces (two or more) use two frames E1,
+    /// E2 only: then it is sum_ij C_ij E_i P E_j^T = (C kron P) in the basis (E1, E2), and
+    /// a symmetric 2 x 2 C with eigenvalues s1 >= 0 >= s2 is f g^T + g f^T with
+    /// f = a e1 + b e2, g = a e1 - b e2, a = sqrt(s1 / 2), b = sqrt(-s2 / 2): the one piece
+    /// F P G^T + G P F^T with F = f1 E1 + f2 E2, G = g1 E1 + g2 E2. The discrete-time
+    /// firing-rate MONE condition (C = diag(lambda, -1)) and the damped iteration
+    /// (det C = -a^2 lambda) are of this form, and their Newton steps then take conjugate
+    /// gradients ([`newton`]) instead of a factored system of n (n + 1) / 2 + n unknowns.
+    fn merged_p(&self, lambda: f64) -> Option<Eff> {
+        let p_pieces: Vec<&Piece> = self.pieces.iter().filter(|p| p.var == Var::P).collect();
+        if p_pieces.len() < 2 {
+            return None;
+        }
+        let mut frames: Vec<usize> = Vec::new();
+        for piece in &p_pieces {
+            for j in std::iter::once(piece.f).chain(piece.g.iter().map(|g| g.2)) {
+                if !frames.contains(&j) {
+                    frames.push(j);
+                }
+            }
+        }
+        if frames.len() != 2 {
+            return None;
+        }
+        let at = |j: usize| frames.iter().position(|&f| f == j).expect("collected");
+        let mut c = [[0.0f64; 2]; 2];
+        for piece in &p_pieces {
+            let i = at(piece.f);
+            for &(a, b, j) in &piece.g {
+                let coef = a + b * lambda;
+                let j = at(j);
+                c[i][j] += coef;
+                c[j][i] += coef;
+            }
+        }
+        // Eigenvalues and vectors of the symmetric 2 x 2 C, each without cancellation: the
+        // larger-magnitude eigenvalue from mean +- radius, the other from the determinant.
+        let (p, q, r) = (c[0][0], c[0][1], c[1][1]);
+        let (mean, half) = (0.5 * (p + r), 0.5 * (p - r));
+        let radius = half.hypot(q);
+        let det = p * r - q * q;
+        let (s1, s2) = if mean >= 0.0 {
+            let s1 = mean + radius;
+            (s1, if s1 > 0.0 { det / s1 } else { 0.0 })
+        } else {
+            let s2 = mean - radius;
+            (det / s2, s2)
+        };
+        // Merged, the blocks are evaluated with errors relative to |C| (products a b of
+        // the two scales): kept to s1 / |s2| <= 1e6 (the first, large levels of a search
+        // are not merged).
+        if !(s1 >= 0.0 && s2 <= 0.0 && s1.is_finite() && s2.is_finite())
+            || s1 > 1e6 * -s2
+            || -s2 > 1e6 * s1
+        {
+            return None;
+        }
+        // e1 for s1: (s1 - r, q) = (half + radius, q) when p >= r, else (q, radius - half).
+        let (u, v) = if half >= 0.0 {
+            (half + radius, q)
+        } else {
+            (q, radius - half)
+        };
+        let len = u.hypot(v);
+        let e1 = if len > 0.0 {
+            [u / len, v / len]
+        } else {
+            [1.0, 0.0]
+        };
+        let e2 = [-e1[1], e1[0]];
+        let (a, b) = ((0.5 * s1).sqrt(), (-0.5 * s2).sqrt());
+        let f = [a * e1[0] + b * e2[0], a * e1[1] + b * e2[1]];
+        let g = [a * e1[0] - b * e2[0], a * e1[1] - b * e2[1]];
+        let (e_1, e_2) = (&self.frames[frames[0]], &self.frames[frames[1]]);
+        Some(Eff {
+            var: Var::P,
+            f: f[0] * e_1 + f[1] * e_2,
+            g: g[0] * e_1 + g[1] * e_2,
+        })
+    }
+
+    fn pieces_at(&self, lambda: f64, lambda_part: bool) -> Vec<Eff> {
         let (k, n) = (self.k(), self.n);
         self.pieces
             .iter()
@@ -181,14 +287,14 @@ impl Problem {
                 }
                 any.then_some(Eff {
                     var: piece.var,
-                    f: &self.frames[piece.f],
+                    f: self.frames[piece.f].clone(),
                     g,
                 })
             })
             .collect()
     }
 
-    fn assemble(&self, eff: &[Eff<'_>], p: &Mat<f64>, q: &[f64]) -> Mat<f64> {
+    fn assemble(&self, eff: &[Eff], p: &Mat<f64>, q: &[f64]) -> Mat<f64> {
         let k = self.k();
         let mut s = Mat::<f64>::zeros(k, k);
         for e in eff {
@@ -205,7 +311,7 @@ impl Problem {
     }
 
     /// The barrier -log det S - sum log(1 - q) - log det(kappa I - P); None outside.
-    fn barrier(&self, eff: &[Eff<'_>], x: &[f64]) -> Option<f64> {
+    fn barrier(&self, eff: &[Eff], x: &[f64]) -> Option<f64> {
         let (p, q) = self.unpack(x);
         if q.iter().any(|&v| !(v < 1.0)) {
             return None;
@@ -221,11 +327,15 @@ impl Problem {
 
     /// Newton's method for the analytic center at `lambda`, from the strictly feasible `x`.
     fn center(&self, x: &mut [f64], lambda: f64, budget: usize) -> Result<usize> {
-        let eff = self.effective(lambda, false);
+        let (eff, merged) = self.newton_pieces(self.effective(lambda, false), lambda);
         let m = self.nvars();
         let mut steps = 0;
         while steps < budget {
-            let nt = self.newton_system(&eff, x)?;
+            // The merged pieces where their S factors, else the pieces as given.
+            let nt = match merged.as_deref().map(|m| self.newton_system(m, x)) {
+                Some(Ok(nt)) => nt,
+                _ => self.newton_system(&eff, x)?,
+            };
             let dx = match self.pcg_direction(&nt, newton::PCG_TOL)? {
                 Some(dx) => dx,
                 None => self.dense_direction(&nt)?,

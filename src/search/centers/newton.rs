@@ -38,7 +38,7 @@ const PCG_MAX_ITER: usize = 150;
 
 impl Problem {
     /// What the Newton step at `x` is formed from (the pieces `eff` at the level).
-    pub(super) fn newton_system<'a>(&self, eff: &'a [Eff<'a>], x: &[f64]) -> Result<Newton<'a>> {
+    pub(super) fn newton_system<'a>(&self, eff: &'a [Eff], x: &[f64]) -> Result<Newton<'a>> {
         let (n, m, k) = (self.n, self.nvars(), self.k());
         let np = if self.has_p { packed_len(n) } else { 0 };
         let (p, q) = self.unpack(x);
@@ -348,7 +348,7 @@ impl Problem {
 /// What one Newton step is formed from: the pieces at the level, V F and V G of each piece
 /// (V = S^-1), q, and (kappa I - P)^-1, and the gradient.
 pub(super) struct Newton<'a> {
-    eff: &'a [Eff<'a>],
+    eff: &'a [Eff],
     vf: Vec<Mat<f64>>,
     vg: Vec<Mat<f64>>,
     q: Vec<f64>,
@@ -588,25 +588,72 @@ mod tests {
     }
 
     #[test]
-    fn problems_with_p_in_two_pieces_are_factored() {
+    fn p_in_two_pieces_over_two_frames_is_merged_into_one() {
+        // fr_disc_mone, h_disc_mone and the damped iteration: P in two pieces over two
+        // frames. Merged, S is the same and the conjugate-gradient step (tight) is the
+        // factored step of the pieces as given.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let n = 4;
+        let n = 5;
         let w = Mat::<f64>::from_fn(n, n, |_, _| 0.3 * (rng.random::<f64>() - 0.5));
-        let problem = lmi::condition_problem(
-            w.as_ref(),
-            Model::FiringRate,
-            Nonlinearity::Mone,
-            Domain::Discrete,
-            1e6,
-        );
-        let mut x: Vec<f64> = packed_pairs(n)
-            .into_iter()
-            .map(|(i, j)| if i == j { 0.1 } else { 0.0 })
-            .collect();
-        x.extend(vec![0.5; n]);
-        let (level, _) = problem.level_of(&x).unwrap().unwrap();
-        let eff = problem.effective(level, false);
-        let nt = problem.newton_system(&eff, &x).unwrap();
-        assert!(problem.pcg_direction(&nt, PCG_TOL).unwrap().is_none());
+        let problems = [
+            lmi::condition_problem(
+                w.as_ref(),
+                Model::FiringRate,
+                Nonlinearity::Mone,
+                Domain::Discrete,
+                1e6,
+            ),
+            lmi::condition_problem(
+                w.as_ref(),
+                Model::Hopfield,
+                Nonlinearity::Mone,
+                Domain::Discrete,
+                1e6,
+            ),
+            lmi::damped_problem(w.as_ref(), 0.4, 1e6),
+        ];
+        for problem in &problems {
+            let mut x: Vec<f64> = packed_pairs(n)
+                .into_iter()
+                .map(|(i, j)| if i == j { 0.1 } else { 0.01 })
+                .collect();
+            x.extend(vec![0.5; n]);
+            let (level, _) = problem.level_of(&x).unwrap().unwrap();
+            let (p, q) = problem.unpack(&x);
+            let (eff, merged) = problem.newton_pieces(problem.effective(level, false), level);
+            let merged = merged.expect("merged");
+            assert_eq!(merged.iter().filter(|e| e.var == Var::P).count(), 1);
+            let a = problem.assemble(&eff, &p, &q);
+            let b = problem.assemble(&merged, &p, &q);
+            assert!((&a - &b).norm_max() <= 1e-14 * a.norm_max());
+            let dense = problem
+                .dense_direction(&problem.newton_system(&eff, &x).unwrap())
+                .unwrap();
+            let nt = problem.newton_system(&merged, &x).unwrap();
+            let cg = problem
+                .pcg_direction(&nt, 1e-12)
+                .unwrap()
+                .expect("converges");
+            let err = cg
+                .iter()
+                .zip(&dense)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>();
+            let norm = dense.iter().map(|v| v * v).sum::<f64>();
+            assert!(err.sqrt() <= 1e-8 * norm.sqrt(), "{}", (err / norm).sqrt());
+            // Unmerged, P is in two pieces: no conjugate gradients.
+            let nt = problem.newton_system(&eff, &x).unwrap();
+            assert!(problem.pcg_direction(&nt, PCG_TOL).unwrap().is_none());
+            // Not merged at a level where the scales differ by more than 1e6.
+            assert!(problem.merged_p(1e12).is_none());
+        }
+        // Two P pieces whose C is positive definite (no f g^T + g f^T form): not merged.
+        let mut problem = lmi::damped_problem(w.as_ref(), 0.4, 1e6);
+        for piece in problem.pieces.iter_mut().filter(|p| p.var == Var::P) {
+            for g in piece.g.iter_mut() {
+                g.0 = g.0.abs() + 0.1;
+            }
+        }
+        assert!(problem.merged_p(1.0).is_none());
     }
 }
