@@ -24,7 +24,9 @@
 //!
 //! lambda_min(x): with S_k = S(x, lambda_k) = L L^T > 0 and Y = L^-1 B(x) L^-T >= 0,
 //! S(x, lambda) = L (I - (lambda_k - lambda) Y) L^T, which is positive definite exactly when
-//! lambda > lambda_k - 1 / lambda_max(Y). B may be singular (it is diag(P, 0) in Table I).
+//! lambda > lambda_k - 1 / lambda_max(Y). B may be singular (it is diag(P, 0) in Table I);
+//! where it is beta F X F^T (every condition of Table I) lambda_max(Y) is that of an n x n
+//! matrix ([`Problem::low_rank_top`]).
 //!
 //! The constraint is a sum of pieces F X G^T + G X F^T (X = P or diag(q), F a fixed k x n
 //! "frame", G a combination of frames whose coefficients may be multiples of lambda); the
@@ -330,6 +332,7 @@ impl Problem {
         let (eff, merged) = self.newton_pieces(self.effective(lambda, false), lambda);
         let m = self.nvars();
         let mut steps = 0;
+        let mut value: Option<f64> = None;
         while steps < budget {
             // The merged pieces where their S factors, else the pieces as given.
             let nt = match merged.as_deref().map(|m| self.newton_system(m, x)) {
@@ -346,9 +349,13 @@ impl Problem {
             if !(dec > 1e-9) {
                 break;
             }
-            let f0 = self
-                .barrier(&eff, x)
-                .ok_or_else(|| Error::LinAlg("certificate search: lost feasibility".into()))?;
+            // The barrier at x: the accepted candidate's value from the step before.
+            let f0 = match value {
+                Some(f) => f,
+                None => self
+                    .barrier(&eff, x)
+                    .ok_or_else(|| Error::LinAlg("certificate search: lost feasibility".into()))?,
+            };
             let mut t = 1.0;
             let mut moved = false;
             for _ in 0..50 {
@@ -356,6 +363,7 @@ impl Problem {
                 if let Some(f) = self.barrier(&eff, &cand) {
                     if f <= f0 - 0.25 * t * dec {
                         x.copy_from_slice(&cand);
+                        value = Some(f);
                         moved = true;
                         break;
                     }

@@ -9,8 +9,10 @@
 //!
 //! # Conjugate gradients
 //!
-//! Where P enters through one piece (the continuous-time conditions: F = U1), the Newton
-//! step is found by preconditioned conjugate gradients instead, never forming H: H d is the
+//! Where P enters through one piece (the continuous-time conditions: F = U1; the
+//! discrete-time MONE conditions and the damped iteration after their two P pieces are
+//! merged into one, [`Problem::merged_p`]), the Newton step is found by preconditioned
+//! conjugate gradients instead, never forming H: H d is the
 //! sum over pairs of pieces of 2 (A1 D_b B1 + A2 D_b B2) (D_b the direction's P or diag(q)),
 //! O(n^3) an iteration. The preconditioner is block diagonal: for P the pair's Kronecker
 //! term K(X, Y) = 2 tr(X N1 Y N2), N1 = G^T V G, N2 = F^T V F, inverted in O(n^3) by the
@@ -18,11 +20,14 @@
 //! mu_i D~_ij + D~_ij mu_j = (T^T R T)_ij with D = T D~ T^T); for q the Hessian's own Q block.
 //! Why it is a good one: with f = V^{1/2} F, g = V^{1/2} G and A = f X g^T, the P-P block is
 //! H(X, X) = ||A + A^T||_F^2 = 2 (||A||^2 + <A, A^T>) in [0, 2 K(X, X)], since
-//! K(X, X) = 2 ||A||^2. Measured on trained MNIST W(u) (fr_cts_mone): the spectrum of K^-1 H
-//! (Q block included) lies in [0.1, 3] but for 1 to 5 small outliers near the optimum, and
-//! CG reaches a relative residual of 1e-3 in about 18 iterations (26 for 1e-6), with the
-//! same rates as the factored step (within 1e-4) and half the time per search. The other
-//! conditions (P in two pieces) form and factor H.
+//! K(X, X) = 2 ||A||^2 (for any one piece, merged or not). Measured on trained MNIST W(u)
+//! (fr_cts_mone): the spectrum of K^-1 H (Q block included) lies in [0.1, 3] but for 1 to 5
+//! small outliers near the optimum; CG reaches a relative residual of 1e-3 in about 18
+//! iterations (26 for 1e-6). The search stops it at [`PCG_TOL`] = 1e-1: an inexact Newton
+//! step (its decrement is a lower bound of the exact one, within a factor 0.1^2 kappa), the
+//! line search on the barrier itself keeps every step a descent; on 16 trained W(u) 6% more
+//! Newton steps than at 1e-3, the same mean rate to 1e-5, 1.7 times faster. Problems whose
+//! P pieces cannot be merged form and factor H.
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, Mat, MatRef, Par, Side};
@@ -31,7 +36,8 @@ use super::{chol_solve, cholesky, mul, packed, packed_len, packed_pairs, row_maj
 use super::{Eff, Problem, Var};
 use crate::error::{Error, Result};
 
-/// Conjugate gradients stop at this preconditioned residual, relative to the first.
+/// Conjugate gradients stop at this preconditioned residual, relative to the first (module
+/// docs: an inexact Newton step).
 pub(super) const PCG_TOL: f64 = 1e-1;
 /// ... or give up after this many iterations (the step is then formed and factored).
 const PCG_MAX_ITER: usize = 150;
