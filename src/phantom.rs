@@ -48,12 +48,12 @@
 //! # The reported bound (proven for the u used)
 //!
 //! After the k steps, u is rounded to the model's dtype and the certified adjoint's
-//! a-posteriori theorem ([`crate::solver::verify`]) is applied to that u: with T'(u) =
+//! a-posteriori theorem (`solver::verify`, module docs) is applied to that u: with T'(u) =
 //! (1 - a) u + a (g + A u), ||u - u*||_* <= ||T'(u) - u||_* / (1 - gamma), evaluated in f64
 //! with every rounding bounded. This bound, relative to ||u||_*, is what each sample reports
 //! (`SolveStats::error_bound` of the layer's [`crate::AdjointReport`]): it holds for the
 //! numbers really used, whatever k and l. The graph layer's U = G + A^T (J . U) W is the same
-//! with W^T replaced by the adjoint map and the norm ||U r^-1||_F ([`crate::graph::implicit`]).
+//! with W^T replaced by the adjoint map and the norm ||U r^-1||_F (`graph/implicit.rs`).
 
 use serde::{Deserialize, Serialize};
 
