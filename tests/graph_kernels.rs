@@ -6,7 +6,7 @@ mod common;
 
 use candle_core::DType;
 use common::graph::{continuous_w, discrete_param, discrete_w, random_adjacency};
-use common::{max_abs_diff, randn, rng};
+use common::{max_abs, max_abs_diff, randn, rng};
 use contractive_deq::graph::{
     solve, GraphEquilibrium, GraphImplicitGrad, GraphSolverConfig, Normalization,
 };
@@ -84,13 +84,7 @@ fn the_fused_host_iteration_takes_the_tensor_ops_steps() {
                 hs.steps[0],
                 os.steps[0]
             );
-            let scale = ops
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
+            let scale = max_abs(ops);
             let diff = max_abs_diff(host, ops);
             let limit = if dtype == DType::F64 { 1e-12 } else { 1e-4 } * scale;
             assert!(diff <= limit, "case {case} {dtype:?}: {diff} > {limit}");
@@ -138,13 +132,7 @@ fn the_host_adjoint_takes_the_tensor_ops_steps() {
             hs.steps[0].abs_diff(os.steps[0]) <= 1,
             "case {case}: {hs:?} {os:?}"
         );
-        let scale = ops
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
+        let scale = max_abs(ops);
         let diff = max_abs_diff(host, ops);
         assert!(diff <= 1e-10 * scale, "case {case}: {diff}");
     }
