@@ -59,13 +59,7 @@ crate::cpu::multiversion! {
         out: &mut [f64; 5],
     ) {
         let (rp, ci, av) = csr;
-        let (s, rest) = scratch.split_at_mut(m);
-        let (sigma, rest) = rest.split_at_mut(m);
-        let (z, rest) = rest.split_at_mut(m);
-        let (zm, rest) = rest.split_at_mut(m);
-        let (hn, rest) = rest.split_at_mut(m);
-        let (d, rest) = rest.split_at_mut(m);
-        let (ed, metric) = rest.split_at_mut(m);
+        let ([s, sigma, z, zm, hn, d, ed], metric) = scratch_rows(scratch, m);
         let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
         s.fill(0.0);
         sigma.fill(0.0);
@@ -149,11 +143,7 @@ fn adjoint_row(
     scratch: &mut [f64],
 ) -> [f64; 5] {
     let (rp, ci, av) = csr_t;
-    let (s, rest) = scratch.split_at_mut(m);
-    let (sm, rest) = rest.split_at_mut(m);
-    let (fv, rest) = rest.split_at_mut(m);
-    let (fm, rest) = rest.split_at_mut(m);
-    let (d, ed) = rest.split_at_mut(m);
+    let ([s, sm, fv, fm, d], ed) = scratch_rows(scratch, m);
     let (lo, hi) = (rp[node] as usize, rp[node + 1] as usize);
     // s = sum_j (A^T)_ij (J_j . u_j), then f = g_i + W^T s.
     s.fill(0.0);
@@ -240,4 +230,14 @@ fn prove_by_nodes(
         relative_bound(num, size, factor)
     };
     (bound, sum[2].sqrt() / sum[3].sqrt().max(1e-6))
+}
+
+/// The first `N` rows of `m` values of a node's scratch, and the rest.
+fn scratch_rows<const N: usize>(scratch: &mut [f64], m: usize) -> ([&mut [f64]; N], &mut [f64]) {
+    let (head, rest) = scratch.split_at_mut(N * m);
+    let mut rows = head.chunks_mut(m.max(1));
+    (
+        std::array::from_fn(|_| rows.next().unwrap_or_default()),
+        rest,
+    )
 }
