@@ -110,6 +110,7 @@ pub(crate) struct Centers {
 }
 
 /// A piece with its G evaluated at one lambda.
+#[derive(Clone)]
 struct Eff {
     var: Var,
     f: Mat<f64>,
@@ -167,29 +168,16 @@ impl Problem {
         (p, x[packed_len(n)..].to_vec())
     }
 
-    /// The pieces at `lambda` (or only their lambda coefficients).
-    fn effective(&self, lambda: f64, lambda_part: bool) -> Vec<Eff> {
-        self.pieces_at(lambda, lambda_part)
-    }
-
     /// The pieces the Newton step is formed from at `lambda`: `eff` with its P pieces
-    /// merged into one where [`Problem::merged_p`] can (then conjugate gradients apply).
+    /// merged into one, where [`Problem::merged_p`] can (then conjugate gradients apply).
     /// The barrier, the levels and the proof keep `eff`, evaluated as the pieces are given.
-    fn newton_pieces(&self, eff: Vec<Eff>, lambda: f64) -> (Vec<Eff>, Option<Vec<Eff>>) {
-        let Some(merged) = self.merged_p(lambda) else {
-            return (eff, None);
-        };
-        let mut pieces: Vec<Eff> = eff
-            .iter()
-            .filter(|e| e.var != Var::P)
-            .map(|e| Eff {
-                var: e.var,
-                f: e.f.clone(),
-                g: e.g.clone(),
-            })
-            .collect();
-        pieces.insert(0, merged);
-        (eff, Some(pieces))
+    fn newton_pieces(&self, eff: &[Eff], lambda: f64) -> Option<Vec<Eff>> {
+        let merged = self.merged_p(lambda)?;
+        Some(
+            std::iter::once(merged)
+                .chain(eff.iter().filter(|e| e.var != Var::P).cloned())
+                .collect(),
+        )
     }
 
     /// The P part of S as one piece, where the P pieces (two or more) use two frames E1,
@@ -273,7 +261,8 @@ impl Problem {
         })
     }
 
-    fn pieces_at(&self, lambda: f64, lambda_part: bool) -> Vec<Eff> {
+    /// The pieces at `lambda` (or only their lambda coefficients).
+    fn effective(&self, lambda: f64, lambda_part: bool) -> Vec<Eff> {
         let (k, n) = (self.k(), self.n);
         self.pieces
             .iter()
@@ -329,7 +318,8 @@ impl Problem {
 
     /// Newton's method for the analytic center at `lambda`, from the strictly feasible `x`.
     fn center(&self, x: &mut [f64], lambda: f64, budget: usize) -> Result<usize> {
-        let (eff, merged) = self.newton_pieces(self.effective(lambda, false), lambda);
+        let eff = self.effective(lambda, false);
+        let merged = self.newton_pieces(&eff, lambda);
         let m = self.nvars();
         let mut steps = 0;
         let mut value: Option<f64> = None;

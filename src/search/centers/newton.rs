@@ -626,8 +626,8 @@ mod tests {
             x.extend(vec![0.5; n]);
             let (level, _) = problem.level_of(&x).unwrap().unwrap();
             let (p, q) = problem.unpack(&x);
-            let (eff, merged) = problem.newton_pieces(problem.effective(level, false), level);
-            let merged = merged.expect("merged");
+            let eff = problem.effective(level, false);
+            let merged = problem.newton_pieces(&eff, level).expect("merged");
             assert_eq!(merged.iter().filter(|e| e.var == Var::P).count(), 1);
             let a = problem.assemble(&eff, &p, &q);
             let b = problem.assemble(&merged, &p, &q);
