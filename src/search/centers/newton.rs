@@ -25,9 +25,10 @@
 //! small outliers near the optimum; CG reaches a relative residual of 1e-3 in about 18
 //! iterations (26 for 1e-6). The search stops it at [`PCG_TOL`] = 1e-1: an inexact Newton
 //! step (its decrement is a lower bound of the exact one, within a factor 0.1^2 kappa), the
-//! line search on the barrier itself keeps every step a descent; on 16 trained W(u) 6% more
-//! Newton steps than at 1e-3, the same mean rate to 1e-5, 1.7 times faster. Problems whose
-//! P pieces cannot be merged form and factor H.
+//! line search on the barrier itself keeps every step a descent; in a probe on 16 trained
+//! W(u) (the constant changed by hand) 6% more Newton steps than at 1e-3, the same mean
+//! rate to 1e-5, 1.7 times faster. Problems whose P pieces cannot be merged form and
+//! factor H.
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, Mat, MatRef, Par, Side};
