@@ -294,11 +294,18 @@ pub(crate) fn pass_through<S: candle_core::backend::BackendStorage>(
     Ok((s.try_clone(l)?, l.shape().clone()))
 }
 
-/// u = g + W^T J u by certified iteration on host slices, in f64 whatever the model's dtype
-/// (any device's tensors are copied to the host), with its statistics. The adjoint is cheap
-/// next to the forward pass, and f32 cannot deliver its tolerances: with gamma = 0.9 the
-/// rule needs steps below (1 - gamma) / gamma tol = 1e-7 relative at tol 1e-6, the size of
-/// f32's rounding of u itself (measured: 2 of 128 samples stopped at the 300-step budget).
+/// The certified adjoint u = g + W^T J u on host slices, in f64 whatever the model's dtype
+/// (any device's tensors are copied to the host), with its statistics.
+///
+/// Each sample is first solved directly ((I - W^T J) u = g by pivoted elimination, n^3 / 3
+/// multiply-adds against the iteration's 2 n^2 a step, about 30 steps at rho = 0.9 and
+/// 1e-5), then its error bound is proven at u as the gradient uses it, rounded to the
+/// model's dtype (`solver::verify`: the bound holds for any u, however found). A sample whose
+/// bound misses the tolerance (a failed elimination, or rounding) runs the certified
+/// iteration from there (`fell_back`), its bound proven again. f64, because f32 cannot
+/// deliver the iteration's tolerances: with gamma = 0.9 the rule needs steps below
+/// (1 - gamma) / gamma tol = 1e-7 relative at tol 1e-6, the size of f32's rounding of u itself
+/// (measured: 2 of 128 samples stopped at the 300-step budget).
 fn certified_adjoint(
     w: &Tensor,
     j: &Tensor,
@@ -306,37 +313,88 @@ fn certified_adjoint(
     cert: &Contraction,
     cfg: &SolverConfig,
 ) -> Result<(Tensor, SolveStats)> {
+    use crate::solver::certified::host;
     let (bs, n) = j.dims2()?;
-    let host = |t: &Tensor| -> Result<Vec<f64>> {
+    let host_f64 = |t: &Tensor| -> Result<Vec<f64>> {
         Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
     };
-    let (wc, jc, gc, rc) = (host(w)?, host(j)?, host(g)?, host(&cert.metric)?);
-    let samples = crate::solver::certified::host::adjoint_samples(
-        &wc,
-        &jc,
-        &gc,
-        &rc,
-        (bs, n),
-        (&cert.step, &cert.factor),
-        cfg.tol,
-        cfg.max_iter,
-    )?;
-    let (u, mut stats) = crate::solver::certified::host::collect(samples);
-    // The gradient uses u in the model's dtype (whatever it is): the bound is proven for
+    // The gradient uses u in the model's dtype (whatever it is): each bound is proven for
     // that u, rounded as the tensor conversion rounds it.
-    let u = Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
-    let u_as_used = host(&u)?;
+    let as_used = |u: Vec<f64>, rows: usize| -> Result<(Tensor, Vec<f64>)> {
+        let u = Tensor::from_vec(u, (rows, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
+        let used = host_f64(&u)?;
+        Ok((u, used))
+    };
+    let (wc, jc, gc, rc) = (host_f64(w)?, host_f64(j)?, host_f64(g)?, host_f64(&cert.metric)?);
+    let (direct, residual) = host::direct_adjoint(&wc, &jc, &gc, (bs, n));
+    let mut stats = SolveStats::start(bs, true);
+    stats.residual = residual;
+    stats.status = vec![SampleStatus::Converged; bs];
+    // No iteration, so no a-priori iteration bound to meet: 0 steps of at most 0.
+    stats.apriori_steps = vec![0.0; bs];
+    let (mut u, mut used) = as_used(direct.clone(), bs)?;
     crate::solver::verify::prove_adjoint_bounds(
-        &wc,
-        &jc,
-        &gc,
-        &rc,
-        &u_as_used,
-        (bs, n),
-        cert,
-        cfg.tol,
-        &mut stats,
+        &wc, &jc, &gc, &rc, &used, (bs, n), cert, cfg.tol, &mut stats,
     );
+    let redo: Vec<usize> = (0..bs)
+        .filter(|&s| stats.status[s] != SampleStatus::Converged)
+        .collect();
+    if !redo.is_empty() {
+        let rows = |v: &[f64], k: usize| -> Vec<f64> {
+            redo.iter()
+                .flat_map(|&s| v[s * k..(s + 1) * k].iter().copied())
+                .collect()
+        };
+        let (ws, js, gs, rs) = (rows(&wc, n * n), rows(&jc, n), rows(&gc, n), rows(&rc, n * n));
+        // From the direct solution where it is finite, else from g.
+        let start: Vec<f64> = redo
+            .iter()
+            .flat_map(|&s| {
+                let d = &direct[s * n..(s + 1) * n];
+                let from = if d.iter().all(|v| v.is_finite()) { d } else { &gc[s * n..(s + 1) * n] };
+                from.iter().copied()
+            })
+            .collect();
+        let sub_cert = cert.select(&Tensor::from_vec(
+            redo.iter().map(|&s| s as u32).collect::<Vec<_>>(),
+            redo.len(),
+            cert.metric.device(),
+        )?)?;
+        let samples = host::adjoint_samples(
+            &ws,
+            &js,
+            &gs,
+            &rs,
+            &start,
+            (redo.len(), n),
+            (&sub_cert.step, &sub_cert.factor),
+            cfg.tol,
+            cfg.max_iter,
+        )?;
+        let (iterated, mut sub) = host::collect(samples);
+        let (_, sub_used) = as_used(iterated, redo.len())?;
+        crate::solver::verify::prove_adjoint_bounds(
+            &ws,
+            &js,
+            &gs,
+            &rs,
+            &sub_used,
+            (redo.len(), n),
+            &sub_cert,
+            cfg.tol,
+            &mut sub,
+        );
+        for (k, &s) in redo.iter().enumerate() {
+            used[s * n..(s + 1) * n].copy_from_slice(&sub_used[k * n..(k + 1) * n]);
+            stats.steps[s] = sub.steps[k];
+            stats.residual[s] = sub.residual[k];
+            stats.status[s] = sub.status[k];
+            stats.error_bound[s] = sub.error_bound[k];
+            stats.apriori_steps[s] = sub.apriori_steps[k];
+            stats.fell_back[s] = true;
+        }
+        u = Tensor::from_vec(used, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
+    }
     if stats.status.contains(&SampleStatus::Diverged) {
         return Err(crate::Error::NonFinite {
             what: "certified adjoint",
@@ -403,4 +461,85 @@ fn phantom_adjoint(
         );
     }
     Ok((u.to_device(w.device())?, stats, apriori))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// W with ||W||_F = 0.5 (so ||W||_2 <= 0.5: factor 0.5 in the metric r = I), J in {0, 1},
+    /// g, for `bs` samples of size n, in f64.
+    fn problem(bs: usize, n: usize) -> (Tensor, Tensor, Tensor, Contraction) {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let dev = candle_core::Device::Cpu;
+        let mut w = vec![0.0f64; bs * n * n];
+        for s in 0..bs {
+            let m: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let f = m.iter().map(|v| v * v).sum::<f64>().sqrt();
+            for (k, v) in m.iter().enumerate() {
+                w[s * n * n + k] = 0.5 * v / f;
+            }
+        }
+        let j: Vec<f64> = (0..bs * n).map(|_| f64::from(rng.random_bool(0.7))).collect();
+        let g: Vec<f64> = (0..bs * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let cert = Contraction {
+            metric: crate::linalg::batched_eye(bs, n, DType::F64, &dev).unwrap(),
+            step: vec![1.0; bs],
+            factor: vec![0.5; bs],
+        };
+        (
+            Tensor::from_vec(w, (bs, n, n), &dev).unwrap(),
+            Tensor::from_vec(j, (bs, n), &dev).unwrap(),
+            Tensor::from_vec(g, (bs, n), &dev).unwrap(),
+            cert,
+        )
+    }
+
+    #[test]
+    fn the_certified_adjoint_is_the_direct_solution_and_iterates_only_where_its_bound_misses() {
+        let (bs, n) = (4, 6);
+        let (w, j, g, cert) = problem(bs, n);
+        // The reference: (I - W^T J) u = g by faer's LU, per sample.
+        let (wv, jv, gv): (Vec<f64>, Vec<f64>, Vec<f64>) = (
+            w.flatten_all().unwrap().to_vec1().unwrap(),
+            j.flatten_all().unwrap().to_vec1().unwrap(),
+            g.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        let reference: Vec<f64> = (0..bs)
+            .flat_map(|s| {
+                let a = faer::Mat::<f64>::from_fn(n, n, |i, k| {
+                    f64::from(i == k) - wv[s * n * n + k * n + i] * jv[s * n + k]
+                });
+                let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| gv[s * n + i]);
+                let u = faer::linalg::solvers::Solve::solve(&a.partial_piv_lu(), &rhs);
+                (0..n).map(move |i| u[(i, 0)]).collect::<Vec<_>>()
+            })
+            .collect();
+        let cfg = |tol: f64, max_iter: usize| SolverConfig {
+            tol,
+            max_iter,
+            ..SolverConfig::default()
+        };
+        let close = |u: &Tensor| {
+            let u: Vec<f64> = u.flatten_all().unwrap().to_vec1().unwrap();
+            u.iter()
+                .zip(&reference)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        };
+        // A tolerance the direct solve meets: no iteration, the bound proven.
+        let (u, st) = certified_adjoint(&w, &j, &g, &cert, &cfg(1e-10, 2)).unwrap();
+        assert!(close(&u) <= 1e-13, "{}", close(&u));
+        assert!(st.status.iter().all(|s| *s == SampleStatus::Converged), "{st:?}");
+        assert!(st.steps.iter().all(|&k| k == 0) && !st.fell_back.contains(&true), "{st:?}");
+        assert!(st.error_bound.iter().all(|e| *e <= 1e-10), "{st:?}");
+        // One no arithmetic meets (the case that must fail): every sample falls back to the
+        // iteration, which starts at the direct solution, spends its budget and reports it.
+        let (u, st) = certified_adjoint(&w, &j, &g, &cert, &cfg(1e-300, 3)).unwrap();
+        assert!(close(&u) <= 1e-13, "{}", close(&u));
+        assert!(st.status.iter().all(|s| *s == SampleStatus::MaxIter), "{st:?}");
+        assert!(st.steps.iter().all(|&k| k == 3) && st.fell_back.iter().all(|&f| f), "{st:?}");
+        assert!(st.error_bound.iter().all(|e| e.is_finite() && *e > 1e-300 && *e < 1e-10), "{st:?}");
+    }
 }

@@ -61,31 +61,23 @@ fn the_adjoint_report_is_filled_by_the_backward_pass() {
         "{st:?}"
     );
     assert!(st.error_bound.iter().all(|e| *e <= 1e-5), "{st:?}");
-    // An adjoint without the budget to converge is reported as such, not as converged;
-    // a sample whose gradient is exactly 0 (relu left x = 0, and the loss is sum x^2) has
-    // the exact solution u = 0 and is converged with bound 0.
+    // Each sample is solved directly and its bound proven there: no iteration, whatever the
+    // budget (the iteration that follows a bound missed by the direct solve is tested in
+    // `implicit::tests`); a sample whose gradient is exactly 0 (relu left x = 0, and the loss
+    // is sum x^2) has the exact solution u = 0, with bound 0.
     let (_vm, deq) = discrete_layer(certified(1e-5, 2));
     let out = deq.forward_t(&u, true).unwrap();
     out.x.sqr().unwrap().sum_all().unwrap().backward().unwrap();
     let st = out.adjoint.stats().unwrap();
     let x: Vec<Vec<f32>> = out.x.to_vec2().unwrap();
-    let mut stopped_early = 0;
     for (s, row) in x.iter().enumerate() {
+        assert_eq!(st.status[s], SampleStatus::Converged, "{st:?}");
+        assert_eq!((st.steps[s], st.fell_back[s]), (0, false), "{st:?}");
+        assert!(st.error_bound[s] <= 1e-5, "{st:?}");
         if row.iter().all(|v| *v == 0.0) {
-            assert_eq!(st.status[s], SampleStatus::Converged, "{st:?}");
             assert_eq!(st.error_bound[s], 0.0, "{st:?}");
-        } else if st.status[s] == SampleStatus::MaxIter {
-            // (Its proven bound may still meet the tolerance: the rule had not fired.)
-            stopped_early += 1;
-        } else {
-            // Converged in 2 steps: only with its proven bound.
-            assert!(st.error_bound[s] <= 1e-5, "{st:?}");
         }
     }
-    assert!(
-        stopped_early > 0,
-        "a budget of 2 steps stopped no sample early: {st:?}"
-    );
 }
 
 #[test]

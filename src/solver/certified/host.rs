@@ -1,11 +1,16 @@
 //! Certified forward iteration and its adjoint on CPU host slices (the method's host loop,
 //! beside its tensor-op form in `mod.rs`), per sample and parallel over the batch, with the
 //! stopping rule and bounds of [`crate::solver::certified`].
+//!
+//! Each step is two n x n products (the map and the norm of the step), both in the
+//! column-update form y += x_k A[:, k] over the transposed matrix, so that y stays in
+//! registers and no row needs a horizontal sum; the size ||x_k|| is evaluated only where the
+//! rule could fire (below).
 
 use rayon::prelude::*;
 
 use crate::activation::Activation;
-use crate::cpu::{lane_dot, multiversion, Elem};
+use crate::cpu::{has_fma, multiversion, Elem};
 use crate::error::{Error, Result};
 use crate::solver::rules::{CertifiedRule, Verdict};
 use crate::solver::stats::{SampleStatus, SolveStats};
@@ -23,18 +28,49 @@ pub(crate) struct CertifiedSample<T> {
     pub status: SampleStatus,
 }
 
-/// Certified iteration of u <- (1 - a) u + a (h + M u) for one sample, where `apply` computes
-/// h + M u into its output (M u = Psi(W u + b) - h for the forward map); `norm` is the
-/// certificate's norm of a vector (in f64). Used for the forward map and the adjoint.
+impl<T> CertifiedSample<T> {
+    /// No step taken, no bound.
+    fn unstarted() -> Self {
+        CertifiedSample {
+            x: Vec::new(),
+            steps: 0,
+            residual: f64::INFINITY,
+            error_bound: f64::INFINITY,
+            apriori: f64::INFINITY,
+            status: SampleStatus::MaxIter,
+        }
+    }
+}
+
+/// One sample's map and norm for [`iterate`]: the forward map or the adjoint's. A trait with
+/// inlined methods rather than closures, so that both compile into the callers' AVX2 builds
+/// (a closure is a function of its own, compiled for the baseline CPU: its fused
+/// multiply-adds became library calls, measured 5x slower).
+trait SampleMap<T> {
+    /// h + M u into `out`.
+    fn apply(&mut self, u: &[T], out: &mut [T]);
+    /// The certificate's norm of `v`, in f64.
+    fn norm(&mut self, v: &[T]) -> f64;
+}
+
+/// Certified iteration of u <- (1 - a) u + a (h + M u) for one sample, where `map.apply`
+/// computes h + M u into its output (M u = Psi(W u + b) - h for the forward map) and
+/// `map.norm` is the certificate's norm. Used for the forward map and the adjoint.
+///
+/// The rule needs ||x_k|| only where it could fire: with s = ||x_j|| evaluated at some step
+/// j < k, ||x_k|| <= s + sum_{j < i <= k} Delta_i (the triangle inequality), so while
+/// gamma / (1 - gamma) Delta_k > tol (s + that sum) the rule continues whatever ||x_k|| is,
+/// and the norm is skipped (the verdict is the one the exact size gives). Inlined into the
+/// callers' AVX2 builds.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn iterate<T: Elem>(
     x: &mut [T],
     a: f64,
     gamma: f64,
     tol: f64,
     max_iter: usize,
-    mut apply: impl FnMut(&[T], &mut [T]),
-    mut norm: impl FnMut(&[T]) -> f64,
+    map: &mut impl SampleMap<T>,
     fx: &mut [T],
     d: &mut [T],
 ) -> CertifiedSample<T> {
@@ -42,16 +78,11 @@ fn iterate<T: Elem>(
     let rule = CertifiedRule { gamma, tol };
     let (ca, cb) = (T::from_f64(1.0 - a), T::from_f64(a));
     let mut delta1 = f64::NAN;
-    let mut out = CertifiedSample {
-        x: Vec::new(),
-        steps: 0,
-        residual: f64::INFINITY,
-        error_bound: f64::INFINITY,
-        apriori: f64::INFINITY,
-        status: SampleStatus::MaxIter,
-    };
+    let mut out = CertifiedSample::unstarted();
+    // The last evaluated size and the steps taken since (an upper bound on the growth).
+    let (mut size_at, mut drift) = (f64::NAN, 0.0f64);
     for k in 1..=max_iter {
-        apply(x, fx);
+        map.apply(x, fx);
         for i in 0..n {
             let next = if a == 1.0 {
                 fx[i]
@@ -61,12 +92,19 @@ fn iterate<T: Elem>(
             d[i] = next - x[i];
             x[i] = next;
         }
-        let delta = norm(d);
-        let size = norm(x);
+        let delta = map.norm(d);
         if k == 1 {
             delta1 = delta;
         }
         out.steps = k;
+        drift += delta;
+        let e = gamma / (1.0 - gamma) * delta;
+        if delta.is_finite() && e > tol * (size_at + drift) && k < max_iter {
+            // Continues whatever ||x_k|| is (NaN before the first size: not skipped).
+            continue;
+        }
+        let size = map.norm(x);
+        (size_at, drift) = (size, 0.0);
         match rule.judge(delta, size) {
             Verdict::Diverged => {
                 out.status = SampleStatus::Diverged;
@@ -82,7 +120,7 @@ fn iterate<T: Elem>(
         }
     }
     // The residual of the returned iterate, as the other solvers report it.
-    apply(x, fx);
+    map.apply(x, fx);
     let (mut num, mut den) = (0.0f64, 0.0f64);
     for i in 0..n {
         let r = (fx[i] - x[i]).to_f64();
@@ -91,10 +129,74 @@ fn iterate<T: Elem>(
     }
     out.residual = num.sqrt() / den.sqrt().max(1e-6);
     if out.status == SampleStatus::Converged {
-        out.apriori = rule.apriori(delta1, norm(x));
+        out.apriori = rule.apriori(delta1, size_at);
     }
     out.x = x.to_vec();
     out
+}
+
+/// out = b + A x for A given by its transpose `at` (n x n row-major: row k is A's column k),
+/// as n column updates of a register-held out (for the common fixed sizes).
+#[inline(always)]
+fn affine_t<T: Elem>(at: &[T], x: &[T], b: Option<&[T]>, out: &mut [T]) {
+    macro_rules! fixed {
+        ($n:literal) => {
+            if has_fma() {
+                affine_fixed::<T, $n, true>(at, x, b, out)
+            } else {
+                affine_fixed::<T, $n, false>(at, x, b, out)
+            }
+        };
+    }
+    match x.len() {
+        8 => fixed!(8),
+        16 => fixed!(16),
+        32 => fixed!(32),
+        n => {
+            match b {
+                Some(b) => out[..n].copy_from_slice(&b[..n]),
+                None => out[..n].fill(T::ZERO),
+            }
+            for (k, &xk) in x.iter().enumerate() {
+                for (o, &c) in out[..n].iter_mut().zip(&at[k * n..(k + 1) * n]) {
+                    *o += xk * c;
+                }
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn affine_fixed<T: Elem, const N: usize, const FMA: bool>(
+    at: &[T],
+    x: &[T],
+    b: Option<&[T]>,
+    out: &mut [T],
+) {
+    let (at, x) = (&at[..N * N], &x[..N]);
+    let mut acc = [T::ZERO; N];
+    if let Some(b) = b {
+        acc.copy_from_slice(&b[..N]);
+    }
+    for k in 0..N {
+        let (xk, col) = (x[k], &at[k * N..][..N]);
+        for i in 0..N {
+            acc[i] = if FMA {
+                xk.fused_mul_add(col[i], acc[i])
+            } else {
+                acc[i] + xk * col[i]
+            };
+        }
+    }
+    out[..N].copy_from_slice(&acc);
+}
+
+/// ||M v||_2 in f64 for M given by its transpose `mt` (the product in T, its squares summed
+/// in f64); `y` (n) is scratch.
+#[inline(always)]
+fn norm_t<T: Elem>(mt: &[T], v: &[T], y: &mut [T]) -> f64 {
+    affine_t(mt, v, None, y);
+    y.iter().map(|v| v.to_f64() * v.to_f64()).sum::<f64>().sqrt()
 }
 
 multiversion! {
@@ -123,25 +225,83 @@ pub(crate) fn collect<T: Elem>(samples: Vec<CertifiedSample<T>>) -> (Vec<T>, Sol
     (x, stats)
 }
 
-multiversion! {
-    /// ||r v||_2 in f64 into `out`, r row-major n x n (compiled for AVX2 + FMA where the CPU
-    /// has them: the certified iterations evaluate two of these a step).
-    fn metric_norm_into<T>(r: &[T], v: &[T], out: &mut f64) {
-        let n = v.len();
-        let mut s = 0.0f64;
-        for i in 0..n {
-            let y = lane_dot(&r[i * n..(i + 1) * n], v).to_f64();
-            s += y * y;
+/// One sample's matrices, transposed for [`affine_t`], and the iteration's vectors.
+struct Scratch<T> {
+    /// W^T (forward; the adjoint's W^T v is the column-update form of W's own rows, and it
+    /// keeps J u here).
+    map_t: Vec<T>,
+    /// The norm's matrix, transposed: r^T (forward), r^-1 = (r^-T)^T (adjoint).
+    norm_t: Vec<T>,
+    fx: Vec<T>,
+    d: Vec<T>,
+    y: Vec<T>,
+}
+
+impl<T: Elem> Scratch<T> {
+    fn new(n: usize) -> Self {
+        let z = |k: usize| vec![T::ZERO; k];
+        Scratch {
+            map_t: z(n * n),
+            norm_t: z(n * n),
+            fx: z(n),
+            d: z(n),
+            y: z(n),
         }
-        *out = s.sqrt();
     }
 }
 
-/// ||r v||_2 in f64, r row-major n x n.
-fn metric_norm<T: Elem>(r: &[T], v: &[T]) -> f64 {
-    let mut out = 0.0;
-    metric_norm_into(r, v, &mut out);
-    out
+multiversion! {
+    /// One sample of [`solve_samples`]: W, r (row-major) and b; x from its start to its
+    /// iterate, the outcome in `out`.
+    fn forward_sample<T>(
+        w: &[T],
+        b: &[T],
+        r: &[T],
+        act: Activation,
+        a: f64,
+        gamma: f64,
+        tol: f64,
+        max_iter: usize,
+        x: &mut [T],
+        t: &mut Scratch<T>,
+        out: &mut CertifiedSample<T>,
+    ) {
+        let n = x.len();
+        crate::cpu::small::transpose(&mut t.map_t, w, n);
+        crate::cpu::small::transpose(&mut t.norm_t, r, n);
+        let mut map = Forward {
+            wt: &t.map_t,
+            b,
+            act,
+            rt: &t.norm_t,
+            y: &mut t.y,
+        };
+        *out = iterate(x, a, gamma, tol, max_iter, &mut map, &mut t.fx, &mut t.d);
+    }
+}
+
+/// x -> Psi(W x + b) in ||r x||.
+struct Forward<'a, T> {
+    wt: &'a [T],
+    b: &'a [T],
+    act: Activation,
+    rt: &'a [T],
+    y: &'a mut [T],
+}
+
+impl<T: Elem> SampleMap<T> for Forward<'_, T> {
+    #[inline(always)]
+    fn apply(&mut self, x: &[T], fx: &mut [T]) {
+        affine_t(self.wt, x, Some(self.b), fx);
+        for v in fx.iter_mut() {
+            *v = crate::cpu::solver::psi(self.act, *v);
+        }
+    }
+
+    #[inline(always)]
+    fn norm(&mut self, v: &[T]) -> f64 {
+        norm_t(self.rt, v, self.y)
+    }
 }
 
 /// Solves x = Psi(W x + b) per sample (host slices, row-major) by certified iteration from
@@ -161,46 +321,161 @@ pub(crate) fn solve_samples<T: Elem>(
     (0..bs)
         .into_par_iter()
         .map_init(
-            || (vec![T::ZERO; n], vec![T::ZERO; n]),
-            |(fx, d), s| {
+            || Scratch::new(n),
+            |t, s| {
                 let mut x = x0.map_or_else(|| vec![T::ZERO; n], |x| x[s * n..(s + 1) * n].to_vec());
-                let (ws, bv, rs) = (
+                let mut out = CertifiedSample::unstarted();
+                forward_sample(
                     &w[s * n * n..(s + 1) * n * n],
                     &b[s * n..(s + 1) * n],
                     &r[s * n * n..(s + 1) * n * n],
-                );
-                iterate(
-                    &mut x,
+                    act,
                     step[s],
                     factor[s],
                     tol,
                     max_iter,
-                    |x, fx| {
-                        for i in 0..n {
-                            fx[i] = crate::cpu::solver::psi(
-                                act,
-                                bv[i] + lane_dot(&ws[i * n..(i + 1) * n], x),
-                            );
-                        }
-                    },
-                    |v| metric_norm(rs, v),
-                    fx,
-                    d,
-                )
+                    &mut x,
+                    t,
+                    &mut out,
+                );
+                out
             },
         )
         .collect()
 }
 
-/// The adjoint u = g + W^T J u per sample by certified iteration in ||u||_{P^-1} = ||r^-T u||,
-/// J = diag(`j`) (host slices, row-major). Returns the samples and whether r^T was
-/// invertible for all of them (else the norm, hence the certificate, is not defined).
+multiversion! {
+    /// One sample of [`direct_adjoint`]: u = (I - W^T J)^-1 g by pivoted elimination and the
+    /// residual of u as [`iterate`] reports it; `a` (n x n) and `ju` (n) are scratch.
+    fn direct_adjoint_sample<T>(
+        w: &[T],
+        j: &[T],
+        g: &[T],
+        a: &mut [T],
+        ju: &mut [T],
+        u: &mut [T],
+        residual: &mut f64,
+    ) {
+        let n = u.len();
+        // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
+        for i in 0..n {
+            for k in 0..n {
+                a[i * n + k] = T::ZERO - w[k * n + i] * j[k];
+            }
+            a[i * n + i] += T::from_f64(1.0);
+        }
+        u.copy_from_slice(g);
+        crate::cpu::small::solve_in_place(a, u, n);
+        // f = g + W^T (J u): the column-update form over W's rows.
+        for k in 0..n {
+            ju[k] = j[k] * u[k];
+        }
+        let f = &mut a[..n];
+        affine_t(w, ju, Some(g), f);
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for i in 0..n {
+            let r = (f[i] - u[i]).to_f64();
+            num += r * r;
+            den += f[i].to_f64() * f[i].to_f64();
+        }
+        *residual = num.sqrt() / den.sqrt().max(1e-6);
+    }
+}
+
+/// The adjoint u = (I - W^T J)^-1 g per sample by a direct solve (host slices, row-major),
+/// and each sample's residual. With the contraction certificate, I - W^T J is invertible
+/// (its W^T J contracts); a sample whose solve fails numerically comes out non-finite.
+pub(crate) fn direct_adjoint<T: Elem>(
+    w: &[T],
+    j: &[T],
+    g: &[T],
+    (bs, n): (usize, usize),
+) -> (Vec<T>, Vec<f64>) {
+    let (mut u, mut residual) = (vec![T::ZERO; bs * n], vec![f64::INFINITY; bs]);
+    u.par_chunks_mut(n)
+        .zip(residual.par_iter_mut())
+        .enumerate()
+        .for_each_init(
+            || (vec![T::ZERO; n * n], vec![T::ZERO; n]),
+            |(a, ju), (s, (us, res))| {
+                direct_adjoint_sample(
+                    &w[s * n * n..(s + 1) * n * n],
+                    &j[s * n..(s + 1) * n],
+                    &g[s * n..(s + 1) * n],
+                    a,
+                    ju,
+                    us,
+                    res,
+                );
+            },
+        );
+    (u, residual)
+}
+
+multiversion! {
+    /// One sample of [`adjoint_samples`]: `u` from its start to its iterate.
+    fn adjoint_sample<T>(
+        w: &[T],
+        j: &[T],
+        g: &[T],
+        inv: &[T],
+        a: f64,
+        gamma: f64,
+        tol: f64,
+        max_iter: usize,
+        u: &mut [T],
+        t: &mut Scratch<T>,
+        out: &mut CertifiedSample<T>,
+    ) {
+        let n = u.len();
+        crate::cpu::small::transpose(&mut t.norm_t, inv, n);
+        let mut map = Adjoint {
+            w,
+            j,
+            g,
+            ju: &mut t.map_t[..n],
+            it: &t.norm_t,
+            y: &mut t.y,
+        };
+        *out = iterate(u, a, gamma, tol, max_iter, &mut map, &mut t.fx, &mut t.d);
+    }
+}
+
+/// u -> g + W^T (J u) in ||r^-T u|| (`it` = r^-1).
+struct Adjoint<'a, T> {
+    w: &'a [T],
+    j: &'a [T],
+    g: &'a [T],
+    ju: &'a mut [T],
+    it: &'a [T],
+    y: &'a mut [T],
+}
+
+impl<T: Elem> SampleMap<T> for Adjoint<'_, T> {
+    #[inline(always)]
+    fn apply(&mut self, u: &[T], out: &mut [T]) {
+        for (k, v) in self.ju.iter_mut().enumerate() {
+            *v = self.j[k] * u[k];
+        }
+        affine_t(self.w, self.ju, Some(self.g), out);
+    }
+
+    #[inline(always)]
+    fn norm(&mut self, v: &[T]) -> f64 {
+        norm_t(self.it, v, self.y)
+    }
+}
+
+/// The adjoint u = g + W^T J u per sample by certified iteration from `u0` in ||u||_{P^-1} =
+/// ||r^-T u||, J = diag(`j`) (host slices, row-major). Errors when r^T is not invertible for
+/// some sample (the norm, hence the certificate, is then not defined).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn adjoint_samples<T: Elem>(
     w: &[T],
     j: &[T],
     g: &[T],
     r: &[T],
+    u0: &[T],
     (bs, n): (usize, usize),
     (step, factor): (&[f64], &[f64]),
     tol: f64,
@@ -209,45 +484,31 @@ pub(crate) fn adjoint_samples<T: Elem>(
     (0..bs)
         .into_par_iter()
         .map_init(
-            || (vec![T::ZERO; n], vec![T::ZERO; n]),
-            |(fu, d), s| {
-                let (ws, js, gs, rs) = (
-                    &w[s * n * n..(s + 1) * n * n],
-                    &j[s * n..(s + 1) * n],
-                    &g[s * n..(s + 1) * n],
-                    &r[s * n * n..(s + 1) * n * n],
-                );
+            || (Scratch::new(n), vec![T::ZERO; n * n], vec![T::ZERO; n], vec![0usize; n]),
+            |(t, inv, tmp, piv), s| {
                 // r^-T once: ||u||_{P^-1} = ||r^-T u||_2 (Gauss-Jordan with partial pivoting).
-                let mut inv = vec![T::ZERO; n * n];
-                let (mut t, mut piv) = (vec![T::ZERO; n], vec![0usize; n]);
-                inverse_transpose(&mut inv, rs, &mut t, &mut piv, n);
+                inverse_transpose(inv, &r[s * n * n..(s + 1) * n * n], tmp, piv, n);
                 if !inv.iter().all(|v| v.to_f64().is_finite()) {
                     return Err(Error::NonFinite {
                         what: "certified adjoint: r^-T (P is singular)",
                     });
                 }
-                let mut u = gs.to_vec();
-                Ok(iterate(
-                    &mut u,
+                let mut u = u0[s * n..(s + 1) * n].to_vec();
+                let mut out = CertifiedSample::unstarted();
+                adjoint_sample(
+                    &w[s * n * n..(s + 1) * n * n],
+                    &j[s * n..(s + 1) * n],
+                    &g[s * n..(s + 1) * n],
+                    inv,
                     step[s],
                     factor[s],
                     tol,
                     max_iter,
-                    |u, out| {
-                        // out = g + W^T (J u): (W^T v)_i = sum_k W_ki v_k.
-                        out.copy_from_slice(gs);
-                        for k in 0..n {
-                            let v = js[k] * u[k];
-                            let row = &ws[k * n..(k + 1) * n];
-                            for i in 0..n {
-                                out[i] += row[i] * v;
-                            }
-                        }
-                    },
-                    |v| metric_norm(&inv, v),
-                    fu,
-                    d,
-                ))
+                    &mut u,
+                    t,
+                    &mut out,
+                );
+                Ok(out)
             },
         )
         .collect()

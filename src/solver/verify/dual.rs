@@ -92,19 +92,57 @@ fn inverse_transpose(r: &[f64], n: usize) -> Vec<f64> {
             .solve(faer::Mat::<f64>::identity(n, n));
         return (0..n * n).map(|k| inv[(k / n, k % n)]).collect();
     }
-    // r^T X = I with r^T lower triangular ((r^T)_ik = r_ki): X lower triangular, row by row.
     let mut x = vec![0.0f64; n * n];
-    for i in 0..n {
-        let d = r[i * n + i];
-        for j in 0..=i {
-            let mut v = if i == j { 1.0 } else { 0.0 };
-            for k in j..i {
-                v -= r[k * n + i] * x[k * n + j];
+    lower_inverse_rows(r, &mut x, n);
+    x
+}
+
+crate::cpu::multiversion! {
+    /// X with r^T X = I for an upper-triangular r ((r^T)_ik = r_ki), X lower triangular, row
+    /// by row: X_i = (e_i - sum_{k < i} r_ki X_k) / r_ii over the row prefix j <= i (the
+    /// terms in k order, as a substitution per entry takes them; rows are updated whole,
+    /// so the loop vectorizes).
+    fn lower_inverse_rows<T>(r: &[T], x: &mut [T], n: usize) {
+        for i in 0..n {
+            let (done, rest) = x.split_at_mut(i * n);
+            let row = &mut rest[..i + 1];
+            row.fill(T::ZERO);
+            row[i] = T::from_f64(1.0);
+            for k in 0..i {
+                let c = r[k * n + i];
+                for (v, &xk) in row.iter_mut().zip(&done[k * n..k * n + i + 1]) {
+                    *v -= c * xk;
+                }
             }
-            x[i * n + j] = v / d;
+            let d = r[i * n + i];
+            for v in row.iter_mut() {
+                *v = *v / d;
+            }
         }
     }
-    x
+}
+
+crate::cpu::multiversion! {
+    /// E = I - r^T X and M = I + |r|^T |X| entrywise (before rounding terms), r upper
+    /// triangular, row by row over k <= i in k order (the terms k > i are r_ki = 0).
+    fn residual_rows<T>(r: &[T], x: &[T], e: &mut [T], mag: &mut [T], n: usize) {
+        for i in 0..n {
+            let (ei, mi) = (&mut e[i * n..(i + 1) * n], &mut mag[i * n..(i + 1) * n]);
+            ei.fill(T::ZERO);
+            mi.fill(T::ZERO);
+            ei[i] = T::from_f64(1.0);
+            mi[i] = T::from_f64(1.0);
+            for k in 0..=i {
+                let c = r[k * n + i];
+                let ca = if c < T::ZERO { T::ZERO - c } else { c };
+                for ((ev, mv), &xk) in ei.iter_mut().zip(mi.iter_mut()).zip(&x[k * n..(k + 1) * n]) {
+                    let t = c * xk;
+                    *ev -= t;
+                    *mv += ca * if xk < T::ZERO { T::ZERO - xk } else { xk };
+                }
+            }
+        }
+    }
 }
 
 /// For an upper-triangular r and X ~ r^-T (lower triangular, row-major): a proven lower
@@ -114,25 +152,16 @@ fn triangular_sigma_min(r: &[f64], x: &[f64], n: usize) -> Option<f64> {
     if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
         return None;
     }
-    // (r^T X)_ij = sum_k r_ki X_kj: with r upper and X lower triangular (as stored, exact
-    // zeros) only the terms j <= k <= i are nonzero, and E is zero above the diagonal.
-    let lower = (0..n).all(|i| (i + 1..n).all(|j| x[i * n + j] == 0.0));
+    // (r^T X)_ij = sum_k r_ki X_kj: with r upper triangular only the terms k <= i are
+    // nonzero (and with X lower triangular, as stored, only j <= k <= i).
     let g = gamma(n + 1);
+    let (mut e, mut mag) = (vec![0.0f64; n * n], vec![0.0f64; n * n]);
+    residual_rows(r, x, &mut e, &mut mag, n);
     let (mut esq, mut xsq) = (0.0f64, 0.0f64);
-    for i in 0..n {
-        for j in 0..n {
-            xsq += x[i * n + j] * x[i * n + j];
-            let terms = if lower { j..(i + 1).max(j) } else { 0..n };
-            let one = if i == j { 1.0 } else { 0.0 };
-            let (mut e, mut mag) = (one, one);
-            for k in terms {
-                let t = r[k * n + i] * x[k * n + j];
-                e -= t;
-                mag += t.abs();
-            }
-            let bound = e.abs() + inflate(g * mag, 2 * n + 2);
-            esq += bound * bound;
-        }
+    for ((&xv, &ev), &mv) in x.iter().zip(&e).zip(&mag) {
+        xsq += xv * xv;
+        let bound = ev.abs() + inflate(g * mv, 2 * n + 2);
+        esq += bound * bound;
     }
     let e_up = inflate(inflate(esq, 2 * n * n + 2).sqrt(), 2);
     let (x_up, _) = norm_pair(xsq, 0.0, 0.0, n * n);
