@@ -195,29 +195,45 @@ pub fn cholesky(h: MatRef<'_, f64>) -> Option<Mat<f64>> {
 /// positive and finite. The same operations in the same order as [`cholesky`], for callers
 /// that hold their matrices as slices.
 pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
-    for j in 0..n {
-        let mut d = a[j * n + j];
-        for k in 0..j {
-            d -= a[j * n + k] * a[j * n + k];
-        }
-        if !(d > 0.0 && d.is_finite()) {
-            return false;
-        }
-        let ljj = d.sqrt();
-        a[j * n + j] = ljj;
-        for i in j + 1..n {
-            let mut v = a[i * n + j];
-            for k in 0..j {
-                v -= a[i * n + k] * a[j * n + k];
+    let mut col = vec![0.0; n];
+    let mut ok = false;
+    cholesky_rows(a, &mut col, n, &mut ok);
+    ok
+}
+
+crate::cpu::multiversion! {
+    /// [`cholesky_in_place`] with `col` (n) as scratch, the outcome in `ok`: right-looking,
+    /// so that every update is a row segment (vector FMAs where the CPU has them), each
+    /// entry still reduced in the textbook's order (a_ik - l_i0 l_k0 - l_i1 l_k1 - ..., one
+    /// multiply and one subtraction a term), hence the same numbers as the left-looking
+    /// loop of Higham's Theorem 10.3.
+    pub(crate) fn cholesky_rows<T>(a: &mut [T], col: &mut [T], n: usize, ok: &mut bool) {
+        *ok = false;
+        for j in 0..n {
+            let d = a[j * n + j].to_f64();
+            if !(d > 0.0 && d.is_finite()) {
+                return;
             }
-            let x = v / ljj;
-            if !x.is_finite() {
-                return false;
+            let ljj = T::from_f64(d.sqrt());
+            a[j * n + j] = ljj;
+            for i in j + 1..n {
+                let x = a[i * n + j] / ljj;
+                if !x.to_f64().is_finite() {
+                    return;
+                }
+                a[i * n + j] = x;
+                col[i] = x;
             }
-            a[i * n + j] = x;
+            // The trailing lower triangle: a_ik -= l_ij l_kj for j < k <= i.
+            for i in j + 1..n {
+                let lij = col[i];
+                for (v, &c) in a[i * n + j + 1..i * n + i + 1].iter_mut().zip(&col[j + 1..i + 1]) {
+                    *v -= lij * c;
+                }
+            }
         }
+        *ok = true;
     }
-    true
 }
 
 /// A proven upper bound on the largest eigenvalue of every symmetric matrix in `m`: s - t
@@ -237,4 +253,63 @@ pub fn largest_eigenvalue_upper(m: &Enclosure) -> Result<f64> {
         }
     }
     Ok(lead.norm)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The textbook left-looking loop (Higham's Theorem 10.3), the reference.
+    fn left_looking(a: &mut [f64], n: usize) -> bool {
+        for j in 0..n {
+            let mut d = a[j * n + j];
+            for k in 0..j {
+                d -= a[j * n + k] * a[j * n + k];
+            }
+            if !(d > 0.0 && d.is_finite()) {
+                return false;
+            }
+            a[j * n + j] = d.sqrt();
+            for i in j + 1..n {
+                let mut v = a[i * n + j];
+                for k in 0..j {
+                    v -= a[i * n + k] * a[j * n + k];
+                }
+                a[i * n + j] = v / a[j * n + j];
+            }
+        }
+        true
+    }
+
+    #[test]
+    fn the_row_cholesky_gives_the_textbook_numbers_and_refuses_an_indefinite_matrix() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        for n in [1usize, 3, 8, 32, 33] {
+            // H = B^T B + 1e-3 I, symmetric positive definite.
+            let b: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut h = vec![0.0; n * n];
+            for i in 0..n {
+                for j in 0..n {
+                    h[i * n + j] = (0..n).map(|k| b[k * n + i] * b[k * n + j]).sum::<f64>();
+                }
+                h[i * n + i] += 1e-3;
+            }
+            let (mut ours, mut theirs) = (h.clone(), h.clone());
+            assert!(cholesky_in_place(&mut ours, n) && left_looking(&mut theirs, n));
+            for i in 0..n {
+                for j in 0..=i {
+                    assert_eq!(ours[i * n + j].to_bits(), theirs[i * n + j].to_bits(), "n {n}");
+                }
+                // The strict upper triangle is left as it was.
+                for j in i + 1..n {
+                    assert_eq!(ours[i * n + j], h[i * n + j]);
+                }
+            }
+            // Indefinite: the last pivot goes negative.
+            let mut bad = h.clone();
+            bad[n * n - 1] = -1.0;
+            assert!(!cholesky_in_place(&mut bad, n), "n {n}");
+        }
+    }
 }

@@ -101,7 +101,7 @@ impl FusedDiscrete {
             discrete_fwd(self, ds, kl, n, part, t, w);
             let (kt, qs) = (&part[nn..2 * nn], &part[SAVED_MATRICES * nn..]);
             q.copy_from_slice(qs);
-            *ok = self.metric_factor(kt, qs, r, &mut t.m[0][..nn]);
+            *ok = self.metric_factor(kt, qs, r, t);
         };
         let outs = w
             .par_chunks_mut(nn)
@@ -141,48 +141,22 @@ impl FusedDiscrete {
     }
 
     /// The factor r of the metric P = r^T r from Kt and q (its Cholesky factor in f64,
-    /// written in T); false where P is not positive definite. `kd` (n x n) is scratch.
-    fn metric_factor<T: Elem>(&self, kt: &[T], q: &[T], r: &mut [T], kd: &mut [T]) -> bool {
-        let n = self.n;
-        let (m, beta) = (self.cfg.margin, self.cfg.p_floor);
-        // Kt D: column j scaled by 1 / q_j.
-        for (k, v) in kd.iter_mut().enumerate() {
-            *v = kt[k] / q[k % n];
-        }
-        if beta == 0.0 {
-            let s = T::from_f64((2.0 * (1.0 - m)).sqrt());
-            for (rv, v) in r.iter_mut().zip(kd.iter()) {
-                *rv = s * *v;
-            }
-            return true;
-        }
-        // P = s ((1 - beta) (Kt D)^T (Kt D) + beta D^2), the product in T (as the tensor-op
-        // path forms it), the rest in f64.
-        gram(r, kd, n);
-        let s = 2.0 * (1.0 - m);
-        let mut p: Vec<f64> = r.iter().map(|v| v.to_f64()).collect();
-        for i in 0..n {
-            for j in 0..n {
-                let floor = if i == j {
-                    beta / (q[i].to_f64() * q[i].to_f64())
-                } else {
-                    0.0
-                };
-                p[i * n + j] = s * ((1.0 - beta) * p[i * n + j] + floor);
-            }
-        }
-        // Its Cholesky factor P = L L^T (the certificate only needs some factor r with
-        // r^T r = P: what the verification proves with is r itself).
-        let l = &mut p;
-        if !crate::certificates::definite::cholesky_in_place(l, n) {
-            return false;
-        }
-        for i in 0..n {
-            for j in 0..n {
-                r[i * n + j] = T::from_f64(if j >= i { l[j * n + i] } else { 0.0 });
-            }
-        }
-        true
+    /// written in T); false where P is not positive definite. `t` is scratch.
+    fn metric_factor<T: Elem>(&self, kt: &[T], q: &[T], r: &mut [T], t: &mut Scratch<T>) -> bool {
+        let mut ok = false;
+        metric_factor_sample(
+            self.cfg.margin,
+            self.cfg.p_floor,
+            kt,
+            q,
+            r,
+            &mut t.m[0],
+            &mut t.p,
+            &mut t.col,
+            self.n,
+            &mut ok,
+        );
+        ok
     }
 
     /// The gradient with respect to `free` ([B, n + 2 n^2]) from dL/dW = `g`.
@@ -228,10 +202,13 @@ impl FusedDiscrete {
     }
 }
 
-/// Six n x n scratch matrices and the inversion's pivots.
+/// Six n x n scratch matrices, the inversion's pivots, and the metric factor's f64 matrix
+/// and column.
 struct Scratch<T> {
     m: [Vec<T>; 6],
     perm: Vec<usize>,
+    p: Vec<f64>,
+    col: Vec<f64>,
 }
 
 impl<T: Elem> Scratch<T> {
@@ -240,17 +217,65 @@ impl<T: Elem> Scratch<T> {
         Scratch {
             m: [z(), z(), z(), z(), z(), z()],
             perm: vec![0; n],
+            p: vec![0.0; n * n],
+            col: vec![0.0; n],
         }
     }
 }
 
 multiversion! {
-    /// c = a^T a (n x n row-major), vectorized (mm's FMA needs the function's target
-    /// features).
-    fn gram<T>(c: &mut [T], a: &[T], n: usize) {
+    /// [`FusedDiscrete::metric_factor`] for one sample, m the margin and beta the floor; `kd`
+    /// (n x n), `p` (n x n, f64) and `col` (n, f64) are scratch.
+    fn metric_factor_sample<T>(
+        m: f64,
+        beta: f64,
+        kt: &[T],
+        q: &[T],
+        r: &mut [T],
+        kd: &mut [T],
+        p: &mut [f64],
+        col: &mut [f64],
+        n: usize,
+        ok: &mut bool,
+    ) {
+        // Kt D: column j scaled by 1 / q_j.
+        for (kd_row, kt_row) in kd.chunks_exact_mut(n).zip(kt.chunks_exact(n)) {
+            for ((v, &k), &qj) in kd_row.iter_mut().zip(kt_row).zip(&q[..n]) {
+                *v = k / qj;
+            }
+        }
+        if beta == 0.0 {
+            let s = T::from_f64((2.0 * (1.0 - m)).sqrt());
+            for (rv, v) in r.iter_mut().zip(kd.iter()) {
+                *rv = s * *v;
+            }
+            *ok = true;
+            return;
+        }
+        // P = s ((1 - beta) (Kt D)^T (Kt D) + beta D^2), the product in T (as the tensor-op
+        // path forms it), the rest in f64.
         with_fixed_width!(n, {
-            mm(c, a, true, a, n, false);
-        })
+            mm(r, kd, true, kd, n, false);
+        });
+        let s = 2.0 * (1.0 - m);
+        for (pv, rv) in p.iter_mut().zip(r.iter()) {
+            *pv = s * ((1.0 - beta) * rv.to_f64());
+        }
+        for i in 0..n {
+            let qi = q[i].to_f64();
+            p[i * n + i] = s * ((1.0 - beta) * r[i * n + i].to_f64() + beta / (qi * qi));
+        }
+        // Its Cholesky factor P = L L^T (the certificate only needs some factor r with
+        // r^T r = P: what the verification proves with is r itself).
+        crate::certificates::definite::cholesky_rows(p, col, n, ok);
+        if !*ok {
+            return;
+        }
+        for i in 0..n {
+            for j in 0..n {
+                r[i * n + j] = T::from_f64(if j >= i { p[j * n + i] } else { 0.0 });
+            }
+        }
     }
 }
 

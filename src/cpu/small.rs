@@ -123,6 +123,67 @@ pub(crate) fn invert<T: Elem>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: us
 
 #[inline(always)]
 fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: usize) {
+    match n {
+        8 => invert_fixed::<T, 8, FMA>(a, piv),
+        16 => invert_fixed::<T, 16, FMA>(a, piv),
+        32 => invert_fixed::<T, 32, FMA>(a, piv),
+        _ => invert_any::<T, FMA>(a, t, piv, n),
+    }
+}
+
+/// [`invert`] for n = N: the scaled pivot row in a local array, so that the row updates
+/// compile to vector FMAs (through the scratch slice, LLVM could not rule out that a row's
+/// stores reach the pivot row's loads, and emitted one scalar FMA per entry: measured).
+#[inline(always)]
+fn invert_fixed<T: Elem, const N: usize, const FMA: bool>(a: &mut [T], piv: &mut [usize]) {
+    let a = &mut a[..N * N];
+    for k in 0..N {
+        let p = pivot_row(a, k, N);
+        piv[k] = p;
+        if p != k {
+            for j in 0..N {
+                a.swap(k * N + j, p * N + j);
+            }
+        }
+        let inv = T::from_f64(1.0) / a[k * N + k];
+        a[k * N + k] = T::from_f64(1.0);
+        let mut pivot = [T::ZERO; N];
+        for (p, v) in pivot.iter_mut().zip(&mut a[k * N..(k + 1) * N]) {
+            *v *= inv;
+            *p = *v;
+        }
+        for i in (0..N).filter(|&i| i != k) {
+            let row = &mut a[i * N..][..N];
+            let f = T::ZERO - row[k];
+            for j in 0..N {
+                row[j] = if FMA {
+                    f.fused_mul_add(pivot[j], row[j])
+                } else {
+                    row[j] + f * pivot[j]
+                };
+            }
+            row[k] = f * pivot[k];
+        }
+    }
+    undo_column_exchanges(a, piv, N);
+}
+
+/// A^-1 = (P A)^-1 P: the row exchanges of the elimination undone on the columns, in reverse
+/// order (none when no pivoting was needed, the usual case for I + M, whose symmetric part
+/// is at least I).
+#[inline(always)]
+fn undo_column_exchanges<T: Elem>(a: &mut [T], piv: &[usize], n: usize) {
+    for k in (0..n).rev() {
+        if piv[k] != k {
+            for r in 0..n {
+                a.swap(r * n + k, r * n + piv[k]);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn invert_any<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: usize) {
     for k in 0..n {
         let p = pivot_row(a, k, n);
         piv[k] = p;
@@ -156,22 +217,60 @@ fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [us
             row[k] = f * pivot[k];
         }
     }
-    // a now holds (P A)^-1 for the row exchanges P, and A^-1 = (P A)^-1 P: the same
-    // exchanges on the columns, in reverse order (none when no pivoting was needed, the
-    // usual case for I + M, whose symmetric part is at least I).
-    for k in (0..n).rev() {
-        if piv[k] != k {
-            for r in 0..n {
-                a.swap(r * n + k, r * n + piv[k]);
-            }
-        }
-    }
+    // a now holds (P A)^-1 for the row exchanges P.
+    undo_column_exchanges(a, piv, n);
 }
 
 /// Solves a x = r in place for one right-hand side (a n x n row-major, destroyed; r becomes
 /// x) by Gaussian elimination with partial pivoting. A zero pivot leaves non-finite values.
 #[inline(always)]
 pub(crate) fn solve_in_place<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
+    match n {
+        8 => solve_fixed::<T, 8>(a, r),
+        16 => solve_fixed::<T, 16>(a, r),
+        32 => solve_fixed::<T, 32>(a, r),
+        _ => solve_any(a, r, n),
+    }
+}
+
+/// [`solve_in_place`] for n = N: the same operations on every entry the general loop
+/// reads again, with the pivot row in a local array and each row updated over its whole
+/// length (the entries left of the pivot column are never read again), so that the
+/// updates are vector operations.
+#[inline(always)]
+fn solve_fixed<T: Elem, const N: usize>(a: &mut [T], r: &mut [T]) {
+    let (a, r) = (&mut a[..N * N], &mut r[..N]);
+    for k in 0..N {
+        let p = pivot_row(a, k, N);
+        if p != k {
+            for j in 0..N {
+                a.swap(k * N + j, p * N + j);
+            }
+            r.swap(k, p);
+        }
+        let inv = T::from_f64(1.0) / a[k * N + k];
+        let mut pivot = [T::ZERO; N];
+        pivot.copy_from_slice(&a[k * N..(k + 1) * N]);
+        for i in k + 1..N {
+            let row = &mut a[i * N..][..N];
+            let f = row[k] * inv;
+            for j in 0..N {
+                row[j] -= f * pivot[j];
+            }
+            r[i] -= f * r[k];
+        }
+    }
+    for i in (0..N).rev() {
+        let mut s = r[i];
+        for j in i + 1..N {
+            s -= a[i * N + j] * r[j];
+        }
+        r[i] = s / a[i * N + i];
+    }
+}
+
+#[inline(always)]
+fn solve_any<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
     for k in 0..n {
         let p = pivot_row(a, k, n);
         if p != k {
@@ -197,5 +296,55 @@ pub(crate) fn solve_in_place<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
             s -= a[i * n + j] * r[j];
         }
         r[i] = s / a[i * n + i];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_fixed_size_solve_is_the_general_one_bit_for_bit() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(6);
+        for n in [8usize, 16, 32] {
+            let a: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let (mut af, mut xf, mut aa, mut xa) = (a.clone(), b.clone(), a.clone(), b.clone());
+            solve_in_place(&mut af, &mut xf, n);
+            solve_any(&mut aa, &mut xa, n);
+            assert!(xf.iter().zip(&xa).all(|(x, y)| x.to_bits() == y.to_bits()), "n {n}");
+            // And it solves: |A x - b| small.
+            for i in 0..n {
+                let v: f64 = (0..n).map(|k| a[i * n + k] * xf[k]).sum();
+                assert!((v - b[i]).abs() < 1e-9, "n {n}: row {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_fixed_size_inverse_is_the_general_one_bit_for_bit_and_inverts() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for n in [8usize, 16, 32] {
+            // Rows exchanged by the pivoting too: a random matrix, not I + small.
+            let a: Vec<f32> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let (mut fixed, mut any) = (a.clone(), a.clone());
+            let (mut t, mut piv) = (vec![0.0f32; n], vec![0usize; n]);
+            invert(&mut fixed, &mut t, &mut piv, n);
+            if has_fma() {
+                invert_any::<f32, true>(&mut any, &mut t, &mut piv, n);
+            } else {
+                invert_any::<f32, false>(&mut any, &mut t, &mut piv, n);
+            }
+            assert!(fixed.iter().zip(&any).all(|(x, y)| x.to_bits() == y.to_bits()), "n {n}");
+            // And it is an inverse: |A A^-1 - I| small (f64 products of the f32 values).
+            for i in 0..n {
+                for j in 0..n {
+                    let v: f64 = (0..n).map(|k| a[i * n + k] as f64 * fixed[k * n + j] as f64).sum();
+                    let want = if i == j { 1.0 } else { 0.0 };
+                    assert!((v - want).abs() < 1e-3, "n {n}: ({i}, {j}) {v}");
+                }
+            }
+        }
     }
 }

@@ -99,49 +99,104 @@ fn inverse_transpose(r: &[f64], n: usize) -> Vec<f64> {
 
 crate::cpu::multiversion! {
     /// X with r^T X = I for an upper-triangular r ((r^T)_ik = r_ki), X lower triangular, row
-    /// by row: X_i = (e_i - sum_{k < i} r_ki X_k) / r_ii over the row prefix j <= i (the
-    /// terms in k order, as a substitution per entry takes them; rows are updated whole,
-    /// so the loop vectorizes).
+    /// by row: X_i = (e_i - sum_{k < i} r_ki X_k) / r_ii (the terms in k order, as a
+    /// substitution per entry takes them). Whole rows, of a length known at compile time for
+    /// the common sizes, so that the updates are vector FMAs: the entries right of the
+    /// diagonal only ever subtract exact zeros and stay 0.
     fn lower_inverse_rows<T>(r: &[T], x: &mut [T], n: usize) {
-        for i in 0..n {
-            let (done, rest) = x.split_at_mut(i * n);
-            let row = &mut rest[..i + 1];
-            row.fill(T::ZERO);
-            row[i] = T::from_f64(1.0);
-            for k in 0..i {
-                let c = r[k * n + i];
-                for (v, &xk) in row.iter_mut().zip(&done[k * n..k * n + i + 1]) {
-                    *v -= c * xk;
+        crate::cpu::with_fixed_width!(n, {
+            for i in 0..n {
+                let (done, rest) = x.split_at_mut(i * n);
+                let row = &mut rest[..n];
+                row.fill(T::ZERO);
+                row[i] = T::from_f64(1.0);
+                for k in 0..i {
+                    let c = r[k * n + i];
+                    for (v, &xk) in row.iter_mut().zip(&done[k * n..(k + 1) * n]) {
+                        *v -= c * xk;
+                    }
+                }
+                let d = r[i * n + i];
+                for v in row.iter_mut() {
+                    *v = *v / d;
                 }
             }
-            let d = r[i * n + i];
-            for v in row.iter_mut() {
-                *v = *v / d;
-            }
-        }
+        })
     }
 }
 
 crate::cpu::multiversion! {
-    /// E = I - r^T X and M = I + |r|^T |X| entrywise (before rounding terms), r upper
-    /// triangular, row by row over k <= i in k order (the terms k > i are r_ki = 0).
-    fn residual_rows<T>(r: &[T], x: &[T], e: &mut [T], mag: &mut [T], n: usize) {
-        for i in 0..n {
-            let (ei, mi) = (&mut e[i * n..(i + 1) * n], &mut mag[i * n..(i + 1) * n]);
-            ei.fill(T::ZERO);
-            mi.fill(T::ZERO);
-            ei[i] = T::from_f64(1.0);
-            mi[i] = T::from_f64(1.0);
-            for k in 0..=i {
-                let c = r[k * n + i];
-                let ca = if c < T::ZERO { T::ZERO - c } else { c };
-                for ((ev, mv), &xk) in ei.iter_mut().zip(mi.iter_mut()).zip(&x[k * n..(k + 1) * n]) {
-                    let t = c * xk;
-                    *ev -= t;
-                    *mv += ca * if xk < T::ZERO { T::ZERO - xk } else { xk };
+    /// E = I - r^T X, r upper triangular, row by row over k <= i in k order (the terms
+    /// k > i are r_ki = 0), whole rows (as [`lower_inverse_rows`]).
+    fn residual_rows<T>(r: &[T], x: &[T], e: &mut [T], n: usize) {
+        crate::cpu::with_fixed_width!(n, {
+            for i in 0..n {
+                let ei = &mut e[i * n..(i + 1) * n];
+                ei.fill(T::ZERO);
+                ei[i] = T::from_f64(1.0);
+                for k in 0..=i {
+                    let c = r[k * n + i];
+                    for (ev, &xk) in ei.iter_mut().zip(&x[k * n..(k + 1) * n]) {
+                        *ev -= c * xk;
+                    }
                 }
             }
+        })
+    }
+}
+
+crate::cpu::multiversion! {
+    /// For [`triangular_sigma_min`]: the column norms of r and X rounded up (in `rcol`,
+    /// `xcol`), then sum_ij (|E_ij| + their rounding bound)^2 and ||X||_F^2 (each a sum of
+    /// nonnegative terms, in lanes: their rounding bounds hold for any order) into `sums`.
+    fn residual_sums<T>(
+        r: &[T],
+        x: &[T],
+        e: &[T],
+        g: f64,
+        rcol: &mut [T],
+        xcol: &mut [T],
+        sums: &mut [f64],
+        n: usize,
+    ) {
+        for (rr, xr) in r.chunks_exact(n).zip(x.chunks_exact(n)) {
+            for (((rc, xc), &a), &b) in rcol.iter_mut().zip(xcol.iter_mut()).zip(rr).zip(xr) {
+                *rc += a * a;
+                *xc += b * b;
+            }
         }
+        let up = |sq: T| T::from_f64(inflate(inflate(sq.to_f64(), 2 * n).sqrt(), 1));
+        for v in rcol.iter_mut().chain(xcol.iter_mut()) {
+            *v = up(*v);
+        }
+        const L: usize = 4;
+        let (mut esq, mut xsq) = ([0.0f64; L], [0.0f64; L]);
+        // A macro, not a closure: a closure would be compiled for the baseline CPU.
+        macro_rules! term {
+            ($i:expr, $j:expr, $rc:expr, $ev:expr, $xv:expr, $lane:expr) => {{
+                let xv = $xv.to_f64();
+                xsq[$lane] += xv * xv;
+                let one = if $i == $j { 1.0 } else { 0.0 };
+                let mag = inflate(one + $rc * xcol[$j].to_f64(), 2);
+                let bound = $ev.to_f64().abs() + inflate(g * mag, 2);
+                esq[$lane] += bound * bound;
+            }};
+        }
+        for i in 0..n {
+            let rc = rcol[i].to_f64();
+            let (er, xr) = (&e[i * n..(i + 1) * n], &x[i * n..(i + 1) * n]);
+            let whole = n - n % L;
+            for j0 in (0..whole).step_by(L) {
+                for l in 0..L {
+                    term!(i, j0 + l, rc, er[j0 + l], xr[j0 + l], l);
+                }
+            }
+            for j in whole..n {
+                term!(i, j, rc, er[j], xr[j], 0);
+            }
+        }
+        sums[0] = esq.iter().sum();
+        sums[1] = xsq.iter().sum();
     }
 }
 
@@ -153,16 +208,16 @@ fn triangular_sigma_min(r: &[f64], x: &[f64], n: usize) -> Option<f64> {
         return None;
     }
     // (r^T X)_ij = sum_k r_ki X_kj: with r upper triangular only the terms k <= i are
-    // nonzero (and with X lower triangular, as stored, only j <= k <= i).
+    // nonzero (and with X lower triangular, as stored, only j <= k <= i). Each E_ij is
+    // evaluated with |fl(E_ij) - E_ij| <= gamma_{n+1} ([i = j] + sum_k |r_ki| |X_kj|), and
+    // sum_k |r_ki| |X_kj| <= ||r e_i|| ||X e_j|| (Cauchy-Schwarz: column norms, rounded up).
     let g = gamma(n + 1);
-    let (mut e, mut mag) = (vec![0.0f64; n * n], vec![0.0f64; n * n]);
-    residual_rows(r, x, &mut e, &mut mag, n);
-    let (mut esq, mut xsq) = (0.0f64, 0.0f64);
-    for ((&xv, &ev), &mv) in x.iter().zip(&e).zip(&mag) {
-        xsq += xv * xv;
-        let bound = ev.abs() + inflate(g * mv, 2 * n + 2);
-        esq += bound * bound;
-    }
+    let mut e = vec![0.0f64; n * n];
+    residual_rows(r, x, &mut e, n);
+    let (mut rcol, mut xcol) = (vec![0.0f64; n], vec![0.0f64; n]);
+    let mut sums = [0.0f64; 2];
+    residual_sums(r, x, &e, g, &mut rcol, &mut xcol, &mut sums, n);
+    let [esq, xsq] = sums;
     let e_up = inflate(inflate(esq, 2 * n * n + 2).sqrt(), 2);
     let (x_up, _) = norm_pair(xsq, 0.0, 0.0, n * n);
     if !(e_up < 1.0 && x_up > 0.0 && x_up.is_finite()) {

@@ -35,8 +35,9 @@
 //! metric's Cholesky factor), from X = r^-T computed by substitution: with E = I - r^T X and
 //! ||E||_2 <= ||E||_F <= e < 1, r^-T = X (I - E)^-1, so ||r^-T||_2 <= ||X||_F / (1 - e) and
 //! sigma_min(r) >= (1 - e) / ||X||_F, where each E_ij is evaluated in f64 with the
-//! dot-product bound (looser than the eigenvalue rule by up to sqrt(n), which only scales the
-//! rounding terms of the dual norm). For the graph equilibrium H = Psi(A H W^T + F) the map
+//! dot-product bound, its sum of magnitudes sum_k |r_ki| |X_kj| bounded by Cauchy-Schwarz
+//! through the column norms (looser than the eigenvalue rule by up to sqrt(n), which only
+//! scales the rounding terms of the dual norm). For the graph equilibrium H = Psi(A H W^T + F) the map
 //! is evaluated node by node, as z_i = f_i + W s_i with s_i = sum_j A_ij h_j: the computed
 //! s_i is within gamma_{deg_i} sigma_i of s_i, sigma_i = sum_j |A_ij| |h_j|, and the computed
 //! z_i within gamma_{m+1} (|f_i| + |W| |s_i|) of f_i + W s_i for the computed s_i, so
