@@ -176,6 +176,15 @@ impl ImplicitGrad {
         Ok(w.apply_op3_arc(b, &xs, Arc::new(Box::new(self.clone())))?)
     }
 
+    /// The forward problem's contraction certificate, which the certified adjoint needs.
+    fn certificate(&self) -> Result<&Contraction> {
+        self.contraction.as_ref().ok_or_else(|| crate::Error::Config {
+            field: "gradient",
+            reason: "the certified adjoint needs the forward problem's contraction certificate"
+                .into(),
+        })
+    }
+
     /// The adjoint solution u of (I - W^T J) u = g and J, for detached W, b, x*.
     pub fn adjoint(
         &self,
@@ -195,11 +204,7 @@ impl ImplicitGrad {
                 batched_solve_on(&a, &g.unsqueeze(2)?.contiguous()?, self.backend)?.squeeze(2)?
             }
             GradientMode::ImplicitCertified => {
-                let cert = self.contraction.as_ref().ok_or_else(|| crate::Error::Config {
-                    field: "gradient",
-                    reason: "the certified adjoint needs the forward problem's contraction certificate".into(),
-                })?;
-                let (u, stats) = certified_adjoint(w, &j, g, cert, &self.adjoint)?;
+                let (u, stats) = certified_adjoint(w, &j, g, self.certificate()?, &self.adjoint)?;
                 self.report.set(stats);
                 u
             }
@@ -272,6 +277,22 @@ impl CustomOp3 for ImplicitGrad {
             })?;
             return Ok((Some(dw), Some(v), None));
         }
+        if self.mode == GradientMode::ImplicitCertified && self.backend.cpu_kernels(&w) {
+            let cert = self.certificate()?;
+            let (dw, v, stats) = crate::profile::time(crate::profile::Span::Adjoint, || {
+                crate::cpu::implicit::certified_adjoint_on_host(
+                    self.activation,
+                    &w,
+                    &b,
+                    &x,
+                    grad,
+                    cert,
+                    &self.adjoint,
+                )
+            })?;
+            self.report.set(stats);
+            return Ok((Some(dw), Some(v), None));
+        }
         let (u, j) = crate::profile::time(crate::profile::Span::Adjoint, || {
             self.adjoint(&w, &b, &x, &grad.detach())
         })?;
@@ -294,18 +315,8 @@ pub(crate) fn pass_through<S: candle_core::backend::BackendStorage>(
     Ok((s.try_clone(l)?, l.shape().clone()))
 }
 
-/// The certified adjoint u = g + W^T J u on host slices, in f64 whatever the model's dtype
-/// (any device's tensors are copied to the host), with its statistics.
-///
-/// Each sample is first solved directly ((I - W^T J) u = g by pivoted elimination, n^3 / 3
-/// multiply-adds against the iteration's 2 n^2 a step, about 30 steps at rho = 0.9 and
-/// 1e-5), then its error bound is proven at u as the gradient uses it, rounded to the
-/// model's dtype (`solver::verify`: the bound holds for any u, however found). A sample whose
-/// bound misses the tolerance (a failed elimination, or rounding) runs the certified
-/// iteration from there (`fell_back`), its bound proven again. f64, because f32 cannot
-/// deliver the iteration's tolerances: with gamma = 0.9 the rule needs steps below
-/// (1 - gamma) / gamma tol = 1e-7 relative at tol 1e-6, the size of f32's rounding of u itself
-/// (measured: 2 of 128 samples stopped at the 300-step budget).
+/// The certified adjoint u = g + W^T J u of the tensor path (any device; the tensors are
+/// copied to the host), in the model's dtype (f32 or f64), with its statistics.
 fn certified_adjoint(
     w: &Tensor,
     j: &Tensor,
@@ -313,48 +324,91 @@ fn certified_adjoint(
     cert: &Contraction,
     cfg: &SolverConfig,
 ) -> Result<(Tensor, SolveStats)> {
-    use crate::solver::certified::host;
     let (bs, n) = j.dims2()?;
-    let host_f64 = |t: &Tensor| -> Result<Vec<f64>> {
-        Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+    let cpu = candle_core::Device::Cpu;
+    let on_host = |t: &Tensor| -> Result<Tensor> { Ok(t.to_device(&cpu)?.to_dtype(w.dtype())?) };
+    let ts = [on_host(w)?, on_host(j)?, on_host(g)?, on_host(&cert.metric)?];
+    let refs: Vec<&Tensor> = ts.iter().collect();
+    let (u, stats) = match w.dtype() {
+        DType::F32 => {
+            let (u, stats) = crate::cpu::with_slices::<f32, _>(&refs, |s| {
+                certified_adjoint_on_host(s[0], s[1], s[2], s[3], (bs, n), cert, cfg)
+            })??;
+            (Tensor::from_vec(u, (bs, n), &cpu)?, stats)
+        }
+        DType::F64 => {
+            let (u, stats) = crate::cpu::with_slices::<f64, _>(&refs, |s| {
+                certified_adjoint_on_host(s[0], s[1], s[2], s[3], (bs, n), cert, cfg)
+            })??;
+            (Tensor::from_vec(u, (bs, n), &cpu)?, stats)
+        }
+        dt => {
+            return Err(crate::Error::Config {
+                field: "gradient",
+                reason: format!("the certified adjoint runs in f32 or f64 models, not {dt:?}"),
+            })
+        }
     };
-    // The gradient uses u in the model's dtype (whatever it is): each bound is proven for
-    // that u, rounded as the tensor conversion rounds it.
-    let as_used = |u: Vec<f64>, rows: usize| -> Result<(Tensor, Vec<f64>)> {
-        let u = Tensor::from_vec(u, (rows, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
-        let used = host_f64(&u)?;
-        Ok((u, used))
-    };
-    let (wc, jc, gc, rc) = (host_f64(w)?, host_f64(j)?, host_f64(g)?, host_f64(&cert.metric)?);
-    let (direct, residual) = host::direct_adjoint(&wc, &jc, &gc, (bs, n));
+    Ok((u.to_device(w.device())?, stats))
+}
+
+/// The certified adjoint u = g + W^T J u on host slices (row-major, J = diag(`j`), r the
+/// certificate's metric factor), u in T, with its statistics.
+///
+/// Each sample is solved directly ((I - W^T J) u = g by pivoted elimination in f64, n^3 / 3
+/// multiply-adds against the iteration's 2 n^2 a step, about 30 steps at rho = 0.9 and
+/// 1e-5), rounded to T as the gradient uses it, and its error bound proven at that u
+/// (`solver::verify`: the bound holds for any u, however found). A sample whose bound misses
+/// the tolerance (a failed elimination) runs the certified iteration in f64 from there
+/// (`fell_back`), its bound proven again; f64, because f32 cannot deliver the iteration's
+/// tolerances (with gamma = 0.9 the rule needs steps below (1 - gamma) / gamma tol = 1e-7
+/// relative at tol 1e-6, the size of f32's rounding of u itself).
+pub(crate) fn certified_adjoint_on_host<T: crate::cpu::Elem>(
+    w: &[T],
+    j: &[T],
+    g: &[T],
+    r: &[T],
+    (bs, n): (usize, usize),
+    cert: &Contraction,
+    cfg: &SolverConfig,
+) -> Result<(Vec<T>, SolveStats)> {
+    use crate::solver::certified::host;
+    let direct = host::direct_adjoints(w, j, g, r, (bs, n), (&cert.step, &cert.factor), cfg.tol);
     let mut stats = SolveStats::start(bs, true);
-    stats.residual = residual;
     stats.status = vec![SampleStatus::Converged; bs];
     // No iteration, so no a-priori iteration bound to meet: 0 steps of at most 0.
     stats.apriori_steps = vec![0.0; bs];
-    let (mut u, mut used) = as_used(direct.clone(), bs)?;
-    crate::solver::verify::prove_adjoint_bounds(
-        &wc, &jc, &gc, &rc, &used, (bs, n), cert, cfg.tol, &mut stats,
+    let mut u = Vec::with_capacity(bs * n);
+    for (s, d) in direct.iter().enumerate() {
+        u.extend_from_slice(&d.u);
+        stats.residual[s] = d.residual;
+        stats.error_bound[s] = d.bound;
+    }
+    crate::solver::verify::apply_bounds(
+        direct.iter().map(|d| d.bound).collect(),
+        cfg.tol,
+        &mut stats,
     );
     let redo: Vec<usize> = (0..bs)
         .filter(|&s| stats.status[s] != SampleStatus::Converged)
         .collect();
     if !redo.is_empty() {
-        let rows = |v: &[f64], k: usize| -> Vec<f64> {
+        let rows = |v: &[T], k: usize| -> Vec<f64> {
             redo.iter()
-                .flat_map(|&s| v[s * k..(s + 1) * k].iter().copied())
+                .flat_map(|&s| v[s * k..(s + 1) * k].iter().map(|x| x.to_f64()))
                 .collect()
         };
-        let (ws, js, gs, rs) = (rows(&wc, n * n), rows(&jc, n), rows(&gc, n), rows(&rc, n * n));
+        let (ws, js, gs, rs) = (rows(w, n * n), rows(j, n), rows(g, n), rows(r, n * n));
         // From the direct solution where it is finite, else from g.
-        let start: Vec<f64> = redo
-            .iter()
-            .flat_map(|&s| {
-                let d = &direct[s * n..(s + 1) * n];
-                let from = if d.iter().all(|v| v.is_finite()) { d } else { &gc[s * n..(s + 1) * n] };
-                from.iter().copied()
-            })
-            .collect();
+        let mut start = gs.clone();
+        for (k, &s) in redo.iter().enumerate() {
+            let d = &direct[s].u;
+            if d.iter().all(|v| v.to_f64().is_finite()) {
+                for (o, v) in start[k * n..(k + 1) * n].iter_mut().zip(d) {
+                    *o = v.to_f64();
+                }
+            }
+        }
         let sub_cert = cert.select(&Tensor::from_vec(
             redo.iter().map(|&s| s as u32).collect::<Vec<_>>(),
             redo.len(),
@@ -372,20 +426,22 @@ fn certified_adjoint(
             cfg.max_iter,
         )?;
         let (iterated, mut sub) = host::collect(samples);
-        let (_, sub_used) = as_used(iterated, redo.len())?;
+        // The bound is proven for u rounded to T, as the gradient uses it.
+        let used: Vec<T> = iterated.iter().map(|&v| T::from_f64(v)).collect();
+        let used64: Vec<f64> = used.iter().map(|v| v.to_f64()).collect();
         crate::solver::verify::prove_adjoint_bounds(
             &ws,
             &js,
             &gs,
             &rs,
-            &sub_used,
+            &used64,
             (redo.len(), n),
             &sub_cert,
             cfg.tol,
             &mut sub,
         );
         for (k, &s) in redo.iter().enumerate() {
-            used[s * n..(s + 1) * n].copy_from_slice(&sub_used[k * n..(k + 1) * n]);
+            u[s * n..(s + 1) * n].copy_from_slice(&used[k * n..(k + 1) * n]);
             stats.steps[s] = sub.steps[k];
             stats.residual[s] = sub.residual[k];
             stats.status[s] = sub.status[k];
@@ -393,14 +449,13 @@ fn certified_adjoint(
             stats.apriori_steps[s] = sub.apriori_steps[k];
             stats.fell_back[s] = true;
         }
-        u = Tensor::from_vec(used, (bs, n), &candle_core::Device::Cpu)?.to_dtype(w.dtype())?;
     }
     if stats.status.contains(&SampleStatus::Diverged) {
         return Err(crate::Error::NonFinite {
             what: "certified adjoint",
         });
     }
-    Ok((u.to_device(w.device())?, stats))
+    Ok((u, stats))
 }
 
 /// The Jacobian-free or phantom adjoint ([`crate::phantom`]) in f64 on the host, rounded to

@@ -4,7 +4,7 @@
 use candle_core::{DType, Tensor};
 
 use crate::activation::Activation;
-use crate::cpu::by_dtype;
+use crate::cpu::{by_dtype, Elem};
 
 /// The direct-mode backward on the CPU fast path: per sample on host slices, J = Psi'(W x* +
 /// b), the solve of (I - W^T J) u = g (pivoted elimination) and then dL/dW = (J u) x*^T,
@@ -78,10 +78,7 @@ crate::cpu::multiversion! {
         dw: &mut [T],
         v: &mut [T],
     ) {
-        for k in 0..n {
-            let z = b[k] + crate::cpu::lane_dot(&w[k * n..(k + 1) * n], x);
-            j[k] = T::from_f64(act.derivative_at(z.to_f64()));
-        }
+        derivatives(act, w, b, x, j);
         // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
         for i in 0..n {
             for k in 0..n {
@@ -91,14 +88,87 @@ crate::cpu::multiversion! {
         }
         v.copy_from_slice(g);
         crate::cpu::small::solve_in_place(a, v, n);
-        for k in 0..n {
-            v[k] = j[k] * v[k];
+        gradients(j, x, v, dw);
+    }
+}
+
+/// J = Psi'(W x + b) for one sample (inlined into the callers' AVX2 builds).
+#[inline(always)]
+fn derivatives<T: crate::cpu::Elem>(act: Activation, w: &[T], b: &[T], x: &[T], j: &mut [T]) {
+    let n = x.len();
+    for k in 0..n {
+        let z = b[k] + crate::cpu::lane_dot(&w[k * n..(k + 1) * n], x);
+        j[k] = T::from_f64(act.derivative_at(z.to_f64()));
+    }
+}
+
+/// From the adjoint u (in `v`): dL/db = v = J u in place, dL/dW = v x^T.
+#[inline(always)]
+fn gradients<T: crate::cpu::Elem>(j: &[T], x: &[T], v: &mut [T], dw: &mut [T]) {
+    let n = x.len();
+    for k in 0..n {
+        v[k] = j[k] * v[k];
+    }
+    for k in 0..n {
+        let row = &mut dw[k * n..(k + 1) * n];
+        for (d, xv) in row.iter_mut().zip(x) {
+            *d = v[k] * *xv;
         }
-        for k in 0..n {
-            let row = &mut dw[k * n..(k + 1) * n];
-            for (d, xv) in row.iter_mut().zip(x) {
-                *d = v[k] * *xv;
-            }
-        }
+    }
+}
+
+/// The certified-mode backward on the CPU fast path: J per sample on host slices, the
+/// certified adjoint ([`crate::implicit::certified_adjoint_on_host`]: a direct solve, its
+/// bound proven), then dL/dW = (J u) x*^T and dL/db = J u, instead of the batched candle ops
+/// around the adjoint of `ImplicitGrad::adjoint` (the reference it is tested against).
+pub(crate) fn certified_adjoint_on_host(
+    act: Activation,
+    w: &Tensor,
+    b: &Tensor,
+    x: &Tensor,
+    g: &Tensor,
+    cert: &crate::solver::Contraction,
+    cfg: &crate::solver::SolverConfig,
+) -> candle_core::Result<(Tensor, Tensor, crate::solver::SolveStats)> {
+    use rayon::prelude::*;
+    let (bs, n) = x.dims2()?;
+    let metric = cert.metric.to_dtype(w.dtype())?;
+    Ok(by_dtype!(w.dtype(), "certified adjoint", T => {
+        let (dw, v, stats) = crate::cpu::with_slices::<T, _>(&[w, b, x, g, &metric], |s| {
+            let (w, b, x, g, r) = (s[0], s[1], s[2], s[3], s[4]);
+            let mut j = vec![T::ZERO; bs * n];
+            j.par_chunks_mut(n).enumerate().for_each(|(s, js)| {
+                jacobian_sample(act, &w[s * n * n..(s + 1) * n * n], &b[s * n..(s + 1) * n], &x[s * n..(s + 1) * n], js);
+            });
+            let (mut v, stats) =
+                crate::implicit::certified_adjoint_on_host(w, &j, g, r, (bs, n), cert, cfg)?;
+            let mut dw = vec![T::ZERO; bs * n * n];
+            dw.par_chunks_mut(n * n)
+                .zip(v.par_chunks_mut(n))
+                .enumerate()
+                .for_each(|(s, (dws, vs))| {
+                    gradients_sample(&j[s * n..(s + 1) * n], &x[s * n..(s + 1) * n], vs, dws);
+                });
+            crate::Result::Ok((dw, v, stats))
+        })??;
+        (
+            Tensor::from_vec(dw, (bs, n, n), w.device())?,
+            Tensor::from_vec(v, (bs, n), w.device())?,
+            stats,
+        )
+    }))
+}
+
+crate::cpu::multiversion! {
+    /// [`derivatives`] for one sample, compiled for AVX2 where the CPU has it.
+    fn jacobian_sample<T>(act: Activation, w: &[T], b: &[T], x: &[T], j: &mut [T]) {
+        derivatives(act, w, b, x, j);
+    }
+}
+
+crate::cpu::multiversion! {
+    /// [`gradients`] for one sample, compiled for AVX2 where the CPU has it.
+    fn gradients_sample<T>(j: &[T], x: &[T], v: &mut [T], dw: &mut [T]) {
+        gradients(j, x, v, dw);
     }
 }

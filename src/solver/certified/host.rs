@@ -345,8 +345,8 @@ pub(crate) fn solve_samples<T: Elem>(
 }
 
 multiversion! {
-    /// One sample of [`direct_adjoint`]: u = (I - W^T J)^-1 g by pivoted elimination and the
-    /// residual of u as [`iterate`] reports it; `a` (n x n) and `ju` (n) are scratch.
+    /// One sample of [`direct_adjoints`]: u = (I - W^T J)^-1 g by pivoted elimination and
+    /// the residual of u as [`iterate`] reports it; `a` (n x n) and `ju` (n) are scratch.
     fn direct_adjoint_sample<T>(
         w: &[T],
         j: &[T],
@@ -382,34 +382,60 @@ multiversion! {
     }
 }
 
-/// The adjoint u = (I - W^T J)^-1 g per sample by a direct solve (host slices, row-major),
-/// and each sample's residual. With the contraction certificate, I - W^T J is invertible
-/// (its W^T J contracts); a sample whose solve fails numerically comes out non-finite.
-pub(crate) fn direct_adjoint<T: Elem>(
+/// One sample's adjoint by [`direct_adjoints`]: u as used, its proven bound and residual.
+pub(crate) struct DirectAdjoint<T> {
+    pub u: Vec<T>,
+    pub bound: f64,
+    pub residual: f64,
+}
+
+/// The adjoint u = (I - W^T J)^-1 g per sample by a direct solve in f64 (host slices in T,
+/// row-major), rounded to T, with the proven bound on ||u - u*||_{P^-1} / ||u||_{P^-1} at
+/// that rounded u ([`crate::solver::verify::adjoint_sample_bound`]) and the residual. With
+/// the contraction certificate, I - W^T J is invertible (W^T J contracts); a sample whose
+/// solve fails numerically comes out non-finite, with a NaN bound.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn direct_adjoints<T: Elem>(
     w: &[T],
     j: &[T],
     g: &[T],
+    r: &[T],
     (bs, n): (usize, usize),
-) -> (Vec<T>, Vec<f64>) {
-    let (mut u, mut residual) = (vec![T::ZERO; bs * n], vec![f64::INFINITY; bs]);
-    u.par_chunks_mut(n)
-        .zip(residual.par_iter_mut())
-        .enumerate()
-        .for_each_init(
-            || (vec![T::ZERO; n * n], vec![T::ZERO; n]),
-            |(a, ju), (s, (us, res))| {
-                direct_adjoint_sample(
-                    &w[s * n * n..(s + 1) * n * n],
-                    &j[s * n..(s + 1) * n],
-                    &g[s * n..(s + 1) * n],
-                    a,
-                    ju,
-                    us,
-                    res,
-                );
+    (step, factor): (&[f64], &[f64]),
+    tol: f64,
+) -> Vec<DirectAdjoint<T>> {
+    let f64s = |v: &[T], out: &mut [f64]| {
+        for (o, x) in out.iter_mut().zip(v) {
+            *o = x.to_f64();
+        }
+    };
+    (0..bs)
+        .into_par_iter()
+        .map_init(
+            || {
+                let z = |k: usize| vec![0.0f64; k];
+                (z(n * n), z(n * n), z(n * n), z(n), z(n), z(n), z(n))
             },
-        );
-    (u, residual)
+            |(w64, r64, a, j64, g64, ju, u), s| {
+                f64s(&w[s * n * n..(s + 1) * n * n], w64);
+                f64s(&r[s * n * n..(s + 1) * n * n], r64);
+                f64s(&j[s * n..(s + 1) * n], j64);
+                f64s(&g[s * n..(s + 1) * n], g64);
+                let mut residual = f64::INFINITY;
+                direct_adjoint_sample(w64, j64, g64, a, ju, u, &mut residual);
+                let used: Vec<T> = u.iter().map(|&v| T::from_f64(v)).collect();
+                f64s(&used, u);
+                let bound = crate::solver::verify::adjoint_sample_bound(
+                    w64, j64, g64, r64, u, step[s], factor[s], tol,
+                );
+                DirectAdjoint {
+                    u: used,
+                    bound,
+                    residual,
+                }
+            },
+        )
+        .collect()
 }
 
 multiversion! {

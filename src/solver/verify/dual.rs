@@ -10,8 +10,9 @@ use super::{gamma, inflate, norm_pair, products_t, sub_down, transpose, Enclosur
 /// sigma_min(r).
 pub(super) struct DualMetric<'a> {
     r: &'a [f64],
-    /// r^-1 (the transpose of r^-T), for the products along rows.
-    inv_t: Vec<f64>,
+    /// r^-1 (the transpose of r^-T), for the products along rows; None for the comparison
+    /// bound, whose y = r^-T v is found by substitution.
+    inv_t: Option<Vec<f64>>,
     sigma_min: f64,
 }
 
@@ -24,7 +25,7 @@ impl<'a> DualMetric<'a> {
         if !inv.iter().all(|v| v.is_finite()) {
             return None;
         }
-        let inv_t = transpose(&inv, n);
+        let inv_t = Some(transpose(&inv, n));
         if let Some(sigma_min) = triangular_sigma_min(r, &inv, n) {
             return Some(DualMetric {
                 r,
@@ -50,14 +51,49 @@ impl<'a> DualMetric<'a> {
         })
     }
 
+    /// For an upper-triangular r, in O(n^2): sigma_min(r) >= 1 / sqrt(||r^-T||_1 ||r^-T||_inf)
+    /// (||A||_2^2 <= ||A||_1 ||A||_inf), both norms bounded through the comparison matrices,
+    /// |T^-1| <= M(T)^-1 entrywise for a triangular T (Higham 2002, Thm. 8.12), so that
+    /// ||T^-1||_inf <= ||M(T)^-1 1||_inf, one substitution of nonnegative terms each, rounded
+    /// up. Looser than [`DualMetric::new`] where r's off-diagonal part is large against its
+    /// diagonal (measured on results/mnist-discrete/best: 0.6 to 19 times its bound); the
+    /// dual norm's bounds only scale their rounding terms by it. None when r is not upper
+    /// triangular or its diagonal has a zero or a non-finite entry.
+    pub(super) fn comparison(r: &'a [f64], n: usize) -> Option<Self> {
+        if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
+            return None;
+        }
+        if !(0..n).all(|i| r[i * n + i] != 0.0 && r[i * n + i].is_finite()) {
+            return None;
+        }
+        let mut z = vec![0.0f64; n];
+        let mut norms = [0.0f64; 2];
+        comparison_norms(r, &mut z, &mut norms, n);
+        let [inf, one] = norms;
+        if !(inf.is_finite() && one.is_finite()) {
+            return None;
+        }
+        let bound = inflate(inflate(inf * one, 1).sqrt(), 1);
+        let sigma_min = 1.0 / bound * (1.0 - 4.0 * UNIT_ROUNDOFF);
+        (sigma_min > 0.0).then_some(DualMetric {
+            r,
+            inv_t: None,
+            sigma_min,
+        })
+    }
+
     /// (upper bound of ||r^-T v_exact|| for |v_exact - v| <= ev, lower bound of ||r^-T v||).
     pub(super) fn bounds(&self, v: &[f64], ev: &[f64]) -> (f64, f64) {
         let n = v.len();
-        // y = r^-T v (each y_i summed in j order) and e = r^T y - v: e_k = sum_j r_jk y_j -
-        // v_k, with |fl(e_k) - e_k| <= gamma_{n+1} (|v_k| + sum_j |r_jk y_j|), |r_jk y_j| =
-        // |r_jk| |y_j| exactly; lanes along i and k (`products_t`).
+        // y = r^-T v (each y_i summed in j order, or by substitution) and e = r^T y - v:
+        // e_k = sum_j r_jk y_j - v_k, with |fl(e_k) - e_k| <= gamma_{n+1} (|v_k| + sum_j
+        // |r_jk y_j|), |r_jk y_j| = |r_jk| |y_j| exactly; lanes along i and k (`products_t`).
+        // How y was found does not matter: only e enters the bound.
         let mut y = vec![0.0; n];
-        products_t(&self.inv_t, v, v, &mut y, &mut [], n);
+        match &self.inv_t {
+            Some(inv_t) => products_t(inv_t, v, v, &mut y, &mut [], n),
+            None => lower_substitution(self.r, v, &mut y, n),
+        }
         let ay: Vec<f64> = y.iter().map(|x| x.abs()).collect();
         let mut e: Vec<f64> = v.iter().map(|x| -x).collect();
         let mut mag: Vec<f64> = v.iter().map(|x| x.abs()).collect();
@@ -77,6 +113,54 @@ impl<'a> DualMetric<'a> {
         let prop = inflate(inflate(evsq, 2 * n).sqrt() / self.sigma_min, 3);
         (inflate(y_up + off + prop, 3), sub_down(y_lo, off))
     }
+}
+
+crate::cpu::multiversion! {
+    /// y with r^T y ~ v for an upper-triangular r, by substitution along r's rows (y_k, then
+    /// its column update of the rest).
+    fn lower_substitution<T>(r: &[T], v: &[T], y: &mut [T], n: usize) {
+        y[..n].copy_from_slice(&v[..n]);
+        for k in 0..n {
+            let yk = y[k] / r[k * n + k];
+            y[k] = yk;
+            for (yj, &rkj) in y[k + 1..n].iter_mut().zip(&r[k * n + k + 1..(k + 1) * n]) {
+                *yj -= rkj * yk;
+            }
+        }
+    }
+}
+
+/// Upper bounds of ||M(r^T)^-1 1||_inf and ||M(r)^-1 1||_inf (into `norms`) for an
+/// upper-triangular r with a nonzero diagonal, by substitution: every term is nonnegative, so
+/// each z_i, computed from upper bounds of the earlier ones and inflated for its 2 n + 1
+/// roundings, bounds the exact one.
+fn comparison_norms(r: &[f64], z: &mut [f64], norms: &mut [f64; 2], n: usize) {
+    // M(r^T) is lower triangular: z_i = (1 + sum_{k < i} |r_ki| z_k) / |r_ii|, as column
+    // updates along r's rows.
+    z.fill(1.0);
+    let mut inf = 0.0f64;
+    for k in 0..n {
+        let zk = inflate(z[k] / r[k * n + k].abs(), 2 * n + 2);
+        z[k] = zk;
+        inf = inf.max(zk);
+        for (zj, &rkj) in z[k + 1..n].iter_mut().zip(&r[k * n + k + 1..(k + 1) * n]) {
+            *zj += rkj.abs() * zk;
+        }
+    }
+    // M(r) is upper triangular: z_i = (1 + sum_{k > i} |r_ik| z_k) / |r_ii|, backward.
+    let mut one = 0.0f64;
+    for i in (0..n).rev() {
+        let s: f64 = 1.0
+            + r[i * n + i + 1..(i + 1) * n]
+                .iter()
+                .zip(&z[i + 1..n])
+                .map(|(a, b)| a.abs() * b)
+                .sum::<f64>();
+        let zi = inflate(s / r[i * n + i].abs(), 2 * n + 2);
+        z[i] = zi;
+        one = one.max(zi);
+    }
+    *norms = [inf, one];
 }
 
 /// r^-T computed in f64, row-major (any accuracy: [`DualMetric`]'s residual accounts for
@@ -287,6 +371,40 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_comparison_bound_is_below_sigma_min_and_its_dual_norms_enclose_the_true_one() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        for n in [1usize, 4, 32] {
+            for (scale, off) in [(1e-3, 0.3), (1.0, 0.3), (1e3, 0.3), (1.0, 1.5)] {
+                let mut r = vec![0.0f64; n * n];
+                for i in 0..n {
+                    r[i * n + i] = scale * (0.5 + rng.random::<f64>());
+                    for j in i + 1..n {
+                        r[i * n + j] = scale * (rng.random::<f64>() - 0.5) * off;
+                    }
+                }
+                let m = DualMetric::comparison(&r, n).expect("a bound");
+                let exact = sigma_min(&r, n);
+                assert!(m.sigma_min <= exact, "n {n}, {scale}, {off}: {} > {exact}", m.sigma_min);
+                // ||r^-T v|| by faer's LU (a reference), enclosed by both metrics' bounds.
+                let v: Vec<f64> = (0..n).map(|_| rng.random::<f64>() - 0.5).collect();
+                let rt = faer::Mat::<f64>::from_fn(n, n, |i, j| r[j * n + i]);
+                let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| v[i]);
+                let y = Solve::solve(&rt.partial_piv_lu(), &rhs);
+                let truth = (0..n).map(|i| y[(i, 0)] * y[(i, 0)]).sum::<f64>().sqrt();
+                let full = DualMetric::new(&r, n).unwrap();
+                for d in [&m, &full] {
+                    let (up, lo) = d.bounds(&v, &vec![0.0; n]);
+                    assert!(lo <= truth && truth <= up, "n {n}: {lo} {truth} {up}");
+                    assert!(up - lo <= 1e-9 * truth, "n {n}: {lo} {up}");
+                }
+            }
+        }
+        // Refused (the cases that must fail): not upper triangular, a zero on the diagonal.
+        assert!(DualMetric::comparison(&[1.0, 0.0, 0.5, 1.0], 2).is_none());
+        assert!(DualMetric::comparison(&[1.0, 2.0, 0.0, 0.0], 2).is_none());
     }
 
     #[test]

@@ -163,14 +163,9 @@ fn damped_difference(y: f64, ey: f64, x: f64, a: f64) -> (f64, f64) {
     (d, e)
 }
 
-/// Proven bounds of ||r v||_2 for one vector (r row-major n x n): an upper bound for every
-/// v_exact with |v_exact - v| <= ev, and a lower bound for v itself.
-fn metric_bounds(r: &[f64], v: &[f64], ev: &[f64]) -> (f64, f64) {
-    let n = v.len();
-    metric_bounds_t(&transpose(r, n), v, ev, &mut vec![0.0; 4 * n])
-}
-
-/// [`metric_bounds`] from rt = r^T; `scratch` holds 4 n values.
+/// Proven bounds of ||r v||_2 for one vector, from rt = r^T (row-major n x n): an upper bound
+/// for every v_exact with |v_exact - v| <= ev (empty: v exact), and a lower bound for v
+/// itself; `scratch` holds 4 n values.
 fn metric_bounds_t(rt: &[f64], v: &[f64], ev: &[f64], scratch: &mut [f64]) -> (f64, f64) {
     let n = v.len();
     let gn = gamma(n);
@@ -200,9 +195,9 @@ fn metric_bounds_t(rt: &[f64], v: &[f64], ev: &[f64], scratch: &mut [f64]) -> (f
     norm_pair(sq, sq_err, lo_err, n)
 }
 
-/// [`metric_bounds`] with the rounding terms bounded by Cauchy-Schwarz, from rt = r^T and
+/// [`metric_bounds_t`] with the rounding terms bounded by Cauchy-Schwarz, from rt = r^T and
 /// `r_frob` >= ||r||_F: with e_k = gamma_n sum_j |r_kj| |v_j| + sum_j |r_kj| ev_j (the bound
-/// on the k-th entry's error, as in [`metric_bounds`]), sum_j |r_kj| x_j <= ||r_k||_2 ||x||_2
+/// on the k-th entry's error, as in [`metric_bounds_t`]), sum_j |r_kj| x_j <= ||r_k||_2 ||x||_2
 /// gives ||e||_2 <= ||r||_F (gamma_n ||v||_2 + ||ev||_2). One product r v instead of three;
 /// the bounds are looser only in the rounding terms (by at most sqrt(n)). `ev` empty: exact v.
 /// `y` holds n values.
@@ -347,27 +342,30 @@ pub(crate) fn sample_bound(
 ) -> f64 {
     let n = x.len();
     let g = gamma(n + 1);
+    // z = b + W x and mag = |b| + |W| |x| (|W_ij x_j| = |W_ij| |x_j| exactly), summed in j
+    // order along lanes over i (`products_t`): the bound gamma_{n+1} mag holds for any order.
+    let (mut z, mut mag) = (b.to_vec(), b.iter().map(|v| v.abs()).collect::<Vec<_>>());
+    let ax: Vec<f64> = x.iter().map(|v| v.abs()).collect();
+    products_t(&transpose(w, n), x, &ax, &mut z, &mut mag, n);
     let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
     for i in 0..n {
-        let row = &w[i * n..(i + 1) * n];
-        let (mut z, mut mag) = (b[i], b[i].abs());
-        for j in 0..n {
-            z += row[j] * x[j];
-            mag += (row[j] * x[j]).abs();
-        }
-        let (y, ey) = activate(act, z, inflate(g * mag, 2 * n + 2));
+        let (y, ey) = activate(act, z[i], inflate(g * mag[i], 2 * n + 2));
         (d[i], ed[i]) = damped_difference(y, ey, x[i], a);
     }
     if !(d.iter().chain(&ed).chain(x).all(|v| v.is_finite())) {
         return f64::NAN;
     }
-    let (num, _) = metric_bounds(r, &d, &ed);
-    let (_, size) = metric_bounds(r, x, &vec![0.0; n]);
+    let rt = transpose(r, n);
+    let mut scratch = vec![0.0; 4 * n];
+    let (num, _) = metric_bounds_t(&rt, &d, &ed, &mut scratch);
+    let (_, size) = metric_bounds_t(&rt, x, &[], &mut scratch);
     relative_bound(num, size, factor)
 }
 
 /// The proven bound on ||u - u*||_{P^-1} / ||u||_{P^-1} for one sample of the certified
-/// adjoint u = g + W^T J u (module docs).
+/// adjoint u = g + W^T J u (module docs): with the O(n^2) comparison bound on sigma_min(r)
+/// first ([`DualMetric::comparison`]), and where that bound misses `tol`, with the O(n^3)
+/// one ([`DualMetric::new`]); the smaller of the two (both are proven).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn adjoint_sample_bound(
     w: &[f64],
@@ -377,15 +375,13 @@ pub(crate) fn adjoint_sample_bound(
     u: &[f64],
     a: f64,
     factor: f64,
+    tol: f64,
 ) -> f64 {
     let n = u.len();
     if g.iter().chain(u).all(|v| *v == 0.0) {
         // g = 0: the unique solution is u* = 0, which the iteration returns exactly.
         return 0.0;
     }
-    let Some(dual) = DualMetric::new(r, n) else {
-        return f64::INFINITY;
-    };
     let gm = gamma(n + 2);
     let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
     for i in 0..n {
@@ -401,9 +397,27 @@ pub(crate) fn adjoint_sample_bound(
     if !(d.iter().chain(&ed).chain(u).all(|v| v.is_finite())) {
         return f64::NAN;
     }
-    let (num, _) = dual.bounds(&d, &ed);
-    let (_, size) = dual.bounds(u, &vec![0.0; n]);
-    relative_bound(num, size, factor)
+    let with = |dual: &DualMetric| {
+        let (num, _) = dual.bounds(&d, &ed);
+        let (_, size) = dual.bounds(u, &vec![0.0; n]);
+        relative_bound(num, size, factor)
+    };
+    let quick = DualMetric::comparison(r, n).map_or(f64::NAN, |m| with(&m));
+    if quick <= tol {
+        return quick;
+    }
+    match DualMetric::new(r, n) {
+        Some(m) => {
+            let full = with(&m);
+            if full.is_nan() || quick < full {
+                quick
+            } else {
+                full
+            }
+        }
+        None if quick.is_nan() => f64::INFINITY,
+        None => quick,
+    }
 }
 
 /// Proven bounds of the certified adjoint's samples (module docs), written into `stats`.
@@ -431,6 +445,7 @@ pub(crate) fn prove_adjoint_bounds(
                 &u[s * n..(s + 1) * n],
                 cert.step[s],
                 cert.factor[s],
+                tol,
             )
         })
         .collect();
