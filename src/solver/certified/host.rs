@@ -83,14 +83,19 @@ fn iterate<T: Elem>(
     let (mut size_at, mut drift) = (f64::NAN, 0.0f64);
     for k in 1..=max_iter {
         map.apply(x, fx);
-        for i in 0..n {
-            let next = if a == 1.0 {
-                fx[i]
-            } else {
-                x[i] * ca + fx[i] * cb
-            };
-            d[i] = next - x[i];
-            x[i] = next;
+        // The step's branch outside the loops, so that each is one vector loop.
+        let (x, fx, d) = (&mut x[..n], &fx[..n], &mut d[..n]);
+        if a == 1.0 {
+            for i in 0..n {
+                d[i] = fx[i] - x[i];
+                x[i] = fx[i];
+            }
+        } else {
+            for i in 0..n {
+                let next = x[i] * ca + fx[i] * cb;
+                d[i] = next - x[i];
+                x[i] = next;
+            }
         }
         let delta = map.norm(d);
         if k == 1 {

@@ -70,33 +70,62 @@ pub(crate) fn prove_bounds(
     x: &Tensor,
     stats: &mut SolveStats,
 ) -> Result<()> {
-    let (bs, n) = (problem.batch(), problem.dim());
-    let host = |t: &Tensor| -> Result<Vec<f64>> {
-        Ok(t.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?)
+    // On the host in the model's own f32 (every f32 is an f64: each sample is widened, and
+    // its W and r transposed, in one pass), else in f64.
+    let dtype = if problem.w.dtype() == DType::F32 {
+        DType::F32
+    } else {
+        DType::F64
     };
-    let (w, b, r, xs) = (
-        host(&problem.w)?,
-        host(&problem.b)?,
-        host(&cert.metric)?,
-        host(x)?,
-    );
-    use rayon::prelude::*;
-    let bounds: Vec<f64> = (0..bs)
-        .into_par_iter()
-        .map(|s| {
-            sample_bound(
-                &w[s * n * n..(s + 1) * n * n],
-                &b[s * n..(s + 1) * n],
-                &r[s * n * n..(s + 1) * n * n],
-                &xs[s * n..(s + 1) * n],
-                problem.activation,
-                cert.step[s],
-                cert.factor[s],
-            )
-        })
-        .collect();
+    let host = |t: &Tensor| -> Result<Tensor> {
+        Ok(t.detach().to_device(&candle_core::Device::Cpu)?.to_dtype(dtype)?)
+    };
+    let ts = [host(&problem.w)?, host(&problem.b)?, host(&cert.metric)?, host(x)?];
+    let refs: Vec<&Tensor> = ts.iter().collect();
+    let bounds = if dtype == DType::F32 {
+        crate::cpu::with_slices::<f32, _>(&refs, |s| bounds_of(s, problem, cert))?
+    } else {
+        crate::cpu::with_slices::<f64, _>(&refs, |s| bounds_of(s, problem, cert))?
+    };
     apply_bounds(bounds, tol, stats);
     Ok(())
+}
+
+/// The proven bound of every sample of [`prove_bounds`] from host slices W, b, r, x.
+fn bounds_of<T: crate::cpu::Elem>(s: &[&[T]], problem: &Equilibrium, cert: &Contraction) -> Vec<f64> {
+    use rayon::prelude::*;
+    let (bs, n) = (problem.batch(), problem.dim());
+    let (w, b, r, x) = (s[0], s[1], s[2], s[3]);
+    (0..bs)
+        .into_par_iter()
+        .map_init(
+            || (vec![0.0f64; n * n], vec![0.0f64; n * n], vec![0.0f64; 2 * n], vec![0.0f64; 9 * n]),
+            |(wt, rt, bx, scratch), s| {
+                // W^T and r^T in f64, b and x widened.
+                for i in 0..n {
+                    for j in 0..n {
+                        wt[j * n + i] = w[s * n * n + i * n + j].to_f64();
+                        rt[j * n + i] = r[s * n * n + i * n + j].to_f64();
+                    }
+                }
+                let (bv, xv) = bx.split_at_mut(n);
+                for i in 0..n {
+                    bv[i] = b[s * n + i].to_f64();
+                    xv[i] = x[s * n + i].to_f64();
+                }
+                sample_bound(
+                    wt,
+                    bv,
+                    rt,
+                    xv,
+                    problem.activation,
+                    cert.step[s],
+                    cert.factor[s],
+                    scratch,
+                )
+            },
+        )
+        .collect()
 }
 
 /// Writes proven bounds into `stats`: each bound replaces the reported one, and a
@@ -329,36 +358,47 @@ fn combine_squares(up: f64, lo: f64, k: usize) -> (f64, f64) {
     )
 }
 
-/// The proven bound on ||x - x*||_P / ||x||_P for one sample (module docs); infinite when
-/// ||x||_P > 0 cannot be proven but T(x) != x, NaN for non-finite inputs.
+/// The proven bound on ||x - x*||_P / ||x||_P for one sample (module docs), from W^T and
+/// r^T (row-major); infinite when ||x||_P > 0 cannot be proven but T(x) != x, NaN for
+/// non-finite inputs. `scratch` holds 9 n values.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn sample_bound(
-    w: &[f64],
+    wt: &[f64],
     b: &[f64],
-    r: &[f64],
+    rt: &[f64],
     x: &[f64],
     act: Activation,
     a: f64,
     factor: f64,
+    scratch: &mut [f64],
 ) -> f64 {
     let n = x.len();
     let g = gamma(n + 1);
+    let (z, rest) = scratch.split_at_mut(n);
+    let (mag, rest) = rest.split_at_mut(n);
+    let (ax, rest) = rest.split_at_mut(n);
+    let (d, rest) = rest.split_at_mut(n);
+    let (ed, rest) = rest.split_at_mut(n);
+    let metric = &mut rest[..4 * n];
     // z = b + W x and mag = |b| + |W| |x| (|W_ij x_j| = |W_ij| |x_j| exactly), summed in j
     // order along lanes over i (`products_t`): the bound gamma_{n+1} mag holds for any order.
-    let (mut z, mut mag) = (b.to_vec(), b.iter().map(|v| v.abs()).collect::<Vec<_>>());
-    let ax: Vec<f64> = x.iter().map(|v| v.abs()).collect();
-    products_t(&transpose(w, n), x, &ax, &mut z, &mut mag, n);
-    let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
+    z.copy_from_slice(b);
+    for (m, v) in mag.iter_mut().zip(b) {
+        *m = v.abs();
+    }
+    for (a, v) in ax.iter_mut().zip(x) {
+        *a = v.abs();
+    }
+    products_t(wt, x, ax, z, mag, n);
     for i in 0..n {
         let (y, ey) = activate(act, z[i], inflate(g * mag[i], 2 * n + 2));
         (d[i], ed[i]) = damped_difference(y, ey, x[i], a);
     }
-    if !(d.iter().chain(&ed).chain(x).all(|v| v.is_finite())) {
+    if !(d.iter().chain(ed.iter()).chain(x).all(|v| v.is_finite())) {
         return f64::NAN;
     }
-    let rt = transpose(r, n);
-    let mut scratch = vec![0.0; 4 * n];
-    let (num, _) = metric_bounds_t(&rt, &d, &ed, &mut scratch);
-    let (_, size) = metric_bounds_t(&rt, x, &[], &mut scratch);
+    let (num, _) = metric_bounds_t(rt, d, ed, metric);
+    let (_, size) = metric_bounds_t(rt, x, &[], metric);
     relative_bound(num, size, factor)
 }
 
