@@ -178,11 +178,13 @@ impl ImplicitGrad {
 
     /// The forward problem's contraction certificate, which the certified adjoint needs.
     fn certificate(&self) -> Result<&Contraction> {
-        self.contraction.as_ref().ok_or_else(|| crate::Error::Config {
-            field: "gradient",
-            reason: "the certified adjoint needs the forward problem's contraction certificate"
-                .into(),
-        })
+        self.contraction
+            .as_ref()
+            .ok_or_else(|| crate::Error::Config {
+                field: "gradient",
+                reason: "the certified adjoint needs the forward problem's contraction certificate"
+                    .into(),
+            })
     }
 
     /// The adjoint solution u of (I - W^T J) u = g and J, for detached W, b, x*.
@@ -327,7 +329,12 @@ fn certified_adjoint(
     let (bs, n) = j.dims2()?;
     let cpu = candle_core::Device::Cpu;
     let on_host = |t: &Tensor| -> Result<Tensor> { Ok(t.to_device(&cpu)?.to_dtype(w.dtype())?) };
-    let ts = [on_host(w)?, on_host(j)?, on_host(g)?, on_host(&cert.metric)?];
+    let ts = [
+        on_host(w)?,
+        on_host(j)?,
+        on_host(g)?,
+        on_host(&cert.metric)?,
+    ];
     let refs: Vec<&Tensor> = ts.iter().collect();
     let (u, stats) = match w.dtype() {
         DType::F32 => {
@@ -536,7 +543,9 @@ mod tests {
                 w[s * n * n + k] = 0.5 * v / f;
             }
         }
-        let j: Vec<f64> = (0..bs * n).map(|_| f64::from(rng.random_bool(0.7))).collect();
+        let j: Vec<f64> = (0..bs * n)
+            .map(|_| f64::from(rng.random_bool(0.7)))
+            .collect();
         let g: Vec<f64> = (0..bs * n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let cert = Contraction {
             metric: crate::linalg::batched_eye(bs, n, DType::F64, &dev).unwrap(),
@@ -586,15 +595,32 @@ mod tests {
         // A tolerance the direct solve meets: no iteration, the bound proven.
         let (u, st) = certified_adjoint(&w, &j, &g, &cert, &cfg(1e-10, 2)).unwrap();
         assert!(close(&u) <= 1e-13, "{}", close(&u));
-        assert!(st.status.iter().all(|s| *s == SampleStatus::Converged), "{st:?}");
-        assert!(st.steps.iter().all(|&k| k == 0) && !st.fell_back.contains(&true), "{st:?}");
+        assert!(
+            st.status.iter().all(|s| *s == SampleStatus::Converged),
+            "{st:?}"
+        );
+        assert!(
+            st.steps.iter().all(|&k| k == 0) && !st.fell_back.contains(&true),
+            "{st:?}"
+        );
         assert!(st.error_bound.iter().all(|e| *e <= 1e-10), "{st:?}");
         // One no arithmetic meets (the case that must fail): every sample falls back to the
         // iteration, which starts at the direct solution, spends its budget and reports it.
         let (u, st) = certified_adjoint(&w, &j, &g, &cert, &cfg(1e-300, 3)).unwrap();
         assert!(close(&u) <= 1e-13, "{}", close(&u));
-        assert!(st.status.iter().all(|s| *s == SampleStatus::MaxIter), "{st:?}");
-        assert!(st.steps.iter().all(|&k| k == 3) && st.fell_back.iter().all(|&f| f), "{st:?}");
-        assert!(st.error_bound.iter().all(|e| e.is_finite() && *e > 1e-300 && *e < 1e-10), "{st:?}");
+        assert!(
+            st.status.iter().all(|s| *s == SampleStatus::MaxIter),
+            "{st:?}"
+        );
+        assert!(
+            st.steps.iter().all(|&k| k == 3) && st.fell_back.iter().all(|&f| f),
+            "{st:?}"
+        );
+        assert!(
+            st.error_bound
+                .iter()
+                .all(|e| e.is_finite() && *e > 1e-300 && *e < 1e-10),
+            "{st:?}"
+        );
     }
 }

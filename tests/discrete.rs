@@ -407,42 +407,66 @@ fn certified_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
     for (ai, act) in [Activation::Relu, Activation::Tanh].into_iter().enumerate() {
         for dtype in [DType::F64, DType::F32] {
             let (b, n) = (6, 8);
-            let syn = discrete_synaptic(&free(70 + ai as u64, b, n, 1.0), &discrete(0.9, 2.0))
-                .unwrap();
+            let syn =
+                discrete_synaptic(&free(70 + ai as u64, b, n, 1.0), &discrete(0.9, 2.0)).unwrap();
             let w = syn.w.to_dtype(dtype).unwrap();
             let cert = Contraction::discrete(&syn, 0.9).unwrap();
             let cert = Contraction {
                 metric: cert.metric.to_dtype(dtype).unwrap(),
                 ..cert
             };
-            let bias = randn(&mut rng(80 + ai as u64), &[b, n], 1.0).to_dtype(dtype).unwrap();
+            let bias = randn(&mut rng(80 + ai as u64), &[b, n], 1.0)
+                .to_dtype(dtype)
+                .unwrap();
             let prob = Equilibrium::new(w.clone(), bias.clone(), act)
                 .unwrap()
                 .with_contraction(cert.clone())
                 .unwrap();
             let (x, _) = solve(&prob, &certified_cfg(1e-4, 1000), None).unwrap();
-            let g = randn(&mut rng(90 + ai as u64), &[b, n], 1.0).to_dtype(dtype).unwrap();
-            let op = ImplicitGrad::new(act, GradientMode::ImplicitCertified, certified_cfg(1e-5, 300))
-                .unwrap()
-                .with_contraction(cert);
-            let (wv, bv) = (Var::from_tensor(&w).unwrap(), Var::from_tensor(&bias).unwrap());
+            let g = randn(&mut rng(90 + ai as u64), &[b, n], 1.0)
+                .to_dtype(dtype)
+                .unwrap();
+            let op = ImplicitGrad::new(
+                act,
+                GradientMode::ImplicitCertified,
+                certified_cfg(1e-5, 300),
+            )
+            .unwrap()
+            .with_contraction(cert);
+            let (wv, bv) = (
+                Var::from_tensor(&w).unwrap(),
+                Var::from_tensor(&bias).unwrap(),
+            );
             let out = op.attach(wv.as_tensor(), bv.as_tensor(), &x).unwrap();
             let grads = (out * &g).unwrap().sum_all().unwrap().backward().unwrap();
             let fused = op.report().stats().unwrap();
             let (u, j) = op.adjoint(&w, &bias, &x, &g).unwrap();
             let ops = op.report().stats().unwrap();
             let v = (j * u).unwrap();
-            let dw = v.unsqueeze(2).unwrap().matmul(&x.unsqueeze(1).unwrap()).unwrap();
+            let dw = v
+                .unsqueeze(2)
+                .unwrap()
+                .matmul(&x.unsqueeze(1).unwrap())
+                .unwrap();
             let tol = if dtype == DType::F64 { 1e-12 } else { 1e-6 };
-            let rel = |a: &Tensor, e: &Tensor| {
-                common::max_abs_diff(a, e) / common::max_abs(e).max(1e-12)
-            };
+            let rel =
+                |a: &Tensor, e: &Tensor| common::max_abs_diff(a, e) / common::max_abs(e).max(1e-12);
             let what = format!("{act:?}, {dtype:?}");
-            let (gw, gb) = (grads.get(wv.as_tensor()).unwrap(), grads.get(bv.as_tensor()).unwrap());
+            let (gw, gb) = (
+                grads.get(wv.as_tensor()).unwrap(),
+                grads.get(bv.as_tensor()).unwrap(),
+            );
             assert!(rel(gw, &dw) < tol, "dL/dW: {what}: {}", rel(gw, &dw));
             assert!(rel(gb, &v) < tol, "dL/db: {what}: {}", rel(gb, &v));
-            assert_eq!((&fused.status, &fused.steps), (&ops.status, &ops.steps), "{what}");
-            assert!(fused.status.iter().all(|s| *s == SampleStatus::Converged), "{what}");
+            assert_eq!(
+                (&fused.status, &fused.steps),
+                (&ops.status, &ops.steps),
+                "{what}"
+            );
+            assert!(
+                fused.status.iter().all(|s| *s == SampleStatus::Converged),
+                "{what}"
+            );
             // Both proven within the tolerance (the bounds themselves are at the size of u's
             // rounding, where J's last bits, tanh' on the host or in candle, move them).
             for (a, e) in fused.error_bound.iter().zip(&ops.error_bound) {

@@ -299,7 +299,11 @@ mod tests {
             assert!(cholesky_in_place(&mut ours, n) && left_looking(&mut theirs, n));
             for i in 0..n {
                 for j in 0..=i {
-                    assert_eq!(ours[i * n + j].to_bits(), theirs[i * n + j].to_bits(), "n {n}");
+                    assert_eq!(
+                        ours[i * n + j].to_bits(),
+                        theirs[i * n + j].to_bits(),
+                        "n {n}"
+                    );
                 }
                 // The strict upper triangle is left as it was.
                 for j in i + 1..n {

@@ -63,6 +63,7 @@ pub trait Elem:
     + std::ops::AddAssign
     + std::ops::SubAssign
     + std::ops::MulAssign
+    + std::ops::DivAssign
     + Default
 {
     /// Zero.

@@ -313,7 +313,10 @@ mod tests {
             let (mut af, mut xf, mut aa, mut xa) = (a.clone(), b.clone(), a.clone(), b.clone());
             solve_in_place(&mut af, &mut xf, n);
             solve_any(&mut aa, &mut xa, n);
-            assert!(xf.iter().zip(&xa).all(|(x, y)| x.to_bits() == y.to_bits()), "n {n}");
+            assert!(
+                xf.iter().zip(&xa).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "n {n}"
+            );
             // And it solves: |A x - b| small.
             for i in 0..n {
                 let v: f64 = (0..n).map(|k| a[i * n + k] * xf[k]).sum();
@@ -336,11 +339,19 @@ mod tests {
             } else {
                 invert_any::<f32, false>(&mut any, &mut t, &mut piv, n);
             }
-            assert!(fixed.iter().zip(&any).all(|(x, y)| x.to_bits() == y.to_bits()), "n {n}");
+            assert!(
+                fixed
+                    .iter()
+                    .zip(&any)
+                    .all(|(x, y)| x.to_bits() == y.to_bits()),
+                "n {n}"
+            );
             // And it is an inverse: |A A^-1 - I| small (f64 products of the f32 values).
             for i in 0..n {
                 for j in 0..n {
-                    let v: f64 = (0..n).map(|k| a[i * n + k] as f64 * fixed[k * n + j] as f64).sum();
+                    let v: f64 = (0..n)
+                        .map(|k| a[i * n + k] as f64 * fixed[k * n + j] as f64)
+                        .sum();
                     let want = if i == j { 1.0 } else { 0.0 };
                     assert!((v - want).abs() < 1e-3, "n {n}: ({i}, {j}) {v}");
                 }

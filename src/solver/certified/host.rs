@@ -201,7 +201,10 @@ fn affine_fixed<T: Elem, const N: usize, const FMA: bool>(
 #[inline(always)]
 fn norm_t<T: Elem>(mt: &[T], v: &[T], y: &mut [T]) -> f64 {
     affine_t(mt, v, None, y);
-    y.iter().map(|v| v.to_f64() * v.to_f64()).sum::<f64>().sqrt()
+    y.iter()
+        .map(|v| v.to_f64() * v.to_f64())
+        .sum::<f64>()
+        .sqrt()
 }
 
 multiversion! {
@@ -515,7 +518,14 @@ pub(crate) fn adjoint_samples<T: Elem>(
     (0..bs)
         .into_par_iter()
         .map_init(
-            || (Scratch::new(n), vec![T::ZERO; n * n], vec![T::ZERO; n], vec![0usize; n]),
+            || {
+                (
+                    Scratch::new(n),
+                    vec![T::ZERO; n * n],
+                    vec![T::ZERO; n],
+                    vec![0usize; n],
+                )
+            },
             |(t, inv, tmp, piv), s| {
                 // r^-T once: ||u||_{P^-1} = ||r^-T u||_2 (Gauss-Jordan with partial pivoting).
                 inverse_transpose(inv, &r[s * n * n..(s + 1) * n * n], tmp, piv, n);

@@ -202,7 +202,7 @@ crate::cpu::multiversion! {
                 }
                 let d = r[i * n + i];
                 for v in row.iter_mut() {
-                    *v = *v / d;
+                    *v /= d;
                 }
             }
         })
@@ -387,7 +387,11 @@ mod tests {
                 }
                 let m = DualMetric::comparison(&r, n).expect("a bound");
                 let exact = sigma_min(&r, n);
-                assert!(m.sigma_min <= exact, "n {n}, {scale}, {off}: {} > {exact}", m.sigma_min);
+                assert!(
+                    m.sigma_min <= exact,
+                    "n {n}, {scale}, {off}: {} > {exact}",
+                    m.sigma_min
+                );
                 // ||r^-T v|| by faer's LU (a reference), enclosed by both metrics' bounds.
                 let v: Vec<f64> = (0..n).map(|_| rng.random::<f64>() - 0.5).collect();
                 let rt = faer::Mat::<f64>::from_fn(n, n, |i, j| r[j * n + i]);

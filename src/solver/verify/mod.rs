@@ -78,9 +78,16 @@ pub(crate) fn prove_bounds(
         DType::F64
     };
     let host = |t: &Tensor| -> Result<Tensor> {
-        Ok(t.detach().to_device(&candle_core::Device::Cpu)?.to_dtype(dtype)?)
+        Ok(t.detach()
+            .to_device(&candle_core::Device::Cpu)?
+            .to_dtype(dtype)?)
     };
-    let ts = [host(&problem.w)?, host(&problem.b)?, host(&cert.metric)?, host(x)?];
+    let ts = [
+        host(&problem.w)?,
+        host(&problem.b)?,
+        host(&cert.metric)?,
+        host(x)?,
+    ];
     let refs: Vec<&Tensor> = ts.iter().collect();
     let bounds = if dtype == DType::F32 {
         crate::cpu::with_slices::<f32, _>(&refs, |s| bounds_of(s, problem, cert))?
@@ -92,14 +99,25 @@ pub(crate) fn prove_bounds(
 }
 
 /// The proven bound of every sample of [`prove_bounds`] from host slices W, b, r, x.
-fn bounds_of<T: crate::cpu::Elem>(s: &[&[T]], problem: &Equilibrium, cert: &Contraction) -> Vec<f64> {
+fn bounds_of<T: crate::cpu::Elem>(
+    s: &[&[T]],
+    problem: &Equilibrium,
+    cert: &Contraction,
+) -> Vec<f64> {
     use rayon::prelude::*;
     let (bs, n) = (problem.batch(), problem.dim());
     let (w, b, r, x) = (s[0], s[1], s[2], s[3]);
     (0..bs)
         .into_par_iter()
         .map_init(
-            || (vec![0.0f64; n * n], vec![0.0f64; n * n], vec![0.0f64; 2 * n], vec![0.0f64; 9 * n]),
+            || {
+                (
+                    vec![0.0f64; n * n],
+                    vec![0.0f64; n * n],
+                    vec![0.0f64; 2 * n],
+                    vec![0.0f64; 9 * n],
+                )
+            },
             |(wt, rt, bx, scratch), s| {
                 // W^T and r^T in f64, b and x widened.
                 for i in 0..n {
