@@ -28,11 +28,13 @@ pub enum GradientMode {
     ImplicitDirect,
     /// The fixed point u = g + W^T J u by the configured solver, from tensor ops (any device).
     ImplicitIterative,
-    /// The fixed point u = g + W^T J u by certified iteration ([`crate::solver::certified`]):
-    /// the step and factor of the forward solve's contraction certificate, which also
-    /// contracts the adjoint, in the norm ||r^-T u||; stops on a proven error bound. Needs
-    /// the certificate ([`ImplicitGrad::with_contraction`]); the choice for discrete-time
-    /// models, whose adjoint contracts with the same factor rho.
+    /// The fixed point u = g + W^T J u with a proven error bound in the norm ||r^-T u||
+    /// ([`crate::solver::certified`]): the forward solve's contraction certificate also
+    /// contracts the adjoint, so the bound holds at any u; u is solved directly (f64) and its
+    /// bound proven, and only a sample whose bound misses the tolerance runs the certified
+    /// iteration (`adjoint.max_iter`, `adjoint.tol`). Needs the certificate
+    /// ([`ImplicitGrad::with_contraction`]); the choice for discrete-time models, whose
+    /// adjoint contracts with the same factor rho.
     ImplicitCertified,
     /// Autograd through `solver.max_iter` damped forward iterations (a reference for checks;
     /// the layers run it, [`ImplicitGrad`] refuses it).

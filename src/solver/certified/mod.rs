@@ -62,6 +62,9 @@
 //! a (g + W^T J u), has the iteration matrix ((1 - a) I + a J W)^T, whose norm induced by
 //! ||u||_{P^-1} = ||r^-T u||_2 equals that of (1 - a) I + a J W in ||.||_P: the same a and
 //! gamma certify it (`gradient = "implicit_certified"`, [`crate::implicit::GradientMode::ImplicitCertified`]).
+//! Since the a-posteriori bound of `solver::verify` holds at any u, the adjoint is first
+//! solved directly (pivoted elimination in f64) and iterated only where the bound proven at
+//! that u misses the tolerance.
 
 pub(crate) mod host;
 

@@ -441,16 +441,16 @@ pub(crate) fn adjoint_sample_bound(
         return 0.0;
     }
     let gm = gamma(n + 2);
+    // f = g + W^T (J u) and mag = |g| + |W|^T |J u| (|W_ki (J_k u_k)| = |W_ki| |J_k u_k|
+    // exactly; J_k u_k is one more rounding, hence gamma_{n+2}), summed in k order along
+    // lanes over i (`products_t` with m = W^T, i.e. W's own rows).
+    let ju: Vec<f64> = j.iter().zip(u).map(|(a, b)| a * b).collect();
+    let aju: Vec<f64> = ju.iter().map(|v| v.abs()).collect();
+    let (mut f, mut mag) = (g.to_vec(), g.iter().map(|v| v.abs()).collect::<Vec<_>>());
+    products_t(w, &ju, &aju, &mut f, &mut mag, n);
     let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
     for i in 0..n {
-        // f_i = g_i + sum_k W_ki (J_k u_k).
-        let (mut f, mut mag) = (g[i], g[i].abs());
-        for k in 0..n {
-            let t = w[k * n + i] * (j[k] * u[k]);
-            f += t;
-            mag += t.abs();
-        }
-        (d[i], ed[i]) = damped_difference(f, inflate(gm * mag, 2 * n + 2), u[i], a);
+        (d[i], ed[i]) = damped_difference(f[i], inflate(gm * mag[i], 2 * n + 2), u[i], a);
     }
     if !(d.iter().chain(&ed).chain(u).all(|v| v.is_finite())) {
         return f64::NAN;
