@@ -1,5 +1,6 @@
-//! The implicit gradient's direct backward on the host: per sample, the pivoted solve of the
-//! adjoint system and the gradients of W and b.
+//! The implicit gradient's direct and certified backward passes on the host: per sample, J,
+//! the adjoint (the pivoted solve; for the certified mode with its proven bound) and the
+//! gradients of W and b.
 
 use candle_core::{DType, Tensor};
 
@@ -118,10 +119,10 @@ fn gradients<T: crate::cpu::Elem>(j: &[T], x: &[T], v: &mut [T], dw: &mut [T]) {
 }
 
 /// The certified-mode backward on the CPU fast path: J per sample on host slices, the
-/// certified adjoint ([`crate::implicit::certified_adjoint_on_host`]: a direct solve, its
+/// certified adjoint ([`crate::solver::certified::host::certified_adjoint`]: a direct solve, its
 /// bound proven), then dL/dW = (J u) x*^T and dL/db = J u, instead of the batched candle ops
 /// around the adjoint of `ImplicitGrad::adjoint` (the reference it is tested against).
-pub(crate) fn certified_adjoint_on_host(
+pub(crate) fn certified_backward_on_host(
     act: Activation,
     w: &Tensor,
     b: &Tensor,
@@ -141,7 +142,7 @@ pub(crate) fn certified_adjoint_on_host(
                 jacobian_sample(act, &w[s * n * n..(s + 1) * n * n], &b[s * n..(s + 1) * n], &x[s * n..(s + 1) * n], js);
             });
             let (mut v, stats) =
-                crate::implicit::certified_adjoint_on_host(w, &j, g, r, (bs, n), cert, cfg)?;
+                crate::solver::certified::host::certified_adjoint(w, &j, g, r, (bs, n), cert, cfg)?;
             let mut dw = vec![T::ZERO; bs * n * n];
             dw.par_chunks_mut(n * n)
                 .zip(v.par_chunks_mut(n))

@@ -14,6 +14,8 @@ use crate::cpu::{has_fma, multiversion, Elem};
 use crate::error::{Error, Result};
 use crate::solver::rules::{CertifiedRule, Verdict};
 use crate::solver::stats::{SampleStatus, SolveStats};
+use crate::solver::{Contraction, SolverConfig};
+use candle_core::Tensor;
 
 /// One sample's outcome of a certified iteration.
 pub(crate) struct CertifiedSample<T> {
@@ -553,4 +555,109 @@ pub(crate) fn adjoint_samples<T: Elem>(
             },
         )
         .collect()
+}
+
+/// The certified adjoint u = g + W^T J u on host slices (row-major, J = diag(`j`), r the
+/// certificate's metric factor), u in T, with its statistics.
+///
+/// Each sample is solved directly ((I - W^T J) u = g by pivoted elimination in f64, n^3 / 3
+/// multiply-adds against the iteration's 2 n^2 a step, about 30 steps at rho = 0.9 and
+/// 1e-5), rounded to T as the gradient uses it, and its error bound proven at that u
+/// (`solver::verify`: the bound holds for any u, however found). A sample whose bound misses
+/// the tolerance (a failed elimination) runs the certified iteration in f64 from there
+/// (`fell_back`), its bound proven again; f64, because f32 cannot deliver the iteration's
+/// tolerances (with gamma = 0.9 the rule needs steps below (1 - gamma) / gamma tol = 1e-7
+/// relative at tol 1e-6, the size of f32's rounding of u itself).
+pub(crate) fn certified_adjoint<T: Elem>(
+    w: &[T],
+    j: &[T],
+    g: &[T],
+    r: &[T],
+    (bs, n): (usize, usize),
+    cert: &Contraction,
+    cfg: &SolverConfig,
+) -> Result<(Vec<T>, SolveStats)> {
+    let direct = direct_adjoints(w, j, g, r, (bs, n), (&cert.step, &cert.factor), cfg.tol);
+    let mut stats = SolveStats::start(bs, true);
+    stats.status = vec![SampleStatus::Converged; bs];
+    // No iteration, so no a-priori iteration bound to meet: 0 steps of at most 0.
+    stats.apriori_steps = vec![0.0; bs];
+    let mut u = Vec::with_capacity(bs * n);
+    for (s, d) in direct.iter().enumerate() {
+        u.extend_from_slice(&d.u);
+        stats.residual[s] = d.residual;
+        stats.error_bound[s] = d.bound;
+    }
+    crate::solver::verify::apply_bounds(
+        direct.iter().map(|d| d.bound).collect(),
+        cfg.tol,
+        &mut stats,
+    );
+    let redo: Vec<usize> = (0..bs)
+        .filter(|&s| stats.status[s] != SampleStatus::Converged)
+        .collect();
+    if !redo.is_empty() {
+        let rows = |v: &[T], k: usize| -> Vec<f64> {
+            redo.iter()
+                .flat_map(|&s| v[s * k..(s + 1) * k].iter().map(|x| x.to_f64()))
+                .collect()
+        };
+        let (ws, js, gs, rs) = (rows(w, n * n), rows(j, n), rows(g, n), rows(r, n * n));
+        // From the direct solution where it is finite, else from g.
+        let mut start = gs.clone();
+        for (k, &s) in redo.iter().enumerate() {
+            let d = &direct[s].u;
+            if d.iter().all(|v| v.to_f64().is_finite()) {
+                for (o, v) in start[k * n..(k + 1) * n].iter_mut().zip(d) {
+                    *o = v.to_f64();
+                }
+            }
+        }
+        let sub_cert = cert.select(&Tensor::from_vec(
+            redo.iter().map(|&s| s as u32).collect::<Vec<_>>(),
+            redo.len(),
+            cert.metric.device(),
+        )?)?;
+        let samples = adjoint_samples(
+            &ws,
+            &js,
+            &gs,
+            &rs,
+            &start,
+            (redo.len(), n),
+            (&sub_cert.step, &sub_cert.factor),
+            cfg.tol,
+            cfg.max_iter,
+        )?;
+        let (iterated, mut sub) = collect(samples);
+        // The bound is proven for u rounded to T, as the gradient uses it.
+        let used: Vec<T> = iterated.iter().map(|&v| T::from_f64(v)).collect();
+        let used64: Vec<f64> = used.iter().map(|v| v.to_f64()).collect();
+        crate::solver::verify::prove_adjoint_bounds(
+            &ws,
+            &js,
+            &gs,
+            &rs,
+            &used64,
+            (redo.len(), n),
+            &sub_cert,
+            cfg.tol,
+            &mut sub,
+        );
+        for (k, &s) in redo.iter().enumerate() {
+            u[s * n..(s + 1) * n].copy_from_slice(&used[k * n..(k + 1) * n]);
+            stats.steps[s] = sub.steps[k];
+            stats.residual[s] = sub.residual[k];
+            stats.status[s] = sub.status[k];
+            stats.error_bound[s] = sub.error_bound[k];
+            stats.apriori_steps[s] = sub.apriori_steps[k];
+            stats.fell_back[s] = true;
+        }
+    }
+    if stats.status.contains(&SampleStatus::Diverged) {
+        return Err(Error::NonFinite {
+            what: "certified adjoint",
+        });
+    }
+    Ok((u, stats))
 }
