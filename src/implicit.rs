@@ -338,35 +338,31 @@ fn certified_adjoint(
         on_host(&cert.metric)?,
     ];
     let refs: Vec<&Tensor> = ts.iter().collect();
+    fn on<T: crate::cpu::Elem>(
+        refs: &[&Tensor],
+        (bs, n): (usize, usize),
+        cert: &Contraction,
+        cfg: &SolverConfig,
+    ) -> Result<(Tensor, SolveStats)> {
+        let (u, stats) = crate::cpu::with_slices::<T, _>(refs, |s| {
+            crate::solver::certified::host::certified_adjoint(
+                s[0],
+                s[1],
+                s[2],
+                s[3],
+                (bs, n),
+                cert,
+                cfg,
+            )
+        })??;
+        Ok((
+            Tensor::from_vec(u, (bs, n), &candle_core::Device::Cpu)?,
+            stats,
+        ))
+    }
     let (u, stats) = match w.dtype() {
-        DType::F32 => {
-            let (u, stats) = crate::cpu::with_slices::<f32, _>(&refs, |s| {
-                crate::solver::certified::host::certified_adjoint(
-                    s[0],
-                    s[1],
-                    s[2],
-                    s[3],
-                    (bs, n),
-                    cert,
-                    cfg,
-                )
-            })??;
-            (Tensor::from_vec(u, (bs, n), &cpu)?, stats)
-        }
-        DType::F64 => {
-            let (u, stats) = crate::cpu::with_slices::<f64, _>(&refs, |s| {
-                crate::solver::certified::host::certified_adjoint(
-                    s[0],
-                    s[1],
-                    s[2],
-                    s[3],
-                    (bs, n),
-                    cert,
-                    cfg,
-                )
-            })??;
-            (Tensor::from_vec(u, (bs, n), &cpu)?, stats)
-        }
+        DType::F32 => on::<f32>(&refs, (bs, n), cert, cfg)?,
+        DType::F64 => on::<f64>(&refs, (bs, n), cert, cfg)?,
         dt => {
             return Err(crate::Error::Config {
                 field: "gradient",

@@ -80,15 +80,8 @@ crate::cpu::multiversion! {
         v: &mut [T],
     ) {
         derivatives(act, w, b, x, j);
-        // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
-        for i in 0..n {
-            for k in 0..n {
-                a[i * n + k] = T::ZERO - w[k * n + i] * j[k];
-            }
-            a[i * n + i] += T::from_f64(1.0);
-        }
         v.copy_from_slice(g);
-        crate::cpu::small::solve_in_place(a, v, n);
+        crate::cpu::small::solve_adjoint_system(w, j, a, v, n);
         gradients(j, x, v, dw);
     }
 }

@@ -221,6 +221,20 @@ fn invert_any<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usi
     undo_column_exchanges(a, piv, n);
 }
 
+/// Solves the adjoint system (I - W^T J) u = r in place (u enters as r), J = diag(`j`), W
+/// row-major n x n; `a` (n x n) is scratch. A zero pivot leaves non-finite values.
+#[inline(always)]
+pub(crate) fn solve_adjoint_system<T: Elem>(w: &[T], j: &[T], a: &mut [T], u: &mut [T], n: usize) {
+    // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
+    for i in 0..n {
+        for k in 0..n {
+            a[i * n + k] = T::ZERO - w[k * n + i] * j[k];
+        }
+        a[i * n + i] += T::from_f64(1.0);
+    }
+    solve_in_place(a, u, n);
+}
+
 /// Solves a x = r in place for one right-hand side (a n x n row-major, destroyed; r becomes
 /// x) by Gaussian elimination with partial pivoting. A zero pivot leaves non-finite values.
 #[inline(always)]

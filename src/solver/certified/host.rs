@@ -367,15 +367,8 @@ multiversion! {
         residual: &mut f64,
     ) {
         let n = u.len();
-        // A = I - W^T J: A[i][k] = [i = k] - W[k][i] j[k].
-        for i in 0..n {
-            for k in 0..n {
-                a[i * n + k] = T::ZERO - w[k * n + i] * j[k];
-            }
-            a[i * n + i] += T::from_f64(1.0);
-        }
         u.copy_from_slice(g);
-        crate::cpu::small::solve_in_place(a, u, n);
+        crate::cpu::small::solve_adjoint_system(w, j, a, u, n);
         // f = g + W^T (J u): the column-update form over W's rows.
         for k in 0..n {
             ju[k] = j[k] * u[k];
