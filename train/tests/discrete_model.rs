@@ -44,15 +44,24 @@ fn discrete_time_model_trains_with_certified_forward_iteration_and_certifies() {
             .all(|r| r["train_fallbacks"] == 0.0 || r["train_fallbacks"] == 0),
         "{m:?}"
     );
-    // The certified adjoint is counted: it ran, and every sample met its tolerance.
+    // The certified adjoint is counted: solved directly, every sample's bound proven within
+    // its tolerance, so no iteration step, and the largest proven bound is reported.
     assert!(
-        m.iter()
-            .all(|r| r["train_adjoint_steps"].as_f64().unwrap() > 1.0
-                && r["train_adjoint_unconverged"] == 0.0),
+        m.iter().all(|r| r["train_adjoint_steps"] == 0.0
+            && r["train_adjoint_unconverged"] == 0.0
+            && r["train_adjoint_error_bound"].as_f64().unwrap() <= 1e-5),
         "{m:?}"
     );
-    // An adjoint that cannot meet its tolerance is an error past the configured share...
-    let short = ["--set", "model.deq.adjoint.max_iter=2"];
+    // An adjoint that cannot meet its tolerance (here the iterative one, with a budget of
+    // 2 steps: the certified one meets it directly) is an error past the configured share...
+    let short = [
+        "--set",
+        "model.deq.gradient=\"implicit_iterative\"",
+        "--set",
+        "model.deq.adjoint.method=\"forward_iteration\"",
+        "--set",
+        "model.deq.adjoint.max_iter=2",
+    ];
     let data = mnist();
     let run = |extra: &[&str], out: &std::path::Path| {
         let mut args = vec![
