@@ -123,67 +123,31 @@ pub(crate) fn invert<T: Elem>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: us
 
 #[inline(always)]
 fn invert_with<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: usize) {
+    // For the common sizes, the scaled pivot row in a local array and n a constant: through
+    // the caller's scratch slice LLVM could not rule out that a row's stores reach the pivot
+    // row's loads, and emitted one scalar FMA per entry (measured); the same numbers either way.
+    macro_rules! fixed {
+        ($n:literal) => {
+            gauss_jordan::<T, FMA>(a, &mut [T::ZERO; $n], piv, $n)
+        };
+    }
     match n {
-        8 => invert_fixed::<T, 8, FMA>(a, piv),
-        16 => invert_fixed::<T, 16, FMA>(a, piv),
-        32 => invert_fixed::<T, 32, FMA>(a, piv),
-        _ => invert_any::<T, FMA>(a, t, piv, n),
+        8 => fixed!(8),
+        16 => fixed!(16),
+        32 => fixed!(32),
+        _ => gauss_jordan::<T, FMA>(a, t, piv, n),
     }
 }
 
-/// [`invert`] for n = N: the scaled pivot row in a local array, so that the row updates
-/// compile to vector FMAs (through the scratch slice, LLVM could not rule out that a row's
-/// stores reach the pivot row's loads, and emitted one scalar FMA per entry: measured).
+/// [`invert`]'s elimination, the scaled pivot row copied into `pivot` (n).
 #[inline(always)]
-fn invert_fixed<T: Elem, const N: usize, const FMA: bool>(a: &mut [T], piv: &mut [usize]) {
-    let a = &mut a[..N * N];
-    for k in 0..N {
-        let p = pivot_row(a, k, N);
-        piv[k] = p;
-        if p != k {
-            for j in 0..N {
-                a.swap(k * N + j, p * N + j);
-            }
-        }
-        let inv = T::from_f64(1.0) / a[k * N + k];
-        a[k * N + k] = T::from_f64(1.0);
-        let mut pivot = [T::ZERO; N];
-        for (p, v) in pivot.iter_mut().zip(&mut a[k * N..(k + 1) * N]) {
-            *v *= inv;
-            *p = *v;
-        }
-        for i in (0..N).filter(|&i| i != k) {
-            let row = &mut a[i * N..][..N];
-            let f = T::ZERO - row[k];
-            for j in 0..N {
-                row[j] = if FMA {
-                    f.fused_mul_add(pivot[j], row[j])
-                } else {
-                    row[j] + f * pivot[j]
-                };
-            }
-            row[k] = f * pivot[k];
-        }
-    }
-    undo_column_exchanges(a, piv, N);
-}
-
-/// A^-1 = (P A)^-1 P: the row exchanges of the elimination undone on the columns, in reverse
-/// order (none when no pivoting was needed, the usual case for I + M, whose symmetric part
-/// is at least I).
-#[inline(always)]
-fn undo_column_exchanges<T: Elem>(a: &mut [T], piv: &[usize], n: usize) {
-    for k in (0..n).rev() {
-        if piv[k] != k {
-            for r in 0..n {
-                a.swap(r * n + k, r * n + piv[k]);
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn invert_any<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usize], n: usize) {
+fn gauss_jordan<T: Elem, const FMA: bool>(
+    a: &mut [T],
+    pivot: &mut [T],
+    piv: &mut [usize],
+    n: usize,
+) {
+    let (a, pivot) = (&mut a[..n * n], &mut pivot[..n]);
     for k in 0..n {
         let p = pivot_row(a, k, n);
         piv[k] = p;
@@ -196,7 +160,6 @@ fn invert_any<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usi
         a[k * n + k] = T::from_f64(1.0);
         // The scaled pivot row, copied out so that the row updates below are plain loops
         // over two distinct slices (which vectorize).
-        let pivot = &mut t[..n];
         for (p, v) in pivot.iter_mut().zip(&mut a[k * n..(k + 1) * n]) {
             *v *= inv;
             *p = *v;
@@ -217,8 +180,16 @@ fn invert_any<T: Elem, const FMA: bool>(a: &mut [T], t: &mut [T], piv: &mut [usi
             row[k] = f * pivot[k];
         }
     }
-    // a now holds (P A)^-1 for the row exchanges P.
-    undo_column_exchanges(a, piv, n);
+    // a now holds (P A)^-1 for the row exchanges P, and A^-1 = (P A)^-1 P: the same
+    // exchanges on the columns, in reverse order (none when no pivoting was needed, the
+    // usual case for I + M, whose symmetric part is at least I).
+    for k in (0..n).rev() {
+        if piv[k] != k {
+            for r in 0..n {
+                a.swap(r * n + k, r * n + piv[k]);
+            }
+        }
+    }
 }
 
 /// Solves the adjoint system (I - W^T J) u = r in place (u enters as r), J = diag(`j`), W
@@ -239,52 +210,26 @@ pub(crate) fn solve_adjoint_system<T: Elem>(w: &[T], j: &[T], a: &mut [T], u: &m
 /// x) by Gaussian elimination with partial pivoting. A zero pivot leaves non-finite values.
 #[inline(always)]
 pub(crate) fn solve_in_place<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
+    // The pivot row in a local array and n a constant for the common sizes (as `invert`).
+    macro_rules! fixed {
+        ($n:literal) => {
+            gauss_solve(a, r, &mut [T::ZERO; $n], $n)
+        };
+    }
     match n {
-        8 => solve_fixed::<T, 8>(a, r),
-        16 => solve_fixed::<T, 16>(a, r),
-        32 => solve_fixed::<T, 32>(a, r),
-        _ => solve_any(a, r, n),
+        8 => fixed!(8),
+        16 => fixed!(16),
+        32 => fixed!(32),
+        _ => gauss_solve(a, r, &mut vec![T::ZERO; n], n),
     }
 }
 
-/// [`solve_in_place`] for n = N: the same operations on every entry the general loop
-/// reads again, with the pivot row in a local array and each row updated over its whole
-/// length (the entries left of the pivot column are never read again), so that the
-/// updates are vector operations.
+/// [`solve_in_place`]'s elimination, the pivot row copied into `pivot` (n). Each row below
+/// the pivot is updated over its whole length, so that the update is one vector loop: the
+/// entries left of the pivot column are never read again.
 #[inline(always)]
-fn solve_fixed<T: Elem, const N: usize>(a: &mut [T], r: &mut [T]) {
-    let (a, r) = (&mut a[..N * N], &mut r[..N]);
-    for k in 0..N {
-        let p = pivot_row(a, k, N);
-        if p != k {
-            for j in 0..N {
-                a.swap(k * N + j, p * N + j);
-            }
-            r.swap(k, p);
-        }
-        let inv = T::from_f64(1.0) / a[k * N + k];
-        let mut pivot = [T::ZERO; N];
-        pivot.copy_from_slice(&a[k * N..(k + 1) * N]);
-        for i in k + 1..N {
-            let row = &mut a[i * N..][..N];
-            let f = row[k] * inv;
-            for j in 0..N {
-                row[j] -= f * pivot[j];
-            }
-            r[i] -= f * r[k];
-        }
-    }
-    for i in (0..N).rev() {
-        let mut s = r[i];
-        for j in i + 1..N {
-            s -= a[i * N + j] * r[j];
-        }
-        r[i] = s / a[i * N + i];
-    }
-}
-
-#[inline(always)]
-fn solve_any<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
+fn gauss_solve<T: Elem>(a: &mut [T], r: &mut [T], pivot: &mut [T], n: usize) {
+    let (a, r, pivot) = (&mut a[..n * n], &mut r[..n], &mut pivot[..n]);
     for k in 0..n {
         let p = pivot_row(a, k, n);
         if p != k {
@@ -294,14 +239,14 @@ fn solve_any<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
             r.swap(k, p);
         }
         let inv = T::from_f64(1.0) / a[k * n + k];
-        let (top, rest) = a.split_at_mut((k + 1) * n);
-        let pivot = &top[k * n..];
-        for (i, row) in rest.chunks_exact_mut(n).enumerate() {
+        pivot.copy_from_slice(&a[k * n..(k + 1) * n]);
+        for i in k + 1..n {
+            let row = &mut a[i * n..(i + 1) * n];
             let f = row[k] * inv;
-            for j in k..n {
-                row[j] -= f * pivot[j];
+            for (v, &p) in row.iter_mut().zip(pivot.iter()) {
+                *v -= f * p;
             }
-            r[k + 1 + i] -= f * r[k];
+            r[i] -= f * r[k];
         }
     }
     for i in (0..n).rev() {
@@ -318,15 +263,80 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// The textbook solve (rows updated right of the pivot column only), the reference.
+    fn reference_solve(a: &mut [f64], r: &mut [f64], n: usize) {
+        for k in 0..n {
+            let p = pivot_row(a, k, n);
+            if p != k {
+                for j in 0..n {
+                    a.swap(k * n + j, p * n + j);
+                }
+                r.swap(k, p);
+            }
+            let inv = 1.0 / a[k * n + k];
+            for i in k + 1..n {
+                let f = a[i * n + k] * inv;
+                for j in k..n {
+                    a[i * n + j] -= f * a[k * n + j];
+                }
+                r[i] -= f * r[k];
+            }
+        }
+        for i in (0..n).rev() {
+            let mut s = r[i];
+            for j in i + 1..n {
+                s -= a[i * n + j] * r[j];
+            }
+            r[i] = s / a[i * n + i];
+        }
+    }
+
+    /// Gauss-Jordan entry by entry (no copied pivot row), the reference.
+    fn reference_inverse(a: &mut [f32], piv: &mut [usize], n: usize, fma: bool) {
+        for k in 0..n {
+            let p = pivot_row(a, k, n);
+            piv[k] = p;
+            if p != k {
+                for j in 0..n {
+                    a.swap(k * n + j, p * n + j);
+                }
+            }
+            let inv = 1.0 / a[k * n + k];
+            a[k * n + k] = 1.0;
+            for j in 0..n {
+                a[k * n + j] *= inv;
+            }
+            for i in (0..n).filter(|&i| i != k) {
+                let f = -a[i * n + k];
+                for j in 0..n {
+                    let pj = a[k * n + j];
+                    a[i * n + j] = if fma {
+                        f.mul_add(pj, a[i * n + j])
+                    } else {
+                        a[i * n + j] + f * pj
+                    };
+                }
+                a[i * n + k] = f * a[k * n + k];
+            }
+        }
+        for k in (0..n).rev() {
+            if piv[k] != k {
+                for r in 0..n {
+                    a.swap(r * n + k, r * n + piv[k]);
+                }
+            }
+        }
+    }
+
     #[test]
-    fn the_fixed_size_solve_is_the_general_one_bit_for_bit() {
+    fn the_solve_gives_the_textbook_numbers_bit_for_bit() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(6);
-        for n in [8usize, 16, 32] {
+        for n in [5usize, 8, 9, 16, 32] {
             let a: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
             let b: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
             let (mut af, mut xf, mut aa, mut xa) = (a.clone(), b.clone(), a.clone(), b.clone());
             solve_in_place(&mut af, &mut xf, n);
-            solve_any(&mut aa, &mut xa, n);
+            reference_solve(&mut aa, &mut xa, n);
             assert!(
                 xf.iter().zip(&xa).all(|(x, y)| x.to_bits() == y.to_bits()),
                 "n {n}"
@@ -340,23 +350,18 @@ mod tests {
     }
 
     #[test]
-    fn the_fixed_size_inverse_is_the_general_one_bit_for_bit_and_inverts() {
+    fn the_inverse_gives_the_textbook_numbers_bit_for_bit_and_inverts() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        for n in [8usize, 16, 32] {
+        for n in [5usize, 8, 9, 16, 32] {
             // Rows exchanged by the pivoting too: a random matrix, not I + small.
             let a: Vec<f32> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let (mut fixed, mut any) = (a.clone(), a.clone());
+            let (mut ours, mut theirs) = (a.clone(), a.clone());
             let (mut t, mut piv) = (vec![0.0f32; n], vec![0usize; n]);
-            invert(&mut fixed, &mut t, &mut piv, n);
-            if has_fma() {
-                invert_any::<f32, true>(&mut any, &mut t, &mut piv, n);
-            } else {
-                invert_any::<f32, false>(&mut any, &mut t, &mut piv, n);
-            }
+            invert(&mut ours, &mut t, &mut piv, n);
+            reference_inverse(&mut theirs, &mut piv, n, has_fma());
             assert!(
-                fixed
-                    .iter()
-                    .zip(&any)
+                ours.iter()
+                    .zip(&theirs)
                     .all(|(x, y)| x.to_bits() == y.to_bits()),
                 "n {n}"
             );
@@ -364,7 +369,7 @@ mod tests {
             for i in 0..n {
                 for j in 0..n {
                     let v: f64 = (0..n)
-                        .map(|k| a[i * n + k] as f64 * fixed[k * n + j] as f64)
+                        .map(|k| a[i * n + k] as f64 * ours[k * n + j] as f64)
                         .sum();
                     let want = if i == j { 1.0 } else { 0.0 };
                     assert!((v - want).abs() < 1e-3, "n {n}: ({i}, {j}) {v}");
