@@ -128,18 +128,35 @@ fn iterate<T: Elem>(
     }
     // The residual of the returned iterate, as the other solvers report it.
     map.apply(x, fx);
-    let (mut num, mut den) = (0.0f64, 0.0f64);
-    for i in 0..n {
-        let r = (fx[i] - x[i]).to_f64();
-        num += r * r;
-        den += fx[i].to_f64() * fx[i].to_f64();
-    }
-    out.residual = num.sqrt() / den.sqrt().max(1e-6);
+    out.residual = relative_residual(x, fx);
     if out.status == SampleStatus::Converged {
         out.apriori = rule.apriori(delta1, size_at);
     }
     out.x = x.to_vec();
     out
+}
+
+/// ||f - x|| / max(||f||, 1e-6) in f64 (Euclidean), f = f(x): the residual every solver
+/// reports.
+#[inline(always)]
+fn relative_residual<T: Elem>(x: &[T], f: &[T]) -> f64 {
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for (&xi, &fi) in x.iter().zip(f) {
+        let r = (fi - xi).to_f64();
+        num += r * r;
+        den += fi.to_f64() * fi.to_f64();
+    }
+    num.sqrt() / den.sqrt().max(1e-6)
+}
+
+/// out = g + W^T (J u), J = diag(`j`), W row-major: the column-update form over W's own
+/// rows (`ju` (n) is scratch). The adjoint's map, for its iteration and its direct solve.
+#[inline(always)]
+fn adjoint_map<T: Elem>(w: &[T], j: &[T], g: &[T], u: &[T], ju: &mut [T], out: &mut [T]) {
+    for ((v, &jk), &uk) in ju.iter_mut().zip(j).zip(u) {
+        *v = jk * uk;
+    }
+    affine_t(w, ju, Some(g), out);
 }
 
 /// out = b + A x for A given by its transpose `at` (n x n row-major: row k is A's column k),
@@ -237,14 +254,15 @@ pub(crate) fn collect<T: Elem>(samples: Vec<CertifiedSample<T>>) -> (Vec<T>, Sol
 
 /// One sample's matrices, transposed for [`affine_t`], and the iteration's vectors.
 struct Scratch<T> {
-    /// W^T (forward; the adjoint's W^T v is the column-update form of W's own rows, and it
-    /// keeps J u here).
+    /// W^T (the forward map; the adjoint's W^T v is the column-update form of W's own rows).
     map_t: Vec<T>,
     /// The norm's matrix, transposed: r^T (forward), r^-1 = (r^-T)^T (adjoint).
     norm_t: Vec<T>,
     fx: Vec<T>,
     d: Vec<T>,
     y: Vec<T>,
+    /// The adjoint's J u.
+    ju: Vec<T>,
 }
 
 impl<T: Elem> Scratch<T> {
@@ -256,6 +274,7 @@ impl<T: Elem> Scratch<T> {
             fx: z(n),
             d: z(n),
             y: z(n),
+            ju: z(n),
         }
     }
 }
@@ -369,19 +388,9 @@ multiversion! {
         let n = u.len();
         u.copy_from_slice(g);
         crate::cpu::small::solve_adjoint_system(w, j, a, u, n);
-        // f = g + W^T (J u): the column-update form over W's rows.
-        for k in 0..n {
-            ju[k] = j[k] * u[k];
-        }
         let f = &mut a[..n];
-        affine_t(w, ju, Some(g), f);
-        let (mut num, mut den) = (0.0f64, 0.0f64);
-        for i in 0..n {
-            let r = (f[i] - u[i]).to_f64();
-            num += r * r;
-            den += f[i].to_f64() * f[i].to_f64();
-        }
-        *residual = num.sqrt() / den.sqrt().max(1e-6);
+        adjoint_map(w, j, g, u, ju, f);
+        *residual = relative_residual(u, f);
     }
 }
 
@@ -462,7 +471,7 @@ multiversion! {
             w,
             j,
             g,
-            ju: &mut t.map_t[..n],
+            ju: &mut t.ju,
             it: &t.norm_t,
             y: &mut t.y,
         };
@@ -483,10 +492,7 @@ struct Adjoint<'a, T> {
 impl<T: Elem> SampleMap<T> for Adjoint<'_, T> {
     #[inline(always)]
     fn apply(&mut self, u: &[T], out: &mut [T]) {
-        for (k, v) in self.ju.iter_mut().enumerate() {
-            *v = self.j[k] * u[k];
-        }
-        affine_t(self.w, self.ju, Some(self.g), out);
+        adjoint_map(self.w, self.j, self.g, u, self.ju, out);
     }
 
     #[inline(always)]
