@@ -433,31 +433,12 @@ fn certified_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
             )
             .unwrap()
             .with_contraction(cert);
-            let (wv, bv) = (
-                Var::from_tensor(&w).unwrap(),
-                Var::from_tensor(&bias).unwrap(),
-            );
-            let out = op.attach(wv.as_tensor(), bv.as_tensor(), &x).unwrap();
-            let grads = (out * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let fused = op.report().stats().unwrap();
-            let (u, j) = op.adjoint(&w, &bias, &x, &g).unwrap();
-            let ops = op.report().stats().unwrap();
-            let v = (j * u).unwrap();
-            let dw = v
-                .unsqueeze(2)
-                .unwrap()
-                .matmul(&x.unsqueeze(1).unwrap())
-                .unwrap();
+            let (gap_w, gap_b, fused) = common::fast_path_gradient_gaps(&op, &w, &bias, &x, &g);
+            let (fused, ops) = (fused.unwrap(), op.report().stats().unwrap());
             let tol = if dtype == DType::F64 { 1e-12 } else { 1e-6 };
-            let rel =
-                |a: &Tensor, e: &Tensor| common::max_abs_diff(a, e) / common::max_abs(e).max(1e-12);
             let what = format!("{act:?}, {dtype:?}");
-            let (gw, gb) = (
-                grads.get(wv.as_tensor()).unwrap(),
-                grads.get(bv.as_tensor()).unwrap(),
-            );
-            assert!(rel(gw, &dw) < tol, "dL/dW: {what}: {}", rel(gw, &dw));
-            assert!(rel(gb, &v) < tol, "dL/db: {what}: {}", rel(gb, &v));
+            assert!(gap_w < tol, "dL/dW: {what}: {gap_w}");
+            assert!(gap_b < tol, "dL/db: {what}: {gap_b}");
             assert_eq!(
                 (&fused.status, &fused.steps),
                 (&ops.status, &ops.steps),

@@ -470,24 +470,11 @@ fn direct_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
             let g = randn(&mut r, &[bs, n], 1.0).to_dtype(dtype).unwrap();
             let op = ImplicitGrad::new(act, GradientMode::ImplicitDirect, SolverConfig::default())
                 .unwrap();
-            let (wv, bv) = (Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap());
-            let out = op.attach(wv.as_tensor(), bv.as_tensor(), &x).unwrap();
-            let grads = (out * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let (u, j) = op.adjoint(&w, &b, &x, &g).unwrap();
-            let v = (j * u).unwrap();
-            let dw = v
-                .unsqueeze(2)
-                .unwrap()
-                .matmul(&x.unsqueeze(1).unwrap())
-                .unwrap();
+            let (gap_w, gap_b, _) = common::fast_path_gradient_gaps(&op, &w, &b, &x, &g);
             let tol = if dtype == DType::F64 { 1e-10 } else { 1e-4 };
-            let rel =
-                |a: &Tensor, e: &Tensor| common::max_abs_diff(a, e) / common::max_abs(e).max(1e-12);
             let what = format!("{act:?}, {dtype:?}");
-            let gw = grads.get(wv.as_tensor()).unwrap();
-            let gb = grads.get(bv.as_tensor()).unwrap();
-            assert!(rel(gw, &dw) < tol, "dL/dW: {what}: {}", rel(gw, &dw));
-            assert!(rel(gb, &v) < tol, "dL/db: {what}: {}", rel(gb, &v));
+            assert!(gap_w < tol, "dL/dW: {what}: {gap_w}");
+            assert!(gap_b < tol, "dL/db: {what}: {gap_b}");
         }
     }
 }

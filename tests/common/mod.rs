@@ -124,3 +124,33 @@ pub fn check_gradient(
     }
     rel_err(&auto, &fd)
 }
+
+/// The implicit-gradient backward of `op` at (W, b, x*) for the loss sum(g . x*) as the
+/// layer runs it (the CPU fast path for f32 / f64 on the CPU), against the tensor-op
+/// reference built from `ImplicitGrad::adjoint` (dL/db = J u, dL/dW = (J u) x*^T): the
+/// relative gaps of dL/dW and dL/db, and the adjoint statistics the backward left.
+pub fn fast_path_gradient_gaps(
+    op: &contractive_deq::ImplicitGrad,
+    w: &Tensor,
+    b: &Tensor,
+    x: &Tensor,
+    g: &Tensor,
+) -> (f64, f64, Option<contractive_deq::SolveStats>) {
+    let (wv, bv) = (Var::from_tensor(w).unwrap(), Var::from_tensor(b).unwrap());
+    let out = op.attach(wv.as_tensor(), bv.as_tensor(), x).unwrap();
+    let grads = (out * g).unwrap().sum_all().unwrap().backward().unwrap();
+    let stats = op.report().stats();
+    let (u, j) = op.adjoint(w, b, x, g).unwrap();
+    let v = (j * u).unwrap();
+    let dw = v
+        .unsqueeze(2)
+        .unwrap()
+        .matmul(&x.unsqueeze(1).unwrap())
+        .unwrap();
+    let rel = |a: &Tensor, e: &Tensor| max_abs_diff(a, e) / max_abs(e).max(1e-12);
+    let (gw, gb) = (
+        grads.get(wv.as_tensor()).unwrap(),
+        grads.get(bv.as_tensor()).unwrap(),
+    );
+    (rel(gw, &dw), rel(gb, &v), stats)
+}
