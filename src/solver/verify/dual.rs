@@ -56,8 +56,8 @@ impl<'a> DualMetric<'a> {
     /// |T^-1| <= M(T)^-1 entrywise for a triangular T (Higham 2002, Thm. 8.12), so that
     /// ||T^-1||_inf <= ||M(T)^-1 1||_inf, one substitution of nonnegative terms each, rounded
     /// up. Looser than [`DualMetric::new`] where r's off-diagonal part is large against its
-    /// diagonal (a probe on results/mnist-discrete/best, not in the repo: 0.6 to 19 times its bound); the
-    /// dual norm's bounds only scale their rounding terms by it. None when r is not upper
+    /// diagonal (a probe on results/mnist-discrete/best, not in the repo: 0.6 to 19 times
+    /// its bound); the dual norm's bounds only scale their rounding terms by it. None when r is not upper
     /// triangular or its diagonal has a zero or a non-finite entry.
     pub(super) fn comparison(r: &'a [f64], n: usize) -> Option<Self> {
         if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
