@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use crate::activation::Activation;
-use crate::cpu::solver::psi;
+use crate::cpu::solver::psi_in_place;
 use crate::cpu::{gemm, multiversion, Elem};
 
 /// Nodes per parallel task (and per fixed-order partial sum of the norms): four blocks of
@@ -112,13 +112,7 @@ multiversion! {
 multiversion! {
     /// z <- (1 - a) old + a Psi(z), and d = z - old.
     fn update<T>(act: Activation, a: T, z: &mut [T], old: &[T], d: &mut [T]) {
-        match act {
-            Activation::Relu => z.iter_mut().for_each(|v| {
-                *v = if *v > T::ZERO { *v } else { T::ZERO };
-            }),
-            Activation::Identity => {}
-            _ => z.iter_mut().for_each(|v| *v = psi(act, *v)),
-        }
+        psi_in_place(act, z);
         if a != T::from_f64(1.0) {
             let keep = T::from_f64(1.0) - a;
             for (v, &o) in z.iter_mut().zip(old) {

@@ -372,15 +372,21 @@ multiversion! {
             // Column sums in f's first row (f is written below).
             let col = &mut f[..n];
             col.fill(T::ZERO);
+            // The row's terms in dgi's first row (dgi is written below), so that everything
+            // but the row sum is a vector loop; the row sum keeps its order.
+            let terms = &mut dgi[..n];
             for i in 0..n {
                 let ci = c * q[i];
-                let mut row_sum = T::ZERO;
+                let (gi, mi, dmi) = (&g[i * n..][..n], &m[i * n..][..n], &mut dm[i * n..][..n]);
                 for j in 0..n {
-                    let gij = g[i * n + j];
-                    let a = gij * ci * m[i * n + j] * tmp[j];
-                    row_sum += a;
+                    let a = gi[j] * ci * mi[j] * tmp[j];
+                    terms[j] = a;
                     col[j] += a;
-                    dm[i * n + j] = ci * gij * tmp[j];
+                    dmi[j] = ci * gi[j] * tmp[j];
+                }
+                let mut row_sum = T::ZERO;
+                for &a in terms.iter() {
+                    row_sum += a;
                 }
                 e[i] = row_sum;
             }

@@ -84,12 +84,31 @@ fn mm_any<T: Elem>(c: &mut [T], a: &[T], a_t: bool, b: &[T], n: usize, accumulat
     }
 }
 
-/// dst = src^T (n x n).
+/// dst = src^T (n x n). For the common sizes n is a constant and the slices are cut to
+/// n x n first, so that the loops unroll without bounds checks (a per-sample transpose was a
+/// fifth of the certified iteration's time).
 #[inline(always)]
 pub(crate) fn transpose<T: Elem>(dst: &mut [T], src: &[T], n: usize) {
-    for i in 0..n {
-        for j in 0..n {
-            dst[j * n + i] = src[i * n + j];
+    #[inline(always)]
+    fn fixed<T: Elem, const N: usize>(dst: &mut [T], src: &[T]) {
+        let (dst, src) = (&mut dst[..N * N], &src[..N * N]);
+        for i in 0..N {
+            let row = &src[i * N..][..N];
+            for j in 0..N {
+                dst[j * N + i] = row[j];
+            }
+        }
+    }
+    match n {
+        8 => fixed::<T, 8>(dst, src),
+        16 => fixed::<T, 16>(dst, src),
+        32 => fixed::<T, 32>(dst, src),
+        _ => {
+            for i in 0..n {
+                for j in 0..n {
+                    dst[j * n + i] = src[i * n + j];
+                }
+            }
         }
     }
 }

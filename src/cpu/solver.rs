@@ -29,6 +29,18 @@ pub(crate) struct SampleSolve<T> {
     pub status: SampleStatus,
 }
 
+/// z <- Psi(z) over a slice, the activation matched once (so that relu is one vector loop).
+#[inline(always)]
+pub(crate) fn psi_in_place<T: Elem>(act: Activation, z: &mut [T]) {
+    match act {
+        Activation::Relu => z.iter_mut().for_each(|v| {
+            *v = if *v > T::ZERO { *v } else { T::ZERO };
+        }),
+        Activation::Identity => {}
+        _ => z.iter_mut().for_each(|v| *v = psi(act, *v)),
+    }
+}
+
 /// Psi(z) elementwise, as [`Activation::apply`].
 #[inline(always)]
 pub(crate) fn psi<T: Elem>(act: Activation, z: T) -> T {

@@ -160,7 +160,8 @@ fn adjoint_map<T: Elem>(w: &[T], j: &[T], g: &[T], u: &[T], ju: &mut [T], out: &
 }
 
 /// out = b + A x for A given by its transpose `at` (n x n row-major: row k is A's column k),
-/// as n column updates of a register-held out (for the common fixed sizes).
+/// as n column updates of register-held accumulators (for the common fixed sizes, which are
+/// even).
 #[inline(always)]
 fn affine_t<T: Elem>(at: &[T], x: &[T], b: Option<&[T]>, out: &mut [T]) {
     macro_rules! fixed {
@@ -198,21 +199,28 @@ fn affine_fixed<T: Elem, const N: usize, const FMA: bool>(
     out: &mut [T],
 ) {
     let (at, x) = (&at[..N * N], &x[..N]);
-    let mut acc = [T::ZERO; N];
+    // Two accumulators, for the even and the odd columns: each is a chain of N / 2
+    // dependent multiply-adds instead of N (the product is latency-bound in registers).
+    let (mut even, mut odd) = ([T::ZERO; N], [T::ZERO; N]);
     if let Some(b) = b {
-        acc.copy_from_slice(&b[..N]);
+        even.copy_from_slice(&b[..N]);
     }
-    for k in 0..N {
-        let (xk, col) = (x[k], &at[k * N..][..N]);
+    for k in (0..N).step_by(2) {
+        let (x0, c0) = (x[k], &at[k * N..][..N]);
+        let (x1, c1) = (x[k + 1], &at[(k + 1) * N..][..N]);
         for i in 0..N {
-            acc[i] = if FMA {
-                xk.fused_mul_add(col[i], acc[i])
+            if FMA {
+                even[i] = x0.fused_mul_add(c0[i], even[i]);
+                odd[i] = x1.fused_mul_add(c1[i], odd[i]);
             } else {
-                acc[i] + xk * col[i]
-            };
+                even[i] += x0 * c0[i];
+                odd[i] += x1 * c1[i];
+            }
         }
     }
-    out[..N].copy_from_slice(&acc);
+    for i in 0..N {
+        out[i] = even[i] + odd[i];
+    }
 }
 
 /// ||M v||_2 in f64 for M given by its transpose `mt` (the product in T, its squares summed
@@ -322,9 +330,7 @@ impl<T: Elem> SampleMap<T> for Forward<'_, T> {
     #[inline(always)]
     fn apply(&mut self, x: &[T], fx: &mut [T]) {
         affine_t(self.wt, x, Some(self.b), fx);
-        for v in fx.iter_mut() {
-            *v = crate::cpu::solver::psi(self.act, *v);
-        }
+        crate::cpu::solver::psi_in_place(self.act, fx);
     }
 
     #[inline(always)]
