@@ -1,7 +1,8 @@
 //! Times the implicit layer alone (hypernetworks, parameterization, solve, adjoint) at the
 //! MNIST model's sizes, batch 128: `cargo bench --bench deq_step -- [--reps N] [--discrete]`
 //! (`--discrete`: the layer of `mnist-discrete.toml`, certified iteration and certified
-//! adjoint), best of the reps, and each part's median over them.
+//! adjoint), best of the reps, and each part's median and fastest over them (on a machine
+//! whose neighbours take its cores, the fastest is the steadier figure).
 mod common;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -78,7 +79,11 @@ fn main() -> anyhow::Result<()> {
     );
     for (name, mut v) in parts {
         v.sort_by(f64::total_cmp);
-        println!("  {name:<28} {:.3} ms (median)", v[v.len() / 2] * 1e3);
+        println!(
+            "  {name:<28} {:.3} ms (median), {:.3} ms (fastest)",
+            v[v.len() / 2] * 1e3,
+            v[0] * 1e3
+        );
     }
     Ok(())
 }
