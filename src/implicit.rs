@@ -513,7 +513,9 @@ mod tests {
         );
         assert!(st.error_bound.iter().all(|e| *e <= 1e-10), "{st:?}");
         // One no arithmetic meets (the case that must fail): every sample falls back to the
-        // iteration, which starts at the direct solution, spends its budget and reports it.
+        // iteration, which starts at the direct solution and stops within its budget (before
+        // it where the direct solution is already a floating-point fixed point: a zero step),
+        // unconverged.
         let (u, st) = certified_adjoint(&w, &j, &g, &cert, &cfg(1e-300, 3)).unwrap();
         assert!(close(&u) <= 1e-13, "{}", close(&u));
         assert!(
@@ -521,7 +523,7 @@ mod tests {
             "{st:?}"
         );
         assert!(
-            st.steps.iter().all(|&k| k == 3) && st.fell_back.iter().all(|&f| f),
+            st.steps.iter().all(|&k| (1..=3).contains(&k)) && st.fell_back.iter().all(|&f| f),
             "{st:?}"
         );
         assert!(

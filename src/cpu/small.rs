@@ -225,6 +225,59 @@ pub(crate) fn solve_adjoint_system<T: Elem>(w: &[T], j: &[T], a: &mut [T], u: &m
     solve_in_place(a, u, n);
 }
 
+/// Solves the adjoint system (I - W^T J) u = g through the units J does not switch off:
+/// with v = J u, u = g + W^T v and v = J g + J W^T v, and v_k = 0 where j_k = 0, so only the
+/// m x m system of the others, (I - J_S W_SS^T) v_S = J_S g_S (S = {k : j_k != 0}), is
+/// eliminated, then u = g + W^T v. The same solution in exact arithmetic; for relu, whose J
+/// is 0 or 1, the elimination's n^3 work falls by (m / n)^3. The system is padded with
+/// identity rows to the next multiple of 8 (at most n) for the fixed-size elimination: the
+/// padding has zeros in the real columns, so it is never a pivot and never changes. `a`
+/// (n x n), `idx` (n) and `v` (n) are scratch; `u` (n) receives the solution. A zero pivot
+/// leaves non-finite values.
+#[inline(always)]
+pub(crate) fn solve_adjoint_reduced<T: Elem>(
+    w: &[T],
+    j: &[T],
+    g: &[T],
+    a: &mut [T],
+    idx: &mut [usize],
+    v: &mut [T],
+    u: &mut [T],
+    n: usize,
+) {
+    let mut m = 0;
+    for (k, &jk) in j[..n].iter().enumerate() {
+        if jk != T::ZERO {
+            idx[m] = k;
+            m += 1;
+        }
+    }
+    let size = if n % 8 == 0 { m.div_ceil(8) * 8 } else { m };
+    let a = &mut a[..size * size];
+    a.fill(T::ZERO);
+    for (p, &i) in idx[..m].iter().enumerate() {
+        // Row p: [p = q] - j_i W_{k i} over k = idx[q].
+        let ji = j[i];
+        for (q, &k) in idx[..m].iter().enumerate() {
+            a[p * size + q] = T::ZERO - ji * w[k * n + i];
+        }
+        v[p] = ji * g[i];
+    }
+    for p in 0..size {
+        a[p * size + p] += T::from_f64(1.0);
+    }
+    v[m..size].fill(T::ZERO);
+    solve_in_place(a, &mut v[..size], size);
+    // u = g + W^T v: the rows of W for the units in S, as column updates.
+    u[..n].copy_from_slice(&g[..n]);
+    for (p, &k) in idx[..m].iter().enumerate() {
+        let vp = v[p];
+        for (uv, &wk) in u[..n].iter_mut().zip(&w[k * n..(k + 1) * n]) {
+            *uv += vp * wk;
+        }
+    }
+}
+
 /// Solves a x = r in place for one right-hand side (a n x n row-major, destroyed; r becomes
 /// x) by Gaussian elimination with partial pivoting. A zero pivot leaves non-finite values.
 #[inline(always)]
@@ -238,6 +291,7 @@ pub(crate) fn solve_in_place<T: Elem>(a: &mut [T], r: &mut [T], n: usize) {
     match n {
         8 => fixed!(8),
         16 => fixed!(16),
+        24 => fixed!(24),
         32 => fixed!(32),
         _ => gauss_solve(a, r, &mut vec![T::ZERO; n], n),
     }
@@ -281,6 +335,42 @@ fn gauss_solve<T: Elem>(a: &mut [T], r: &mut [T], pivot: &mut [T], n: usize) {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_reduced_adjoint_system_has_the_full_systems_solution() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for n in [8usize, 16, 32, 6] {
+            for active in [0.0, 0.3, 0.6, 1.0] {
+                let w: Vec<f64> = (0..n * n).map(|_| rng.random_range(-0.3..0.3)).collect();
+                let g: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+                // relu's 0/1 and a general diagonal (tanh's), with zeros at the same rate.
+                for relu in [true, false] {
+                    let j: Vec<f64> = (0..n)
+                        .map(|_| match (rng.random_range(0.0..1.0) < active, relu) {
+                            (false, _) => 0.0,
+                            (true, true) => 1.0,
+                            (true, false) => rng.random_range(0.1..1.0),
+                        })
+                        .collect();
+                    let (mut a, mut full) = (vec![0.0; n * n], g.clone());
+                    solve_adjoint_system(&w, &j, &mut a, &mut full, n);
+                    let (mut idx, mut v, mut u) = (vec![0; n], vec![0.0; n], vec![0.0; n]);
+                    solve_adjoint_reduced(&w, &j, &g, &mut a, &mut idx, &mut v, &mut u, n);
+                    for (x, y) in u.iter().zip(&full) {
+                        assert!(
+                            (x - y).abs() <= 1e-13 * y.abs().max(1.0),
+                            "n = {n}, {active}: {x} vs {y}"
+                        );
+                    }
+                }
+            }
+        }
+        // A singular reduced system (I - W^T J with J W^T = I on S) gives non-finite values.
+        let (w, j, g) = (vec![1.0, 0.0, 0.0, 0.5], vec![1.0, 0.0], vec![1.0, 1.0]);
+        let (mut a, mut idx, mut v, mut u) = (vec![0.0; 4], vec![0; 2], vec![0.0; 2], vec![0.0; 2]);
+        solve_adjoint_reduced(&w, &j, &g, &mut a, &mut idx, &mut v, &mut u, 2);
+        assert!(u.iter().any(|x: &f64| !x.is_finite()));
+    }
 
     /// The textbook solve (rows updated right of the pivot column only), the reference.
     fn reference_solve(a: &mut [f64], r: &mut [f64], n: usize) {

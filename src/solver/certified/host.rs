@@ -380,20 +380,22 @@ pub(crate) fn solve_samples<T: Elem>(
 }
 
 multiversion! {
-    /// One sample of [`direct_adjoints`]: u = (I - W^T J)^-1 g by pivoted elimination and
-    /// the residual of u as [`iterate`] reports it; `a` (n x n) and `ju` (n) are scratch.
+    /// One sample of [`direct_adjoints`]: u = (I - W^T J)^-1 g by pivoted elimination over
+    /// the units J keeps ([`crate::cpu::small::solve_adjoint_reduced`]) and the residual of u
+    /// as [`iterate`] reports it; `a` (n x n), `idx`, `v` and `ju` (n) are scratch.
     fn direct_adjoint_sample<T>(
         w: &[T],
         j: &[T],
         g: &[T],
         a: &mut [T],
+        idx: &mut [usize],
+        v: &mut [T],
         ju: &mut [T],
         u: &mut [T],
         residual: &mut f64,
     ) {
         let n = u.len();
-        u.copy_from_slice(g);
-        crate::cpu::small::solve_adjoint_system(w, j, a, u, n);
+        crate::cpu::small::solve_adjoint_reduced(w, j, g, a, idx, v, u, n);
         let f = &mut a[..n];
         adjoint_map(w, j, g, u, ju, f);
         *residual = relative_residual(u, f);
@@ -432,15 +434,25 @@ pub(crate) fn direct_adjoints<T: Elem>(
         .map_init(
             || {
                 let z = |k: usize| vec![0.0f64; k];
-                (z(n * n), z(n * n), z(n * n), z(n), z(n), z(n), z(n))
+                (
+                    z(n * n),
+                    z(n * n),
+                    z(n * n),
+                    z(n),
+                    z(n),
+                    z(n),
+                    z(n),
+                    z(n),
+                    vec![0usize; n],
+                )
             },
-            |(w64, r64, a, j64, g64, ju, u), s| {
+            |(w64, r64, a, j64, g64, ju, u, v, idx), s| {
                 f64s(&w[s * n * n..(s + 1) * n * n], w64);
                 f64s(&r[s * n * n..(s + 1) * n * n], r64);
                 f64s(&j[s * n..(s + 1) * n], j64);
                 f64s(&g[s * n..(s + 1) * n], g64);
                 let mut residual = f64::INFINITY;
-                direct_adjoint_sample(w64, j64, g64, a, ju, u, &mut residual);
+                direct_adjoint_sample(w64, j64, g64, a, idx, v, ju, u, &mut residual);
                 let used: Vec<T> = u.iter().map(|&v| T::from_f64(v)).collect();
                 f64s(&used, u);
                 let bound = crate::solver::verify::adjoint_sample_bound(
