@@ -432,7 +432,8 @@ fn certified_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
                 certified_cfg(1e-5, 300),
             )
             .unwrap()
-            .with_contraction(cert);
+            .with_contraction(cert.clone());
+            let cert_kept = cert;
             let (gap_w, gap_b, fused) = common::fast_path_gradient_gaps(&op, &w, &bias, &x, &g);
             let (fused, ops) = (fused.unwrap(), op.report().stats().unwrap());
             let tol = if dtype == DType::F64 { 1e-12 } else { 1e-6 };
@@ -453,6 +454,25 @@ fn certified_backward_on_the_cpu_fast_path_matches_the_tensor_op_adjoint() {
             for (a, e) in fused.error_bound.iter().zip(&ops.error_bound) {
                 assert!(*a <= 1e-5 && *e <= 1e-5, "{what}: {a} {e}");
             }
+            // At a tolerance no arithmetic meets every sample falls back to the certified
+            // iteration, and the fast path forms those samples' gradients again from its
+            // result. (The iteration starts at the direct solution, a fixed point up to
+            // rounding, so this checks the fallback's statistics and that its gradients stay
+            // the tensor path's, not that they moved.)
+            let op = ImplicitGrad::new(
+                act,
+                GradientMode::ImplicitCertified,
+                certified_cfg(1e-300, 50),
+            )
+            .unwrap()
+            .with_contraction(cert_kept.clone());
+            let (gap_w, gap_b, fused) = common::fast_path_gradient_gaps(&op, &w, &bias, &x, &g);
+            let fused = fused.unwrap();
+            assert!(fused.fell_back.iter().all(|&f| f), "{what}: {fused:?}");
+            assert!(
+                gap_w < tol && gap_b < tol,
+                "fallback, {what}: {gap_w} {gap_b}"
+            );
         }
     }
 }

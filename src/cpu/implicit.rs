@@ -129,20 +129,44 @@ pub(crate) fn certified_backward_on_host(
     let metric = cert.metric.to_dtype(w.dtype())?;
     Ok(by_dtype!(w.dtype(), "certified adjoint", T => {
         let (dw, v, stats) = crate::cpu::with_slices::<T, _>(&[w, b, x, g, &metric], |s| {
+            use crate::solver::certified::host::{direct_adjoint, finish_certified_adjoint, DirectScratch};
             let (w, b, x, g, r) = (s[0], s[1], s[2], s[3], s[4]);
-            let mut j = vec![T::ZERO; bs * n];
-            j.par_chunks_mut(n).enumerate().for_each(|(s, js)| {
-                jacobian_sample(act, &w[s * n * n..(s + 1) * n * n], &b[s * n..(s + 1) * n], &x[s * n..(s + 1) * n], js);
-            });
-            let (mut v, stats) =
-                crate::solver::certified::host::certified_adjoint(w, &j, g, r, (bs, n), cert, cfg)?;
-            let mut dw = vec![T::ZERO; bs * n * n];
-            dw.par_chunks_mut(n * n)
+            // One pass a sample: J, the direct adjoint u and its proof, dL/dW and dL/db.
+            let (mut j, mut u) = (vec![T::ZERO; bs * n], vec![T::ZERO; bs * n]);
+            let (mut dw, mut v) = (vec![T::ZERO; bs * n * n], vec![T::ZERO; bs * n]);
+            let mut direct = vec![(f64::NAN, f64::INFINITY); bs];
+            j.par_chunks_mut(n)
+                .zip(u.par_chunks_mut(n))
+                .zip(dw.par_chunks_mut(n * n))
                 .zip(v.par_chunks_mut(n))
+                .zip(direct.par_iter_mut())
                 .enumerate()
-                .for_each(|(s, (dws, vs))| {
-                    gradients_sample(&j[s * n..(s + 1) * n], &x[s * n..(s + 1) * n], vs, dws);
-                });
+                .for_each_init(
+                    || DirectScratch::new(n),
+                    |t, (s, ((((js, us), dws), vs), out))| {
+                        let (nn, one) = (s * n * n..(s + 1) * n * n, s * n..(s + 1) * n);
+                        let (ws, xs) = (&w[nn.clone()], &x[one.clone()]);
+                        jacobian_sample(act, ws, &b[one.clone()], xs, js);
+                        *out = direct_adjoint(
+                            (ws, js, &g[one], &r[nn]),
+                            cert.step[s],
+                            cert.factor[s],
+                            cfg.tol,
+                            t,
+                            us,
+                        );
+                        vs.copy_from_slice(us);
+                        gradients_sample(js, xs, vs, dws);
+                    },
+                );
+            let (stats, redone) =
+                finish_certified_adjoint(w, &j, g, r, (bs, n), cert, cfg, &mut u, &direct)?;
+            // The samples the certified iteration redid: their gradients from the new u.
+            for s in redone {
+                let (one, nn) = (s * n..(s + 1) * n, s * n * n..(s + 1) * n * n);
+                v[one.clone()].copy_from_slice(&u[one.clone()]);
+                gradients_sample(&j[one.clone()], &x[one.clone()], &mut v[one], &mut dw[nn]);
+            }
             crate::Result::Ok((dw, v, stats))
         })??;
         (

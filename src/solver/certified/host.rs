@@ -402,70 +402,81 @@ multiversion! {
     }
 }
 
-/// One sample's adjoint by [`direct_adjoints`]: u as used, its proven bound and residual.
-pub(crate) struct DirectAdjoint<T> {
-    pub u: Vec<T>,
-    pub bound: f64,
-    pub residual: f64,
+/// Scratch of one thread's direct adjoints ([`direct_adjoint`]): the sample's data in f64,
+/// the elimination's matrix and the solve's vectors.
+pub(crate) struct DirectScratch {
+    w64: Vec<f64>,
+    r64: Vec<f64>,
+    a: Vec<f64>,
+    j64: Vec<f64>,
+    g64: Vec<f64>,
+    ju: Vec<f64>,
+    u: Vec<f64>,
+    v: Vec<f64>,
+    idx: Vec<usize>,
 }
 
-/// The adjoint u = (I - W^T J)^-1 g per sample by a direct solve in f64 (host slices in T,
-/// row-major), rounded to T, with the proven bound on ||u - u*||_{P^-1} / ||u||_{P^-1} at
-/// that rounded u ([`crate::solver::verify::adjoint_sample_bound`]) and the residual. With
-/// the contraction certificate, I - W^T J is invertible (W^T J contracts); a sample whose
-/// solve fails numerically comes out non-finite, with a NaN bound.
+impl DirectScratch {
+    pub(crate) fn new(n: usize) -> Self {
+        let z = |k: usize| vec![0.0f64; k];
+        DirectScratch {
+            w64: z(n * n),
+            r64: z(n * n),
+            a: z(n * n),
+            j64: z(n),
+            g64: z(n),
+            ju: z(n),
+            u: z(n),
+            v: z(n),
+            idx: vec![0; n],
+        }
+    }
+}
+
+/// One sample's adjoint u = (I - W^T J)^-1 g by a direct solve in f64 (host slices in T,
+/// row-major: W and r n x n, j and g n), rounded to T into `u`; returns the proven bound on
+/// ||u - u*||_{P^-1} / ||u||_{P^-1} at that rounded u
+/// ([`crate::solver::verify::adjoint_sample_bound`]) and the residual. With the contraction
+/// certificate, I - W^T J is invertible (W^T J contracts); a solve that fails numerically
+/// comes out non-finite, with a NaN bound.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn direct_adjoints<T: Elem>(
-    w: &[T],
-    j: &[T],
-    g: &[T],
-    r: &[T],
-    (bs, n): (usize, usize),
-    (step, factor): (&[f64], &[f64]),
+pub(crate) fn direct_adjoint<T: Elem>(
+    (w, j, g, r): (&[T], &[T], &[T], &[T]),
+    step: f64,
+    factor: f64,
     tol: f64,
-) -> Vec<DirectAdjoint<T>> {
+    t: &mut DirectScratch,
+    u: &mut [T],
+) -> (f64, f64) {
     let f64s = |v: &[T], out: &mut [f64]| {
         for (o, x) in out.iter_mut().zip(v) {
             *o = x.to_f64();
         }
     };
-    (0..bs)
-        .into_par_iter()
-        .map_init(
-            || {
-                let z = |k: usize| vec![0.0f64; k];
-                (
-                    z(n * n),
-                    z(n * n),
-                    z(n * n),
-                    z(n),
-                    z(n),
-                    z(n),
-                    z(n),
-                    z(n),
-                    vec![0usize; n],
-                )
-            },
-            |(w64, r64, a, j64, g64, ju, u, v, idx), s| {
-                f64s(&w[s * n * n..(s + 1) * n * n], w64);
-                f64s(&r[s * n * n..(s + 1) * n * n], r64);
-                f64s(&j[s * n..(s + 1) * n], j64);
-                f64s(&g[s * n..(s + 1) * n], g64);
-                let mut residual = f64::INFINITY;
-                direct_adjoint_sample(w64, j64, g64, a, idx, v, ju, u, &mut residual);
-                let used: Vec<T> = u.iter().map(|&v| T::from_f64(v)).collect();
-                f64s(&used, u);
-                let bound = crate::solver::verify::adjoint_sample_bound(
-                    w64, j64, g64, r64, u, step[s], factor[s], tol,
-                );
-                DirectAdjoint {
-                    u: used,
-                    bound,
-                    residual,
-                }
-            },
-        )
-        .collect()
+    f64s(w, &mut t.w64);
+    f64s(r, &mut t.r64);
+    f64s(j, &mut t.j64);
+    f64s(g, &mut t.g64);
+    let mut residual = f64::INFINITY;
+    direct_adjoint_sample(
+        &t.w64,
+        &t.j64,
+        &t.g64,
+        &mut t.a,
+        &mut t.idx,
+        &mut t.v,
+        &mut t.ju,
+        &mut t.u,
+        &mut residual,
+    );
+    for (o, &v) in u.iter_mut().zip(&t.u) {
+        *o = T::from_f64(v);
+    }
+    f64s(u, &mut t.u);
+    let bound = crate::solver::verify::adjoint_sample_bound(
+        &t.w64, &t.j64, &t.g64, &t.r64, &t.u, step, factor, tol,
+    );
+    (bound, residual)
 }
 
 multiversion! {
@@ -577,14 +588,15 @@ pub(crate) fn adjoint_samples<T: Elem>(
 /// The certified adjoint u = g + W^T J u on host slices (row-major, J = diag(`j`), r the
 /// certificate's metric factor), u in T, with its statistics.
 ///
-/// Each sample is solved directly ((I - W^T J) u = g by pivoted elimination in f64, n^3 / 3
-/// multiply-adds against the iteration's 2 n^2 a step, about 30 steps at rho = 0.9 and
-/// 1e-5), rounded to T as the gradient uses it, and its error bound proven at that u
-/// (`solver::verify`: the bound holds for any u, however found). A sample whose bound misses
-/// the tolerance (a failed elimination) runs the certified iteration in f64 from there
-/// (`fell_back`), its bound proven again; f64, because f32 cannot deliver the iteration's
-/// tolerances (with gamma = 0.9 the rule needs steps below (1 - gamma) / gamma tol = 1e-7
-/// relative at tol 1e-6, the size of f32's rounding of u itself).
+/// Each sample is solved directly ([`direct_adjoint`]: (I - W^T J) u = g by pivoted
+/// elimination in f64 over the units J keeps, against the iteration's 2 n^2 a step for about
+/// 30 steps at rho = 0.9 and 1e-5), rounded to T as the gradient uses it, and its error bound
+/// proven at that u (`solver::verify`: the bound holds for any u, however found). A sample
+/// whose bound misses the tolerance (a failed elimination) runs the certified iteration in
+/// f64 from there (`fell_back`), its bound proven again ([`finish_certified_adjoint`]); f64,
+/// because f32 cannot deliver the iteration's tolerances (with gamma = 0.9 the rule needs
+/// steps below (1 - gamma) / gamma tol = 1e-7 relative at tol 1e-6, the size of f32's
+/// rounding of u itself).
 pub(crate) fn certified_adjoint<T: Elem>(
     w: &[T],
     j: &[T],
@@ -594,22 +606,54 @@ pub(crate) fn certified_adjoint<T: Elem>(
     cert: &Contraction,
     cfg: &SolverConfig,
 ) -> Result<(Vec<T>, SolveStats)> {
-    let direct = direct_adjoints(w, j, g, r, (bs, n), (&cert.step, &cert.factor), cfg.tol);
+    let mut u = vec![T::ZERO; bs * n];
+    let mut direct = vec![(f64::NAN, f64::INFINITY); bs];
+    u.par_chunks_mut(n)
+        .zip(direct.par_iter_mut())
+        .enumerate()
+        .for_each_init(
+            || DirectScratch::new(n),
+            |t, (s, (us, out))| {
+                let (nn, one) = (s * n * n..(s + 1) * n * n, s * n..(s + 1) * n);
+                *out = direct_adjoint(
+                    (&w[nn.clone()], &j[one.clone()], &g[one], &r[nn]),
+                    cert.step[s],
+                    cert.factor[s],
+                    cfg.tol,
+                    t,
+                    us,
+                );
+            },
+        );
+    let (stats, _) = finish_certified_adjoint(w, j, g, r, (bs, n), cert, cfg, &mut u, &direct)?;
+    Ok((u, stats))
+}
+
+/// The certified adjoint's statistics from each sample's direct solution in `u` and its
+/// (bound, residual) in `direct`, and the certified iteration where a bound misses the
+/// tolerance (its result written into `u`); also the samples so redone, whose gradients a
+/// caller that formed them from the direct solutions must form again.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn finish_certified_adjoint<T: Elem>(
+    w: &[T],
+    j: &[T],
+    g: &[T],
+    r: &[T],
+    (bs, n): (usize, usize),
+    cert: &Contraction,
+    cfg: &SolverConfig,
+    u: &mut [T],
+    direct: &[(f64, f64)],
+) -> Result<(SolveStats, Vec<usize>)> {
     let mut stats = SolveStats::start(bs, true);
     stats.status = vec![SampleStatus::Converged; bs];
     // No iteration, so no a-priori iteration bound to meet: 0 steps of at most 0.
     stats.apriori_steps = vec![0.0; bs];
-    let mut u = Vec::with_capacity(bs * n);
-    for (s, d) in direct.iter().enumerate() {
-        u.extend_from_slice(&d.u);
-        stats.residual[s] = d.residual;
-        stats.error_bound[s] = d.bound;
+    for (s, &(bound, residual)) in direct.iter().enumerate() {
+        stats.residual[s] = residual;
+        stats.error_bound[s] = bound;
     }
-    crate::solver::verify::apply_bounds(
-        direct.iter().map(|d| d.bound).collect(),
-        cfg.tol,
-        &mut stats,
-    );
+    crate::solver::verify::apply_bounds(direct.iter().map(|d| d.0).collect(), cfg.tol, &mut stats);
     let redo: Vec<usize> = (0..bs)
         .filter(|&s| stats.status[s] != SampleStatus::Converged)
         .collect();
@@ -623,7 +667,7 @@ pub(crate) fn certified_adjoint<T: Elem>(
         // From the direct solution where it is finite, else from g.
         let mut start = gs.clone();
         for (k, &s) in redo.iter().enumerate() {
-            let d = &direct[s].u;
+            let d = &u[s * n..(s + 1) * n];
             if d.iter().all(|v| v.to_f64().is_finite()) {
                 for (o, v) in start[k * n..(k + 1) * n].iter_mut().zip(d) {
                     *o = v.to_f64();
@@ -676,5 +720,5 @@ pub(crate) fn certified_adjoint<T: Elem>(
             what: "certified adjoint",
         });
     }
-    Ok((u, stats))
+    Ok((stats, redo))
 }
