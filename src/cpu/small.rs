@@ -235,6 +235,7 @@ pub(crate) fn solve_adjoint_system<T: Elem>(w: &[T], j: &[T], a: &mut [T], u: &m
 /// (n x n), `idx` (n) and `v` (n) are scratch; `u` (n) receives the solution. A zero pivot
 /// leaves non-finite values.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn solve_adjoint_reduced<T: Elem>(
     w: &[T],
     j: &[T],
@@ -252,7 +253,7 @@ pub(crate) fn solve_adjoint_reduced<T: Elem>(
             m += 1;
         }
     }
-    let size = if n % 8 == 0 { m.div_ceil(8) * 8 } else { m };
+    let size = if n.is_multiple_of(8) { m.div_ceil(8) * 8 } else { m };
     let a = &mut a[..size * size];
     a.fill(T::ZERO);
     for (p, &i) in idx[..m].iter().enumerate() {
