@@ -253,7 +253,11 @@ pub(crate) fn solve_adjoint_reduced<T: Elem>(
             m += 1;
         }
     }
-    let size = if n.is_multiple_of(8) { m.div_ceil(8) * 8 } else { m };
+    let size = if n.is_multiple_of(8) {
+        m.div_ceil(8) * 8
+    } else {
+        m
+    };
     let a = &mut a[..size * size];
     a.fill(T::ZERO);
     for (p, &i) in idx[..m].iter().enumerate() {

@@ -59,8 +59,9 @@ impl<'a> DualMetric<'a> {
     /// diagonal (a probe on results/mnist-discrete/best, not in the repo: 0.6 to 19 times
     /// its bound); the dual norm's bounds only scale their rounding terms by it. None when r is not upper
     /// triangular or its diagonal has a zero or a non-finite entry.
+    #[inline(always)]
     pub(super) fn comparison(r: &'a [f64], n: usize) -> Option<Self> {
-        if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
+        if !upper_triangular(r, n) {
             return None;
         }
         if !(0..n).all(|i| r[i * n + i] != 0.0 && r[i * n + i].is_finite()) {
@@ -83,6 +84,7 @@ impl<'a> DualMetric<'a> {
     }
 
     /// (upper bound of ||r^-T v_exact|| for |v_exact - v| <= ev, lower bound of ||r^-T v||).
+    #[inline(always)]
     pub(super) fn bounds(&self, v: &[f64], ev: &[f64]) -> (f64, f64) {
         let n = v.len();
         // y = r^-T v (each y_i summed in j order, or by substitution) and e = r^T y - v:
@@ -134,6 +136,7 @@ crate::cpu::multiversion! {
 /// upper-triangular r with a nonzero diagonal, by substitution: every term is nonnegative, so
 /// each z_i, computed from upper bounds of the earlier ones and inflated for its 2 n + 1
 /// roundings, bounds the exact one.
+#[inline(always)]
 fn comparison_norms(r: &[f64], z: &mut [f64], norms: &mut [f64; 2], n: usize) {
     // M(r^T) is lower triangular: z_i = (1 + sum_{k < i} |r_ki| z_k) / |r_ii|, as column
     // updates along r's rows.
@@ -147,20 +150,41 @@ fn comparison_norms(r: &[f64], z: &mut [f64], norms: &mut [f64; 2], n: usize) {
             *zj += rkj.abs() * zk;
         }
     }
-    // M(r) is upper triangular: z_i = (1 + sum_{k > i} |r_ik| z_k) / |r_ii|, backward.
+    // M(r) is upper triangular: z_i = (1 + sum_{k > i} |r_ik| z_k) / |r_ii|, backward, the
+    // sum in four lanes (a sum of nonnegative terms: its bound holds in any order, and no term
+    // passes more roundings than in sequence).
     let mut one = 0.0f64;
     for i in (0..n).rev() {
-        let s: f64 = 1.0
-            + r[i * n + i + 1..(i + 1) * n]
-                .iter()
-                .zip(&z[i + 1..n])
-                .map(|(a, b)| a.abs() * b)
-                .sum::<f64>();
+        let (row, zs) = (&r[i * n + i + 1..(i + 1) * n], &z[i + 1..n]);
+        let whole = row.len() / 4 * 4;
+        let mut lanes = [0.0f64; 4];
+        for c in (0..whole).step_by(4) {
+            for l in 0..4 {
+                lanes[l] += row[c + l].abs() * zs[c + l];
+            }
+        }
+        for c in whole..row.len() {
+            lanes[0] += row[c].abs() * zs[c];
+        }
+        let s: f64 = 1.0 + ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]));
         let zi = inflate(s / r[i * n + i].abs(), 2 * n + 2);
         z[i] = zi;
         one = one.max(zi);
     }
     *norms = [inf, one];
+}
+
+/// Whether every entry of r (n x n) below the diagonal is an exact zero (a NaN is not): one
+/// pass without early exits, so that it vectorizes.
+#[inline(always)]
+fn upper_triangular(r: &[f64], n: usize) -> bool {
+    let mut nonzero = false;
+    for i in 1..n {
+        for &v in &r[i * n..i * n + i] {
+            nonzero |= v != 0.0;
+        }
+    }
+    !nonzero
 }
 
 /// r^-T computed in f64, row-major (any accuracy: [`DualMetric`]'s residual accounts for

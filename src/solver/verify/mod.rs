@@ -196,6 +196,7 @@ fn activate(act: Activation, z: f64, ez: f64) -> (f64, f64) {
 }
 
 /// d = a (y - x) for y known within ey: (d, a bound on |d_exact - d|).
+#[inline(always)]
 fn damped_difference(y: f64, ey: f64, x: f64, a: f64) -> (f64, f64) {
     let t = y - x;
     let d = a * t;
@@ -329,6 +330,7 @@ crate::cpu::multiversion! {
 
 /// From the squared norm of the computed vector and the squared norms of its error bounds:
 /// (upper bound with `sq_up_err`, lower bound with `sq_lo_err`).
+#[inline(always)]
 fn norm_pair(sq: f64, sq_up_err: f64, sq_lo_err: f64, n: usize) -> (f64, f64) {
     let upper = if sq == 0.0 && sq_up_err == 0.0 {
         0.0
@@ -350,6 +352,7 @@ fn norm_pair(sq: f64, sq_up_err: f64, sq_lo_err: f64, n: usize) -> (f64, f64) {
 
 /// The relative bound num / ((1 - factor) size) rounded up: infinite when size > 0 or
 /// factor < 1 cannot be proven, 0 when the step is proven 0.
+#[inline(always)]
 fn relative_bound(num_upper: f64, size_lower: f64, factor: f64) -> f64 {
     if !(num_upper.is_finite() && size_lower.is_finite()) {
         return f64::NAN;
@@ -426,6 +429,41 @@ pub(crate) fn sample_bound(
 /// one ([`DualMetric::new`]); the smaller of the two (both are proven).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn adjoint_sample_bound(
+    w: &[f64],
+    j: &[f64],
+    g: &[f64],
+    r: &[f64],
+    u: &[f64],
+    a: f64,
+    factor: f64,
+    tol: f64,
+) -> f64 {
+    let mut bound = f64::NAN;
+    adjoint_bound_sample(w, j, g, r, u, a, factor, tol, &mut bound);
+    bound
+}
+
+crate::cpu::multiversion! {
+    /// [`adjoint_sample_bound`] compiled for AVX2 where the CPU has it (its O(n^2) dual norms
+    /// and comparison bound inlined; `T` is f64, the bound's type).
+    fn adjoint_bound_sample<T>(
+        w: &[f64],
+        j: &[f64],
+        g: &[f64],
+        r: &[f64],
+        u: &[f64],
+        a: f64,
+        factor: f64,
+        tol: f64,
+        out: &mut T,
+    ) {
+        *out = T::from_f64(adjoint_bound_body(w, j, g, r, u, a, factor, tol));
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn adjoint_bound_body(
     w: &[f64],
     j: &[f64],
     g: &[f64],
