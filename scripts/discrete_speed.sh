@@ -20,7 +20,7 @@ for r in $(seq 1 "$rounds"); do
 import json, sys
 r, binary, model, path, rows = sys.argv[1:]
 d = json.load(open(path))
-split = ", ".join(f"{k} {1e3 * v:.1f}" for k, v in d["split"] if v >= 5e-4)
+split = ", ".join(f"{k.split(' (')[0]} {1e3 * v:.2f}" for k, v in d["split"] if v >= 5e-5)
 print(f"round {r} {binary:>3} {model:<10} train {d['train_images_per_s']:6.0f} img/s  eval {d['eval_images_per_s']:6.0f} img/s  steps {d['mean_solver_steps']:.1f} | ms: {split}")
 open(rows, "a").write(f"{binary} {model} {d['train_images_per_s']} {d['eval_images_per_s']}\n")
 PY
