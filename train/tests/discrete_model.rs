@@ -277,8 +277,10 @@ fn the_jacobian_free_and_phantom_gradients_train_and_report_their_bounds() {
         "{ph}"
     );
     assert!(ph["max_error_bound"].as_f64().unwrap() < jf["max_error_bound"].as_f64().unwrap());
-    // The certified adjoint is the study's tightest row after the direct one.
-    assert!(d(row("implicit_certified")) < d(ph), "{bw:?}");
+    // The certified adjoint is the direct gradient to f32's resolution (both solve the same
+    // system, one in f32, one in f64 rounded to f32: their difference is rounding, about
+    // 1e-7, where five phantom steps can land as well, so no order between the two).
+    assert!(d(row("implicit_certified")) < 1e-6, "{bw:?}");
 }
 
 /// Warm starts (`train.warm_start`): each training image's solve starts from its equilibrium

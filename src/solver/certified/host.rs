@@ -224,14 +224,24 @@ fn affine_fixed<T: Elem, const N: usize, const FMA: bool>(
 }
 
 /// ||M v||_2 in f64 for M given by its transpose `mt` (the product in T, its squares summed
-/// in f64); `y` (n) is scratch.
+/// in f64, in four lanes: a sequential sum was a dependent chain as long as the product's);
+/// `y` (n) is scratch. The stopping rule's norm: what is proven is proven afterwards, at the
+/// iterate returned.
 #[inline(always)]
 fn norm_t<T: Elem>(mt: &[T], v: &[T], y: &mut [T]) -> f64 {
     affine_t(mt, v, None, y);
-    y.iter()
-        .map(|v| v.to_f64() * v.to_f64())
-        .sum::<f64>()
-        .sqrt()
+    let whole = y.len() / 4 * 4;
+    let mut lanes = [0.0f64; 4];
+    for c in (0..whole).step_by(4) {
+        for l in 0..4 {
+            let x = y[c + l].to_f64();
+            lanes[l] += x * x;
+        }
+    }
+    for &v in &y[whole..] {
+        lanes[0] += v.to_f64() * v.to_f64();
+    }
+    ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3])).sqrt()
 }
 
 multiversion! {
