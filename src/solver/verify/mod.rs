@@ -119,31 +119,66 @@ fn bounds_of<T: crate::cpu::Elem>(
                 )
             },
             |(wt, rt, bx, scratch), s| {
-                // W^T and r^T in f64, b and x widened.
-                for i in 0..n {
-                    for j in 0..n {
-                        wt[j * n + i] = w[s * n * n + i * n + j].to_f64();
-                        rt[j * n + i] = r[s * n * n + i * n + j].to_f64();
-                    }
-                }
-                let (bv, xv) = bx.split_at_mut(n);
-                for i in 0..n {
-                    bv[i] = b[s * n + i].to_f64();
-                    xv[i] = x[s * n + i].to_f64();
-                }
-                sample_bound(
-                    wt,
-                    bv,
-                    rt,
-                    xv,
+                let (nn, one) = (s * n * n..(s + 1) * n * n, s * n..(s + 1) * n);
+                let mut bound = f64::NAN;
+                sample_proof(
+                    &w[nn.clone()],
+                    &b[one.clone()],
+                    &r[nn],
+                    &x[one],
                     problem.activation,
                     cert.step[s],
                     cert.factor[s],
+                    wt,
+                    rt,
+                    bx,
                     scratch,
-                )
+                    &mut bound,
+                );
+                bound
             },
         )
         .collect()
+}
+
+crate::cpu::multiversion! {
+    /// One sample of [`bounds_of`], compiled for AVX2 where the CPU has it (the transposes,
+    /// widened to f64, and [`sample_bound`] inlined): its bound into `out`.
+    fn sample_proof<T>(
+        w: &[T],
+        b: &[T],
+        r: &[T],
+        x: &[T],
+        act: Activation,
+        a: f64,
+        factor: f64,
+        wt: &mut [f64],
+        rt: &mut [f64],
+        bx: &mut [f64],
+        scratch: &mut [f64],
+        out: &mut f64,
+    ) {
+        let n = x.len();
+        // W^T and r^T in f64, b and x widened (n a constant for the common sizes, the
+        // slices cut to n x n: unrolled without bounds checks).
+        crate::cpu::with_fixed_width!(n, {
+            let (w, r) = (&w[..n * n], &r[..n * n]);
+            let (wt, rt) = (&mut wt[..n * n], &mut rt[..n * n]);
+            for i in 0..n {
+                let (wr, rr) = (&w[i * n..][..n], &r[i * n..][..n]);
+                for j in 0..n {
+                    wt[j * n + i] = wr[j].to_f64();
+                    rt[j * n + i] = rr[j].to_f64();
+                }
+            }
+        });
+        let (bv, xv) = bx.split_at_mut(n);
+        for i in 0..n {
+            bv[i] = b[i].to_f64();
+            xv[i] = x[i].to_f64();
+        }
+        *out = sample_bound(wt, bv, rt, xv, act, a, factor, scratch);
+    }
 }
 
 /// Writes proven bounds into `stats`: each bound replaces the reported one, and a
@@ -186,6 +221,7 @@ fn psi(act: Activation, z: f64) -> (f64, f64) {
 
 /// Psi(z) for z known within ez: the value and a bound on |Psi(z_exact) - y| (Psi is
 /// 1-Lipschitz; a relu proven negative is exactly 0).
+#[inline(always)]
 fn activate(act: Activation, z: f64, ez: f64) -> (f64, f64) {
     if act == Activation::Relu && z + ez < 0.0 {
         (0.0, 0.0)
@@ -214,6 +250,7 @@ fn damped_difference(y: f64, ey: f64, x: f64, a: f64) -> (f64, f64) {
 /// Proven bounds of ||r v||_2 for one vector, from rt = r^T (row-major n x n): an upper bound
 /// for every v_exact with |v_exact - v| <= ev (empty: v exact), and a lower bound for v
 /// itself; `scratch` holds 4 n values.
+#[inline(always)]
 fn metric_bounds_t(rt: &[f64], v: &[f64], ev: &[f64], scratch: &mut [f64]) -> (f64, f64) {
     let n = v.len();
     let gn = gamma(n);
@@ -383,6 +420,7 @@ fn combine_squares(up: f64, lo: f64, k: usize) -> (f64, f64) {
 /// r^T (row-major); infinite when ||x||_P > 0 cannot be proven but T(x) != x, NaN for
 /// non-finite inputs. `scratch` holds 9 n values.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 pub(crate) fn sample_bound(
     wt: &[f64],
     b: &[f64],
