@@ -482,8 +482,9 @@ pub(crate) fn adjoint_sample_bound(
 }
 
 crate::cpu::multiversion! {
-    /// [`adjoint_sample_bound`] compiled for AVX2 where the CPU has it (its O(n^2) dual norms
-    /// and comparison bound inlined; `T` is f64, the bound's type).
+    /// [`adjoint_sample_bound`] compiled for AVX2 where the CPU has it, its O(n^2) dual norms
+    /// and comparison bound inlined (`T` is f64, the bound's type; a labeled block stands for
+    /// the early returns, and no closure: a closure would be compiled for the baseline CPU).
     fn adjoint_bound_sample<T>(
         w: &[f64],
         j: &[f64],
@@ -495,63 +496,58 @@ crate::cpu::multiversion! {
         tol: f64,
         out: &mut T,
     ) {
-        *out = T::from_f64(adjoint_bound_body(w, j, g, r, u, a, factor, tol));
+        let bound = 'proof: {
+            let n = u.len();
+            if g.iter().chain(u).all(|v| *v == 0.0) {
+                // g = 0: the unique solution is u* = 0, which the iteration returns exactly.
+                break 'proof 0.0;
+            }
+            let gm = gamma(n + 2);
+            // f = g + W^T (J u) and mag = |g| + |W|^T |J u| (|W_ki (J_k u_k)| = |W_ki|
+            // |J_k u_k| exactly; J_k u_k is one more rounding, hence gamma_{n+2}), summed in
+            // k order along lanes over i (`products_t` with m = W^T, i.e. W's own rows).
+            let ju: Vec<f64> = j.iter().zip(u).map(|(a, b)| a * b).collect();
+            let aju: Vec<f64> = ju.iter().map(|v| v.abs()).collect();
+            let (mut f, mut mag) = (g.to_vec(), g.iter().map(|v| v.abs()).collect::<Vec<_>>());
+            products_t(w, &ju, &aju, &mut f, &mut mag, n);
+            let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
+            for i in 0..n {
+                (d[i], ed[i]) = damped_difference(f[i], inflate(gm * mag[i], 2 * n + 2), u[i], a);
+            }
+            if !(d.iter().chain(&ed).chain(u).all(|v| v.is_finite())) {
+                break 'proof f64::NAN;
+            }
+            let quick = match DualMetric::comparison(r, n) {
+                Some(m) => dual_relative_bound(&m, &d, &ed, u, factor),
+                None => f64::NAN,
+            };
+            if quick <= tol {
+                break 'proof quick;
+            }
+            match DualMetric::new(r, n) {
+                Some(m) => {
+                    let full = dual_relative_bound(&m, &d, &ed, u, factor);
+                    if full.is_nan() || quick < full {
+                        quick
+                    } else {
+                        full
+                    }
+                }
+                None if quick.is_nan() => f64::INFINITY,
+                None => quick,
+            }
+        };
+        *out = T::from_f64(bound);
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The relative bound ||d||_{P^-1} / ((1 - factor) ||u||_{P^-1}) in the dual metric `dual`,
+/// d known within ed.
 #[inline(always)]
-fn adjoint_bound_body(
-    w: &[f64],
-    j: &[f64],
-    g: &[f64],
-    r: &[f64],
-    u: &[f64],
-    a: f64,
-    factor: f64,
-    tol: f64,
-) -> f64 {
-    let n = u.len();
-    if g.iter().chain(u).all(|v| *v == 0.0) {
-        // g = 0: the unique solution is u* = 0, which the iteration returns exactly.
-        return 0.0;
-    }
-    let gm = gamma(n + 2);
-    // f = g + W^T (J u) and mag = |g| + |W|^T |J u| (|W_ki (J_k u_k)| = |W_ki| |J_k u_k|
-    // exactly; J_k u_k is one more rounding, hence gamma_{n+2}), summed in k order along
-    // lanes over i (`products_t` with m = W^T, i.e. W's own rows).
-    let ju: Vec<f64> = j.iter().zip(u).map(|(a, b)| a * b).collect();
-    let aju: Vec<f64> = ju.iter().map(|v| v.abs()).collect();
-    let (mut f, mut mag) = (g.to_vec(), g.iter().map(|v| v.abs()).collect::<Vec<_>>());
-    products_t(w, &ju, &aju, &mut f, &mut mag, n);
-    let (mut d, mut ed) = (vec![0.0; n], vec![0.0; n]);
-    for i in 0..n {
-        (d[i], ed[i]) = damped_difference(f[i], inflate(gm * mag[i], 2 * n + 2), u[i], a);
-    }
-    if !(d.iter().chain(&ed).chain(u).all(|v| v.is_finite())) {
-        return f64::NAN;
-    }
-    let with = |dual: &DualMetric| {
-        let (num, _) = dual.bounds(&d, &ed);
-        let (_, size) = dual.bounds(u, &vec![0.0; n]);
-        relative_bound(num, size, factor)
-    };
-    let quick = DualMetric::comparison(r, n).map_or(f64::NAN, |m| with(&m));
-    if quick <= tol {
-        return quick;
-    }
-    match DualMetric::new(r, n) {
-        Some(m) => {
-            let full = with(&m);
-            if full.is_nan() || quick < full {
-                quick
-            } else {
-                full
-            }
-        }
-        None if quick.is_nan() => f64::INFINITY,
-        None => quick,
-    }
+fn dual_relative_bound(dual: &DualMetric, d: &[f64], ed: &[f64], u: &[f64], factor: f64) -> f64 {
+    let (num, _) = dual.bounds(d, ed);
+    let (_, size) = dual.bounds(u, &vec![0.0; u.len()]);
+    relative_bound(num, size, factor)
 }
 
 /// Proven bounds of the certified adjoint's samples (module docs), written into `stats`.
