@@ -202,38 +202,63 @@ pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
 }
 
 crate::cpu::multiversion! {
-    /// [`cholesky_in_place`] with `col` (n) as scratch, the outcome in `ok`: right-looking,
-    /// so that every update is a row segment (vector FMAs where the CPU has them), each
-    /// entry still reduced in the textbook's order (a_ik - l_i0 l_k0 - l_i1 l_k1 - ..., one
-    /// multiply and one subtraction a term), hence the same numbers as the left-looking
-    /// loop of Higham's Theorem 10.3.
+    /// [`cholesky_in_place`] with `col` (n) as scratch, the outcome in `ok`
+    /// ([`cholesky_kernel`] leaving the upper triangle).
     pub(crate) fn cholesky_rows<T>(a: &mut [T], col: &mut [T], n: usize, ok: &mut bool) {
-        *ok = false;
-        for j in 0..n {
-            let d = a[j * n + j].to_f64();
-            if !(d > 0.0 && d.is_finite()) {
+        cholesky_kernel::<T, false>(a, col, n, ok);
+    }
+}
+
+/// The Cholesky factor L of `a` (n x n row-major) in its lower triangle, `col` (n) scratch,
+/// `ok` false where a pivot is not positive and finite or a multiplier not finite:
+/// right-looking, so that every update is a row segment (vector FMAs where the CPU has them),
+/// each entry still reduced in the textbook's order (a_ik - l_i0 l_k0 - l_i1 l_k1 - ..., one
+/// multiply and one subtraction a term), hence the same numbers as the left-looking loop of
+/// Higham's Theorem 10.3. With `WHOLE_ROWS` the trailing updates run over whole rows (with n
+/// a constant at the call, straight vector code instead of short segments with scalar
+/// tails): the entries left of the column subtract exact zeros and keep their values, and the
+/// strict upper triangle is left with meaningless values; without it, the upper triangle is
+/// left as it was.
+#[inline(always)]
+pub(crate) fn cholesky_kernel<T: crate::cpu::Elem, const WHOLE_ROWS: bool>(
+    a: &mut [T],
+    col: &mut [T],
+    n: usize,
+    ok: &mut bool,
+) {
+    let (a, col) = (&mut a[..n * n], &mut col[..n]);
+    *ok = false;
+    for j in 0..n {
+        let d = a[j * n + j].to_f64();
+        if !(d > 0.0 && d.is_finite()) {
+            return;
+        }
+        let ljj = T::from_f64(d.sqrt());
+        a[j * n + j] = ljj;
+        if WHOLE_ROWS {
+            col[..=j].fill(T::ZERO);
+        }
+        for i in j + 1..n {
+            let x = a[i * n + j] / ljj;
+            if !x.to_f64().is_finite() {
                 return;
             }
-            let ljj = T::from_f64(d.sqrt());
-            a[j * n + j] = ljj;
-            for i in j + 1..n {
-                let x = a[i * n + j] / ljj;
-                if !x.to_f64().is_finite() {
-                    return;
-                }
-                a[i * n + j] = x;
-                col[i] = x;
-            }
-            // The trailing lower triangle: a_ik -= l_ij l_kj for j < k <= i.
-            for i in j + 1..n {
-                let lij = col[i];
-                for (v, &c) in a[i * n + j + 1..i * n + i + 1].iter_mut().zip(&col[j + 1..i + 1]) {
-                    *v -= lij * c;
-                }
+            a[i * n + j] = x;
+            col[i] = x;
+        }
+        // The trailing lower triangle: a_ik -= l_ij l_kj for j < k <= i.
+        for i in j + 1..n {
+            let lij = col[i];
+            let cols = if WHOLE_ROWS { 0..n } else { j + 1..i + 1 };
+            for (v, &c) in a[i * n + cols.start..i * n + cols.end]
+                .iter_mut()
+                .zip(&col[cols])
+            {
+                *v -= lij * c;
             }
         }
-        *ok = true;
     }
+    *ok = true;
 }
 
 /// A proven upper bound on the largest eigenvalue of every symmetric matrix in `m`: s - t
@@ -314,6 +339,51 @@ mod tests {
             let mut bad = h.clone();
             bad[n * n - 1] = -1.0;
             assert!(!cholesky_in_place(&mut bad, n), "n {n}");
+        }
+    }
+
+    #[test]
+    fn the_whole_row_kernel_gives_the_row_choleskys_lower_triangle_bit_for_bit() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        for n in [8usize, 16, 32, 7] {
+            // P = B^T B + I / 10, symmetric bit for bit (each entry and its mirror summed
+            // by the same products in the same order).
+            let b: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut p = vec![0.0f64; n * n];
+            for i in 0..n {
+                for j in 0..n {
+                    let mut s = if i == j { 0.1 } else { 0.0 };
+                    for k in 0..n {
+                        s += b[k * n + i] * b[k * n + j];
+                    }
+                    p[i * n + j] = s;
+                }
+            }
+            let (mut textbook, mut rows) = (p.clone(), p.clone());
+            let (mut col, mut ok_l, mut ok_u) = (vec![0.0; n], false, false);
+            cholesky_rows(&mut textbook, &mut col, n, &mut ok_l);
+            cholesky_kernel::<f64, true>(&mut rows, &mut col, n, &mut ok_u);
+            assert!(ok_l && ok_u);
+            for i in 0..n {
+                for j in 0..=i {
+                    assert_eq!(
+                        rows[i * n + j].to_bits(),
+                        textbook[i * n + j].to_bits(),
+                        "n = {n}, ({i}, {j})"
+                    );
+                }
+            }
+        }
+        // The cases that must fail: an indefinite matrix, a non-finite entry.
+        let mut col = vec![0.0; 2];
+        for bad in [
+            [1.0, 2.0, 2.0, 1.0],
+            [1.0, f64::INFINITY, f64::INFINITY, 1.0],
+            [1.0, f64::NAN, f64::NAN, 1.0],
+        ] {
+            let (mut a, mut ok) = (bad.to_vec(), true);
+            cholesky_kernel::<f64, true>(&mut a, &mut col, 2, &mut ok);
+            assert!(!ok, "{bad:?}");
         }
     }
 }

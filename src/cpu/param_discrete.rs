@@ -223,46 +223,6 @@ impl<T: Elem> Scratch<T> {
     }
 }
 
-/// The Cholesky factor L of `a` (n x n row-major, P = L L^T) in its lower triangle, with the
-/// numbers of [`crate::certificates::definite::cholesky_rows`] bit for bit there (each entry
-/// reduced in the textbook's order by the same operations), `ok` false where a pivot or a
-/// multiplier is not finite or a pivot not positive; `col` (n) is scratch. The trailing
-/// updates run over whole rows, whose length is a constant for the common sizes (straight
-/// vector code where the triangle's row segments were short loops with scalar tails; perf:
-/// the metric factor's share of the parameterization fell by a fifth): the entries left of
-/// the column subtract exact zeros and keep their values, and the strict upper triangle is
-/// left with meaningless values (never read: the metric factor takes the lower triangle).
-#[inline(always)]
-fn cholesky_lower(a: &mut [f64], col: &mut [f64], n: usize, ok: &mut bool) {
-    let (a, col) = (&mut a[..n * n], &mut col[..n]);
-    *ok = false;
-    for j in 0..n {
-        let d = a[j * n + j];
-        if !(d > 0.0 && d.is_finite()) {
-            return;
-        }
-        let ljj = d.sqrt();
-        a[j * n + j] = ljj;
-        col[..=j].fill(0.0);
-        for i in j + 1..n {
-            let x = a[i * n + j] / ljj;
-            if !x.is_finite() {
-                return;
-            }
-            a[i * n + j] = x;
-            col[i] = x;
-        }
-        // a_ik -= l_ij l_kj for j < k <= i (exact zeros for k <= j).
-        for i in j + 1..n {
-            let lij = col[i];
-            for (v, &c) in a[i * n..(i + 1) * n].iter_mut().zip(col.iter()) {
-                *v -= lij * c;
-            }
-        }
-    }
-    *ok = true;
-}
-
 multiversion! {
     /// [`FusedDiscrete::metric_factor`] for one sample, m the margin and beta the floor; `kd`
     /// (n x n), `p` (n x n, f64) and `col` (n, f64) are scratch.
@@ -306,9 +266,10 @@ multiversion! {
             p[i * n + i] = s * ((1.0 - beta) * r[i * n + i].to_f64() + beta / (qi * qi));
         }
         // Its Cholesky factor P = L L^T (the certificate only needs some factor r with
-        // r^T r = P: what the verification proves with is r itself).
+        // r^T r = P: what the verification proves with is r itself), over whole rows of
+        // constant length (only the lower triangle is read).
         with_fixed_width!(n, {
-            cholesky_lower(p, col, n, ok);
+            crate::certificates::definite::cholesky_kernel::<f64, true>(p, col, n, ok);
             if !*ok {
                 return;
             }
@@ -483,56 +444,5 @@ impl crate::cpu::hyper_synaptic::PackedParam for FusedDiscrete {
     }
     fn bwd<T: Elem>(&self, free: &[T], g: &[T], b: usize) -> Vec<T> {
         FusedDiscrete::bwd(self, free, g, b)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-
-    #[test]
-    fn the_whole_row_cholesky_is_the_textbook_factor_bit_for_bit() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        for n in [8usize, 16, 32, 7] {
-            // P = B^T B + I / 10, symmetric bit for bit (each entry and its mirror summed
-            // by the same products in the same order).
-            let b: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let mut p = vec![0.0f64; n * n];
-            for i in 0..n {
-                for j in 0..n {
-                    let mut s = if i == j { 0.1 } else { 0.0 };
-                    for k in 0..n {
-                        s += b[k * n + i] * b[k * n + j];
-                    }
-                    p[i * n + j] = s;
-                }
-            }
-            let (mut textbook, mut rows) = (p.clone(), p.clone());
-            let (mut col, mut ok_l, mut ok_u) = (vec![0.0; n], false, false);
-            crate::certificates::definite::cholesky_rows(&mut textbook, &mut col, n, &mut ok_l);
-            cholesky_lower(&mut rows, &mut col, n, &mut ok_u);
-            assert!(ok_l && ok_u);
-            for i in 0..n {
-                for j in 0..=i {
-                    assert_eq!(
-                        rows[i * n + j].to_bits(),
-                        textbook[i * n + j].to_bits(),
-                        "n = {n}, ({i}, {j})"
-                    );
-                }
-            }
-        }
-        // The cases that must fail: an indefinite matrix, a non-finite entry.
-        let mut col = vec![0.0; 2];
-        for bad in [
-            [1.0, 2.0, 2.0, 1.0],
-            [1.0, f64::INFINITY, f64::INFINITY, 1.0],
-            [1.0, f64::NAN, f64::NAN, 1.0],
-        ] {
-            let (mut a, mut ok) = (bad.to_vec(), true);
-            cholesky_lower(&mut a, &mut col, 2, &mut ok);
-            assert!(!ok, "{bad:?}");
-        }
     }
 }
