@@ -191,7 +191,7 @@ fn upper_triangular(r: &[f64], n: usize) -> bool {
 /// it): by substitution when r is upper triangular (the Cholesky factor of the
 /// discrete-time metric), else by an LU factorization.
 fn inverse_transpose(r: &[f64], n: usize) -> Vec<f64> {
-    let upper = (0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0));
+    let upper = upper_triangular(r, n);
     if !upper {
         let rm = faer::MatRef::from_row_major_slice(r, n, n);
         let inv = rm
@@ -312,7 +312,7 @@ crate::cpu::multiversion! {
 /// bound (1 - e) / ||X||_F on sigma_min(r) (module docs), or None when r is not upper
 /// triangular or e < 1 cannot be proven.
 fn triangular_sigma_min(r: &[f64], x: &[f64], n: usize) -> Option<f64> {
-    if !(0..n).all(|i| (0..i).all(|j| r[i * n + j] == 0.0)) {
+    if !upper_triangular(r, n) {
         return None;
     }
     // (r^T X)_ij = sum_k r_ki X_kj: with r upper triangular only the terms k <= i are
