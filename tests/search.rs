@@ -9,6 +9,7 @@ use contractive_deq::search::{
     damped_iteration, damped_report, largest_damped_step, search, search_conditions, search_lmi,
     Condition, SearchConfig, SearchResult, SearchStatus,
 };
+use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, MatRef, Side};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -392,9 +393,11 @@ fn hopfield_mone_certificates_hold_on_the_hopfield_lmi() {
                 direct.best_rate
             );
             assert_eq!(mapped.certified.is_some(), direct.certified.is_some());
-            // The rate is exactly the firing-rate one of W (of W^T for the singular W): a
-            // fallback to the direct search, were the map to fail its check, gives another.
-            let source = if singular {
+            // The rate is exactly the firing-rate one of W (of W^T for the singular W in
+            // discrete time, the duality route; in continuous time the Riccati route needs
+            // no W^-1): a fallback to the direct search, were both to fail, gives another.
+            let by_duality = singular && time == Discrete;
+            let source = if by_duality {
                 w.transpose().to_owned()
             } else {
                 w.clone()
@@ -406,7 +409,7 @@ fn hopfield_mone_certificates_hold_on_the_hopfield_lmi() {
             let both =
                 search_conditions(w.as_ref(), &[cond(FiringRate, Mone, time), c], &cfg).unwrap();
             assert_eq!(both[1].best_rate, mapped.best_rate);
-            if !singular && both[0].status != SearchStatus::RuledOut {
+            if !by_duality && both[0].status != SearchStatus::RuledOut {
                 assert_eq!(both[1].newton_steps, 0);
             }
             if let Some(f) = &mapped.certified {
@@ -535,17 +538,18 @@ fn trained_ws() -> Vec<Mat<f64>> {
 }
 
 #[test]
-fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_recentered_or_searched() {
+fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_or_solved_for() {
     // On trained W(u) the firing-rate point maps to a Hopfield matrix whose margin f64
-    // cannot always prove: then it is recentered in the Hopfield problem (a few Newton
-    // steps), and where that fails too the duality search runs. Each route's certificate
-    // holds on the Hopfield LMI of W, at a rate within 1e-3 lambda of the firing-rate one.
+    // cannot always prove: then P is solved for from the Riccati equation of the
+    // firing-rate Q (no Newton steps). Either way the certificate holds on the Hopfield LMI
+    // of W at exactly the firing-rate rate, and fails 0.01 past it. (The recentering and
+    // duality routes behind these: `search::hopfield`'s unit tests.)
     let cfg = SearchConfig::default();
     let conditions = [
         cond(FiringRate, Mone, Continuous),
         cond(Hopfield, Mone, Continuous),
     ];
-    let mut routes = Vec::new();
+    let mut mapped = 0;
     for (i, w) in trained_ws().iter().enumerate() {
         let s = w.singular_values().unwrap();
         let (smax, smin) = (s[0].max(s[31]), s[0].min(s[31]));
@@ -556,23 +560,30 @@ fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_recentered_or_s
         assert_eq!(f.certificate.model, Hopfield);
         assert!(f.report.certified());
         assert!(holds(f.certificate, w.as_ref(), f.p.as_ref(), &f.q));
-        let (c_fr, c_h) = (fr.certified_rate().unwrap(), h.certified_rate().unwrap());
-        assert!(
-            (c_fr - c_h).abs() <= 1e-3 * 2.0 * (1.0 - c_fr),
-            "sample {i}: {c_fr} vs {c_h}"
-        );
+        assert_eq!(fr.certified_rate(), h.certified_rate(), "sample {i}");
+        assert_eq!(h.newton_steps, 0, "sample {i}");
+        // Mapped: P~ = W^-T P W^-1; solved for: another P.
+        let fp = fr.certified.as_ref().unwrap();
+        let winv = w.partial_piv_lu().inverse();
+        let pt = winv.transpose() * &fp.p * &winv;
+        let ratio = f.p[(0, 0)] / pt[(0, 0)];
+        let is_map = (0..32).all(|a| {
+            (0..32).all(|b| {
+                (f.p[(a, b)] - ratio * pt[(a, b)]).abs()
+                    <= 1e-9 * f.p[(a, a)].abs().max(f.p[(b, b)].abs())
+            })
+        });
+        mapped += is_map as usize;
         // ... and no sharper: the same P and Q fail 0.01 past it.
         let sharper = Certificate {
-            time: Time::Continuous { c: c_h + 0.01 },
+            time: Time::Continuous {
+                c: h.certified_rate().unwrap() + 0.01,
+            },
             ..f.certificate
         };
         let report = sharper.evaluate(w.as_ref(), f.p.as_ref(), &f.q).unwrap();
         assert!(report.max_eigenvalue > 0.0, "sample {i}");
-        routes.push(h.newton_steps);
     }
-    // The three samples take the three routes: the map itself (no Newton step), the
-    // recentering (a few), the duality search (a search's worth).
-    assert_eq!(routes[0], 0, "{routes:?}");
-    assert!(routes[1] > 0 && routes[1] < 40, "{routes:?}");
-    assert!(routes[2] >= 40, "{routes:?}");
+    // Sample 0's map is proven as it is; samples 3 and 1 need the Riccati solution.
+    assert_eq!(mapped, 1);
 }

@@ -59,6 +59,7 @@ use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef};
 
 use super::centers::Centers;
+use super::riccati;
 use super::{check_w, lmi, recheck, search_lmi, Condition, Found, SearchConfig, SearchResult};
 use crate::certificates::{Certificate, Model, Time};
 use crate::error::{Error, Result};
@@ -132,8 +133,11 @@ const INVERTIBLE_RCOND: f64 = 1e-10;
 /// firing-rate lambda), which moves it off the boundary, and checked at the midpoint of
 /// its levels as a searched point is. Its rate is then within that margin of the
 /// firing-rate one (and may be sharper: the recentered point's lambda_min can be lower).
-/// `newton_steps` counts the recentering only.
-/// None when W is (numerically) singular or no mapped certificate passes its exact check.
+/// Before recentering, P is solved for directly with the firing-rate Q at the firing-rate
+/// rate from a Riccati equation ([`riccati`]): no Newton steps, and it needs no W^-1, so it is
+/// also the route for a (numerically) singular W. `newton_steps` counts the recentering only.
+/// None when neither W^-1 nor the Riccati route gives a certificate that passes its exact
+/// check.
 pub(super) fn by_conjugacy(
     w: MatRef<'_, f64>,
     condition: Condition,
@@ -148,12 +152,20 @@ pub(super) fn by_conjugacy(
         s.iter().cloned().fold(0.0, f64::max),
         s.iter().cloned().fold(f64::INFINITY, f64::min),
     );
-    if !(smin > INVERTIBLE_RCOND * smax) {
-        return Ok(None);
-    }
+    let invertible = smin > INVERTIBLE_RCOND * smax;
     let mut certified = None;
     let mut newton_steps = 0;
     if let Some(f) = &firing_rate.certified {
+        if !invertible {
+            // The map needs W^-1; the Riccati route does not.
+            return Ok(by_riccati(w, condition, f)?.map(|found| SearchResult {
+                condition,
+                certified: Some(found),
+                newton_steps: 0,
+                seconds: start.elapsed().as_secs_f64(),
+                ..firing_rate.clone()
+            }));
+        }
         let winv = w.partial_piv_lu().solve(Mat::<f64>::identity(n, n));
         let pt = winv.transpose() * &f.p * &winv;
         // Homogeneous in (P, Q): P~ scaled to trace n, so that its size does not follow W's.
@@ -170,6 +182,9 @@ pub(super) fn by_conjugacy(
         };
         certified = recheck(w, cert, p.clone(), q.clone())?;
         if certified.is_none() {
+            certified = by_riccati(w, condition, f)?;
+        }
+        if certified.is_none() {
             let (found, steps) = recentered(w, condition, firing_rate.status, cert, p, q)?;
             certified = found;
             newton_steps = steps;
@@ -185,6 +200,26 @@ pub(super) fn by_conjugacy(
         seconds: start.elapsed().as_secs_f64(),
         ..firing_rate.clone()
     }))
+}
+
+/// h_cts_mone at the firing-rate certificate's rate with its Q, P from the Riccati
+/// equation of [`riccati`] (module docs there): the first candidate proven. None for the
+/// discrete-time condition, or when no candidate passes.
+fn by_riccati(w: MatRef<'_, f64>, condition: Condition, f: &Found) -> Result<Option<Found>> {
+    let Time::Continuous { c } = f.certificate.time else {
+        return Ok(None);
+    };
+    let cert = Certificate {
+        model: Model::Hopfield,
+        ..f.certificate
+    };
+    debug_assert_eq!(condition.model, Model::Hopfield);
+    for p in riccati::hopfield_cts_candidates(w, &f.q, 2.0 * (1.0 - c)) {
+        if let Some(found) = recheck(w, cert, p, f.q.clone())? {
+            return Ok(Some(found));
+        }
+    }
+    Ok(None)
 }
 
 /// The levels, relative to the firing-rate lambda, at which [`by_conjugacy`] recenters a
@@ -246,4 +281,86 @@ fn recentered(
         point = c;
     }
     Ok((None, point.newton_steps))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::certificates::Nonlinearity;
+    use crate::search::Domain;
+
+    /// The trained W(u) of `tests/fixtures/search/mnist-w.bin` (test samples 0, 3, 1).
+    fn trained_ws() -> Vec<Mat<f64>> {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/search/mnist-w.bin"
+        );
+        let bytes = std::fs::read(path).unwrap();
+        bytes
+            .chunks_exact(32 * 32 * 8)
+            .map(|m| {
+                let v: Vec<f64> = m
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                    .collect();
+                Mat::from_fn(32, 32, |i, j| v[i * 32 + j])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_routes_behind_the_riccati_solution_still_prove_trained_w() {
+        // The search now takes the map or the Riccati solution on these W(u) (tests/search.rs);
+        // the recentering and the duality search stay as fallbacks and must still work:
+        // recentered from the mapped point of sample 3 (a few Newton steps), the duality
+        // search of sample 1 (a search's worth), each proven on the Hopfield LMI of W and
+        // within 1e-3 lambda of the firing-rate rate.
+        let cfg = SearchConfig::default();
+        let fr_cond = Condition {
+            model: Model::FiringRate,
+            nonlinearity: Nonlinearity::Mone,
+            time: Domain::Continuous,
+        };
+        let h_cond = Condition {
+            model: Model::Hopfield,
+            ..fr_cond
+        };
+        let ws = trained_ws();
+        let close = |fr: &Found, h: &Found| {
+            let (Time::Continuous { c: a }, Time::Continuous { c: b }) =
+                (fr.certificate.time, h.certificate.time)
+            else {
+                panic!("continuous")
+            };
+            (a - b).abs() <= 1e-3 * 2.0 * (1.0 - a)
+        };
+        // Recentering.
+        let w = &ws[1];
+        let fr = search_lmi(w.as_ref(), fr_cond, &cfg).unwrap();
+        let f = fr.certified.as_ref().unwrap();
+        let winv = w.partial_piv_lu().solve(Mat::<f64>::identity(32, 32));
+        let pt = winv.transpose() * &f.p * &winv;
+        let scale = 32.0 / (0..32).map(|i| pt[(i, i)]).sum::<f64>();
+        let cert = Certificate {
+            model: Model::Hopfield,
+            ..f.certificate
+        };
+        let q: Vec<f64> = f.q.iter().map(|v| v * scale).collect();
+        let p = symmetric_part(&pt, scale);
+        assert!(recheck(w.as_ref(), cert, p.clone(), q.clone())
+            .unwrap()
+            .is_none());
+        let (found, steps) = recentered(w.as_ref(), h_cond, fr.status, cert, p, q).unwrap();
+        let found = found.expect("recentered");
+        assert!(found.report.certified() && close(f, &found));
+        assert!(steps > 0 && steps < 40, "{steps}");
+        // Duality.
+        let w = &ws[2];
+        let fr = search_lmi(w.as_ref(), fr_cond, &cfg).unwrap();
+        let h = by_duality(w.as_ref(), h_cond, &cfg).unwrap();
+        let found = h.certified.as_ref().expect("by duality");
+        assert_eq!(found.certificate.model, Model::Hopfield);
+        assert!(found.report.certified() && close(fr.certified.as_ref().unwrap(), found));
+        assert!(h.newton_steps >= 40, "{}", h.newton_steps);
+    }
 }

@@ -89,6 +89,7 @@ pub(crate) mod centers;
 mod damped;
 mod hopfield;
 pub(crate) mod lmi;
+mod riccati;
 
 use std::time::Instant;
 

@@ -1,0 +1,228 @@
+//! h_cts_mone from the firing-rate certificate's Q: with Q fixed, the Hopfield condition is
+//! a Riccati inequality in P alone, solved through a Hamiltonian matrix instead of Newton
+//! steps (the Kalman-Yakubovich-Popov lemma).
+//!
+//! With lambda = 2 (1 - c), h_cts_mone is L(P) = [[-lambda P, P W + Q], [W^T P + Q, -2 Q]]
+//! < 0. Since -2 Q < 0, by the Schur complement L(P) < 0 iff
+//! -lambda P + (P W + Q) (2 Q)^-1 (W^T P + Q) < 0, and twice that is
+//!
+//! ```text
+//! Ric(P) = A^T P + P A + P R P + Q,   A = W - lambda I,  R = W Q^-1 W^T >= 0.
+//! ```
+//!
+//! If Ric(P) = -eps Q for some eps > 0, the Schur complement is -(eps / 2) Q < 0, so
+//! L(P) < 0 (and P > 0, since then A^T P + P A < 0 with A Hurwitz). Such a P is the
+//! stabilizing solution of the Riccati equation with (1 + eps) Q in place of Q: the columns
+//! [I; P] span the stable invariant subspace of the Hamiltonian
+//! H = [[A, R], [-(1 + eps) Q, -A^T]] (H [I; P] = [I; P] (A + R P) with A + R P Hurwitz).
+//! That subspace is the null space of sign(H) + I, so with Z = sign(H) in blocks, P solves
+//! [Z12; Z22 + I] P = -[Z11 + I; Z21] (least squares: 2n equations, n unknowns a column).
+//! sign(H) comes from Newton's iteration Z <- (mu Z + (mu Z)^-1) / 2 with the determinant
+//! scaling mu = |det Z|^(-1 / 2n) (Higham, "Functions of Matrices", ch. 5).
+//!
+//! Why a P exists at the firing-rate rate. The firing-rate LMI with (P_f, Q) at lambda
+//! implies, for every real omega and g = 1 / (i omega + lambda / 2), the frequency
+//! inequality conj(g) W^T Q + g Q W - 2 Q <= 0 (multiply the LMI by [g v; v] on both sides:
+//! the P_f terms cancel), strictly; it is also the frequency inequality of h_cts_mone with the
+//! same Q (the Hopfield network's W / (s + lambda / 2) against the same multiplier), and A is
+//! Hurwitz (the firing-rate LMI's Riccati form gives A^T P_f + P_f A < 0), so by the KYP lemma
+//! h_cts_mone has a solution P with this Q at this lambda: the same rate as the firing-rate
+//! certificate, as the conjugacy theorem of [`super::hopfield`] says. Nothing here is relied
+//! on for soundness: every P is re-checked exactly by the proven rule
+//! ([`super::recheck`]), and a failure only sends the search to its other routes.
+//!
+//! Why not the conjugacy map P~ = W^-T P_f W^-1: for trained W(u) with
+//! sigma_min / sigma_max near 1e-6 the mapped point keeps its margin only to 1e-13 of its
+//! norm, below what the proof resolves in f64; the Riccati solution with eps > 0 has its own
+//! margin, whatever W's conditioning (R may be singular).
+
+use faer::linalg::solvers::{DenseSolveCore, SolveLstsq};
+use faer::{Mat, MatRef};
+
+/// eps, tried largest first: a larger one gives more margin but makes the Hamiltonian lose
+/// its hyperbolicity (eigenvalues reach the imaginary axis) sooner as lambda nears the
+/// sharpest rate of this Q. Measured on the first 10 trained MNIST W(u) at the firing-rate
+/// search's rate: 1e-4 and 1e-5 cross the axis for most, 1e-6 is proven for all 10 (margin
+/// 1e-10 to 9e-9 against a norm of 4 to 24), 1e-10 is below what the proof resolves.
+const EPS: [f64; 3] = [1e-6, 1e-7, 1e-8];
+
+/// Newton steps of the sign function before giving up (it converges quadratically once the
+/// eigenvalues are near +-1; eigenvalues near the imaginary axis take longer).
+const SIGN_MAX_ITER: usize = 60;
+
+/// Candidates P for h_cts_mone of W with diagonal q at level lambda, one for each of [`EPS`]
+/// whose Riccati equation could be solved (module docs), in that order: each to be
+/// re-checked exactly.
+pub(super) fn hopfield_cts_candidates<'a>(
+    w: MatRef<'a, f64>,
+    q: &[f64],
+    lambda: f64,
+) -> impl Iterator<Item = Mat<f64>> + 'a {
+    let n = w.nrows();
+    let q = q.to_vec();
+    // R = W Q^-1 W^T.
+    let wq = Mat::<f64>::from_fn(n, n, |i, k| w[(i, k)] / q[k]);
+    let r = &wq * w.transpose();
+    EPS.into_iter().filter_map(move |eps| {
+        let h = Mat::<f64>::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
+            (true, true) => w[(i, j)] - if i == j { lambda } else { 0.0 },
+            (true, false) => r[(i, j - n)],
+            (false, true) => {
+                if i - n == j {
+                    -(1.0 + eps) * q[j]
+                } else {
+                    0.0
+                }
+            }
+            (false, false) => -w[(j - n, i - n)] + if i == j { lambda } else { 0.0 },
+        });
+        let p = stable_solution(&sign(h)?, n)?;
+        // Where [I; P] is no graph of the stable subspace (its first block singular), the
+        // least-squares P is no solution: kept only when it solves the equation to 1e-8 of
+        // its terms' size.
+        let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { lambda } else { 0.0 });
+        let (ap, prp) = (a.transpose() * &p, &p * &r * &p);
+        let size = 2.0 * frobenius(&ap)
+            + frobenius(&prp)
+            + (1.0 + eps) * q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let mut residual = &ap + ap.transpose() + &prp;
+        for (i, v) in q.iter().enumerate() {
+            residual[(i, i)] += (1.0 + eps) * v;
+        }
+        (frobenius(&residual) <= 1e-8 * size).then_some(p)
+    })
+}
+
+/// sign(H) by the scaled Newton iteration; None when it does not converge (an eigenvalue on
+/// or near the imaginary axis) or meets a singular iterate.
+fn sign(mut z: Mat<f64>) -> Option<Mat<f64>> {
+    let m = z.nrows();
+    let mut scaled = true;
+    for _ in 0..SIGN_MAX_ITER {
+        let lu = z.partial_piv_lu();
+        let u = lu.U();
+        let log_det: f64 = (0..m).map(|i| u[(i, i)].abs().ln()).sum();
+        if !log_det.is_finite() {
+            return None;
+        }
+        let inv = lu.inverse();
+        let mu = if scaled {
+            (-log_det / m as f64).exp()
+        } else {
+            1.0
+        };
+        let next = Mat::<f64>::from_fn(m, m, |i, j| 0.5 * (mu * z[(i, j)] + inv[(i, j)] / mu));
+        let change = one_norm(&(&next - &z)) / one_norm(&next);
+        z = next;
+        if !change.is_finite() {
+            return None;
+        }
+        // Scaling speeds the first steps; near convergence it only perturbs them.
+        if change < 1e-2 {
+            scaled = false;
+        }
+        // Quadratic convergence: a change of 1e-9 leaves an error of about its square, at
+        // the rounding level where the changes stop falling (measured on trained W(u):
+        // 7e-6, 3e-11, then 1e-12 back and forth).
+        if change < 1e-9 {
+            return Some(z);
+        }
+    }
+    None
+}
+
+fn frobenius(a: &Mat<f64>) -> f64 {
+    a.norm_l2()
+}
+
+fn one_norm(a: &Mat<f64>) -> f64 {
+    (0..a.ncols())
+        .map(|j| (0..a.nrows()).map(|i| a[(i, j)].abs()).sum::<f64>())
+        .fold(0.0, f64::max)
+}
+
+/// P from [Z12; Z22 + I] P = -[Z11 + I; Z21] (least squares), symmetrized; None if not
+/// finite.
+fn stable_solution(z: &Mat<f64>, n: usize) -> Option<Mat<f64>> {
+    let lhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
+        z[(i, n + j)] + if i == n + j { 1.0 } else { 0.0 }
+    });
+    let rhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
+        -(z[(i, j)] + if i == j { 1.0 } else { 0.0 })
+    });
+    let x = lhs.qr().solve_lstsq(rhs);
+    let p = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]));
+    (0..n)
+        .all(|i| (0..n).all(|j| p[(i, j)].is_finite()))
+        .then_some(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::certificates::{Certificate, Model, Nonlinearity, Time};
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_riccati_solution_satisfies_its_equation_and_proves_the_hopfield_lmi() {
+        // A W that contracts as a firing-rate network (spectral abscissa well below 1), a
+        // feasible level for Q = I: the candidate must solve Ric(P) = -eps Q to rounding and
+        // pass the exact check of h_cts_mone.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [2, 5, 12] {
+            let w = Mat::<f64>::from_fn(n, n, |_, _| 0.4 * (rng.random::<f64>() - 0.5));
+            let q = vec![1.0; n];
+            let lambda = 1.6;
+            let first = hopfield_cts_candidates(w.as_ref(), &q, lambda)
+                .next()
+                .expect("a candidate");
+            // Ric(P) + (1 + eps) Q = 0 with the first eps.
+            let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { lambda } else { 0.0 });
+            let r = &w * w.transpose();
+            let ric = a.transpose() * &first + &first * &a + &first * &r * &first;
+            for i in 0..n {
+                for j in 0..n {
+                    let want = if i == j { -(1.0 + EPS[0]) } else { 0.0 };
+                    assert!((ric[(i, j)] - want).abs() < 1e-9, "n {n}: {}", ric[(i, j)]);
+                }
+            }
+            let cert = Certificate {
+                model: Model::Hopfield,
+                nonlinearity: Nonlinearity::Mone,
+                time: Time::Continuous {
+                    c: 1.0 - lambda / 2.0,
+                },
+            };
+            let report = cert.evaluate(w.as_ref(), first.as_ref(), &q).unwrap();
+            assert!(report.certified(), "n {n}: {report:?}");
+        }
+    }
+
+    #[test]
+    fn no_candidate_where_no_certificate_exists() {
+        // The paper's counterexample [[0, 4], [-4, 0]]: no h_cts_mone certificate at any
+        // rate (every diagonal scaling of it has the eigenvalues +-4i), so no Riccati
+        // solution: no candidate may come out (and none may pass the exact check).
+        let w = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+            (0, 1) => 4.0,
+            (1, 0) => -4.0,
+            _ => 0.0,
+        });
+        let cert = Certificate {
+            model: Model::Hopfield,
+            nonlinearity: Nonlinearity::Mone,
+            time: Time::Continuous { c: 0.1 },
+        };
+        let mut tried = 0;
+        for p in hopfield_cts_candidates(w.as_ref(), &[1.0, 1.0], 1.8) {
+            tried += 1;
+            let proven = p.llt(faer::Side::Lower).is_ok()
+                && cert
+                    .evaluate(w.as_ref(), p.as_ref(), &[1.0, 1.0])
+                    .unwrap()
+                    .certified();
+            assert!(!proven);
+        }
+        assert_eq!(tried, 0);
+    }
+}
