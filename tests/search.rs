@@ -131,6 +131,42 @@ fn symmetric_matrices_reach_the_optimal_rate_and_no_better() {
 }
 
 #[test]
+fn complex_eigenvalues_bound_the_mone_rate_by_re_z_plus_abs_z() {
+    // W = a I + b J (J = [[0, 1], [-1, 0]]), eigenvalues a +- i b: the continuous MONE rate
+    // is at most 1 - (a + sqrt(a^2 + b^2)) / 2 (`search` module docs), which Q = I and
+    // the right P attain (W is normal: its numerical range is the segment between its
+    // eigenvalues). The linear bound 1 - max(a, 0) says much less.
+    for (a, b) in [(-0.5, 1.0), (0.2, 0.6), (-1.5, 2.5)] {
+        let w = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+            (0, 0) | (1, 1) => a,
+            (0, 1) => b,
+            _ => -b,
+        });
+        let bound = 1.0 - 0.5 * (a + (a * a + b * b).sqrt());
+        for model in [FiringRate, Hopfield] {
+            let r = search_lmi(w.as_ref(), cond(model, Mone, Continuous), &tight()).unwrap();
+            assert!((r.rate_bound - bound).abs() < 1e-12, "{}", r.rate_bound);
+            assert!(
+                bound < 1.0f64.min(1.0 - a) - 0.05,
+                "the linear bound is as sharp"
+            );
+            let c = r.certified_rate().expect("certified");
+            assert!(c <= bound + 1e-9, "{model:?} {a} {b}: {c} above {bound}");
+            assert!(c >= bound - 2e-3, "{model:?} {a} {b}: {c} short of {bound}");
+        }
+    }
+    // The paper's counterexample (eigenvalues +-4i): ruled out before any search.
+    let w = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+        (0, 1) => 4.0,
+        (1, 0) => -4.0,
+        _ => 0.0,
+    });
+    let r = search(w.as_ref(), cond(FiringRate, Mone, Continuous), &tight()).unwrap();
+    assert_eq!(r.status, SearchStatus::RuledOut);
+    assert_eq!(r.rate_bound, -1.0);
+}
+
+#[test]
 fn the_cone_reduction_matches_the_cone_lmis() {
     for (seed, n, scale) in [(4, 3, 0.6), (5, 6, 0.8), (6, 8, 0.5)] {
         let w = random_w(n, scale, seed);

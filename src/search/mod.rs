@@ -62,6 +62,22 @@
 //! discrete (both):  rho >= r(W)
 //! ```
 //!
+//! The continuous MONE LMIs themselves give more (a theorem of this crate): **every
+//! eigenvalue z of W has Re z + |z| <= 2 (1 - c)**, so c <= 1 - max_z (Re z + |z|) / 2, which
+//! is the bound above for real eigenvalues and sharper for complex ones.
+//!
+//! *Proof.* Let fr_cts_mone hold with (P, Q) at c, lambda = 2 (1 - c), and let W u = z u
+//! (u complex). For real omega put g = 1 / (i omega + lambda / 2) and v = [g u; u]. Then
+//! v^* LMI v = (2 Re g - lambda |g|^2) u^* P u + conj(g) (W u)^* Q u + g u^* Q W u
+//! - 2 u^* Q u, where 2 Re g - lambda |g|^2 = 0 and (W u)^* Q u = conj(z) u^* Q u (W is
+//! real); so 2 Re(g z) u^* Q u - 2 u^* Q u <= 0, i.e. Re(g z) <= 1, for every g on the
+//! circle {1 / (i omega + lambda / 2)} = {(1 + e^{i theta}) / lambda} (0 excluded, a limit).
+//! The largest Re((1 + e^{i theta}) z) over theta is Re z + |z|. For h_cts_mone take
+//! v = [g W u; u]: the P terms cancel in the same way (the factor (W u)^* P (W u)), leaving
+//! the same inequality. With Q fixed this inequality for every u (not only eigenvectors) is
+//! the frequency condition of the Kalman-Yakubovich-Popov lemma, which the Hopfield route of
+//! [`hopfield`] (`riccati.rs`) uses to solve for P.
+//!
 //! [`rate_bound`] computes it; [`search`] reports it beside the rate found (the gap between
 //! them bounds how far from the sharpest rate the search can be: zero for symmetric W, where
 //! the paper's Proposition attains it) and skips the search when it already rules contraction
@@ -349,7 +365,10 @@ pub fn rate_bound(w: MatRef<'_, f64>, condition: Condition) -> Result<f64> {
     let alpha_neg = e.iter().map(|z| -z.re).fold(f64::NEG_INFINITY, f64::max);
     let radius = e.iter().map(|z| z.norm()).fold(0.0, f64::max);
     Ok(match (condition.time, condition.nonlinearity) {
-        (Domain::Continuous, Nonlinearity::Mone) => (1.0 - alpha).min(1.0),
+        // Re z + |z| >= 2 max(Re z, 0): the linear bound and more (module docs).
+        (Domain::Continuous, Nonlinearity::Mone) => {
+            1.0 - 0.5 * e.iter().map(|z| z.re + z.norm()).fold(0.0f64, f64::max)
+        }
         (Domain::Continuous, Nonlinearity::Cone) => (1.0 - alpha.max(alpha_neg)).min(1.0),
         (Domain::Discrete, _) => radius,
     })
