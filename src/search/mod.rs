@@ -456,17 +456,31 @@ fn best_start(problem: &centers::Problem, n: usize, norm: f64) -> Result<Vec<f64
         x.extend(std::iter::repeat_n(0.5, n));
         x
     };
-    let mut best: Option<(f64, Vec<f64>)> = None;
-    for e in -16..=8 {
+    // Every second decade first, then the half decades around the best of those (lambda_min
+    // of P = t I grows both ways from one t: P too small for lambda P to hold the
+    // off-diagonal blocks, or too large for the Q blocks); 12 starts instead of 25.
+    let mut best: Option<(f64, i32, Vec<f64>)> = None;
+    let try_start = |e: i32, best: &mut Option<(f64, i32, Vec<f64>)>| -> Result<()> {
         let x = start_at(10f64.powf(e as f64 / 2.0));
         if let Some((_, lmin)) = problem.first_level(&x)? {
-            if best.as_ref().is_none_or(|(b, _)| lmin < *b) {
-                best = Some((lmin, x));
+            if best.as_ref().is_none_or(|(b, _, _)| lmin < *b) {
+                *best = Some((lmin, e, x));
+            }
+        }
+        Ok(())
+    };
+    for e in (-16..=8).step_by(4) {
+        try_start(e, &mut best)?;
+    }
+    if let Some((_, e0, _)) = best {
+        for e in [e0 - 3, e0 - 2, e0 - 1, e0 + 1, e0 + 2, e0 + 3] {
+            if (-16..=8).contains(&e) {
+                try_start(e, &mut best)?;
             }
         }
     }
     Ok(best
-        .map(|(_, x)| x)
+        .map(|(_, _, x)| x)
         .unwrap_or_else(|| start_at(0.25 / norm.powi(2).max(1.0))))
 }
 
