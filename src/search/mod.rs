@@ -484,6 +484,69 @@ fn best_start(problem: &centers::Problem, n: usize, norm: f64) -> Result<Vec<f64
         .unwrap_or_else(|| start_at(0.25 / norm.powi(2).max(1.0))))
 }
 
+/// A start for fr_cts_mone from its Riccati equation ([`riccati::firing_rate_cts_start`]):
+/// q from balancing W ([`balanced_q`]), P between the equation's two solutions at the lowest
+/// level of a ladder down from a level the balanced Q is sure to allow,
+/// lambda_max(Sym(Ws)) + ||Ws||_2 >= max over the numerical range of Ws of Re z + |z|
+/// (Ws = Q^{1/2} W Q^{-1/2}; the frequency inequality of the module docs). Some where the
+/// problem's barrier finds the point feasible. Measured on 40 trained MNIST W(u): it starts
+/// at lambda_min 0.55 to 1.5 (the optimum 0.24 to 0.8) where the best P = t I starts at 6 to
+/// 82.
+fn riccati_start(problem: &centers::Problem, w: MatRef<'_, f64>) -> Result<Option<Vec<f64>>> {
+    let n = w.nrows();
+    let q = balanced_q(w);
+    let ws = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] * (q[i] / q[j]).sqrt());
+    let sym = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (ws[(i, j)] + ws[(j, i)]));
+    let top = sym
+        .self_adjoint_eigenvalues(faer::Side::Lower)
+        .map_err(|e| Error::LinAlg(format!("eigenvalues: {e:?}")))?
+        .iter()
+        .cloned()
+        .fold(f64::NEG_INFINITY, f64::max);
+    let upper = top + centers::spectral_norm(ws.as_ref())?;
+    // Slightly above: the equation has no stabilizing solution at the sharpest level itself.
+    let Some((_, p)) = riccati::firing_rate_cts_start(w, &q, 1.01 * upper.max(1e-6), 0.5) else {
+        return Ok(None);
+    };
+    let mut x = Vec::with_capacity(n * (n + 1) / 2 + n);
+    for i in 0..n {
+        for j in i..n {
+            x.push(p[(i, j)]);
+        }
+    }
+    x.extend_from_slice(&q);
+    Ok(problem.level_of(&x)?.map(|_| x))
+}
+
+/// q = d^2 (max 1/2) for the diagonal d that balances W (Osborne's iteration: each unit's
+/// row and column of D W D^-1 off the diagonal equal in 2-norm, 20 sweeps). The MONE rates
+/// depend on Q through the numerical range of Q^{1/2} W Q^{-1/2} (the eigenvalue bound's
+/// frequency inequality, module docs), which balancing shrinks: on 10 trained MNIST W(u) the
+/// sharpest rate this Q allows was 1.1 to 2.1 times the optimum in lambda, Q = I's 3.4 to
+/// 100 times (a probe).
+fn balanced_q(w: MatRef<'_, f64>) -> Vec<f64> {
+    let n = w.nrows();
+    let mut d = vec![1.0f64; n];
+    for _ in 0..20 {
+        for i in 0..n {
+            let (mut row, mut col) = (0.0, 0.0);
+            for j in (0..n).filter(|&j| j != i) {
+                row += (w[(i, j)] * d[i] / d[j]).powi(2);
+                col += (w[(j, i)] * d[j] / d[i]).powi(2);
+            }
+            let f = (col / row).powf(0.25);
+            if f.is_finite() && f > 0.0 {
+                d[i] *= f;
+            }
+        }
+    }
+    let top = d.iter().map(|v| v * v).fold(0.0, f64::max);
+    if !(top > 0.0 && top.is_finite()) {
+        return vec![0.5; n];
+    }
+    d.iter().map(|v| 0.5 * v * v / top).collect()
+}
+
 /// What an exact check of a search's point says ([`with_margin`]).
 enum Attempt<T> {
     /// It holds: the certificate.
@@ -538,7 +601,16 @@ pub fn search_lmi(
         condition.time,
         1e6,
     );
-    let x0 = best_start(&problem, n, norm)?;
+    let fr_cts_mone = (condition.model, condition.nonlinearity, condition.time)
+        == (Model::FiringRate, Nonlinearity::Mone, Domain::Continuous);
+    let x0 = match fr_cts_mone
+        .then(|| riccati_start(&problem, w))
+        .transpose()?
+        .flatten()
+    {
+        Some(x) => x,
+        None => best_start(&problem, n, norm)?,
+    };
     let mut c = problem.solve(&x0, cfg.tol, cfg.max_newton)?;
     let lambda = midpoint(c.lambda_min, c.lambda_level);
     let best_rate = condition.rate(lambda);

@@ -36,8 +36,8 @@
 //! norm, below what the proof resolves in f64; the Riccati solution with eps > 0 has its own
 //! margin, whatever W's conditioning (R may be singular).
 
-use faer::linalg::solvers::{DenseSolveCore, SolveLstsq};
-use faer::{Mat, MatRef};
+use faer::linalg::solvers::SolveLstsq;
+use faer::{Mat, MatRef, Par};
 
 /// eps, tried largest first: a larger one gives more margin but makes the Hamiltonian lose
 /// its hyperbolicity (eigenvalues reach the imaginary axis) sooner as lambda nears the
@@ -48,7 +48,11 @@ const EPS: [f64; 3] = [1e-6, 1e-7, 1e-8];
 
 /// Newton steps of the sign function before giving up (it converges quadratically once the
 /// eigenvalues are near +-1; eigenvalues near the imaginary axis take longer).
-const SIGN_MAX_ITER: usize = 60;
+const SIGN_MAX_ITER: usize = 30;
+
+/// The same for the search's start, where most levels tried lie below what the Q allows and
+/// a failure should cost little: converging iterations took 10 to 12 steps on trained W(u).
+const START_SIGN_MAX_ITER: usize = 16;
 
 /// Candidates P for h_cts_mone of W with diagonal q at level lambda, one for each of [`EPS`]
 /// whose Riccati equation could be solved (module docs), in that order: each to be
@@ -76,7 +80,7 @@ pub(super) fn hopfield_cts_candidates<'a>(
             }
             (false, false) => -w[(j - n, i - n)] + if i == j { lambda } else { 0.0 },
         });
-        let p = stable_solution(&sign(h)?, n)?;
+        let p = stable_solution(&sign(h, SIGN_MAX_ITER)?, n)?;
         // Where [I; P] is no graph of the stable subspace (its first block singular), the
         // least-squares P is no solution: kept only when it solves the equation to 1e-8 of
         // its terms' size.
@@ -93,19 +97,106 @@ pub(super) fn hopfield_cts_candidates<'a>(
     })
 }
 
+/// A start for the fr_cts_mone search with diagonal q: P between the stabilizing and the
+/// anti-stabilizing solutions of the firing-rate Riccati equation at a low level where the
+/// Hamiltonian yields both (halving from `from`, below), and that level.
+///
+/// fr_cts_mone is, by its Schur complement, Ric_f(P) = A^T P + P A + P Q^-1 P + W^T Q W < 0
+/// (A = W - lambda I). With P- and P+ the two solutions of Ric_f = 0 and D = P+ - P- > 0,
+/// Ric_f(P- + t D) = -t (1 - t) D Q^-1 D < 0 for 0 < t < 1 (expand Ric_f(P+) = 0 around P-):
+/// a point inside the feasible set at that level, not on its boundary as P- is. The caller
+/// keeps it only if the problem's own barrier finds it feasible.
+pub(super) fn firing_rate_cts_start(
+    w: MatRef<'_, f64>,
+    q: &[f64],
+    from: f64,
+    t: f64,
+) -> Option<(f64, Mat<f64>)> {
+    let n = w.nrows();
+    // W^T Q W.
+    let qw = Mat::<f64>::from_fn(n, n, |i, j| q[i] * w[(i, j)]);
+    let wqw = w.transpose() * &qw;
+    let hamiltonian = |lambda: f64| {
+        Mat::<f64>::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
+            (true, true) => w[(i, j)] - if i == j { lambda } else { 0.0 },
+            (true, false) => {
+                if i == j - n {
+                    1.0 / q[i]
+                } else {
+                    0.0
+                }
+            }
+            (false, true) => -wqw[(i - n, j)],
+            (false, false) => -w[(j - n, i - n)] + if i == j { lambda } else { 0.0 },
+        })
+    };
+    // Halving while sign(H) exists (H has no eigenvalue on the imaginary axis), then one
+    // step to the geometric mean of the last two levels: a level within a factor 1.42 of
+    // the lowest this Q allows.
+    let mut tried: Vec<(f64, Mat<f64>)> = Vec::new();
+    let mut lambda = from;
+    for _ in 0..12 {
+        match sign(hamiltonian(lambda), START_SIGN_MAX_ITER) {
+            Some(z) => tried.push((lambda, z)),
+            None => break,
+        }
+        lambda *= 0.5;
+    }
+    if let Some(&(ok, _)) = tried.last() {
+        if lambda < ok {
+            let mid = (ok * lambda).sqrt();
+            if let Some(z) = sign(hamiltonian(mid), START_SIGN_MAX_ITER) {
+                tried.push((mid, z));
+            }
+        }
+    }
+    // Lowest level first. Where the invariant subspaces are no graphs [I; P] (no real
+    // solution: sign(H) may still exist), the least-squares P solve nothing: a level is kept
+    // only when both solve the equation to 1e-8 of its terms' size.
+    let qinv = Mat::<f64>::from_fn(n, n, |i, j| if i == j { 1.0 / q[i] } else { 0.0 });
+    for (level, z) in tried.iter().rev() {
+        let (Some(lo), Some(hi)) = (stable_solution(z, n), unstable_solution(z, n)) else {
+            continue;
+        };
+        let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { *level } else { 0.0 });
+        let solves = |p: &Mat<f64>| {
+            let (ap, pqp) = (a.transpose() * p, p * &qinv * p);
+            let size = 2.0 * ap.norm_l2() + pqp.norm_l2() + wqw.norm_l2();
+            (&ap + ap.transpose() + &pqp + &wqw).norm_l2() <= 1e-8 * size
+        };
+        if solves(&lo) && solves(&hi) {
+            return Some((
+                *level,
+                Mat::<f64>::from_fn(n, n, |i, j| lo[(i, j)] + t * (hi[(i, j)] - lo[(i, j)])),
+            ));
+        }
+    }
+    None
+}
+
+/// P from [Z12; Z22 - I] P = -[Z11 - I; Z21] (the unstable subspace, the null space of
+/// sign(H) - I), symmetrized; None if not finite.
+fn unstable_solution(z: &Mat<f64>, n: usize) -> Option<Mat<f64>> {
+    let lhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
+        z[(i, n + j)] - if i == n + j { 1.0 } else { 0.0 }
+    });
+    let rhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
+        -(z[(i, j)] - if i == j { 1.0 } else { 0.0 })
+    });
+    let x = lhs.qr().solve_lstsq(rhs);
+    let p = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]));
+    (0..n)
+        .all(|i| (0..n).all(|j| p[(i, j)].is_finite()))
+        .then_some(p)
+}
+
 /// sign(H) by the scaled Newton iteration; None when it does not converge (an eigenvalue on
 /// or near the imaginary axis) or meets a singular iterate.
-fn sign(mut z: Mat<f64>) -> Option<Mat<f64>> {
+fn sign(mut z: Mat<f64>, max_iter: usize) -> Option<Mat<f64>> {
     let m = z.nrows();
     let mut scaled = true;
-    for _ in 0..SIGN_MAX_ITER {
-        let lu = z.partial_piv_lu();
-        let u = lu.U();
-        let log_det: f64 = (0..m).map(|i| u[(i, i)].abs().ln()).sum();
-        if !log_det.is_finite() {
-            return None;
-        }
-        let inv = lu.inverse();
+    for _ in 0..max_iter {
+        let (inv, log_det) = inverse_seq(&z)?;
         let mu = if scaled {
             (-log_det / m as f64).exp()
         } else {
@@ -129,6 +220,43 @@ fn sign(mut z: Mat<f64>) -> Option<Mat<f64>> {
         }
     }
     None
+}
+
+/// A^-1 and log |det A| by LU with partial pivoting, sequentially (a search is one task
+/// of many run side by side: faer's thread pool costs more than it saves at 2n = 64);
+/// None for a singular A.
+fn inverse_seq(a: &Mat<f64>) -> Option<(Mat<f64>, f64)> {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::lu::partial_pivoting::{factor, inverse};
+    let m = a.nrows();
+    let mut lu = a.clone();
+    let (mut fwd, mut bwd) = (vec![0usize; m], vec![0usize; m]);
+    let mut mem = MemBuffer::new(
+        factor::lu_in_place_scratch::<usize, f64>(m, m, Par::Seq, Default::default())
+            .or(inverse::inverse_scratch::<usize, f64>(m, Par::Seq)),
+    );
+    let (_, perm) = factor::lu_in_place(
+        lu.as_mut(),
+        &mut fwd,
+        &mut bwd,
+        Par::Seq,
+        MemStack::new(&mut mem),
+        Default::default(),
+    );
+    let log_det: f64 = (0..m).map(|i| lu[(i, i)].abs().ln()).sum();
+    if !log_det.is_finite() {
+        return None;
+    }
+    let mut inv = Mat::<f64>::zeros(m, m);
+    inverse::inverse(
+        inv.as_mut(),
+        lu.as_ref(),
+        lu.as_ref(),
+        perm,
+        Par::Seq,
+        MemStack::new(&mut mem),
+    );
+    Some((inv, log_det))
 }
 
 fn frobenius(a: &Mat<f64>) -> f64 {
@@ -224,5 +352,44 @@ mod tests {
             assert!(!proven);
         }
         assert_eq!(tried, 0);
+    }
+
+    #[test]
+    fn the_firing_rate_start_is_strictly_feasible_and_never_below_the_eigenvalue_bound() {
+        // The start's P at its level proves fr_cts_mone there (exact check), and the level
+        // is never below max (Re z + |z|) over W's eigenvalues, which no certificate beats:
+        // on random W, and on the LDS counterexample (eigenvalues +-4i: levels >= 4 only).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut cases: Vec<Mat<f64>> = [3, 6, 10]
+            .iter()
+            .map(|&n| Mat::<f64>::from_fn(n, n, |_, _| 0.8 * (rng.random::<f64>() - 0.5)))
+            .collect();
+        cases.push(Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+            (0, 1) => 4.0,
+            (1, 0) => -4.0,
+            _ => 0.0,
+        }));
+        for w in &cases {
+            let n = w.nrows();
+            let q: Vec<f64> = (0..n).map(|i| 0.2 + 0.3 * i as f64 / n as f64).collect();
+            let (level, p) = firing_rate_cts_start(w.as_ref(), &q, 64.0, 0.5).expect("a start");
+            let bound = w
+                .eigenvalues()
+                .unwrap()
+                .iter()
+                .map(|z| z.re + z.norm())
+                .fold(0.0f64, f64::max);
+            assert!(level >= bound, "level {level} below the bound {bound}");
+            assert!(level < 64.0, "no level below the first");
+            let cert = Certificate {
+                model: Model::FiringRate,
+                nonlinearity: Nonlinearity::Mone,
+                time: Time::Continuous {
+                    c: 1.0 - level / 2.0,
+                },
+            };
+            let report = cert.evaluate(w.as_ref(), p.as_ref(), &q).unwrap();
+            assert!(report.certified(), "n {n}: {report:?}");
+        }
     }
 }
