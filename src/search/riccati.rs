@@ -1,6 +1,9 @@
-//! h_cts_mone from the firing-rate certificate's Q: with Q fixed, the Hopfield condition is
-//! a Riccati inequality in P alone, solved through a Hamiltonian matrix instead of Newton
-//! steps (the Kalman-Yakubovich-Popov lemma).
+//! The continuous-time MONE conditions with Q fixed: each is a Riccati inequality in P
+//! alone, solved through a Hamiltonian matrix instead of Newton steps (the
+//! Kalman-Yakubovich-Popov lemma). Used for h_cts_mone's P from the firing-rate
+//! certificate's Q ([`hopfield_cts_candidates`]) and for the start of the fr_cts_mone search
+//! ([`firing_rate_cts_start`]: the firing-rate equation A^T P + P A + P Q^-1 P + W^T Q W = 0,
+//! from its Schur complement the same way).
 //!
 //! With lambda = 2 (1 - c), h_cts_mone is L(P) = [[-lambda P, P W + Q], [W^T P + Q, -2 Q]]
 //! < 0. Since -2 Q < 0, by the Schur complement L(P) < 0 iff
@@ -80,7 +83,7 @@ pub(super) fn hopfield_cts_candidates<'a>(
             }
             (false, false) => -w[(j - n, i - n)] + if i == j { lambda } else { 0.0 },
         });
-        let p = stable_solution(&sign(h, SIGN_MAX_ITER)?, n)?;
+        let p = invariant_solution(&sign(h, SIGN_MAX_ITER)?, n, 1.0)?;
         // Where [I; P] is no graph of the stable subspace (its first block singular), the
         // least-squares P is no solution: kept only when it solves the equation to 1e-8 of
         // its terms' size.
@@ -155,7 +158,10 @@ pub(super) fn firing_rate_cts_start(
     // only when both solve the equation to 1e-8 of its terms' size.
     let qinv = Mat::<f64>::from_fn(n, n, |i, j| if i == j { 1.0 / q[i] } else { 0.0 });
     for (level, z) in tried.iter().rev() {
-        let (Some(lo), Some(hi)) = (stable_solution(z, n), unstable_solution(z, n)) else {
+        let (Some(lo), Some(hi)) = (
+            invariant_solution(z, n, 1.0),
+            invariant_solution(z, n, -1.0),
+        ) else {
             continue;
         };
         let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { *level } else { 0.0 });
@@ -172,22 +178,6 @@ pub(super) fn firing_rate_cts_start(
         }
     }
     None
-}
-
-/// P from [Z12; Z22 - I] P = -[Z11 - I; Z21] (the unstable subspace, the null space of
-/// sign(H) - I), symmetrized; None if not finite.
-fn unstable_solution(z: &Mat<f64>, n: usize) -> Option<Mat<f64>> {
-    let lhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
-        z[(i, n + j)] - if i == n + j { 1.0 } else { 0.0 }
-    });
-    let rhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
-        -(z[(i, j)] - if i == j { 1.0 } else { 0.0 })
-    });
-    let x = lhs.qr().solve_lstsq(rhs);
-    let p = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]));
-    (0..n)
-        .all(|i| (0..n).all(|j| p[(i, j)].is_finite()))
-        .then_some(p)
 }
 
 /// sign(H) by the scaled Newton iteration; None when it does not converge (an eigenvalue on
@@ -269,15 +259,14 @@ fn one_norm(a: &Mat<f64>) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// P from [Z12; Z22 + I] P = -[Z11 + I; Z21] (least squares), symmetrized; None if not
-/// finite.
-fn stable_solution(z: &Mat<f64>, n: usize) -> Option<Mat<f64>> {
+/// P with [I; P] spanning the null space of sign(H) + s I: s = 1 the stable invariant
+/// subspace, s = -1 the unstable one. [Z12; Z22 + s I] P = -[Z11 + s I; Z21] by least
+/// squares, symmetrized; None if not finite.
+fn invariant_solution(z: &Mat<f64>, n: usize, s: f64) -> Option<Mat<f64>> {
     let lhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
-        z[(i, n + j)] + if i == n + j { 1.0 } else { 0.0 }
+        z[(i, n + j)] + if i == n + j { s } else { 0.0 }
     });
-    let rhs = Mat::<f64>::from_fn(2 * n, n, |i, j| {
-        -(z[(i, j)] + if i == j { 1.0 } else { 0.0 })
-    });
+    let rhs = Mat::<f64>::from_fn(2 * n, n, |i, j| -(z[(i, j)] + if i == j { s } else { 0.0 }));
     let x = lhs.qr().solve_lstsq(rhs);
     let p = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]));
     (0..n)
