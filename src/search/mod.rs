@@ -68,15 +68,19 @@
 //!
 //! *Proof.* Let fr_cts_mone hold with (P, Q) at c, lambda = 2 (1 - c), and let W u = z u
 //! (u complex). For real omega put g = 1 / (i omega + lambda / 2) and v = [g u; u]. Then
-//! v^* LMI v = (2 Re g - lambda |g|^2) u^* P u + conj(g) (W u)^* Q u + g u^* Q W u
-//! - 2 u^* Q u, where 2 Re g - lambda |g|^2 = 0 and (W u)^* Q u = conj(z) u^* Q u (W is
+//!
+//! ```text
+//! v^* LMI v = (2 Re g - lambda |g|^2) u^* P u + conj(g) (W u)^* Q u + g u^* Q W u - 2 u^* Q u,
+//! ```
+//!
+//! where 2 Re g - lambda |g|^2 = 0 and (W u)^* Q u = conj(z) u^* Q u (W is
 //! real); so 2 Re(g z) u^* Q u - 2 u^* Q u <= 0, i.e. Re(g z) <= 1, for every g on the
 //! circle {1 / (i omega + lambda / 2)} = {(1 + e^{i theta}) / lambda} (0 excluded, a limit).
 //! The largest Re((1 + e^{i theta}) z) over theta is Re z + |z|. For h_cts_mone take
 //! v = [g W u; u]: the P terms cancel in the same way (the factor (W u)^* P (W u)), leaving
 //! the same inequality. With Q fixed this inequality for every u (not only eigenvectors) is
 //! the frequency condition of the Kalman-Yakubovich-Popov lemma, which the Hopfield route of
-//! [`hopfield`] (`riccati.rs`) uses to solve for P.
+//! (`hopfield.rs`, `riccati.rs`) uses to solve for P.
 //!
 //! [`rate_bound`] computes it; [`search`] reports it beside the rate found (the gap between
 //! them bounds how far from the sharpest rate the search can be: zero for symmetric W, where
