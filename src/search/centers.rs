@@ -155,6 +155,17 @@ impl Problem {
         }
     }
 
+    /// The point (P, q) in the problem's variables (P's packed upper triangle, then q): the
+    /// inverse of [`Problem::unpack`].
+    pub fn pack(&self, p: &Mat<f64>, q: &[f64]) -> Vec<f64> {
+        let mut x = Vec::with_capacity(self.nvars());
+        if self.has_p {
+            x.extend(packed(self.n).map(|(i, j)| p[(i, j)]));
+        }
+        x.extend_from_slice(q);
+        x
+    }
+
     fn unpack(&self, x: &[f64]) -> (Mat<f64>, Vec<f64>) {
         let n = self.n;
         if !self.has_p {
@@ -585,13 +596,7 @@ impl Problem {
     /// The analytic center at `level` (>= c.lambda_min), from the point of `c`: a point
     /// with more margin, for a certificate that the exact check can resolve.
     pub fn recenter(&self, c: &Centers, level: f64) -> Result<Centers> {
-        let mut x = Vec::with_capacity(self.nvars());
-        if self.has_p {
-            for (i, j) in packed(self.n) {
-                x.push(c.p[(i, j)]);
-            }
-        }
-        x.extend_from_slice(&c.q);
+        let mut x = self.pack(&c.p, &c.q);
         let steps = self.center(&mut x, level, 100)?;
         let lambda_min = self.lambda_min(&x, level)?;
         let (p, q) = self.unpack(&x);

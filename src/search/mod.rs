@@ -512,13 +512,7 @@ fn riccati_start(problem: &centers::Problem, w: MatRef<'_, f64>) -> Result<Optio
     let Some((_, p)) = riccati::firing_rate_cts_start(w, &q, 1.01 * upper.max(1e-6), 0.5) else {
         return Ok(None);
     };
-    let mut x = Vec::with_capacity(n * (n + 1) / 2 + n);
-    for i in 0..n {
-        for j in i..n {
-            x.push(p[(i, j)]);
-        }
-    }
-    x.extend_from_slice(&q);
+    let x = problem.pack(&p, &q);
     Ok(problem.level_of(&x)?.map(|_| x))
 }
 

@@ -57,9 +57,51 @@ const SIGN_MAX_ITER: usize = 30;
 /// a failure should cost little: converging iterations took 10 to 12 steps on trained W(u).
 const START_SIGN_MAX_ITER: usize = 16;
 
+/// A Riccati equation A^T P + P A + P R P + C = 0 with A = W - lambda I and symmetric R, C
+/// (both continuous MONE conditions with Q fixed, module docs).
+struct Riccati {
+    a: Mat<f64>,
+    r: Mat<f64>,
+    c: Mat<f64>,
+}
+
+impl Riccati {
+    fn new(w: MatRef<'_, f64>, lambda: f64, r: Mat<f64>, c: Mat<f64>) -> Self {
+        let n = w.nrows();
+        let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { lambda } else { 0.0 });
+        Riccati { a, r, c }
+    }
+
+    /// H = [[A, R], [-C, -A^T]]: [I; P] spans an invariant subspace of H iff P solves the
+    /// equation (H [I; P] = [I; P] (A + R P)).
+    fn hamiltonian(&self) -> Mat<f64> {
+        let n = self.a.nrows();
+        Mat::<f64>::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
+            (true, true) => self.a[(i, j)],
+            (true, false) => self.r[(i, j - n)],
+            (false, true) => -self.c[(i - n, j)],
+            (false, false) => -self.a[(j - n, i - n)],
+        })
+    }
+
+    /// Whether P solves the equation to 1e-8 of its terms' size. Where the invariant
+    /// subspace is no graph [I; P] (its first block singular: no real solution, while
+    /// sign(H) may still exist), the least-squares P solves nothing.
+    fn solves(&self, p: &Mat<f64>) -> bool {
+        let (ap, prp) = (self.a.transpose() * p, p * &self.r * p);
+        let size = 2.0 * ap.norm_l2() + prp.norm_l2() + self.c.norm_l2();
+        (&ap + ap.transpose() + &prp + &self.c).norm_l2() <= 1e-8 * size
+    }
+}
+
+fn diagonal(v: impl Iterator<Item = f64>) -> Mat<f64> {
+    let v: Vec<f64> = v.collect();
+    Mat::<f64>::from_fn(v.len(), v.len(), |i, j| if i == j { v[i] } else { 0.0 })
+}
+
 /// Candidates P for h_cts_mone of W with diagonal q at level lambda, one for each of [`EPS`]
-/// whose Riccati equation could be solved (module docs), in that order: each to be
-/// re-checked exactly.
+/// whose Riccati equation (R = W Q^-1 W^T, C = (1 + eps) Q) could be solved (module docs),
+/// in that order: each to be re-checked exactly.
 pub(super) fn hopfield_cts_candidates<'a>(
     w: MatRef<'a, f64>,
     q: &[f64],
@@ -67,36 +109,17 @@ pub(super) fn hopfield_cts_candidates<'a>(
 ) -> impl Iterator<Item = Mat<f64>> + 'a {
     let n = w.nrows();
     let q = q.to_vec();
-    // R = W Q^-1 W^T.
     let wq = Mat::<f64>::from_fn(n, n, |i, k| w[(i, k)] / q[k]);
     let r = &wq * w.transpose();
     EPS.into_iter().filter_map(move |eps| {
-        let h = Mat::<f64>::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
-            (true, true) => w[(i, j)] - if i == j { lambda } else { 0.0 },
-            (true, false) => r[(i, j - n)],
-            (false, true) => {
-                if i - n == j {
-                    -(1.0 + eps) * q[j]
-                } else {
-                    0.0
-                }
-            }
-            (false, false) => -w[(j - n, i - n)] + if i == j { lambda } else { 0.0 },
-        });
-        let p = invariant_solution(&sign(h, SIGN_MAX_ITER)?, n, 1.0)?;
-        // Where [I; P] is no graph of the stable subspace (its first block singular), the
-        // least-squares P is no solution: kept only when it solves the equation to 1e-8 of
-        // its terms' size.
-        let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { lambda } else { 0.0 });
-        let (ap, prp) = (a.transpose() * &p, &p * &r * &p);
-        let size = 2.0 * frobenius(&ap)
-            + frobenius(&prp)
-            + (1.0 + eps) * q.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let mut residual = &ap + ap.transpose() + &prp;
-        for (i, v) in q.iter().enumerate() {
-            residual[(i, i)] += (1.0 + eps) * v;
-        }
-        (frobenius(&residual) <= 1e-8 * size).then_some(p)
+        let ric = Riccati::new(
+            w,
+            lambda,
+            r.clone(),
+            diagonal(q.iter().map(|v| (1.0 + eps) * v)),
+        );
+        let p = invariant_solution(&sign(ric.hamiltonian(), SIGN_MAX_ITER)?, n, 1.0)?;
+        ric.solves(&p).then_some(p)
     })
 }
 
@@ -116,61 +139,46 @@ pub(super) fn firing_rate_cts_start(
     t: f64,
 ) -> Option<(f64, Mat<f64>)> {
     let n = w.nrows();
-    // W^T Q W.
+    // R = Q^-1, C = W^T Q W.
     let qw = Mat::<f64>::from_fn(n, n, |i, j| q[i] * w[(i, j)]);
     let wqw = w.transpose() * &qw;
-    let hamiltonian = |lambda: f64| {
-        Mat::<f64>::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
-            (true, true) => w[(i, j)] - if i == j { lambda } else { 0.0 },
-            (true, false) => {
-                if i == j - n {
-                    1.0 / q[i]
-                } else {
-                    0.0
-                }
-            }
-            (false, true) => -wqw[(i - n, j)],
-            (false, false) => -w[(j - n, i - n)] + if i == j { lambda } else { 0.0 },
-        })
-    };
+    let equation =
+        |lambda: f64| Riccati::new(w, lambda, diagonal(q.iter().map(|v| 1.0 / v)), wqw.clone());
     // Halving while sign(H) exists (H has no eigenvalue on the imaginary axis), then one
     // step to the geometric mean of the last two levels: a level within a factor 1.42 of
     // the lowest this Q allows.
-    let mut tried: Vec<(f64, Mat<f64>)> = Vec::new();
+    let mut tried: Vec<(Riccati, Mat<f64>)> = Vec::new();
     let mut lambda = from;
     for _ in 0..12 {
-        match sign(hamiltonian(lambda), START_SIGN_MAX_ITER) {
-            Some(z) => tried.push((lambda, z)),
+        let ric = equation(lambda);
+        match sign(ric.hamiltonian(), START_SIGN_MAX_ITER) {
+            Some(z) => tried.push((ric, z)),
             None => break,
         }
         lambda *= 0.5;
     }
-    if let Some(&(ok, _)) = tried.last() {
+    let mut levels: Vec<f64> = (0..tried.len())
+        .map(|k| from * 0.5f64.powi(k as i32))
+        .collect();
+    if let Some(&ok) = levels.last() {
         if lambda < ok {
             let mid = (ok * lambda).sqrt();
-            if let Some(z) = sign(hamiltonian(mid), START_SIGN_MAX_ITER) {
-                tried.push((mid, z));
+            let ric = equation(mid);
+            if let Some(z) = sign(ric.hamiltonian(), START_SIGN_MAX_ITER) {
+                tried.push((ric, z));
+                levels.push(mid);
             }
         }
     }
-    // Lowest level first. Where the invariant subspaces are no graphs [I; P] (no real
-    // solution: sign(H) may still exist), the least-squares P solve nothing: a level is kept
-    // only when both solve the equation to 1e-8 of its terms' size.
-    let qinv = Mat::<f64>::from_fn(n, n, |i, j| if i == j { 1.0 / q[i] } else { 0.0 });
-    for (level, z) in tried.iter().rev() {
+    // Lowest level first, the first whose two solutions solve the equation.
+    for ((ric, z), level) in tried.iter().zip(&levels).rev() {
         let (Some(lo), Some(hi)) = (
             invariant_solution(z, n, 1.0),
             invariant_solution(z, n, -1.0),
         ) else {
             continue;
         };
-        let a = Mat::<f64>::from_fn(n, n, |i, j| w[(i, j)] - if i == j { *level } else { 0.0 });
-        let solves = |p: &Mat<f64>| {
-            let (ap, pqp) = (a.transpose() * p, p * &qinv * p);
-            let size = 2.0 * ap.norm_l2() + pqp.norm_l2() + wqw.norm_l2();
-            (&ap + ap.transpose() + &pqp + &wqw).norm_l2() <= 1e-8 * size
-        };
-        if solves(&lo) && solves(&hi) {
+        if ric.solves(&lo) && ric.solves(&hi) {
             return Some((
                 *level,
                 Mat::<f64>::from_fn(n, n, |i, j| lo[(i, j)] + t * (hi[(i, j)] - lo[(i, j)])),
@@ -247,10 +255,6 @@ fn inverse_seq(a: &Mat<f64>) -> Option<(Mat<f64>, f64)> {
         MemStack::new(&mut mem),
     );
     Some((inv, log_det))
-}
-
-fn frobenius(a: &Mat<f64>) -> f64 {
-    a.norm_l2()
 }
 
 fn one_norm(a: &Mat<f64>) -> f64 {
