@@ -307,19 +307,26 @@ mod tests {
         true
     }
 
+    /// B^T B + shift I for a random n x n B (row-major), symmetric positive definite and
+    /// symmetric bit for bit (each entry and its mirror summed by the same products in the
+    /// same order).
+    fn random_spd(rng: &mut rand::rngs::StdRng, n: usize, shift: f64) -> Vec<f64> {
+        let b: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut h = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                h[i * n + j] = (0..n).map(|k| b[k * n + i] * b[k * n + j]).sum::<f64>();
+            }
+            h[i * n + i] += shift;
+        }
+        h
+    }
+
     #[test]
     fn the_row_cholesky_gives_the_textbook_numbers_and_refuses_an_indefinite_matrix() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(11);
         for n in [1usize, 3, 8, 32, 33] {
-            // H = B^T B + 1e-3 I, symmetric positive definite.
-            let b: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let mut h = vec![0.0; n * n];
-            for i in 0..n {
-                for j in 0..n {
-                    h[i * n + j] = (0..n).map(|k| b[k * n + i] * b[k * n + j]).sum::<f64>();
-                }
-                h[i * n + i] += 1e-3;
-            }
+            let h = random_spd(&mut rng, n, 1e-3);
             let (mut ours, mut theirs) = (h.clone(), h.clone());
             assert!(cholesky_in_place(&mut ours, n) && left_looking(&mut theirs, n));
             for i in 0..n {
@@ -346,19 +353,7 @@ mod tests {
     fn the_whole_row_kernel_gives_the_row_choleskys_lower_triangle_bit_for_bit() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         for n in [8usize, 16, 32, 7] {
-            // P = B^T B + I / 10, symmetric bit for bit (each entry and its mirror summed
-            // by the same products in the same order).
-            let b: Vec<f64> = (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let mut p = vec![0.0f64; n * n];
-            for i in 0..n {
-                for j in 0..n {
-                    let mut s = if i == j { 0.1 } else { 0.0 };
-                    for k in 0..n {
-                        s += b[k * n + i] * b[k * n + j];
-                    }
-                    p[i * n + j] = s;
-                }
-            }
+            let p = random_spd(&mut rng, n, 0.1);
             let (mut textbook, mut rows) = (p.clone(), p.clone());
             let (mut col, mut ok_l, mut ok_u) = (vec![0.0; n], false, false);
             cholesky_rows(&mut textbook, &mut col, n, &mut ok_l);
