@@ -2,16 +2,22 @@
 //! diagonal Q = diag(q):
 //!
 //! ```text
-//! minimize lambda  subject to  S(x, lambda) = lambda B(x) + C(x) > 0,  0 < q < 1,  P < kappa I,
+//! minimize lambda  subject to  S(x, lambda) = lambda B(x) + C(x) > 0,  mean(q) < 1,  P < kappa I,
 //! ```
 //!
 //! with B(x) >= 0 and C(x) linear in x = (P, q). Every condition of Table I has this form
 //! (lambda = 2 (1 - c) or rho^2, see [`super::lmi`]); for fixed lambda the set of x is
-//! convex and it shrinks as lambda does, so the problem is quasi-convex.
+//! convex and it shrinks as lambda does, so the problem is quasi-convex. S is homogeneous
+//! in x, so the bounds only normalize (S > 0 gives q > 0 in every problem). One bound on
+//! the mean of q rather than one on each q_i: the separate bounds pull each q_i toward the
+//! middle of (0, 1) where the sharpest certificates spread q over decades. Measured on 40
+//! trained MNIST W(u) (fr_cts_mone, tolerance 1e-4): 3946 Newton steps and 27,911
+//! conjugate-gradient iterations with q_i < 1, 2684 and 14,453 with mean(q) < 1, mean rate
+//! 0.723192 to 0.723280 (0.723302 at tolerance 1e-5 with the separate bounds).
 //!
 //! The method (Boyd and El Ghaoui, "Method of centers for minimizing generalized
 //! eigenvalues", 1993): from lambda_k, Newton's method finds the analytic center x_k of
-//! {x : S(x, lambda_k) > 0, bounds} (the minimizer of -log det S - sum log(1 - q_i) -
+//! {x : S(x, lambda_k) > 0, bounds} (the minimizer of -log det S - n log(1 - mean(q)) -
 //! log det(kappa I - P)), then lambda_min(x_k), the smallest lambda at which x_k is
 //! feasible, is computed exactly, and lambda_{k+1} = (1 - theta) lambda_min(x_k) +
 //! theta lambda_k. x_k stays strictly feasible for lambda_{k+1}, so each center starts from
@@ -312,14 +318,12 @@ impl Problem {
         s
     }
 
-    /// The barrier -log det S - sum log(1 - q) - log det(kappa I - P); None outside.
+    /// The barrier -log det S - n log(1 - mean(q)) - log det(kappa I - P); None outside.
     fn barrier(&self, eff: &[Eff], x: &[f64]) -> Option<f64> {
         let (p, q) = self.unpack(x);
-        if q.iter().any(|&v| !(v < 1.0)) {
-            return None;
-        }
+        let slack = q_slack(&q)?;
         let mut phi = -log_det(&self.assemble(eff, &p, &q))?;
-        phi -= q.iter().map(|v| (1.0 - v).ln()).sum::<f64>();
+        phi -= self.n as f64 * slack.ln();
         if self.has_p {
             let bound = Mat::<f64>::identity(self.n, self.n) * self.p_bound - &p;
             phi -= log_det(&bound)?;
@@ -541,6 +545,14 @@ impl Problem {
             newton_steps: newton,
         })
     }
+}
+
+/// 1 - mean(q), the slack of the bound on q; None outside it. The barrier's term
+/// -n log(1 - mean(q)) has the gradient 1 / slack in each q_i and the Hessian
+/// 1 / (n slack^2) in every pair (q_i, q_j).
+fn q_slack(q: &[f64]) -> Option<f64> {
+    let slack = 1.0 - q.iter().sum::<f64>() / q.len() as f64;
+    (slack > 0.0).then_some(slack)
 }
 
 // Sequential dense kernels: a search is one task of many run side by side (one per sample),

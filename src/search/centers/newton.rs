@@ -33,7 +33,9 @@
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, Mat, MatRef, Par, Side};
 
-use super::{chol_solve, cholesky, mul, packed, packed_len, packed_pairs, row_major, symmetrized};
+use super::{
+    chol_solve, cholesky, mul, packed, packed_len, packed_pairs, q_slack, row_major, symmetrized,
+};
 use super::{Eff, Problem, Var};
 use crate::error::{Error, Result};
 
@@ -71,8 +73,11 @@ impl Problem {
             let mga = mul(e.g.transpose(), vf[a].as_ref());
             add_dual(&mut g, e.var, &mga, -2.0, n, np);
         }
+        let slack = q_slack(&q).ok_or_else(|| {
+            Error::LinAlg("certificate search: lost feasibility (q bound)".into())
+        })?;
         for i in 0..n {
-            g[np + i] += 1.0 / (1.0 - q[i]);
+            g[np + i] += 1.0 / slack;
         }
         if let Some(z) = &z {
             add_dual(&mut g, Var::P, z, 1.0, n, np);
@@ -81,7 +86,7 @@ impl Problem {
             eff,
             vf,
             vg,
-            q,
+            q_curvature: 1.0 / (n as f64 * slack * slack),
             z,
             g,
         })
@@ -131,9 +136,11 @@ impl Problem {
                 }
             }
         }
+        let bound = nt.q_curvature;
         for i in 0..n {
-            let d = 1.0 - nt.q[i];
-            h[(np + i) * m + np + i] += 1.0 / (d * d);
+            for j in i..n {
+                h[(np + i) * m + np + j] += bound;
+            }
         }
         if let Some(z) = &nt.z {
             let zr = row_major(z);
@@ -256,8 +263,11 @@ impl Problem {
                 }
             }
         }
+        let bound = nt.q_curvature;
         for i in 0..n {
-            hqq[(i, i)] += 1.0 / (1.0 - nt.q[i]).powi(2);
+            for j in 0..n {
+                hqq[(i, j)] += bound;
+            }
         }
         let Some(lq) = cholesky(&symmetrized(&hqq)) else {
             return Ok(None);
@@ -310,8 +320,9 @@ impl Problem {
             }
             let mut out = vec![0.0; m];
             add_dual(&mut out, Var::P, &out_p, 1.0, n, np);
+            let bound_dq = bound * dq.iter().sum::<f64>();
             for i in 0..n {
-                out[np + i] = out_q[i] + dq[i] / (1.0 - nt.q[i]).powi(2);
+                out[np + i] = out_q[i] + bound_dq;
             }
             if let Some(z) = &nt.z {
                 let zdz = mul(mul(z.as_ref(), dp.as_ref()).as_ref(), z.as_ref());
@@ -353,12 +364,13 @@ impl Problem {
 }
 
 /// What one Newton step is formed from: the pieces at the level, V F and V G of each piece
-/// (V = S^-1), q, and (kappa I - P)^-1, and the gradient.
+/// (V = S^-1), the q bound's curvature, (kappa I - P)^-1, and the gradient.
 pub(super) struct Newton<'a> {
     eff: &'a [Eff],
     vf: Vec<Mat<f64>>,
     vg: Vec<Mat<f64>>,
-    q: Vec<f64>,
+    /// The Hessian of the q bound's barrier term in each pair (q_i, q_j).
+    q_curvature: f64,
     z: Option<Mat<f64>>,
     /// The gradient.
     pub(super) g: Vec<f64>,
