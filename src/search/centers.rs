@@ -39,7 +39,10 @@
 //! Newton step of the analytic centering is formed (or solved by conjugate gradients) in
 //! `newton.rs`.
 
+mod frame;
 mod newton;
+
+pub(crate) use frame::{Blocks, Frame};
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, Mat, MatRef, Par, Side};
@@ -69,8 +72,10 @@ pub(crate) struct Piece {
 pub(crate) struct Problem {
     /// Size of P and Q.
     pub n: usize,
-    /// k x n frames.
-    pub frames: Vec<Mat<f64>>,
+    /// k x n frames, made of W's blocks.
+    pub frames: Vec<Frame>,
+    /// W and W^T.
+    pub blocks: Blocks,
     pub pieces: Vec<Piece>,
     /// Whether there is a P (else only q).
     pub has_p: bool,
@@ -119,8 +124,8 @@ pub(crate) struct Centers {
 #[derive(Clone)]
 struct Eff {
     var: Var,
-    f: Mat<f64>,
-    g: Mat<f64>,
+    f: Frame,
+    g: Frame,
 }
 
 fn packed_len(n: usize) -> usize {
@@ -150,7 +155,7 @@ fn row_major(m: &Mat<f64>) -> Vec<f64> {
 
 impl Problem {
     fn k(&self) -> usize {
-        self.frames[0].nrows()
+        self.frames[0].0.len() * self.n
     }
 
     fn nvars(&self) -> usize {
@@ -273,26 +278,29 @@ impl Problem {
         let (e_1, e_2) = (&self.frames[frames[0]], &self.frames[frames[1]]);
         Some(Eff {
             var: Var::P,
-            f: f[0] * e_1 + f[1] * e_2,
-            g: g[0] * e_1 + g[1] * e_2,
+            f: Frame::combination([(f[0], e_1), (f[1], e_2)]),
+            g: Frame::combination([(g[0], e_1), (g[1], e_2)]),
         })
     }
 
     /// The pieces at `lambda` (or only their lambda coefficients).
     fn effective(&self, lambda: f64, lambda_part: bool) -> Vec<Eff> {
-        let (k, n) = (self.k(), self.n);
         self.pieces
             .iter()
             .filter_map(|piece| {
-                let mut g = Mat::<f64>::zeros(k, n);
-                let mut any = false;
-                for &(a, b, j) in &piece.g {
-                    let coef = if lambda_part { b } else { a + b * lambda };
-                    if coef != 0.0 {
-                        any = true;
-                        g += coef * &self.frames[j];
-                    }
-                }
+                let terms: Vec<(f64, &Frame)> = piece
+                    .g
+                    .iter()
+                    .map(|&(a, b, j)| {
+                        (
+                            if lambda_part { b } else { a + b * lambda },
+                            &self.frames[j],
+                        )
+                    })
+                    .filter(|&(coef, _)| coef != 0.0)
+                    .collect();
+                let any = !terms.is_empty();
+                let g = Frame::combination(terms);
                 any.then_some(Eff {
                     var: piece.var,
                     f: self.frames[piece.f].clone(),
@@ -306,27 +314,34 @@ impl Problem {
         let k = self.k();
         let mut s = Mat::<f64>::zeros(k, k);
         for e in eff {
-            // F X (k x n), then (F X) G^T + G (F X)^T since X is symmetric.
+            // F X (k x n), then G (F X)^T + (F X) G^T since X is symmetric.
             let fx = match e.var {
-                Var::P => mul(e.f.as_ref(), p.as_ref()),
-                Var::Q => Mat::from_fn(k, self.n, |r, c| e.f[(r, c)] * q[c]),
+                Var::P => self.blocks.frame_times(&e.f, p.as_ref()),
+                Var::Q => self.blocks.frame_times_diag(&e.f, q),
             };
-            let t = mul(fx.as_ref(), e.g.transpose());
+            let t = self.blocks.frame_times(&e.g, fx.transpose());
             s += &t;
             s += t.transpose();
         }
         s
     }
 
-    /// The barrier -log det S - n log(1 - mean(q)) - log det(kappa I - P); None outside.
+    /// 1 - tr P / (n kappa), the slack of the bound on P; None outside it.
+    fn p_slack(&self, p: &Mat<f64>) -> Option<f64> {
+        let trace: f64 = (0..self.n).map(|i| p[(i, i)]).sum();
+        let slack = 1.0 - trace / (self.n as f64 * self.p_bound);
+        (slack > 0.0).then_some(slack)
+    }
+
+    /// The barrier -log det S - n log(1 - mean(q)) - n log(1 - tr P / (n kappa)); None
+    /// outside.
     fn barrier(&self, eff: &[Eff], x: &[f64]) -> Option<f64> {
         let (p, q) = self.unpack(x);
         let slack = q_slack(&q)?;
         let mut phi = -log_det(&self.assemble(eff, &p, &q))?;
         phi -= self.n as f64 * slack.ln();
         if self.has_p {
-            let bound = Mat::<f64>::identity(self.n, self.n) * self.p_bound - &p;
-            phi -= log_det(&bound)?;
+            phi -= self.n as f64 * self.p_slack(&p)?.ln();
         }
         Some(phi)
     }
@@ -461,7 +476,7 @@ impl Problem {
         if !(beta > 0.0) {
             return None;
         }
-        let mut m = self.frames[piece.f].clone();
+        let mut m = self.blocks.dense(&self.frames[piece.f]);
         faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, m.as_mut(), Par::Seq);
         let mtm = mul(m.transpose(), m.as_ref());
         let r = match piece.var {
@@ -701,7 +716,8 @@ mod tests {
         let w = Mat::<f64>::from_fn(3, 3, |i, j| 0.1 * (i + 2 * j) as f64);
         let problem = Problem {
             n: 3,
-            frames: vec![Mat::<f64>::identity(3, 3), w.transpose().to_owned()],
+            frames: vec![Frame(vec![(1.0, 0.0)]), Frame(vec![(0.0, 1.0)])],
+            blocks: Blocks::new(w.as_ref()),
             pieces: vec![Piece {
                 var: Var::Q,
                 f: 0,

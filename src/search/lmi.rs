@@ -23,9 +23,9 @@
 //! S = [[(lambda - (1 - a)^2) P, -a (1 - a) P - W^T Q], [-a (1 - a) P - Q W, 2 Q - a^2 P]]
 //! (fr_disc_mone at a = 1).
 
-use faer::{Mat, MatRef};
+use faer::MatRef;
 
-use super::centers::{Piece, Problem, Var};
+use super::centers::{Blocks, Frame, Piece, Problem, Var};
 use super::Domain;
 use crate::certificates::{Model, Nonlinearity};
 
@@ -51,19 +51,12 @@ pub(crate) fn condition_problem(
     p_bound: f64,
 ) -> Problem {
     let n = w.nrows();
-    let frame = |top: bool, m: MatRef<'_, f64>| {
-        Mat::<f64>::from_fn(2 * n, n, |r, c| match (top, r < n) {
-            (true, true) => m[(r, c)],
-            (false, false) => m[(r - n, c)],
-            _ => 0.0,
-        })
-    };
-    let eye = Mat::<f64>::identity(n, n);
+    let (top, bottom, eye, wt) = (0, 1, (1.0, 0.0), (0.0, 1.0));
     let frames = vec![
-        frame(true, eye.as_ref()),
-        frame(false, eye.as_ref()),
-        frame(true, w.transpose()),
-        frame(false, w.transpose()),
+        Frame::block(2, top, eye),
+        Frame::block(2, bottom, eye),
+        Frame::block(2, top, wt),
+        Frame::block(2, bottom, wt),
     ];
     // lambda U1 P U1^T, written as the piece F = U1, G = (lambda / 2) U1.
     let lam = (0.0, 0.5, U1);
@@ -115,6 +108,7 @@ pub(crate) fn condition_problem(
     Problem {
         n,
         frames,
+        blocks: Blocks::new(w),
         pieces,
         has_p: true,
         p_bound,
@@ -127,7 +121,8 @@ pub(crate) fn scaling_problem(w: MatRef<'_, f64>) -> Problem {
     let n = w.nrows();
     Problem {
         n,
-        frames: vec![Mat::<f64>::identity(n, n), w.transpose().to_owned()],
+        frames: vec![Frame(vec![(1.0, 0.0)]), Frame(vec![(0.0, 1.0)])],
+        blocks: Blocks::new(w),
         pieces: vec![
             piece(Var::Q, 0, &[(0.0, 0.5, 0)]),
             piece(Var::Q, 1, &[(-0.5, 0.0, 1)]),

@@ -55,22 +55,32 @@ impl Problem {
         let ls = cholesky(&s)
             .ok_or_else(|| Error::LinAlg("certificate search: lost feasibility".into()))?;
         let v = chol_solve(&ls, &Mat::<f64>::identity(k, k));
-        let vf: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.f.as_ref())).collect();
-        let vg: Vec<Mat<f64>> = eff.iter().map(|e| mul(v.as_ref(), e.g.as_ref())).collect();
-        // (kappa I - P)^-1, of the barrier on P's bound.
-        let z = if self.has_p {
-            let bound = Mat::<f64>::identity(n, n) * self.p_bound - &p;
-            let bl = cholesky(&bound).ok_or_else(|| {
+        let bl = &self.blocks;
+        let vf: Vec<Mat<f64>> = eff
+            .iter()
+            .map(|e| bl.times_frame(v.as_ref(), &e.f))
+            .collect();
+        let vg: Vec<Mat<f64>> = eff
+            .iter()
+            .map(|e| bl.times_frame(v.as_ref(), &e.g))
+            .collect();
+        // The bound on tr P: gradient 1 / (kappa slack) in each P_ii, Hessian
+        // 1 / (n kappa^2 slack^2) in each pair (P_ii, P_jj).
+        let p_curvature = if self.has_p {
+            let slack = self.p_slack(&p).ok_or_else(|| {
                 Error::LinAlg("certificate search: lost feasibility (P bound)".into())
             })?;
-            Some(chol_solve(&bl, &Mat::<f64>::identity(n, n)))
+            Some((
+                1.0 / (self.p_bound * slack),
+                1.0 / (n as f64 * (self.p_bound * slack).powi(2)),
+            ))
         } else {
             None
         };
         let mut g = vec![0.0; m];
         // Gradient of -log det S: -2 tr(X_u G_a^T V F_a).
         for (a, e) in eff.iter().enumerate() {
-            let mga = mul(e.g.transpose(), vf[a].as_ref());
+            let mga = bl.frame_t_times(&e.g, vf[a].as_ref());
             add_dual(&mut g, e.var, &mga, -2.0, n, np);
         }
         let slack = q_slack(&q).ok_or_else(|| {
@@ -79,15 +89,17 @@ impl Problem {
         for i in 0..n {
             g[np + i] += 1.0 / slack;
         }
-        if let Some(z) = &z {
-            add_dual(&mut g, Var::P, z, 1.0, n, np);
+        if let Some((gradient, _)) = p_curvature {
+            for i in 0..n {
+                g[diagonal(i, n)] += gradient;
+            }
         }
         Ok(Newton {
             eff,
             vf,
             vg,
             q_curvature: 1.0 / (n as f64 * slack * slack),
-            z,
+            p_curvature,
             g,
         })
     }
@@ -122,10 +134,11 @@ impl Problem {
                 if ea.var == Var::Q && eb.var == Var::P {
                     continue; // the P-Q block is mirrored from (P, Q) pairs
                 }
-                let a1 = row_major(&mul(ea.g.transpose(), vf[b].as_ref()));
-                let b1 = row_major(&mul(eb.g.transpose(), vf[a].as_ref()));
-                let a2 = row_major(&mul(ea.g.transpose(), vg[b].as_ref()));
-                let b2 = row_major(&mul(eb.f.transpose(), vf[a].as_ref()));
+                let bl = &self.blocks;
+                let a1 = row_major(&bl.frame_t_times(&ea.g, vf[b].as_ref()));
+                let b1 = row_major(&bl.frame_t_times(&eb.g, vf[a].as_ref()));
+                let a2 = row_major(&bl.frame_t_times(&ea.g, vg[b].as_ref()));
+                let b2 = row_major(&bl.frame_t_times(&eb.f, vf[a].as_ref()));
                 if ea.var == Var::P && eb.var == Var::P {
                     pp.push((scaled(&a1, 2.0), transposed(&b1, n)));
                     pp.push((scaled(&a2, 2.0), transposed(&b2, n)));
@@ -142,10 +155,15 @@ impl Problem {
                 h[(np + i) * m + np + j] += bound;
             }
         }
-        if let Some(z) = &nt.z {
-            let zr = row_major(z);
-            pp.push((zr.clone(), zr));
+        if self.has_p {
             add_pp(h, &pp, n, m);
+        }
+        if let Some((_, curvature)) = nt.p_curvature {
+            for i in 0..n {
+                for j in i..n {
+                    h[diagonal(i, n) * m + diagonal(j, n)] += curvature;
+                }
+            }
         }
         let mut dx: Vec<f64> = g.iter().map(|v| -v).collect();
         l.copy_from_slice(h);
@@ -200,8 +218,9 @@ impl Problem {
         let e = &nt.eff[a];
         // P-P preconditioner: X -> N1 X N2 + N2 X N1 with N1 = G^T V G, N2 = F^T V F, by
         // the congruence T with T^T N2 T = I, T^T N1 T = diag(mu).
-        let n2 = mul(e.f.transpose(), nt.vf[a].as_ref());
-        let n1 = mul(e.g.transpose(), nt.vg[a].as_ref());
+        let bl = &self.blocks;
+        let n2 = bl.frame_t_times(&e.f, nt.vf[a].as_ref());
+        let n1 = bl.frame_t_times(&e.g, nt.vg[a].as_ref());
         let Some(l2) = cholesky(&symmetrized(&n2)) else {
             return Ok(None);
         };
@@ -245,10 +264,10 @@ impl Problem {
                     a: ea.var,
                     b: eb.var,
                     m: [
-                        mul(ea.g.transpose(), nt.vf[bi].as_ref()),
-                        mul(eb.g.transpose(), nt.vf[ai].as_ref()),
-                        mul(ea.g.transpose(), nt.vg[bi].as_ref()),
-                        mul(eb.f.transpose(), nt.vf[ai].as_ref()),
+                        bl.frame_t_times(&ea.g, nt.vf[bi].as_ref()),
+                        bl.frame_t_times(&eb.g, nt.vf[ai].as_ref()),
+                        bl.frame_t_times(&ea.g, nt.vg[bi].as_ref()),
+                        bl.frame_t_times(&eb.f, nt.vf[ai].as_ref()),
                     ],
                 });
             }
@@ -324,9 +343,11 @@ impl Problem {
             for i in 0..n {
                 out[np + i] = out_q[i] + bound_dq;
             }
-            if let Some(z) = &nt.z {
-                let zdz = mul(mul(z.as_ref(), dp.as_ref()).as_ref(), z.as_ref());
-                add_dual(&mut out, Var::P, &zdz, 1.0, n, np);
+            if let Some((_, curvature)) = nt.p_curvature {
+                let trace: f64 = (0..n).map(|i| dp[(i, i)]).sum();
+                for i in 0..n {
+                    out[diagonal(i, n)] += curvature * trace;
+                }
             }
             out
         };
@@ -371,7 +392,9 @@ pub(super) struct Newton<'a> {
     vg: Vec<Mat<f64>>,
     /// The Hessian of the q bound's barrier term in each pair (q_i, q_j).
     q_curvature: f64,
-    z: Option<Mat<f64>>,
+    /// The bound on tr P: its gradient in each P_ii and its Hessian in each pair
+    /// (P_ii, P_jj) (None without P).
+    p_curvature: Option<(f64, f64)>,
     /// The gradient.
     pub(super) g: Vec<f64>,
 }
@@ -422,6 +445,11 @@ fn pack_primal(d: &Mat<f64>) -> Vec<f64> {
 
 fn scaled(a: &[f64], c: f64) -> Vec<f64> {
     a.iter().map(|v| c * v).collect()
+}
+
+/// The packed index of P_ii.
+fn diagonal(i: usize, n: usize) -> usize {
+    i * n - i * i.saturating_sub(1) / 2
 }
 
 fn transposed(b: &[f64], n: usize) -> Vec<f64> {
