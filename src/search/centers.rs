@@ -2,23 +2,28 @@
 //! diagonal Q = diag(q):
 //!
 //! ```text
-//! minimize lambda  subject to  S(x, lambda) = lambda B(x) + C(x) > 0,  mean(q) < 1,  P < kappa I,
+//! minimize lambda  subject to  S(x, lambda) = lambda B(x) + C(x) > 0,
+//!                  mean(q) < 1,  tr P < n kappa,
 //! ```
 //!
 //! with B(x) >= 0 and C(x) linear in x = (P, q). Every condition of Table I has this form
 //! (lambda = 2 (1 - c) or rho^2, see [`super::lmi`]); for fixed lambda the set of x is
 //! convex and it shrinks as lambda does, so the problem is quasi-convex. S is homogeneous
-//! in x, so the bounds only normalize (S > 0 gives q > 0 in every problem). One bound on
-//! the mean of q rather than one on each q_i: the separate bounds pull each q_i toward the
-//! middle of (0, 1) where the sharpest certificates spread q over decades. Measured on 40
-//! trained MNIST W(u) (fr_cts_mone, tolerance 1e-4): 3946 Newton steps and 27,911
-//! conjugate-gradient iterations with q_i < 1, 2684 and 14,453 with mean(q) < 1, mean rate
-//! 0.723192 to 0.723280 (0.723302 at tolerance 1e-5 with the separate bounds).
+//! in x, so the bounds only normalize (S > 0 gives q > 0 and P > 0 in every problem: the
+//! bound on P keeps the set bounded when W is singular). One bound on the mean of q rather
+//! than one on each q_i: the separate bounds pull each q_i toward the middle of (0, 1)
+//! where the sharpest certificates spread q over decades. Measured on 40 trained MNIST W(u)
+//! (fr_cts_mone, tolerance 1e-4): 3946 Newton steps and 27,911 conjugate-gradient
+//! iterations with q_i < 1, 2684 and 14,453 with mean(q) < 1, mean rate 0.723192 to
+//! 0.723280 (0.723302 at tolerance 1e-5 with the separate bounds). The bound on P is on its
+//! trace for the same reason and because its barrier term then costs O(n) (P < kappa I
+//! took a Cholesky, an inverse and two n x n products in every Hessian product): 2696
+//! steps, the same mean rate to 2e-7.
 //!
 //! The method (Boyd and El Ghaoui, "Method of centers for minimizing generalized
 //! eigenvalues", 1993): from lambda_k, Newton's method finds the analytic center x_k of
 //! {x : S(x, lambda_k) > 0, bounds} (the minimizer of -log det S - n log(1 - mean(q)) -
-//! log det(kappa I - P)), then lambda_min(x_k), the smallest lambda at which x_k is
+//! n log(1 - tr P / (n kappa))), then lambda_min(x_k), the smallest lambda at which x_k is
 //! feasible, is computed exactly, and lambda_{k+1} = (1 - theta) lambda_min(x_k) +
 //! theta lambda_k. x_k stays strictly feasible for lambda_{k+1}, so each center starts from
 //! the last one. It stops when lambda_k - lambda_min(x_k) is below the tolerance. One
@@ -35,7 +40,8 @@
 //! matrix ([`Problem::low_rank_top`]).
 //!
 //! The constraint is a sum of pieces F X G^T + G X F^T (X = P or diag(q), F a fixed k x n
-//! "frame", G a combination of frames whose coefficients may be multiples of lambda); the
+//! "frame" made of blocks a I + b W^T (`frame.rs`), G a combination of frames whose
+//! coefficients may be multiples of lambda); the
 //! Newton step of the analytic centering is formed (or solved by conjugate gradients) in
 //! `newton.rs`.
 
@@ -79,7 +85,7 @@ pub(crate) struct Problem {
     pub pieces: Vec<Piece>,
     /// Whether there is a P (else only q).
     pub has_p: bool,
-    /// P < p_bound I (keeps the feasible set bounded when W is singular).
+    /// tr P < n p_bound (keeps the feasible set bounded when W is singular).
     pub p_bound: f64,
     /// The Newton system and its factor, reused from center to center.
     pub buffers: std::cell::RefCell<(Vec<f64>, Vec<f64>)>,

@@ -244,8 +244,8 @@ fn recentered(
         Time::Continuous { c } => 2.0 * (1.0 - c),
         Time::Discrete { rho } => rho * rho,
     };
-    // The problem's normalization: q < 1 (here max q = 1/2), and a bound on P above the
-    // mapped P~ (of trace n / 2 after this scaling, so below the bound 4 n).
+    // The problem's normalization: mean(q) < 1 (here max q = 1/2), and a bound on tr P far
+    // above the mapped P~'s.
     let half = 0.5 / q.iter().cloned().fold(0.0, f64::max);
     let problem = lmi::condition_problem(
         w,

@@ -15,8 +15,8 @@
 //! Each condition, negated, is lambda diag(P, 0) + C(P, Q) >= 0 with lambda = 2 (1 - c)
 //! (continuous time) or rho^2 (discrete time) and C linear in (P, Q) (`lmi.rs`): for fixed
 //! lambda a convex set, shrinking with lambda. The sharpest rate is the smallest lambda,
-//! found by the method of centers (`centers.rs`), with P and Q normalized by q < 1 (every
-//! condition is homogeneous in (P, Q)).
+//! found by the method of centers (`centers.rs`), with P and Q normalized by mean(q) < 1
+//! (every condition is homogeneous in (P, Q)).
 //!
 //! # The CONE conditions: one diagonal scaling (a theorem of this crate)
 //!

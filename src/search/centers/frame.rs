@@ -3,8 +3,8 @@
 //! W^T, and their combinations), k = r n rows. A product with such a frame is sums of blocks
 //! and at most one n x n x c product with W or W^T, where the dense k x n frame costs a
 //! k x n x c product (and most of it multiplies zeros). Measured on 40 trained MNIST W(u)
-//! (fr_cts_mone): the Newton system's products, the line search's S and the conjugate
-//! gradients' setup about three times faster.
+//! (fr_cts_mone, the same Newton steps and rates): the whole search 1.13 to 1.17 times
+//! faster (the Hessian products in the conjugate gradients, n x n, are unchanged).
 
 use faer::{Accum, Mat, MatRef, Par};
 

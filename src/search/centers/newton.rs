@@ -385,7 +385,7 @@ impl Problem {
 }
 
 /// What one Newton step is formed from: the pieces at the level, V F and V G of each piece
-/// (V = S^-1), the q bound's curvature, (kappa I - P)^-1, and the gradient.
+/// (V = S^-1), the curvatures of the bounds on q and tr P, and the gradient.
 pub(super) struct Newton<'a> {
     eff: &'a [Eff],
     vf: Vec<Mat<f64>>,
@@ -594,6 +594,42 @@ mod tests {
             .unwrap()
             .expect("feasible at some level");
         (problem, x, level)
+    }
+
+    /// The Newton system's gradient and Hessian (the bounds on mean(q) and tr P included)
+    /// against central differences of the barrier itself, with the P bound close enough to
+    /// matter.
+    #[test]
+    fn the_newton_system_is_the_barrier_s_derivatives() {
+        for (n, seed) in [(3, 4), (6, 5)] {
+            let (mut problem, x, level) = problem_and_point(n, seed);
+            let (p, q) = problem.unpack(&x);
+            let trace: f64 = (0..n).map(|i| p[(i, i)]).sum();
+            problem.p_bound = 2.0 * trace / n as f64; // tr P / (n kappa) = 1/2
+            assert!((q.iter().sum::<f64>() / n as f64) > 0.3);
+            let eff = problem.effective(level, false);
+            let nt = problem.newton_system(&eff, &x).unwrap();
+            let dx = problem.dense_direction(&nt).unwrap();
+            let phi = |t: f64| {
+                let y: Vec<f64> = x.iter().zip(&dx).map(|(a, d)| a + t * d).collect();
+                problem.barrier(&eff, &y).expect("inside")
+            };
+            let scale = dx.iter().map(|v| v.abs()).fold(0.0, f64::max);
+            let h = 1e-4 / scale;
+            let slope: f64 = nt.g.iter().zip(&dx).map(|(g, d)| g * d).sum();
+            let fd_slope = (phi(h) - phi(-h)) / (2.0 * h);
+            assert!(
+                (fd_slope - slope).abs() <= 1e-6 * slope.abs(),
+                "n {n}: slope {slope} vs {fd_slope}"
+            );
+            // dx = -H^-1 g, so the curvature along dx is dx^T H dx = -g^T dx.
+            let fd_curvature = (phi(h) - 2.0 * phi(0.0) + phi(-h)) / (h * h);
+            assert!(
+                (fd_curvature + slope).abs() <= 1e-4 * slope.abs(),
+                "n {n}: curvature {} vs {fd_curvature}",
+                -slope
+            );
+        }
     }
 
     #[test]
