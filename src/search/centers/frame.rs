@@ -133,35 +133,9 @@ impl Blocks {
         out
     }
 
-    /// M F (r x n) for an r x k M: sum_i a_i M_i + (sum_i b_i M_i) W^T (M_i its column
-    /// blocks).
+    /// M F (r x n) for an r x k M: (F^T M^T)^T.
     pub fn times_frame(&self, m: MatRef<'_, f64>, f: &Frame) -> Mat<f64> {
-        let (n, r) = (self.n(), m.nrows());
-        let block = |blk: usize| m.subcols(blk * n, n);
-        let mut out = Mat::<f64>::zeros(r, n);
-        for (blk, &(a, _)) in f.0.iter().enumerate() {
-            if a != 0.0 {
-                axpy(out.as_mut(), a, block(blk));
-            }
-        }
-        let with_w: Vec<(usize, f64)> =
-            f.0.iter()
-                .enumerate()
-                .filter(|(_, &(_, b))| b != 0.0)
-                .map(|(blk, &(_, b))| (blk, b))
-                .collect();
-        match with_w.as_slice() {
-            [] => {}
-            &[(blk, b)] => gemm_add(out.as_mut(), block(blk), self.wt.as_ref(), b),
-            _ => {
-                let mut sum = Mat::<f64>::zeros(r, n);
-                for &(blk, b) in &with_w {
-                    axpy(sum.as_mut(), b, block(blk));
-                }
-                gemm_add(out.as_mut(), sum.as_ref(), self.wt.as_ref(), 1.0);
-            }
-        }
-        out
+        self.frame_t_times(f, m.transpose()).transpose().to_owned()
     }
 }
 
