@@ -89,9 +89,6 @@ pub(crate) struct Problem {
     pub p_bound: f64,
     /// The Newton system and its factor, reused from center to center.
     pub buffers: std::cell::RefCell<(Vec<f64>, Vec<f64>)>,
-    /// The eigenbasis of the conjugate gradients' preconditioner from the current center's
-    /// first Newton step (`newton.rs`).
-    pub basis: std::cell::RefCell<Option<Mat<f64>>>,
 }
 
 /// Newton decrement (squared) at which a center is close enough: a rough center keeps
@@ -362,8 +359,6 @@ impl Problem {
         let m = self.nvars();
         let mut steps = 0;
         let mut value: Option<f64> = None;
-        // A fresh preconditioner basis for the center's first step, kept for its others.
-        *self.basis.borrow_mut() = None;
         while steps < budget {
             // The merged pieces where their S factors, else the pieces as given.
             let nt = match merged.as_deref().map(|m| self.newton_system(m, x)) {
@@ -737,7 +732,6 @@ mod tests {
             has_p: false,
             p_bound: f64::INFINITY,
             buffers: Default::default(),
-            basis: Default::default(),
         };
         let l = Mat::<f64>::identity(3, 3);
         assert!(problem

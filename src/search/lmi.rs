@@ -113,7 +113,6 @@ pub(crate) fn condition_problem(
         has_p: true,
         p_bound,
         buffers: Default::default(),
-        basis: Default::default(),
     }
 }
 
@@ -131,7 +130,6 @@ pub(crate) fn scaling_problem(w: MatRef<'_, f64>) -> Problem {
         has_p: false,
         p_bound: f64::INFINITY,
         buffers: Default::default(),
-        basis: Default::default(),
     }
 }
 

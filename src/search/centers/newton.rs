@@ -29,16 +29,6 @@
 //! W(u) (the constant changed by hand) 6% more Newton steps than at 1e-3, the same mean
 //! rate to 1e-5, 1.7 times faster. Problems whose P pieces cannot be merged form and
 //! factor H.
-//!
-//! The congruence's eigendecomposition (C = L2^-1 N1 L2^-T = U diag(mu) U^T, the most costly
-//! part of a step's setup) is computed at a center's first Newton step only; its later steps
-//! keep U and take their own L2 and mu = diag(U^T C U). Any orthogonal U gives an SPD
-//! preconditioner (the exact inverse of the Kronecker term with N1 replaced by
-//! L2 U diag(mu) U^T L2^T), and the centers' N1 move little within a center. Measured on 40
-//! trained MNIST W(u) (fr_cts_mone): one eigendecomposition a center instead of a step (744
-//! against 2696), 9% more conjugate-gradient iterations; `cdeq certify --search --limit 200`
-//! 2% faster (`scripts/search_speed.sh`, 3 rounds alternated: 9.08 to 8.88 s of CPU); the
-//! basis kept for a whole search instead gave 26% more iterations.
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, Mat, MatRef, Par, Side};
@@ -246,30 +236,15 @@ impl Problem {
             c.as_mut(),
             Par::Seq,
         );
-        let c = symmetrized(&c);
-        // The eigenbasis U of C from the center's first step; later steps take their own L2
-        // (so that T^T N2 T = I still holds) and mu = diag(U^T C U) (module docs).
-        let kept = self.basis.borrow().clone();
-        let (u, mu) = match kept {
-            Some(u) if u.nrows() == n => {
-                let d = mul(mul(u.transpose(), c.as_ref()).as_ref(), u.as_ref());
-                let mu: Vec<f64> = (0..n).map(|i| d[(i, i)]).collect();
-                (u, mu)
-            }
-            _ => {
-                let Ok(evd) = c.self_adjoint_eigen(Side::Lower) else {
-                    return Ok(None);
-                };
-                let u = evd.U().to_owned();
-                *self.basis.borrow_mut() = Some(u.clone());
-                (u, (0..n).map(|i| evd.S()[i]).collect())
-            }
+        let Ok(evd) = symmetrized(&c).self_adjoint_eigen(Side::Lower) else {
+            return Ok(None);
         };
+        let mu: Vec<f64> = (0..n).map(|i| evd.S()[i]).collect();
         if !mu.iter().all(|&v| v > 0.0 && v.is_finite()) {
             return Ok(None);
         }
         // T = L2^-T U.
-        let mut t = u;
+        let mut t = evd.U().to_owned();
         faer::linalg::triangular_solve::solve_upper_triangular_in_place(
             l2.transpose(),
             t.as_mut(),
