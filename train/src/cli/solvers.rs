@@ -38,8 +38,8 @@ pub struct SolversArgs {
     #[arg(long, default_value_t = 4)]
     pub grad_batches: usize,
     /// Also run certified forward iteration with a certificate searched per sample for the
-    /// damped iteration (about 0.055 s a sample for n = 32 on 2 cores; see
-    /// docs/forward-iteration.md).
+    /// damped iteration (about 0.024 s a sample for n = 32 on 2 cores: 4 minutes for the
+    /// 10,000 MNIST test samples; see docs/forward-iteration.md).
     #[arg(long)]
     pub searched_certificate: bool,
     /// Anytime inference instead of the study: the eval solver stopped at iteration budgets
