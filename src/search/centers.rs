@@ -108,7 +108,7 @@ pub enum CentersStatus {
     /// The Newton budget ran out first (the point found is still valid, the rate not the
     /// sharpest).
     MaxIter,
-    /// The linear bound ([`super::rate_bound`]) rules contraction out: nothing searched.
+    /// The eigenvalue bound ([`super::rate_bound`]) rules contraction out: nothing searched.
     RuledOut,
 }
 

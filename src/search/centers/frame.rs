@@ -8,6 +8,8 @@
 
 use faer::{Accum, Mat, MatRef, Par};
 
+use super::mul;
+
 /// [a_1 I + b_1 W^T; ...; a_r I + b_r W^T] as its (a_i, b_i).
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Frame(pub Vec<(f64, f64)>);
@@ -147,12 +149,6 @@ fn axpy(out: faer::MatMut<'_, f64>, a: f64, x: MatRef<'_, f64>) {
 /// out += alpha a b.
 fn gemm_add(out: faer::MatMut<'_, f64>, a: MatRef<'_, f64>, b: MatRef<'_, f64>, alpha: f64) {
     faer::linalg::matmul::matmul(out, Accum::Add, a, b, alpha, Par::Seq);
-}
-
-fn mul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
-    let mut c = Mat::<f64>::zeros(a.nrows(), b.ncols());
-    faer::linalg::matmul::matmul(c.as_mut(), Accum::Replace, a, b, 1.0, Par::Seq);
-    c
 }
 
 #[cfg(test)]

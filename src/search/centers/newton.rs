@@ -447,7 +447,8 @@ fn scaled(a: &[f64], c: f64) -> Vec<f64> {
     a.iter().map(|v| c * v).collect()
 }
 
-/// The packed index of P_ii.
+/// The packed index of P_ii: row i of the packed upper triangle starts at
+/// i n - i (i - 1) / 2.
 fn diagonal(i: usize, n: usize) -> usize {
     i * n - i * i.saturating_sub(1) / 2
 }
@@ -504,10 +505,10 @@ fn add_pp(h: &mut [f64], pp: &[(Vec<f64>, Vec<f64>)], n: usize, m: usize) {
             let half = if j == i { 0.5 } else { 1.0 };
             let base = (j - i) * n;
             let row = &mut h[u * m..u * m + packed_len(n)];
-            // v = (k, l) >= (i, j) in the packed order; (k, k) starts at k n - k (k - 1) / 2.
+            // v = (k, l) >= (i, j) in the packed order; row k starts at (k, k).
             for k in i..n {
                 let first = if k == i { j } else { k };
-                let vk = k * n - k * k.saturating_sub(1) / 2 - k;
+                let vk = diagonal(k, n) - k;
                 for l in first..n {
                     row[vk + l] = half
                         * if k == l {
