@@ -9,7 +9,6 @@ use contractive_deq::search::{
     damped_iteration, damped_report, largest_damped_step, search, search_conditions, search_lmi,
     Condition, SearchConfig, SearchResult, SearchStatus,
 };
-use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, MatRef, Side};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -585,7 +584,6 @@ fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_or_solved_for()
         cond(FiringRate, Mone, Continuous),
         cond(Hopfield, Mone, Continuous),
     ];
-    let mut mapped = 0;
     for (i, w) in trained_ws().iter().enumerate() {
         let s = w.singular_values().unwrap();
         let (smax, smin) = (s[0].max(s[31]), s[0].min(s[31]));
@@ -598,18 +596,6 @@ fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_or_solved_for()
         assert!(holds(f.certificate, w.as_ref(), f.p.as_ref(), &f.q));
         assert_eq!(fr.certified_rate(), h.certified_rate(), "sample {i}");
         assert_eq!(h.newton_steps, 0, "sample {i}");
-        // Mapped: P~ = W^-T P W^-1; solved for: another P.
-        let fp = fr.certified.as_ref().unwrap();
-        let winv = w.partial_piv_lu().inverse();
-        let pt = winv.transpose() * &fp.p * &winv;
-        let ratio = f.p[(0, 0)] / pt[(0, 0)];
-        let is_map = (0..32).all(|a| {
-            (0..32).all(|b| {
-                (f.p[(a, b)] - ratio * pt[(a, b)]).abs()
-                    <= 1e-9 * f.p[(a, a)].abs().max(f.p[(b, b)].abs())
-            })
-        });
-        mapped += is_map as usize;
         // ... and no sharper: the same P and Q fail 0.01 past it.
         let sharper = Certificate {
             time: Time::Continuous {
@@ -620,9 +606,7 @@ fn hopfield_certificates_of_ill_conditioned_trained_w_are_mapped_or_solved_for()
         let report = sharper.evaluate(w.as_ref(), f.p.as_ref(), &f.q).unwrap();
         assert!(report.max_eigenvalue > 0.0, "sample {i}");
     }
-    // Which route proves a sample depends on the firing-rate point's margin (with one
-    // bound on each q_i, sample 0's map was proven as it is; with the normalizing bounds all
-    // three take the Riccati solution); the map itself is tested on random W
-    // (`hopfield_mone_certificates_hold_on_the_hopfield_lmi`).
-    eprintln!("{mapped} of 3 by the map, the others by the Riccati solution");
+    // Which of the two routes proves a sample depends on the firing-rate point's margin;
+    // the map itself is tested on random W (`hopfield_mone_certificates_hold_on_the_hopfield_lmi`:
+    // in discrete time, where there is no Riccati route, at exactly the firing-rate rate).
 }
