@@ -284,6 +284,24 @@ mod tests {
     use crate::certificates::{Certificate, Model, Nonlinearity, Time};
     use rand::{Rng, SeedableRng};
 
+    /// The continuous-time MONE certificate of `model` at rate c.
+    fn cts_mone(model: Model, c: f64) -> Certificate {
+        Certificate {
+            model,
+            nonlinearity: Nonlinearity::Mone,
+            time: Time::Continuous { c },
+        }
+    }
+
+    /// The paper's LDS counterexample [[0, 4], [-4, 0]] (eigenvalues +-4i).
+    fn lds() -> Mat<f64> {
+        Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+            (0, 1) => 4.0,
+            (1, 0) => -4.0,
+            _ => 0.0,
+        })
+    }
+
     #[test]
     fn the_riccati_solution_satisfies_its_equation_and_proves_the_hopfield_lmi() {
         // A W that contracts as a firing-rate network (spectral abscissa well below 1), a
@@ -307,13 +325,7 @@ mod tests {
                     assert!((ric[(i, j)] - want).abs() < 1e-9, "n {n}: {}", ric[(i, j)]);
                 }
             }
-            let cert = Certificate {
-                model: Model::Hopfield,
-                nonlinearity: Nonlinearity::Mone,
-                time: Time::Continuous {
-                    c: 1.0 - lambda / 2.0,
-                },
-            };
+            let cert = cts_mone(Model::Hopfield, 1.0 - lambda / 2.0);
             let report = cert.evaluate(w.as_ref(), first.as_ref(), &q).unwrap();
             assert!(report.certified(), "n {n}: {report:?}");
         }
@@ -324,16 +336,8 @@ mod tests {
         // The paper's counterexample [[0, 4], [-4, 0]]: no h_cts_mone certificate at any
         // rate (every diagonal scaling of it has the eigenvalues +-4i), so no Riccati
         // solution: no candidate may come out (and none may pass the exact check).
-        let w = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
-            (0, 1) => 4.0,
-            (1, 0) => -4.0,
-            _ => 0.0,
-        });
-        let cert = Certificate {
-            model: Model::Hopfield,
-            nonlinearity: Nonlinearity::Mone,
-            time: Time::Continuous { c: 0.1 },
-        };
+        let w = lds();
+        let cert = cts_mone(Model::Hopfield, 0.1);
         let mut tried = 0;
         for p in hopfield_cts_candidates(w.as_ref(), &[1.0, 1.0], 1.8) {
             tried += 1;
@@ -357,11 +361,7 @@ mod tests {
             .iter()
             .map(|&n| Mat::<f64>::from_fn(n, n, |_, _| 0.8 * (rng.random::<f64>() - 0.5)))
             .collect();
-        cases.push(Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
-            (0, 1) => 4.0,
-            (1, 0) => -4.0,
-            _ => 0.0,
-        }));
+        cases.push(lds());
         for w in &cases {
             let n = w.nrows();
             let q: Vec<f64> = (0..n).map(|i| 0.2 + 0.3 * i as f64 / n as f64).collect();
@@ -374,13 +374,7 @@ mod tests {
                 .fold(0.0f64, f64::max);
             assert!(level >= bound, "level {level} below the bound {bound}");
             assert!(level < 64.0, "no level below the first");
-            let cert = Certificate {
-                model: Model::FiringRate,
-                nonlinearity: Nonlinearity::Mone,
-                time: Time::Continuous {
-                    c: 1.0 - level / 2.0,
-                },
-            };
+            let cert = cts_mone(Model::FiringRate, 1.0 - level / 2.0);
             let report = cert.evaluate(w.as_ref(), p.as_ref(), &q).unwrap();
             assert!(report.certified(), "n {n}: {report:?}");
         }
