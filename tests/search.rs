@@ -129,6 +129,15 @@ fn symmetric_matrices_reach_the_optimal_rate_and_no_better() {
     }
 }
 
+/// The paper's LDS counterexample [[0, 4], [-4, 0]] (eigenvalues +-4i).
+fn lds() -> Mat<f64> {
+    Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
+        (0, 1) => 4.0,
+        (1, 0) => -4.0,
+        _ => 0.0,
+    })
+}
+
 #[test]
 fn complex_eigenvalues_bound_the_mone_rate_by_re_z_plus_abs_z() {
     // W = a I + b J (J = [[0, 1], [-1, 0]]), eigenvalues a +- i b: the continuous MONE rate
@@ -155,12 +164,7 @@ fn complex_eigenvalues_bound_the_mone_rate_by_re_z_plus_abs_z() {
         }
     }
     // The paper's counterexample (eigenvalues +-4i): ruled out before any search.
-    let w = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
-        (0, 1) => 4.0,
-        (1, 0) => -4.0,
-        _ => 0.0,
-    });
-    let r = search(w.as_ref(), cond(FiringRate, Mone, Continuous), &tight()).unwrap();
+    let r = search(lds().as_ref(), cond(FiringRate, Mone, Continuous), &tight()).unwrap();
     assert_eq!(r.status, SearchStatus::RuledOut);
     assert_eq!(r.rate_bound, -1.0);
 }
@@ -522,12 +526,7 @@ fn damped_iteration_certificates_hold_and_fail_just_past_their_factor() {
 fn matrices_that_do_not_contract_get_no_certificate() {
     // The paper's counterexample (Proposition "Relationship with Lyapunov Diagonal
     // Stability"): W - I is diagonally stable, yet no fixed norm certifies contraction.
-    let skew = Mat::<f64>::from_fn(2, 2, |i, j| match (i, j) {
-        (0, 1) => 4.0,
-        (1, 0) => -4.0,
-        _ => 0.0,
-    });
-    let r = search_lmi(skew.as_ref(), cond(FiringRate, Mone, Continuous), &tight()).unwrap();
+    let r = search_lmi(lds().as_ref(), cond(FiringRate, Mone, Continuous), &tight()).unwrap();
     assert!(r.certified.is_none() && r.best_rate <= 0.0, "{r:?}");
     // 2 I: the linear system x' = x expands; nothing holds.
     let two = Mat::<f64>::from_fn(3, 3, |i, j| if i == j { 2.0 } else { 0.0 });
