@@ -361,21 +361,36 @@ fn recheck(
 /// The best rate any certificate of `condition` could prove for W (module docs, "A bound
 /// no certificate can beat"): an upper bound on c, a lower bound on rho.
 pub fn rate_bound(w: MatRef<'_, f64>, condition: Condition) -> Result<f64> {
-    check_w(w)?;
-    let e = w
-        .eigenvalues()
-        .map_err(|e| Error::LinAlg(format!("eigenvalues of W: {e:?}")))?;
-    let alpha = e.iter().map(|z| z.re).fold(f64::NEG_INFINITY, f64::max);
-    let alpha_neg = e.iter().map(|z| -z.re).fold(f64::NEG_INFINITY, f64::max);
-    let radius = e.iter().map(|z| z.norm()).fold(0.0, f64::max);
-    Ok(match (condition.time, condition.nonlinearity) {
-        // Re z + |z| >= 2 max(Re z, 0): the linear bound and more (module docs).
-        (Domain::Continuous, Nonlinearity::Mone) => {
-            1.0 - 0.5 * e.iter().map(|z| z.re + z.norm()).fold(0.0f64, f64::max)
+    Ok(Spectrum::of(w)?.rate_bound(condition))
+}
+
+/// W's eigenvalues as (Re z, |z|): computed once for the bounds of all conditions.
+struct Spectrum(Vec<(f64, f64)>);
+
+impl Spectrum {
+    fn of(w: MatRef<'_, f64>) -> Result<Spectrum> {
+        check_w(w)?;
+        let e = w
+            .eigenvalues()
+            .map_err(|e| Error::LinAlg(format!("eigenvalues of W: {e:?}")))?;
+        Ok(Spectrum(e.iter().map(|z| (z.re, z.norm())).collect()))
+    }
+
+    /// [`rate_bound`] of `condition`.
+    fn rate_bound(&self, condition: Condition) -> f64 {
+        let e = &self.0;
+        let alpha = e.iter().map(|z| z.0).fold(f64::NEG_INFINITY, f64::max);
+        let alpha_neg = e.iter().map(|z| -z.0).fold(f64::NEG_INFINITY, f64::max);
+        let radius = e.iter().map(|z| z.1).fold(0.0, f64::max);
+        match (condition.time, condition.nonlinearity) {
+            // Re z + |z| >= 2 max(Re z, 0): the linear bound and more (module docs).
+            (Domain::Continuous, Nonlinearity::Mone) => {
+                1.0 - 0.5 * e.iter().map(|z| z.0 + z.1).fold(0.0f64, f64::max)
+            }
+            (Domain::Continuous, Nonlinearity::Cone) => (1.0 - alpha.max(alpha_neg)).min(1.0),
+            (Domain::Discrete, _) => radius,
         }
-        (Domain::Continuous, Nonlinearity::Cone) => (1.0 - alpha.max(alpha_neg)).min(1.0),
-        (Domain::Discrete, _) => radius,
-    })
+    }
 }
 
 /// A result for a condition the bound rules out.
@@ -585,9 +600,19 @@ pub fn search_lmi(
     condition: Condition,
     cfg: &SearchConfig,
 ) -> Result<SearchResult> {
+    search_lmi_within(w, condition, cfg, &Spectrum::of(w)?)
+}
+
+/// [`search_lmi`] with W's spectrum already computed.
+fn search_lmi_within(
+    w: MatRef<'_, f64>,
+    condition: Condition,
+    cfg: &SearchConfig,
+    spectrum: &Spectrum,
+) -> Result<SearchResult> {
     let start = Instant::now();
     let n = check_w(w)?;
-    let bound = rate_bound(w, condition)?;
+    let bound = spectrum.rate_bound(condition);
     if !condition.contracting(bound) {
         return Ok(ruled_out(condition, bound, start));
     }
@@ -645,6 +670,8 @@ pub fn search_conditions(
     conditions: &[Condition],
     cfg: &SearchConfig,
 ) -> Result<Vec<SearchResult>> {
+    // The eigenvalues behind every condition's bound, once.
+    let spectrum = Spectrum::of(w)?;
     let mut scaling: Option<(Scaling, f64)> = None;
     // The firing-rate MONE results, continuous and discrete, once searched.
     let mut firing_rate: [Option<SearchResult>; 2] = [None, None];
@@ -664,7 +691,7 @@ pub fn search_conditions(
                         model: Model::FiringRate,
                         ..condition
                     };
-                    firing_rate[k] = Some(search_lmi(w, fr, cfg)?);
+                    firing_rate[k] = Some(search_lmi_within(w, fr, cfg, &spectrum)?);
                 }
                 let fr = firing_rate[k].as_ref().expect("set above");
                 match model {
@@ -683,7 +710,7 @@ pub fn search_conditions(
                 }
             }
             (Nonlinearity::Cone, _) => {
-                let bound = rate_bound(w, condition)?;
+                let bound = spectrum.rate_bound(condition);
                 if !condition.contracting(bound) {
                     ruled_out(condition, bound, start)
                 } else {
