@@ -402,7 +402,8 @@ const SNAPSHOT_TRIES: u32 = 50;
 pub fn snapshot(path: &Path) -> Result<Snapshot> {
     for attempt in 1..=SNAPSHOT_TRIES {
         let dir = complete_folder(path);
-        let id = dir.as_ref().ok().and_then(|d| folder_id(d));
+        let read_from = dir.as_ref().ok().cloned();
+        let id = read_from.as_deref().and_then(folder_id);
         let read = dir.and_then(|dir| {
             let text = |f: &str| {
                 std::fs::read_to_string(dir.join(f))
@@ -423,7 +424,9 @@ pub fn snapshot(path: &Path) -> Result<Snapshot> {
         let unchanged = |d: &Path| id.is_some() && folder_id(d) == id;
         match read {
             Ok(snap) if unchanged(&snap.dir) => return Ok(snap),
-            Err(e) if attempt == SNAPSHOT_TRIES || !replaced(path, id) => return Err(e),
+            Err(e) if attempt == SNAPSHOT_TRIES || !replaced(path, read_from.as_deref(), id) => {
+                return Err(e)
+            }
             _ => std::thread::sleep(std::time::Duration::from_millis(10 * attempt as u64)),
         }
     }
@@ -433,11 +436,14 @@ pub fn snapshot(path: &Path) -> Result<Snapshot> {
     )
 }
 
-/// Whether the checkpoint at `path` is no longer the folder whose identity was `id` (a
-/// missing folder counts as replaced: a writer is between its renames).
-fn replaced(path: &Path, id: Option<FolderId>) -> bool {
+/// Whether the checkpoint at `path` is no longer folder `read_from` with identity `id` (a
+/// missing folder counts as replaced: a writer is between its renames). The path counts as
+/// well as the identity: a complete `.NAME.tmp` read during the swap keeps its inode (and,
+/// on some file systems, its change time) when it is renamed into place, so that the
+/// checkpoint is the same folder under another name and the read from the old name failed.
+fn replaced(path: &Path, read_from: Option<&Path>, id: Option<FolderId>) -> bool {
     let dir = resolve(path);
-    id.is_none() || !dir.is_dir() || folder_id(&dir) != id
+    id.is_none() || read_from != Some(dir.as_path()) || !dir.is_dir() || folder_id(&dir) != id
 }
 
 #[cfg(unix)]
@@ -720,4 +726,32 @@ pub fn fuzz_load(data: &[u8]) {
     let _ = std::fs::write(ck.join("state.json"), state);
     let _ = std::fs::write(ck.join("weights.safetensors"), weights);
     let _ = load(&ck, &Device::Cpu);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A complete `.NAME.tmp` read during a save and then renamed into place is the same
+    /// folder under another name: its identity may not change (the change time is coarse),
+    /// so the move itself must count as a replacement, or the failed read from the old
+    /// name is returned as the checkpoint's error.
+    #[test]
+    fn a_temporary_copy_renamed_into_place_counts_as_replaced() {
+        let parent = tempfile::tempdir().unwrap();
+        let dir = parent.path().join("last");
+        let (tmp, _) = siblings(&dir);
+        std::fs::create_dir_all(&tmp).unwrap();
+        for f in ["config.toml", "weights.safetensors", "state.json", COMPLETE] {
+            std::fs::write(tmp.join(f), b"x").unwrap();
+        }
+        assert_eq!(resolve(&dir), tmp);
+        let id_before = folder_id(&tmp);
+        assert!(!replaced(&dir, Some(&tmp), id_before));
+        std::fs::rename(&tmp, &dir).unwrap();
+        // The identity the renamed folder has now, as when the rename kept the change time.
+        let id_after = folder_id(&dir);
+        assert!(replaced(&dir, Some(&tmp), id_after));
+        assert!(!replaced(&dir, Some(&dir), id_after));
+    }
 }
