@@ -9,7 +9,7 @@
 //! these are the CPU fast path. Other devices keep candle's ops (see `model::Trunk`).
 //!
 //! One op per file; this one holds what they share: the element trait, host-slice access,
-//! the per-sample matrix product, the run-time AVX2 selection (`multiversion!`), lane
+//! the per-sample matrix product, the run-time AVX2 / AVX-512 selection (`multiversion!`), lane
 //! reductions, the split of a batch between threads and the buffer pool.
 
 // Channel loops index several per-channel arrays at once.
@@ -184,13 +184,22 @@ pub(crate) fn gemm<T: Elem>(
     faer::linalg::matmul::matmul(dm, acc, am, bm, T::from_f64(1.0), Par::Seq);
 }
 
-/// Defines the function `$name` with the given body, compiled twice: as is, and for AVX2 + FMA
-/// (8 f32 lanes instead of SSE2's 4), the latter chosen at run time when the CPU has them.
-/// The body and the `#[inline(always)]` helpers it calls are inlined into the
-/// `#[target_feature]` twin, so that their loops (written to vectorize: elementwise, or
-/// reductions over independent lanes, selects instead of branches) are compiled for AVX2. (A
-/// closure handed to a `#[target_feature]` function is not reliably inlined into it: large
-/// ones stay baseline code.)
+/// Defines the function `$name` with the given body, compiled three times: as is, for AVX2 +
+/// FMA (8 f32 lanes instead of SSE2's 4) and for AVX-512 (16), the widest the CPU has chosen
+/// at run time. The body and the `#[inline(always)]` helpers it calls are inlined into the
+/// `#[target_feature]` twins, so that their loops (written to vectorize: elementwise, or
+/// reductions over independent lanes, selects instead of branches) are compiled for the
+/// wider vectors. (A closure handed to a `#[target_feature]` function is not reliably inlined
+/// into it: large ones stay baseline code.) The twins give the same numbers to the bit:
+/// Rust never contracts a multiply and an add into an FMA, and lane sums keep the order
+/// their source gives (training runs are byte-identical, `scripts/ab_binaries.sh`).
+///
+/// For AVX-512 LLVM vectorizes strided loops (transposes, column exchanges, loops across
+/// the rows of a fixed-size matrix) with gathers and scatters, which on the machines
+/// measured (Zen 5) ran slower than the AVX2 twin's scalar moves: such helpers are
+/// `#[inline(never)]` (compiled for the baseline target wherever they are called from). The
+/// gathers left (the transposed operand of `small::mm`) are in twins that measured faster
+/// than their AVX2 versions all the same (`cdeq bench`'s parameterization parts).
 macro_rules! multiversion {
     ($(#[$attr:meta])* $vis:vis fn $name:ident<$T:ident>($($a:ident: $t:ty),* $(,)?) $body:block) => {
         $(#[$attr])*
@@ -206,6 +215,15 @@ macro_rules! multiversion {
                 #[allow(clippy::too_many_arguments)]
                 fn avx2<$T: $crate::cpu::Elem>($($a: $t),*) {
                     imp($($a),*)
+                }
+                #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn avx512<$T: $crate::cpu::Elem>($($a: $t),*) {
+                    imp($($a),*)
+                }
+                if $crate::cpu::has_avx512() {
+                    // SAFETY: the running CPU has the features `avx512` is compiled with.
+                    return unsafe { avx512($($a),*) };
                 }
                 if $crate::cpu::has_avx2() {
                     // SAFETY: the running CPU has the features `avx2` is compiled with.
@@ -223,6 +241,17 @@ pub(crate) use multiversion;
 #[inline(always)]
 pub(crate) fn has_avx2() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// True when the CPU has AVX-512 (F, BW, DQ, VL) besides AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) fn has_avx512() -> bool {
+    has_avx2()
+        && std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512dq")
+        && std::arch::is_x86_feature_detected!("avx512vl")
 }
 
 /// True when [`Elem::fused_mul_add`] is one instruction: x86-64 with FMA (the CPUs the AVX2

@@ -268,17 +268,23 @@ multiversion! {
         // Its Cholesky factor P = L L^T (the certificate only needs some factor r with
         // r^T r = P: what the verification proves with is r itself), over whole rows of
         // constant length (only the lower triangle is read).
-        with_fixed_width!(n, {
-            crate::certificates::definite::cholesky_kernel::<f64, true>(p, col, n, ok);
-            if !*ok {
-                return;
-            }
-            for i in 0..n {
-                for j in 0..n {
-                    r[i * n + j] = T::from_f64(if j >= i { p[j * n + i] } else { 0.0 });
-                }
-            }
-        });
+        // n at run time here: with n a constant LLVM unrolls the rows and vectorizes across
+        // them with gathers for AVX-512 (three times slower, perf).
+        crate::certificates::definite::cholesky_kernel::<f64, true>(p, col, n, ok);
+        if *ok {
+            upper_from_lower(p, r, n);
+        }
+    }
+}
+
+/// r = L^T (upper triangular) from the lower triangle L of `p` (n x n), in T. Strided, so
+/// not inlined into the vector twins (see `small::transpose`).
+#[inline(never)]
+fn upper_from_lower<T: Elem>(p: &[f64], r: &mut [T], n: usize) {
+    for i in 0..n {
+        for j in 0..n {
+            r[i * n + j] = T::from_f64(if j >= i { p[j * n + i] } else { 0.0 });
+        }
     }
 }
 

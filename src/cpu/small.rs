@@ -86,8 +86,12 @@ fn mm_any<T: Elem>(c: &mut [T], a: &[T], a_t: bool, b: &[T], n: usize, accumulat
 
 /// dst = src^T (n x n). For the common sizes n is a constant and the slices are cut to
 /// n x n first, so that the loops unroll without bounds checks (a per-sample transpose was a
-/// fifth of the certified iteration's time).
-#[inline(always)]
+/// fifth of the certified iteration's time). Never inlined, so that it is compiled for the
+/// baseline target even when called from a vector twin of `multiversion!`: for AVX-512 LLVM
+/// turns its strided side into gathers and scatters, which run slower than the scalar moves
+/// (perf, a Zen 5 machine: the parameterization kernels' transposes held most of the twins'
+/// gathers). The same holds for the other strided helpers marked `#[inline(never)]`.
+#[inline(never)]
 pub(crate) fn transpose<T: Elem>(dst: &mut [T], src: &[T], n: usize) {
     #[inline(always)]
     fn fixed<T: Elem, const N: usize>(dst: &mut [T], src: &[T]) {
@@ -202,6 +206,15 @@ fn gauss_jordan<T: Elem, const FMA: bool>(
     // a now holds (P A)^-1 for the row exchanges P, and A^-1 = (P A)^-1 P: the same
     // exchanges on the columns, in reverse order (none when no pivoting was needed, the
     // usual case for I + M, whose symmetric part is at least I).
+    if piv.iter().take(n).enumerate().any(|(k, &p)| p != k) {
+        unpivot_columns(a, piv, n);
+    }
+}
+
+/// The column exchanges at the end of [`gauss_jordan`]. Strided, so not inlined into the
+/// vector twins (see [`transpose`]).
+#[inline(never)]
+fn unpivot_columns<T: Elem>(a: &mut [T], piv: &[usize], n: usize) {
     for k in (0..n).rev() {
         if piv[k] != k {
             for r in 0..n {

@@ -1,4 +1,4 @@
-//! The block's per-sample kernels (compiled twice, for AVX2 + FMA and portably, by
+//! The block's per-sample kernels (compiled for AVX-512, AVX2 + FMA and portably, by
 //! `multiversion!`): Gram statistics, convolution, pooling, batch-norm sums, the backward.
 
 use super::*;

@@ -159,19 +159,8 @@ crate::cpu::multiversion! {
         out: &mut f64,
     ) {
         let n = x.len();
-        // W^T and r^T in f64, b and x widened (n a constant for the common sizes, the
-        // slices cut to n x n: unrolled without bounds checks).
-        crate::cpu::with_fixed_width!(n, {
-            let (w, r) = (&w[..n * n], &r[..n * n]);
-            let (wt, rt) = (&mut wt[..n * n], &mut rt[..n * n]);
-            for i in 0..n {
-                let (wr, rr) = (&w[i * n..][..n], &r[i * n..][..n]);
-                for j in 0..n {
-                    wt[j * n + i] = wr[j].to_f64();
-                    rt[j * n + i] = rr[j].to_f64();
-                }
-            }
-        });
+        // W^T and r^T in f64, b and x widened.
+        widened_transposes(w, r, wt, rt, n);
         let (bv, xv) = bx.split_at_mut(n);
         for i in 0..n {
             bv[i] = b[i].to_f64();
@@ -580,6 +569,30 @@ pub(crate) fn prove_adjoint_bounds(
         })
         .collect();
     apply_bounds(bounds, tol, stats);
+}
+
+/// W^T and r^T in f64 (n a constant for the common sizes, the slices cut to n x n: unrolled
+/// without bounds checks). Strided, so not inlined into the vector twins (see
+/// `cpu::small::transpose`).
+#[inline(never)]
+fn widened_transposes<T: crate::cpu::Elem>(
+    w: &[T],
+    r: &[T],
+    wt: &mut [f64],
+    rt: &mut [f64],
+    n: usize,
+) {
+    crate::cpu::with_fixed_width!(n, {
+        let (w, r) = (&w[..n * n], &r[..n * n]);
+        let (wt, rt) = (&mut wt[..n * n], &mut rt[..n * n]);
+        for i in 0..n {
+            let (wr, rr) = (&w[i * n..][..n], &r[i * n..][..n]);
+            for j in 0..n {
+                wt[j * n + i] = wr[j].to_f64();
+                rt[j * n + i] = rr[j].to_f64();
+            }
+        }
+    });
 }
 
 #[cfg(test)]
