@@ -1,6 +1,7 @@
 //! This machine's limits, for the roofline (docs/performance.md): the peak f32 FMA
-//! throughput of its cores (AVX2: independent 8-lane FMA chains, enough of them to cover the
-//! latency) and its memory bandwidth (a STREAM-style triad over arrays far larger than the
+//! throughput of its cores (independent FMA chains, enough of them to cover the latency, of
+//! the widest vectors the CPU has: AVX-512's 16 lanes where it has them, else AVX2's 8, as the
+//! kernels' `multiversion!` twins choose) and its memory bandwidth (a STREAM-style triad over arrays far larger than the
 //! caches), on one thread and on every thread. Prints one JSON object.
 //!
 //! `cargo bench --bench machine_peak` (or `-- --reps N`, default 5: best of N).
@@ -37,6 +38,26 @@ unsafe fn fma_gflops(iters: usize) -> f64 {
     (iters * CHAINS * 8 * 2) as f64 / secs / 1e9
 }
 
+/// GFLOP/s of `chains` 16-lane f32 FMA chains (AVX-512), as [`fma_gflops`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma512_gflops(iters: usize) -> f64 {
+    use std::arch::x86_64::*;
+    const CHAINS: usize = 12;
+    let mut acc = [_mm512_set1_ps(1.0); CHAINS];
+    let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+    let t = Instant::now();
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_fmadd_ps(*v, a, b);
+        }
+    }
+    let secs = t.elapsed().as_secs_f64();
+    let sum: f32 = acc.iter().map(|v| _mm512_reduce_add_ps(*v)).sum();
+    std::hint::black_box(sum);
+    (iters * CHAINS * 16 * 2) as f64 / secs / 1e9
+}
+
 /// GB/s of a[i] = b[i] + s c[i] over `len` f32 (3 arrays: 2 read, 1 written; the write's
 /// read-for-ownership is not counted, as STREAM does not).
 fn triad_gbps(a: &mut [f32], b: &[f32], c: &[f32]) -> f64 {
@@ -65,15 +86,25 @@ fn main() {
     let reps = common::reps(5);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     #[cfg(target_arch = "x86_64")]
-    let fma = |t: usize| {
-        if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
-            return f64::NAN;
-        }
-        // SAFETY: the features were detected above.
-        best(t, reps, || unsafe { fma_gflops(50_000_000) })
+    let (fma, width) = {
+        let wide = is_x86_feature_detected!("avx512f");
+        let fma = move |t: usize| {
+            if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
+                return f64::NAN;
+            }
+            // SAFETY: the features were detected above.
+            let avx2 = best(t, reps, || unsafe { fma_gflops(50_000_000) });
+            if !wide {
+                return avx2;
+            }
+            // SAFETY: as above. (A CPU that splits 512-bit operations in two peaks at the
+            // AVX2 rate: the larger of the two is the cores' peak.)
+            avx2.max(best(t, reps, || unsafe { fma512_gflops(25_000_000) }))
+        };
+        (fma, if wide { "avx512" } else { "avx2" })
     };
     #[cfg(not(target_arch = "x86_64"))]
-    let fma = |_t: usize| f64::NAN;
+    let (fma, width) = (|_t: usize| f64::NAN, "none");
     // 64 MiB an array per thread: far beyond every cache.
     let len = 16 << 20;
     let bw = |t: usize| {
@@ -94,7 +125,7 @@ fn main() {
         best_gbps
     };
     println!(
-        "{{\"threads\": {threads}, \"fma_gflops_one_thread\": {:.1}, \"fma_gflops_all_threads\": {:.1}, \"triad_gbps_one_thread\": {:.2}, \"triad_gbps_all_threads\": {:.2}}}",
+        "{{\"threads\": {threads}, \"fma_width\": \"{width}\", \"fma_gflops_one_thread\": {:.1}, \"fma_gflops_all_threads\": {:.1}, \"triad_gbps_one_thread\": {:.2}, \"triad_gbps_all_threads\": {:.2}}}",
         fma(1),
         fma(threads),
         bw(1),

@@ -85,7 +85,7 @@ def main():
     batch = bench["batch_size"]
     split = dict(bench["split"])
     flops_peak, bw_peak = peak["fma_gflops_all_threads"], peak["triad_gbps_all_threads"]
-    print(f"machine: {flops_peak:.0f} GFLOP/s FMA peak, {bw_peak:.1f} GB/s triad ({peak['threads']} threads); "
+    print(f"machine: {flops_peak:.0f} GFLOP/s FMA peak ({peak.get('fma_width', 'avx2')}), {bw_peak:.1f} GB/s triad ({peak['threads']} threads); "
           f"ridge point {flops_peak / bw_peak:.1f} flop/byte; batch {batch}, {bench['mean_solver_steps']:.1f} solver iterations")
     print("| part | MFLOP / image | KB / image | flop / byte | ms / step | GFLOP/s | GB/s | share of its roof |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
