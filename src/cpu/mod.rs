@@ -236,22 +236,18 @@ macro_rules! multiversion {
 }
 pub(crate) use multiversion;
 
-/// True when the CPU has AVX2 and FMA (detected once, then cached by std).
+/// True when the kernels may use AVX2 and FMA ([`crate::backend::Simd::current`]).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) fn has_avx2() -> bool {
-    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    crate::backend::Simd::current() >= crate::backend::Simd::Avx2
 }
 
-/// True when the CPU has AVX-512 (F, BW, DQ, VL) besides AVX2 and FMA.
+/// True when the kernels may use AVX-512 ([`crate::backend::Simd::current`]).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) fn has_avx512() -> bool {
-    has_avx2()
-        && std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-        && std::arch::is_x86_feature_detected!("avx512dq")
-        && std::arch::is_x86_feature_detected!("avx512vl")
+    crate::backend::Simd::current() >= crate::backend::Simd::Avx512
 }
 
 /// True when [`Elem::fused_mul_add`] is one instruction: x86-64 with FMA (the CPUs the AVX2

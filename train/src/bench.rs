@@ -36,6 +36,9 @@ pub struct BenchReport {
     /// Seconds per training step, by part (medians over the measured steps are not taken:
     /// these are totals over all measured steps divided by their number).
     pub split: Vec<(String, f64)>,
+    /// The vector instructions the CPU kernels ran with (`contractive_deq::backend::Simd`):
+    /// `portable`, `avx2` or `avx512`.
+    pub simd: String,
 }
 
 /// The fields every `cdeq bench --json` carries at its top level, for image and graph
@@ -217,5 +220,6 @@ pub fn bench(
         train_peak_rss_bytes: train_peak,
         train_step_memory_bytes: train_peak.saturating_sub(resident_before),
         split,
+        simd: contractive_deq::backend::Simd::current().name().to_string(),
     })
 }

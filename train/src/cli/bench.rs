@@ -108,6 +108,11 @@ pub fn run(a: BenchArgs, kind: RunKind, device: &Device) -> Result<Report> {
     let _ = writeln!(t, "batch {}: training {:.0} images/s, evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.eval_images_per_s, a.runs, a.steps);
     let _ = writeln!(
         t,
+        "CPU kernels: {} (the widest the CPU has unless CDEQ_SIMD names a narrower one)",
+        r.simd
+    );
+    let _ = writeln!(
+        t,
         "mean solver iterations: {:.1}",
         r.summary.mean_solver_steps
     );
