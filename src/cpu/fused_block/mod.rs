@@ -35,9 +35,10 @@ pub struct FusedBlock {
 /// output (ci k k) train from their input's Gram statistics instead of keeping the
 /// convolution output ([`FusedBlock::gram_forward`]). Measured (`cdeq bench`):
 /// MNIST's first block (ci k k = 9) trains faster that way (training step 5,556 against
-/// 4,869 images/s in one session); CIFAR-10's (27) does not, as the 27 x 27 Gram product costs
-/// what the saved memory traffic gains.
-pub(super) const GRAM_MAX_K: usize = 9;
+/// 4,869 images/s in one session); CIFAR-10's (27) too on a Zen 5 with the AVX-512 twins
+/// (trunk backward 8.7-9.8 against 9.2-11.0 ms a step, 4 rounds alternated), where on an
+/// earlier machine the 27 x 27 Gram product cost what the saved memory traffic gained.
+pub(super) const GRAM_MAX_K: usize = 27;
 
 /// Samples whose parameter gradients a block's backward sums in one buffer.
 pub(super) const GRAD_GROUP: usize = 8;

@@ -338,6 +338,8 @@ fn fused_blocks_match_the_composition_of_candle_ops() {
             // Odd sizes past the vector runs (9 windows a row, an unpooled last row and column).
             (2, 3, 4, 7, 19, 1, true),
             (3, 1, 3, 5, 21, 3, false),
+            // Above GRAM_MAX_K inputs per output (ci k k = 36): the direct training forward.
+            (2, 4, 3, 6, 8, 3, false),
         ]
         .into_iter()
         .enumerate()
