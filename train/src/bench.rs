@@ -25,6 +25,9 @@ pub struct BenchReport {
     pub train_images_per_s: f64,
     /// Median evaluation throughput, images/s.
     pub eval_images_per_s: f64,
+    /// The slowest and the fastest run's training throughput, images/s: on a shared machine
+    /// the fastest is the least disturbed.
+    pub train_images_per_s_range: (f64, f64),
     /// Batch size.
     pub batch_size: usize,
     /// Peak resident memory of the process over the training steps, bytes (Linux; 0
@@ -207,6 +210,11 @@ pub fn bench(
         "data (prepared ahead on a background thread)".into(),
         data_per_batch,
     ));
+    let train_range = train_rates
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), &r| {
+            (lo.min(r), hi.max(r))
+        });
     let (train, eval) = (median(train_rates), median(eval_rates));
     Ok(BenchReport {
         summary: BenchSummary {
@@ -216,6 +224,7 @@ pub fn bench(
         },
         train_images_per_s: train,
         eval_images_per_s: eval,
+        train_images_per_s_range: train_range,
         batch_size: bs,
         train_peak_rss_bytes: train_peak,
         train_step_memory_bytes: train_peak.saturating_sub(resident_before),

@@ -105,7 +105,7 @@ pub fn run(a: BenchArgs, kind: RunKind, device: &Device) -> Result<Report> {
             r.eval_images_per_s / b.eval_images_per_s
         );
     }
-    let _ = writeln!(t, "batch {}: training {:.0} images/s, evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.eval_images_per_s, a.runs, a.steps);
+    let _ = writeln!(t, "batch {}: training {:.0} images/s (runs {:.0}-{:.0}), evaluation {:.0} images/s (median of {} runs of {} steps)", r.batch_size, r.train_images_per_s, r.train_images_per_s_range.0, r.train_images_per_s_range.1, r.eval_images_per_s, a.runs, a.steps);
     let _ = writeln!(
         t,
         "CPU kernels: {} (the widest the CPU has unless CDEQ_SIMD names a narrower one)",
