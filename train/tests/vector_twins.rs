@@ -7,28 +7,24 @@ mod common;
 use common::*;
 use contractive_deq::backend::Simd;
 use std::path::Path;
-use std::process::Command;
+use std::process::Output;
 
-/// `cdeq train` of `cfg` for a few steps into `out`, the kernels capped at `simd`.
-fn train_at(simd: &str, cfg: &Path, out: &Path) {
-    let o = Command::new(env!("CARGO_BIN_EXE_cdeq"))
-        .args([
-            "train",
-            "--config",
-            s(cfg),
-            "--data-dir",
-            s(&mnist()),
-            "--out",
-            s(out),
-            "--no-plots",
-            "--max-steps",
-            "6",
-        ])
-        .env("XDG_CACHE_HOME", root().join("target/test-cache"))
-        .env("CDEQ_SIMD", simd)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "CDEQ_SIMD={simd}: {}", stderr(&o));
+/// `cdeq train` of `cfg` for `steps` steps into `out`, with `CDEQ_SIMD` = `simd`.
+fn train_at(simd: &str, cfg: &Path, out: &Path, steps: &str) -> Output {
+    let data = mnist();
+    let args = [
+        "train",
+        "--config",
+        s(cfg),
+        "--data-dir",
+        s(&data),
+        "--out",
+        s(out),
+        "--no-plots",
+        "--max-steps",
+        steps,
+    ];
+    cdeq_with_env(&args, &[("CDEQ_SIMD", simd)])
 }
 
 #[test]
@@ -49,7 +45,8 @@ fn the_avx2_and_avx512_twins_train_byte_identically() {
             .iter()
             .map(|simd| {
                 let out = dir.path().join(format!("{config}-{simd}"));
-                train_at(simd, &cfg, &out);
+                let o = train_at(simd, &cfg, &out, "6");
+                assert!(o.status.success(), "CDEQ_SIMD={simd}: {}", stderr(&o));
                 out
             })
             .collect();
@@ -68,24 +65,7 @@ fn the_avx2_and_avx512_twins_train_byte_identically() {
 fn an_unknown_simd_level_is_reported_and_ignored() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(dir.path(), "");
-    let out = dir.path().join("run");
-    let o = Command::new(env!("CARGO_BIN_EXE_cdeq"))
-        .args([
-            "train",
-            "--config",
-            s(&cfg),
-            "--data-dir",
-            s(&mnist()),
-            "--out",
-            s(&out),
-            "--no-plots",
-            "--max-steps",
-            "1",
-        ])
-        .env("XDG_CACHE_HOME", root().join("target/test-cache"))
-        .env("CDEQ_SIMD", "sse9")
-        .output()
-        .unwrap();
+    let o = train_at("sse9", &cfg, &dir.path().join("run"), "1");
     let e = stderr(&o);
     assert!(o.status.success(), "{e}");
     assert!(

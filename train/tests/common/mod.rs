@@ -44,9 +44,15 @@ pub fn full_mnist(test: &str) -> Option<PathBuf> {
 }
 
 pub fn cdeq(args: &[&str]) -> Output {
+    cdeq_with_env(args, &[])
+}
+
+/// [`cdeq`] with extra environment variables.
+pub fn cdeq_with_env(args: &[&str], vars: &[(&str, &str)]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_cdeq"))
         .args(args)
         .env("XDG_CACHE_HOME", root().join("target/test-cache"))
+        .envs(vars.iter().copied())
         .output()
         .unwrap()
 }
