@@ -86,25 +86,26 @@ fn main() {
     let reps = common::reps(5);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     #[cfg(target_arch = "x86_64")]
-    let (fma, width) = {
-        let wide = is_x86_feature_detected!("avx512f");
-        let fma = move |t: usize| {
-            if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
-                return f64::NAN;
+    // The level the kernels detect (`Simd::detected`, not capped by CDEQ_SIMD).
+    let level = contractive_deq::backend::Simd::detected();
+    let width = level.name();
+    #[cfg(target_arch = "x86_64")]
+    let fma = |t: usize| {
+        use contractive_deq::backend::Simd;
+        match level {
+            Simd::Portable => f64::NAN,
+            // SAFETY: the CPU has AVX2 and FMA.
+            Simd::Avx2 => best(t, reps, || unsafe { fma_gflops(50_000_000) }),
+            // SAFETY: the CPU has AVX-512 and AVX2. (A CPU that splits 512-bit operations in
+            // two peaks at the AVX2 rate: the larger of the two is the cores' peak.)
+            Simd::Avx512 => {
+                best(t, reps, || unsafe { fma_gflops(50_000_000) })
+                    .max(best(t, reps, || unsafe { fma512_gflops(25_000_000) }))
             }
-            // SAFETY: the features were detected above.
-            let avx2 = best(t, reps, || unsafe { fma_gflops(50_000_000) });
-            if !wide {
-                return avx2;
-            }
-            // SAFETY: as above. (A CPU that splits 512-bit operations in two peaks at the
-            // AVX2 rate: the larger of the two is the cores' peak.)
-            avx2.max(best(t, reps, || unsafe { fma512_gflops(25_000_000) }))
-        };
-        (fma, if wide { "avx512" } else { "avx2" })
+        }
     };
     #[cfg(not(target_arch = "x86_64"))]
-    let (fma, width) = (|_t: usize| f64::NAN, "none");
+    let fma = |_t: usize| f64::NAN;
     // 64 MiB an array per thread: far beyond every cache.
     let len = 16 << 20;
     let bw = |t: usize| {

@@ -221,13 +221,13 @@ macro_rules! multiversion {
                 fn avx512<$T: $crate::cpu::Elem>($($a: $t),*) {
                     imp($($a),*)
                 }
-                if $crate::cpu::has_avx512() {
-                    // SAFETY: the running CPU has the features `avx512` is compiled with.
-                    return unsafe { avx512($($a),*) };
-                }
-                if $crate::cpu::has_avx2() {
-                    // SAFETY: the running CPU has the features `avx2` is compiled with.
-                    return unsafe { avx2($($a),*) };
+                match $crate::backend::Simd::current() {
+                    // SAFETY: the running CPU has the features `avx512` is compiled with
+                    // (`Simd::current` is at most what it detected).
+                    $crate::backend::Simd::Avx512 => return unsafe { avx512($($a),*) },
+                    // SAFETY: likewise for `avx2`.
+                    $crate::backend::Simd::Avx2 => return unsafe { avx2($($a),*) },
+                    $crate::backend::Simd::Portable => {}
                 }
             }
             imp($($a),*)
@@ -241,13 +241,6 @@ pub(crate) use multiversion;
 #[inline(always)]
 pub(crate) fn has_avx2() -> bool {
     crate::backend::Simd::current() >= crate::backend::Simd::Avx2
-}
-
-/// True when the kernels may use AVX-512 ([`crate::backend::Simd::current`]).
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-pub(crate) fn has_avx512() -> bool {
-    crate::backend::Simd::current() >= crate::backend::Simd::Avx512
 }
 
 /// True when [`Elem::fused_mul_add`] is one instruction: x86-64 with FMA (the CPUs the AVX2

@@ -266,10 +266,10 @@ multiversion! {
             p[i * n + i] = s * ((1.0 - beta) * r[i * n + i].to_f64() + beta / (qi * qi));
         }
         // Its Cholesky factor P = L L^T (the certificate only needs some factor r with
-        // r^T r = P: what the verification proves with is r itself), over whole rows of
-        // constant length (only the lower triangle is read).
-        // n at run time here: with n a constant LLVM unrolls the rows and vectorizes across
-        // them with gathers for AVX-512 (three times slower, perf).
+        // r^T r = P: what the verification proves with is r itself), over whole rows (only
+        // the lower triangle is read). With n at run time: with n a constant LLVM unrolls
+        // the rows and vectorizes across them with gathers for AVX-512 (three times
+        // slower, perf).
         crate::certificates::definite::cholesky_kernel::<f64, true>(p, col, n, ok);
         if *ok {
             upper_from_lower(p, r, n);
