@@ -50,7 +50,7 @@ pub(crate) struct FusedDiscrete {
     pub saved: SavedActivations,
 }
 
-/// The forward's intermediates for a batch: per sample G^-1, Kt, Lt, M (n x n each,
+/// The forward's intermediates for a batch: per sample G^-1, Kt, Lt^T, M (n x n each,
 /// row-major) and q (n), in one buffer.
 struct Saved<T> {
     b: usize,
@@ -289,7 +289,7 @@ fn upper_from_lower<T: Elem>(p: &[f64], r: &mut [T], n: usize) {
 }
 
 multiversion! {
-    /// The forward of one sample: its [`Saved`] part (G^-1, Kt, Lt, M, q) into `part`, W
+    /// The forward of one sample: its [`Saved`] part (G^-1, Kt, Lt^T, M, q) into `part`, W
     /// into `w`.
     fn discrete_fwd<T>(
         op: &FusedDiscrete,
@@ -305,7 +305,7 @@ multiversion! {
             let (k, l) = (&kl[..nn], &kl[nn..2 * nn]);
             let (ginv, rest) = part.split_at_mut(nn);
             let (kt, rest) = rest.split_at_mut(nn);
-            let (lt, rest) = rest.split_at_mut(nn);
+            let (ltt, rest) = rest.split_at_mut(nn);
             let (m, q) = rest.split_at_mut(nn);
             let [x1, tmp, _, _, _, _] = &mut t.m;
             let (x1, tmp) = (&mut x1[..nn], &mut tmp[..nn]);
@@ -322,15 +322,15 @@ multiversion! {
                 ginv[i * n + i] += one;
             }
             invert(ginv, tmp, &mut t.perm, n);
-            // Kt = 2 X1 G^-1; Lt = 2 G^-1 L^T = 2 (L G^-1)^T.
+            // Kt = 2 X1 G^-1; Lt = 2 G^-1 L^T = 2 (L G^-1)^T, kept as Lt^T = 2 L G^-1 (the
+            // products below read it transposed, which saves forming Lt).
             mm(kt, x1, false, ginv, n, false);
-            mm(tmp, l, false, ginv, n, false);
-            transpose(lt, tmp, n);
-            for (a, b) in kt.iter_mut().zip(lt.iter_mut()) {
+            mm(ltt, l, false, ginv, n, false);
+            for (a, b) in kt.iter_mut().zip(ltt.iter_mut()) {
                 *a *= two;
                 *b *= two;
             }
-            mm(m, lt, false, kt, n, false);
+            mm(m, ltt, true, kt, n, false);
             // W_ij = c q_i M_ij / q_j.
             let c = op.scale();
             for i in 0..n {
@@ -366,7 +366,7 @@ multiversion! {
         with_fixed_width!(n, {
             let nn = n * n;
             let (k, l) = (&kl[..nn], &kl[nn..2 * nn]);
-            let (ginv, kt, lt, m) = (&part[..nn], &part[nn..2 * nn], &part[2 * nn..3 * nn], &part[3 * nn..4 * nn]);
+            let (ginv, kt, ltt, m) = (&part[..nn], &part[nn..2 * nn], &part[2 * nn..3 * nn], &part[3 * nn..4 * nn]);
             let q = &part[SAVED_MATRICES * nn..SAVED_MATRICES * nn + n];
             let (dk, dl) = dkl.split_at_mut(nn);
             let [dm, e, f, dgi, x1, tmp] = &mut t.m;
@@ -404,7 +404,7 @@ multiversion! {
                 dd[i] = dq * T::from_f64(diag_map(d[i].to_f64(), op.cfg.diagonal).1);
             }
             // E = 2 Lt^T dM, F = 2 dM Kt^T.
-            mm(e, lt, true, dm, n, false);
+            mm(e, ltt, false, dm, n, false);
             transpose(tmp, kt, n);
             mm(f, dm, false, tmp, n, false);
             for (a, b) in e.iter_mut().zip(f.iter_mut()) {

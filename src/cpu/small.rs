@@ -1,8 +1,8 @@
 //! Dense n x n kernels for one sample of the parameterization (n = 32 in the reference
 //! models): product, transpose and inverse, written to vectorize when inlined into an AVX2
 //! function. At this size a general matrix-product library spends most of its time in
-//! dispatch and packing; here two rows of the product stay in registers over the whole inner
-//! dimension (the row length known at compile time for the common sizes).
+//! dispatch and packing; here a block of rows of the product stays in registers over the whole
+//! inner dimension (the row length known at compile time for the common sizes).
 
 // Row loops index several n x n arrays at once.
 #![allow(clippy::needless_range_loop)]
@@ -15,14 +15,19 @@ pub(crate) fn mm<T: Elem>(c: &mut [T], a: &[T], a_t: bool, b: &[T], n: usize, ac
     // FMA halves the arithmetic of the inner loop; without it, a multiply and an add (a
     // library call per product would be far slower).
     macro_rules! fixed {
-        ($n:literal) => {
-            match (a_t, has_fma()) {
-                (true, true) => mm_fixed::<T, $n, true, true>(c, a, b, accumulate),
-                (true, false) => mm_fixed::<T, $n, true, false>(c, a, b, accumulate),
-                (false, true) => mm_fixed::<T, $n, false, true>(c, a, b, accumulate),
-                (false, false) => mm_fixed::<T, $n, false, false>(c, a, b, accumulate),
+        ($n:literal) => {{
+            const N: usize = $n;
+            match (a_t, has_fma(), rows_per_block::<T>(N)) {
+                (true, true, 8) => mm_fixed::<T, N, 8, true, true>(c, a, b, accumulate),
+                (true, true, 4) => mm_fixed::<T, N, 4, true, true>(c, a, b, accumulate),
+                (true, true, _) => mm_fixed::<T, N, 2, true, true>(c, a, b, accumulate),
+                (false, true, 8) => mm_fixed::<T, N, 8, false, true>(c, a, b, accumulate),
+                (false, true, 4) => mm_fixed::<T, N, 4, false, true>(c, a, b, accumulate),
+                (false, true, _) => mm_fixed::<T, N, 2, false, true>(c, a, b, accumulate),
+                (true, false, _) => mm_fixed::<T, N, 2, true, false>(c, a, b, accumulate),
+                (false, false, _) => mm_fixed::<T, N, 2, false, false>(c, a, b, accumulate),
             }
-        };
+        }};
     }
     match n {
         8 => fixed!(8),
@@ -32,10 +37,24 @@ pub(crate) fn mm<T: Elem>(c: &mut [T], a: &[T], a_t: bool, b: &[T], n: usize, ac
     }
 }
 
-/// [`mm`] for an even n = N: rows i and i + 1 of c accumulate in two arrays of N
-/// (registers, once the loops over them unroll), each row of b loaded once for both.
+/// The rows of c that [`mm_fixed`] keeps in registers at once for row length `n`: enough
+/// for 8 vector accumulators of the widest vectors the kernels use (an FMA's latency times
+/// the two FMA pipes: with 4 accumulators each FMA waits on the one before, which halved
+/// the AVX-512 twins' throughput at n = 32), from 2 to 8 rows.
 #[inline(always)]
-fn mm_fixed<T: Elem, const N: usize, const AT: bool, const FMA: bool>(
+fn rows_per_block<T: Elem>(n: usize) -> usize {
+    let vector_bytes = match crate::backend::Simd::current() {
+        crate::backend::Simd::Avx512 => 64,
+        _ => 32,
+    };
+    (8 * vector_bytes / (n * std::mem::size_of::<T>())).clamp(2, 8)
+}
+
+/// [`mm`] for n = N divisible by RB: RB rows of c accumulate in arrays of N (registers,
+/// once the loops over them unroll), each row of b loaded once for all of them. Every entry
+/// of c is the same sum in the same order (over k) for any RB.
+#[inline(always)]
+fn mm_fixed<T: Elem, const N: usize, const RB: usize, const AT: bool, const FMA: bool>(
     c: &mut [T],
     a: &[T],
     b: &[T],
@@ -43,27 +62,29 @@ fn mm_fixed<T: Elem, const N: usize, const AT: bool, const FMA: bool>(
 ) {
     let (a, b, c) = (&a[..N * N], &b[..N * N], &mut c[..N * N]);
     let at = |i: usize, k: usize| if AT { a[k * N + i] } else { a[i * N + k] };
-    for i in (0..N).step_by(2) {
-        let (mut r0, mut r1) = ([T::ZERO; N], [T::ZERO; N]);
+    for i in (0..N).step_by(RB) {
+        let mut r = [[T::ZERO; N]; RB];
         if accumulate {
-            r0.copy_from_slice(&c[i * N..][..N]);
-            r1.copy_from_slice(&c[(i + 1) * N..][..N]);
+            for (u, ru) in r.iter_mut().enumerate() {
+                ru.copy_from_slice(&c[(i + u) * N..][..N]);
+            }
         }
         for k in 0..N {
             let bk = &b[k * N..][..N];
-            let (a0, a1) = (at(i, k), at(i + 1, k));
-            for j in 0..N {
-                if FMA {
-                    r0[j] = a0.fused_mul_add(bk[j], r0[j]);
-                    r1[j] = a1.fused_mul_add(bk[j], r1[j]);
-                } else {
-                    r0[j] += a0 * bk[j];
-                    r1[j] += a1 * bk[j];
+            for (u, ru) in r.iter_mut().enumerate() {
+                let au = at(i + u, k);
+                for j in 0..N {
+                    if FMA {
+                        ru[j] = au.fused_mul_add(bk[j], ru[j]);
+                    } else {
+                        ru[j] += au * bk[j];
+                    }
                 }
             }
         }
-        c[i * N..][..N].copy_from_slice(&r0);
-        c[(i + 1) * N..][..N].copy_from_slice(&r1);
+        for (u, ru) in r.iter().enumerate() {
+            c[(i + u) * N..][..N].copy_from_slice(ru);
+        }
     }
 }
 
@@ -122,9 +143,11 @@ pub(crate) fn transpose<T: Elem>(dst: &mut [T], src: &[T], n: usize) {
 fn pivot_row<T: Elem>(a: &[T], k: usize, n: usize) -> usize {
     let abs = |v: T| if v < T::ZERO { T::ZERO - v } else { v };
     let mut p = k;
+    let mut best = abs(a[k * n + k]);
     for i in k + 1..n {
-        if abs(a[i * n + k]) > abs(a[p * n + k]) {
-            p = i;
+        let v = abs(a[i * n + k]);
+        if v > best {
+            (p, best) = (i, v);
         }
     }
     p
@@ -421,7 +444,13 @@ mod tests {
     /// Gauss-Jordan entry by entry (no copied pivot row), the reference.
     fn reference_inverse(a: &mut [f32], piv: &mut [usize], n: usize, fma: bool) {
         for k in 0..n {
-            let p = pivot_row(a, k, n);
+            // The first row at or below k of largest |a_ik|.
+            let mut p = k;
+            for i in k + 1..n {
+                if a[i * n + k].abs() > a[p * n + k].abs() {
+                    p = i;
+                }
+            }
             piv[k] = p;
             if p != k {
                 for j in 0..n {
@@ -450,6 +479,53 @@ mod tests {
             if piv[k] != k {
                 for r in 0..n {
                     a.swap(r * n + k, r * n + piv[k]);
+                }
+            }
+        }
+    }
+
+    crate::cpu::multiversion! {
+        /// [`mm`] as the kernels run it: inside the twin of the widest vectors.
+        fn mm_in_twin<T>(c: &mut [T], a: &[T], a_t: bool, b: &[T], n: usize, accumulate: bool) {
+            crate::cpu::with_fixed_width!(n, {
+                mm(c, a, a_t, b, n, accumulate);
+            })
+        }
+    }
+
+    #[test]
+    fn the_product_gives_the_textbook_numbers_bit_for_bit() {
+        // Every row block (2, 4 or 8 rows, by n and the vector width) and the general path.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        for n in [5usize, 8, 16, 32] {
+            let mut m =
+                || -> Vec<f32> { (0..n * n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+            let (a, b, c0) = (m(), m(), m());
+            for a_t in [false, true] {
+                for accumulate in [false, true] {
+                    let mut ours = c0.clone();
+                    mm_in_twin(&mut ours, &a, a_t, &b, n, accumulate);
+                    // c_ij = (..(c_ij + a_i0 b_0j) + a_i1 b_1j ..), one rounding a term with
+                    // FMA (n = 5 takes the general path: a multiply and an add).
+                    let fma = has_fma() && n != 5;
+                    for i in 0..n {
+                        for j in 0..n {
+                            let mut v = if accumulate { c0[i * n + j] } else { 0.0 };
+                            for k in 0..n {
+                                let aik = if a_t { a[k * n + i] } else { a[i * n + k] };
+                                v = if fma {
+                                    aik.mul_add(b[k * n + j], v)
+                                } else {
+                                    v + aik * b[k * n + j]
+                                };
+                            }
+                            assert_eq!(
+                                ours[i * n + j].to_bits(),
+                                v.to_bits(),
+                                "n {n}, a_t {a_t}, accumulate {accumulate}: ({i}, {j})"
+                            );
+                        }
+                    }
                 }
             }
         }
