@@ -2,7 +2,7 @@
 # The image models against the paper's model in PyTorch (scripts/pytorch_reference.py), in
 # the same minutes, alternated ROUNDS times (default 3):
 #   scripts/images_vs_pytorch.sh [ROUNDS]
-# Each round: `cdeq bench` of mnist.toml, mnist-discrete.toml and cifar10-aug.toml (training
+# Each round: `cdeq bench` (5 runs of 60 steps) of mnist.toml, mnist-discrete.toml and cifar10-aug.toml (training
 # and evaluation images/s, the process's peak memory over the training steps and a step's
 # share of it), then the PyTorch reference on MNIST and CIFAR-10 (the same figures, measured
 # the same way); at the end, the training ratios of each round (from the medians and from
@@ -24,7 +24,9 @@ for round in $(seq 1 "$ROUNDS"); do
   for cfg in mnist mnist-discrete cifar10-aug; do
     case $cfg in cifar10*) dir=cifar10 ;; *) dir=mnist ;; esac
     echo "# round $round $cfg cdeq $(date -u +%T)"
-    "$CDEQ" bench --config "train/configs/$cfg.toml" --data-dir "$DATA/$dir" --runs 5 | grep -E "^batch|^CPU kernels|peak|mean solver"
+    # 60 steps a run: about the second a PyTorch run of 10 steps lasts, so that both sides'
+    # medians cover spans of the machine's drifting speed of the same length.
+    "$CDEQ" bench --config "train/configs/$cfg.toml" --data-dir "$DATA/$dir" --runs 5 --steps 60 | grep -E "^batch|^CPU kernels|peak|mean solver"
   done
   echo "# round $round mnist pytorch $(date -u +%T)"
   "$PYTHON" scripts/pytorch_reference.py --data mnist --source "$DATA/mnist" --runs 5

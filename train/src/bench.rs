@@ -61,8 +61,12 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The most batches [`bench`] prepares before it measures (and then cycles through).
+pub const BENCH_BATCHES: usize = 32;
+
 /// Runs `runs` rounds of `steps` training steps and of `steps` evaluation batches after
-/// `warmup` steps, on real batches of the configured data set, from the seeded
+/// `warmup` steps, on real batches of the configured data set (the first [`BENCH_BATCHES`]
+/// of an epoch, cycled through), from the seeded
 /// initialization or from the weights of a checkpoint.
 pub fn bench(
     cfg: &TrainConfig,
@@ -91,7 +95,10 @@ pub fn bench(
         .with_backend(cfg.model.backend);
     let split = data::load_split(cfg, data_dir)?;
     let batcher = data::batcher(cfg, Arc::new(split.train), true)?;
-    let need = warmup + steps * runs;
+    // The first batches of an epoch, prepared before the clock starts and cycled through
+    // (PyTorch's peer cycles through 4): at most BENCH_BATCHES, so that long runs do not
+    // hold hundreds of batches in memory, which the peak-memory figure would count.
+    let need = (warmup + steps * runs).min(BENCH_BATCHES);
     let batches: Vec<_> = batcher
         .epoch(0, 0, &device)
         .take(need.min(batcher.num_batches()))

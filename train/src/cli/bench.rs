@@ -29,7 +29,7 @@ pub struct BenchArgs {
     /// Warm-up steps.
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
-    /// Steps per measured run.
+    /// Steps per measured run (the steps cycle through the first 32 batches of an epoch).
     #[arg(long, default_value_t = 10, value_parser = super::at_least_one)]
     pub steps: usize,
     /// Measured runs (the median is reported).
