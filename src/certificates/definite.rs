@@ -238,19 +238,14 @@ pub(crate) fn cholesky_kernel<T: crate::cpu::Elem, const WHOLE_ROWS: bool>(
         if WHOLE_ROWS {
             col[..=j].fill(T::ZERO);
         }
-        // The multipliers l_ij = a_ij / l_jj: the column copied out, divided as one vector
-        // loop (the divisions are independent; one at a time they were a serial chain of
-        // loads and divides), then written back.
-        column_out(a, col, j, n);
-        let mut finite = true;
-        for x in &mut col[j + 1..n] {
-            *x = *x / ljj;
-            finite &= x.to_f64().is_finite();
+        for i in j + 1..n {
+            let x = a[i * n + j] / ljj;
+            if !x.to_f64().is_finite() {
+                return;
+            }
+            a[i * n + j] = x;
+            col[i] = x;
         }
-        if !finite {
-            return;
-        }
-        column_in(a, col, j, n);
         // The trailing lower triangle: a_ik -= l_ij l_kj for j < k <= i.
         for i in j + 1..n {
             let lij = col[i];
@@ -264,23 +259,6 @@ pub(crate) fn cholesky_kernel<T: crate::cpu::Elem, const WHOLE_ROWS: bool>(
         }
     }
     *ok = true;
-}
-
-/// col[i] = a[i][j] for i > j. Strided, so never inlined into the vector twins (as
-/// `cpu::small::transpose`: LLVM's AVX-512 gathers run slower than scalar loads here).
-#[inline(never)]
-fn column_out<T: crate::cpu::Elem>(a: &[T], col: &mut [T], j: usize, n: usize) {
-    for i in j + 1..n {
-        col[i] = a[i * n + j];
-    }
-}
-
-/// a[i][j] = col[i] for i > j (see [`column_out`]).
-#[inline(never)]
-fn column_in<T: crate::cpu::Elem>(a: &mut [T], col: &[T], j: usize, n: usize) {
-    for i in j + 1..n {
-        a[i * n + j] = col[i];
-    }
 }
 
 /// A proven upper bound on the largest eigenvalue of every symmetric matrix in `m`: s - t

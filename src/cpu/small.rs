@@ -39,8 +39,10 @@ pub(crate) fn mm<T: Elem>(c: &mut [T], a: &[T], a_t: bool, b: &[T], n: usize, ac
 
 /// The rows of c that [`mm_fixed`] keeps in registers at once for row length `n`: enough
 /// for 8 vector accumulators of the widest vectors the kernels use (an FMA's latency times
-/// the two FMA pipes: with 4 accumulators each FMA waits on the one before, which halved
-/// the AVX-512 twins' throughput at n = 32), from 2 to 8 rows.
+/// the two FMA pipes; two 32-wide rows are only 4 AVX-512 accumulators, each FMA waiting on
+/// the one before), from 2 to 8 rows. Measured with AVX-512 (`cargo bench --bench deq_step
+/// -- --discrete`, 4 rounds alternated): the discrete parameterization's forward 1.26-1.35
+/// -> 1.19-1.22 ms, its backward 0.82-0.93 -> 0.78-0.81 ms.
 #[inline(always)]
 fn rows_per_block<T: Elem>(n: usize) -> usize {
     let vector_bytes = match crate::backend::Simd::current() {
