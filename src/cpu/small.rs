@@ -62,7 +62,7 @@ fn mm_fixed<T: Elem, const N: usize, const RB: usize, const AT: bool, const FMA:
     b: &[T],
     accumulate: bool,
 ) {
-    const { assert!(N % RB == 0, "the row blocks must tile the matrix") };
+    const { assert!(N.is_multiple_of(RB), "the row blocks must tile the matrix") };
     let (a, b, c) = (&a[..N * N], &b[..N * N], &mut c[..N * N]);
     let at = |i: usize, k: usize| if AT { a[k * N + i] } else { a[i * N + k] };
     for i in (0..N).step_by(RB) {
